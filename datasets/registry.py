@@ -1,0 +1,84 @@
+"""One registry of log readers; ``open_log`` picks the reader that claims a path.
+
+A reader registers a name, a predicate ``claims(path) -> bool`` (cheap: suffix or a directory
+marker, never content sniffing with side effects) and an opener ``open(path, **options) -> Log``.
+Readers are tried in registration order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from radarslam.errors import LogFormatError
+from radarslam.types import Log
+
+
+@dataclass(frozen=True)
+class Reader:
+    name: str
+    claims: Callable[[Path], bool]
+    open: Callable[..., Log]
+    description: str = ""
+
+
+_READERS: list[Reader] = []
+
+
+def register_reader(reader: Reader) -> Reader:
+    """Add a reader (idempotent by name: re-registering replaces it)."""
+    for i, r in enumerate(_READERS):
+        if r.name == reader.name:
+            _READERS[i] = reader
+            return reader
+    _READERS.append(reader)
+    return reader
+
+
+def readers() -> list[Reader]:
+    _load_builtin_readers()
+    return list(_READERS)
+
+
+def open_log(path: str | Path, **options: Any) -> Log:
+    """Open any supported log: native log dir, scenario .yaml (simulated lazily), ROS 1 .bag,
+    ROS 2 folder / .mcap / .db3, CARMEN .log / .log.gz.
+
+    Raises:
+        LogFormatError: the path does not exist or no reader claims it.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise LogFormatError(p, "no such file or directory")
+    for reader in readers():
+        if reader.claims(p):
+            return reader.open(p, **options)
+    names = ", ".join(r.name for r in _READERS) or "none"
+    raise LogFormatError(p, f"no reader recognises this path (readers: {names})")
+
+
+_BUILTINS = (
+    "radarslam.datasets.native",
+    "radarslam.datasets.simulator",
+    "radarslam.datasets.carmen",
+    "radarslam.datasets.rosbag",
+)
+_loaded = False
+
+
+def _load_builtin_readers() -> None:
+    """Import the built-in reader modules; each registers itself on import."""
+    global _loaded
+    if _loaded:
+        return
+    import importlib
+
+    for mod in _BUILTINS:
+        try:
+            importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            # a reader module not written yet; any other import error is a real bug and propagates
+            if exc.name != mod:
+                raise
+    _loaded = True

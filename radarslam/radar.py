@@ -1,0 +1,334 @@
+"""The radar: configuration of both modes and the shared FMCW signal model (DESIGN.md, Eq. 1).
+
+The simulator (``radarslam.datasets``) and the front-end (``radarslam.frontend``) both use this
+module, so that they cannot drift apart in sign or scale. numpy only.
+
+Conventions:
+
+- radar frame: x along boresight, y to the left; azimuth theta > 0 on the left;
+- radial velocity v_r > 0 for a receding target;
+- cube layout: ``complex64`` of shape ``(n_virtual, n_chirps_per_tx, n_samples)``, virtual index
+  ``m = tx * n_rx + rx``, element position ``d_m = tx_position + rx_position`` along +y;
+- TDM chirp timing: chirps follow each other with no idle time; chirp ``l`` of TX ``tx`` starts at
+  ``(l * n_tx + tx) * chirp_time_s`` after the burst start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from math import factorial
+from typing import Any, Mapping
+
+import numpy as np
+
+SPEED_OF_LIGHT_MPS = 299_792_458.0
+MODES = ("long", "short")
+
+
+@dataclass(frozen=True)
+class ModeConfig:
+    """One radar mode. All quantities in SI units (Hz, s, m, degrees only for the FOV)."""
+
+    name: str
+    fc_hz: float = 62e9
+    bandwidth_hz: float = 1.5e9
+    chirp_time_s: float = 30e-6
+    sample_rate_hz: float = 256 / 30e-6
+    n_samples: int = 256
+    n_chirps_per_tx: int = 128
+    # element positions along +y in units of d_R = lambda / 2 are turned into metres by default()
+    tx_positions_m: tuple[float, ...] = (0.0,)
+    rx_positions_m: tuple[float, ...] = (0.0,)
+    fov_deg: float = 20.0
+    max_range_m: float = 20.0
+    # burst start relative to the frame time (long burst first, then the short one)
+    burst_offset_s: float = 0.0
+    # link budget: integrated SNR (after the 2D FFT, one virtual channel, no window) of a
+    # 1 m^2 target on boresight at max_range_m. Noise is unit-variance complex white Gaussian.
+    snr_at_max_range_db: float = 13.0
+    # two-way beam-pattern power loss at the FOV edge (Gaussian in azimuth)
+    beam_loss_at_fov_db: float = 6.0
+
+    # ---- derived quantities -------------------------------------------------------------
+    @property
+    def wavelength_m(self) -> float:
+        return SPEED_OF_LIGHT_MPS / self.fc_hz
+
+    @property
+    def slope_hz_per_s(self) -> float:
+        return self.bandwidth_hz / self.chirp_time_s
+
+    @property
+    def n_tx(self) -> int:
+        return len(self.tx_positions_m)
+
+    @property
+    def n_rx(self) -> int:
+        return len(self.rx_positions_m)
+
+    @property
+    def n_virtual(self) -> int:
+        return self.n_tx * self.n_rx
+
+    @property
+    def cube_shape(self) -> tuple[int, int, int]:
+        return (self.n_virtual, self.n_chirps_per_tx, self.n_samples)
+
+    @property
+    def virtual_positions_m(self) -> np.ndarray:
+        """(n_virtual,) element positions along +y, index m = tx * n_rx + rx."""
+        tx = np.asarray(self.tx_positions_m, dtype=float)
+        rx = np.asarray(self.rx_positions_m, dtype=float)
+        return (tx[:, None] + rx[None, :]).ravel()
+
+    @property
+    def chirp_repetition_s(self) -> float:
+        """Time between two chirps of the same TX."""
+        return self.n_tx * self.chirp_time_s
+
+    @property
+    def burst_duration_s(self) -> float:
+        return self.n_tx * self.n_chirps_per_tx * self.chirp_time_s
+
+    @property
+    def range_resolution_m(self) -> float:
+        """c / 2B."""
+        return SPEED_OF_LIGHT_MPS / (2.0 * self.bandwidth_hz)
+
+    @property
+    def range_bin_m(self) -> float:
+        """Range spacing of one FFT bin: c f_s / (2 S N)."""
+        return SPEED_OF_LIGHT_MPS * self.sample_rate_hz / (2.0 * self.slope_hz_per_s * self.n_samples)
+
+    @property
+    def velocity_resolution_mps(self) -> float:
+        """lambda / (2 N_c T_rep): the spacing of one Doppler bin."""
+        return self.wavelength_m / (2.0 * self.n_chirps_per_tx * self.chirp_repetition_s)
+
+    @property
+    def max_unambiguous_velocity_mps(self) -> float:
+        """Half the Doppler span: lambda / (4 T_rep)."""
+        return self.wavelength_m / (4.0 * self.chirp_repetition_s)
+
+    def chirp_start_times_s(self) -> np.ndarray:
+        """(n_tx, n_chirps_per_tx) start time of chirp l of TX tx after the burst start."""
+        l = np.arange(self.n_chirps_per_tx)
+        tx = np.arange(self.n_tx)
+        return (l[None, :] * self.n_tx + tx[:, None]) * self.chirp_time_s
+
+    def range_axis_m(self) -> np.ndarray:
+        """(n_samples,) range of each range-FFT bin (no fftshift: complex sampling)."""
+        return np.arange(self.n_samples) * self.range_bin_m
+
+    def velocity_axis_mps(self) -> np.ndarray:
+        """(n_chirps_per_tx,) radial velocity of each Doppler bin in FFT order (signed bins)."""
+        k = np.fft.fftfreq(self.n_chirps_per_tx, d=1.0 / self.n_chirps_per_tx)
+        return k * self.velocity_resolution_mps
+
+    def replace(self, **changes: Any) -> "ModeConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _default_long() -> ModeConfig:
+    lam_half = SPEED_OF_LIGHT_MPS / 62e9 / 2.0
+    return ModeConfig(
+        name="long",
+        bandwidth_hz=1.5e9,
+        n_chirps_per_tx=128,
+        tx_positions_m=tuple(lam_half * np.array([0.0, 7.0])),
+        rx_positions_m=tuple(lam_half * np.array([0.0, 1.0, 4.0, 6.0])),
+        fov_deg=20.0,
+        max_range_m=20.0,
+        burst_offset_s=0.0,
+    )
+
+
+def _default_short() -> ModeConfig:
+    lam_half = SPEED_OF_LIGHT_MPS / 62e9 / 2.0
+    return ModeConfig(
+        name="short",
+        bandwidth_hz=3e9,
+        n_chirps_per_tx=256,
+        tx_positions_m=(0.0,),
+        rx_positions_m=tuple(lam_half * np.array([0.0, 1.0, 4.0, 6.0])),
+        fov_deg=60.0,
+        max_range_m=10.0,
+        burst_offset_s=256 * 30e-6,  # 7.68 ms: after the long burst
+    )
+
+
+@dataclass(frozen=True)
+class RadarConfig:
+    """Both modes of the dual-mode radar and the frame period."""
+
+    long: ModeConfig = field(default_factory=_default_long)
+    short: ModeConfig = field(default_factory=_default_short)
+    frame_period_s: float = 0.05
+
+    @classmethod
+    def default(cls) -> "RadarConfig":
+        return cls()
+
+    @property
+    def modes(self) -> dict[str, ModeConfig]:
+        return {"long": self.long, "short": self.short}
+
+    def mode(self, name: str) -> ModeConfig:
+        if name not in MODES:
+            raise ValueError(f"unknown radar mode {name!r}; expected one of {MODES}")
+        return getattr(self, name)
+
+    def with_overrides(self, overrides: Mapping[str, Any] | None) -> "RadarConfig":
+        """Return a copy with per-mode field overrides, e.g. ``{"long": {"max_range_m": 15}}``.
+
+        Unknown modes or fields raise ``ValueError`` naming the key.
+        """
+        if not overrides:
+            return self
+        changes: dict[str, Any] = {}
+        names = {f.name for f in dataclasses.fields(ModeConfig)}
+        for key, value in overrides.items():
+            if key == "frame_period_s":
+                changes[key] = float(value)
+                continue
+            if key not in MODES:
+                raise ValueError(f"radar.{key}: unknown key (expected 'long', 'short' or 'frame_period_s')")
+            if not isinstance(value, Mapping):
+                raise ValueError(f"radar.{key}: expected a mapping of ModeConfig fields")
+            for sub in value:
+                if sub not in names or sub == "name":
+                    raise ValueError(f"radar.{key}.{sub}: unknown ModeConfig field")
+            fixed = {k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in value.items()}
+            changes[key] = self.mode(key).replace(**fixed)
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        for m in MODES:
+            for k, v in out[m].items():
+                if isinstance(v, tuple):
+                    out[m][k] = list(v)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "RadarConfig":
+        base = cls()
+        over = {m: {k: v for k, v in data[m].items() if k != "name"} for m in MODES if m in data}
+        if "frame_period_s" in data:
+            over["frame_period_s"] = data["frame_period_s"]
+        return base.with_overrides(over)
+
+
+# ---- the signal model ----------------------------------------------------------------------
+
+
+def beam_power_gain(mode: ModeConfig, azimuth_rad: np.ndarray) -> np.ndarray:
+    """Two-way power gain of the beam pattern (1 on boresight), Gaussian in azimuth."""
+    u = np.degrees(np.asarray(azimuth_rad, dtype=float)) / mode.fov_deg
+    return 10.0 ** (-mode.beam_loss_at_fov_db * u * u / 10.0)
+
+
+def amplitude_from_radar_equation(
+    mode: ModeConfig, range_m: np.ndarray, azimuth_rad: np.ndarray, rcs_m2: np.ndarray
+) -> np.ndarray:
+    """Per-sample amplitude A_k (noise has unit variance per complex sample).
+
+    The integrated SNR of the 2D FFT is N_s N_c |A|^2, and follows the radar equation
+    SNR = SNR_ref * (rcs / 1 m^2) * (R_max / R)^4 * G(theta).
+    """
+    r = np.maximum(np.asarray(range_m, dtype=float), 0.05)
+    snr = (
+        10.0 ** (mode.snr_at_max_range_db / 10.0)
+        * np.asarray(rcs_m2, dtype=float)
+        * (mode.max_range_m / r) ** 4
+        * beam_power_gain(mode, azimuth_rad)
+    )
+    return np.sqrt(snr / (mode.n_samples * mode.n_chirps_per_tx))
+
+
+def steering_vector(positions_m: np.ndarray, azimuth_rad: np.ndarray, wavelength_m: float) -> np.ndarray:
+    """(n_elements, n_angles) array response exp(j 2 pi d_m sin(theta) / lambda)."""
+    d = np.asarray(positions_m, dtype=float)[:, None]
+    s = np.sin(np.atleast_1d(np.asarray(azimuth_rad, dtype=float)))[None, :]
+    return np.exp(2j * np.pi * d * s / wavelength_m)
+
+
+def synthesize_cube(
+    mode: ModeConfig,
+    range_m: np.ndarray,
+    radial_velocity_mps: np.ndarray,
+    azimuth_rad: np.ndarray,
+    amplitude: np.ndarray,
+    rng: np.random.Generator | None = None,
+    noise: bool = True,
+    coupling_tol: float = 1e-3,
+) -> np.ndarray:
+    """ADC cube of point scatterers by Eq. (1) of DESIGN.md, plus unit-variance complex noise.
+
+    Args:
+        mode: the radar mode.
+        range_m, radial_velocity_mps, azimuth_rad: (K,) scatterer range at the burst start, radial
+            velocity (> 0 receding) and azimuth (> 0 left), in the radar frame.
+        amplitude: (K,) real or complex amplitude A_k per sample (see
+            ``amplitude_from_radar_equation``).
+        rng: noise generator (required when ``noise``).
+        coupling_tol: the range-migration term 2 S v t n T_s / c couples chirps and samples; it is
+            expanded in a Taylor series whose order keeps the phasor error below this bound.
+
+    Returns:
+        ``complex64`` cube of shape ``(n_virtual, n_chirps_per_tx, n_samples)``.
+
+    The cube is a sum of separable exponentials, so it is built with matrix products:
+    per TX, (rx*chirps, K) @ (K, samples), once per Taylor order of the coupling term.
+    """
+    R = np.atleast_1d(np.asarray(range_m, dtype=float))
+    v = np.atleast_1d(np.asarray(radial_velocity_mps, dtype=float))
+    th = np.atleast_1d(np.asarray(azimuth_rad, dtype=float))
+    A = np.atleast_1d(np.asarray(amplitude)).astype(complex)
+    K = R.size
+    if not (v.size == th.size == A.size == K):
+        raise ValueError("range, velocity, azimuth and amplitude must have the same length")
+    lam = mode.wavelength_m
+    S = mode.slope_hz_per_s
+    Ts = 1.0 / mode.sample_rate_hz
+    c = SPEED_OF_LIGHT_MPS
+    n_rx = mode.n_rx
+    L, N = mode.n_chirps_per_tx, mode.n_samples
+    cube = np.zeros(mode.cube_shape, dtype=np.complex64)
+    if K:
+        t_n = np.arange(N) * Ts  # (N,)
+        f_beat = 2.0 * S * R / c + 2.0 * v / lam  # (K,)
+        alpha = 2.0 * S * v / c  # (K,) beat-frequency drift per second of slow time
+        # phasor over fast time, and per-scatterer constant phase from range
+        fast = np.exp(2j * np.pi * np.outer(f_beat, t_n))  # (K, N)
+        const = A * np.exp(2j * np.pi * 2.0 * R / lam)  # (K,)
+        rx_resp = steering_vector(mode.rx_positions_m, th, lam)  # (n_rx, K)
+        tx_resp = steering_vector(mode.tx_positions_m, th, lam)  # (n_tx, K)
+        t_chirp = mode.chirp_start_times_s()  # (n_tx, L)
+        # Taylor order for exp(j 2 pi alpha t_l t_n)
+        eps_max = 2.0 * np.pi * np.max(np.abs(alpha)) * t_chirp.max() * t_n[-1]
+        order = 1
+        term = 1.0
+        while order < 12:
+            term *= eps_max / order
+            if term < coupling_tol:
+                break
+            order += 1
+        for tx in range(mode.n_tx):
+            t_l = t_chirp[tx]  # (L,)
+            slow = np.exp(2j * np.pi * np.outer(2.0 * v / lam, t_l))  # (K, L)
+            left = (const * tx_resp[tx])[None, :, None] * rx_resp[:, :, None] * slow[None, :, :]  # (rx, K, L)
+            acc = np.zeros((n_rx, L, N), dtype=complex)
+            for p in range(order):
+                coef = (2j * np.pi * alpha) ** p / factorial(p)  # (K,)
+                lp = left * (coef[None, :, None] * (t_l**p)[None, None, :])
+                rp = fast * (t_n**p)[None, :]
+                acc += np.einsum("rkl,kn->rln", lp, rp, optimize=True)
+            cube[tx * n_rx : (tx + 1) * n_rx] = acc
+    if noise:
+        if rng is None:
+            raise ValueError("synthesize_cube: noise=True needs an rng")
+        scale = np.float32(np.sqrt(0.5))
+        cube += (rng.standard_normal(cube.shape, dtype=np.float32) + 1j * rng.standard_normal(cube.shape, dtype=np.float32)) * scale
+    return cube

@@ -1,0 +1,1 @@
+"""Built-in scenario files (YAML), installed as package data."""
