@@ -1,0 +1,192 @@
+"""Pipeline configuration: pydantic v2 sections, loadable from YAML with partial overrides.
+
+Like kiss-icp's config, each stage owns a section; a YAML file only needs the keys it changes::
+
+    keyframes: {distance_m: 0.5}
+    loop_closure: {enabled: false}
+
+Unknown keys are an error naming the key.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from radarslam.errors import RadarSlamError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+try:  # the front-end's own section when it exists
+    from radarslam.frontend import FrontendConfig as _FrontendDsp  # type: ignore[attr-defined]
+except ImportError:  # pragma: no cover - front-end not installed yet
+
+    class _FrontendDsp(BaseModel):  # type: ignore[no-redef]
+        model_config = ConfigDict(extra="allow")
+
+
+try:  # the EKF engineer's section when it exists
+    from radarslam.backend.ekf import EkfConfig as _EkfConfig  # type: ignore[attr-defined]
+except ImportError:  # pragma: no cover
+
+    class _EkfConfig(BaseModel):  # type: ignore[no-redef]
+        model_config = ConfigDict(extra="allow")
+
+
+class OracleConfig(_Section):
+    """Scans built from the simulator's labelled scatterers (an ablation, no DSP)."""
+
+    #: range noise as a fraction of the mode's range resolution (1-sigma)
+    range_sigma_res: float = 0.5
+    #: azimuth noise (deg, 1-sigma)
+    azimuth_sigma_deg: float = 1.0
+    #: ego-velocity noise (m/s, 1-sigma per axis)
+    velocity_sigma_mps: float = 0.02
+    include_ghosts: bool = True
+    seed: int = 0
+
+
+class FrontendSection(_Section):
+    """Where the stationary scans come from.
+
+    ``auto``: the DSP front-end on cubes when the log has cubes, the log's points otherwise;
+    ``cubes`` / ``points`` force one; ``oracle`` uses the simulator's scatterers (ablation).
+    """
+
+    source: Literal["auto", "cubes", "points", "oracle"] = "auto"
+    dsp: _FrontendDsp = Field(default_factory=_FrontendDsp)
+    oracle: OracleConfig = Field(default_factory=OracleConfig)
+    #: height band (m, radar frame) kept when projecting 3D points to the plane
+    z_min_m: float = -0.5
+    z_max_m: float = 0.5
+    min_range_m: float = 0.2
+
+
+class KeyframeConfig(_Section):
+    distance_m: float = 1.0
+    rotation_deg: float = 15.0
+    time_s: float = 5.0
+    #: a keyframe scan with fewer points is not registered (its odometry factor still enters)
+    min_points: int = 20
+
+
+class RegistrationConfig(_Section):
+    voxel_size_m: float = 0.15
+    max_range_m: float = 25.0
+    max_points_per_voxel: int = 20
+    max_iterations: int = 100
+    convergence_criterion: float = 1e-4
+    #: kiss-icp adaptive threshold: initial value (m) and minimum motion to update it
+    initial_threshold_m: float = 0.5
+    min_motion_m: float = 0.05
+    #: accept: inlier fraction, minimum inliers, Mahalanobis gate against the EKF increment
+    min_fitness: float = 0.5
+    min_inliers: int = 15
+    inlier_distance_m: float = 0.3
+    gate_chi2: float = 16.27  # chi2(3) at 99.9 %
+    #: covariance: finite-difference steps of the point-to-point cost and the sigma caps
+    fd_step_m: float = 0.10
+    fd_step_rad: float = 0.01
+    max_sigma_m: float = 2.0
+    max_sigma_rad: float = 0.3
+    min_sigma_m: float = 0.005
+    min_sigma_rad: float = 0.0005
+    #: the local map keeps the last N keyframes' scans
+    map_keyframes: int = 30
+
+
+class GraphConfig(_Section):
+    prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
+    robust_kernel: str = "cauchy"
+    robust_param: float = 1.0
+    isam2_relinearize_threshold: float = 0.01
+    isam2_relinearize_skip: int = 1
+    isam2_extra_updates: int = 0
+    lm_max_iterations: int = 100
+    #: floor added to the EKF increment covariance (m^2, m^2, rad^2) so it is never singular
+    odometry_cov_floor: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
+
+
+class LoopClosureConfig(_Section):
+    enabled: bool = True
+    #: candidates from the current estimate
+    distance_gate_m: float = 3.0
+    min_time_gap_s: float = 20.0
+    max_candidates: int = 3
+    #: place descriptor (polar occupancy of the local submap)
+    descriptor: bool = True
+    descriptor_rings: int = 20
+    descriptor_sectors: int = 60
+    descriptor_max_range_m: float = 12.0
+    descriptor_max_distance: float = 0.25
+    submap_keyframes: int = 3
+    #: verification
+    min_fitness: float = 0.6
+    min_inliers: int = 40
+    inlier_distance_m: float = 0.25
+    max_sigma_m: float = 0.3
+    #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
+    min_keyframe_gap: int = 10
+
+
+class MapConfig(_Section):
+    voxel_size_m: float = 0.05
+    #: a point is kept when another keyframe saw a point within this radius
+    consistency_radius_m: float = 0.15
+    min_keyframes: int = 2
+    cluster: bool = False
+    cluster_eps_m: float = 0.3
+    cluster_min_points: int = 5
+    grid_resolution_m: float = 0.05
+
+
+class PipelineConfig(_Section):
+    frontend: FrontendSection = Field(default_factory=FrontendSection)
+    ekf: _EkfConfig = Field(default_factory=_EkfConfig)
+    keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
+    registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+    loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
+    map: MapConfig = Field(default_factory=MapConfig)
+    #: write kiss-icp's own pipeline on the same scans as the radar-only peer
+    kiss_icp_peer: bool = True
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    """Defaults, then the YAML file's keys, then ``overrides`` (nested dicts).
+
+    Raises:
+        RadarSlamError: unreadable YAML or invalid / unknown keys (named).
+    """
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except FileNotFoundError:
+            raise RadarSlamError(f"{p}: no such config file") from None
+        except yaml.YAMLError as exc:
+            raise RadarSlamError(f"{p}: invalid YAML: {exc}") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise RadarSlamError(f"{p}: top level must be a mapping")
+        data = loaded or {}
+    if overrides:
+        data = _merge(data, overrides)
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        errs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise RadarSlamError(f"{path or 'config'}: {errs}") from None

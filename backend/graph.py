@@ -1,0 +1,333 @@
+"""GTSAM Pose2 graphs: the keyframe graph of the pipeline (iSAM2 + final LM) and g2o graphs.
+
+Keys come from ``gtsam.symbol_shorthand.X``: keyframe / vertex ``i`` is ``X(i)``. Relative
+measurements are ``BetweenFactorPose2`` whose covariance is expressed in the tangent space of the
+measured pose (x_m, y_m, theta_rad), the same convention as g2o's EDGE_SE2 information.
+No file I/O here except through :mod:`radarslam.backend.g2o`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from radarslam.backend.config import GraphConfig
+from radarslam.backend.g2o import G2oEdge, G2oGraph
+from radarslam.errors import RadarSlamError
+
+log = logging.getLogger(__name__)
+
+#: sigmas of the gauge prior on the first pose (m, m, rad), as in gtsam's g2o examples
+GAUGE_PRIOR_SIGMAS = np.array([1e-3, 1e-3, 1e-4])
+
+
+def pose2(xyyaw: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(float(xyyaw[0]), float(xyyaw[1]), float(xyyaw[2]))
+
+
+def xyyaw(p: gtsam.Pose2) -> np.ndarray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def valid_covariance(cov: np.ndarray) -> bool:
+    """Finite, symmetric positive definite 3x3."""
+    cov = np.asarray(cov, dtype=float)
+    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+        return False
+    try:
+        np.linalg.cholesky(0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        return False
+    return True
+
+
+def robust_kernel(name: str, param: float):
+    """gtsam m-estimator by name: huber, cauchy, tukey, gemanmcclure, dcs."""
+    m = gtsam.noiseModel.mEstimator
+    table = {"huber": m.Huber, "cauchy": m.Cauchy, "tukey": m.Tukey, "gemanmcclure": m.GemanMcClure, "dcs": m.DCS}
+    try:
+        return table[name.lower()].Create(float(param))
+    except KeyError:
+        raise RadarSlamError(f"unknown robust kernel {name!r} (one of {', '.join(table)})") from None
+
+
+# ----------------------------------------------------------------------------- keyframe graph
+@dataclass
+class GraphEdge:
+    kind: str  # "odometry" | "registration" | "loop"
+    i: int
+    j: int
+    delta: np.ndarray  # (3,) pose of j in i
+    cov: np.ndarray  # (3, 3)
+
+
+class KeyframeGraph:
+    """The pipeline's factor graph over keyframe poses X(k), solved incrementally with iSAM2.
+
+    Holds only algorithm state: the iSAM2 object, the full factor graph (for the final batch
+    Levenberg-Marquardt and for export) and the edge list.
+    """
+
+    def __init__(self, config: GraphConfig):
+        self.config = config
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(config.isam2_relinearize_threshold)
+        params.relinearizeSkip = config.isam2_relinearize_skip
+        self.isam = gtsam.ISAM2(params)
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.initial = gtsam.Values()
+        self.edges: list[GraphEdge] = []
+        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._estimate: gtsam.Values | None = None
+        self.n_invalid = 0
+
+    def __len__(self) -> int:
+        return self.initial.size()
+
+    def add_pose(self, k: int, guess: np.ndarray, prior_sigmas: np.ndarray | None = None) -> None:
+        """Add keyframe k with an initial guess (3,); a prior when ``prior_sigmas`` is given."""
+        p = pose2(guess)
+        self.initial.insert(X(k), p)
+        self._new_values.insert(X(k), p)
+        if prior_sigmas is not None:
+            f = gtsam.PriorFactorPose2(X(k), p, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior_sigmas, float)))
+            self.graph.add(f)
+            self._new_factors.add(f)
+
+    def add_between(self, kind: str, i: int, j: int, delta: np.ndarray, cov: np.ndarray, robust: bool = False) -> bool:
+        """Add a relative-pose factor; returns False (and counts) when delta/cov are not usable."""
+        delta = np.asarray(delta, dtype=float)
+        if delta.shape != (3,) or not np.all(np.isfinite(delta)) or not valid_covariance(cov):
+            self.n_invalid += 1
+            log.debug("skipping %s factor %d->%d: invalid measurement or covariance", kind, i, j)
+            return False
+        cov = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
+        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+        if robust:
+            noise = gtsam.noiseModel.Robust.Create(robust_kernel(self.config.robust_kernel, self.config.robust_param), noise)
+        f = gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), noise)
+        self.graph.add(f)
+        self._new_factors.add(f)
+        self.edges.append(GraphEdge(kind, i, j, delta, cov))
+        return True
+
+    def update(self, extra_iterations: int | None = None) -> None:
+        """One iSAM2 step with the factors and values added since the last one (fresh
+        containers), then ``extra_iterations`` relinearisation steps (default from config;
+        worth a few after a loop closure)."""
+        if self._new_factors.size() == 0 and self._new_values.size() == 0:
+            return
+        self.isam.update(self._new_factors, self._new_values)
+        extra = self.config.isam2_extra_updates if extra_iterations is None else extra_iterations
+        for _ in range(extra):
+            self.isam.update()
+        self._new_factors = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._estimate = None
+
+    def estimate(self) -> gtsam.Values:
+        if self._estimate is None:
+            self._estimate = self.isam.calculateEstimate() if self.isam.size() else gtsam.Values(self.initial)
+        return self._estimate
+
+    def pose(self, k: int) -> np.ndarray:
+        est = self.estimate()
+        key = X(k)
+        return xyyaw(est.atPose2(key) if est.exists(key) else self.initial.atPose2(key))
+
+    def poses(self) -> np.ndarray:
+        """(K, 3) current estimate of every keyframe, in keyframe order."""
+        return np.array([self.pose(k) for k in range(len(self))]).reshape(-1, 3)
+
+    def optimize_batch(self) -> tuple[np.ndarray, dict]:
+        """Final Levenberg-Marquardt over the whole graph, from the iSAM2 estimate.
+
+        Returns (K, 3) poses and a dict with initial/final error and iterations.
+        """
+        self.update()
+        start = gtsam.Values(self.estimate())
+        for k in range(len(self)):
+            if not start.exists(X(k)):
+                start.insert(X(k), self.initial.atPose2(X(k)))
+        res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
+        poses = np.array([xyyaw(res.values.atPose2(X(k))) for k in range(len(self))]).reshape(-1, 3)
+        return poses, {"initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
+
+    def to_g2o(self, poses: np.ndarray) -> tuple[dict[int, np.ndarray], list[G2oEdge]]:
+        """Vertices and edges for :func:`radarslam.backend.g2o.write_g2o` (robust kernels are not
+        expressible in g2o and are dropped)."""
+        verts = {k: np.asarray(poses[k]) for k in range(len(poses))}
+        edges = [G2oEdge(e.i, e.j, e.delta, np.linalg.inv(e.cov)) for e in self.edges]
+        return verts, edges
+
+
+# ----------------------------------------------------------------------------- optimisation
+@dataclass
+class LmResult:
+    values: gtsam.Values
+    initial_error: float
+    final_error: float
+    iterations: int
+    init: str = ""
+    tried: dict = field(default_factory=dict)
+
+
+def optimize_lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int | None = None) -> LmResult:
+    """gtsam Levenberg-Marquardt with default parameters (optionally capped iterations)."""
+    params = gtsam.LevenbergMarquardtParams()
+    if max_iterations is not None:
+        params.setMaxIterations(int(max_iterations))
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    values = opt.optimize()
+    return LmResult(values, float(graph.error(initial)), float(graph.error(values)), int(opt.iterations()))
+
+
+def g2o_factor_graph(g: G2oGraph) -> gtsam.NonlinearFactorGraph:
+    """The g2o edges as BetweenFactorPose2 with full-information Gaussian noise (+ FIX priors)."""
+    graph = gtsam.NonlinearFactorGraph()
+    for e in g.edges:
+        noise = gtsam.noiseModel.Gaussian.Information(e.information)
+        graph.add(gtsam.BetweenFactorPose2(X(e.i), X(e.j), pose2(e.measured), noise))
+    for vid in g.fixed:
+        p = g.vertices.get(vid, np.zeros(3))
+        graph.add(gtsam.PriorFactorPose2(X(vid), pose2(p), gtsam.noiseModel.Diagonal.Sigmas(GAUGE_PRIOR_SIGMAS)))
+    return graph
+
+
+def composed_odometry(g: G2oGraph) -> gtsam.Values:
+    """Initial guess by composing the odometry edges (i -> i+1) from the first vertex at the
+    origin (or at its VERTEX_SE2 value); a vertex that no odometry edge reaches keeps its
+    VERTEX_SE2 value.
+
+    Raises:
+        RadarSlamError: a vertex is reached by no odometry edge and has no VERTEX_SE2 line.
+    """
+    ids = g.vertex_ids
+    odo: dict[int, G2oEdge] = {}
+    for e in g.edges:
+        if e.j == e.i + 1 and e.i not in odo:
+            odo[e.i] = e
+    values = gtsam.Values()
+    prev = None
+    for vid in ids:
+        if prev is not None and vid == prev[0] + 1 and prev[0] in odo:
+            p = prev[1].compose(pose2(odo[prev[0]].measured))
+        elif vid in g.vertices:
+            p = pose2(g.vertices[vid])
+        elif prev is None:
+            p = gtsam.Pose2()
+        else:
+            raise RadarSlamError(f"{g.path}: vertex {vid} has no VERTEX_SE2 line and no odometry edge from {vid - 1}")
+        values.insert(X(vid), p)
+        prev = (vid, p)
+    return values
+
+
+def file_vertices(g: G2oGraph) -> gtsam.Values:
+    values = gtsam.Values()
+    for vid, v in g.vertices.items():
+        values.insert(X(vid), pose2(v))
+    return values
+
+
+def _anchored_diagonal_copy(graph: gtsam.NonlinearFactorGraph, anchor_key: int) -> gtsam.NonlinearFactorGraph:
+    """LAGO accepts only diagonal noise and needs an anchor: keep each factor's marginal
+    variances (an approximation used for the initial guess only) and pin the first key."""
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if not isinstance(f, gtsam.BetweenFactorPose2):
+            continue
+        cov = np.linalg.inv(f.noiseModel().information())
+        k = f.keys()
+        out.add(gtsam.BetweenFactorPose2(k[0], k[1], f.measured(), gtsam.noiseModel.Diagonal.Variances(np.diag(cov))))
+    out.add(gtsam.PriorFactorPose2(anchor_key, gtsam.Pose2(), gtsam.noiseModel.Diagonal.Sigmas(GAUGE_PRIOR_SIGMAS)))
+    return out
+
+
+def lago_initial(graph: gtsam.NonlinearFactorGraph, anchor_key: int) -> gtsam.Values:
+    """gtsam.lago (linear orientation estimate then linear positions) on a diagonal copy."""
+    return gtsam.lago.initialize(_anchored_diagonal_copy(graph, anchor_key))
+
+
+def chordal_initial(graph: gtsam.NonlinearFactorGraph, anchor_key: int) -> gtsam.Values:
+    """Chordal relaxation through the 3D embedding: each Pose2 factor becomes a Pose3 factor in
+    the plane (z, roll, pitch held stiff), solved by gtsam.InitializePose3, projected back."""
+    g3 = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if not isinstance(f, gtsam.BetweenFactorPose2):
+            continue
+        info2 = f.noiseModel().information()
+        info3 = np.diag([1e6, 1e6, 0.0, 0.0, 0.0, 1e6]).astype(float)
+        # Pose3 tangent order is (rx, ry, rz, tx, ty, tz); Pose2 is (x, y, theta)
+        idx = [3, 4, 2]
+        for a in range(3):
+            for b in range(3):
+                info3[idx[a], idx[b]] = info2[a, b]
+        m = f.measured()
+        p3 = gtsam.Pose3(gtsam.Rot3.Rz(m.theta()), gtsam.Point3(m.x(), m.y(), 0.0))
+        k = f.keys()
+        g3.add(gtsam.BetweenFactorPose3(k[0], k[1], p3, gtsam.noiseModel.Gaussian.Information(info3)))
+    g3.add(gtsam.PriorFactorPose3(anchor_key, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+    v3 = gtsam.InitializePose3.initialize(g3)
+    out = gtsam.Values()
+    for key in v3.keys():
+        p = v3.atPose3(key)
+        out.insert(key, gtsam.Pose2(p.x(), p.y(), p.rotation().yaw()))
+    return out
+
+
+INITS = ("auto", "odometry", "vertices", "lago", "chordal")
+
+
+def optimize_g2o(g: G2oGraph, init: str = "auto", max_iterations: int | None = None) -> LmResult:
+    """Optimise a g2o graph with gtsam LM from the chosen initial guess.
+
+    ``init``: ``odometry`` (composed odometry edges), ``vertices`` (the file's VERTEX_SE2),
+    ``lago``, ``chordal`` or ``auto``. Rule for ``auto``: run LM from composed odometry, from
+    LAGO and from the chordal relaxation, and keep the lowest final error (ties go to the
+    earlier one, odometry first). Neither robust start depends on the odometry chain's
+    accumulated heading, so they escape the local minima that composed odometry falls into on
+    graphs with long loops and heading drift; on such a graph (tests/test_graph.py) LAGO, whose
+    orientations are unwrapped along the odometry path, can stall too while chordal does not,
+    hence both. Each LM run costs about as much as one, so ``auto`` costs ~3x. ``tried``
+    reports every start's (initial, final) error.
+
+    Raises:
+        RadarSlamError: unknown init name, or no initial guess possible.
+    """
+    if init not in INITS:
+        raise RadarSlamError(f"unknown initialisation {init!r} (one of {', '.join(INITS)})")
+    graph = g2o_factor_graph(g)
+    anchor = X(g.vertex_ids[0])
+    starts = {
+        "odometry": lambda: composed_odometry(g),
+        "vertices": lambda: file_vertices(g),
+        "lago": lambda: lago_initial(graph, anchor),
+        "chordal": lambda: chordal_initial(graph, anchor),
+    }
+    if init == "vertices" and len(g.vertices) < len(g.vertex_ids):
+        raise RadarSlamError(f"{g.path}: init 'vertices' needs a VERTEX_SE2 line for every vertex")
+    names = ["odometry", "lago", "chordal"] if init == "auto" else [init]
+    best: LmResult | None = None
+    tried = {}
+    for name in names:
+        res = optimize_lm(graph, starts[name](), max_iterations)
+        res.init = name
+        tried[name] = {"initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
+        log.debug("init %-8s initial error %.6f final error %.6f (%d iterations)", name, res.initial_error, res.final_error, res.iterations)
+        if best is None or res.final_error < best.final_error * (1 - 1e-9):
+            best = res
+    assert best is not None
+    best.tried = tried
+    return best
+
+
+def values_to_xyyaw(values: gtsam.Values, ids: list[int]) -> np.ndarray:
+    return np.array([xyyaw(values.atPose2(X(i))) for i in ids]).reshape(-1, 3)

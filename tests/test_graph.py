@@ -1,0 +1,138 @@
+"""The project's graph code: real pose graphs to gtsam's reference errors, robust start, iSAM2."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from radarslam.backend.config import GraphConfig
+from radarslam.backend.g2o import G2oEdge, G2oGraph, read_g2o
+from radarslam.backend.graph import KeyframeGraph, optimize_g2o
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "posegraphs"
+#: ../shared/data/real/README.md: gtsam 4.3 LM, default parameters, from composed odometry
+REFERENCE = {"intel": 22.502117, "manhattan": 1774.520535}
+
+
+def _real(name: str) -> Path:
+    p = REAL / f"{name}.g2o"
+    if not p.exists():
+        pytest.skip(f"real pose graph {p} absent")
+    return p
+
+
+@pytest.mark.parametrize("name", sorted(REFERENCE))
+def test_real_graph_reaches_reference_error(name):
+    g = read_g2o(_real(name))
+    odo = optimize_g2o(g, init="odometry")
+    assert f"{odo.final_error:.6f}" == f"{REFERENCE[name]:.6f}"
+    auto = optimize_g2o(g, init="auto")
+    assert f"{auto.final_error:.6f}" == f"{REFERENCE[name]:.6f}"
+    assert set(auto.tried) == {"odometry", "lago", "chordal"}
+
+
+def test_cli_optimize_prints_six_digits_and_writes_tum(tmp_path):
+    from radarslam.cli import app
+
+    path = _real("intel")
+    out = tmp_path / "intel.tum"
+    res = CliRunner().invoke(app, ["optimize", str(path), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    assert re.search(r"final error 22\.502117\b", res.output)
+    rows = np.loadtxt(out)
+    assert rows.shape == (1728, 8)
+
+
+def test_cli_optimize_bad_file_is_one_line(tmp_path):
+    from radarslam.cli import app
+
+    bad = tmp_path / "bad.g2o"
+    bad.write_text("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1 1 2\n")
+    res = CliRunner().invoke(app, ["optimize", str(bad)])
+    assert res.exit_code == 1
+    assert "bad.g2o, line 2" in res.output
+
+
+def _drifting_ring(seed=0):
+    """Three laps of a ring with heading-biased odometry and exact cross-lap closures: composed
+    odometry (and LAGO) end in a local minimum; the true poses are known."""
+    rng = np.random.default_rng(seed)
+    n, radius = 300, 10.0
+    th = np.linspace(0, 6 * np.pi, n, endpoint=False)
+    true = [gtsam.Pose2(radius * np.cos(t), radius * np.sin(t), t + np.pi / 2) for t in th]
+    g = G2oGraph()
+    for i in range(n - 1):
+        d = true[i].between(true[i + 1])
+        noise = [rng.normal(0, 0.05), rng.normal(0, 0.05), 0.03 + rng.normal(0, 0.02)]
+        g.edges.append(G2oEdge(i, i + 1, np.array([d.x(), d.y(), d.theta()]) + noise, np.diag([400.0, 400.0, 2500.0])))
+    for i in range(0, n - n // 3, 3):
+        d = true[i].between(true[i + n // 3])
+        g.edges.append(G2oEdge(i, i + n // 3, np.array([d.x(), d.y(), d.theta()]), np.diag([100.0, 100.0, 1000.0])))
+    return g, true
+
+
+def test_auto_init_escapes_local_minimum_of_composed_odometry():
+    g, true = _drifting_ring()
+    odo = optimize_g2o(g, init="odometry")
+    auto = optimize_g2o(g, init="auto")
+    # the global optimum, approached from the true poses
+    from radarslam.backend.graph import g2o_factor_graph, optimize_lm
+
+    truth = gtsam.Values()
+    for i, p in enumerate(true):
+        truth.insert(gtsam.symbol_shorthand.X(i), p)
+    best = optimize_lm(g2o_factor_graph(g), truth)
+    assert odo.final_error > 10 * best.final_error  # composed odometry stalls far from it
+    assert auto.final_error == pytest.approx(best.final_error, rel=1e-4)
+
+
+def _chain_graph(cfg=None, n=30):
+    kg = KeyframeGraph(cfg or GraphConfig())
+    rng = np.random.default_rng(3)
+    truth = [np.zeros(3)]
+    kg.add_pose(0, np.zeros(3), prior_sigmas=np.array([1e-3, 1e-3, 1e-4]))
+    step = np.array([1.0, 0.0, 2 * np.pi / n])
+    cov = np.diag([0.01, 0.01, 0.001])
+    guess = gtsam.Pose2()
+    for k in range(1, n):
+        tk = gtsam.Pose2(*truth[-1]).compose(gtsam.Pose2(*step))
+        truth.append(np.array([tk.x(), tk.y(), tk.theta()]))
+        meas = step + rng.multivariate_normal(np.zeros(3), cov)
+        guess = guess.compose(gtsam.Pose2(*meas))
+        kg.add_pose(k, np.array([guess.x(), guess.y(), guess.theta()]))
+        kg.add_between("odometry", k - 1, k, meas, cov)
+        kg.update()
+    return kg, np.array(truth), cov
+
+
+def test_isam2_matches_batch_lm_and_loop_closure_corrects():
+    kg, truth, cov = _chain_graph()
+    before = kg.poses()
+    # close the circle: last pose back to the first, exact
+    n = len(truth)
+    d = gtsam.Pose2(*truth[-1]).between(gtsam.Pose2(*truth[0]))
+    kg.add_between("loop", n - 1, 0, np.array([d.x(), d.y(), d.theta()]), np.diag([1e-4, 1e-4, 1e-5]), robust=True)
+    kg.update(extra_iterations=3)
+    inc = kg.poses()
+    batch, info = kg.optimize_batch()
+    assert info["final_error"] <= info["initial_error"] + 1e-9
+    np.testing.assert_allclose(inc[:, :2], batch[:, :2], atol=0.02)
+    err_before = np.linalg.norm(before[-1, :2] - truth[-1, :2])
+    err_after = np.linalg.norm(batch[-1, :2] - truth[-1, :2])
+    assert err_after < 0.5 * err_before
+
+
+def test_invalid_covariance_and_nan_are_skipped_and_counted():
+    kg, _, cov = _chain_graph(n=5)
+    n_edges = len(kg.edges)
+    assert not kg.add_between("registration", 3, 4, np.array([np.nan, 0, 0]), cov)
+    assert not kg.add_between("registration", 3, 4, np.ones(3), np.diag([1.0, -1.0, 1.0]))
+    assert not kg.add_between("registration", 3, 4, np.ones(3), np.full((3, 3), np.nan))
+    assert kg.n_invalid == 3 and len(kg.edges) == n_edges
+    kg.update()
+    assert np.all(np.isfinite(kg.poses()))
