@@ -1,0 +1,807 @@
+"""The native log format: a folder that streams frames back bit-identically, one frame at a time.
+
+Layout (format_version 1)::
+
+    LOG/
+      manifest.json        written LAST: its presence marks a complete log (see below)
+      odometry.csv         t,v_mps,w_radps          wheel odometry, robot frame (absent if none)
+      imu.csv              t,yaw_rate_radps         gyro (absent if none)
+      ground_truth.tum     t x y z qx qy qz qw      T_world_robot, for evo_traj tum (unchanged)
+      ground_truth.csv     t,x_m,y_m,yaw_rad        the same poses, yaw exact (what NativeLog reads)
+      floorplan.json       {"walls": [{"from","to","material"}], "objects": [{"kind","center","size","yaw"}]}
+      frames/chunk_000000.npz, chunk_000050.npz, ...  radar data, ``chunk_frames`` frames each
+
+All floats in text files are written with ``%.17g`` (exact float64 round trip); times in s,
+lengths in m, angles in rad (yaw_deg only in files meant for people: none here).
+
+Chunks are uncompressed zip archives of ``.npy`` members (``np.load`` opens them) so that a
+reader pulls one frame's arrays at a time and the zip CRC-32 catches flipped bytes. Per frame
+``k`` (0-based position in the log) the members are ``{k:06d}/cube_long.npy``,
+``{k:06d}/cube_short.npy``, ``{k:06d}/points.npy`` (POINT_DTYPE), ``{k:06d}/scatterers.npy``
+(SCATTERER_DTYPE), each present only when the frame carries it; per chunk ``index.npy`` (n,)
+int64 frame numbers, ``t.npy`` (n,) float64 frame times, ``pose_true.npy`` (n, 3) x, y, yaw
+(NaN when absent), ``has_pose_true.npy``, ``has_points.npy``, ``has_scatterers.npy`` (n,) bool,
+and with int16 cubes ``scale_long.npy``, ``scale_short.npy`` (n,) float64.
+
+Cube storage (``manifest.data.cubes.format``):
+
+- ``"int16"`` (default, 2 bytes per I and Q): member shape ``(n_virtual, n_chirps, n_samples, 2)``
+  with I in ``[..., 0]`` and Q in ``[..., 1]``; the cube is ``(I + 1j Q) * scale``. The scale is
+  per frame and mode, the smallest power of two with ``max(|I|, |Q|) <= 32767``. A power of two
+  makes the decoded complex64 values exact, so read -> write -> read is bit-identical, and the
+  quantisation error (step^2 / 6 per complex sample) is tens of dB below the unit noise power.
+- ``"complex64"``: member shape ``(n_virtual, n_chirps, n_samples)``, lossless.
+
+Frame odometry and IMU samples are those with t in (previous frame t, frame t] (the first
+frame takes every sample up to its t). Frame times, odometry and IMU times increase strictly.
+
+Writing streams: ``write_native_log`` never holds more than one frame; each file goes to a
+temporary name and is moved in place with ``os.replace``; an existing manifest is removed first
+and the new one written last, so a re-run or an interrupted run leaves either the old complete
+log, or a folder that ``NativeLog`` refuses as incomplete, never a half-written file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import zipfile
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from radarslam.datasets.registry import Reader, register_reader
+from radarslam.datasets.tum import atomic_write_text, write_tum
+from radarslam.errors import LogFormatError
+from radarslam.types import FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
+
+__all__ = [
+    "FORMAT_VERSION",
+    "MANIFEST_NAME",
+    "NativeLog",
+    "write_native_log",
+    "encode_cube_int16",
+    "decode_cube_int16",
+    "is_native_log",
+]
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+FRAMES_DIR = "frames"
+ODOMETRY_NAME = "odometry.csv"
+IMU_NAME = "imu.csv"
+GT_TUM_NAME = "ground_truth.tum"
+GT_CSV_NAME = "ground_truth.csv"
+FLOORPLAN_NAME = "floorplan.json"
+CUBE_FORMATS = ("int16", "complex64")
+SCALE_CONVENTION = (
+    "cube = (I + 1j*Q) * scale; I, Q = int16 member[..., 0], [..., 1]; scale per frame and mode "
+    "is the smallest power of two with max(|I|, |Q|) <= 32767"
+)
+_INT16_MAX = 32767
+_TMP_MARK = ".tmp-"
+
+
+# ---- int16 cube quantisation ---------------------------------------------------------------
+
+
+def encode_cube_int16(cube: np.ndarray) -> tuple[np.ndarray, float]:
+    """Quantise a complex cube to int16 I/Q with a power-of-two scale.
+
+    Args:
+        cube: complex array of any shape S (ADC counts).
+
+    Returns:
+        ``(iq, scale)``: iq int16 of shape S + (2,), scale a power of two (float), such that
+        ``cube ~= (iq[..., 0] + 1j * iq[..., 1]) * scale``.
+
+    Raises:
+        ValueError: the cube holds NaN or inf.
+    """
+    c = np.asarray(cube)
+    re = np.ascontiguousarray(c.real, dtype=np.float32)
+    im = np.ascontiguousarray(c.imag, dtype=np.float32)
+    peak = float(max(np.max(np.abs(re), initial=0.0), np.max(np.abs(im), initial=0.0)))
+    if not math.isfinite(peak):
+        raise ValueError("cube holds NaN or inf")
+    if peak == 0.0:
+        exp = 0
+    else:
+        exp = max(math.ceil(math.log2(peak / _INT16_MAX)), -120)
+        # log2 is rounded: settle the exponent with exact power-of-two divisions
+        while peak / 2.0**exp > _INT16_MAX:
+            exp += 1
+        while exp > -120 and peak / 2.0 ** (exp - 1) <= _INT16_MAX:
+            exp -= 1
+    scale = 2.0**exp
+    s32 = np.float32(scale)
+    iq = np.empty(c.shape + (2,), dtype=np.int16)
+    iq[..., 0] = np.rint(re / s32)
+    iq[..., 1] = np.rint(im / s32)
+    return iq, scale
+
+
+def decode_cube_int16(iq: np.ndarray, scale: float) -> np.ndarray:
+    """Inverse of ``encode_cube_int16``: int16 (..., 2) and scale -> complex64 (...)."""
+    out = np.empty(iq.shape[:-1], dtype=np.complex64)
+    s32 = np.float32(scale)
+    out.real = iq[..., 0]
+    out.real *= s32
+    out.imag = iq[..., 1]
+    out.imag *= s32
+    return out
+
+
+# ---- helpers -------------------------------------------------------------------------------
+
+
+def _fmt(v: float) -> str:
+    return "%.17g" % v
+
+
+def _tmp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
+
+
+def _fsync_replace(tmp: Path, path: Path) -> None:
+    with open(tmp, "rb+") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_npy(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
+    with zf.open(name, "w", force_zip64=True) as f:
+        np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
+
+
+def _scenario_name(src: Any) -> str | None:
+    for attr in ("scenario_name", "name"):
+        v = getattr(src, attr, None)
+        if isinstance(v, str):
+            return v
+    sc = getattr(src, "scenario", None)
+    v = getattr(sc, "name", None)
+    return v if isinstance(v, str) else None
+
+
+def _floorplan_to_json(fp: FloorPlan) -> dict:
+    return {
+        "walls": [
+            {"from": [float(w.start[0]), float(w.start[1])], "to": [float(w.end[0]), float(w.end[1])], "material": w.material}
+            for w in fp.walls
+        ],
+        "objects": [
+            {"kind": k, "center": [float(c[0]), float(c[1])], "size": [float(s[0]), float(s[1])], "yaw": float(yaw)}
+            for (k, c, s, yaw) in fp.objects
+        ],
+    }
+
+
+def _floorplan_from_json(path: Path, data: Any) -> FloorPlan:
+    try:
+        walls = [Wall(start=tuple(w["from"]), end=tuple(w["to"]), material=w.get("material", "concrete")) for w in data["walls"]]
+        objects = [
+            (o["kind"], tuple(o["center"]), tuple(o["size"]), float(o["yaw"])) for o in data.get("objects", [])
+        ]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LogFormatError(path, f"malformed floor plan ({type(exc).__name__}: {exc})") from None
+    return FloorPlan(walls=walls, objects=objects)
+
+
+class _CsvWriter:
+    """Stream rows of floats to a CSV through a temporary file; ``commit`` moves it in place."""
+
+    def __init__(self, path: Path, header: str):
+        self.path = path
+        self.tmp = _tmp_path(path)
+        self.f = open(self.tmp, "w", encoding="utf-8", newline="\n")
+        self.f.write(header + "\n")
+        self.n = 0
+
+    def write(self, *cols: np.ndarray) -> None:
+        for row in zip(*cols):
+            self.f.write(",".join(_fmt(float(v)) for v in row) + "\n")
+            self.n += 1
+
+    def commit(self) -> None:
+        self.f.flush()
+        os.fsync(self.f.fileno())
+        self.f.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        if not self.f.closed:
+            self.f.close()
+        self.tmp.unlink(missing_ok=True)
+
+
+class _ChunkWriter:
+    """One chunk file being written: frame members stream in, the per-chunk index goes last."""
+
+    def __init__(self, path: Path, first: int, cube_format: str | None, cube_modes: tuple[str, ...]):
+        self.path = path
+        self.tmp = _tmp_path(path)
+        self.first = first
+        self.cube_format = cube_format
+        self.cube_modes = cube_modes
+        self.zf = zipfile.ZipFile(self.tmp, "w", compression=zipfile.ZIP_STORED, allowZip64=True)
+        self.index: list[int] = []
+        self.t: list[float] = []
+        self.scales: dict[str, list[float]] = {m: [] for m in cube_modes}
+        self.pose = []
+        self.has_pose: list[bool] = []
+        self.has_points: list[bool] = []
+        self.has_scatterers: list[bool] = []
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def add(self, k: int, frame: Frame, cubes: dict[str, np.ndarray] | None, points: np.ndarray | None) -> None:
+        for mode in self.cube_modes:
+            assert cubes is not None
+            cube = cubes[mode]
+            if self.cube_format == "int16":
+                iq, scale = encode_cube_int16(cube)
+                _write_npy(self.zf, f"{k:06d}/cube_{mode}.npy", iq)
+                self.scales[mode].append(scale)
+            else:
+                _write_npy(self.zf, f"{k:06d}/cube_{mode}.npy", np.asarray(cube, dtype=np.complex64))
+        if points is not None:
+            _write_npy(self.zf, f"{k:06d}/points.npy", points)
+        if frame.scatterers is not None:
+            _write_npy(self.zf, f"{k:06d}/scatterers.npy", np.asarray(frame.scatterers))
+        self.index.append(int(frame.index))
+        self.t.append(float(frame.t))
+        pose = frame.T_world_robot_true
+        self.has_pose.append(pose is not None)
+        self.pose.append(np.full(3, np.nan) if pose is None else np.asarray(pose, dtype=float).reshape(3))
+        self.has_points.append(points is not None)
+        self.has_scatterers.append(frame.scatterers is not None)
+
+    def commit(self) -> dict:
+        _write_npy(self.zf, "index.npy", np.asarray(self.index, dtype=np.int64))
+        _write_npy(self.zf, "t.npy", np.asarray(self.t, dtype=np.float64))
+        _write_npy(self.zf, "pose_true.npy", np.asarray(self.pose, dtype=np.float64).reshape(-1, 3))
+        _write_npy(self.zf, "has_pose_true.npy", np.asarray(self.has_pose, dtype=bool))
+        _write_npy(self.zf, "has_points.npy", np.asarray(self.has_points, dtype=bool))
+        _write_npy(self.zf, "has_scatterers.npy", np.asarray(self.has_scatterers, dtype=bool))
+        for mode, scales in self.scales.items():
+            if self.cube_format == "int16":
+                _write_npy(self.zf, f"scale_{mode}.npy", np.asarray(scales, dtype=np.float64))
+        self.zf.close()
+        _fsync_replace(self.tmp, self.path)
+        return {
+            "file": f"{FRAMES_DIR}/{self.path.name}",
+            "first_frame": self.first,
+            "n_frames": len(self.t),
+            "t_first": self.t[0],
+            "t_last": self.t[-1],
+            "bytes": self.path.stat().st_size,
+        }
+
+    def abort(self) -> None:
+        try:
+            self.zf.close()
+        except Exception:  # closing a half-written zip may fail; the temp file goes anyway
+            pass
+        self.tmp.unlink(missing_ok=True)
+
+
+def _check_samples(src: Any, k: int, what: str, t: np.ndarray, t_prev: float, t_frame: float, t_last: float) -> None:
+    """The contract of Frame.odometry / Frame.imu: strictly increasing, within (t_prev, t]."""
+    if t.size == 0:
+        return
+    if np.any(np.diff(t) <= 0) or t[0] <= t_last:
+        raise LogFormatError(src, f"{what} timestamps do not increase strictly", frame=k)
+    if t[0] <= t_prev or t[-1] > t_frame:
+        raise LogFormatError(
+            src, f"{what} samples at t={t[0]!r}..{t[-1]!r} are outside the frame interval ({t_prev!r}, {t_frame!r}]", frame=k
+        )
+
+
+def _prepare_out_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise LogFormatError(out, "exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = out / MANIFEST_NAME
+    entries = [p.name for p in out.iterdir()]
+    if entries and not manifest.exists() and FRAMES_DIR not in entries:
+        raise LogFormatError(out, "is a non-empty folder that is not a native log; refusing to write into it")
+    # the old log becomes invalid first, so an interrupted re-run cannot pass for a complete log
+    manifest.unlink(missing_ok=True)
+    frames = out / FRAMES_DIR
+    frames.mkdir(exist_ok=True)
+    for folder in (out, frames):
+        for p in folder.iterdir():
+            if _TMP_MARK in p.name and p.name.startswith("."):
+                p.unlink()  # temp files of an interrupted earlier run
+
+
+def write_native_log(
+    src: Log,
+    out_dir: str | Path,
+    *,
+    cubes: bool = True,
+    points: bool = False,
+    scatterers: bool = True,
+    cube_format: str = "int16",
+    chunk_frames: int = 50,
+    progress: bool = True,
+    max_frames: int | None = None,
+    make_points: Callable[[Frame], np.ndarray] | None = None,
+) -> Path:
+    """Stream a log to a native log folder (layout: module docstring).
+
+    Args:
+        src: any Log (a simulated log, another native log, a bag reader...).
+        out_dir: the log folder; created, or an earlier native log there is replaced.
+        cubes: store the ADC cubes of every mode the frames carry.
+        points: store point scans; frames without ``points`` get them from ``make_points(frame)``.
+        scatterers: store the simulator's scatterer truth when frames carry it.
+        cube_format: ``"int16"`` (I/Q with a power-of-two scale) or ``"complex64"`` (lossless).
+        chunk_frames: frames per chunk file.
+        progress: show a tqdm bar over frames.
+        max_frames: stop after this many frames (None: all).
+        make_points: ``Frame -> POINT_DTYPE array`` for frames that carry cubes only.
+
+    Returns:
+        The log folder.
+
+    Raises:
+        LogFormatError: the source breaks the frame contract (non-increasing times, odometry
+            outside its frame interval, a missing cube) or the folder cannot take a log.
+    """
+    from tqdm import tqdm
+
+    if cube_format not in CUBE_FORMATS:
+        raise ValueError(f"cube_format must be one of {CUBE_FORMATS}, got {cube_format!r}")
+    if chunk_frames < 1:
+        raise ValueError("chunk_frames must be >= 1")
+    if not (cubes or points):
+        raise ValueError("a native log needs cubes or points (or both)")
+    out = Path(out_dir)
+    src_name = getattr(src, "path", None) or "log"
+    _prepare_out_dir(out)
+    frames_dir = out / FRAMES_DIR
+
+    has_odo = bool(getattr(src, "has_wheel_odometry", True))
+    has_imu = bool(getattr(src, "has_imu", False))
+    odo_w = _CsvWriter(out / ODOMETRY_NAME, "t,v_mps,w_radps") if has_odo else None
+    imu_w = _CsvWriter(out / IMU_NAME, "t,yaw_rate_radps") if has_imu else None
+    chunk: _ChunkWriter | None = None
+    chunks: list[dict] = []
+    written: set[str] = set()
+    cube_modes: tuple[str, ...] | None = None
+    cube_shapes: dict[str, list[int]] = {}
+    any_points = any_scatterers = any_pose = False
+    t_prev = -math.inf
+    t_odo = t_imu = -math.inf
+    k = 0
+    try:
+        try:
+            total = len(src)
+        except TypeError:
+            total = None
+        if max_frames is not None:
+            total = max_frames if total is None else min(total, max_frames)
+        bar = tqdm(total=total, unit="frame", desc=f"writing {out.name}", disable=not progress, leave=False)
+        with bar:
+            for frame in src:
+                if max_frames is not None and k >= max_frames:
+                    break
+                t = float(frame.t)
+                if not math.isfinite(t) or t <= t_prev:
+                    raise LogFormatError(src_name, f"frame time {t!r} does not follow the previous {t_prev!r}", frame=k)
+                # -- radar data --
+                fcubes = None
+                if cubes:
+                    if not frame.cubes:
+                        raise LogFormatError(src_name, "frame has no ADC cubes (write with cubes=False)", frame=k)
+                    if cube_modes is None:
+                        cube_modes = tuple(m for m in ("long", "short") if m in frame.cubes) + tuple(
+                            sorted(m for m in frame.cubes if m not in ("long", "short"))
+                        )
+                        cube_shapes = {m: list(np.shape(frame.cubes[m])) for m in cube_modes}
+                    if set(frame.cubes) != set(cube_modes):
+                        raise LogFormatError(src_name, f"cube modes {sorted(frame.cubes)} differ from {list(cube_modes)}", frame=k)
+                    for m in cube_modes:
+                        if list(np.shape(frame.cubes[m])) != cube_shapes[m]:
+                            raise LogFormatError(
+                                src_name, f"{m} cube shape {np.shape(frame.cubes[m])} differs from {tuple(cube_shapes[m])}", frame=k
+                            )
+                    fcubes = frame.cubes
+                fpoints = None
+                if points:
+                    fpoints = frame.points
+                    if fpoints is None:
+                        if make_points is None:
+                            raise LogFormatError(src_name, "frame has no point scan and no make_points was given", frame=k)
+                        fpoints = make_points(frame)
+                    fpoints = np.asarray(fpoints)
+                    if fpoints.dtype.hasobject:
+                        raise LogFormatError(src_name, "point array holds Python objects", frame=k)
+                if not scatterers:
+                    frame = dataclasses.replace(frame, scatterers=None)
+                # -- odometry / imu --
+                if odo_w is not None:
+                    o = frame.odometry
+                    ot = np.asarray(o.t, dtype=float)
+                    _check_samples(src_name, k, "odometry", ot, t_prev, t, t_odo)
+                    odo_w.write(ot, np.asarray(o.v_mps, dtype=float), np.asarray(o.w_radps, dtype=float))
+                    if ot.size:
+                        t_odo = float(ot[-1])
+                if imu_w is not None and frame.imu is not None:
+                    it = np.asarray(frame.imu.t, dtype=float)
+                    _check_samples(src_name, k, "imu", it, t_prev, t, t_imu)
+                    imu_w.write(it, np.asarray(frame.imu.yaw_rate_radps, dtype=float))
+                    if it.size:
+                        t_imu = float(it[-1])
+                # -- chunk --
+                if chunk is None:
+                    path = frames_dir / f"chunk_{k:06d}.npz"
+                    chunk = _ChunkWriter(path, k, cube_format if cubes else None, cube_modes or ())
+                try:
+                    chunk.add(k, frame, fcubes, fpoints)
+                except ValueError as exc:
+                    raise LogFormatError(src_name, str(exc), frame=k) from None
+                any_points |= fpoints is not None
+                any_scatterers |= frame.scatterers is not None
+                any_pose |= frame.T_world_robot_true is not None
+                if len(chunk) >= chunk_frames:
+                    chunks.append(chunk.commit())
+                    written.add(chunk.path.name)
+                    chunk = None
+                t_prev = t
+                k += 1
+                bar.update(1)
+        if chunk is not None:
+            chunks.append(chunk.commit())
+            written.add(chunk.path.name)
+            chunk = None
+        if k == 0:
+            raise LogFormatError(src_name, "the log has no frames")
+        for w in (odo_w, imu_w):
+            if w is not None:
+                w.commit()
+    except BaseException:
+        for w in (odo_w, imu_w):
+            if w is not None:
+                w.abort()
+        if chunk is not None:
+            chunk.abort()
+        raise
+
+    # files of an earlier, longer log in the same folder
+    for p in frames_dir.glob("chunk_*.npz"):
+        if p.name not in written:
+            p.unlink()
+    for name, present in ((ODOMETRY_NAME, has_odo), (IMU_NAME, has_imu)):
+        if not present:
+            (out / name).unlink(missing_ok=True)
+
+    gt = getattr(src, "ground_truth", None)
+    if gt is not None:
+        write_tum(out / GT_TUM_NAME, gt, "T_world_robot, world frame (x forward, y left, yaw ccw)")
+        rows = "\n".join(
+            ",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw)
+        )
+        atomic_write_text(out / GT_CSV_NAME, "t,x_m,y_m,yaw_rad\n" + rows + ("\n" if rows else ""))
+    else:
+        for name in (GT_TUM_NAME, GT_CSV_NAME):
+            (out / name).unlink(missing_ok=True)
+    fp = getattr(src, "floorplan", None)
+    if fp is not None:
+        atomic_write_text(out / FLOORPLAN_NAME, json.dumps(_floorplan_to_json(fp), indent=1) + "\n")
+    else:
+        (out / FLOORPLAN_NAME).unlink(missing_ok=True)
+
+    rc = getattr(src, "radar_config", None)
+    from radarslam import __version__
+
+    manifest = {
+        "format": "radarslam-native-log",
+        "format_version": FORMAT_VERSION,
+        "created_by": f"radarslam {__version__}",
+        "scenario": _scenario_name(src),
+        "source": str(src_name),
+        "units": {
+            "t": "s",
+            "x, y, range": "m",
+            "yaw, azimuth": "rad",
+            "v_mps, radial_velocity": "m/s",
+            "w_radps, yaw_rate_radps": "rad/s",
+            "cubes": "ADC counts, complex noise of unit variance per sample",
+        },
+        "radar_config": rc.to_dict() if hasattr(rc, "to_dict") else None,
+        "radar_mount": [float(v) for v in getattr(src, "radar_mount", (0.0, 0.0, 0.0))],
+        "n_frames": k,
+        "t_first": chunks[0]["t_first"],
+        "t_last": chunks[-1]["t_last"],
+        "data": {
+            "cubes": (
+                {"format": cube_format, "modes": list(cube_modes or ()), "shapes": cube_shapes,
+                 "scale_convention": SCALE_CONVENTION if cube_format == "int16" else None}
+                if cubes
+                else None
+            ),
+            "points": any_points,
+            "scatterers": any_scatterers,
+            "pose_true": any_pose,
+        },
+        "wheel_odometry": {"file": ODOMETRY_NAME, "n_samples": odo_w.n} if odo_w is not None else None,
+        "imu": {"file": IMU_NAME, "n_samples": imu_w.n} if imu_w is not None else None,
+        "ground_truth": (
+            {"tum": GT_TUM_NAME, "exact": GT_CSV_NAME, "n_poses": len(gt), "frame": "T_world_robot"} if gt is not None else None
+        ),
+        "floorplan": FLOORPLAN_NAME if fp is not None else None,
+        "chunk_frames": chunk_frames,
+        "chunks": chunks,
+    }
+    atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
+    log.info("wrote native log %s: %d frames in %d chunks", out, k, len(chunks))
+    return out
+
+
+# ---- reading -------------------------------------------------------------------------------
+
+
+def _iter_csv(path: Path, n_cols: int) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield (line number, values) of a numeric CSV with a header; strict, increasing t."""
+    try:
+        f = open(path, encoding="utf-8")
+    except FileNotFoundError:
+        raise LogFormatError(path, "missing (the manifest lists it)") from None
+    with f:
+        t_last = -math.inf
+        for n, raw in enumerate(f, start=1):
+            s = raw.strip()
+            if n == 1 or not s or s.startswith("#"):
+                continue
+            parts = s.split(",")
+            if len(parts) != n_cols:
+                raise LogFormatError(path, f"expected {n_cols} comma-separated values, got {len(parts)}", line=n)
+            try:
+                vals = np.array([float(p) for p in parts])
+            except ValueError:
+                raise LogFormatError(path, f"not a number in {s!r}", line=n) from None
+            if not np.all(np.isfinite(vals)):
+                raise LogFormatError(path, "non-finite value", line=n)
+            if vals[0] <= t_last:
+                what = "duplicate" if vals[0] == t_last else "decreasing"
+                raise LogFormatError(path, f"{what} timestamp {parts[0]} (timestamps must increase)", line=n)
+            t_last = vals[0]
+            yield n, vals
+
+
+class _SampleStream:
+    """Hands out the CSV samples with t in (t_prev, t] frame by frame, reading ahead one line."""
+
+    def __init__(self, path: Path, n_cols: int):
+        self.it = _iter_csv(path, n_cols)
+        self.pending: np.ndarray | None = None
+        self.done = False
+        self.n_cols = n_cols
+
+    def take(self, t: float) -> np.ndarray:
+        rows = []
+        while True:
+            if self.pending is None and not self.done:
+                try:
+                    _, self.pending = next(self.it)
+                except StopIteration:
+                    self.done = True
+            if self.pending is None or self.pending[0] > t:
+                break
+            rows.append(self.pending)
+            self.pending = None
+        return np.array(rows, dtype=float).reshape(-1, self.n_cols)
+
+
+def is_native_log(path: str | Path) -> bool:
+    p = Path(path)
+    return p.is_dir() and ((p / MANIFEST_NAME).is_file() or (p / FRAMES_DIR).is_dir())
+
+
+class NativeLog:
+    """A native log folder opened for streaming (implements radarslam.types.Log).
+
+    Metadata (manifest, ground truth, floor plan) is read on open and every listed file is
+    checked to exist with its recorded size; frames are read one at a time on iteration.
+    """
+
+    def __init__(self, path: str | Path, *, max_frames: int | None = None):
+        self.root = Path(path)
+        self.path = str(self.root)
+        self.max_frames = max_frames
+        mpath = self.root / MANIFEST_NAME
+        if not mpath.is_file():
+            raise LogFormatError(mpath, "missing: not a complete native log (was the write interrupted?)")
+        try:
+            m = json.loads(mpath.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise LogFormatError(mpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise LogFormatError(mpath, f"cannot read: {exc}") from None
+        if not isinstance(m, dict):
+            raise LogFormatError(mpath, "not a JSON object")
+        version = m.get("format_version")
+        if not isinstance(version, int):
+            raise LogFormatError(mpath, "format_version missing or not an integer")
+        if version > FORMAT_VERSION:
+            raise LogFormatError(
+                mpath, f"format_version {version} is newer than this radarslam reads ({FORMAT_VERSION}); upgrade radarslam"
+            )
+        try:
+            self.n_frames = int(m["n_frames"])
+            self.chunks = list(m["chunks"])
+            data = m["data"]
+            self.radar_mount = tuple(float(v) for v in m["radar_mount"])
+            self.cube_info = data["cubes"]
+            rc = m["radar_config"]
+            odo, imu, gt, fp = m["wheel_odometry"], m["imu"], m["ground_truth"], m["floorplan"]
+            first = 0
+            for i, c in enumerate(self.chunks):
+                if c["first_frame"] != first:
+                    raise LogFormatError(mpath, f"chunk {i} starts at frame {c['first_frame']}, expected {first}")
+                first += int(c["n_frames"])
+                c["bytes"]  # noqa: B018 (presence check)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LogFormatError(mpath, f"malformed manifest ({type(exc).__name__}: {exc})") from None
+        if first != self.n_frames:
+            raise LogFormatError(mpath, f"chunks hold {first} frames, n_frames says {self.n_frames}")
+        self.manifest = m
+        self.format_version = version
+        self.scenario_name = m.get("scenario")
+        if rc is not None:
+            from radarslam.radar import RadarConfig
+
+            try:
+                self.radar_config = RadarConfig.from_dict(rc)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise LogFormatError(mpath, f"radar_config: {exc}") from None
+        else:
+            self.radar_config = None
+        self.has_wheel_odometry = odo is not None
+        self.has_imu = imu is not None
+        for i, c in enumerate(self.chunks):
+            p = self.root / c["file"]
+            if not p.is_file():
+                raise LogFormatError(p, "chunk file missing", frame=c["first_frame"])
+            size = p.stat().st_size
+            if size != c["bytes"]:
+                raise LogFormatError(
+                    p, f"chunk truncated or altered: {size} bytes, the manifest says {c['bytes']}", frame=c["first_frame"]
+                )
+        for entry in (odo, imu):
+            if entry is not None and not (self.root / entry["file"]).is_file():
+                raise LogFormatError(self.root / entry["file"], "missing (the manifest lists it)")
+        self.ground_truth = self._read_ground_truth(gt) if gt is not None else None
+        self.floorplan = None
+        if fp is not None:
+            fpath = self.root / fp
+            try:
+                fdata = json.loads(fpath.read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                raise LogFormatError(fpath, "missing (the manifest lists it)") from None
+            except json.JSONDecodeError as exc:
+                raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+            self.floorplan = _floorplan_from_json(fpath, fdata)
+
+    def _read_ground_truth(self, entry: dict) -> Trajectory2D:
+        path = self.root / entry.get("exact", GT_CSV_NAME)
+        if not path.is_file():
+            # the exact copy is optional: fall back to the TUM file (yaw within a few ulp)
+            from radarslam.datasets.tum import read_tum
+
+            return read_tum(self.root / entry["tum"])
+        rows = [v for _, v in _iter_csv(path, 4)]
+        a = np.array(rows, dtype=float).reshape(-1, 4)
+        return Trajectory2D(t=a[:, 0].copy(), x=a[:, 1].copy(), y=a[:, 2].copy(), yaw=a[:, 3].copy())
+
+    def __len__(self) -> int:
+        return self.n_frames if self.max_frames is None else min(self.n_frames, self.max_frames)
+
+    def __repr__(self) -> str:
+        return f"NativeLog({self.path!r}, {self.n_frames} frames)"
+
+    def __iter__(self) -> Iterator[Frame]:
+        odo = _SampleStream(self.root / ODOMETRY_NAME, 3) if self.has_wheel_odometry else None
+        imu = _SampleStream(self.root / IMU_NAME, 2) if self.has_imu else None
+        t_prev = -math.inf
+        limit = len(self)
+        for c in self.chunks:
+            if c["first_frame"] >= limit:
+                return
+            for frame in self._iter_chunk(c, t_prev, limit):
+                if odo is not None:
+                    a = odo.take(frame.t)
+                    frame.odometry = OdometrySamples(t=a[:, 0].copy(), v_mps=a[:, 1].copy(), w_radps=a[:, 2].copy())
+                if imu is not None:
+                    a = imu.take(frame.t)
+                    frame.imu = ImuSamples(t=a[:, 0].copy(), yaw_rate_radps=a[:, 1].copy())
+                t_prev = frame.t
+                yield frame
+
+    def _iter_chunk(self, c: dict, t_prev: float, limit: int) -> Iterator[Frame]:
+        path = self.root / c["file"]
+        first, n = int(c["first_frame"]), int(c["n_frames"])
+        cube_fmt = self.cube_info["format"] if self.cube_info else None
+        modes = list(self.cube_info["modes"]) if self.cube_info else []
+        shapes = {m: tuple(s) for m, s in self.cube_info["shapes"].items()} if self.cube_info else {}
+
+        def read(zf: zipfile.ZipFile, name: str, frame: int) -> np.ndarray:
+            try:
+                with zf.open(name) as f:
+                    return np.lib.format.read_array(f, allow_pickle=False)
+            except KeyError:
+                raise LogFormatError(path, f"member {name} missing", frame=frame) from None
+            except (zipfile.BadZipFile, ValueError, OSError, EOFError, zipfile.LargeZipFile) as exc:
+                raise LogFormatError(path, f"damaged chunk: {name}: {exc}", frame=frame) from None
+
+        try:
+            zf = zipfile.ZipFile(path, "r")
+        except FileNotFoundError:
+            raise LogFormatError(path, "chunk file missing", frame=first) from None
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+            raise LogFormatError(path, f"damaged chunk (not a readable zip: {exc})", frame=first) from None
+        with zf:
+            meta = {
+                key: read(zf, f"{key}.npy", first)
+                for key in ("index", "t", "pose_true", "has_pose_true", "has_points", "has_scatterers")
+            }
+            scales = {m: read(zf, f"scale_{m}.npy", first) for m in modes} if cube_fmt == "int16" else {}
+            for key, arr in list(meta.items()) + list(scales.items()):
+                if arr.shape[:1] != (n,):
+                    raise LogFormatError(path, f"{key} holds {arr.shape[:1]} entries, the chunk has {n} frames", frame=first)
+            t = meta["t"].astype(float)
+            for j in range(n):
+                k = first + j
+                if k >= limit:
+                    return
+                tk = float(t[j])
+                if not math.isfinite(tk) or tk <= t_prev:
+                    what = "duplicate" if tk == t_prev else "non-monotonic"
+                    raise LogFormatError(path, f"{what} frame time {tk!r} after {t_prev!r}", frame=k)
+                t_prev = tk
+                cubes = None
+                if cube_fmt is not None:
+                    cubes = {}
+                    for m in modes:
+                        arr = read(zf, f"{k:06d}/cube_{m}.npy", k)
+                        want = shapes[m] + ((2,) if cube_fmt == "int16" else ())
+                        want_dtype = np.int16 if cube_fmt == "int16" else np.complex64
+                        if arr.shape != want or arr.dtype != want_dtype:
+                            raise LogFormatError(
+                                path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=k
+                            )
+                        cubes[m] = decode_cube_int16(arr, float(scales[m][j])) if cube_fmt == "int16" else arr
+                points = read(zf, f"{k:06d}/points.npy", k) if meta["has_points"][j] else None
+                scat = read(zf, f"{k:06d}/scatterers.npy", k) if meta["has_scatterers"][j] else None
+                pose = meta["pose_true"][j].astype(float) if meta["has_pose_true"][j] else None
+                yield Frame(
+                    index=int(meta["index"][j]),
+                    t=tk,
+                    cubes=cubes,
+                    points=points,
+                    imu=None,
+                    scatterers=scat,
+                    T_world_robot_true=pose,
+                )
+
+
+register_reader(
+    Reader(
+        "native",
+        # a folder with frames/ but no manifest is claimed too, so that an interrupted write gets
+        # the clear "manifest missing" error rather than "no reader recognises this path"
+        claims=is_native_log,
+        open=NativeLog,
+        description="radarslam native log folder (manifest.json)",
+    )
+)
