@@ -1,0 +1,200 @@
+"""PNG figures of the report (matplotlib's object API on the Agg canvas: no display, no pyplot state).
+
+Every figure: axes labelled in metres (or seconds), a legend, equal aspect for maps.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from radarslam.eval import io as eio
+
+logger = logging.getLogger(__name__)
+
+METHOD_COLOURS = {"odometry": "tab:orange", "ekf": "tab:green", "kiss_icp": "tab:purple", "slam": "tab:blue"}
+MODE_COLOURS = {"long": "tab:red", "short": "tab:blue", "both": "tab:green"}
+
+
+def _new_figure(w: float = 8.0, h: float = 6.0):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h), dpi=110, layout="constrained")
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Save a figure as PNG atomically (temp file + os.replace)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+def draw_floorplan(ax, fp) -> None:
+    """Walls as thick grey lines, objects as hatched boxes (world frame, m)."""
+    from matplotlib.patches import Polygon
+
+    for i, w in enumerate(fp.walls):
+        ax.plot([w.start[0], w.end[0]], [w.start[1], w.end[1]], color="0.35", lw=2.5, solid_capstyle="butt", label="floor plan" if i == 0 else None, zorder=1)
+    for j, (kind, (cx, cy), (w, h), yaw) in enumerate(fp.objects):
+        c, s = np.cos(yaw), np.sin(yaw)
+        corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]]) @ np.array([[c, s], [-s, c]]) + [cx, cy]
+        ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="0.45", hatch="///", lw=1, label="objects" if j == 0 else None, zorder=1))
+
+
+def _finish_map_axes(ax, title: str) -> None:
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+
+
+def trajectories_figure(run: eio.RunFolder, path: str | Path) -> Path:
+    """Every method's trajectory (as estimated, world frame) and the ground truth over the floor plan."""
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    if run.floorplan is not None:
+        draw_floorplan(ax, run.floorplan)
+    if run.ground_truth is not None:
+        xyz = run.ground_truth.positions_xyz
+        ax.plot(xyz[:, 0], xyz[:, 1], color="k", lw=2.0, ls="--", label="ground truth", zorder=3)
+    for method in ("odometry", "ekf", "kiss_icp", "slam"):
+        t = run.trajectories.get(method)
+        if t is None:
+            continue
+        xyz = t.positions_xyz
+        ax.plot(xyz[:, 0], xyz[:, 1], color=METHOD_COLOURS.get(method), lw=1.4, label=eio.METHOD_LABELS.get(method, method), zorder=4)
+        ax.plot(xyz[-1, 0], xyz[-1, 1], "o", color=METHOD_COLOURS.get(method), ms=4, zorder=5)
+    _finish_map_axes(ax, f"Trajectories over the floor plan ({run.path.name})")
+    return save_figure(fig, path)
+
+
+def map_by_mode_figure(run: eio.RunFolder, path: str | Path) -> Path:
+    """The SLAM map's points coloured by the mode that saw them (long / short / both)."""
+    mp = run.map_points
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    if run.floorplan is not None:
+        draw_floorplan(ax, run.floorplan)
+    modes = mp["mode"]
+    for mode in ("long", "short", "both"):
+        sel = modes == mode
+        if sel.any():
+            ax.scatter(mp["x"][sel], mp["y"][sel], s=2, color=MODE_COLOURS[mode], label=f"{mode} ({int(sel.sum())} pts)", zorder=2, linewidths=0)
+    if run.trajectories.get("slam") is not None:
+        xyz = run.trajectories["slam"].positions_xyz
+        ax.plot(xyz[:, 0], xyz[:, 1], color="k", lw=0.8, alpha=0.6, label="SLAM trajectory", zorder=3)
+    _finish_map_axes(ax, f"SLAM map by radar mode ({run.path.name})")
+    return save_figure(fig, path)
+
+
+def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | Path) -> Path | None:
+    """SE(2)-aligned position error over time, one line per method (and per run)."""
+    fig = _new_figure(8.0, 4.5)
+    ax = fig.add_subplot()
+    drawn = 0
+    multi = len(metrics_list) > 1
+    styles = ["-", "--", ":", "-."]
+    for k, met in enumerate(metrics_list):
+        for method, m in (met.get("methods") or {}).items():
+            eot = m.get("ate_errors_over_time")
+            if not eot:
+                continue
+            label = eio.METHOD_LABELS.get(method, method) + (f" ({Path(str(met.get('run'))).name})" if multi else "")
+            ax.plot(eot["t_s"], eot["error_m"], color=METHOD_COLOURS.get(method), ls=styles[k % 4], lw=1.3, label=label)
+            drawn += 1
+    if not drawn:
+        return None
+    ax.set_xlabel("time since start [s]")
+    ax.set_ylabel("position error, SE(2)-aligned [m]")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.set_title("Position error over time")
+    ax.legend(loc="upper left", fontsize=8)
+    return save_figure(fig, path)
+
+
+def range_doppler_figure(rd_db: np.ndarray, range_axis_m: np.ndarray, velocity_axis_mps: np.ndarray, detections: dict[str, np.ndarray] | None, path: str | Path, title: str) -> Path:
+    """Range-Doppler power map (dB) with CFAR detections.
+
+    Args:
+        rd_db: (n_range, n_doppler) power in dB.
+        range_axis_m: (n_range,) range of each bin (m).
+        velocity_axis_mps: (n_doppler,) radial velocity of each bin (m/s).
+        detections: {"range_m": (K,), "velocity_mps": (K,)} or None.
+    """
+    fig = _new_figure(7.0, 5.5)
+    ax = fig.add_subplot()
+    r, v = np.asarray(range_axis_m), np.asarray(velocity_axis_mps)
+    im = ax.pcolormesh(v, r, rd_db, shading="nearest", cmap="viridis", rasterized=True)
+    fig.colorbar(im, ax=ax, label="power [dB]")
+    if detections is not None and len(detections.get("range_m", [])):
+        ax.scatter(detections["velocity_mps"], detections["range_m"], s=22, facecolors="none", edgecolors="r", linewidths=1.0, label=f"CFAR detections ({len(detections['range_m'])})")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel("radial velocity [m/s]")
+    ax.set_ylabel("range [m]")
+    ax.set_title(title)
+    return save_figure(fig, path)
+
+
+def make_all(run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], out: Path) -> list[tuple[str, Path | None, str]]:
+    """Draw every report figure into ``out/figures``; returns (caption, path or None, note)."""
+    figs: list[tuple[str, Path | None, str]] = []
+    fdir = out / "figures"
+    multi = len(run_dirs) > 1
+    for rd in run_dirs:
+        run = eio.load_run(rd)
+        tag = f"_{rd.name}" if multi else ""
+        figs.append((f"Trajectories over the floor plan{tag.replace('_', ' ')}", trajectories_figure(run, fdir / f"trajectories{tag}.png"), ""))
+        if run.map_points is not None and len(run.map_points["x"]):
+            figs.append((f"Map by radar mode{tag.replace('_', ' ')}", map_by_mode_figure(run, fdir / f"map_by_mode{tag}.png"), ""))
+        else:
+            figs.append(("Map by radar mode", None, "no map_points.npz"))
+    p = error_over_time_figure(metrics_list, fdir / "error_over_time.png")
+    figs.append(("Position error over time", p, "" if p else "no ground truth"))
+    cap = "Range-Doppler map of one frame with CFAR detections"
+    try:
+        p, note = range_doppler_from_run(run_dirs[0], metrics_list[0].get("source"), fdir / "range_doppler.png")
+    except ImportError as exc:  # the front-end is a later layer; say so rather than fake it
+        p, note = None, f"front-end API unavailable ({exc})"
+    figs.append((cap, p, note))
+    return figs
+
+
+def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_index: int | None = None) -> tuple[Path | None, str]:
+    """Re-run the front-end on one frame of the run's source log and draw its range-Doppler map."""
+    if not source:
+        return None, "config.yaml names no source log"
+    from radarslam.datasets import open_log
+    from radarslam.frontend import range_doppler_view  # the front-end's figure seam
+
+    log = open_log(source)
+    if log.radar_config is None:
+        return None, "the log has no ADC cubes"
+    n = len(log)
+    target = frame_index if frame_index is not None else n // 2
+    for frame in log:
+        if frame.index < target:
+            continue
+        if frame.cubes is None:
+            return None, "the log has no ADC cubes"
+        view = range_doppler_view(log.radar_config, frame.cubes, mode="long")
+        return (
+            range_doppler_figure(view["power_db"], view["range_m"], view["velocity_mps"], view.get("detections"), path, f"Range-Doppler, long mode, frame {frame.index}"),
+            "",
+        )
+    return None, "frame not found"

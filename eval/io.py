@@ -1,0 +1,251 @@
+"""File side of the evaluation: TUM trajectories, run folders, floor plans, atomic writes.
+
+The metric modules (``trajectory``, ``map_quality``) never touch files; this one does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from radarslam.errors import LogFormatError, RadarSlamError
+from radarslam.types import FloorPlan, Trajectory2D, Wall
+
+#: trajectory files of a run folder, by method name (CONTRIBUTING.md "Run outputs")
+METHOD_FILES = {
+    "odometry": "odometry.tum",
+    "ekf": "ekf.tum",
+    "kiss_icp": "kiss_icp.tum",
+    "slam": "slam.tum",
+}
+#: how the methods are called in tables and legends
+METHOD_LABELS = {
+    "odometry": "wheel odometry",
+    "ekf": "EKF (wheels + radar)",
+    "kiss_icp": "radar-only kiss-icp",
+    "slam": "full SLAM",
+}
+GROUND_TRUTH_FILE = "ground_truth.tum"
+
+
+class RunFolderError(RadarSlamError, FileNotFoundError):
+    """A run folder lacks a file the evaluation needs; the message names it."""
+
+
+def read_tum(path: str | Path):
+    """Read a TUM file ``t x y z qx qy qz qw`` into an evo ``PoseTrajectory3D``.
+
+    Every line is checked first, so that a malformed one is reported with its number
+    (evo's own reader only says the matrix is not N x 8).
+
+    Raises:
+        LogFormatError: missing file, a line without 8 numbers, non-finite values, time going back,
+            or no pose at all.
+    """
+    from evo.core.trajectory import PoseTrajectory3D
+
+    p = Path(path)
+    if not p.is_file():
+        raise LogFormatError(p, "no such trajectory file")
+    rows: list[list[float]] = []
+    with p.open("r", encoding="utf-8", errors="replace") as fh:
+        for lineno, raw in enumerate(fh, start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            parts = line.replace(",", " ").split()
+            if len(parts) != 8:
+                raise LogFormatError(
+                    p, f"expected 8 numbers 't x y z qx qy qz qw', found {len(parts)}: {line[:60]!r}", line=lineno
+                )
+            try:
+                vals = [float(v) for v in parts]
+            except ValueError:
+                raise LogFormatError(p, f"not a number in {line[:60]!r}", line=lineno) from None
+            if not all(math.isfinite(v) for v in vals):
+                raise LogFormatError(p, "non-finite value (nan/inf)", line=lineno)
+            q_norm = math.sqrt(sum(v * v for v in vals[4:8]))
+            if not 0.5 < q_norm < 1.5:
+                raise LogFormatError(p, f"quaternion norm {q_norm:.3g} is not 1", line=lineno)
+            if rows and vals[0] < rows[-1][0]:
+                raise LogFormatError(p, f"timestamp {vals[0]!r} goes back in time", line=lineno)
+            rows.append(vals)
+    if not rows:
+        raise LogFormatError(p, "no poses in trajectory file")
+    mat = np.asarray(rows, dtype=float)
+    quat_xyzw = mat[:, 4:8]
+    quat_wxyz = np.roll(quat_xyzw, 1, axis=1)
+    quat_wxyz /= np.linalg.norm(quat_wxyz, axis=1, keepdims=True)
+    return PoseTrajectory3D(positions_xyz=mat[:, 1:4], orientations_quat_wxyz=quat_wxyz, timestamps=mat[:, 0])
+
+
+def write_tum(path: str | Path, traj, header: str = "T_world_robot, world frame") -> Path:
+    """Write an evo trajectory (or Trajectory2D) as TUM, full precision, atomically."""
+    from radarslam.eval.trajectory import to_evo
+
+    t = to_evo(traj)
+    q_xyzw = np.roll(t.orientations_quat_wxyz, -1, axis=1)
+    data = np.column_stack([t.timestamps, t.positions_xyz, q_xyzw])
+    lines = [f"# {header}"] + [" ".join(f"{v:.17g}" for v in row) for row in data]
+    return write_text_atomic(path, "\n".join(lines) + "\n")
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write text via a temp file in the same folder and ``os.replace``."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    return write_text_atomic(path, json.dumps(_jsonable(data), indent=2, allow_nan=True) + "\n")
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def floorplan_from_dict(data: dict, source: str | Path = "floorplan.json") -> FloorPlan:
+    """Floor plan from the run folder's JSON: ``walls: [{from, to, material}], objects: [...]``.
+
+    Objects are ``{kind, center, size, yaw}`` (yaw in degrees, as in scenario files) or
+    ``[kind, center, size, yaw_rad]`` tuples (as in ``FloorPlan``).
+    """
+    try:
+        walls = [
+            Wall(start=tuple(map(float, w["from"])), end=tuple(map(float, w["to"])), material=w.get("material", "concrete"))
+            for w in data.get("walls", [])
+        ]
+        objects = []
+        for o in data.get("objects", []):
+            if isinstance(o, dict):
+                yaw = float(o.get("yaw_rad", math.radians(float(o.get("yaw", 0.0)))))
+                objects.append((str(o.get("kind", "object")), tuple(map(float, o["center"])), tuple(map(float, o["size"])), yaw))
+            else:
+                kind, center, size, yaw = o
+                objects.append((str(kind), tuple(map(float, center)), tuple(map(float, size)), float(yaw)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LogFormatError(source, f"malformed floor plan entry ({exc!r})") from None
+    return FloorPlan(walls=walls, objects=objects)
+
+
+def floorplan_to_dict(fp: FloorPlan) -> dict:
+    return {
+        "walls": [{"from": list(w.start), "to": list(w.end), "material": w.material} for w in fp.walls],
+        "objects": [
+            {"kind": k, "center": list(c), "size": list(s), "yaw_rad": float(y)} for (k, c, s, y) in fp.objects
+        ],
+    }
+
+
+@dataclass
+class RunFolder:
+    """What the evaluation reads from a ``radarslam run`` output folder (all optional but checked)."""
+
+    path: Path
+    trajectories: dict[str, Any] = field(default_factory=dict)  # method -> evo PoseTrajectory3D
+    ground_truth: Any = None  # evo PoseTrajectory3D or None
+    floorplan: FloorPlan | None = None
+    map_points: dict[str, np.ndarray] | None = None  # x, y (world, m), mode (str), keyframe (int)
+    summary: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)  # optional files absent (said in the metrics)
+
+
+def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> RunFolder:
+    """Load a run folder.
+
+    Args:
+        run_dir: the ``radarslam run -o OUT`` folder.
+        require: files that must exist; a missing one is an error naming it.
+
+    Raises:
+        RunFolderError: the folder or a required file is missing.
+        LogFormatError: a file is malformed (names file and line).
+    """
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise RunFolderError(f"{d}: run folder does not exist")
+    for name in require:
+        if not (d / name).is_file():
+            raise RunFolderError(f"{d}: run folder is missing {name}")
+    run = RunFolder(path=d)
+    for method, fname in METHOD_FILES.items():
+        f = d / fname
+        if f.is_file():
+            run.trajectories[method] = read_tum(f)
+        else:
+            run.missing.append(fname)
+    if (d / GROUND_TRUTH_FILE).is_file():
+        run.ground_truth = read_tum(d / GROUND_TRUTH_FILE)
+    else:
+        run.missing.append(GROUND_TRUTH_FILE)
+    fp_file = d / "floorplan.json"
+    if fp_file.is_file():
+        try:
+            run.floorplan = floorplan_from_dict(json.loads(fp_file.read_text()), fp_file)
+        except json.JSONDecodeError as exc:
+            raise LogFormatError(fp_file, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    else:
+        run.missing.append("floorplan.json")
+    mp = d / "map_points.npz"
+    if mp.is_file():
+        try:
+            with np.load(mp, allow_pickle=False) as z:
+                if "x" not in z or "y" not in z:
+                    raise LogFormatError(mp, "map_points.npz needs arrays x and y")
+                n = z["x"].shape[0]
+                run.map_points = {
+                    "x": np.asarray(z["x"], float),
+                    "y": np.asarray(z["y"], float),
+                    "mode": np.asarray(z["mode"]).astype(str) if "mode" in z else np.full(n, "long"),
+                    "keyframe": np.asarray(z["keyframe"], int) if "keyframe" in z else np.full(n, -1),
+                }
+        except (OSError, ValueError) as exc:
+            raise LogFormatError(mp, f"cannot read map points ({exc})") from None
+    else:
+        run.missing.append("map_points.npz")
+    for name, attr in (("summary.json", "summary"),):
+        f = d / name
+        if f.is_file():
+            try:
+                setattr(run, attr, json.loads(f.read_text()))
+            except json.JSONDecodeError as exc:
+                raise LogFormatError(f, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    cfg = d / "config.yaml"
+    if cfg.is_file():
+        import yaml
+
+        try:
+            run.config = yaml.safe_load(cfg.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise LogFormatError(cfg, f"invalid YAML ({exc})") from None
+    return run
+

@@ -1,0 +1,244 @@
+"""Map quality against the floor plan: per-wall line fits, point-to-structure distances, mover removal.
+
+The paper judged its maps by eye against the building plan (slope errors within 3 deg); here the
+same judgement is automatic. No file I/O here.
+
+Shapes and units: ``xy`` arrays are (N, 2) world-frame metres; angles in the results in degrees.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from radarslam.types import LABEL_MOVER, FloorPlan
+
+logger = logging.getLogger(__name__)
+
+#: a point farther than this from every wall and object counts as ghost / clutter (m)
+GHOST_DISTANCE_M = 0.3
+
+
+def wall_segments(fp: FloorPlan, with_objects: bool = True) -> np.ndarray:
+    """(M, 4) segments ``x0 y0 x1 y1`` (m): the walls, then the four edges of every object box."""
+    segs = [[*w.start, *w.end] for w in fp.walls]
+    if with_objects:
+        for _kind, (cx, cy), (w, h), yaw in fp.objects:
+            c, s = np.cos(yaw), np.sin(yaw)
+            corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
+            corners = corners @ np.array([[c, s], [-s, c]]) + np.array([cx, cy])
+            for k in range(4):
+                segs.append([*corners[k], *corners[(k + 1) % 4]])
+    return np.asarray(segs, float).reshape(-1, 4)
+
+
+def point_segment_distances(xy: np.ndarray, segs: np.ndarray) -> np.ndarray:
+    """(N, M) Euclidean distance (m) of every point to every segment."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    a, b = segs[:, :2], segs[:, 2:]
+    ab = b - a  # (M, 2)
+    len2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    ap = xy[:, None, :] - a[None, :, :]  # (N, M, 2)
+    u = np.clip(np.einsum("nmj,mj->nm", ap, ab) / len2, 0.0, 1.0)
+    closest = a[None] + u[..., None] * ab[None]
+    return np.linalg.norm(xy[:, None, :] - closest, axis=2)
+
+
+def _inside_objects(xy: np.ndarray, fp: FloorPlan) -> np.ndarray:
+    inside = np.zeros(len(xy), bool)
+    for _kind, (cx, cy), (w, h), yaw in fp.objects:
+        c, s = np.cos(yaw), np.sin(yaw)
+        d = xy - np.array([cx, cy])
+        lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        inside |= (np.abs(lx) <= w / 2) & (np.abs(ly) <= h / 2)
+    return inside
+
+
+def nearest_structure_distance(xy: np.ndarray, fp: FloorPlan, chunk: int = 20000) -> np.ndarray:
+    """(N,) distance (m) of each point to the nearest wall or object outline (0 inside an object)."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    segs = wall_segments(fp)
+    if len(segs) == 0 or len(xy) == 0:
+        return np.full(len(xy), np.inf)
+    out = np.empty(len(xy))
+    for i in range(0, len(xy), chunk):  # bounded memory: N x M x 2 floats per chunk
+        out[i : i + chunk] = point_segment_distances(xy[i : i + chunk], segs).min(axis=1)
+    out[_inside_objects(xy, fp)] = 0.0
+    return out
+
+
+def distance_stats(xy: np.ndarray, fp: FloorPlan, ghost_m: float = GHOST_DISTANCE_M) -> dict[str, float]:
+    """Point-to-nearest-wall/object statistics: median, p90, mean (m) and the share of points
+    farther than ``ghost_m`` (ghost and clutter rate, 0..1)."""
+    d = nearest_structure_distance(xy, fp)
+    if d.size == 0:
+        return {"n_points": 0, "median_m": float("nan"), "p90_m": float("nan"), "mean_m": float("nan"), "ghost_rate": float("nan")}
+    return {
+        "n_points": int(d.size),
+        "median_m": float(np.median(d)),
+        "p90_m": float(np.percentile(d, 90)),
+        "mean_m": float(np.mean(d)),
+        "ghost_rate": float(np.mean(d > ghost_m)),
+        "ghost_threshold_m": ghost_m,
+    }
+
+
+def fit_line_ransac(
+    xy: np.ndarray, inlier_m: float = 0.05, iterations: int = 200, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RANSAC line fit, refined by total least squares (SVD) on the inliers.
+
+    Args:
+        xy: (N, 2) points (m), N >= 2.
+        inlier_m: inlier distance to the line (m).
+
+    Returns:
+        (centroid (2,), unit direction (2,), inlier mask (N,)).
+    """
+    xy = np.asarray(xy, float)
+    rng = np.random.default_rng(seed)
+    n = len(xy)
+    best = np.ones(n, bool)
+    best_count = -1
+    if n > 2:
+        for _ in range(iterations):
+            i, j = rng.choice(n, 2, replace=False)
+            d = xy[j] - xy[i]
+            norm = np.hypot(*d)
+            if norm < 1e-9:
+                continue
+            normal = np.array([-d[1], d[0]]) / norm
+            inl = np.abs((xy - xy[i]) @ normal) < inlier_m
+            if (c := int(inl.sum())) > best_count:
+                best, best_count = inl, c
+    pts = xy[best]
+    centroid = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - centroid, full_matrices=False)
+    return centroid, vt[0], best
+
+
+@dataclass(frozen=True)
+class WallFitConfig:
+    band_m: float = 0.4  # points within this distance of a wall (and nearer to it than to any other) are its candidates
+    inlier_m: float = 0.05
+    min_points: int = 10
+    min_length_m: float = 0.5  # shorter walls are not fitted (slope is meaningless)
+    iterations: int = 200
+
+
+def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None) -> list[dict[str, Any]]:
+    """Per wall: RANSAC line fit of the map points near it, then slope error (deg, signed,
+    counter-clockwise positive) and offset (m, signed along the wall's left normal, measured at
+    the wall's midpoint).
+
+    A wall with fewer than ``min_points`` candidates gets ``fitted: False``.
+    """
+    cfg = config or WallFitConfig()
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    walls = wall_segments(fp, with_objects=False)
+    out: list[dict[str, Any]] = []
+    if len(walls) == 0:
+        return out
+    all_segs = wall_segments(fp)
+    d_all = point_segment_distances(xy, all_segs) if len(xy) else np.zeros((0, len(all_segs)))
+    owner = d_all.argmin(axis=1) if len(xy) else np.zeros(0, int)
+    for k, seg in enumerate(walls):
+        a, b = seg[:2], seg[2:]
+        length = float(np.hypot(*(b - a)))
+        u = (b - a) / max(length, 1e-12)
+        normal = np.array([-u[1], u[0]])
+        # candidates: near this wall, nearest to it, and within its extent (corners belong to both)
+        t = (xy - a) @ u if len(xy) else np.zeros(0)
+        cand = (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length) if len(xy) else np.zeros(0, bool)
+        entry: dict[str, Any] = {"wall": k, "from": a.tolist(), "to": b.tolist(), "length_m": length, "n_candidates": int(cand.sum())}
+        if length < cfg.min_length_m or cand.sum() < cfg.min_points:
+            entry.update(fitted=False)
+            out.append(entry)
+            continue
+        centroid, direction, inl = fit_line_ransac(xy[cand], cfg.inlier_m, cfg.iterations, seed=k)
+        if direction @ u < 0:
+            direction = -direction
+        slope_deg = float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
+        # fitted line at the wall's midpoint: intersect the line with the normal through the midpoint
+        mid = (a + b) / 2
+        denom = direction @ u
+        s = ((mid - centroid) @ u) / denom if abs(denom) > 1e-9 else 0.0
+        on_line = centroid + s * direction
+        offset_m = float((on_line - mid) @ normal)
+        entry.update(fitted=True, slope_error_deg=slope_deg, offset_m=offset_m, n_inliers=int(inl.sum()))
+        out.append(entry)
+    return out
+
+
+def map_quality(xy: np.ndarray, fp: FloorPlan, wall_config: WallFitConfig | None = None) -> dict[str, Any]:
+    """All map metrics of world-frame points ``xy`` (N, 2) against the floor plan."""
+    fits = wall_fits(xy, fp, wall_config)
+    fitted = [f for f in fits if f.get("fitted")]
+    slopes = np.array([abs(f["slope_error_deg"]) for f in fitted])
+    offsets = np.array([abs(f["offset_m"]) for f in fitted])
+    return {
+        "walls": fits,
+        "walls_fitted": len(fitted),
+        "walls_total": len(fits),
+        "slope_error_deg_mean_abs": float(slopes.mean()) if slopes.size else None,
+        "slope_error_deg_max_abs": float(slopes.max()) if slopes.size else None,
+        "offset_m_mean_abs": float(offsets.mean()) if offsets.size else None,
+        "offset_m_max_abs": float(offsets.max()) if offsets.size else None,
+        "distance": distance_stats(xy, fp),
+    }
+
+
+@dataclass
+class MoverRemovalCounts:
+    """Confusion counts of the front-end's mover removal against simulator labels.
+
+    Positive class: a detection of a mover. "Removed" = the front-end marked it not stationary.
+    Detections with no scatterer within the match radius (noise, sidelobes) are counted apart.
+    """
+
+    tp: int = 0  # mover detection, removed
+    fp: int = 0  # static detection, removed
+    fn: int = 0  # mover detection, kept
+    tn: int = 0  # static detection, kept
+    unmatched: int = 0
+
+    def add(self, other: "MoverRemovalCounts") -> "MoverRemovalCounts":
+        return MoverRemovalCounts(*(getattr(self, f) + getattr(other, f) for f in ("tp", "fp", "fn", "tn", "unmatched")))
+
+    def as_dict(self) -> dict[str, Any]:
+        prec = self.tp / (self.tp + self.fp) if self.tp + self.fp else None
+        rec = self.tp / (self.tp + self.fn) if self.tp + self.fn else None
+        return {"tp": self.tp, "fp": self.fp, "fn": self.fn, "tn": self.tn, "unmatched": self.unmatched, "precision": prec, "recall": rec}
+
+
+def score_mover_removal(points: np.ndarray, scatterers: np.ndarray, match_radius_m: float = 0.3) -> MoverRemovalCounts:
+    """Score one frame: each detected point (POINT_DTYPE, radar frame) takes the label of the
+    nearest simulated scatterer (SCATTERER_DTYPE, same frame, same mode when available) within
+    ``match_radius_m``.
+    """
+    from scipy.spatial import cKDTree
+
+    counts = MoverRemovalCounts()
+    if points is None or len(points) == 0 or scatterers is None or len(scatterers) == 0:
+        counts.unmatched = 0 if points is None else len(points)
+        return counts
+    p_modes = points["mode"]
+    s_modes = scatterers["mode"]
+    for mode in np.unique(p_modes):
+        pm = points[p_modes == mode]
+        # "both" points were seen by both modes: match against every scatterer
+        sm = scatterers if mode == "both" or not np.any(s_modes == mode) else scatterers[s_modes == mode]
+        tree = cKDTree(np.column_stack([sm["x"], sm["y"]]))
+        d, idx = tree.query(np.column_stack([pm["x"], pm["y"]]), distance_upper_bound=match_radius_m)
+        ok = np.isfinite(d)
+        counts.unmatched += int((~ok).sum())
+        is_mover = sm["label"][idx[ok]] == LABEL_MOVER
+        removed = ~pm["stationary"][ok]
+        counts.tp += int((is_mover & removed).sum())
+        counts.fn += int((is_mover & ~removed).sum())
+        counts.fp += int((~is_mover & removed).sum())
+        counts.tn += int((~is_mover & ~removed).sum())
+    return counts

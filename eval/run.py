@@ -1,0 +1,131 @@
+"""Evaluate one run folder: every method's trajectory against ground truth, the map against the
+floor plan, and (for simulated logs, on request) the front-end's mover removal. Writes
+``metrics.json`` atomically; prints nothing (``report`` does the tables)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from radarslam.eval import io as eio
+from radarslam.eval import map_quality as mq
+from radarslam.eval import trajectory as et
+
+logger = logging.getLogger(__name__)
+
+METRICS_FILE = "metrics.json"
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    *,
+    max_diff_s: float = et.DEFAULT_MAX_DIFF_S,
+    write: bool = True,
+    mover_frames: int = 0,
+    trajectory_config: et.TrajectoryEvalConfig | None = None,
+) -> dict[str, Any]:
+    """Evaluate a ``radarslam run`` output folder.
+
+    Args:
+        run_dir: the folder (needs ``slam.tum``; the other outputs are used when present).
+        max_diff_s: timestamp association tolerance (s), stated in the result.
+        write: write ``metrics.json`` into the folder (atomically).
+        mover_frames: for simulated logs, score the front-end's mover removal on this many frames
+            spread over the log (0: skip; it re-runs the front-end).
+
+    Returns:
+        ``{"run", "source", "has_ground_truth", "notes", "methods": {method: trajectory metrics},
+        "map": map metrics or None, "movers": counts or None}``.
+
+    Raises:
+        RunFolderError: the folder or ``slam.tum`` is missing (named).
+        LogFormatError: a malformed file (file and line named).
+        TrajectoryMatchError: an estimate shares too few timestamps with the ground truth.
+    """
+    run = eio.load_run(run_dir)
+    tcfg = trajectory_config or et.TrajectoryEvalConfig(max_diff_s=max_diff_s)
+    notes: list[str] = []
+    out: dict[str, Any] = {
+        "run": str(run.path),
+        "source": (run.config or {}).get("source"),
+        "has_ground_truth": run.ground_truth is not None,
+        "max_diff_s": tcfg.max_diff_s,
+        "methods": {},
+        "map": None,
+        "movers": None,
+        "notes": notes,
+    }
+    for fname in run.missing:
+        if fname in eio.METHOD_FILES.values():
+            notes.append(f"{fname} absent: that method is not evaluated")
+    if run.ground_truth is None:
+        notes.append("no ground truth (ground_truth.tum absent): map-only metrics")
+        logger.warning("%s: no ground truth, map-only metrics", run.path)
+    else:
+        gt = run.ground_truth
+        gt.name = "ground truth"
+        for method, traj in run.trajectories.items():
+            traj.name = method
+            res = et.evaluate_trajectory(gt, traj, tcfg)
+            res["ate_errors_over_time"] = _errors_over_time(gt, traj, tcfg)
+            out["methods"][method] = res
+    if run.floorplan is None:
+        notes.append("no floor plan (floorplan.json absent): no map metrics")
+    elif run.map_points is None:
+        notes.append("map_points.npz absent: no map metrics")
+    else:
+        xy = np.column_stack([run.map_points["x"], run.map_points["y"]])
+        out["map"] = mq.map_quality(xy, run.floorplan)
+        out["map"]["method"] = "slam"
+        out["map"]["points_by_mode"] = {m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))}
+    if mover_frames > 0:
+        out["movers"] = _mover_removal(out["source"], mover_frames, notes)
+    for n in notes:
+        logger.info("%s: %s", run.path, n)
+    if write:
+        eio.write_json_atomic(run.path / METRICS_FILE, out)
+    return out
+
+
+def _errors_over_time(gt, traj, cfg: et.TrajectoryEvalConfig) -> dict[str, list[float]]:
+    """SE(2)-aligned per-pose translation error with time since start, for the figures."""
+    r, e = et.associate(gt, traj, cfg.max_diff_s, cfg.min_matches)
+    err = et.ate_errors(r, e, "se2")
+    return {"t_s": (r.timestamps - r.timestamps[0]).tolist(), "error_m": err.tolist()}
+
+
+def _mover_removal(source: str | None, n_frames: int, notes: list[str]) -> dict | None:
+    """Re-run the front-end on ``n_frames`` frames of a simulated log and score mover removal."""
+    if not source:
+        notes.append("mover removal not scored: config.yaml names no source log")
+        return None
+    try:
+        from radarslam.datasets import open_log
+        from radarslam.frontend import DualModeFrontend
+    except ImportError as exc:
+        notes.append(f"mover removal not scored: {exc}")
+        return None
+    log = open_log(source)
+    if log.radar_config is None:
+        notes.append("mover removal not scored: the log has no ADC cubes")
+        return None
+    fe = DualModeFrontend(log.radar_config)
+    n = len(log)
+    step = max(1, n // max(1, n_frames))
+    total = mq.MoverRemovalCounts()
+    scored = 0
+    for frame in log:
+        if frame.index % step or scored >= n_frames:
+            continue
+        if frame.scatterers is None or frame.cubes is None:
+            notes.append("mover removal not scored: the log has no simulator labels")
+            return None
+        scan = fe.process(frame.cubes)
+        total = total.add(mq.score_mover_removal(scan.points, frame.scatterers))
+        scored += 1
+    res = total.as_dict()
+    res["frames"] = scored
+    return res

@@ -1,0 +1,106 @@
+"""Map metrics against the floor plan on hand-built cases with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from radarslam.eval import map_quality as mq
+from radarslam.types import LABEL_MOVER, LABEL_STATIC, SCATTERER_DTYPE, FloorPlan, Wall, points_from_xy
+
+
+def _corridor() -> FloorPlan:
+    return FloorPlan(
+        walls=[Wall((0.0, -1.5), (30.0, -1.5)), Wall((0.0, 1.5), (30.0, 1.5)), Wall((30.0, -1.5), (30.0, 1.5))],
+        objects=[("chair", (6.0, 0.8), (0.5, 0.5), 0.0)],
+    )
+
+
+def _points_on_line(a, b, n, rng, jitter=0.0):
+    s = rng.uniform(0.05, 0.95, n)
+    p = np.asarray(a) + s[:, None] * (np.asarray(b) - np.asarray(a))
+    return p + rng.normal(0, jitter, p.shape) if jitter else p
+
+
+@pytest.mark.parametrize("tilt_deg,offset_m", [(1.7, 0.042), (-2.9, -0.11), (0.0, 0.0)])
+def test_tilted_offset_wall_is_measured_to_a_hundredth_degree_and_a_millimetre(tilt_deg, offset_m):
+    """Points on the south wall rotated by ``tilt`` about its midpoint and shifted by ``offset``
+    along its left normal (+y): the fit must return exactly that."""
+    fp = _corridor()
+    rng = np.random.default_rng(3)
+    mid = np.array([15.0, -1.5])
+    th = np.radians(tilt_deg)
+    u = np.array([np.cos(th), np.sin(th)])
+    s = rng.uniform(-12.0, 12.0, 300)
+    south = mid + np.array([0.0, offset_m]) + s[:, None] * u
+    # the other walls' points, plus ghosts far from everything (RANSAC must ignore those near the band)
+    north = _points_on_line((0, 1.5), (30, 1.5), 200, rng)
+    # clutter 0.15-0.3 m off the tilted line, inside the wall's candidate band: RANSAC must reject it
+    nrm = np.array([-u[1], u[0]])
+    clutter = mid + np.array([0.0, offset_m]) + rng.uniform(-8, 8, 30)[:, None] * u + rng.uniform(0.15, 0.3, 30)[:, None] * nrm
+    fits = mq.wall_fits(np.vstack([south, north, clutter]), fp)
+    w = fits[0]
+    assert w["fitted"]
+    assert w["slope_error_deg"] == pytest.approx(tilt_deg, abs=0.01)
+    assert w["offset_m"] == pytest.approx(offset_m, abs=1e-3)
+    assert fits[1]["slope_error_deg"] == pytest.approx(0.0, abs=0.01)
+    assert fits[1]["offset_m"] == pytest.approx(0.0, abs=1e-3)
+    assert not fits[2]["fitted"]  # the end wall has no points
+
+
+def test_noisy_wall_slope_within_tolerance_of_its_truth():
+    """With 2 cm noise the least-squares line still recovers a 2 deg tilt to well under 0.1 deg."""
+    fp = _corridor()
+    rng = np.random.default_rng(5)
+    th = np.radians(2.0)
+    s = rng.uniform(-12, 12, 2000)
+    pts = np.array([15.0, -1.5]) + s[:, None] * np.array([np.cos(th), np.sin(th)]) + rng.normal(0, 0.02, (2000, 2))
+    w = mq.wall_fits(pts, fp)[0]
+    assert w["slope_error_deg"] == pytest.approx(2.0, abs=0.1)
+    assert w["offset_m"] == pytest.approx(0.0, abs=0.005)
+
+
+def test_points_within_2cm_of_walls_have_zero_ghost_rate():
+    fp = _corridor()
+    rng = np.random.default_rng(1)
+    pts = [_points_on_line(w.start, w.end, 300, rng) for w in fp.walls]
+    pts = np.vstack(pts)
+    pts = pts + rng.uniform(-0.02, 0.02, pts.shape)
+    # points on the chair's outline count as structure too
+    chair = np.column_stack([rng.uniform(5.75, 6.25, 50), np.full(50, 0.55 + 0.01)])
+    stats = mq.distance_stats(np.vstack([pts, chair]), fp)
+    assert stats["ghost_rate"] == 0.0
+    assert stats["p90_m"] <= 0.02 * np.sqrt(2) + 1e-12
+
+
+def test_ghost_rate_counts_points_far_from_everything():
+    fp = _corridor()
+    rng = np.random.default_rng(2)
+    walls = _points_on_line((0, -1.5), (30, -1.5), 90, rng)
+    ghosts = np.column_stack([rng.uniform(10, 20, 10), np.full(10, 0.0)])  # mid-corridor, 1.5 m from walls
+    d = mq.nearest_structure_distance(ghosts, fp)
+    np.testing.assert_allclose(d, 1.5, atol=1e-12)
+    assert mq.distance_stats(np.vstack([walls, ghosts]), fp)["ghost_rate"] == pytest.approx(0.1)
+
+
+def test_distance_to_a_rotated_object_is_the_euclidean_distance_to_its_outline():
+    fp = FloorPlan(walls=[], objects=[("box", (0.0, 0.0), (2.0, 2.0), np.radians(45.0))])
+    # the box's corner sits at (sqrt(2), 0); a point 1 m beyond it on the x axis
+    d = mq.nearest_structure_distance(np.array([[np.sqrt(2) + 1.0, 0.0], [0.0, 0.0]]), fp)
+    assert d[0] == pytest.approx(1.0, abs=1e-12)
+    assert d[1] == 0.0  # inside
+
+
+def test_mover_removal_precision_recall_on_labelled_frame():
+    sc = np.zeros(4, dtype=SCATTERER_DTYPE)
+    sc["x"], sc["y"] = [5.0, 6.0, 7.0, 8.0], [0.0, 1.0, -1.0, 0.0]
+    sc["label"] = [LABEL_STATIC, LABEL_STATIC, LABEL_MOVER, LABEL_MOVER]
+    sc["mode"] = "long"
+    # detections near each scatterer, the second mover missed (kept as stationary), one static wrongly removed,
+    # one noise detection far from everything
+    pts = points_from_xy(np.array([5.05, 6.02, 7.01, 7.98, 12.0]), np.array([0.0, 1.01, -0.99, 0.02, 3.0]), "long")
+    pts["stationary"] = [True, False, False, True, True]
+    c = mq.score_mover_removal(pts, sc).as_dict()
+    assert (c["tp"], c["fp"], c["fn"], c["tn"], c["unmatched"]) == (1, 1, 1, 1, 1)
+    assert c["precision"] == pytest.approx(0.5)
+    assert c["recall"] == pytest.approx(0.5)
