@@ -45,15 +45,25 @@ def open_log(path: str | Path, **options: Any) -> Log:
     """Open any supported log: native log dir, scenario .yaml (simulated lazily), ROS 1 .bag,
     ROS 2 folder / .mcap / .db3, CARMEN .log / .log.gz.
 
+    ``corrupt={...}`` (any reader) corrupts the odometry with the scenario error model, see
+    ``radarslam.datasets.corrupt``.
+
     Raises:
         LogFormatError: the path does not exist or no reader claims it.
     """
     p = Path(path)
     if not p.exists():
         raise LogFormatError(p, "no such file or directory")
+    # generic option for every reader: corrupt={...} wraps the log's odometry (datasets/corrupt.py)
+    corrupt = options.pop("corrupt", None)
     for reader in readers():
         if reader.claims(p):
-            return reader.open(p, **options)
+            log = reader.open(p, **options)
+            if corrupt is not None and corrupt is not False:
+                from radarslam.datasets.corrupt import corrupt_from_options
+
+                log = corrupt_from_options(log, corrupt)
+            return log
     names = ", ".join(r.name for r in _READERS) or "none"
     raise LogFormatError(p, f"no reader recognises this path (readers: {names})")
 

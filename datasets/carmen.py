@@ -1,0 +1,433 @@
+"""CARMEN laser logs (``.log`` / ``.log.gz``): FLASER/RLASER scans as point frames, ODOM as odometry.
+
+What is read:
+
+- ``FLASER n r_0 .. r_{n-1} x y theta odom_x odom_y odom_theta ipc_timestamp [host logger_timestamp]``
+  (RLASER alike, with ``laser="rear"``): one :class:`~radarslam.types.Frame` per line. The beams span
+  ``laser_fov_deg`` (default 180) counter-clockwise from -fov/2; the step is fov/n for even n
+  (180 -> 1 deg, 360 -> 0.5 deg) and fov/(n-1) for odd n (181 -> 1 deg), as GMapping reads them.
+  Readings that are not finite, <= ``laser_min_range_m`` or >= ``laser_max_range_m`` (no return:
+  SICK reports ~81.9 m) are dropped. Points are in the laser frame with ``radial_velocity`` NaN.
+- The laser pose ``x y theta`` of each FLASER line, moved from the laser to the robot centre by
+  ``PARAM robot_frontlaser_offset``, is the reference trajectory (``log.ground_truth``).
+- Odometry (``odometry=``), one :class:`~radarslam.types.OdometrySamples` per frame, frame 0 none:
+  ``"odom_lines"`` (default): the ODOM poses between scan i-1 and scan i in *file order*, chained
+  and differentiated (see :func:`differentiate_poses`). Corrected logs (the Radish "-corrected"
+  ones) re-anchor the odometry after every scan: an ODOM line right after a scan, equal to that
+  scan's pose, restarts the chain there and its jump is not a motion. What is left is the robot's
+  recorded odometry between scans, with its real error (on intel about 3.5 deg rms per scan
+  interval; the ODOM lines are *not* the corrected trajectory).
+  ``"scan_poses"``: the ``odom_*`` pose recorded in each scan line, differentiated between
+  consecutive scans. In corrected logs these are the corrected poses, i.e. odometry without error:
+  the base for :func:`radarslam.datasets.corrupt.corrupt_odometry`. They are moved from the laser
+  to the robot centre like the reference, so they integrate to the reference trajectory.
+  Either way, sample (t_k, v_k, w_k) holds over (t_{k-1}, t_k], and integrating the samples with a
+  constant-twist model reproduces the odometry poses exactly.
+
+Broken clocks (rule, applied in file order, never reordering):
+  Scan timestamps must increase strictly. A scan whose timestamp is not after the largest one
+  seen so far is re-timed: a run of k such scans between two good scans at t_a < t_b is spread
+  evenly on (t_a, t_b); a run that reaches the end of the log continues from the last good scan
+  with the median positive step between good scans (``nominal_step_s`` if there is none, e.g. a
+  log printed with too few digits where every timestamp is equal). One warning gives the count.
+  Odometry lines inside a frame interval follow the same rule between the two scan times.
+
+Errors are :class:`~radarslam.errors.LogFormatError` naming the file and line: too few fields,
+a number that does not parse, a non-finite pose or time, a gzip file that is truncated, a log
+without scans.
+"""
+
+from __future__ import annotations
+
+import gzip
+import logging
+import math
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from radarslam.datasets.registry import Reader, register_reader
+from radarslam.errors import LogFormatError
+from radarslam.types import Frame, OdometrySamples, Trajectory2D, points_from_xy
+
+log = logging.getLogger(__name__)
+
+#: ``mode`` label of laser points in POINT_DTYPE (they come from neither radar mode)
+LASER_MODE = "laser"
+
+_SCAN_TAGS = {"front": "FLASER", "rear": "RLASER"}
+
+
+def _claims(path: Path) -> bool:
+    name = path.name.lower()
+    return path.is_file() and (name.endswith(".log") or name.endswith(".log.gz") or name.endswith(".clf")
+                               or name.endswith(".clf.gz"))
+
+
+def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2) -> tuple[np.ndarray, int]:
+    """Re-time, in place order, the entries of ``t`` (s) that are not after the running maximum.
+
+    Runs between two good entries are spread evenly between them; a trailing run continues at the
+    median positive step of the good entries (``nominal_step_s`` when there is none).
+
+    Returns:
+        (corrected times, shape (N,); number of entries re-timed).
+    """
+    t = np.asarray(t, dtype=float)
+    n = t.size
+    out = t.copy()
+    if n == 0:
+        return out, 0
+    good = np.zeros(n, dtype=bool)
+    running = -np.inf
+    for i in range(n):
+        if t[i] > running:
+            good[i] = True
+            running = t[i]
+    n_bad = int(n - good.sum())
+    if n_bad == 0:
+        return out, 0
+    gidx = np.flatnonzero(good)
+    steps = np.diff(t[gidx])
+    step = float(np.median(steps)) if steps.size else float(nominal_step_s)
+    i = 0
+    while i < n:
+        if good[i]:
+            i += 1
+            continue
+        j = i
+        while j < n and not good[j]:
+            j += 1
+        a = out[i - 1]  # index 0 is always good
+        k = j - i
+        if j < n:
+            out[i:j] = a + (out[j] - a) * np.arange(1, k + 1) / (k + 1)
+        else:
+            out[i:j] = a + step * np.arange(1, k + 1)
+        i = j
+    return out, n_bad
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float = 1e-3) -> OdometrySamples:
+    """Odometry samples that carry a robot exactly through consecutive planar poses.
+
+    Args:
+        t: (N,) strictly increasing times (s).
+        poses: (N, 3) x, y (m), yaw (rad), in any fixed odometry frame.
+        lateral_tol_m: a step whose chord leaves the unicycle arc by at most this much is one
+            constant-twist arc sample; a larger sideways step (which no unicycle makes: corrected
+            logs have them) becomes the odometry motion model's rotate / translate / rotate
+            (Thrun et al., Probabilistic Robotics, 5.4), three samples over thirds of the step.
+
+    Returns:
+        OdometrySamples whose sample k holds (v_mps, w_radps) constant over (t_{k-1}, t_k]
+        (t_{-1} = t[0]); integrating them with a constant-twist model reproduces ``poses``.
+    """
+    ts: list[float] = []
+    vs: list[float] = []
+    ws: list[float] = []
+    with np.errstate(all="ignore"):
+        for k in range(1, len(t)):
+            t0, t1 = float(t[k - 1]), float(t[k])
+            dt = t1 - t0
+            (x0, y0, th0), (x1, y1, th1) = poses[k - 1], poses[k]
+            dx, dy = x1 - x0, y1 - y0
+            dth = float(_wrap(th1 - th0))
+            mid = th0 + dth / 2
+            fwd = dx * np.cos(mid) + dy * np.sin(mid)
+            lat = -dx * np.sin(mid) + dy * np.cos(mid)
+            if not abs(lat) > lateral_tol_m:  # also NaN-safe: NaN poses fall through to an arc
+                half = dth / 2
+                ratio = half / np.sin(half) if abs(half) > 1e-9 else 1.0
+                ts.append(t1), vs.append(fwd * ratio / dt), ws.append(dth / dt)
+                continue
+            chord = float(np.hypot(dx, dy))
+            heading = float(np.arctan2(dy, dx))
+            sign = 1.0
+            rot1 = float(_wrap(heading - th0))
+            if abs(rot1) > np.pi / 2:  # moving backwards: the shorter turn
+                heading, sign = heading + np.pi, -1.0
+                rot1 = float(_wrap(heading - th0))
+            rot2 = float(_wrap(th1 - heading))
+            h = dt / 3
+            ts += [t0 + h, t0 + 2 * h, t1]
+            vs += [0.0, sign * chord / h, 0.0]
+            ws += [rot1 / h, 0.0, rot2 / h]
+    return OdometrySamples(t=np.array(ts, dtype=float), v_mps=np.array(vs, dtype=float), w_radps=np.array(ws, dtype=float))
+
+
+def _retime_interval(t_raw: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    """Times for samples inside a frame interval: strictly increasing in (t0, t1].
+
+    A sample is good when after every earlier good one and <= t1 (== t1 only as the last one);
+    others are spread evenly between their good neighbours (t1 closes a trailing run).
+    """
+    m = t_raw.size
+    good = np.zeros(m, dtype=bool)
+    running = t0
+    for k in range(m):
+        if t_raw[k] > running and (t_raw[k] < t1 or (t_raw[k] == t1 and k == m - 1)):
+            good[k] = True
+            running = t_raw[k]
+    out = t_raw.astype(float).copy()
+    k = 0
+    while k < m:
+        if good[k]:
+            k += 1
+            continue
+        j = k
+        while j < m and not good[j]:
+            j += 1
+        left = out[k - 1] if k > 0 else t0
+        n = j - k
+        if j < m:
+            out[k:j] = left + (out[j] - left) * np.arange(1, n + 1) / (n + 1)
+        else:
+            out[k:j] = left + (t1 - left) * np.arange(1, n + 1) / n
+        k = j
+    return out
+
+
+@dataclass
+class _Scan:
+    line: int
+    t_raw: float
+    laser_pose: tuple[float, float, float]
+    odom_pose: tuple[float, float, float]
+
+
+@dataclass
+class _Index:
+    scans: list[_Scan] = field(default_factory=list)
+    n_odom: int = 0
+    params: dict[str, str] = field(default_factory=dict)
+
+
+class CarmenLog:
+    """A CARMEN log opened for streaming (see the module docstring for the rules).
+
+    Attributes follow :class:`radarslam.types.Log`; ``times_retimed`` counts re-timed scans.
+    """
+
+    radar_config = None
+    floorplan = None
+    has_imu = False
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        laser: str = "front",
+        laser_fov_deg: float = 180.0,
+        laser_min_range_m: float = 0.0,
+        laser_max_range_m: float = 50.0,
+        nominal_step_s: float = 0.2,
+        laser_offset_m: float | None = None,
+        odometry: str = "odom_lines",
+    ):
+        self.path = str(path)
+        if laser not in _SCAN_TAGS:
+            raise LogFormatError(path, f"laser must be one of {sorted(_SCAN_TAGS)}, got {laser!r}")
+        self._tag = _SCAN_TAGS[laser]
+        if odometry not in ("odom_lines", "scan_poses"):
+            raise LogFormatError(path, f"odometry must be 'odom_lines' or 'scan_poses', got {odometry!r}")
+        self._odometry_mode = odometry
+        self._fov_rad = math.radians(laser_fov_deg)
+        self._min_r = float(laser_min_range_m)
+        self._max_r = float(laser_max_range_m)
+        index = self._index()
+        if not index.scans:
+            raise LogFormatError(path, f"empty log: no {self._tag} scan lines")
+        if laser_offset_m is None:
+            key = "robot_frontlaser_offset" if laser == "front" else "robot_rearlaser_offset"
+            try:
+                laser_offset_m = float(index.params.get(key, "0"))
+            except ValueError:
+                laser_offset_m = 0.0
+            if not math.isfinite(laser_offset_m):
+                laser_offset_m = 0.0
+        off = float(laser_offset_m)
+        mount_yaw = 0.0 if laser == "front" else math.pi
+        self.radar_mount = (off if laser == "front" else -off, 0.0, mount_yaw)
+        self._scans = index.scans
+        self.n_odometry_lines = index.n_odom
+        self.has_wheel_odometry = odometry == "scan_poses" or index.n_odom > 0
+        t_raw = np.array([s.t_raw for s in index.scans])
+        self._t, self.times_retimed = make_strictly_increasing(t_raw, nominal_step_s)
+        if not np.all(np.isfinite(self._t)) or np.any(np.diff(self._t) <= 0):
+            raise LogFormatError(path, "scan timestamps cannot be made strictly increasing (precision exhausted)")
+        if self.times_retimed:
+            log.warning(
+                "%s: %d of %d scans have a timestamp not after the one before; kept file order and "
+                "re-timed them (spread evenly up to the next good timestamp)",
+                self.path, self.times_retimed, len(index.scans),
+            )
+        gt = self._to_robot([s.laser_pose for s in index.scans])
+        self.ground_truth = Trajectory2D(t=self._t.copy(), x=gt[:, 0], y=gt[:, 1], yaw=gt[:, 2])
+
+    # -- parsing ---------------------------------------------------------------------------------
+
+    def _lines(self) -> Iterator[tuple[int, list[str]]]:
+        opener = gzip.open if self.path.lower().endswith(".gz") else open
+        try:
+            with opener(self.path, "rt", encoding="utf-8", errors="replace") as fh:
+                for lineno, line in enumerate(fh, start=1):
+                    tokens = line.split()
+                    if tokens and not tokens[0].startswith("#"):
+                        yield lineno, tokens
+        except (EOFError, gzip.BadGzipFile, zlib.error) as exc:
+            raise LogFormatError(self.path, f"truncated or corrupt gzip data ({exc})") from None
+        except OSError as exc:
+            raise LogFormatError(self.path, f"cannot read: {exc}") from None
+
+    def _float(self, tok: str, lineno: int, what: str, finite: bool = True) -> float:
+        try:
+            x = float(tok)
+        except ValueError:
+            raise LogFormatError(self.path, f"{what} is not a number: {tok[:40]!r}", line=lineno) from None
+        if finite and not math.isfinite(x):
+            raise LogFormatError(self.path, f"{what} is not finite: {tok[:40]!r}", line=lineno)
+        return x
+
+    def _pose(self, tokens: list[str], i: int, lineno: int, what: str) -> tuple[float, float, float]:
+        return tuple(self._float(tokens[i + k], lineno, f"{what} {n}") for k, n in enumerate(("x", "y", "theta")))
+
+    def _scan_size(self, tokens: list[str], lineno: int) -> int:
+        try:
+            n = int(tokens[1])
+        except (ValueError, IndexError):
+            raise LogFormatError(self.path, f"{tokens[0]} needs an integer beam count as field 2", line=lineno) from None
+        if n < 0:
+            raise LogFormatError(self.path, f"{tokens[0]} beam count is negative ({n})", line=lineno)
+        need = 2 + n + 7
+        if len(tokens) < need:
+            raise LogFormatError(
+                self.path, f"{tokens[0]} line has too few fields: {len(tokens)} < {need} for {n} beams", line=lineno
+            )
+        return n
+
+    def _parse_scan(self, tokens: list[str], lineno: int) -> tuple[int, _Scan]:
+        n = self._scan_size(tokens, lineno)
+        laser_pose = self._pose(tokens, 2 + n, lineno, "laser pose")
+        odom_pose = self._pose(tokens, 5 + n, lineno, "odometry pose")
+        t = self._float(tokens[8 + n], lineno, "timestamp")
+        return n, _Scan(lineno, t, laser_pose, odom_pose)
+
+    def _parse_odom(self, tokens: list[str], lineno: int) -> tuple[float, tuple[float, float, float]]:
+        if len(tokens) < 8:
+            raise LogFormatError(self.path, f"ODOM line has too few fields: {len(tokens)} < 8", line=lineno)
+        pose = self._pose(tokens, 1, lineno, "ODOM")
+        return self._float(tokens[7], lineno, "timestamp"), pose
+
+    def _index(self) -> _Index:
+        idx = _Index()
+        for lineno, tokens in self._lines():
+            tag = tokens[0]
+            if tag == self._tag:
+                idx.scans.append(self._parse_scan(tokens, lineno)[1])
+            elif tag == "ODOM":
+                self._parse_odom(tokens, lineno)
+                idx.n_odom += 1
+            elif tag == "PARAM" and len(tokens) >= 3:
+                idx.params[tokens[1]] = tokens[2]
+        return idx
+
+    def _to_robot(self, laser_poses) -> np.ndarray:
+        """(N, 3) laser poses -> robot-centre poses (the laser sits l_x ahead along the heading)."""
+        lp = np.array(laser_poses, dtype=float).reshape(-1, 3)
+        lx = self.radar_mount[0]
+        return np.column_stack([lp[:, 0] - lx * np.cos(lp[:, 2]), lp[:, 1] - lx * np.sin(lp[:, 2]), lp[:, 2]])
+
+    # -- Log protocol ----------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def _points(self, tokens: list[str], n: int, lineno: int) -> np.ndarray:
+        try:
+            r = np.array(tokens[2 : 2 + n], dtype=float)
+        except ValueError:
+            bad = next(tok for tok in tokens[2 : 2 + n] if not _is_float(tok))
+            raise LogFormatError(self.path, f"range reading is not a number: {bad[:40]!r}", line=lineno) from None
+        if n == 0:
+            return points_from_xy(np.zeros(0), np.zeros(0), mode=LASER_MODE)
+        step = self._fov_rad / n if n % 2 == 0 else self._fov_rad / max(n - 1, 1)
+        a = -self._fov_rad / 2 + step * np.arange(n)
+        keep = np.isfinite(r) & (r > self._min_r) & (r < self._max_r)
+        r, a = r[keep], a[keep]
+        return points_from_xy(r * np.cos(a), r * np.sin(a), mode=LASER_MODE)
+
+    def __iter__(self) -> Iterator[Frame]:
+        k = 0
+        chain: list[tuple[float, float, float]] = []  # odometry poses of this frame interval
+        chain_t: list[float] = []  # raw times of chain[1:]
+        after_scan: _Scan | None = None
+        for lineno, tokens in self._lines():
+            tag = tokens[0]
+            if tag == "ODOM":
+                t, pose = self._parse_odom(tokens, lineno)
+                if self._odometry_mode != "odom_lines":
+                    continue
+                if after_scan is not None and pose == after_scan.odom_pose and chain and pose != chain[-1]:
+                    # re-anchoring written by the tool that corrected the log: the odometry frame
+                    # restarts at the corrected pose; that jump is no motion
+                    chain = [pose]
+                elif chain:
+                    chain.append(pose)
+                    chain_t.append(t)
+                else:
+                    chain = [pose]
+                after_scan = None
+            elif tag == self._tag:
+                if k >= len(self._scans):
+                    raise LogFormatError(self.path, "the log changed while being read", line=lineno)
+                n, scan = self._parse_scan(tokens, lineno)
+                pts = self._points(tokens, n, lineno)
+                t1 = float(self._t[k])
+                odo = OdometrySamples()
+                if self._odometry_mode == "scan_poses":
+                    if k > 0:
+                        odo = differentiate_poses(np.array([self._t[k - 1], t1]),
+                                                  self._to_robot([self._scans[k - 1].odom_pose, scan.odom_pose]))
+                elif k > 0 and len(chain) > 1:
+                    t0 = float(self._t[k - 1])
+                    ts = _retime_interval(np.array(chain_t, dtype=float), t0, t1)
+                    if np.any(np.diff(np.concatenate([[t0], ts])) <= 0):
+                        raise LogFormatError(self.path, "odometry timestamps cannot be made strictly increasing",
+                                             line=lineno)
+                    odo = differentiate_poses(np.concatenate([[t0], ts]), np.array(chain, dtype=float))
+                chain = [chain[-1]] if chain else [scan.odom_pose]
+                chain_t = []
+                after_scan = scan
+                yield Frame(index=k, t=t1, points=pts, odometry=odo, imu=None)
+                k += 1
+
+
+def _is_float(tok: str) -> bool:
+    try:
+        float(tok)
+    except ValueError:
+        return False
+    return True
+
+
+_OPTIONS = ("laser", "laser_fov_deg", "laser_min_range_m", "laser_max_range_m", "nominal_step_s",
+            "laser_offset_m", "odometry")
+
+
+def open_carmen(path: str | Path, **options) -> CarmenLog:
+    """Open a CARMEN log; options are :class:`CarmenLog` keyword arguments."""
+    unknown = sorted(set(options) - set(_OPTIONS))
+    if unknown:
+        raise LogFormatError(path, f"unknown CARMEN reader option(s) {unknown}; known: {list(_OPTIONS)}")
+    return CarmenLog(path, **options)
+
+
+register_reader(Reader("carmen", _claims, open_carmen, "CARMEN laser log (.log, .log.gz, .clf)"))
