@@ -1,0 +1,190 @@
+"""Azimuth estimation on one range-Doppler cell (the paper's Eqs. 2-3), batched over detections.
+
+Per detection k the snapshot x_k (n_virtual,) is the same 2D-FFT cell of every virtual channel,
+R_k = x_k x_k^H / N_v. Steps, all as matrix products over the K detections:
+
+1. coarse Bartlett on the real array over +-90 deg: picks the sector, and drops detections whose
+   energy comes from outside the FOV (otherwise a target at 30 deg leaks through the long mode's
+   interpolation into about -14 deg);
+2. fine spectrum on the interpolated uniform array over that sector: Bartlett a^H R a (default),
+   Capon 1 / a^H R^-1 a or MUSIC 1 / |E_n^H a|^2, the last two on the forward-backward spatially
+   smoothed covariance of the uniform array; up to ``max_targets_per_cell`` peaks per cell;
+3. sub-grid refinement (parabola on the log spectrum), and for a single peak a local maximisation
+   of the exact real-array Bartlett spectrum (removes the interpolation bias).
+
+Angles are radians, > 0 on the left (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from radarslam.radar import ModeConfig, steering_vector
+
+from .config import AngleConfig
+from .interpolation import ArrayInterpolator
+
+
+@dataclass(frozen=True)
+class AngleEstimates:
+    """One row per target found. Shapes (T,)."""
+
+    detection: np.ndarray  # index into the detections of the mode
+    azimuth_rad: np.ndarray
+    relative_db: np.ndarray  # spectrum peak relative to the cell's strongest peak (<= 0)
+
+
+def _steer_rows(positions_m: np.ndarray, azimuth_rad: np.ndarray, wavelength_m: float) -> np.ndarray:
+    """(..., n_elements) conj-free response for an array of angles of any shape."""
+    ph = 2.0 * np.pi * np.sin(azimuth_rad)[..., None] * positions_m / wavelength_m
+    return np.exp(1j * ph)
+
+
+def _log_vertex(ym, y0, yp):
+    den = ym - 2.0 * y0 + yp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(den < 0, 0.5 * (ym - yp) / den, 0.0)
+    return np.clip(off, -0.5, 0.5)
+
+
+class AngleEstimator:
+    """Angle estimation of one mode (holds the cached steering and sector matrices)."""
+
+    def __init__(self, mode: ModeConfig, config: AngleConfig, interpolator: ArrayInterpolator):
+        self.mode = mode
+        self.config = config
+        self.interp = interpolator
+        lam = mode.wavelength_m
+        self.positions = np.asarray(mode.virtual_positions_m)
+        self.fov_rad = np.radians(mode.fov_deg)
+        self.fov_limit_rad = np.radians(mode.fov_deg + config.fov_margin_deg)
+        self.coarse_grid = np.radians(np.arange(-90.0, 90.0 + 1e-9, config.coarse_step_deg))
+        self._coarse_B = steering_vector(self.positions, self.coarse_grid, lam).conj()  # (M, Gc)
+        self._coarse_in_fov = np.abs(self.coarse_grid) <= self.fov_limit_rad
+        half = interpolator.config.sector_width_deg / 2.0 + interpolator.config.sector_margin_deg
+        self._grids, self._fine_B, self._A_u = [], [], []
+        n_u = interpolator.n_uniform
+        L = max(2, int(round(config.smoothing_fraction * n_u)))
+        self.subarray = L
+        for s in interpolator.sectors:
+            c = np.degrees(s.centre_rad)
+            grid = np.radians(np.arange(c - half, c + half + 1e-9, config.grid_step_deg))
+            A_u = steering_vector(interpolator.uniform_positions_m, grid, lam)  # (n_u, G)
+            self._grids.append(grid)
+            self._fine_B.append((A_u.conj().T @ s.T).T / n_u)  # (M, G): Bartlett through T
+            self._A_u.append(steering_vector(interpolator.uniform_positions_m[:L], grid, lam))  # (L, G)
+
+    # ---- spectra ------------------------------------------------------------------------
+    def coarse_spectrum(self, x: np.ndarray) -> np.ndarray:
+        """(K, Gc) real-array Bartlett spectrum over +-90 deg at ``coarse_step_deg``."""
+        return np.abs(x @ self._coarse_B) ** 2 / self.positions.size**2
+
+    def fine_spectrum(self, x: np.ndarray, sector: int) -> np.ndarray:
+        """(K, G) spectrum of the configured method on the sector's interpolated array."""
+        method = self.config.method
+        if method == "bartlett":
+            return np.abs(x @ self._fine_B[sector]) ** 2
+        y = x @ self.interp.sectors[sector].T.T  # (K, n_u)
+        R = self._smoothed_covariance(y)  # (K, L, L)
+        A = self._A_u[sector]  # (L, G)
+        L = R.shape[-1]
+        if method == "capon":
+            tr = np.trace(R, axis1=1, axis2=2).real / L
+            Rl = R + (self.config.capon_loading * tr)[:, None, None] * np.eye(L)
+            Ri = np.linalg.inv(Rl)
+            den = np.einsum("lg,klm,mg->kg", A.conj(), Ri, A).real
+            return 1.0 / np.maximum(den, 1e-300)
+        # MUSIC: the signal subspace counts eigenvalues within 20 dB of the largest
+        w, V = np.linalg.eigh(R)  # ascending
+        n_sig = np.clip((w > w[:, -1:] * 1e-2).sum(axis=1), 1, min(self.config.max_targets_per_cell, L - 1))
+        proj = np.abs(np.einsum("klj,lg->kjg", V.conj(), A)) ** 2  # (K, L, G)
+        noise_mask = np.arange(L)[None, :] < (L - n_sig)[:, None]  # (K, L)
+        den = (proj * noise_mask[:, :, None]).sum(axis=1)
+        return 1.0 / np.maximum(den, 1e-300)
+
+    def _smoothed_covariance(self, y: np.ndarray) -> np.ndarray:
+        """Forward-backward spatially smoothed covariance (K, L, L) of uniform-array snapshots."""
+        n_u = y.shape[1]
+        L = self.subarray
+        subs = np.stack([y[:, i : i + L] for i in range(n_u - L + 1)], axis=1)  # (K, S, L)
+        R = np.einsum("ksl,ksm->klm", subs, subs.conj()) / subs.shape[1]
+        J = np.eye(L)[::-1]
+        return 0.5 * (R + J @ R.conj() @ J)
+
+    # ---- estimation ---------------------------------------------------------------------
+    def estimate(self, x: np.ndarray) -> AngleEstimates:
+        """Targets of K snapshots ``x`` (K, n_virtual); detections outside the FOV are dropped."""
+        cfg = self.config
+        K = x.shape[0]
+        if K == 0:
+            return AngleEstimates(np.zeros(0, int), np.zeros(0), np.zeros(0))
+        pc = self.coarse_spectrum(x)
+        pmax = pc.max(axis=1)
+        local = np.zeros_like(pc, dtype=bool)
+        local[:, 1:-1] = (pc[:, 1:-1] >= pc[:, :-2]) & (pc[:, 1:-1] >= pc[:, 2:])
+        cand = np.where(local & self._coarse_in_fov[None, :], pc, -1.0)
+        g = cand.argmax(axis=1)
+        # energy from inside the FOV must be comparable with the strongest direction
+        ok = cand[np.arange(K), g] >= pmax * 10.0 ** (-3.0 / 10.0)
+        sector = self.interp.sector_index(self.coarse_grid[g])
+        det, az, rel = [], [], []
+        for s in np.unique(sector[ok]):
+            idx = np.nonzero(ok & (sector == s))[0]
+            p = self.fine_spectrum(x[idx], int(s))
+            grid = self._grids[s]
+            d_i, a_i, r_i = self._peaks(p, grid)
+            det.append(idx[d_i])
+            az.append(a_i)
+            rel.append(r_i)
+        if not det:
+            return AngleEstimates(np.zeros(0, int), np.zeros(0), np.zeros(0))
+        det = np.concatenate(det)
+        az = np.concatenate(az)
+        rel = np.concatenate(rel)
+        if cfg.refine_on_real_array and det.size:
+            single = np.bincount(det, minlength=K)[det] == 1
+            if single.any():
+                az[single] = self.refine_real(x[det[single]], az[single])
+        keep = np.abs(az) <= self.fov_rad
+        order = np.lexsort((-rel[keep], det[keep]))
+        return AngleEstimates(det[keep][order], az[keep][order], rel[keep][order])
+
+    def _peaks(self, p: np.ndarray, grid: np.ndarray):
+        cfg = self.config
+        K, G = p.shape
+        lp = np.log(np.maximum(p, 1e-300))
+        peak = np.zeros((K, G), dtype=bool)
+        peak[:, 1:-1] = (p[:, 1:-1] > p[:, :-2]) & (p[:, 1:-1] >= p[:, 2:])
+        peak &= (np.abs(grid) <= self.fov_limit_rad)[None, :]
+        pm = np.where(peak, p, 0.0).max(axis=1, keepdims=True)
+        peak &= p >= pm * 10.0 ** (-cfg.second_peak_db / 10.0)
+        score = np.where(peak, p, -np.inf)
+        top = np.argsort(-score, axis=1)[:, : cfg.max_targets_per_cell]
+        rows = np.repeat(np.arange(K), top.shape[1])
+        cols = top.ravel()
+        valid = np.isfinite(score[rows, cols])
+        rows, cols = rows[valid], cols[valid]
+        off = _log_vertex(lp[rows, cols - 1], lp[rows, cols], lp[rows, cols + 1])
+        step = grid[1] - grid[0]
+        az = grid[cols] + off * step
+        rel = 10.0 * np.log10(p[rows, cols] / pm[rows, 0])
+        return rows, az, rel
+
+    def refine_real(self, x: np.ndarray, az0: np.ndarray) -> np.ndarray:
+        """Local maximisation of the real-array Bartlett spectrum around ``az0`` (K,), rad."""
+        lam = self.mode.wavelength_m
+        step = np.radians(self.config.grid_step_deg)
+        az = az0.copy()
+        for span in (step, step / 4.0):
+            off = np.linspace(-span, span, 9)
+            th = az[:, None] + off[None, :]  # (K, 9)
+            a = _steer_rows(self.positions, th, lam)  # (K, 9, M)
+            p = np.abs(np.einsum("kjm,km->kj", a.conj(), x)) ** 2
+            j = np.clip(p.argmax(axis=1), 1, 7)
+            r = np.arange(az.size)
+            lp = np.log(np.maximum(p, 1e-300))
+            o = _log_vertex(lp[r, j - 1], lp[r, j], lp[r, j + 1])
+            az = th[r, j] + o * (off[1] - off[0])
+        return az

@@ -1,0 +1,127 @@
+"""Configuration of the FMCW front-end (pydantic v2, partial YAML overrides, unknown keys rejected).
+
+The back-end composes :class:`FrontendConfig` into its pipeline configuration as the ``frontend:``
+section; every sub-section can be given partially, e.g. ``{"cfar": {"pfa": 1e-4}}``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Mapping
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RangeDopplerConfig(_Section):
+    """Windows of the 2D FFT and the processed range span."""
+
+    range_window: Literal["hann", "hamming", "blackman", "rect"] = "hann"
+    doppler_window: Literal["hann", "hamming", "blackman", "rect"] = "hann"
+    #: ranges below this are leakage of the transmitter and the DC bin, never reported
+    min_range_m: float = Field(0.25, ge=0.0)
+    #: sub-bin refinement of range and Doppler (Gaussian fit on the log power of 3 bins)
+    refine: bool = True
+
+
+class CfarConfig(_Section):
+    """CFAR on the channel-summed power map (Gamma(M)-distributed noise).
+
+    ``ca``: smallest-of cell averaging along range (leading / lagging windows), each window
+    spanning ``2 * train_doppler + 1`` Doppler cells with cyclic wrap. ``os``: ordered statistic
+    of both windows together, rank ``os_rank`` (a fraction of the training cells).
+    """
+
+    kind: Literal["ca", "os"] = "ca"
+    guard_range: int = Field(2, ge=0)
+    train_range: int = Field(8, ge=1)
+    train_doppler: int = Field(1, ge=0)
+    pfa: float = Field(1e-5, gt=0.0, lt=0.5)
+    os_rank: float = Field(0.75, gt=0.0, lt=1.0)
+    #: peaks weaker than the strongest peak within ``sidelobe_span`` bins (same Doppler row
+    #: or same range column) by more than this are window sidelobes (Hann: -31.5 dB)
+    sidelobe_rejection_db: float = Field(27.0, ge=0.0)
+    sidelobe_span: int = Field(6, ge=0)
+
+
+class InterpolationConfig(_Section):
+    """Friedlander least-squares transform of the real (sparse) array to a filled uniform one."""
+
+    #: sector width (deg); one matrix per sector, the sector picked by a coarse Bartlett scan
+    sector_width_deg: float = Field(20.0, gt=0.0, le=180.0)
+    #: each sector's matrix is fitted over the sector widened by this on both sides (deg)
+    sector_margin_deg: float = Field(3.0, ge=0.0)
+    #: Tikhonov term relative to the mean eigenvalue of A_real A_real^H (bounds noise gain)
+    regularisation: float = Field(1e-3, ge=0.0)
+    design_step_deg: float = Field(0.25, gt=0.0)
+
+
+class AngleConfig(_Section):
+    """Angle estimation on one range-Doppler cell (single snapshot)."""
+
+    method: Literal["bartlett", "capon", "music"] = "bartlett"
+    grid_step_deg: float = Field(0.5, gt=0.0, le=5.0)
+    coarse_step_deg: float = Field(1.0, gt=0.0, le=5.0)
+    #: a second spectrum peak within this many dB of the strongest one is a second target
+    second_peak_db: float = Field(6.0, ge=0.0)
+    max_targets_per_cell: int = Field(2, ge=1, le=4)
+    #: refine a single peak with the exact real-array Bartlett (no interpolation bias)
+    refine_on_real_array: bool = True
+    #: targets whose real-array spectrum peaks beyond FOV + this margin are dropped
+    fov_margin_deg: float = Field(2.0, ge=0.0)
+    capon_loading: float = Field(1e-2, gt=0.0)
+    #: sub-array length of forward-backward spatial smoothing (fraction of the uniform array)
+    smoothing_fraction: float = Field(0.6, gt=0.2, le=1.0)
+
+
+class FusionConfig(_Section):
+    """Superposition of the short-mode scan on the long-mode one."""
+
+    range_tol_m: float = Field(0.10, gt=0.0)
+    azimuth_tol_deg: float = Field(3.0, gt=0.0)
+    velocity_tol_bins: float = Field(1.0, gt=0.0)
+    compensate_burst_offset: bool = True
+
+
+class EgoVelocityConfig(_Section):
+    """RANSAC + least squares on v_r = -v . u."""
+
+    ransac_iterations: int = Field(100, ge=1)
+    #: inlier gate in standard deviations of the per-point residual model
+    n_sigma: float = Field(3.0, gt=0.0)
+    #: per-point radial-velocity sigma as a fraction of the velocity resolution
+    velocity_sigma_factor: float = Field(0.15, gt=0.0)
+    min_inliers: int = Field(6, ge=2)
+    min_inlier_share: float = Field(0.3, ge=0.0, le=1.0)
+    #: reject the fit when cond(A^T A) of the inlier directions exceeds this
+    max_condition: float = Field(1e4, gt=1.0)
+    #: hypotheses farther than this from the hint (m/s) are not considered
+    hint_gate_mps: float = Field(0.5, gt=0.0)
+    seed: int = 0
+
+
+class FrontendConfig(_Section):
+    """All front-end sections; ``FrontendConfig.from_dict({...})`` accepts partial sections."""
+
+    range_doppler: RangeDopplerConfig = RangeDopplerConfig()
+    cfar: CfarConfig = CfarConfig()
+    interpolation: InterpolationConfig = InterpolationConfig()
+    angle: AngleConfig = AngleConfig()
+    fusion: FusionConfig = FusionConfig()
+    ego_velocity: EgoVelocityConfig = EgoVelocityConfig()
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> "FrontendConfig":
+        return cls.model_validate(dict(data or {}))
+
+    def with_overrides(self, overrides: Mapping[str, Any] | None) -> "FrontendConfig":
+        """Deep-merge partial overrides (unknown keys raise pydantic's ValidationError)."""
+        base = self.model_dump()
+        for key, value in (overrides or {}).items():
+            if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+                base[key] = {**base[key], **value}
+            else:
+                base[key] = value
+        return type(self).model_validate(base)

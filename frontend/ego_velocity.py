@@ -1,0 +1,176 @@
+"""Radar ego-velocity from the Doppler of stationary points: RANSAC, then least squares.
+
+A stationary point in direction u (unit vector, radar frame) seen by a radar moving with
+velocity v (radar frame) has radial velocity v_r = -v . u (receding > 0), DESIGN.md. In 2D,
+u = (cos theta, sin theta); with ``use_z`` u is the 3D unit direction of (x, y, z) and the
+minimal sample has 3 points. Works on points from any source (simulator, TI radar bag): only x,
+y, (z) and radial_velocity are read.
+
+Per-point residual model: sigma_i^2 = (velocity_sigma_factor * velocity_resolution)^2 +
+(|v| * angle_sigma)^2 (the second term is the largest v_r error an azimuth error can cause);
+inliers have |r_i| < n_sigma * sigma_i.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import EgoVelocityConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EgoVelocityResult:
+    """Result of :func:`estimate_ego_velocity`.
+
+    Attributes:
+        velocity_mps: (2,) (v_x, v_y) or (3,) with use_z, radar frame, m/s; NaN when no fit.
+        cov: (2, 2) / (3, 3) covariance of velocity_mps, (m/s)^2, from the inlier residuals.
+        inliers: (N,) bool, the points consistent with the fit (stationary).
+        inlier_share: inliers / points with a finite radial velocity.
+        residual_rms_mps: RMS of the inlier residuals, m/s.
+        accepted: False when too few inliers, too low a share or ill-conditioned directions.
+        condition: cond(A^T A) of the inlier directions.
+        reason: why it was rejected ("" when accepted).
+    """
+
+    velocity_mps: np.ndarray
+    cov: np.ndarray
+    inliers: np.ndarray
+    inlier_share: float
+    residual_rms_mps: float
+    accepted: bool
+    condition: float = float("nan")
+    n_points: int = 0
+    reason: str = ""
+    threshold_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def directions(points: np.ndarray, use_z: bool = False) -> np.ndarray:
+    """(N, 2|3) unit directions of the points (radar frame)."""
+    cols = [points["x"], points["y"]] + ([points["z"]] if use_z else [])
+    u = np.column_stack(cols).astype(float)
+    n = np.linalg.norm(u, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return u / n
+
+
+def _thresholds(cfg: EgoVelocityConfig, v: np.ndarray, vres: float, asig: float) -> float:
+    sv = cfg.velocity_sigma_factor * vres
+    return cfg.n_sigma * float(np.sqrt(sv * sv + (np.linalg.norm(v) * asig) ** 2))
+
+
+def estimate_ego_velocity(
+    points: np.ndarray,
+    *,
+    velocity_resolution_mps: float = 0.315,
+    angle_sigma_rad: float = np.radians(1.0),
+    hint: np.ndarray | None = None,
+    use_z: bool = False,
+    config: EgoVelocityConfig | None = None,
+) -> EgoVelocityResult:
+    """Ego-velocity of the radar from one scan (POINT_DTYPE array, radar frame).
+
+    Args:
+        points: (N,) POINT_DTYPE; points with a NaN radial velocity are ignored.
+        velocity_resolution_mps: Doppler bin size of the source (m/s); sets the inlier gate.
+        angle_sigma_rad: azimuth error of the source (rad); adds |v| * sigma to the gate.
+        hint: (2,)/(3,) predicted radar velocity (e.g. from odometry), m/s. It is tried as a
+            hypothesis and hypotheses farther than ``hint_gate_mps`` from it are discarded, which
+            keeps the consensus on the static world when movers dominate.
+        use_z: 3D directions and a (3,) velocity (3-point RANSAC).
+    """
+    cfg = config or EgoVelocityConfig()
+    p = 3 if use_z else 2
+    n_all = int(points.size)
+    inl_all = np.zeros(n_all, dtype=bool)
+    nan_v = np.full(p, np.nan)
+    nan_c = np.full((p, p), np.nan)
+
+    def reject(reason: str, v=nan_v, cov=nan_c, inl=inl_all, share=0.0, rms=float("nan"), cond=float("nan"), thr=None):
+        return EgoVelocityResult(v, cov, inl, share, rms, False, cond, n_all, reason,
+                                 np.zeros(n_all) if thr is None else thr)
+
+    if n_all == 0:
+        return reject("no points")
+    vr_all = np.asarray(points["radial_velocity"], dtype=float)
+    U_all = directions(points, use_z)
+    valid = np.isfinite(vr_all) & np.all(np.isfinite(U_all), axis=1)
+    idx = np.nonzero(valid)[0]
+    n = idx.size
+    if n < max(p, cfg.min_inliers):
+        return reject(f"{n} points with Doppler (< {max(p, cfg.min_inliers)})")
+    A = -U_all[idx]  # v_r = A v
+    b = vr_all[idx]
+    rng = np.random.default_rng(cfg.seed)
+    hint_v = None if hint is None else np.asarray(hint, dtype=float)[:p]
+
+    # ---- hypotheses: minimal samples, solved all at once ---------------------------------
+    n_it = cfg.ransac_iterations
+    samples = np.stack([rng.choice(n, size=p, replace=False) for _ in range(n_it)])  # (I, p)
+    As = A[samples]  # (I, p, p)
+    bs = b[samples]  # (I, p)
+    det = np.linalg.det(As)
+    good = np.abs(det) > 1e-3
+    hyps = np.linalg.solve(As[good], bs[good][..., None])[..., 0] if good.any() else np.zeros((0, p))
+    if hint_v is not None:
+        hyps = np.vstack([hint_v[None, :], hyps])
+        near = np.linalg.norm(hyps - hint_v[None, :], axis=1) <= cfg.hint_gate_mps
+        hyps = hyps[near]
+    if hyps.shape[0] == 0:
+        return reject("no usable RANSAC hypothesis")
+    res = np.abs(A @ hyps.T - b[:, None])  # (n, H)
+    sv = cfg.velocity_sigma_factor * velocity_resolution_mps
+    thr_h = cfg.n_sigma * np.sqrt(sv * sv + (np.linalg.norm(hyps, axis=1) * angle_sigma_rad) ** 2)  # (H,)
+    # MSAC score: truncated squared residuals (lower is better)
+    score = np.minimum(res / thr_h[None, :], 1.0) ** 2
+    best = int(np.argmin(score.sum(axis=0)))
+    v = hyps[best]
+
+    # ---- least squares on the consensus, re-gated twice ----------------------------------
+    inl = res[:, best] < thr_h[best]
+    for _ in range(3):
+        if inl.sum() < p:
+            break
+        v, *_ = np.linalg.lstsq(A[inl], b[inl], rcond=None)
+        if hint_v is not None and np.linalg.norm(v - hint_v) > cfg.hint_gate_mps:
+            break
+        thr = _thresholds(cfg, v, velocity_resolution_mps, angle_sigma_rad)
+        new = np.abs(A @ v - b) < thr
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    thr = _thresholds(cfg, v, velocity_resolution_mps, angle_sigma_rad)
+    n_in = int(inl.sum())
+    share = n_in / n
+    inl_all[idx[inl]] = True
+    thr_all = np.full(n_all, thr)
+    if n_in < max(p + 1, cfg.min_inliers):
+        return reject(f"{n_in} inliers (< {max(p + 1, cfg.min_inliers)})", v, nan_c, inl_all, share, thr=thr_all)
+    Ai = A[inl]
+    r = Ai @ v - b[inl]
+    rms = float(np.sqrt(np.mean(r * r)))
+    N = Ai.T @ Ai
+    ev = np.linalg.eigvalsh(N)
+    cond = float(ev[-1] / max(ev[0], 1e-300))
+    sigma2 = float(r @ r) / max(n_in - p, 1)
+    cov = sigma2 * np.linalg.inv(N) if ev[0] > 0 else nan_c
+    if cond > cfg.max_condition:
+        return reject(f"ill-conditioned directions (cond {cond:.3g})", v, cov, inl_all, share, rms, cond, thr_all)
+    if share < cfg.min_inlier_share:
+        return reject(f"inlier share {share:.2f} < {cfg.min_inlier_share}", v, cov, inl_all, share, rms, cond, thr_all)
+    return EgoVelocityResult(v, cov, inl_all, share, rms, True, cond, n_all, "", thr_all)
+
+
+def classify_stationary(points: np.ndarray, velocity_mps: np.ndarray, threshold_mps: float, use_z: bool = False) -> np.ndarray:
+    """(N,) True where a point's Doppler agrees with a static world seen at ``velocity_mps``.
+
+    Points without Doppler (NaN) are kept as stationary (nothing says they move).
+    """
+    U = directions(points, use_z)
+    r = np.abs(-U @ np.asarray(velocity_mps, dtype=float) - points["radial_velocity"])
+    return ~(r >= threshold_mps)

@@ -1,0 +1,231 @@
+"""The dual-mode front-end: two ADC cubes of one frame -> one stationary-marked 2D point scan.
+
+``ModeProcessor`` holds the per-mode algorithm state (windows, CFAR thresholds, interpolation
+matrices), computed once; ``DualModeFrontend.process`` runs one frame. No file I/O here.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from radarslam.radar import MODES, SPEED_OF_LIGHT_MPS, ModeConfig, RadarConfig
+from radarslam.types import POINT_DTYPE, empty_points
+
+from .angle import AngleEstimator
+from .cfar import Cfar, Detections
+from .config import FrontendConfig
+from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_velocity
+from .fusion import compensate_offset, fuse
+from .interpolation import ArrayInterpolator
+from .mimo import virtual_snapshots
+from .range_doppler import RangeDoppler, signed_doppler_index
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Scan:
+    """One frame's point scan, radar frame, at the frame time (the long burst start).
+
+    Attributes:
+        points: (N,) POINT_DTYPE; ``stationary`` False for points moving against the ego-velocity.
+        ego_velocity: (2,) (v_x, v_y) radar frame, m/s, or None when rejected.
+        ego_velocity_cov: (2, 2) (m/s)^2 or None.
+        stats: detections / points per mode, fused count, inlier share, timings (ms)...
+        ego: the full :class:`EgoVelocityResult` (also when rejected), or None for no points.
+    """
+
+    points: np.ndarray
+    ego_velocity: np.ndarray | None = None
+    ego_velocity_cov: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+    ego: EgoVelocityResult | None = None
+
+
+@dataclass(frozen=True)
+class ModeProducts:
+    """Intermediate products of one mode for one cube (for figures and tests)."""
+
+    spectrum: np.ndarray  # (n_virtual, n_doppler, n_range) complex
+    power: np.ndarray  # (n_doppler, n_range) channel-summed power, Doppler in FFT order
+    detections: Detections
+    range_m: np.ndarray  # (K,) refined range at the burst start
+    radial_velocity_mps: np.ndarray  # (K,) refined, signed
+    points: np.ndarray  # POINT_DTYPE of this mode (before fusion)
+
+
+class ModeProcessor:
+    """Range-Doppler, CFAR, TDM-MIMO, interpolation and angle estimation of one mode."""
+
+    def __init__(self, mode: ModeConfig, config: FrontendConfig):
+        self.mode = mode
+        self.config = config
+        self.rd = RangeDoppler(mode, config.range_doppler, config.cfar)
+        self.cfar = Cfar(config.cfar, mode.n_virtual, self.rd.w_range, self.rd.w_doppler)
+        self.interp = ArrayInterpolator(mode, config.interpolation)
+        self.angle = AngleEstimator(mode, config.angle, self.interp)
+        # the 2D-FFT peak sits at the range of the burst's mean chirp time, and the beat
+        # frequency carries 2 v / lambda: both are removed to give the range at the burst start
+        self._t_mid_s = float(mode.chirp_start_times_s().mean())
+        self._doppler_range_m_per_mps = SPEED_OF_LIGHT_MPS / (mode.wavelength_m * mode.slope_hz_per_s)
+
+    def validate(self, cube: np.ndarray) -> np.ndarray:
+        name = self.mode.name
+        if not isinstance(cube, np.ndarray):
+            raise ValueError(f"{name} cube: expected a numpy array, got {type(cube).__name__}")
+        if cube.shape != self.mode.cube_shape:
+            raise ValueError(
+                f"{name} cube: shape {cube.shape}, expected (n_virtual, n_chirps_per_tx, n_samples) = {self.mode.cube_shape}"
+            )
+        if not np.issubdtype(cube.dtype, np.complexfloating):
+            raise ValueError(f"{name} cube: dtype {cube.dtype}, expected complex64 I/Q samples")
+        return cube.astype(np.complex64, copy=False)
+
+    def products(self, cube: np.ndarray, timings: dict | None = None) -> ModeProducts:
+        mode = self.mode
+        t0 = time.perf_counter()
+        cube = self.validate(cube)
+        spec = self.rd.spectrum(cube)
+        power = self.rd.power(spec)
+        if not np.isfinite(power).all():
+            bad = "NaN" if np.isnan(cube).any() else "Inf"
+            raise ValueError(f"{mode.name} cube: contains {bad} samples")
+        t1 = time.perf_counter()
+        det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect)
+        t2 = time.perf_counter()
+        # a neighbouring peak in range is another target: no sub-bin shift towards it
+        key = set(zip(det.doppler_bin.tolist(), det.range_bin.tolist()))
+        skip = np.array([(d, r + 1) in key or (d, r - 1) in key for d, r in zip(det.doppler_bin.tolist(), det.range_bin.tolist())], dtype=bool)
+        off_d, off_r = self.rd.refine(power, det.doppler_bin, det.range_bin, skip)
+        k_signed = signed_doppler_index(det.doppler_bin, mode.n_chirps_per_tx) + off_d
+        vel = k_signed * mode.velocity_resolution_mps
+        rng = (det.range_bin + off_r) * mode.range_bin_m - vel * (self._doppler_range_m_per_mps + self._t_mid_s)
+        x = virtual_snapshots(mode, spec, det.doppler_bin, det.range_bin, vel)
+        t3 = time.perf_counter()
+        ang = self.angle.estimate(x)
+        t4 = time.perf_counter()
+        i = ang.detection
+        pts = empty_points(i.size)
+        pts["range"] = rng[i]
+        pts["azimuth"] = ang.azimuth_rad
+        pts["x"] = rng[i] * np.cos(ang.azimuth_rad)
+        pts["y"] = rng[i] * np.sin(ang.azimuth_rad)
+        pts["radial_velocity"] = vel[i]
+        pts["snr_db"] = det.snr_db[i] + ang.relative_db
+        pts["mode"] = mode.name
+        keep = (pts["range"] <= mode.max_range_m) & (pts["range"] >= self.config.range_doppler.min_range_m)
+        pts = pts[keep]
+        if timings is not None:
+            timings[f"{mode.name}_fft_ms"] = 1e3 * (t1 - t0)
+            timings[f"{mode.name}_cfar_ms"] = 1e3 * (t2 - t1)
+            timings[f"{mode.name}_mimo_ms"] = 1e3 * (t3 - t2)
+            timings[f"{mode.name}_angle_ms"] = 1e3 * (t4 - t3)
+        return ModeProducts(spec, power, det, rng, vel, pts)
+
+
+class DualModeFrontend:
+    """ADC cubes of both modes -> :class:`Scan` (DESIGN.md, "The seams").
+
+    Args:
+        radar_config: the radar (both modes).
+        config: front-end configuration (defaults when None).
+    """
+
+    def __init__(self, radar_config: RadarConfig | None = None, config: FrontendConfig | None = None):
+        self.radar_config = radar_config or RadarConfig.default()
+        self.config = config or FrontendConfig()
+        self.modes = {m: ModeProcessor(self.radar_config.mode(m), self.config) for m in MODES}
+
+    # ---- per-mode products (figures, tests) -----------------------------------------------
+    def _proc(self, mode: str) -> ModeProcessor:
+        if mode not in self.modes:
+            raise ValueError(f"unknown radar mode {mode!r}; expected one of {MODES}")
+        return self.modes[mode]
+
+    def range_doppler(self, mode: str, cube: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(power_map (n_range, n_doppler), range_axis_m (n_range,), velocity_axis_mps (n_doppler,)).
+
+        Channel-summed linear power (window-normalised: a unit tone gives a unit peak per
+        channel); the velocity axis is ascending (fftshifted), ranges up to max range + CFAR span.
+        """
+        p = self._proc(mode)
+        spec = p.rd.spectrum(p.validate(cube))
+        power = np.fft.fftshift(p.rd.power(spec), axes=0).T
+        return power, p.rd.range_axis_m.copy(), np.fft.fftshift(p.rd.velocity_axis_mps)
+
+    def cfar_detections(self, mode: str, cube: np.ndarray) -> Detections:
+        """CFAR peaks (integer cells, FFT-order Doppler) of one mode."""
+        return self._proc(mode).products(cube).detections
+
+    def mode_products(self, mode: str, cube: np.ndarray) -> ModeProducts:
+        return self._proc(mode).products(cube)
+
+    def interpolation_noise_gain(self) -> dict[str, float]:
+        """Worst noise-power amplification of the interpolation matrices per mode."""
+        return {m: p.interp.noise_gain for m, p in self.modes.items()}
+
+    # ---- one frame ----------------------------------------------------------------------
+    def process(self, cubes: dict[str, np.ndarray], hint_velocity_radar_mps: np.ndarray | None = None) -> Scan:
+        """One frame: cubes {"long": ..., "short": ...} (either may be absent) -> Scan.
+
+        Args:
+            hint_velocity_radar_mps: (2,) predicted radar velocity (radar frame, m/s), optional.
+        """
+        if not isinstance(cubes, dict):
+            raise ValueError(f"cubes: expected a dict {{mode: cube}}, got {type(cubes).__name__}")
+        for name in cubes:
+            if name not in self.modes:
+                raise ValueError(f"unknown radar mode {name!r} in cubes; expected one of {MODES}")
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        per_mode = {}
+        for name in MODES:
+            if name in cubes and cubes[name] is not None:
+                per_mode[name] = self.modes[name].products(cubes[name], timings)
+        stats: dict = {f"detections_{m}": len(p.detections) for m, p in per_mode.items()}
+        stats.update({f"points_{m}": int(p.points.size) for m, p in per_mode.items()})
+        t0 = time.perf_counter()
+        long_pts = per_mode["long"].points if "long" in per_mode else empty_points(0)
+        short_pts = per_mode["short"].points if "short" in per_mode else empty_points(0)
+        vres = max(p.mode.velocity_resolution_mps for p in self.modes.values())
+        pts = fuse(long_pts, short_pts, self.config.fusion, self.config.fusion.velocity_tol_bins * vres)
+        stats["points_both"] = int((pts["mode"] == "both").sum())
+        t1 = time.perf_counter()
+        hint = None if hint_velocity_radar_mps is None else np.asarray(hint_velocity_radar_mps, dtype=float)[:2]
+        ego = estimate_ego_velocity(
+            pts, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), hint=hint,
+            config=self.config.ego_velocity,
+        ) if pts.size else None
+        v_use = None
+        if ego is not None and ego.accepted:
+            v_use = ego.velocity_mps
+            pts["stationary"] = ego.inliers
+        elif hint is not None and pts.size:
+            v_use = hint
+            sv = self.config.ego_velocity.velocity_sigma_factor * vres
+            thr = self.config.ego_velocity.n_sigma * np.hypot(sv, np.linalg.norm(hint) * np.radians(1.0))
+            pts["stationary"] = classify_stationary(pts, hint, thr)
+        if v_use is not None and self.config.fusion.compensate_burst_offset:
+            dt = self.radar_config.short.burst_offset_s - self.radar_config.long.burst_offset_s
+            compensate_offset(pts, pts["mode"] == "short", v_use, dt)
+        t2 = time.perf_counter()
+        timings["fusion_ms"] = 1e3 * (t1 - t0)
+        timings["ego_velocity_ms"] = 1e3 * (t2 - t1)
+        timings["total_ms"] = 1e3 * (t2 - t_start)
+        stats.update(timings)
+        stats["inlier_share"] = float(ego.inlier_share) if ego is not None else 0.0
+        stats["ego_velocity_accepted"] = bool(ego is not None and ego.accepted)
+        stats["ego_velocity_reason"] = "no points" if ego is None else ego.reason
+        stats["residual_rms_mps"] = float(ego.residual_rms_mps) if ego is not None else float("nan")
+        accepted = ego is not None and ego.accepted
+        return Scan(
+            points=pts.astype(POINT_DTYPE, copy=False),
+            ego_velocity=ego.velocity_mps.copy() if accepted else None,
+            ego_velocity_cov=ego.cov.copy() if accepted else None,
+            stats=stats,
+            ego=ego,
+        )

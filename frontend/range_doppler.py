@@ -1,0 +1,105 @@
+"""Range-Doppler processing of one mode: windowed range FFT, then Doppler FFT (scipy.fft).
+
+Layout: cube ``(n_virtual, n_chirps_per_tx, n_samples)`` -> spectrum
+``(n_virtual, n_doppler, n_range_kept)``; Doppler bins stay in FFT order (signed: bin k and
+k - n map to the same signed index, see :func:`signed_doppler_index`), range bins are not shifted
+(complex sampling: bin k is range k * range_bin_m). Range bins beyond the mode's maximum range
+plus the CFAR training span are dropped before the Doppler FFT (they cannot yield a point).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.fft
+import scipy.signal
+
+from radarslam.radar import ModeConfig
+
+from .config import CfarConfig, RangeDopplerConfig
+
+
+def window(name: str, n: int) -> np.ndarray:
+    """(n,) float64 window (periodic/DFT-even, which keeps cell correlations cyclic)."""
+    if name == "rect":
+        return np.ones(n)
+    return scipy.signal.get_window(name, n, fftbins=True)
+
+
+def signed_doppler_index(k: np.ndarray, n: int) -> np.ndarray:
+    """FFT-order Doppler bin -> signed index in [-n/2, n/2): receding targets are > 0."""
+    k = np.asarray(k)
+    return np.where(k >= n // 2, k - n, k)
+
+
+class RangeDoppler:
+    """The 2D FFT of one mode; holds only the windows and sizes.
+
+    Args:
+        mode: the radar mode.
+        config: window and range settings.
+        cfar: used to keep enough range bins beyond the maximum range for the CFAR training.
+    """
+
+    def __init__(self, mode: ModeConfig, config: RangeDopplerConfig, cfar: CfarConfig):
+        self.mode = mode
+        self.config = config
+        n_max = int(np.ceil(mode.max_range_m / mode.range_bin_m)) + 1
+        self.n_range_detect = min(n_max, mode.n_samples)
+        self.n_range = min(n_max + cfar.guard_range + cfar.train_range + 1, mode.n_samples)
+        self.min_range_bin = int(np.ceil(config.min_range_m / mode.range_bin_m))
+        self.w_range = window(config.range_window, mode.n_samples)
+        self.w_doppler = window(config.doppler_window, mode.n_chirps_per_tx)
+        # scale so that a unit-amplitude tone gives a unit-amplitude peak: amplitudes stay
+        # comparable across windows, noise power per cell is sum(w^2)/sum(w)^2 per channel
+        w_r = self.w_range / self.w_range.sum()
+        w_d = self.w_doppler / self.w_doppler.sum()
+        self._w_range32 = w_r.astype(np.complex64)
+        self._w_doppler32 = w_d.astype(np.complex64)[:, None]
+        self.noise_power_per_cell = float((w_r**2).sum() * (w_d**2).sum())
+        self.range_axis_m = mode.range_axis_m()[: self.n_range]
+        self.velocity_axis_mps = mode.velocity_axis_mps()
+
+    def spectrum(self, cube: np.ndarray) -> np.ndarray:
+        """(n_virtual, n_doppler, n_range_kept) complex64 2D spectrum."""
+        x = scipy.fft.fft(cube * self._w_range32, axis=2, workers=1, overwrite_x=True)
+        x = x[:, :, : self.n_range] * self._w_doppler32
+        return scipy.fft.fft(x, axis=1, workers=1, overwrite_x=True)
+
+    @staticmethod
+    def power(spectrum: np.ndarray) -> np.ndarray:
+        """(n_doppler, n_range_kept) linear power summed over the virtual channels."""
+        re = spectrum.real
+        im = spectrum.imag
+        return np.einsum("mdr,mdr->dr", re, re) + np.einsum("mdr,mdr->dr", im, im)
+
+    def refine(self, power: np.ndarray, d: np.ndarray, r: np.ndarray, skip_range: np.ndarray | None = None):
+        """Sub-bin offsets (doppler, range) of peaks at integer cells (d, r) of ``power``.
+
+        Gaussian interpolation (parabola on log power); the Doppler axis wraps. Where a neighbour
+        is itself a detected peak (``skip_range``), the range offset stays 0 (the neighbour is
+        another target, not this one's main lobe).
+        """
+        n_d, n_r = power.shape
+        if not self.config.refine or d.size == 0:
+            return np.zeros(d.size), np.zeros(d.size)
+        tiny = np.finfo(np.float64).tiny
+        lp = np.log(np.maximum(power[d, r].astype(np.float64), tiny))
+        ld_m = np.log(np.maximum(power[(d - 1) % n_d, r], tiny))
+        ld_p = np.log(np.maximum(power[(d + 1) % n_d, r], tiny))
+        rm = np.clip(r - 1, 0, n_r - 1)
+        rp = np.clip(r + 1, 0, n_r - 1)
+        lr_m = np.log(np.maximum(power[d, rm], tiny))
+        lr_p = np.log(np.maximum(power[d, rp], tiny))
+        off_d = _vertex(ld_m, lp, ld_p)
+        off_r = _vertex(lr_m, lp, lr_p)
+        off_r[(r == 0) | (r == n_r - 1)] = 0.0
+        if skip_range is not None:
+            off_r[skip_range] = 0.0
+        return off_d, off_r
+
+
+def _vertex(ym: np.ndarray, y0: np.ndarray, yp: np.ndarray) -> np.ndarray:
+    den = ym - 2.0 * y0 + yp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        off = np.where(den < 0, 0.5 * (ym - yp) / den, 0.0)
+    return np.clip(off, -0.5, 0.5)
