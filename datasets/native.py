@@ -363,8 +363,6 @@ def write_native_log(
         raise ValueError(f"cube_format must be one of {CUBE_FORMATS}, got {cube_format!r}")
     if chunk_frames < 1:
         raise ValueError("chunk_frames must be >= 1")
-    if not (cubes or points):
-        raise ValueError("a native log needs cubes or points (or both)")
     out = Path(out_dir)
     src_name = getattr(src, "path", None) or "log"
     _prepare_out_dir(out)
