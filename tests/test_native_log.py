@@ -416,10 +416,11 @@ def test_simulated_log_round_trips_bit_identically_through_simulate(tmp_path):
     from radarslam.datasets import simulate
     from radarslam.datasets.scenario import builtin_scenario
 
-    scenario = builtin_scenario("smoke_gyro")  # wheels and a gyro
+    scenario = builtin_scenario("smoke_gyro")  # a gyro, no wheel odometry
     lazy = simulate(scenario)
     back = simulate(scenario, tmp_path / "log", max_frames=3, cube_format="complex64", chunk_frames=2, progress=False)
-    assert isinstance(back, NativeLog) and back.has_imu and back.has_wheel_odometry
+    assert isinstance(back, NativeLog) and back.has_imu and not back.has_wheel_odometry
+    assert (back.has_imu, back.has_wheel_odometry) == (lazy.has_imu, lazy.has_wheel_odometry)
     assert back.scenario_name == lazy.scenario.name
     assert back.radar_config == lazy.radar_config and back.radar_mount == lazy.radar_mount
     assert back.floorplan == lazy.floorplan
@@ -428,6 +429,6 @@ def test_simulated_log_round_trips_bit_identically_through_simulate(tmp_path):
     n = 0
     for a, b in zip((lazy.frame(i) for i in range(3)), back, strict=True):
         assert_frames_equal(a, b)
-        assert len(b.imu) > 0 and len(b.odometry) > 0
+        assert len(b.imu) > 0 and len(b.odometry) == 0
         n += 1
     assert n == 3
