@@ -254,6 +254,15 @@ def steering_vector(positions_m: np.ndarray, azimuth_rad: np.ndarray, wavelength
     return np.exp(2j * np.pi * d * s / wavelength_m)
 
 
+def _cis(cycles: np.ndarray) -> np.ndarray:
+    """complex64 exp(j 2 pi cycles); the phase is reduced in float64 before the float32 sin/cos."""
+    ph = ((cycles - np.round(cycles)) * (2.0 * np.pi)).astype(np.float32)
+    out = np.empty(ph.shape, dtype=np.complex64)
+    np.cos(ph, out=out.real)
+    np.sin(ph, out=out.imag)
+    return out
+
+
 def synthesize_cube(
     mode: ModeConfig,
     range_m: np.ndarray,
@@ -263,6 +272,7 @@ def synthesize_cube(
     rng: np.random.Generator | None = None,
     noise: bool = True,
     coupling_tol: float = 1e-3,
+    n_blocks: int | None = None,
 ) -> np.ndarray:
     """ADC cube of point scatterers by Eq. (1) of DESIGN.md, plus unit-variance complex noise.
 
@@ -273,14 +283,19 @@ def synthesize_cube(
         amplitude: (K,) real or complex amplitude A_k per sample (see
             ``amplitude_from_radar_equation``).
         rng: noise generator (required when ``noise``).
-        coupling_tol: the range-migration term 2 S v t n T_s / c couples chirps and samples; it is
-            expanded in a Taylor series whose order keeps the phasor error below this bound.
+        coupling_tol: the range-migration term 2 S v t_l n T_s / c couples chirps and samples.
+            It is made separable per block of chirps (expanded about the block's centre time);
+            the residual inside a block is a Taylor series with, per scatterer, as many orders
+            as keep the relative phasor error below this bound.
+        n_blocks: chirp blocks for the coupling term (default: 8 when it divides the chirps).
 
     Returns:
         ``complex64`` cube of shape ``(n_virtual, n_chirps_per_tx, n_samples)``.
 
-    The cube is a sum of separable exponentials, so it is built with matrix products:
-    per TX, (rx*chirps, K) @ (K, samples), once per Taylor order of the coupling term.
+    The cube is a sum of separable exponentials, so it is built with complex64 matrix products:
+    per chirp block (rows tx, rx, chirp) @ (K, samples), the blocks together costing one
+    (n_virtual * chirps, K) @ (K, samples) product, plus small products for the scatterers that
+    need extra Taylor orders.
     """
     R = np.atleast_1d(np.asarray(range_m, dtype=float))
     v = np.atleast_1d(np.asarray(radial_velocity_mps, dtype=float))
@@ -293,42 +308,69 @@ def synthesize_cube(
     S = mode.slope_hz_per_s
     Ts = 1.0 / mode.sample_rate_hz
     c = SPEED_OF_LIGHT_MPS
-    n_rx = mode.n_rx
+    n_tx, n_rx = mode.n_tx, mode.n_rx
     L, N = mode.n_chirps_per_tx, mode.n_samples
-    cube = np.zeros(mode.cube_shape, dtype=np.complex64)
+    B = n_blocks if n_blocks is not None else (8 if L % 8 == 0 else 1)
+    if B < 1 or L % B:
+        raise ValueError(f"n_blocks={B} must divide n_chirps_per_tx={L}")
+    Lb = L // B
     if K:
         t_n = np.arange(N) * Ts  # (N,)
-        f_beat = 2.0 * S * R / c + 2.0 * v / lam  # (K,)
+        t_chirp = mode.chirp_start_times_s()  # (n_tx, L)
+        # alpha t_l t_n with t_n = tau_c + eps_n and t_l = t_b + r_l (t_b: centre of the chirp
+        # block): alpha t_b t_n is a fast-time frequency shift per block, alpha tau_c r_l a slow
+        # phase, and only the small alpha r_l eps_n needs the Taylor series.
+        tau_c = 0.5 * t_n[-1]
+        eps_n = t_n - tau_c  # (N,)
+        tb = t_chirp.reshape(n_tx, B, Lb)
+        t_b = 0.5 * (tb.min(axis=(0, 2)) + tb.max(axis=(0, 2)))  # (B,) block centres
+        r = tb - t_b[None, :, None]  # (n_tx, B, Lb)
+        f_dop = 2.0 * v / lam  # (K,)
         alpha = 2.0 * S * v / c  # (K,) beat-frequency drift per second of slow time
-        # phasor over fast time, and per-scatterer constant phase from range
-        fast = np.exp(2j * np.pi * np.outer(f_beat, t_n))  # (K, N)
+        f_fast = 2.0 * S * R / c + f_dop  # (K,)
+        # per-scatterer constant: amplitude, two-way range phase, array response of each element
         const = A * np.exp(2j * np.pi * 2.0 * R / lam)  # (K,)
         rx_resp = steering_vector(mode.rx_positions_m, th, lam)  # (n_rx, K)
         tx_resp = steering_vector(mode.tx_positions_m, th, lam)  # (n_tx, K)
-        t_chirp = mode.chirp_start_times_s()  # (n_tx, L)
-        # Taylor order for exp(j 2 pi alpha t_l t_n)
-        eps_max = 2.0 * np.pi * np.max(np.abs(alpha)) * t_chirp.max() * t_n[-1]
-        order = 1
-        term = 1.0
-        while order < 12:
-            term *= eps_max / order
-            if term < coupling_tol:
+        chan = (const[None, None, :] * tx_resp[:, None, :] * rx_resp[None, :, :]).astype(np.complex64)
+        slow = _cis(f_dop[None, None, None, :] * tb[..., None] + (alpha * tau_c)[None, None, None, :] * r[..., None])
+        # left[b, tx, rx, l', k]: rows of block b, contiguous per block
+        left = chan[None, :, :, None, :] * slow.transpose(1, 0, 2, 3)[:, :, None, :, :]
+        left = left.reshape(B, n_tx * n_rx * Lb, K)
+        # right[b, k, n] = exp(j 2 pi (f_fast + alpha t_b) t_n), block b+1 = block b * a step phasor
+        right = np.empty((B, K, N), dtype=np.complex64)
+        right[0] = _cis(np.outer(f_fast + alpha * t_b[0], t_n))
+        if B > 1:
+            step = _cis(np.outer(alpha * (t_b[1] - t_b[0]), t_n))
+            for b in range(1, B):
+                np.multiply(right[b - 1], step, out=right[b])
+        out = np.matmul(left, right)  # (B, rows_b, N)
+        # Taylor orders of exp(j eps_k x y), x = r / max|r| per row, y = eps / max|eps|
+        r_max = float(np.max(np.abs(r))) or 1.0
+        e_max = float(np.max(np.abs(eps_n))) or 1.0
+        eps_k = 2.0 * np.pi * alpha * r_max * e_max  # (K,) signed
+        x_rows = np.broadcast_to((r / r_max).transpose(1, 0, 2)[:, :, None, :], (B, n_tx, n_rx, Lb))
+        x_rows = x_rows.reshape(B, -1, 1).astype(np.float32)
+        y_cols = (eps_n / e_max).astype(np.float32)
+        bound = np.ones(K)
+        for p in range(1, 16):
+            bound = bound * np.abs(eps_k) / p
+            need = bound > coupling_tol
+            if not np.any(need):
                 break
-            order += 1
-        for tx in range(mode.n_tx):
-            t_l = t_chirp[tx]  # (L,)
-            slow = np.exp(2j * np.pi * np.outer(2.0 * v / lam, t_l))  # (K, L)
-            left = (const * tx_resp[tx])[None, :, None] * rx_resp[:, :, None] * slow[None, :, :]  # (rx, K, L)
-            acc = np.zeros((n_rx, L, N), dtype=complex)
-            for p in range(order):
-                coef = (2j * np.pi * alpha) ** p / factorial(p)  # (K,)
-                lp = left * (coef[None, :, None] * (t_l**p)[None, None, :])
-                rp = fast * (t_n**p)[None, :]
-                acc += np.einsum("rkl,kn->rln", lp, rp, optimize=True)
-            cube[tx * n_rx : (tx + 1) * n_rx] = acc
+            coef = ((1j * eps_k[need]) ** p / factorial(p)).astype(np.complex64)
+            lp = left[:, :, need] * coef * x_rows**p
+            rp = right[:, need, :] * y_cols**p
+            out += np.matmul(lp, rp)
+        # (B, tx, rx, l', N) -> (tx, rx, B, l', N)
+        cube = out.reshape(B, n_tx, n_rx, Lb, N).transpose(1, 2, 0, 3, 4).reshape(mode.cube_shape)
+        cube = np.ascontiguousarray(cube)
+    else:
+        cube = np.zeros(mode.cube_shape, dtype=np.complex64)
     if noise:
         if rng is None:
             raise ValueError("synthesize_cube: noise=True needs an rng")
-        scale = np.float32(np.sqrt(0.5))
-        cube += (rng.standard_normal(cube.shape, dtype=np.float32) + 1j * rng.standard_normal(cube.shape, dtype=np.float32)) * scale
+        w = rng.standard_normal(2 * cube.size, dtype=np.float32).view(np.complex64).reshape(cube.shape)
+        w *= np.float32(np.sqrt(0.5))
+        cube += w
     return cube
