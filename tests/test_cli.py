@@ -125,3 +125,20 @@ def test_refuses_foreign_output_folder_in_one_line(tmp_path):
     (tmp_path / "mine.txt").write_text("keep me")
     _one_line_error(invoke("simulate", SMOKE, "-o", tmp_path, "--frames", "1", "--no-progress"), "not a native log")
     assert (tmp_path / "mine.txt").read_text() == "keep me"
+
+
+def test_simulate_points_stores_the_front_end_scan(tmp_path):
+    from radarslam.frontend import DualModeFrontend
+
+    out = tmp_path / "pts"
+    r = invoke("simulate", SMOKE, "-o", out, "--frames", "1", "--points", "--no-cubes", "--no-progress")
+    assert r.exit_code == 0, r.output
+    (got,) = list(NativeLog(out))
+    assert got.cubes is None and got.points is not None and got.points.size > 0
+    sim = Simulator(load_scenario(SMOKE))
+    want = DualModeFrontend(sim.radar_config).process(sim.frame(0).cubes).points
+    assert got.points.dtype == want.dtype and got.points.tobytes() == want.tobytes()
+    # and the points are where the simulator put reflectors: most within 0.3 m of a scatterer
+    sc = got.scatterers
+    d = np.hypot(got.points["x"][:, None] - sc["x"][None, :], got.points["y"][:, None] - sc["y"][None, :]).min(axis=1)
+    assert np.mean(d < 0.3) > 0.8
