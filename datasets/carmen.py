@@ -21,8 +21,10 @@ What is read:
   consecutive scans. In corrected logs these are the corrected poses, i.e. odometry without error:
   the base for :func:`radarslam.datasets.corrupt.corrupt_odometry`. They are moved from the laser
   to the robot centre like the reference, so they integrate to the reference trajectory.
-  Either way, sample (t_k, v_k, w_k) holds over (t_{k-1}, t_k], and integrating the samples with a
-  constant-twist model reproduces the odometry poses exactly.
+  Either way the samples follow the back-end's convention, (v, w) held from a sample's time to the
+  next one's; a frame's first sample starts 1 ns (or 4 ulp) after the previous frame (samples of frame i
+  have t in (t_{i-1}, t_i]), and integrating them with a constant-twist model reproduces the
+  odometry poses at the frame times.
 
 Broken clocks (rule, applied in file order, never reordering):
   Scan timestamps must increase strictly. A scan whose timestamp is not after the largest one
@@ -115,7 +117,7 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float = 1e-3) -> OdometrySamples:
+def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float = 1e-4) -> OdometrySamples:
     """Odometry samples that carry a robot exactly through consecutive planar poses.
 
     Args:
@@ -127,8 +129,10 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
             (Thrun et al., Probabilistic Robotics, 5.4), three samples over thirds of the step.
 
     Returns:
-        OdometrySamples whose sample k holds (v_mps, w_radps) constant over (t_{k-1}, t_k]
-        (t_{-1} = t[0]); integrating them with a constant-twist model reproduces ``poses``.
+        OdometrySamples in the back-end's convention (``radarslam.backend.odometry``): a sample's
+        (v_mps, w_radps) holds from its own time until the next sample (zero-order hold
+        forward), so each step's samples start at t[k-1]; integrating them with a
+        constant-twist model reproduces ``poses``.
     """
     ts: list[float] = []
     vs: list[float] = []
@@ -146,7 +150,7 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
             if not abs(lat) > lateral_tol_m:  # also NaN-safe: NaN poses fall through to an arc
                 half = dth / 2
                 ratio = half / np.sin(half) if abs(half) > 1e-9 else 1.0
-                ts.append(t1), vs.append(fwd * ratio / dt), ws.append(dth / dt)
+                ts.append(t0), vs.append(fwd * ratio / dt), ws.append(dth / dt)
                 continue
             chord = float(np.hypot(dx, dy))
             heading = float(np.arctan2(dy, dx))
@@ -157,7 +161,7 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
                 rot1 = float(_wrap(heading - th0))
             rot2 = float(_wrap(th1 - heading))
             h = dt / 3
-            ts += [t0 + h, t0 + 2 * h, t1]
+            ts += [t0, t0 + h, t0 + 2 * h]
             vs += [0.0, sign * chord / h, 0.0]
             ws += [rot1 / h, 0.0, rot2 / h]
     return OdometrySamples(t=np.array(ts, dtype=float), v_mps=np.array(vs, dtype=float), w_radps=np.array(ws, dtype=float))
@@ -364,6 +368,18 @@ class CarmenLog:
         r, a = r[keep], a[keep]
         return points_from_xy(r * np.cos(a), r * np.sin(a), mode=LASER_MODE)
 
+    @staticmethod
+    def _into_interval(odo: OdometrySamples, t0: float) -> OdometrySamples:
+        """Samples start their hold at the previous frame time t0, but a frame carries samples with
+        t in (t0, t]: the first one moves to t0 + 1 ns (the previous hold runs 1 ns longer)."""
+        if len(odo) and odo.t[0] <= t0:
+            nxt = odo.t[1] if len(odo) > 1 else np.inf
+            # as small as the clock allows: the shift moves eps of motion between two holds
+            odo.t[0] = t0 + min(max(1e-9, 4 * float(np.spacing(t0))), (nxt - t0) / 2)
+            if not odo.t[0] > t0:
+                odo.t[0] = np.nextafter(t0, np.inf)
+        return odo
+
     def __iter__(self) -> Iterator[Frame]:
         k = 0
         chain: list[tuple[float, float, float]] = []  # odometry poses of this frame interval
@@ -403,6 +419,10 @@ class CarmenLog:
                         raise LogFormatError(self.path, "odometry timestamps cannot be made strictly increasing",
                                              line=lineno)
                     odo = differentiate_poses(np.concatenate([[t0], ts]), np.array(chain, dtype=float))
+                    if ts[-1] < t1:  # no odometry after the last ODOM line: at rest until the scan
+                        odo = OdometrySamples(np.append(odo.t, ts[-1]), np.append(odo.v_mps, 0.0),
+                                              np.append(odo.w_radps, 0.0))
+                odo = self._into_interval(odo, float(self._t[k - 1]) if k > 0 else t1)
                 chain = [chain[-1]] if chain else [scan.odom_pose]
                 chain_t = []
                 after_scan = scan

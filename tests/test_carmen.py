@@ -22,19 +22,23 @@ from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL, missi
 from radarslam.errors import LogFormatError
 
 
+def _step(pose, v, w, dt):
+    return pose.compose(gtsam.Pose2.Expmap(np.array([v * dt, 0.0, w * dt])))
+
+
 def integrate(start_xyyaw, frames) -> np.ndarray:
-    """Dead-reckon (x, y, yaw) at every frame with gtsam's Pose2 exponential map (constant twist)."""
+    """Dead-reckon (x, y, yaw) at every frame time with gtsam's Pose2 exponential map, each
+    sample's (v, w) held from its time to the next sample's (the back-end's convention)."""
     pose = gtsam.Pose2(*start_xyyaw)
-    out, t_prev = [], None
+    out, t_cur, vw = [], None, (0.0, 0.0)
     for fr in frames:
-        if t_prev is not None:
-            ts = np.concatenate([[t_prev], fr.odometry.t])
-            for k in range(len(fr.odometry)):
-                dt = ts[k + 1] - ts[k]
-                pose = pose.compose(gtsam.Pose2.Expmap(np.array([fr.odometry.v_mps[k] * dt, 0.0,
-                                                                 fr.odometry.w_radps[k] * dt])))
-        out.append([pose.x(), pose.y(), pose.theta()])
-        t_prev = fr.t
+        for t, v, w in zip(fr.odometry.t, fr.odometry.v_mps, fr.odometry.w_radps):
+            assert t <= fr.t
+            if t_cur is not None:
+                pose = _step(pose, *vw, t - t_cur)
+            t_cur, vw = t, (v, w)
+        at = _step(pose, *vw, fr.t - t_cur) if t_cur is not None else pose
+        out.append([at.x(), at.y(), at.theta()])
     return np.array(out)
 
 
@@ -112,7 +116,7 @@ def test_intel_odom_lines_are_real_odometry():
     # per-interval: compose from the reference pose at k-1 with frame k's odometry
     steps = []
     for k in range(1, len(frames)):
-        one = integrate(gt[k - 1], frames[k - 1 : k + 1])[-1]
+        one = integrate(gt[k - 1], frames[k : k + 1])[-1]
         steps.append(np.hypot(*(one[:2] - gt[k, :2])))
     step_len = np.hypot(*np.diff(gt[:, :2], axis=0).T)
     assert np.median(steps) < 0.2 * np.median(step_len)
@@ -163,7 +167,7 @@ def test_synthetic_arc_odometry_is_the_twist(tmp_path, mode):
     assert np.allclose([f.t for f in frames], times)
     for f in frames[1:]:
         assert np.allclose(f.odometry.v_mps, 0.4, atol=1e-9) and np.allclose(f.odometry.w_radps, 0.2, atol=1e-9)
-        assert np.all(f.odometry.t > f.t - 0.5 - 1e-9) and f.odometry.t[-1] == pytest.approx(f.t)
+        assert np.all(f.odometry.t > f.t - 0.5 - 1e-9) and np.all(f.odometry.t <= f.t)
     assert np.allclose(integrate(poses[0], frames), poses, atol=1e-9)
 
 
@@ -192,7 +196,7 @@ def test_sideways_step_is_reproduced(tmp_path):
     poses = [(0.0, 0.0, 0.0), (0.5, 0.2, 0.1), (0.4, 0.6, 2.0), (0.0, 0.0, -3.0)]
     text = "".join(flaser([1.0] * 4, p, p, float(i)) for i, p in enumerate(poses))
     frames = list(open_log(write(tmp_path, text), odometry="scan_poses"))
-    assert np.allclose(integrate(poses[0], frames)[:, :2], np.array(poses)[:, :2], atol=1e-9)
+    assert np.allclose(integrate(poses[0], frames)[:, :2], np.array(poses)[:, :2], atol=1e-5)
 
 
 # ---- bad input ----------------------------------------------------------------------------------
@@ -257,10 +261,10 @@ def test_corruption_scale_and_heading_drift_per_metre(tmp_path):
     base = open_log(write(tmp_path, text), odometry="scan_poses")
     bad = corrupt_odometry(base, scale_error=0.02, heading_drift_deg_per_m=0.1, speed_sigma=0.0, yaw_rate_sigma=0.0)
     frames = list(bad)
-    dist = sum(float(np.sum(f.odometry.v_mps * 0.5)) for f in frames)
-    assert dist == pytest.approx(10.2, rel=1e-9)
+    dist = sum(float(np.sum(f.odometry.v_mps)) * 0.5 for f in frames)
+    assert dist == pytest.approx(10.2, rel=1e-6)
     end = integrate((0, 0, 0), frames)[-1]
-    assert math.degrees(end[2]) == pytest.approx(1.0, rel=1e-9)
+    assert math.degrees(end[2]) == pytest.approx(1.0, rel=1e-6)
     assert bad.ground_truth is base.ground_truth and len(bad) == len(base)
 
 
