@@ -34,7 +34,7 @@ def save_figure(fig, path: str | Path) -> Path:
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=".png")
     os.close(fd)
     try:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", bbox_inches="tight", pad_inches=0.15)
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -54,19 +54,38 @@ def draw_floorplan(ax, fp) -> None:
         ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="0.45", hatch="///", lw=1, label="objects" if j == 0 else None, zorder=1))
 
 
+def _map_figure(xy: np.ndarray):
+    """A figure shaped like the map (a 30 m x 3 m corridor should not float in white space),
+    legend outside on the right."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    span = np.ptp(xy, axis=0) if len(xy) else np.ones(2)
+    ratio = float(np.clip((span[1] + 1.0) / (span[0] + 1.0), 0.15, 1.2))
+    fig = _new_figure(11.0, 1.6 + 8.0 * ratio)
+    return fig, fig.add_subplot()
+
+
+def _extent_points(run: eio.RunFolder) -> np.ndarray:
+    pts = []
+    if run.floorplan is not None:
+        for w in run.floorplan.walls:
+            pts += [w.start, w.end]
+    for t in list(run.trajectories.values()) + ([run.ground_truth] if run.ground_truth is not None else []):
+        pts += list(t.positions_xyz[:, :2])
+    return np.asarray(pts, float).reshape(-1, 2)
+
+
 def _finish_map_axes(ax, title: str) -> None:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
-    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, framealpha=0.85, markerscale=3)
 
 
 def trajectories_figure(run: eio.RunFolder, path: str | Path) -> Path:
     """Every method's trajectory (as estimated, world frame) and the ground truth over the floor plan."""
-    fig = _new_figure()
-    ax = fig.add_subplot()
+    fig, ax = _map_figure(_extent_points(run))
     if run.floorplan is not None:
         draw_floorplan(ax, run.floorplan)
     if run.ground_truth is not None:
@@ -86,8 +105,7 @@ def trajectories_figure(run: eio.RunFolder, path: str | Path) -> Path:
 def map_by_mode_figure(run: eio.RunFolder, path: str | Path) -> Path:
     """The SLAM map's points coloured by the mode that saw them (long / short / both)."""
     mp = run.map_points
-    fig = _new_figure()
-    ax = fig.add_subplot()
+    fig, ax = _map_figure(np.vstack([_extent_points(run), np.column_stack([mp["x"], mp["y"]])]))
     if run.floorplan is not None:
         draw_floorplan(ax, run.floorplan)
     modes = mp["mode"]
@@ -103,7 +121,7 @@ def map_by_mode_figure(run: eio.RunFolder, path: str | Path) -> Path:
 
 
 def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | Path) -> Path | None:
-    """SE(2)-aligned position error over time, one line per method (and per run)."""
+    """Position error over time (origin-aligned: drift from the start pose), one line per method (and per run)."""
     fig = _new_figure(8.0, 4.5)
     ax = fig.add_subplot()
     drawn = 0
@@ -111,7 +129,7 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
     styles = ["-", "--", ":", "-."]
     for k, met in enumerate(metrics_list):
         for method, m in (met.get("methods") or {}).items():
-            eot = m.get("ate_errors_over_time")
+            eot = m.get("errors_over_time")
             if not eot:
                 continue
             label = eio.METHOD_LABELS.get(method, method) + (f" ({Path(str(met.get('run'))).name})" if multi else "")
@@ -120,7 +138,7 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
     if not drawn:
         return None
     ax.set_xlabel("time since start [s]")
-    ax.set_ylabel("position error, SE(2)-aligned [m]")
+    ax.set_ylabel("position error, origin-aligned [m]")
     ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
     ax.set_title("Position error over time")
@@ -142,6 +160,10 @@ def range_doppler_figure(rd_db: np.ndarray, range_axis_m: np.ndarray, velocity_a
     r, v = np.asarray(range_axis_m), np.asarray(velocity_axis_mps)
     im = ax.pcolormesh(v, r, rd_db, shading="nearest", cmap="viridis", rasterized=True)
     fig.colorbar(im, ax=ax, label="power [dB]")
+    # zoom the velocity axis to what the robot's speed can produce (the full +-20 m/s is mostly empty)
+    v_det = np.abs(detections["velocity_mps"]) if detections is not None and len(detections.get("velocity_mps", [])) else np.zeros(1)
+    v_lim = min(float(np.max(np.abs(v))), max(3.0, float(np.max(v_det)) * 1.5 + 1.0))
+    ax.set_xlim(-v_lim, v_lim)
     if detections is not None and len(detections.get("range_m", [])):
         ax.scatter(detections["velocity_mps"], detections["range_m"], s=22, facecolors="none", edgecolors="r", linewidths=1.0, label=f"CFAR detections ({len(detections['range_m'])})")
         ax.legend(loc="upper right", fontsize=8)
@@ -175,26 +197,35 @@ def make_all(run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], o
     return figs
 
 
-def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_index: int | None = None) -> tuple[Path | None, str]:
-    """Re-run the front-end on one frame of the run's source log and draw its range-Doppler map."""
+def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_index: int | None = None, mode: str = "long") -> tuple[Path | None, str]:
+    """Re-run the front-end's 2D FFT and CFAR on one frame (the middle one by default) of the
+    run's source log and draw that mode's range-Doppler map with the detections."""
     if not source:
         return None, "config.yaml names no source log"
     from radarslam.datasets import open_log
-    from radarslam.frontend import range_doppler_view  # the front-end's figure seam
+    from radarslam.frontend import DualModeFrontend, FrontendConfig
 
+    run = eio.load_run(run_dir)
+    fe_cfg = FrontendConfig()
+    if isinstance(run.config.get("frontend"), dict):
+        try:
+            fe_cfg = FrontendConfig.model_validate(run.config["frontend"])
+        except ValueError:
+            logger.warning("%s: config.yaml frontend section not understood, front-end defaults used", run_dir)
     log = open_log(source)
     if log.radar_config is None:
         return None, "the log has no ADC cubes"
-    n = len(log)
-    target = frame_index if frame_index is not None else n // 2
-    for frame in log:
-        if frame.index < target:
-            continue
-        if frame.cubes is None:
+    fe = DualModeFrontend(log.radar_config, fe_cfg)
+    target = frame_index if frame_index is not None else len(log) // 2
+    for frame in eio.frames_at(log, [target]):
+        if frame.cubes is None or mode not in frame.cubes:
             return None, "the log has no ADC cubes"
-        view = range_doppler_view(log.radar_config, frame.cubes, mode="long")
-        return (
-            range_doppler_figure(view["power_db"], view["range_m"], view["velocity_mps"], view.get("detections"), path, f"Range-Doppler, long mode, frame {frame.index}"),
-            "",
-        )
-    return None, "frame not found"
+        prod = fe.mode_products(mode, frame.cubes[mode])
+        rd = fe.modes[mode].rd
+        power_db = 10.0 * np.log10(np.maximum(np.fft.fftshift(prod.power, axes=0).T, 1e-30))
+        vel = np.fft.fftshift(rd.velocity_axis_mps)
+        det = {"range_m": np.asarray(prod.range_m), "velocity_mps": np.asarray(prod.radial_velocity_mps)}
+        title = f"Range-Doppler, {mode} mode, frame {frame.index} (t = {frame.t:.2f} s)"
+        return range_doppler_figure(power_db, rd.range_axis_m, vel, det, path, title), ""
+    return None, f"frame {target} not found"
+

@@ -11,7 +11,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -249,3 +249,22 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
             raise LogFormatError(cfg, f"invalid YAML ({exc})") from None
     return run
 
+
+
+def frames_at(log, indices: Iterable[int]):
+    """Frames of ``log`` at ``indices`` (ascending): random access where the log has it (the
+    simulator's ``frame(i)``), else by streaming."""
+    want = sorted(set(int(i) for i in indices))
+    getter = getattr(log, "frame", None)
+    if callable(getter):
+        for i in want:
+            yield getter(i)
+        return
+    pending = iter(want)
+    nxt = next(pending, None)
+    for frame in log:
+        if nxt is None:
+            return
+        if frame.index == nxt:
+            yield frame
+            nxt = next(pending, None)

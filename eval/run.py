@@ -70,7 +70,7 @@ def evaluate_run(
         for method, traj in run.trajectories.items():
             traj.name = method
             res = et.evaluate_trajectory(gt, traj, tcfg)
-            res["ate_errors_over_time"] = _errors_over_time(gt, traj, tcfg)
+            res["errors_over_time"] = _errors_over_time(gt, traj, tcfg)
             out["methods"][method] = res
     if run.floorplan is None:
         notes.append("no floor plan (floorplan.json absent): no map metrics")
@@ -91,10 +91,10 @@ def evaluate_run(
 
 
 def _errors_over_time(gt, traj, cfg: et.TrajectoryEvalConfig) -> dict[str, list[float]]:
-    """SE(2)-aligned per-pose translation error with time since start, for the figures."""
+    """Origin-aligned per-pose translation error (drift from the start) with time since start, for the figures."""
     r, e = et.associate(gt, traj, cfg.max_diff_s, cfg.min_matches)
-    err = et.ate_errors(r, e, "se2")
-    return {"t_s": (r.timestamps - r.timestamps[0]).tolist(), "error_m": err.tolist()}
+    err = et.ate_errors(r, e, "origin")
+    return {"alignment": "origin", "t_s": (r.timestamps - r.timestamps[0]).tolist(), "error_m": err.tolist()}
 
 
 def _mover_removal(source: str | None, n_frames: int, notes: list[str]) -> dict | None:
@@ -114,12 +114,10 @@ def _mover_removal(source: str | None, n_frames: int, notes: list[str]) -> dict 
         return None
     fe = DualModeFrontend(log.radar_config)
     n = len(log)
-    step = max(1, n // max(1, n_frames))
+    idx = np.unique(np.linspace(0, n - 1, min(n_frames, n)).round().astype(int))
     total = mq.MoverRemovalCounts()
     scored = 0
-    for frame in log:
-        if frame.index % step or scored >= n_frames:
-            continue
+    for frame in eio.frames_at(log, idx):
         if frame.scatterers is None or frame.cubes is None:
             notes.append("mover removal not scored: the log has no simulator labels")
             return None
