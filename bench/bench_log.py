@@ -39,6 +39,18 @@ def cur_mb():
 path = sys.argv[1]
 log = open_log(path)
 n = len(log)
+# reference first (it also warms the page cache for both): the raw bytes of the same files
+t1 = time.perf_counter()
+nbytes = 0
+for c in log.manifest["chunks"]:
+    with open(f"{path}/{c['file']}", "rb", buffering=0) as fh:
+        while True:
+            b = fh.read(1 << 22)
+            if not b:
+                break
+            nbytes += len(b)
+raw_dt = time.perf_counter() - t1
+
 rss = {"open": rss_mb(), "cur_open": cur_mb()}
 cur_max = cur_half = 0.0
 acc = 0.0
@@ -54,17 +66,6 @@ for k, f in enumerate(log):
 dt = time.perf_counter() - t0
 rss["end"] = rss_mb()
 rss["cur_max"], rss["cur_half"] = cur_max, cur_half
-# reference: the raw bytes of the same files, read with no decoding
-t1 = time.perf_counter()
-nbytes = 0
-for c in log.manifest["chunks"]:
-    with open(f"{path}/{c['file']}", "rb", buffering=0) as fh:
-        while True:
-            b = fh.read(1 << 22)
-            if not b:
-                break
-            nbytes += len(b)
-raw_dt = time.perf_counter() - t1
 print(json.dumps({"n": n, "read_s": dt, "raw_s": raw_dt, "raw_bytes": nbytes, "rss": rss, "acc": acc}))
 """
 
