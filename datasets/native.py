@@ -365,6 +365,8 @@ def write_native_log(
         raise ValueError("chunk_frames must be >= 1")
     out = Path(out_dir)
     src_name = getattr(src, "path", None) or "log"
+    if isinstance(src, NativeLog) and Path(src.path).resolve() == out.resolve():
+        raise LogFormatError(out, "cannot rewrite a native log into its own folder; write to another folder")
     _prepare_out_dir(out)
     frames_dir = out / FRAMES_DIR
 
@@ -676,9 +678,10 @@ class NativeLog:
                 raise LogFormatError(
                     p, f"chunk truncated or altered: {size} bytes, the manifest says {c['bytes']}", frame=c["first_frame"]
                 )
-        for entry in (odo, imu):
-            if entry is not None and not (self.root / entry["file"]).is_file():
-                raise LogFormatError(self.root / entry["file"], "missing (the manifest lists it)")
+        listed = [e["file"] for e in (odo, imu) if e is not None] + ([gt["tum"]] if gt is not None else [])
+        for name in listed:
+            if not (self.root / name).is_file():
+                raise LogFormatError(self.root / name, "missing (the manifest lists it)")
         self.ground_truth = self._read_ground_truth(gt) if gt is not None else None
         self.floorplan = None
         if fp is not None:

@@ -230,6 +230,12 @@ def test_interrupted_write_leaves_no_half_written_file_and_no_valid_log(tmp_path
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["chunk_000000.npz", "chunk_000002.npz"]
 
 
+def test_refuses_to_rewrite_a_log_into_its_own_folder(good_log):
+    with pytest.raises(LogFormatError, match="into its own folder"):
+        write_native_log(NativeLog(good_log), good_log, progress=False)
+    assert len(list(NativeLog(good_log))) == 6  # untouched
+
+
 def test_refuses_to_write_into_a_foreign_folder(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(LogFormatError, match="not a native log"):
@@ -305,7 +311,9 @@ def test_corrupted_chunk_names_the_frame(good_log):
     assert frames == [0, 1, 2, 3]  # everything before the damage streams out intact
 
 
-@pytest.mark.parametrize("name", ["manifest.json", "frames/chunk_000003.npz", "odometry.csv", "imu.csv", "floorplan.json"])
+@pytest.mark.parametrize(
+    "name", ["manifest.json", "frames/chunk_000003.npz", "odometry.csv", "imu.csv", "floorplan.json", "ground_truth.tum"]
+)
 def test_missing_file(good_log, name):
     (good_log / name).unlink()
     with pytest.raises(LogFormatError, match=re.escape(name) + r"(, frame 3)?: .*missing"):
