@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import lru_cache
 from math import factorial
 from typing import Any, Mapping
 
@@ -272,7 +273,7 @@ def synthesize_cube(
     rng: np.random.Generator | None = None,
     noise: bool = True,
     coupling_tol: float = 1e-3,
-    n_blocks: int | None = None,
+    method: str = "auto",
 ) -> np.ndarray:
     """ADC cube of point scatterers by Eq. (1) of DESIGN.md, plus unit-variance complex noise.
 
@@ -283,19 +284,23 @@ def synthesize_cube(
         amplitude: (K,) real or complex amplitude A_k per sample (see
             ``amplitude_from_radar_equation``).
         rng: noise generator (required when ``noise``).
-        coupling_tol: the range-migration term 2 S v t_l n T_s / c couples chirps and samples.
-            It is made separable per block of chirps (expanded about the block's centre time);
-            the residual inside a block is a Taylor series with, per scatterer, as many orders
-            as keep the relative phasor error below this bound.
-        n_blocks: chirp blocks for the coupling term (default: 8 when it divides the chirps).
+        coupling_tol: the range-migration term 2 S v t_l n T_s / c couples chirps and samples;
+            after separating what is separable, its residual is a Taylor series with as many
+            orders as keep the relative phasor error below this bound.
+        method: ``"gemm"`` (complex64 matrix products, exact to ``coupling_tol``), ``"nufft"``
+            (type-1 NUFFT by finufft, relative error ~1e-5, cost nearly independent of K) or
+            ``"auto"``: nufft from ``NUFFT_MIN_SCATTERERS`` scatterers on when finufft is
+            installed, else gemm.
 
     Returns:
         ``complex64`` cube of shape ``(n_virtual, n_chirps_per_tx, n_samples)``.
 
-    The cube is a sum of separable exponentials, so it is built with complex64 matrix products:
-    per chirp block (rows tx, rx, chirp) @ (K, samples), the blocks together costing one
-    (n_virtual * chirps, K) @ (K, samples) product, plus small products for the scatterers that
-    need extra Taylor orders.
+    The cube is a sum of separable exponentials. gemm: per block of chirps (over which the
+    coupling term is expanded about the block centre), (rows tx, rx, chirp) @ (K, samples); all
+    blocks together cost one (n_virtual * chirps, K) @ (K, samples) product, plus small products
+    for the scatterers that need Taylor orders. nufft: per TX, the (chirp, sample) grid is a
+    type-1 NUFFT of the scatterers' (Doppler, beat) phase steps, one transform per RX element and
+    Taylor order of the centred coupling term.
     """
     R = np.atleast_1d(np.asarray(range_m, dtype=float))
     v = np.atleast_1d(np.asarray(radial_velocity_mps, dtype=float))
@@ -304,73 +309,182 @@ def synthesize_cube(
     K = R.size
     if not (v.size == th.size == A.size == K):
         raise ValueError("range, velocity, azimuth and amplitude must have the same length")
-    lam = mode.wavelength_m
-    S = mode.slope_hz_per_s
-    Ts = 1.0 / mode.sample_rate_hz
-    c = SPEED_OF_LIGHT_MPS
-    n_tx, n_rx = mode.n_tx, mode.n_rx
-    L, N = mode.n_chirps_per_tx, mode.n_samples
-    B = n_blocks if n_blocks is not None else (8 if L % 8 == 0 else 1)
-    if B < 1 or L % B:
-        raise ValueError(f"n_blocks={B} must divide n_chirps_per_tx={L}")
-    Lb = L // B
-    if K:
-        t_n = np.arange(N) * Ts  # (N,)
-        t_chirp = mode.chirp_start_times_s()  # (n_tx, L)
-        # alpha t_l t_n with t_n = tau_c + eps_n and t_l = t_b + r_l (t_b: centre of the chirp
-        # block): alpha t_b t_n is a fast-time frequency shift per block, alpha tau_c r_l a slow
-        # phase, and only the small alpha r_l eps_n needs the Taylor series.
-        tau_c = 0.5 * t_n[-1]
-        eps_n = t_n - tau_c  # (N,)
-        tb = t_chirp.reshape(n_tx, B, Lb)
-        t_b = 0.5 * (tb.min(axis=(0, 2)) + tb.max(axis=(0, 2)))  # (B,) block centres
-        r = tb - t_b[None, :, None]  # (n_tx, B, Lb)
-        f_dop = 2.0 * v / lam  # (K,)
-        alpha = 2.0 * S * v / c  # (K,) beat-frequency drift per second of slow time
-        f_fast = 2.0 * S * R / c + f_dop  # (K,)
-        # per-scatterer constant: amplitude, two-way range phase, array response of each element
-        const = A * np.exp(2j * np.pi * 2.0 * R / lam)  # (K,)
-        rx_resp = steering_vector(mode.rx_positions_m, th, lam)  # (n_rx, K)
-        tx_resp = steering_vector(mode.tx_positions_m, th, lam)  # (n_tx, K)
-        chan = (const[None, None, :] * tx_resp[:, None, :] * rx_resp[None, :, :]).astype(np.complex64)
-        slow = _cis(f_dop[None, None, None, :] * tb[..., None] + (alpha * tau_c)[None, None, None, :] * r[..., None])
-        # left[b, tx, rx, l', k]: rows of block b, contiguous per block
-        left = chan[None, :, :, None, :] * slow.transpose(1, 0, 2, 3)[:, :, None, :, :]
-        left = left.reshape(B, n_tx * n_rx * Lb, K)
-        # right[b, k, n] = exp(j 2 pi (f_fast + alpha t_b) t_n), block b+1 = block b * a step phasor
-        right = np.empty((B, K, N), dtype=np.complex64)
-        right[0] = _cis(np.outer(f_fast + alpha * t_b[0], t_n))
-        if B > 1:
-            step = _cis(np.outer(alpha * (t_b[1] - t_b[0]), t_n))
-            for b in range(1, B):
-                np.multiply(right[b - 1], step, out=right[b])
-        out = np.matmul(left, right)  # (B, rows_b, N)
-        # Taylor orders of exp(j eps_k x y), x = r / max|r| per row, y = eps / max|eps|
-        r_max = float(np.max(np.abs(r))) or 1.0
-        e_max = float(np.max(np.abs(eps_n))) or 1.0
-        eps_k = 2.0 * np.pi * alpha * r_max * e_max  # (K,) signed
-        x_rows = np.broadcast_to((r / r_max).transpose(1, 0, 2)[:, :, None, :], (B, n_tx, n_rx, Lb))
-        x_rows = x_rows.reshape(B, -1, 1).astype(np.float32)
-        y_cols = (eps_n / e_max).astype(np.float32)
-        bound = np.ones(K)
-        for p in range(1, 16):
-            bound = bound * np.abs(eps_k) / p
-            need = bound > coupling_tol
-            if not np.any(need):
-                break
-            coef = ((1j * eps_k[need]) ** p / factorial(p)).astype(np.complex64)
-            lp = left[:, :, need] * coef * x_rows**p
-            rp = right[:, need, :] * y_cols**p
-            out += np.matmul(lp, rp)
-        # (B, tx, rx, l', N) -> (tx, rx, B, l', N)
-        cube = out.reshape(B, n_tx, n_rx, Lb, N).transpose(1, 2, 0, 3, 4).reshape(mode.cube_shape)
-        cube = np.ascontiguousarray(cube)
-    else:
+    if method not in ("auto", "gemm", "nufft"):
+        raise ValueError(f"synthesize_cube: unknown method {method!r} (auto, gemm, nufft)")
+    if K == 0:
         cube = np.zeros(mode.cube_shape, dtype=np.complex64)
+    else:
+        if method == "auto":
+            method = "nufft" if K >= NUFFT_MIN_SCATTERERS and _finufft() is not None else "gemm"
+        if method == "nufft":
+            cube = _cube_nufft(mode, R, v, th, A, coupling_tol)
+        else:
+            cube = _cube_gemm(mode, R, v, th, A, coupling_tol)
     if noise:
         if rng is None:
             raise ValueError("synthesize_cube: noise=True needs an rng")
         w = rng.standard_normal(2 * cube.size, dtype=np.float32).view(np.complex64).reshape(cube.shape)
         w *= np.float32(np.sqrt(0.5))
         cube += w
+    return cube
+
+
+#: from this many scatterers on, ``synthesize_cube(method="auto")`` uses the NUFFT
+NUFFT_MIN_SCATTERERS = 200
+#: requested relative accuracy of the NUFFT (single precision)
+NUFFT_EPS = 1e-5
+
+
+def _finufft():
+    try:
+        import finufft
+    except ImportError:  # optional accelerator; the gemm path is always available
+        return None
+    return finufft
+
+
+def _taylor_orders(eps_k: np.ndarray, tol: float) -> np.ndarray:
+    """(K,) number of Taylor terms of exp(j eps x y), |x|, |y| <= 1, for a remainder below tol."""
+    a = np.abs(eps_k)
+    orders = np.ones(a.size, dtype=int)
+    term = a.copy()
+    for p in range(1, 32):
+        need = term > tol
+        if not np.any(need):
+            break
+        orders[need] = p + 1
+        term = term * a / (p + 1)
+    return orders
+
+
+def _cube_gemm(mode: ModeConfig, R, v, th, A, coupling_tol: float, n_blocks: int | None = None) -> np.ndarray:
+    lam = mode.wavelength_m
+    S = mode.slope_hz_per_s
+    Ts = 1.0 / mode.sample_rate_hz
+    c = SPEED_OF_LIGHT_MPS
+    n_tx, n_rx = mode.n_tx, mode.n_rx
+    L, N = mode.n_chirps_per_tx, mode.n_samples
+    K = R.size
+    B = n_blocks if n_blocks is not None else (8 if L % 8 == 0 else 1)
+    Lb = L // B
+    t_n = np.arange(N) * Ts  # (N,)
+    t_chirp = mode.chirp_start_times_s()  # (n_tx, L)
+    # alpha t_l t_n with t_n = tau_c + eps_n and t_l = t_b + r_l (t_b: centre of the chirp block):
+    # alpha t_b t_n is a fast-time frequency shift per block, alpha tau_c r_l a slow phase, and
+    # only the small alpha r_l eps_n needs the Taylor series.
+    tau_c = 0.5 * t_n[-1]
+    eps_n = t_n - tau_c  # (N,)
+    tb = t_chirp.reshape(n_tx, B, Lb)
+    t_b = 0.5 * (tb.min(axis=(0, 2)) + tb.max(axis=(0, 2)))  # (B,) block centres
+    r = tb - t_b[None, :, None]  # (n_tx, B, Lb)
+    f_dop = 2.0 * v / lam  # (K,)
+    alpha = 2.0 * S * v / c  # (K,) beat-frequency drift per second of slow time
+    f_fast = 2.0 * S * R / c + f_dop  # (K,)
+    # per-scatterer constant: amplitude, two-way range phase, array response of each element
+    const = A * np.exp(2j * np.pi * 2.0 * R / lam)  # (K,)
+    rx_resp = steering_vector(mode.rx_positions_m, th, lam)  # (n_rx, K)
+    tx_resp = steering_vector(mode.tx_positions_m, th, lam)  # (n_tx, K)
+    chan = (const[None, None, :] * tx_resp[:, None, :] * rx_resp[None, :, :]).astype(np.complex64)
+    slow = _cis(f_dop[None, None, None, :] * tb[..., None] + (alpha * tau_c)[None, None, None, :] * r[..., None])
+    # left[b, tx, rx, l', k]: the rows of block b are contiguous
+    left = chan[None, :, :, None, :] * slow.transpose(1, 0, 2, 3)[:, :, None, :, :]
+    left = left.reshape(B, n_tx * n_rx * Lb, K)
+    # right[b, k, n] = exp(j 2 pi (f_fast + alpha t_b) t_n); block b+1 = block b * a step phasor
+    right = np.empty((B, K, N), dtype=np.complex64)
+    right[0] = _cis(np.outer(f_fast + alpha * t_b[0], t_n))
+    if B > 1:
+        step = _cis(np.outer(alpha * (t_b[1] - t_b[0]), t_n))
+        for b in range(1, B):
+            np.multiply(right[b - 1], step, out=right[b])
+    out = np.matmul(left, right)  # (B, rows_b, N)
+    # Taylor terms of exp(j eps_k x y), x = r / max|r| per row, y = eps / max|eps|
+    r_max = float(np.max(np.abs(r))) or 1.0
+    e_max = float(np.max(np.abs(eps_n))) or 1.0
+    eps_k = 2.0 * np.pi * alpha * r_max * e_max  # (K,) signed
+    orders = _taylor_orders(eps_k, coupling_tol)
+    x_rows = np.broadcast_to((r / r_max).transpose(1, 0, 2)[:, :, None, :], (B, n_tx, n_rx, Lb))
+    x_rows = x_rows.reshape(B, -1, 1).astype(np.float32)
+    y_cols = (eps_n / e_max).astype(np.float32)
+    for p in range(1, int(orders.max())):
+        need = orders > p
+        coef = ((1j * eps_k[need]) ** p / factorial(p)).astype(np.complex64)
+        lp = left[:, :, need] * coef * x_rows**p
+        rp = right[:, need, :] * y_cols**p
+        out += np.matmul(lp, rp)
+    # (B, tx, rx, l', N) -> (tx, rx, B, l', N)
+    cube = out.reshape(B, n_tx, n_rx, Lb, N).transpose(1, 2, 0, 3, 4).reshape(mode.cube_shape)
+    return np.ascontiguousarray(cube)
+
+
+@lru_cache(maxsize=32)
+def _centred_grid_power(L: int, N: int, p: int, axis: str) -> np.ndarray:
+    """float32 ((l - l_c) / l_c)^p as (L, 1) for axis 'l', ((n - n_c) / n_c)^p as (1, N) for 'n'."""
+    if axis == "l":
+        c = (L - 1) / 2.0 or 1.0
+        out = (((np.arange(L) - c) / c) ** p)[:, None]
+    else:
+        c = (N - 1) / 2.0 or 1.0
+        out = (((np.arange(N) - c) / c) ** p)[None, :]
+    out = out.astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
+#: a Taylor order goes through the NUFFT when more scatterers than this need it, else a GEMM
+NUFFT_MIN_PER_ORDER = 64
+
+
+def _cube_nufft(mode: ModeConfig, R, v, th, A, coupling_tol: float) -> np.ndarray:
+    finufft = _finufft()
+    if finufft is None:
+        raise RuntimeError("synthesize_cube(method='nufft') needs the finufft package")
+    lam = mode.wavelength_m
+    S = mode.slope_hz_per_s
+    Ts = 1.0 / mode.sample_rate_hz
+    c = SPEED_OF_LIGHT_MPS
+    n_tx, n_rx = mode.n_tx, mode.n_rx
+    L, N = mode.n_chirps_per_tx, mode.n_samples
+    T_rep, T_c = mode.chirp_repetition_s, mode.chirp_time_s
+    f_dop = 2.0 * v / lam
+    alpha = 2.0 * S * v / c
+    f_beat = 2.0 * S * R / c + f_dop
+    # phase in cycles of sample n of chirp l of TX tx (t_l = l T_rep + tx T_c):
+    #   f_beat n Ts + f_dop t_l + 2R/lam + d_m sin(th)/lam + alpha t_l n Ts
+    # with l = l_c + a, n = n_c + b the l*n part is g (l_c n + n_c l - l_c n_c + a b), g = alpha T_rep Ts
+    g = alpha * T_rep * Ts
+    l_c, n_c = (L - 1) / 2.0, (N - 1) / 2.0
+    eps_k = 2.0 * np.pi * g * l_c * n_c  # (K,) coupling of a b, |a / l_c|, |b / n_c| <= 1
+    orders = _taylor_orders(eps_k, coupling_tol)
+    # orders needed by many scatterers go through the NUFFT, the rare high ones (movers) via GEMM
+    counts = np.array([np.count_nonzero(orders > p) for p in range(int(orders.max()))])
+    P_nu = max(1, int(np.count_nonzero(counts > NUFFT_MIN_PER_ORDER)))
+    coefs = np.stack([(1j * eps_k) ** p / factorial(p) for p in range(P_nu)])  # (P_nu, K)
+    rx_resp = steering_vector(mode.rx_positions_m, th, lam)  # (n_rx, K)
+    tx_resp = steering_vector(mode.tx_positions_m, th, lam)  # (n_tx, K)
+    cube = np.empty(mode.cube_shape, dtype=np.complex64)
+    w_l = f_dop * T_rep + g * n_c  # cycles per chirp
+    for tx in range(n_tx):
+        w_n = f_beat * Ts + alpha * tx * T_c * Ts + g * l_c  # cycles per sample
+        phase0 = 2.0 * R / lam + f_dop * tx * T_c - g * l_c * n_c
+        const = A * np.exp(2j * np.pi * (phase0 - np.round(phase0))) * tx_resp[tx]
+        # NUFFT modes run from -L/2: output index l is mode l - L // 2
+        shift = w_l * (L // 2) + w_n * (N // 2)
+        const_nu = const * np.exp(2j * np.pi * (shift - np.round(shift)))
+        x = (2.0 * np.pi * (w_l - np.round(w_l))).astype(np.float32)
+        y = (2.0 * np.pi * (w_n - np.round(w_n))).astype(np.float32)
+        strengths = (coefs[:, None, :] * rx_resp[None, :, :] * const_nu[None, None, :]).reshape(P_nu * n_rx, -1)
+        f = finufft.nufft2d1(
+            x, y, strengths.astype(np.complex64), (L, N), eps=NUFFT_EPS, isign=1, nthreads=1, upsampfac=1.5
+        ).reshape(P_nu, n_rx, L, N)
+        acc = f[0]
+        for p in range(1, P_nu):
+            acc += f[p] * (_centred_grid_power(L, N, p, "l") * _centred_grid_power(L, N, p, "n"))
+        for p in range(P_nu, int(orders.max())):
+            k = np.nonzero(orders > p)[0]
+            cp = ((1j * eps_k[k]) ** p / factorial(p)) * const[k]
+            left = (rx_resp[:, None, k] * cp[None, None, :]) * _cis(np.outer(np.arange(L), w_l[k]))[None]
+            left *= _centred_grid_power(L, N, p, "l")[None]
+            right = _cis(np.outer(w_n[k], np.arange(N))) * _centred_grid_power(L, N, p, "n")
+            acc += (left.reshape(n_rx * L, -1).astype(np.complex64) @ right).reshape(n_rx, L, N)
+        cube[tx * n_rx : (tx + 1) * n_rx] = acc
     return cube

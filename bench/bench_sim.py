@@ -1,0 +1,79 @@
+"""Simulator benchmark: ADC synthesis cost per frame as a ratio to plain FFTs of the same cubes.
+
+Everything is measured in the same run on the built-in corridor scenario: per sampled frame, one
+``scipy.fft.fft2`` of each mode's cube (the reference), the synthesis of both cubes (NUFFT and
+GEMM paths), and a whole frame (geometry, odometry, both cubes). Medians over the frames.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import scipy.fft
+
+from radarslam.datasets.scenario import builtin_scenario, load_scenario
+from radarslam.datasets.simulator import Simulator
+from radarslam.radar import synthesize_cube
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def run(quick: bool = False) -> list[dict]:
+    sim = Simulator(load_scenario(builtin_scenario("corridor")))
+    n = 4 if quick else 16
+    frames = np.linspace(0, len(sim) - 1, n).astype(int)
+    cfg = sim.radar_config
+    zeros = {m: np.zeros(mode.cube_shape, dtype=np.complex64) for m, mode in cfg.modes.items()}
+    rng = np.random.default_rng(0)
+    fft_s, nufft_s, gemm_s, frame_s = [], [], [], []
+    counts = {m: [] for m in cfg.modes}
+    for i in frames:
+        sc = sim.frame(int(i)).scatterers  # warm and get this frame's scatterers
+        per_mode = {m: sc[sc["mode"] == m] for m in cfg.modes}
+        for m, s in per_mode.items():
+            counts[m].append(len(s))
+
+        def synth(method: str) -> None:
+            for m, s in per_mode.items():
+                synthesize_cube(cfg.mode(m), s["range"], s["radial_velocity"], s["azimuth"], s["amplitude"],
+                                rng=rng, method=method)
+
+        reps = 1 if quick else 2
+        for _ in range(reps):
+            fft_s.append(sum(_timed(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()))
+            nufft_s.append(_timed(lambda: synth("nufft")))
+            gemm_s.append(_timed(lambda: synth("gemm")))
+            frame_s.append(_timed(lambda i=i: sim.frame(int(i))))
+    fft_t = statistics.median(fft_s)
+    nufft_t = statistics.median(nufft_s)
+    gemm_t = statistics.median(gemm_s)
+    frame_t = statistics.median(frame_s)
+    rows = [
+        {"bench": "sim", "figure": "synthesis both modes / fft2 both cubes (nufft)", "value": nufft_t / fft_t, "unit": "x"},
+        {"bench": "sim", "figure": "synthesis both modes / fft2 both cubes (gemm)", "value": gemm_t / fft_t, "unit": "x"},
+        {"bench": "sim", "figure": "gemm / nufft synthesis", "value": gemm_t / nufft_t, "unit": "x"},
+        {"bench": "sim", "figure": "whole frame / fft2 both cubes", "value": frame_t / fft_t, "unit": "x"},
+        {"bench": "sim", "figure": "whole frame / frame period (50 ms)", "value": frame_t / cfg.frame_period_s, "unit": "x"},
+        {"bench": "sim", "figure": "synthesis both modes (nufft)", "value": nufft_t * 1e3, "unit": "ms"},
+        {"bench": "sim", "figure": "whole frame", "value": frame_t * 1e3, "unit": "ms"},
+        {"bench": "sim", "figure": "fft2 both cubes (reference)", "value": fft_t * 1e3, "unit": "ms"},
+        {"bench": "sim", "figure": "frames per second (with cubes)", "value": 1.0 / frame_t, "unit": "1/s"},
+    ]
+    for m, c in counts.items():
+        rows.append({"bench": "sim", "figure": f"scatterers per frame, {m} mode (median)",
+                     "value": float(statistics.median(c)), "unit": "count"})
+    return rows
+
+
+if __name__ == "__main__":
+    import sys
+
+    for row in run(quick="--quick" in sys.argv):
+        v = row["value"]
+        print(f"{row['figure']:<55} {v:10.3f} {row['unit']}" if isinstance(v, float) else row)
