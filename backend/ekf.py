@@ -1,0 +1,556 @@
+"""Odometry EKF: wheel odometry + radar ego-velocity (+ an optional gyro), built on filterpy.
+
+filterpy's ``ExtendedKalmanFilter`` does the covariance algebra (``P = F P F^T + Q``, the Joseph
+form update); this module supplies the nonlinear unicycle prediction, the Jacobians and the
+measurement models. :class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
+
+State ``x`` (11,), units SI, frames as in DESIGN.md:
+
+====  ===========================  ===============================================
+ 0-2  x_m, y_m, yaw_rad            T_world_robot at the filter time
+  3   v_mps                        forward speed of the rotation centre (robot x)
+  4   w_radps                      yaw rate
+  5   scale                        wheel-speed scale error, v_wheel = (1 + scale) v
+  6   wheel yaw-rate bias (rad/s)  w_wheel = w + bias
+  7   gyro bias (rad/s)            w_gyro = w + bias_gyro
+ 8-10 keyframe clone               T_world_robot at the last ``mark_keyframe()``
+====  ===========================  ===============================================
+
+The clone (stochastic cloning) is constant in the prediction and shares the updates, so the
+increment keyframe -> now and its covariance follow from the joint covariance exactly.
+
+Measurements: wheels ``z = ((1 + scale) v, w + bias)``; gyro ``z = w + bias_gyro``; radar
+ego-velocity of the radar frame, in the radar frame, ``z = R_mount^T (v_robot + w x l)`` with
+``v_robot = (v, 0)``, ``w x l = (-w l_y, w l_x)``. No measurement is an angle, so the residual
+is the plain difference; yaw (state and increments) is wrapped after every step.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.stats import chi2
+
+from radarslam.backend.odometry import TimestampError, check_increasing, wrap_angle
+from radarslam.errors import LogFormatError, RadarSlamError
+from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
+
+logger = logging.getLogger(__name__)
+
+IX, IY, IYAW, IV, IW, ISCALE, IBIAS, IGBIAS = range(8)
+ICLONE = slice(8, 11)
+DIM_X = 11
+_IA = slice(IV, IGBIAS + 1)  # the velocity / calibration block, the only one measurements see
+_NA = IGBIAS + 1 - IV
+_DEG = math.pi / 180.0
+
+
+class EkfConfig(BaseModel):
+    """The ``ekf:`` section of the back-end config. Angles in degrees (the file is for people).
+
+    Process noise is given as the standard deviation of a white-noise density (unit / sqrt(s)):
+    over dt the variance grows by sigma^2 dt.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    use_wheels: bool = True
+    use_gyro: bool = True  # used only when the log has a gyro
+    use_radar: bool = True
+    #: False (default): measurements correct the velocity block only and the pose is its integral
+    #: (Schmidt update: smooth, locally accurate odometry, covariance exact for that gain).
+    #: True: the full EKF update also corrects the pose through its correlations.
+    correct_pose: bool = False
+    # measurement noise
+    wheel_speed_sigma_mps: float = Field(0.01, gt=0)
+    wheel_yaw_rate_sigma_degps: float = Field(0.5, gt=0)
+    gyro_yaw_rate_sigma_degps: float = Field(0.2, gt=0)
+    # process noise densities
+    accel_sigma_mps2: float = Field(1.0, gt=0, description="forward acceleration, m/s^2/sqrt(Hz)")
+    yaw_accel_sigma_degps2: float = Field(60.0, gt=0, description="yaw acceleration, deg/s^2/sqrt(Hz)")
+    scale_rw_sigma: float = Field(1e-5, ge=0, description="scale random walk, 1/sqrt(s)")
+    yaw_rate_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="bias random walk, deg/s/sqrt(s)")
+    gyro_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="gyro bias random walk, deg/s/sqrt(s)")
+    slip_sigma_m: float = Field(1e-4, gt=0, description="position slip, m/sqrt(s); keeps P positive definite")
+    slip_sigma_deg: float = Field(1e-3, gt=0, description="heading slip, deg/sqrt(s)")
+    # initial standard deviations
+    init_xy_sigma_m: float = Field(1e-4, gt=0)
+    init_yaw_sigma_deg: float = Field(1e-3, gt=0)
+    init_speed_sigma_mps: float = Field(0.5, gt=0)
+    init_yaw_rate_sigma_degps: float = Field(10.0, gt=0)
+    init_scale_sigma: float = Field(0.05, gt=0)
+    init_yaw_rate_bias_sigma_degps: float = Field(0.1, gt=0, description="calibration accuracy of the wheel yaw rate")
+    init_gyro_bias_sigma_degps: float = Field(0.1, gt=0)
+    # robustness
+    gate_probability: float = Field(0.997, gt=0, lt=1, description="chi-square gate on radar updates, 2 dof")
+    max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
+
+
+@dataclass
+class EkfStats:
+    """Counts of what the filter did."""
+
+    odometry_updates: int = 0
+    gyro_updates: int = 0
+    radar_accepted: int = 0
+    radar_rejected: int = 0
+    radar_missing: int = 0  # front-end returned no ego-velocity
+    predictions: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class _UnicycleEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the nonlinear state prediction; F and Q are set before ``predict``."""
+
+    dt_s = 0.0
+
+    def predict_x(self, u=0):
+        x = self.x
+        dt = self.dt_s
+        yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
+        x[IX] += x[IV] * dt * math.cos(yaw_mid)
+        x[IY] += x[IV] * dt * math.sin(yaw_mid)
+        x[IYAW] = wrap_angle(x[IYAW] + x[IW] * dt)
+
+
+def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose2 between(a, b) = a^-1 b as (dx, dy, dyaw), translation in a's frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(b[2] - a[2]))])
+
+
+class OdometryEKF:
+    """Planar odometry EKF (see the module docstring for the state).
+
+    Feed it in time order: :meth:`process_frame_inputs` (wheels and gyro of one frame, merged in
+    time) or :meth:`process_odometry` / :meth:`process_imu`, then
+    :meth:`update_radar_velocity` at the frame time. Read :attr:`pose` / :attr:`pose_cov`.
+
+    Args:
+        config: filter settings.
+        radar_mount: (l_x_m, l_y_m, yaw_rad) of the radar in the robot frame.
+        start_pose: (x_m, y_m, yaw_rad) T_world_robot at the first measurement time.
+        start_time_s: time of ``start_pose``; default the first measurement's time.
+    """
+
+    def __init__(
+        self,
+        config: EkfConfig | None = None,
+        radar_mount: Sequence[float] = (0.15, 0.0, 0.0),
+        start_pose: Sequence[float] = (0.0, 0.0, 0.0),
+        start_time_s: float | None = None,
+    ):
+        self.config = cfg = config or EkfConfig()
+        lx, ly, myaw = (float(a) for a in radar_mount)
+        c, s = math.cos(myaw), math.sin(myaw)
+        Rt = np.array([[c, s], [-s, c]])  # R_mount^T
+        # radar measurement is linear in (v, w): z = H_radar[:, [v, w]] @ (v, w)
+        self._H_radar = np.zeros((2, DIM_X))
+        self._H_radar[:, IV] = Rt @ np.array([1.0, 0.0])
+        self._H_radar[:, IW] = Rt @ np.array([-ly, lx])
+        self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
+        self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
+        self._R_gyro = np.array([[(cfg.gyro_yaw_rate_sigma_degps * _DEG) ** 2]])
+        self._q_density = np.zeros(DIM_X)
+        self._q_density[[IX, IY]] = cfg.slip_sigma_m**2
+        self._q_density[IYAW] = (cfg.slip_sigma_deg * _DEG) ** 2
+        self._q_density[IV] = cfg.accel_sigma_mps2**2
+        self._q_density[IW] = (cfg.yaw_accel_sigma_degps2 * _DEG) ** 2
+        self._q_density[ISCALE] = cfg.scale_rw_sigma**2
+        self._q_density[IBIAS] = (cfg.yaw_rate_bias_rw_sigma_degps * _DEG) ** 2
+        self._q_density[IGBIAS] = (cfg.gyro_bias_rw_sigma_degps * _DEG) ** 2
+
+        kf = _UnicycleEKF(dim_x=DIM_X, dim_z=2)
+        x = np.zeros(DIM_X)
+        x[0:3] = [float(a) for a in start_pose]
+        x[IYAW] = float(wrap_angle(x[IYAW]))
+        x[ICLONE] = x[0:3]
+        kf.x = x
+        sig = np.zeros(DIM_X)
+        sig[[IX, IY]] = cfg.init_xy_sigma_m
+        sig[IYAW] = cfg.init_yaw_sigma_deg * _DEG
+        sig[IV] = cfg.init_speed_sigma_mps
+        sig[IW] = cfg.init_yaw_rate_sigma_degps * _DEG
+        sig[ISCALE] = cfg.init_scale_sigma
+        sig[IBIAS] = cfg.init_yaw_rate_bias_sigma_degps * _DEG
+        sig[IGBIAS] = cfg.init_gyro_bias_sigma_degps * _DEG
+        P = np.diag(sig**2)
+        P[ICLONE, ICLONE] = P[0:3, 0:3]
+        P[ICLONE, 0:3] = P[0:3, 0:3]
+        P[0:3, ICLONE] = P[0:3, 0:3]
+        kf.P = P
+        self._kf = kf
+        self._kf_block = ExtendedKalmanFilter(dim_x=_NA, dim_z=2)  # update algebra of the Schmidt mode
+        self._t: float | None = None if start_time_s is None else float(start_time_s)
+        self._last_t = {"odometry": -math.inf, "imu": -math.inf, "radar": -math.inf}
+        self._stats = EkfStats()
+        #: (innovation (2,), innovation covariance (2,2)) of the last radar measurement, gated or not
+        self.last_radar_innovation: tuple[np.ndarray, np.ndarray] | None = None
+
+    # ---- read-out ------------------------------------------------------------------------
+    @property
+    def t(self) -> float | None:
+        """Filter time (s), None before the first measurement."""
+        return self._t
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(3,) x_m, y_m, yaw_rad of T_world_robot."""
+        return self._kf.x[0:3].copy()
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        """(3, 3) covariance of :attr:`pose` (m^2, m rad, rad^2)."""
+        return self._kf.P[0:3, 0:3].copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """(11,) full state (see the module docstring)."""
+        return self._kf.x.copy()
+
+    @property
+    def state_cov(self) -> np.ndarray:
+        """(11, 11) full covariance."""
+        return self._kf.P.copy()
+
+    @property
+    def speed_mps(self) -> float:
+        return float(self._kf.x[IV])
+
+    @property
+    def yaw_rate_radps(self) -> float:
+        return float(self._kf.x[IW])
+
+    @property
+    def scale(self) -> float:
+        """Wheel-speed scale error: v_wheel = (1 + scale) v_true."""
+        return float(self._kf.x[ISCALE])
+
+    @property
+    def yaw_rate_bias_radps(self) -> float:
+        """Wheel yaw-rate bias: w_wheel = w_true + bias."""
+        return float(self._kf.x[IBIAS])
+
+    @property
+    def gyro_bias_radps(self) -> float:
+        return float(self._kf.x[IGBIAS])
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return self._stats.as_dict()
+
+    # ---- keyframe increments ---------------------------------------------------------------
+    def mark_keyframe(self) -> None:
+        """Clone the current pose: later increments are relative to it."""
+        x, P = self._kf.x, self._kf.P
+        x[ICLONE] = x[0:3]
+        P[ICLONE, :] = P[0:3, :]
+        P[:, ICLONE] = P[:, 0:3]
+        P[ICLONE, ICLONE] = P[0:3, 0:3]
+
+    def increment_since_keyframe(self) -> tuple[np.ndarray, np.ndarray]:
+        """Relative motion keyframe -> now, for a ``gtsam.BetweenFactorPose2``.
+
+        Returns:
+            delta (3,): Pose2 between(T_keyframe, T_now) as (dx_m, dy_m, dyaw_rad), translation
+                in the keyframe's frame.
+            cov (3, 3): its covariance in gtsam's Pose2 tangent convention (right perturbation,
+                delta_true = delta * Exp(xi), order x, y, theta), propagated from the joint
+                covariance of the clone and the current pose.
+        """
+        x, P = self._kf.x, self._kf.P
+        a, b = x[ICLONE], x[0:3]
+        delta = _between(a, b)
+        c, s = math.cos(a[2]), math.sin(a[2])
+        dx, dy = b[0] - a[0], b[1] - a[1]
+        # Jacobian of (dx, dy, dyaw) w.r.t. [clone (3), pose (3)]
+        J = np.zeros((3, 6))
+        J[0:2, 0:2] = -np.array([[c, s], [-s, c]])
+        J[0, 2] = -s * dx + c * dy
+        J[1, 2] = -c * dx - s * dy
+        J[2, 2] = -1.0
+        J[0:2, 3:5] = np.array([[c, s], [-s, c]])
+        J[2, 5] = 1.0
+        idx = np.r_[8:11, 0:3]
+        cov_delta = J @ P[np.ix_(idx, idx)] @ J.T
+        # to the right-perturbation tangent at delta: xi = (R(dyaw)^T d_t, d_yaw)
+        cd, sd = math.cos(delta[2]), math.sin(delta[2])
+        G = np.array([[cd, sd, 0.0], [-sd, cd, 0.0], [0.0, 0.0, 1.0]])
+        cov = G @ cov_delta @ G.T
+        return delta, 0.5 * (cov + cov.T)
+
+    # ---- prediction --------------------------------------------------------------------------
+    def predict_to(self, t: float) -> None:
+        """Propagate the state to time ``t`` (s) with the motion model, in steps <= max_step_s."""
+        t = float(t)
+        if self._t is None:
+            self._t = t
+            return
+        if t < self._t:
+            raise TimestampError(
+                f"prediction to t={t!r} s is before the filter time {self._t!r} s "
+                "(streams must be fed in time order; merge them with process_frame_inputs)"
+            )
+        remaining = t - self._t
+        if remaining > 0.0:
+            n = max(1, math.ceil(remaining / self.config.max_step_s - 1e-9))
+            dt = remaining / n
+            for _ in range(n):
+                self._predict_step(dt)
+        self._t = t
+
+    def _predict_step(self, dt: float) -> None:
+        kf = self._kf
+        x = kf.x
+        yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
+        cm, sm = math.cos(yaw_mid), math.sin(yaw_mid)
+        v = x[IV]
+        F = np.eye(DIM_X)
+        F[IX, IYAW] = -v * dt * sm
+        F[IX, IV] = dt * cm
+        F[IX, IW] = -0.5 * v * dt * dt * sm
+        F[IY, IYAW] = v * dt * cm
+        F[IY, IV] = dt * sm
+        F[IY, IW] = 0.5 * v * dt * dt * cm
+        F[IYAW, IW] = dt
+        kf.F = F
+        kf.Q = np.diag(self._q_density * dt)
+        kf.dt_s = dt
+        kf.predict()
+        kf.P = 0.5 * (kf.P + kf.P.T)
+        self._stats.predictions += 1
+
+    # ---- measurements ------------------------------------------------------------------------
+    def _advance(self, stream: str, t: float) -> None:
+        if not math.isfinite(t):
+            raise TimestampError(f"{stream} stream: non-finite timestamp {t!r}")
+        last = self._last_t[stream]
+        if t <= last:
+            kind = "duplicate" if t == last else "out of order"
+            raise TimestampError(f"{stream} stream: timestamp {t!r} s is not after the previous {last!r} s ({kind})")
+        if self._t is not None and t < self._t:
+            raise TimestampError(
+                f"{stream} stream: sample at t={t!r} s is older than the filter time {self._t!r} s "
+                "(merge the streams with process_frame_inputs)"
+            )
+        self.predict_to(t)
+        self._last_t[stream] = t
+
+    def _update(self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray) -> None:
+        """Fuse one measurement; every measurement depends on the velocity block (v..gyro bias) only."""
+        kf = self._kf
+        if self.config.correct_pose:
+            kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: hx, R=R, residual=np.subtract)
+            kf.x[IYAW] = wrap_angle(kf.x[IYAW])
+            kf.x[ICLONE.start + 2] = wrap_angle(kf.x[ICLONE.start + 2])
+        else:
+            # Schmidt ("consider") update: the velocity block gets filterpy's optimal update, the
+            # poses (current and clone) get zero gain, and their cross-covariance the Joseph form
+            # P_pa (I - K_a H_a)^T, exact for that gain. The pose is then the integral of the
+            # filtered velocities, so weak, noisy evidence on the yaw-rate bias does not make it jump.
+            kb, P = self._kf_block, kf.P
+            Ha = H[:, _IA]
+            kb.x = kf.x[_IA].copy()
+            kb.P = P[_IA, _IA].copy()
+            kb.update(z, HJacobian=lambda _x: Ha, Hx=lambda _x: hx, R=R, residual=np.subtract)
+            A_T = (np.eye(_NA) - kb.K @ Ha).T
+            kf.x[_IA] = kb.x
+            P[_IA, _IA] = kb.P
+            for ip in (slice(0, 3), ICLONE):
+                Ppa = P[ip, _IA] @ A_T
+                P[ip, _IA] = Ppa
+                P[_IA, ip] = Ppa.T
+        kf.P = 0.5 * (kf.P + kf.P.T)
+
+    def _wheel_update(self, v_meas: float, w_meas: float) -> None:
+        x = self._kf.x
+        H = np.zeros((2, DIM_X))
+        H[0, IV] = 1.0 + x[ISCALE]
+        H[0, ISCALE] = x[IV]
+        H[1, IW] = 1.0
+        H[1, IBIAS] = 1.0
+        hx = np.array([(1.0 + x[ISCALE]) * x[IV], x[IW] + x[IBIAS]])
+        self._update(np.array([v_meas, w_meas]), H, hx, self._R_wheel)
+        self._stats.odometry_updates += 1
+
+    def _gyro_update(self, w_meas: float) -> None:
+        x = self._kf.x
+        H = np.zeros((1, DIM_X))
+        H[0, IW] = 1.0
+        H[0, IGBIAS] = 1.0
+        self._update(np.array([w_meas]), H, np.array([x[IW] + x[IGBIAS]]), self._R_gyro)
+        self._stats.gyro_updates += 1
+
+    @staticmethod
+    def _arrays(samples, names: tuple[str, ...], stream: str) -> list[np.ndarray]:
+        arrs = [np.asarray(getattr(samples, n), dtype=float).ravel() for n in names]
+        if len({a.size for a in arrs}) != 1:
+            raise RadarSlamError(f"{stream} stream: fields {names} have different lengths {[a.size for a in arrs]}")
+        check_increasing(arrs[0], stream)
+        for a, n in zip(arrs[1:], names[1:]):
+            if not np.all(np.isfinite(a)):
+                i = int(np.flatnonzero(~np.isfinite(a))[0])
+                raise RadarSlamError(f"{stream} stream: {n} of the sample at t={arrs[0][i]!r} s is not finite")
+        return arrs
+
+    def process_odometry(self, samples: OdometrySamples) -> None:
+        """Predict to each wheel sample and update with it (ignored when use_wheels is False)."""
+        t, v, w = self._arrays(samples, ("t", "v_mps", "w_radps"), "odometry")
+        for i in range(t.size):
+            self._advance("odometry", float(t[i]))
+            if self.config.use_wheels:
+                self._wheel_update(float(v[i]), float(w[i]))
+
+    def process_imu(self, samples: ImuSamples | None) -> None:
+        """Predict to each gyro sample and update with it (ignored when use_gyro is False)."""
+        if samples is None:
+            return
+        t, g = self._arrays(samples, ("t", "yaw_rate_radps"), "imu")
+        for i in range(t.size):
+            self._advance("imu", float(t[i]))
+            if self.config.use_gyro:
+                self._gyro_update(float(g[i]))
+
+    def process_frame_inputs(
+        self, odometry: OdometrySamples | None, imu: ImuSamples | None, t_frame: float | None = None
+    ) -> None:
+        """Process one frame's wheel and gyro samples merged in time order, then predict to t_frame."""
+        events: list[tuple[float, int, float, float]] = []
+        if odometry is not None and len(odometry):
+            t, v, w = self._arrays(odometry, ("t", "v_mps", "w_radps"), "odometry")
+            events += [(float(t[i]), 0, float(v[i]), float(w[i])) for i in range(t.size)]
+        if imu is not None and len(imu):
+            t, g = self._arrays(imu, ("t", "yaw_rate_radps"), "imu")
+            events += [(float(t[i]), 1, float(g[i]), 0.0) for i in range(t.size)]
+        events.sort(key=lambda e: (e[0], e[1]))
+        for te, kind, a, b in events:
+            if kind == 0:
+                self._advance("odometry", te)
+                if self.config.use_wheels:
+                    self._wheel_update(a, b)
+            else:
+                self._advance("imu", te)
+                if self.config.use_gyro:
+                    self._gyro_update(a)
+        if t_frame is not None:
+            self.predict_to(float(t_frame))
+
+    def update_radar_velocity(
+        self, t: float, velocity_radar_mps: np.ndarray | None, cov: np.ndarray | None = None
+    ) -> bool:
+        """Predict to ``t`` and fuse the radar ego-velocity, behind a chi-square gate.
+
+        Args:
+            t: measurement time (s).
+            velocity_radar_mps: (2,) (v_x, v_y) of the radar frame in the radar frame, or None
+                when the front-end found none (then only the prediction happens).
+            cov: (2, 2) its covariance (m^2/s^2).
+
+        Returns:
+            True when the update was applied, False when gated out, missing or radar disabled.
+        """
+        self._advance("radar", float(t))
+        if velocity_radar_mps is None or not self.config.use_radar:
+            self._stats.radar_missing += velocity_radar_mps is None
+            return False
+        z = np.asarray(velocity_radar_mps, dtype=float).reshape(-1)
+        R = np.asarray(cov, dtype=float) if cov is not None else None
+        if z.shape != (2,) or not np.all(np.isfinite(z)):
+            raise RadarSlamError(f"radar stream: ego-velocity at t={t!r} s must be 2 finite values, got {z!r}")
+        if R is None or R.shape != (2, 2) or not np.all(np.isfinite(R)) or R[0, 0] <= 0 or np.linalg.det(R) <= 0:
+            raise RadarSlamError(f"radar stream: ego-velocity covariance at t={t!r} s is not a 2x2 positive definite matrix")
+        kf, H = self._kf, self._H_radar
+        hx = H @ kf.x
+        y = z - hx
+        S = H @ kf.P @ H.T + R
+        self.last_radar_innovation = (y, S)
+        d2 = float(y @ np.linalg.solve(S, y))
+        if d2 > self._gate_d2:
+            self._stats.radar_rejected += 1
+            logger.debug("radar ego-velocity at t=%.3f s gated out (d2=%.1f > %.1f)", t, d2, self._gate_d2)
+            return False
+        self._update(z, H, hx, R)
+        self._stats.radar_accepted += 1
+        return True
+
+
+@dataclass
+class EkfRun:
+    """What :func:`run_ekf` returns besides the trajectory (kept small and plain)."""
+
+    trajectory: Trajectory2D
+    covariances: np.ndarray  # (N, 3, 3) pose covariance at each frame
+    stats: dict[str, int]
+    scale: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) scale estimate per frame
+    yaw_rate_bias_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
+
+
+def run_ekf(
+    log_frames: Iterable[Frame],
+    ego_velocities: Iterable[tuple[np.ndarray, np.ndarray] | None] | None,
+    config: EkfConfig | None = None,
+    radar_mount: Sequence[float] = (0.15, 0.0, 0.0),
+    start_pose: Sequence[float] = (0.0, 0.0, 0.0),
+    source: str = "log",
+    progress: bool = False,
+    history: EkfRun | None = None,
+) -> tuple[Trajectory2D, np.ndarray, dict[str, int]]:
+    """Run the EKF over frames; one pose per frame, after that frame's radar update.
+
+    Args:
+        log_frames: frames in time order (``.t``, ``.odometry``, ``.imu``).
+        ego_velocities: per frame ``(velocity_radar_mps (2,), cov (2, 2))`` or None; None for
+            the whole argument runs without radar.
+        source: the log's path, named in errors.
+        history: if given, filled with per-frame scale and bias estimates.
+
+    Returns:
+        (trajectory, covariances (N, 3, 3), stats).
+
+    Raises:
+        LogFormatError: out-of-order/duplicate timestamps or bad values, naming source and frame.
+    """
+    from tqdm import tqdm
+
+    ekf: OdometryEKF | None = None
+    vel_iter = iter(ego_velocities) if ego_velocities is not None else None
+    ts, poses, covs, scales, biases = [], [], [], [], []
+    for frame in tqdm(log_frames, desc="EKF", unit="frame", disable=not progress):
+        if ekf is None:
+            # the start pose holds at the first frame or the first sample before it
+            t0 = [float(frame.t)]
+            for samples in (frame.odometry, frame.imu):
+                if samples is not None and len(samples):
+                    t0.append(float(np.min(samples.t)))
+            ekf = OdometryEKF(config, radar_mount, start_pose, start_time_s=min(t0))
+        ev = next(vel_iter, None) if vel_iter is not None else None
+        try:
+            ekf.process_frame_inputs(frame.odometry, frame.imu)
+            if ev is None:
+                ekf.update_radar_velocity(frame.t, None)
+            else:
+                ekf.update_radar_velocity(frame.t, ev[0], ev[1])
+        except RadarSlamError as exc:
+            raise LogFormatError(source, str(exc), frame=frame.index) from exc
+        ts.append(float(frame.t))
+        poses.append(ekf.pose)
+        covs.append(ekf.pose_cov)
+        scales.append(ekf.scale)
+        biases.append(ekf.yaw_rate_bias_radps)
+    poses_a = np.array(poses).reshape(-1, 3)
+    traj = Trajectory2D(np.array(ts), poses_a[:, 0], poses_a[:, 1], poses_a[:, 2])
+    covs_a = np.array(covs).reshape(-1, 3, 3)
+    stats = ekf.stats if ekf is not None else EkfStats().as_dict()
+    if history is not None:
+        history.trajectory, history.covariances, history.stats = traj, covs_a, stats
+        history.scale, history.yaw_rate_bias_radps = np.array(scales), np.array(biases)
+    return traj, covs_a, stats
