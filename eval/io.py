@@ -174,6 +174,7 @@ class RunFolder:
     ground_truth: Any = None  # evo PoseTrajectory3D or None
     floorplan: FloorPlan | None = None
     map_points: dict[str, np.ndarray] | None = None  # x, y (world, m), mode (str), keyframe (int)
+    keyframe_t: np.ndarray | None = None  # (K,) keyframe times (s), from map_points.npz or summary.json
     summary: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)  # optional files absent (said in the metrics)
@@ -228,6 +229,8 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
                     "mode": np.asarray(z["mode"]).astype(str) if "mode" in z else np.full(n, "long"),
                     "keyframe": np.asarray(z["keyframe"], int) if "keyframe" in z else np.full(n, -1),
                 }
+                if "keyframe_t" in z:
+                    run.keyframe_t = np.asarray(z["keyframe_t"], float)
         except (OSError, ValueError) as exc:
             raise LogFormatError(mp, f"cannot read map points ({exc})") from None
     else:
@@ -239,6 +242,8 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
                 setattr(run, attr, json.loads(f.read_text()))
             except json.JSONDecodeError as exc:
                 raise LogFormatError(f, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    if run.keyframe_t is None and isinstance(run.summary.get("keyframe_t"), list):
+        run.keyframe_t = np.asarray(run.summary["keyframe_t"], float)
     cfg = d / "config.yaml"
     if cfg.is_file():
         import yaml

@@ -87,13 +87,20 @@ def distance_stats(xy: np.ndarray, fp: FloorPlan, ghost_m: float = GHOST_DISTANC
 
 
 def fit_line_ransac(
-    xy: np.ndarray, inlier_m: float = 0.05, iterations: int = 200, seed: int = 0
+    xy: np.ndarray,
+    inlier_m: float = 0.05,
+    iterations: int = 200,
+    seed: int = 0,
+    prior_direction: np.ndarray | None = None,
+    max_angle_deg: float = 90.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RANSAC line fit, refined by total least squares (SVD) on the inliers.
 
     Args:
         xy: (N, 2) points (m), N >= 2.
         inlier_m: inlier distance to the line (m).
+        prior_direction: (2,) unit vector; hypotheses more than ``max_angle_deg`` away from it
+            are not considered (a wall's points do not run across it).
 
     Returns:
         (centroid (2,), unit direction (2,), inlier mask (N,)).
@@ -101,8 +108,9 @@ def fit_line_ransac(
     xy = np.asarray(xy, float)
     rng = np.random.default_rng(seed)
     n = len(xy)
-    best = np.ones(n, bool)
+    best = np.ones(n, bool) if n <= 2 else np.zeros(n, bool)
     best_count = -1
+    cos_max = np.cos(np.radians(max_angle_deg))
     if n > 2:
         for _ in range(iterations):
             i, j = rng.choice(n, 2, replace=False)
@@ -110,10 +118,14 @@ def fit_line_ransac(
             norm = np.hypot(*d)
             if norm < 1e-9:
                 continue
+            if prior_direction is not None and abs(d @ prior_direction) / norm < cos_max:
+                continue
             normal = np.array([-d[1], d[0]]) / norm
             inl = np.abs((xy - xy[i]) @ normal) < inlier_m
             if (c := int(inl.sum())) > best_count:
                 best, best_count = inl, c
+    if not best.any():  # no hypothesis within the allowed angle
+        return np.full(2, np.nan), np.full(2, np.nan), best
     pts = xy[best]
     centroid = pts.mean(axis=0)
     _, _, vt = np.linalg.svd(pts - centroid, full_matrices=False)
@@ -122,11 +134,12 @@ def fit_line_ransac(
 
 @dataclass(frozen=True)
 class WallFitConfig:
-    band_m: float = 0.4  # points within this distance of a wall (and nearer to it than to any other) are its candidates
-    inlier_m: float = 0.05
+    band_m: float = 0.75  # points within this distance of a wall (and nearer to it than to any other) are its candidates
+    inlier_m: float = 0.1
     min_points: int = 10
     min_length_m: float = 0.5  # shorter walls are not fitted (slope is meaningless)
     iterations: int = 200
+    max_angle_deg: float = 20.0  # RANSAC hypotheses within this angle of the wall (the paper's errors are < 3 deg)
 
 
 def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None) -> list[dict[str, Any]]:
@@ -158,7 +171,11 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
             entry.update(fitted=False)
             out.append(entry)
             continue
-        centroid, direction, inl = fit_line_ransac(xy[cand], cfg.inlier_m, cfg.iterations, seed=k)
+        centroid, direction, inl = fit_line_ransac(xy[cand], cfg.inlier_m, cfg.iterations, seed=k, prior_direction=u, max_angle_deg=cfg.max_angle_deg)
+        if int(inl.sum()) < cfg.min_points:
+            entry.update(fitted=False, reason=f"only {int(inl.sum())} points on a line within {cfg.max_angle_deg:g} deg of the wall")
+            out.append(entry)
+            continue
         if direction @ u < 0:
             direction = -direction
         slope_deg = float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
@@ -179,7 +196,10 @@ def map_quality(xy: np.ndarray, fp: FloorPlan, wall_config: WallFitConfig | None
     fitted = [f for f in fits if f.get("fitted")]
     slopes = np.array([abs(f["slope_error_deg"]) for f in fitted])
     offsets = np.array([abs(f["offset_m"]) for f in fitted])
+    lengths = np.array([f["length_m"] for f in fitted])
     return {
+        # length-weighted: a 1 m door jamb must not weigh as much as a 20 m corridor wall
+        "slope_error_deg_weighted_abs": float(np.average(slopes, weights=lengths)) if slopes.size else None,
         "walls": fits,
         "walls_fitted": len(fitted),
         "walls_total": len(fits),

@@ -59,7 +59,7 @@ def summary_row(metrics: Mapping[str, Any], method: str) -> dict[str, float | No
     maps = metrics.get("maps") or ({metrics["map"].get("method", "slam"): metrics["map"]} if metrics.get("map") else {})
     mp = maps.get(method)
     if mp:
-        row["wall_slope_deg"] = mp.get("slope_error_deg_mean_abs")
+        row["wall_slope_deg"] = mp.get("slope_error_deg_weighted_abs", mp.get("slope_error_deg_mean_abs"))
         row["median_wall_dist_m"] = _get(mp, "distance", "median_m")
         g = _get(mp, "distance", "ghost_rate")
         row["ghost_rate_pct"] = None if g is None else 100.0 * g
@@ -187,8 +187,10 @@ def write_report(
         "ATE: SE(2)-aligned RMSE (evo Umeyama). RPE 5 m: RMSE of the translation error over 5 m of "
         "reference path (all pairs). Final error: origin-aligned final position error as % of the "
         "distance travelled. Drift: KITTI-style translation error over segments of 10-50 % of the "
-        "path. Map columns: the SLAM map against the floor plan (RANSAC line per wall; share of "
-        "points > 0.3 m from any wall or object)."
+        "path. Wall slope: length-weighted mean absolute slope error of the "
+        "RANSAC line fitted to each wall's map points. Point-to-wall: median distance of the map points "
+        "to the nearest wall or object; ghost: share of points > 0.3 m from any. Map columns of methods "
+        "other than SLAM: the SLAM map's keyframe scans re-projected with that method's poses."
     )
     notes = sorted({n for met in runs for n in met.get("notes", [])})
     if notes:

@@ -55,6 +55,7 @@ def evaluate_run(
         "max_diff_s": tcfg.max_diff_s,
         "methods": {},
         "map": None,
+        "maps": {},
         "movers": None,
         "notes": notes,
     }
@@ -81,6 +82,7 @@ def evaluate_run(
         out["map"] = mq.map_quality(xy, run.floorplan)
         out["map"]["method"] = "slam"
         out["map"]["points_by_mode"] = {m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))}
+        out["maps"] = {"slam": out["map"], **_method_maps(run, xy, notes)}
     if mover_frames > 0:
         out["movers"] = _mover_removal(out["source"], mover_frames, notes)
     for n in notes:
@@ -88,6 +90,27 @@ def evaluate_run(
     if write:
         eio.write_json_atomic(run.path / METRICS_FILE, out)
     return out
+
+
+def _method_maps(run: eio.RunFolder, xy: np.ndarray, notes: list[str]) -> dict[str, Any]:
+    """The SLAM map's keyframe scans re-projected with every other method's poses at the
+    keyframe times, so that wall slope and point-to-wall distance compare methods."""
+    kf = run.map_points["keyframe"]
+    slam = run.trajectories.get("slam")
+    if run.keyframe_t is None or slam is None or kf.size == 0 or kf.min() < 0 or kf.max() >= len(run.keyframe_t):
+        notes.append("no keyframe times (map_points.npz keyframe_t): map metrics for the SLAM map only")
+        return {}
+    T_slam = et.poses_at(slam, run.keyframe_t)
+    maps: dict[str, Any] = {}
+    for method, traj in run.trajectories.items():
+        if method == "slam":
+            continue
+        moved = et.reproject_points(xy, kf, T_slam, et.poses_at(traj, run.keyframe_t))
+        ok = np.all(np.isfinite(moved), axis=1)
+        maps[method] = mq.map_quality(moved[ok], run.floorplan)
+        maps[method]["method"] = method
+        maps[method]["reprojected_from"] = "slam"
+    return maps
 
 
 def _errors_over_time(gt, traj, cfg: et.TrajectoryEvalConfig) -> dict[str, list[float]]:

@@ -265,3 +265,32 @@ def evaluate_trajectory(ref, est, config: TrajectoryEvalConfig | None = None) ->
     out["drift"] = kitti_drift(ref_s, est_s, cfg.drift_fractions)
     out["final"] = final_error(ref_s, est_s)
     return out
+
+
+def poses_at(traj, t_s: np.ndarray) -> np.ndarray:
+    """(K, 3) planar poses (x, y, yaw_rad) of an evo trajectory at times ``t_s``, linearly
+    interpolated (yaw unwrapped); NaN outside the trajectory's time span."""
+    tt = np.asarray(traj.timestamps, float)
+    xyz = traj.positions_xyz
+    yaw = np.unwrap(yaw_rad(traj))
+    t_s = np.asarray(t_s, float)
+    out = np.column_stack([np.interp(t_s, tt, xyz[:, 0]), np.interp(t_s, tt, xyz[:, 1]), np.interp(t_s, tt, yaw)])
+    out[(t_s < tt[0] - 1e-9) | (t_s > tt[-1] + 1e-9)] = np.nan
+    return out
+
+
+def reproject_points(xy_world: np.ndarray, keyframe: np.ndarray, T_from: np.ndarray, T_to: np.ndarray) -> np.ndarray:
+    """Move map points built with keyframe poses ``T_from`` (K, 3) onto poses ``T_to`` (K, 3):
+    p' = T_to[k] * T_from[k]^-1 * p for each point of keyframe k. Points of keyframes with a NaN
+    pose come out NaN.
+
+    Shapes: xy_world (N, 2) m, keyframe (N,) int in [0, K).
+    """
+    xy = np.asarray(xy_world, float)
+    k = np.asarray(keyframe, int)
+    a, b = T_from[k], T_to[k]
+    d = xy - a[:, :2]
+    ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
+    lx, ly = ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1]
+    cb, sb = np.cos(b[:, 2]), np.sin(b[:, 2])
+    return np.column_stack([b[:, 0] + cb * lx - sb * ly, b[:, 1] + sb * lx + cb * ly])

@@ -63,12 +63,18 @@ def make_run(d: Path, with_gt: bool = True, seed: int = 0, n: int = 240) -> Path
     ys = np.where(rng.random(600) < 0.5, -1.5, 1.5) + rng.normal(0, 0.03, 600)
     modes = rng.choice(["long", "short", "both"], 600)
     ghosts_x, ghosts_y = rng.uniform(2, 18, 12), rng.uniform(-0.5, 0.3, 12)
+    # keyframes every 10 poses; each point belongs to the keyframe nearest along the SLAM path
+    kf_idx = np.arange(0, n, 10)
+    slam_x = methods["slam"].x[kf_idx]
+    px = np.concatenate([xs, ghosts_x])
+    keyframe = np.abs(px[:, None] - slam_x[None, :]).argmin(axis=1)
     np.savez(
         d / "map_points.npz",
-        x=np.concatenate([xs, ghosts_x]),
+        x=px,
         y=np.concatenate([ys, ghosts_y]),
         mode=np.concatenate([modes, np.full(12, "long")]),
-        keyframe=np.zeros(612, int),
+        keyframe=keyframe,
+        keyframe_t=gt.t[kf_idx],
     )
     eio.write_text_atomic(d / "config.yaml", "source: null\n")
     eio.write_text_atomic(d / "summary.json", json.dumps({"frames": n, "keyframes": n // 5}))
@@ -89,7 +95,32 @@ def test_evaluate_run_orders_methods_by_their_known_error_and_writes_metrics(tmp
     assert met["map"]["slope_error_deg_max_abs"] < 0.5
     row = report.summary_row(met, "slam")
     assert row["ate_rmse_m"] == ate["slam"] and row["ghost_rate_pct"] == pytest.approx(100 * 12 / 612)
-    assert report.summary_row(met, "odometry")["wall_slope_deg"] is None  # the map is the SLAM map
+    # the same keyframe scans placed with the drifting odometry poses: walls come out tilted
+    slope = {m: report.summary_row(met, m)["wall_slope_deg"] for m in eio.METHOD_FILES}
+    assert slope["odometry"] > 2.0 > 0.5 > slope["slam"]
+    assert slope["odometry"] > slope["ekf"] > slope["slam"]
+
+
+def test_reprojection_onto_a_rotated_trajectory_tilts_walls_by_that_angle(tmp_path):
+    """Physics check: the same scans placed with poses rotated by 3 deg about the origin give
+    walls rotated by 3 deg."""
+    from radarslam.eval import map_quality as mq
+    from radarslam.eval import trajectory as et
+
+    fp = eio.floorplan_from_dict({"walls": WALLS})
+    rng = np.random.default_rng(0)
+    xy = np.column_stack([rng.uniform(0, 19, 400), np.where(rng.random(400) < 0.5, -1.5, 1.5)])
+    T_from = np.column_stack([np.linspace(0, 18, 10), np.zeros(10), np.zeros(10)])
+    th = np.radians(3.0)
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    T_to = np.column_stack([T_from[:, :2] @ R.T, np.full(10, th)])
+    kf = np.clip((xy[:, 0] / 2).astype(int), 0, 9)
+    moved = et.reproject_points(xy, kf, T_from, T_to)
+    np.testing.assert_allclose(moved, xy @ R.T, atol=1e-12)
+    fits = [w for w in mq.wall_fits(moved, fp, mq.WallFitConfig(band_m=1.2)) if w["fitted"]]
+    assert len(fits) == 2
+    for w in fits:
+        assert w["slope_error_deg"] == pytest.approx(3.0, abs=0.01)
 
 
 def test_run_without_ground_truth_gives_map_only_metrics_and_says_so(tmp_path, caplog):
