@@ -32,9 +32,15 @@ Gyro: ``imu_yaw_axis="gravity"`` (default) projects the angular velocity on the 
 tracked in the body frame by a complementary filter (gyro propagation, accelerometer correction
 with time constant ``imu_gravity_tau_s``); ``"z"`` takes angular_velocity.z.
 
-Time: ``time_source="bag"`` (default) uses the recording time of every message, because drivers
-leave header stamps zero (ti_mmwave) or on another clock (the demo bag's IMU is 3.9 days off);
-``"header"`` uses header stamps.
+Time: ``time_source="auto"`` (default) uses header stamps when every used topic has non-zero
+stamps on one clock, else the recording time of every message: drivers leave stamps zero
+(ti_mmwave), and the demo bag's IMU stamps are 3.9 days off the recording clock. ``"bag"`` /
+``"header"`` force one. Odometry twist: ``odom_twist_hold="backward"`` (default) takes the twist
+of message k as the mean velocity over (t_{k-1}, t_k] (diff-drive controllers differentiate the
+wheels; on the TurtleBot MCAP this integrates to the pose field within 1 cm over 34 m, holding
+it forward gives 0.2 m): the sample starts at t_{k-1}, or just after a frame that came between. Within each topic times must increase strictly: a message
+stamped at or before the previous one of its topic is moved to 1 us after it (one warning with
+the count per pass).
 """
 
 from __future__ import annotations
@@ -139,6 +145,11 @@ def pointcloud2_array(msg: Any, path: str, frame: int) -> np.ndarray:
     return np.frombuffer(np.ascontiguousarray(rows).tobytes(), dtype=dt)
 
 
+def _eps(t: float) -> float:
+    """The smallest useful time step after t (s): 1 ns, or 4 ulp of t for large clocks."""
+    return max(1e-9, 4.0 * float(np.spacing(abs(t))))
+
+
 def _stamp_s(stamp: Any) -> float:
     return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
 
@@ -174,7 +185,7 @@ class _GravityTracker:
 
 
 _OPTIONS = ("radar_topic", "odom_topic", "imu_topic", "field_map", "doppler_sign", "calibration",
-            "radar_extrinsic", "time_source", "imu_yaw_axis", "imu_gravity_tau_s")
+            "radar_extrinsic", "time_source", "imu_yaw_axis", "imu_gravity_tau_s", "odom_twist_hold")
 
 
 class RosbagLog:
@@ -200,13 +211,17 @@ class RosbagLog:
         doppler_sign: float = 1.0,
         calibration: str | Path | None = None,
         radar_extrinsic: dict[str, Any] | None = None,
-        time_source: str = "bag",
+        time_source: str = "auto",
+        odom_twist_hold: str = "backward",
         imu_yaw_axis: str = "gravity",
         imu_gravity_tau_s: float = 1.0,
     ):
         self.path = str(path)
-        if time_source not in ("bag", "header"):
-            raise LogFormatError(path, f"time_source must be 'bag' or 'header', got {time_source!r}")
+        if time_source not in ("auto", "bag", "header"):
+            raise LogFormatError(path, f"time_source must be 'auto', 'bag' or 'header', got {time_source!r}")
+        if odom_twist_hold not in ("backward", "forward"):
+            raise LogFormatError(path, f"odom_twist_hold must be 'backward' or 'forward', got {odom_twist_hold!r}")
+        self.odom_twist_hold = odom_twist_hold
         if imu_yaw_axis not in ("gravity", "z"):
             raise LogFormatError(path, f"imu_yaw_axis must be 'gravity' or 'z', got {imu_yaw_axis!r}")
         if doppler_sign not in (1, -1, 1.0, -1.0):
@@ -246,6 +261,8 @@ class RosbagLog:
         self.has_imu = self.imu_topic is not None
         if self.radar_topic is None and self.odom_topic is None:
             raise LogFormatError(path, f"radar_topic=False needs an odometry topic to make frames; topics: {listing}")
+        if time_source == "auto":
+            self.time_source = self._auto_time_source()
         clock = self.radar_topic or self.odom_topic
         self._n_frames = self.topics[clock][1]
         if self._n_frames == 0:
@@ -271,6 +288,26 @@ class RosbagLog:
         except Exception as exc:  # rosbags raises its own ReaderError/AnyReaderError types per backend
             raise LogFormatError(self.path, f"cannot read bag ({type(exc).__name__}: {exc}); "
                                  "truncated or not a ROS bag?") from None
+
+    def _auto_time_source(self) -> str:
+        """``header`` when every used topic has non-zero header stamps on one clock (their offsets
+        to the recording time agree within 1 s, judged on each topic's first message), else ``bag``."""
+        wanted = [t for t in (self.radar_topic, self.odom_topic, self.imu_topic) if t]
+        offsets: dict[str, float] = {}
+        try:
+            with self._reader() as r:
+                for c in r.connections:
+                    if c.topic in wanted and c.topic not in offsets:
+                        for _, t_ns, raw in r.messages(connections=[c]):
+                            stamp = _stamp_s(r.deserialize(raw, c.msgtype).header.stamp)
+                            offsets[c.topic] = stamp - t_ns * 1e-9 if stamp > 0 else math.nan
+                            break
+        except Exception as exc:  # rosbags' reader/deserialiser errors have no common base
+            raise LogFormatError(self.path, f"cannot read bag ({type(exc).__name__}: {exc})") from None
+        vals = np.array(list(offsets.values()))
+        if vals.size and np.all(np.isfinite(vals)) and np.ptp(vals) < 1.0:
+            return "header"
+        return "bag"
 
     def _pick(self, given, msgtype: str, from_cal: str | None, what: str, *, required: bool, listing: str):
         if given is False:
@@ -365,6 +402,8 @@ class RosbagLog:
         grav = _GravityTracker(self.imu_gravity_tau_s)
 
         def frame(t: float, points: np.ndarray | None) -> Frame:
+            nonlocal last_frame_t
+            last_frame_t = t
             f = Frame(
                 index=k, t=t, points=points,
                 odometry=OdometrySamples(np.array(odo_t), np.array(odo_v), np.array(odo_w)),
@@ -374,7 +413,18 @@ class RosbagLog:
                 buf.clear()
             return f
 
+        last: dict[str, float] = {}
+        n_fixed = 0
+        prev_odom_t: float | None = None
+        last_frame_t: float | None = None
         for topic, t, msg in self._messages():
+            # each stream must increase strictly (recorders stamp bursts with one time): a repeated
+            # or earlier time becomes 1 us after the previous message of that topic
+            prev = last.get(topic)
+            if prev is not None and not t > prev:
+                t = prev + max(1e-6, _eps(prev))
+                n_fixed += 1
+            last[topic] = t
             if topic == self.imu_topic:
                 om = msg.angular_velocity
                 omega = np.array([om.x, om.y, om.z], dtype=float)
@@ -386,7 +436,18 @@ class RosbagLog:
                     imu_w.append(float(omega @ up))
                 imu_t.append(t)
             elif topic == self.odom_topic:
-                odo_t.append(t)
+                # "backward": the twist is the mean over the interval since the previous message
+                # (diff-drive controllers differentiate the wheel positions), so in the back-end's
+                # forward-hold convention it starts at the previous message's time -- or just
+                # after the last frame when that came in between
+                t_start = t
+                if self.odom_twist_hold == "backward" and prev_odom_t is not None:
+                    t_start = (max(prev_odom_t, last_frame_t + _eps(last_frame_t)) if last_frame_t is not None
+                               else prev_odom_t)
+                    if odo_t and not t_start > odo_t[-1]:
+                        t_start = t
+                prev_odom_t = t
+                odo_t.append(t_start)
                 odo_v.append(float(msg.twist.twist.linear.x))
                 odo_w.append(float(msg.twist.twist.angular.z))
                 if self.radar_topic is None:
@@ -395,6 +456,9 @@ class RosbagLog:
             elif topic == self.radar_topic:
                 yield frame(t, self._points(msg, k))
                 k += 1
+        if n_fixed:
+            log.warning("%s: %d messages had a time not after the previous one on their topic; "
+                        "moved to 1 us after it (file order kept)", self.path, n_fixed)
 
     def odometry_poses(self) -> Trajectory2D:
         """The pose field of the odometry messages (x, y, yaw of the child frame in the odometry
