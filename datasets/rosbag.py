@@ -424,6 +424,10 @@ class RosbagLog:
             if prev is not None and not t > prev:
                 t = prev + max(1e-6, _eps(prev))
                 n_fixed += 1
+            if topic != self.radar_topic and last_frame_t is not None and not t > last_frame_t:
+                # a sample stamped with the frame before it belongs to the next frame's interval
+                t = last_frame_t + _eps(last_frame_t)
+                n_fixed += 1
             last[topic] = t
             if topic == self.imu_topic:
                 om = msg.angular_velocity
