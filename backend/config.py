@@ -49,6 +49,10 @@ class OracleConfig(_Section):
     #: ego-velocity noise (m/s, 1-sigma per axis)
     velocity_sigma_mps: float = 0.02
     include_ghosts: bool = True
+    #: one detection per cell of range resolution x this azimuth width (deg)
+    azimuth_cell_deg: float = 4.0
+    #: at most this many detections per mode and frame (the strongest), like a CFAR list
+    max_points_per_mode: int = 100
     seed: int = 0
 
 
@@ -97,8 +101,6 @@ class RegistrationConfig(_Section):
     max_sigma_rad: float = 0.3
     min_sigma_m: float = 0.005
     min_sigma_rad: float = 0.0005
-    #: the local map keeps the last N keyframes' scans
-    map_keyframes: int = 30
 
 
 class GraphConfig(_Section):
@@ -126,13 +128,19 @@ class LoopClosureConfig(_Section):
     descriptor_max_range_m: float = 12.0
     descriptor_max_distance: float = 0.25
     submap_keyframes: int = 3
-    #: verification
+    #: verification: kiss-icp registration of the two submaps, coarse then fine
+    coarse_distance_m: float = 2.0
+    fine_distance_m: float = 0.5
     min_fitness: float = 0.6
     min_inliers: int = 40
     inlier_distance_m: float = 0.25
     max_sigma_m: float = 0.3
     #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
     min_keyframe_gap: int = 10
+    #: after an accepted closure, skip the search for this many keyframes (bounds the cost)
+    cooldown_keyframes: int = 3
+    #: refresh the full estimate used for candidate gating every N keyframes
+    refresh_keyframes: int = 10
 
 
 class MapConfig(_Section):

@@ -140,6 +140,13 @@ class KeyframeGraph:
         key = X(k)
         return xyyaw(est.atPose2(key) if est.exists(key) else self.initial.atPose2(key))
 
+    def latest(self, k: int) -> np.ndarray:
+        """iSAM2 estimate of one pose (cheap: no full-estimate back-substitution)."""
+        key = X(k)
+        if self.isam.size() and self.isam.valueExists(key):
+            return xyyaw(self.isam.calculateEstimatePose2(key))
+        return xyyaw(self.initial.atPose2(key))
+
     def poses(self) -> np.ndarray:
         """(K, 3) current estimate of every keyframe, in keyframe order."""
         return np.array([self.pose(k) for k in range(len(self))]).reshape(-1, 3)

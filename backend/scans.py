@@ -1,0 +1,176 @@
+"""Where a frame's stationary scan comes from: the DSP front-end, the log's points, or the
+simulator's labelled scatterers (the ``oracle`` ablation).
+
+Every source returns a :class:`FrameScan`: POINT_DTYPE points in the radar frame (all points,
+``stationary`` marking those consistent with the static world) and the radar's ego-velocity.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from radarslam.backend.config import FrontendSection
+from radarslam.errors import RadarSlamError
+from radarslam.types import LABEL_GHOST, LABEL_MOVER, LABEL_OBJECT, LABEL_STATIC, Frame, empty_points
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameScan:
+    points: np.ndarray  # POINT_DTYPE, radar frame
+    ego_velocity: np.ndarray | None = None  # (2,) m/s, radar frame
+    ego_velocity_cov: np.ndarray | None = None  # (2, 2)
+
+
+def resolve_source(source: str, log_obj) -> str:
+    """``auto`` -> ``cubes`` when the log holds cubes (has a radar config and was opened with
+    them), else ``points``."""
+    if source != "auto":
+        return source
+    has_cubes = bool(getattr(log_obj, "with_cubes", getattr(log_obj, "has_cubes", False)))
+    return "cubes" if has_cubes else "points"
+
+
+class OracleScans:
+    """Scans from the simulator's scatterers: one detection per resolution cell (the strongest),
+    range and azimuth noise of the radar's resolution, movers marked non-stationary,
+    ego-velocity from the true motion plus noise. An ablation without DSP."""
+
+    def __init__(self, config: FrontendSection, radar_config, radar_mount):
+        self.cfg = config.oracle
+        self.radar_config = radar_config
+        self.mount = np.asarray(radar_mount, dtype=float)
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self._prev: tuple[float, np.ndarray] | None = None
+
+    def _mode(self, name: str):
+        return getattr(self.radar_config, name, None) if self.radar_config is not None else None
+
+    def __call__(self, frame: Frame) -> FrameScan:
+        sc = frame.scatterers
+        if sc is None:
+            raise RadarSlamError(f"frame {frame.index}: the oracle front-end needs simulator scatterers (log has none)")
+        keep_labels = [LABEL_STATIC, LABEL_OBJECT, LABEL_MOVER] + ([LABEL_GHOST] if self.cfg.include_ghosts else [])
+        parts = []
+        for mode in np.unique(sc["mode"]):
+            s = sc[(sc["mode"] == mode) & np.isin(sc["label"], keep_labels)]
+            mc = self._mode(str(mode))
+            res_m = mc.range_resolution_m if mc is not None else 0.1
+            if mc is not None:
+                s = s[(s["range"] <= mc.max_range_m) & (np.abs(np.degrees(s["azimuth"])) <= mc.fov_deg)]
+            if s.size == 0:
+                continue
+            # one detection per (range, azimuth) resolution cell: the strongest scatterer
+            cell = np.floor(s["range"] / res_m).astype(np.int64) * 100000 + np.floor(
+                np.degrees(s["azimuth"]) / self.cfg.azimuth_cell_deg
+            ).astype(np.int64)
+            order = np.lexsort((-s["amplitude"], cell))
+            _, first = np.unique(cell[order], return_index=True)
+            s = s[order[first]]
+            if s.size > self.cfg.max_points_per_mode:
+                s = s[np.argsort(-s["amplitude"])[: self.cfg.max_points_per_mode]]
+            r = s["range"] + self.rng.normal(0.0, self.cfg.range_sigma_res * res_m, s.size)
+            a = s["azimuth"] + self.rng.normal(0.0, math.radians(self.cfg.azimuth_sigma_deg), s.size)
+            pts = empty_points(s.size)
+            pts["x"], pts["y"] = r * np.cos(a), r * np.sin(a)
+            pts["range"], pts["azimuth"] = r, a
+            pts["radial_velocity"] = s["radial_velocity"]
+            pts["mode"] = str(mode)
+            pts["stationary"] = s["label"] != LABEL_MOVER
+            parts.append(pts)
+        points = np.concatenate(parts) if parts else empty_points(0)
+        v, cov = self._ego_velocity(frame)
+        return FrameScan(points, v, cov)
+
+    def _ego_velocity(self, frame: Frame):
+        T = frame.T_world_robot_true
+        if T is None:
+            return None, None
+        T = np.asarray(T, dtype=float)
+        prev, self._prev = self._prev, (float(frame.t), T)
+        if prev is None or frame.t <= prev[0]:
+            return None, None
+        dt = frame.t - prev[0]
+        dyaw = math.atan2(math.sin(T[2] - prev[1][2]), math.cos(T[2] - prev[1][2]))
+        mid = prev[1][2] + 0.5 * dyaw
+        c, s = math.cos(mid), math.sin(mid)
+        d = (T[:2] - prev[1][:2]) / dt
+        v_robot = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+        w = dyaw / dt
+        lx, ly, myaw = self.mount
+        v_lever = v_robot + w * np.array([-ly, lx])
+        cm, sm = math.cos(myaw), math.sin(myaw)
+        v_radar = np.array([cm * v_lever[0] + sm * v_lever[1], -sm * v_lever[0] + cm * v_lever[1]])
+        sig = self.cfg.velocity_sigma_mps
+        return v_radar + self.rng.normal(0.0, sig, 2), np.eye(2) * sig**2
+
+
+class FrontendScans:
+    """The DSP front-end on the frame's cubes."""
+
+    def __init__(self, config: FrontendSection, radar_config):
+        from radarslam.frontend import DualModeFrontend  # imported here: heavy, and optional
+
+        self.fe = DualModeFrontend(radar_config, config.dsp)
+        self._hint: np.ndarray | None = None
+
+    def set_hint(self, v_radar: np.ndarray | None) -> None:
+        self._hint = v_radar
+
+    def __call__(self, frame: Frame) -> FrameScan:
+        if frame.cubes is None:
+            raise RadarSlamError(f"frame {frame.index}: frontend.source 'cubes' but the frame has no cubes")
+        scan = self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint)
+        return FrameScan(scan.points, scan.ego_velocity, getattr(scan, "ego_velocity_cov", None))
+
+
+class PointScans:
+    """The log's own point scans (real radars, lasers); ego-velocity by the front-end's
+    estimator when the points carry Doppler. 3D points are cut to a height band."""
+
+    def __init__(self, config: FrontendSection):
+        self.cfg = config
+        try:
+            from radarslam.frontend import estimate_ego_velocity  # type: ignore[attr-defined]
+        except ImportError:
+            estimate_ego_velocity = None
+        self._estimate = estimate_ego_velocity
+
+    def __call__(self, frame: Frame) -> FrameScan:
+        pts = frame.points
+        if pts is None:
+            raise RadarSlamError(f"frame {frame.index}: the frame holds neither points nor cubes")
+        pts = pts[np.isfinite(pts["x"]) & np.isfinite(pts["y"])]
+        v = cov = None
+        has_doppler = pts.size > 0 and np.any(np.isfinite(pts["radial_velocity"]))
+        if has_doppler and self._estimate is not None:
+            res = self._estimate(pts)
+            # the estimator returns (velocity, cov, inlier mask) or an object with those fields
+            if res is not None:
+                if isinstance(res, tuple):
+                    v, cov, inl = (list(res) + [None, None, None])[:3]
+                else:
+                    v, cov, inl = getattr(res, "velocity", None), getattr(res, "cov", None), getattr(res, "inliers", None)
+                if inl is not None and v is not None:
+                    pts = pts.copy()
+                    pts["stationary"] = np.asarray(inl, bool)
+        band = (pts["z"] >= self.cfg.z_min_m) & (pts["z"] <= self.cfg.z_max_m)
+        pts = pts[band]
+        if v is not None:
+            v = np.asarray(v, float).reshape(-1)[:2]
+            cov = np.asarray(cov, float)[:2, :2] if cov is not None else np.eye(2) * 0.05**2
+        return FrameScan(pts, v, cov)
+
+
+def make_scan_source(config: FrontendSection, log_obj):
+    source = resolve_source(config.source, log_obj)
+    if source == "oracle":
+        return source, OracleScans(config, log_obj.radar_config, log_obj.radar_mount)
+    if source == "cubes":
+        return source, FrontendScans(config, log_obj.radar_config)
+    return source, PointScans(config)
