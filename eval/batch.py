@@ -51,15 +51,19 @@ def _item_name(item: str, taken: set[str]) -> str:
     return name
 
 
-def run_pipeline(log_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None) -> Path:
+def run_pipeline(log_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None, max_frames: int | None = None) -> Path:
     """Run the SLAM pipeline on one log into ``out_dir`` (the backend's runner, the same code as
-    ``radarslam run``)."""
+    ``radarslam run``), without evaluating (the caller does).
+
+    Raises:
+        ImportError: the back-end's runner is not available.
+    """
     from radarslam.datasets import open_log
 
     open_log(log_path)  # fail fast with the reader's own error (names the file) before any work
     from radarslam.backend.runner import run_log  # a later layer; ImportError says it is absent
 
-    run_log(log_path, out_dir, config=config_path)
+    run_log(log_path, out_dir, config=config_path, max_frames=max_frames)
     return Path(out_dir)
 
 

@@ -43,7 +43,9 @@ def evaluate_run(
     Raises:
         RunFolderError: the folder or ``slam.tum`` is missing (named).
         LogFormatError: a malformed file (file and line named).
-        TrajectoryMatchError: an estimate shares too few timestamps with the ground truth.
+
+    A method whose timestamps match too few ground-truth poses gets ``{"error": ...}`` (saying how
+    many matched) instead of metrics, and the message goes into ``notes``.
     """
     run = eio.load_run(run_dir)
     tcfg = trajectory_config or et.TrajectoryEvalConfig(max_diff_s=max_diff_s)
@@ -70,7 +72,14 @@ def evaluate_run(
         gt.name = "ground truth"
         for method, traj in run.trajectories.items():
             traj.name = method
-            res = et.evaluate_trajectory(gt, traj, tcfg)
+            try:
+                res = et.evaluate_trajectory(gt, traj, tcfg)
+            except et.TrajectoryMatchError as exc:
+                # one method's timestamps not matching must not hide the others' results
+                out["methods"][method] = {"error": str(exc)}
+                notes.append(str(exc))
+                logger.warning("%s: %s", run.path, exc)
+                continue
             res["errors_over_time"] = _errors_over_time(gt, traj, tcfg)
             out["methods"][method] = res
     if run.floorplan is None:

@@ -171,3 +171,14 @@ def test_comparison_table_and_report(tmp_path):
         png = tmp_path / "rep" / "figures" / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"figures/{name}" in body
+
+
+def test_a_method_with_too_few_matching_stamps_is_reported_not_fatal(tmp_path):
+    run = make_run(tmp_path / "run", n=120)
+    lines = [ln for ln in (run / "kiss_icp.tum").read_text().splitlines() if not ln.startswith("#")]
+    shifted = [" ".join([repr(float(ln.split()[0]) + 1000.0)] + ln.split()[1:]) for ln in lines]
+    (run / "kiss_icp.tum").write_text("\n".join(lines[:2] + shifted[2:]) + "\n")
+    met = evaluate_run(run)
+    assert "only 2 of 120 poses matched" in met["methods"]["kiss_icp"]["error"]
+    assert any("only 2 of 120" in n for n in met["notes"])
+    assert met["methods"]["slam"]["ate_se2"]["rmse"] < 0.1

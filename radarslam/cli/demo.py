@@ -1,0 +1,51 @@
+"""``radarslam demo [-o OUT]``: the built-in corridor through the whole chain, then the comparison.
+
+Simulate (lazily) -> ``radarslam run``'s pipeline -> evaluation -> comparison table -> report.md.
+Nothing is faked: a stage that is not available stops the demo with a message saying so.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from radarslam.cli._common import app, one_line_errors, setup_logging
+
+
+@app.command()
+@one_line_errors
+def demo(
+    output: Path = typer.Option(Path("demo_out"), "-o", "--output", help="run folder (trajectories, map, metrics.json, report.md)"),
+    scenario: str = typer.Option("corridor", "--scenario", help="built-in scenario name or a scenario .yaml"),
+    frames: Optional[int] = typer.Option(None, "--frames", help="only the first N frames (a quicker look)"),
+    movers: int = typer.Option(10, "--movers", help="score the front-end's mover removal on N frames (0: skip)"),
+    verbose: bool = typer.Option(False, "-v", "--verbose"),
+) -> None:
+    """Run the built-in corridor end to end and print the method comparison
+    (wheel odometry, EKF, radar-only kiss-icp, full SLAM)."""
+    setup_logging(verbose)
+    import logging
+
+    from radarslam.datasets import open_log
+    from radarslam.datasets.scenario import builtin_scenario
+    from radarslam.eval import evaluate_run, print_comparison_table, write_report
+    from radarslam.eval.batch import run_pipeline
+
+    log = logging.getLogger("radarslam.demo")
+    src = Path(scenario) if scenario.endswith((".yaml", ".yml")) else builtin_scenario(scenario)
+    lg = open_log(src)
+    log.info("scenario %s: %d frames%s", src.name, len(lg), f" (demo uses the first {frames})" if frames else "")
+    try:
+        run_pipeline(src, output, max_frames=frames)
+    except ImportError as exc:
+        typer.echo(f"radarslam demo: the SLAM pipeline is not available ({exc}); stopped after opening the log, nothing evaluated", err=True)
+        raise typer.Exit(code=1) from None
+    met = evaluate_run(output, mover_frames=movers)
+    print_comparison_table(met, title=f"radarslam demo: {src.stem}")
+    mv = met.get("movers")
+    if mv:
+        typer.echo(f"front-end mover removal over {mv['frames']} frames: precision {mv['precision']}, recall {mv['recall']}")
+    report = write_report([output], output, title=f"radarslam demo: {src.stem}")
+    typer.echo(f"wrote {report}")
