@@ -181,31 +181,36 @@ def kitti_drift(ref, est, fractions: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.
     metric meaningful on a 30 m corridor. Segments are picked on the reference with evo's path
     filter; each error is divided by the segment's own reference length.
     """
-    from evo.core import filters, lie_algebra, metrics
+    from evo.core import filters, metrics
+    from scipy.spatial.transform import Rotation
 
     total = path_length_m(ref)
     if total <= 0:
         return None
-    ref_poses, est_poses = ref.poses_se3, est.poses_se3
+    ref_poses, est_poses = np.asarray(ref.poses_se3), np.asarray(est.poses_se3)
     dists = ref.distances
-    t_pct: list[float] = []
-    r_deg100: list[float] = []
+    t_pct: list[np.ndarray] = []
+    r_deg100: list[np.ndarray] = []
     lengths = []
     for f in fractions:
         length = f * total
         try:
-            pairs = metrics.id_pairs_from_delta(ref_poses, length, metrics.Unit.meters, rel_tol, all_pairs=True)
+            pairs = metrics.id_pairs_from_delta(list(ref_poses), length, metrics.Unit.meters, rel_tol, all_pairs=True)
         except filters.FilterException:
             continue
         lengths.append(length)
-        for i, j in pairs:
-            seg = float(dists[j] - dists[i])
-            if seg <= 0:
-                continue
-            E = metrics.RPE.rpe_base(ref_poses[i], ref_poses[j], est_poses[i], est_poses[j])
-            t_pct.append(100.0 * float(np.linalg.norm(E[:3, 3])) / seg)
-            r_deg100.append(100.0 * abs(float(lie_algebra.so3_log_angle(E[:3, :3], True))) / seg)
-    if not t_pct:
+        i, j = np.asarray(pairs, int).T
+        seg = dists[j] - dists[i]
+        ok = seg > 0
+        i, j, seg = i[ok], j[ok], seg[ok]
+        # evo's RPE error pose E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j), batched (thousands of segments)
+        inv = np.linalg.inv
+        E = inv(inv(ref_poses[i]) @ ref_poses[j]) @ (inv(est_poses[i]) @ est_poses[j])
+        t_pct.append(100.0 * np.linalg.norm(E[:, :3, 3], axis=1) / seg)
+        r_deg100.append(100.0 * np.degrees(Rotation.from_matrix(E[:, :3, :3]).magnitude()) / seg)
+    t_pct = np.concatenate(t_pct) if t_pct else np.zeros(0)
+    r_deg100 = np.concatenate(r_deg100) if r_deg100 else np.zeros(0)
+    if t_pct.size == 0:
         return None
     return {
         "translation_pct": float(np.mean(t_pct)),

@@ -171,3 +171,23 @@ def test_real_turtlebot_odometry_matches_evo(tmp_path):
     _assert_stats_equal(et.rpe(r, e, 1.0, "m"), res.stats)
     res = evo_rpe(*pair(), metrics.PoseRelation.translation_part, delta=1, delta_unit=metrics.Unit.frames, all_pairs=True, pairs_from_reference=True)
     _assert_stats_equal(et.rpe(r, e, 1, "frames"), res.stats)
+
+
+def test_kitti_drift_equals_evo_rpe_per_segment_over_segment_length():
+    """Drift is evo's RPE over all reference segments of one length, each divided by its length."""
+    from evo.core.filters import filter_pairs_by_path
+
+    gt = _corridor_loop()
+    est = _perturb(gt)
+    r, e = et.associate(gt, est)
+    length = 0.2 * r.path_length
+    ours = et.kitti_drift(r, e, fractions=(0.2,))
+    m_t = metrics.RPE(metrics.PoseRelation.translation_part, length, metrics.Unit.meters, 0.1, all_pairs=True, pairs_from_reference=True)
+    m_t.process_data((r, e))
+    m_r = metrics.RPE(metrics.PoseRelation.rotation_angle_deg, length, metrics.Unit.meters, 0.1, all_pairs=True, pairs_from_reference=True)
+    m_r.process_data((r, e))
+    i, j = np.asarray(filter_pairs_by_path(r.poses_se3, length, 0.1 * length, all_pairs=True)).T
+    seg = r.distances[j] - r.distances[i]
+    assert ours["n_segments"] == len(seg) == len(m_t.error)
+    assert ours["translation_pct"] == pytest.approx(np.mean(100 * m_t.error / seg), rel=1e-9)
+    assert ours["rotation_deg_per_100m"] == pytest.approx(np.mean(100 * m_r.error / seg), rel=1e-9)
