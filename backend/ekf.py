@@ -190,6 +190,9 @@ class OdometryEKF:
         kf.P = P
         self._kf = kf
         self._kf_block = ExtendedKalmanFilter(dim_x=_NA, dim_z=2)  # update algebra of the Schmidt mode
+        self._F = np.eye(DIM_X)
+        self._Q_cache: dict[float, np.ndarray] = {}
+        self._I_block = np.eye(_NA)
         self._t: float | None = None if start_time_s is None else float(start_time_s)
         self._last_t = {"odometry": -math.inf, "imu": -math.inf, "radar": -math.inf}
         self._stats = EkfStats()
@@ -314,7 +317,7 @@ class OdometryEKF:
         yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
         cm, sm = math.cos(yaw_mid), math.sin(yaw_mid)
         v = x[IV]
-        F = np.eye(DIM_X)
+        F = self._F  # identity except the pose rows, all of which are rewritten here
         F[IX, IYAW] = -v * dt * sm
         F[IX, IV] = dt * cm
         F[IX, IW] = -0.5 * v * dt * dt * sm
@@ -323,7 +326,12 @@ class OdometryEKF:
         F[IY, IW] = 0.5 * v * dt * dt * cm
         F[IYAW, IW] = dt
         kf.F = F
-        kf.Q = np.diag(self._q_density * dt)
+        Q = self._Q_cache.get(dt)
+        if Q is None:
+            Q = np.diag(self._q_density * dt)
+            if len(self._Q_cache) < 64:  # frame and sample periods repeat; cache a few
+                self._Q_cache[dt] = Q
+        kf.Q = Q
         kf.dt_s = dt
         kf.predict()
         kf.P = 0.5 * (kf.P + kf.P.T)
@@ -362,7 +370,7 @@ class OdometryEKF:
             kb.x = kf.x[_IA].copy()
             kb.P = P[_IA, _IA].copy()
             kb.update(z, HJacobian=lambda _x: Ha, Hx=lambda _x: hx, R=R, residual=np.subtract)
-            A_T = (np.eye(_NA) - kb.K @ Ha).T
+            A_T = (self._I_block - kb.K @ Ha).T
             kf.x[_IA] = kb.x
             P[_IA, _IA] = kb.P
             for ip in (slice(0, 3), ICLONE):
@@ -492,6 +500,8 @@ class EkfRun:
     stats: dict[str, int]
     scale: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) scale estimate per frame
     yaw_rate_bias_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
+    scale_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) 1-sigma
+    yaw_rate_bias_sigma_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
 
 
 def run_ekf(
@@ -523,7 +533,7 @@ def run_ekf(
 
     ekf: OdometryEKF | None = None
     vel_iter = iter(ego_velocities) if ego_velocities is not None else None
-    ts, poses, covs, scales, biases = [], [], [], [], []
+    ts, poses, covs, calib = [], [], [], []
     for frame in tqdm(log_frames, desc="EKF", unit="frame", disable=not progress):
         if ekf is None:
             # the start pose holds at the first frame or the first sample before it
@@ -544,13 +554,15 @@ def run_ekf(
         ts.append(float(frame.t))
         poses.append(ekf.pose)
         covs.append(ekf.pose_cov)
-        scales.append(ekf.scale)
-        biases.append(ekf.yaw_rate_bias_radps)
+        P = ekf._kf.P
+        calib.append((ekf.scale, ekf.yaw_rate_bias_radps, math.sqrt(P[ISCALE, ISCALE]), math.sqrt(P[IBIAS, IBIAS])))
     poses_a = np.array(poses).reshape(-1, 3)
     traj = Trajectory2D(np.array(ts), poses_a[:, 0], poses_a[:, 1], poses_a[:, 2])
     covs_a = np.array(covs).reshape(-1, 3, 3)
     stats = ekf.stats if ekf is not None else EkfStats().as_dict()
     if history is not None:
         history.trajectory, history.covariances, history.stats = traj, covs_a, stats
-        history.scale, history.yaw_rate_bias_radps = np.array(scales), np.array(biases)
+        c = np.array(calib).reshape(-1, 4)
+        history.scale, history.yaw_rate_bias_radps = c[:, 0], c[:, 1]
+        history.scale_sigma, history.yaw_rate_bias_sigma_radps = c[:, 2], c[:, 3]
     return traj, covs_a, stats

@@ -1,0 +1,337 @@
+"""Odometry EKF benchmark (issue 4): wheel dead reckoning vs the EKF on the simulated logs.
+
+Figures, all measured in this run, trajectory metrics with evo's own tools (evo is the reference):
+
+- ATE: RMSE of positions after SE(2) alignment (evo's Umeyama on xy, no scale correction);
+- RPE 1 m: RMSE of the translation part of the relative pose over every pair 1 m of path apart
+  (``metrics.RPE(translation_part, delta=1, delta_unit=meters, all_pairs=True)``);
+- final-pose error (no alignment: every estimate starts at the true start pose);
+- the wheel scale factor after 30 s, the yaw-rate bias estimate and its 1-sigma;
+- the fraction of frames whose pose NEES lies inside the two-sided 95 % chi-square bounds;
+- EKF cost per radar frame as a ratio to the bare range-Doppler FFT of one frame's cubes and to
+  the full front-end (``DualModeFrontend.process``) on the same machine.
+
+Radar ego-velocity: the true velocity of the radar frame (simulator twist through the mount) plus
+white noise of the front-end's level (0.03 m/s per axis) unless a row says "front-end".
+
+``python bench/bench_ekf.py [--quick]`` prints the rows.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+from radarslam.backend.ekf import EkfConfig, EkfRun, OdometryEKF, run_ekf
+from radarslam.backend.odometry import integrate_wheel_odometry, wrap_angle
+from radarslam.types import Frame, OdometrySamples, Trajectory2D
+
+REPO = Path(__file__).resolve().parent.parent
+SCENARIOS = REPO / "scenarios"
+RADAR_SIGMA_MPS = 0.03
+TRUE_SCALE = 0.02
+TRUE_BIAS_DEGPS = 0.1
+
+
+# ---- inputs from the simulator -------------------------------------------------------------------
+def open_sim(name: str, seed: int | None = None, **update):
+    """The simulator of ``scenarios/<name>.yaml`` (no cubes), optionally another seed or fields."""
+    from radarslam.datasets.scenario import load_scenario
+    from radarslam.datasets.simulator import Simulator
+
+    sc = load_scenario(SCENARIOS / f"{name}.yaml")
+    if seed is not None:
+        update["seed"] = seed
+    if update:
+        sc = sc.model_copy(update=update)  # typed values only (the scenario is frozen)
+    return Simulator(sc, with_cubes=False)
+
+
+def light_frames(sim, n: int | None = None) -> list[Frame]:
+    """Frames with odometry / gyro only (no scatterers: the EKF needs none)."""
+    n = len(sim) if n is None else min(n, len(sim))
+    return [
+        Frame(index=i, t=float(sim.frame_times_s[i]), odometry=sim.odometry(i), imu=sim.imu(i))
+        for i in range(n)
+    ]
+
+
+def radar_velocity_truth(sim, times: np.ndarray) -> np.ndarray:
+    """(N, 2) true velocity of the radar frame in the radar frame: R_mount^T (v_robot + w x l)."""
+    v, w = sim.motion.twist(np.asarray(times, float))
+    lx, ly, myaw = sim.radar_mount
+    c, s = math.cos(myaw), math.sin(myaw)
+    vr = np.column_stack([v - w * ly, w * lx])
+    return vr @ np.array([[c, s], [-s, c]]).T
+
+
+def noisy_ego(sim, times, seed: int, sigma=RADAR_SIGMA_MPS):
+    rng = np.random.default_rng(seed)
+    vr = radar_velocity_truth(sim, times) + rng.normal(0.0, sigma, (len(times), 2))
+    cov = np.eye(2) * sigma**2
+    return [(v, cov) for v in vr]
+
+
+def all_odometry(frames) -> OdometrySamples:
+    ts = [f.odometry for f in frames if len(f.odometry)]
+    if not ts:
+        return OdometrySamples()
+    return OdometrySamples(*(np.concatenate([getattr(o, k) for o in ts]) for k in ("t", "v_mps", "w_radps")))
+
+
+def truth_of(sim, n: int) -> Trajectory2D:
+    gt = sim.ground_truth
+    return Trajectory2D(gt.t[:n], gt.x[:n], gt.y[:n], gt.yaw[:n])
+
+
+# ---- metrics (evo) -------------------------------------------------------------------------------
+def to_evo(traj: Trajectory2D):
+    from evo.core.trajectory import PoseTrajectory3D
+
+    z = np.zeros_like(traj.x)
+    q = np.column_stack([np.cos(traj.yaw / 2), z, z, np.sin(traj.yaw / 2)])
+    return PoseTrajectory3D(positions_xyz=np.column_stack([traj.x, traj.y, z]), orientations_quat_wxyz=q, timestamps=traj.t)
+
+
+def evo_metrics(truth: Trajectory2D, est: Trajectory2D) -> dict[str, float]:
+    """ATE (SE(2)-aligned RMSE), RPE over 1 m, final position / heading error."""
+    import copy
+
+    from evo.core import geometry, metrics, sync
+
+    ref, e = sync.associate_trajectories(to_evo(truth), to_evo(est), max_diff=1e-3)
+    aligned = copy.deepcopy(e)
+    # SE(2): evo's Umeyama (correct_scale=False) on the xy positions; in 3D a straight corridor
+    # is rank-deficient, in the plane one direction suffices
+    r2, t2, _ = geometry.umeyama_alignment(e.positions_xyz[:, :2].T, ref.positions_xyz[:, :2].T, False)
+    T = np.eye(4)
+    T[:2, :2], T[:2, 3] = r2, t2
+    aligned.transform(T)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, aligned))
+    rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=1.0, delta_unit=metrics.Unit.meters, all_pairs=True)
+    rpe.process_data((ref, e))
+    return {
+        "ate_m": float(ape.get_statistic(metrics.StatisticsType.rmse)),
+        "rpe_1m_m": float(rpe.get_statistic(metrics.StatisticsType.rmse)),
+        "final_m": float(np.hypot(est.x[-1] - truth.x[-1], est.y[-1] - truth.y[-1])),
+        "final_deg": float(abs(wrap_angle(est.yaw[-1] - truth.yaw[-1])) * 180 / math.pi),
+    }
+
+
+def nees_inside(run: EkfRun, truth: Trajectory2D) -> float:
+    e = np.column_stack([run.trajectory.x - truth.x, run.trajectory.y - truth.y, wrap_angle(run.trajectory.yaw - truth.yaw)])
+    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(run.covariances), e)[1:]
+    lo, hi = chi2.ppf([0.025, 0.975], df=3)
+    return float(np.mean((nees >= lo) & (nees <= hi)))
+
+
+def run_case(sim, frames, ego, config: EkfConfig | None = None) -> EkfRun:
+    hist = EkfRun(Trajectory2D(*(np.zeros(0),) * 4), np.zeros((0, 3, 3)), {})
+    g = sim.ground_truth
+    run_ekf(frames, ego, config=config, radar_mount=sim.radar_mount, start_pose=(g.x[0], g.y[0], g.yaw[0]),
+            source=str(sim.path), history=hist)
+    return hist
+
+
+# ---- cost ----------------------------------------------------------------------------------------
+def _best_of(fn, repeat: int) -> float:
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def cost_rows(frames, ego, mount, quick: bool) -> list[dict]:
+    """EKF cost per radar frame vs the bare 2D FFT of that frame's cubes and the front-end."""
+    import scipy.fft
+
+    from radarslam.radar import RadarConfig
+
+    n = min(len(frames), 300 if quick else 1000)
+
+    def ekf_pass():
+        ekf = OdometryEKF(EkfConfig(), mount, start_time_s=0.0)
+        for f, ev in zip(frames[:n], ego):
+            ekf.process_frame_inputs(f.odometry, f.imu, f.t)
+            ekf.update_radar_velocity(f.t, *ev)
+
+    t_ekf = _best_of(ekf_pass, 3) / n
+    cfg = RadarConfig.default()
+    rng = np.random.default_rng(0)
+    cubes = {
+        name: (rng.normal(size=m.cube_shape) + 1j * rng.normal(size=m.cube_shape)).astype(np.complex64)
+        for name, m in cfg.modes.items()
+    }
+
+    def fft_pass():
+        for c in cubes.values():
+            scipy.fft.fft2(c, axes=(1, 2), workers=1)
+
+    t_fft = _best_of(fft_pass, 10)
+    rows = [
+        {"bench": "ekf", "figure": "EKF cost per radar frame (wheels 50 Hz + radar update)", "value": t_ekf * 1e3, "unit": "ms"},
+        {"bench": "ekf", "figure": "EKF cost / bare range-Doppler FFT of one frame", "value": t_ekf / t_fft, "unit": "ratio"},
+    ]
+    try:
+        from radarslam.frontend import DualModeFrontend
+
+        fe = DualModeFrontend(cfg)
+        t_fe = _best_of(lambda: fe.process(cubes), 2 if quick else 3)
+        rows.append({"bench": "ekf", "figure": "EKF cost / front-end (DualModeFrontend.process) of one frame", "value": t_ekf / t_fe, "unit": "ratio"})
+    except Exception as exc:  # noqa: BLE001 - the bench reports a missing peer as a row
+        rows.append({"bench": "ekf", "figure": "EKF cost / front-end", "value": f"n/a ({type(exc).__name__}: {exc})", "unit": ""})
+    return rows
+
+
+# ---- the benchmark -------------------------------------------------------------------------------
+def scenario_rows(name: str, quick: bool) -> list[dict]:
+    sim = open_sim(name)
+    n = 900 if quick else len(sim)
+    frames = light_frames(sim, n)
+    truth = truth_of(sim, n)
+    ego = noisy_ego(sim, truth.t, seed=1)
+    wheel = integrate_wheel_odometry(all_odometry(frames), (truth.x[0], truth.y[0], truth.yaw[0]), truth.t)
+    run = run_case(sim, frames, ego)
+    mw, me = evo_metrics(truth, wheel), evo_metrics(truth, run.trajectory)
+    full = run_case(sim, frames, ego, EkfConfig(correct_pose=True))
+    mf = evo_metrics(truth, full.trajectory)
+    after = truth.t >= 30.0
+    scale_err = np.abs(run.scale - TRUE_SCALE)
+    k30 = int(np.searchsorted(truth.t, 30.0))
+    B = f"ekf/{name}"
+    rows = [
+        {"bench": B, "figure": f"frames ({truth.t[-1]:.0f} s)", "value": float(n), "unit": ""},
+        {"bench": B, "figure": "RPE 1 m wheel odometry", "value": mw["rpe_1m_m"] * 1e3, "unit": "mm"},
+        {"bench": B, "figure": "RPE 1 m EKF", "value": me["rpe_1m_m"] * 1e3, "unit": "mm"},
+        {"bench": B, "figure": "RPE 1 m wheel / EKF (goal >= 3)", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
+        {"bench": B, "figure": "RPE 1 m EKF with full pose update (correct_pose=True)", "value": mf["rpe_1m_m"] * 1e3, "unit": "mm"},
+        {"bench": B, "figure": "ATE wheel odometry", "value": mw["ate_m"], "unit": "m"},
+        {"bench": B, "figure": "ATE EKF", "value": me["ate_m"], "unit": "m"},
+        {"bench": B, "figure": "ATE EKF full pose update", "value": mf["ate_m"], "unit": "m"},
+        {"bench": B, "figure": "final position error wheel", "value": mw["final_m"], "unit": "m"},
+        {"bench": B, "figure": "final position error EKF", "value": me["final_m"], "unit": "m"},
+        {"bench": B, "figure": "final heading error wheel", "value": mw["final_deg"], "unit": "deg"},
+        {"bench": B, "figure": "final heading error EKF", "value": me["final_deg"], "unit": "deg"},
+    ]
+    if after.any():
+        rows += [
+            {"bench": B, "figure": "scale error at 30 s (truth 2 %; goal < 0.3 %)", "value": scale_err[k30] * 100, "unit": "%"},
+            {"bench": B, "figure": "scale error, max after 30 s", "value": scale_err[after].max() * 100, "unit": "%"},
+        ]
+    rows += [
+        {"bench": B, "figure": "scale error at the end", "value": scale_err[-1] * 100, "unit": "%"},
+        {"bench": B, "figure": "yaw-rate bias estimate at the end (truth 0.1)", "value": run.yaw_rate_bias_radps[-1] * 180 / math.pi, "unit": "deg/s"},
+        {"bench": B, "figure": "yaw-rate bias 1-sigma at the end (prior 0.1)", "value": run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi, "unit": "deg/s"},
+        {"bench": B, "figure": "frames with pose NEES inside 95 % bounds (goal >= 90 %)", "value": nees_inside(run, truth) * 100, "unit": "%"},
+        {"bench": B, "figure": "radar updates rejected by the gate", "value": float(run.stats["radar_rejected"]), "unit": "frames"},
+    ]
+    if not quick:
+        # the same scenario over independent seeds: how typical the figures above are
+        ratios, nees_ok, s30 = [], [], []
+        for seed in range(1, 6):
+            s = open_sim(name, seed=seed)
+            fr = light_frames(s)
+            tr = truth_of(s, len(s))
+            ev = noisy_ego(s, tr.t, seed=100 + seed)
+            wh = integrate_wheel_odometry(all_odometry(fr), (tr.x[0], tr.y[0], tr.yaw[0]), tr.t)
+            r = run_case(s, fr, ev)
+            ratios.append(evo_metrics(tr, wh)["rpe_1m_m"] / evo_metrics(tr, r.trajectory)["rpe_1m_m"])
+            nees_ok.append(nees_inside(r, tr))
+            s30.append(abs(r.scale[int(np.searchsorted(tr.t, 30.0))] - TRUE_SCALE))
+        rows += [
+            {"bench": B, "figure": "5 seeds: RPE ratio wheel / EKF, min", "value": min(ratios), "unit": "ratio"},
+            {"bench": B, "figure": "5 seeds: RPE ratio wheel / EKF, mean", "value": float(np.mean(ratios)), "unit": "ratio"},
+            {"bench": B, "figure": "5 seeds: scale error at 30 s, max", "value": max(s30) * 100, "unit": "%"},
+            {"bench": B, "figure": "5 seeds: NEES inside 95 % bounds, min", "value": min(nees_ok) * 100, "unit": "%"},
+        ]
+    return rows
+
+
+def no_wheel_rows(quick: bool) -> list[dict]:
+    """Gyro + radar only: smoke_gyro as shipped, and the corridor with the wheels off and a gyro."""
+    from radarslam.datasets.scenario import ImuSpec
+
+    rows = []
+    cases = [("smoke_gyro", open_sim("smoke_gyro"))]
+    cases.append(("corridor, wheels off, gyro", open_sim(
+        "corridor", wheel_odometry=False, imu=ImuSpec(rate=100, yaw_rate_bias=0.05, yaw_rate_sigma=0.2))))
+    for label, sim in cases:
+        n = min(len(sim), 600) if quick else len(sim)
+        frames = light_frames(sim, n)
+        truth = truth_of(sim, n)
+        ego = noisy_ego(sim, truth.t, seed=2)
+        run = run_case(sim, frames, ego, EkfConfig(use_wheels=False))
+        m = evo_metrics(truth, run.trajectory)
+        B = "ekf/no-wheels"
+        rows += [
+            {"bench": B, "figure": f"{label}: ATE EKF (gyro + radar)", "value": m["ate_m"], "unit": "m"},
+            {"bench": B, "figure": f"{label}: final position error", "value": m["final_m"], "unit": "m"},
+            {"bench": B, "figure": f"{label}: NEES inside 95 % bounds", "value": nees_inside(run, truth) * 100, "unit": "%"},
+        ]
+    return rows
+
+
+def frontend_rows(quick: bool) -> list[dict]:
+    """The EKF fed by the real front-end's ego-velocity on a stretch of the corridor."""
+    from radarslam.datasets.scenario import load_scenario
+    from radarslam.datasets.simulator import Simulator
+    from radarslam.frontend import DualModeFrontend
+
+    n = 60 if quick else 200
+    sim = Simulator(load_scenario(SCENARIOS / "corridor.yaml"), with_cubes=True)
+    fe = DualModeFrontend(sim.radar_config)
+    frames, ego = [], []
+    for i in range(n):
+        f = sim.frame(i)
+        scan = fe.process(f.cubes)
+        frames.append(Frame(index=i, t=f.t, odometry=f.odometry, imu=f.imu))
+        ego.append(None if scan.ego_velocity is None else (scan.ego_velocity, scan.ego_velocity_cov))
+    truth = truth_of(sim, n)
+    got = np.array([e is not None for e in ego])
+    vr = radar_velocity_truth(sim, truth.t)
+    err = np.array([e[0] - v for e, v in zip(ego, vr) if e is not None]).reshape(-1, 2)
+    sig = np.array([np.sqrt(np.diag(e[1])) for e in ego if e is not None]).reshape(-1, 2)
+    run = run_case(sim, frames, ego)
+    wheel = integrate_wheel_odometry(all_odometry(frames), (truth.x[0], truth.y[0], truth.yaw[0]), truth.t)
+    mw, me = evo_metrics(truth, wheel), evo_metrics(truth, run.trajectory)
+    B = "ekf/front-end"
+    return [
+        {"bench": B, "figure": f"corridor frames 0..{n - 1}: ego-velocity returned", "value": float(got.mean() * 100), "unit": "%"},
+        {"bench": B, "figure": "front-end ego-velocity error RMS (v_x, v_y)", "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.1f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.1f}", "unit": "mm/s"},
+        {"bench": B, "figure": "front-end reported 1-sigma, median (v_x, v_y)", "value": f"{np.median(sig[:, 0]) * 1e3:.1f}, {np.median(sig[:, 1]) * 1e3:.1f}", "unit": "mm/s"},
+        {"bench": B, "figure": "radar updates accepted / rejected", "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}", "unit": "frames"},
+        {"bench": B, "figure": "final scale error", "value": abs(run.scale[-1] - TRUE_SCALE) * 100, "unit": "%"},
+        {"bench": B, "figure": "RPE 1 m wheel / EKF", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
+        {"bench": B, "figure": "final position error wheel / EKF", "value": f"{mw['final_m'] * 1e3:.1f} / {me['final_m'] * 1e3:.1f}", "unit": "mm"},
+    ]
+
+
+def run(quick: bool = False) -> list[dict]:
+    rows: list[dict] = []
+    for name in ("corridor", "loop"):
+        rows += scenario_rows(name, quick)
+    rows += no_wheel_rows(quick)
+    sim = open_sim("corridor")
+    frames = light_frames(sim, 300 if quick else 1000)
+    rows += cost_rows(frames, noisy_ego(sim, np.array([f.t for f in frames]), seed=3), sim.radar_mount, quick)
+    try:
+        rows += frontend_rows(quick)
+    except ImportError as exc:
+        rows.append({"bench": "ekf/front-end", "figure": "front-end row", "value": f"n/a ({exc})", "unit": ""})
+    return rows
+
+
+if __name__ == "__main__":
+    quick = "--quick" in sys.argv
+    for row in run(quick=quick):
+        v = row["value"]
+        v = f"{v:.4g}" if isinstance(v, float) else str(v)
+        print(f"{row['bench']:<16} {row['figure']:<66} {v:>14} {row['unit']}")
