@@ -61,7 +61,7 @@ def real(name):
 def test_intel_scans_clock_and_reference(caplog):
     path = real(CARMEN_INTEL)
     with caplog.at_level(logging.WARNING):
-        log = open_log(path, odometry="scan_poses")
+        log = open_log(path, odometry="scan_poses", max_yaw_rate_radps=math.inf)
     # the README: 910 scans, 499.5 m; the issue: 4 scans with a timestamp not after the one before
     assert len(log) == 910
     assert log.times_retimed == 4
@@ -76,6 +76,12 @@ def test_intel_scans_clock_and_reference(caplog):
     # error-free odometry: integrated with gtsam it reproduces the reference poses
     dr = integrate(gt[0], frames)
     assert np.abs(dr[:, :2] - gt[:, :2]).max() < 0.01
+    # the default keeps yaw rates a robot can follow, at the price of the sideways jitter
+    plain = list(open_log(path, odometry="scan_poses"))
+    w = np.concatenate([f.odometry.w_radps for f in plain])
+    assert np.percentile(np.abs(w), 99) <= 2.0 + 1e-9
+    err = np.hypot(*(integrate(gt[0], plain)[:, :2] - gt[:, :2]).T)
+    assert 0.0 < np.sqrt(np.mean(err**2)) < 1.0
 
 
 @pytest.mark.parametrize("name,beams", [(CARMEN_INTEL, 180), (CARMEN_FREIBURG_079, 360)])
@@ -195,7 +201,7 @@ def test_sideways_step_is_reproduced(tmp_path):
     """Corrected logs hold sideways steps no unicycle makes; the samples still reach each pose."""
     poses = [(0.0, 0.0, 0.0), (0.5, 0.2, 0.1), (0.4, 0.6, 2.0), (0.0, 0.0, -3.0)]
     text = "".join(flaser([1.0] * 4, p, p, float(i)) for i, p in enumerate(poses))
-    frames = list(open_log(write(tmp_path, text), odometry="scan_poses"))
+    frames = list(open_log(write(tmp_path, text), odometry="scan_poses", max_yaw_rate_radps=math.inf))
     assert np.allclose(integrate(poses[0], frames)[:, :2], np.array(poses)[:, :2], atol=1e-5)
 
 
