@@ -51,7 +51,9 @@ def _item_name(item: str, taken: set[str]) -> str:
     return name
 
 
-def run_pipeline(log_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None, max_frames: int | None = None) -> Path:
+def run_pipeline(
+    log_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None, max_frames: int | None = None, progress: bool = False
+) -> Path:
     """Run the SLAM pipeline on one log into ``out_dir`` (the backend's runner, the same code as
     ``radarslam run``), without evaluating (the caller does).
 
@@ -61,9 +63,13 @@ def run_pipeline(log_path: str | Path, out_dir: str | Path, config_path: str | P
     from radarslam.datasets import open_log
 
     open_log(log_path)  # fail fast with the reader's own error (names the file) before any work
-    from radarslam.backend.runner import run_log  # a later layer; ImportError says it is absent
+    # a later layer; an ImportError says it is absent
+    from radarslam.backend.config import load_config
+    from radarslam.backend.runner import run_log
 
-    run_log(log_path, out_dir, config=config_path, max_frames=max_frames)
+    _, summary = run_log(log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames)
+    if summary.get("error"):
+        logger.warning("%s: the run stopped early (%s); evaluating what it wrote", log_path, summary["error"])
     return Path(out_dir)
 
 

@@ -203,20 +203,15 @@ def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_
     if not source:
         return None, "config.yaml names no source log"
     from radarslam.datasets import open_log
-    from radarslam.frontend import DualModeFrontend, FrontendConfig
+    from radarslam.eval.run import frontend_from_config
 
     run = eio.load_run(run_dir)
-    fe_cfg = FrontendConfig()
-    if isinstance(run.config.get("frontend"), dict):
-        try:
-            fe_cfg = FrontendConfig.model_validate(run.config["frontend"])
-        except ValueError:
-            logger.warning("%s: config.yaml frontend section not understood, front-end defaults used", run_dir)
     log = open_log(source)
     if log.radar_config is None:
         return None, "the log has no ADC cubes"
-    fe = DualModeFrontend(log.radar_config, fe_cfg)
-    target = frame_index if frame_index is not None else len(log) // 2
+    fe = frontend_from_config(run.config, log.radar_config)
+    n_run = (run.summary.get("counts") or {}).get("frames") or len(log)
+    target = frame_index if frame_index is not None else min(len(log), n_run) // 2
     for frame in eio.frames_at(log, [target]):
         if frame.cubes is None or mode not in frame.cubes:
             return None, "the log has no ADC cubes"

@@ -175,6 +175,7 @@ class RunFolder:
     floorplan: FloorPlan | None = None
     map_points: dict[str, np.ndarray] | None = None  # x, y (world, m), mode (str), keyframe (int)
     keyframe_t: np.ndarray | None = None  # (K,) keyframe times (s), from map_points.npz or summary.json
+    keyframe_poses: np.ndarray | None = None  # (K, 3) optimised keyframe poses the map was built with
     summary: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)  # optional files absent (said in the metrics)
@@ -231,6 +232,8 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
                 }
                 if "keyframe_t" in z:
                     run.keyframe_t = np.asarray(z["keyframe_t"], float)
+                if "keyframe_poses" in z:
+                    run.keyframe_poses = np.asarray(z["keyframe_poses"], float).reshape(-1, 3)
         except (OSError, ValueError) as exc:
             raise LogFormatError(mp, f"cannot read map points ({exc})") from None
     else:

@@ -93,7 +93,7 @@ def evaluate_run(
         out["map"]["points_by_mode"] = {m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))}
         out["maps"] = {"slam": out["map"], **_method_maps(run, xy, notes)}
     if mover_frames > 0:
-        out["movers"] = _mover_removal(out["source"], mover_frames, notes)
+        out["movers"] = _mover_removal(out["source"], mover_frames, notes, run)
     for n in notes:
         logger.info("%s: %s", run.path, n)
     if write:
@@ -109,7 +109,9 @@ def _method_maps(run: eio.RunFolder, xy: np.ndarray, notes: list[str]) -> dict[s
     if run.keyframe_t is None or slam is None or kf.size == 0 or kf.min() < 0 or kf.max() >= len(run.keyframe_t):
         notes.append("no keyframe times (map_points.npz keyframe_t): map metrics for the SLAM map only")
         return {}
-    T_slam = et.poses_at(slam, run.keyframe_t)
+    kp = run.keyframe_poses
+    # the poses the map was built with; else the SLAM trajectory at the keyframe times
+    T_slam = kp if kp is not None and len(kp) == len(run.keyframe_t) else et.poses_at(slam, run.keyframe_t)
     maps: dict[str, Any] = {}
     for method, traj in run.trajectories.items():
         if method == "slam":
@@ -129,14 +131,50 @@ def _errors_over_time(gt, traj, cfg: et.TrajectoryEvalConfig) -> dict[str, list[
     return {"alignment": "origin", "t_s": (r.timestamps - r.timestamps[0]).tolist(), "error_m": err.tolist()}
 
 
-def _mover_removal(source: str | None, n_frames: int, notes: list[str]) -> dict | None:
+def frontend_from_config(run_config: dict, radar_config):
+    """The run's own front-end: ``DualModeFrontend`` with the DSP settings from its config.yaml
+    (``frontend.dsp``), so that re-running it here reproduces what the run saw."""
+    from radarslam.frontend import DualModeFrontend, FrontendConfig
+
+    section = (run_config or {}).get("frontend") or {}
+    dsp = section.get("dsp") if isinstance(section, dict) else None
+    try:
+        fe_cfg = FrontendConfig.model_validate(dsp) if isinstance(dsp, dict) else FrontendConfig()
+    except ValueError as exc:
+        logger.warning("config.yaml frontend.dsp not understood (%s); front-end defaults used", exc)
+        fe_cfg = FrontendConfig()
+    return DualModeFrontend(radar_config, fe_cfg)
+
+
+def pick_mover_frames(log, n_frames: int, n_run: int | None = None) -> np.ndarray:
+    """Frame indices to score mover removal on: half where the simulator puts a mover in view
+    (found from its cheap scatterer list, no cubes), half spread evenly over the frames run."""
+    n = min(len(log), n_run or len(log))
+    even = np.linspace(0, n - 1, min(n_frames, n)).round().astype(int)
+    scat = getattr(log, "scatterers", None)
+    times = getattr(log, "frame_times_s", None)
+    if not callable(scat) or times is None:
+        return np.unique(even)
+    from radarslam.types import LABEL_MOVER
+
+    step = max(1, n // 300)  # a coarse scan is enough to find when movers are in view
+    seen = [i for i in range(0, n, step) if np.any(scat("long", float(times[i]))["label"] == LABEL_MOVER)]
+    if not seen:
+        return np.unique(even)
+    k = max(1, n_frames // 2)
+    with_movers = np.asarray(seen)[np.linspace(0, len(seen) - 1, min(k, len(seen))).round().astype(int)]
+    rest = np.linspace(0, n - 1, max(1, n_frames - len(with_movers))).round().astype(int)
+    return np.unique(np.concatenate([with_movers, rest]))
+
+
+def _mover_removal(source: str | None, n_frames: int, notes: list[str], run: eio.RunFolder | None = None) -> dict | None:
     """Re-run the front-end on ``n_frames`` frames of a simulated log and score mover removal."""
     if not source:
         notes.append("mover removal not scored: config.yaml names no source log")
         return None
     try:
         from radarslam.datasets import open_log
-        from radarslam.frontend import DualModeFrontend
+        import radarslam.frontend  # noqa: F401
     except ImportError as exc:
         notes.append(f"mover removal not scored: {exc}")
         return None
@@ -144,9 +182,9 @@ def _mover_removal(source: str | None, n_frames: int, notes: list[str]) -> dict 
     if log.radar_config is None:
         notes.append("mover removal not scored: the log has no ADC cubes")
         return None
-    fe = DualModeFrontend(log.radar_config)
-    n = len(log)
-    idx = np.unique(np.linspace(0, n - 1, min(n_frames, n)).round().astype(int))
+    fe = frontend_from_config(run.config if run else {}, log.radar_config)
+    n_run = (run.summary.get("counts") or {}).get("frames") if run else None
+    idx = pick_mover_frames(log, n_frames, n_run)
     total = mq.MoverRemovalCounts()
     scored = 0
     for frame in eio.frames_at(log, idx):
@@ -158,4 +196,5 @@ def _mover_removal(source: str | None, n_frames: int, notes: list[str]) -> dict 
         scored += 1
     res = total.as_dict()
     res["frames"] = scored
+    res["frame_indices"] = [int(i) for i in idx]
     return res

@@ -257,8 +257,16 @@ def evaluate_trajectory(ref, est, config: TrajectoryEvalConfig | None = None) ->
     cfg = config or TrajectoryEvalConfig()
     ref_s, est_s = associate(ref, est, cfg.max_diff_s, cfg.min_matches)
     out: dict[str, Any] = {"matched": int(ref_s.num_poses), "est_poses": int(to_evo(est).num_poses), "max_diff_s": cfg.max_diff_s}
+    from evo.core.geometry import GeometryException
+
     for how in ("se2", "se3", "origin"):
-        out[f"ate_{how}"] = ate(ref_s, est_s, how)
+        try:
+            out[f"ate_{how}"] = ate(ref_s, est_s, how)
+        except GeometryException as exc:
+            # a straight drive: 3D Umeyama is rank-deficient (the planar one still works)
+            out[f"ate_{how}"] = None
+            out[f"ate_{how}_note"] = f"not computed: {exc}"
+            logger.info("%s: ATE %s not computed: %s", getattr(est, "name", "") or "estimate", how, exc)
     out["ate_rot_se2_deg"] = ate(ref_s, est_s, "se2", rotation=True)
     for k in cfg.rpe_frames:
         out[f"rpe_trans_{k}f"] = rpe(ref_s, est_s, k, "frames")

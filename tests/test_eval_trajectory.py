@@ -191,3 +191,15 @@ def test_kitti_drift_equals_evo_rpe_per_segment_over_segment_length():
     assert ours["n_segments"] == len(seg) == len(m_t.error)
     assert ours["translation_pct"] == pytest.approx(np.mean(100 * m_t.error / seg), rel=1e-9)
     assert ours["rotation_deg_per_100m"] == pytest.approx(np.mean(100 * m_r.error / seg), rel=1e-9)
+
+
+def test_straight_drive_has_se2_ate_and_says_why_se3_is_missing():
+    t = np.arange(100) * 0.1
+    gt = Trajectory2D(t=t, x=0.04 * np.arange(100), y=np.zeros(100), yaw=np.zeros(100))
+    est = Trajectory2D(t=t, x=1.02 * gt.x, y=np.zeros(100), yaw=np.zeros(100))
+    res = et.evaluate_trajectory(gt, est)
+    assert res["ate_se3"] is None and "Degenerate" in res["ate_se3_note"]
+    # a 2 % scale error on a straight line: SE(2)-aligned residuals are 2 % of the offset from the centroid
+    x = gt.x
+    expected = 0.02 * np.abs(x - x.mean())
+    assert res["ate_se2"]["max"] == pytest.approx(expected.max(), rel=1e-6)

@@ -38,7 +38,7 @@ def demo(
     lg = open_log(src)
     log.info("scenario %s: %d frames%s", src.name, len(lg), f" (demo uses the first {frames})" if frames else "")
     try:
-        run_pipeline(src, output, max_frames=frames)
+        run_pipeline(src, output, max_frames=frames, progress=True)
     except ImportError as exc:
         typer.echo(f"radarslam demo: the SLAM pipeline is not available ({exc}); stopped after opening the log, nothing evaluated", err=True)
         raise typer.Exit(code=1) from None
