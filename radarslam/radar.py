@@ -16,6 +16,7 @@ Conventions:
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from math import factorial
@@ -274,6 +275,7 @@ def synthesize_cube(
     noise: bool = True,
     coupling_tol: float = 1e-3,
     method: str = "auto",
+    truncation_floor_db: float | None = -20.0,
 ) -> np.ndarray:
     """ADC cube of point scatterers by Eq. (1) of DESIGN.md, plus unit-variance complex noise.
 
@@ -291,6 +293,9 @@ def synthesize_cube(
             (type-1 NUFFT by finufft, relative error ~1e-5, cost nearly independent of K) or
             ``"auto"``: nufft from ``NUFFT_MIN_SCATTERERS`` scatterers on when finufft is
             installed, else gemm.
+        truncation_floor_db: with ``noise``, a scatterer's Taylor terms are also dropped once
+            what they add to any range-Doppler cell is this far below the noise floor of that
+            cell (|A| sqrt(N_s N_c) eps^p / p! < 10^(floor / 20)); None: ``coupling_tol`` only.
 
     Returns:
         ``complex64`` cube of shape ``(n_virtual, n_chirps_per_tx, n_samples)``.
@@ -316,10 +321,15 @@ def synthesize_cube(
     else:
         if method == "auto":
             method = "nufft" if K >= NUFFT_MIN_SCATTERERS and _finufft() is not None else "gemm"
+        tol = np.full(K, float(coupling_tol))
+        if noise and truncation_floor_db is not None:
+            # invisible below the noise: relative tolerance floor / (|A| sqrt(N_s N_c))
+            scale = np.abs(A) * math.sqrt(mode.n_samples * mode.n_chirps_per_tx)
+            tol = np.maximum(tol, 10.0 ** (truncation_floor_db / 20.0) / np.maximum(scale, 1e-30))
         if method == "nufft":
-            cube = _cube_nufft(mode, R, v, th, A, coupling_tol)
+            cube = _cube_nufft(mode, R, v, th, A, tol)
         else:
-            cube = _cube_gemm(mode, R, v, th, A, coupling_tol)
+            cube = _cube_gemm(mode, R, v, th, A, tol)
     if noise:
         if rng is None:
             raise ValueError("synthesize_cube: noise=True needs an rng")
@@ -343,7 +353,7 @@ def _finufft():
     return finufft
 
 
-def _taylor_orders(eps_k: np.ndarray, tol: float) -> np.ndarray:
+def _taylor_orders(eps_k: np.ndarray, tol: np.ndarray | float) -> np.ndarray:
     """(K,) number of Taylor terms of exp(j eps x y), |x|, |y| <= 1, for a remainder below tol."""
     a = np.abs(eps_k)
     orders = np.ones(a.size, dtype=int)
@@ -357,7 +367,7 @@ def _taylor_orders(eps_k: np.ndarray, tol: float) -> np.ndarray:
     return orders
 
 
-def _cube_gemm(mode: ModeConfig, R, v, th, A, coupling_tol: float, n_blocks: int | None = None) -> np.ndarray:
+def _cube_gemm(mode: ModeConfig, R, v, th, A, coupling_tol, n_blocks: int | None = None) -> np.ndarray:
     lam = mode.wavelength_m
     S = mode.slope_hz_per_s
     Ts = 1.0 / mode.sample_rate_hz
@@ -431,10 +441,13 @@ def _centred_grid_power(L: int, N: int, p: int, axis: str) -> np.ndarray:
 
 
 #: a Taylor order goes through the NUFFT when more scatterers than this need it, else a GEMM
-NUFFT_MIN_PER_ORDER = 64
+#: (one NUFFT order costs about as much as the GEMM of ~150 scatterers)
+NUFFT_MIN_PER_ORDER = 150
+#: chirps per NUFFT block: the coupling term is expanded about each block's centre chirp
+NUFFT_BLOCK_CHIRPS = 32
 
 
-def _cube_nufft(mode: ModeConfig, R, v, th, A, coupling_tol: float) -> np.ndarray:
+def _cube_nufft(mode: ModeConfig, R, v, th, A, coupling_tol) -> np.ndarray:
     finufft = _finufft()
     if finufft is None:
         raise RuntimeError("synthesize_cube(method='nufft') needs the finufft package")
@@ -444,47 +457,58 @@ def _cube_nufft(mode: ModeConfig, R, v, th, A, coupling_tol: float) -> np.ndarra
     c = SPEED_OF_LIGHT_MPS
     n_tx, n_rx = mode.n_tx, mode.n_rx
     L, N = mode.n_chirps_per_tx, mode.n_samples
+    Lb = NUFFT_BLOCK_CHIRPS if L % NUFFT_BLOCK_CHIRPS == 0 else L
     T_rep, T_c = mode.chirp_repetition_s, mode.chirp_time_s
     f_dop = 2.0 * v / lam
     alpha = 2.0 * S * v / c
     f_beat = 2.0 * S * R / c + f_dop
     # phase in cycles of sample n of chirp l of TX tx (t_l = l T_rep + tx T_c):
     #   f_beat n Ts + f_dop t_l + 2R/lam + d_m sin(th)/lam + alpha t_l n Ts
-    # with l = l_c + a, n = n_c + b the l*n part is g (l_c n + n_c l - l_c n_c + a b), g = alpha T_rep Ts
+    # In a block of chirps with centre l_b, l = l_b + a and n = n_c + b, the l*n part is
+    #   g (l_b n + n_c l - l_b n_c + a b),  g = alpha T_rep Ts:
+    # a frequency shift of both axes, a constant, and the small a b term for the Taylor series.
     g = alpha * T_rep * Ts
-    l_c, n_c = (L - 1) / 2.0, (N - 1) / 2.0
-    eps_k = 2.0 * np.pi * g * l_c * n_c  # (K,) coupling of a b, |a / l_c|, |b / n_c| <= 1
+    a_c, n_c = (Lb - 1) / 2.0, (N - 1) / 2.0
+    eps_k = 2.0 * np.pi * g * a_c * n_c  # (K,) coupling of a b, |a / a_c|, |b / n_c| <= 1
     orders = _taylor_orders(eps_k, coupling_tol)
-    # orders needed by many scatterers go through the NUFFT, the rare high ones (movers) via GEMM
-    counts = np.array([np.count_nonzero(orders > p) for p in range(int(orders.max()))])
+    n_orders = int(orders.max())
+    # orders needed by many scatterers go through the NUFFT, the rare high ones via GEMM
+    counts = np.array([np.count_nonzero(orders > p) for p in range(n_orders)])
     P_nu = max(1, int(np.count_nonzero(counts > NUFFT_MIN_PER_ORDER)))
     coefs = np.stack([(1j * eps_k) ** p / factorial(p) for p in range(P_nu)])  # (P_nu, K)
     rx_resp = steering_vector(mode.rx_positions_m, th, lam)  # (n_rx, K)
     tx_resp = steering_vector(mode.tx_positions_m, th, lam)  # (n_tx, K)
     cube = np.empty(mode.cube_shape, dtype=np.complex64)
     w_l = f_dop * T_rep + g * n_c  # cycles per chirp
+    x = (2.0 * np.pi * (w_l - np.round(w_l))).astype(np.float32)
     for tx in range(n_tx):
-        w_n = f_beat * Ts + alpha * tx * T_c * Ts + g * l_c  # cycles per sample
-        phase0 = 2.0 * R / lam + f_dop * tx * T_c - g * l_c * n_c
-        const = A * np.exp(2j * np.pi * (phase0 - np.round(phase0))) * tx_resp[tx]
-        # NUFFT modes run from -L/2: output index l is mode l - L // 2
-        shift = w_l * (L // 2) + w_n * (N // 2)
-        const_nu = const * np.exp(2j * np.pi * (shift - np.round(shift)))
-        x = (2.0 * np.pi * (w_l - np.round(w_l))).astype(np.float32)
-        y = (2.0 * np.pi * (w_n - np.round(w_n))).astype(np.float32)
-        strengths = (coefs[:, None, :] * rx_resp[None, :, :] * const_nu[None, None, :]).reshape(P_nu * n_rx, -1)
-        f = finufft.nufft2d1(
-            x, y, strengths.astype(np.complex64), (L, N), eps=NUFFT_EPS, isign=1, nthreads=1, upsampfac=1.5
-        ).reshape(P_nu, n_rx, L, N)
-        acc = f[0]
-        for p in range(1, P_nu):
-            acc += f[p] * (_centred_grid_power(L, N, p, "l") * _centred_grid_power(L, N, p, "n"))
-        for p in range(P_nu, int(orders.max())):
-            k = np.nonzero(orders > p)[0]
-            cp = ((1j * eps_k[k]) ** p / factorial(p)) * const[k]
-            left = (rx_resp[:, None, k] * cp[None, None, :]) * _cis(np.outer(np.arange(L), w_l[k]))[None]
-            left *= _centred_grid_power(L, N, p, "l")[None]
-            right = _cis(np.outer(w_n[k], np.arange(N))) * _centred_grid_power(L, N, p, "n")
-            acc += (left.reshape(n_rx * L, -1).astype(np.complex64) @ right).reshape(n_rx, L, N)
-        cube[tx * n_rx : (tx + 1) * n_rx] = acc
+        for l0 in range(0, L, Lb):
+            l_b = l0 + a_c
+            w_n = f_beat * Ts + alpha * tx * T_c * Ts + g * l_b  # cycles per sample
+            # constant phase of chirp l0 (the block's first), sample 0
+            phase0 = 2.0 * R / lam + f_dop * tx * T_c - g * l_b * n_c + w_l * l0
+            const = A * np.exp(2j * np.pi * (phase0 - np.round(phase0))) * tx_resp[tx]
+            # NUFFT modes run from -Lb/2: output index l' is mode l' - Lb // 2
+            shift = w_l * (Lb // 2) + w_n * (N // 2)
+            const_nu = const * np.exp(2j * np.pi * (shift - np.round(shift)))
+            y = (2.0 * np.pi * (w_n - np.round(w_n))).astype(np.float32)
+            strengths = (coefs[:, None, :] * rx_resp[None, :, :] * const_nu[None, None, :]).reshape(P_nu * n_rx, -1)
+            f = finufft.nufft2d1(
+                x, y, strengths.astype(np.complex64), (Lb, N), eps=NUFFT_EPS, isign=1, nthreads=1, upsampfac=1.5
+            ).reshape(P_nu, n_rx, Lb, N)
+            acc = f[0]
+            for p in range(1, P_nu):
+                acc += f[p] * (_centred_grid_power(Lb, N, p, "l") * _centred_grid_power(Lb, N, p, "n"))
+            for p in range(P_nu, n_orders):
+                k = np.nonzero(orders > p)[0]
+                cp = ((1j * eps_k[k]) ** p / factorial(p)) * const[k]
+                left = (rx_resp[:, None, k] * cp[None, None, :]) * _cis(np.outer(np.arange(Lb), w_l[k]))[None]
+                left *= _centred_grid_power(Lb, N, p, "l")[None]
+                right = _cis(np.outer(w_n[k], np.arange(N))) * _centred_grid_power(Lb, N, p, "n")
+                left = left.astype(np.complex64)
+                if k.size < 32:  # a few movers: no BLAS threads for a tiny product
+                    acc += np.einsum("rlk,kn->rln", left, right)
+                else:
+                    acc += (left.reshape(n_rx * Lb, -1) @ right).reshape(n_rx, Lb, N)
+            cube[tx * n_rx : (tx + 1) * n_rx, l0 : l0 + Lb] = acc
     return cube
