@@ -10,7 +10,12 @@ R_k = x_k x_k^H / N_v. Steps, all as matrix products over the K detections:
    Capon 1 / a^H R^-1 a or MUSIC 1 / |E_n^H a|^2, the last two on the forward-backward spatially
    smoothed covariance of the uniform array; up to ``max_targets_per_cell`` peaks per cell;
 3. sub-grid refinement (parabola on the log spectrum), and for a single peak a local maximisation
-   of the exact real-array Bartlett spectrum (removes the interpolation bias).
+   of the exact real-array Bartlett spectrum (removes the interpolation bias);
+4. deflation (CLEAN) for cells that still hold one target: when the residual x - a(theta_1) s_1
+   carries more energy than the cell's noise allows (chi-square test with the CFAR noise
+   estimate), the strongest direction of the residual is a second target, and both angles are
+   refined jointly. This finds the mirror pairs a corridor produces (the left and right walls
+   at +-theta share range and Doppler) even when they fall into different sectors.
 
 Angles are radians, > 0 on the left (DESIGN.md).
 """
@@ -114,8 +119,13 @@ class AngleEstimator:
         return 0.5 * (R + J @ R.conj() @ J)
 
     # ---- estimation ---------------------------------------------------------------------
-    def estimate(self, x: np.ndarray) -> AngleEstimates:
-        """Targets of K snapshots ``x`` (K, n_virtual); detections outside the FOV are dropped."""
+    def estimate(self, x: np.ndarray, snr_db: np.ndarray | None = None, noise_power: np.ndarray | None = None) -> AngleEstimates:
+        """Targets of K snapshots ``x`` (K, n_virtual); detections outside the FOV are dropped.
+
+        Args:
+            snr_db: (K,) cells below ``second_target_min_snr_db`` yield one target at most.
+            noise_power: (K,) noise power per channel of each cell (enables deflation).
+        """
         cfg = self.config
         K = x.shape[0]
         if K == 0:
@@ -135,6 +145,9 @@ class AngleEstimator:
             p = self.fine_spectrum(x[idx], int(s))
             grid = self._grids[s]
             d_i, a_i, r_i = self._peaks(p, grid)
+            if snr_db is not None and cfg.max_targets_per_cell > 1:
+                keep = (snr_db[idx[d_i]] >= cfg.second_target_min_snr_db) | (r_i >= 0.0)  # r_i == 0: strongest
+                d_i, a_i, r_i = d_i[keep], a_i[keep], r_i[keep]
             det.append(idx[d_i])
             az.append(a_i)
             rel.append(r_i)
@@ -147,6 +160,17 @@ class AngleEstimator:
             single = np.bincount(det, minlength=K)[det] == 1
             if single.any():
                 az[single] = self.refine_real(x[det[single]], az[single])
+        if noise_power is not None and cfg.max_targets_per_cell > 1 and det.size:
+            single = np.bincount(det, minlength=K)[det] == 1
+            if snr_db is not None:
+                single &= snr_db[det] >= cfg.second_target_min_snr_db
+            if single.any():
+                d2, a1, a2, r2 = self._deflate(x[det[single]], az[single], noise_power[det[single]])
+                rows = np.nonzero(single)[0][d2]
+                az[rows] = a1
+                det = np.concatenate([det, det[rows]])
+                az = np.concatenate([az, a2])
+                rel = np.concatenate([rel, r2])
         keep = np.abs(az) <= self.fov_rad
         order = np.lexsort((-rel[keep], det[keep]))
         return AngleEstimates(det[keep][order], az[keep][order], rel[keep][order])
@@ -171,6 +195,59 @@ class AngleEstimator:
         az = grid[cols] + off * step
         rel = 10.0 * np.log10(p[rows, cols] / pm[rows, 0])
         return rows, az, rel
+
+    def _deflate(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray):
+        """Second targets of single-target cells. Returns (rows, az1', az2, rel_db)."""
+        import scipy.stats
+
+        lam = self.mode.wavelength_m
+        M = self.positions.size
+        a1 = _steer_rows(self.positions, az1, lam)  # (K, M)
+        s1 = np.einsum("km,km->k", a1.conj(), x) / M
+        r = x - a1 * s1[:, None]
+        e_r = np.einsum("km,km->k", r.conj(), r).real
+        # 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1)) when the cell holds one target
+        limit = noise_power * scipy.stats.chi2.isf(1e-3, 2 * (M - 1)) / 2.0
+        cand = np.nonzero(e_r > limit)[0]
+        if cand.size == 0:
+            return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
+        pc = np.abs(r[cand] @ self._coarse_B) ** 2  # residual's coarse spectrum
+        # the null-to-null half width of the aperture: nearer than that is the same lobe
+        aperture = self.positions.max() - self.positions.min()
+        sep = np.arcsin(min(1.0, lam / aperture))
+        g = self.coarse_grid[None, :]
+        ok = (np.abs(g) <= self.fov_rad) & (np.abs(np.sin(g) - np.sin(az1[cand, None])) >= np.sin(sep) * 0.7)
+        j = np.where(ok, pc, -1.0).argmax(axis=1)
+        valid = ok[np.arange(cand.size), j]
+        cand, j = cand[valid], j[valid]
+        th1, th2 = az1[cand].copy(), self.coarse_grid[j].copy()
+        xc = x[cand]
+        for _ in range(3):  # alternating joint refinement
+            for which in (0, 1):
+                A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
+                amp = np.linalg.solve(np.einsum("kmi,kmj->kij", A.conj(), A) + 1e-9 * np.eye(2),
+                                      np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
+                other = A[:, :, 1 - which] * amp[:, 1 - which, None]
+                if which == 0:
+                    th1 = self.refine_real(xc - other, th1)
+                else:
+                    th2 = self.refine_real(xc - other, th2)
+        A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
+        G = np.einsum("kmi,kmj->kij", A.conj(), A)
+        amp = np.linalg.solve(G + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
+        p1, p2 = np.abs(amp[:, 0]) ** 2, np.abs(amp[:, 1]) ** 2
+        res = xc - np.einsum("kmi,ki->km", A, amp)
+        e2 = np.einsum("km,km->k", res.conj(), res).real
+        rel = 10.0 * np.log10(np.maximum(p2, 1e-300) / np.maximum(p1, 1e-300))
+        # accept: the second is not much weaker, clearly above noise, and explains the residual
+        accept = (
+            (rel >= -self.config.second_peak_db) & (rel <= self.config.second_peak_db)
+            & (M * p2 >= 4.0 * noise_power[cand]) & (e2 < 0.5 * e_r[cand])
+            & (np.abs(th1) <= self.fov_rad) & (np.abs(th2) <= self.fov_rad)
+            & (np.abs(np.sin(th1) - np.sin(th2)) >= np.sin(sep) * 0.5)
+        )
+        rel = np.minimum(rel, 0.0)  # relative to the cell's strongest peak
+        return cand[accept], th1[accept], th2[accept], rel[accept]
 
     def refine_real(self, x: np.ndarray, az0: np.ndarray) -> np.ndarray:
         """Local maximisation of the real-array Bartlett spectrum around ``az0`` (K,), rad."""

@@ -1,10 +1,17 @@
 """CFAR detection on the channel-summed power map and local-maximum peak grouping.
 
 Noise model: each cell of one channel is complex Gaussian, so the power summed over M virtual
-channels is Gamma(M)-distributed (not exponential). Windowed FFT cells are correlated with
-their neighbours; the sum of a training window is matched to a Gamma law with the same mean and
-variance (the variance follows from the windows' cell correlations), which keeps the measured
-false-alarm rate close to the configured one. Thresholds are computed once per configuration.
+channels is Gamma(M)-distributed (not exponential). Windowed FFT cells are correlated with their
+neighbours; a training window's sum is matched to a Gamma law with the same mean and variance
+(the variance follows from the windows' cell correlations), which keeps the measured false-alarm
+rate close to the configured one.
+
+The noise estimate is the smallest of three windows (range lead, range lag, Doppler both sides,
+cyclic). With X ~ Gamma(M) the cell under test and Z_i the window estimates (independent),
+Pfa(alpha) = int f_X(x) [1 - prod_i (1 - F_i(x / alpha))] dx, solved for alpha once per
+configuration (``ca``: F_i Gamma; ``os``: F_i of an order statistic, a regularised incomplete beta
+of the Gamma(M) CDF). Where a range window falls off the map the remaining windows are used with
+their own factor.
 """
 
 from __future__ import annotations
@@ -29,11 +36,12 @@ class Detections:
     doppler_bin: np.ndarray  # FFT-order Doppler index
     range_bin: np.ndarray
     power: np.ndarray  # channel-summed linear power at the peak
-    noise: np.ndarray  # CFAR noise estimate (same units, mean of the Gamma(M) noise)
+    noise: np.ndarray  # CFAR noise estimate: mean noise power of a cell (same units)
 
     @property
     def snr_db(self) -> np.ndarray:
-        return 10.0 * np.log10(np.maximum(self.power / np.maximum(self.noise, 1e-30), 1e-30))
+        """Per-channel SNR estimate of the peak cell, 10 log10(P / noise - 1) (floored)."""
+        return 10.0 * np.log10(np.maximum(self.power / np.maximum(self.noise, 1e-30) - 1.0, 1e-3))
 
     def __len__(self) -> int:
         return int(self.range_bin.size)
@@ -48,64 +56,68 @@ def cell_correlation(w: np.ndarray, max_lag: int) -> np.ndarray:
     return np.abs(rho) ** 2
 
 
-def _window_sum_var(rho_r: np.ndarray, rho_d: np.ndarray, n_r: int, n_d: int) -> float:
-    """sum_ij |r_ij|^2 over a block of n_r range x n_d Doppler cells (separable correlation)."""
-    def axis(rho: np.ndarray, n: int) -> float:
-        lags = np.arange(-(n - 1), n)
-        r = rho[np.minimum(np.abs(lags), rho.size - 1)] * (np.abs(lags) < rho.size)
-        return float(((n - np.abs(lags)) * r).sum())
-
-    return axis(rho_r, n_r) * axis(rho_d, n_d)
+def _block_var(rho: np.ndarray, offsets: np.ndarray) -> float:
+    """sum_ij |r(o_i - o_j)|^2 over cells at integer offsets along one axis."""
+    lag = np.abs(offsets[:, None] - offsets[None, :])
+    r = np.where(lag < rho.size, rho[np.minimum(lag, rho.size - 1)], 0.0)
+    return float(r.sum())
 
 
-@lru_cache(maxsize=64)
-def _ca_alpha(pfa: float, m: int, n: int, k_eff: float) -> float:
-    # X ~ Gamma(M), training sum S ~ theta Gamma(k_eff) with k_eff theta = n M
-    b = scipy.stats.beta.isf(pfa, m, k_eff)
-    theta = n * m / k_eff
-    return float(n * b / ((1.0 - b) * theta))
+@dataclass(frozen=True)
+class _Window:
+    """A training window: n cells, Gamma shape k_eff of their sum (n M if independent)."""
+
+    n: int
+    k_eff: float
 
 
-@lru_cache(maxsize=64)
-def _so_alpha(pfa: float, m: int, n: int, k_eff: float) -> float:
-    theta = n * m / k_eff
-
-    def pfa_of(log_alpha: float) -> float:
-        a = np.exp(log_alpha)
-
-        def f(x: float) -> float:
-            g = scipy.stats.gamma.sf(x * n / (a * theta), k_eff)
-            return scipy.stats.gamma.pdf(x, m) * (1.0 - g * g)
-
-        return scipy.integrate.quad(f, 0, np.inf, limit=200)[0]
-
-    lo = np.log(_ca_alpha(pfa, m, n, k_eff))  # SO needs a higher factor than CA
-    hi = lo + 3.0
-    while pfa_of(hi) > pfa:
-        hi += 2.0
-    return float(np.exp(scipy.optimize.brentq(lambda la: np.log(pfa_of(la)) - np.log(pfa), lo - 0.5, hi, xtol=1e-6)))
+def _cdf_ca(z: np.ndarray, w: _Window, m: int) -> np.ndarray:
+    # window mean Z = S / n, S ~ Gamma(k_eff, n M / k_eff)  ->  Z ~ Gamma(k_eff, M / k_eff)
+    return scipy.special.gammainc(w.k_eff, z * (w.k_eff / m))
 
 
-@lru_cache(maxsize=64)
-def _os_alpha(pfa: float, m: int, n_cells: int, rank: int) -> float:
-    """Threshold factor on the rank-th (1-based) smallest of n_cells Gamma(M) training cells."""
-    logc = scipy.special.gammaln(n_cells + 1) - scipy.special.gammaln(rank) - scipy.special.gammaln(n_cells - rank + 1)
+def _os_params(w: _Window, m: int, rank: float) -> tuple[int, int]:
+    n_eff = max(int(round(w.n * w.k_eff / (w.n * m))), 2)
+    k = min(max(int(np.ceil(rank * n_eff)), 1), n_eff)
+    return n_eff, k
 
-    def pfa_of(log_alpha: float) -> float:
-        a = np.exp(log_alpha)
 
-        def f(y: float) -> float:
-            F = scipy.stats.gamma.cdf(y, m)
-            return np.exp(
-                logc + (rank - 1) * np.log(max(F, 1e-300)) + (n_cells - rank) * np.log(max(1 - F, 1e-300))
-            ) * scipy.stats.gamma.pdf(y, m) * scipy.stats.gamma.sf(a * y, m)
+def _cdf_os(y: np.ndarray, w: _Window, m: int, rank: float) -> np.ndarray:
+    n_eff, k = _os_params(w, m, rank)
+    return scipy.special.betainc(k, n_eff - k + 1, scipy.special.gammainc(m, y))
 
-        return scipy.integrate.quad(f, 0, m, limit=200)[0] + scipy.integrate.quad(f, m, np.inf, limit=200)[0]
 
-    lo, hi = -2.0, 3.0
-    while pfa_of(hi) > pfa:
-        hi += 2.0
-    return float(np.exp(scipy.optimize.brentq(lambda la: np.log(pfa_of(la)) - np.log(pfa), lo, hi, xtol=1e-6)))
+def _pfa(alpha: float, windows: tuple[_Window, ...], m: int, kind: str, rank: float) -> float:
+    log_norm = -scipy.special.gammaln(m)
+
+    def f(x: float) -> float:
+        surv = 1.0
+        for w in windows:
+            F = _cdf_ca(x / alpha, w, m) if kind == "ca" else _cdf_os(x / alpha, w, m, rank)
+            surv *= 1.0 - F
+        return np.exp(log_norm + (m - 1) * np.log(max(x, 1e-300)) - x) * (1.0 - surv)
+
+    hi = scipy.stats.gamma.isf(1e-16, m) * 4
+    return sum(scipy.integrate.quad(f, a, b, limit=200)[0] for a, b in ((0, m), (m, hi), (hi, np.inf)))
+
+
+@lru_cache(maxsize=128)
+def threshold_factor(pfa: float, windows: tuple[_Window, ...], m: int, kind: str, rank: float) -> float:
+    """alpha such that P(X > alpha * min_i Z_i) = pfa (see module doc)."""
+    g = lambda la: np.log(max(_pfa(np.exp(la), windows, m, kind, rank), 1e-300)) - np.log(pfa)
+    lo, hi = -3.0, 1.0
+    while g(hi) > 0:
+        hi += 1.0
+    while g(lo) < 0:
+        lo -= 1.0
+    return float(np.exp(scipy.optimize.brentq(g, lo, hi, xtol=1e-7)))
+
+
+@lru_cache(maxsize=128)
+def _os_mean(w: _Window, m: int, rank: float) -> float:
+    """E[Y] of the order statistic over Gamma(M) noise, to turn it into a noise mean."""
+    f = lambda y: 1.0 - _cdf_os(np.array(y), w, m, rank)
+    return float(scipy.integrate.quad(f, 0, np.inf, limit=200)[0])
 
 
 class Cfar:
@@ -121,89 +133,81 @@ class Cfar:
         self.config = config
         self.m = int(n_channels)
         c = config
-        self.n_doppler_train = 2 * c.train_doppler + 1
-        self.n_train = c.train_range * self.n_doppler_train  # cells of one side
         rho_r = cell_correlation(range_window, c.train_range)
-        rho_d = cell_correlation(doppler_window, self.n_doppler_train)
-        s = _window_sum_var(rho_r, rho_d, c.train_range, self.n_doppler_train)
-        #: Gamma shape of one side's training sum (n_train * M if the cells were independent)
-        self.k_eff = self.m * self.n_train**2 / s
-        self.independent_share = self.k_eff / (self.m * self.n_train)
-        self.alpha_single = _ca_alpha(c.pfa, self.m, self.n_train, self.k_eff)
-        if c.kind == "ca":
-            self.alpha = _so_alpha(c.pfa, self.m, self.n_train, self.k_eff)
-        else:
-            n_eff = max(int(round(2 * self.n_train * self.independent_share)), 2)
-            rank = min(max(int(np.ceil(c.os_rank * n_eff)), 1), n_eff)
-            self.alpha = _os_alpha(c.pfa, self.m, n_eff, rank)
-            self.os_rank_index = min(max(int(np.ceil(c.os_rank * 2 * self.n_train)) - 1, 0), 2 * self.n_train - 1)
-            # the noise mean M relative to the order statistic, so that `noise` is a mean
-            self.os_to_mean = 1.0
-        self._os_footprint = None
+        rho_d = cell_correlation(doppler_window, 2 * (c.guard_doppler + c.train_doppler) + 1)
+        off_r = np.arange(c.train_range)
+        self.w_range = _Window(c.train_range, self.m * c.train_range**2 / _block_var(rho_r, off_r))
+        side = np.arange(c.guard_doppler + 1, c.guard_doppler + c.train_doppler + 1)
+        off_d = np.concatenate([-side[::-1], side])
+        self.w_doppler = _Window(off_d.size, self.m * off_d.size**2 / _block_var(rho_d, off_d))
+        kind, rank = c.kind, c.os_rank
+        wr, wd = self.w_range, self.w_doppler
+        #: threshold factors for the window sets available: all three, one range side missing
+        self.alpha = threshold_factor(c.pfa, (wr, wr, wd), self.m, kind, rank)
+        self.alpha_edge = threshold_factor(c.pfa, (wr, wd), self.m, kind, rank)
+        if kind == "os":
+            self._os_k_range = _os_params(wr, self.m, rank)
+            self._os_k_doppler = _os_params(wd, self.m, rank)
+            self._os_scale_range = self.m / _os_mean(wr, self.m, rank)
+            self._os_scale_doppler = self.m / _os_mean(wd, self.m, rank)
 
-    # ---- thresholds ------------------------------------------------------------------------
-    def noise_and_threshold(self, power: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(noise mean estimate, threshold) maps, both (n_doppler, n_range); threshold inf where
-        no training window fits."""
-        if self.config.kind == "ca":
-            return self._ca(power)
-        return self._os(power)
-
-    def _doppler_sum(self, power: np.ndarray) -> np.ndarray:
-        t = self.config.train_doppler
-        if t == 0:
-            return power
-        n_d = power.shape[0]
-        pad = np.concatenate([power[n_d - t :], power, power[:t]], axis=0)
-        cs = np.cumsum(pad, axis=0)
-        cs = np.concatenate([np.zeros((1, power.shape[1])), cs], axis=0)
-        w = 2 * t + 1
-        return cs[w : w + n_d] - cs[:n_d]
-
-    def _ca(self, power: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # ---- window estimates ------------------------------------------------------------------
+    def _ca_windows(self, power: np.ndarray):
         c = self.config
         n_d, n_r = power.shape
-        q = self._doppler_sum(power.astype(np.float64))
         cs = np.zeros((n_d, n_r + 1))
-        np.cumsum(q, axis=1, out=cs[:, 1:])
+        np.cumsum(power, axis=1, out=cs[:, 1:])
         g, t = c.guard_range, c.train_range
         r = np.arange(n_r)
-        lo_a, lo_b = r - g - t, r - g  # lead: [r-g-t, r-g)
-        hi_a, hi_b = r + g + 1, r + g + t + 1  # lag: [r+g+1, r+g+t+1)
-        lead_ok = lo_a >= 0
-        lag_ok = hi_b <= n_r
-        lead = cs[:, np.clip(lo_b, 0, n_r)] - cs[:, np.clip(lo_a, 0, n_r)]
-        lag = cs[:, np.clip(hi_b, 0, n_r)] - cs[:, np.clip(hi_a, 0, n_r)]
-        n = self.n_train
-        both = lead_ok & lag_ok
-        noise = np.full((n_d, n_r), np.nan)
-        thr = np.full((n_d, n_r), np.inf)
-        so = np.minimum(lead[:, both], lag[:, both]) / n
-        noise[:, both] = so
-        thr[:, both] = self.alpha * so
-        only_lead = lead_ok & ~lag_ok
-        only_lag = lag_ok & ~lead_ok
-        noise[:, only_lead] = lead[:, only_lead] / n
-        noise[:, only_lag] = lag[:, only_lag] / n
-        thr[:, only_lead] = self.alpha_single * noise[:, only_lead]
-        thr[:, only_lag] = self.alpha_single * noise[:, only_lag]
-        return noise, thr
+        lo_a, lo_b = np.clip(r - g - t, 0, n_r), np.clip(r - g, 0, n_r)
+        hi_a, hi_b = np.clip(r + g + 1, 0, n_r), np.clip(r + g + t + 1, 0, n_r)
+        lead = (cs[:, lo_b] - cs[:, lo_a]) / t
+        lag = (cs[:, hi_b] - cs[:, hi_a]) / t
+        gd, td = c.guard_doppler, c.train_doppler
+        span = gd + td
+        pad = np.concatenate([power[n_d - span :], power, power[:span]], axis=0)
+        cd = np.zeros((pad.shape[0] + 1, n_r))
+        np.cumsum(pad, axis=0, out=cd[1:])
+        d = np.arange(n_d) + span  # CUT row in pad
+        below = cd[d - gd] - cd[d - gd - td]
+        above = cd[d + gd + td + 1] - cd[d + gd + 1]
+        dop = (below + above) / (2 * td)
+        return lead, lag, dop
 
-    def _os(self, power: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _os_windows(self, power: np.ndarray):
         c = self.config
-        g, t, td = c.guard_range, c.train_range, c.train_doppler
-        if self._os_footprint is None:
-            fp = np.zeros((2 * td + 1, 2 * (g + t) + 1), dtype=bool)
-            fp[:, :t] = True
-            fp[:, -t:] = True
-            self._os_footprint = fp
-        n_d = power.shape[0]
-        pad = np.concatenate([power[n_d - td :], power, power[:td]], axis=0) if td else power
-        os = scipy.ndimage.rank_filter(pad, self.os_rank_index, footprint=self._os_footprint, mode="reflect")
-        os = os[td : td + n_d] if td else os
-        noise = os.astype(np.float64)
-        # edges where the reflected window overlaps the CUT's guard are still usable for OS
-        return noise, self.alpha * noise
+        g, t, gd, td = c.guard_range, c.train_range, c.guard_doppler, c.train_doppler
+        rank_r = self._os_rank_index(t, self._os_k_range)
+        fp_lead = np.zeros((1, 2 * (g + t) + 1), dtype=bool)
+        fp_lead[0, :t] = True
+        fp_lag = fp_lead[:, ::-1].copy()
+        lead = scipy.ndimage.rank_filter(power, rank_r, footprint=fp_lead, mode="nearest") * self._os_scale_range
+        lag = scipy.ndimage.rank_filter(power, rank_r, footprint=fp_lag, mode="nearest") * self._os_scale_range
+        fp_d = np.zeros((2 * (gd + td) + 1, 1), dtype=bool)
+        fp_d[:td] = True
+        fp_d[-td:] = True
+        rank_d = self._os_rank_index(2 * td, self._os_k_doppler)
+        dop = scipy.ndimage.rank_filter(power, rank_d, footprint=fp_d, mode="wrap") * self._os_scale_doppler
+        return lead, lag, dop
+
+    @staticmethod
+    def _os_rank_index(n_cells: int, params: tuple[int, int]) -> int:
+        n_eff, k = params
+        return min(max(int(round(k / n_eff * n_cells)) - 1, 0), n_cells - 1)
+
+    def noise_and_threshold(self, power: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(noise mean estimate, threshold) maps, both (n_doppler, n_range)."""
+        c = self.config
+        power = power.astype(np.float64, copy=False)
+        lead, lag, dop = self._ca_windows(power) if c.kind == "ca" else self._os_windows(power)
+        n_r = power.shape[1]
+        r = np.arange(n_r)
+        lead_ok = r - c.guard_range - c.train_range >= 0
+        lag_ok = r + c.guard_range + c.train_range + 1 <= n_r
+        big = np.inf
+        noise = np.minimum(np.minimum(np.where(lead_ok, lead, big), np.where(lag_ok, lag, big)), dop)
+        alpha = np.where(lead_ok & lag_ok, self.alpha, self.alpha_edge)
+        return noise, alpha[None, :] * noise
 
     # ---- detection -------------------------------------------------------------------------
     def detect(self, power: np.ndarray, range_lo: int, range_hi: int) -> Detections:

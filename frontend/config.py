@@ -29,16 +29,20 @@ class RangeDopplerConfig(_Section):
 class CfarConfig(_Section):
     """CFAR on the channel-summed power map (Gamma(M)-distributed noise).
 
-    ``ca``: smallest-of cell averaging along range (leading / lagging windows), each window
-    spanning ``2 * train_doppler + 1`` Doppler cells with cyclic wrap. ``os``: ordered statistic
-    of both windows together, rank ``os_rank`` (a fraction of the training cells).
+    Three training windows around the cell under test: leading and lagging along range
+    (``train_range`` cells beyond ``guard_range``), and along Doppler on both sides, cyclic
+    (``train_doppler`` cells beyond ``guard_doppler`` on each side). The noise estimate is the
+    smallest of the three (smallest-of along range; the Doppler window keeps a stationary ridge,
+    e.g. a wall seen along its length, from masking itself along range). ``ca``: each window's
+    mean; ``os``: each window's ordered statistic of rank ``os_rank`` (a fraction).
     """
 
     kind: Literal["ca", "os"] = "ca"
     guard_range: int = Field(2, ge=0)
     train_range: int = Field(8, ge=1)
-    train_doppler: int = Field(1, ge=0)
-    pfa: float = Field(1e-5, gt=0.0, lt=0.5)
+    guard_doppler: int = Field(2, ge=0)
+    train_doppler: int = Field(6, ge=1)
+    pfa: float = Field(1e-6, gt=0.0, lt=0.5)
     os_rank: float = Field(0.75, gt=0.0, lt=1.0)
     #: peaks weaker than the strongest peak within ``sidelobe_span`` bins (same Doppler row
     #: or same range column) by more than this are window sidelobes (Hann: -31.5 dB)
@@ -67,6 +71,8 @@ class AngleConfig(_Section):
     #: a second spectrum peak within this many dB of the strongest one is a second target
     second_peak_db: float = Field(6.0, ge=0.0)
     max_targets_per_cell: int = Field(2, ge=1, le=4)
+    #: a cell splits into several targets only above this SNR (noise cells show random peaks)
+    second_target_min_snr_db: float = Field(9.0, ge=0.0)
     #: refine a single peak with the exact real-array Bartlett (no interpolation bias)
     refine_on_real_array: bool = True
     #: targets whose real-array spectrum peaks beyond FOV + this margin are dropped
@@ -91,7 +97,10 @@ class EgoVelocityConfig(_Section):
     ransac_iterations: int = Field(100, ge=1)
     #: inlier gate in standard deviations of the per-point residual model
     n_sigma: float = Field(3.0, gt=0.0)
-    #: per-point radial-velocity sigma as a fraction of the velocity resolution
+    #: per-point radial-velocity sigma, in velocity-resolution units, for points with a known
+    #: SNR: sqrt(floor^2 + snr_factor^2 / snr); ``velocity_sigma_factor`` when the SNR is NaN
+    velocity_sigma_floor: float = Field(0.02, gt=0.0)
+    velocity_sigma_snr_factor: float = Field(0.4, ge=0.0)
     velocity_sigma_factor: float = Field(0.15, gt=0.0)
     min_inliers: int = Field(6, ge=2)
     min_inlier_share: float = Field(0.3, ge=0.0, le=1.0)

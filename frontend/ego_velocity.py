@@ -6,9 +6,14 @@ u = (cos theta, sin theta); with ``use_z`` u is the 3D unit direction of (x, y, 
 minimal sample has 3 points. Works on points from any source (simulator, TI radar bag): only x,
 y, (z) and radial_velocity are read.
 
-Per-point residual model: sigma_i^2 = (velocity_sigma_factor * velocity_resolution)^2 +
-(|v| * angle_sigma)^2 (the second term is the largest v_r error an azimuth error can cause);
-inliers have |r_i| < n_sigma * sigma_i.
+Per-point residual model: sigma_i^2 = sigma_v,i^2 + (|v_perp,i| * angle_sigma)^2, the second
+term being the v_r error an azimuth error causes (v_perp,i: the velocity across the point's
+direction). The Doppler error sigma_v,i shrinks with the
+point's SNR like the frequency-estimation bound, sigma_v,i = v_res * sqrt(floor^2 + k^2 / snr_i)
+(``velocity_sigma_floor``, ``velocity_sigma_snr_factor``), or is ``velocity_sigma_factor * v_res``
+where the source gives no SNR. Inliers have |r_i| < n_sigma * sigma_i. A strong reflector moving
+across the beam (a person walking through the corridor) differs from the static world by only a
+fraction of a Doppler bin, so an SNR-aware gate is what lets it be removed.
 """
 
 from __future__ import annotations
@@ -59,9 +64,27 @@ def directions(points: np.ndarray, use_z: bool = False) -> np.ndarray:
         return u / n
 
 
-def _thresholds(cfg: EgoVelocityConfig, v: np.ndarray, vres: float, asig: float) -> float:
-    sv = cfg.velocity_sigma_factor * vres
-    return cfg.n_sigma * float(np.sqrt(sv * sv + (np.linalg.norm(v) * asig) ** 2))
+def doppler_sigma(points: np.ndarray, velocity_resolution_mps: float, config: EgoVelocityConfig | None = None) -> np.ndarray:
+    """(N,) per-point radial-velocity standard deviation (m/s) from the SNR (see module doc)."""
+    cfg = config or EgoVelocityConfig()
+    snr = 10.0 ** (np.asarray(points["snr_db"], dtype=float) / 10.0)
+    s = np.sqrt(cfg.velocity_sigma_floor**2 + cfg.velocity_sigma_snr_factor**2 / np.maximum(snr, 1e-3))
+    s = np.where(np.isfinite(snr), s, cfg.velocity_sigma_factor)
+    return s * velocity_resolution_mps
+
+
+def _thresholds(cfg: EgoVelocityConfig, v: np.ndarray, sv: np.ndarray, asig: float, U: np.ndarray) -> np.ndarray:
+    """(n,) or (n, H) inlier gates for velocity hypotheses v (p,) or (H, p).
+
+    The angle term uses the velocity component across each point's direction,
+    |v - (v . u) u| (= |v_x sin theta - v_y cos theta| in 2D): straight ahead of a radar driving
+    forward an azimuth error does not change v_r.
+    """
+    V = np.atleast_2d(v)  # (H, p)
+    along = U @ V.T  # (n, H)
+    across2 = np.maximum((V * V).sum(axis=1)[None, :] - along * along, 0.0)
+    thr = cfg.n_sigma * np.sqrt(sv[:, None] ** 2 + across2 * asig * asig)
+    return thr[:, 0] if np.ndim(v) == 1 else thr
 
 
 def estimate_ego_velocity(
@@ -124,40 +147,46 @@ def estimate_ego_velocity(
     if hyps.shape[0] == 0:
         return reject("no usable RANSAC hypothesis")
     res = np.abs(A @ hyps.T - b[:, None])  # (n, H)
-    sv = cfg.velocity_sigma_factor * velocity_resolution_mps
-    thr_h = cfg.n_sigma * np.sqrt(sv * sv + (np.linalg.norm(hyps, axis=1) * angle_sigma_rad) ** 2)  # (H,)
+    sv = doppler_sigma(points[idx], velocity_resolution_mps, cfg)  # (n,)
+    thr_h = _thresholds(cfg, hyps, sv, angle_sigma_rad, -A)  # (n, H)
     # MSAC score: truncated squared residuals (lower is better)
-    score = np.minimum(res / thr_h[None, :], 1.0) ** 2
+    score = np.minimum(res / thr_h, 1.0) ** 2
     best = int(np.argmin(score.sum(axis=0)))
     v = hyps[best]
 
-    # ---- least squares on the consensus, re-gated twice ----------------------------------
-    inl = res[:, best] < thr_h[best]
+    # ---- least squares on the consensus (weighted by 1 / sigma), re-gated ----------------
+    inl = res[:, best] < thr_h[:, best]
     for _ in range(3):
         if inl.sum() < p:
             break
-        v, *_ = np.linalg.lstsq(A[inl], b[inl], rcond=None)
+        w = 1.0 / (thr_h[inl, best] if _ == 0 else thr[inl])
+        v, *_ = np.linalg.lstsq(A[inl] * w[:, None], b[inl] * w, rcond=None)
         if hint_v is not None and np.linalg.norm(v - hint_v) > cfg.hint_gate_mps:
             break
-        thr = _thresholds(cfg, v, velocity_resolution_mps, angle_sigma_rad)
+        thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
         new = np.abs(A @ v - b) < thr
         if np.array_equal(new, inl):
             break
         inl = new
-    thr = _thresholds(cfg, v, velocity_resolution_mps, angle_sigma_rad)
+    thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
     n_in = int(inl.sum())
     share = n_in / n
     inl_all[idx[inl]] = True
-    thr_all = np.full(n_all, thr)
+    thr_all = np.zeros(n_all)
+    thr_all[idx] = thr
     if n_in < max(p + 1, cfg.min_inliers):
         return reject(f"{n_in} inliers (< {max(p + 1, cfg.min_inliers)})", v, nan_c, inl_all, share, thr=thr_all)
     Ai = A[inl]
     r = Ai @ v - b[inl]
     rms = float(np.sqrt(np.mean(r * r)))
-    N = Ai.T @ Ai
-    ev = np.linalg.eigvalsh(N)
+    # covariance of the weighted fit, scaled by the residuals (the weights fix only the shape)
+    w = 1.0 / thr[inl]
+    Aw = Ai * w[:, None]
+    N = Aw.T @ Aw
+    ev = np.linalg.eigvalsh(Ai.T @ Ai)
     cond = float(ev[-1] / max(ev[0], 1e-300))
-    sigma2 = float(r @ r) / max(n_in - p, 1)
+    rw = r * w
+    sigma2 = float(rw @ rw) / max(n_in - p, 1)
     cov = sigma2 * np.linalg.inv(N) if ev[0] > 0 else nan_c
     if cond > cfg.max_condition:
         return reject(f"ill-conditioned directions (cond {cond:.3g})", v, cov, inl_all, share, rms, cond, thr_all)
@@ -166,11 +195,23 @@ def estimate_ego_velocity(
     return EgoVelocityResult(v, cov, inl_all, share, rms, True, cond, n_all, "", thr_all)
 
 
-def classify_stationary(points: np.ndarray, velocity_mps: np.ndarray, threshold_mps: float, use_z: bool = False) -> np.ndarray:
-    """(N,) True where a point's Doppler agrees with a static world seen at ``velocity_mps``.
+def classify_stationary(
+    points: np.ndarray,
+    velocity_mps: np.ndarray,
+    *,
+    velocity_resolution_mps: float = 0.315,
+    angle_sigma_rad: float = np.radians(1.0),
+    use_z: bool = False,
+    config: EgoVelocityConfig | None = None,
+) -> np.ndarray:
+    """(N,) True where a point's Doppler agrees with a static world seen at ``velocity_mps``
+    (same per-point gate as :func:`estimate_ego_velocity`).
 
     Points without Doppler (NaN) are kept as stationary (nothing says they move).
     """
+    cfg = config or EgoVelocityConfig()
+    v = np.asarray(velocity_mps, dtype=float)
     U = directions(points, use_z)
-    r = np.abs(-U @ np.asarray(velocity_mps, dtype=float) - points["radial_velocity"])
-    return ~(r >= threshold_mps)
+    r = np.abs(-U @ v - points["radial_velocity"])
+    thr = _thresholds(cfg, v, doppler_sigma(points, velocity_resolution_mps, cfg), angle_sigma_rad, U)
+    return ~(r >= thr)

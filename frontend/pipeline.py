@@ -102,11 +102,11 @@ class ModeProcessor:
         skip = np.array([(d, r + 1) in key or (d, r - 1) in key for d, r in zip(det.doppler_bin.tolist(), det.range_bin.tolist())], dtype=bool)
         off_d, off_r = self.rd.refine(power, det.doppler_bin, det.range_bin, skip)
         k_signed = signed_doppler_index(det.doppler_bin, mode.n_chirps_per_tx) + off_d
-        vel = k_signed * mode.velocity_resolution_mps
+        vel = k_signed * self.rd.velocity_resolution_mps
         rng = (det.range_bin + off_r) * mode.range_bin_m - vel * (self._doppler_range_m_per_mps + self._t_mid_s)
         x = virtual_snapshots(mode, spec, det.doppler_bin, det.range_bin, vel)
         t3 = time.perf_counter()
-        ang = self.angle.estimate(x)
+        ang = self.angle.estimate(x, det.snr_db, det.noise / mode.n_virtual)
         t4 = time.perf_counter()
         i = ang.detection
         pts = empty_points(i.size)
@@ -206,9 +206,9 @@ class DualModeFrontend:
             pts["stationary"] = ego.inliers
         elif hint is not None and pts.size:
             v_use = hint
-            sv = self.config.ego_velocity.velocity_sigma_factor * vres
-            thr = self.config.ego_velocity.n_sigma * np.hypot(sv, np.linalg.norm(hint) * np.radians(1.0))
-            pts["stationary"] = classify_stationary(pts, hint, thr)
+            pts["stationary"] = classify_stationary(
+                pts, hint, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=self.config.ego_velocity
+            )
         if v_use is not None and self.config.fusion.compensate_burst_offset:
             dt = self.radar_config.short.burst_offset_s - self.radar_config.long.burst_offset_s
             compensate_offset(pts, pts["mode"] == "short", v_use, dt)

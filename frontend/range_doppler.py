@@ -57,7 +57,13 @@ class RangeDoppler:
         self._w_doppler32 = w_d.astype(np.complex64)[:, None]
         self.noise_power_per_cell = float((w_r**2).sum() * (w_d**2).sum())
         self.range_axis_m = mode.range_axis_m()[: self.n_range]
-        self.velocity_axis_mps = mode.velocity_axis_mps()
+        # The chirp-to-chirp phase of a range bin is measured at the centre of the sampled sweep,
+        # i.e. at fc + S N T_s / 2, not at fc: the Doppler scale is that of the centre frequency
+        # (1.2 % in long mode, 2.4 % in short mode, otherwise a velocity bias).
+        f_centre = mode.fc_hz + 0.5 * mode.slope_hz_per_s * mode.n_samples / mode.sample_rate_hz
+        self.velocity_scale = mode.fc_hz / f_centre
+        self.velocity_resolution_mps = mode.velocity_resolution_mps * self.velocity_scale
+        self.velocity_axis_mps = mode.velocity_axis_mps() * self.velocity_scale
 
     def spectrum(self, cube: np.ndarray) -> np.ndarray:
         """(n_virtual, n_doppler, n_range_kept) complex64 2D spectrum."""
@@ -75,27 +81,37 @@ class RangeDoppler:
     def refine(self, power: np.ndarray, d: np.ndarray, r: np.ndarray, skip_range: np.ndarray | None = None):
         """Sub-bin offsets (doppler, range) of peaks at integer cells (d, r) of ``power``.
 
-        Gaussian interpolation (parabola on log power); the Doppler axis wraps. Where a neighbour
-        is itself a detected peak (``skip_range``), the range offset stays 0 (the neighbour is
-        another target, not this one's main lobe).
+        The Doppler profile is the power summed over the 3 range bins around the peak (range
+        migration over a burst moves energy between range bins, which would distort a single
+        bin's Doppler profile), the range profile the power summed over the 3 Doppler bins.
+        Hann windows use the exact 3-bin magnitude interpolator of the Hann kernel,
+        other windows a Gaussian fit (parabola on log power). Doppler wraps. Where a range
+        neighbour is itself a detected peak (``skip_range``) the range offset stays 0.
         """
         n_d, n_r = power.shape
         if not self.config.refine or d.size == 0:
             return np.zeros(d.size), np.zeros(d.size)
-        tiny = np.finfo(np.float64).tiny
-        lp = np.log(np.maximum(power[d, r].astype(np.float64), tiny))
-        ld_m = np.log(np.maximum(power[(d - 1) % n_d, r], tiny))
-        ld_p = np.log(np.maximum(power[(d + 1) % n_d, r], tiny))
-        rm = np.clip(r - 1, 0, n_r - 1)
-        rp = np.clip(r + 1, 0, n_r - 1)
-        lr_m = np.log(np.maximum(power[d, rm], tiny))
-        lr_p = np.log(np.maximum(power[d, rp], tiny))
-        off_d = _vertex(ld_m, lp, ld_p)
-        off_r = _vertex(lr_m, lp, lr_p)
+        dm, dp = (d - 1) % n_d, (d + 1) % n_d
+        rm, rp = np.clip(r - 1, 0, n_r - 1), np.clip(r + 1, 0, n_r - 1)
+        pw = power.astype(np.float64, copy=False)
+        dop = [pw[dd, rm] + pw[dd, r] + pw[dd, rp] for dd in (dm, d, dp)]
+        rng = [pw[dm, rr] + pw[d, rr] + pw[dp, rr] for rr in (rm, r, rp)]
+        off_d = _interp(*dop, self.config.doppler_window)
+        off_r = _interp(*rng, self.config.range_window)
         off_r[(r == 0) | (r == n_r - 1)] = 0.0
         if skip_range is not None:
             off_r[skip_range] = 0.0
         return off_d, off_r
+
+
+def _interp(pm: np.ndarray, p0: np.ndarray, pp: np.ndarray, window_name: str) -> np.ndarray:
+    if window_name == "hann":
+        am, a0, ap = np.sqrt(pm), np.sqrt(p0), np.sqrt(pp)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            off = np.where(a0 > 0, 2.0 * (ap - am) / (am + 2.0 * a0 + ap), 0.0)
+        return np.clip(off, -0.5, 0.5)
+    tiny = np.finfo(np.float64).tiny
+    return _vertex(np.log(np.maximum(pm, tiny)), np.log(np.maximum(p0, tiny)), np.log(np.maximum(pp, tiny)))
 
 
 def _vertex(ym: np.ndarray, y0: np.ndarray, yp: np.ndarray) -> np.ndarray:
