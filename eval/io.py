@@ -43,7 +43,9 @@ def read_tum(path: str | Path):
     """Read a TUM file ``t x y z qx qy qz qw`` into an evo ``PoseTrajectory3D``.
 
     Every line is checked first, so that a malformed one is reported with its number
-    (evo's own reader only says the matrix is not N x 8).
+    (evo's own reader only says the matrix is not N x 8). Unlike ``radarslam.datasets.tum.read_tum``
+    (planar ``Trajectory2D``), z, roll and pitch are kept: any TUM file, 3D ones included, must
+    give the numbers evo gives.
 
     Raises:
         LogFormatError: missing file, a line without 8 numbers, non-finite values, time going back,
@@ -87,7 +89,12 @@ def read_tum(path: str | Path):
 
 
 def write_tum(path: str | Path, traj, header: str = "T_world_robot, world frame") -> Path:
-    """Write an evo trajectory (or Trajectory2D) as TUM, full precision, atomically."""
+    """Write a ``Trajectory2D`` (via ``radarslam.datasets.tum``) or an evo trajectory (full 3D)
+    as TUM, full precision, atomically."""
+    if isinstance(traj, Trajectory2D):
+        from radarslam.datasets.tum import write_tum as write_tum_2d
+
+        return write_tum_2d(path, traj, frame_comment=header)
     from radarslam.eval.trajectory import to_evo
 
     t = to_evo(traj)
