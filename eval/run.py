@@ -106,6 +106,9 @@ def _method_maps(run: eio.RunFolder, xy: np.ndarray, notes: list[str]) -> dict[s
     keyframe times, so that wall slope and point-to-wall distance compare methods."""
     kf = run.map_points["keyframe"]
     slam = run.trajectories.get("slam")
+    if kf.size == 0:
+        notes.append("the map is empty (map_points.npz has no points): no map metrics")
+        return {}
     if run.keyframe_t is None or slam is None or kf.size == 0 or kf.min() < 0 or kf.max() >= len(run.keyframe_t):
         notes.append("no keyframe times (map_points.npz keyframe_t): map metrics for the SLAM map only")
         return {}
