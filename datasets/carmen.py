@@ -33,7 +33,8 @@ What is read:
 
 Broken clocks (rule, applied in file order, never reordering):
   Scan timestamps must increase strictly. A scan whose timestamp is not after the largest one
-  seen so far is re-timed: a run of k such scans between two good scans at t_a < t_b is spread
+  seen so far, or after it by less than ``min_step_fraction`` (default 1 %) of the median step
+  (intel has two scans 10 ms after the previous one, 0.6 rad of turn apart), is re-timed: a run of k such scans between two good scans at t_a < t_b is spread
   evenly on (t_a, t_b); a run that reaches the end of the log continues from the last good scan
   with the median positive step between good scans (``nominal_step_s`` if there is none, e.g. a
   log printed with too few digits where every timestamp is equal). One warning gives the count.
@@ -74,8 +75,10 @@ def _claims(path: Path) -> bool:
                                or name.endswith(".clf.gz"))
 
 
-def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2) -> tuple[np.ndarray, int]:
-    """Re-time, in place order, the entries of ``t`` (s) that are not after the running maximum.
+def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2,
+                             min_step_fraction: float = 0.0) -> tuple[np.ndarray, int]:
+    """Re-time, in file order, the entries of ``t`` (s) that are not after the running maximum
+    (with ``min_step_fraction`` > 0: not after it by that fraction of the median positive step).
 
     Runs between two good entries are spread evenly between them; a trailing run continues at the
     median positive step of the good entries (``nominal_step_s`` when there is none).
@@ -88,10 +91,13 @@ def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2) -> tupl
     out = t.copy()
     if n == 0:
         return out, 0
+    d = np.diff(t)
+    d = d[d > 0]
+    min_gap = min_step_fraction * float(np.median(d)) if d.size and min_step_fraction > 0 else 0.0
     good = np.zeros(n, dtype=bool)
     running = -np.inf
     for i in range(n):
-        if t[i] > running:
+        if t[i] > running + min_gap:
             good[i] = True
             running = t[i]
     n_bad = int(n - good.sum())
@@ -298,6 +304,7 @@ class CarmenLog:
         laser_min_range_m: float = 0.0,
         laser_max_range_m: float = 50.0,
         nominal_step_s: float = 0.2,
+        min_step_fraction: float = 0.01,
         laser_offset_m: float | None = None,
         odometry: str = "odom_lines",
         max_yaw_rate_radps: float = 2.0,
@@ -331,14 +338,17 @@ class CarmenLog:
         self.n_odometry_lines = index.n_odom
         self.has_wheel_odometry = odometry == "scan_poses" or index.n_odom > 0
         t_raw = np.array([s.t_raw for s in index.scans])
-        self._t, self.times_retimed = make_strictly_increasing(t_raw, nominal_step_s)
+        self._t, self.times_retimed = make_strictly_increasing(t_raw, nominal_step_s, min_step_fraction)
+        _, self.times_not_after = make_strictly_increasing(t_raw, nominal_step_s)
         if not np.all(np.isfinite(self._t)) or np.any(np.diff(self._t) <= 0):
             raise LogFormatError(path, "scan timestamps cannot be made strictly increasing (precision exhausted)")
         if self.times_retimed:
             log.warning(
-                "%s: %d of %d scans have a timestamp not after the one before; kept file order and "
-                "re-timed them (spread evenly up to the next good timestamp)",
-                self.path, self.times_retimed, len(index.scans),
+                "%s: %d of %d scans have a broken timestamp (%d not after the one before, %d less than "
+                "%g of the median step after it); kept file order and re-timed them (spread evenly up "
+                "to the next good timestamp)",
+                self.path, self.times_retimed, len(index.scans), self.times_not_after,
+                self.times_retimed - self.times_not_after, min_step_fraction,
             )
         gt = self._to_robot([s.laser_pose for s in index.scans])
         self.ground_truth = Trajectory2D(t=self._t.copy(), x=gt[:, 0], y=gt[:, 1], yaw=gt[:, 2])
@@ -507,7 +517,7 @@ def _is_float(tok: str) -> bool:
     return True
 
 
-_OPTIONS = ("laser", "laser_fov_deg", "laser_min_range_m", "laser_max_range_m", "nominal_step_s",
+_OPTIONS = ("laser", "laser_fov_deg", "laser_min_range_m", "laser_max_range_m", "nominal_step_s", "min_step_fraction",
             "laser_offset_m", "odometry", "max_yaw_rate_radps")
 
 

@@ -64,8 +64,20 @@ def test_intel_scans_clock_and_reference(caplog):
         log = open_log(path, odometry="scan_poses", max_yaw_rate_radps=math.inf)
     # the README: 910 scans, 499.5 m; the issue: 4 scans with a timestamp not after the one before
     assert len(log) == 910
-    assert log.times_retimed == 4
-    assert sum("4 of 910 scans" in r.getMessage() for r in caplog.records) == 1
+    assert log.times_not_after == 4
+    # plus the scans less than 1 % of the median step after the previous good one (10 ms apart
+    # in a 0.6 rad turn): counted independently here
+    raw = np.array([s.t_raw for s in log._scans])
+    gap = 0.01 * np.median(np.diff(raw)[np.diff(raw) > 0])
+    running, bad = -np.inf, 0
+    for t in raw:
+        if t > running + gap:
+            running = t
+        else:
+            bad += 1
+    assert log.times_retimed == bad > 4
+    msg = f"{bad} of 910 scans have a broken timestamp (4 not after the one before"
+    assert sum(msg in r.getMessage() for r in caplog.records) == 1
     gt = log.ground_truth.xyyaw
     assert np.sum(np.hypot(*np.diff(gt[:, :2], axis=0).T)) == pytest.approx(499.5, abs=0.5)
     frames = list(log)
