@@ -1,8 +1,9 @@
 """Simulator benchmark: ADC synthesis cost per frame as a ratio to plain FFTs of the same cubes.
 
 Everything is measured in the same run on the built-in corridor scenario: per sampled frame, one
-``scipy.fft.fft2`` of each mode's cube (the reference), the synthesis of both cubes (NUFFT and
-GEMM paths), and a whole frame (geometry, odometry, both cubes). Medians over the frames.
+``scipy.fft.fft2`` of each mode's cube (the reference), the synthesis of both cubes incl. noise
+(NUFFT and GEMM paths), and a whole frame (geometry, odometry, both cubes). Per frame the best
+of a few interleaved repetitions (the machine is shared), then the median over the frames.
 """
 
 from __future__ import annotations
@@ -44,12 +45,16 @@ def run(quick: bool = False) -> list[dict]:
                 synthesize_cube(cfg.mode(m), s["range"], s["radial_velocity"], s["azimuth"], s["amplitude"],
                                 rng=rng, method=method)
 
-        reps = 1 if quick else 2
-        for _ in range(reps):
-            fft_s.append(sum(_timed(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()))
-            nufft_s.append(_timed(lambda: synth("nufft")))
-            gemm_s.append(_timed(lambda: synth("gemm")))
-            frame_s.append(_timed(lambda i=i: sim.frame(int(i))))
+        # the machine is shared: per frame, the best of a few interleaved repetitions
+        reps = 2 if quick else 3
+        best = [min(x) for x in zip(*[
+            (sum(_timed(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
+             _timed(lambda: synth("nufft")),
+             _timed(lambda: synth("gemm")),
+             _timed(lambda i=i: sim.frame(int(i))))
+            for _ in range(reps)])]
+        for acc, value in zip((fft_s, nufft_s, gemm_s, frame_s), best):
+            acc.append(value)
     fft_t = statistics.median(fft_s)
     nufft_t = statistics.median(nufft_s)
     gemm_t = statistics.median(gemm_s)

@@ -382,7 +382,8 @@ class Simulator:
 
     # -- frames ----------------------------------------------------------------------------
     def _rng(self, i: int, stream: int) -> np.random.Generator:
-        return np.random.default_rng(np.random.SeedSequence([self.scenario.seed, i, stream]))
+        # SFC64: the fastest of numpy's bit generators; the noise of two cubes is most of the draw
+        return np.random.Generator(np.random.SFC64(np.random.SeedSequence([self.scenario.seed, i, stream])))
 
     def frame(self, i: int) -> Frame:
         """Frame ``i`` (0-based), deterministic and independent of access order."""
@@ -471,25 +472,28 @@ class Simulator:
         d = pos - r_pos
         rng_m = np.hypot(d[:, 0], d[:, 1])
         az = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - r_yaw)
-        keep = (rng_m >= opt.min_range_m) & (rng_m < max_range) & (np.abs(az) <= max_az)
+        in_range = (rng_m >= opt.min_range_m) & (rng_m < max_range)
         # one-sided faces (boxes, pillars) only when the radar is in front of them
         facing = np.einsum("kj,kj->k", normal, -d)
-        keep &= (surface != 2) | (facing > 0)
-        idx = np.nonzero(keep)[0]
+        in_range &= (surface != 2) | (facing > 0)
+        direct_mask = in_range & (np.abs(az) <= max_az)
+        src_mask = in_range & ((label == LABEL_OBJECT) | (label == LABEL_MOVER)) if opt.ghosts else np.zeros_like(in_range)
+        idx = np.nonzero(direct_mask | src_mask)[0]
         rcs = self._rcs(rcs2[idx], normal[idx], d[idx], rng_m[idx], surface[idx])
-        power_t = self._transmission(np.broadcast_to(r_pos, (idx.size, 2)), pos[idx], owner[idx])
-        rcs = rcs * power_t
-        direct = dict(pos=pos[idx], vel=vel[idx], rcs=rcs, label=label[idx])
+        # the cheap SNR bound first (no occlusion): most of the far wall never matters
+        amp = amplitude_from_radar_equation(mode, rng_m[idx], np.where(direct_mask[idx], az[idx], 0.0), rcs)
+        loud = 10.0 * np.log10(np.maximum(amp * amp * mode.n_samples * mode.n_chirps_per_tx, 1e-30)) >= opt.min_scatterer_snr_db
+        loud |= src_mask[idx]  # a weak-looking source can still make a ghost in the beam
+        idx, rcs = idx[loud], rcs[loud]
+        rcs = rcs * self._transmission(np.broadcast_to(r_pos, (idx.size, 2)), pos[idx], owner[idx])
+        is_direct = direct_mask[idx]
+        direct = dict(pos=pos[idx[is_direct]], vel=vel[idx[is_direct]], rcs=rcs[is_direct], label=label[idx[is_direct]])
 
         # --- first-order multipath ghosts of objects and people ---
         ghost = None
-        if opt.ghosts and self.scene.n_walls:
-            src = np.nonzero((label == LABEL_OBJECT) | (label == LABEL_MOVER))[0]
-            src = src[(rng_m[src] < max_range) & ((surface[src] != 2) | (facing[src] > 0))]
-            if src.size:
-                src_rcs = self._rcs(rcs2[src], normal[src], d[src], rng_m[src], surface[src])
-                src_rcs = src_rcs * self._transmission(np.broadcast_to(r_pos, (src.size, 2)), pos[src], owner[src])
-                ghost = self._ghosts(r_pos, pos[src], vel[src], src_rcs)
+        is_src = src_mask[idx] & (rcs > 0)
+        if np.any(is_src) and self.scene.n_walls:
+            ghost = self._ghosts(r_pos, pos[idx[is_src]], vel[idx[is_src]], rcs[is_src])
 
         allp = [direct] + ([ghost] if ghost is not None else [])
         P = np.concatenate([a["pos"] for a in allp])
@@ -538,38 +542,44 @@ class Simulator:
         return np.where(np.any(hits & (self.scene.transmission[None, :] <= 0), axis=1), 0.0, np.exp(logt))
 
     def _ghosts(self, r_pos, src_pos, src_vel, src_rcs):
-        """Mirror images of the sources across each reflecting wall (double bounce, attenuated)."""
-        segs = self.scene.segments[: self.scene.n_walls]
-        refl = self.scene.reflection[: self.scene.n_walls]
-        out_pos, out_vel, out_rcs = [], [], []
-        for j in np.nonzero(refl > 0)[0]:
-            a, b = segs[j]
-            u = (b - a) / np.hypot(*(b - a))
-            n = np.array([-u[1], u[0]])
-            side_r = float((r_pos - a) @ n)
-            side_p = (src_pos - a) @ n
-            ok = (np.sign(side_p) == np.sign(side_r)) & (np.abs(side_p) > 1e-6) & (abs(side_r) > 1e-6) & (src_rcs > 0)
-            if not np.any(ok):
-                continue
-            img = src_pos[ok] - 2.0 * side_p[ok, None] * n
-            vel = src_vel[ok] - 2.0 * (src_vel[ok] @ n)[:, None] * n
-            # bounce point on the wall line, on the ray radar -> image
-            t = side_r / (side_r - (img - a) @ n)
-            bounce = r_pos + t[:, None] * (img - r_pos)
-            s = (bounce - a) @ u
-            on_wall = (s >= 0) & (s <= np.hypot(*(b - a)))
-            excl = np.full(img.shape[0], j)
-            t1 = self._transmission(np.broadcast_to(r_pos, bounce.shape), bounce, excl)
-            t2 = self._transmission(bounce, src_pos[ok], excl)
-            rcs = src_rcs[ok] * refl[j] * t1 * t2 * on_wall
-            keep = rcs > 0
-            out_pos.append(img[keep])
-            out_vel.append(vel[keep])
-            out_rcs.append(rcs[keep])
-        if not out_pos:
+        """Mirror images of the sources across each reflecting wall (double bounce, attenuated).
+
+        A ghost exists when the source and the radar are on the same side of the wall and the
+        bounce point (where the ray radar -> image crosses the wall line) lies on the wall, with
+        clear lines of sight radar -> bounce -> source.
+        """
+        nw = self.scene.n_walls
+        refl = self.scene.reflection[:nw]
+        walls = np.nonzero(refl > 0)[0]
+        if walls.size == 0:
             return None
-        pos = np.concatenate(out_pos)
-        return dict(pos=pos, vel=np.concatenate(out_vel), rcs=np.concatenate(out_rcs), label=np.full(pos.shape[0], LABEL_GHOST, dtype=np.int8))
+        a = self.scene.segments[walls, 0]  # (J, 2)
+        b = self.scene.segments[walls, 1]
+        length = np.hypot(*(b - a).T)
+        u = (b - a) / length[:, None]
+        n = np.column_stack([-u[:, 1], u[:, 0]])  # (J, 2)
+        side_r = np.einsum("jk,jk->j", r_pos[None, :] - a, n)  # (J,)
+        side_p = np.einsum("sjk,jk->sj", src_pos[:, None, :] - a[None], n)  # (S, J)
+        ok = (np.sign(side_p) == np.sign(side_r)[None, :]) & (np.abs(side_p) > 1e-6) & (np.abs(side_r) > 1e-6)[None, :]
+        si, ji = np.nonzero(ok)
+        if si.size == 0:
+            return None
+        img = src_pos[si] - 2.0 * side_p[si, ji][:, None] * n[ji]
+        vel = src_vel[si] - 2.0 * np.einsum("kj,kj->k", src_vel[si], n[ji])[:, None] * n[ji]
+        # bounce point on the wall line, on the ray radar -> image
+        t = side_r[ji] / (side_r[ji] - np.einsum("kj,kj->k", img - a[ji], n[ji]))
+        bounce = r_pos + t[:, None] * (img - r_pos)
+        s = np.einsum("kj,kj->k", bounce - a[ji], u[ji])
+        on_wall = (s >= 0) & (s <= length[ji])
+        si, ji, img, vel, bounce = si[on_wall], ji[on_wall], img[on_wall], vel[on_wall], bounce[on_wall]
+        excl = walls[ji]
+        t1 = self._transmission(np.broadcast_to(r_pos, bounce.shape), bounce, excl)
+        t2 = self._transmission(bounce, src_pos[si], excl)
+        rcs = src_rcs[si] * refl[walls[ji]] * t1 * t2
+        keep = rcs > 0
+        if not np.any(keep):
+            return None
+        return dict(pos=img[keep], vel=vel[keep], rcs=rcs[keep], label=np.full(int(keep.sum()), LABEL_GHOST, dtype=np.int8))
 
 
 def _wrapped(pose: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 from dataclasses import dataclass, field
 from functools import lru_cache
 from math import factorial
@@ -447,6 +448,22 @@ NUFFT_MIN_PER_ORDER = 150
 NUFFT_BLOCK_CHIRPS = 32
 
 
+_PLANS = threading.local()
+
+
+def _nufft_plan(n1: int, n2: int, n_trans: int):
+    """A finufft type-1 plan per grid and batch size, reused (one set per thread: plans hold state)."""
+    cache = getattr(_PLANS, "cache", None)
+    if cache is None:
+        cache = _PLANS.cache = {}
+    key = (n1, n2, n_trans)
+    if key not in cache:
+        cache[key] = _finufft().Plan(
+            1, (n1, n2), n_trans=n_trans, eps=NUFFT_EPS, isign=1, dtype="complex64", nthreads=1, upsampfac=1.5
+        )
+    return cache[key]
+
+
 def _cube_nufft(mode: ModeConfig, R, v, th, A, coupling_tol) -> np.ndarray:
     finufft = _finufft()
     if finufft is None:
@@ -493,9 +510,9 @@ def _cube_nufft(mode: ModeConfig, R, v, th, A, coupling_tol) -> np.ndarray:
             const_nu = const * np.exp(2j * np.pi * (shift - np.round(shift)))
             y = (2.0 * np.pi * (w_n - np.round(w_n))).astype(np.float32)
             strengths = (coefs[:, None, :] * rx_resp[None, :, :] * const_nu[None, None, :]).reshape(P_nu * n_rx, -1)
-            f = finufft.nufft2d1(
-                x, y, strengths.astype(np.complex64), (Lb, N), eps=NUFFT_EPS, isign=1, nthreads=1, upsampfac=1.5
-            ).reshape(P_nu, n_rx, Lb, N)
+            plan = _nufft_plan(Lb, N, P_nu * n_rx)
+            plan.setpts(x, y)
+            f = plan.execute(strengths.astype(np.complex64)).reshape(P_nu, n_rx, Lb, N)
             acc = f[0]
             for p in range(1, P_nu):
                 acc += f[p] * (_centred_grid_power(Lb, N, p, "l") * _centred_grid_power(Lb, N, p, "n"))
