@@ -45,14 +45,14 @@ class OracleConfig(_Section):
     #: range noise as a fraction of the mode's range resolution (1-sigma)
     range_sigma_res: float = 0.5
     #: azimuth noise (deg, 1-sigma)
-    azimuth_sigma_deg: float = 1.0
+    azimuth_sigma_deg: float = 0.5
     #: ego-velocity noise (m/s, 1-sigma per axis)
     velocity_sigma_mps: float = 0.02
     include_ghosts: bool = True
     #: one detection per cell of range resolution x this azimuth width (deg)
     azimuth_cell_deg: float = 4.0
     #: at most this many detections per mode and frame (the strongest), like a CFAR list
-    max_points_per_mode: int = 100
+    max_points_per_mode: int = 30
     seed: int = 0
 
 
@@ -87,20 +87,23 @@ class RegistrationConfig(_Section):
     max_iterations: int = 100
     convergence_criterion: float = 1e-4
     #: kiss-icp adaptive threshold: initial value (m) and minimum motion to update it
-    initial_threshold_m: float = 0.5
+    initial_threshold_m: float = 0.1
     min_motion_m: float = 0.05
     #: accept: inlier fraction, minimum inliers, Mahalanobis gate against the EKF increment
     min_fitness: float = 0.5
     min_inliers: int = 15
     inlier_distance_m: float = 0.3
     gate_chi2: float = 16.27  # chi2(3) at 99.9 %
-    #: covariance: finite-difference steps of the point-to-point cost and the sigma caps
-    fd_step_m: float = 0.10
-    fd_step_rad: float = 0.01
+    #: covariance: map neighbourhood of a correspondence (radius, count), point noise, caps
+    neighbourhood_m: float = 0.5
+    neighbourhood_k: int = 10
+    point_sigma_m: float = 0.03
     max_sigma_m: float = 2.0
     max_sigma_rad: float = 0.3
     min_sigma_m: float = 0.005
     min_sigma_rad: float = 0.0005
+    #: points of an accumulated scan within one such cell count as one measurement (0: off)
+    independent_cell_m: float = 0.5
 
 
 class GraphConfig(_Section):
@@ -127,6 +130,8 @@ class LoopClosureConfig(_Section):
     descriptor_sectors: int = 60
     descriptor_max_range_m: float = 12.0
     descriptor_max_distance: float = 0.25
+    #: a descriptor match may be at most max(distance_gate_m, drift_per_m x path since) away
+    drift_per_m: float = 0.1
     submap_keyframes: int = 3
     #: verification: kiss-icp registration of the two submaps, coarse then fine
     coarse_distance_m: float = 2.0

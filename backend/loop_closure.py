@@ -109,6 +109,12 @@ class LoopCloser:
         for i in near[np.argsort(dist[dist < c.distance_gate_m])][: c.max_candidates]:
             out.append((int(i), "distance", between(poses[i], poses[k])))
         if c.descriptor and len(self.ring_keys) > k:
+            # plausible drift: a place match farther away than drift_per_m of the path travelled
+            # since then is a look-alike (corridors are self-similar), not a revisit
+            path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poses[: k + 1, :2], axis=0).T))])
+            jump = np.hypot(*(poses[old, :2] - poses[k, :2]).T)
+            old = old[jump <= np.maximum(c.distance_gate_m, c.drift_per_m * (path[k] - path[old]))]
+        if c.descriptor and len(self.ring_keys) > k and old.size:
             keys = np.array([self.ring_keys[i] for i in old])
             rk = np.linalg.norm(keys - self.ring_keys[k], axis=1)
             seen = {i for i, _, _ in out}

@@ -6,15 +6,16 @@ radar scans), ``VoxelHashMap`` (the local map), ``Registration.align_points_to_m
 result is projected back to SE(2). The initial guess is the EKF prediction, not kiss-icp's
 constant-velocity model.
 
-Covariance: the Hessian of the point-to-point cost ``f(xi) = sum_i |T Exp(xi) p_i - q_nn(i)|^2``
-with the nearest neighbours re-associated at every perturbation (central finite differences),
-scaled by the residual variance: ``cov = 2 sigma^2 H^-1``, ``sigma^2 = f(0) / (2N - 3)``.
-Re-association is what makes it honest for sparse radar maps: along a featureless corridor the
-points slide onto other wall points and f stays flat (large variance along), across it f rises
-at once (small variance across). The plain Gauss-Newton Hessian of point-to-point ICP, J^T J,
-is ``N I`` in translation whatever the geometry, so it cannot show that degeneracy.
-``xi`` is a right perturbation (x_m, y_m, theta_rad) in the scan's own frame, gtsam's Pose2
-tangent convention.
+Covariance: the Gauss-Newton Hessian of the point-to-point residuals at the final
+correspondences, each residual weighted by its own 2x2 covariance, as in generalized ICP:
+``H = sum_i J_i^T S_i^-1 J_i`` with ``S_i = C_i + s^2 I``, C_i the scatter of the map points
+around the correspondence (within ``neighbourhood_m``) and s the point noise; then scaled by the
+a-posteriori residual variance ``sum_i r_i^T S_i^-1 r_i / (2N - 3)`` and by N_eff / N for the
+correlation of accumulated points. On a wall C_i is long along the wall and thin across it, so a
+corridor gives information across and almost none along: the covariance is loose along the
+corridor and tight across. (With a unit S_i, the plain point-to-point J^T J is N I in
+translation whatever the geometry and cannot show that degeneracy.) ``xi`` is a right
+perturbation (x_m, y_m, theta_rad) in the scan's own frame, gtsam's Pose2 tangent convention.
 """
 
 from __future__ import annotations
@@ -73,29 +74,58 @@ class RegistrationResult:
     converged: bool
 
 
-def nn_cost_hessian(tree: cKDTree, src_xy: np.ndarray, pose: np.ndarray, steps: np.ndarray) -> tuple[float, np.ndarray]:
-    """f(0) and the (3, 3) central-difference Hessian of the re-associated point-to-point cost."""
+def gicp_hessian(tree: cKDTree, map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, cfg) -> tuple[np.ndarray, float]:
+    """(3, 3) information of the alignment (before the variance factor) and the weighted
+    residual sum ``sum r^T S^-1 r``, for source points (N, 2) placed at ``pose``."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    R = np.array([[c, -s], [s, c]])
+    q = src_xy @ R.T + pose[:2]
+    # the scatter is taken over a thinned map so that k neighbours span the neighbourhood
+    # (kiss-icp keeps up to 20 points per voxel: k raw neighbours would all sit in one voxel)
+    map_xy = downsample(map_xy, cfg.neighbourhood_m / 4)
+    tree = cKDTree(map_xy)
+    k = cfg.neighbourhood_k
+    d, idx = tree.query(q, k=k, distance_upper_bound=cfg.neighbourhood_m)
+    d = d.reshape(len(q), k)
+    idx = idx.reshape(len(q), k)
+    valid = np.isfinite(d)
+    n_nb = valid.sum(axis=1)
+    use = n_nb > 0
+    P = map_xy[np.where(valid, idx, 0)]  # (N, k, 2); invalid rows masked below
+    w = valid[..., None].astype(float)
+    mean = (P * w).sum(axis=1) / np.maximum(n_nb, 1)[:, None]
+    D = (P - mean[:, None, :]) * w
+    C = np.einsum("nki,nkj->nij", D, D) / np.maximum(n_nb - 1, 1)[:, None, None]
+    C[n_nb < 3] = 0.0
+    S_inv = np.linalg.inv(C + cfg.point_sigma_m**2 * np.eye(2))
+    r = q - P[:, 0, :]  # residual to the nearest neighbour
+    # d q / d xi (right perturbation) = R [I | (-p_y, p_x)]
+    J = np.zeros((len(q), 2, 3))
+    J[:, :, 0] = R[:, 0]
+    J[:, :, 1] = R[:, 1]
+    J[:, :, 2] = (R @ np.column_stack([-src_xy[:, 1], src_xy[:, 0]]).T).T
+    J, S_inv, r = J[use], S_inv[use], r[use]
+    H = np.einsum("nai,nab,nbj->ij", J, S_inv, J)
+    chi2 = float(np.einsum("na,nab,nb->", r, S_inv, r))
+    return H, chi2
 
-    def f(xi: np.ndarray) -> float:
-        T = se2_matrix(pose) @ se2_matrix(xi)
-        d, _ = tree.query(transform_xy(se2_from_matrix(T), src_xy), k=1)
-        return float(np.sum(d**2))
 
-    f0 = f(np.zeros(3))
-    H = np.zeros((3, 3))
-    e = np.eye(3) * steps
-    for a in range(3):
-        H[a, a] = (f(e[a]) - 2 * f0 + f(-e[a])) / steps[a] ** 2
-        for b in range(a + 1, 3):
-            H[a, b] = H[b, a] = (f(e[a] + e[b]) - f(e[a] - e[b]) - f(-e[a] + e[b]) + f(-e[a] - e[b])) / (4 * steps[a] * steps[b])
-    return f0, H
+def effective_count(xy: np.ndarray, cell_m: float) -> int:
+    """Number of occupied ``cell_m`` cells: points of an accumulated scan within one cell come
+    from the same scatterers over many frames and share their errors, so they count once."""
+    if len(xy) == 0:
+        return 0
+    return int(np.unique(np.floor(xy / cell_m).astype(np.int64), axis=0).shape[0])
 
 
-def covariance_from_hessian(f0: float, H: np.ndarray, n: int, cfg) -> np.ndarray:
-    """``2 sigma^2 H^-1`` with the information clamped to be positive semi-definite and bounded
-    by the config's sigma caps (a flat direction gets max_sigma, never infinity)."""
-    sigma2 = max(f0 / max(2 * n - 3, 1), 1e-12)
-    info = 0.5 * (H + H.T) / (2.0 * sigma2)
+def covariance_from_hessian(H: np.ndarray, chi2: float, n: int, cfg, n_eff: int | None = None) -> np.ndarray:
+    """``k H^-1`` with k = chi2 / (2n - 3) (at least 1: the model noise is a floor), the
+    information scaled by n_eff / n, clamped positive semi-definite and bounded by the config's
+    sigma caps (a flat direction gets max_sigma, never infinity)."""
+    k = max(chi2 / max(2 * n - 3, 1), 1.0)
+    info = 0.5 * (H + H.T) / k
+    if n_eff is not None and 0 < n_eff < n:
+        info *= n_eff / n
     w, V = np.linalg.eigh(info)
     info = (V * np.clip(w, 0.0, None)) @ V.T
     info += np.diag([1 / cfg.max_sigma_m**2, 1 / cfg.max_sigma_m**2, 1 / cfg.max_sigma_rad**2])
@@ -111,8 +141,9 @@ def evaluate_alignment(map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray,
     inl = d <= inlier_distance_m
     n_in = int(inl.sum())
     if n_in >= 3:
-        f0, H = nn_cost_hessian(tree, src_xy[inl], pose, np.array([cfg.fd_step_m, cfg.fd_step_m, cfg.fd_step_rad]))
-        cov = covariance_from_hessian(f0, H, n_in, cfg)
+        H, chi2 = gicp_hessian(tree, map_xy, src_xy[inl], pose, cfg)
+        n_eff = effective_count(src_xy[inl], cfg.independent_cell_m) if cfg.independent_cell_m > 0 else None
+        cov = covariance_from_hessian(H, chi2, n_in, cfg, n_eff)
         rmse = float(np.sqrt(np.mean(d[inl] ** 2)))
     else:
         cov = np.diag([cfg.max_sigma_m**2, cfg.max_sigma_m**2, cfg.max_sigma_rad**2])

@@ -131,15 +131,20 @@ class FrontendScans:
 
 class PointScans:
     """The log's own point scans (real radars, lasers); ego-velocity by the front-end's
-    estimator when the points carry Doppler. 3D points are cut to a height band."""
+    estimator when the points carry Doppler (3D directions when they have elevation). 3D points
+    are then cut to a height band for the planar back-end."""
 
-    def __init__(self, config: FrontendSection):
+    def __init__(self, config: FrontendSection, radar_config=None):
+        from radarslam.frontend import estimate_ego_velocity
+
         self.cfg = config
-        try:
-            from radarslam.frontend import estimate_ego_velocity  # type: ignore[attr-defined]
-        except ImportError:
-            estimate_ego_velocity = None
         self._estimate = estimate_ego_velocity
+        mode = getattr(radar_config, "long", None) if radar_config is not None else None
+        self._v_res = float(getattr(mode, "velocity_resolution_mps", 0.315) or 0.315)
+        self._hint: np.ndarray | None = None
+
+    def set_hint(self, v_radar: np.ndarray | None) -> None:
+        self._hint = v_radar
 
     def __call__(self, frame: Frame) -> FrameScan:
         pts = frame.points
@@ -147,24 +152,19 @@ class PointScans:
             raise RadarSlamError(f"frame {frame.index}: the frame holds neither points nor cubes")
         pts = pts[np.isfinite(pts["x"]) & np.isfinite(pts["y"])]
         v = cov = None
-        has_doppler = pts.size > 0 and np.any(np.isfinite(pts["radial_velocity"]))
-        if has_doppler and self._estimate is not None:
-            res = self._estimate(pts)
-            # the estimator returns (velocity, cov, inlier mask) or an object with those fields
-            if res is not None:
-                if isinstance(res, tuple):
-                    v, cov, inl = (list(res) + [None, None, None])[:3]
-                else:
-                    v, cov, inl = getattr(res, "velocity", None), getattr(res, "cov", None), getattr(res, "inliers", None)
-                if inl is not None and v is not None:
-                    pts = pts.copy()
-                    pts["stationary"] = np.asarray(inl, bool)
+        if pts.size and np.any(np.isfinite(pts["radial_velocity"])):
+            use_z = bool(np.any(np.abs(pts["z"]) > 1e-6))
+            hint = None
+            if self._hint is not None:
+                hint = np.r_[self._hint, 0.0] if use_z else self._hint
+            res = self._estimate(pts, velocity_resolution_mps=self._v_res, hint=hint, use_z=use_z)
+            pts = pts.copy()
+            pts["stationary"] = res.inliers
+            if res.accepted:
+                v = np.asarray(res.velocity_mps, float)[:2]
+                cov = np.asarray(res.cov, float)[:2, :2]
         band = (pts["z"] >= self.cfg.z_min_m) & (pts["z"] <= self.cfg.z_max_m)
-        pts = pts[band]
-        if v is not None:
-            v = np.asarray(v, float).reshape(-1)[:2]
-            cov = np.asarray(cov, float)[:2, :2] if cov is not None else np.eye(2) * 0.05**2
-        return FrameScan(pts, v, cov)
+        return FrameScan(pts[band], v, cov)
 
 
 def make_scan_source(config: FrontendSection, log_obj):
@@ -173,4 +173,4 @@ def make_scan_source(config: FrontendSection, log_obj):
         return source, OracleScans(config, log_obj.radar_config, log_obj.radar_mount)
     if source == "cubes":
         return source, FrontendScans(config, log_obj.radar_config)
-    return source, PointScans(config)
+    return source, PointScans(config, getattr(log_obj, "radar_config", None))

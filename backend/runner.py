@@ -1,0 +1,195 @@
+"""The runner: open a log, run :class:`SlamPipeline`, write every output atomically.
+
+Outputs (docs/CONTRIBUTING.md "Run outputs"): odometry.tum, ekf.tum, slam.tum, kiss_icp.tum,
+ground_truth.tum, floorplan.json, map.ply, map_points.npz, graph.g2o, config.yaml,
+summary.json, map.png (occupancy grid with the trajectories). Whatever the run computed is
+written even when it stopped on an error; the error goes into summary.json.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from radarslam.backend.config import PipelineConfig
+from radarslam.backend.g2o import write_g2o, write_text_atomic
+from radarslam.backend.pipeline import SlamPipeline, SlamResult
+
+log = logging.getLogger(__name__)
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_via(path: Path, writer) -> None:
+    """Call ``writer(tmp_path)`` on a temp file with the same suffix, then os.replace."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        writer(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def run_log(source: str | Path, out_dir: str | Path, config: PipelineConfig | None = None, progress: bool = True, log_options: dict | None = None, max_frames: int | None = None) -> tuple[SlamResult, dict]:
+    """Open ``source`` with ``open_log``, run the pipeline, write the outputs into ``out_dir``.
+
+    Returns (result, summary dict). Raises only for an unreadable source or config; a failure
+    during the run is in ``summary["error"]`` with everything computed so far written.
+    """
+    from radarslam.datasets import open_log
+
+    config = config or PipelineConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    opts = dict(log_options or {})
+    src = Path(source)
+    if config.frontend.source == "oracle" and src.suffix in (".yaml", ".yml"):
+        opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
+    log_obj = open_log(source, **opts)
+    _write_config(out / "config.yaml", config, str(source))
+    t0 = time.perf_counter()
+    result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
+    wall = time.perf_counter() - t0
+    summary = write_outputs(result, out, config, str(source), wall)
+    return result, summary
+
+
+def _write_config(path: Path, config: PipelineConfig, source: str) -> None:
+    data = {"source": source, **config.model_dump(mode="json")}
+    write_text_atomic(path, yaml.safe_dump(data, sort_keys=False))
+
+
+def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source: str, wall_s: float) -> dict[str, Any]:
+    """Write every output of ``result`` into ``out``; each step is independent so one failing
+    writer does not lose the others (its error is listed in the summary)."""
+    from radarslam.datasets.tum import write_tum
+
+    out = Path(out)
+    errors: list[str] = []
+
+    def attempt(name: str, fn) -> None:
+        try:
+            fn()
+        except (OSError, ValueError, RuntimeError, ImportError) as exc:
+            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+            log.error("could not write %s: %s", name, exc)
+
+    for name, traj in (("odometry", result.odometry), ("ekf", result.ekf), ("slam", result.slam), ("kiss_icp", result.kiss_icp), ("ground_truth", result.ground_truth)):
+        if traj is not None and len(traj):
+            comment = "T_world_robot, world frame" + (f" ({name})" if name != "ground_truth" else " (ground truth)")
+            attempt(f"{name}.tum", lambda t=traj, n=name, c=comment: write_tum(out / f"{n}.tum", t, frame_comment=c))
+    if result.floorplan is not None:
+        from radarslam.eval.io import floorplan_to_dict
+
+        attempt("floorplan.json", lambda: write_text_atomic(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)))
+    kf_t = np.array([k.t for k in result.keyframes[: len(result.keyframe_poses)]])
+    if result.map is not None:
+        attempt("map_points.npz", lambda: _write_npz(out / "map_points.npz", result, kf_t))
+        attempt("map.ply", lambda: _write_ply(out / "map.ply", result))
+    if result.graph is not None and len(result.keyframe_poses):
+        def g2o():
+            verts, edges = result.graph.to_g2o(result.keyframe_poses)
+            write_g2o(out / "graph.g2o", verts, edges)
+
+        attempt("graph.g2o", g2o)
+    attempt("map.png", lambda: _write_png(out / "map.png", result, config))
+
+    st = result.stage_seconds
+    n = max(result.counts.get("frames", 0), 1)
+    summary = {
+        "source": source,
+        "frontend_source": result.frontend_source,
+        "error": result.error,
+        "write_errors": errors,
+        "counts": result.counts,
+        "ekf": result.ekf_stats,
+        "graph": result.graph_info,
+        "loops": [{"i": lc.i, "j": lc.j, "source": lc.source, "fitness": lc.fitness, "inliers": lc.n_inliers} for lc in result.loops],
+        "stage_seconds": st,
+        "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
+        "wall_seconds": wall_s,
+        "keyframe_t": kf_t.tolist(),
+    }
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=float))
+    return summary
+
+
+def _write_npz(path: Path, result: SlamResult, kf_t: np.ndarray) -> None:
+    mp = result.map
+    buf = io.BytesIO()
+    arrays = {"x": mp.xy[:, 0], "y": mp.xy[:, 1], "mode": mp.mode.astype("U5"), "keyframe": mp.keyframe, "keyframe_t": kf_t,
+              "keyframe_poses": result.keyframe_poses}
+    if mp.cluster is not None:
+        arrays["cluster"] = mp.cluster
+    np.savez(buf, **arrays)
+    _atomic_bytes(path, buf.getvalue())
+
+
+def _write_ply(path: Path, result: SlamResult) -> None:
+    from radarslam.o3d import import_open3d
+
+    o3d = import_open3d()
+    mp = result.map
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([mp.xy, np.zeros(len(mp.xy))])))
+    colors = np.tile([0.2, 0.2, 0.8], (len(mp.xy), 1))
+    colors[mp.mode == "short"] = [0.9, 0.4, 0.1]
+    pc.colors = o3d.utility.Vector3dVector(colors)
+
+    def w(tmp: str) -> None:
+        if not o3d.io.write_point_cloud(tmp, pc, write_ascii=False):
+            raise OSError(f"open3d could not write {tmp}")
+
+    _atomic_via(path, w)
+
+
+def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from radarslam.backend.mapping import occupancy_grid
+
+    xy = result.map.xy if result.map is not None else np.zeros((0, 2))
+    trajs = [t for t in (result.slam, result.ground_truth) if t is not None and len(t)]
+    extra = np.vstack([np.column_stack([t.x, t.y]) for t in trajs]) if trajs else None
+    H, ext = occupancy_grid(xy, config.map.grid_resolution_m, extra_xy=extra)
+    fig, ax = plt.subplots(figsize=(9, 6))
+    ax.imshow(H > 0, origin="lower", extent=ext, cmap="Greys", interpolation="nearest")
+    for traj, style, label in ((result.ground_truth, "g-", "ground truth"), (result.odometry, "r:", "wheel odometry"), (result.ekf, "c--", "EKF"), (result.slam, "b-", "SLAM")):
+        if traj is not None and len(traj):
+            ax.plot(traj.x, traj.y, style, lw=1, label=label)
+    for lc in result.loops:
+        p, q = result.keyframe_poses[lc.i], result.keyframe_poses[lc.j]
+        ax.plot([p[0], q[0]], [p[1], q[1]], "m-", lw=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(f"occupancy ({config.map.grid_resolution_m} m cells), {len(result.loops)} loop closures")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    _atomic_bytes(path, buf.getvalue())

@@ -1,0 +1,67 @@
+"""``radarslam run SOURCE -o OUT``: the whole chain on a log (or a scenario file) into a folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from radarslam.cli._common import app, one_line_errors, setup_logging
+
+
+def _parse_set(items: list[str]) -> dict:
+    """``section.key=value`` (value parsed as YAML) into nested dicts."""
+    import yaml
+
+    from radarslam.errors import RadarSlamError
+
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise RadarSlamError(f"--set {item!r}: expected section.key=value")
+        key, value = item.split("=", 1)
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = yaml.safe_load(value)
+    return out
+
+
+@app.command()
+@one_line_errors
+def run(
+    source: Path = typer.Argument(..., help="native log, scenario .yaml, ROS bag, CARMEN log (anything open_log reads)"),
+    output: Path = typer.Option(..., "-o", "--output", help="output folder"),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML with partial overrides of the pipeline config"),
+    set_: List[str] = typer.Option([], "--set", help="override one key, e.g. --set frontend.source=oracle"),
+    frames: Optional[int] = typer.Option(None, "--frames", help="only the first N frames"),
+    no_eval: bool = typer.Option(False, "--no-eval", help="skip the evaluation table"),
+    verbose: bool = typer.Option(False, "-v", "--verbose"),
+) -> None:
+    """Run the SLAM pipeline; write trajectories, map, graph, config and summary into OUTPUT."""
+    setup_logging(verbose)
+    from radarslam.backend.config import load_config
+    from radarslam.backend.runner import run_log
+
+    cfg = load_config(config, _parse_set(set_))
+    result, summary = run_log(source, output, cfg, progress=True, max_frames=frames)
+    c = summary["counts"]
+    typer.echo(
+        f"{c.get('frames', 0)} frames, {c.get('keyframes', 0)} keyframes, "
+        f"{c.get('registrations_accepted', 0)}/{c.get('registrations', 0)} registrations accepted, "
+        f"{c.get('loop_closures', 0)} loop closures ({result.frontend_source} scans), {summary['wall_seconds']:.1f} s"
+    )
+    if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
+        try:
+            from radarslam.eval import evaluate_run, print_comparison_table
+        except ImportError:  # eval not installed: the run's files are still complete
+            typer.echo("radarslam.eval not available: no metrics table")
+        else:
+            met = evaluate_run(output)
+            print_comparison_table(met, title=f"radarslam run: {source}")
+    typer.echo(f"wrote {output}")
+    if summary.get("error"):
+        typer.echo(f"radarslam: error: run stopped early: {summary['error']} (partial results written)", err=True)
+        raise typer.Exit(code=1)

@@ -1,0 +1,76 @@
+"""Scan-to-map registration (kiss-icp) and its covariance, against geometry and the simulator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from radarslam.backend.config import PipelineConfig, RegistrationConfig, load_config
+from radarslam.backend.keyframes import KeyframeSelector, between, compose, transform_xy
+from radarslam.backend.registration import ScanToMapRegistration
+
+
+def _room_points(rng, n_per_wall=150):
+    """A 6 m x 4 m room with a box in it, points on the outline (world frame)."""
+    segs = [((0, 0), (6, 0)), ((6, 0), (6, 4)), ((6, 4), (0, 4)), ((0, 4), (0, 0)), ((2, 1), (2.6, 1)), ((2.6, 1), (2.6, 1.5))]
+    pts = []
+    for (a, b) in segs:
+        t = rng.uniform(0, 1, n_per_wall)
+        pts.append(np.outer(1 - t, a) + np.outer(t, b))
+    return np.vstack(pts) + rng.normal(0, 0.01, (len(segs) * n_per_wall, 2))
+
+
+def test_registration_recovers_known_offset_in_a_room():
+    rng = np.random.default_rng(0)
+    world = _room_points(rng)
+    reg = ScanToMapRegistration(RegistrationConfig())
+    T_map = np.array([3.0, 2.0, 0.0])
+    reg.add(reg.prepare(transform_xy(np.array([-3.0, -2.0, 0.0]), world)), T_map)
+    T_true = np.array([3.2, 1.9, np.radians(4.0)])
+    scan = reg.prepare(transform_xy(np.linalg.inv_pose if False else _inverse(T_true), _room_points(rng)))
+    res = reg.register(scan, T_true + np.array([-0.08, 0.06, np.radians(-1.5)]))
+    np.testing.assert_allclose(res.pose[:2], T_true[:2], atol=0.03)
+    assert abs(res.pose[2] - T_true[2]) < np.radians(0.5)
+    assert res.fitness > 0.9
+    # a closed room pins every direction: no direction is much looser than another
+    sx, sy = np.sqrt(np.diag(res.cov)[:2])
+    assert max(sx, sy) / min(sx, sy) < 3.0
+    # the estimated sigma is of the order of the actual error, not orders of magnitude off
+    assert np.linalg.norm(res.pose[:2] - T_true[:2]) < 10 * max(sx, sy)
+
+
+def _inverse(p):
+    return between(p, np.zeros(3))
+
+
+AZ = 0.0
+
+
+def _corridor_scans(n_frames=160):
+    from radarslam.backend.pipeline import SlamPipeline
+    from radarslam.datasets import open_log
+
+    log = open_log("scenarios/corridor.yaml", with_cubes=False)
+    cfg = load_config(overrides={"frontend": {"source": "oracle", "oracle": {"azimuth_sigma_deg": AZ}}, "loop_closure": {"enabled": False}, "kiss_icp_peer": False})
+    return SlamPipeline(cfg).run(log, progress=False, max_frames=n_frames), cfg
+
+
+def test_corridor_covariance_is_loose_along_and_tight_across():
+    """Walls pin lateral position and heading, not the position along the corridor (x)."""
+    res, cfg = _corridor_scans()
+    gt = res.ground_truth
+    kfs = res.keyframes
+    assert len(kfs) >= 3
+    T = [gt.xyyaw[np.searchsorted(gt.t, kf.t)] for kf in kfs]
+    reg = ScanToMapRegistration(cfg.registration)
+    reg.add(reg.prepare(kfs[0].xy_robot), T[0])
+    ratios = []
+    for k in (1, 2):
+        out = reg.register(reg.prepare(kfs[k].xy_robot), T[k])
+        w, V = np.linalg.eigh(out.cov[:2, :2])
+        loose = V[:, -1]
+        # the loosest translation direction is the corridor axis (world x; robot heading ~ 0)
+        assert abs(loose[0]) > 0.9, (w, V)
+        ratios.append(np.sqrt(w[-1] / w[0]))
+        reg.add(reg.prepare(kfs[k].xy_robot), T[k])
+    assert min(ratios) > 2.0, ratios
