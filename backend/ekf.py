@@ -72,8 +72,14 @@ class EkfConfig(BaseModel):
     wheel_yaw_rate_sigma_degps: float = Field(0.5, gt=0)
     gyro_yaw_rate_sigma_degps: float = Field(0.2, gt=0)
     # process noise densities
-    accel_sigma_mps2: float = Field(1.0, gt=0, description="forward acceleration, m/s^2/sqrt(Hz)")
-    yaw_accel_sigma_degps2: float = Field(60.0, gt=0, description="yaw acceleration, deg/s^2/sqrt(Hz)")
+    # The twist (v, w) is held between the samples that measure it (as the dead reckoning does):
+    # it may step at each sample (step sigmas), and drifts slowly in between (acceleration
+    # densities). Without wheels, the radar frames (v) and gyro samples (w) take that role.
+    speed_step_sigma_mps: float = Field(0.3, gt=0, description="speed change allowed at a sample")
+    yaw_rate_step_sigma_degps: float = Field(30.0, gt=0, description="yaw-rate change allowed at a sample")
+    accel_sigma_mps2: float = Field(0.05, gt=0, description="forward acceleration between samples, m/s^2/sqrt(Hz)")
+    yaw_accel_sigma_degps2: float = Field(3.0, gt=0, description="yaw acceleration between samples, deg/s^2/sqrt(Hz)")
+    hold_timeout_s: float = Field(0.25, gt=0, description="a stream older than this no longer holds the twist")
     scale_rw_sigma: float = Field(1e-5, ge=0, description="scale random walk, 1/sqrt(s)")
     yaw_rate_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="bias random walk, deg/s/sqrt(s)")
     gyro_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="gyro bias random walk, deg/s/sqrt(s)")
@@ -160,6 +166,8 @@ class OdometryEKF:
         self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
         self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
         self._R_gyro = np.array([[(cfg.gyro_yaw_rate_sigma_degps * _DEG) ** 2]])
+        self._var_v_step = cfg.speed_step_sigma_mps**2
+        self._var_w_step = (cfg.yaw_rate_step_sigma_degps * _DEG) ** 2
         self._q_density = np.zeros(DIM_X)
         self._q_density[[IX, IY]] = cfg.slip_sigma_m**2
         self._q_density[IYAW] = (cfg.slip_sigma_deg * _DEG) ** 2
@@ -379,7 +387,19 @@ class OdometryEKF:
                 P[_IA, ip] = Ppa.T
         kf.P = 0.5 * (kf.P + kf.P.T)
 
+    def _step_twist(self, speed: bool, yaw_rate: bool) -> None:
+        """Allow the held twist to change at a sample: variance added to v and/or w."""
+        P = self._kf.P
+        if speed:
+            P[IV, IV] += self._var_v_step
+        if yaw_rate:
+            P[IW, IW] += self._var_w_step
+
+    def _recent(self, stream: str) -> bool:
+        return self._t is not None and self._t - self._last_t[stream] <= self.config.hold_timeout_s
+
     def _wheel_update(self, v_meas: float, w_meas: float) -> None:
+        self._step_twist(True, True)
         x = self._kf.x
         H = np.zeros((2, DIM_X))
         H[0, IV] = 1.0 + x[ISCALE]
@@ -391,6 +411,7 @@ class OdometryEKF:
         self._stats.odometry_updates += 1
 
     def _gyro_update(self, w_meas: float) -> None:
+        self._step_twist(False, True)
         x = self._kf.x
         H = np.zeros((1, DIM_X))
         H[0, IW] = 1.0
@@ -476,6 +497,10 @@ class OdometryEKF:
             raise RadarSlamError(f"radar stream: ego-velocity at t={t!r} s must be 2 finite values, got {z!r}")
         if R is None or R.shape != (2, 2) or not np.all(np.isfinite(R)) or R[0, 0] <= 0 or np.linalg.det(R) <= 0:
             raise RadarSlamError(f"radar stream: ego-velocity covariance at t={t!r} s is not a 2x2 positive definite matrix")
+        # without recent wheel (or gyro) samples the radar frames hold the twist themselves
+        wheels = self.config.use_wheels and self._recent("odometry")
+        gyro = self.config.use_gyro and self._recent("imu")
+        self._step_twist(not wheels, not (wheels or gyro))
         kf, H = self._kf, self._H_radar
         hx = H @ kf.x
         y = z - hx

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import gtsam
 import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from radarslam.backend.ekf import EkfConfig, OdometryEKF, run_ekf
+from radarslam.backend.ekf import EkfConfig, EkfRun, OdometryEKF, run_ekf
 from radarslam.backend.odometry import TimestampError, integrate_wheel_odometry, wrap_angle
 from radarslam.errors import LogFormatError, RadarSlamError
 from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
@@ -67,7 +68,7 @@ def make_log(
     yaw_rate_sigma_degps=0.5,
     radar_sigma=0.03,
     mount=(0.15, 0.0, 0.0),
-    odo_rate=100.0,
+    odo_rate=50.0,
     frame_rate=20.0,
     wheels=True,
     gyro=None,  # (rate_hz, bias_degps, sigma_degps)
@@ -258,47 +259,22 @@ def nees_pose(traj: Trajectory2D, covs: np.ndarray, truth: Trajectory2D) -> np.n
     return np.einsum("ni,nij,nj->n", e, np.linalg.inv(covs), e)
 
 
-@pytest.mark.parametrize("segments", [corridor_segments(), loop_segments()], ids=["corridor", "loop"])
-def test_pose_nees_within_95_percent_bounds(segments):
-    log = make_log(segments, seed=5)
-    traj, covs, stats = run_ekf(log.frames, log.ego, radar_mount=log.mount)
-    nees = nees_pose(traj, covs, log.truth)[1:]
-    lo, hi = chi2.ppf([0.025, 0.975], df=3)
-    inside = np.mean((nees >= lo) & (nees <= hi))
-    assert inside >= 0.90, f"NEES inside 95% bounds for {inside:.1%} of frames"
-
-
 def test_covariance_stays_symmetric_positive_definite():
     log = make_log(corridor_segments()[:3], seed=6, radar_dropout=0.2)
     ekf = OdometryEKF(EkfConfig(), radar_mount=log.mount)
     for k, (frame, ev) in enumerate(zip(log.frames, log.ego)):
         ekf.process_frame_inputs(frame.odometry, frame.imu)
         ekf.update_radar_velocity(frame.t, *(ev or (None,)))
-        if k % 40 == 0:
-            ekf.mark_keyframe()
         P = ekf.state_cov
         np.testing.assert_array_equal(P, P.T)
         assert np.linalg.eigvalsh(P[:8, :8]).min() > 0
-        assert np.linalg.eigvalsh(ekf.increment_since_keyframe()[1]).min() > 0
+        assert np.linalg.eigvalsh(P).min() > -1e-12 * np.abs(P).max()  # the clone makes P singular at a keyframe
+        if k > 0:
+            assert np.linalg.eigvalsh(ekf.increment_since_keyframe()[1]).min() > 0
+        if k % 40 == 0:
+            ekf.mark_keyframe()
+            np.testing.assert_array_equal(ekf.increment_since_keyframe()[0], np.zeros(3))
     assert ekf.stats["radar_missing"] > 0
-
-
-def test_scale_converges_and_segment_error_is_3x_below_wheel_odometry():
-    log = make_log(corridor_segments(), seed=7)
-    ekf = OdometryEKF(EkfConfig(), radar_mount=log.mount)
-    poses, scale = [], []
-    for frame, ev in zip(log.frames, log.ego):
-        ekf.process_frame_inputs(frame.odometry, frame.imu)
-        ekf.update_radar_velocity(frame.t, *ev)
-        poses.append(ekf.pose)
-        scale.append(ekf.scale)
-    poses = np.array(poses)
-    est = Trajectory2D(log.truth.t, poses[:, 0], poses[:, 1], poses[:, 2])
-    after_30s = log.truth.t >= 30.0
-    assert np.abs(np.array(scale)[after_30s] - 0.02).max() < 0.003
-    wheel = integrate_wheel_odometry(log.odometry, (0, 0, 0), log.truth.t)
-    rpe_ekf, rpe_wheel = evo_rpe_1m(log.truth, est), evo_rpe_1m(log.truth, wheel)
-    assert rpe_ekf * 3 <= rpe_wheel, (rpe_ekf, rpe_wheel)
 
 
 def test_keyframe_increment_covariance_matches_monte_carlo_errors_in_gtsam_tangent():
@@ -324,11 +300,87 @@ def test_keyframe_increment_covariance_matches_monte_carlo_errors_in_gtsam_tange
     assert lo <= total <= hi, f"mean increment NEES {total / len(nees):.2f} (expected 3)"
 
 
+# ---- the simulated logs (radarslam.datasets) --------------------------------------------------------
+def sim_run(name, config=None, n=None, **update):
+    """EKF and wheel dead reckoning on a shipped scenario; radar ego-velocity = truth + 0.03 m/s."""
+    from radarslam.datasets.scenario import load_scenario
+    from radarslam.datasets.simulator import Simulator
+
+    sc = load_scenario(SCENARIO_DIR / f"{name}.yaml")
+    sim = Simulator(sc.model_copy(update=update) if update else sc, with_cubes=False)
+    n = len(sim) if n is None else min(n, len(sim))
+    frames = [Frame(index=i, t=float(sim.frame_times_s[i]), odometry=sim.odometry(i), imu=sim.imu(i)) for i in range(n)]
+    gt = sim.ground_truth
+    truth = Trajectory2D(gt.t[:n], gt.x[:n], gt.y[:n], gt.yaw[:n])
+    v, w = sim.motion.twist(truth.t)
+    lx, ly, myaw = sim.radar_mount
+    c, s_ = math.cos(myaw), math.sin(myaw)
+    vr = np.column_stack([v - w * ly, w * lx]) @ np.array([[c, s_], [-s_, c]]).T
+    vr += np.random.default_rng(1).normal(0.0, RADAR_SIGMA, vr.shape)
+    ego = [(z, np.eye(2) * RADAR_SIGMA**2) for z in vr]
+    hist = EkfRun(truth, np.zeros((0, 3, 3)), {})
+    run_ekf(frames, ego, config=config, radar_mount=sim.radar_mount, start_pose=truth.xyyaw[0], history=hist)
+    odo = [f.odometry for f in frames if len(f.odometry)]
+    samples = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps"))) if odo else OdometrySamples()
+    wheel = integrate_wheel_odometry(samples, truth.xyyaw[0], truth.t)
+    return hist, truth, wheel, v
+
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+RADAR_SIGMA = 0.03
+
+
+@pytest.fixture(scope="module", params=["corridor", "loop"])
+def sim_case(request):
+    return (request.param, *sim_run(request.param))
+
+
+def test_sim_pose_nees_within_95_percent_bounds(sim_case):
+    name, run, truth, wheel, _ = sim_case
+    nees = nees_pose(run.trajectory, run.covariances, truth)[1:]
+    lo, hi = chi2.ppf([0.025, 0.975], df=3)
+    inside = np.mean((nees >= lo) & (nees <= hi))
+    assert inside >= 0.90, f"{name}: NEES inside the 95% bounds for {inside:.1%} of frames"
+
+
+def test_sim_segment_error_is_3x_below_wheel_odometry(sim_case):
+    """evo RPE over 1 m: the scale error the radar removes (2 % = 20 mm per metre for the wheels)."""
+    name, run, truth, wheel, _ = sim_case
+    rpe_ekf, rpe_wheel = evo_rpe_1m(truth, run.trajectory), evo_rpe_1m(truth, wheel)
+    assert rpe_wheel == pytest.approx(0.02, rel=0.15)  # the wheels' error is the scale error
+    assert rpe_ekf * 3 <= rpe_wheel, f"{name}: RPE EKF {rpe_ekf * 1e3:.1f} mm vs wheels {rpe_wheel * 1e3:.1f} mm"
+
+
+def test_sim_scale_converges_at_the_cramer_rao_rate(sim_case):
+    """The scale is observed only through v_x: sigma_s(t) ~ sigma_radar / (v sqrt(n_frames moving))."""
+    name, run, truth, wheel, v_true = sim_case
+    err = run.scale - 0.02
+    after = truth.t >= 30.0
+    assert np.all(np.abs(err[after]) <= 3 * run.scale_sigma[after]), f"{name}: scale error outside 3 sigma"
+    k30 = int(np.searchsorted(truth.t, 30.0))
+    moving = v_true[: k30 + 1] > 0
+    crb = RADAR_SIGMA / math.sqrt(np.sum(v_true[: k30 + 1][moving] ** 2))
+    assert 0.9 * crb <= run.scale_sigma[k30] <= 1.25 * crb, (run.scale_sigma[k30], crb)
+    assert abs(err[-1]) < 0.003  # at the end of the log (75 s / 164 s)
+
+
 def test_no_wheel_mode_runs_on_radar_and_gyro_and_is_consistent():
-    log = make_log(corridor_segments(), seed=8, wheels=False, gyro=(100.0, 0.05, 0.2))
-    cfg = EkfConfig(use_wheels=False)
-    traj, covs, stats = run_ekf(log.frames, log.ego, config=cfg, radar_mount=log.mount)
-    assert stats["odometry_updates"] == 0 and stats["gyro_updates"] > 0
-    assert stats["radar_accepted"] >= 0.98 * len(log.frames)
-    nees = nees_pose(traj, covs, log.truth)[1:]
+    """The corridor with the wheels off and a gyro (bias 0.05 deg/s, 0.2 deg/s white)."""
+    from radarslam.datasets.scenario import ImuSpec
+
+    imu = ImuSpec(rate=100, yaw_rate_bias=0.05, yaw_rate_sigma=0.2)
+    run, truth, _, _ = sim_run("corridor", EkfConfig(use_wheels=False), n=600, wheel_odometry=False, imu=imu)
+    stats = run.stats
+    assert stats["odometry_updates"] == 0 and stats["gyro_updates"] >= 100 * (truth.t[-1] - 0.5)
+    assert stats["radar_accepted"] >= 0.98 * len(truth)
+    nees = nees_pose(run.trajectory, run.covariances, truth)[1:]
     assert np.mean(nees <= chi2.ppf(0.975, df=3)) >= 0.90
+    # the along-track error is radar noise integrated: 0.03 m/s white at 20 Hz over 30 s ~ 7 mm
+    assert abs(run.trajectory.x[-1] - truth.x[-1]) < 5 * RADAR_SIGMA * math.sqrt(truth.t[-1] * 0.05)
+
+
+def test_smoke_gyro_log_runs_without_wheels():
+    run, truth, _, _ = sim_run("smoke_gyro", EkfConfig(use_wheels=False))
+    assert run.stats["odometry_updates"] == 0 and run.stats["gyro_updates"] > 0
+    final_err = np.hypot(run.trajectory.x[-1] - truth.x[-1], run.trajectory.y[-1] - truth.y[-1])
+    assert final_err <= 3 * math.sqrt(np.trace(run.covariances[-1][:2, :2]))
