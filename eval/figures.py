@@ -51,7 +51,7 @@ def draw_floorplan(ax, fp) -> None:
     for j, (kind, (cx, cy), (w, h), yaw) in enumerate(fp.objects):
         c, s = np.cos(yaw), np.sin(yaw)
         corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]]) @ np.array([[c, s], [-s, c]]) + [cx, cy]
-        ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="0.45", hatch="///", lw=1, label="objects" if j == 0 else None, zorder=1))
+        ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="0.2", hatch="///", lw=1.2, label="objects" if j == 0 else None, zorder=6))
 
 
 def _map_figure(xy: np.ndarray):
@@ -89,7 +89,10 @@ def trajectories_figure(run: eio.RunFolder, path: str | Path) -> Path:
     if run.floorplan is not None:
         draw_floorplan(ax, run.floorplan)
     if run.ground_truth is not None:
-        xyz = run.ground_truth.positions_xyz
+        # only the span the run covered (a run of the first N frames of a long log)
+        t_end = max((float(t.timestamps[-1]) for t in run.trajectories.values() if t.num_poses), default=np.inf)
+        keep = run.ground_truth.timestamps <= t_end + 1e-6
+        xyz = run.ground_truth.positions_xyz[keep]
         ax.plot(xyz[:, 0], xyz[:, 1], color="k", lw=2.0, ls="--", label="ground truth", zorder=3)
     for method in ("odometry", "ekf", "kiss_icp", "slam"):
         t = run.trajectories.get(method)
@@ -138,7 +141,13 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
     if not drawn:
         return None
     ax.set_xlabel("time since start [s]")
-    ax.set_ylabel("position error, origin-aligned [m]")
+    peaks = sorted(max(ln.get_ydata(), default=0.0) for ln in ax.get_lines())
+    if len(peaks) > 1 and peaks[-1] > 20 * max(peaks[-2], 1e-9):
+        # one method far worse than the rest: a symmetric-log axis keeps the others readable
+        ax.set_yscale("symlog", linthresh=0.01)
+        ax.set_ylabel("position error, origin-aligned [m] (symlog)")
+    else:
+        ax.set_ylabel("position error, origin-aligned [m]")
     ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
     ax.set_title("Position error over time")

@@ -140,6 +140,7 @@ class WallFitConfig:
     min_length_m: float = 0.5  # shorter walls are not fitted (slope is meaningless)
     iterations: int = 200
     max_angle_deg: float = 20.0  # RANSAC hypotheses within this angle of the wall (the paper's errors are < 3 deg)
+    min_extent_frac: float = 0.3  # the inliers must cover this share of the wall's length
 
 
 def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None) -> list[dict[str, Any]]:
@@ -178,6 +179,14 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
             continue
         if direction @ u < 0:
             direction = -direction
+        # a blob of points (a corner, an object against the wall) is not a wall line
+        extent = float(np.ptp((xy[cand][inl] - a) @ u))
+        angle = float(np.degrees(np.arccos(np.clip(direction @ u, -1.0, 1.0))))
+        if angle > cfg.max_angle_deg or extent < cfg.min_extent_frac * length:
+            why = f"fitted line {angle:.0f} deg off the wall" if angle > cfg.max_angle_deg else f"points cover {extent:.2f} of {length:.2f} m"
+            entry.update(fitted=False, reason=why, n_inliers=int(inl.sum()))
+            out.append(entry)
+            continue
         slope_deg = float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
         # fitted line at the wall's midpoint: intersect the line with the normal through the midpoint
         mid = (a + b) / 2
@@ -185,7 +194,7 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
         s = ((mid - centroid) @ u) / denom if abs(denom) > 1e-9 else 0.0
         on_line = centroid + s * direction
         offset_m = float((on_line - mid) @ normal)
-        entry.update(fitted=True, slope_error_deg=slope_deg, offset_m=offset_m, n_inliers=int(inl.sum()))
+        entry.update(fitted=True, slope_error_deg=slope_deg, offset_m=offset_m, n_inliers=int(inl.sum()), extent_m=extent)
         out.append(entry)
     return out
 
