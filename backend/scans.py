@@ -142,6 +142,7 @@ class PointScans:
         mode = getattr(radar_config, "long", None) if radar_config is not None else None
         self._v_res = float(getattr(mode, "velocity_resolution_mps", 0.315) or 0.315)
         self._hint: np.ndarray | None = None
+        self.use_hint = True
 
     def set_hint(self, v_radar: np.ndarray | None) -> None:
         self._hint = v_radar
@@ -155,7 +156,9 @@ class PointScans:
         if pts.size and np.any(np.isfinite(pts["radial_velocity"])):
             use_z = bool(np.any(np.abs(pts["z"]) > 1e-6))
             hint = None
-            if self._hint is not None:
+            # without wheels the EKF's prediction is the radar's own past estimate: as a hint it
+            # would lock the fit onto it (a hand-held TI radar stayed at 0 m/s), so it is not used
+            if self._hint is not None and self.use_hint:
                 hint = np.r_[self._hint, 0.0] if use_z else self._hint
             res = self._estimate(pts, velocity_resolution_mps=self._v_res, hint=hint, use_z=use_z)
             pts = pts.copy()
@@ -163,6 +166,9 @@ class PointScans:
             if res.accepted:
                 v = np.asarray(res.velocity_mps, float)[:2]
                 cov = np.asarray(res.cov, float)[:2, :2]
+                # quantised Doppler can fit exactly (a TI radar at standstill: every point at
+                # 0 m/s), giving a zero covariance the EKF rejects: floor it at 2 cm/s
+                cov = 0.5 * (cov + cov.T) + np.eye(2) * 0.02**2
         band = (pts["z"] >= self.cfg.z_min_m) & (pts["z"] <= self.cfg.z_max_m)
         return FrameScan(pts[band], v, cov)
 
@@ -173,4 +179,6 @@ def make_scan_source(config: FrontendSection, log_obj):
         return source, OracleScans(config, log_obj.radar_config, log_obj.radar_mount)
     if source == "cubes":
         return source, FrontendScans(config, log_obj.radar_config)
-    return source, PointScans(config, getattr(log_obj, "radar_config", None))
+    scans = PointScans(config, getattr(log_obj, "radar_config", None))
+    scans.use_hint = bool(getattr(log_obj, "has_wheel_odometry", True))
+    return source, scans
