@@ -25,6 +25,13 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+def _cpu(fn) -> float:
+    """Process CPU time: less disturbed than wall time by the other users of a shared machine."""
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
 def run(quick: bool = False) -> list[dict]:
     sim = Simulator(load_scenario(builtin_scenario("corridor")))
     n = 4 if quick else 16
@@ -33,6 +40,7 @@ def run(quick: bool = False) -> list[dict]:
     zeros = {m: np.zeros(mode.cube_shape, dtype=np.complex64) for m, mode in cfg.modes.items()}
     rng = np.random.default_rng(0)
     fft_s, nufft_s, gemm_s, frame_s = [], [], [], []
+    cpu_fft_s, cpu_frame_s = [], []
     counts = {m: [] for m in cfg.modes}
     for i in frames:
         sc = sim.frame(int(i)).scatterers  # warm and get this frame's scatterers
@@ -55,6 +63,12 @@ def run(quick: bool = False) -> list[dict]:
             for _ in range(reps)])]
         for acc, value in zip((fft_s, nufft_s, gemm_s, frame_s), best):
             acc.append(value)
+        cpu_best = [min(x) for x in zip(*[
+            (sum(_cpu(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
+             _cpu(lambda i=i: sim.frame(int(i))))
+            for _ in range(reps)])]
+        cpu_fft_s.append(cpu_best[0])
+        cpu_frame_s.append(cpu_best[1])
     fft_t = statistics.median(fft_s)
     nufft_t = statistics.median(nufft_s)
     gemm_t = statistics.median(gemm_s)
@@ -69,6 +83,9 @@ def run(quick: bool = False) -> list[dict]:
         {"bench": "sim", "figure": "whole frame", "value": frame_t * 1e3, "unit": "ms"},
         {"bench": "sim", "figure": "fft2 both cubes (reference)", "value": fft_t * 1e3, "unit": "ms"},
         {"bench": "sim", "figure": "frames per second (with cubes)", "value": 1.0 / frame_t, "unit": "1/s"},
+        {"bench": "sim", "figure": "whole frame / fft2 both cubes (CPU time)",
+         "value": statistics.median(cpu_frame_s) / statistics.median(cpu_fft_s), "unit": "x"},
+        {"bench": "sim", "figure": "whole frame (CPU time)", "value": statistics.median(cpu_frame_s) * 1e3, "unit": "ms"},
     ]
     for m, c in counts.items():
         rows.append({"bench": "sim", "figure": f"scatterers per frame, {m} mode (median)",

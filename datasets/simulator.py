@@ -368,6 +368,11 @@ class Simulator:
         self.has_imu = scenario.imu is not None
         self.scene = Scene(scenario, self.radar_config, self.options)
         self.movers = Movers(scenario)
+        log.debug(
+            "scenario %s: %d frames, %d walls, %d objects, %d movers, scene scatterers %s",
+            scenario.name, self.n_frames, len(scenario.floorplan.walls), len(scenario.objects),
+            len(scenario.movers), {m: p.pos.shape[0] for m, p in self.scene.static.items()},
+        )
 
     # -- Log protocol ----------------------------------------------------------------------
     def __len__(self) -> int:
