@@ -18,11 +18,13 @@ v_doppler_mps, radial_velocity, range_rate, vel``; the SNR from ``snr_db, snr, i
 receding-positive (``doppler_sign=+1``, the default): RIO, which recorded the demo bag, solves
 ``u . v_radar = -velocity``; tests/test_rosbag.py checks it against the gyro through the lever arm.
 
-Radar extrinsic: ``calibration=PATH`` (a RIO calibration YAML: ``l_b_r_*`` translation and
+Radar extrinsic: ``calibration="auto"`` (default) uses a RIO calibration YAML found beside the bag
+whose ``topic_radar_scan`` is one of the bag's topics (the TI demo bag's is), so ``radarslam run
+BAG`` needs no option; ``calibration=PATH`` names one (a RIO calibration YAML: ``l_b_r_*`` translation and
 ``q_b_r_*`` rotation of the radar frame in the body frame; RIO's radar frame has the boresight
 on its y axis, i.e. ti_mmwave's (x, y) = (y_rio, -x_rio), which is applied) or
 ``radar_extrinsic={"translation": [x, y, z], "quaternion_xyzw": [...]}`` (radar frame = the point
-cloud's frame, in the robot/body frame). The 3D extrinsic R = R_z(yaw) R_tilt is split into its
+cloud's frame, in the robot/body frame); ``calibration=None`` and no extrinsic: the identity. The 3D extrinsic R = R_z(yaw) R_tilt is split into its
 heading and a tilt; points are delivered in the *levelled* radar frame (R_tilt applied: x the
 horizontal boresight, z up along the body z axis; Doppler is a scalar along the line of sight
 and is unchanged), so ``radar_mount = (l_x, l_y, yaw)`` is exact for the 2D back-end and
@@ -209,7 +211,7 @@ class RosbagLog:
         imu_topic: str | bool | None = None,
         field_map: dict[str, str] | None = None,
         doppler_sign: float = 1.0,
-        calibration: str | Path | None = None,
+        calibration: str | Path | None = "auto",
         radar_extrinsic: dict[str, Any] | None = None,
         time_source: str = "auto",
         odom_twist_hold: str = "backward",
@@ -237,6 +239,10 @@ class RosbagLog:
 
         cal_topics: dict[str, str] = {}
         t_br, R_br = np.zeros(3), np.eye(3)
+        self.topics = self._read_topics()
+        if calibration == "auto":
+            calibration = None if radar_extrinsic is not None else self._find_calibration()
+        self.calibration = str(calibration) if calibration is not None else None
         if calibration is not None:
             cal = read_rio_calibration(calibration)
             t_br, R_br, cal_topics = cal["translation"], cal["R_body_radar"], cal["topics"]
@@ -250,7 +256,6 @@ class RosbagLog:
         self.radar_mount = (float(t_br[0]), float(t_br[1]), float(yaw))
         self.radar_height_m = float(t_br[2])
 
-        self.topics = self._read_topics()
         listing = ", ".join(f"{t} ({m}, {n})" for t, (m, n) in sorted(self.topics.items())) or "none"
         self.radar_topic = self._pick(radar_topic, POINTCLOUD2, cal_topics.get("topic_radar_scan"), "radar",
                                       required=True, listing=listing)
@@ -288,6 +293,21 @@ class RosbagLog:
         except Exception as exc:  # rosbags raises its own ReaderError/AnyReaderError types per backend
             raise LogFormatError(self.path, f"cannot read bag ({type(exc).__name__}: {exc}); "
                                  "truncated or not a ROS bag?") from None
+
+    def _find_calibration(self) -> Path | None:
+        """A RIO calibration YAML beside the bag whose ``topic_radar_scan`` is one of its topics."""
+        folder = Path(self.path).parent if Path(self.path).is_file() else Path(self.path)
+        for cand in sorted(folder.glob("*.yaml")):
+            if cand.name == "metadata.yaml":
+                continue
+            try:
+                doc = yaml.safe_load(cand.read_text())
+            except (OSError, yaml.YAMLError, UnicodeDecodeError):
+                continue
+            if isinstance(doc, dict) and doc.get("topic_radar_scan") in self.topics and "q_b_r_w" in doc:
+                log.info("%s: radar extrinsic from %s", self.path, cand)
+                return cand
+        return None
 
     def _auto_time_source(self) -> str:
         """``header`` when every used topic has non-zero header stamps on one clock (their offsets

@@ -125,6 +125,9 @@ def test_ti_points_are_levelled(ti):
     (the calibration's radar z points down), so without levelling the heights flip sign."""
     log, frames = ti
     raw = open_log(log.path, radar_extrinsic={"translation": [0.03, 0.03, -0.06]})
+    assert raw.calibration is None and np.array_equal(raw.R_tilt, np.eye(3))
+    auto = open_log(log.path)  # the calibration file beside the bag is found
+    assert auto.calibration == str(real(TI_CALIB)) and auto.radar_mount == log.radar_mount
     f_lev, f_raw = frames[200], list(raw)[200]
     assert np.allclose(f_lev.points["range"], f_raw.points["range"])
     assert np.array_equal(f_lev.points["radial_velocity"], f_raw.points["radial_velocity"])
