@@ -304,9 +304,10 @@ def synthesize_cube(
     The cube is a sum of separable exponentials. gemm: per block of chirps (over which the
     coupling term is expanded about the block centre), (rows tx, rx, chirp) @ (K, samples); all
     blocks together cost one (n_virtual * chirps, K) @ (K, samples) product, plus small products
-    for the scatterers that need Taylor orders. nufft: per TX, the (chirp, sample) grid is a
-    type-1 NUFFT of the scatterers' (Doppler, beat) phase steps, one transform per RX element and
-    Taylor order of the centred coupling term.
+    for the scatterers that need Taylor orders. nufft: per TX and block of 32 chirps, the
+    (chirp, sample) grid is a type-1 NUFFT of the scatterers' (Doppler, beat) phase steps, one
+    transform per RX element and Taylor order needed by many scatterers; the few scatterers
+    (movers) needing higher orders get them by a small product.
     """
     R = np.atleast_1d(np.asarray(range_m, dtype=float))
     v = np.atleast_1d(np.asarray(radial_velocity_mps, dtype=float))
@@ -317,6 +318,8 @@ def synthesize_cube(
         raise ValueError("range, velocity, azimuth and amplitude must have the same length")
     if method not in ("auto", "gemm", "nufft"):
         raise ValueError(f"synthesize_cube: unknown method {method!r} (auto, gemm, nufft)")
+    if noise and rng is None:
+        raise ValueError("synthesize_cube: noise=True needs an rng")
     if K == 0:
         cube = np.zeros(mode.cube_shape, dtype=np.complex64)
     else:
@@ -332,8 +335,6 @@ def synthesize_cube(
         else:
             cube = _cube_gemm(mode, R, v, th, A, tol)
     if noise:
-        if rng is None:
-            raise ValueError("synthesize_cube: noise=True needs an rng")
         w = rng.standard_normal(2 * cube.size, dtype=np.float32).view(np.complex64).reshape(cube.shape)
         w *= np.float32(np.sqrt(0.5))
         cube += w

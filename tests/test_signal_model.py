@@ -169,3 +169,21 @@ def test_one_square_metre_fades_at_max_range():
                                                       np.zeros(2), np.ones(2))
         assert 20 * np.log10(a_half / a_max) == pytest.approx(40 * np.log10(2), abs=1e-9)
         assert 10 * np.log10(beam_power_gain(mode, math.radians(mode.fov_deg))) == pytest.approx(-mode.beam_loss_at_fov_db)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_taylor_terms_dropped_under_noise_stay_below_the_floor(method):
+    # strong fast targets: what the noise-floor truncation leaves out is < -20 dB of the noise
+    # in every range-Doppler cell, while the coupling term itself is far above the noise
+    mode = CFG.short
+    R, v, th = [3.0, 6.5, 8.0], [7.5, -6.0, 2.0], [0.2, -0.4, 0.6]
+    A = np.full(3, math.sqrt(10 ** 4.5 / (mode.n_samples * mode.n_chirps_per_tx)))  # 45 dB
+    exact = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=1e-9, method="gemm")
+    cut = synthesize_cube(mode, R, v, th, A, rng=np.random.default_rng(0), method=method, coupling_tol=1e-9)
+    noise = synthesize_cube(mode, [], [], [], [], rng=np.random.default_rng(0))
+    per_cell = mode.n_samples * mode.n_chirps_per_tx  # noise power of one cell, unit-variance samples
+    err = np.abs(_range_doppler(cut - noise - exact)) ** 2 / per_cell
+    assert 10 * np.log10(err.max()) < -19.0
+    no_coupling = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=10.0, method="gemm",
+                                  truncation_floor_db=None)
+    assert 10 * np.log10((np.abs(_range_doppler(no_coupling - exact)) ** 2 / per_cell).max()) > 10.0
