@@ -16,8 +16,16 @@ State ``x`` (11,), units SI, frames as in DESIGN.md:
  8-10 keyframe clone               T_world_robot at the last ``mark_keyframe()``
 ====  ===========================  ===============================================
 
-The clone (stochastic cloning) is constant in the prediction and shares the updates, so the
-increment keyframe -> now and its covariance follow from the joint covariance exactly.
+The clone (stochastic cloning) is constant in the prediction and shares the covariance
+algebra, so the increment keyframe -> now and its covariance follow from the joint covariance.
+
+Update (``EkfConfig.correct_pose``): every measurement sees only the velocity / calibration
+block (3-7). By default the poses take zero gain (Schmidt "consider" update): the pose is the
+integral of the filtered twist and is never corrected backwards through its correlation with
+the weakly observed yaw-rate bias or an early scale estimate. That keeps the odometry locally
+accurate (RPE over 1 m in bench_ekf: about 4 mm, against about 50-90 mm with the full update),
+which is what the graph's odometry factors need; the covariance stays exact for that gain.
+The velocity / calibration estimates are the same in both modes.
 
 Measurements: wheels ``z = ((1 + scale) v, w + bias)``; gyro ``z = w + bias_gyro``; radar
 ego-velocity of the radar frame, in the radar frame, ``z = R_mount^T (v_robot + w x l)`` with

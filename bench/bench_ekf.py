@@ -124,6 +124,12 @@ def evo_metrics(truth: Trajectory2D, est: Trajectory2D) -> dict[str, float]:
     }
 
 
+def _info_only(sigma_post: float, sigma_prior: float) -> float:
+    """The 1-sigma the measurements alone would give: 1/s^2 = 1/s_post^2 - 1/s_prior^2."""
+    info = 1.0 / sigma_post**2 - 1.0 / sigma_prior**2
+    return math.inf if info <= 0 else 1.0 / math.sqrt(info)
+
+
 def nees_inside(run: EkfRun, truth: Trajectory2D) -> float:
     e = np.column_stack([run.trajectory.x - truth.x, run.trajectory.y - truth.y, wrap_angle(run.trajectory.yaw - truth.yaw)])
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(run.covariances), e)[1:]
@@ -230,6 +236,7 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
         {"bench": B, "figure": "scale error at the end", "value": scale_err[-1] * 100, "unit": "%"},
         {"bench": B, "figure": "yaw-rate bias estimate at the end (truth 0.1)", "value": run.yaw_rate_bias_radps[-1] * 180 / math.pi, "unit": "deg/s"},
         {"bench": B, "figure": "yaw-rate bias 1-sigma at the end (prior 0.1)", "value": run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi, "unit": "deg/s"},
+        {"bench": B, "figure": "yaw-rate bias 1-sigma from the radar alone (prior removed)", "value": _info_only(run.yaw_rate_bias_sigma_radps[-1], EkfConfig().init_yaw_rate_bias_sigma_degps * math.pi / 180) * 180 / math.pi, "unit": "deg/s"},
         {"bench": B, "figure": "frames with pose NEES inside 95 % bounds (goal >= 90 %)", "value": nees_inside(run, truth) * 100, "unit": "%"},
         {"bench": B, "figure": "radar updates rejected by the gate", "value": float(run.stats["radar_rejected"]), "unit": "frames"},
     ]

@@ -384,3 +384,20 @@ def test_smoke_gyro_log_runs_without_wheels():
     assert run.stats["odometry_updates"] == 0 and run.stats["gyro_updates"] > 0
     final_err = np.hypot(run.trajectory.x[-1] - truth.x[-1], run.trajectory.y[-1] - truth.y[-1])
     assert final_err <= 3 * math.sqrt(np.trace(run.covariances[-1][:2, :2]))
+
+
+def test_schmidt_update_changes_only_the_poses():
+    """Measurements see only the twist / calibration block, so its estimate is the same whether
+    or not the poses are corrected; the poses differ (the full update moves them backwards)."""
+    log = make_log(corridor_segments()[:3], seed=9)
+    filters = [OdometryEKF(EkfConfig(correct_pose=c), radar_mount=log.mount) for c in (False, True)]
+    for frame, ev in zip(log.frames, log.ego):
+        for ekf in filters:
+            ekf.process_frame_inputs(frame.odometry, frame.imu)
+            ekf.update_radar_velocity(frame.t, *ev)
+    schmidt, full = filters
+    np.testing.assert_allclose(schmidt.state[3:8], full.state[3:8], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(schmidt.state_cov[3:8, 3:8], full.state_cov[3:8, 3:8], rtol=1e-6, atol=1e-15)
+    assert np.abs(schmidt.pose - full.pose).max() > 1e-4
+    # the zero-gain poses are less certain than the optimally corrected ones
+    assert np.trace(schmidt.pose_cov) > np.trace(full.pose_cov)
