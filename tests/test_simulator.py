@@ -273,7 +273,8 @@ def test_person_moves_with_its_velocity():
 @pytest.mark.parametrize("mode_name", ["long", "short"])
 def test_wall_fades_beyond_max_range(mode_name):
     """A concrete wall seen at 50 deg incidence: below the noise floor (per virtual channel)
-    beyond the mode's max range, well above it at half that range."""
+    beyond the mode's max range, well above it at half that range. An extended surface fills
+    more cells as it recedes, so it fades as R^-3 (9 dB per halving), not R^-4."""
 
     def wall_snr_db(D):
         c = np.array([D + 0.15, 0.0])
@@ -292,4 +293,4 @@ def test_wall_fades_beyond_max_range(mode_name):
 
     max_range = Simulator(_scenario()).radar_config.mode(mode_name).max_range_m
     assert wall_snr_db(1.1 * max_range) < 0.0
-    assert wall_snr_db(0.55 * max_range) > 5.0
+    assert wall_snr_db(0.55 * max_range) > 4.0
