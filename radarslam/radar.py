@@ -342,7 +342,7 @@ def synthesize_cube(
 
 
 #: from this many scatterers on, ``synthesize_cube(method="auto")`` uses the NUFFT
-NUFFT_MIN_SCATTERERS = 200
+NUFFT_MIN_SCATTERERS = 120  # the CPU-time crossover measured on this machine
 #: requested relative accuracy of the NUFFT (single precision)
 NUFFT_EPS = 1e-5
 
