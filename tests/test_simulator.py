@@ -294,3 +294,15 @@ def test_wall_fades_beyond_max_range(mode_name):
     max_range = Simulator(_scenario()).radar_config.mode(mode_name).max_range_m
     assert wall_snr_db(1.1 * max_range) < 0.0
     assert wall_snr_db(0.55 * max_range) > 4.0
+
+
+def test_person_walking_back_and_forth():
+    sc = _scenario(movers=[{"path": [[5, 1.0], [5, -1.0]], "speed": 1.0, "start": 0.0, "repeat": True}],
+                   segments=[{"wait": 4.0}], mount=[0, 0, 0])
+    sim = Simulator(sc, with_cubes=False)
+    for i, (y, vy) in {10: (0.5, -1.0), 50: (-0.5, 1.0), 70: (0.5, 1.0)}.items():  # t = 0.5, 2.5, 3.5 s
+        m = sim.frame(i).scatterers
+        m = m[(m["label"] == LABEL_MOVER) & (m["mode"] == "long")]
+        torso = m[np.argmax(m["amplitude"])]
+        assert torso["y"] == pytest.approx(y, abs=1e-9)
+        assert torso["radial_velocity"] == pytest.approx(vy * math.sin(torso["azimuth"]), abs=1e-9)
