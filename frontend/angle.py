@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.stats
 
 from radarslam.radar import ModeConfig, steering_vector
 
@@ -51,7 +52,7 @@ def _log_vertex(ym, y0, yp):
     den = ym - 2.0 * y0 + yp
     with np.errstate(divide="ignore", invalid="ignore"):
         off = np.where(den < 0, 0.5 * (ym - yp) / den, 0.0)
-    return np.clip(off, -0.5, 0.5)
+    return np.minimum(np.maximum(off, -0.5), 0.5)
 
 
 class AngleEstimator:
@@ -63,6 +64,9 @@ class AngleEstimator:
         self.interp = interpolator
         lam = mode.wavelength_m
         self.positions = np.asarray(mode.virtual_positions_m)
+        self._kd = 2.0 * np.pi * self.positions / lam
+        # a single-target cell's residual energy: 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1))
+        self._deflate_chi2 = float(scipy.stats.chi2.isf(1e-3, 2 * (self.positions.size - 1)) / 2.0)
         self.fov_rad = np.radians(mode.fov_deg)
         self.fov_limit_rad = np.radians(mode.fov_deg + config.fov_margin_deg)
         self.coarse_grid = np.radians(np.arange(-90.0, 90.0 + 1e-9, config.coarse_step_deg))
@@ -80,6 +84,9 @@ class AngleEstimator:
             self._grids.append(grid)
             self._fine_B.append((A_u.conj().T @ s.T).T / n_u)  # (M, G): Bartlett through T
             self._A_u.append(steering_vector(interpolator.uniform_positions_m[:L], grid, lam))  # (L, G)
+        # all sectors have the same grid length: stacked, the Bartlett path needs no sector loop
+        self._grids_all = np.stack(self._grids)  # (S, G)
+        self._fine_B_all = np.stack(self._fine_B)  # (S, M, G)
 
     # ---- spectra ------------------------------------------------------------------------
     def coarse_spectrum(self, x: np.ndarray) -> np.ndarray:
@@ -139,23 +146,22 @@ class AngleEstimator:
         # energy from inside the FOV must be comparable with the strongest direction
         ok = cand[np.arange(K), g] >= pmax * 10.0 ** (-3.0 / 10.0)
         sector = self.interp.sector_index(self.coarse_grid[g])
-        det, az, rel = [], [], []
-        for s in np.unique(sector[ok]):
-            idx = np.nonzero(ok & (sector == s))[0]
-            p = self.fine_spectrum(x[idx], int(s))
-            grid = self._grids[s]
-            d_i, a_i, r_i = self._peaks(p, grid)
-            if snr_db is not None and cfg.max_targets_per_cell > 1:
-                keep = (snr_db[idx[d_i]] >= cfg.second_target_min_snr_db) | (r_i >= 0.0)  # r_i == 0: strongest
-                d_i, a_i, r_i = d_i[keep], a_i[keep], r_i[keep]
-            det.append(idx[d_i])
-            az.append(a_i)
-            rel.append(r_i)
-        if not det:
+        idx = np.nonzero(ok)[0]
+        if idx.size == 0:
             return AngleEstimates(np.zeros(0, int), np.zeros(0), np.zeros(0))
-        det = np.concatenate(det)
-        az = np.concatenate(az)
-        rel = np.concatenate(rel)
+        sec = sector[idx]
+        grids = self._grids_all[sec]  # (K', G)
+        if cfg.method == "bartlett":
+            p = np.abs(np.einsum("km,kmg->kg", x[idx], self._fine_B_all[sec])) ** 2
+        else:
+            p = np.empty(grids.shape)
+            for s in np.unique(sec):
+                p[sec == s] = self.fine_spectrum(x[idx[sec == s]], int(s))
+        d_i, az, rel = self._peaks(p, grids)
+        if snr_db is not None and cfg.max_targets_per_cell > 1:
+            keep = (snr_db[idx[d_i]] >= cfg.second_target_min_snr_db) | (rel >= 0.0)  # rel == 0: strongest
+            d_i, az, rel = d_i[keep], az[keep], rel[keep]
+        det = idx[d_i]
         if cfg.refine_on_real_array and det.size:
             single = np.bincount(det, minlength=K)[det] == 1
             if single.any():
@@ -176,12 +182,13 @@ class AngleEstimator:
         return AngleEstimates(det[keep][order], az[keep][order], rel[keep][order])
 
     def _peaks(self, p: np.ndarray, grid: np.ndarray):
+        """Up to max_targets peaks of each row of p (K, G) on grids (K, G): rows, az, rel_db."""
         cfg = self.config
         K, G = p.shape
         lp = np.log(np.maximum(p, 1e-300))
         peak = np.zeros((K, G), dtype=bool)
         peak[:, 1:-1] = (p[:, 1:-1] > p[:, :-2]) & (p[:, 1:-1] >= p[:, 2:])
-        peak &= (np.abs(grid) <= self.fov_limit_rad)[None, :]
+        peak &= np.abs(grid) <= self.fov_limit_rad
         pm = np.where(peak, p, 0.0).max(axis=1, keepdims=True)
         peak &= p >= pm * 10.0 ** (-cfg.second_peak_db / 10.0)
         score = np.where(peak, p, -np.inf)
@@ -191,23 +198,20 @@ class AngleEstimator:
         valid = np.isfinite(score[rows, cols])
         rows, cols = rows[valid], cols[valid]
         off = _log_vertex(lp[rows, cols - 1], lp[rows, cols], lp[rows, cols + 1])
-        step = grid[1] - grid[0]
-        az = grid[cols] + off * step
+        step = grid[0, 1] - grid[0, 0]
+        az = grid[rows, cols] + off * step
         rel = 10.0 * np.log10(p[rows, cols] / pm[rows, 0])
         return rows, az, rel
 
     def _deflate(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray):
         """Second targets of single-target cells. Returns (rows, az1', az2, rel_db)."""
-        import scipy.stats
-
         lam = self.mode.wavelength_m
         M = self.positions.size
         a1 = _steer_rows(self.positions, az1, lam)  # (K, M)
         s1 = np.einsum("km,km->k", a1.conj(), x) / M
         r = x - a1 * s1[:, None]
         e_r = np.einsum("km,km->k", r.conj(), r).real
-        # 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1)) when the cell holds one target
-        limit = noise_power * scipy.stats.chi2.isf(1e-3, 2 * (M - 1)) / 2.0
+        limit = noise_power * self._deflate_chi2
         cand = np.nonzero(e_r > limit)[0]
         if cand.size == 0:
             return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
@@ -222,7 +226,7 @@ class AngleEstimator:
         cand, j = cand[valid], j[valid]
         th1, th2 = az1[cand].copy(), self.coarse_grid[j].copy()
         xc = x[cand]
-        for _ in range(3):  # alternating joint refinement
+        for _ in range(2):  # alternating joint refinement
             for which in (0, 1):
                 A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
                 amp = np.linalg.solve(np.einsum("kmi,kmj->kij", A.conj(), A) + 1e-9 * np.eye(2),
@@ -249,19 +253,25 @@ class AngleEstimator:
         rel = np.minimum(rel, 0.0)  # relative to the cell's strongest peak
         return cand[accept], th1[accept], th2[accept], rel[accept]
 
-    def refine_real(self, x: np.ndarray, az0: np.ndarray) -> np.ndarray:
-        """Local maximisation of the real-array Bartlett spectrum around ``az0`` (K,), rad."""
-        lam = self.mode.wavelength_m
-        step = np.radians(self.config.grid_step_deg)
-        az = az0.copy()
-        for span in (step, step / 4.0):
-            off = np.linspace(-span, span, 9)
-            th = az[:, None] + off[None, :]  # (K, 9)
-            a = _steer_rows(self.positions, th, lam)  # (K, 9, M)
-            p = np.abs(np.einsum("kjm,km->kj", a.conj(), x)) ** 2
-            j = np.clip(p.argmax(axis=1), 1, 7)
-            r = np.arange(az.size)
-            lp = np.log(np.maximum(p, 1e-300))
-            o = _log_vertex(lp[r, j - 1], lp[r, j], lp[r, j + 1])
-            az = th[r, j] + o * (off[1] - off[0])
-        return az
+    def refine_real(self, x: np.ndarray, az0: np.ndarray, iterations: int = 3) -> np.ndarray:
+        """Maximise the real-array Bartlett spectrum |a(theta)^H x|^2 near ``az0`` (K,), rad.
+
+        Newton steps in u = sin(theta), where a_m = exp(j k d_m u): b(u) = sum_m x_m e^{-j k d_m u},
+        f = |b|^2, f' = 2 Re(b* b'), f'' = 2 Re(|b'|^2 + b* b''). Steps are bounded by one grid
+        step and taken only where f is concave (the start is within half a grid step of the peak
+        of a lobe several degrees wide).
+        """
+        kd = self._kd  # (M,) 2 pi d_m / lambda
+        u = np.sin(az0)
+        max_step = np.sin(np.radians(self.config.grid_step_deg))
+        for _ in range(iterations):
+            e = np.exp(-1j * u[:, None] * kd[None, :]) * x  # (K, M)
+            b = e.sum(axis=1)
+            b1 = (e * (-1j * kd)).sum(axis=1)
+            b2 = (e * (-(kd**2))).sum(axis=1)
+            f1 = 2.0 * (b.conj() * b1).real
+            f2 = 2.0 * ((b1.conj() * b1).real + (b.conj() * b2).real)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                step = np.where(f2 < 0, -f1 / f2, 0.0)
+            u = u + np.minimum(np.maximum(step, -max_step), max_step)
+        return np.arcsin(np.minimum(np.maximum(u, -1.0), 1.0))

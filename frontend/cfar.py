@@ -153,25 +153,26 @@ class Cfar:
 
     # ---- window estimates ------------------------------------------------------------------
     def _ca_windows(self, power: np.ndarray):
+        """Lead, lag (range) and Doppler window means, (n_doppler, n_range) each, from running
+        means (scipy.ndimage, double precision). Range windows off the map are +inf."""
         c = self.config
         n_d, n_r = power.shape
-        cs = np.zeros((n_d, n_r + 1))
-        np.cumsum(power, axis=1, out=cs[:, 1:])
         g, t = c.guard_range, c.train_range
-        r = np.arange(n_r)
-        lo_a, lo_b = np.clip(r - g - t, 0, n_r), np.clip(r - g, 0, n_r)
-        hi_a, hi_b = np.clip(r + g + 1, 0, n_r), np.clip(r + g + t + 1, 0, n_r)
-        lead = (cs[:, lo_b] - cs[:, lo_a]) / t
-        lag = (cs[:, hi_b] - cs[:, hi_a]) / t
+        # the running mean of size t at index i averages [i - t//2, i - t//2 + t)
+        u = scipy.ndimage.uniform_filter1d(power, t, axis=1, mode="constant")
+        lead = np.full((n_d, n_r), np.inf)
+        lag = np.full((n_d, n_r), np.inf)
+        a = g + t  # CUT r >= a has its lead window [r - g - t, r - g) on the map
+        if a < n_r:
+            lead[:, a:] = u[:, t // 2 : t // 2 + n_r - a]
+        b = n_r - g - t  # CUT r < b has its lag window [r + g + 1, r + g + t + 1) on the map
+        if b > 0:
+            lag[:, :b] = u[:, g + 1 + t // 2 : g + 1 + t // 2 + b]
         gd, td = c.guard_doppler, c.train_doppler
-        span = gd + td
-        pad = np.concatenate([power[n_d - span :], power, power[:span]], axis=0)
-        cd = np.zeros((pad.shape[0] + 1, n_r))
-        np.cumsum(pad, axis=0, out=cd[1:])
-        d = np.arange(n_d) + span  # CUT row in pad
-        below = cd[d - gd] - cd[d - gd - td]
-        above = cd[d + gd + td + 1] - cd[d + gd + 1]
-        dop = (below + above) / (2 * td)
+        n_out, n_in = 2 * (gd + td) + 1, 2 * gd + 1
+        outer = scipy.ndimage.uniform_filter1d(power, n_out, axis=0, mode="wrap")
+        inner = scipy.ndimage.uniform_filter1d(power, n_in, axis=0, mode="wrap") if gd else power
+        dop = (outer * n_out - inner * n_in) * (1.0 / (2 * td))
         return lead, lag, dop
 
     def _os_windows(self, power: np.ndarray):
@@ -204,8 +205,10 @@ class Cfar:
         r = np.arange(n_r)
         lead_ok = r - c.guard_range - c.train_range >= 0
         lag_ok = r + c.guard_range + c.train_range + 1 <= n_r
-        big = np.inf
-        noise = np.minimum(np.minimum(np.where(lead_ok, lead, big), np.where(lag_ok, lag, big)), dop)
+        if c.kind == "os":
+            lead = np.where(lead_ok, lead, np.inf)
+            lag = np.where(lag_ok, lag, np.inf)
+        noise = np.minimum(np.minimum(lead, lag), dop)
         alpha = np.where(lead_ok & lag_ok, self.alpha, self.alpha_edge)
         return noise, alpha[None, :] * noise
 
@@ -214,23 +217,28 @@ class Cfar:
         """Threshold crossings that are 3x3 local maxima (Doppler wraps) and not window sidelobes
         of a stronger peak, restricted to range bins [range_lo, range_hi)."""
         noise, thr = self.noise_and_threshold(power)
-        sub = slice(range_lo, range_hi)
-        p = power[:, sub]
-        above = p > thr[:, sub]
-        if not above.any():
+        n_d, n_r = power.shape
+        d, r = np.nonzero(power[:, range_lo:range_hi] > thr[:, range_lo:range_hi])
+        if d.size == 0:
             return _empty()
-        local = scipy.ndimage.maximum_filter(power, size=3, mode=("wrap", "nearest"))[:, sub]
-        mask = above & (p >= local)
-        d, r = np.nonzero(mask)
-        pk = p[d, r]
-        if self.config.sidelobe_rejection_db > 0 and self.config.sidelobe_span > 0 and d.size > 1:
-            size = 2 * self.config.sidelobe_span + 1
-            big_r = scipy.ndimage.maximum_filter1d(power, size, axis=1, mode="nearest")[:, sub]
-            big_d = scipy.ndimage.maximum_filter1d(power, size, axis=0, mode="wrap")[:, sub]
-            big = np.maximum(big_r[d, r], big_d[d, r])
-            keep = pk >= big * 10.0 ** (-self.config.sidelobe_rejection_db / 10.0)
-            d, r, pk = d[keep], r[keep], pk[keep]
         r = r + range_lo
+        pk = power[d, r]
+        # 3x3 local maximum, Doppler cyclic, range clipped (the few candidates only)
+        is_max = np.ones(d.size, dtype=bool)
+        for dd in (-1, 0, 1):
+            rows = (d + dd) % n_d
+            for dr in (-1, 0, 1):
+                if dd == 0 and dr == 0:
+                    continue
+                is_max &= pk >= power[rows, np.clip(r + dr, 0, n_r - 1)]
+        d, r, pk = d[is_max], r[is_max], pk[is_max]
+        span = self.config.sidelobe_span
+        if self.config.sidelobe_rejection_db > 0 and span > 0 and d.size > 1:
+            off = np.arange(-span, span + 1)
+            row = power[d[:, None], np.clip(r[:, None] + off[None, :], 0, n_r - 1)].max(axis=1)
+            col = power[(d[:, None] + off[None, :]) % n_d, r[:, None]].max(axis=1)
+            keep = pk >= np.maximum(row, col) * 10.0 ** (-self.config.sidelobe_rejection_db / 10.0)
+            d, r, pk = d[keep], r[keep], pk[keep]
         return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise[d, r])
 
     def false_alarm_mask(self, power: np.ndarray) -> np.ndarray:

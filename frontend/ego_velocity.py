@@ -134,7 +134,8 @@ def estimate_ego_velocity(
 
     # ---- hypotheses: minimal samples, solved all at once ---------------------------------
     n_it = cfg.ransac_iterations
-    samples = np.stack([rng.choice(n, size=p, replace=False) for _ in range(n_it)])  # (I, p)
+    # minimal samples without repeats: the p smallest of random keys per row
+    samples = np.argpartition(rng.random((n_it, n)), p - 1, axis=1)[:, :p] if n > p else np.tile(np.arange(n), (n_it, 1))
     As = A[samples]  # (I, p, p)
     bs = b[samples]  # (I, p)
     det = np.linalg.det(As)

@@ -53,8 +53,8 @@ class RangeDoppler:
         # comparable across windows, noise power per cell is sum(w^2)/sum(w)^2 per channel
         w_r = self.w_range / self.w_range.sum()
         w_d = self.w_doppler / self.w_doppler.sum()
-        self._w_range32 = w_r.astype(np.complex64)
-        self._w_doppler32 = w_d.astype(np.complex64)[:, None]
+        # both windows act on different axes before any FFT: one separable 2D window, one pass
+        self._w_2d = (w_d[:, None] * w_r[None, :]).astype(np.float32)
         self.noise_power_per_cell = float((w_r**2).sum() * (w_d**2).sum())
         self.range_axis_m = mode.range_axis_m()[: self.n_range]
         # The chirp-to-chirp phase of a range bin is measured at the centre of the sampled sweep,
@@ -67,16 +67,18 @@ class RangeDoppler:
 
     def spectrum(self, cube: np.ndarray) -> np.ndarray:
         """(n_virtual, n_doppler, n_range_kept) complex64 2D spectrum."""
-        x = scipy.fft.fft(cube * self._w_range32, axis=2, workers=1, overwrite_x=True)
-        x = x[:, :, : self.n_range] * self._w_doppler32
-        return scipy.fft.fft(x, axis=1, workers=1, overwrite_x=True)
+        x = scipy.fft.fft(cube * self._w_2d, axis=2, workers=1, overwrite_x=True)
+        # in place on the kept bins: the result is a (non-contiguous) view into the range-FFT buffer
+        return scipy.fft.fft(x[:, :, : self.n_range], axis=1, workers=1, overwrite_x=True)
 
     @staticmethod
     def power(spectrum: np.ndarray) -> np.ndarray:
-        """(n_doppler, n_range_kept) linear power summed over the virtual channels."""
-        re = spectrum.real
-        im = spectrum.imag
-        return np.einsum("mdr,mdr->dr", re, re) + np.einsum("mdr,mdr->dr", im, im)
+        """(n_doppler, n_range_kept) linear power summed over the virtual channels (float64)."""
+        if spectrum.dtype != np.complex64 or spectrum.strides[-1] != 8:
+            spectrum = np.ascontiguousarray(spectrum, dtype=np.complex64)
+        v = spectrum.view(np.float32)  # (m, n_d, 2 n_r): re, im interleaved, no copy
+        s = np.einsum("mdk,mdk->dk", v, v)  # float32 products and sums: 1e-7 relative, ample here
+        return (s[:, 0::2] + s[:, 1::2]).astype(np.float64)
 
     def refine(self, power: np.ndarray, d: np.ndarray, r: np.ndarray, skip_range: np.ndarray | None = None):
         """Sub-bin offsets (doppler, range) of peaks at integer cells (d, r) of ``power``.

@@ -1,0 +1,185 @@
+"""Front-end benchmark: speed as a ratio to the bare 2D FFT, and accuracy on the simulated corridor.
+
+Everything is measured in the same run:
+
+- speed: per corridor frame, the whole front-end (both modes, all steps, ``DualModeFrontend.process``)
+  against one bare ``scipy.fft.fft2`` (complex64, one worker) of the same two cubes, interleaved,
+  medians over the repetitions; also against the 50 ms frame period;
+- ego-velocity error against the ground truth (the radar velocity in the radar frame follows from
+  the robot's twist and the mount lever arm), RMS of |v_est - v_true| over the scored frames;
+- stationary/moving classification against the simulator's labels: each point is matched to the
+  nearest scatterer of its mode (``both``: of either mode) within 0.3 m whose radial velocity is
+  within half a Doppler bin (a person walking next to the wall is 0.1 m from wall scatterers; the
+  velocity gate attributes a detection to the reflector that made it). Static = labels static and
+  object; share of mover points removed, share of static points kept, ghosts removed (info).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+import scipy.fft
+from scipy.spatial import cKDTree
+
+from radarslam.datasets import open_log
+from radarslam.datasets.scenario import builtin_scenario
+from radarslam.frontend import DualModeFrontend
+from radarslam.types import LABEL_GHOST, LABEL_MOVER, LABEL_OBJECT, LABEL_STATIC
+
+
+def true_radar_velocity(log, t: float) -> np.ndarray:
+    """(2,) radar velocity in the radar frame at time t from the simulator's truth."""
+    _, yaw, vel = log.radar_state(t)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([c * vel[0] + s * vel[1], -s * vel[0] + c * vel[1]])
+
+
+def match_labels(points: np.ndarray, scatterers: np.ndarray, vres_mps: float, radius_m: float = 0.3) -> np.ndarray:
+    """(N,) label of the scatterer each point comes from, -1 when none matches."""
+    out = np.full(points.size, -1, dtype=int)
+    for mode in np.unique(points["mode"]):
+        sel = np.nonzero(points["mode"] == mode)[0]
+        sc = scatterers if mode == "both" else scatterers[scatterers["mode"] == mode]
+        if sc.size == 0:
+            continue
+        tree = cKDTree(np.column_stack([sc["x"], sc["y"]]))
+        cand = tree.query_ball_point(np.column_stack([points["x"][sel], points["y"][sel]]), r=radius_m)
+        for i, c in zip(sel, cand):
+            if not c:
+                continue
+            c = np.asarray(c)
+            ok = np.abs(sc["radial_velocity"][c] - points["radial_velocity"][i]) <= vres_mps / 2
+            if not ok.any():
+                continue
+            c = c[ok]
+            d = np.hypot(sc["x"][c] - points["x"][i], sc["y"][c] - points["y"][i])
+            out[i] = sc["label"][c[np.argmin(d)]]
+    return out
+
+
+def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=None) -> dict:
+    """Ego-velocity and classification figures of the front-end on corridor frames."""
+    log = log or open_log(builtin_scenario("corridor"))
+    fe = fe or DualModeFrontend(log.radar_config)
+    vres = log.radar_config.long.velocity_resolution_mps
+    errs, n_rej = [], 0
+    counts = {"static": [0, 0], "mover": [0, 0], "ghost": [0, 0]}
+    n_pts = n_unmatched = 0
+    for i in frames:
+        fr = log.frame(int(i))
+        scan = fe.process(fr.cubes)
+        if scan.ego_velocity is None:
+            n_rej += 1
+        else:
+            errs.append(scan.ego_velocity - true_radar_velocity(log, fr.t))
+        lab = match_labels(scan.points, fr.scatterers, vres)
+        st = scan.points["stationary"]
+        n_pts += scan.points.size
+        n_unmatched += int((lab < 0).sum())
+        for name, mask in (("static", (lab == LABEL_STATIC) | (lab == LABEL_OBJECT)), ("mover", lab == LABEL_MOVER), ("ghost", lab == LABEL_GHOST)):
+            counts[name][0] += int(mask.sum())
+            counts[name][1] += int((mask & st).sum())
+    e = np.asarray(errs).reshape(-1, 2)
+    return {
+        "frames": len(frames),
+        "accepted": len(errs),
+        "rejected": n_rej,
+        "ego_rms_mps": float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan"),
+        "ego_rms_x_mps": float(np.sqrt(np.mean(e[:, 0] ** 2))) if len(e) else float("nan"),
+        "ego_rms_y_mps": float(np.sqrt(np.mean(e[:, 1] ** 2))) if len(e) else float("nan"),
+        "points_per_frame": n_pts / max(len(frames), 1),
+        "unmatched_share": n_unmatched / max(n_pts, 1),
+        "static_points": counts["static"][0],
+        "static_kept": counts["static"][1] / max(counts["static"][0], 1),
+        "mover_points": counts["mover"][0],
+        "mover_removed": 1.0 - counts["mover"][1] / max(counts["mover"][0], 1),
+        "ghost_points": counts["ghost"][0],
+        "ghost_removed": 1.0 - counts["ghost"][1] / max(counts["ghost"][0], 1),
+    }
+
+
+def corridor_frames(quick: bool) -> list[int]:
+    """The person crosses at t = 20..22.8 s (frames 400..456): densely there, sparse elsewhere."""
+    if quick:
+        return list(range(398, 462, 4)) + list(range(0, 1500, 150))
+    return list(range(396, 464)) + list(range(0, 1500, 15))
+
+
+def speed(log, fe: DualModeFrontend, frames: list[int], reps: int) -> dict:
+    """Interleaved timings. The machine is shared, so the ratio uses this process's CPU time
+    (``time.process_time``: waiting for a core does not count); wall-clock ratio as well."""
+    cubes = [log.frame(int(i)).cubes for i in frames]
+    for c in cubes[:2]:  # warm caches
+        fe.process(c)
+    t_fft, t_np, t_fe, w_fft, w_fe = [], [], [], [], []
+    step_sums: dict[str, list[float]] = {}
+    clock = time.process_time
+    for _ in range(reps):
+        for c in cubes:
+            w0, t0 = time.perf_counter(), clock()
+            for z in c.values():
+                scipy.fft.fft2(z, axes=(1, 2), workers=1)
+            w1, t1 = time.perf_counter(), clock()
+            scan = fe.process(c)
+            w2, t2 = time.perf_counter(), clock()
+            for z in c.values():
+                np.fft.fft2(z, axes=(1, 2))
+            t3 = clock()
+            t_fft.append(t1 - t0)
+            t_fe.append(t2 - t1)
+            t_np.append(t3 - t2)
+            w_fft.append(w1 - w0)
+            w_fe.append(w2 - w1)
+            for k, v in scan.stats.items():
+                if k.endswith("_ms"):
+                    step_sums.setdefault(k, []).append(v)
+    fft_ms = 1e3 * statistics.median(t_fft)
+    fe_ms = 1e3 * statistics.median(t_fe)
+    return {
+        "fft_ms": fft_ms,
+        "numpy_fft_ms": 1e3 * statistics.median(t_np),
+        "frontend_ms": fe_ms,
+        "ratio": fe_ms / fft_ms,
+        "wall_fft_ms": 1e3 * statistics.median(w_fft),
+        "wall_frontend_ms": 1e3 * statistics.median(w_fe),
+        "wall_ratio": statistics.median(w_fe) / statistics.median(w_fft),
+        "steps": {k: statistics.median(v) for k, v in step_sums.items()},
+    }
+
+
+def run(quick: bool = False) -> list[dict]:
+    log = open_log(builtin_scenario("corridor"))
+    fe = DualModeFrontend(log.radar_config)
+    rows = []
+    sp = speed(log, fe, [100, 420, 700, 1100] if quick else [50, 250, 420, 440, 600, 800, 1000, 1200, 1400], 3 if quick else 10)
+    period_ms = 1e3 * log.radar_config.frame_period_s
+    rows += [
+        {"bench": "frontend", "figure": "bare scipy.fft fft2 of both cubes (complex64, 1 worker), CPU time", "value": round(sp["fft_ms"], 3), "unit": "ms"},
+        {"bench": "frontend", "figure": "numpy.fft fft2 of both cubes / scipy.fft", "value": round(sp["numpy_fft_ms"] / sp["fft_ms"], 2), "unit": "x"},
+        {"bench": "frontend", "figure": "whole front-end per frame (both modes, all steps), CPU time", "value": round(sp["frontend_ms"], 3), "unit": "ms"},
+        {"bench": "frontend", "figure": "front-end / bare 2D FFT, CPU time (goal <= 3)", "value": round(sp["ratio"], 2), "unit": "x"},
+        {"bench": "frontend", "figure": "front-end / bare 2D FFT, wall clock (shared machine)", "value": round(sp["wall_ratio"], 2), "unit": "x"},
+        {"bench": "frontend", "figure": "frame period / front-end CPU time (goal >= 5, stretch 10)", "value": round(period_ms / sp["frontend_ms"], 2), "unit": "x"},
+    ]
+    for k in ("long_fft_ms", "long_cfar_ms", "long_angle_ms", "short_fft_ms", "short_cfar_ms", "short_angle_ms", "ego_velocity_ms"):
+        if k in sp["steps"]:
+            rows.append({"bench": "frontend", "figure": f"step {k[:-3]} / bare 2D FFT", "value": round(sp["steps"][k] / sp["fft_ms"], 3), "unit": "x"})
+    sc = score_corridor(corridor_frames(quick), fe, log)
+    rows += [
+        {"bench": "frontend", "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)", "value": round(sc["ego_rms_mps"], 4), "unit": "m/s"},
+        {"bench": "frontend", "figure": "corridor ego-velocity error RMS, v_x / v_y", "value": f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}", "unit": "m/s"},
+        {"bench": "frontend", "figure": f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)", "value": round(sc["mover_removed"], 4), "unit": "share"},
+        {"bench": "frontend", "figure": f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)", "value": round(sc["static_kept"], 4), "unit": "share"},
+        {"bench": "frontend", "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)", "value": round(sc["ghost_removed"], 4), "unit": "share"},
+        {"bench": "frontend", "figure": "corridor points per frame / unmatched share", "value": f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}", "unit": ""},
+    ]
+    return rows
+
+
+if __name__ == "__main__":
+    import sys
+
+    for row in run(quick="--quick" in sys.argv):
+        print(f"{row['figure']:<80} {row['value']} {row['unit']}")
