@@ -103,6 +103,9 @@ class EkfConfig(BaseModel):
     init_gyro_bias_sigma_degps: float = Field(0.1, gt=0)
     # robustness
     gate_probability: float = Field(0.997, gt=0, lt=1, description="chi-square gate on radar updates, 2 dof")
+    radar_sigma_floor_mps: float = Field(
+        0.005, ge=0, description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)"
+    )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
 
 
@@ -115,6 +118,7 @@ class EkfStats:
     radar_accepted: int = 0
     radar_rejected: int = 0
     radar_missing: int = 0  # front-end returned no ego-velocity
+    radar_invalid: int = 0  # ego-velocity or covariance not finite / not PSD: skipped
     predictions: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -173,6 +177,7 @@ class OdometryEKF:
         self._H_radar[:, IW] = Rt @ np.array([-ly, lx])
         self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
         self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
+        self._R_radar_floor = np.eye(2) * cfg.radar_sigma_floor_mps**2
         self._R_gyro = np.array([[(cfg.gyro_yaw_rate_sigma_degps * _DEG) ** 2]])
         self._var_v_step = cfg.speed_step_sigma_mps**2
         self._var_w_step = (cfg.yaw_rate_step_sigma_degps * _DEG) ** 2
@@ -500,11 +505,22 @@ class OdometryEKF:
             self._stats.radar_missing += velocity_radar_mps is None
             return False
         z = np.asarray(velocity_radar_mps, dtype=float).reshape(-1)
-        R = np.asarray(cov, dtype=float) if cov is not None else None
-        if z.shape != (2,) or not np.all(np.isfinite(z)):
-            raise RadarSlamError(f"radar stream: ego-velocity at t={t!r} s must be 2 finite values, got {z!r}")
-        if R is None or R.shape != (2, 2) or not np.all(np.isfinite(R)) or R[0, 0] <= 0 or np.linalg.det(R) <= 0:
-            raise RadarSlamError(f"radar stream: ego-velocity covariance at t={t!r} s is not a 2x2 positive definite matrix")
+        if cov is None:
+            raise RadarSlamError(f"radar stream: ego-velocity at t={t!r} s comes without a covariance")
+        R = np.asarray(cov, dtype=float)
+        if z.shape != (2,) or R.shape != (2, 2):
+            raise RadarSlamError(
+                f"radar stream: ego-velocity at t={t!r} s must be (2,) with a (2, 2) covariance, "
+                f"got shapes {z.shape} and {R.shape}"
+            )
+        R = 0.5 * (R + R.T)
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))) or np.linalg.eigvalsh(R)[0] < -1e-12:
+            # a degenerate fit of the front-end: not a measurement, and not the user's fault
+            self._stats.radar_invalid += 1
+            if self._stats.radar_invalid == 1:
+                logger.warning("radar ego-velocity at t=%.3f s is not finite / PSD; skipped (counted in stats)", t)
+            return False
+        R = R + self._R_radar_floor
         # without recent wheel (or gyro) samples the radar frames hold the twist themselves
         wheels = self.config.use_wheels and self._recent("odometry")
         gyro = self.config.use_gyro and self._recent("imu")

@@ -251,6 +251,13 @@ def test_gate_rejects_outliers_and_missing_ego_velocity_is_no_update():
     assert ekf.stats["radar_missing"] == before["radar_missing"] + 1
     assert ekf.stats["radar_accepted"] == before["radar_accepted"]
     assert before["radar_rejected"] <= 0.01 * before["radar_accepted"]
+    # a degenerate front-end fit (NaN covariance) is skipped and counted, a zero one is floored
+    assert not ekf.update_radar_velocity(last.t + 0.10, log.ego[-1][0], np.full((2, 2), np.nan))
+    assert ekf.stats["radar_invalid"] == 1
+    v_true = np.array([log.v_true[-1], 0.15 * log.w_true[-1]])
+    assert ekf.update_radar_velocity(last.t + 0.15, v_true, np.zeros((2, 2)))
+    with pytest.raises(RadarSlamError, match="without a covariance"):
+        ekf.update_radar_velocity(last.t + 0.2, log.ego[-1][0], None)
 
 
 # ---- accuracy and consistency against ground truth ------------------------------------------------
