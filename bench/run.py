@@ -86,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    # piped output (CI logs, files) gets a wide table instead of rich's 80-column default
+    console = Console() if sys.stdout.isatty() else Console(width=150)
     found = discover()
     if args.list:
         for topic, path in found.items():
