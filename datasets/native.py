@@ -95,7 +95,7 @@ def encode_cube_int16(cube: np.ndarray) -> tuple[np.ndarray, float]:
     """Quantise a complex cube to int16 I/Q with a power-of-two scale.
 
     Args:
-        cube: complex array of any shape S (ADC counts).
+        cube: complex array of any shape S (ADC counts); complex64 is used as is, others cast.
 
     Returns:
         ``(iq, scale)``: iq int16 of shape S + (2,), scale a power of two (float), such that
@@ -104,10 +104,9 @@ def encode_cube_int16(cube: np.ndarray) -> tuple[np.ndarray, float]:
     Raises:
         ValueError: the cube holds NaN or inf.
     """
-    c = np.asarray(cube)
-    re = np.ascontiguousarray(c.real, dtype=np.float32)
-    im = np.ascontiguousarray(c.imag, dtype=np.float32)
-    peak = float(max(np.max(np.abs(re), initial=0.0), np.max(np.abs(im), initial=0.0)))
+    c = np.ascontiguousarray(cube, dtype=np.complex64)
+    f = c.view(np.float32).reshape(c.shape + (2,))  # complex64 memory is already I, Q interleaved
+    peak = float(max(np.max(f, initial=0.0), -np.min(f, initial=0.0)))
     if not math.isfinite(peak):
         raise ValueError("cube holds NaN or inf")
     if peak == 0.0:
@@ -120,22 +119,16 @@ def encode_cube_int16(cube: np.ndarray) -> tuple[np.ndarray, float]:
         while exp > -120 and peak / 2.0 ** (exp - 1) <= _INT16_MAX:
             exp -= 1
     scale = 2.0**exp
-    s32 = np.float32(scale)
-    iq = np.empty(c.shape + (2,), dtype=np.int16)
-    iq[..., 0] = np.rint(re / s32)
-    iq[..., 1] = np.rint(im / s32)
-    return iq, scale
+    tmp = np.multiply(f, np.float32(1.0 / scale))  # exact: a power of two
+    np.rint(tmp, out=tmp)
+    return tmp.astype(np.int16), scale
 
 
 def decode_cube_int16(iq: np.ndarray, scale: float) -> np.ndarray:
     """Inverse of ``encode_cube_int16``: int16 (..., 2) and scale -> complex64 (...)."""
-    out = np.empty(iq.shape[:-1], dtype=np.complex64)
-    s32 = np.float32(scale)
-    out.real = iq[..., 0]
-    out.real *= s32
-    out.imag = iq[..., 1]
-    out.imag *= s32
-    return out
+    out = np.empty(iq.shape, dtype=np.float32)
+    np.multiply(iq, np.float32(scale), out=out, casting="unsafe")  # int16 -> float32 exactly
+    return out.view(np.complex64).reshape(iq.shape[:-1])
 
 
 # ---- helpers -------------------------------------------------------------------------------
@@ -149,10 +142,18 @@ def _tmp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
 
 
-def _fsync_replace(tmp: Path, path: Path) -> None:
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def _fsync(path: Path) -> None:
+    """Flush a file or a folder entry to disk (folders: where the OS allows it)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems refuse fsync on folders
+    finally:
+        os.close(fd)
 
 
 def _write_npy(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
@@ -275,7 +276,9 @@ class _ChunkWriter:
             if self.cube_format == "int16":
                 _write_npy(self.zf, f"scale_{mode}.npy", np.asarray(scales, dtype=np.float64))
         self.zf.close()
-        _fsync_replace(self.tmp, self.path)
+        # no fsync here: the kernel writes the chunk back while the next frames are made; all
+        # chunks are fsynced once before the manifest is written (see write_native_log)
+        os.replace(self.tmp, self.path)
         return {
             "file": f"{FRAMES_DIR}/{self.path.name}",
             "first_frame": self.first,
@@ -481,6 +484,10 @@ def write_native_log(
     for p in frames_dir.glob("chunk_*.npz"):
         if p.name not in written:
             p.unlink()
+    # the chunks are on disk before a manifest can say the log is complete
+    for name in written:
+        _fsync(frames_dir / name)
+    _fsync(frames_dir)
     for name, present in ((ODOMETRY_NAME, has_odo), (IMU_NAME, has_imu)):
         if not present:
             (out / name).unlink(missing_ok=True)
@@ -544,6 +551,7 @@ def write_native_log(
         "chunks": chunks,
     }
     atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
+    _fsync(out)
     log.info("wrote native log %s: %d frames in %d chunks", out, k, len(chunks))
     return out
 
