@@ -88,7 +88,7 @@ def ti_figures() -> list[dict]:
 def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> list[dict]:
     from radarslam.backend.config import load_config
     from radarslam.backend.pipeline import SlamPipeline
-    from radarslam.eval.trajectory import ate, to_evo
+    from radarslam.eval.trajectory import associate, ate, to_evo
 
     b = f"real_carmen_{name}"
     p = real_file(path_name)
@@ -106,7 +106,8 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
     for what in ("odometry", "ekf", "slam"):
         tr = getattr(res, what)
         if tr is not None and len(tr) > 3:
-            ates[what] = ate(gt, to_evo(tr), how="se2")["rmse"]
+            ref_s, est_s = associate(gt, to_evo(tr))  # a run stopped early covers part of the log
+            ates[what] = ate(ref_s, est_s, how="se2")["rmse"]
             label = "corrupted odometry" if what == "odometry" else what.upper()
             rows.append(_row(b, f"ATE {label}", ates[what], "m"))
     if "odometry" in ates and "slam" in ates:

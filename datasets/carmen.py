@@ -23,13 +23,15 @@ What is read:
   to the robot centre like the reference, so they integrate to the reference trajectory.
   Either way the samples follow the back-end's convention, (v, w) held from a sample's time to the
   next one's; a frame's first sample starts 1 ns (or 4 ulp) after the previous frame (samples of
-  frame i have t in (t_{i-1}, t_i]). A step between two poses is one arc, or, when its chord
-  leaves the arc sideways, an S-curve of two arcs, or rotate/translate/rotate, whichever keeps
-  |w| <= ``max_yaw_rate_radps`` (default 2 rad/s); a step no such motion explains (scan-matcher
-  jitter of a standing robot, a re-timed scan) stays one arc and loses its sideways part. With
-  ``max_yaw_rate_radps=inf`` integration reproduces the poses exactly (intel: within 1 cm over
-  500 m); with the default, intel's scan_poses odometry dead-reckons to 0.64 m RMS, 1.4 m max of
-  the reference (freiburg-079: 0.28 m, 0.49 m), with yaw rates a robot can follow.
+  frame i have t in (t_{i-1}, t_i]). A step between two poses is one arc or, when its chord
+  leaves the arc sideways, an S-curve of two arcs with |w| <= ``max_yaw_rate_radps`` (default
+  2 rad/s); a step no such S-curve explains (scan-matcher jitter of a standing robot, a re-timed
+  scan) stays one arc and loses its sideways part. ``rotate_translate_rotate=True`` uses the
+  odometry motion model's rotate / translate / rotate there instead (exact, but its speed jumps
+  make the back-end EKF's wheel-scale state run away). With ``max_yaw_rate_radps=inf`` and
+  ``rotate_translate_rotate=True`` integration reproduces the poses exactly (intel: within 1 cm
+  over 500 m); with the defaults, intel's scan_poses odometry dead-reckons to 0.63 m RMS, 1.3 m max
+  of the reference (freiburg-079: 0.32 m, 0.49 m), with yaw rates a robot can follow.
 
 Broken clocks (rule, applied in file order, never reordering):
   Scan timestamps must increase strictly. A scan whose timestamp is not after the largest one
@@ -171,7 +173,7 @@ def _biarc(rel: tuple[float, float, float], dt: float) -> tuple[float, float, fl
 
 
 def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float = 1e-4,
-                        max_yaw_rate_radps: float = 2.0) -> OdometrySamples:
+                        max_yaw_rate_radps: float = 2.0, rotate_translate_rotate: bool = True) -> OdometrySamples:
     """Odometry samples that carry a robot exactly through consecutive planar poses.
 
     Args:
@@ -215,6 +217,12 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
                 ts += [t0, t0 + dt / 2]
                 vs += [v, v]
                 ws += [w1, w2]
+                continue
+            if not rotate_translate_rotate:
+                # no S-curve within the yaw-rate cap: one arc, dropping the sideways part
+                half = dth / 2
+                ratio = half / np.sin(half) if abs(half) > 1e-9 else 1.0
+                ts.append(t0), vs.append(fwd * ratio / dt), ws.append(dth / dt)
                 continue
             chord = float(np.hypot(dx, dy))
             heading = float(np.arctan2(dy, dx))
@@ -308,6 +316,7 @@ class CarmenLog:
         laser_offset_m: float | None = None,
         odometry: str = "odom_lines",
         max_yaw_rate_radps: float = 2.0,
+        rotate_translate_rotate: bool = False,
     ):
         self.path = str(path)
         if laser not in _SCAN_TAGS:
@@ -317,6 +326,7 @@ class CarmenLog:
             raise LogFormatError(path, f"odometry must be 'odom_lines' or 'scan_poses', got {odometry!r}")
         self._odometry_mode = odometry
         self._wmax = float(max_yaw_rate_radps)
+        self._rtr = bool(rotate_translate_rotate)
         self._fov_rad = math.radians(laser_fov_deg)
         self._min_r = float(laser_min_range_m)
         self._max_r = float(laser_max_range_m)
@@ -489,7 +499,7 @@ class CarmenLog:
                     if k > 0:
                         odo = differentiate_poses(np.array([self._t[k - 1], t1]),
                                                   self._to_robot([self._scans[k - 1].odom_pose, scan.odom_pose]),
-                                                  max_yaw_rate_radps=self._wmax)
+                                                  max_yaw_rate_radps=self._wmax, rotate_translate_rotate=self._rtr)
                 elif k > 0 and len(chain) > 1:
                     t0 = float(self._t[k - 1])
                     ts = _retime_interval(np.array(chain_t, dtype=float), t0, t1)
@@ -497,7 +507,7 @@ class CarmenLog:
                         raise LogFormatError(self.path, "odometry timestamps cannot be made strictly increasing",
                                              line=lineno)
                     odo = differentiate_poses(np.concatenate([[t0], ts]), np.array(chain, dtype=float),
-                                              max_yaw_rate_radps=self._wmax)
+                                              max_yaw_rate_radps=self._wmax, rotate_translate_rotate=self._rtr)
                     if ts[-1] < t1:  # no odometry after the last ODOM line: at rest until the scan
                         odo = OdometrySamples(np.append(odo.t, ts[-1]), np.append(odo.v_mps, 0.0),
                                               np.append(odo.w_radps, 0.0))
@@ -518,7 +528,8 @@ def _is_float(tok: str) -> bool:
 
 
 _OPTIONS = ("laser", "laser_fov_deg", "laser_min_range_m", "laser_max_range_m", "nominal_step_s", "min_step_fraction",
-            "laser_offset_m", "odometry", "max_yaw_rate_radps")
+            "laser_offset_m", "odometry", "max_yaw_rate_radps",
+            "rotate_translate_rotate")
 
 
 def open_carmen(path: str | Path, **options) -> CarmenLog:

@@ -61,7 +61,7 @@ def real(name):
 def test_intel_scans_clock_and_reference(caplog):
     path = real(CARMEN_INTEL)
     with caplog.at_level(logging.WARNING):
-        log = open_log(path, odometry="scan_poses", max_yaw_rate_radps=math.inf)
+        log = open_log(path, odometry="scan_poses", max_yaw_rate_radps=math.inf, rotate_translate_rotate=True)
     # the README: 910 scans, 499.5 m; the issue: 4 scans with a timestamp not after the one before
     assert len(log) == 910
     assert log.times_not_after == 4
@@ -213,7 +213,8 @@ def test_sideways_step_is_reproduced(tmp_path):
     """Corrected logs hold sideways steps no unicycle makes; the samples still reach each pose."""
     poses = [(0.0, 0.0, 0.0), (0.5, 0.2, 0.1), (0.4, 0.6, 2.0), (0.0, 0.0, -3.0)]
     text = "".join(flaser([1.0] * 4, p, p, float(i)) for i, p in enumerate(poses))
-    frames = list(open_log(write(tmp_path, text), odometry="scan_poses", max_yaw_rate_radps=math.inf))
+    frames = list(open_log(write(tmp_path, text), odometry="scan_poses", max_yaw_rate_radps=math.inf,
+                           rotate_translate_rotate=True))
     assert np.allclose(integrate(poses[0], frames)[:, :2], np.array(poses)[:, :2], atol=1e-5)
 
 
