@@ -313,6 +313,7 @@ def frontend_rows(quick: bool) -> list[dict]:
     return [
         {"bench": B, "figure": f"corridor frames 0..{n - 1}: ego-velocity returned", "value": float(got.mean() * 100), "unit": "%"},
         {"bench": B, "figure": "front-end ego-velocity error RMS (v_x, v_y)", "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.1f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.1f}", "unit": "mm/s"},
+        {"bench": B, "figure": "front-end ego-velocity mean error (v_x, v_y)", "value": f"{err[:, 0].mean() * 1e3:.1f}, {err[:, 1].mean() * 1e3:.1f}", "unit": "mm/s"},
         {"bench": B, "figure": "front-end reported 1-sigma, median (v_x, v_y)", "value": f"{np.median(sig[:, 0]) * 1e3:.1f}, {np.median(sig[:, 1]) * 1e3:.1f}", "unit": "mm/s"},
         {"bench": B, "figure": "radar updates accepted / rejected", "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}", "unit": "frames"},
         {"bench": B, "figure": "final scale error", "value": abs(run.scale[-1] - TRUE_SCALE) * 100, "unit": "%"},
