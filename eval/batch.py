@@ -76,12 +76,9 @@ def run_pipeline(
 def evaluate_item(item: str, out_dir: str, config_path: str | None = None) -> dict[str, Any]:
     """One batch task (runs in a worker): run (if a log) and evaluate. Never raises: errors
     come back as ``{"item", "error"}`` so that one bad log does not stop the batch."""
-    import logging as _logging
-
     from radarslam.errors import RadarSlamError
     from radarslam.eval.run import evaluate_run
 
-    _logging.getLogger("radarslam").setLevel(_logging.WARNING)
     try:
         p = Path(item)
         run_dir = p if is_run_folder(p) else run_pipeline(p, out_dir, config_path)

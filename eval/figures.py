@@ -155,7 +155,15 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
     return save_figure(fig, path)
 
 
-def range_doppler_figure(rd_db: np.ndarray, range_axis_m: np.ndarray, velocity_axis_mps: np.ndarray, detections: dict[str, np.ndarray] | None, path: str | Path, title: str) -> Path:
+def range_doppler_figure(
+    rd_db: np.ndarray,
+    range_axis_m: np.ndarray,
+    velocity_axis_mps: np.ndarray,
+    detections: dict[str, np.ndarray] | None,
+    path: str | Path,
+    title: str,
+    movers: dict[str, np.ndarray] | None = None,
+) -> Path:
     """Range-Doppler power map (dB) with CFAR detections.
 
     Args:
@@ -163,6 +171,7 @@ def range_doppler_figure(rd_db: np.ndarray, range_axis_m: np.ndarray, velocity_a
         range_axis_m: (n_range,) range of each bin (m).
         velocity_axis_mps: (n_doppler,) radial velocity of each bin (m/s).
         detections: {"range_m": (K,), "velocity_mps": (K,)} or None.
+        movers: simulator truth of moving scatterers, same keys, or None.
     """
     fig = _new_figure(7.0, 5.5)
     ax = fig.add_subplot()
@@ -175,6 +184,9 @@ def range_doppler_figure(rd_db: np.ndarray, range_axis_m: np.ndarray, velocity_a
     ax.set_xlim(-v_lim, v_lim)
     if detections is not None and len(detections.get("range_m", [])):
         ax.scatter(detections["velocity_mps"], detections["range_m"], s=22, facecolors="none", edgecolors="r", linewidths=1.0, label=f"CFAR detections ({len(detections['range_m'])})")
+    if movers is not None and len(movers.get("range_m", [])):
+        ax.scatter(movers["velocity_mps"], movers["range_m"], marker="x", s=30, color="w", linewidths=1.2, label=f"movers, simulator truth ({len(movers['range_m'])})")
+    if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("radial velocity [m/s]")
     ax.set_ylabel("range [m]")
@@ -207,8 +219,9 @@ def make_all(run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], o
 
 
 def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_index: int | None = None, mode: str = "long") -> tuple[Path | None, str]:
-    """Re-run the front-end's 2D FFT and CFAR on one frame (the middle one by default) of the
-    run's source log and draw that mode's range-Doppler map with the detections."""
+    """Re-run the front-end's 2D FFT and CFAR on one frame of the run's source log (by default one
+    with a mover in view, else the middle one) and draw that mode's range-Doppler map with the
+    detections."""
     if not source:
         return None, "config.yaml names no source log"
     from radarslam.datasets import open_log
@@ -220,7 +233,13 @@ def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_
         return None, "the log has no ADC cubes"
     fe = frontend_from_config(run.config, log.radar_config)
     n_run = (run.summary.get("counts") or {}).get("frames") or len(log)
-    target = frame_index if frame_index is not None else min(len(log), n_run) // 2
+    if frame_index is None:
+        # a frame with a mover in view shows both the static ridge and a moving target
+        from radarslam.eval.run import frames_with_movers
+
+        movers = frames_with_movers(log, n_run)
+        frame_index = movers[len(movers) // 2] if movers else min(len(log), n_run) // 2
+    target = frame_index
     for frame in eio.frames_at(log, [target]):
         if frame.cubes is None or mode not in frame.cubes:
             return None, "the log has no ADC cubes"
@@ -230,6 +249,12 @@ def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_
         vel = np.fft.fftshift(rd.velocity_axis_mps)
         det = {"range_m": np.asarray(prod.range_m), "velocity_mps": np.asarray(prod.radial_velocity_mps)}
         title = f"Range-Doppler, {mode} mode, frame {frame.index} (t = {frame.t:.2f} s)"
-        return range_doppler_figure(power_db, rd.range_axis_m, vel, det, path, title), ""
+        truth = None
+        if frame.scatterers is not None:
+            from radarslam.types import LABEL_MOVER
+
+            sc = frame.scatterers[(frame.scatterers["mode"] == mode) & (frame.scatterers["label"] == LABEL_MOVER)]
+            truth = {"range_m": sc["range"], "velocity_mps": sc["radial_velocity"]}
+        return range_doppler_figure(power_db, rd.range_axis_m, vel, det, path, title, truth), ""
     return None, f"frame {target} not found"
 

@@ -149,21 +149,28 @@ def frontend_from_config(run_config: dict, radar_config):
     return DualModeFrontend(radar_config, fe_cfg)
 
 
-def pick_mover_frames(log, n_frames: int, n_run: int | None = None) -> np.ndarray:
-    """Frame indices to score mover removal on: half where the simulator puts a mover in view
-    (found from its cheap scatterer list, no cubes), half spread evenly over the frames run."""
+def frames_with_movers(log, n_run: int | None = None) -> list[int]:
+    """Frame indices (coarse scan, at most ~300 looks) where the simulator has a mover in view of
+    the long mode; [] for logs without simulator truth. Uses the simulator's cheap scatterer
+    list, no cubes."""
     n = min(len(log), n_run or len(log))
-    even = np.linspace(0, n - 1, min(n_frames, n)).round().astype(int)
     scat = getattr(log, "scatterers", None)
     times = getattr(log, "frame_times_s", None)
     if not callable(scat) or times is None:
-        return np.unique(even)
+        return []
     from radarslam.types import LABEL_MOVER
 
-    step = max(1, n // 300)  # a coarse scan is enough to find when movers are in view
-    seen = [i for i in range(0, n, step) if np.any(scat("long", float(times[i]))["label"] == LABEL_MOVER)]
+    step = max(1, n // 300)
+    return [i for i in range(0, n, step) if np.any(scat("long", float(times[i]))["label"] == LABEL_MOVER)]
+
+
+def pick_mover_frames(log, n_frames: int, n_run: int | None = None) -> np.ndarray:
+    """Frame indices to score mover removal on: half where the simulator puts a mover in view,
+    half spread evenly over the frames run."""
+    n = min(len(log), n_run or len(log))
+    seen = frames_with_movers(log, n_run)
     if not seen:
-        return np.unique(even)
+        return np.unique(np.linspace(0, n - 1, min(n_frames, n)).round().astype(int))
     k = max(1, n_frames // 2)
     with_movers = np.asarray(seen)[np.linspace(0, len(seen) - 1, min(k, len(seen))).round().astype(int)]
     rest = np.linspace(0, n - 1, max(1, n_frames - len(with_movers))).round().astype(int)

@@ -266,7 +266,7 @@ def evaluate_trajectory(ref, est, config: TrajectoryEvalConfig | None = None) ->
             # a straight drive: 3D Umeyama is rank-deficient (the planar one still works)
             out[f"ate_{how}"] = None
             out[f"ate_{how}_note"] = f"not computed: {exc}"
-            logger.info("%s: ATE %s not computed: %s", getattr(est, "name", "") or "estimate", how, exc)
+            logger.debug("%s: ATE %s not computed: %s", getattr(est, "name", "") or "estimate", how, exc)
     out["ate_rot_se2_deg"] = ate(ref_s, est_s, "se2", rotation=True)
     for k in cfg.rpe_frames:
         out[f"rpe_trans_{k}f"] = rpe(ref_s, est_s, k, "frames")

@@ -58,3 +58,18 @@ def test_batch_command_skips_a_bad_log(tmp_path):
     assert "1 of 2 logs" in res.output and "missing.log" in res.output
     summary = json.loads((tmp_path / "out" / "batch_summary.json").read_text())
     assert list(summary["failed"]) == [str(bad)]
+
+
+def test_demo_ends_with_the_comparison_table_and_writes_the_report(tmp_path):
+    """The demo chain on the short smoke scenario (the corridor is `make demo`'s job)."""
+    out = tmp_path / "demo"
+    res = runner.invoke(app, ["demo", "-o", str(out), "--scenario", "smoke", "--frames", "30", "--movers", "1"])
+    assert res.exit_code == 0, res.output
+    for label in ("wheel odometry", "EKF", "kiss-icp (radar)", "full SLAM", "ATE", "RPE 5 m", "final err", "wall slope", "pt-wall"):
+        assert label in res.output
+    body = (out / "report.md").read_text()
+    for name in ("trajectories.png", "error_over_time.png", "range_doppler.png"):
+        assert (out / "figures" / name).read_bytes()[:4] == b"\x89PNG"
+        assert f"figures/{name}" in body
+    met = json.loads((out / "metrics.json").read_text())
+    assert met["movers"]["frames"] >= 1

@@ -14,6 +14,10 @@ import typer
 from radarslam.cli._common import app, one_line_errors, setup_logging
 
 
+def _f(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
 @app.command()
 @one_line_errors
 def demo(
@@ -46,6 +50,6 @@ def demo(
     print_comparison_table(met, title=f"radarslam demo: {src.stem}")
     mv = met.get("movers")
     if mv:
-        typer.echo(f"front-end mover removal over {mv['frames']} frames: precision {mv['precision']}, recall {mv['recall']}")
+        typer.echo(f"front-end mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}")
     report = write_report([output], output, title=f"radarslam demo: {src.stem}")
     typer.echo(f"wrote {report}")

@@ -10,6 +10,10 @@ import typer
 from radarslam.cli._common import app, one_line_errors, setup_logging
 
 
+def _f(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
 @app.command("eval")
 @one_line_errors
 def eval_(
@@ -30,7 +34,7 @@ def eval_(
     print_comparison_table(met, title=f"radarslam eval: {run_dir}")
     if met.get("movers"):
         mv = met["movers"]
-        typer.echo(f"mover removal over {mv['frames']} frames: precision {mv['precision']}, recall {mv['recall']}")
+        typer.echo(f"mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}")
     typer.echo(f"wrote {Path(run_dir) / 'metrics.json'}")
     if report:
         typer.echo(f"wrote {write_report([run_dir], run_dir)}")
