@@ -455,7 +455,12 @@ class Simulator:
         return pos, float(yaw + lyaw), vel
 
     def scatterers(self, mode_name: str, t: float) -> np.ndarray:
-        """SCATTERER_DTYPE array of what the radar mode sees at burst start t (radar frame)."""
+        """SCATTERER_DTYPE array of what the radar mode sees at burst start t (radar frame).
+
+        ``amplitude`` is the per-sample amplitude A_k handed to ``synthesize_cube`` (its
+        integrated SNR on one virtual channel is 10 log10(N_s N_c A^2) dB); ``label`` is one of
+        ``radarslam.types.LABELS`` (static structure, object, mover, ghost).
+        """
         mode: ModeConfig = self.radar_config.mode(mode_name)
         opt = self.options
         r_pos, r_yaw, r_vel = self.radar_state(t)
