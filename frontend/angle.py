@@ -166,6 +166,14 @@ class AngleEstimator:
             single = np.bincount(det, minlength=K)[det] == 1
             if single.any():
                 az[single] = self.refine_real(x[det[single]], az[single])
+        if cfg.refine_on_real_array and cfg.max_targets_per_cell == 2 and det.size:
+            # cells with two spectrum peaks: each peak is biased by the other's lobe
+            counts = np.bincount(det, minlength=K)
+            pairs = np.nonzero(counts == 2)[0]
+            if pairs.size:
+                first = np.searchsorted(det, pairs)  # det is grouped: rows come out of _peaks in order
+                t1, t2 = self.joint_refine(x[pairs], az[first], az[first + 1], search=False)
+                az[first], az[first + 1] = t1, t2
         if noise_power is not None and cfg.max_targets_per_cell > 1 and det.size:
             single = np.bincount(det, minlength=K)[det] == 1
             if snr_db is not None:
@@ -226,16 +234,7 @@ class AngleEstimator:
         cand, j = cand[valid], j[valid]
         th1, th2 = az1[cand].copy(), self.coarse_grid[j].copy()
         xc = x[cand]
-        for _ in range(2):  # alternating joint refinement
-            for which in (0, 1):
-                A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
-                amp = np.linalg.solve(np.einsum("kmi,kmj->kij", A.conj(), A) + 1e-9 * np.eye(2),
-                                      np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
-                other = A[:, :, 1 - which] * amp[:, 1 - which, None]
-                if which == 0:
-                    th1 = self.refine_real(xc - other, th1)
-                else:
-                    th2 = self.refine_real(xc - other, th2)
+        th1, th2 = self.joint_refine(xc, th1, th2, search=True)
         A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
         G = np.einsum("kmi,kmj->kij", A.conj(), A)
         amp = np.linalg.solve(G + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
@@ -252,6 +251,32 @@ class AngleEstimator:
         )
         rel = np.minimum(rel, 0.0)  # relative to the cell's strongest peak
         return cand[accept], th1[accept], th2[accept], rel[accept]
+
+    def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, rounds: int = 3):
+        """Two-source angles of cells x (K, M) by alternating projection on the real array.
+
+        Each round re-estimates one angle on x minus the other source's LS fit: with ``search``
+        by a coarse grid search over the FOV first (a two-source cell can put the single-target
+        peak between the sources, far from either), then by Newton refinement.
+        """
+        lam = self.mode.wavelength_m
+        M = self.positions.size
+        in_fov = np.abs(self.coarse_grid) <= self.fov_rad
+        th1, th2 = th1.copy(), th2.copy()
+        for _ in range(rounds):
+            for which in (0, 1):
+                a_o = _steer_rows(self.positions, th2 if which == 0 else th1, lam)  # (K, M)
+                r = x - a_o * (np.einsum("km,km->k", a_o.conj(), x) / M)[:, None]
+                start = th1 if which == 0 else th2
+                if search:
+                    pc = np.where(in_fov[None, :], np.abs(r @ self._coarse_B) ** 2, -1.0)
+                    start = self.coarse_grid[pc.argmax(axis=1)]
+                th = self.refine_real(r, start)
+                if which == 0:
+                    th1 = th
+                else:
+                    th2 = th
+        return th1, th2
 
     def refine_real(self, x: np.ndarray, az0: np.ndarray, iterations: int = 3) -> np.ndarray:
         """Maximise the real-array Bartlett spectrum |a(theta)^H x|^2 near ``az0`` (K,), rad.

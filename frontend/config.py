@@ -108,6 +108,10 @@ class EgoVelocityConfig(_Section):
     max_condition: float = Field(1e4, gt=1.0)
     #: hypotheses farther than this from the hint (m/s) are not considered
     hint_gate_mps: float = Field(0.5, gt=0.0)
+    #: a point within this distance (m) of a clearly moving point, whose radial velocity fits
+    #: that neighbour's motion better than the static world, is moving too (an extended mover
+    #: such as a person; 0 disables)
+    mover_neighbourhood_m: float = Field(0.5, ge=0.0)
     seed: int = 0
 
 

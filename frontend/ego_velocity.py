@@ -216,3 +216,30 @@ def classify_stationary(
     r = np.abs(-U @ v - points["radial_velocity"])
     thr = _thresholds(cfg, v, doppler_sigma(points, velocity_resolution_mps, cfg), angle_sigma_rad, U)
     return ~(r >= thr)
+
+
+def grow_movers(points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, radius_m: float,
+                use_z: bool = False) -> np.ndarray:
+    """(N,) stationary flags after region growing from the clearly moving points.
+
+    A stationary-classified point within ``radius_m`` of a moving point is re-labelled moving
+    when its residual r = v_r - v_r,static is closer to that neighbour's residual than to 0, i.e.
+    it fits the neighbour's (the same object's) motion better than the static world. Static
+    points next to a mover keep r ~ 0 and stay; one pass, no chaining through re-labelled points.
+    """
+    from scipy.spatial import cKDTree
+
+    st = np.asarray(stationary, dtype=bool).copy()
+    if radius_m <= 0 or st.all() or not st.any():
+        return st
+    res = points["radial_velocity"] + directions(points, use_z) @ np.asarray(velocity_mps, dtype=float)
+    xy = np.column_stack([points["x"], points["y"]])
+    moving = np.nonzero(~st & np.isfinite(res))[0]
+    tree = cKDTree(xy[moving])
+    cand = np.nonzero(st & np.isfinite(res))[0]
+    for i, nb in zip(cand, tree.query_ball_point(xy[cand], r=radius_m)):
+        if nb:
+            r_nb = res[moving[nb]]
+            if np.any(np.abs(res[i] - r_nb) < np.abs(res[i])):
+                st[i] = False
+    return st

@@ -18,7 +18,7 @@ from radarslam.types import POINT_DTYPE, empty_points
 from .angle import AngleEstimator
 from .cfar import Cfar, Detections
 from .config import FrontendConfig
-from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_velocity
+from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_velocity, grow_movers
 from .fusion import compensate_offset, fuse
 from .interpolation import ArrayInterpolator
 from .mimo import virtual_snapshots
@@ -209,6 +209,8 @@ class DualModeFrontend:
             pts["stationary"] = classify_stationary(
                 pts, hint, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=self.config.ego_velocity
             )
+        if v_use is not None and self.config.ego_velocity.mover_neighbourhood_m > 0:
+            pts["stationary"] = grow_movers(pts, pts["stationary"], v_use, self.config.ego_velocity.mover_neighbourhood_m)
         if v_use is not None and self.config.fusion.compensate_burst_offset:
             dt = self.radar_config.short.burst_offset_s - self.radar_config.long.burst_offset_s
             compensate_offset(pts, pts["mode"] == "short", v_use, dt)
