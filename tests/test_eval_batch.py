@@ -23,22 +23,28 @@ def runs(tmp_path_factory):
     return items + [str(bad)]
 
 
-def test_local_batch_reports_and_skips_a_bad_log(runs, tmp_path):
-    res = batch.run_batch(runs, tmp_path / "out", workers=2, progress=False)
+@pytest.fixture(scope="module")
+def local(runs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("batch_local")
+    return batch.run_batch(runs, out, workers=2, progress=False), out
+
+
+def test_local_batch_reports_and_skips_a_bad_log(runs, local):
+    res, out = local
     assert len(res.ok) == 3
     assert list(res.failed) == [runs[-1]] and "broken.log" in res.failed[runs[-1]]
     ate = res.summary["slam"]["ate_rmse_m"]
     per_log = [batch.report.summary_row(m, "slam")["ate_rmse_m"] for m in res.ok.values()]
     assert ate["n"] == 3 and ate["mean"] == pytest.approx(sum(per_log) / 3, rel=1e-12)
     assert ate["min"] <= ate["mean"] <= ate["max"] and ate["std"] > 0
-    assert (tmp_path / "out" / "batch_summary.json").is_file()
-    assert "± " in (tmp_path / "out" / "batch_summary.md").read_text()
+    assert (out / "batch_summary.json").is_file()
+    assert "± " in (out / "batch_summary.md").read_text()
 
 
-def test_dask_localcluster_batch_equals_local(runs, tmp_path):
+def test_dask_localcluster_batch_equals_local(runs, local, tmp_path):
     from dask.distributed import Client, LocalCluster
 
-    local = batch.run_batch(runs, tmp_path / "local", workers=1, progress=False)
+    local, _ = local
     with LocalCluster(
         n_workers=1, processes=False, threads_per_worker=1, protocol="tcp", host="127.0.0.1", dashboard_address=None
     ) as cluster:
