@@ -241,7 +241,7 @@ def _surface_points(seg, mat, ds, owner, label, one_sided, rng) -> _Points:
     s = (np.arange(n) + rng.uniform(0.0, 1.0, n)) * step
     u = d / length
     pos = a + s[:, None] * u
-    normal = np.array([-u[1], u[0]])  # left of a->b: outward for the CCW object faces
+    normal = np.array([u[1], -u[0]])  # right of a->b: outward for the CCW object faces
     rcs = np.column_stack([np.full(n, mat["diffuse"] * step), np.full(n, mat["specular"] * step)])
     return _Points(pos, np.tile(normal, (n, 1)), rcs, np.full(n, label), np.full(n, owner), np.full(n, 2 if one_sided else 1))
 

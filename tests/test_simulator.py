@@ -306,3 +306,21 @@ def test_person_walking_back_and_forth():
         torso = m[np.argmax(m["amplitude"])]
         assert torso["y"] == pytest.approx(y, abs=1e-9)
         assert torso["radial_velocity"] == pytest.approx(vy * math.sin(torso["azimuth"]), abs=1e-9)
+
+
+def test_box_shows_its_near_faces_and_hides_its_back():
+    sc = _scenario(objects=[{"kind": "box", "center": [4.0, 0.0], "size": [1.0, 1.0], "yaw": 0}])
+    sim = Simulator(sc, with_cubes=False, options={"min_scatterer_snr_db": -60})
+    s = sim.frame(0).scatterers
+    s = s[(s["mode"] == "short") & (s["label"] == LABEL_OBJECT)]
+    w = _to_world(sim, s, 0.0)
+    assert np.sum(np.abs(w[:, 0] - 3.5) < 1e-9) > 10  # the face towards the radar
+    assert np.sum(np.abs(np.abs(w[:, 1]) - 0.5) < 1e-9) == 0  # side faces seen edge-on from x < 3.5: hidden
+    assert np.sum(np.abs(w[:, 0] - 4.5) < 1e-9) == 0  # the back face
+    # from the side, the side face shows up
+    sc = _scenario(objects=[{"kind": "pillar", "center": [4.0, 2.0], "size": [0.4, 0.4], "yaw": 0}])
+    sim = Simulator(sc, with_cubes=False, options={"min_scatterer_snr_db": -60})
+    s = sim.frame(0).scatterers
+    w = _to_world(sim, s[(s["mode"] == "short") & (s["label"] == LABEL_OBJECT)], 0.0)
+    assert np.sum(np.abs(w[:, 1] - 1.8) < 1e-9) > 3 and np.sum(np.abs(w[:, 0] - 3.8) < 1e-9) > 3
+    assert np.sum(np.abs(w[:, 1] - 2.2) < 1e-9) == 0 and np.sum(np.abs(w[:, 0] - 4.2) < 1e-9) == 0
