@@ -48,11 +48,13 @@ import json
 import logging
 import math
 import os
+import tokenize
 import zipfile
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Annotated, Any, Callable, Iterator, Literal, Optional
 
 import numpy as np
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import atomic_write_text, write_tum
@@ -611,9 +613,140 @@ class _SampleStream:
         return np.array(rows, dtype=float).reshape(-1, self.n_cols)
 
 
+#: what a damaged zip member can raise from zipfile or from numpy's .npy header parser
+_DAMAGE_ERRORS = (
+    zipfile.BadZipFile,
+    zipfile.LargeZipFile,
+    ValueError,
+    TypeError,
+    SyntaxError,
+    tokenize.TokenError,
+    OSError,
+    EOFError,
+    OverflowError,
+    IndexError,
+    NotImplementedError,
+)
+
+
+def _read_member(zf: zipfile.ZipFile, name: str) -> np.ndarray:
+    """One .npy member; its header is checked against the member size before any allocation,
+    so a damaged header cannot ask for gigabytes. Raises KeyError (absent) or _DAMAGE_ERRORS."""
+    info = zf.getinfo(name)
+    with zf.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+        header_len = f.tell()
+    if dtype.hasobject:
+        raise ValueError("holds Python objects")
+    n_bytes = math.prod(shape) * dtype.itemsize
+    if header_len + n_bytes != info.file_size:
+        raise ValueError(f"header says {dtype}{shape} ({n_bytes} bytes), the member holds {info.file_size - header_len}")
+    with zf.open(info) as f:
+        return np.lib.format.read_array(f, allow_pickle=False)
+
+
 def is_native_log(path: str | Path) -> bool:
     p = Path(path)
     return p.is_dir() and ((p / MANIFEST_NAME).is_file() or (p / FRAMES_DIR).is_dir())
+
+
+def _check_radar_config(rc: Any) -> None:
+    """Every ModeConfig field has the type of its default (RadarConfig itself does not check)."""
+    from radarslam.radar import RadarConfig
+
+    ref = RadarConfig.default()
+    if not isinstance(rc.frame_period_s, (int, float)) or isinstance(rc.frame_period_s, bool) or rc.frame_period_s <= 0:
+        raise ValueError(f"frame_period_s: {rc.frame_period_s!r} is not a positive number")
+    for m, mode in rc.modes.items():
+        for f in dataclasses.fields(mode):
+            v, d = getattr(mode, f.name), getattr(ref.mode(m), f.name)
+            if isinstance(v, bool) or isinstance(d, bool):  # bool is an int subclass: compare exactly
+                ok = isinstance(v, bool) and isinstance(d, bool)
+            elif isinstance(d, int):
+                ok = isinstance(v, int) and v > 0
+            elif isinstance(d, float):
+                ok = isinstance(v, (int, float)) and math.isfinite(v)
+            elif isinstance(d, tuple):
+                ok = isinstance(v, tuple) and len(v) > 0 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+            else:
+                ok = isinstance(v, type(d))
+            if not ok:
+                raise ValueError(f"{m}.{f.name}: {v!r} is not a valid {type(d).__name__}")
+
+
+def _relative_file(v: str) -> str:
+    p = Path(v)
+    if not v or p.is_absolute() or ".." in p.parts:
+        raise ValueError(f"{v!r} is not a file name inside the log folder")
+    return v
+
+
+RelFile = Annotated[str, AfterValidator(_relative_file)]
+
+
+class _Entry(BaseModel):
+    model_config = ConfigDict(extra="allow")  # later minor additions within a version are fine
+
+
+class _Chunk(_Entry):
+    file: RelFile
+    first_frame: int = Field(ge=0)
+    n_frames: int = Field(ge=1)
+    t_first: float
+    t_last: float
+    bytes: int = Field(ge=0)
+
+
+class _Cubes(_Entry):
+    format: Literal["int16", "complex64"]
+    modes: list[str]
+    shapes: dict[str, Annotated[list[Annotated[int, Field(ge=1)]], Field(min_length=1, max_length=8)]]
+    scale_convention: Optional[str] = None
+
+    @model_validator(mode="after")
+    def _every_mode_has_a_shape(self) -> "_Cubes":
+        missing = [m for m in self.modes if m not in self.shapes]
+        if missing:
+            raise ValueError(f"no shape for mode(s) {missing}")
+        return self
+
+
+class _Data(_Entry):
+    cubes: Optional[_Cubes]
+    points: bool
+    scatterers: bool
+    pose_true: bool = False
+
+
+class _Samples(_Entry):
+    file: RelFile
+    n_samples: int = Field(ge=0)
+
+
+class _GroundTruth(_Entry):
+    tum: RelFile
+    exact: Optional[RelFile] = GT_CSV_NAME
+    n_poses: int = Field(ge=0)
+
+
+class _Manifest(_Entry):
+    format_version: int
+    n_frames: int = Field(ge=0)
+    scenario: Optional[str] = None
+    radar_config: Optional[dict[str, Any]]
+    radar_mount: tuple[float, float, float]
+    data: _Data
+    wheel_odometry: Optional[_Samples]
+    imu: Optional[_Samples]
+    ground_truth: Optional[_GroundTruth]
+    floorplan: Optional[RelFile]
+    chunks: list[_Chunk]
 
 
 class NativeLog:
@@ -646,21 +779,24 @@ class NativeLog:
                 mpath, f"format_version {version} is newer than this radarslam reads ({FORMAT_VERSION}); upgrade radarslam"
             )
         try:
-            self.n_frames = int(m["n_frames"])
-            self.chunks = list(m["chunks"])
-            data = m["data"]
-            self.radar_mount = tuple(float(v) for v in m["radar_mount"])
-            self.cube_info = data["cubes"]
-            rc = m["radar_config"]
-            odo, imu, gt, fp = m["wheel_odometry"], m["imu"], m["ground_truth"], m["floorplan"]
-            first = 0
-            for i, c in enumerate(self.chunks):
-                if c["first_frame"] != first:
-                    raise LogFormatError(mpath, f"chunk {i} starts at frame {c['first_frame']}, expected {first}")
-                first += int(c["n_frames"])
-                c["bytes"]  # noqa: B018 (presence check)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise LogFormatError(mpath, f"malformed manifest ({type(exc).__name__}: {exc})") from None
+            man = _Manifest.model_validate(m)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            key = ".".join(str(k) for k in err["loc"]) or "(top level)"
+            raise LogFormatError(mpath, f"{key}: {err['msg']}") from None
+        self.n_frames = man.n_frames
+        self.chunks = [c.model_dump() for c in man.chunks]
+        self.radar_mount = tuple(man.radar_mount)
+        self.cube_info = man.data.cubes.model_dump() if man.data.cubes is not None else None
+        rc = man.radar_config
+        odo, imu = man.wheel_odometry, man.imu
+        gt = man.ground_truth.model_dump() if man.ground_truth is not None else None
+        fp = man.floorplan
+        first = 0
+        for i, c in enumerate(self.chunks):
+            if c["first_frame"] != first:
+                raise LogFormatError(mpath, f"chunks.{i}.first_frame is {c['first_frame']}, expected {first}")
+            first += c["n_frames"]
         if first != self.n_frames:
             raise LogFormatError(mpath, f"chunks hold {first} frames, n_frames says {self.n_frames}")
         self.manifest = m
@@ -671,8 +807,14 @@ class NativeLog:
 
             try:
                 self.radar_config = RadarConfig.from_dict(rc)
-            except (KeyError, TypeError, ValueError) as exc:
+                _check_radar_config(self.radar_config)
+            except (KeyError, TypeError, ValueError, AttributeError) as exc:
                 raise LogFormatError(mpath, f"radar_config: {exc}") from None
+            for m, shape in (self.cube_info or {}).get("shapes", {}).items():
+                if m in self.radar_config.modes and tuple(shape) != self.radar_config.mode(m).cube_shape:
+                    raise LogFormatError(
+                        mpath, f"data.cubes.shapes.{m} {shape} disagrees with radar_config {self.radar_config.mode(m).cube_shape}"
+                    )
         else:
             self.radar_config = None
         self.has_wheel_odometry = odo is not None
@@ -686,7 +828,7 @@ class NativeLog:
                 raise LogFormatError(
                     p, f"chunk truncated or altered: {size} bytes, the manifest says {c['bytes']}", frame=c["first_frame"]
                 )
-        listed = [e["file"] for e in (odo, imu) if e is not None] + ([gt["tum"]] if gt is not None else [])
+        listed = [e.file for e in (odo, imu) if e is not None] + ([gt["tum"]] if gt is not None else [])
         for name in listed:
             if not (self.root / name).is_file():
                 raise LogFormatError(self.root / name, "missing (the manifest lists it)")
@@ -746,19 +888,18 @@ class NativeLog:
 
         def read(zf: zipfile.ZipFile, name: str, frame: int) -> np.ndarray:
             try:
-                with zf.open(name) as f:
-                    return np.lib.format.read_array(f, allow_pickle=False)
+                return _read_member(zf, name)
             except KeyError:
                 raise LogFormatError(path, f"member {name} missing", frame=frame) from None
-            except (zipfile.BadZipFile, ValueError, OSError, EOFError, zipfile.LargeZipFile) as exc:
-                raise LogFormatError(path, f"damaged chunk: {name}: {exc}", frame=frame) from None
+            except _DAMAGE_ERRORS as exc:
+                raise LogFormatError(path, f"damaged chunk: {name}: {type(exc).__name__}: {exc}", frame=frame) from None
 
         try:
             zf = zipfile.ZipFile(path, "r")
         except FileNotFoundError:
             raise LogFormatError(path, "chunk file missing", frame=first) from None
-        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
-            raise LogFormatError(path, f"damaged chunk (not a readable zip: {exc})", frame=first) from None
+        except _DAMAGE_ERRORS as exc:
+            raise LogFormatError(path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=first) from None
         with zf:
             meta = {
                 key: read(zf, f"{key}.npy", first)

@@ -305,7 +305,7 @@ def test_corrupted_chunk_names_the_frame(good_log):
     data[pos : pos + 4] = bytes(b ^ 0x5A for b in data[pos : pos + 4])
     p.write_bytes(bytes(data))
     frames = []
-    with pytest.raises(LogFormatError, match=r"chunk_000003\.npz, frame 4: damaged chunk: 000004/cube_short\.npy: Bad CRC-32"):
+    with pytest.raises(LogFormatError, match=r"chunk_000003\.npz, frame 4: damaged chunk: 000004/cube_short\.npy: .*Bad CRC-32"):
         for f in open_log(good_log):
             frames.append(f.index)
     assert frames == [0, 1, 2, 3]  # everything before the damage streams out intact
@@ -440,3 +440,100 @@ def test_simulated_log_round_trips_bit_identically_through_simulate(tmp_path):
         assert len(b.imu) > 0 and len(b.odometry) == 0
         n += 1
     assert n == 3
+
+
+@pytest.fixture(scope="module")
+def small_log_bytes(tmp_path_factory):
+    src = SourceLog(n_frames=3)
+    out = write_native_log(src, tmp_path_factory.mktemp("fuzz") / "log", points=True, chunk_frames=3, progress=False)
+    frames = list(NativeLog(out))
+    return out, (out / "frames" / "chunk_000000.npz").read_bytes(), frames
+
+
+@settings(max_examples=80, deadline=None)
+@given(data=st.data())
+def test_any_damage_to_a_chunk_is_caught_or_harmless(small_log_bytes, data):
+    """Flip or cut bytes anywhere in a chunk: reading gives the same frames or a LogFormatError."""
+    out, blob, want = small_log_bytes
+    damaged = bytearray(blob)
+    if data.draw(st.booleans(), label="truncate"):
+        damaged = damaged[: data.draw(st.integers(0, len(blob) - 1), label="cut")]
+    else:
+        for _ in range(data.draw(st.integers(1, 4), label="n_flips")):
+            pos = data.draw(st.integers(0, len(blob) - 1), label="pos")
+            damaged[pos] ^= data.draw(st.integers(1, 255), label="mask")
+    chunk = out / "frames" / "chunk_000000.npz"
+    chunk.write_bytes(bytes(damaged))
+    m = json.loads((out / "manifest.json").read_text())
+    saved = m["chunks"][0]["bytes"]
+    m["chunks"][0]["bytes"] = len(damaged)  # a manifest that agrees, so the damage reaches the reader
+    (out / "manifest.json").write_text(json.dumps(m))
+    try:
+        got = list(NativeLog(out))
+    except LogFormatError as exc:
+        assert "chunk_000000.npz" in str(exc) and ", frame " in str(exc)
+    else:  # bytes the reader never uses (zip local headers): the data must be intact
+        assert len(got) == len(want)
+        for a, b in zip(want, got):
+            assert_frames_equal(a, b)
+    finally:
+        chunk.write_bytes(blob)
+        m["chunks"][0]["bytes"] = saved
+        (out / "manifest.json").write_text(json.dumps(m))
+
+
+def _json_paths(o, pre=()):
+    if isinstance(o, dict):
+        for k, v in o.items():
+            yield pre + (k,)
+            yield from _json_paths(v, pre + (k,))
+    elif isinstance(o, list):
+        for i, v in enumerate(o):
+            yield pre + (i,)
+            yield from _json_paths(v, pre + (i,))
+
+
+@pytest.fixture(scope="module")
+def manifest_log(tmp_path_factory):
+    out = write_native_log(SourceLog(n_frames=3), tmp_path_factory.mktemp("mfuzz") / "log", chunk_frames=2, progress=False)
+    m = json.loads((out / "manifest.json").read_text())
+    return out, m, sorted(_json_paths(m), key=str)
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.data())
+def test_any_wrong_manifest_value_gives_a_log_format_error(manifest_log, data):
+    """A manifest field of the wrong type, deleted, or pointing outside the folder: reading
+    either works or raises LogFormatError naming manifest.json and the key; nothing else."""
+    out, m0, paths = manifest_log
+    path = data.draw(st.sampled_from(paths), label="key")
+    value = data.draw(st.sampled_from([None, "x", -1, 0, 2.5, [], {}, [1, 2], True, "../outside.npz", "/etc/passwd"]))
+    m = json.loads(json.dumps(m0))
+    parent = m
+    for k in path[:-1]:
+        parent = parent[k]
+    if data.draw(st.booleans(), label="delete"):
+        del parent[path[-1]]
+    else:
+        parent[path[-1]] = value
+    (out / "manifest.json").write_text(json.dumps(m))
+    try:
+        for _ in NativeLog(out):
+            pass
+    except LogFormatError as exc:
+        assert str(out) in str(exc)
+    finally:
+        (out / "manifest.json").write_text(json.dumps(m0))
+
+
+def test_manifest_error_names_the_key(good_log):
+    m = json.loads((good_log / "manifest.json").read_text())
+    m["chunks"][1]["file"] = "../../elsewhere.npz"
+    (good_log / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(LogFormatError, match=r"manifest\.json: chunks\.1\.file: .*not a file name inside the log folder"):
+        NativeLog(good_log)
+    m["chunks"][1]["file"] = "frames/chunk_000003.npz"
+    m["radar_config"]["long"]["n_samples"] = "many"
+    (good_log / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(LogFormatError, match=r"manifest\.json: radar_config: long\.n_samples: 'many' is not a valid int"):
+        NativeLog(good_log)
