@@ -61,6 +61,7 @@ def run_pipeline(
         ImportError: the back-end's runner is not available.
     """
     from radarslam.datasets import open_log
+    from radarslam.errors import RadarSlamError
 
     open_log(log_path)  # fail fast with the reader's own error (names the file) before any work
     # a later layer; an ImportError says it is absent
@@ -69,6 +70,8 @@ def run_pipeline(
 
     _, summary = run_log(log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames)
     if summary.get("error"):
+        if not (Path(out_dir) / "slam.tum").is_file():
+            raise RadarSlamError(f"{log_path}: the run failed before any SLAM pose: {summary['error']}")
         logger.warning("%s: the run stopped early (%s); evaluating what it wrote", log_path, summary["error"])
     return Path(out_dir)
 
