@@ -146,7 +146,9 @@ def estimate_ego_velocity(
         near = np.linalg.norm(hyps - hint_v[None, :], axis=1) <= cfg.hint_gate_mps
         hyps = hyps[near]
     if hyps.shape[0] == 0:
-        return reject("no usable RANSAC hypothesis")
+        if not good.any():
+            return reject("ill-conditioned directions (every minimal sample is degenerate)")
+        return reject(f"no RANSAC hypothesis within {cfg.hint_gate_mps} m/s of the hint")
     res = np.abs(A @ hyps.T - b[:, None])  # (n, H)
     sv = doppler_sigma(points[idx], velocity_resolution_mps, cfg)  # (n,)
     thr_h = _thresholds(cfg, hyps, sv, angle_sigma_rad, -A)  # (n, H)
