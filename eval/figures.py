@@ -142,8 +142,8 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
         return None
     ax.set_xlabel("time since start [s]")
     peaks = sorted(max(ln.get_ydata(), default=0.0) for ln in ax.get_lines())
-    if len(peaks) > 1 and peaks[-1] > 20 * max(peaks[-2], 1e-9):
-        # one method far worse than the rest: a symmetric-log axis keeps the others readable
+    if len(peaks) > 1 and peaks[-1] > 20 * max(float(np.median(peaks)), 1e-9):
+        # some methods far worse than the rest: a symmetric-log axis keeps the others readable
         ax.set_yscale("symlog", linthresh=0.01)
         ax.set_ylabel("position error, origin-aligned [m] (symlog)")
     else:
@@ -151,7 +151,7 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
     ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)
     ax.set_title("Position error over time")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return save_figure(fig, path)
 
 
