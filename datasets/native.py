@@ -82,6 +82,9 @@ GT_TUM_NAME = "ground_truth.tum"
 GT_CSV_NAME = "ground_truth.csv"
 FLOORPLAN_NAME = "floorplan.json"
 CUBE_FORMATS = ("int16", "complex64")
+ODOMETRY_HEADER = "t,v_mps,w_radps"
+IMU_HEADER = "t,yaw_rate_radps"
+GT_HEADER = "t,x_m,y_m,yaw_rad"
 SCALE_CONVENTION = (
     "cube = (I + 1j*Q) * scale; I, Q = int16 member[..., 0], [..., 1]; scale per frame and mode "
     "is the smallest power of two with max(|I|, |Q|) <= 32767"
@@ -187,12 +190,15 @@ def _floorplan_to_json(fp: FloorPlan) -> dict:
 
 
 def _floorplan_from_json(path: Path, data: Any) -> FloorPlan:
+    def xy(v: Any) -> tuple[float, float]:
+        if not isinstance(v, (list, tuple)) or len(v) != 2:
+            raise ValueError(f"{v!r} is not a pair of numbers")
+        return (float(v[0]), float(v[1]))
+
     try:
-        walls = [Wall(start=tuple(w["from"]), end=tuple(w["to"]), material=w.get("material", "concrete")) for w in data["walls"]]
-        objects = [
-            (o["kind"], tuple(o["center"]), tuple(o["size"]), float(o["yaw"])) for o in data.get("objects", [])
-        ]
-    except (KeyError, TypeError, ValueError) as exc:
+        walls = [Wall(start=xy(w["from"]), end=xy(w["to"]), material=str(w.get("material", "concrete"))) for w in data["walls"]]
+        objects = [(str(o["kind"]), xy(o["center"]), xy(o["size"]), float(o["yaw"])) for o in data.get("objects", [])]
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise LogFormatError(path, f"malformed floor plan ({type(exc).__name__}: {exc})") from None
     return FloorPlan(walls=walls, objects=objects)
 
@@ -377,8 +383,8 @@ def write_native_log(
 
     has_odo = bool(getattr(src, "has_wheel_odometry", True))
     has_imu = bool(getattr(src, "has_imu", False))
-    odo_w = _CsvWriter(out / ODOMETRY_NAME, "t,v_mps,w_radps") if has_odo else None
-    imu_w = _CsvWriter(out / IMU_NAME, "t,yaw_rate_radps") if has_imu else None
+    odo_w = _CsvWriter(out / ODOMETRY_NAME, ODOMETRY_HEADER) if has_odo else None
+    imu_w = _CsvWriter(out / IMU_NAME, IMU_HEADER) if has_imu else None
     chunk: _ChunkWriter | None = None
     chunks: list[dict] = []
     written: set[str] = set()
@@ -500,7 +506,7 @@ def write_native_log(
         rows = "\n".join(
             ",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw)
         )
-        atomic_write_text(out / GT_CSV_NAME, "t,x_m,y_m,yaw_rad\n" + rows + ("\n" if rows else ""))
+        atomic_write_text(out / GT_CSV_NAME, GT_HEADER + "\n" + rows + ("\n" if rows else ""))
     else:
         for name in (GT_TUM_NAME, GT_CSV_NAME):
             (out / name).unlink(missing_ok=True)
@@ -561,17 +567,31 @@ def write_native_log(
 # ---- reading -------------------------------------------------------------------------------
 
 
-def _iter_csv(path: Path, n_cols: int) -> Iterator[tuple[int, np.ndarray]]:
-    """Yield (line number, values) of a numeric CSV with a header; strict, increasing t."""
+def _iter_csv(path: Path, header: str) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield (line number, values) of a numeric CSV with this header line; strict, increasing t."""
+    n_cols = header.count(",") + 1
     try:
         f = open(path, encoding="utf-8")
     except FileNotFoundError:
         raise LogFormatError(path, "missing (the manifest lists it)") from None
     with f:
         t_last = -math.inf
-        for n, raw in enumerate(f, start=1):
+        n = 0
+        lines = iter(f)
+        while True:
+            try:
+                raw = next(lines)
+            except StopIteration:
+                break
+            except UnicodeDecodeError:
+                raise LogFormatError(path, "not UTF-8 text", line=n + 1) from None
+            n += 1
             s = raw.strip()
-            if n == 1 or not s or s.startswith("#"):
+            if n == 1:
+                if s.replace(" ", "") != header:
+                    raise LogFormatError(path, f"expected the header {header!r}, got {s[:60]!r}", line=1)
+                continue
+            if not s or s.startswith("#"):
                 continue
             parts = s.split(",")
             if len(parts) != n_cols:
@@ -592,8 +612,9 @@ def _iter_csv(path: Path, n_cols: int) -> Iterator[tuple[int, np.ndarray]]:
 class _SampleStream:
     """Hands out the CSV samples with t in (t_prev, t] frame by frame, reading ahead one line."""
 
-    def __init__(self, path: Path, n_cols: int):
-        self.it = _iter_csv(path, n_cols)
+    def __init__(self, path: Path, header: str):
+        self.it = _iter_csv(path, header)
+        n_cols = header.count(",") + 1
         self.pending: np.ndarray | None = None
         self.done = False
         self.n_cols = n_cols
@@ -819,6 +840,8 @@ class NativeLog:
             self.radar_config = None
         self.has_wheel_odometry = odo is not None
         self.has_imu = imu is not None
+        self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
+        self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
         for i, c in enumerate(self.chunks):
             p = self.root / c["file"]
             if not p.is_file():
@@ -851,7 +874,7 @@ class NativeLog:
             from radarslam.datasets.tum import read_tum
 
             return read_tum(self.root / entry["tum"])
-        rows = [v for _, v in _iter_csv(path, 4)]
+        rows = [v for _, v in _iter_csv(path, GT_HEADER)]
         a = np.array(rows, dtype=float).reshape(-1, 4)
         return Trajectory2D(t=a[:, 0].copy(), x=a[:, 1].copy(), y=a[:, 2].copy(), yaw=a[:, 3].copy())
 
@@ -862,8 +885,8 @@ class NativeLog:
         return f"NativeLog({self.path!r}, {self.n_frames} frames)"
 
     def __iter__(self) -> Iterator[Frame]:
-        odo = _SampleStream(self.root / ODOMETRY_NAME, 3) if self.has_wheel_odometry else None
-        imu = _SampleStream(self.root / IMU_NAME, 2) if self.has_imu else None
+        odo = _SampleStream(self._odometry_file, ODOMETRY_HEADER) if self.has_wheel_odometry else None
+        imu = _SampleStream(self._imu_file, IMU_HEADER) if self.has_imu else None
         t_prev = -math.inf
         limit = len(self)
         for c in self.chunks:

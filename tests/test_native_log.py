@@ -537,3 +537,20 @@ def test_manifest_error_names_the_key(good_log):
     (good_log / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(LogFormatError, match=r"manifest\.json: radar_config: long\.n_samples: 'many' is not a valid int"):
         NativeLog(good_log)
+
+
+def test_csv_header_and_encoding_are_checked(good_log):
+    p = good_log / "odometry.csv"
+    text = p.read_text()
+    p.write_text(text.split("\n", 1)[1])  # header dropped: the first sample would be lost silently
+    with pytest.raises(LogFormatError, match=r"odometry\.csv, line 1: expected the header 't,v_mps,w_radps'"):
+        list(open_log(good_log))
+    p.write_bytes(text.encode() + b"\xff\xfe,1,2\n")
+    with pytest.raises(LogFormatError, match=r"odometry\.csv, line \d+: not UTF-8"):
+        list(open_log(good_log))
+
+
+def test_malformed_floorplan(good_log):
+    (good_log / "floorplan.json").write_text('{"walls": [{"from": [0, "a"], "to": [1, 1]}]}')
+    with pytest.raises(LogFormatError, match=r"floorplan\.json: malformed floor plan"):
+        NativeLog(good_log)
