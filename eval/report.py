@@ -200,7 +200,7 @@ def write_report(
         if mp and mp.get("walls"):
             parts += ["", f"## Walls ({Path(str(met.get('run'))).name})", "", "| wall | from | to | points | slope err [deg] | offset [m] |", "|---|---|---|---|---|---|"]
             for w in mp["walls"]:
-                se = f"{w['slope_error_deg']:+.2f}" if w.get("fitted") else "not fitted"
+                se = f"{w['slope_error_deg']:+.2f}" if w.get("fitted") else "not fitted" + (f" ({w['reason']})" if w.get("reason") else "")
                 off = f"{w['offset_m']:+.3f}" if w.get("fitted") else "-"
                 parts.append(f"| {w['wall']} | {w['from']} | {w['to']} | {w['n_candidates']} | {se} | {off} |")
         mv = met.get("movers")
