@@ -169,7 +169,8 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
         cand = (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length) if len(xy) else np.zeros(0, bool)
         entry: dict[str, Any] = {"wall": k, "from": a.tolist(), "to": b.tolist(), "length_m": length, "n_candidates": int(cand.sum())}
         if length < cfg.min_length_m or cand.sum() < cfg.min_points:
-            entry.update(fitted=False)
+            why = f"shorter than {cfg.min_length_m:g} m" if length < cfg.min_length_m else f"{int(cand.sum())} map points near it"
+            entry.update(fitted=False, reason=why)
             out.append(entry)
             continue
         centroid, direction, inl = fit_line_ransac(xy[cand], cfg.inlier_m, cfg.iterations, seed=k, prior_direction=u, max_angle_deg=cfg.max_angle_deg)
