@@ -203,3 +203,23 @@ def test_straight_drive_has_se2_ate_and_says_why_se3_is_missing():
     x = gt.x
     expected = 0.02 * np.abs(x - x.mean())
     assert res["ate_se2"]["max"] == pytest.approx(expected.max(), rel=1e-6)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    dx=st.floats(-50, 50), dy=st.floats(-50, 50), dth=st.floats(-np.pi, np.pi), seed=st.integers(0, 2**16)
+)
+def test_aligned_ate_and_rpe_do_not_depend_on_where_the_estimate_starts(dx, dy, dth, seed):
+    """Physics: moving the whole estimate rigidly changes neither its aligned ATE nor its RPE."""
+    gt = _corridor_loop(150)
+    est = _perturb(gt, offset=(0.0, 0.0, 0.0), seed=seed)
+    moved = _perturb(est, offset=(dx, dy, dth), noise_m=0.0, drift=0.0, yaw_noise_rad=0.0, seed=seed)
+    moved.t = est.t.copy()
+    r, e = et.associate(gt, est)
+    r2, m = et.associate(gt, moved)
+    assert et.ate(r2, m, "se2")["rmse"] == pytest.approx(et.ate(r, e, "se2")["rmse"], rel=1e-7, abs=1e-9)
+    assert et.rpe(r2, m, 5.0, "m")["rmse"] == pytest.approx(et.rpe(r, e, 5.0, "m")["rmse"], rel=1e-7, abs=1e-9)
