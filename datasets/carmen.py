@@ -32,6 +32,9 @@ What is read:
   ``rotate_translate_rotate=True`` integration reproduces the poses exactly (intel: within 1 cm
   over 500 m); with the defaults, intel's scan_poses odometry dead-reckons to 0.63 m RMS, 1.3 m max
   of the reference (freiburg-079: 0.32 m, 0.49 m), with yaw rates a robot can follow.
+  Each held sample is then repeated at ``odometry_rate_hz`` (default 10 Hz; None: not) until the
+  next one: the same motion as a steady stream, as a wheel encoder would report it (CARMEN logs
+  hold one scan every few seconds).
 
 Broken clocks (rule, applied in file order, never reordering):
   Scan timestamps must increase strictly. A scan whose timestamp is not after the largest one
@@ -246,6 +249,23 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
     return OdometrySamples(t=np.array(ts, dtype=float), v_mps=np.array(vs, dtype=float), w_radps=np.array(ws, dtype=float))
 
 
+def resample_holds(odo: OdometrySamples, t_end: float, rate_hz: float) -> OdometrySamples:
+    """Repeat each forward-held sample at ``rate_hz`` until the next one (the last until
+    ``t_end``, exclusive): the same motion, as a steady stream that a filter does not time out."""
+    if not len(odo) or not rate_hz > 0:
+        return odo
+    t = np.asarray(odo.t, float)
+    ends = np.append(t[1:], t_end)
+    step = 1.0 / rate_hz
+    ts, vs, ws = [], [], []
+    for ti, te, v, w in zip(t, ends, odo.v_mps, odo.w_radps):
+        n = max(1, int(math.ceil((te - ti) / step - 1e-9))) if te > ti else 1
+        ts.append(ti + (te - ti) * np.arange(n) / n)
+        vs.append(np.full(n, v))
+        ws.append(np.full(n, w))
+    return OdometrySamples(np.concatenate(ts), np.concatenate(vs), np.concatenate(ws))
+
+
 def _retime_interval(t_raw: np.ndarray, t0: float, t1: float) -> np.ndarray:
     """Times for samples inside a frame interval: strictly increasing in (t0, t1].
 
@@ -317,6 +337,7 @@ class CarmenLog:
         odometry: str = "odom_lines",
         max_yaw_rate_radps: float = 2.0,
         rotate_translate_rotate: bool = False,
+        odometry_rate_hz: float | None = 10.0,
     ):
         self.path = str(path)
         if laser not in _SCAN_TAGS:
@@ -327,6 +348,7 @@ class CarmenLog:
         self._odometry_mode = odometry
         self._wmax = float(max_yaw_rate_radps)
         self._rtr = bool(rotate_translate_rotate)
+        self._rate_hz = float(odometry_rate_hz) if odometry_rate_hz else None
         self._fov_rad = math.radians(laser_fov_deg)
         self._min_r = float(laser_min_range_m)
         self._max_r = float(laser_max_range_m)
@@ -511,6 +533,8 @@ class CarmenLog:
                     if ts[-1] < t1:  # no odometry after the last ODOM line: at rest until the scan
                         odo = OdometrySamples(np.append(odo.t, ts[-1]), np.append(odo.v_mps, 0.0),
                                               np.append(odo.w_radps, 0.0))
+                if self._rate_hz and k > 0:
+                    odo = resample_holds(odo, t1, self._rate_hz)
                 odo = self._into_interval(odo, float(self._t[k - 1]) if k > 0 else t1)
                 chain = [chain[-1]] if chain else [scan.odom_pose]
                 chain_t = []
@@ -529,7 +553,7 @@ def _is_float(tok: str) -> bool:
 
 _OPTIONS = ("laser", "laser_fov_deg", "laser_min_range_m", "laser_max_range_m", "nominal_step_s", "min_step_fraction",
             "laser_offset_m", "odometry", "max_yaw_rate_radps",
-            "rotate_translate_rotate")
+            "rotate_translate_rotate", "odometry_rate_hz")
 
 
 def open_carmen(path: str | Path, **options) -> CarmenLog:

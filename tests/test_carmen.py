@@ -277,7 +277,7 @@ def test_corruption_scale_and_heading_drift_per_metre(tmp_path):
     """On a straight 10 m run, 2 % scale and 0.1 deg/m give 10.2 m and 1 deg of heading error."""
     poses = [(0.1 * i, 0.0, 0.0) for i in range(101)]
     text = "".join(flaser([1.0] * 4, p, p, 0.5 * i) for i, p in enumerate(poses))
-    base = open_log(write(tmp_path, text), odometry="scan_poses")
+    base = open_log(write(tmp_path, text), odometry="scan_poses", odometry_rate_hz=None)
     bad = corrupt_odometry(base, scale_error=0.02, heading_drift_deg_per_m=0.1, speed_sigma=0.0, yaw_rate_sigma=0.0)
     frames = list(bad)
     dist = sum(float(np.sum(f.odometry.v_mps)) * 0.5 for f in frames)
