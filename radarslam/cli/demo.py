@@ -21,7 +21,7 @@ def _f(v: float | None) -> str:
 @app.command()
 @one_line_errors
 def demo(
-    output: Path = typer.Option(Path("demo_out"), "-o", "--output", help="run folder (trajectories, map, metrics.json, report.md)"),
+    output: Path = typer.Option(Path("out/demo"), "-o", "--output", help="run folder (trajectories, map, metrics.json, report.md)"),
     scenario: str = typer.Option("corridor", "--scenario", help="built-in scenario name or a scenario .yaml"),
     frames: Optional[int] = typer.Option(None, "--frames", help="only the first N frames (a quicker look)"),
     movers: int = typer.Option(10, "--movers", help="score the front-end's mover removal on N frames (0: skip)"),
