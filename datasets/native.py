@@ -304,10 +304,16 @@ class _ChunkWriter:
         self.tmp.unlink(missing_ok=True)
 
 
-def _check_samples(src: Any, k: int, what: str, t: np.ndarray, t_prev: float, t_frame: float, t_last: float) -> None:
+def _check_samples(
+    src: Any, k: int, what: str, t: np.ndarray, t_prev: float, t_frame: float, t_last: float, *values: np.ndarray
+) -> None:
     """The contract of Frame.odometry / Frame.imu: strictly increasing, within (t_prev, t]."""
+    if t.ndim != 1 or any(np.shape(v) != t.shape for v in values):
+        raise LogFormatError(src, f"{what} arrays have different shapes {[t.shape] + [np.shape(v) for v in values]}", frame=k)
     if t.size == 0:
         return
+    if not np.all(np.isfinite(t)) or not all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in values):
+        raise LogFormatError(src, f"{what} samples hold NaN or inf", frame=k)
     if np.any(np.diff(t) <= 0) or t[0] <= t_last:
         raise LogFormatError(src, f"{what} timestamps do not increase strictly", frame=k)
     if t[0] <= t_prev or t[-1] > t_frame:
@@ -403,9 +409,7 @@ def write_native_log(
             total = max_frames if total is None else min(total, max_frames)
         bar = tqdm(total=total, unit="frame", desc=f"writing {out.name}", disable=not progress, leave=False)
         with bar:
-            for frame in src:
-                if max_frames is not None and k >= max_frames:
-                    break
+            for frame in src if max_frames != 0 else ():
                 t = float(frame.t)
                 if not math.isfinite(t) or t <= t_prev:
                     raise LogFormatError(src_name, f"frame time {t!r} does not follow the previous {t_prev!r}", frame=k)
@@ -443,13 +447,13 @@ def write_native_log(
                 if odo_w is not None:
                     o = frame.odometry
                     ot = np.asarray(o.t, dtype=float)
-                    _check_samples(src_name, k, "odometry", ot, t_prev, t, t_odo)
+                    _check_samples(src_name, k, "odometry", ot, t_prev, t, t_odo, o.v_mps, o.w_radps)
                     odo_w.write(ot, np.asarray(o.v_mps, dtype=float), np.asarray(o.w_radps, dtype=float))
                     if ot.size:
                         t_odo = float(ot[-1])
                 if imu_w is not None and frame.imu is not None:
                     it = np.asarray(frame.imu.t, dtype=float)
-                    _check_samples(src_name, k, "imu", it, t_prev, t, t_imu)
+                    _check_samples(src_name, k, "imu", it, t_prev, t, t_imu, frame.imu.yaw_rate_radps)
                     imu_w.write(it, np.asarray(frame.imu.yaw_rate_radps, dtype=float))
                     if it.size:
                         t_imu = float(it[-1])
@@ -471,6 +475,8 @@ def write_native_log(
                 t_prev = t
                 k += 1
                 bar.update(1)
+                if max_frames is not None and k >= max_frames:
+                    break  # before the source makes (simulates) one more frame
         if chunk is not None:
             chunks.append(chunk.commit())
             written.add(chunk.path.name)

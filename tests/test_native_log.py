@@ -243,6 +243,33 @@ def test_refuses_to_write_into_a_foreign_folder(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]
 
 
+def test_max_frames_does_not_read_the_source_ahead(tmp_path):
+    src = SourceLog(n_frames=7)
+    back = NativeLog(write_native_log(src, tmp_path / "x", max_frames=4, progress=False))
+    assert len(back) == 4 and src.generated == 4
+
+
+def test_writer_rejects_odometry_outside_its_frame_or_ragged(tmp_path):
+    class Shifted(SourceLog):
+        def __iter__(self):
+            for f in self.frames():
+                if f.index == 3:
+                    f.odometry.t = f.odometry.t + 0.05  # now past the frame time
+                yield f
+
+    class Ragged(SourceLog):
+        def __iter__(self):
+            for f in self.frames():
+                if f.index == 1:
+                    f.odometry.v_mps = f.odometry.v_mps[:-1]
+                yield f
+
+    with pytest.raises(LogFormatError, match=r"synthetic, frame 3: odometry samples at .* outside the frame interval"):
+        write_native_log(Shifted(n_frames=5), tmp_path / "x", progress=False)
+    with pytest.raises(LogFormatError, match=r"synthetic, frame 1: odometry arrays have different shapes"):
+        write_native_log(Ragged(n_frames=5), tmp_path / "y", progress=False)
+
+
 def test_writer_rejects_non_monotonic_and_duplicate_frame_times(tmp_path):
     for t, k in (([1.0, 1.05, 1.02, 1.1], 2), ([1.0, 1.05, 1.05], 2)):
         with pytest.raises(LogFormatError, match=rf"synthetic, frame {k}: frame time"):
