@@ -259,7 +259,9 @@ def resample_holds(odo: OdometrySamples, t_end: float, rate_hz: float) -> Odomet
     step = 1.0 / rate_hz
     ts, vs, ws = [], [], []
     for ti, te, v, w in zip(t, ends, odo.v_mps, odo.w_radps):
-        n = max(1, int(math.ceil((te - ti) / step - 1e-9))) if te > ti else 1
+        gap = te - ti
+        # a gap of hours (a broken clock) is not worth thousands of copies: at most 1000
+        n = max(1, min(1000, int(math.ceil(gap / step - 1e-9)))) if math.isfinite(gap) and gap > 0 else 1
         ts.append(ti + (te - ti) * np.arange(n) / n)
         vs.append(np.full(n, v))
         ws.append(np.full(n, w))

@@ -270,6 +270,26 @@ def test_fuzz_parser_gives_a_log_or_a_log_format_error(tmp_path, text):
         assert str(p) in str(exc)
 
 
+_num = st.floats(allow_nan=True, allow_infinity=True).map(repr)
+_flaser = st.integers(0, 4).flatmap(lambda n: st.lists(_num, min_size=n + 7, max_size=n + 9).map(
+    lambda xs, n=n: f"FLASER {n} " + " ".join(xs)))
+_odom = st.lists(_num, min_size=6, max_size=9).map(lambda xs: "ODOM " + " ".join(xs))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.one_of(_flaser, _odom), min_size=1, max_size=8).map("\n".join),
+       st.sampled_from(["odom_lines", "scan_poses"]))
+def test_fuzz_numeric_lines_give_a_log_or_a_log_format_error(tmp_path, text, mode):
+    """Well-formed lines with any floats (huge, tiny, inf, nan, equal or backward times)."""
+    p = tmp_path / "numbers.log"
+    p.write_text(text)
+    try:
+        for fr in CarmenLog(p, odometry=mode):
+            assert np.all(np.diff(fr.odometry.t) > 0)
+    except LogFormatError as exc:
+        assert str(p) in str(exc)
+
+
 # ---- odometry corruption ------------------------------------------------------------------------
 
 
