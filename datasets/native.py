@@ -783,10 +783,13 @@ class NativeLog:
     checked to exist with its recorded size; frames are read one at a time on iteration.
     """
 
-    def __init__(self, path: str | Path, *, max_frames: int | None = None):
+    def __init__(self, path: str | Path, *, max_frames: int | None = None, with_cubes: bool = True):
+        """Args: path: the log folder; max_frames: stream only the first N frames; with_cubes:
+        False skips reading the ADC cubes (``frame.cubes`` None), as ``Simulator(with_cubes=False)``."""
         self.root = Path(path)
         self.path = str(self.root)
         self.max_frames = max_frames
+        self.with_cubes = bool(with_cubes)
         mpath = self.root / MANIFEST_NAME
         if not mpath.is_file():
             raise LogFormatError(mpath, "missing: not a complete native log (was the write interrupted?)")
@@ -911,7 +914,7 @@ class NativeLog:
     def _iter_chunk(self, c: dict, t_prev: float, limit: int) -> Iterator[Frame]:
         path = self.root / c["file"]
         first, n = int(c["first_frame"]), int(c["n_frames"])
-        cube_fmt = self.cube_info["format"] if self.cube_info else None
+        cube_fmt = self.cube_info["format"] if self.cube_info and self.with_cubes else None
         modes = list(self.cube_info["modes"]) if self.cube_info else []
         shapes = {m: tuple(s) for m, s in self.cube_info["shapes"].items()} if self.cube_info else {}
 

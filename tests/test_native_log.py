@@ -156,6 +156,15 @@ def test_complex64_round_trip_is_bit_identical(tmp_path):
     assert_logs_equal(src, back)
 
 
+def test_reading_without_cubes_keeps_everything_else(good_log):
+    full = list(NativeLog(good_log))
+    light = list(open_log(good_log, with_cubes=False, max_frames=4))
+    assert len(light) == 4
+    for a, b in zip(full, light):
+        assert b.cubes is None
+        assert_frames_equal(a, b, cubes=False)
+
+
 def test_round_trip_without_wheels_or_imu_or_cubes(tmp_path):
     src = SourceLog(n_frames=4, imu=False, wheels=False)
     out = write_native_log(src, tmp_path / "log", cubes=False, points=True, progress=False)
