@@ -67,6 +67,7 @@ def test_demo_ends_with_the_comparison_table_and_writes_the_report(tmp_path):
     assert res.exit_code == 0, res.output
     for label in ("wheel odometry", "EKF", "kiss-icp (radar)", "full SLAM", "ATE", "RPE 5 m", "final err", "wall slope", "pt-wall"):
         assert label in res.output
+    assert res.output.rindex("full SLAM") > res.output.rindex("wrote")  # it ends with the table
     body = (out / "report.md").read_text()
     for name in ("trajectories.png", "error_over_time.png", "range_doppler.png"):
         assert (out / "figures" / name).read_bytes()[:4] == b"\x89PNG"

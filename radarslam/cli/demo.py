@@ -47,9 +47,10 @@ def demo(
         typer.echo(f"radarslam demo: the SLAM pipeline is not available ({exc}); stopped after opening the log, nothing evaluated", err=True)
         raise typer.Exit(code=1) from None
     met = evaluate_run(output, mover_frames=movers)
-    print_comparison_table(met, title=f"radarslam demo: {src.stem}")
+    report = write_report([output], output, title=f"radarslam demo: {src.stem}")
+    typer.echo(f"wrote {report} (figures in {output / 'figures'})")
     mv = met.get("movers")
     if mv:
         typer.echo(f"front-end mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}")
-    report = write_report([output], output, title=f"radarslam demo: {src.stem}")
-    typer.echo(f"wrote {report}")
+    # the demo ends with the comparison table
+    print_comparison_table(met, title=f"radarslam demo: {src.stem}")
