@@ -34,11 +34,12 @@ def evaluate_run(
         max_diff_s: timestamp association tolerance (s), stated in the result.
         write: write ``metrics.json`` into the folder (atomically).
         mover_frames: for simulated logs, score the front-end's mover removal on this many frames
-            spread over the log (0: skip; it re-runs the front-end).
+            (half with a mover in view; 0: skip; it re-runs the front-end).
 
     Returns:
         ``{"run", "source", "has_ground_truth", "notes", "methods": {method: trajectory metrics},
-        "map": map metrics or None, "movers": counts or None}``.
+        "map": the SLAM map's metrics or None, "maps": {method: map metrics} (other methods: the
+        SLAM keyframe scans re-projected with their poses), "movers": counts or None}``.
 
     Raises:
         RunFolderError: the folder or ``slam.tum`` is missing (named).
@@ -66,7 +67,6 @@ def evaluate_run(
             notes.append(f"{fname} absent: that method is not evaluated")
     if run.ground_truth is None:
         notes.append("no ground truth (ground_truth.tum absent): map-only metrics")
-        logger.warning("%s: no ground truth, map-only metrics", run.path)
     else:
         gt = run.ground_truth
         gt.name = "ground truth"
@@ -78,7 +78,6 @@ def evaluate_run(
                 # one method's timestamps not matching must not hide the others' results
                 out["methods"][method] = {"error": str(exc)}
                 notes.append(str(exc))
-                logger.warning("%s: %s", run.path, exc)
                 continue
             res["errors_over_time"] = _errors_over_time(gt, traj, tcfg)
             out["methods"][method] = res
@@ -94,8 +93,8 @@ def evaluate_run(
         out["maps"] = {"slam": out["map"], **_method_maps(run, xy, notes)}
     if mover_frames > 0:
         out["movers"] = _mover_removal(out["source"], mover_frames, notes, run)
-    for n in notes:
-        logger.info("%s: %s", run.path, n)
+    for n in notes:  # each said once, here
+        logger.warning("%s: %s", run.path, n)
     if write:
         eio.write_json_atomic(run.path / METRICS_FILE, out)
     return out
