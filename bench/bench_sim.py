@@ -34,7 +34,7 @@ def _cpu(fn) -> float:
 
 def run(quick: bool = False) -> list[dict]:
     sim = Simulator(load_scenario(builtin_scenario("corridor")))
-    n = 4 if quick else 16
+    n = 4 if quick else 10
     frames = np.linspace(0, len(sim) - 1, n).astype(int)
     cfg = sim.radar_config
     zeros = {m: np.zeros(mode.cube_shape, dtype=np.complex64) for m, mode in cfg.modes.items()}
