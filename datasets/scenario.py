@@ -299,6 +299,9 @@ def _one_line(source: str, exc: ValidationError) -> str:
         allowed = _allowed_keys(loc[:-1])
         if allowed:
             problem += f" (allowed: {', '.join(allowed)})"
+    elif kind == "missing" and loc and isinstance(loc[-1], int):
+        loc = loc[:-1]  # a short tuple, e.g. a point [x] instead of [x, y]
+        problem = f"too few items (item {err['loc'][-1]} is missing)"
     elif kind == "missing":
         problem = "missing required key"
     else:
