@@ -67,7 +67,7 @@ def summary_row(metrics: Mapping[str, Any], method: str) -> dict[str, float | No
 
 
 def methods_in(metrics: Mapping[str, Any]) -> list[str]:
-    present = set((metrics.get("methods") or {}).keys()) | set((metrics.get("maps") or {}).keys())
+    present = set((metrics.get("methods") or {}).keys()) | set((metrics.get("maps") or {}).keys()) | set((metrics.get("trajectories") or {}).keys())
     if metrics.get("map"):
         present.add(metrics["map"].get("method", "slam"))
     return [m for m in METHOD_ORDER if m in present] + sorted(present - set(METHOD_ORDER))

@@ -57,6 +57,11 @@ def evaluate_run(
         "has_ground_truth": run.ground_truth is not None,
         "max_diff_s": tcfg.max_diff_s,
         "methods": {},
+        # what each method wrote, with or without ground truth
+        "trajectories": {
+            m: {"poses": int(t.num_poses), "path_length_m": float(t.path_length), "duration_s": float(t.timestamps[-1] - t.timestamps[0])}
+            for m, t in run.trajectories.items()
+        },
         "map": None,
         "maps": {},
         "movers": None,
