@@ -16,7 +16,13 @@ import scipy.fft
 
 from radarslam.datasets.scenario import builtin_scenario, load_scenario
 from radarslam.datasets.simulator import Simulator
-from radarslam.radar import synthesize_cube
+from radarslam.radar import (
+    SPEED_OF_LIGHT_MPS,
+    RadarConfig,
+    amplitude_from_radar_equation,
+    beam_power_gain,
+    synthesize_cube,
+)
 
 
 def _timed(fn) -> float:
@@ -40,7 +46,7 @@ def run(quick: bool = False) -> list[dict]:
     zeros = {m: np.zeros(mode.cube_shape, dtype=np.complex64) for m, mode in cfg.modes.items()}
     rng = np.random.default_rng(0)
     fft_s, nufft_s, gemm_s, frame_s = [], [], [], []
-    cpu_fft_s, cpu_frame_s = [], []
+    cpu_fft_s, cpu_frame_s, cpu_synth_s = [], [], []
     counts = {m: [] for m in cfg.modes}
     for i in frames:
         sc = sim.frame(int(i)).scatterers  # warm and get this frame's scatterers
@@ -65,10 +71,12 @@ def run(quick: bool = False) -> list[dict]:
             acc.append(value)
         cpu_best = [min(x) for x in zip(*[
             (sum(_cpu(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
-             _cpu(lambda i=i: sim.frame(int(i))))
+             _cpu(lambda i=i: sim.frame(int(i))),
+             _cpu(lambda: synth("nufft")))
             for _ in range(reps)])]
         cpu_fft_s.append(cpu_best[0])
         cpu_frame_s.append(cpu_best[1])
+        cpu_synth_s.append(cpu_best[2])
     fft_t = statistics.median(fft_s)
     nufft_t = statistics.median(nufft_s)
     gemm_t = statistics.median(gemm_s)
@@ -86,10 +94,62 @@ def run(quick: bool = False) -> list[dict]:
         {"bench": "sim", "figure": "whole frame / fft2 both cubes (CPU time)",
          "value": statistics.median(cpu_frame_s) / statistics.median(cpu_fft_s), "unit": "x"},
         {"bench": "sim", "figure": "whole frame (CPU time)", "value": statistics.median(cpu_frame_s) * 1e3, "unit": "ms"},
+        {"bench": "sim", "figure": "synthesis both modes / fft2 both cubes (nufft, CPU time)",
+         "value": statistics.median(cpu_synth_s) / statistics.median(cpu_fft_s), "unit": "x"},
+        {"bench": "sim", "figure": "synthesis both modes incl. noise (nufft, CPU time)",
+         "value": statistics.median(cpu_synth_s) * 1e3, "unit": "ms"},
     ]
     for m, c in counts.items():
         rows.append({"bench": "sim", "figure": f"scatterers per frame, {m} mode (median)",
                      "value": float(statistics.median(c)), "unit": "count"})
+    return rows + physics_rows()
+
+
+def _brute_force(mode, R, v, th, A) -> np.ndarray:
+    """Eq. (1) of DESIGN.md evaluated sample by sample (tiny configs only)."""
+    lam, S, Ts, c = mode.wavelength_m, mode.slope_hz_per_s, 1.0 / mode.sample_rate_hz, SPEED_OF_LIGHT_MPS
+    out = np.zeros(mode.cube_shape, dtype=complex)
+    n = np.arange(mode.n_samples)
+    d = mode.virtual_positions_m
+    for m in range(mode.n_virtual):
+        for l in range(mode.n_chirps_per_tx):
+            t = (l * mode.n_tx + m // mode.n_rx) * mode.chirp_time_s
+            for k in range(len(R)):
+                cyc = ((2 * S * (R[k] + v[k] * t) / c + 2 * v[k] / lam) * n * Ts + 2 * (R[k] + v[k] * t) / lam
+                       + d[m] * np.sin(th[k]) / lam)
+                out[m, l] += A[k] * np.exp(2j * np.pi * cyc)
+    return out
+
+
+def physics_rows() -> list[dict]:
+    """Accuracy figures of the signal model (what tests/test_signal_model.py asserts)."""
+    cfg = RadarConfig.default()
+    rows = []
+    rng = np.random.default_rng(3)
+    for name in ("long", "short"):
+        mode = cfg.mode(name).replace(n_samples=24, n_chirps_per_tx=16)
+        R, v, th = rng.uniform(0.5, 12, 6), rng.uniform(-8, 8, 6), rng.uniform(-1.2, 1.2, 6)
+        A = rng.uniform(0.5, 2, 6) * np.exp(1j * rng.uniform(0, 2 * np.pi, 6))
+        ref = _brute_force(mode, R, v, th, A)
+        for method in ("gemm", "nufft"):
+            got = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=1e-7, method=method)
+            rows.append({"bench": "sim", "figure": f"synthesis vs brute-force Eq. 1, {name}, {method} (max err / sum|A|)",
+                         "value": float(np.abs(got - ref).max() / np.abs(A).sum()), "unit": "rel"})
+    worst = 0.0
+    for name, R, az, rcs in (("long", 9.0, 0.0, 1.0), ("long", 15.0, 12.0, 0.5), ("short", 4.0, -30.0, 1.0)):
+        mode = cfg.mode(name)
+        th = np.radians(az)
+        R = round(R / mode.range_bin_m) * mode.range_bin_m
+        A = amplitude_from_radar_equation(mode, np.array([R]), np.array([th]), np.array([rcs]))
+        snr = []
+        for seed in range(4):
+            rd = np.fft.fft(np.fft.fft(synthesize_cube(mode, [R], [0.0], [th], A, rng=np.random.default_rng(seed))[0], axis=-1), axis=-2)
+            noise = np.mean(np.abs(rd[mode.n_chirps_per_tx // 4: 3 * mode.n_chirps_per_tx // 4]) ** 2)
+            snr.append(10 * np.log10(np.abs(rd[0, int(round(R / mode.range_bin_m))]) ** 2 / noise))
+        expected = (mode.snr_at_max_range_db + 10 * np.log10(rcs) + 40 * np.log10(mode.max_range_m / R)
+                    + 10 * np.log10(beam_power_gain(mode, th)))
+        worst = max(worst, abs(float(np.mean(snr)) - expected))
+    rows.append({"bench": "sim", "figure": "measured SNR vs radar equation (worst of 3 targets)", "value": worst, "unit": "dB"})
     return rows
 
 
@@ -98,4 +158,4 @@ if __name__ == "__main__":
 
     for row in run(quick="--quick" in sys.argv):
         v = row["value"]
-        print(f"{row['figure']:<55} {v:10.3f} {row['unit']}" if isinstance(v, float) else row)
+        print(f"{row['figure']:<70} {v:10.4g} {row['unit']}" if isinstance(v, float) else row)
