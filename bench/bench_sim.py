@@ -150,7 +150,31 @@ def physics_rows() -> list[dict]:
                     + 10 * np.log10(beam_power_gain(mode, th)))
         worst = max(worst, abs(float(np.mean(snr)) - expected))
     rows.append({"bench": "sim", "figure": "measured SNR vs radar equation (worst of 3 targets)", "value": worst, "unit": "dB"})
+    for name in ("long", "short"):
+        max_range = cfg.mode(name).max_range_m
+        for frac in (1.1, 0.55):
+            rows.append({"bench": "sim", "figure": f"concrete wall at {frac:g} x max range, 50 deg incidence, {name} (per channel)",
+                         "value": _wall_snr_db(name, frac * max_range), "unit": "dB"})
     return rows
+
+
+def _wall_snr_db(mode_name: str, distance_m: float) -> float:
+    """Excess power over noise of a simulated 2 m concrete wall's cells (as in test_simulator)."""
+    from radarslam.datasets.scenario import Scenario
+
+    c = np.array([distance_m + 0.15, 0.0])
+    u = np.array([np.cos(np.radians(140)), np.sin(np.radians(140))])
+    sc = Scenario.from_dict({"name": "wall", "floorplan": {"walls": [{"from": (c - u).tolist(), "to": (c + u).tolist()}]},
+                             "robot": {"segments": [{"wait": 1.0}]}}, source="bench")
+    sim = Simulator(sc)
+    mode = sim.radar_config.mode(mode_name)
+    f = sim.frame(0)
+    rd = np.fft.fft(np.fft.fft(f.cubes[mode_name], axis=-1), axis=-2)
+    P = np.mean(np.abs(rd) ** 2, axis=0) / (mode.n_samples * mode.n_chirps_per_tx)
+    s = f.scatterers[f.scatterers["mode"] == mode_name]
+    bins = np.unique(np.round(s["range"] / mode.range_bin_m).astype(int))
+    noise = np.mean(P[:, 5: int((distance_m - 3) / mode.range_bin_m)])
+    return float(10 * np.log10(max(np.mean(P[0, bins]) / noise - 1.0, 1e-6)))
 
 
 if __name__ == "__main__":
