@@ -114,8 +114,20 @@ class GraphConfig(_Section):
     isam2_relinearize_skip: int = 1
     isam2_extra_updates: int = 0
     lm_max_iterations: int = 100
+    #: final batch: "gnc" (graduated non-convexity, TLS; when the graph has loop closures) or
+    #: "lm" (Levenberg-Marquardt with the robust kernel on loop closures)
+    final_optimizer: Literal["gnc", "lm"] = "gnc"
+    gnc_max_iterations: int = 100
+    gnc_inlier_probability: float = 0.99
     #: floor added to the EKF increment covariance (m^2, m^2, rad^2) so it is never singular
     odometry_cov_floor: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
+    #: the EKF increment covariance is multiplied by this: its wheel yaw-rate bias estimate
+    #: leaves a heading error per keyframe of the order of its own sigma (measured on the loop
+    #: scenario against ground truth), which a graph must not take as exact
+    odometry_cov_scale: float = 4.0
+    #: same for registration factors (accumulated points are not independent; mean chi2 of
+    #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
+    registration_cov_scale: float = 1.5
 
 
 class LoopClosureConfig(_Section):
@@ -132,14 +144,25 @@ class LoopClosureConfig(_Section):
     descriptor_max_distance: float = 0.25
     #: a descriptor match may be at most max(distance_gate_m, drift_per_m x path since) away
     drift_per_m: float = 0.1
+    #: a verified closure may correct the heading by at most max(min_yaw_drift_deg,
+    #: yaw_drift_deg_per_m x path since) and the position by the distance rule above
+    min_yaw_drift_deg: float = 10.0
+    yaw_drift_deg_per_m: float = 0.2
     submap_keyframes: int = 3
     #: verification: kiss-icp registration of the two submaps, coarse then fine
     coarse_distance_m: float = 2.0
     fine_distance_m: float = 0.5
+    #: multi-start grid around the guess (m): half-width and step; the solutions with at least
+    #: ambiguity_ratio of the best inlier count give the measurement (mean) and its spread
+    search_radius_m: float = 2.0
+    search_step_m: float = 1.0
+    ambiguity_ratio: float = 0.95
     min_fitness: float = 0.6
     min_inliers: int = 40
     inlier_distance_m: float = 0.25
+    #: accept: the tightest translation direction and the heading pinned to these sigmas
     max_sigma_m: float = 0.3
+    max_sigma_yaw_deg: float = 1.0
     #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
     min_keyframe_gap: int = 10
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)

@@ -79,6 +79,8 @@ class KeyframeGraph:
         params.relinearizeSkip = config.isam2_relinearize_skip
         self.isam = gtsam.ISAM2(params)
         self.graph = gtsam.NonlinearFactorGraph()
+        self.plain = gtsam.NonlinearFactorGraph()
+        self._loop_slots: list[int] = []
         self.initial = gtsam.Values()
         self.edges: list[GraphEdge] = []
         self._new_factors = gtsam.NonlinearFactorGraph()
@@ -97,6 +99,7 @@ class KeyframeGraph:
         if prior_sigmas is not None:
             f = gtsam.PriorFactorPose2(X(k), p, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior_sigmas, float)))
             self.graph.add(f)
+            self.plain.add(f)
             self._new_factors.add(f)
 
     def add_between(self, kind: str, i: int, j: int, delta: np.ndarray, cov: np.ndarray, robust: bool = False) -> bool:
@@ -113,6 +116,10 @@ class KeyframeGraph:
         f = gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), noise)
         self.graph.add(f)
         self._new_factors.add(f)
+        # the same factor without the robust kernel, for the final GNC (which robustifies itself)
+        if robust:
+            self._loop_slots.append(self.plain.size())
+        self.plain.add(gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), gtsam.noiseModel.Gaussian.Covariance(cov)))
         self.edges.append(GraphEdge(kind, i, j, delta, cov))
         return True
 
@@ -161,9 +168,41 @@ class KeyframeGraph:
         for k in range(len(self)):
             if not start.exists(X(k)):
                 start.insert(X(k), self.initial.atPose2(X(k)))
-        res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
-        poses = np.array([xyyaw(res.values.atPose2(X(k))) for k in range(len(self))]).reshape(-1, 3)
-        return poses, {"initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
+        info: dict = {}
+        if self._loop_slots and self.config.final_optimizer == "gnc":
+            values, info = self._gnc(start)
+        else:
+            res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
+            values = res.values
+            info = {"optimizer": "lm", "initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
+        poses = np.array([xyyaw(values.atPose2(X(k))) for k in range(len(self))]).reshape(-1, 3)
+        return poses, info
+
+    def _gnc(self, start: gtsam.Values) -> tuple[gtsam.Values, dict]:
+        """Graduated non-convexity (truncated least squares) over the plain graph, odometry,
+        registration and prior factors known inliers. Unlike a fixed robust kernel it accepts a
+        true closure whose residual is large only because of the drift it corrects, and still
+        rejects a false one."""
+        loops = set(self._loop_slots)
+        inliers = [i for i in range(self.plain.size()) if i not in loops]
+        params = gtsam.GncLMParams()
+        params.setKnownInliers(inliers)
+        params.setMaxIterations(self.config.gnc_max_iterations)
+        opt = gtsam.GncLMOptimizer(self.plain, start, params)
+        # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
+        # the chi-square quantile of the factor's dimension instead
+        opt.setInlierCostThresholdsAtProbability(self.config.gnc_inlier_probability)
+        values = opt.optimize()
+        w = np.asarray(opt.getWeights())
+        loop_w = w[self._loop_slots]
+        self.loop_weights = loop_w
+        return values, {
+            "optimizer": "gnc",
+            "initial_error": float(self.plain.error(start)),
+            "final_error": float(self.plain.error(values)),
+            "loops_kept": int(np.sum(loop_w > 0.5)),
+            "loops_rejected": int(np.sum(loop_w <= 0.5)),
+        }
 
     def to_g2o(self, poses: np.ndarray) -> tuple[dict[int, np.ndarray], list[G2oEdge]]:
         """Vertices and edges for :func:`radarslam.backend.g2o.write_g2o` (robust kernels are not

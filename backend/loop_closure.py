@@ -17,9 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
+from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
-from radarslam.backend.keyframes import between, transform_xy
+from radarslam.backend.keyframes import between, compose, transform_xy
 from radarslam.backend.registration import evaluate_alignment, matrix4_to_pose2, pose2_to_matrix4, to_xyz
 
 log = logging.getLogger(__name__)
@@ -79,6 +80,7 @@ class LoopCloser:
         self.n_candidates = 0
         self.n_verified = 0
         self.n_rejected = 0
+        self.n_ambiguous = 0
 
     def submap(self, k: int, scans: list[np.ndarray], poses: np.ndarray) -> np.ndarray:
         """Points of keyframes k-n..k in the frame of keyframe k (current estimate)."""
@@ -141,19 +143,59 @@ class LoopCloser:
         vmap = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
         vmap.add_points(to_xyz(target))
         reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
-        T = pose2_to_matrix4(guess)
-        for dmax in (c.coarse_distance_m, c.fine_distance_m):
-            T = np.asarray(reg.align_points_to_map(points=to_xyz(src), voxel_map=vmap, initial_guess=T, max_correspondance_distance=dmax, kernel=dmax / 3))
-        if not np.all(np.isfinite(T)):
+        # multi-start: the guess carries the drift, and along a hallway ICP from one start
+        # slides into a look-alike position with a high fitness; align from a grid of starts and
+        # keep the best only when no distinct solution scores nearly as well
+        sols: list[tuple[int, np.ndarray]] = []
+        tree = cKDTree(target)
+        r = c.search_radius_m
+        offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
+        for ox in offsets:
+            for oy in offsets:
+                T = pose2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
+                for dmax in (c.coarse_distance_m, c.fine_distance_m):
+                    T = np.asarray(reg.align_points_to_map(points=to_xyz(src), voxel_map=vmap, initial_guess=T, max_correspondance_distance=dmax, kernel=dmax / 3))
+                if not np.all(np.isfinite(T)):
+                    continue
+                pose = matrix4_to_pose2(T)
+                d, _ = tree.query(transform_xy(pose, src), k=1)
+                sols.append((int(np.sum(d <= c.inlier_distance_m)), pose))
+        if not sols:
             self.n_rejected += 1
             return None
-        pose = matrix4_to_pose2(T)
+        sols.sort(key=lambda s: -s[0])
+        best_n = sols[0][0]
+        # alignments nearly as good as the best: along a hallway they spread along it. Their
+        # mean is the measurement and their spread enters its covariance, so the closure pins
+        # what the place pins (lateral position, heading) and stays loose along the hallway.
+        near = np.array([p for n, p in sols if n >= c.ambiguity_ratio * best_n])
+        yaw0 = near[0, 2]
+        dyaw = np.arctan2(np.sin(near[:, 2] - yaw0), np.cos(near[:, 2] - yaw0))
+        pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
+        spread = np.cov(np.column_stack([near[:, :2], dyaw]).T) if len(near) > 1 else np.zeros((3, 3))
+        # the correction it implies must be a plausible drift: in a rectangular hallway a
+        # look-alike at 90 or 180 degrees fits as well as the true place
+        est = between(poses[i], poses[k])
+        corr = between(est, pose)
+        path = float(np.sum(np.hypot(*np.diff(poses[i : k + 1, :2], axis=0).T)))
+        if abs(math.degrees(math.atan2(math.sin(corr[2]), math.cos(corr[2])))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(corr[0], corr[1]) > max(c.distance_gate_m, c.drift_per_m * path):
+            log.debug("loop %d-%d (%s): implausible correction %s", i, k, source, np.round(corr, 3))
+            self.n_rejected += 1
+            return None
         res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
-        sig_xy = math.sqrt(np.linalg.eigvalsh(res.cov[:2, :2]).max())
-        ok = res.fitness >= c.min_fitness and res.n_inliers >= c.min_inliers and sig_xy <= c.max_sigma_m
-        log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f -> %s", i, k, source, res.fitness, res.n_inliers, sig_xy, ok)
+        cov = res.cov + spread
+        w = np.linalg.eigvalsh(cov[:2, :2])
+        sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
+        sig_yaw = math.degrees(math.sqrt(cov[2, 2]))
+        ok = (res.fitness >= c.min_fitness and res.n_inliers >= c.min_inliers and sig_tight <= c.max_sigma_m
+              and sig_yaw <= c.max_sigma_yaw_deg)
+        if sig_loose > c.max_sigma_m:
+            self.n_ambiguous += 1
+        log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg (%d near-best starts) -> %s",
+                  i, k, source, res.fitness, res.n_inliers, sig_tight, sig_loose, sig_yaw, len(near), ok)
         if not ok:
             self.n_rejected += 1
             return None
+        res.cov = cov
         self.n_verified += 1
         return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source)

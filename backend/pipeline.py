@@ -124,6 +124,7 @@ class SlamPipeline:
         loops: list[LoopClosure] = []
         cooldown = 0
         error: str | None = None
+        last_good = (0, 0.0)
         n_total = len(log_obj) if max_frames is None else min(len(log_obj), max_frames)
 
         def make_keyframe(frame_index: int, t: float, T_ekf: np.ndarray) -> None:
@@ -148,7 +149,7 @@ class SlamPipeline:
                 guess_reg = T_ekf.copy()
                 delta_reg = None
             else:
-                cov = cov + np.diag(cfg.graph.odometry_cov_floor)
+                cov = cfg.graph.odometry_cov_scale * cov + np.diag(cfg.graph.odometry_cov_floor)
                 graph.add_pose(k, compose(graph.latest(k - 1), delta))
                 if not graph.add_between("odometry", k - 1, k, delta, cov):
                     counts["invalid_odometry_factors"] += 1
@@ -170,7 +171,7 @@ class SlamPipeline:
                     reason = _reject_reason(res, cfg, delta, cov, T_reg_prev)
                     if reason is None:
                         T_reg = res.pose
-                        delta_reg = (between(T_reg_prev, res.pose), res.cov)
+                        delta_reg = (between(T_reg_prev, res.pose), cfg.graph.registration_cov_scale * res.cov)
                         counts["registrations_accepted"] += 1
                     else:
                         counts[f"registrations_rejected_{reason}"] += 1
@@ -262,6 +263,7 @@ class SlamPipeline:
                 ekf_poses.append(T_ekf)
                 frame_kf.append(len(keyframes))
                 counts["frames"] += 1
+                last_good = (frame.index, float(frame.t))
                 timers["keyframes"] += time.perf_counter() - t0
                 if selector.due(float(frame.t), T_ekf):
                     make_keyframe(frame.index, float(frame.t), T_ekf)
@@ -272,6 +274,12 @@ class SlamPipeline:
             # keep everything computed so far; the runner writes it with the error
             error = f"{type(exc).__name__}: {exc}"
             log.error("run stopped: %s", error)
+            if selector.pending and ekf_poses:
+                # the frames accumulated so far still become a keyframe
+                try:
+                    make_keyframe(last_good[0], last_good[1], ekf_poses[-1])
+                except (RadarSlamError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError) as exc2:
+                    log.error("could not close the last keyframe: %s", exc2)
             frame_kf = [min(k, len(keyframes) - 1) for k in frame_kf]
         finally:
             bar.close()
@@ -295,7 +303,7 @@ class SlamPipeline:
         ekf_arr = np.asarray(ekf_poses).reshape(-1, 3)
         ekf_traj = Trajectory2D(ft, ekf_arr[:, 0], ekf_arr[:, 1], ekf_arr[:, 2]) if len(ft) else None
         slam_traj = None
-        if len(kf_poses) and len(ft):
+        if len(kf_poses) and len(ft) and frame_kf and min(frame_kf) >= 0:
             out = np.zeros((len(ft), 3))
             for n, k in enumerate(frame_kf):
                 k = min(k, len(kf_poses) - 1)
@@ -321,6 +329,7 @@ class SlamPipeline:
         counts["loop_candidates"] = closer.n_candidates
         counts["loop_closures"] = len(loops)
         counts["loop_rejected"] = closer.n_rejected
+        counts["loop_ambiguous"] = closer.n_ambiguous
         counts["invalid_factors"] = graph.n_invalid
         return SlamResult(
             source=str(getattr(log_obj, "path", "")),
