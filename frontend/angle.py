@@ -65,6 +65,7 @@ class AngleEstimator:
         lam = mode.wavelength_m
         self.positions = np.asarray(mode.virtual_positions_m)
         self._kd = 2.0 * np.pi * self.positions / lam
+        self._max_newton_step = float(np.sin(np.radians(config.grid_step_deg)))
         # a single-target cell's residual energy: 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1))
         self._deflate_chi2 = float(scipy.stats.chi2.isf(1e-3, 2 * (self.positions.size - 1)) / 2.0)
         self.fov_rad = np.radians(mode.fov_deg)
@@ -165,7 +166,7 @@ class AngleEstimator:
         if cfg.refine_on_real_array and det.size:
             single = np.bincount(det, minlength=K)[det] == 1
             if single.any():
-                az[single] = self.refine_real(x[det[single]], az[single])
+                az[single] = self.refine_real(x[det[single]], az[single], iterations=2)
         if cfg.refine_on_real_array and cfg.max_targets_per_cell == 2 and det.size:
             # cells with two spectrum peaks: each peak is biased by the other's lobe
             counts = np.bincount(det, minlength=K)
@@ -252,31 +253,63 @@ class AngleEstimator:
         rel = np.minimum(rel, 0.0)  # relative to the cell's strongest peak
         return cand[accept], th1[accept], th2[accept], rel[accept]
 
-    def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, rounds: int = 3):
-        """Two-source angles of cells x (K, M) by alternating projection on the real array.
+    def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, iterations: int = 4):
+        """Two-source angles of cells x (K, M): maximise the energy of x projected on
+        [a(u1), a(u2)] (the ML criterion, amplitudes eliminated), u = sin(theta).
 
-        Each round re-estimates one angle on x minus the other source's LS fit: with ``search``
-        by a coarse grid search over the FOV first (a two-source cell can put the single-target
-        peak between the sources, far from either), then by Newton refinement.
+        Alternating-projection rounds start it (each angle refined on x minus the other's fit;
+        with ``search`` from a coarse grid search over the FOV: a two-source cell can put the
+        single-target peak between the sources). Then Newton steps on (u1, u2) with derivatives from a 3x3
+        finite-difference stencil, bounded like :meth:`refine_real`.
         """
         lam = self.mode.wavelength_m
         M = self.positions.size
-        in_fov = np.abs(self.coarse_grid) <= self.fov_rad
         th1, th2 = th1.copy(), th2.copy()
-        for _ in range(rounds):
+        in_fov = np.abs(self.coarse_grid) <= self.fov_rad
+        for _ in range(1 if search else 2):  # alternating projection gets near the optimum
             for which in (0, 1):
                 a_o = _steer_rows(self.positions, th2 if which == 0 else th1, lam)  # (K, M)
                 r = x - a_o * (np.einsum("km,km->k", a_o.conj(), x) / M)[:, None]
-                start = th1 if which == 0 else th2
                 if search:
                     pc = np.where(in_fov[None, :], np.abs(r @ self._coarse_B) ** 2, -1.0)
                     start = self.coarse_grid[pc.argmax(axis=1)]
+                else:
+                    start = th1 if which == 0 else th2
                 th = self.refine_real(r, start)
                 if which == 0:
                     th1 = th
                 else:
                     th2 = th
-        return th1, th2
+        u = np.column_stack([np.sin(th1), np.sin(th2)])  # (K, 2)
+        h = 0.25 * self._max_newton_step
+        o = np.array([-h, 0.0, h])
+        d1, d2 = np.meshgrid(o, o, indexing="ij")
+        d1, d2 = d1.ravel(), d2.ravel()  # (9,)
+        kd = self._kd
+        for _ in range(iterations):
+            U1 = u[:, :1] + d1[None, :]  # (K, 9)
+            U2 = u[:, 1:] + d2[None, :]
+            a1 = np.exp(1j * U1[..., None] * kd)  # (K, 9, M)
+            a2 = np.exp(1j * U2[..., None] * kd)
+            b1 = np.einsum("kjm,km->kj", a1.conj(), x)
+            b2 = np.einsum("kjm,km->kj", a2.conj(), x)
+            g12 = np.einsum("kjm,kjm->kj", a1.conj(), a2)
+            det = M * M - np.abs(g12) ** 2
+            f = (M * (np.abs(b1) ** 2 + np.abs(b2) ** 2) - 2.0 * (b1.conj() * g12 * b2).real) / np.maximum(det, 1e-9)
+            f = f.reshape(-1, 3, 3)
+            g = np.column_stack([(f[:, 2, 1] - f[:, 0, 1]) / (2 * h), (f[:, 1, 2] - f[:, 1, 0]) / (2 * h)])
+            H11 = (f[:, 2, 1] - 2 * f[:, 1, 1] + f[:, 0, 1]) / h**2
+            H22 = (f[:, 1, 2] - 2 * f[:, 1, 1] + f[:, 1, 0]) / h**2
+            H12 = (f[:, 2, 2] - f[:, 2, 0] - f[:, 0, 2] + f[:, 0, 0]) / (4 * h * h)
+            detH = H11 * H22 - H12 * H12
+            concave = (H11 < 0) & (detH > 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s1 = np.where(concave, -(H22 * g[:, 0] - H12 * g[:, 1]) / detH, 0.0)
+                s2 = np.where(concave, -(-H12 * g[:, 0] + H11 * g[:, 1]) / detH, 0.0)
+            step = np.column_stack([s1, s2])
+            u = u + np.clip(np.nan_to_num(step), -2 * self._max_newton_step, 2 * self._max_newton_step)
+        u = np.clip(u, -1.0, 1.0)
+        return np.arcsin(u[:, 0]), np.arcsin(u[:, 1])
 
     def refine_real(self, x: np.ndarray, az0: np.ndarray, iterations: int = 3) -> np.ndarray:
         """Maximise the real-array Bartlett spectrum |a(theta)^H x|^2 near ``az0`` (K,), rad.
@@ -287,13 +320,13 @@ class AngleEstimator:
         of a lobe several degrees wide).
         """
         kd = self._kd  # (M,) 2 pi d_m / lambda
+        K = np.column_stack([np.ones_like(kd), kd, kd * kd])  # (M, 3): moments of the phase slope
         u = np.sin(az0)
-        max_step = np.sin(np.radians(self.config.grid_step_deg))
+        max_step = self._max_newton_step
         for _ in range(iterations):
-            e = np.exp(-1j * u[:, None] * kd[None, :]) * x  # (K, M)
-            b = e.sum(axis=1)
-            b1 = (e * (-1j * kd)).sum(axis=1)
-            b2 = (e * (-(kd**2))).sum(axis=1)
+            e = np.exp(np.outer(u, -1j * kd)) * x  # (K, M)
+            m = e @ K  # b, j b' and -b'' up to the factors below
+            b, b1, b2 = m[:, 0], -1j * m[:, 1], -m[:, 2]
             f1 = 2.0 * (b.conj() * b1).real
             f2 = 2.0 * ((b1.conj() * b1).real + (b.conj() * b2).real)
             with np.errstate(divide="ignore", invalid="ignore"):

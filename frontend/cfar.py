@@ -160,8 +160,8 @@ class Cfar:
         g, t = c.guard_range, c.train_range
         # the running mean of size t at index i averages [i - t//2, i - t//2 + t)
         u = scipy.ndimage.uniform_filter1d(power, t, axis=1, mode="constant")
-        lead = np.full((n_d, n_r), np.inf)
-        lag = np.full((n_d, n_r), np.inf)
+        lead = np.full((n_d, n_r), np.inf, dtype=power.dtype)
+        lag = np.full((n_d, n_r), np.inf, dtype=power.dtype)
         a = g + t  # CUT r >= a has its lead window [r - g - t, r - g) on the map
         if a < n_r:
             lead[:, a:] = u[:, t // 2 : t // 2 + n_r - a]
@@ -172,7 +172,9 @@ class Cfar:
         n_out, n_in = 2 * (gd + td) + 1, 2 * gd + 1
         outer = scipy.ndimage.uniform_filter1d(power, n_out, axis=0, mode="wrap")
         inner = scipy.ndimage.uniform_filter1d(power, n_in, axis=0, mode="wrap") if gd else power
-        dop = (outer * n_out - inner * n_in) * (1.0 / (2 * td))
+        dop = (outer * np.float32(n_out) - inner * np.float32(n_in)) * np.float32(1.0 / (2 * td))
+        # the difference of two running sums can dip below 0 by rounding next to a huge target
+        np.maximum(dop, np.float32(0.0), out=dop)
         return lead, lag, dop
 
     def _os_windows(self, power: np.ndarray):
@@ -199,7 +201,7 @@ class Cfar:
     def noise_and_threshold(self, power: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(noise mean estimate, threshold) maps, both (n_doppler, n_range)."""
         c = self.config
-        power = power.astype(np.float64, copy=False)
+        # float32 maps: scipy.ndimage's running means accumulate in double precision
         lead, lag, dop = self._ca_windows(power) if c.kind == "ca" else self._os_windows(power)
         n_r = power.shape[1]
         r = np.arange(n_r)
@@ -209,7 +211,7 @@ class Cfar:
             lead = np.where(lead_ok, lead, np.inf)
             lag = np.where(lag_ok, lag, np.inf)
         noise = np.minimum(np.minimum(lead, lag), dop)
-        alpha = np.where(lead_ok & lag_ok, self.alpha, self.alpha_edge)
+        alpha = np.where(lead_ok & lag_ok, self.alpha, self.alpha_edge).astype(noise.dtype)
         return noise, alpha[None, :] * noise
 
     # ---- detection -------------------------------------------------------------------------
@@ -239,7 +241,7 @@ class Cfar:
             col = power[(d[:, None] + off[None, :]) % n_d, r[:, None]].max(axis=1)
             keep = pk >= np.maximum(row, col) * 10.0 ** (-self.config.sidelobe_rejection_db / 10.0)
             d, r, pk = d[keep], r[keep], pk[keep]
-        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise[d, r])
+        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise[d, r].astype(np.float64))
 
     def false_alarm_mask(self, power: np.ndarray) -> np.ndarray:
         """Raw threshold crossings (before peak grouping), for false-alarm measurements."""

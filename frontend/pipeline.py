@@ -98,8 +98,8 @@ class ModeProcessor:
         det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect)
         t2 = time.perf_counter()
         # a neighbouring peak in range is another target: no sub-bin shift towards it
-        key = set(zip(det.doppler_bin.tolist(), det.range_bin.tolist()))
-        skip = np.array([(d, r + 1) in key or (d, r - 1) in key for d, r in zip(det.doppler_bin.tolist(), det.range_bin.tolist())], dtype=bool)
+        key = det.doppler_bin * (power.shape[1] + 2) + det.range_bin
+        skip = np.isin(key + 1, key) | np.isin(key - 1, key)
         off_d, off_r = self.rd.refine(power, det.doppler_bin, det.range_bin, skip)
         k_signed = signed_doppler_index(det.doppler_bin, mode.n_chirps_per_tx) + off_d
         vel = k_signed * self.rd.velocity_resolution_mps

@@ -73,12 +73,12 @@ class RangeDoppler:
 
     @staticmethod
     def power(spectrum: np.ndarray) -> np.ndarray:
-        """(n_doppler, n_range_kept) linear power summed over the virtual channels (float64)."""
+        """(n_doppler, n_range_kept) linear power summed over the virtual channels (float32)."""
         if spectrum.dtype != np.complex64 or spectrum.strides[-1] != 8:
             spectrum = np.ascontiguousarray(spectrum, dtype=np.complex64)
         v = spectrum.view(np.float32)  # (m, n_d, 2 n_r): re, im interleaved, no copy
         s = np.einsum("mdk,mdk->dk", v, v)  # float32 products and sums: 1e-7 relative, ample here
-        return (s[:, 0::2] + s[:, 1::2]).astype(np.float64)
+        return s[:, 0::2] + s[:, 1::2]
 
     def refine(self, power: np.ndarray, d: np.ndarray, r: np.ndarray, skip_range: np.ndarray | None = None):
         """Sub-bin offsets (doppler, range) of peaks at integer cells (d, r) of ``power``.
@@ -95,9 +95,10 @@ class RangeDoppler:
             return np.zeros(d.size), np.zeros(d.size)
         dm, dp = (d - 1) % n_d, (d + 1) % n_d
         rm, rp = np.clip(r - 1, 0, n_r - 1), np.clip(r + 1, 0, n_r - 1)
-        pw = power.astype(np.float64, copy=False)
-        dop = [pw[dd, rm] + pw[dd, r] + pw[dd, rp] for dd in (dm, d, dp)]
-        rng = [pw[dm, rr] + pw[d, rr] + pw[dp, rr] for rr in (rm, r, rp)]
+        pw = power
+        f8 = np.float64
+        dop = [pw[dd, rm].astype(f8) + pw[dd, r] + pw[dd, rp] for dd in (dm, d, dp)]
+        rng = [pw[dm, rr].astype(f8) + pw[d, rr] + pw[dp, rr] for rr in (rm, r, rp)]
         off_d = _interp(*dop, self.config.doppler_window)
         off_r = _interp(*rng, self.config.range_window)
         off_r[(r == 0) | (r == n_r - 1)] = 0.0
