@@ -142,7 +142,7 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
         return None
     ax.set_xlabel("time since start [s]")
     peaks = sorted(max(ln.get_ydata(), default=0.0) for ln in ax.get_lines())
-    if len(peaks) > 1 and peaks[-1] > 20 * max(float(np.median(peaks)), 1e-9):
+    if len(peaks) > 1 and peaks[-1] > 10 * max(float(np.median(peaks)), 1e-9):
         # some methods far worse than the rest: a symmetric-log axis keeps the others readable
         ax.set_yscale("symlog", linthresh=0.01)
         ax.set_ylabel("position error, origin-aligned [m] (symlog)")
