@@ -165,7 +165,7 @@ def run(quick: bool = False) -> list[dict]:
     ]
     for k in ("long_fft_ms", "long_cfar_ms", "long_angle_ms", "short_fft_ms", "short_cfar_ms", "short_angle_ms", "ego_velocity_ms"):
         if k in sp["steps"]:
-            rows.append({"bench": "frontend", "figure": f"step {k[:-3]} / bare 2D FFT", "value": round(sp["steps"][k] / sp["fft_ms"], 3), "unit": "x"})
+            rows.append({"bench": "frontend", "figure": f"step {k[:-3]} / bare 2D FFT (wall clock)", "value": round(sp["steps"][k] / sp["wall_fft_ms"], 3), "unit": "x"})
     sc = score_corridor(corridor_frames(quick), fe, log)
     rows += [
         {"bench": "frontend", "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)", "value": round(sc["ego_rms_mps"], 4), "unit": "m/s"},

@@ -221,7 +221,10 @@ class AngleEstimator:
         r = x - a1 * s1[:, None]
         e_r = np.einsum("km,km->k", r.conj(), r).real
         limit = noise_power * self._deflate_chi2
-        cand = np.nonzero(e_r > limit)[0]
+        # a second target within second_peak_db leaves a sizeable share of the energy in the
+        # residual (>= ~15 % when 0.7 null widths apart); smaller residuals are lobe smear
+        e_x = np.einsum("km,km->k", x.conj(), x).real
+        cand = np.nonzero((e_r > limit) & (e_r > 0.08 * e_x))[0]
         if cand.size == 0:
             return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
         pc = np.abs(r[cand] @ self._coarse_B) ** 2  # residual's coarse spectrum
