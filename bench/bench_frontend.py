@@ -149,6 +149,41 @@ def speed(log, fe: DualModeFrontend, frames: list[int], reps: int) -> dict:
     }
 
 
+def physics(fe: DualModeFrontend, quick: bool) -> list[dict]:
+    """Angle RMSE at 20 dB over each FOV (two SNR definitions) and CFAR false-alarm ratios."""
+    from radarslam.frontend.cfar import Cfar
+    from radarslam.radar import synthesize_cube
+
+    rows = []
+    rng = np.random.default_rng(0)
+    for name, proc in fe.modes.items():
+        mode = proc.mode
+        wr, wd = proc.rd.w_range, proc.rd.w_doppler
+        loss = np.prod([w.sum() ** 2 / (w.size * (w**2).sum()) for w in (wr, wd)])
+        for label, scale in (("peak-cell SNR after the windowed FFT", loss), ("integrated SNR without window", 1.0)):
+            errs = []
+            for th in np.linspace(-mode.fov_deg + 1, mode.fov_deg - 1, 12 if quick else 40):
+                R = rng.uniform(1.5, mode.max_range_m - 1.0)
+                A = np.sqrt(100.0 / (mode.n_samples * mode.n_chirps_per_tx * scale)) * np.exp(2j * np.pi * rng.random())
+                pts = fe.mode_products(name, synthesize_cube(mode, [R], [0.5], [np.radians(th)], [A], rng)).points
+                if pts.size:
+                    p = pts[np.argmin(np.abs(pts["range"] - R))]
+                    errs.append(np.degrees(p["azimuth"]) - th if abs(p["range"] - R) < mode.range_bin_m else 90.0)
+                else:
+                    errs.append(90.0)
+            rows.append({"bench": "frontend", "figure": f"{name}: angle RMSE over the FOV at 20 dB {label} (goal < 0.5)", "value": round(float(np.sqrt(np.mean(np.square(errs)))), 3), "unit": "deg"})
+        pfa = 1e-4
+        cfg = fe.config.with_overrides({"cfar": {"pfa": pfa}})
+        cfar = Cfar(cfg.cfar, mode.n_virtual, wr, wd)
+        alarms = cells = 0
+        for _ in range(4 if quick else 12):
+            pw = proc.rd.power(proc.rd.spectrum(synthesize_cube(mode, [], [], [], [], rng)))
+            alarms += int(cfar.false_alarm_mask(pw).sum())
+            cells += pw.size
+        rows.append({"bench": "frontend", "figure": f"{name}: CFAR measured / configured false-alarm rate (pfa 1e-4; goal within 0.5..2)", "value": round(alarms / cells / pfa, 3), "unit": "x"})
+    return rows
+
+
 def run(quick: bool = False) -> list[dict]:
     log = open_log(builtin_scenario("corridor"))
     fe = DualModeFrontend(log.radar_config)
@@ -175,6 +210,12 @@ def run(quick: bool = False) -> list[dict]:
         {"bench": "frontend", "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)", "value": round(sc["ghost_removed"], 4), "unit": "share"},
         {"bench": "frontend", "figure": "corridor points per frame / unmatched share", "value": f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}", "unit": ""},
     ]
+    if not quick:  # turns in place: lateral radar velocity from the lever arm (info)
+        loop = open_log(builtin_scenario("loop"))
+        sl = score_corridor(list(range(0, len(loop), len(loop) // 60)), DualModeFrontend(loop.radar_config), loop)
+        rows.append({"bench": "frontend", "figure": f"loop ego-velocity error RMS ({sl['accepted']}/{sl['frames']} frames; info)", "value": round(sl["ego_rms_mps"], 4), "unit": "m/s"})
+        rows.append({"bench": "frontend", "figure": "loop static points kept (info)", "value": round(sl["static_kept"], 4), "unit": "share"})
+    rows += physics(fe, quick)
     return rows
 
 

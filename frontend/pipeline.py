@@ -91,9 +91,12 @@ class ModeProcessor:
         cube = self.validate(cube)
         spec = self.rd.spectrum(cube)
         power = self.rd.power(spec)
-        if not np.isfinite(power).all():
-            bad = "NaN" if np.isnan(cube).any() else "Inf"
-            raise ValueError(f"{mode.name} cube: contains {bad} samples")
+        if not np.isfinite(power).all():  # cheap test on the small map; find the cause only then
+            if np.isnan(cube).any():
+                raise ValueError(f"{mode.name} cube: contains NaN samples")
+            if np.isinf(cube).any():
+                raise ValueError(f"{mode.name} cube: contains Inf samples")
+            raise ValueError(f"{mode.name} cube: sample magnitudes too large (the power map overflows float32)")
         t1 = time.perf_counter()
         det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect)
         t2 = time.perf_counter()
