@@ -74,7 +74,7 @@ def ti_figures() -> list[dict]:
         _row(b, "ego-velocity fit accepted (goal >= 0.8)", float(acc.mean()), "share"),
         _row(b, "ego-velocity residual RMS", float(np.sqrt(np.mean(rms**2))), "m/s"),
         _row(b, "largest estimated speed (goal < 3)", float(speed.max()), "m/s"),
-        _row(b, "median estimated speed", float(np.median(speed)), "m/s"),
+        _row(b, "median estimated speed while moving (> 0.05 m/s)", float(np.median(speed[speed > 0.05])), "m/s"),
         _row(b, "SLAM run error", res.error or "none", ""),
         _row(b, "SLAM frames processed", res.counts.get("frames", 0) / len(frames), "share"),
         _row(b, "EKF radar velocity updates accepted", st.get("radar_accepted", 0) / max(n_radar, 1), "share"),
