@@ -117,7 +117,7 @@ class _PoolLog:
 
 
 def run(quick: bool = False) -> list[dict]:
-    from radarslam.datasets.native import write_native_log
+    from radarslam.datasets.native import decode_cube_int16, encode_cube_int16, write_native_log
 
     n = QUICK_FRAMES if quick else FULL_FRAMES
     src = _PoolLog(n)
@@ -138,8 +138,15 @@ def run(quick: bool = False) -> list[dict]:
     read_fps = r["n"] / r["read_s"]
     write_fps = n / write_s
     raw_fps = r["n"] / r["raw_s"]
+    # int16 quantisation error against the unit complex noise power of the cubes
+    err_db = []
+    for cubes in src.pool:
+        for c in cubes.values():
+            iq, scale = encode_cube_int16(c)
+            err_db.append(10 * np.log10(np.mean(np.abs(decode_cube_int16(iq, scale) - c) ** 2)))
     B = "log"
     return [
+        {"bench": B, "figure": "int16 quantisation error / noise power (worst cube)", "value": max(err_db), "unit": "dB"},
         {"bench": B, "figure": "frames in the log (int16 cubes, both modes)", "value": n, "unit": "frames"},
         {"bench": B, "figure": "one decoded frame (complex64, both modes)", "value": frame_mb, "unit": "MiB"},
         {"bench": B, "figure": "log size on disk", "value": log_mb, "unit": "MiB"},
