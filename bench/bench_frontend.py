@@ -215,6 +215,8 @@ def run(quick: bool = False) -> list[dict]:
         sl = score_corridor(list(range(0, len(loop), len(loop) // 60)), DualModeFrontend(loop.radar_config), loop)
         rows.append({"bench": "frontend", "figure": f"loop ego-velocity error RMS ({sl['accepted']}/{sl['frames']} frames; info)", "value": round(sl["ego_rms_mps"], 4), "unit": "m/s"})
         rows.append({"bench": "frontend", "figure": "loop static points kept (info)", "value": round(sl["static_kept"], 4), "unit": "share"})
+    for m, g in fe.interpolation_noise_gain().items():
+        rows.append({"bench": "frontend", "figure": f"{m}: worst noise-power gain of the interpolation matrices (info)", "value": round(g, 3), "unit": "x"})
     rows += physics(fe, quick)
     return rows
 

@@ -238,7 +238,21 @@ class AngleEstimator:
         cand, j = cand[valid], j[valid]
         th1, th2 = az1[cand].copy(), self.coarse_grid[j].copy()
         xc = x[cand]
-        th1, th2 = self.joint_refine(xc, th1, th2, search=True)
+        # cheap alternating round first; the Newton polish only for the cells that pass
+        th1, th2 = self.joint_refine(xc, th1, th2, search=True, iterations=0)
+        accept, rel = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
+        cand, xc, th1, th2, rel = cand[accept], xc[accept], th1[accept], th2[accept], rel[accept]
+        if cand.size:
+            th1, th2 = self.joint_refine(xc, th1, th2, search=False, rounds=0)
+            accept, rel = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
+            cand, th1, th2, rel = cand[accept], th1[accept], th2[accept], rel[accept]
+        return cand, th1, th2, np.minimum(rel, 0.0)  # rel: to the cell's strongest peak
+
+    def _two_source_test(self, xc, th1, th2, noise_power, e_r, sep):
+        """(accept, rel_db): the second source is not much weaker, clearly above noise, explains
+        the single-target residual, and both lie in the FOV, apart."""
+        lam = self.mode.wavelength_m
+        M = self.positions.size
         A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
         G = np.einsum("kmi,kmj->kij", A.conj(), A)
         amp = np.linalg.solve(G + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
@@ -246,17 +260,15 @@ class AngleEstimator:
         res = xc - np.einsum("kmi,ki->km", A, amp)
         e2 = np.einsum("km,km->k", res.conj(), res).real
         rel = 10.0 * np.log10(np.maximum(p2, 1e-300) / np.maximum(p1, 1e-300))
-        # accept: the second is not much weaker, clearly above noise, and explains the residual
         accept = (
             (rel >= -self.config.second_peak_db) & (rel <= self.config.second_peak_db)
-            & (M * p2 >= 4.0 * noise_power[cand]) & (e2 < 0.5 * e_r[cand])
+            & (M * p2 >= 4.0 * noise_power) & (e2 < 0.5 * e_r)
             & (np.abs(th1) <= self.fov_rad) & (np.abs(th2) <= self.fov_rad)
             & (np.abs(np.sin(th1) - np.sin(th2)) >= np.sin(sep) * 0.5)
         )
-        rel = np.minimum(rel, 0.0)  # relative to the cell's strongest peak
-        return cand[accept], th1[accept], th2[accept], rel[accept]
+        return accept, rel
 
-    def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, iterations: int = 4):
+    def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, iterations: int = 4, rounds: int | None = None):
         """Two-source angles of cells x (K, M): maximise the energy of x projected on
         [a(u1), a(u2)] (the ML criterion, amplitudes eliminated), u = sin(theta).
 
@@ -269,7 +281,8 @@ class AngleEstimator:
         M = self.positions.size
         th1, th2 = th1.copy(), th2.copy()
         in_fov = np.abs(self.coarse_grid) <= self.fov_rad
-        for _ in range(1 if search else 2):  # alternating projection gets near the optimum
+        n_rounds = (1 if search else 2) if rounds is None else rounds
+        for _ in range(n_rounds):  # alternating projection gets near the optimum
             for which in (0, 1):
                 a_o = _steer_rows(self.positions, th2 if which == 0 else th1, lam)  # (K, M)
                 r = x - a_o * (np.einsum("km,km->k", a_o.conj(), x) / M)[:, None]

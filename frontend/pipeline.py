@@ -71,6 +71,7 @@ class ModeProcessor:
         # the 2D-FFT peak sits at the range of the burst's mean chirp time, and the beat
         # frequency carries 2 v / lambda: both are removed to give the range at the burst start
         self._t_mid_s = float(mode.chirp_start_times_s().mean())
+        self._work: np.ndarray | None = None  # 2D-FFT buffer reused frame after frame
         self._doppler_range_m_per_mps = SPEED_OF_LIGHT_MPS / (mode.wavelength_m * mode.slope_hz_per_s)
 
     def validate(self, cube: np.ndarray) -> np.ndarray:
@@ -85,11 +86,15 @@ class ModeProcessor:
             raise ValueError(f"{name} cube: dtype {cube.dtype}, expected complex64 I/Q samples")
         return cube.astype(np.complex64, copy=False)
 
-    def products(self, cube: np.ndarray, timings: dict | None = None) -> ModeProducts:
+    def products(self, cube: np.ndarray, timings: dict | None = None, reuse_buffer: bool = False) -> ModeProducts:
+        """All products of one cube. With ``reuse_buffer`` the 2D spectrum lives in this
+        processor's work buffer (``process`` uses it: the spectrum is consumed at once)."""
         mode = self.mode
         t0 = time.perf_counter()
         cube = self.validate(cube)
-        spec = self.rd.spectrum(cube)
+        if reuse_buffer and self._work is None:
+            self._work = np.empty(mode.cube_shape, dtype=np.complex64)
+        spec = self.rd.spectrum(cube, self._work if reuse_buffer else None)
         power = self.rd.power(spec)
         if not np.isfinite(power).all():  # cheap test on the small map; find the cause only then
             if np.isnan(cube).any():
@@ -142,6 +147,7 @@ class DualModeFrontend:
         self.radar_config = radar_config or RadarConfig.default()
         self.config = config or FrontendConfig()
         self.modes = {m: ModeProcessor(self.radar_config.mode(m), self.config) for m in MODES}
+        self._noise_gain = self.interpolation_noise_gain()
 
     # ---- per-mode products (figures, tests) -----------------------------------------------
     def _proc(self, mode: str) -> ModeProcessor:
@@ -188,7 +194,7 @@ class DualModeFrontend:
         per_mode = {}
         for name in MODES:
             if name in cubes and cubes[name] is not None:
-                per_mode[name] = self.modes[name].products(cubes[name], timings)
+                per_mode[name] = self.modes[name].products(cubes[name], timings, reuse_buffer=True)
         stats: dict = {f"detections_{m}": len(p.detections) for m, p in per_mode.items()}
         stats.update({f"points_{m}": int(p.points.size) for m, p in per_mode.items()})
         t0 = time.perf_counter()
@@ -226,6 +232,8 @@ class DualModeFrontend:
         stats["ego_velocity_accepted"] = bool(ego is not None and ego.accepted)
         stats["ego_velocity_reason"] = "no points" if ego is None else ego.reason
         stats["residual_rms_mps"] = float(ego.residual_rms_mps) if ego is not None else float("nan")
+        for m, g in self._noise_gain.items():
+            stats[f"interpolation_noise_gain_{m}"] = g
         accepted = ego is not None and ego.accepted
         return Scan(
             points=pts.astype(POINT_DTYPE, copy=False),

@@ -65,9 +65,18 @@ class RangeDoppler:
         self.velocity_resolution_mps = mode.velocity_resolution_mps * self.velocity_scale
         self.velocity_axis_mps = mode.velocity_axis_mps() * self.velocity_scale
 
-    def spectrum(self, cube: np.ndarray) -> np.ndarray:
-        """(n_virtual, n_doppler, n_range_kept) complex64 2D spectrum."""
-        x = scipy.fft.fft(cube * self._w_2d, axis=2, workers=1, overwrite_x=True)
+    def spectrum(self, cube: np.ndarray, work: np.ndarray | None = None) -> np.ndarray:
+        """(n_virtual, n_doppler, n_range_kept) complex64 2D spectrum.
+
+        ``work``: optional complex64 buffer of the cube's shape, reused across calls (no fresh
+        2 MB allocation and page faults per frame); the result is then a view into it, valid
+        until the next call with the same buffer.
+        """
+        if work is not None:
+            x = np.multiply(cube, self._w_2d, out=work)
+        else:
+            x = cube * self._w_2d
+        x = scipy.fft.fft(x, axis=2, workers=1, overwrite_x=True)
         # in place on the kept bins: the result is a (non-contiguous) view into the range-FFT buffer
         return scipy.fft.fft(x[:, :, : self.n_range], axis=1, workers=1, overwrite_x=True)
 
