@@ -15,7 +15,10 @@ R_k = x_k x_k^H / N_v. Steps, all as matrix products over the K detections:
    carries more energy than the cell's noise allows (chi-square test with the CFAR noise
    estimate), the strongest direction of the residual is a second target, and both angles are
    refined jointly. This finds the mirror pairs a corridor produces (the left and right walls
-   at +-theta share range and Doppler) even when they fall into different sectors.
+   at +-theta share range and Doppler) even when they fall into different sectors;
+5. joint refinement of every two-target cell (from the spectrum or the deflation): the ML
+   criterion, the energy of x projected on [a(theta_1), a(theta_2)], maximised by alternating
+   projection then Newton steps (each peak of a two-target spectrum is biased by the other).
 
 Angles are radians, > 0 on the left (DESIGN.md).
 """

@@ -228,6 +228,8 @@ class DualModeFrontend:
         timings["ego_velocity_ms"] = 1e3 * (t2 - t1)
         timings["total_ms"] = 1e3 * (t2 - t_start)
         stats.update(timings)
+        stats["points"] = int(pts.size)
+        stats["points_moving"] = int((~pts["stationary"]).sum())
         stats["inlier_share"] = float(ego.inlier_share) if ego is not None else 0.0
         stats["ego_velocity_accepted"] = bool(ego is not None and ego.accepted)
         stats["ego_velocity_reason"] = "no points" if ego is None else ego.reason
