@@ -73,7 +73,7 @@ class FrontendSection(_Section):
 
 
 class KeyframeConfig(_Section):
-    distance_m: float = 1.0
+    distance_m: float = 0.5
     rotation_deg: float = 15.0
     time_s: float = 5.0
     #: a keyframe scan with fewer points is not registered (its odometry factor still enters)
@@ -102,6 +102,10 @@ class RegistrationConfig(_Section):
     max_sigma_rad: float = 0.3
     min_sigma_m: float = 0.005
     min_sigma_rad: float = 0.0005
+    #: extra ICP starts shifted by this (m) along/across the heading (0: off); solutions with
+    #: at least multistart_ratio of the best inlier count are averaged, their spread is added
+    multistart_radius_m: float = 0.3
+    multistart_ratio: float = 0.95
     #: points of an accumulated scan within one such cell count as one measurement (0: off)
     independent_cell_m: float = 0.5
 
@@ -119,6 +123,8 @@ class GraphConfig(_Section):
     final_optimizer: Literal["gnc", "lm"] = "gnc"
     gnc_max_iterations: int = 100
     gnc_inlier_probability: float = 0.99
+    #: final check of each loop closure against the loop-free graph (chi2(3) 99.9 %)
+    loop_gate_chi2: float = 16.27
     #: floor added to the EKF increment covariance (m^2, m^2, rad^2) so it is never singular
     odometry_cov_floor: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
     #: the EKF increment covariance is multiplied by this: its wheel yaw-rate bias estimate
@@ -146,15 +152,15 @@ class LoopClosureConfig(_Section):
     drift_per_m: float = 0.1
     #: a verified closure may correct the heading by at most max(min_yaw_drift_deg,
     #: yaw_drift_deg_per_m x path since) and the position by the distance rule above
-    min_yaw_drift_deg: float = 10.0
-    yaw_drift_deg_per_m: float = 0.2
+    min_yaw_drift_deg: float = 15.0
+    yaw_drift_deg_per_m: float = 0.5
     submap_keyframes: int = 3
     #: verification: kiss-icp registration of the two submaps, coarse then fine
     coarse_distance_m: float = 2.0
     fine_distance_m: float = 0.5
     #: multi-start grid around the guess (m): half-width and step; the solutions with at least
     #: ambiguity_ratio of the best inlier count give the measurement (mean) and its spread
-    search_radius_m: float = 2.0
+    search_radius_m: float = 1.0
     search_step_m: float = 1.0
     ambiguity_ratio: float = 0.95
     min_fitness: float = 0.6
@@ -163,6 +169,8 @@ class LoopClosureConfig(_Section):
     #: accept: the tightest translation direction and the heading pinned to these sigmas
     max_sigma_m: float = 0.3
     max_sigma_yaw_deg: float = 1.0
+    #: Mahalanobis gate of the closure's correction against the graph's marginals (chi2(3) 99.9 %)
+    gate_chi2: float = 16.27
     #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
     min_keyframe_gap: int = 10
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)

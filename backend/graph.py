@@ -154,6 +154,14 @@ class KeyframeGraph:
             return xyyaw(self.isam.calculateEstimatePose2(key))
         return xyyaw(self.initial.atPose2(key))
 
+    def relative_cov_bound(self, i: int, k: int) -> np.ndarray | None:
+        """A conservative (3, 3) covariance of the pose of k relative to i: the sum of the two
+        iSAM2 marginals (their correlation, which would shrink it, is ignored)."""
+        try:
+            return np.asarray(self.isam.marginalCovariance(X(k))) + np.asarray(self.isam.marginalCovariance(X(i)))
+        except RuntimeError:
+            return None
+
     def poses(self) -> np.ndarray:
         """(K, 3) current estimate of every keyframe, in keyframe order."""
         return np.array([self.pose(k) for k in range(len(self))]).reshape(-1, 3)
@@ -178,30 +186,73 @@ class KeyframeGraph:
         poses = np.array([xyyaw(values.atPose2(X(k))) for k in range(len(self))]).reshape(-1, 3)
         return poses, info
 
-    def _gnc(self, start: gtsam.Values) -> tuple[gtsam.Values, dict]:
-        """Graduated non-convexity (truncated least squares) over the plain graph, odometry,
-        registration and prior factors known inliers. Unlike a fixed robust kernel it accepts a
-        true closure whose residual is large only because of the drift it corrects, and still
-        rejects a false one."""
+    def _consistent_loops(self, start: gtsam.Values) -> list[int]:
+        """Loop slots whose measurement agrees with the graph without any loop closure, within
+        the chi-square gate of the two poses' marginals plus the closure's own covariance (the
+        drift a closure may correct is what the odometry chain's uncertainty allows)."""
         loops = set(self._loop_slots)
-        inliers = [i for i in range(self.plain.size()) if i not in loops]
+        odo = gtsam.NonlinearFactorGraph()
+        for i in range(self.plain.size()):
+            if i not in loops:
+                odo.add(self.plain.at(i))
+        est = optimize_lm(odo, start).values
+        marg = gtsam.Marginals(odo, est)
+        keep = []
+        for slot in self._loop_slots:
+            f = self.plain.at(slot)
+            ki, kj = f.keys()
+            pred = est.atPose2(ki).between(est.atPose2(kj))
+            r = gtsam.Pose2.Logmap(pred.between(f.measured()))
+            S = marg.marginalCovariance(ki) + marg.marginalCovariance(kj) + np.linalg.inv(f.noiseModel().information())
+            d2 = float(r @ np.linalg.solve(S, r))
+            if d2 <= self.config.loop_gate_chi2:
+                keep.append(slot)
+            else:
+                log.info("loop closure %s rejected: inconsistent with the odometry chain (d2 %.1f)", tuple(int(gtsam.Symbol(k).index()) for k in (ki, kj)), d2)
+        return keep
+
+    def _gnc(self, start: gtsam.Values) -> tuple[gtsam.Values, dict]:
+        """Loop closures first checked one by one against the loop-free graph's marginals, then
+        graduated non-convexity (truncated least squares) over the plain graph with odometry,
+        registration and prior factors known inliers. A fixed robust kernel would discard a
+        true closure whose residual is large only because of the drift it corrects; GNC alone
+        can, with one confident false closure in the graph, reject the true ones with it."""
+        kept = self._consistent_loops(start)
+        loops = set(self._loop_slots)
+        graph = gtsam.NonlinearFactorGraph()
+        inliers, new_loop_slots = [], []
+        for i in range(self.plain.size()):
+            if i in loops and i not in kept:
+                continue
+            if i in loops:
+                new_loop_slots.append(graph.size())
+            else:
+                inliers.append(graph.size())
+            graph.add(self.plain.at(i))
+        n_inconsistent = len(self._loop_slots) - len(kept)
+        if not kept:
+            res = optimize_lm(graph, start, max_iterations=self.config.lm_max_iterations)
+            self.loop_weights = np.zeros(len(self._loop_slots))
+            return res.values, {"optimizer": "gnc", "initial_error": res.initial_error, "final_error": res.final_error,
+                                "loops_kept": 0, "loops_rejected": n_inconsistent}
         params = gtsam.GncLMParams()
         params.setKnownInliers(inliers)
         params.setMaxIterations(self.config.gnc_max_iterations)
-        opt = gtsam.GncLMOptimizer(self.plain, start, params)
+        opt = gtsam.GncLMOptimizer(graph, start, params)
         # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
         # the chi-square quantile of the factor's dimension instead
         opt.setInlierCostThresholdsAtProbability(self.config.gnc_inlier_probability)
         values = opt.optimize()
         w = np.asarray(opt.getWeights())
-        loop_w = w[self._loop_slots]
+        loop_w = w[new_loop_slots]
         self.loop_weights = loop_w
         return values, {
             "optimizer": "gnc",
-            "initial_error": float(self.plain.error(start)),
-            "final_error": float(self.plain.error(values)),
+            "initial_error": float(graph.error(start)),
+            "final_error": float(graph.error(values)),
             "loops_kept": int(np.sum(loop_w > 0.5)),
-            "loops_rejected": int(np.sum(loop_w <= 0.5)),
+            "loops_rejected": int(np.sum(loop_w <= 0.5)) + n_inconsistent,
+            "loops_inconsistent": n_inconsistent,
         }
 
     def to_g2o(self, poses: np.ndarray) -> tuple[dict[int, np.ndarray], list[G2oEdge]]:

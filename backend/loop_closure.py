@@ -130,7 +130,8 @@ class LoopCloser:
                     out.append((int(i), "descriptor", np.array([0.0, 0.0, math.atan2(math.sin(yaw), math.cos(yaw))])))
         return out
 
-    def verify(self, i: int, k: int, guess: np.ndarray, scans: list[np.ndarray], poses: np.ndarray, source: str) -> LoopClosure | None:
+    def verify(self, i: int, k: int, guess: np.ndarray, scans: list[np.ndarray], poses: np.ndarray, source: str,
+               chain_cov: np.ndarray | None = None) -> LoopClosure | None:
         """Register submap(k) to submap(i) from ``guess`` (pose of k in i); accept by fitness,
         inlier count and covariance."""
         c = self.config
@@ -184,6 +185,18 @@ class LoopCloser:
             return None
         res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
         cov = res.cov + spread
+        if chain_cov is not None:
+            # the correction against what the graph says about the relative pose: a place that
+            # only looks alike lies far outside the drift the graph can have accumulated
+            corr[2] = math.atan2(math.sin(corr[2]), math.cos(corr[2]))
+            try:
+                d2 = float(corr @ np.linalg.solve(chain_cov + cov, corr))
+            except np.linalg.LinAlgError:
+                d2 = math.inf
+            if d2 > c.gate_chi2:
+                log.debug("loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)", i, k, source, np.round(corr, 3), d2)
+                self.n_rejected += 1
+                return None
         w = np.linalg.eigvalsh(cov[:2, :2])
         sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
         sig_yaw = math.degrees(math.sqrt(cov[2, 2]))

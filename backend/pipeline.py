@@ -201,7 +201,7 @@ class SlamPipeline:
                     tarr = np.asarray(times)
                     best = None
                     for i, how, guess in closer.candidates(k, tarr, est):
-                        lc = closer.verify(i, k, guess, scans, est, how)
+                        lc = closer.verify(i, k, guess, scans, est, how, chain_cov=graph.relative_cov_bound(i, k))
                         if lc is not None and (best is None or lc.fitness > best.fitness):
                             best = lc
                     if best is not None:

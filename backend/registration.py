@@ -33,6 +33,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import RegistrationConfig
+from radarslam.backend.keyframes import compose as _compose
 from radarslam.backend.keyframes import se2_from_matrix, se2_matrix, transform_xy
 
 log = logging.getLogger(__name__)
@@ -177,22 +178,53 @@ class ScanToMapRegistration:
         return self.map.empty()
 
     def register(self, src_xy: np.ndarray, guess: np.ndarray) -> RegistrationResult:
-        """Align the (down-sampled) scan to the map from ``guess`` (3,), T_map_scan."""
+        """Align the (down-sampled) scan to the map from ``guess`` (3,), T_map_scan.
+
+        With ``multistart_radius_m`` > 0, ICP also runs from starts shifted by that much along
+        and across the guess's heading; the solutions nearly as good as the best (inlier count)
+        are averaged and their spread added to the covariance. Along a corridor the starts end
+        at different places along it (ICP's basin is flat there) and the factor is loose along
+        it; where the scene pins the pose they all meet.
+        """
+        c = self.config
         sigma = float(self.threshold.get_threshold())
         T0 = pose2_to_matrix4(guess)
-        T = self.registration.align_points_to_map(
-            points=to_xyz(src_xy),
-            voxel_map=self.map,
-            initial_guess=T0,
-            max_correspondance_distance=3.0 * sigma,
-            kernel=sigma,
-        )
-        T = np.asarray(T)
-        converged = bool(np.all(np.isfinite(T)))
-        pose = matrix4_to_pose2(T) if converged else np.asarray(guess, float)
         map_xy = self.map.point_cloud()[:, :2]
-        res = evaluate_alignment(map_xy, src_xy, pose, self.config.inlier_distance_m, self.config, converged)
-        self.threshold.update_model_deviation(np.linalg.inv(T0) @ (T if converged else T0))
+        tree = cKDTree(map_xy)
+        r = c.multistart_radius_m
+        starts = [np.zeros(3)] + ([np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else [])
+        sols = []
+        for off in starts:
+            Ts = np.asarray(self.registration.align_points_to_map(
+                points=to_xyz(src_xy),
+                voxel_map=self.map,
+                initial_guess=pose2_to_matrix4(_compose(guess, off)),
+                max_correspondance_distance=3.0 * sigma,
+                kernel=sigma,
+            ))
+            if not np.all(np.isfinite(Ts)):
+                continue
+            p = matrix4_to_pose2(Ts)
+            d, _ = tree.query(transform_xy(p, src_xy), k=1)
+            sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts))
+        converged = bool(sols)
+        if not converged:
+            res = evaluate_alignment(map_xy, src_xy, np.asarray(guess, float), c.inlier_distance_m, c, False)
+            return res
+        best_n = max(n for n, _, _ in sols)
+        near = np.array([p for n, p, _ in sols if n >= c.multistart_ratio * best_n])
+        yaw0 = near[0, 2]
+        dyaw = np.arctan2(np.sin(near[:, 2] - yaw0), np.cos(near[:, 2] - yaw0))
+        pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
+        res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
+        if len(near) > 1:
+            # spread in the scan's own frame (the factor's tangent convention)
+            c_, s_ = math.cos(pose[2]), math.sin(pose[2])
+            Rt = np.array([[c_, s_], [-s_, c_]])
+            local = np.column_stack([(near[:, :2] - pose[:2]) @ Rt.T, dyaw - dyaw.mean()])
+            res.cov = res.cov + local.T @ local / (len(near) - 1)
+        T_best = sols[0][2]
+        self.threshold.update_model_deviation(np.linalg.inv(T0) @ T_best)
         return res
 
     def add(self, src_xy: np.ndarray, pose: np.ndarray) -> None:

@@ -43,7 +43,7 @@ def _inverse(p):
     return between(p, np.zeros(3))
 
 
-AZ = 0.0
+AZ = 0.5  # the oracle's default azimuth noise
 
 
 def _corridor_scans(n_frames=160):

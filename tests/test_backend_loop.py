@@ -1,0 +1,113 @@
+"""Loop closure on a short rectangular hallway loop (oracle scans), and a false closure that must
+not wreck the optimised trajectory."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from radarslam.backend.config import load_config
+from radarslam.backend.keyframes import between
+from radarslam.backend.pipeline import SlamPipeline
+from radarslam.datasets import open_log
+
+SCENARIO = textwrap.dedent(
+    """
+    name: small_loop
+    seed: 3
+    floorplan:
+      walls:
+        - {from: [0, 0], to: [8, 0], material: drywall}
+        - {from: [8, 0], to: [8, 4], material: concrete}
+        - {from: [8, 4], to: [0, 4], material: drywall}
+        - {from: [0, 4], to: [0, 0], material: concrete}
+        - {from: [-3, -3], to: [11, -3], material: concrete}
+        - {from: [11, -3], to: [11, 7], material: concrete}
+        - {from: [11, 7], to: [-3, 7], material: concrete}
+        - {from: [-3, 7], to: [-3, -3], material: concrete}
+    objects:
+      - {kind: pillar, center: [4.0, -2.7], size: [0.4, 0.4], yaw: 0}
+      - {kind: cart, center: [10.3, 2.0], size: [0.9, 0.5], yaw: 90}
+      - {kind: box, center: [3.0, 6.4], size: [0.6, 0.6], yaw: 0}
+      - {kind: chair, center: [-2.4, 3.0], size: [0.5, 0.5], yaw: 15}
+    robot:
+      start: [-1.5, -1.5, 0]
+      radar_mount: [0.15, 0, 0]
+      segments:
+        - {straight: 11.0, speed: 0.5}
+        - {rotate: 90, rate: 30}
+        - {straight: 7.0, speed: 0.5}
+        - {rotate: 90, rate: 30}
+        - {straight: 11.0, speed: 0.5}
+        - {rotate: 90, rate: 30}
+        - {straight: 7.0, speed: 0.5}
+        - {rotate: 90, rate: 30}
+    odometry_noise: {scale_error: 0.02, yaw_rate_bias: 0.1, speed_sigma: 0.01, yaw_rate_sigma: 0.5}
+    wheel_odometry: true
+    radar: {}
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def loop_run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("loop") / "small_loop.yaml"
+    path.write_text(SCENARIO)
+    cfg = load_config(overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False, "loop_closure": {"min_time_gap_s": 30.0}})
+    log = open_log(path, with_cubes=False)
+    return SlamPipeline(cfg).run(log, progress=False)
+
+
+def _ate(result, name):
+    from radarslam.eval.trajectory import associate, ate, to_evo
+
+    ref, est = associate(to_evo(result.ground_truth), to_evo(getattr(result, name)))
+    return ate(ref, est)["rmse"]
+
+
+def _start_end(traj):
+    return between(traj.xyyaw[0], traj.xyyaw[-1])
+
+
+def test_loop_is_closed_and_drift_removed(loop_run):
+    r = loop_run
+    assert r.error is None
+    assert r.counts["loop_closures"] >= 1
+    assert r.graph_info.get("loops_kept", 0) >= 1
+    # every accepted closure is a true revisit: close to the ground-truth relative pose
+    gt = r.ground_truth
+    T = [gt.xyyaw[np.argmin(np.abs(gt.t - kf.t))] for kf in r.keyframes]
+    for lc in r.loops:
+        d = between(between(T[lc.i], T[lc.j]), lc.delta)
+        assert abs(d[2]) < np.radians(3.0)
+    # the start/end error of SLAM is a fraction of the EKF's
+    gt_se = _start_end(gt)
+    e_slam = np.hypot(*(_start_end(r.slam)[:2] - gt_se[:2]))
+    e_ekf = np.hypot(*(_start_end(r.ekf)[:2] - gt_se[:2]))
+    assert e_slam < 0.5 * e_ekf
+    assert _ate(r, "slam") < _ate(r, "odometry") / 3
+
+
+def test_false_closure_barely_moves_the_trajectory(loop_run):
+    r = loop_run
+    g = r.graph
+    base = r.keyframe_poses.copy()
+    K = len(base)
+    i, j = 2, K // 2  # opposite sides of the loop, metres apart
+    assert np.hypot(*(base[i, :2] - base[j, :2])) > 4.0
+    # a confident, wrong closure: "j is exactly where i is"
+    assert g.add_between("loop", i, j, np.zeros(3), np.diag([0.02**2, 0.02**2, np.radians(0.5) ** 2]), robust=True)
+    g.update()
+    poses, info = g.optimize_batch()
+    moved = np.hypot(*(poses[:, :2] - base[:, :2]).T)
+    assert info["loops_rejected"] >= 1
+    assert moved.max() < 0.10, moved.max()
+    # the same closure taken at face value (plain Gaussian LM) drags the map by metres: the
+    # test above is not vacuous
+    from radarslam.backend.graph import X, optimize_lm, xyyaw
+
+    res = optimize_lm(g.plain, g.estimate())
+    naive = np.array([xyyaw(res.values.atPose2(X(k))) for k in range(K)])
+    assert np.hypot(*(naive[:, :2] - base[:, :2]).T).max() > 1.0
