@@ -215,33 +215,47 @@ class Cfar:
         return noise, alpha[None, :] * noise
 
     # ---- detection -------------------------------------------------------------------------
-    def detect(self, power: np.ndarray, range_lo: int, range_hi: int) -> Detections:
+    def detect(self, power: np.ndarray, range_lo: int, range_hi: int, max_doppler_bin: int | None = None) -> Detections:
         """Threshold crossings that are 3x3 local maxima (Doppler wraps) and not window sidelobes
-        of a stronger peak, restricted to range bins [range_lo, range_hi)."""
-        noise, thr = self.noise_and_threshold(power)
+        of a stronger peak, restricted to range bins [range_lo, range_hi) and, when given, to
+        signed Doppler bins |k| <= max_doppler_bin.
+
+        The band is cut from the map cyclically with the Doppler window's span on either side,
+        so its thresholds equal those of the whole cyclic map."""
         n_d, n_r = power.shape
-        d, r = np.nonzero(power[:, range_lo:range_hi] > thr[:, range_lo:range_hi])
-        if d.size == 0:
+        span = self.config.guard_doppler + self.config.train_doppler
+        if max_doppler_bin is None or 2 * (max_doppler_bin + span) + 1 >= n_d:
+            rows = np.arange(n_d)
+            band, inner = power, slice(0, n_d)
+        else:
+            rows = np.arange(-max_doppler_bin - span, max_doppler_bin + span + 1) % n_d
+            band, inner = power[rows], slice(span, 2 * max_doppler_bin + span + 1)
+        noise, thr = self.noise_and_threshold(band)
+        ds, r = np.nonzero(band[inner, range_lo:range_hi] > thr[inner, range_lo:range_hi])
+        if ds.size == 0:
             return _empty()
+        ds = ds + inner.start  # row in the band
         r = r + range_lo
+        d = rows[ds]  # FFT-order Doppler bin
+        noise_vals = noise[ds, r]
         pk = power[d, r]
         # 3x3 local maximum, Doppler cyclic, range clipped (the few candidates only)
         is_max = np.ones(d.size, dtype=bool)
         for dd in (-1, 0, 1):
-            rows = (d + dd) % n_d
+            d_nb = (d + dd) % n_d
             for dr in (-1, 0, 1):
                 if dd == 0 and dr == 0:
                     continue
-                is_max &= pk >= power[rows, np.clip(r + dr, 0, n_r - 1)]
-        d, r, pk = d[is_max], r[is_max], pk[is_max]
+                is_max &= pk >= power[d_nb, np.clip(r + dr, 0, n_r - 1)]
+        d, r, pk, noise_vals = d[is_max], r[is_max], pk[is_max], noise_vals[is_max]
         span = self.config.sidelobe_span
         if self.config.sidelobe_rejection_db > 0 and span > 0 and d.size > 1:
             off = np.arange(-span, span + 1)
             row = power[d[:, None], np.clip(r[:, None] + off[None, :], 0, n_r - 1)].max(axis=1)
             col = power[(d[:, None] + off[None, :]) % n_d, r[:, None]].max(axis=1)
             keep = pk >= np.maximum(row, col) * 10.0 ** (-self.config.sidelobe_rejection_db / 10.0)
-            d, r, pk = d[keep], r[keep], pk[keep]
-        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise[d, r].astype(np.float64))
+            d, r, pk, noise_vals = d[keep], r[keep], pk[keep], noise_vals[keep]
+        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise_vals.astype(np.float64))
 
     def false_alarm_mask(self, power: np.ndarray) -> np.ndarray:
         """Raw threshold crossings (before peak grouping), for false-alarm measurements."""

@@ -48,6 +48,9 @@ class CfarConfig(_Section):
     #: or same range column) by more than this are window sidelobes (Hann: -31.5 dB)
     sidelobe_rejection_db: float = Field(27.0, ge=0.0)
     sidelobe_span: int = Field(6, ge=0)
+    #: Doppler bins beyond this radial velocity are not searched (the robot drives <= 8 m/s and
+    #: people walk <= 3 m/s; the short mode spans +-40 m/s). None searches every bin.
+    max_radial_velocity_mps: float | None = Field(12.0, gt=0.0)
 
 
 class InterpolationConfig(_Section):

@@ -72,6 +72,8 @@ class ModeProcessor:
         # frequency carries 2 v / lambda: both are removed to give the range at the burst start
         self._t_mid_s = float(mode.chirp_start_times_s().mean())
         self._work: np.ndarray | None = None  # 2D-FFT buffer reused frame after frame
+        vmax = config.cfar.max_radial_velocity_mps
+        self._max_doppler_bin = None if vmax is None else int(np.ceil(vmax / self.rd.velocity_resolution_mps))
         self._doppler_range_m_per_mps = SPEED_OF_LIGHT_MPS / (mode.wavelength_m * mode.slope_hz_per_s)
 
     def validate(self, cube: np.ndarray) -> np.ndarray:
@@ -103,7 +105,7 @@ class ModeProcessor:
                 raise ValueError(f"{mode.name} cube: contains Inf samples")
             raise ValueError(f"{mode.name} cube: sample magnitudes too large (the power map overflows float32)")
         t1 = time.perf_counter()
-        det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect)
+        det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect, self._max_doppler_bin)
         t2 = time.perf_counter()
         # a neighbouring peak in range is another target: no sub-bin shift towards it
         key = det.doppler_bin * (power.shape[1] + 2) + det.range_bin
