@@ -172,3 +172,27 @@ def test_end_to_end_on_cubes_with_the_dsp_frontend(tmp_path):
     assert result.ekf_stats["radar_accepted"] > 40  # the front-end's ego-velocity reached the EKF
     assert _ate(result) < 0.05
     assert (tmp_path / "map.ply").is_file()
+
+
+def test_non_converging_registration_is_rejected_and_counted(monkeypatch):
+    """kiss-icp returning a non-finite pose (fault injected) is counted; the run goes on."""
+    from radarslam.backend import registration as reg_mod
+
+    real = reg_mod.ScanToMapRegistration.__init__
+
+    def init(self, config):
+        real(self, config)
+
+        class Diverging:
+            def align_points_to_map(self, **kwargs):
+                return np.full((4, 4), np.nan)
+
+        self.registration = Diverging()
+
+    monkeypatch.setattr(reg_mod.ScanToMapRegistration, "__init__", init)
+    cfg = load_config(overrides={**ORACLE, "keyframes": {"distance_m": 0.3}})
+    res = SlamPipeline(cfg).run(open_log(SMOKE, with_cubes=False), progress=False)
+    assert res.error is None
+    n = res.counts["registrations"]
+    assert n >= 1 and res.counts["registrations_rejected_not_converged"] == n
+    np.testing.assert_allclose(res.slam.xyyaw[:, :2], res.ekf.xyyaw[:, :2], atol=1e-6)
