@@ -121,7 +121,6 @@ class GraphConfig(_Section):
     #: final batch: "gnc" (graduated non-convexity, TLS; when the graph has loop closures) or
     #: "lm" (Levenberg-Marquardt with the robust kernel on loop closures)
     final_optimizer: Literal["gnc", "lm"] = "gnc"
-    gnc_max_iterations: int = 100
     gnc_inlier_probability: float = 0.99
     #: final check of each loop closure against the loop-free graph (chi2(3) 99.9 %)
     loop_gate_chi2: float = 16.27

@@ -237,7 +237,6 @@ class KeyframeGraph:
                                 "loops_kept": 0, "loops_rejected": n_inconsistent}
         params = gtsam.GncLMParams()
         params.setKnownInliers(inliers)
-        params.setMaxIterations(self.config.gnc_max_iterations)
         opt = gtsam.GncLMOptimizer(graph, start, params)
         # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
         # the chi-square quantile of the factor's dimension instead

@@ -92,7 +92,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
     def attempt(name: str, fn) -> None:
         try:
             fn()
-        except (OSError, ValueError, RuntimeError, ImportError) as exc:
+        except (OSError, ValueError, RuntimeError, ImportError, MemoryError) as exc:
             errors.append(f"{name}: {type(exc).__name__}: {exc}")
             log.error("could not write %s: %s", name, exc)
 
