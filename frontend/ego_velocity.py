@@ -115,6 +115,7 @@ def estimate_ego_velocity(
     nan_c = np.full((p, p), np.nan)
 
     def reject(reason: str, v=nan_v, cov=nan_c, inl=inl_all, share=0.0, rms=float("nan"), cond=float("nan"), thr=None):
+        log.debug("ego-velocity fit rejected: %s", reason)
         return EgoVelocityResult(v, cov, inl, share, rms, False, cond, n_all, reason,
                                  np.zeros(n_all) if thr is None else thr)
 

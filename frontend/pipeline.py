@@ -239,6 +239,8 @@ class DualModeFrontend:
         for m, g in self._noise_gain.items():
             stats[f"interpolation_noise_gain_{m}"] = g
         accepted = ego is not None and ego.accepted
+        if not accepted:
+            log.debug("ego-velocity rejected: %s (%d points)", stats["ego_velocity_reason"], pts.size)
         return Scan(
             points=pts.astype(POINT_DTYPE, copy=False),
             ego_velocity=ego.velocity_mps.copy() if accepted else None,
