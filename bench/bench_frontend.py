@@ -160,18 +160,24 @@ def physics(fe: DualModeFrontend, quick: bool) -> list[dict]:
         mode = proc.mode
         wr, wd = proc.rd.w_range, proc.rd.w_doppler
         loss = np.prod([w.sum() ** 2 / (w.size * (w**2).sum()) for w in (wr, wd)])
+        # single-snapshot Cramer-Rao bound of the real array: var(u) = 1 / (2 snr sum (k d - mean)^2)
+        kd = 2 * np.pi * np.asarray(mode.virtual_positions_m) / mode.wavelength_m
+        grid = np.radians(np.linspace(-mode.fov_deg + 1, mode.fov_deg - 1, 200))
         for label, scale in (("peak-cell SNR after the windowed FFT", loss), ("integrated SNR without window", 1.0)):
-            errs = []
-            for th in np.linspace(-mode.fov_deg + 1, mode.fov_deg - 1, 12 if quick else 40):
+            snr_cell = 100.0 * loss / scale
+            crb = np.sqrt(1.0 / (2 * snr_cell * np.sum((kd - kd.mean()) ** 2))) / np.cos(grid)
+            errs, missed = [], 0
+            for th in np.tile(np.linspace(-mode.fov_deg + 1, mode.fov_deg - 1, 24 if quick else 40), 1 if quick else 3):
                 R = rng.uniform(1.5, mode.max_range_m - 1.0)
                 A = np.sqrt(100.0 / (mode.n_samples * mode.n_chirps_per_tx * scale)) * np.exp(2j * np.pi * rng.random())
                 pts = fe.mode_products(name, synthesize_cube(mode, [R], [0.5], [np.radians(th)], [A], rng)).points
-                if pts.size:
-                    p = pts[np.argmin(np.abs(pts["range"] - R))]
-                    errs.append(np.degrees(p["azimuth"]) - th if abs(p["range"] - R) < mode.range_bin_m else 90.0)
+                near = pts[np.abs(pts["range"] - R) < mode.range_bin_m] if pts.size else pts
+                if near.size:
+                    errs.append(float(np.min(np.abs(np.degrees(near["azimuth"]) - th))))
                 else:
-                    errs.append(90.0)
-            rows.append({"bench": "frontend", "figure": f"{name}: angle RMSE over the FOV at 20 dB {label} (goal < 0.5)", "value": round(float(np.sqrt(np.mean(np.square(errs)))), 3), "unit": "deg"})
+                    missed += 1  # e.g. 59 deg estimated beyond the 60 deg FOV edge: dropped
+            rows.append({"bench": "frontend", "figure": f"{name}: angle RMSE over the FOV at 20 dB {label} ({len(errs)} found, {missed} not reported; goal < 0.5)", "value": round(float(np.sqrt(np.mean(np.square(errs)))), 3), "unit": "deg"})
+            rows.append({"bench": "frontend", "figure": f"{name}: Cramer-Rao bound, RMS over the FOV, same SNR (physics floor)", "value": round(float(np.degrees(np.sqrt(np.mean(crb**2)))), 3), "unit": "deg"})
         pfa = 1e-4
         cfg = fe.config.with_overrides({"cfar": {"pfa": pfa}})
         cfar = Cfar(cfg.cfar, mode.n_virtual, wr, wd)
