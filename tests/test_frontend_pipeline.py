@@ -155,3 +155,17 @@ def test_corridor_stretch_against_ground_truth():
     assert sc["ego_rms_mps"] < 0.05
     assert sc["static_kept"] >= 0.95
     assert sc["mover_points"] >= 15 and sc["mover_removed"] >= 0.8
+
+
+def test_one_mode_alone_and_random_scenes_never_raise():
+    rng = np.random.default_rng(7)
+    only_long = FE.process({"long": _cubes(rng, [(6.0, 0.3, 5.0)])["long"]})
+    assert only_long.points.size >= 1 and set(only_long.points["mode"]) == {"long"}
+    for _ in range(4):  # random clutter: any scan (possibly empty, possibly rejected) is valid
+        n = int(rng.integers(0, 40))
+        t = np.column_stack([rng.uniform(0.1, 25, n), rng.uniform(-15, 15, n), rng.uniform(-90, 90, n)])
+        scan = FE.process(_cubes(rng, t, t, snr_db=float(rng.uniform(0, 50))))
+        assert scan.points.dtype == POINT_DTYPE
+        assert np.all(np.abs(np.degrees(scan.points["azimuth"][scan.points["mode"] == "long"])) <= RC.long.fov_deg)
+        assert np.all(scan.points["range"] <= RC.long.max_range_m)
+        assert (scan.ego_velocity is None) == (scan.ego_velocity_cov is None)
