@@ -129,7 +129,7 @@ class GraphConfig(_Section):
     #: the EKF increment covariance is multiplied by this: its wheel yaw-rate bias estimate
     #: leaves a heading error per keyframe of the order of its own sigma (measured on the loop
     #: scenario against ground truth), which a graph must not take as exact
-    odometry_cov_scale: float = 4.0
+    odometry_cov_scale: float = 8.0
     #: same for registration factors (accumulated points are not independent; mean chi2 of
     #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
     registration_cov_scale: float = 1.5
