@@ -245,11 +245,26 @@ class AngleEstimator:
         th1, th2 = self.joint_refine(xc, th1, th2, search=True, iterations=0)
         accept, rel = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
         cand, xc, th1, th2, rel = cand[accept], xc[accept], th1[accept], th2[accept], rel[accept]
-        if cand.size:
-            th1, th2 = self.joint_refine(xc, th1, th2, search=False, rounds=0)
-            accept, rel = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
-            cand, th1, th2, rel = cand[accept], th1[accept], th2[accept], rel[accept]
+        # Newton polish where the two steering vectors are correlated enough to bias each other
+        # (|a1^H a2| / M > 0.2; the short mode's sparse array stays correlated far apart)
+        coupled = self._coupling(th1, th2) > 0.2
+        if coupled.any():
+            c = np.nonzero(coupled)[0]
+            t1, t2 = self.joint_refine(xc[c], th1[c], th2[c], search=False, rounds=0)
+            th1[c], th2[c] = t1, t2
+            accept, rel_c = self._two_source_test(xc[c], t1, t2, noise_power[cand[c]], e_r[cand[c]], sep)
+            rel[c] = rel_c
+            keep = np.ones(cand.size, dtype=bool)
+            keep[c[~accept]] = False
+            cand, th1, th2, rel = cand[keep], th1[keep], th2[keep], rel[keep]
         return cand, th1, th2, np.minimum(rel, 0.0)  # rel: to the cell's strongest peak
+
+    def _coupling(self, th1: np.ndarray, th2: np.ndarray) -> np.ndarray:
+        """(K,) |a(theta_1)^H a(theta_2)| / M of the real array."""
+        lam = self.mode.wavelength_m
+        a1 = _steer_rows(self.positions, th1, lam)
+        a2 = _steer_rows(self.positions, th2, lam)
+        return np.abs(np.einsum("km,km->k", a1.conj(), a2)) / self.positions.size
 
     def _two_source_test(self, xc, th1, th2, noise_power, e_r, sep):
         """(accept, rel_db): the second source is not much weaker, clearly above noise, explains
