@@ -117,6 +117,8 @@ class GraphConfig(_Section):
     isam2_relinearize_threshold: float = 0.01
     isam2_relinearize_skip: int = 1
     isam2_extra_updates: int = 0
+    #: loop closures in iSAM2 with the robust kernel (True) or as Gaussians (False, default)
+    isam2_robust_loops: bool = False
     lm_max_iterations: int = 100
     #: final batch: "gnc" (graduated non-convexity, TLS; when the graph has loop closures) or
     #: "lm" (Levenberg-Marquardt with the robust kernel on loop closures)
@@ -124,6 +126,10 @@ class GraphConfig(_Section):
     gnc_inlier_probability: float = 0.99
     #: final check of each loop closure against the loop-free graph (chi2(3) 99.9 %)
     loop_gate_chi2: float = 16.27
+    #: the chain's marginals are scaled by this in the loop gates: odometry and registration
+    #: biases make the graph's drift larger than its covariance says (on the loop scenario the
+    #: true end-of-loop correction sat at d2 ~ 20-40 with the raw marginals)
+    loop_chain_cov_scale: float = 4.0
     #: floor added to the EKF increment covariance (m^2, m^2, rad^2) so it is never singular
     odometry_cov_floor: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
     #: the EKF increment covariance is multiplied by this: its wheel yaw-rate bias estimate
@@ -173,7 +179,7 @@ class LoopClosureConfig(_Section):
     #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
     min_keyframe_gap: int = 10
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)
-    cooldown_keyframes: int = 3
+    cooldown_keyframes: int = 1
     #: refresh the full estimate used for candidate gating every N keyframes
     refresh_keyframes: int = 10
 

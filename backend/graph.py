@@ -115,7 +115,14 @@ class KeyframeGraph:
             noise = gtsam.noiseModel.Robust.Create(robust_kernel(self.config.robust_kernel, self.config.robust_param), noise)
         f = gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), noise)
         self.graph.add(f)
-        self._new_factors.add(f)
+        if robust and not self.config.isam2_robust_loops:
+            # closures reach this point verified against the graph's marginals: iSAM2 takes
+            # them as Gaussians so the streaming estimate closes the loop (a fixed robust
+            # kernel would all but ignore a true closure after drift); the final batch checks
+            # every closure again against the loop-free graph
+            self._new_factors.add(gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), gtsam.noiseModel.Gaussian.Covariance(cov)))
+        else:
+            self._new_factors.add(f)
         # the same factor without the robust kernel, for the final GNC (which robustifies itself)
         if robust:
             self._loop_slots.append(self.plain.size())
@@ -156,9 +163,11 @@ class KeyframeGraph:
 
     def relative_cov_bound(self, i: int, k: int) -> np.ndarray | None:
         """A conservative (3, 3) covariance of the pose of k relative to i: the sum of the two
-        iSAM2 marginals (their correlation, which would shrink it, is ignored)."""
+        iSAM2 marginals (their correlation, which would shrink it, is ignored), times
+        ``loop_chain_cov_scale``."""
         try:
-            return np.asarray(self.isam.marginalCovariance(X(k))) + np.asarray(self.isam.marginalCovariance(X(i)))
+            cov = np.asarray(self.isam.marginalCovariance(X(k))) + np.asarray(self.isam.marginalCovariance(X(i)))
+            return self.config.loop_chain_cov_scale * cov
         except RuntimeError:
             return None
 
@@ -196,6 +205,7 @@ class KeyframeGraph:
             if i not in loops:
                 odo.add(self.plain.at(i))
         est = optimize_lm(odo, start).values
+        self._loop_free = est
         marg = gtsam.Marginals(odo, est)
         keep = []
         for slot in self._loop_slots:
@@ -203,7 +213,7 @@ class KeyframeGraph:
             ki, kj = f.keys()
             pred = est.atPose2(ki).between(est.atPose2(kj))
             r = gtsam.Pose2.Logmap(pred.between(f.measured()))
-            S = marg.marginalCovariance(ki) + marg.marginalCovariance(kj) + np.linalg.inv(f.noiseModel().information())
+            S = self.config.loop_chain_cov_scale * (marg.marginalCovariance(ki) + marg.marginalCovariance(kj)) + np.linalg.inv(f.noiseModel().information())
             d2 = float(r @ np.linalg.solve(S, r))
             if d2 <= self.config.loop_gate_chi2:
                 keep.append(slot)
@@ -218,6 +228,7 @@ class KeyframeGraph:
         true closure whose residual is large only because of the drift it corrects; GNC alone
         can, with one confident false closure in the graph, reject the true ones with it."""
         kept = self._consistent_loops(start)
+        start = self._loop_free  # GNC starts from the loop-free optimum, not a closed-loop guess
         loops = set(self._loop_slots)
         graph = gtsam.NonlinearFactorGraph()
         inliers, new_loop_slots = [], []
