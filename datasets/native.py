@@ -874,15 +874,18 @@ class NativeLog:
                 raise LogFormatError(fpath, "missing (the manifest lists it)") from None
             except json.JSONDecodeError as exc:
                 raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+            except (OSError, UnicodeDecodeError) as exc:
+                raise LogFormatError(fpath, f"cannot read: {exc}") from None
             self.floorplan = _floorplan_from_json(fpath, fdata)
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
-        path = self.root / entry.get("exact", GT_CSV_NAME)
-        if not path.is_file():
+        exact = entry.get("exact")
+        if exact is None or not (self.root / exact).is_file():
             # the exact copy is optional: fall back to the TUM file (yaw within a few ulp)
             from radarslam.datasets.tum import read_tum
 
             return read_tum(self.root / entry["tum"])
+        path = self.root / exact
         rows = [v for _, v in _iter_csv(path, GT_HEADER)]
         a = np.array(rows, dtype=float).reshape(-1, 4)
         return Trajectory2D(t=a[:, 0].copy(), x=a[:, 1].copy(), y=a[:, 2].copy(), yaw=a[:, 3].copy())

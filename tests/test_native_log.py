@@ -536,14 +536,16 @@ def manifest_log(tmp_path_factory):
     return out, m, sorted(_json_paths(m), key=str)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(data=st.data())
 def test_any_wrong_manifest_value_gives_a_log_format_error(manifest_log, data):
     """A manifest field of the wrong type, deleted, or pointing outside the folder: reading
     either works or raises LogFormatError naming manifest.json and the key; nothing else."""
     out, m0, paths = manifest_log
     path = data.draw(st.sampled_from(paths), label="key")
-    value = data.draw(st.sampled_from([None, "x", -1, 0, 2.5, [], {}, [1, 2], True, "../outside.npz", "/etc/passwd"]))
+    value = data.draw(
+        st.sampled_from([None, "x", -1, 0, 2.5, 1e308, "", [], {}, [1, 2], True, "../outside.npz", "/etc/passwd", "frames"])
+    )
     m = json.loads(json.dumps(m0))
     parent = m
     for k in path[:-1]:
