@@ -120,9 +120,10 @@ class GraphConfig(_Section):
     #: loop closures in iSAM2 with the robust kernel (True) or as Gaussians (False, default)
     isam2_robust_loops: bool = False
     lm_max_iterations: int = 100
-    #: final batch: "gnc" (graduated non-convexity, TLS; when the graph has loop closures) or
-    #: "lm" (Levenberg-Marquardt with the robust kernel on loop closures)
-    final_optimizer: Literal["gnc", "lm"] = "gnc"
+    #: final batch with loop closures: "gnc" (each closure checked against the loop-free
+    #: graph's marginals, then graduated non-convexity, TLS, over the kept ones), "gated" (the
+    #: gate, then LM with the kept ones as Gaussians) or "lm" (LM, robust kernel on closures)
+    final_optimizer: Literal["gated", "gnc", "lm"] = "gnc"
     gnc_inlier_probability: float = 0.99
     #: final check of each loop closure against the loop-free graph (chi2(3) 99.9 %)
     loop_gate_chi2: float = 16.27

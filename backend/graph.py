@@ -186,8 +186,8 @@ class KeyframeGraph:
             if not start.exists(X(k)):
                 start.insert(X(k), self.initial.atPose2(X(k)))
         info: dict = {}
-        if self._loop_slots and self.config.final_optimizer == "gnc":
-            values, info = self._gnc(start)
+        if self._loop_slots and self.config.final_optimizer in ("gnc", "gated"):
+            values, info = self._gnc(start, use_gnc=self.config.final_optimizer == "gnc")
         else:
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
             values = res.values
@@ -221,12 +221,14 @@ class KeyframeGraph:
                 log.info("loop closure %s rejected: inconsistent with the odometry chain (d2 %.1f)", tuple(int(gtsam.Symbol(k).index()) for k in (ki, kj)), d2)
         return keep
 
-    def _gnc(self, start: gtsam.Values) -> tuple[gtsam.Values, dict]:
+    def _gnc(self, start: gtsam.Values, use_gnc: bool = True) -> tuple[gtsam.Values, dict]:
         """Loop closures first checked one by one against the loop-free graph's marginals, then
-        graduated non-convexity (truncated least squares) over the plain graph with odometry,
+        (``use_gnc``) graduated non-convexity (truncated least squares) over the plain graph with odometry,
         registration and prior factors known inliers. A fixed robust kernel would discard a
         true closure whose residual is large only because of the drift it corrects; GNC alone
-        can, with one confident false closure in the graph, reject the true ones with it."""
+        can, with one confident false closure in the graph, reject the true ones with it. (On the
+        loop scenario the gate alone let a wrong closure through that GNC then rejected: the
+        default is the gate followed by GNC; ``gated`` skips GNC.)"""
         kept = self._consistent_loops(start)
         start = self._loop_free  # GNC starts from the loop-free optimum, not a closed-loop guess
         loops = set(self._loop_slots)
@@ -241,11 +243,12 @@ class KeyframeGraph:
                 inliers.append(graph.size())
             graph.add(self.plain.at(i))
         n_inconsistent = len(self._loop_slots) - len(kept)
-        if not kept:
+        if not kept or not use_gnc:
             res = optimize_lm(graph, start, max_iterations=self.config.lm_max_iterations)
-            self.loop_weights = np.zeros(len(self._loop_slots))
-            return res.values, {"optimizer": "gnc", "initial_error": res.initial_error, "final_error": res.final_error,
-                                "loops_kept": 0, "loops_rejected": n_inconsistent}
+            self.loop_weights = np.array([1.0 if sl in kept else 0.0 for sl in self._loop_slots])
+            return res.values, {"optimizer": "gnc" if use_gnc else "gated", "initial_error": res.initial_error,
+                                "final_error": res.final_error, "iterations": res.iterations,
+                                "loops_kept": len(kept), "loops_rejected": n_inconsistent, "loops_inconsistent": n_inconsistent}
         params = gtsam.GncLMParams()
         params.setKnownInliers(inliers)
         opt = gtsam.GncLMOptimizer(graph, start, params)

@@ -71,8 +71,8 @@ def accuracy_rows(name: str, scans: str, max_frames: int | None) -> list[dict]:
     if "slam" in err and "odometry" in err:
         rows.append(_row(f"{name} ({scans}): wheel odometry ATE / SLAM ATE", err["odometry"]["ate_m"] / err["slam"]["ate_m"], "x (goal >= 5)"))
     rows.append(_row(f"{name} ({scans}): loop closures", res.counts.get("loop_closures", 0)))
-    if res.graph_info.get("optimizer") == "gnc":
-        rows.append(_row(f"{name} ({scans}): loop closures kept by GNC", res.graph_info.get("loops_kept", 0)))
+    if "loops_kept" in res.graph_info:
+        rows.append(_row(f"{name} ({scans}): loop closures kept by the final batch ({res.graph_info['optimizer']})", res.graph_info["loops_kept"]))
     if name == "loop" and max_frames is None:
         rows.append(_row(f"{name} ({scans}): SLAM start/end error", start_end_error(res), "m (goal < 0.10)"))
     rows.append(_row(f"{name} ({scans}): frames", res.counts.get("frames", 0)))
