@@ -518,6 +518,34 @@ def test_any_damage_to_a_chunk_is_caught_or_harmless(small_log_bytes, data):
         (out / "manifest.json").write_text(json.dumps(m))
 
 
+def test_damage_sweep_over_a_whole_chunk(small_log_bytes):
+    """Deterministic: a flipped byte at 400 offsets spread over the chunk, and 100 truncations."""
+    out, blob, want = small_log_bytes
+    chunk = out / "frames" / "chunk_000000.npz"
+    m0 = json.loads((out / "manifest.json").read_text())
+    caught = 0
+    try:
+        cases = [bytes(blob[:i]) + bytes([blob[i] ^ 0xA5]) + bytes(blob[i + 1:]) for i in np.linspace(0, len(blob) - 1, 400).astype(int)]
+        cases += [bytes(blob[:i]) for i in np.linspace(0, len(blob) - 1, 100).astype(int)]
+        for damaged in cases:
+            chunk.write_bytes(damaged)
+            m = json.loads(json.dumps(m0))
+            m["chunks"][0]["bytes"] = len(damaged)
+            (out / "manifest.json").write_text(json.dumps(m))
+            try:
+                got = list(NativeLog(out))
+            except LogFormatError as exc:
+                assert "chunk_000000.npz, frame " in str(exc)
+                caught += 1
+            else:
+                for a, b in zip(want, got, strict=True):
+                    assert_frames_equal(a, b)
+    finally:
+        chunk.write_bytes(blob)
+        (out / "manifest.json").write_text(json.dumps(m0))
+    assert caught > 450  # only flips in bytes the reader never uses (local zip headers) pass
+
+
 def _json_paths(o, pre=()):
     if isinstance(o, dict):
         for k, v in o.items():
@@ -562,6 +590,36 @@ def test_any_wrong_manifest_value_gives_a_log_format_error(manifest_log, data):
         assert str(out) in str(exc)
     finally:
         (out / "manifest.json").write_text(json.dumps(m0))
+
+
+BAD_VALUES = [None, "x", -1, 0, 2.5, 1e308, "", [], {}, [1, 2], True, "../outside.npz", "/etc/passwd", "frames", "<delete>"]
+
+
+def test_every_manifest_key_with_every_wrong_value(manifest_log):
+    """Exhaustive: each key of the manifest, deleted or set to each wrong value in turn."""
+    out, m0, paths = manifest_log
+    errors = 0
+    try:
+        for path in paths:
+            for value in BAD_VALUES:
+                m = json.loads(json.dumps(m0))
+                parent = m
+                for k in path[:-1]:
+                    parent = parent[k]
+                if value == "<delete>":
+                    del parent[path[-1]]
+                else:
+                    parent[path[-1]] = value
+                (out / "manifest.json").write_text(json.dumps(m))
+                try:
+                    for _ in NativeLog(out):
+                        pass
+                except LogFormatError as exc:
+                    assert str(out) in str(exc)
+                    errors += 1
+    finally:
+        (out / "manifest.json").write_text(json.dumps(m0))
+    assert errors > len(paths)  # most changes are caught (units, comments and the like are not read)
 
 
 def test_manifest_error_names_the_key(good_log):
