@@ -333,7 +333,7 @@ class SlamPipeline:
         counts["invalid_factors"] = graph.n_invalid
         return SlamResult(
             source=str(getattr(log_obj, "path", "")),
-            frontend_source=source_name,
+            frontend_source=getattr(scan_source, "chosen", None) or source_name,
             frame_t=ft,
             ekf=ekf_traj,
             slam=slam_traj,

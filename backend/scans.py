@@ -27,15 +27,6 @@ class FrameScan:
     ego_velocity_cov: np.ndarray | None = None  # (2, 2)
 
 
-def resolve_source(source: str, log_obj) -> str:
-    """``auto`` -> ``cubes`` when the log holds cubes (has a radar config and was opened with
-    them), else ``points``."""
-    if source != "auto":
-        return source
-    has_cubes = bool(getattr(log_obj, "with_cubes", getattr(log_obj, "has_cubes", False)))
-    return "cubes" if has_cubes else "points"
-
-
 class OracleScans:
     """Scans from the simulator's scatterers: one detection per resolution cell (the strongest),
     range and azimuth noise of the radar's resolution, movers marked non-stationary,
@@ -173,8 +164,35 @@ class PointScans:
         return FrameScan(pts[band], v, cov)
 
 
+class AutoScans:
+    """``auto``: the DSP front-end when a frame holds cubes, the log's points otherwise,
+    decided at the first frame (a native log written with --no-cubes or --points has none)."""
+
+    def __init__(self, config: FrontendSection, log_obj):
+        self.config, self.log_obj = config, log_obj
+        self.chosen: str | None = None
+        self._impl = None
+        self._hint = None
+
+    def set_hint(self, v_radar: np.ndarray | None) -> None:
+        self._hint = v_radar
+        if self._impl is not None:
+            self._impl.set_hint(v_radar)
+
+    def __call__(self, frame: Frame) -> FrameScan:
+        if self._impl is None:
+            if frame.cubes is not None:
+                self.chosen, self._impl = "cubes", FrontendScans(self.config, self.log_obj.radar_config)
+            else:
+                self.chosen, self._impl = "points", PointScans(self.config, getattr(self.log_obj, "radar_config", None))
+            self._impl.set_hint(self._hint)
+        return self._impl(frame)
+
+
 def make_scan_source(config: FrontendSection, log_obj):
-    source = resolve_source(config.source, log_obj)
+    if config.source == "auto":
+        return "auto", AutoScans(config, log_obj)
+    source = config.source
     if source == "oracle":
         return source, OracleScans(config, log_obj.radar_config, log_obj.radar_mount)
     if source == "cubes":
