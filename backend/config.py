@@ -114,8 +114,8 @@ class GraphConfig(_Section):
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
     robust_kernel: str = "cauchy"
     robust_param: float = 1.0
-    isam2_relinearize_threshold: float = 0.01
-    isam2_relinearize_skip: int = 1
+    isam2_relinearize_threshold: float = 0.1
+    isam2_relinearize_skip: int = 10
     isam2_extra_updates: int = 0
     #: loop closures in iSAM2 with the robust kernel (True) or as Gaussians (False, default)
     isam2_robust_loops: bool = False
