@@ -24,6 +24,11 @@ class RangeDopplerConfig(_Section):
     min_range_m: float = Field(0.25, ge=0.0)
     #: sub-bin refinement of range and Doppler (Gaussian fit on the log power of 3 bins)
     refine: bool = True
+    #: Doppler refined per target on its own beam (not on the channel-summed power, which mixes
+    #: the reflectors of other azimuths in the same range bin into the profile)
+    doppler_per_target: bool = True
+    #: remove the expected noise power from the per-target Doppler profile before interpolating
+    doppler_noise_subtraction: bool = True
 
 
 class CfarConfig(_Section):

@@ -21,8 +21,8 @@ from .config import FrontendConfig
 from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_velocity, grow_movers
 from .fusion import compensate_offset, fuse
 from .interpolation import ArrayInterpolator
-from .mimo import virtual_snapshots
-from .range_doppler import RangeDoppler, signed_doppler_index
+from .mimo import tdm_phase_compensation, virtual_snapshots
+from .range_doppler import RangeDoppler, _interp, signed_doppler_index
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +74,8 @@ class ModeProcessor:
         self._work: np.ndarray | None = None  # 2D-FFT buffer reused frame after frame
         vmax = config.cfar.max_radial_velocity_mps
         self._max_doppler_bin = None if vmax is None else int(np.ceil(vmax / self.rd.velocity_resolution_mps))
+        self._max_nulls = 4  # per-target Doppler beam: nulls on at most this many neighbours
+        self._null_ridge = 1e-2  # relative diagonal loading of that beam's normal matrix
         self._doppler_range_m_per_mps = SPEED_OF_LIGHT_MPS / (mode.wavelength_m * mode.slope_hz_per_s)
 
     def validate(self, cube: np.ndarray) -> np.ndarray:
@@ -119,12 +121,17 @@ class ModeProcessor:
         ang = self.angle.estimate(x, det.snr_db, det.noise / mode.n_virtual)
         t4 = time.perf_counter()
         i = ang.detection
+        vel_t, rng_t = vel[i], rng[i]
+        if self.config.range_doppler.refine and self.config.range_doppler.doppler_per_target and i.size:
+            off_t = self.target_doppler_offsets(spec, det, i, ang.azimuth_rad, vel_t)
+            vel_t = (signed_doppler_index(det.doppler_bin[i], mode.n_chirps_per_tx) + off_t) * self.rd.velocity_resolution_mps
+            rng_t = rng_t - (vel_t - vel[i]) * (self._doppler_range_m_per_mps + self._t_mid_s)
         pts = empty_points(i.size)
-        pts["range"] = rng[i]
+        pts["range"] = rng_t
         pts["azimuth"] = ang.azimuth_rad
-        pts["x"] = rng[i] * np.cos(ang.azimuth_rad)
-        pts["y"] = rng[i] * np.sin(ang.azimuth_rad)
-        pts["radial_velocity"] = vel[i]
+        pts["x"] = rng_t * np.cos(ang.azimuth_rad)
+        pts["y"] = rng_t * np.sin(ang.azimuth_rad)
+        pts["radial_velocity"] = vel_t
         pts["snr_db"] = det.snr_db[i] + ang.relative_db
         pts["mode"] = mode.name
         keep = (pts["range"] <= mode.max_range_m) & (pts["range"] >= self.config.range_doppler.min_range_m)
@@ -135,6 +142,68 @@ class ModeProcessor:
             timings[f"{mode.name}_mimo_ms"] = 1e3 * (t3 - t2)
             timings[f"{mode.name}_angle_ms"] = 1e3 * (t4 - t3)
         return ModeProducts(spec, power, det, rng, vel, pts)
+
+
+    def target_doppler_offsets(self, spec: np.ndarray, det: Detections, i: np.ndarray, azimuth_rad: np.ndarray,
+                               vel_mps: np.ndarray) -> np.ndarray:
+        """(T,) sub-bin Doppler offset of each target, from its own beam.
+
+        The channel-summed power of a cell's Doppler neighbours also holds the other reflectors
+        of nearby ranges at other azimuths; on the static ridge these sit at other Doppler values
+        (v_r = -|v| cos theta), so a power-sum profile pulls each target's Doppler towards its
+        neighbours' and, with the noise floor lifting the weaker bins, towards the integer bin:
+        |v_r| shrinks (the corridor's ego-velocity came out 2 % low). Here each target's Doppler
+        profile (3 Doppler bins, power summed over 3 range bins) is that of a beam steered to
+        its azimuth with nulls on the strongest other detected targets whose main lobes reach
+        the profile (a two-target cell included), minus the expected noise power of that beam.
+
+        Args:
+            spec: (n_virtual, n_doppler, n_range) 2D spectrum; det: the detections.
+            i: (T,) detection of each target; azimuth_rad: (T,); vel_mps: (T,) velocity used for
+                the TDM compensation of the neighbouring cells.
+        """
+        mode = self.mode
+        n_d, n_r = spec.shape[1], spec.shape[2]
+        a = np.exp(1j * (2.0 * np.pi / mode.wavelength_m) * np.sin(azimuth_rad)[:, None]
+                   * np.asarray(mode.virtual_positions_m)[None, :])  # (T, M)
+        T, M = a.shape
+        d, r = det.doppler_bin[i], det.range_bin[i]
+        # neighbours: other targets whose Hann main lobe (+-2 bins) reaches the 3 x 3 profile and
+        # whose direction is resolvable from the target's (coupling |a_t^H a_k| / M < 0.8)
+        dd_ = np.abs(d[:, None] - d[None, :])
+        near = (np.minimum(dd_, n_d - dd_) <= 2) & (np.abs(r[:, None] - r[None, :]) <= 2)
+        np.fill_diagonal(near, False)
+        coupling = np.abs(a.conj() @ a.T) / M
+        near &= coupling < 0.8
+        n_nb = min(M - 1, self._max_nulls)
+        strength = det.power[i]
+        score = np.where(near, strength[None, :], -np.inf)
+        nb = np.argsort(-score, axis=1)[:, :n_nb]  # strongest neighbours first
+        valid = np.take_along_axis(score, nb, axis=1) > -np.inf  # (T, n_nb)
+        # beamformer w_t = first row of (A^H A + lambda I)^-1 A^H, A = [a_t, a_neighbours]:
+        # unit gain on the target, nulls on its neighbours (absent neighbours: zero columns)
+        A = np.concatenate([a[:, None, :], a[nb] * valid[..., None]], axis=1)  # (T, S, M)
+        G = np.einsum("tim,tjm->tij", A.conj(), A) + self._null_ridge * M * np.eye(A.shape[1])
+        e0 = np.zeros((T, A.shape[1], 1), dtype=complex)
+        e0[:, 0, 0] = 1.0
+        row0 = np.linalg.solve(G, e0)[..., 0].conj()  # row 0 of G^-1 (G Hermitian)
+        w = np.einsum("ts,tsm->tm", row0, A.conj())  # s_t = w_t . x
+        noise_gain = np.sum(np.abs(w) ** 2, axis=1)
+        comp = tdm_phase_compensation(mode, vel_mps) if mode.n_tx > 1 else None
+        prof = []
+        for od in (-1, 0, 1):
+            dd = (d + od) % n_d
+            p = np.zeros(T)
+            for o_r in (-1, 0, 1):  # range migration spreads a target over neighbouring bins
+                x = spec[:, dd, np.clip(r + o_r, 0, n_r - 1)].T  # (T, M)
+                if comp is not None:
+                    x = x * comp
+                p += np.abs(np.einsum("tm,tm->t", w, x)) ** 2
+            prof.append(p)
+        noise = 3.0 * (det.noise[i] / M) * noise_gain  # per-channel noise x beam gain, 3 range bins
+        if self.config.range_doppler.doppler_noise_subtraction:
+            prof = [np.maximum(p - noise, 0.0) for p in prof]
+        return _interp(*prof, self.config.range_doppler.doppler_window)
 
 
 class DualModeFrontend:
