@@ -6,7 +6,8 @@ Everything is measured in the same run:
   against one bare ``scipy.fft.fft2`` (complex64, one worker) of the same two cubes, interleaved,
   medians over the repetitions; also against the 50 ms frame period;
 - ego-velocity error against the ground truth (the radar velocity in the radar frame follows from
-  the robot's twist and the mount lever arm), RMS of |v_est - v_true| over the scored frames;
+  the robot's twist and the mount lever arm), RMS of |v_est - v_true| over the scored frames, and
+  the mean error (a bias the RMS hides, which the EKF's wheel-scale state absorbs);
 - stationary/moving classification against the simulator's labels: each point is matched to the
   nearest scatterer of its mode (``both``: of either mode) within 0.3 m whose radial velocity is
   within half a Doppler bin (a person walking next to the wall is 0.1 m from wall scatterers; the
@@ -64,7 +65,7 @@ def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=No
     log = log or open_log(builtin_scenario("corridor"))
     fe = fe or DualModeFrontend(log.radar_config)
     vres = log.radar_config.long.velocity_resolution_mps
-    errs, n_rej = [], 0
+    errs, truth, n_rej = [], [], 0
     counts = {"static": [0, 0], "mover": [0, 0], "ghost": [0, 0]}
     n_pts = n_unmatched = 0
     for i in frames:
@@ -73,7 +74,8 @@ def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=No
         if scan.ego_velocity is None:
             n_rej += 1
         else:
-            errs.append(scan.ego_velocity - true_radar_velocity(log, fr.t))
+            truth.append(true_radar_velocity(log, fr.t))
+            errs.append(scan.ego_velocity - truth[-1])
         lab = match_labels(scan.points, fr.scatterers, vres)
         st = scan.points["stationary"]
         n_pts += scan.points.size
@@ -89,6 +91,9 @@ def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=No
         "ego_rms_mps": float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan"),
         "ego_rms_x_mps": float(np.sqrt(np.mean(e[:, 0] ** 2))) if len(e) else float("nan"),
         "ego_rms_y_mps": float(np.sqrt(np.mean(e[:, 1] ** 2))) if len(e) else float("nan"),
+        # mean error: a bias the RMS hides, and what the EKF's wheel-scale state absorbs
+        "ego_bias_mps": e.mean(axis=0) if len(e) else np.full(2, np.nan),
+        "ego_bias_rel": float(e[:, 0].mean() / np.mean(np.asarray(truth)[:, 0])) if len(e) else float("nan"),
         "points_per_frame": n_pts / max(len(frames), 1),
         "unmatched_share": n_unmatched / max(n_pts, 1),
         "static_points": counts["static"][0],
@@ -204,13 +209,15 @@ def run(quick: bool = False) -> list[dict]:
         {"bench": "frontend", "figure": "front-end / bare 2D FFT, wall clock (shared machine)", "value": round(sp["wall_ratio"], 2), "unit": "x"},
         {"bench": "frontend", "figure": "frame period / front-end CPU time (goal >= 5, stretch 10)", "value": round(period_ms / sp["frontend_ms"], 2), "unit": "x"},
     ]
-    for k in ("long_fft_ms", "long_cfar_ms", "long_angle_ms", "short_fft_ms", "short_cfar_ms", "short_angle_ms", "ego_velocity_ms"):
+    for k in ("long_fft_ms", "long_cfar_ms", "long_angle_ms", "long_doppler_ms", "short_fft_ms", "short_cfar_ms", "short_angle_ms", "short_doppler_ms", "ego_velocity_ms"):
         if k in sp["steps"]:
             rows.append({"bench": "frontend", "figure": f"step {k[:-3]} / bare 2D FFT (wall clock)", "value": round(sp["steps"][k] / sp["wall_fft_ms"], 3), "unit": "x"})
     sc = score_corridor(corridor_frames(quick), fe, log)
     rows += [
         {"bench": "frontend", "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)", "value": round(sc["ego_rms_mps"], 4), "unit": "m/s"},
         {"bench": "frontend", "figure": "corridor ego-velocity error RMS, v_x / v_y", "value": f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}", "unit": "m/s"},
+        {"bench": "frontend", "figure": "corridor ego-velocity mean error (bias), v_x / v_y", "value": f"{sc['ego_bias_mps'][0]:+.4f} / {sc['ego_bias_mps'][1]:+.4f}", "unit": "m/s"},
+        {"bench": "frontend", "figure": "corridor ego-velocity bias, mean v_x error / mean true v_x (goal |.| < 0.005)", "value": f"{100 * sc['ego_bias_rel']:+.2f}", "unit": "%"},
         {"bench": "frontend", "figure": f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)", "value": round(sc["mover_removed"], 4), "unit": "share"},
         {"bench": "frontend", "figure": f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)", "value": round(sc["static_kept"], 4), "unit": "share"},
         {"bench": "frontend", "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)", "value": round(sc["ghost_removed"], 4), "unit": "share"},

@@ -126,6 +126,7 @@ class ModeProcessor:
             off_t = self.target_doppler_offsets(spec, det, i, ang.azimuth_rad, vel_t)
             vel_t = (signed_doppler_index(det.doppler_bin[i], mode.n_chirps_per_tx) + off_t) * self.rd.velocity_resolution_mps
             rng_t = rng_t - (vel_t - vel[i]) * (self._doppler_range_m_per_mps + self._t_mid_s)
+        t5 = time.perf_counter()
         pts = empty_points(i.size)
         pts["range"] = rng_t
         pts["azimuth"] = ang.azimuth_rad
@@ -141,6 +142,7 @@ class ModeProcessor:
             timings[f"{mode.name}_cfar_ms"] = 1e3 * (t2 - t1)
             timings[f"{mode.name}_mimo_ms"] = 1e3 * (t3 - t2)
             timings[f"{mode.name}_angle_ms"] = 1e3 * (t4 - t3)
+            timings[f"{mode.name}_doppler_ms"] = 1e3 * (t5 - t4)
         return ModeProducts(spec, power, det, rng, vel, pts)
 
 
