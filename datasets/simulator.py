@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import threading
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -34,6 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from radarslam.datasets.registry import Reader, open_log, register_reader
 from radarslam.datasets.scenario import Scenario, load_scenario
+from radarslam.errors import RadarSlamError
 from radarslam.radar import MODES, ModeConfig, RadarConfig, amplitude_from_radar_equation, synthesize_cube
 from radarslam.types import (
     LABEL_GHOST,
@@ -337,6 +340,13 @@ class Simulator:
             ``radar:`` overrides are applied on top.
         with_cubes: synthesise ADC cubes; False gives frames with scatterers only (fast).
         options: scene discretisation knobs.
+        prefetch: iterate with frames synthesised ahead in one worker process, so that the
+            simulation runs on the second core while the consumer processes the previous
+            frames. ``False`` / 0: serial; ``True``: ``PREFETCH_DEPTH`` frames ahead; an int: that
+            many; ``"auto"``: ``True`` when the log has at least ``PREFETCH_MIN_FRAMES`` frames
+            (below that the worker's start-up costs more than it saves). The frames are the
+            serial ones bit for bit (each is a function of ``(seed, i)`` alone). Only iteration
+            is prefetched; ``frame(i)`` always computes in this process.
     """
 
     def __init__(
@@ -345,12 +355,14 @@ class Simulator:
         radar: RadarConfig | None = None,
         with_cubes: bool = True,
         options: SimulatorOptions | dict | None = None,
+        prefetch: bool | int | str = False,
     ):
         self.scenario = scenario
         self.path = scenario.source
         self.with_cubes = bool(with_cubes)
         self.options = options if isinstance(options, SimulatorOptions) else SimulatorOptions(**(options or {}))
         self.radar_config: RadarConfig = scenario.radar_config(radar)
+        self.prefetch = _prefetch_depth(prefetch)
         self.radar_mount: tuple[float, float, float] = scenario.robot.radar_mount_rad
         self.frame_period_s = float(self.radar_config.frame_period_s)
         self.n_frames = int(math.floor(scenario.duration_s / self.frame_period_s + 1e-9)) + 1
@@ -368,6 +380,8 @@ class Simulator:
         self.has_imu = scenario.imu is not None
         self.scene = Scene(scenario, self.radar_config, self.options)
         self.movers = Movers(scenario)
+        if self.prefetch < 0:  # "auto"
+            self.prefetch = PREFETCH_DEPTH if self.n_frames >= PREFETCH_MIN_FRAMES else 0
         log.debug(
             "scenario %s: %d frames, %d walls, %d objects, %d movers, scene scatterers %s",
             scenario.name, self.n_frames, len(scenario.floorplan.walls), len(scenario.objects),
@@ -379,11 +393,84 @@ class Simulator:
         return self.n_frames
 
     def __iter__(self) -> Iterator[Frame]:
+        if self.prefetch > 0:
+            yield from self._iter_prefetched(self.prefetch)
+            return
         for i in range(self.n_frames):
             yield self.frame(i)
 
     def __repr__(self) -> str:
-        return f"Simulator({self.scenario.name!r}, n_frames={self.n_frames}, with_cubes={self.with_cubes})"
+        return f"Simulator({self.scenario.name!r}, n_frames={self.n_frames}, with_cubes={self.with_cubes}, prefetch={self.prefetch})"
+
+    def __getstate__(self) -> dict:
+        # the copy a prefetch worker receives computes serially
+        state = dict(self.__dict__)
+        state["prefetch"] = 0
+        return state
+
+    def _iter_prefetched(self, depth: int) -> Iterator[Frame]:
+        """Frames 0.. in order, each synthesised ahead by one worker process (see ``prefetch``).
+
+        The worker is a plain ``python -c`` subprocess (not multiprocessing's spawn, which would
+        re-import the caller's main script) fed this simulator pickled on its stdin; it sends the
+        pickled frames back through a pipe and keeps at most ``depth`` frames waiting (memory: a
+        few frames of cubes). It ignores SIGINT and exits as soon as its stdin closes, so the end
+        of the iteration, a ``break``, an error or Ctrl-C here, or this process dying, stop it.
+        """
+        import pickle
+        import subprocess
+        import sys
+
+        n = self.n_frames
+        r_fd, w_fd = os.pipe()
+        try:
+            import fcntl
+
+            fcntl.fcntl(w_fd, fcntl.F_SETPIPE_SZ, 1 << 20)  # fewer round trips for a 4 MB frame
+        except (ImportError, AttributeError, OSError):
+            pass
+        env = dict(os.environ, **_WORKER_ENV)
+        # the worker imports radarslam from wherever this process did
+        env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        try:
+            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd,), env=env)
+        finally:
+            os.close(w_fd)
+        rfile = os.fdopen(r_fd, "rb", buffering=1 << 20)
+        i = 0
+        try:
+            try:
+                pickle.dump((self, depth), proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+                proc.stdin.flush()
+            except OSError:
+                pass  # the worker is already gone: reported below as a failed start
+            log.debug("%s: frames synthesised %d ahead by worker process %d", self.path, depth, proc.pid)
+            while i < n:
+                try:
+                    kind, payload = pickle.load(rfile)
+                except (EOFError, OSError, pickle.UnpicklingError) as exc:
+                    code = _exit_code(proc)
+                    if i == 0:
+                        log.warning("%s: the prefetch worker did not start (exit code %s, %s); simulating in this process", self.path, code, exc)
+                        break
+                    raise RadarSlamError(f"{self.path}, frame {i}: the simulator's prefetch worker process died (exit code {code})") from None
+                if kind == "error":
+                    raise payload
+                yield payload
+                i += 1
+        finally:
+            rfile.close()
+            try:
+                proc.stdin.close()  # the worker exits on EOF
+            except OSError:
+                pass
+            try:
+                proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for j in range(i, n):  # only when the worker could not start
+            yield self.frame(j)
 
     # -- frames ----------------------------------------------------------------------------
     def _rng(self, i: int, stream: int) -> np.random.Generator:
@@ -598,11 +685,97 @@ def _wrapped(pose: np.ndarray) -> np.ndarray:
     return out
 
 
+# ---- prefetch worker -------------------------------------------------------------------------
+
+#: frames synthesised ahead by the prefetch worker (``prefetch=True``)
+PREFETCH_DEPTH = 3
+#: ``prefetch="auto"`` starts a worker only for logs at least this long
+PREFETCH_MIN_FRAMES = 100
+
+#: the worker has one core to itself: no BLAS / OpenMP thread pools competing with the consumer
+_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: SIGINT ignored before anything else: Ctrl-C goes to the consumer, which closes our stdin
+_WORKER_CODE = (
+    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
+    "from radarslam.datasets.simulator import _prefetch_worker_main; _prefetch_worker_main(int(sys.argv[1]))"
+)
+
+
+def _prefetch_depth(prefetch: bool | int | str) -> int:
+    """Frames ahead: 0 serial, > 0 that many, -1 for "auto" (decided once n_frames is known)."""
+    if isinstance(prefetch, str):
+        if prefetch != "auto":
+            raise ValueError(f"Simulator: prefetch must be a bool, an int >= 0 or 'auto', not {prefetch!r}")
+        return -1
+    if isinstance(prefetch, bool):
+        return PREFETCH_DEPTH if prefetch else 0
+    depth = int(prefetch)
+    if depth < 0:
+        raise ValueError(f"Simulator: prefetch must be >= 0 frames, not {prefetch!r}")
+    return depth
+
+
+def _exit_code(proc) -> int | None:
+    try:
+        return proc.wait(timeout=2.0)
+    except Exception:  # noqa: BLE001 - only for the message
+        return None
+
+
+def _prefetch_worker_main(data_fd: int) -> None:
+    """Entry point of the prefetch worker process: frames 0.. of the simulator read from stdin,
+    pickled to ``data_fd``, at most ``depth`` computed ahead of what the consumer has read."""
+    import pickle
+    import queue
+    import sys
+    import traceback
+
+    inp = sys.stdin.buffer
+    sim, depth = pickle.load(inp)
+    out = os.fdopen(data_fd, "wb", buffering=1 << 20)
+    ready: queue.Queue = queue.Queue(maxsize=max(1, depth))
+
+    def watch_consumer() -> None:
+        inp.read()  # returns at EOF: the consumer is done, interrupted or dead
+        os._exit(0)  # this process only ever serves that consumer; nothing to clean up
+
+    def send() -> None:
+        try:
+            while True:
+                item = ready.get()
+                pickle.dump(item, out, protocol=pickle.HIGHEST_PROTOCOL)
+                out.flush()
+                if item[0] != "frame":
+                    break
+        except OSError:  # the consumer closed the pipe
+            pass
+        os._exit(0)
+
+    threading.Thread(target=watch_consumer, daemon=True).start()
+    threading.Thread(target=send, daemon=True).start()
+    for i in range(sim.n_frames):
+        try:
+            item = ("frame", sim.frame(i))
+        except Exception as exc:  # noqa: BLE001 - handed to the consumer, which raises it
+            exc.add_note(f"(in the simulator's prefetch worker: {traceback.format_exc(limit=-3).strip()})")
+            try:
+                pickle.dumps(exc)
+            except Exception:  # noqa: BLE001 - an exception that does not pickle goes as text
+                exc = RadarSlamError(f"{sim.path}, frame {i}: {type(exc).__name__}: {exc}")
+            ready.put(("error", exc))
+            break
+        ready.put(item)
+    threading.Event().wait()  # the sender exits the process once everything is written
+
+
 # ---- entry points ----------------------------------------------------------------------------
 
 
 def open_scenario(path: str | Path, **options: Any) -> Simulator:
-    """Open a scenario file as a lazily simulated log (options: radar, with_cubes, options)."""
+    """Open a scenario file as a lazily simulated log (options: radar, with_cubes, options,
+    prefetch; the reader's default is ``prefetch="auto"``: a worker process synthesises frames
+    ahead for logs of ``PREFETCH_MIN_FRAMES`` frames or more)."""
+    options.setdefault("prefetch", "auto")
     return Simulator(load_scenario(path), **options)
 
 
@@ -612,7 +785,7 @@ def simulate(scenario_path: str | Path, out_dir: str | Path | None = None, **opt
     ``radar``, ``with_cubes`` and ``sim_options`` configure the simulator; the other options go to
     ``radarslam.datasets.native.write_native_log``.
     """
-    sim_kwargs = {k: options.pop(k) for k in ("radar", "with_cubes") if k in options}
+    sim_kwargs = {k: options.pop(k) for k in ("radar", "with_cubes", "prefetch") if k in options}
     if "sim_options" in options:
         sim_kwargs["options"] = options.pop("sim_options")
     sim = open_scenario(scenario_path, **sim_kwargs)
