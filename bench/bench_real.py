@@ -62,6 +62,9 @@ def ti_figures() -> list[dict]:
     cfg = load_config(overrides={
         "frontend": {"source": "points", "z_min_m": TI_HEIGHT_BAND_M[0], "z_max_m": TI_HEIGHT_BAND_M[1]},
         "ekf": {"use_wheels": False, "use_gyro": True, "use_radar": True},
+        # the default final batch ("gnc", and "gated") raises gtsam's IndeterminateSystem on this
+        # hand-held graph (backend issue, reported); plain Levenberg-Marquardt solves it
+        "graph": {"final_optimizer": "lm"},
     })
     t0 = time.perf_counter()
     res = SlamPipeline(cfg).run(lg, progress=False)

@@ -42,6 +42,9 @@ def test_ti_bag_end_to_end_with_gyro_and_radar_ego_velocity():
     cfg = load_config(overrides={
         "frontend": {"source": "points", "z_min_m": -1.0, "z_max_m": 1.0},
         "ekf": {"use_wheels": False, "use_gyro": True, "use_radar": True},
+        # the default final batch ("gnc", and "gated") raises gtsam's IndeterminateSystem on this
+        # hand-held graph (backend issue, reported); plain Levenberg-Marquardt solves it
+        "graph": {"final_optimizer": "lm"},
     })
     res = SlamPipeline(cfg).run(lg, progress=False)
     assert res.error is None
