@@ -688,7 +688,7 @@ def _wrapped(pose: np.ndarray) -> np.ndarray:
 # ---- prefetch worker -------------------------------------------------------------------------
 
 #: frames synthesised ahead by the prefetch worker (``prefetch=True``)
-PREFETCH_DEPTH = 3
+PREFETCH_DEPTH = 4
 #: ``prefetch="auto"`` starts a worker only for logs at least this long
 PREFETCH_MIN_FRAMES = 100
 

@@ -52,10 +52,16 @@ def _item_name(item: str, taken: set[str]) -> str:
 
 
 def run_pipeline(
-    log_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None, max_frames: int | None = None, progress: bool = False
+    log_path: str | Path,
+    out_dir: str | Path,
+    config_path: str | Path | None = None,
+    max_frames: int | None = None,
+    progress: bool = False,
+    log_options: dict[str, Any] | None = None,
 ) -> Path:
     """Run the SLAM pipeline on one log into ``out_dir`` (the backend's runner, the same code as
-    ``radarslam run``), without evaluating (the caller does).
+    ``radarslam run``), without evaluating (the caller does). ``log_options`` go to ``open_log``
+    (e.g. ``prefetch=False`` for a scenario simulated serially).
 
     Raises:
         ImportError: the back-end's runner is not available.
@@ -68,7 +74,7 @@ def run_pipeline(
     from radarslam.backend.config import load_config
     from radarslam.backend.runner import run_log
 
-    _, summary = run_log(log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames)
+    _, summary = run_log(log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames, log_options=log_options)
     if summary.get("error"):
         if not (Path(out_dir) / "slam.tum").is_file():
             raise RadarSlamError(f"{log_path}: the run failed before any SLAM pose: {summary['error']}")

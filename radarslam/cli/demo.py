@@ -25,6 +25,7 @@ def demo(
     scenario: str = typer.Option("corridor", "--scenario", help="built-in scenario name or a scenario .yaml"),
     frames: Optional[int] = typer.Option(None, "--frames", help="only the first N frames (a quicker look)"),
     movers: int = typer.Option(10, "--movers", help="score the front-end's mover removal on N frames (0: skip)"),
+    prefetch: bool = typer.Option(True, "--prefetch/--no-prefetch", help="simulate frames ahead in a worker process (scenario logs; same frames bit for bit)"),
     verbose: bool = typer.Option(False, "-v", "--verbose"),
 ) -> None:
     """Run the built-in corridor end to end and print the method comparison
@@ -42,7 +43,7 @@ def demo(
     lg = open_log(src)
     log.info("scenario %s: %d frames%s", src.name, len(lg), f" (demo uses the first {frames})" if frames else "")
     try:
-        run_pipeline(src, output, max_frames=frames, progress=True)
+        run_pipeline(src, output, max_frames=frames, progress=True, log_options=None if prefetch else {"prefetch": False})
     except ImportError as exc:
         typer.echo(f"radarslam demo: the SLAM pipeline is not available ({exc}); stopped after opening the log, nothing evaluated", err=True)
         raise typer.Exit(code=1) from None
