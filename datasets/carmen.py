@@ -136,8 +136,8 @@ def _wrap(a):
 def _arc(v: float, w: float, h: float) -> tuple[float, float]:
     """End point (x, y) of a constant-twist arc of duration h from the origin, heading +x."""
     a = w * h
-    if abs(a) > 1e-9:
-        return v / w * math.sin(a), v / w * (1.0 - math.cos(a))
+    if abs(a) > 1e-9:  # numpy trig: an overflowed angle gives NaN (then no S-curve), not an error
+        return v / w * float(np.sin(a)), v / w * (1.0 - float(np.cos(a)))
     return v * h, v * h * a / 2
 
 
@@ -155,7 +155,7 @@ def _biarc(rel: tuple[float, float, float], dt: float) -> tuple[float, float, fl
         x1, y1 = _arc(v, wb + d, h)
         x2, y2 = _arc(v, wb - d, h)
         a1 = (wb + d) * h
-        c, s = math.cos(a1), math.sin(a1)
+        c, s = float(np.cos(a1)), float(np.sin(a1))
         return np.array([x1 + c * x2 - s * y2 - dxr, y1 + s * x2 + c * y2 - dyr])
 
     v, d = math.hypot(dxr, dyr) / dt * (1.0 if dxr >= 0 else -1.0), 0.0
@@ -213,7 +213,12 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
                 ratio = half / np.sin(half) if abs(half) > 1e-9 else 1.0
                 ts.append(t0), vs.append(fwd * ratio / dt), ws.append(dth / dt)
                 continue
-            c0, s0 = math.cos(th0), math.sin(th0)
+            if not (t0 < t0 + dt / 3 < t0 + 2 * dt / 3 < t1):  # split times lost to clock precision
+                half = dth / 2
+                ratio = half / np.sin(half) if abs(half) > 1e-9 else 1.0
+                ts.append(t0), vs.append(fwd * ratio / dt), ws.append(dth / dt)
+                continue
+            c0, s0 = float(np.cos(th0)), float(np.sin(th0))
             bi = _biarc((c0 * dx + s0 * dy, -s0 * dx + c0 * dy, dth), dt)
             if bi is not None and max(abs(bi[1]), abs(bi[2])) <= max(max_yaw_rate_radps, abs(dth / dt)):
                 v, w1, w2 = bi
@@ -256,13 +261,17 @@ def resample_holds(odo: OdometrySamples, t_end: float, rate_hz: float) -> Odomet
         return odo
     t = np.asarray(odo.t, float)
     ends = np.append(t[1:], t_end)
-    step = 1.0 / rate_hz
     ts, vs, ws = [], [], []
     for ti, te, v, w in zip(t, ends, odo.v_mps, odo.w_radps):
-        gap = te - ti
+        gap = float(te - ti)
         # a gap of hours (a broken clock) is not worth thousands of copies: at most 1000
-        n = max(1, min(1000, int(math.ceil(gap / step - 1e-9)))) if math.isfinite(gap) and gap > 0 else 1
-        ts.append(ti + (te - ti) * np.arange(n) / n)
+        ratio = min(gap * rate_hz, 1000.0) if math.isfinite(gap) and 0 < gap < 1e300 else 1.0
+        n = max(1, int(math.ceil(ratio - 1e-9)))
+        with np.errstate(all="ignore"):  # an overflow leaves n = 1 below
+            tt = ti + gap * np.arange(n) / n
+        if n > 1 and not (np.all(np.isfinite(tt)) and np.all(np.diff(tt) > 0) and tt[-1] < te):
+            n, tt = 1, np.array([ti])  # the clock cannot resolve the copies
+        ts.append(tt)
         vs.append(np.full(n, v))
         ws.append(np.full(n, w))
     return OdometrySamples(np.concatenate(ts), np.concatenate(vs), np.concatenate(ws))
@@ -538,6 +547,10 @@ class CarmenLog:
                 if self._rate_hz and k > 0:
                     odo = resample_holds(odo, t1, self._rate_hz)
                 odo = self._into_interval(odo, float(self._t[k - 1]) if k > 0 else t1)
+                if len(odo) and not (np.all(np.diff(odo.t) > 0) and odo.t[-1] <= t1
+                                     and (k == 0 or odo.t[0] > self._t[k - 1])):
+                    raise LogFormatError(self.path, "odometry times cannot be made strictly increasing at "
+                                         "this clock's precision", line=lineno)
                 chain = [chain[-1]] if chain else [scan.odom_pose]
                 chain_t = []
                 after_scan = scan
