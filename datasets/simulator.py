@@ -340,13 +340,17 @@ class Simulator:
             ``radar:`` overrides are applied on top.
         with_cubes: synthesise ADC cubes; False gives frames with scatterers only (fast).
         options: scene discretisation knobs.
-        prefetch: iterate with frames synthesised ahead in one worker process, so that the
-            simulation runs on the second core while the consumer processes the previous
+        prefetch: iterate with frames synthesised ahead in worker processes, so that the
+            simulation runs on the other core(s) while the consumer processes the previous
             frames. ``False`` / 0: serial; ``True``: ``PREFETCH_DEPTH`` frames ahead; an int: that
             many; ``"auto"``: ``True`` when the log has at least ``PREFETCH_MIN_FRAMES`` frames
-            (below that the worker's start-up costs more than it saves). The frames are the
-            serial ones bit for bit (each is a function of ``(seed, i)`` alone). Only iteration
-            is prefetched; ``frame(i)`` always computes in this process.
+            (below that the workers' start-up costs more than it saves) and the machine has
+            more than one core. The frames are the serial ones bit for bit (each is a function
+            of ``(seed, i)`` alone). Only iteration is prefetched; ``frame(i)`` always computes
+            in this process.
+        prefetch_workers: worker processes when prefetching (frames dealt round-robin); default
+            ``PREFETCH_WORKERS``. Two on two cores: a frame's simulation costs about twice its
+            front-end and back-end, so one worker alone would keep the consumer waiting.
     """
 
     def __init__(
@@ -356,6 +360,7 @@ class Simulator:
         with_cubes: bool = True,
         options: SimulatorOptions | dict | None = None,
         prefetch: bool | int | str = False,
+        prefetch_workers: int | None = None,
     ):
         self.scenario = scenario
         self.path = scenario.source
@@ -363,6 +368,9 @@ class Simulator:
         self.options = options if isinstance(options, SimulatorOptions) else SimulatorOptions(**(options or {}))
         self.radar_config: RadarConfig = scenario.radar_config(radar)
         self.prefetch = _prefetch_depth(prefetch)
+        self.prefetch_workers = PREFETCH_WORKERS if prefetch_workers is None else int(prefetch_workers)
+        if self.prefetch_workers < 1:
+            raise ValueError(f"Simulator: prefetch_workers must be >= 1, not {prefetch_workers!r}")
         self.radar_mount: tuple[float, float, float] = scenario.robot.radar_mount_rad
         self.frame_period_s = float(self.radar_config.frame_period_s)
         self.n_frames = int(math.floor(scenario.duration_s / self.frame_period_s + 1e-9)) + 1
@@ -381,7 +389,7 @@ class Simulator:
         self.scene = Scene(scenario, self.radar_config, self.options)
         self.movers = Movers(scenario)
         if self.prefetch < 0:  # "auto"
-            self.prefetch = PREFETCH_DEPTH if self.n_frames >= PREFETCH_MIN_FRAMES else 0
+            self.prefetch = PREFETCH_DEPTH if self.n_frames >= PREFETCH_MIN_FRAMES and (os.cpu_count() or 1) > 1 else 0
         log.debug(
             "scenario %s: %d frames, %d walls, %d objects, %d movers, scene scatterers %s",
             scenario.name, self.n_frames, len(scenario.floorplan.walls), len(scenario.objects),
@@ -394,7 +402,7 @@ class Simulator:
 
     def __iter__(self) -> Iterator[Frame]:
         if self.prefetch > 0:
-            yield from self._iter_prefetched(self.prefetch)
+            yield from self._iter_prefetched(self.prefetch, self.prefetch_workers)
             return
         for i in range(self.n_frames):
             yield self.frame(i)
@@ -408,50 +416,36 @@ class Simulator:
         state["prefetch"] = 0
         return state
 
-    def _iter_prefetched(self, depth: int) -> Iterator[Frame]:
-        """Frames 0.. in order, each synthesised ahead by one worker process (see ``prefetch``).
+    def _iter_prefetched(self, depth: int, n_workers: int) -> Iterator[Frame]:
+        """Frames 0.. in order, synthesised ahead by ``n_workers`` worker processes (see
+        ``prefetch``): worker k makes frames k, k + n_workers, ... and keeps at most
+        ``ceil(depth / n_workers)`` of them waiting (memory: a few frames of cubes).
 
-        The worker is a plain ``python -c`` subprocess (not multiprocessing's spawn, which would
+        A worker is a plain ``python -c`` subprocess (not multiprocessing's spawn, which would
         re-import the caller's main script) fed this simulator pickled on its stdin; it sends the
-        pickled frames back through a pipe and keeps at most ``depth`` frames waiting (memory: a
-        few frames of cubes). It ignores SIGINT and exits as soon as its stdin closes, so the end
-        of the iteration, a ``break``, an error or Ctrl-C here, or this process dying, stop it.
+        pickled frames back through a pipe. It ignores SIGINT and exits as soon as its stdin
+        closes, so the end of the iteration, a ``break``, an error or Ctrl-C here, or this
+        process dying, stop it.
         """
         import pickle
-        import subprocess
-        import sys
 
         n = self.n_frames
-        r_fd, w_fd = os.pipe()
-        try:
-            import fcntl
-
-            fcntl.fcntl(w_fd, fcntl.F_SETPIPE_SZ, 1 << 20)  # fewer round trips for a 4 MB frame
-        except (ImportError, AttributeError, OSError):
-            pass
-        env = dict(os.environ, **_WORKER_ENV)
-        # the worker imports radarslam from wherever this process did
-        env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-        try:
-            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd,), env=env)
-        finally:
-            os.close(w_fd)
-        rfile = os.fdopen(r_fd, "rb", buffering=1 << 20)
+        n_workers = max(1, min(int(n_workers), n))
+        per_worker = max(1, -(-int(depth) // n_workers))
+        workers: list = []
         i = 0
         try:
-            try:
-                pickle.dump((self, depth), proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
-                proc.stdin.flush()
-            except OSError:
-                pass  # the worker is already gone: reported below as a failed start
-            log.debug("%s: frames synthesised %d ahead by worker process %d", self.path, depth, proc.pid)
+            for k in range(n_workers):
+                workers.append(_start_worker(self, k, n_workers, per_worker))
+            log.debug("%s: frames synthesised by %d worker processes, %d ahead each", self.path, n_workers, per_worker)
             while i < n:
+                proc, rfile = workers[i % n_workers]
                 try:
                     kind, payload = pickle.load(rfile)
                 except (EOFError, OSError, pickle.UnpicklingError) as exc:
                     code = _exit_code(proc)
-                    if i == 0:
-                        log.warning("%s: the prefetch worker did not start (exit code %s, %s); simulating in this process", self.path, code, exc)
+                    if i < n_workers:  # this worker never delivered a frame: it did not start
+                        log.warning("%s: a prefetch worker did not start (exit code %s, %s); simulating in this process", self.path, code, exc)
                         break
                     raise RadarSlamError(f"{self.path}, frame {i}: the simulator's prefetch worker process died (exit code {code})") from None
                 if kind == "error":
@@ -459,17 +453,8 @@ class Simulator:
                 yield payload
                 i += 1
         finally:
-            rfile.close()
-            try:
-                proc.stdin.close()  # the worker exits on EOF
-            except OSError:
-                pass
-            try:
-                proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        for j in range(i, n):  # only when the worker could not start
+            _stop_workers(workers)
+        for j in range(i, n):  # only when a worker could not start
             yield self.frame(j)
 
     # -- frames ----------------------------------------------------------------------------
@@ -687,8 +672,10 @@ def _wrapped(pose: np.ndarray) -> np.ndarray:
 
 # ---- prefetch worker -------------------------------------------------------------------------
 
-#: frames synthesised ahead by the prefetch worker (``prefetch=True``)
-PREFETCH_DEPTH = 4
+#: frames synthesised ahead by the prefetch workers together (``prefetch=True``)
+PREFETCH_DEPTH = 6
+#: worker processes when prefetching: one per core, at most two (measured by bench_demo)
+PREFETCH_WORKERS = max(1, min(2, os.cpu_count() or 1))
 #: ``prefetch="auto"`` starts a worker only for logs at least this long
 PREFETCH_MIN_FRAMES = 100
 
@@ -715,6 +702,63 @@ def _prefetch_depth(prefetch: bool | int | str) -> int:
     return depth
 
 
+def _set_pipe_size(fd: int, size: int = 1 << 20) -> None:
+    """Enlarge a pipe (Linux): a 4 MB frame in fewer round trips, the 0.4 MB simulator sent
+    without waiting for the worker to finish its imports."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+    except (ImportError, AttributeError, OSError):
+        pass
+
+
+def _start_worker(sim: "Simulator", start: int, step: int, depth: int):
+    """(Popen, pipe reader) of a worker making frames start, start + step, ... of ``sim``."""
+    import pickle
+    import subprocess
+    import sys
+
+    r_fd, w_fd = os.pipe()
+    _set_pipe_size(w_fd)
+    env = dict(os.environ, **_WORKER_ENV)
+    # the worker imports radarslam from wherever this process did
+    env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd,), env=env)
+    except BaseException:
+        os.close(r_fd)
+        raise
+    finally:
+        os.close(w_fd)
+    rfile = os.fdopen(r_fd, "rb", buffering=1 << 20)
+    _set_pipe_size(proc.stdin.fileno())
+    try:
+        pickle.dump((sim, start, step, depth), proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+        proc.stdin.flush()
+    except OSError:
+        pass  # the worker is already gone: the first read reports it
+    return proc, rfile
+
+
+def _stop_workers(workers: list) -> None:
+    """Close every worker's pipes (each exits on EOF of its stdin), then reap them."""
+    import subprocess
+
+    for proc, rfile in workers:
+        rfile.close()
+        try:
+            proc.stdin.close()
+        except OSError:
+            pass
+    for proc, _ in workers:
+        try:
+            proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def _exit_code(proc) -> int | None:
     try:
         return proc.wait(timeout=2.0)
@@ -723,15 +767,16 @@ def _exit_code(proc) -> int | None:
 
 
 def _prefetch_worker_main(data_fd: int) -> None:
-    """Entry point of the prefetch worker process: frames 0.. of the simulator read from stdin,
-    pickled to ``data_fd``, at most ``depth`` computed ahead of what the consumer has read."""
+    """Entry point of a prefetch worker process: frames start, start + step, ... of the simulator
+    read from stdin, pickled to ``data_fd``, at most ``depth`` computed ahead of what the
+    consumer has read."""
     import pickle
     import queue
     import sys
     import traceback
 
     inp = sys.stdin.buffer
-    sim, depth = pickle.load(inp)
+    sim, start, step, depth = pickle.load(inp)
     out = os.fdopen(data_fd, "wb", buffering=1 << 20)
     ready: queue.Queue = queue.Queue(maxsize=max(1, depth))
 
@@ -753,7 +798,7 @@ def _prefetch_worker_main(data_fd: int) -> None:
 
     threading.Thread(target=watch_consumer, daemon=True).start()
     threading.Thread(target=send, daemon=True).start()
-    for i in range(sim.n_frames):
+    for i in range(start, sim.n_frames, step):
         try:
             item = ("frame", sim.frame(i))
         except Exception as exc:  # noqa: BLE001 - handed to the consumer, which raises it
@@ -773,8 +818,8 @@ def _prefetch_worker_main(data_fd: int) -> None:
 
 def open_scenario(path: str | Path, **options: Any) -> Simulator:
     """Open a scenario file as a lazily simulated log (options: radar, with_cubes, options,
-    prefetch; the reader's default is ``prefetch="auto"``: a worker process synthesises frames
-    ahead for logs of ``PREFETCH_MIN_FRAMES`` frames or more)."""
+    prefetch, prefetch_workers; the reader's default is ``prefetch="auto"``: worker processes
+    synthesise frames ahead for logs of ``PREFETCH_MIN_FRAMES`` frames or more)."""
     options.setdefault("prefetch", "auto")
     return Simulator(load_scenario(path), **options)
 
@@ -785,7 +830,7 @@ def simulate(scenario_path: str | Path, out_dir: str | Path | None = None, **opt
     ``radar``, ``with_cubes`` and ``sim_options`` configure the simulator; the other options go to
     ``radarslam.datasets.native.write_native_log``.
     """
-    sim_kwargs = {k: options.pop(k) for k in ("radar", "with_cubes", "prefetch") if k in options}
+    sim_kwargs = {k: options.pop(k) for k in ("radar", "with_cubes", "prefetch", "prefetch_workers") if k in options}
     if "sim_options" in options:
         sim_kwargs["options"] = options.pop("sim_options")
     sim = open_scenario(scenario_path, **sim_kwargs)

@@ -51,8 +51,9 @@ def serial(scenario):
     return list(Simulator(scenario))
 
 
-def test_prefetched_stream_equals_serial_bit_for_bit(scenario, serial):
-    sim = Simulator(scenario, prefetch=True)
+@pytest.mark.parametrize("workers", [1, 2])
+def test_prefetched_stream_equals_serial_bit_for_bit(scenario, serial, workers):
+    sim = Simulator(scenario, prefetch=True, prefetch_workers=workers)
     got = list(sim)
     assert len(got) == len(serial) == len(sim) > 50
     for a, b in zip(serial, got):
@@ -70,9 +71,9 @@ def test_prefetched_stream_equals_serial_bit_for_bit(scenario, serial):
 
 
 def test_break_stops_the_worker(scenario, serial):
-    it = iter(Simulator(scenario, prefetch=2))
+    it = iter(Simulator(scenario, prefetch=2, prefetch_workers=2))
     first = [next(it) for _ in range(3)]
-    assert _workers(), "iteration should run in a worker"
+    assert len(_workers()) == 2, "iteration should run in two workers"
     it.close()  # what a `for ... break` does once the generator is dropped
     assert not _workers()
     assert all(_same_array(a.cubes["long"], b.cubes["long"]) for a, b in zip(serial, first))
@@ -82,12 +83,12 @@ def test_an_error_in_a_frame_reaches_the_consumer_at_that_frame(scenario):
     # a log claiming more frames than it has times: frame n_true fails with IndexError, serially
     # and prefetched alike, after the good frames
     def broken(prefetch):
-        sim = Simulator(scenario, with_cubes=False, prefetch=prefetch)
+        sim = Simulator(scenario, with_cubes=False, prefetch=prefetch, prefetch_workers=2)
         n_true = sim.n_frames
         sim.n_frames = n_true + 5
         return sim, n_true
 
-    for prefetch in (False, True):
+    for prefetch in (False, True):  # with two workers: the failing frame is the second one's
         sim, n_true = broken(prefetch)
         seen = []
         with pytest.raises(IndexError):
@@ -98,7 +99,7 @@ def test_an_error_in_a_frame_reaches_the_consumer_at_that_frame(scenario):
 
 
 def test_a_dead_worker_is_a_clear_error_naming_the_frame(scenario):
-    it = iter(Simulator(scenario, prefetch=1))
+    it = iter(Simulator(scenario, prefetch=1, prefetch_workers=1))
     next(it)
     (pid,) = _workers()
     os.kill(pid, signal.SIGKILL)
@@ -113,3 +114,5 @@ def test_bad_prefetch_option(scenario):
         Simulator(scenario, prefetch="always")
     with pytest.raises(ValueError, match="prefetch"):
         Simulator(scenario, prefetch=-1)
+    with pytest.raises(ValueError, match="prefetch_workers"):
+        Simulator(scenario, prefetch=True, prefetch_workers=0)
