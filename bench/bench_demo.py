@@ -5,7 +5,7 @@ Each variant runs as its own process (imports, simulation, front-end, back-end, 
 evaluation, report: what a user waits for), interleaved serial / prefetch and repeated, best
 of the repetitions per variant (the machine is shared). Figures: wall seconds of each, the
 speed-up ratio, frames per second against the 20 Hz real-time rate, and the CPU seconds of each
-(the prefetch worker's pickling and pipe transfer show up as extra CPU).
+(the prefetch workers' pickling and pipe transfer show up as extra CPU).
 """
 
 from __future__ import annotations
@@ -54,8 +54,8 @@ def run(quick: bool = False) -> list[dict]:
     b = "demo"
     return [
         {"bench": b, "figure": f"demo --frames {frames}, serial simulation: wall", "value": ws, "unit": "s"},
-        {"bench": b, "figure": f"demo --frames {frames}, prefetch worker: wall", "value": wp, "unit": "s"},
-        {"bench": b, "figure": "speed-up of the prefetch worker (serial wall / prefetch wall)", "value": ws / wp, "unit": "x"},
+        {"bench": b, "figure": f"demo --frames {frames}, prefetch workers: wall", "value": wp, "unit": "s"},
+        {"bench": b, "figure": "speed-up of the prefetch workers (serial wall / prefetch wall)", "value": ws / wp, "unit": "x"},
         {"bench": b, "figure": "frames per second, serial", "value": frames / ws, "unit": "frame/s"},
         {"bench": b, "figure": "frames per second, prefetch", "value": frames / wp, "unit": "frame/s"},
         {"bench": b, "figure": "real time / wall, serial (> 1: faster than the 20 Hz radar)", "value": real_s / ws, "unit": "x"},
