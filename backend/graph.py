@@ -186,12 +186,20 @@ class KeyframeGraph:
             if not start.exists(X(k)):
                 start.insert(X(k), self.initial.atPose2(X(k)))
         info: dict = {}
+        values = None
         if self._loop_slots and self.config.final_optimizer in ("gnc", "gated"):
-            values, info = self._gnc(start, use_gnc=self.config.final_optimizer == "gnc")
-        else:
+            try:
+                values, info = self._gnc(start, use_gnc=self.config.final_optimizer == "gnc")
+            except RuntimeError as exc:
+                # gtsam raises IndeterminantLinearSystemException (a RuntimeError) when the
+                # loop-free marginals are singular (seen on the hand-held TI bag); the plain LM
+                # over the robust-kernel graph still solves it, so fall back and say so.
+                log.warning("final %s batch failed (%s); falling back to Levenberg-Marquardt", self.config.final_optimizer, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+                info = {"fallback": f"lm after {self.config.final_optimizer} failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"}
+        if values is None:
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
             values = res.values
-            info = {"optimizer": "lm", "initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
+            info = {**info, "optimizer": "lm", "initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
         poses = np.array([xyyaw(values.atPose2(X(k))) for k in range(len(self))]).reshape(-1, 3)
         return poses, info
 

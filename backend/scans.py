@@ -184,7 +184,7 @@ class AutoScans:
             if frame.cubes is not None:
                 self.chosen, self._impl = "cubes", FrontendScans(self.config, self.log_obj.radar_config)
             else:
-                self.chosen, self._impl = "points", PointScans(self.config, getattr(self.log_obj, "radar_config", None))
+                self.chosen, self._impl = "points", _point_scans(self.config, self.log_obj)
             self._impl.set_hint(self._hint)
         return self._impl(frame)
 
@@ -197,6 +197,12 @@ def make_scan_source(config: FrontendSection, log_obj):
         return source, OracleScans(config, log_obj.radar_config, log_obj.radar_mount)
     if source == "cubes":
         return source, FrontendScans(config, log_obj.radar_config)
-    scans = PointScans(config, getattr(log_obj, "radar_config", None))
-    scans.use_hint = bool(getattr(log_obj, "has_wheel_odometry", True))
-    return source, scans
+    return source, _point_scans(config, log_obj)
+
+
+def _point_scans(config: FrontendSection, log_obj) -> "PointScans":
+    """Point scans of a log; the EKF's velocity is a hint only when the log has wheels (else it
+    is the radar's own past estimate, which would lock the fit)."""
+    scans = PointScans(config, log_obj.radar_config)
+    scans.use_hint = bool(log_obj.has_wheel_odometry)
+    return scans

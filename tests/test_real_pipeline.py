@@ -80,3 +80,19 @@ def test_carmen_slam_beats_corrupted_odometry_and_closes_loops():
           f"loop closures {res.counts['loop_closures']}")
     assert a_slam < 0.4 * a_odo
     assert res.counts["loop_closures"] > 0
+
+
+def test_ti_bag_runs_with_the_default_config_through_the_runner(tmp_path):
+    """`radarslam run BAG -o OUT` with no options: every scan processed, no error, outputs
+    written (the automatic scan source must not feed the no-wheel EKF's own estimate back as
+    the ego-velocity hint, which stalled the fit and broke the graph at frame 229)."""
+    import json
+
+    from radarslam.backend.runner import run_log
+
+    result, summary = run_log(real(TI_BAG), tmp_path, progress=False)
+    assert summary["error"] is None
+    assert result.counts["frames"] == 412
+    assert summary["ekf"]["odometry_updates"] == 0 and summary["ekf"]["gyro_updates"] > 8000
+    assert json.loads((tmp_path / "summary.json").read_text())["counts"]["frames"] == 412
+    assert (tmp_path / "slam.tum").is_file() and (tmp_path / "map.ply").is_file()

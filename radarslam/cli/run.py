@@ -36,6 +36,11 @@ def run(
     output: Path = typer.Option(..., "-o", "--output", help="output folder"),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML with partial overrides of the pipeline config"),
     set_: List[str] = typer.Option([], "--set", help="override one key, e.g. --set frontend.source=oracle"),
+    log_option: List[str] = typer.Option(
+        [],
+        "--log-option",
+        help="reader option key=value (YAML value), e.g. --log-option 'corrupt={scale_error: 0.02, heading_drift_deg_per_m: 0.1, seed: 0}'",
+    ),
     frames: Optional[int] = typer.Option(None, "--frames", help="only the first N frames"),
     no_eval: bool = typer.Option(False, "--no-eval", help="skip the evaluation table"),
     verbose: bool = typer.Option(False, "-v", "--verbose"),
@@ -46,7 +51,7 @@ def run(
     from radarslam.backend.runner import run_log
 
     cfg = load_config(config, _parse_set(set_))
-    result, summary = run_log(source, output, cfg, progress=True, max_frames=frames)
+    result, summary = run_log(source, output, cfg, progress=True, log_options=_parse_set(log_option), max_frames=frames)
     c = summary["counts"]
     typer.echo(
         f"{c.get('frames', 0)} frames, {c.get('keyframes', 0)} keyframes, "
