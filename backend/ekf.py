@@ -71,6 +71,10 @@ class EkfConfig(BaseModel):
     use_wheels: bool = True
     use_gyro: bool = True  # used only when the log has a gyro
     use_radar: bool = True
+    #: the wheel-speed scale is observable only through a velocity aid (radar Doppler; a gyro
+    #: helps through the heading): when a log has neither (laser logs such as CARMEN), the
+    #: pipeline pins the scale at 1 instead of letting the filter random-walk it
+    pin_scale_without_aiding: bool = True
     #: False (default): measurements correct the velocity block only and the pose is its integral
     #: (Schmidt update: smooth, locally accurate odometry, covariance exact for that gain).
     #: True: the full EKF update also corrects the pose through its correlations.

@@ -225,7 +225,7 @@ class SlamPipeline:
                 t0 = time.perf_counter()
                 if ekf is None:
                     t_start = [float(frame.t)] + [float(np.min(s.t)) for s in (frame.odometry, frame.imu) if s is not None and len(s)]
-                    ekf = OdometryEKF(cfg.ekf, tuple(mount), start_pose, start_time_s=min(t_start))
+                    ekf = OdometryEKF(_ekf_config_for(cfg.ekf, frame, log_obj), tuple(mount), start_pose, start_time_s=min(t_start))
                 ekf.process_frame_inputs(frame.odometry, frame.imu, float(frame.t))
                 if frame.odometry is not None and len(frame.odometry):
                     odo_t.append(np.asarray(frame.odometry.t, float))
@@ -403,3 +403,16 @@ def _progress(total: int, enabled: bool, desc: str):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="frame")
+
+
+def _ekf_config_for(ekf_cfg, first_frame, log_obj):
+    """The EKF config for this log: with no Doppler (no cubes and no finite radial velocity in
+    the first frame's points) and no gyro, nothing observes the wheel scale, so it is pinned at 1
+    (``ekf.pin_scale_without_aiding``); otherwise the config as given."""
+    if not ekf_cfg.pin_scale_without_aiding or log_obj.has_imu or first_frame.cubes is not None:
+        return ekf_cfg
+    pts = first_frame.points
+    if pts is None or (len(pts) and np.isfinite(pts["radial_velocity"]).any()):
+        return ekf_cfg  # no points: the oracle scan source, which carries an ego-velocity
+    log.info("no Doppler and no gyro in this log: wheel scale pinned at 1 (ekf.pin_scale_without_aiding)")
+    return ekf_cfg.model_copy(update={"init_scale_sigma": 1e-6, "scale_rw_sigma": 0.0})

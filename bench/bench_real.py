@@ -8,8 +8,9 @@
 - CARMEN intel and freiburg-079, real laser scans with their error-free ``scan_poses`` odometry
   corrupted by ``radarslam.datasets.corrupt`` (2 % scale, 0.1 deg/m heading drift, white noise,
   seed 0): ATE (evo, SE(2)-aligned RMSE against the logs' reference poses) of the corrupted
-  odometry and of the full SLAM, their ratio, loop closures, run time. The EKF's wheel scale is
-  pinned (``CARMEN_EKF``): nothing in a laser log observes it.
+  odometry and of the full SLAM, their ratio, loop closures, run time, with the default config
+  (the pipeline pins the EKF's wheel scale itself: nothing in a laser log observes it,
+  ``ekf.pin_scale_without_aiding``).
 
 ``quick`` cuts the CARMEN logs to their first frames and skips freiburg's full length.
 Rows are skipped (value "absent") when the data folder is missing.
@@ -30,9 +31,6 @@ log = logging.getLogger(__name__)
 
 #: the issue's CARMEN error model (speed / yaw-rate noise: the corrupt module's defaults)
 CORRUPTION = {"scale_error": 0.02, "heading_drift_deg_per_m": 0.1, "seed": 0}
-#: laser logs have no Doppler and no gyro: the EKF's wheel-scale state is unobservable and, left
-#: free, drifts (to 0.14 on freiburg-079, where the SLAM ATE ratio fell to 2.1x), so it is pinned
-CARMEN_EKF = {"init_scale_sigma": 1e-6, "scale_rw_sigma": 0.0}
 #: 3D points kept for the planar map: height band in the levelled radar frame (m)
 TI_HEIGHT_BAND_M = (-1.0, 1.0)
 
@@ -102,7 +100,7 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
     if p is None:
         return [_row(b, "skipped", "absent", missing_message(path_name))]
     lg = open_log(p, odometry="scan_poses", corrupt=CORRUPTION)
-    cfg = load_config(overrides={"frontend": {"source": "points"}, "ekf": CARMEN_EKF})
+    cfg = load_config(overrides={"frontend": {"source": "points"}})  # wheel scale pinned by the pipeline (no Doppler, no gyro)
     t0 = time.perf_counter()
     res = SlamPipeline(cfg).run(lg, progress=False, max_frames=max_frames)
     run_s = time.perf_counter() - t0
