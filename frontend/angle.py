@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.stats
+import scipy.special
 
 from radarslam.radar import ModeConfig, steering_vector
 
@@ -70,7 +70,7 @@ class AngleEstimator:
         self._kd = 2.0 * np.pi * self.positions / lam
         self._max_newton_step = float(np.sin(np.radians(config.grid_step_deg)))
         # a single-target cell's residual energy: 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1))
-        self._deflate_chi2 = float(scipy.stats.chi2.isf(1e-3, 2 * (self.positions.size - 1)) / 2.0)
+        self._deflate_chi2 = float(scipy.special.gammainccinv(self.positions.size - 1, 1e-3))
         self.fov_rad = np.radians(mode.fov_deg)
         self.fov_limit_rad = np.radians(mode.fov_deg + config.fov_margin_deg)
         self.coarse_grid = np.radians(np.arange(-90.0, 90.0 + 1e-9, config.coarse_step_deg))

@@ -24,7 +24,6 @@ import scipy.integrate
 import scipy.ndimage
 import scipy.optimize
 import scipy.special
-import scipy.stats
 
 from .config import CfarConfig
 
@@ -97,7 +96,7 @@ def _pfa(alpha: float, windows: tuple[_Window, ...], m: int, kind: str, rank: fl
             surv *= 1.0 - F
         return np.exp(log_norm + (m - 1) * np.log(max(x, 1e-300)) - x) * (1.0 - surv)
 
-    hi = scipy.stats.gamma.isf(1e-16, m) * 4
+    hi = scipy.special.gammainccinv(m, 1e-16) * 4  # Gamma(m) upper 1e-16 quantile
     return sum(scipy.integrate.quad(f, a, b, limit=200)[0] for a, b in ((0, m), (m, hi), (hi, np.inf)))
 
 
