@@ -163,13 +163,10 @@ class RobotSpec(_Section):
         return (self.radar_mount[0], self.radar_mount[1], math.radians(self.radar_mount[2]))
 
 
-class OdometryNoiseSpec(_Section):
-    """Wheel odometry error model: v_meas = v (1 + scale_error) + N(0, speed_sigma),
-    w_meas = w + yaw_rate_bias + N(0, yaw_rate_sigma)."""
+class _YawRateErrorSpec(_Section):
+    """A yaw-rate error: constant bias and white noise, in deg/s in the file."""
 
-    scale_error: Annotated[float, Field(strict=True, gt=-1.0)] = 0.0
     yaw_rate_bias: Num = 0.0  # deg/s
-    speed_sigma: NonNegNum = 0.0  # m/s
     yaw_rate_sigma: NonNegNum = 0.0  # deg/s
 
     @property
@@ -181,20 +178,18 @@ class OdometryNoiseSpec(_Section):
         return math.radians(self.yaw_rate_sigma)
 
 
-class ImuSpec(_Section):
+class OdometryNoiseSpec(_YawRateErrorSpec):
+    """Wheel odometry error model: v_meas = v (1 + scale_error) + N(0, speed_sigma),
+    w_meas = w + yaw_rate_bias + N(0, yaw_rate_sigma)."""
+
+    scale_error: Annotated[float, Field(strict=True, gt=-1.0)] = 0.0
+    speed_sigma: NonNegNum = 0.0  # m/s
+
+
+class ImuSpec(_YawRateErrorSpec):
     """Gyro: yaw rate at ``rate`` Hz with a constant bias and white noise (deg/s)."""
 
     rate: PosNum = 100.0
-    yaw_rate_bias: Num = 0.0
-    yaw_rate_sigma: NonNegNum = 0.0
-
-    @property
-    def yaw_rate_bias_radps(self) -> float:
-        return math.radians(self.yaw_rate_bias)
-
-    @property
-    def yaw_rate_sigma_radps(self) -> float:
-        return math.radians(self.yaw_rate_sigma)
 
 
 class Scenario(_Section):
