@@ -111,6 +111,17 @@ def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2,
     gidx = np.flatnonzero(good)
     steps = np.diff(t[gidx])
     step = float(np.median(steps)) if steps.size else float(nominal_step_s)
+    # index 0 is always good, so no run needs a left neighbour before the first entry
+    out = _spread_bad_runs(t, good, float(t[0]), lambda left, k: left + step * np.arange(1, k + 1))
+    return out, n_bad
+
+
+def _spread_bad_runs(t: np.ndarray, good: np.ndarray, first_left: float, trailing) -> np.ndarray:
+    """Replace each run of entries not marked ``good`` by values spread evenly between its good
+    neighbours. A run at the start takes ``first_left`` as its left neighbour; a run at the end
+    gets ``trailing(left, k)`` (k values after ``left``)."""
+    out = np.asarray(t, dtype=float).copy()
+    n = out.size
     i = 0
     while i < n:
         if good[i]:
@@ -119,14 +130,14 @@ def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2,
         j = i
         while j < n and not good[j]:
             j += 1
-        a = out[i - 1]  # index 0 is always good
+        left = out[i - 1] if i > 0 else first_left
         k = j - i
         if j < n:
-            out[i:j] = a + (out[j] - a) * np.arange(1, k + 1) / (k + 1)
+            out[i:j] = left + (out[j] - left) * np.arange(1, k + 1) / (k + 1)
         else:
-            out[i:j] = a + step * np.arange(1, k + 1)
+            out[i:j] = trailing(left, k)
         i = j
-    return out, n_bad
+    return out
 
 
 def _wrap(a):
@@ -290,23 +301,7 @@ def _retime_interval(t_raw: np.ndarray, t0: float, t1: float) -> np.ndarray:
         if t_raw[k] > running and (t_raw[k] < t1 or (t_raw[k] == t1 and k == m - 1)):
             good[k] = True
             running = t_raw[k]
-    out = t_raw.astype(float).copy()
-    k = 0
-    while k < m:
-        if good[k]:
-            k += 1
-            continue
-        j = k
-        while j < m and not good[j]:
-            j += 1
-        left = out[k - 1] if k > 0 else t0
-        n = j - k
-        if j < m:
-            out[k:j] = left + (out[j] - left) * np.arange(1, n + 1) / (n + 1)
-        else:
-            out[k:j] = left + (t1 - left) * np.arange(1, n + 1) / n
-        k = j
-    return out
+    return _spread_bad_runs(t_raw, good, t0, lambda left, k: left + (t1 - left) * np.arange(1, k + 1) / k)
 
 
 @dataclass
