@@ -564,21 +564,18 @@ def manifest_log(tmp_path_factory):
     return out, m, sorted(_json_paths(m), key=str)
 
 
-@settings(max_examples=300, deadline=None)
-@given(data=st.data())
-def test_any_wrong_manifest_value_gives_a_log_format_error(manifest_log, data):
-    """A manifest field of the wrong type, deleted, or pointing outside the folder: reading
-    either works or raises LogFormatError naming manifest.json and the key; nothing else."""
-    out, m0, paths = manifest_log
-    path = data.draw(st.sampled_from(paths), label="key")
-    value = data.draw(
-        st.sampled_from([None, "x", -1, 0, 2.5, 1e308, "", [], {}, [1, 2], True, "../outside.npz", "/etc/passwd", "frames"])
-    )
+BAD_VALUES = [None, "x", -1, 0, 2.5, 1e308, "", [], {}, [1, 2], True, "../outside.npz", "/etc/passwd", "frames"]
+
+
+def _read_with_changed_manifest(out, m0, path, value, delete: bool) -> bool:
+    """Write the manifest ``m0`` with the key at ``path`` deleted or set to ``value`` and read the
+    whole log. True when that raised a LogFormatError naming the log; any other exception
+    propagates and fails the test."""
     m = json.loads(json.dumps(m0))
     parent = m
     for k in path[:-1]:
         parent = parent[k]
-    if data.draw(st.booleans(), label="delete"):
+    if delete:
         del parent[path[-1]]
     else:
         parent[path[-1]] = value
@@ -588,11 +585,23 @@ def test_any_wrong_manifest_value_gives_a_log_format_error(manifest_log, data):
             pass
     except LogFormatError as exc:
         assert str(out) in str(exc)
+        return True
+    return False
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_any_wrong_manifest_value_gives_a_log_format_error(manifest_log, data):
+    """A manifest field of the wrong type, deleted, or pointing outside the folder: reading
+    either works or raises LogFormatError naming manifest.json and the key; nothing else."""
+    out, m0, paths = manifest_log
+    path = data.draw(st.sampled_from(paths), label="key")
+    value = data.draw(st.sampled_from(BAD_VALUES))
+    delete = data.draw(st.booleans(), label="delete")
+    try:
+        _read_with_changed_manifest(out, m0, path, value, delete)
     finally:
         (out / "manifest.json").write_text(json.dumps(m0))
-
-
-BAD_VALUES = [None, "x", -1, 0, 2.5, 1e308, "", [], {}, [1, 2], True, "../outside.npz", "/etc/passwd", "frames", "<delete>"]
 
 
 def test_every_manifest_key_with_every_wrong_value(manifest_log):
@@ -601,22 +610,8 @@ def test_every_manifest_key_with_every_wrong_value(manifest_log):
     errors = 0
     try:
         for path in paths:
-            for value in BAD_VALUES:
-                m = json.loads(json.dumps(m0))
-                parent = m
-                for k in path[:-1]:
-                    parent = parent[k]
-                if value == "<delete>":
-                    del parent[path[-1]]
-                else:
-                    parent[path[-1]] = value
-                (out / "manifest.json").write_text(json.dumps(m))
-                try:
-                    for _ in NativeLog(out):
-                        pass
-                except LogFormatError as exc:
-                    assert str(out) in str(exc)
-                    errors += 1
+            for value in BAD_VALUES + ["<delete>"]:
+                errors += _read_with_changed_manifest(out, m0, path, value, value == "<delete>")
     finally:
         (out / "manifest.json").write_text(json.dumps(m0))
     assert errors > len(paths)  # most changes are caught (units, comments and the like are not read)
