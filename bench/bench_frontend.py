@@ -70,7 +70,7 @@ def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=No
     n_pts = n_unmatched = 0
     for i in frames:
         fr = log.frame(int(i))
-        scan = fe.process(fr.cubes)
+        scan = fe.process(fr.cubes, t_s=fr.t)  # consecutive frames: the temporal mover cue applies
         if scan.ego_velocity is None:
             n_rej += 1
         else:

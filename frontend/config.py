@@ -120,6 +120,14 @@ class EgoVelocityConfig(_Section):
     #: that neighbour's motion better than the static world, is moving too (an extended mover
     #: such as a person; 0 disables)
     mover_neighbourhood_m: float = Field(0.5, ge=0.0)
+    #: temporal cue (``MoverMemory``; only when ``process`` gets the frame time): a point the
+    #: Doppler calls static is moving when clear movers were within ``mover_memory_radius_m`` of
+    #: it in the last ``mover_memory_s`` seconds and its Doppler fits their motion (a person
+    #: crossing straight ahead has the Doppler of the static world there). 0 disables.
+    mover_memory_s: float = Field(0.3, ge=0.0)
+    mover_memory_radius_m: float = Field(0.3, gt=0.0)
+    #: a remembered mover is clear (may re-label) when its residual exceeds this many inlier gates
+    mover_seed_gates: float = Field(2.0, ge=1.0)
     seed: int = 0
 
 

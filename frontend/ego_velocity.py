@@ -213,12 +213,26 @@ def classify_stationary(
 
     Points without Doppler (NaN) are kept as stationary (nothing says they move).
     """
+    v = np.asarray(velocity_mps, dtype=float)
+    r = np.abs(-directions(points, use_z) @ v - points["radial_velocity"])
+    thr = inlier_gates(points, v, velocity_resolution_mps=velocity_resolution_mps, angle_sigma_rad=angle_sigma_rad,
+                       use_z=use_z, config=config)
+    return ~(r >= thr)
+
+
+def inlier_gates(
+    points: np.ndarray,
+    velocity_mps: np.ndarray,
+    *,
+    velocity_resolution_mps: float = 0.315,
+    angle_sigma_rad: float = np.radians(1.0),
+    use_z: bool = False,
+    config: EgoVelocityConfig | None = None,
+) -> np.ndarray:
+    """(N,) per-point inlier gate (m/s) on |v_r - v_r,static| for a radar moving at ``velocity_mps``."""
     cfg = config or EgoVelocityConfig()
     v = np.asarray(velocity_mps, dtype=float)
-    U = directions(points, use_z)
-    r = np.abs(-U @ v - points["radial_velocity"])
-    thr = _thresholds(cfg, v, doppler_sigma(points, velocity_resolution_mps, cfg), angle_sigma_rad, U)
-    return ~(r >= thr)
+    return _thresholds(cfg, v, doppler_sigma(points, velocity_resolution_mps, cfg), angle_sigma_rad, directions(points, use_z))
 
 
 def grow_movers(points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, radius_m: float,
@@ -246,3 +260,84 @@ def grow_movers(points: np.ndarray, stationary: np.ndarray, velocity_mps: np.nda
             if np.any(np.abs(res[i] - r_nb) < np.abs(res[i])):
                 st[i] = False
     return st
+
+
+class MoverMemory:
+    """The movers of the last ``memory_s`` seconds: the front-end's only state (a temporal cue).
+
+    One frame's Doppler cannot tell a mover whose motion is across the line of sight from the
+    static world (a person crossing straight ahead of the radar has the Doppler of a static point
+    there). Such a point is moving when the same place held a clear mover a moment ago: a point
+    the Doppler calls static is re-labelled moving when within ``radius_m`` of it lie movers of
+    the last ``memory_s`` seconds (ego-motion compensated, translation only), one of them clear
+    (residual beyond ``seed_gates`` inlier gates), and its residual r is closer to the movers'
+    residual extrapolated to now (least-squares line in time; a mover's residual drifts as its
+    azimuth changes) than to 0, or within its own gate of it. Static points next to a clearly
+    moving object keep r ~ 0 against the mover's r and stay static. Only Doppler-labelled movers
+    are remembered, never re-labelled ones, so a label cannot chain along a wall and expires
+    ``memory_s`` after the last Doppler evidence.
+
+    State (radar frame of the last frame): xy (K, 2) m, residual (K,) m/s, clear (K,) bool,
+    t (K,) s; t_last_s the last frame time.
+    """
+
+    def __init__(self, memory_s: float, radius_m: float, seed_gates: float):
+        self.memory_s = float(memory_s)
+        self.radius_m = float(radius_m)
+        self.seed_gates = float(seed_gates)
+        self.reset()
+
+    def reset(self) -> None:
+        self.xy = np.zeros((0, 2))
+        self.residual = np.zeros(0)
+        self.clear = np.zeros(0, dtype=bool)
+        self.t = np.zeros(0)
+        self.t_last_s: float | None = None
+
+    def update(self, points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, threshold_mps: np.ndarray,
+               t_s: float) -> np.ndarray:
+        """(N,) stationary flags after the temporal cue; remembers this frame's Doppler movers.
+
+        Args:
+            points: (N,) POINT_DTYPE, radar frame at ``t_s``; stationary: (N,) Doppler labels.
+            velocity_mps: (2,) radar velocity (radar frame) used for the labels and to move the
+                memory into this frame; threshold_mps: (N,) each point's inlier gate (m/s).
+            t_s: frame time (s). A gap outside (0, memory_s] empties the memory first.
+        """
+        from scipy.spatial import cKDTree
+
+        st = np.asarray(stationary, dtype=bool).copy()
+        v = np.asarray(velocity_mps, dtype=float)[:2]
+        res = points["radial_velocity"] + directions(points) @ v
+        thr = np.asarray(threshold_mps, dtype=float)
+        xy = np.column_stack([points["x"], points["y"]])
+        if self.t_last_s is None or not (0.0 < t_s - self.t_last_s <= self.memory_s):
+            self.reset()
+        else:
+            self.xy = self.xy - v * (t_s - self.t_last_s)  # static world seen from the new pose
+            keep = t_s - self.t <= self.memory_s + 1e-9
+            self.xy, self.residual, self.clear, self.t = self.xy[keep], self.residual[keep], self.clear[keep], self.t[keep]
+        if self.t.size and self.clear.any():
+            cand = np.nonzero(st & np.isfinite(res))[0]
+            for j, nb in zip(cand, cKDTree(self.xy).query_ball_point(xy[cand], r=self.radius_m)):
+                nb = np.asarray(nb, dtype=int)
+                if nb.size == 0 or not self.clear[nb].any():
+                    continue
+                r_now = _extrapolate(self.t[nb] - t_s, self.residual[nb])
+                if abs(res[j] - r_now) < max(abs(res[j]), thr[j]):
+                    st[j] = False
+        moving = np.nonzero(~np.asarray(stationary, dtype=bool) & np.isfinite(res))[0]
+        self.xy = np.vstack([self.xy, xy[moving]])
+        self.residual = np.concatenate([self.residual, res[moving]])
+        self.clear = np.concatenate([self.clear, np.abs(res[moving]) > self.seed_gates * thr[moving]])
+        self.t = np.concatenate([self.t, np.full(moving.size, float(t_s))])
+        self.t_last_s = float(t_s)
+        return st
+
+
+def _extrapolate(dt_s: np.ndarray, r: np.ndarray) -> float:
+    """Least-squares line r(dt) evaluated at dt = 0 (the mean when all dt are equal)."""
+    if np.ptp(dt_s) <= 0:
+        return float(r.mean())
+    b, a = np.polyfit(dt_s, r, 1)
+    return float(a)

@@ -18,7 +18,14 @@ from radarslam.types import POINT_DTYPE, empty_points
 from .angle import AngleEstimator
 from .cfar import Cfar, Detections
 from .config import FrontendConfig
-from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_velocity, grow_movers
+from .ego_velocity import (
+    EgoVelocityResult,
+    MoverMemory,
+    classify_stationary,
+    estimate_ego_velocity,
+    grow_movers,
+    inlier_gates,
+)
 from .fusion import compensate_offset, fuse
 from .interpolation import ArrayInterpolator
 from .mimo import tdm_phase_compensation, virtual_snapshots
@@ -221,6 +228,9 @@ class DualModeFrontend:
         self.config = config or FrontendConfig()
         self.modes = {m: ModeProcessor(self.radar_config.mode(m), self.config) for m in MODES}
         self._noise_gain = self.interpolation_noise_gain()
+        ev = self.config.ego_velocity
+        #: the only state across frames (used when ``process`` is given the frame time)
+        self.movers = MoverMemory(ev.mover_memory_s, ev.mover_memory_radius_m, ev.mover_seed_gates)
 
     # ---- per-mode products (figures, tests) -----------------------------------------------
     def _proc(self, mode: str) -> ModeProcessor:
@@ -251,11 +261,15 @@ class DualModeFrontend:
         return {m: p.interp.noise_gain for m, p in self.modes.items()}
 
     # ---- one frame ----------------------------------------------------------------------
-    def process(self, cubes: dict[str, np.ndarray], hint_velocity_radar_mps: np.ndarray | None = None) -> Scan:
+    def process(self, cubes: dict[str, np.ndarray], hint_velocity_radar_mps: np.ndarray | None = None,
+                t_s: float | None = None) -> Scan:
         """One frame: cubes {"long": ..., "short": ...} (either may be absent) -> Scan.
 
         Args:
             hint_velocity_radar_mps: (2,) predicted radar velocity (radar frame, m/s), optional.
+            t_s: frame time (s), optional. Given for consecutive frames, it enables the temporal
+                mover cue (:class:`MoverMemory`, ``ego_velocity.mover_memory_s``); without it
+                (or after a gap longer than the memory) each frame is classified on its own.
         """
         if not isinstance(cubes, dict):
             raise ValueError(f"cubes: expected a dict {{mode: cube}}, got {type(cubes).__name__}")
@@ -291,8 +305,16 @@ class DualModeFrontend:
             pts["stationary"] = classify_stationary(
                 pts, hint, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=self.config.ego_velocity
             )
-        if v_use is not None and self.config.ego_velocity.mover_neighbourhood_m > 0:
-            pts["stationary"] = grow_movers(pts, pts["stationary"], v_use, self.config.ego_velocity.mover_neighbourhood_m)
+        ev_cfg = self.config.ego_velocity
+        if v_use is not None and ev_cfg.mover_neighbourhood_m > 0:
+            pts["stationary"] = grow_movers(pts, pts["stationary"], v_use, ev_cfg.mover_neighbourhood_m)
+        n_doppler_moving = int((~pts["stationary"]).sum())
+        if v_use is not None and t_s is not None and ev_cfg.mover_memory_s > 0:
+            gates = ego.threshold_mps if v_use is not hint else inlier_gates(
+                pts, v_use, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=ev_cfg)
+            pts["stationary"] = self.movers.update(pts, pts["stationary"], v_use, gates, float(t_s))
+        else:
+            self.movers.reset()  # no time or no velocity: the memory cannot be carried over
         if v_use is not None and self.config.fusion.compensate_burst_offset:
             dt = self.radar_config.short.burst_offset_s - self.radar_config.long.burst_offset_s
             compensate_offset(pts, pts["mode"] == "short", v_use, dt)
@@ -303,6 +325,7 @@ class DualModeFrontend:
         stats.update(timings)
         stats["points"] = int(pts.size)
         stats["points_moving"] = int((~pts["stationary"]).sum())
+        stats["points_moving_temporal"] = stats["points_moving"] - n_doppler_moving
         stats["inlier_share"] = float(ego.inlier_share) if ego is not None else 0.0
         stats["ego_velocity_accepted"] = bool(ego is not None and ego.accepted)
         stats["ego_velocity_reason"] = "no points" if ego is None else ego.reason
