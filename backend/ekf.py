@@ -19,6 +19,17 @@ State ``x`` (11,), units SI, frames as in DESIGN.md:
 The clone (stochastic cloning) is constant in the prediction and shares the covariance
 algebra, so the increment keyframe -> now and its covariance follow from the joint covariance.
 
+Pose error (the covariance rows 0-2 and 8-10): the SE(2) tangent of the world-frame
+("right-invariant") error, ``T_true = Exp(xi) T_est`` with ``xi = (rho_x, rho_y, theta)`` in
+gtsam's Pose2 order, not the Cartesian difference of (x, y, yaw). A heading error that the data
+cannot observe (the 0.1 deg/s wheel yaw-rate bias grows to 15-20 deg over the loop) displaces
+the true trajectory along an arc, which a Gaussian in Cartesian coordinates cannot hold (the
+pose NEES of the Cartesian filter left its 95 % bounds on 28 % of the frames of a loop seed) but
+a Gaussian in the tangent can: ``Exp`` of a heading error is a rotation about a point. With that
+error the pose rows of F are the identity and the twist enters through ``Ad(T)`` (the error of a
+body-frame twist at T, seen from the world frame). :attr:`OdometryEKF.pose_cov` converts it to
+gtsam's right perturbation ``T_true = T_est Exp(xi_body)`` (what gtsam's marginals report).
+
 Update (``EkfConfig.correct_pose``): every measurement sees only the velocity / calibration
 block (3-7). By default the poses take zero gain (Schmidt "consider" update): the pose is the
 integral of the filtered twist and is never corrected backwards through its correlation with
@@ -40,6 +51,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
+import gtsam
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel, ConfigDict, Field
@@ -143,6 +155,10 @@ class _UnicycleEKF(ExtendedKalmanFilter):
         x[IYAW] = wrap_angle(x[IYAW] + x[IW] * dt)
 
 
+def _pose2(p: np.ndarray) -> gtsam.Pose2:
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
 def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pose2 between(a, b) = a^-1 b as (dx, dy, dyaw), translation in a's frame."""
     c, s = math.cos(a[2]), math.sin(a[2])
@@ -186,8 +202,7 @@ class OdometryEKF:
         self._var_v_step = cfg.speed_step_sigma_mps**2
         self._var_w_step = (cfg.yaw_rate_step_sigma_degps * _DEG) ** 2
         self._q_density = np.zeros(DIM_X)
-        self._q_density[[IX, IY]] = cfg.slip_sigma_m**2
-        self._q_density[IYAW] = (cfg.slip_sigma_deg * _DEG) ** 2
+        self._q_slip = np.array([cfg.slip_sigma_m**2, cfg.slip_sigma_m**2, (cfg.slip_sigma_deg * _DEG) ** 2])
         self._q_density[IV] = cfg.accel_sigma_mps2**2
         self._q_density[IW] = (cfg.yaw_accel_sigma_degps2 * _DEG) ** 2
         self._q_density[ISCALE] = cfg.scale_rw_sigma**2
@@ -209,6 +224,9 @@ class OdometryEKF:
         sig[IBIAS] = cfg.init_yaw_rate_bias_sigma_degps * _DEG
         sig[IGBIAS] = cfg.init_gyro_bias_sigma_degps * _DEG
         P = np.diag(sig**2)
+        # the start pose uncertainty is given in the robot frame; the filter's error is world-frame
+        A0 = _pose2(x[0:3]).AdjointMap()
+        P[0:3, 0:3] = A0 @ P[0:3, 0:3] @ A0.T
         P[ICLONE, ICLONE] = P[0:3, 0:3]
         P[ICLONE, 0:3] = P[0:3, 0:3]
         P[0:3, ICLONE] = P[0:3, 0:3]
@@ -237,7 +255,16 @@ class OdometryEKF:
 
     @property
     def pose_cov(self) -> np.ndarray:
-        """(3, 3) covariance of :attr:`pose` (m^2, m rad, rad^2)."""
+        """(3, 3) covariance of :attr:`pose` in gtsam's Pose2 tangent (right perturbation,
+        ``T_true = T_est Exp(xi)``, xi = (x_m, y_m, theta_rad) in the robot frame; m^2, m rad, rad^2).
+        To first order its position block is the position covariance in the robot frame."""
+        A = _pose2(self._kf.x[0:3]).inverse().AdjointMap()
+        C = A @ self._kf.P[0:3, 0:3] @ A.T
+        return 0.5 * (C + C.T)
+
+    @property
+    def pose_cov_world(self) -> np.ndarray:
+        """(3, 3) covariance of the world-frame pose error ``T_true = Exp(xi) T_est`` (the filter's own)."""
         return self._kf.P[0:3, 0:3].copy()
 
     @property
@@ -247,7 +274,7 @@ class OdometryEKF:
 
     @property
     def state_cov(self) -> np.ndarray:
-        """(11, 11) full covariance."""
+        """(11, 11) full covariance; the pose blocks are in the world-frame tangent (module docstring)."""
         return self._kf.P.copy()
 
     @property
@@ -298,22 +325,12 @@ class OdometryEKF:
         x, P = self._kf.x, self._kf.P
         a, b = x[ICLONE], x[0:3]
         delta = _between(a, b)
-        c, s = math.cos(a[2]), math.sin(a[2])
-        dx, dy = b[0] - a[0], b[1] - a[1]
-        # Jacobian of (dx, dy, dyaw) w.r.t. [clone (3), pose (3)]
-        J = np.zeros((3, 6))
-        J[0:2, 0:2] = -np.array([[c, s], [-s, c]])
-        J[0, 2] = -s * dx + c * dy
-        J[1, 2] = -c * dx - s * dy
-        J[2, 2] = -1.0
-        J[0:2, 3:5] = np.array([[c, s], [-s, c]])
-        J[2, 5] = 1.0
-        idx = np.r_[8:11, 0:3]
-        cov_delta = J @ P[np.ix_(idx, idx)] @ J.T
-        # to the right-perturbation tangent at delta: xi = (R(dyaw)^T d_t, d_yaw)
-        cd, sd = math.cos(delta[2]), math.sin(delta[2])
-        G = np.array([[cd, sd, 0.0], [-sd, cd, 0.0], [0.0, 0.0, 1.0]])
-        cov = G @ cov_delta @ G.T
+        # world-frame errors xi_a, xi_b: T_a^-1 Exp(-xi_a) Exp(xi_b) T_b = delta Exp(Ad(T_b^-1) (xi_b - xi_a))
+        # to first order; xi_b - xi_a is the twist error integrated between the two, small even
+        # when both carry a large common heading drift
+        P_diff = P[0:3, 0:3] - P[0:3, ICLONE] - P[ICLONE, 0:3] + P[ICLONE, ICLONE]
+        A = _pose2(b).inverse().AdjointMap()
+        cov = A @ P_diff @ A.T
         return delta, 0.5 * (cov + cov.T)
 
     # ---- prediction --------------------------------------------------------------------------
@@ -342,13 +359,16 @@ class OdometryEKF:
         yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
         cm, sm = math.cos(yaw_mid), math.sin(yaw_mid)
         v = x[IV]
-        F = self._F  # identity except the pose rows, all of which are rewritten here
-        F[IX, IYAW] = -v * dt * sm
+        x_mid = x[IX] + 0.5 * v * dt * cm
+        y_mid = x[IY] + 0.5 * v * dt * sm
+        # world-frame pose error: xi_{k+1} = xi_k + Ad(T_mid) (dv dt, 0, dw dt), where
+        # Ad(T) = [[R, (y, -x)^T], [0, 1]] (gtsam Pose2.AdjointMap); the midpoint pose stands for
+        # T_k J_l(u dt) of the step. F is the identity except these columns of the pose rows.
+        F = self._F
         F[IX, IV] = dt * cm
-        F[IX, IW] = -0.5 * v * dt * dt * sm
-        F[IY, IYAW] = v * dt * cm
         F[IY, IV] = dt * sm
-        F[IY, IW] = 0.5 * v * dt * dt * cm
+        F[IX, IW] = dt * y_mid
+        F[IY, IW] = -dt * x_mid
         F[IYAW, IW] = dt
         kf.F = F
         Q = self._Q_cache.get(dt)
@@ -356,6 +376,10 @@ class OdometryEKF:
             Q = np.diag(self._q_density * dt)
             if len(self._Q_cache) < 64:  # frame and sample periods repeat; cache a few
                 self._Q_cache[dt] = Q
+        # the pose slip is white noise on the body twist: in the world tangent Ad(T) S Ad(T)^T
+        Ad = np.array([[cm, -sm, y_mid], [sm, cm, -x_mid], [0.0, 0.0, 1.0]])
+        Q = Q.copy()
+        Q[0:3, 0:3] = (Ad * (self._q_slip * dt)) @ Ad.T
         kf.Q = Q
         kf.dt_s = dt
         kf.predict()
@@ -382,9 +406,13 @@ class OdometryEKF:
         """Fuse one measurement; every measurement depends on the velocity block (v..gyro bias) only."""
         kf = self._kf
         if self.config.correct_pose:
+            before = kf.x.copy()
             kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: hx, R=R, residual=np.subtract)
-            kf.x[IYAW] = wrap_angle(kf.x[IYAW])
-            kf.x[ICLONE.start + 2] = wrap_angle(kf.x[ICLONE.start + 2])
+            # the pose rows of K x y are world-frame tangent corrections: retract T <- Exp(d) T
+            for ip in (slice(0, 3), ICLONE):
+                d = kf.x[ip] - before[ip]
+                T = gtsam.Pose2.Expmap(d).compose(_pose2(before[ip]))
+                kf.x[ip] = (T.x(), T.y(), T.theta())
         else:
             # Schmidt ("consider") update: the velocity block gets filterpy's optimal update, the
             # poses (current and clone) get zero gain, and their cross-covariance the Joseph form

@@ -89,6 +89,83 @@ def truth_of(sim, n: int) -> Trajectory2D:
     return Trajectory2D(gt.t[:n], gt.x[:n], gt.y[:n], gt.yaw[:n])
 
 
+# ---- the real front-end's ego-velocity (cached) ----------------------------------------------------
+CACHE = REPO / "out" / "bench_cache"
+
+
+def _frontend_sources_sha() -> str:
+    """Hash of the front-end and radar-model sources: a cache made by other code is reported stale."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for f in sorted((REPO / "frontend").rglob("*.py")) + [REPO / "radarslam" / "radar.py"]:
+        if f.exists():
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def wheel_hint(frame: Frame, mount) -> np.ndarray | None:
+    """Radar-frame velocity predicted from the frame's wheel samples (the RANSAC hint; no truth)."""
+    o = frame.odometry
+    if o is None or not len(o):
+        return None
+    v, w = float(np.mean(o.v_mps)), float(np.mean(o.w_radps))
+    lx, ly, myaw = mount
+    c, s = math.cos(myaw), math.sin(myaw)
+    return np.array([[c, s], [-s, c]]) @ np.array([v - w * ly, w * lx])
+
+
+def frontend_ego_cache(name: str, refresh: bool = False, progress: bool = True) -> dict:
+    """(t, v, cov) of ``DualModeFrontend.process`` on every frame of ``scenarios/<name>.yaml``.
+
+    Cubes are synthesised by the simulator (``open_log(..., with_cubes=True)``, serially) and
+    processed with the frame's wheel odometry as the RANSAC hint. Cached in
+    ``out/bench_cache/ekf_frontend_ego_<name>.npz`` (written atomically); ``v``/``cov`` are NaN
+    where the front-end returned no ego-velocity. ``stale`` is True when the front-end sources
+    changed since the cache was made (re-run with ``--refresh-frontend``).
+    """
+    import os
+
+    from tqdm import tqdm
+
+    from radarslam.datasets import open_log
+    from radarslam.frontend import DualModeFrontend
+
+    path = CACHE / f"ekf_frontend_ego_{name}.npz"
+    sha = _frontend_sources_sha()
+    if path.exists() and not refresh:
+        d = dict(np.load(path))
+        d["stale"] = str(d["frontend_sha"]) != sha
+        return d
+    log = open_log(SCENARIOS / f"{name}.yaml", with_cubes=True, prefetch=False)
+    mount = log.radar_mount if hasattr(log, "radar_mount") else (0.15, 0.0, 0.0)
+    fe = DualModeFrontend(log.radar_config) if hasattr(log, "radar_config") else DualModeFrontend()
+    ts, vs, covs, fe_s = [], [], [], []
+    for frame in tqdm(log, desc=f"front-end {name}", unit="frame", disable=not progress):
+        t0 = time.perf_counter()
+        scan = fe.process(frame.cubes, hint_velocity_radar_mps=wheel_hint(frame, mount))
+        fe_s.append(time.perf_counter() - t0)
+        ts.append(frame.t)
+        if scan.ego_velocity is None:
+            vs.append(np.full(2, np.nan))
+            covs.append(np.full((2, 2), np.nan))
+        else:
+            vs.append(np.asarray(scan.ego_velocity, float)[:2])
+            covs.append(np.asarray(scan.ego_velocity_cov, float)[:2, :2])
+    d = {"t": np.array(ts), "v": np.array(vs), "cov": np.array(covs), "frontend_s": np.array(fe_s),
+         "frontend_sha": np.array(sha)}
+    CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **d)
+    os.replace(tmp, path)
+    d["stale"] = False
+    return d
+
+
+def cached_ego_list(d: dict) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    return [None if not np.all(np.isfinite(v)) else (v, c) for v, c in zip(d["v"], d["cov"])]
+
+
 # ---- metrics (evo) -------------------------------------------------------------------------------
 def to_evo(traj: Trajectory2D):
     from evo.core.trajectory import PoseTrajectory3D
@@ -131,7 +208,12 @@ def _info_only(sigma_post: float, sigma_prior: float) -> float:
 
 
 def nees_inside(run: EkfRun, truth: Trajectory2D) -> float:
-    e = np.column_stack([run.trajectory.x - truth.x, run.trajectory.y - truth.y, wrap_angle(run.trajectory.yaw - truth.yaw)])
+    """Share of frames whose pose NEES lies in the two-sided 95 % bounds; the error is gtsam's
+    Logmap(T_est^-1 T_true), the tangent in which the EKF reports its pose covariance."""
+    import gtsam
+
+    e = np.array([gtsam.Pose2.Logmap(gtsam.Pose2(*a).between(gtsam.Pose2(*b)))
+                  for a, b in zip(run.trajectory.xyyaw, truth.xyyaw)])
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(run.covariances), e)[1:]
     lo, hi = chi2.ppf([0.025, 0.975], df=3)
     return float(np.mean((nees >= lo) & (nees <= hi)))

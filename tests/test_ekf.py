@@ -261,8 +261,15 @@ def test_gate_rejects_outliers_and_missing_ego_velocity_is_no_update():
 
 
 # ---- accuracy and consistency against ground truth ------------------------------------------------
+def pose_errors(traj: Trajectory2D, truth: Trajectory2D) -> np.ndarray:
+    """(N, 3) xi = Logmap(T_est^-1 T_true) through gtsam: the convention of the EKF's pose covariance."""
+    return np.array([
+        gtsam.Pose2.Logmap(gtsam.Pose2(*e).between(gtsam.Pose2(*t))) for e, t in zip(traj.xyyaw, truth.xyyaw)
+    ]).reshape(-1, 3)
+
+
 def nees_pose(traj: Trajectory2D, covs: np.ndarray, truth: Trajectory2D) -> np.ndarray:
-    e = np.column_stack([traj.x - truth.x, traj.y - truth.y, wrap_angle(traj.yaw - truth.yaw)])
+    e = pose_errors(traj, truth)
     return np.einsum("ni,nij,nj->n", e, np.linalg.inv(covs), e)
 
 

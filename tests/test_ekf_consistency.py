@@ -1,0 +1,71 @@
+"""Pose consistency of the odometry EKF when the heading drifts far (unobservable yaw-rate bias).
+
+The wheel yaw-rate bias is barely observable (radar lateral velocity w l_x), so the heading error
+grows to tens of degrees and the true trajectory lies on an arc around the estimate. The filter
+keeps the pose error in the SE(2) tangent (``T_true = Exp(xi) T_est``), where that arc is a
+Gaussian; these tests check it against ground truth and gtsam's Lie-group maps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from radarslam.backend.ekf import EkfConfig, OdometryEKF
+from test_ekf import loop_segments, make_log, nees_pose, pose_errors, sim_run
+
+DEG = math.pi / 180.0
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_loop_seeds_pose_nees_within_95_percent_bounds(seed):
+    """scenarios/loop.yaml on five seeds: 4 turns in place, heading drift 15-20 deg at the end."""
+    run, truth, _, _ = sim_run("loop", seed=seed)
+    nees = nees_pose(run.trajectory, run.covariances, truth)[1:]
+    lo, hi = chi2.ppf([0.025, 0.975], df=3)
+    inside = float(np.mean((nees >= lo) & (nees <= hi)))
+    final_yaw_err = abs(pose_errors(run.trajectory, truth)[-1, 2]) / DEG
+    assert inside >= 0.90, f"loop seed {seed}: NEES inside 95 % bounds for {inside:.1%} (final heading error {final_yaw_err:.1f} deg)"
+
+
+def test_monte_carlo_nees_with_a_large_bias_drawn_from_the_prior():
+    """Bias drawn from a 0.5 deg/s prior (heading errors up to ~50 deg over 100 s): the sum of the
+    final pose NEES over the runs lies in its chi-square(3 n) 99 % interval."""
+    cfg = EkfConfig(init_yaw_rate_bias_sigma_degps=0.5)
+    rng = np.random.default_rng(7)
+    nees, yaw_errs = [], []
+    for k in range(16):
+        bias = float(rng.normal(0.0, 0.5))
+        log = make_log(loop_segments(), seed=200 + k, bias_degps=bias)
+        ekf = OdometryEKF(cfg, radar_mount=log.mount)
+        for frame, ev in zip(log.frames, log.ego):
+            ekf.process_frame_inputs(frame.odometry, frame.imu)
+            ekf.update_radar_velocity(frame.t, *ev)
+        true_pose = gtsam.Pose2(*log.truth.xyyaw[-1])
+        xi = gtsam.Pose2.Logmap(gtsam.Pose2(*ekf.pose).between(true_pose))
+        nees.append(float(xi @ np.linalg.solve(ekf.pose_cov, xi)))
+        yaw_errs.append(abs(xi[2]) / DEG)
+    lo, hi = chi2.ppf([0.005, 0.995], df=3 * len(nees))
+    assert max(yaw_errs) > 30.0  # the regime this test is about: far from linear in Cartesian terms
+    assert lo <= sum(nees) <= hi, f"mean final NEES {np.mean(nees):.2f} (expected 3), heading errors {np.round(yaw_errs, 1)}"
+
+
+def test_prediction_moves_the_world_error_by_the_adjoint_of_the_twist_error():
+    """A twist error (dv, dw) over a step shifts T by Exp(Ad(T) (dv dt, 0, dw dt)) T (gtsam), which
+    is what the filter's F says: compare the state prediction of two filters one twist apart."""
+    dv, dw, dt = 1e-4, 1e-4, 0.02
+    a = OdometryEKF(EkfConfig(), start_pose=(3.0, -2.0, 0.7), start_time_s=0.0)
+    b = OdometryEKF(EkfConfig(), start_pose=(3.0, -2.0, 0.7), start_time_s=0.0)
+    for f, (v, w) in ((a, (0.5, 0.3)), (b, (0.5 + dv, 0.3 + dw))):
+        f._kf.x[3], f._kf.x[4] = v, w
+        f.predict_to(dt)
+    eta = gtsam.Pose2(*b.pose).compose(gtsam.Pose2(*a.pose).inverse())
+    xi = gtsam.Pose2.Logmap(eta)
+    F = a._kf.F
+    np.testing.assert_allclose(xi, F[0:3, 3:5] @ np.array([dv, dw]), rtol=2e-3, atol=1e-10)
+    T_mid = gtsam.Pose2(3.0 + 0.25 * dt * math.cos(0.7 + 0.15 * dt), -2.0 + 0.25 * dt * math.sin(0.7 + 0.15 * dt), 0.7 + 0.15 * dt)
+    np.testing.assert_allclose(F[0:3, 3:5] / dt, T_mid.AdjointMap()[:, [0, 2]], atol=1e-12)
