@@ -271,14 +271,14 @@ class MoverMemory:
     the Doppler calls static is re-labelled moving when within ``radius_m`` of it lie movers of
     the last ``memory_s`` seconds (ego-motion compensated, translation only), one of them clear
     (residual beyond ``seed_gates`` inlier gates), and its residual r is closer to the movers'
-    residual extrapolated to now (least-squares line in time; a mover's residual drifts as its
-    azimuth changes) than to 0, or within its own gate of it. Static points next to a clearly
-    moving object keep r ~ 0 against the mover's r and stay static. Only Doppler-labelled movers
+    residual extrapolated to now (a weighted least-squares line in time: a mover's residual drifts
+    as its azimuth changes) than to 0, or within its own gate of it. Static points next to a
+    clearly moving object keep r ~ 0 against the mover's r and stay static. Only Doppler-labelled movers
     are remembered, never re-labelled ones, so a label cannot chain along a wall and expires
     ``memory_s`` after the last Doppler evidence.
 
-    State (radar frame of the last frame): xy (K, 2) m, residual (K,) m/s, clear (K,) bool,
-    t (K,) s; t_last_s the last frame time.
+    State (radar frame of the last frame): xy (K, 2) m, residual (K,) m/s, gate (K,) m/s,
+    clear (K,) bool, t (K,) s; t_last_s the last frame time.
     """
 
     def __init__(self, memory_s: float, radius_m: float, seed_gates: float):
@@ -292,6 +292,7 @@ class MoverMemory:
         self.residual = np.zeros(0)
         self.clear = np.zeros(0, dtype=bool)
         self.t = np.zeros(0)
+        self.gate = np.zeros(0)
         self.t_last_s: float | None = None
 
     def update(self, points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, threshold_mps: np.ndarray,
@@ -316,14 +317,15 @@ class MoverMemory:
         else:
             self.xy = self.xy - v * (t_s - self.t_last_s)  # static world seen from the new pose
             keep = t_s - self.t <= self.memory_s + 1e-9
-            self.xy, self.residual, self.clear, self.t = self.xy[keep], self.residual[keep], self.clear[keep], self.t[keep]
+            self.xy, self.residual, self.clear, self.t, self.gate = (
+                self.xy[keep], self.residual[keep], self.clear[keep], self.t[keep], self.gate[keep])
         if self.t.size and self.clear.any():
             cand = np.nonzero(st & np.isfinite(res))[0]
             for j, nb in zip(cand, cKDTree(self.xy).query_ball_point(xy[cand], r=self.radius_m)):
                 nb = np.asarray(nb, dtype=int)
                 if nb.size == 0 or not self.clear[nb].any():
                     continue
-                r_now = _extrapolate(self.t[nb] - t_s, self.residual[nb])
+                r_now = _extrapolate(self.t[nb] - t_s, self.residual[nb], self.gate[nb])
                 if abs(res[j] - r_now) < max(abs(res[j]), thr[j]):
                     st[j] = False
         moving = np.nonzero(~np.asarray(stationary, dtype=bool) & np.isfinite(res))[0]
@@ -331,13 +333,15 @@ class MoverMemory:
         self.residual = np.concatenate([self.residual, res[moving]])
         self.clear = np.concatenate([self.clear, np.abs(res[moving]) > self.seed_gates * thr[moving]])
         self.t = np.concatenate([self.t, np.full(moving.size, float(t_s))])
+        self.gate = np.concatenate([self.gate, thr[moving]])
         self.t_last_s = float(t_s)
         return st
 
 
-def _extrapolate(dt_s: np.ndarray, r: np.ndarray) -> float:
-    """Least-squares line r(dt) evaluated at dt = 0 (the mean when all dt are equal)."""
+def _extrapolate(dt_s: np.ndarray, r: np.ndarray, gate: np.ndarray) -> float:
+    """Weighted least-squares line r(dt) at dt = 0 (the weighted mean when all dt are equal);
+    weights 1 / gate^2, so that the sharp high-SNR residuals lead."""
+    w = 1.0 / np.maximum(gate, 1e-9) ** 2
     if np.ptp(dt_s) <= 0:
-        return float(r.mean())
-    b, a = np.polyfit(dt_s, r, 1)
-    return float(a)
+        return float(np.sum(w * r) / w.sum())
+    return float(np.polyfit(dt_s, r, 1, w=np.sqrt(w))[1])
