@@ -12,7 +12,10 @@ Everything is measured in the same run:
   nearest scatterer of its mode (``both``: of either mode) within 0.3 m whose radial velocity is
   within half a Doppler bin (a person walking next to the wall is 0.1 m from wall scatterers; the
   velocity gate attributes a detection to the reflector that made it). Static = labels static and
-  object; share of mover points removed, share of static points kept, ghosts removed (info).
+  object; share of mover points removed, share of static points kept, ghosts removed (info). The
+  frames are processed in order with their times, so the front-end's mover memory (a person
+  crossing straight ahead has the Doppler of the static world there) links consecutive frames;
+  the one-frame-Doppler figures are printed beside them.
 """
 
 from __future__ import annotations
@@ -60,8 +63,11 @@ def match_labels(points: np.ndarray, scatterers: np.ndarray, vres_mps: float, ra
     return out
 
 
-def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=None) -> dict:
-    """Ego-velocity and classification figures of the front-end on corridor frames."""
+def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=None, temporal: bool = True) -> dict:
+    """Ego-velocity and classification figures of the front-end on corridor frames.
+
+    ``temporal``: pass the frame times, so that the front-end's mover memory links consecutive
+    frames (False: every frame classified by its own Doppler alone)."""
     log = log or open_log(builtin_scenario("corridor"))
     fe = fe or DualModeFrontend(log.radar_config)
     vres = log.radar_config.long.velocity_resolution_mps
@@ -70,7 +76,7 @@ def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=No
     n_pts = n_unmatched = 0
     for i in frames:
         fr = log.frame(int(i))
-        scan = fe.process(fr.cubes, t_s=fr.t)  # consecutive frames: the temporal mover cue applies
+        scan = fe.process(fr.cubes, t_s=fr.t if temporal else None)
         if scan.ego_velocity is None:
             n_rej += 1
         else:
@@ -213,6 +219,7 @@ def run(quick: bool = False) -> list[dict]:
         if k in sp["steps"]:
             rows.append({"bench": "frontend", "figure": f"step {k[:-3]} / bare 2D FFT (wall clock)", "value": round(sp["steps"][k] / sp["wall_fft_ms"], 3), "unit": "x"})
     sc = score_corridor(corridor_frames(quick), fe, log)
+    sc1 = score_corridor(corridor_frames(quick), fe, log, temporal=False)
     rows += [
         {"bench": "frontend", "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)", "value": round(sc["ego_rms_mps"], 4), "unit": "m/s"},
         {"bench": "frontend", "figure": "corridor ego-velocity error RMS, v_x / v_y", "value": f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}", "unit": "m/s"},
@@ -220,6 +227,7 @@ def run(quick: bool = False) -> list[dict]:
         {"bench": "frontend", "figure": "corridor ego-velocity bias, mean v_x error / mean true v_x (goal |.| < 0.005)", "value": f"{100 * sc['ego_bias_rel']:+.2f}", "unit": "%"},
         {"bench": "frontend", "figure": f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)", "value": round(sc["mover_removed"], 4), "unit": "share"},
         {"bench": "frontend", "figure": f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)", "value": round(sc["static_kept"], 4), "unit": "share"},
+        {"bench": "frontend", "figure": "corridor mover points removed / static kept by one-frame Doppler alone (no frame times: no mover memory; info)", "value": f"{sc1['mover_removed']:.4f} / {sc1['static_kept']:.4f}", "unit": "share"},
         {"bench": "frontend", "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)", "value": round(sc["ghost_removed"], 4), "unit": "share"},
         {"bench": "frontend", "figure": "corridor points per frame / unmatched share", "value": f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}", "unit": ""},
     ]

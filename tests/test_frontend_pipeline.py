@@ -139,9 +139,10 @@ def test_config_sections_are_partial_and_strict():
 
 
 def test_corridor_stretch_against_ground_truth():
-    """A stretch of the simulated corridor with the person crossing: ego-velocity error RMS
-    under 0.05 m/s, static points kept, mover points mostly removed (the whole-run figures are
-    in bench/bench_frontend.py)."""
+    """A stretch of the simulated corridor with the person crossing (it passes straight ahead,
+    where one frame's Doppler cannot see it move): ego-velocity error RMS under 0.05 m/s, 95 %
+    of static points kept and 95 % of mover points removed (the whole-run figures are in
+    bench/bench_frontend.py)."""
     import sys
     from pathlib import Path
 
@@ -150,11 +151,11 @@ def test_corridor_stretch_against_ground_truth():
         import bench_frontend as bf
     finally:
         sys.path.pop(0)
-    sc = bf.score_corridor(list(range(404, 446, 3)))
+    sc = bf.score_corridor(list(range(404, 446)))  # consecutive frames with their times: mover memory on
     assert sc["accepted"] == sc["frames"]
     assert sc["ego_rms_mps"] < 0.05
     assert sc["static_kept"] >= 0.95
-    assert sc["mover_points"] >= 15 and sc["mover_removed"] >= 0.8
+    assert sc["mover_points"] >= 60 and sc["mover_removed"] >= 0.95
 
 
 def test_one_mode_alone_and_random_scenes_never_raise():
