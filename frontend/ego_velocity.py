@@ -13,7 +13,9 @@ point's SNR like the frequency-estimation bound, sigma_v,i = v_res * sqrt(floor^
 (``velocity_sigma_floor``, ``velocity_sigma_snr_factor``), or is ``velocity_sigma_factor * v_res``
 where the source gives no SNR. Inliers have |r_i| < n_sigma * sigma_i. A strong reflector moving
 across the beam (a person walking through the corridor) differs from the static world by only a
-fraction of a Doppler bin, so an SNR-aware gate is what lets it be removed.
+fraction of a Doppler bin, so an SNR-aware gate is what lets it be removed. Straight ahead even
+that fails (a purely tangential mover has the static Doppler there): :class:`MoverMemory` carries
+the clear movers of the last few frames over to the next ones.
 """
 
 from __future__ import annotations
