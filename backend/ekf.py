@@ -119,6 +119,9 @@ class EkfConfig(BaseModel):
     init_gyro_bias_sigma_degps: float = Field(0.1, gt=0)
     # robustness
     gate_probability: float = Field(0.997, gt=0, lt=1, description="chi-square gate on radar updates, 2 dof")
+    radar_cov_scale: float = Field(
+        1.0, gt=0, description="multiplies the front-end's ego-velocity covariance (its calibration against the filter's innovations)"
+    )
     radar_sigma_floor_mps: float = Field(
         0.005, ge=0, description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)"
     )
@@ -552,7 +555,7 @@ class OdometryEKF:
             if self._stats.radar_invalid == 1:
                 logger.warning("radar ego-velocity at t=%.3f s is not finite / PSD; skipped (counted in stats)", t)
             return False
-        R = R + self._R_radar_floor
+        R = self.config.radar_cov_scale * R + self._R_radar_floor
         # without recent wheel (or gyro) samples the radar frames hold the twist themselves
         wheels = self.config.use_wheels and self._recent("odometry")
         gyro = self.config.use_gyro and self._recent("imu")

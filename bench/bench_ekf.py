@@ -14,7 +14,15 @@ Figures, all measured in this run, trajectory metrics with evo's own tools (evo 
 Radar ego-velocity: the true velocity of the radar frame (simulator twist through the mount) plus
 white noise of the front-end's level (0.03 m/s per axis) unless a row says "front-end".
 
-``python bench/bench_ekf.py [--quick]`` prints the rows.
+Front-end rows ("ekf/front-end/<scenario>"): the EKF on the ego-velocity and covariance of the
+real DSP front-end (``DualModeFrontend.process`` on the simulated cubes of the whole scenario,
+the frame's wheel odometry as the RANSAC hint), cached in ``out/bench_cache/`` (the corridor
+takes a few minutes, the loop about twice that; ``--refresh-frontend`` re-makes the cache).
+
+"Scale error after 30 s" is printed both ways: the value at t = 30 s and the strict reading, the
+largest |error| over all frames with t > 30 s.
+
+``python bench/bench_ekf.py [--quick] [--refresh-frontend]`` prints the rows.
 """
 
 from __future__ import annotations
@@ -281,6 +289,7 @@ def cost_rows(frames, ego, mount, quick: bool) -> list[dict]:
 
 # ---- the benchmark -------------------------------------------------------------------------------
 def scenario_rows(name: str, quick: bool) -> list[dict]:
+    """Radar ego-velocity = truth + 0.03 m/s white noise (the front-end rows use the real one)."""
     sim = open_sim(name)
     n = 900 if quick else len(sim)
     frames = light_frames(sim, n)
@@ -291,12 +300,12 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
     mw, me = evo_metrics(truth, wheel), evo_metrics(truth, run.trajectory)
     full = run_case(sim, frames, ego, EkfConfig(correct_pose=True))
     mf = evo_metrics(truth, full.trajectory)
-    after = truth.t >= 30.0
+    after = truth.t > 30.0
     scale_err = np.abs(run.scale - TRUE_SCALE)
     k30 = int(np.searchsorted(truth.t, 30.0))
     B = f"ekf/{name}"
     rows = [
-        {"bench": B, "figure": f"frames ({truth.t[-1]:.0f} s)", "value": float(n), "unit": ""},
+        {"bench": B, "figure": f"frames ({truth.t[-1]:.0f} s); radar = truth + {RADAR_SIGMA_MPS} m/s white noise", "value": float(n), "unit": ""},
         {"bench": B, "figure": "RPE 1 m wheel odometry", "value": mw["rpe_1m_m"] * 1e3, "unit": "mm"},
         {"bench": B, "figure": "RPE 1 m EKF", "value": me["rpe_1m_m"] * 1e3, "unit": "mm"},
         {"bench": B, "figure": "RPE 1 m wheel / EKF (goal >= 3)", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
@@ -311,8 +320,9 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
     ]
     if after.any():
         rows += [
-            {"bench": B, "figure": "scale error at 30 s (truth 2 %; goal < 0.3 %)", "value": scale_err[k30] * 100, "unit": "%"},
-            {"bench": B, "figure": "scale error, max after 30 s", "value": scale_err[after].max() * 100, "unit": "%"},
+            {"bench": B, "figure": "scale error at t = 30 s (truth 2 %; goal < 0.3 %)", "value": scale_err[k30] * 100, "unit": "%"},
+            {"bench": B, "figure": "scale error, max |err| over t > 30 s (strict reading)", "value": scale_err[after].max() * 100, "unit": "%"},
+            {"bench": B, "figure": "scale 1-sigma at t = 30 s (white 0.03 m/s: the goal is ~1 sigma)", "value": run.scale_sigma[k30] * 100, "unit": "%"},
         ]
     rows += [
         {"bench": B, "figure": "scale error at the end", "value": scale_err[-1] * 100, "unit": "%"},
@@ -368,43 +378,132 @@ def no_wheel_rows(quick: bool) -> list[dict]:
     return rows
 
 
-def frontend_rows(quick: bool) -> list[dict]:
-    """The EKF fed by the real front-end's ego-velocity on a stretch of the corridor."""
-    from radarslam.datasets.scenario import load_scenario
-    from radarslam.datasets.simulator import Simulator
-    from radarslam.frontend import DualModeFrontend
+def _ego_nees(err: np.ndarray, covs: np.ndarray) -> float:
+    """Mean 2-dof NEES of ego-velocity errors (N, 2) under covariances (N, 2, 2); 2 if calibrated."""
+    return float(np.mean(np.einsum("ni,nij,nj->n", err, np.linalg.inv(covs), err)))
 
-    n = 60 if quick else 200
-    sim = Simulator(load_scenario(SCENARIOS / "corridor.yaml"), with_cubes=True)
-    fe = DualModeFrontend(sim.radar_config)
-    frames, ego = [], []
-    for i in range(n):
-        f = sim.frame(i)
-        scan = fe.process(f.cubes)
-        frames.append(Frame(index=i, t=f.t, odometry=f.odometry, imu=f.imu))
-        ego.append(None if scan.ego_velocity is None else (scan.ego_velocity, scan.ego_velocity_cov))
+
+def radar_nis(sim, frames, ego, config: EkfConfig) -> tuple[float, float, float]:
+    """Mean NIS of the radar updates (2 dof) and its per-axis parts y_i^2 / S_ii (1 each): the
+    filter's own innovations, no ground truth; the calibration check of the radar covariance."""
+    g = sim.ground_truth
+    ekf = OdometryEKF(config, sim.radar_mount, (g.x[0], g.y[0], g.yaw[0]), start_time_s=0.0)
+    ys, Ss = [], []
+    for f, ev in zip(frames, ego):
+        ekf.process_frame_inputs(f.odometry, f.imu)
+        if ev is None:
+            ekf.update_radar_velocity(f.t, None)
+            continue
+        ekf.update_radar_velocity(f.t, *ev)
+        y, S = ekf.last_radar_innovation
+        ys.append(y)
+        Ss.append(S)
+    y, S = np.array(ys), np.array(Ss)
+    return _ego_nees(y, S), float(np.mean(y[:, 0] ** 2 / S[:, 0, 0])), float(np.mean(y[:, 1] ** 2 / S[:, 1, 1]))
+
+
+def scale_information_bound(frames, ego, v_true, cfg: EkfConfig) -> tuple[float, float]:
+    """Cramer-Rao 1-sigma of the wheel scale from wheel and radar speeds over the given frames.
+
+    The scale is seen through v_wheel / v_radar - 1 at the radar frame times: each frame gives
+    v^2 / (R_xx + sigma_w^2 / n) of information, R_xx the EKF's radar variance along boresight
+    (straight mount), sigma_w the wheel speed noise, n = 1 when only the wheel sample held at the
+    frame time counts (the EKF's model: the speed may step at every wheel sample) and n = the
+    frame's wheel samples when the speed is taken constant over the frame.
+    """
+    sw2 = cfg.wheel_speed_sigma_mps**2
+    held = avg = 0.0
+    for f, ev, v in zip(frames, ego, v_true):
+        if ev is None or v <= 0.0:
+            continue
+        rxx = cfg.radar_cov_scale * float(ev[1][0, 0]) + cfg.radar_sigma_floor_mps**2
+        held += v * v / (rxx + sw2)
+        avg += v * v / (rxx + sw2 / max(1, len(f.odometry)))
+    return 1.0 / math.sqrt(held), 1.0 / math.sqrt(avg)
+
+
+def frontend_rows(name: str, quick: bool, refresh: bool = False, configs: dict[str, EkfConfig] | None = None) -> list[dict]:
+    """The EKF on the real front-end's ego-velocity (DualModeFrontend.process on the simulated
+    cubes of the whole scenario, cached): front-end calibration, scale factor, RPE, NEES."""
+    B = f"ekf/front-end/{name}"
+    path = CACHE / f"ekf_frontend_ego_{name}.npz"
+    if quick and not path.exists() and not refresh:
+        return [{"bench": B, "figure": "front-end rows", "value": "n/a (no cache; run without --quick once)", "unit": ""}]
+    d = frontend_ego_cache(name, refresh=refresh)
+    sim = open_sim(name)
+    n = len(d["t"])
+    frames = light_frames(sim, n)
     truth = truth_of(sim, n)
+    if not np.allclose(truth.t, d["t"]):
+        raise RuntimeError(f"{path}: frame times do not match scenarios/{name}.yaml; re-run with --refresh-frontend")
+    ego = cached_ego_list(d)
     got = np.array([e is not None for e in ego])
     vr = radar_velocity_truth(sim, truth.t)
-    err = np.array([e[0] - v for e, v in zip(ego, vr) if e is not None]).reshape(-1, 2)
-    sig = np.array([np.sqrt(np.diag(e[1])) for e in ego if e is not None]).reshape(-1, 2)
-    run = run_case(sim, frames, ego)
+    err = d["v"][got] - vr[got]
+    cov = d["cov"][got]
+    v_true, _ = sim.motion.twist(truth.t)
+    k30 = int(np.searchsorted(truth.t, 30.0))
+    after = truth.t > 30.0
     wheel = integrate_wheel_odometry(all_odometry(frames), (truth.x[0], truth.y[0], truth.yaw[0]), truth.t)
-    mw, me = evo_metrics(truth, wheel), evo_metrics(truth, run.trajectory)
-    B = "ekf/front-end"
-    return [
-        {"bench": B, "figure": f"corridor frames 0..{n - 1}: ego-velocity returned", "value": float(got.mean() * 100), "unit": "%"},
-        {"bench": B, "figure": "front-end ego-velocity error RMS (v_x, v_y)", "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.1f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.1f}", "unit": "mm/s"},
-        {"bench": B, "figure": "front-end ego-velocity mean error (v_x, v_y)", "value": f"{err[:, 0].mean() * 1e3:.1f}, {err[:, 1].mean() * 1e3:.1f}", "unit": "mm/s"},
-        {"bench": B, "figure": "front-end reported 1-sigma, median (v_x, v_y)", "value": f"{np.median(sig[:, 0]) * 1e3:.1f}, {np.median(sig[:, 1]) * 1e3:.1f}", "unit": "mm/s"},
-        {"bench": B, "figure": "radar updates accepted / rejected", "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}", "unit": "frames"},
-        {"bench": B, "figure": "final scale error", "value": abs(run.scale[-1] - TRUE_SCALE) * 100, "unit": "%"},
-        {"bench": B, "figure": "RPE 1 m wheel / EKF", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
-        {"bench": B, "figure": "final position error wheel / EKF", "value": f"{mw['final_m'] * 1e3:.1f} / {me['final_m'] * 1e3:.1f}", "unit": "mm"},
+    mw = evo_metrics(truth, wheel)
+    default = EkfConfig()
+    R_ekf = default.radar_cov_scale * cov + np.eye(2) * default.radar_sigma_floor_mps**2
+    moving = v_true[got] > 0.05
+    rows = [
+        {"bench": B, "figure": f"frames ({truth.t[-1]:.0f} s), ego-velocity returned", "value": float(got.mean() * 100), "unit": "%"},
+        {"bench": B, "figure": "cache: front-end sources changed since it was made", "value": "yes (--refresh-frontend)" if d["stale"] else "no", "unit": ""},
+        {"bench": B, "figure": "front-end cost per frame (median, synthesised cubes)", "value": float(np.median(d["frontend_s"]) * 1e3), "unit": "ms"},
+        {"bench": B, "figure": "front-end ego-velocity error RMS (v_x, v_y)", "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.2f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.2f}", "unit": "mm/s"},
+        {"bench": B, "figure": "front-end ego-velocity mean error (v_x, v_y)", "value": f"{err[:, 0].mean() * 1e3:.2f}, {err[:, 1].mean() * 1e3:.2f}", "unit": "mm/s"},
+        {"bench": B, "figure": "front-end mean v_x error / mean true speed (scale error it leaves)", "value": float(err[moving, 0].mean() / v_true[got][moving].mean() * 100), "unit": "%"},
+        {"bench": B, "figure": "front-end reported 1-sigma, median (v_x, v_y)", "value": f"{np.median(np.sqrt(cov[:, 0, 0])) * 1e3:.2f}, {np.median(np.sqrt(cov[:, 1, 1])) * 1e3:.2f}", "unit": "mm/s"},
+        {"bench": B, "figure": "front-end covariance vs truth: mean 2D NEES (calibrated: 2)", "value": _ego_nees(err, cov), "unit": ""},
+        {"bench": B, "figure": "  per axis: std of error / reported sigma (v_x, v_y)", "value": f"{np.std(err[:, 0] / np.sqrt(cov[:, 0, 0])):.2f}, {np.std(err[:, 1] / np.sqrt(cov[:, 1, 1])):.2f}", "unit": ""},
+        {"bench": B, "figure": "EKF radar R (scale x cov + floor^2) vs truth: mean 2D NEES", "value": _ego_nees(err, R_ekf), "unit": ""},
     ]
+    _, w_true = sim.motion.twist(truth.t)
+    rot = np.abs(w_true[got]) > 0
+    if rot.any():
+        lx = sim.radar_mount[0]
+        rows += [
+            {"bench": B, "figure": f"turning in place ({rot.sum()} frames): mean v_y error +- its standard error", "value": f"{err[rot, 1].mean() * 1e3:.2f} +- {err[rot, 1].std() / math.sqrt(rot.sum()) * 1e3:.2f}", "unit": "mm/s"},
+            {"bench": B, "figure": "  the same as a yaw-rate error through the lever arm (v_y / l_x)", "value": float(np.mean(err[rot, 1] * np.sign(w_true[got][rot])) / lx * 180 / math.pi), "unit": "deg/s (sign: along the turn)"},
+        ]
+    if configs is None:
+        # the radar covariance calibrated from the filter's own innovations (no ground truth):
+        # without the floor the lateral NIS is 1.8-1.9 on both scenarios, i.e. the front-end
+        # reports about half the variance of v_y; scale 2 with a 1 mm/s floor brings both axes near 1
+        configs = {"defaults": default,
+                   "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001})}
+    for label, cfg in configs.items():
+        L = f"[{label}] "
+        run = run_case(sim, frames, ego, cfg)
+        me = evo_metrics(truth, run.trajectory)
+        serr = run.scale - TRUE_SCALE
+        nis, nis_x, nis_y = radar_nis(sim, frames, ego, cfg)
+        # is the scale random walk too loose? the same filter without it, over 0..30 s
+        rw0 = run_case(sim, frames[: k30 + 1], ego[: k30 + 1], cfg.model_copy(update={"scale_rw_sigma": 0.0}))
+        crb_held, crb_avg = scale_information_bound(frames[: k30 + 1], ego[: k30 + 1], v_true[: k30 + 1], cfg)
+        rows += [
+            {"bench": B, "figure": L + "radar NIS mean (2 dof; per axis x, y: 1 each)", "value": f"{nis:.2f} ({nis_x:.2f}, {nis_y:.2f})", "unit": ""},
+            {"bench": B, "figure": L + "radar updates accepted / rejected by the gate", "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}", "unit": "frames"},
+            {"bench": B, "figure": L + "scale error at t = 30 s (goal < 0.3 %)", "value": abs(serr[k30]) * 100, "unit": "%"},
+            {"bench": B, "figure": L + "scale error, max |err| over t > 30 s (strict reading; goal < 0.3 %)", "value": float(np.abs(serr[after]).max() * 100), "unit": "%"},
+            {"bench": B, "figure": L + "scale error at the end", "value": abs(serr[-1]) * 100, "unit": "%"},
+            {"bench": B, "figure": L + "scale 1-sigma at 30 s (filter)", "value": float(run.scale_sigma[k30] * 100), "unit": "%"},
+            {"bench": B, "figure": L + "scale 1-sigma at 30 s with no scale random walk", "value": float(rw0.scale_sigma[-1] * 100), "unit": "%"},
+            {"bench": B, "figure": L + "scale information bound at 30 s, one wheel sample per radar frame", "value": crb_held * 100, "unit": "%"},
+            {"bench": B, "figure": L + "scale information bound at 30 s, all wheel samples of a frame", "value": crb_avg * 100, "unit": "%"},
+            {"bench": B, "figure": L + "RPE 1 m wheel / EKF (goal >= 3)", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
+            {"bench": B, "figure": L + "ATE wheel / EKF", "value": f"{mw['ate_m']:.3f} / {me['ate_m']:.3f}", "unit": "m"},
+            {"bench": B, "figure": L + "final position error wheel / EKF", "value": f"{mw['final_m']:.3f} / {me['final_m']:.3f}", "unit": "m"},
+            {"bench": B, "figure": L + "yaw-rate bias at the end +- 1-sigma (truth 0.1)", "value": f"{run.yaw_rate_bias_radps[-1] * 180 / math.pi:.3f} +- {run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi:.3f}", "unit": "deg/s"},
+            {"bench": B, "figure": L + "frames with pose NEES inside 95 % bounds", "value": nees_inside(run, truth) * 100, "unit": "%"},
+        ]
+    return rows
 
 
-def run(quick: bool = False) -> list[dict]:
+def run(quick: bool = False, refresh: bool = False) -> list[dict]:
     rows: list[dict] = []
     for name in ("corridor", "loop"):
         rows += scenario_rows(name, quick)
@@ -412,16 +511,14 @@ def run(quick: bool = False) -> list[dict]:
     sim = open_sim("corridor")
     frames = light_frames(sim, 300 if quick else 1000)
     rows += cost_rows(frames, noisy_ego(sim, np.array([f.t for f in frames]), seed=3), sim.radar_mount, quick)
-    try:
-        rows += frontend_rows(quick)
-    except ImportError as exc:
-        rows.append({"bench": "ekf/front-end", "figure": "front-end row", "value": f"n/a ({exc})", "unit": ""})
+    for name in ("corridor", "loop"):
+        rows += frontend_rows(name, quick, refresh=refresh)
     return rows
 
 
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
-    for row in run(quick=quick):
+    for row in run(quick=quick, refresh="--refresh-frontend" in sys.argv):
         v = row["value"]
         v = f"{v:.4g}" if isinstance(v, float) else str(v)
         print(f"{row['bench']:<16} {row['figure']:<66} {v:>14} {row['unit']}")
