@@ -4,22 +4,25 @@ filterpy's ``ExtendedKalmanFilter`` does the covariance algebra (``P = F P F^T +
 form update); this module supplies the nonlinear unicycle prediction, the Jacobians and the
 measurement models. :class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
 
-State ``x`` (11,), units SI, frames as in DESIGN.md:
+State ``x`` (12,), units SI, frames as in DESIGN.md:
 
 ====  ===========================  ===============================================
  0-2  x_m, y_m, yaw_rad            T_world_robot at the filter time
-  3   v_mps                        forward speed of the rotation centre (robot x)
+  3   v_mps                        forward speed of the rotation centre (robot x), on the scale of the
+                                   radar's ego-velocity when there is one (the speed reference)
   4   w_radps                      yaw rate
   5   scale                        wheel-speed scale error, v_wheel = (1 + scale) v
   6   wheel yaw-rate bias (rad/s)  w_wheel = w + bias
   7   gyro bias (rad/s)            w_gyro = w + bias_gyro
- 8-10 keyframe clone               T_world_robot at the last ``mark_keyframe()``
+ 8   radar scale e                the speed reference's own scale error: true speed = (1 - e) v;
+                                   never measured (a consider parameter), see below
+ 9-11 keyframe clone               T_world_robot at the last ``mark_keyframe()``
 ====  ===========================  ===============================================
 
 The clone (stochastic cloning) is constant in the prediction and shares the covariance
 algebra, so the increment keyframe -> now and its covariance follow from the joint covariance.
 
-Pose error (the covariance rows 0-2 and 8-10): the SE(2) tangent of the world-frame
+Pose error (the covariance rows 0-2 and 9-11): the SE(2) tangent of the world-frame
 ("right-invariant") error, ``T_true = Exp(xi) T_est`` with ``xi = (rho_x, rho_y, theta)`` in
 gtsam's Pose2 order, not the Cartesian difference of (x, y, yaw). A heading error that the data
 cannot observe (the 0.1 deg/s wheel yaw-rate bias grows to 15-20 deg over the loop) displaces
@@ -37,6 +40,18 @@ the weakly observed yaw-rate bias or an early scale estimate. That keeps the odo
 accurate (RPE over 1 m in bench_ekf: about 4 mm, against about 50-90 mm with the full update),
 which is what the graph's odometry factors need; the covariance stays exact for that gain.
 The velocity / calibration estimates are the same in both modes.
+
+Radar scale e: wheels and radar observe only the ratio of their speed scales, so a scale error
+of the front-end's ego-velocity (its estimator's bias: 0.2-0.4 % on the simulated logs, bounded
+at 0.5 % by tests/test_frontend_ego_bias.py) passes unseen into the wheel scale and the distance
+travelled. The filter's speed v is therefore the radar's speed (the wheel scale is estimated
+against it, the observable ratio), and the poses integrate the true speed (1 - e) v with e a
+zero-mean constant of 1-sigma ``EkfConfig.radar_scale_sigma``. e enters the prediction only,
+linearly, and no measurement, so it is never updated (a Schmidt consider parameter without the
+spurious information an estimated unobservable state picks up from Jacobians evaluated at moving
+estimates) while its variance reaches the pose covariance. Its variance is switched on at the
+first radar update (logs without radar keep the wheels as the speed reference); the wheel
+scale's error against the true speed then has the variance P_scale + P_e (:attr:`OdometryEKF.wheel_scale_sigma`).
 
 Measurements: wheels ``z = ((1 + scale) v, w + bias)``; gyro ``z = w + bias_gyro``; radar
 ego-velocity of the radar frame, in the radar frame, ``z = R_mount^T (v_robot + w x l)`` with
@@ -63,9 +78,9 @@ from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
 
 logger = logging.getLogger(__name__)
 
-IX, IY, IYAW, IV, IW, ISCALE, IBIAS, IGBIAS = range(8)
-ICLONE = slice(8, 11)
-DIM_X = 11
+IX, IY, IYAW, IV, IW, ISCALE, IBIAS, IGBIAS, IRSCALE = range(9)
+ICLONE = slice(9, 12)
+DIM_X = 12
 _IA = slice(IV, IGBIAS + 1)  # the velocity / calibration block, the only one measurements see
 _NA = IGBIAS + 1 - IV
 _DEG = math.pi / 180.0
@@ -119,6 +134,10 @@ class EkfConfig(BaseModel):
     init_gyro_bias_sigma_degps: float = Field(0.1, gt=0)
     # robustness
     gate_probability: float = Field(0.997, gt=0, lt=1, description="chi-square gate on radar updates, 2 dof")
+    radar_scale_sigma: float = Field(
+        0.0025, ge=0, description="1-sigma scale error of the radar ego-velocity, the speed reference (consider "
+        "parameter): the front-end's bias bound 0.5 % (tests/test_frontend_ego_bias.py) as 2 sigma; 0: exact",
+    )
     radar_cov_scale: float = Field(
         1.0, gt=0, description="multiplies the front-end's ego-velocity covariance (its calibration against the filter's innovations)"
     )
@@ -242,6 +261,7 @@ class OdometryEKF:
         self._t: float | None = None if start_time_s is None else float(start_time_s)
         self._last_t = {"odometry": -math.inf, "imu": -math.inf, "radar": -math.inf}
         self._stats = EkfStats()
+        self._radar_is_reference = False
         #: (innovation (2,), innovation covariance (2,2)) of the last radar measurement, gated or not
         self.last_radar_innovation: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -272,12 +292,12 @@ class OdometryEKF:
 
     @property
     def state(self) -> np.ndarray:
-        """(11,) full state (see the module docstring)."""
+        """(12,) full state (see the module docstring)."""
         return self._kf.x.copy()
 
     @property
     def state_cov(self) -> np.ndarray:
-        """(11, 11) full covariance; the pose blocks are in the world-frame tangent (module docstring)."""
+        """(12, 12) full covariance; the pose blocks are in the world-frame tangent (module docstring)."""
         return self._kf.P.copy()
 
     @property
@@ -292,6 +312,13 @@ class OdometryEKF:
     def scale(self) -> float:
         """Wheel-speed scale error: v_wheel = (1 + scale) v_true."""
         return float(self._kf.x[ISCALE])
+
+    @property
+    def wheel_scale_sigma(self) -> float:
+        """1-sigma of the wheel scale against the true speed: the estimated ratio to the speed
+        reference and the reference's own scale error (radar_scale_sigma once the radar is used)."""
+        P = self._kf.P
+        return math.sqrt(P[ISCALE, ISCALE] + P[IRSCALE, IRSCALE])
 
     @property
     def yaw_rate_bias_radps(self) -> float:
@@ -373,6 +400,9 @@ class OdometryEKF:
         F[IX, IW] = dt * y_mid
         F[IY, IW] = -dt * x_mid
         F[IYAW, IW] = dt
+        # the true speed is (1 - e) v: a radar scale error e moves the pose by Ad(T) (-v dt, 0, 0)
+        F[IX, IRSCALE] = -v * dt * cm
+        F[IY, IRSCALE] = -v * dt * sm
         kf.F = F
         Q = self._Q_cache.get(dt)
         if Q is None:
@@ -572,6 +602,11 @@ class OdometryEKF:
             return False
         self._update(z, H, hx, R)
         self._stats.radar_accepted += 1
+        if not self._radar_is_reference:
+            # from now on the speed is on the radar's scale: its scale error reaches the poses
+            # (e is uncorrelated with everything so far: setting its variance now is consistent)
+            self._radar_is_reference = True
+            kf.P[IRSCALE, IRSCALE] = self.config.radar_scale_sigma**2
         return True
 
 
@@ -584,7 +619,9 @@ class EkfRun:
     stats: dict[str, int]
     scale: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) scale estimate per frame
     yaw_rate_bias_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
-    scale_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) 1-sigma
+    scale_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) 1-sigma of the scale state
+    #: (N,) 1-sigma of the wheel scale against the true speed (with the radar's own scale error)
+    wheel_scale_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
     yaw_rate_bias_sigma_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
 
 
@@ -639,14 +676,16 @@ def run_ekf(
         poses.append(ekf.pose)
         covs.append(ekf.pose_cov)
         P = ekf._kf.P
-        calib.append((ekf.scale, ekf.yaw_rate_bias_radps, math.sqrt(P[ISCALE, ISCALE]), math.sqrt(P[IBIAS, IBIAS])))
+        calib.append((ekf.scale, ekf.yaw_rate_bias_radps, math.sqrt(P[ISCALE, ISCALE]), math.sqrt(P[IBIAS, IBIAS]),
+                      ekf.wheel_scale_sigma))
     poses_a = np.array(poses).reshape(-1, 3)
     traj = Trajectory2D(np.array(ts), poses_a[:, 0], poses_a[:, 1], poses_a[:, 2])
     covs_a = np.array(covs).reshape(-1, 3, 3)
     stats = ekf.stats if ekf is not None else EkfStats().as_dict()
     if history is not None:
         history.trajectory, history.covariances, history.stats = traj, covs_a, stats
-        c = np.array(calib).reshape(-1, 4)
+        c = np.array(calib).reshape(-1, 5)
         history.scale, history.yaw_rate_bias_radps = c[:, 0], c[:, 1]
         history.scale_sigma, history.yaw_rate_bias_sigma_radps = c[:, 2], c[:, 3]
+        history.wheel_scale_sigma = c[:, 4]
     return traj, covs_a, stats

@@ -69,3 +69,60 @@ def test_prediction_moves_the_world_error_by_the_adjoint_of_the_twist_error():
     np.testing.assert_allclose(xi, F[0:3, 3:5] @ np.array([dv, dw]), rtol=2e-3, atol=1e-10)
     T_mid = gtsam.Pose2(3.0 + 0.25 * dt * math.cos(0.7 + 0.15 * dt), -2.0 + 0.25 * dt * math.sin(0.7 + 0.15 * dt), 0.7 + 0.15 * dt)
     np.testing.assert_allclose(F[0:3, 3:5] / dt, T_mid.AdjointMap()[:, [0, 2]], atol=1e-12)
+
+
+# ---- the radar's own scale error (consider parameter) ------------------------------------------------
+def _run(log, cfg):
+    ekf = OdometryEKF(cfg, radar_mount=log.mount)
+    for frame, ev in zip(log.frames, log.ego):
+        ekf.process_frame_inputs(frame.odometry, frame.imu)
+        ekf.update_radar_velocity(frame.t, *(ev or (None,)))
+    return ekf
+
+
+def _scaled(log, e):
+    """The same log with the radar ego-velocity scaled by (1 + e), as a biased front-end would."""
+    log.ego = [None if ev is None else ((1.0 + e) * ev[0], ev[1]) for ev in log.ego]
+    return log
+
+
+def test_radar_scale_error_goes_unseen_into_the_wheel_scale_and_its_sigma_covers_it():
+    """Wheels and radar see only the ratio of their scales: with the radar 0.4 % slow the scale
+    converges to (1 + s) / (1 - 0.004) - 1, and only the variance with the radar's scale error
+    (wheel_scale_sigma) covers the error against the truth."""
+    e = -0.004
+    log = _scaled(make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=11, radar_sigma=0.01), e)
+    ekf = _run(log, EkfConfig())
+    ratio = 1.02 / (1.0 + e) - 1.0
+    assert ekf.scale == pytest.approx(ratio, abs=3 * math.sqrt(ekf.state_cov[5, 5]))
+    assert abs(ekf.scale - 0.02) > 3 * math.sqrt(ekf.state_cov[5, 5])  # the data alone cannot see e
+    assert abs(ekf.scale - 0.02) < 3 * ekf.wheel_scale_sigma
+    assert ekf.wheel_scale_sigma == pytest.approx(math.hypot(math.sqrt(ekf.state_cov[5, 5]), 0.0025), rel=1e-9)
+
+
+def test_monte_carlo_pose_nees_with_a_radar_scale_error_drawn_from_its_prior():
+    """Radar scale errors drawn from N(0, 0.25 %): the final pose NEES sum is in its chi-square
+    99 % interval with the consider parameter and above it without (radar_scale_sigma = 0)."""
+    rng = np.random.default_rng(5)
+    runs = 16
+    nees = {"with": [], "without": []}
+    for k in range(runs):
+        log = _scaled(make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=300 + k, radar_sigma=0.01, bias_degps=0.0),
+                      float(rng.normal(0.0, 0.0025)))
+        true_pose = gtsam.Pose2(*log.truth.xyyaw[-1])
+        for name, sigma in (("with", 0.0025), ("without", 0.0)):
+            ekf = _run(log, EkfConfig(radar_scale_sigma=sigma))
+            xi = gtsam.Pose2.Logmap(gtsam.Pose2(*ekf.pose).between(true_pose))
+            nees[name].append(float(xi @ np.linalg.solve(ekf.pose_cov, xi)))
+    lo, hi = chi2.ppf([0.005, 0.995], df=3 * runs)
+    assert lo <= sum(nees["with"]) <= hi, f"mean final NEES {np.mean(nees['with']):.2f} (expected 3)"
+    assert sum(nees["without"]) > hi, f"without the radar scale error: mean NEES {np.mean(nees['without']):.2f}"
+
+
+def test_without_radar_the_wheels_stay_the_speed_reference():
+    """No radar update: the radar's scale error must not reach the poses (its variance stays off)."""
+    log = make_log([(2.0, 0.0, 0.0), (20.0, 0.5, 0.1)], seed=12)
+    log.ego = [None] * len(log.ego)
+    a, b = _run(log, EkfConfig(radar_scale_sigma=0.0)), _run(log, EkfConfig(radar_scale_sigma=0.01))
+    np.testing.assert_array_equal(a.pose_cov, b.pose_cov)
+    assert b.wheel_scale_sigma == pytest.approx(math.sqrt(b.state_cov[5, 5]))
