@@ -323,6 +323,7 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
             {"bench": B, "figure": "scale error at t = 30 s (truth 2 %; goal < 0.3 %)", "value": scale_err[k30] * 100, "unit": "%"},
             {"bench": B, "figure": "scale error, max |err| over t > 30 s (strict reading)", "value": scale_err[after].max() * 100, "unit": "%"},
             {"bench": B, "figure": "scale 1-sigma at t = 30 s (white 0.03 m/s: the goal is ~1 sigma)", "value": run.scale_sigma[k30] * 100, "unit": "%"},
+            {"bench": B, "figure": "  against the true speed (with radar_scale_sigma)", "value": run.wheel_scale_sigma[k30] * 100, "unit": "%"},
         ]
     rows += [
         {"bench": B, "figure": "scale error at the end", "value": scale_err[-1] * 100, "unit": "%"},
@@ -474,7 +475,8 @@ def frontend_rows(name: str, quick: bool, refresh: bool = False, configs: dict[s
         # without the floor the lateral NIS is 1.8-1.9 on both scenarios, i.e. the front-end
         # reports about half the variance of v_y; scale 2 with a 1 mm/s floor brings both axes near 1
         configs = {"defaults": default,
-                   "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001})}
+                   "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001}),
+                   "radar_scale_sigma 0 (radar speed taken as exact)": default.model_copy(update={"radar_scale_sigma": 0.0})}
     for label, cfg in configs.items():
         L = f"[{label}] "
         run = run_case(sim, frames, ego, cfg)
@@ -490,7 +492,8 @@ def frontend_rows(name: str, quick: bool, refresh: bool = False, configs: dict[s
             {"bench": B, "figure": L + "scale error at t = 30 s (goal < 0.3 %)", "value": abs(serr[k30]) * 100, "unit": "%"},
             {"bench": B, "figure": L + "scale error, max |err| over t > 30 s (strict reading; goal < 0.3 %)", "value": float(np.abs(serr[after]).max() * 100), "unit": "%"},
             {"bench": B, "figure": L + "scale error at the end", "value": abs(serr[-1]) * 100, "unit": "%"},
-            {"bench": B, "figure": L + "scale 1-sigma at 30 s (filter)", "value": float(run.scale_sigma[k30] * 100), "unit": "%"},
+            {"bench": B, "figure": L + "scale 1-sigma at 30 s (filter: the ratio to the radar's speed)", "value": float(run.scale_sigma[k30] * 100), "unit": "%"},
+            {"bench": B, "figure": L + "  against the true speed (with the radar's own scale error)", "value": float(run.wheel_scale_sigma[k30] * 100), "unit": "%"},
             {"bench": B, "figure": L + "scale 1-sigma at 30 s with no scale random walk", "value": float(rw0.scale_sigma[-1] * 100), "unit": "%"},
             {"bench": B, "figure": L + "scale information bound at 30 s, one wheel sample per radar frame", "value": crb_held * 100, "unit": "%"},
             {"bench": B, "figure": L + "scale information bound at 30 s, all wheel samples of a frame", "value": crb_avg * 100, "unit": "%"},
