@@ -21,15 +21,16 @@ from test_ekf import loop_segments, make_log, nees_pose, pose_errors, sim_run
 DEG = math.pi / 180.0
 
 
+@pytest.mark.parametrize("name", ["corridor", "loop"])
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
-def test_loop_seeds_pose_nees_within_95_percent_bounds(seed):
-    """scenarios/loop.yaml on five seeds: 4 turns in place, heading drift 15-20 deg at the end."""
-    run, truth, _, _ = sim_run("loop", seed=seed)
+def test_seeds_pose_nees_within_95_percent_bounds(name, seed):
+    """The shipped scenarios on five more seeds (the loop: 4 turns in place, heading drift 15-20 deg)."""
+    run, truth, _, _ = sim_run(name, seed=seed)
     nees = nees_pose(run.trajectory, run.covariances, truth)[1:]
     lo, hi = chi2.ppf([0.025, 0.975], df=3)
     inside = float(np.mean((nees >= lo) & (nees <= hi)))
     final_yaw_err = abs(pose_errors(run.trajectory, truth)[-1, 2]) / DEG
-    assert inside >= 0.90, f"loop seed {seed}: NEES inside 95 % bounds for {inside:.1%} (final heading error {final_yaw_err:.1f} deg)"
+    assert inside >= 0.90, f"{name} seed {seed}: NEES inside 95 % bounds for {inside:.1%} (final heading error {final_yaw_err:.1f} deg)"
 
 
 def test_monte_carlo_nees_with_a_large_bias_drawn_from_the_prior():
