@@ -14,7 +14,7 @@ State ``x`` (12,), units SI, frames as in DESIGN.md:
   5   scale                        wheel-speed scale error, v_wheel = (1 + scale) v
   6   wheel yaw-rate bias (rad/s)  w_wheel = w + bias
   7   gyro bias (rad/s)            w_gyro = w + bias_gyro
- 8   radar scale e                the speed reference's own scale error: true speed = (1 - e) v;
+  8   radar scale e                the speed reference's own scale error: true speed = (1 - e) v;
                                    never measured (a consider parameter), see below
  9-11 keyframe clone               T_world_robot at the last ``mark_keyframe()``
 ====  ===========================  ===============================================
