@@ -7,12 +7,16 @@ Figures, all measured in this run, trajectory metrics with evo's own tools (evo 
   (``metrics.RPE(translation_part, delta=1, delta_unit=meters, all_pairs=True)``);
 - final-pose error (no alignment: every estimate starts at the true start pose);
 - the wheel scale factor after 30 s, the yaw-rate bias estimate and its 1-sigma;
-- the fraction of frames whose pose NEES lies inside the two-sided 95 % chi-square bounds;
+- the fraction of frames whose pose NEES lies inside the two-sided 95 % chi-square bounds (the
+  error is gtsam's Logmap(T_est^-1 T_true), the tangent of the EKF's pose covariance);
+- front-end rows: the front-end covariance against the truth (NEES of the 2D ego-velocity) and
+  against the filter's innovations (NIS, no truth), the scale's information bounds;
 - EKF cost per radar frame as a ratio to the bare range-Doppler FFT of one frame's cubes and to
   the full front-end (``DualModeFrontend.process``) on the same machine.
 
 Radar ego-velocity: the true velocity of the radar frame (simulator twist through the mount) plus
-white noise of the front-end's level (0.03 m/s per axis) unless a row says "front-end".
+white noise of 0.03 m/s per axis (an early front-end's level; it is now about 4 / 8 mm/s in v_x / v_y
+with a -0.2..-0.4 % bias) unless a row says "front-end".
 
 Front-end rows ("ekf/front-end/<scenario>"): the EKF on the ego-velocity and covariance of the
 real DSP front-end (``DualModeFrontend.process`` on the simulated cubes of the whole scenario,
