@@ -108,6 +108,9 @@ class RegistrationConfig(_Section):
     multistart_ratio: float = 0.95
     #: points of an accumulated scan within one such cell count as one measurement (0: off)
     independent_cell_m: float = 0.5
+    #: after kiss-icp's point-to-point ICP: "distribution" refines each solution by Gauss-Newton
+    #: on the point-to-distribution cost (heading no longer sticks to the EKF guess), "none" off
+    refine: Literal["distribution", "none"] = "distribution"
 
 
 class GraphConfig(_Section):
@@ -129,14 +132,24 @@ class GraphConfig(_Section):
     loop_gate_chi2: float = 16.27
     #: the chain's marginals are scaled by this in the loop gates: odometry and registration
     #: biases make the graph's drift larger than its covariance says (on the loop scenario the
-    #: true end-of-loop correction sat at d2 ~ 20-40 with the raw marginals)
-    loop_chain_cov_scale: float = 4.0
+    #: true end-of-loop correction sat at d2 ~ 20-40 with the raw marginals before the graph
+    #: modelled the yaw-rate bias; with it, 4 let a closure 2 m off along the hallway through)
+    loop_chain_cov_scale: float = 2.0
     #: floor added to the EKF increment covariance (m^2, m^2, rad^2) so it is never singular
     odometry_cov_floor: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
     #: the EKF increment covariance is multiplied by this: its wheel yaw-rate bias estimate
     #: leaves a heading error per keyframe of the order of its own sigma (measured on the loop
     #: scenario against ground truth), which a graph must not take as exact
     odometry_cov_scale: float = 8.0
+    #: yaw-rate bias in the graph: a variable B(m) (rad/s, what is left after the EKF's own
+    #: estimate) per block of this many keyframes enters every odometry factor, tied block to
+    #: block by a random walk (0: off). Registration pins the heading only weakly per keyframe
+    #: (rotation about a point ahead trades against a lateral shift), so without it the wheel
+    #: yaw-rate bias passes into the graph's heading; shared over a block, many registrations
+    #: estimate it.
+    yaw_bias_block_keyframes: int = 10
+    yaw_bias_prior_degps: float = 0.3
+    yaw_bias_random_walk_degps_per_sqrt_s: float = 0.01
     #: same for registration factors (accumulated points are not independent; mean chi2 of
     #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
     registration_cov_scale: float = 1.5
@@ -164,11 +177,20 @@ class LoopClosureConfig(_Section):
     #: verification: kiss-icp registration of the two submaps, coarse then fine
     coarse_distance_m: float = 2.0
     fine_distance_m: float = 0.5
-    #: multi-start grid around the guess (m): half-width and step; the solutions with at least
-    #: ambiguity_ratio of the best inlier count give the measurement (mean) and its spread
+    #: multi-start grid around the guess (m): half-width and step
     search_radius_m: float = 1.0
     search_step_m: float = 1.0
-    ambiguity_ratio: float = 0.95
+    #: solutions scored on the overlap (source points in the target's occupied cells of this
+    #: size, dilated by one): share within inlier_distance_m; those within ambiguity_margin of
+    #: the best spread the covariance; overlaps below min_overlap_ratio of the largest dropped
+    overlap_cell_m: float = 1.0
+    ambiguity_margin: float = 0.03
+    #: ... or this many binomial sigmas of the best score, whichever is wider (0: off; 2 made
+    #: the loop scenario worse: its flat hallway scores spread wider and a worse look-alike won)
+    ambiguity_z: float = 0.0
+    min_overlap_ratio: float = 0.5
+    #: closures only between views at most this far apart in heading (candidates and result)
+    max_heading_difference_deg: float = 45.0
     min_fitness: float = 0.6
     min_inliers: int = 40
     inlier_distance_m: float = 0.25

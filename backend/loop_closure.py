@@ -21,7 +21,15 @@ from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
 from radarslam.backend.keyframes import between, compose, transform_xy
-from radarslam.backend.registration import evaluate_alignment, matrix4_to_pose2, pose2_to_matrix4, to_xyz
+from radarslam.backend.registration import (
+    effective_count,
+    evaluate_alignment,
+    map_distributions,
+    matrix4_to_pose2,
+    pose2_to_matrix4,
+    refine_point_to_distribution,
+    to_xyz,
+)
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +115,10 @@ class LoopCloser:
             return []
         out: list[tuple[int, str, np.ndarray]] = []
         dist = np.hypot(*(poses[old, :2] - poses[k, :2]).T)
+        # a forward-looking radar shares little of the scene between views far apart in
+        # heading (+-60 deg FOV: 75 deg apart they share a corner seen from two sides)
+        dyaw = np.degrees(np.abs(np.arctan2(np.sin(poses[old, 2] - poses[k, 2]), np.cos(poses[old, 2] - poses[k, 2]))))
+        dist = np.where(dyaw <= c.max_heading_difference_deg, dist, np.inf)
         near = old[dist < c.distance_gate_m]
         for i in near[np.argsort(dist[dist < c.distance_gate_m])][: c.max_candidates]:
             out.append((int(i), "distance", between(poses[i], poses[k])))
@@ -130,6 +142,61 @@ class LoopCloser:
                     out.append((int(i), "descriptor", np.array([0.0, 0.0, math.atan2(math.sin(yaw), math.cos(yaw))])))
         return out
 
+    def _select(self, sols: list[np.ndarray], target: np.ndarray, src: np.ndarray, guess: np.ndarray,
+                chain_cov: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray]:
+        """The measurement among the multi-start solutions and the spread of its look-alikes.
+
+        Each solution is scored on the overlap only: the source points that land in the
+        target's occupied cells (``overlap_cell_m``, dilated by one cell), scored by the share
+        of them within ``inlier_distance_m`` of a target point. The plain inlier fraction
+        prefers the alignment that overlaps most, which for two views of a hallway slides one
+        along the other until the walls cover each other (on the loop scenario 1.5 m off while
+        the pillar both views saw sat 1.4 m apart); the overlap score prefers the alignment
+        whose overlap agrees. The solutions scoring within ``ambiguity_margin`` of the best are
+        look-alikes (on a hallway they spread along it): the measurement is the one nearest the
+        guess in the metric of ``chain_cov`` (the graph's uncertainty of the relative pose), and
+        their spread enters the covariance, so the closure pins what the place pins.
+        """
+        c = self.config
+        tree = cKDTree(target)
+        cells = np.floor(target / c.overlap_cell_m).astype(np.int64)
+        occupied = {(int(a + da), int(b + db)) for a, b in np.unique(cells, axis=0) for da in (-1, 0, 1) for db in (-1, 0, 1)}
+        scored = []
+        for pose in sols:
+            q = transform_xy(pose, src)
+            qc = np.floor(q / c.overlap_cell_m).astype(np.int64)
+            inside = np.fromiter(((int(a), int(b)) in occupied for a, b in qc), bool, len(qc))
+            n_in = int(inside.sum())
+            if n_in < c.min_inliers:
+                continue
+            d, _ = tree.query(q[inside], k=1)
+            n_eff = effective_count(q[inside], self.reg_config.independent_cell_m) if self.reg_config.independent_cell_m > 0 else n_in
+            scored.append((float(np.mean(d <= c.inlier_distance_m)), n_in, pose, max(n_eff, 1)))
+        if not scored:
+            return None, np.zeros((3, 3))
+        best_n = max(sc[1] for sc in scored)
+        # an overlap much smaller than the largest one is a sliver that scores well by chance
+        scored = [sc for sc in scored if sc[1] >= c.min_overlap_ratio * best_n]
+        scored.sort(key=lambda sc: (-sc[0], -sc[1]))
+        # scores closer to the best than its binomial noise (accumulated points counted once
+        # per independent cell) do not tell the solutions apart
+        p0, n0 = scored[0][0], scored[0][3]
+        margin = max(c.ambiguity_margin, c.ambiguity_z * math.sqrt(max(p0 * (1 - p0), 0.0) / n0))
+        near = np.array([sc[2] for sc in scored if sc[0] >= p0 - margin])
+        # along a flat direction the data do not choose: take the look-alike the graph finds
+        # most plausible (smallest correction in the chain's metric), so a loose direction
+        # carries no arbitrary pull
+        W = np.linalg.inv(chain_cov + 1e-6 * np.eye(3)) if chain_cov is not None else np.diag([1.0, 1.0, 100.0])
+        corr = np.array([between(guess, p) for p in near])
+        corr[:, 2] = np.arctan2(np.sin(corr[:, 2]), np.cos(corr[:, 2]))
+        best = near[int(np.argmin(np.einsum("ni,ij,nj->n", corr, W, corr)))]
+        dyaw = np.arctan2(np.sin(near[:, 2] - best[2]), np.cos(near[:, 2] - best[2]))
+        dev = np.column_stack([near[:, :2] - best[:2], dyaw])
+        # the look-alikes bound the flat direction: their summed scatter, not its mean (a
+        # handful of starts underestimates how far a flat basin extends)
+        spread = dev.T @ dev
+        return best, spread
+
     def verify(self, i: int, k: int, guess: np.ndarray, scans: list[np.ndarray], poses: np.ndarray, source: str,
                chain_cov: np.ndarray | None = None) -> LoopClosure | None:
         """Register submap(k) to submap(i) from ``guess`` (pose of k in i); accept by fitness,
@@ -146,9 +213,9 @@ class LoopCloser:
         reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
         # multi-start: the guess carries the drift, and along a hallway ICP from one start
         # slides into a look-alike position with a high fitness; align from a grid of starts and
-        # keep the best only when no distinct solution scores nearly as well
-        sols: list[tuple[int, np.ndarray]] = []
-        tree = cKDTree(target)
+        # score them on their overlap (see _select)
+        sols: list[np.ndarray] = []
+        dist = map_distributions(target, self.reg_config) if self.reg_config.refine == "distribution" else None
         r = c.search_radius_m
         offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
         for ox in offsets:
@@ -159,21 +226,17 @@ class LoopCloser:
                 if not np.all(np.isfinite(T)):
                     continue
                 pose = matrix4_to_pose2(T)
-                d, _ = tree.query(transform_xy(pose, src), k=1)
-                sols.append((int(np.sum(d <= c.inlier_distance_m)), pose))
+                if dist is not None:
+                    pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
+                sols.append(pose)
         if not sols:
             self.n_rejected += 1
             return None
-        sols.sort(key=lambda s: -s[0])
-        best_n = sols[0][0]
-        # alignments nearly as good as the best: along a hallway they spread along it. Their
-        # mean is the measurement and their spread enters its covariance, so the closure pins
-        # what the place pins (lateral position, heading) and stays loose along the hallway.
-        near = np.array([p for n, p in sols if n >= c.ambiguity_ratio * best_n])
-        yaw0 = near[0, 2]
-        dyaw = np.arctan2(np.sin(near[:, 2] - yaw0), np.cos(near[:, 2] - yaw0))
-        pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
-        spread = np.cov(np.column_stack([near[:, :2], dyaw]).T) if len(near) > 1 else np.zeros((3, 3))
+        pose, spread = self._select(sols, target, src, guess, chain_cov)
+        if pose is None or abs(math.degrees(math.atan2(math.sin(pose[2]), math.cos(pose[2])))) > c.max_heading_difference_deg:
+            # (a descriptor match may propose views far apart in heading: the same rule)
+            self.n_rejected += 1
+            return None
         # the correction it implies must be a plausible drift: in a rectangular hallway a
         # look-alike at 90 or 180 degrees fits as well as the true place
         est = between(poses[i], poses[k])
@@ -204,8 +267,8 @@ class LoopCloser:
               and sig_yaw <= c.max_sigma_yaw_deg)
         if sig_loose > c.max_sigma_m:
             self.n_ambiguous += 1
-        log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg (%d near-best starts) -> %s",
-                  i, k, source, res.fitness, res.n_inliers, sig_tight, sig_loose, sig_yaw, len(near), ok)
+        log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
+                  i, k, source, res.fitness, res.n_inliers, sig_tight, sig_loose, sig_yaw, ok)
         if not ok:
             self.n_rejected += 1
             return None

@@ -151,7 +151,7 @@ class SlamPipeline:
             else:
                 cov = cfg.graph.odometry_cov_scale * cov + np.diag(cfg.graph.odometry_cov_floor)
                 graph.add_pose(k, compose(graph.latest(k - 1), delta))
-                if not graph.add_between("odometry", k - 1, k, delta, cov):
+                if not graph.add_odometry(k - 1, k, delta, cov, dt_s=times[k] - times[k - 1]):
                     counts["invalid_odometry_factors"] += 1
                 guess_reg = compose(T_reg_prev, delta)
                 delta_reg = None

@@ -16,6 +16,15 @@ corridor gives information across and almost none along: the covariance is loose
 corridor and tight across. (With a unit S_i, the plain point-to-point J^T J is N I in
 translation whatever the geometry and cannot show that degeneracy.) ``xi`` is a right
 perturbation (x_m, y_m, theta_rad) in the scan's own frame, gtsam's Pose2 tangent convention.
+
+Refinement: kiss-icp's point-to-point ICP is sticky in heading on radar scans (walls a few
+centimetres thick in noise, a few hundred points): started 1 deg off, it stops within about a
+degree of its start, so the odometry's heading drift passes through registration almost
+unchanged. ``refine="distribution"`` (default) adds Gauss-Newton iterations of the
+point-to-distribution cost ``sum_i r_i^T S_i^-1 r_i`` (``r_i`` to the mean of the map
+neighbourhood, ``S_i`` its scatter plus the point noise, Huber-weighted), in 3 DoF: the same
+model the covariance uses, whose basin in heading is smooth along a wall. (open3d's GICP is
+3D and degenerate for points on the z = 0 plane; kiss-icp has no point-to-line cost.)
 """
 
 from __future__ import annotations
@@ -111,6 +120,75 @@ def gicp_hessian(tree: cKDTree, map_xy: np.ndarray, src_xy: np.ndarray, pose: np
     return H, chi2
 
 
+@dataclass
+class MapDistributions:
+    """Per map point: the mean (M, 2) and inverse scatter (M, 2, 2) of its neighbourhood."""
+
+    tree: cKDTree
+    mean: np.ndarray
+    S_inv: np.ndarray
+    usable: np.ndarray  # (M,) bool: at least 3 neighbours
+
+
+def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
+    """Neighbourhood statistics of a (thinned) map for the point-to-distribution cost."""
+    M = downsample(map_xy, cfg.neighbourhood_m / 4)
+    tree = cKDTree(M)
+    k = min(cfg.neighbourhood_k, len(M))
+    d, idx = tree.query(M, k=k, distance_upper_bound=cfg.neighbourhood_m)
+    d, idx = d.reshape(len(M), k), idx.reshape(len(M), k)
+    valid = np.isfinite(d)
+    n = valid.sum(axis=1)
+    P = M[np.where(valid, idx, 0)]
+    w = valid[..., None].astype(float)
+    mean = (P * w).sum(axis=1) / np.maximum(n, 1)[:, None]
+    D = (P - mean[:, None, :]) * w
+    C = np.einsum("nki,nkj->nij", D, D) / np.maximum(n - 1, 1)[:, None, None]
+    S_inv = np.linalg.inv(C + cfg.point_sigma_m**2 * np.eye(2))
+    return MapDistributions(tree, mean, S_inv, n >= 3)
+
+
+def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, cfg,
+                                 iterations: int = 15, huber: float = 3.0) -> np.ndarray:
+    """Gauss-Newton on ``sum_i rho(r_i^T S_i^-1 r_i)`` from ``pose`` (3,), T_map_scan, with the
+    source points (N, 2) associated to the nearest thinned map point within the neighbourhood
+    radius; Huber weights at ``huber`` whitened units. Returns the refined pose (3,)."""
+    pose = np.asarray(pose, dtype=float).copy()
+    if len(src_xy) < 3:
+        return pose
+    cross = np.column_stack([-src_xy[:, 1], src_xy[:, 0]])
+    for _ in range(iterations):
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        R = np.array([[c, -s], [s, c]])
+        q = src_xy @ R.T + pose[:2]
+        d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
+        ok = np.isfinite(d)
+        ok[ok] = dist.usable[j[ok]]
+        if ok.sum() < 3:
+            break
+        j = j[ok]
+        r = q[ok] - dist.mean[j]
+        S = dist.S_inv[j]
+        J = np.empty((len(j), 2, 3))
+        J[:, :, 0] = R[:, 0]
+        J[:, :, 1] = R[:, 1]
+        J[:, :, 2] = cross[ok] @ R.T
+        m2 = np.einsum("na,nab,nb->n", r, S, r)
+        wt = np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
+        H = np.einsum("n,nai,nab,nbj->ij", wt, J, S, J)
+        b = np.einsum("n,nai,nab,nb->i", wt, J, S, r)
+        try:
+            dx = -np.linalg.solve(H + 1e-9 * np.eye(3), b)
+        except np.linalg.LinAlgError:
+            break
+        pose[:2] += R @ dx[:2]  # right perturbation: the step is in the scan's frame
+        pose[2] += dx[2]
+        if np.linalg.norm(dx) < 1e-6:
+            break
+    pose[2] = math.atan2(math.sin(pose[2]), math.cos(pose[2]))
+    return pose
+
+
 def effective_count(xy: np.ndarray, cell_m: float) -> int:
     """Number of occupied ``cell_m`` cells: points of an accumulated scan within one cell come
     from the same scatterers over many frames and share their errors, so they count once."""
@@ -191,6 +269,7 @@ class ScanToMapRegistration:
         T0 = pose2_to_matrix4(guess)
         map_xy = self.map.point_cloud()[:, :2]
         tree = cKDTree(map_xy)
+        dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + ([np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else [])
         sols = []
@@ -204,25 +283,34 @@ class ScanToMapRegistration:
             ))
             if not np.all(np.isfinite(Ts)):
                 continue
-            p = matrix4_to_pose2(Ts)
+            p_icp = matrix4_to_pose2(Ts)
+            p = p_icp
+            if dist is not None:
+                p = refine_point_to_distribution(dist, src_xy, p_icp, c)
+                Ts = pose2_to_matrix4(p)
             d, _ = tree.query(transform_xy(p, src_xy), k=1)
-            sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts))
+            sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts, p_icp))
         converged = bool(sols)
         if not converged:
             res = evaluate_alignment(map_xy, src_xy, np.asarray(guess, float), c.inlier_distance_m, c, False)
             return res
-        best_n = max(n for n, _, _ in sols)
-        near = np.array([p for n, p, _ in sols if n >= c.multistart_ratio * best_n])
+        best_n = max(sol[0] for sol in sols)
+        near = np.array([sol[1] for sol in sols if sol[0] >= c.multistart_ratio * best_n])
+        # the spread is taken before the refinement: along a wall the refinement pulls every
+        # start to the same place by the texture of the point density (neighbourhood means),
+        # not by information, while kiss-icp's starts stay where the flat basin let them
+        near_icp = np.array([sol[3] for sol in sols if sol[0] >= c.multistart_ratio * best_n])
         yaw0 = near[0, 2]
         dyaw = np.arctan2(np.sin(near[:, 2] - yaw0), np.cos(near[:, 2] - yaw0))
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
         res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
-        if len(near) > 1:
+        if len(near_icp) > 1:
             # spread in the scan's own frame (the factor's tangent convention)
             c_, s_ = math.cos(pose[2]), math.sin(pose[2])
             Rt = np.array([[c_, s_], [-s_, c_]])
-            local = np.column_stack([(near[:, :2] - pose[:2]) @ Rt.T, dyaw - dyaw.mean()])
-            res.cov = res.cov + local.T @ local / (len(near) - 1)
+            dyaw_icp = np.arctan2(np.sin(near_icp[:, 2] - yaw0), np.cos(near_icp[:, 2] - yaw0))
+            local = np.column_stack([(near_icp[:, :2] - near_icp[:, :2].mean(axis=0)) @ Rt.T, dyaw_icp - dyaw_icp.mean()])
+            res.cov = res.cov + local.T @ local / (len(near_icp) - 1)
         T_best = sols[0][2]
         self.threshold.update_model_deviation(np.linalg.inv(T0) @ T_best)
         return res

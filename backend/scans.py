@@ -116,8 +116,9 @@ class FrontendScans:
     def __call__(self, frame: Frame) -> FrameScan:
         if frame.cubes is None:
             raise RadarSlamError(f"frame {frame.index}: frontend.source 'cubes' but the frame has no cubes")
-        scan = self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint)
-        return FrameScan(scan.points, scan.ego_velocity, getattr(scan, "ego_velocity_cov", None))
+        # the frame time lets the front-end's mover memory carry labels across frames
+        scan = self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
+        return FrameScan(scan.points, scan.ego_velocity, scan.ego_velocity_cov)
 
 
 class PointScans:
