@@ -1,0 +1,100 @@
+"""The graph's yaw-rate bias and the registration's point-to-distribution refinement, against
+ground truth: each fixes a heading error that the plain version leaves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from radarslam.backend.config import GraphConfig, RegistrationConfig
+from radarslam.backend.graph import KeyframeGraph
+from radarslam.backend.keyframes import between, compose, transform_xy
+from radarslam.backend.registration import ScanToMapRegistration
+
+BIAS_RADPS = math.radians(0.1)
+
+
+def _chain(block: int, rng) -> tuple[KeyframeGraph, np.ndarray]:
+    """100 keyframes 1 s apart on a gentle curve; odometry increments carry a constant yaw-rate
+    bias of 0.1 deg/s, registration factors are unbiased but weak in heading (0.4 deg each)."""
+    truth = [np.zeros(3)]
+    for _ in range(99):
+        truth.append(compose(truth[-1], np.array([0.5, 0.0, math.radians(0.3)])))
+    truth = np.array(truth)
+    g = KeyframeGraph(GraphConfig(yaw_bias_block_keyframes=block))
+    g.add_pose(0, truth[0], prior_sigmas=np.array([1e-3, 1e-3, 1e-4]))
+    odo_cov = np.diag([0.005**2, 0.002**2, math.radians(0.05) ** 2])
+    reg_cov = np.diag([0.02**2, 0.02**2, math.radians(0.4) ** 2])
+    for k in range(1, len(truth)):
+        d = between(truth[k - 1], truth[k])
+        d_odo = d + np.array([0.0, 0.0, BIAS_RADPS * 1.0]) + rng.normal(0, np.sqrt(np.diag(odo_cov)))
+        d_reg = d + rng.normal(0, np.sqrt(np.diag(reg_cov)))
+        g.add_pose(k, compose(g.latest(k - 1), d_odo))
+        assert g.add_odometry(k - 1, k, d_odo, odo_cov, dt_s=1.0)
+        assert g.add_between("registration", k - 1, k, d_reg, reg_cov)
+        g.update()
+    return g, truth
+
+
+def test_graph_estimates_the_odometry_yaw_rate_bias():
+    errs = {}
+    for block in (0, 10):
+        g, truth = _chain(block, np.random.default_rng(4))
+        poses, _ = g.optimize_batch()
+        errs[block] = abs(math.degrees(math.atan2(math.sin(poses[-1, 2] - truth[-1, 2]), math.cos(poses[-1, 2] - truth[-1, 2]))))
+        if block:
+            b = g.yaw_biases()
+            assert len(b) == 10
+            # every block's estimate near the truth (0.1 deg/s; the registration's heading
+            # information over 10 keyframes is ~0.13 deg/s, the random walk shares it)
+            assert np.all(np.abs(np.degrees(b) - 0.1) < 0.05), np.degrees(b)
+    # without the bias variable the heading follows the tight, biased odometry: ~10 deg after
+    # 100 s; with it the error is a fraction of a degree
+    assert errs[0] > 5.0, errs
+    assert errs[10] < 1.0, errs
+
+
+def _corridor_points(rng, origin_xy, n=400, az_sigma_deg=1.0, range_sigma_m=0.03):
+    """Radar-like points of two walls (y = +-1.5 m) seen from ``origin_xy`` looking along +x,
+    +-60 deg, up to 12 m, with azimuth and range noise (world frame)."""
+    x = rng.uniform(origin_xy[0] + 0.5, origin_xy[0] + 12.0, n)
+    y = np.where(rng.uniform(size=n) < 0.5, -1.5, 1.5)
+    rel = np.column_stack([x - origin_xy[0], y - origin_xy[1]])
+    r, a = np.hypot(rel[:, 0], rel[:, 1]), np.arctan2(rel[:, 1], rel[:, 0])
+    keep = np.abs(a) < math.radians(60)
+    r = r[keep] + rng.normal(0, range_sigma_m, keep.sum())
+    a = a[keep] + np.radians(rng.normal(0, az_sigma_deg, keep.sum()))
+    return np.column_stack([r * np.cos(a), r * np.sin(a)]) + origin_xy
+
+
+def _headings(refine: str) -> np.ndarray:
+    """(seeds, 2) heading error (deg) of the result from a guess 1.5 deg right and left."""
+    errs = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        reg = ScanToMapRegistration(RegistrationConfig(refine=refine, multistart_radius_m=0.0))
+        for x0 in (0.0, 0.5, 1.0, 1.5):
+            T = np.array([x0, 0.0, 0.0])
+            reg.add(reg.prepare(transform_xy(between(T, np.zeros(3)), _corridor_points(rng, T[:2]))), T)
+        T_true = np.array([2.0, 0.0, 0.0])
+        scan = reg.prepare(transform_xy(between(T_true, np.zeros(3)), _corridor_points(rng, T_true[:2])))
+        pair = []
+        for off_deg in (-1.5, 1.5):
+            res = reg.register(scan, T_true + np.array([0.0, 0.0, math.radians(off_deg)]))
+            pair.append(math.degrees(res.pose[2] - T_true[2]))
+        errs.append(pair)
+    return np.array(errs)
+
+
+def test_refinement_frees_the_heading_from_the_guess():
+    """kiss-icp's point-to-point ICP on noisy wall points stops near a guess 1.5 deg off; the
+    point-to-distribution refinement brings the heading back to the walls."""
+    plain = _headings("none")
+    refined = _headings("distribution")
+    assert np.max(np.abs(refined)) < 0.4, refined
+    # the result depends on where ICP started: the two guesses end apart without the
+    # refinement, together with it
+    gap_plain = np.abs(plain[:, 1] - plain[:, 0])
+    gap_refined = np.abs(refined[:, 1] - refined[:, 0])
+    assert np.mean(gap_refined) < 0.3 * np.mean(gap_plain), (plain, refined)
