@@ -141,15 +141,13 @@ class GraphConfig(_Section):
     #: leaves a heading error per keyframe of the order of its own sigma (measured on the loop
     #: scenario against ground truth), which a graph must not take as exact
     odometry_cov_scale: float = 8.0
-    #: yaw-rate bias in the graph: a variable B(m) (rad/s, what is left after the EKF's own
-    #: estimate) per block of this many keyframes enters every odometry factor, tied block to
-    #: block by a random walk (0: off). Registration pins the heading only weakly per keyframe
-    #: (rotation about a point ahead trades against a lateral shift), so without it the wheel
-    #: yaw-rate bias passes into the graph's heading; shared over a block, many registrations
-    #: estimate it.
-    yaw_bias_block_keyframes: int = 10
+    #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
+    #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
+    #: random walk, gate (sigmas)
+    yaw_bias: bool = True
     yaw_bias_prior_degps: float = 0.3
     yaw_bias_random_walk_degps_per_sqrt_s: float = 0.01
+    yaw_bias_gate_sigmas: float = 4.0
     #: same for registration factors (accumulated points are not independent; mean chi2 of
     #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
     registration_cov_scale: float = 1.5
@@ -181,13 +179,15 @@ class LoopClosureConfig(_Section):
     search_radius_m: float = 1.0
     search_step_m: float = 1.0
     #: solutions scored on the overlap (source points in the target's occupied cells of this
-    #: size, dilated by one): share within inlier_distance_m; those within ambiguity_margin of
-    #: the best spread the covariance; overlaps below min_overlap_ratio of the largest dropped
+    #: size, dilated by this many cells): the share within overlap_inlier_m (one map voxel; on
+    #: the two loop scenarios 0.12-0.15 m closed both, 0.1 or 0.2-0.25 m one of them); those
+    #: within ambiguity_margin, or ambiguity_z binomial sigmas, of the best are look-alikes that
+    #: spread the covariance; overlaps below min_overlap_ratio of the largest are dropped
     overlap_cell_m: float = 1.0
+    overlap_dilate_cells: int = 1
+    overlap_inlier_m: float = 0.15
     ambiguity_margin: float = 0.03
-    #: ... or this many binomial sigmas of the best score, whichever is wider (0: off; 2 made
-    #: the loop scenario worse: its flat hallway scores spread wider and a worse look-alike won)
-    ambiguity_z: float = 0.0
+    ambiguity_z: float = 2.0
     min_overlap_ratio: float = 0.5
     #: closures only between views at most this far apart in heading (candidates and result)
     max_heading_difference_deg: float = 45.0

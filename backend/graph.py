@@ -1,7 +1,6 @@
 """GTSAM Pose2 graphs: the keyframe graph of the pipeline (iSAM2 + final LM) and g2o graphs.
 
-Keys come from ``gtsam.symbol_shorthand``: keyframe / vertex ``i`` is ``X(i)``; the keyframe
-graph's yaw-rate bias of keyframe block ``m`` is ``B(m)`` (a 1-vector, rad/s). Relative
+Keys come from ``gtsam.symbol_shorthand.X``: keyframe / vertex ``i`` is ``X(i)``. Relative
 measurements are ``BetweenFactorPose2`` whose covariance is expressed in the tangent space of the
 measured pose (x_m, y_m, theta_rad), the same convention as g2o's EDGE_SE2 information.
 No file I/O here except through :mod:`radarslam.backend.g2o`.
@@ -14,7 +13,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, X
+from gtsam.symbol_shorthand import X
 
 from radarslam.backend.config import GraphConfig
 from radarslam.backend.g2o import G2oEdge, G2oGraph
@@ -56,32 +55,6 @@ def robust_kernel(name: str, param: float):
         raise RadarSlamError(f"unknown robust kernel {name!r} (one of {', '.join(table)})") from None
 
 
-def odometry_bias_factor(i: int, j: int, m: int, delta: np.ndarray, dt_s: float, noise) -> gtsam.CustomFactor:
-    """Odometry between X(i) and X(j) with the yaw-rate bias B(m) (rad/s) left in it: the
-    measured increment ``delta`` (3,) over ``dt_s`` seconds is corrected to
-    ``delta * Rot(-b dt)`` before the usual between error ``Logmap(corrected^-1 X_i^-1 X_j)``."""
-    measured = pose2(delta)
-
-    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        xi, xj = v.atPose2(this.keys()[0]), v.atPose2(this.keys()[1])
-        b = float(v.atVector(this.keys()[2])[0])
-        Hi, Hj = np.zeros((3, 3), order="F"), np.zeros((3, 3), order="F")
-        rel = xi.between(xj, Hi, Hj)
-        corrected = measured.compose(gtsam.Pose2(0.0, 0.0, -b * dt_s))
-        Hc, Hr = np.zeros((3, 3), order="F"), np.zeros((3, 3), order="F")
-        err_pose = corrected.between(rel, Hc, Hr)
-        HL = np.zeros((3, 3), order="F")
-        e = gtsam.Pose2.Logmap(err_pose, HL)
-        if H is not None:
-            H[0] = HL @ Hr @ Hi
-            H[1] = HL @ Hr @ Hj
-            # d corrected / d b = right perturbation (0, 0, -dt) of corrected
-            H[2] = (HL @ Hc @ np.array([0.0, 0.0, -dt_s])).reshape(3, 1)
-        return e
-
-    return gtsam.CustomFactor(noise, [X(i), X(j), B(m)], error)
-
-
 # ----------------------------------------------------------------------------- keyframe graph
 @dataclass
 class GraphEdge:
@@ -114,23 +87,15 @@ class KeyframeGraph:
         self._new_values = gtsam.Values()
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
-        self._n_poses = 0
-        # plain-graph slots of the bias-carrying odometry factors (i, j, m, delta, dt_s, noise)
-        # and of the bias prior / random-walk factors: gtsam's GNC clones every factor, which
-        # a Python CustomFactor cannot, so GNC runs on a proxy with the biases held fixed
-        self._bias_odometry: dict[int, tuple] = {}
-        self._bias_only: set[int] = set()
 
     def __len__(self) -> int:
-        """Number of keyframe poses (bias variables not counted)."""
-        return self._n_poses
+        return self.initial.size()
 
     def add_pose(self, k: int, guess: np.ndarray, prior_sigmas: np.ndarray | None = None) -> None:
         """Add keyframe k with an initial guess (3,); a prior when ``prior_sigmas`` is given."""
         p = pose2(guess)
         self.initial.insert(X(k), p)
         self._new_values.insert(X(k), p)
-        self._n_poses += 1
         if prior_sigmas is not None:
             f = gtsam.PriorFactorPose2(X(k), p, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(prior_sigmas, float)))
             self.graph.add(f)
@@ -164,54 +129,6 @@ class KeyframeGraph:
         self.plain.add(gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), gtsam.noiseModel.Gaussian.Covariance(cov)))
         self.edges.append(GraphEdge(kind, i, j, delta, cov))
         return True
-
-    def add_odometry(self, i: int, j: int, delta: np.ndarray, cov: np.ndarray, dt_s: float) -> bool:
-        """The EKF increment i -> j over ``dt_s`` seconds: a plain between factor, or with
-        ``yaw_bias_block_keyframes`` > 0 one that also holds the yaw-rate bias of j's block."""
-        block = self.config.yaw_bias_block_keyframes
-        delta = np.asarray(delta, dtype=float)
-        if block <= 0:
-            return self.add_between("odometry", i, j, delta, cov)
-        if delta.shape != (3,) or not np.all(np.isfinite(delta)) or not valid_covariance(cov) or not np.isfinite(dt_s):
-            self.n_invalid += 1
-            log.debug("skipping odometry factor %d->%d: invalid measurement or covariance", i, j)
-            return False
-        cov = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
-        m = j // block
-        self._ensure_bias(m, dt_s * block)
-        noise = gtsam.noiseModel.Gaussian.Covariance(cov)
-        f = odometry_bias_factor(i, j, m, delta, float(dt_s), noise)
-        self._bias_odometry[self.plain.size()] = (i, j, m, delta, float(dt_s), noise)
-        for g in (self.graph, self.plain, self._new_factors):
-            g.add(f)
-        self.edges.append(GraphEdge("odometry", i, j, delta, cov))
-        return True
-
-    def _ensure_bias(self, m: int, block_s: float) -> None:
-        """B(m) with a zero guess; a prior on the first, a random walk from the one before."""
-        if self.initial.exists(B(m)):
-            return
-        zero = np.zeros(1)
-        self.initial.insert(B(m), zero)
-        self._new_values.insert(B(m), zero)
-        if m == 0 or not self.initial.exists(B(m - 1)):
-            f = gtsam.PriorFactorVector(B(m), zero, gtsam.noiseModel.Isotropic.Sigma(1, np.radians(self.config.yaw_bias_prior_degps)))
-        else:
-            sigma = np.radians(self.config.yaw_bias_random_walk_degps_per_sqrt_s) * np.sqrt(max(block_s, 1e-3))
-            f = gtsam.BetweenFactorVector(B(m - 1), B(m), zero, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-        self._bias_only.add(self.plain.size())
-        for g in (self.graph, self.plain, self._new_factors):
-            g.add(f)
-
-    def yaw_biases(self) -> np.ndarray:
-        """(M,) current yaw-rate bias estimate per keyframe block (rad/s); empty when off."""
-        est = self.estimate()
-        out = []
-        m = 0
-        while self.initial.exists(B(m)):
-            out.append(float((est.atVector(B(m)) if est.exists(B(m)) else self.initial.atVector(B(m)))[0]))
-            m += 1
-        return np.array(out)
 
     def update(self, extra_iterations: int | None = None) -> None:
         """One iSAM2 step with the factors and values added since the last one (fresh
@@ -321,7 +238,6 @@ class KeyframeGraph:
         loop scenario the gate alone let a wrong closure through that GNC then rejected: the
         default is the gate followed by GNC; ``gated`` skips GNC.)"""
         kept = self._consistent_loops(start)
-        self._kept_slots = set(kept)
         start = self._loop_free  # GNC starts from the loop-free optimum, not a closed-loop guess
         loops = set(self._loop_slots)
         graph = gtsam.NonlinearFactorGraph()
@@ -341,28 +257,16 @@ class KeyframeGraph:
             return res.values, {"optimizer": "gnc" if use_gnc else "gated", "initial_error": res.initial_error,
                                 "final_error": res.final_error, "iterations": res.iterations,
                                 "loops_kept": len(kept), "loops_rejected": n_inconsistent, "loops_inconsistent": n_inconsistent}
-        proxy, proxy_start, proxy_loop_slots, proxy_inliers = self._gnc_proxy(graph, start, new_loop_slots)
         params = gtsam.GncLMParams()
-        params.setKnownInliers(proxy_inliers)
-        opt = gtsam.GncLMOptimizer(proxy, proxy_start, params)
+        params.setKnownInliers(inliers)
+        opt = gtsam.GncLMOptimizer(graph, start, params)
         # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
         # the chi-square quantile of the factor's dimension instead
         opt.setInlierCostThresholdsAtProbability(self.config.gnc_inlier_probability)
         values = opt.optimize()
         w = np.asarray(opt.getWeights())
-        loop_w = w[proxy_loop_slots]
+        loop_w = w[new_loop_slots]
         self.loop_weights = loop_w
-        if proxy is not graph:
-            # the full graph (biases free) with the closures GNC kept, from its solution
-            final = gtsam.NonlinearFactorGraph()
-            for n in range(graph.size()):
-                if n in new_loop_slots and loop_w[new_loop_slots.index(n)] <= 0.5:
-                    continue
-                final.add(graph.at(n))
-            for key in start.keys():
-                if not values.exists(key):
-                    values.insert(key, start.atVector(key))
-            values = optimize_lm(final, values, max_iterations=self.config.lm_max_iterations).values
         return values, {
             "optimizer": "gnc",
             "initial_error": float(graph.error(start)),
@@ -371,35 +275,6 @@ class KeyframeGraph:
             "loops_rejected": int(np.sum(loop_w <= 0.5)) + n_inconsistent,
             "loops_inconsistent": n_inconsistent,
         }
-
-    def _gnc_proxy(self, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, loop_slots: list[int]):
-        """``graph`` (built from ``self.plain`` in slot order, minus dropped loops) for GNC:
-        bias-carrying odometry factors become plain between factors with the increment
-        corrected by the loop-free bias estimate, the bias-only factors and values go.
-        Returns (graph, start, loop slots, known-inlier slots); ``graph`` itself without biases."""
-        inliers = [n for n in range(graph.size()) if n not in set(loop_slots)]
-        if not self._bias_odometry:
-            return graph, start, loop_slots, inliers
-        # slot map: plain slot -> graph slot (graph = plain without the dropped loop slots)
-        dropped = [sl for sl in self._loop_slots if sl not in self._kept_slots]
-        plain_of = [n for n in range(self.plain.size()) if n not in set(dropped)]
-        proxy = gtsam.NonlinearFactorGraph()
-        p_loops, p_inliers = [], []
-        for n, sl in enumerate(plain_of):
-            if sl in self._bias_only:
-                continue
-            if sl in self._bias_odometry:
-                i, j, m, delta, dt_s, noise = self._bias_odometry[sl]
-                b = float(start.atVector(B(m))[0])
-                corrected = pose2(delta).compose(gtsam.Pose2(0.0, 0.0, -b * dt_s))
-                proxy.add(gtsam.BetweenFactorPose2(X(i), X(j), corrected, noise))
-            else:
-                proxy.add(graph.at(n))
-            (p_loops if n in set(loop_slots) else p_inliers).append(proxy.size() - 1)
-        pstart = gtsam.Values()
-        for k in range(len(self)):
-            pstart.insert(X(k), start.atPose2(X(k)))
-        return proxy, pstart, p_loops, p_inliers
 
     def to_g2o(self, poses: np.ndarray) -> tuple[dict[int, np.ndarray], list[G2oEdge]]:
         """Vertices and edges for :func:`radarslam.backend.g2o.write_g2o` (robust kernels are not

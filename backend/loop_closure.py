@@ -148,7 +148,7 @@ class LoopCloser:
 
         Each solution is scored on the overlap only: the source points that land in the
         target's occupied cells (``overlap_cell_m``, dilated by one cell), scored by the share
-        of them within ``inlier_distance_m`` of a target point. The plain inlier fraction
+        of them within ``overlap_inlier_m`` of a target point. The plain inlier fraction
         prefers the alignment that overlaps most, which for two views of a hallway slides one
         along the other until the walls cover each other (on the loop scenario 1.5 m off while
         the pillar both views saw sat 1.4 m apart); the overlap score prefers the alignment
@@ -160,7 +160,8 @@ class LoopCloser:
         c = self.config
         tree = cKDTree(target)
         cells = np.floor(target / c.overlap_cell_m).astype(np.int64)
-        occupied = {(int(a + da), int(b + db)) for a, b in np.unique(cells, axis=0) for da in (-1, 0, 1) for db in (-1, 0, 1)}
+        n = c.overlap_dilate_cells
+        occupied = {(int(a + da), int(b + db)) for a, b in np.unique(cells, axis=0) for da in range(-n, n + 1) for db in range(-n, n + 1)}
         scored = []
         for pose in sols:
             q = transform_xy(pose, src)
@@ -171,7 +172,7 @@ class LoopCloser:
                 continue
             d, _ = tree.query(q[inside], k=1)
             n_eff = effective_count(q[inside], self.reg_config.independent_cell_m) if self.reg_config.independent_cell_m > 0 else n_in
-            scored.append((float(np.mean(d <= c.inlier_distance_m)), n_in, pose, max(n_eff, 1)))
+            scored.append((float(np.mean(d <= c.overlap_inlier_m)), n_in, pose, max(n_eff, 1)))
         if not scored:
             return None, np.zeros((3, 3))
         best_n = max(sc[1] for sc in scored)

@@ -23,6 +23,7 @@ from radarslam.backend.loop_closure import LoopCloser, LoopClosure
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.registration import ScanToMapRegistration
 from radarslam.backend.scans import make_scan_source
+from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.errors import RadarSlamError
 from radarslam.types import OdometrySamples, Trajectory2D
 
@@ -108,6 +109,8 @@ class SlamPipeline:
         registration = ScanToMapRegistration(cfg.registration)
         graph = KeyframeGraph(cfg.graph)
         closer = LoopCloser(cfg.loop_closure, cfg.registration)
+        yaw_bias = YawRateBiasFilter(math.radians(cfg.graph.yaw_bias_prior_degps), math.radians(cfg.graph.yaw_bias_random_walk_degps_per_sqrt_s),
+                                     cfg.graph.yaw_bias_gate_sigmas) if cfg.graph.yaw_bias else None
         peer = KissIcpPeer(cfg, start_pose) if cfg.kiss_icp_peer else None
 
         ekf = None
@@ -151,7 +154,11 @@ class SlamPipeline:
             else:
                 cov = cfg.graph.odometry_cov_scale * cov + np.diag(cfg.graph.odometry_cov_floor)
                 graph.add_pose(k, compose(graph.latest(k - 1), delta))
-                if not graph.add_odometry(k - 1, k, delta, cov, dt_s=times[k] - times[k - 1]):
+                dt_kf = times[k] - times[k - 1]
+                delta_raw, cov_raw = delta, cov
+                if yaw_bias is not None:
+                    delta, cov = yaw_bias.correct(delta, cov, dt_kf)
+                if not graph.add_between("odometry", k - 1, k, delta, cov):
                     counts["invalid_odometry_factors"] += 1
                 guess_reg = compose(T_reg_prev, delta)
                 delta_reg = None
@@ -173,6 +180,8 @@ class SlamPipeline:
                         T_reg = res.pose
                         delta_reg = (between(T_reg_prev, res.pose), cfg.graph.registration_cov_scale * res.cov)
                         counts["registrations_accepted"] += 1
+                        if yaw_bias is not None:
+                            yaw_bias.update(delta_raw[2], delta_reg[0][2], cov_raw[2, 2] + delta_reg[1][2, 2], dt_kf)
                     else:
                         counts[f"registrations_rejected_{reason}"] += 1
                         counts["registrations_rejected"] += 1
@@ -291,6 +300,9 @@ class SlamPipeline:
             t0 = time.perf_counter()
             try:
                 kf_poses, graph_info = graph.optimize_batch()
+                if yaw_bias is not None:
+                    graph_info.update(yaw_bias_degps=math.degrees(yaw_bias.bias_radps), yaw_bias_sigma_degps=math.degrees(yaw_bias.sigma_radps),
+                                      yaw_bias_updates=yaw_bias.n_updates, yaw_bias_gated=yaw_bias.n_gated)
             except RuntimeError as exc:  # gtsam raises RuntimeError (e.g. indeterminant system)
                 error = error or f"final optimisation failed: {exc}"
                 kf_poses = graph.poses()

@@ -1,5 +1,5 @@
-"""The graph's yaw-rate bias and the registration's point-to-distribution refinement, against
-ground truth: each fixes a heading error that the plain version leaves."""
+"""The yaw-rate bias learnt from registrations and the registration's point-to-distribution
+refinement, against ground truth: each fixes a heading error that the plain version leaves."""
 
 from __future__ import annotations
 
@@ -11,18 +11,23 @@ from radarslam.backend.config import GraphConfig, RegistrationConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import between, compose, transform_xy
 from radarslam.backend.registration import ScanToMapRegistration
+from radarslam.backend.yaw_bias import YawRateBiasFilter
 
 BIAS_RADPS = math.radians(0.1)
 
 
-def _chain(block: int, rng) -> tuple[KeyframeGraph, np.ndarray]:
-    """100 keyframes 1 s apart on a gentle curve; odometry increments carry a constant yaw-rate
-    bias of 0.1 deg/s, registration factors are unbiased but weak in heading (0.4 deg each)."""
+def _chain(use_filter: bool, rng) -> tuple[KeyframeGraph, np.ndarray, YawRateBiasFilter]:
+    """100 keyframes 1 s apart on a gentle curve, fed as the pipeline feeds them: odometry
+    increments carry a constant yaw-rate bias of 0.1 deg/s, registration factors are unbiased
+    but weak in heading (0.4 deg each); with ``use_filter`` the bias learnt from the
+    registrations so far is removed from each new odometry factor."""
     truth = [np.zeros(3)]
     for _ in range(99):
         truth.append(compose(truth[-1], np.array([0.5, 0.0, math.radians(0.3)])))
     truth = np.array(truth)
-    g = KeyframeGraph(GraphConfig(yaw_bias_block_keyframes=block))
+    cfg = GraphConfig()
+    g = KeyframeGraph(cfg)
+    f = YawRateBiasFilter(math.radians(cfg.yaw_bias_prior_degps), math.radians(cfg.yaw_bias_random_walk_degps_per_sqrt_s))
     g.add_pose(0, truth[0], prior_sigmas=np.array([1e-3, 1e-3, 1e-4]))
     odo_cov = np.diag([0.005**2, 0.002**2, math.radians(0.05) ** 2])
     reg_cov = np.diag([0.02**2, 0.02**2, math.radians(0.4) ** 2])
@@ -30,29 +35,31 @@ def _chain(block: int, rng) -> tuple[KeyframeGraph, np.ndarray]:
         d = between(truth[k - 1], truth[k])
         d_odo = d + np.array([0.0, 0.0, BIAS_RADPS * 1.0]) + rng.normal(0, np.sqrt(np.diag(odo_cov)))
         d_reg = d + rng.normal(0, np.sqrt(np.diag(reg_cov)))
-        g.add_pose(k, compose(g.latest(k - 1), d_odo))
-        assert g.add_odometry(k - 1, k, d_odo, odo_cov, dt_s=1.0)
+        d_use, c_use = f.correct(d_odo, odo_cov, 1.0) if use_filter else (d_odo, odo_cov)
+        g.add_pose(k, compose(g.latest(k - 1), d_use))
+        assert g.add_between("odometry", k - 1, k, d_use, c_use)
         assert g.add_between("registration", k - 1, k, d_reg, reg_cov)
+        if use_filter:
+            f.update(d_odo[2], d_reg[2], odo_cov[2, 2] + reg_cov[2, 2], 1.0)
         g.update()
-    return g, truth
+    return g, truth, f
 
 
-def test_graph_estimates_the_odometry_yaw_rate_bias():
+def test_registrations_learn_the_odometry_yaw_rate_bias():
     errs = {}
-    for block in (0, 10):
-        g, truth = _chain(block, np.random.default_rng(4))
+    for use in (False, True):
+        g, truth, f = _chain(use, np.random.default_rng(4))
         poses, _ = g.optimize_batch()
-        errs[block] = abs(math.degrees(math.atan2(math.sin(poses[-1, 2] - truth[-1, 2]), math.cos(poses[-1, 2] - truth[-1, 2]))))
-        if block:
-            b = g.yaw_biases()
-            assert len(b) == 10
-            # every block's estimate near the truth (0.1 deg/s; the registration's heading
-            # information over 10 keyframes is ~0.13 deg/s, the random walk shares it)
-            assert np.all(np.abs(np.degrees(b) - 0.1) < 0.05), np.degrees(b)
-    # without the bias variable the heading follows the tight, biased odometry: ~10 deg after
-    # 100 s; with it the error is a fraction of a degree
-    assert errs[0] > 5.0, errs
-    assert errs[10] < 1.0, errs
+        errs[use] = abs(math.degrees(math.atan2(math.sin(poses[-1, 2] - truth[-1, 2]), math.cos(poses[-1, 2] - truth[-1, 2]))))
+        if use:
+            b, sb = math.degrees(f.bias_radps), math.degrees(f.sigma_radps)
+            assert abs(b - 0.1) < 3 * sb, (b, sb)
+            assert sb < 0.08, sb  # 99 registrations of 0.4 deg each: 0.04 deg/s, plus the random walk
+            assert f.n_updates == 99
+    # without it the heading follows the tight, biased odometry: ~10 deg after 100 s; with it
+    # a fraction of that (the first keyframes are corrected before the filter has learnt)
+    assert errs[False] > 5.0, errs
+    assert errs[True] < 0.5 * errs[False], errs
 
 
 def _corridor_points(rng, origin_xy, n=400, az_sigma_deg=1.0, range_sigma_m=0.03):
