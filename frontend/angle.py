@@ -189,7 +189,16 @@ class AngleEstimator:
                 det = np.concatenate([det, det[rows]])
                 az = np.concatenate([az, a2])
                 rel = np.concatenate([rel, r2])
-        keep = np.abs(az) <= self.fov_rad
+        if noise_power is not None and cfg.outside_fov_pairs and det.size:
+            # first row of each cell (rows are grouped by cell): its strongest in-FOV source
+            cells, first = np.unique(det, return_index=True)
+            new_az = self._outside_fov_pairs(x[cells], az[first], noise_power[cells])
+            changed = ~(new_az == az[first])
+            if changed.any():
+                hit = np.isin(det, cells[changed])
+                az[hit] = np.nan  # the cell's other rows were sources of the in-FOV fit
+                az[first[changed]] = new_az[changed]
+        keep = np.abs(az) <= self.fov_rad  # NaN (a cell explained by sources outside the FOV) drops
         order = np.lexsort((-rel[keep], det[keep]))
         return AngleEstimates(det[keep][order], az[keep][order], rel[keep][order])
 
@@ -258,6 +267,76 @@ class AngleEstimator:
             keep[c[~accept]] = False
             cand, th1, th2, rel = cand[keep], th1[keep], th2[keep], rel[keep]
         return cand, th1, th2, np.minimum(rel, 0.0)  # rel: to the cell's strongest peak
+
+    def _outside_fov_pairs(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray) -> np.ndarray:
+        """(K,) azimuth of each cell's one target after the out-of-FOV pair check (NaN: none).
+
+        A pair of sources beyond the FOV (the corridor's two walls at +-25 deg in long mode, at
+        +-60..70 deg in short mode: same range, same Doppler) sums on the array to a pattern whose
+        single-source fit lands well inside the FOV (+-7 deg for +-25 deg), a point with the
+        wrong azimuth whose Doppler reads the ego speed low (or two, when the deflation accepts
+        an in-FOV pair). Such a cell is not explained by one source at ``az1`` (residual energy
+        above the noise, as for the deflation), and the best two-source
+        fit over +-90 deg (a 2 deg grid search of the ML criterion, then joint refinement) puts a
+        source outside the FOV and leaves less than half the residual of the best pair inside
+        it. Then the in-FOV source of that pair, when it carries M |s|^2 >= 4 noise powers,
+        replaces the single-source azimuth; otherwise the cell yields no point.
+        """
+        lam = self.mode.wavelength_m
+        M = self.positions.size
+        out = az1.copy()
+        a1 = _steer_rows(self.positions, az1, lam)
+        s1 = np.einsum("km,km->k", a1.conj(), x) / M
+        r = x - a1 * s1[:, None]
+        e_r = np.einsum("km,km->k", r.conj(), r).real
+        e_x = np.einsum("km,km->k", x.conj(), x).real
+        cand = np.nonzero((e_r > noise_power * self._deflate_chi2) & (e_r > 0.08 * e_x))[0]
+        if cand.size == 0:
+            return out
+        G, g12, pair_ok, in_fov = self._pair_grid()
+        b = x[cand] @ G.conj()  # (C, Gp): a_g^H x
+        ab = np.abs(b) ** 2
+        det = M * M - np.abs(g12) ** 2  # (Gp, Gp)
+        # projection energy of x on [a_i, a_j] (amplitudes eliminated), per cell and pair
+        f = (M * (ab[:, :, None] + ab[:, None, :]) - 2.0 * (b.conj()[:, :, None] * g12[None] * b[:, None, :]).real)
+        f = np.where(pair_ok[None], f / np.where(pair_ok, det, 1.0)[None], -np.inf)
+        both_in = in_fov[:, None] & in_fov[None, :]
+        flat = f.reshape(cand.size, -1)
+        i_all = flat.argmax(axis=1)
+        i_in = np.where(both_in.ravel()[None, :], flat, -np.inf).argmax(axis=1)
+        rows = np.arange(cand.size)
+        e_all = e_x[cand] - flat[rows, i_all]
+        e_in = e_x[cand] - flat[rows, i_in]
+        n_g = G.shape[1]
+        gi, gj = np.divmod(i_all, n_g)
+        outside = ~(in_fov[gi] & in_fov[gj]) & (e_all < 0.5 * e_in) & (e_all < 0.5 * e_r[cand])
+        if not outside.any():
+            return out
+        c = cand[outside]
+        th1, th2 = self._pair_angles[gi[outside]], self._pair_angles[gj[outside]]
+        t1, t2 = self.joint_refine(x[c], th1, th2, search=False, rounds=0)
+        A = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
+        Gm = np.einsum("kmi,kmj->kij", A.conj(), A)
+        amp = np.linalg.solve(Gm + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), x[c])[..., None])[..., 0]
+        strong = M * np.abs(amp) ** 2 >= 4.0 * noise_power[c, None]  # (C', 2)
+        inside = np.column_stack([np.abs(t1) <= self.fov_rad, np.abs(t2) <= self.fov_rad]) & strong
+        pick = np.where(inside[:, 0] & (~inside[:, 1] | (np.abs(amp[:, 0]) >= np.abs(amp[:, 1]))), t1, t2)
+        out[c] = np.where(inside.any(axis=1), pick, np.nan)
+        return out
+
+    def _pair_grid(self):
+        """Steering matrix (M, Gp) of a 2 deg grid over +-90 deg, its Gram matrix, the pairs
+        that are resolvable (|a_i^H a_j| / M < 0.9, i < j) and the in-FOV mask (cached)."""
+        if getattr(self, "_pair_cache", None) is None:
+            lam = self.mode.wavelength_m
+            M = self.positions.size
+            self._pair_angles = np.radians(np.arange(-90.0, 90.0 + 1e-9, 2.0))
+            G = steering_vector(self.positions, self._pair_angles, lam)  # (M, Gp)
+            g12 = G.conj().T @ G  # (Gp, Gp): a_i^H a_j
+            n = self._pair_angles.size
+            ok = (np.abs(g12) / M < 0.9) & (np.arange(n)[:, None] < np.arange(n)[None, :])
+            self._pair_cache = (G, g12, ok, np.abs(self._pair_angles) <= self.fov_rad)
+        return self._pair_cache
 
     def _coupling(self, th1: np.ndarray, th2: np.ndarray) -> np.ndarray:
         """(K,) |a(theta_1)^H a(theta_2)| / M of the real array."""

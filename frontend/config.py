@@ -85,6 +85,9 @@ class AngleConfig(_Section):
     refine_on_real_array: bool = True
     #: targets whose real-array spectrum peaks beyond FOV + this margin are dropped
     fov_margin_deg: float = Field(2.0, ge=0.0)
+    #: a single-target cell better explained by a source pair with one outside the FOV keeps
+    #: only the in-FOV source (or no point): out-of-FOV wall pairs otherwise alias inside it
+    outside_fov_pairs: bool = True
     capon_loading: float = Field(1e-2, gt=0.0)
     #: sub-array length of forward-backward spatial smoothing (fraction of the uniform array)
     smoothing_fraction: float = Field(0.6, gt=0.2, le=1.0)
@@ -110,6 +113,11 @@ class EgoVelocityConfig(_Section):
     velocity_sigma_floor: float = Field(0.02, gt=0.0)
     velocity_sigma_snr_factor: float = Field(0.4, ge=0.0)
     velocity_sigma_factor: float = Field(0.15, gt=0.0)
+    #: iteratively reweighted steps with Tukey's biweight on the gated residuals (0: plain
+    #: weighted least squares on the inliers)
+    robust_iterations: int = Field(3, ge=0)
+    #: the biweight's scale in sigmas (4.685: 95 % efficiency on Gaussian residuals)
+    biweight_c: float = Field(4.685, gt=0.0)
     min_inliers: int = Field(6, ge=2)
     min_inlier_share: float = Field(0.3, ge=0.0, le=1.0)
     #: reject the fit when cond(A^T A) of the inlier directions exceeds this

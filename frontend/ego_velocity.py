@@ -162,17 +162,26 @@ def estimate_ego_velocity(
 
     # ---- least squares on the consensus (weighted by 1 / sigma), re-gated ----------------
     inl = res[:, best] < thr_h[:, best]
-    for _ in range(3):
+    thr = thr_h[:, best]
+    for it in range(3 + cfg.robust_iterations):
         if inl.sum() < p:
             break
-        w = 1.0 / (thr_h[inl, best] if _ == 0 else thr[inl])
-        v, *_ = np.linalg.lstsq(A[inl] * w[:, None], b[inl] * w, rcond=None)
+        row = 1.0 / thr[inl]  # row weight 1 / sigma (the gate is n_sigma sigma)
+        if it >= 3:
+            # then Tukey's biweight on z = r / (c sigma): points near the gate (a tail the hard
+            # gate lets in, mostly one-sided: cells whose azimuth is pulled towards boresight
+            # read |v_r| low) count less than the bulk; row factor sqrt((1 - z^2)^2)
+            z = (A[inl] @ v - b[inl]) / thr[inl] * (cfg.n_sigma / cfg.biweight_c)
+            row = row * (1.0 - np.minimum(z * z, 1.0))
+        v, *_ = np.linalg.lstsq(A[inl] * row[:, None], b[inl] * row, rcond=None)
         if hint_v is not None and np.linalg.norm(v - hint_v) > cfg.hint_gate_mps:
             break
         thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
         new = np.abs(A @ v - b) < thr
-        if np.array_equal(new, inl):
-            break
+        if it < 3 and np.array_equal(new, inl):
+            # the gated fit has settled: go on to the reweighted steps (or stop without them)
+            if cfg.robust_iterations == 0:
+                break
         inl = new
     thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
     n_in = int(inl.sum())
@@ -185,14 +194,26 @@ def estimate_ego_velocity(
     Ai = A[inl]
     r = Ai @ v - b[inl]
     rms = float(np.sqrt(np.mean(r * r)))
-    # covariance of the weighted fit, scaled by the residuals (the weights fix only the shape)
+    # covariance of the weighted fit, scaled by the residuals (the weights fix only the shape).
+    # With the biweight it is Huber's M-estimator covariance (Robust Statistics, 1981, 7.10):
+    # K^2 [sum psi^2 / (n - p)] / mean(psi')^2 (A~^T A~)^-1 in the standardised residuals
+    # u = r / sigma, psi(u) = u (1 - (u/c)^2)^2, c = biweight_c (plain least squares: psi = u,
+    # K = 1). Without it the biweight's variance loss against least squares goes unreported.
     w = 1.0 / thr[inl]
     Aw = Ai * w[:, None]
     N = Aw.T @ Aw
     ev = np.linalg.eigvalsh(Ai.T @ Ai)
     cond = float(ev[-1] / max(ev[0], 1e-300))
-    rw = r * w
-    sigma2 = float(rw @ rw) / max(n_in - p, 1)
+    u = r * w * cfg.n_sigma  # in sigma units (the gate is n_sigma sigma)
+    if cfg.robust_iterations:
+        t = np.minimum((u / cfg.biweight_c) ** 2, 1.0)
+        psi = u * (1.0 - t) ** 2
+        dpsi = (1.0 - t) * (1.0 - 5.0 * t)
+    else:
+        psi, dpsi = u, np.ones_like(u)
+    m1 = max(float(np.mean(dpsi)), 0.1)  # (most points near the gate: a conservative floor)
+    K = 1.0 + p / n_in * float(np.var(dpsi)) / (m1 * m1)
+    sigma2 = K * K * float(psi @ psi) / max(n_in - p, 1) / (m1 * m1) / cfg.n_sigma**2
     cov = sigma2 * np.linalg.inv(N) if ev[0] > 0 else nan_c
     if cond > cfg.max_condition:
         return reject(f"ill-conditioned directions (cond {cond:.3g})", v, cov, inl_all, share, rms, cond, thr_all)

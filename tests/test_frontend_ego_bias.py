@@ -79,3 +79,56 @@ def bias_violations(errors: dict[str, np.ndarray], bound: float = 0.005, noise_c
 def test_ego_velocity_unbiased_on_dense_walls(speed_mps):
     bad = bias_violations(ego_errors(None, speed_mps))
     assert not bad, f"at {speed_mps} m/s: " + "; ".join(bad)
+
+
+# ---- reflector pairs beyond the FOV ---------------------------------------------------------
+def _pairs_beyond_fov_cube(mode, speed_mps: float, rng: np.random.Generator, with_points: bool = True):
+    """Long-mode cube: point reflectors inside the FOV and, between them in range, pairs of equal
+    reflectors at +-22..30 deg (the corridor's two walls just beyond the long mode's +-20 deg:
+    same range, same Doppler). Returns the cube and the pairs' ranges (m)."""
+    r_pairs = np.arange(2.3, 14.0, 0.5)
+    th_pairs = np.radians(rng.uniform(22.0, 30.0, r_pairs.size))
+    R = np.concatenate([r_pairs, r_pairs])
+    th = np.concatenate([th_pairs, -th_pairs])
+    rcs = np.concatenate([np.full(r_pairs.size, 0.3), 0.3 * rng.uniform(0.5, 1.0, r_pairs.size)])
+    if with_points:
+        r_pts = np.arange(3.05, 18.0, 1.0)
+        R = np.concatenate([R, r_pts])
+        th = np.concatenate([th, np.radians(rng.uniform(-18.0, 18.0, r_pts.size))])
+        rcs = np.concatenate([rcs, rng.uniform(0.02, 0.2, r_pts.size)])
+    amp = amplitude_from_radar_equation(mode, R, th, rcs) * np.exp(2j * np.pi * rng.random(R.size))
+    return synthesize_cube(mode, R, -speed_mps * np.cos(th), th, amp, rng=rng), r_pairs
+
+
+def test_reflector_pairs_beyond_the_fov_leave_no_point_inside_it():
+    """A pair at +-25 deg sums on the long mode's array to a pattern whose one-source fit lies near
+    +-7 deg (before the out-of-FOV pair check: a point for about a third of the pairs, each
+    reading |v_r| ~35 mm/s low at 0.4 m/s); the cell is now explained by the pair, no point."""
+    radar = RadarConfig.default()
+    fe = DualModeFrontend(radar)
+    found = total = 0
+    for f in range(6):
+        rng = np.random.default_rng(50 + f)
+        cube_l, r_pairs = _pairs_beyond_fov_cube(radar.long, 0.4, rng, with_points=False)
+        pts = fe.process({"long": cube_l}).points
+        for r in r_pairs:
+            found += int(np.sum(np.abs(pts["range"] - r) < 2 * radar.long.range_bin_m))
+            total += 1
+    assert found <= 0.05 * total, f"{found} points from {total} reflector pairs beyond the FOV"
+
+
+def test_ego_velocity_unbiased_next_to_reflector_pairs_beyond_the_fov():
+    """Long mode at 0.4 m/s, point reflectors inside the FOV plus wall pairs just beyond it: the
+    mean error of the speed (v_x) over the frames within 0.5 % (it was -1.6 % with the pairs' ghosts)."""
+    radar = RadarConfig.default()
+    fe = DualModeFrontend(radar)
+    err = []
+    for f in range(N_FRAMES):
+        rng = np.random.default_rng(70 + f)
+        cube_l, _ = _pairs_beyond_fov_cube(radar.long, 0.4, rng)
+        v = fe.process({"long": cube_l}).ego_velocity
+        assert v is not None
+        err.append((v[0] - 0.4) / 0.4)
+    # the speed only: a long-mode scan inside +-18 deg hardly sees v_y (5 % a frame)
+    bad = bias_violations({"long": np.column_stack([err, np.zeros(len(err))])})
+    assert not bad, "; ".join(bad)
