@@ -66,8 +66,9 @@ def _factor_stream(quick: bool):
     return res, cfg
 
 
-def replay(res, cfg, reps: int) -> dict[str, float]:
-    """Feed ``reps`` chained copies of the run's factor stream to a fresh KeyframeGraph."""
+def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict[str, float]:
+    """Feed ``reps`` chained copies of the run's factor stream to a fresh KeyframeGraph
+    (``lap_closures``: each lap also closed to the previous one every tenth keyframe)."""
     from radarslam.backend.graph import KeyframeGraph
     from radarslam.backend.keyframes import compose
 
@@ -97,7 +98,7 @@ def replay(res, cfg, reps: int) -> dict[str, float]:
                         g.add_between("registration", gid - 1, gid, e.delta, e.cov)
                     elif e.kind == "loop":
                         g.add_between("loop", r * K + e.i, r * K + e.j, e.delta, e.cov, robust=True)
-                if r > 0 and k % 10 == 0:
+                if lap_closures and r > 0 and k % 10 == 0:
                     # the same place one lap earlier (laps are copies)
                     g.add_between("loop", (r - 1) * K + k, gid, np.zeros(3), np.diag([1e-3, 1e-3, 1e-4]), robust=True)
             g.update()
@@ -127,6 +128,13 @@ def growth_rows(quick: bool) -> list[dict]:
         # x1 has no lap-to-lap closures; from x4 on every lap has them, so x4 -> x16 is the
         # growth at a fixed kind of workload
         rows.append(_row(f"graph cost growth exponent (x4 -> x{hi})", math.log(tot(out[hi]) / tot(out[4])) / math.log(hi / 4), "(1 linear, 2 quadratic)"))
+    # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
+    # elimination costs at best n^1.5 (nested dissection): that is the graph, not the code.
+    # The same laps chained without lap-to-lap closures (only each lap's own closures) show
+    # what the pipeline's own bookkeeping adds.
+    chain = replay(res, cfg, hi, lap_closures=False)
+    rows.append(_row(f"loop x{hi} without lap-to-lap closures: graph stage per keyframe", 1e3 * tot(chain) / chain["keyframes"], "ms"))
+    rows.append(_row(f"graph cost growth exponent without lap-to-lap closures (x1 -> x{hi})", math.log(tot(chain) / tot(base)) / math.log(hi), "(1 linear, 2 quadratic)"))
     return rows
 
 
