@@ -199,15 +199,22 @@ def _mover_removal(source: str | None, n_frames: int, notes: list[str], run: eio
     fe = frontend_from_config(run.config if run else {}, log.radar_config)
     n_run = (run.summary.get("counts") or {}).get("frames") if run else None
     idx = pick_mover_frames(log, n_frames, n_run)
+    # the front-end's mover memory carries labels over the last frames: each scored frame is
+    # preceded by the frames that memory spans, as in a run
+    memory_s = fe.config.ego_velocity.mover_memory_s
+    warm = int(np.ceil(memory_s / log.radar_config.frame_period_s)) if memory_s > 0 else 0
+    scored_set = {int(i) for i in idx}
+    need = sorted({j for i in scored_set for j in range(max(0, i - warm), i + 1)})
     total = mq.MoverRemovalCounts()
     scored = 0
-    for frame in eio.frames_at(log, idx):
+    for frame in eio.frames_at(log, need):
         if frame.scatterers is None or frame.cubes is None:
             notes.append("mover removal not scored: the log has no simulator labels")
             return None
-        scan = fe.process(frame.cubes)
-        total = total.add(mq.score_mover_removal(scan.points, frame.scatterers))
-        scored += 1
+        scan = fe.process(frame.cubes, t_s=float(frame.t))
+        if frame.index in scored_set:
+            total = total.add(mq.score_mover_removal(scan.points, frame.scatterers))
+            scored += 1
     res = total.as_dict()
     res["frames"] = scored
     res["frame_indices"] = [int(i) for i in idx]
