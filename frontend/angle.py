@@ -192,7 +192,7 @@ class AngleEstimator:
         if noise_power is not None and cfg.outside_fov_pairs and det.size:
             # first row of each cell (rows are grouped by cell): its strongest in-FOV source
             cells, first = np.unique(det, return_index=True)
-            new_az = self._outside_fov_pairs(x[cells], az[first], noise_power[cells])
+            new_az = self._outside_fov_pairs(x[cells], az[first], noise_power[cells], pc[cells])
             changed = ~(new_az == az[first])
             if changed.any():
                 hit = np.isin(det, cells[changed])
@@ -268,7 +268,8 @@ class AngleEstimator:
             cand, th1, th2, rel = cand[keep], th1[keep], th2[keep], rel[keep]
         return cand, th1, th2, np.minimum(rel, 0.0)  # rel: to the cell's strongest peak
 
-    def _outside_fov_pairs(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray) -> np.ndarray:
+    def _outside_fov_pairs(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray,
+                           coarse: np.ndarray) -> np.ndarray:
         """(K,) azimuth of each cell's one target after the out-of-FOV pair check (NaN: none).
 
         A pair of sources beyond the FOV (the corridor's two walls at +-25 deg in long mode, at
@@ -277,10 +278,12 @@ class AngleEstimator:
         wrong azimuth whose Doppler reads the ego speed low (or two, when the deflation accepts
         an in-FOV pair). Such a cell is not explained by one source at ``az1`` (residual energy
         above the noise, as for the deflation), and the best two-source
-        fit over +-90 deg (a 2 deg grid search of the ML criterion, then joint refinement) puts a
+        fit over +-90 deg (a grid search of the ML criterion, then joint refinement) puts a
         source outside the FOV and leaves less than half the residual of the best pair inside
         it. Then the in-FOV source of that pair, when it carries M |s|^2 >= 4 noise powers,
-        replaces the single-source azimuth; otherwise the cell yields no point.
+        replaces the single-source azimuth; otherwise the cell yields no point. Only cells whose
+        coarse spectrum ``coarse`` (K, Gc) peaks outside the FOV within 3 dB of its maximum are
+        searched (the rest cannot hold a strong source there).
         """
         lam = self.mode.wavelength_m
         M = self.positions.size
@@ -290,30 +293,28 @@ class AngleEstimator:
         r = x - a1 * s1[:, None]
         e_r = np.einsum("km,km->k", r.conj(), r).real
         e_x = np.einsum("km,km->k", x.conj(), x).real
-        cand = np.nonzero((e_r > noise_power * self._deflate_chi2) & (e_r > 0.08 * e_x))[0]
+        outside_peak = np.where(~self._coarse_in_fov[None, :], coarse, 0.0).max(axis=1)
+        cand = np.nonzero((outside_peak >= 0.5 * coarse.max(axis=1))
+                          & (e_r > noise_power * self._deflate_chi2) & (e_r > 0.08 * e_x))[0]
         if cand.size == 0:
             return out
-        G, g12, pair_ok, in_fov = self._pair_grid()
-        b = x[cand] @ G.conj()  # (C, Gp): a_g^H x
-        ab = np.abs(b) ** 2
-        det = M * M - np.abs(g12) ** 2  # (Gp, Gp)
-        # projection energy of x on [a_i, a_j] (amplitudes eliminated), per cell and pair
-        f = (M * (ab[:, :, None] + ab[:, None, :]) - 2.0 * (b.conj()[:, :, None] * g12[None] * b[:, None, :]).real)
-        f = np.where(pair_ok[None], f / np.where(pair_ok, det, 1.0)[None], -np.inf)
-        both_in = in_fov[:, None] & in_fov[None, :]
-        flat = f.reshape(cand.size, -1)
-        i_all = flat.argmax(axis=1)
-        i_in = np.where(both_in.ravel()[None, :], flat, -np.inf).argmax(axis=1)
+        G, I, J, g_re, g_im, det, both_in = self._pair_grid()
+        b = x[cand] @ G.conj()  # (C, n_grid): a_g^H x
+        ab = b.real ** 2 + b.imag ** 2
+        t = b[:, I].conj() * b[:, J]  # (C, P)
+        # projection energy of x on [a_i, a_j] per cell and pair (amplitudes eliminated)
+        f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / det
+        i_all = f.argmax(axis=1)
+        i_in = np.where(both_in[None, :], f, -np.inf).argmax(axis=1)
         rows = np.arange(cand.size)
-        e_all = e_x[cand] - flat[rows, i_all]
-        e_in = e_x[cand] - flat[rows, i_in]
-        n_g = G.shape[1]
-        gi, gj = np.divmod(i_all, n_g)
-        outside = ~(in_fov[gi] & in_fov[gj]) & (e_all < 0.5 * e_in) & (e_all < 0.5 * e_r[cand])
+        e_all = e_x[cand] - f[rows, i_all]
+        e_in = e_x[cand] - f[rows, i_in]
+        outside = ~both_in[i_all] & (e_all < 0.5 * e_in) & (e_all < 0.5 * e_r[cand])
         if not outside.any():
             return out
         c = cand[outside]
-        th1, th2 = self._pair_angles[gi[outside]], self._pair_angles[gj[outside]]
+        gi, gj = I[i_all[outside]], J[i_all[outside]]
+        th1, th2 = self._pair_angles[gi], self._pair_angles[gj]
         t1, t2 = self.joint_refine(x[c], th1, th2, search=False, rounds=0)
         A = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
         Gm = np.einsum("kmi,kmj->kij", A.conj(), A)
@@ -325,17 +326,26 @@ class AngleEstimator:
         return out
 
     def _pair_grid(self):
-        """Steering matrix (M, Gp) of a 2 deg grid over +-90 deg, its Gram matrix, the pairs
-        that are resolvable (|a_i^H a_j| / M < 0.9, i < j) and the in-FOV mask (cached)."""
+        """The two-source search grid (cached): 2 deg inside the FOV, 3 deg beyond (a start for
+        the joint refinement; the beams are >= 8 deg wide), the steering matrix (M, n), the
+        resolvable pairs i < j (|a_i^H a_j| / M < 0.9): indices I, J, Re / Im of a_i^H a_j,
+        M^2 - |a_i^H a_j|^2, and whether both lie in the FOV."""
         if getattr(self, "_pair_cache", None) is None:
             lam = self.mode.wavelength_m
             M = self.positions.size
-            self._pair_angles = np.radians(np.arange(-90.0, 90.0 + 1e-9, 2.0))
-            G = steering_vector(self.positions, self._pair_angles, lam)  # (M, Gp)
-            g12 = G.conj().T @ G  # (Gp, Gp): a_i^H a_j
+            fov = self.mode.fov_deg
+            inner = np.arange(-fov, fov + 1e-9, 2.0)
+            outer = np.arange(fov + 3.0, 90.0 + 1e-9, 3.0)
+            self._pair_angles = np.radians(np.concatenate([-outer[::-1], inner, outer]))
+            G = steering_vector(self.positions, self._pair_angles, lam)  # (M, n)
+            g12 = G.conj().T @ G
             n = self._pair_angles.size
-            ok = (np.abs(g12) / M < 0.9) & (np.arange(n)[:, None] < np.arange(n)[None, :])
-            self._pair_cache = (G, g12, ok, np.abs(self._pair_angles) <= self.fov_rad)
+            I, J = np.triu_indices(n, k=1)
+            ok = np.abs(g12[I, J]) / M < 0.9
+            I, J = I[ok], J[ok]
+            g = g12[I, J]
+            in_fov = np.abs(self._pair_angles) <= self.fov_rad + 1e-9
+            self._pair_cache = (G, I, J, g.real, g.imag, M * M - np.abs(g) ** 2, in_fov[I] & in_fov[J])
         return self._pair_cache
 
     def _coupling(self, th1: np.ndarray, th2: np.ndarray) -> np.ndarray:
