@@ -299,7 +299,7 @@ class AngleEstimator:
         if cand.size == 0:
             return out
         G, I, J, g_re, g_im, det, both_in = self._pair_grid()
-        b = x[cand] @ G.conj()  # (C, n_grid): a_g^H x
+        b = np.einsum("cm,mg->cg", x[cand], G.conj())  # (C, n_grid): a_g^H x
         ab = b.real ** 2 + b.imag ** 2
         t = b[:, I].conj() * b[:, J]  # (C, P)
         # projection energy of x on [a_i, a_j] per cell and pair (amplitudes eliminated)

@@ -29,6 +29,9 @@ class RangeDopplerConfig(_Section):
     doppler_per_target: bool = True
     #: remove the expected noise power from the per-target Doppler profile before interpolating
     doppler_noise_subtraction: bool = True
+    #: that beam also nulls the strongest source in the profile's cells that the angle
+    #: estimator did not report (False: nulls on the detected neighbours only)
+    doppler_unresolved_null: bool = True
 
 
 class CfarConfig(_Section):

@@ -83,6 +83,10 @@ class ModeProcessor:
         self._max_doppler_bin = None if vmax is None else int(np.ceil(vmax / self.rd.velocity_resolution_mps))
         self._max_nulls = 4  # per-target Doppler beam: nulls on at most this many neighbours
         self._null_ridge = 1e-2  # relative diagonal loading of that beam's normal matrix
+        # Doppler beam: an unreported source of its cells is nulled above this many noise powers,
+        # outside this fraction of the main-lobe half width (sin theta) around the target
+        self._unresolved_null_snr = 2.0
+        self._unresolved_null_lobe = 0.7
         self._doppler_range_m_per_mps = SPEED_OF_LIGHT_MPS / (mode.wavelength_m * mode.slope_hz_per_s)
 
     def validate(self, cube: np.ndarray) -> np.ndarray:
@@ -189,31 +193,94 @@ class ModeProcessor:
         score = np.where(near, strength[None, :], -np.inf)
         nb = np.argsort(-score, axis=1)[:, :n_nb]  # strongest neighbours first
         valid = np.take_along_axis(score, nb, axis=1) > -np.inf  # (T, n_nb)
+        comp = tdm_phase_compensation(mode, vel_mps) if mode.n_tx > 1 else None
+        # the profile's 3 x 3 cells of every channel, (3 Doppler, 3 range, T, M)
+        X = np.empty((3, 3, T, M), dtype=complex)
+        for jd, od in enumerate((-1, 0, 1)):
+            dd = (d + od) % n_d
+            for jr, o_r in enumerate((-1, 0, 1)):  # range migration spreads a target over bins
+                x = spec[:, dd, np.clip(r + o_r, 0, n_r - 1)].T  # (T, M)
+                X[jd, jr] = x * comp if comp is not None else x
+        a_nb = a[nb] * valid[..., None]  # (T, n_nb, M); absent neighbours: zero columns
+        if self.config.range_doppler.doppler_unresolved_null and n_nb > 0:
+            a_nb = self._null_unresolved(X, a, azimuth_rad, a_nb, valid, det.noise[i] / M)
         # beamformer w_t = first row of (A^H A + lambda I)^-1 A^H, A = [a_t, a_neighbours]:
         # unit gain on the target, nulls on its neighbours (absent neighbours: zero columns)
-        A = np.concatenate([a[:, None, :], a[nb] * valid[..., None]], axis=1)  # (T, S, M)
+        A = np.concatenate([a[:, None, :], a_nb], axis=1)  # (T, S, M)
         G = np.einsum("tim,tjm->tij", A.conj(), A) + self._null_ridge * M * np.eye(A.shape[1])
         e0 = np.zeros((T, A.shape[1], 1), dtype=complex)
         e0[:, 0, 0] = 1.0
         row0 = np.linalg.solve(G, e0)[..., 0].conj()  # row 0 of G^-1 (G Hermitian)
         w = np.einsum("ts,tsm->tm", row0, A.conj())  # s_t = w_t . x
         noise_gain = np.sum(np.abs(w) ** 2, axis=1)
-        comp = tdm_phase_compensation(mode, vel_mps) if mode.n_tx > 1 else None
-        prof = []
-        for od in (-1, 0, 1):
-            dd = (d + od) % n_d
-            p = np.zeros(T)
-            for o_r in (-1, 0, 1):  # range migration spreads a target over neighbouring bins
-                x = spec[:, dd, np.clip(r + o_r, 0, n_r - 1)].T  # (T, M)
-                if comp is not None:
-                    x = x * comp
-                p += np.abs(np.einsum("tm,tm->t", w, x)) ** 2
-            prof.append(p)
+        # power of the beam output per Doppler bin, summed over the 3 range bins
+        prof = list((np.abs(np.einsum("tm,drtm->drt", w, X)) ** 2).sum(axis=1))
         noise = 3.0 * (det.noise[i] / M) * noise_gain  # per-channel noise x beam gain, 3 range bins
         if self.config.range_doppler.doppler_noise_subtraction:
             prof = [np.maximum(p - noise, 0.0) for p in prof]
         return _interp(*prof, self.config.range_doppler.doppler_window)
 
+
+    def _lag_maps(self):
+        """(M^2, L) sum of the covariance entries with the same element-position difference
+        (lag) and (L, Gc) exp(-j k lag sin(theta_g)) over the angle estimator's coarse grid."""
+        if getattr(self, "_lags", None) is None:
+            kd = self.angle._kd
+            diff = (kd[:, None] - kd[None, :]).ravel()  # (M^2,)
+            lags, inv = np.unique(np.round(diff, 9), return_inverse=True)
+            S = np.zeros((diff.size, lags.size))
+            S[np.arange(diff.size), inv.ravel()] = 1.0
+            E = np.exp(-1j * lags[:, None] * np.sin(self.angle.coarse_grid)[None, :])
+            self._lags = (S, E)
+        return self._lags
+
+    def _null_unresolved(self, X, a, azimuth_rad, a_nb, valid, noise_ch) -> np.ndarray:
+        """a_nb (T, S, M) with the strongest unresolved source of each target's profile added in
+        a free null slot.
+
+        A source in the profile's cells that the angle estimator did not report (e.g. the mirror
+        wall of a radar turning in place: same range, the opposite Doppler, less than a bin
+        away) leaks through the beam's sidelobes and pulls the target's Doppler towards its own
+        (|v_r| read 13 % low on such walls). Its direction is the peak, outside the target's
+        main lobe, of the Bartlett spectrum of the cells with the target projected out; it is
+        nulled when its per-channel power there exceeds twice the noise.
+
+        Args: X (3, 3, T, M) the profile's cells; a (T, M) target steering; azimuth_rad (T,);
+        a_nb (T, S, M) detected neighbours (zero rows: free); valid (T, S); noise_ch (T,).
+        """
+        M = a.shape[1]
+        est = self.angle
+        T = a.shape[0]
+        proj = (X * a.conj()).sum(axis=-1) / M  # (3, 3, T)
+        Xp = X - proj[..., None] * a  # (3, 3, T, M) the target removed
+        free = ~valid
+        slot = np.argmax(free, axis=1)  # first free slot
+        rows = np.arange(T)
+        # |a^H x|^2 / M^2 <= |x|^2 / M: only cells whose residual energy allows a source above
+        # the threshold at some angle need the spectrum (the same result, less work)
+        e_res = (Xp.real ** 2 + Xp.imag ** 2).sum(axis=-1).mean(axis=(0, 1)) / M  # (T,)
+        cand = np.nonzero(free[rows, slot] & (e_res >= self._unresolved_null_snr * noise_ch))[0]
+        out = a_nb.copy()
+        if cand.size == 0:
+            return out
+        # mean over the cells of |a_g^H x|^2 / M^2 = a_g^H R a_g / M^2 (R: their covariance), a
+        # Fourier series over the array's difference lags: sum_l r_l exp(-j k l u_g)
+        Xc = Xp[:, :, cand].reshape(9, cand.size, M)
+        R = np.einsum("ktm,ktn->tmn", Xc, Xc.conj()).reshape(cand.size, M * M) / 9.0
+        S, E = self._lag_maps()
+        # (einsum, not BLAS: these small products were slower through the threaded zgemm)
+        RS = np.einsum("tk,kl->tl", R, S)
+        p = (np.einsum("tl,lg->tg", RS.real, E.real) - np.einsum("tl,lg->tg", RS.imag, E.imag)) / (M * M)
+        aperture = est.positions.max() - est.positions.min()
+        lobe = np.arcsin(min(1.0, self.mode.wavelength_m / aperture))
+        grid = est.coarse_grid
+        outside_lobe = np.abs(np.sin(grid)[None, :] - np.sin(azimuth_rad[cand])[:, None]) >= self._unresolved_null_lobe * np.sin(lobe)
+        p = np.where(outside_lobe, p, 0.0)
+        j = p.argmax(axis=1)
+        use = p[np.arange(cand.size), j] >= self._unresolved_null_snr * noise_ch[cand]
+        b = np.exp(1j * np.sin(grid[j])[:, None] * est._kd[None, :])  # (C, M)
+        out[cand[use], slot[cand[use]]] = b[use]
+        return out
 
 class DualModeFrontend:
     """ADC cubes of both modes -> :class:`Scan` (DESIGN.md, "The seams").

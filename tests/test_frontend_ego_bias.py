@@ -132,3 +132,31 @@ def test_ego_velocity_unbiased_next_to_reflector_pairs_beyond_the_fov():
     # the speed only: a long-mode scan inside +-18 deg hardly sees v_y (5 % a frame)
     bad = bias_violations({"long": np.column_stack([err, np.zeros(len(err))])})
     assert not bad, "; ".join(bad)
+
+
+def test_lateral_velocity_of_a_turn_in_place_next_to_dense_walls():
+    """The radar 0.15 m ahead of the rotation centre of a robot turning at 30 deg/s moves
+    sideways at 0.0785 m/s: the two walls at the same range have opposite Doppler, a fraction
+    of a bin apart. Where the angle estimator reports only one of them, the other leaks into the
+    Doppler beam and |v_r| reads low; the beam now nulls the strongest unreported source of its
+    cells. Short mode, 32 frames: the mean v_y error was -5.0 +- 2.0 % of v_y (48 frames:
+    -6.7 +- 1.3 %), now -2.8 +- 1.2 % (48 frames: -2.5 +- 1.0 %); the bound is 4 %."""
+    radar = RadarConfig.default()
+    fe = DualModeFrontend(radar)
+    v = np.array([0.0, 0.0785])
+    err = []
+    for f in range(32):
+        rng = np.random.default_rng(1000 + f)
+        pos, rcs_c = wall_scatterers(rng)
+        mode = radar.short
+        q = pos - v * mode.burst_offset_s
+        r = np.hypot(q[:, 0], q[:, 1])
+        th = np.arctan2(q[:, 1], q[:, 0])
+        ok = (np.abs(th) < np.radians(89.0)) & (r < mode.max_range_m + 3.0) & (r > 0.3)
+        amp = amplitude_from_radar_equation(mode, r[ok], th[ok], np.abs(rcs_c[ok])) * np.exp(1j * np.angle(rcs_c[ok]))
+        cube_s = synthesize_cube(mode, r[ok], -v[1] * np.sin(th[ok]), th[ok], amp, rng=rng)
+        est = fe.process({"short": cube_s}).ego_velocity
+        assert est is not None, f"frame {f}: ego-velocity rejected"
+        err.append((est[1] - v[1]) / v[1])
+    mean = float(np.mean(err))
+    assert abs(mean) < 0.04, f"mean v_y error {100 * mean:+.2f} % of v_y (se {100 * np.std(err) / np.sqrt(len(err)):.2f} %)"
