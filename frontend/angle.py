@@ -71,6 +71,7 @@ class AngleEstimator:
         self._max_newton_step = float(np.sin(np.radians(config.grid_step_deg)))
         # a single-target cell's residual energy: 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1))
         self._deflate_chi2 = float(scipy.special.gammainccinv(self.positions.size - 1, 1e-3))
+        self._outside_peak_share = 1.0  # out-of-FOV pair check: the coarse peak lies beyond the FOV
         self.fov_rad = np.radians(mode.fov_deg)
         self.fov_limit_rad = np.radians(mode.fov_deg + config.fov_margin_deg)
         self.coarse_grid = np.radians(np.arange(-90.0, 90.0 + 1e-9, config.coarse_step_deg))
@@ -95,7 +96,8 @@ class AngleEstimator:
     # ---- spectra ------------------------------------------------------------------------
     def coarse_spectrum(self, x: np.ndarray) -> np.ndarray:
         """(K, Gc) real-array Bartlett spectrum over +-90 deg at ``coarse_step_deg``."""
-        return np.abs(x @ self._coarse_B) ** 2 / self.positions.size**2
+        # einsum, not BLAS: these (K, M) x (M, G) products are several times faster unthreaded
+        return np.abs(np.einsum("km,mg->kg", x, self._coarse_B)) ** 2 / self.positions.size**2
 
     def fine_spectrum(self, x: np.ndarray, sector: int) -> np.ndarray:
         """(K, G) spectrum of the configured method on the sector's interpolated array."""
@@ -239,7 +241,7 @@ class AngleEstimator:
         cand = np.nonzero((e_r > limit) & (e_r > 0.08 * e_x))[0]
         if cand.size == 0:
             return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
-        pc = np.abs(r[cand] @ self._coarse_B) ** 2  # residual's coarse spectrum
+        pc = np.abs(np.einsum("km,mg->kg", r[cand], self._coarse_B)) ** 2  # residual's coarse spectrum
         # the null-to-null half width of the aperture: nearer than that is the same lobe
         aperture = self.positions.max() - self.positions.min()
         sep = np.arcsin(min(1.0, lam / aperture))
@@ -282,8 +284,7 @@ class AngleEstimator:
         source outside the FOV and leaves less than half the residual of the best pair inside
         it. Then the in-FOV source of that pair, when it carries M |s|^2 >= 4 noise powers,
         replaces the single-source azimuth; otherwise the cell yields no point. Only cells whose
-        coarse spectrum ``coarse`` (K, Gc) peaks outside the FOV within 3 dB of its maximum are
-        searched (the rest cannot hold a strong source there).
+        coarse spectrum ``coarse`` (K, Gc) has its maximum beyond the FOV are searched.
         """
         lam = self.mode.wavelength_m
         M = self.positions.size
@@ -294,7 +295,7 @@ class AngleEstimator:
         e_r = np.einsum("km,km->k", r.conj(), r).real
         e_x = np.einsum("km,km->k", x.conj(), x).real
         outside_peak = np.where(~self._coarse_in_fov[None, :], coarse, 0.0).max(axis=1)
-        cand = np.nonzero((outside_peak >= 0.5 * coarse.max(axis=1))
+        cand = np.nonzero((outside_peak >= self._outside_peak_share * coarse.max(axis=1))
                           & (e_r > noise_power * self._deflate_chi2) & (e_r > 0.08 * e_x))[0]
         if cand.size == 0:
             return out
@@ -394,7 +395,7 @@ class AngleEstimator:
                 a_o = _steer_rows(self.positions, th2 if which == 0 else th1, lam)  # (K, M)
                 r = x - a_o * (np.einsum("km,km->k", a_o.conj(), x) / M)[:, None]
                 if search:
-                    pc = np.where(in_fov[None, :], np.abs(r @ self._coarse_B) ** 2, -1.0)
+                    pc = np.where(in_fov[None, :], np.abs(np.einsum("km,mg->kg", r, self._coarse_B)) ** 2, -1.0)
                     start = self.coarse_grid[pc.argmax(axis=1)]
                 else:
                     start = th1 if which == 0 else th2
@@ -406,20 +407,18 @@ class AngleEstimator:
         u = np.column_stack([np.sin(th1), np.sin(th2)])  # (K, 2)
         h = 0.25 * self._max_newton_step
         o = np.array([-h, 0.0, h])
-        d1, d2 = np.meshgrid(o, o, indexing="ij")
-        d1, d2 = d1.ravel(), d2.ravel()  # (9,)
         kd = self._kd
+        # a(u + o) = a(u) exp(j k d o): the 3 offsets of each angle from one exp per angle
+        offs = np.exp(1j * o[:, None] * kd[None, :])  # (3, M)
         for _ in range(iterations):
-            U1 = u[:, :1] + d1[None, :]  # (K, 9)
-            U2 = u[:, 1:] + d2[None, :]
-            a1 = np.exp(1j * U1[..., None] * kd)  # (K, 9, M)
-            a2 = np.exp(1j * U2[..., None] * kd)
-            b1 = np.einsum("kjm,km->kj", a1.conj(), x)
+            a1 = np.exp(1j * u[:, :1] * kd)[:, None, :] * offs  # (K, 3, M)
+            a2 = np.exp(1j * u[:, 1:] * kd)[:, None, :] * offs
+            b1 = np.einsum("kim,km->ki", a1.conj(), x)  # (K, 3)
             b2 = np.einsum("kjm,km->kj", a2.conj(), x)
-            g12 = np.einsum("kjm,kjm->kj", a1.conj(), a2)
+            g12 = np.einsum("kim,kjm->kij", a1.conj(), a2)  # (K, 3, 3): offsets (i of u1, j of u2)
             det = M * M - np.abs(g12) ** 2
-            f = (M * (np.abs(b1) ** 2 + np.abs(b2) ** 2) - 2.0 * (b1.conj() * g12 * b2).real) / np.maximum(det, 1e-9)
-            f = f.reshape(-1, 3, 3)
+            f = (M * (np.abs(b1[:, :, None]) ** 2 + np.abs(b2[:, None, :]) ** 2)
+                 - 2.0 * (b1.conj()[:, :, None] * g12 * b2[:, None, :]).real) / np.maximum(det, 1e-9)
             g = np.column_stack([(f[:, 2, 1] - f[:, 0, 1]) / (2 * h), (f[:, 1, 2] - f[:, 1, 0]) / (2 * h)])
             H11 = (f[:, 2, 1] - 2 * f[:, 1, 1] + f[:, 0, 1]) / h**2
             H22 = (f[:, 1, 2] - 2 * f[:, 1, 1] + f[:, 1, 0]) / h**2
@@ -448,7 +447,7 @@ class AngleEstimator:
         max_step = self._max_newton_step
         for _ in range(iterations):
             e = np.exp(np.outer(u, -1j * kd)) * x  # (K, M)
-            m = e @ K  # b, j b' and -b'' up to the factors below
+            m = np.einsum("km,mj->kj", e, K)  # b, j b' and -b'' up to the factors below
             b, b1, b2 = m[:, 0], -1j * m[:, 1], -m[:, 2]
             f1 = 2.0 * (b.conj() * b1).real
             f2 = 2.0 * ((b1.conj() * b1).real + (b.conj() * b2).real)
