@@ -189,6 +189,12 @@ class LoopClosureConfig(_Section):
     ambiguity_margin: float = 0.03
     ambiguity_z: float = 2.0
     min_overlap_ratio: float = 0.5
+    #: look-alikes farther from the guess than this (Mahalanobis, the graph's relative-pose
+    #: covariance) are other places, left out of the spread (measured: 16.3 or 100 each broke
+    #: one of the loop scenario with two front-end versions and the small test loop; 40 none)
+    lookalike_gate_chi2: float = 40.0
+    #: a closure whose loose direction exceeds max_sigma_m gets this sigma along it (0: keep)
+    ambiguous_sigma_m: float = 5.0
     #: closures only between views at most this far apart in heading (candidates and result)
     max_heading_difference_deg: float = 45.0
     min_fitness: float = 0.6

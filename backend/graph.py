@@ -87,6 +87,7 @@ class KeyframeGraph:
         self._new_values = gtsam.Values()
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
+        self.n_isam_restarts = 0
 
     def __len__(self) -> int:
         return self.initial.size()
@@ -136,10 +137,30 @@ class KeyframeGraph:
         worth a few after a loop closure)."""
         if self._new_factors.size() == 0 and self._new_values.size() == 0:
             return
-        self.isam.update(self._new_factors, self._new_values)
-        extra = self.config.isam2_extra_updates if extra_iterations is None else extra_iterations
-        for _ in range(extra):
-            self.isam.update()
+        try:
+            self.isam.update(self._new_factors, self._new_values)
+            extra = self.config.isam2_extra_updates if extra_iterations is None else extra_iterations
+            for _ in range(extra):
+                self.isam.update()
+        except RuntimeError as exc:
+            # gtsam's IndeterminantLinearSystemException: iSAM2's incremental Cholesky met a
+            # nearly singular step (seen on the hand-held TI bag, odometry sigmas from mm to m
+            # in one factor); a batch Levenberg-Marquardt over the whole graph, which damps the
+            # system, restarts iSAM2 from its solution. Counted; a second failure propagates.
+            log.warning("iSAM2 update failed (%s); restarting it from a batch solution", str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            start = gtsam.Values(self.initial)
+            if self.isam.size():
+                est = self.isam.calculateEstimate()
+                for key in est.keys():
+                    start.update(key, est.atPose2(key))
+            values = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations).values
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(self.config.isam2_relinearize_threshold)
+            params.relinearizeSkip = self.config.isam2_relinearize_skip
+            params.setFactorization("QR")  # slower, but it does not square the condition number
+            self.isam = gtsam.ISAM2(params)
+            self.isam.update(self.graph, values)
+            self.n_isam_restarts += 1
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._estimate = None

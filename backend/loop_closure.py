@@ -190,7 +190,12 @@ class LoopCloser:
         W = np.linalg.inv(chain_cov + 1e-6 * np.eye(3)) if chain_cov is not None else np.diag([1.0, 1.0, 100.0])
         corr = np.array([between(guess, p) for p in near])
         corr[:, 2] = np.arctan2(np.sin(corr[:, 2]), np.cos(corr[:, 2]))
-        best = near[int(np.argmin(np.einsum("ni,ij,nj->n", corr, W, corr)))]
+        d2 = np.einsum("ni,ij,nj->n", corr, W, corr)
+        best = near[int(np.argmin(d2))]
+        if chain_cov is not None:
+            # a look-alike the graph's drift cannot reach (the parallel corridor 3 m across)
+            # is a different place, not a spread of this one
+            near = near[(d2 <= c.lookalike_gate_chi2) | (d2 == d2.min())]
         dyaw = np.arctan2(np.sin(near[:, 2] - best[2]), np.cos(near[:, 2] - best[2]))
         dev = np.column_stack([near[:, :2] - best[:2], dyaw])
         # the look-alikes bound the flat direction: their summed scatter, not its mean (a
@@ -268,6 +273,19 @@ class LoopCloser:
               and sig_yaw <= c.max_sigma_yaw_deg)
         if sig_loose > c.max_sigma_m:
             self.n_ambiguous += 1
+            if c.ambiguous_sigma_m > 0:
+                # look-alikes spread along one direction (a hallway): the place does not pin
+                # it, and the value picked along it still carries the guess's drift, so the
+                # closure constrains the other direction and the heading only
+                wv, V = np.linalg.eigh(cov[:2, :2])
+                T = np.eye(3)
+                T[:2, :2] = V
+                D = np.diag([wv[0], max(wv[1], c.ambiguous_sigma_m**2), cov[2, 2]])
+                cov_rot = T.T @ cov @ T
+                cov_rot[1, 1] = D[1, 1]
+                cov_rot[1, 0] = cov_rot[0, 1] = 0.0
+                cov_rot[1, 2] = cov_rot[2, 1] = 0.0
+                cov = T @ cov_rot @ T.T
         log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
                   i, k, source, res.fitness, res.n_inliers, sig_tight, sig_loose, sig_yaw, ok)
         if not ok:

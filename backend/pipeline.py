@@ -300,6 +300,7 @@ class SlamPipeline:
             t0 = time.perf_counter()
             try:
                 kf_poses, graph_info = graph.optimize_batch()
+                graph_info["isam2_restarts"] = graph.n_isam_restarts
                 if yaw_bias is not None:
                     graph_info.update(yaw_bias_degps=math.degrees(yaw_bias.bias_radps), yaw_bias_sigma_degps=math.degrees(yaw_bias.sigma_radps),
                                       yaw_bias_updates=yaw_bias.n_updates, yaw_bias_gated=yaw_bias.n_gated)

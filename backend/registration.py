@@ -149,12 +149,15 @@ def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
 
 
 def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, cfg,
-                                 iterations: int = 15, huber: float = 3.0) -> np.ndarray:
+                                 iterations: int = 15, huber: float = 3.0, min_points: int = 3,
+                                 max_step_m: float = 2.0, max_step_deg: float = 15.0) -> np.ndarray:
     """Gauss-Newton on ``sum_i rho(r_i^T S_i^-1 r_i)`` from ``pose`` (3,), T_map_scan, with the
     source points (N, 2) associated to the nearest thinned map point within the neighbourhood
-    radius; Huber weights at ``huber`` whitened units. Returns the refined pose (3,)."""
-    pose = np.asarray(pose, dtype=float).copy()
-    if len(src_xy) < 3:
+    radius; Huber weights at ``huber`` whitened units. Returns the refined pose (3,), or the
+    start when fewer than ``min_points`` associate or the step leaves the neighbourhood."""
+    start = np.asarray(pose, dtype=float).copy()
+    pose = start.copy()
+    if len(src_xy) < min_points:
         return pose
     cross = np.column_stack([-src_xy[:, 1], src_xy[:, 0]])
     for _ in range(iterations):
@@ -164,7 +167,7 @@ def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pos
         d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
         ok = np.isfinite(d)
         ok[ok] = dist.usable[j[ok]]
-        if ok.sum() < 3:
+        if ok.sum() < min_points:
             break
         j = j[ok]
         r = q[ok] - dist.mean[j]
@@ -186,6 +189,11 @@ def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pos
         if np.linalg.norm(dx) < 1e-6:
             break
     pose[2] = math.atan2(math.sin(pose[2]), math.cos(pose[2]))
+    # a polish of ICP's solution, not a new search: a diverged step (sparse scans, a handful
+    # of associations: the hand-held TI bag's graph became indeterminate) keeps ICP's pose
+    step = np.asarray(pose) - np.asarray(start)
+    if not np.all(np.isfinite(pose)) or np.hypot(step[0], step[1]) > max_step_m or abs(math.atan2(math.sin(step[2]), math.cos(step[2]))) > math.radians(max_step_deg):
+        return np.asarray(start, dtype=float).copy()
     return pose
 
 
