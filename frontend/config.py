@@ -30,8 +30,11 @@ class RangeDopplerConfig(_Section):
     #: remove the expected noise power from the per-target Doppler profile before interpolating
     doppler_noise_subtraction: bool = True
     #: that beam also nulls the strongest source in the profile's cells that the angle
-    #: estimator did not report (False: nulls on the detected neighbours only)
-    doppler_unresolved_null: bool = True
+    #: estimator did not report. Off by default: it halves the lateral-speed bias of a turn in
+    #: place (dense-wall test: -6.7 -> -2.5 % of v_y) but raises the loop's straight-driving v_y
+    #: bias (+0.39 -> +0.74 mm/s on 434 paired frames), which the lever arm turns into a
+    #: yaw-rate error of 0.13 deg/s for 150 s of straight driving, against 12 s of turning
+    doppler_unresolved_null: bool = False
 
 
 class CfarConfig(_Section):

@@ -139,10 +139,11 @@ def test_lateral_velocity_of_a_turn_in_place_next_to_dense_walls():
     sideways at 0.0785 m/s: the two walls at the same range have opposite Doppler, a fraction
     of a bin apart. Where the angle estimator reports only one of them, the other leaks into the
     Doppler beam and |v_r| reads low; the beam now nulls the strongest unreported source of its
-    cells. Short mode, 32 frames: the mean v_y error was -5.0 +- 2.0 % of v_y (48 frames:
-    -6.7 +- 1.3 %), now -2.8 +- 1.2 % (48 frames: -2.5 +- 1.0 %); the bound is 4 %."""
+    cells (``range_doppler.doppler_unresolved_null``, off by default: see its note). Short mode,
+    32 frames: the mean v_y error is -5.0 +- 2.0 % of v_y without it (48 frames: -6.7 +- 1.3 %),
+    -2.8 +- 1.2 % with it (48 frames: -2.5 +- 1.0 %); the bound is 4 %."""
     radar = RadarConfig.default()
-    fe = DualModeFrontend(radar)
+    fe = DualModeFrontend(radar, FrontendConfig.from_dict({"range_doppler": {"doppler_unresolved_null": True}}))
     v = np.array([0.0, 0.0785])
     err = []
     for f in range(32):
