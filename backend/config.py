@@ -141,6 +141,9 @@ class GraphConfig(_Section):
     #: leaves a heading error per keyframe of the order of its own sigma (measured on the loop
     #: scenario against ground truth), which a graph must not take as exact
     odometry_cov_scale: float = 8.0
+    #: same for registration factors (accumulated points are not independent; mean chi2 of
+    #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
+    registration_cov_scale: float = 1.5
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
     #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
     #: random walk, gate (sigmas)
@@ -148,9 +151,6 @@ class GraphConfig(_Section):
     yaw_bias_prior_degps: float = 0.3
     yaw_bias_random_walk_degps_per_sqrt_s: float = 0.01
     yaw_bias_gate_sigmas: float = 4.0
-    #: same for registration factors (accumulated points are not independent; mean chi2 of
-    #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
-    registration_cov_scale: float = 1.5
 
 
 class LoopClosureConfig(_Section):

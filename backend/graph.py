@@ -55,6 +55,14 @@ def robust_kernel(name: str, param: float):
         raise RadarSlamError(f"unknown robust kernel {name!r} (one of {', '.join(table)})") from None
 
 
+def _isam2_params(config: GraphConfig, factorization: str = "CHOLESKY") -> gtsam.ISAM2Params:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(config.isam2_relinearize_threshold)
+    params.relinearizeSkip = config.isam2_relinearize_skip
+    params.setFactorization(factorization)
+    return params
+
+
 # ----------------------------------------------------------------------------- keyframe graph
 @dataclass
 class GraphEdge:
@@ -74,10 +82,7 @@ class KeyframeGraph:
 
     def __init__(self, config: GraphConfig):
         self.config = config
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(config.isam2_relinearize_threshold)
-        params.relinearizeSkip = config.isam2_relinearize_skip
-        self.isam = gtsam.ISAM2(params)
+        self.isam = gtsam.ISAM2(_isam2_params(config))
         self.graph = gtsam.NonlinearFactorGraph()
         self.plain = gtsam.NonlinearFactorGraph()
         self._loop_slots: list[int] = []
@@ -154,11 +159,8 @@ class KeyframeGraph:
                 for key in est.keys():
                     start.update(key, est.atPose2(key))
             values = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations).values
-            params = gtsam.ISAM2Params()
-            params.setRelinearizeThreshold(self.config.isam2_relinearize_threshold)
-            params.relinearizeSkip = self.config.isam2_relinearize_skip
-            params.setFactorization("QR")  # slower, but it does not square the condition number
-            self.isam = gtsam.ISAM2(params)
+            # QR: slower, but it does not square the condition number
+            self.isam = gtsam.ISAM2(_isam2_params(self.config, factorization="QR"))
             self.isam.update(self.graph, values)
             self.n_isam_restarts += 1
         self._new_factors = gtsam.NonlinearFactorGraph()

@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
 from radarslam.backend.keyframes import between, compose, transform_xy
+from radarslam.backend.odometry import wrap_angle
 from radarslam.backend.registration import (
     effective_count,
     evaluate_alignment,
@@ -117,7 +118,7 @@ class LoopCloser:
         dist = np.hypot(*(poses[old, :2] - poses[k, :2]).T)
         # a forward-looking radar shares little of the scene between views far apart in
         # heading (+-60 deg FOV: 75 deg apart they share a corner seen from two sides)
-        dyaw = np.degrees(np.abs(np.arctan2(np.sin(poses[old, 2] - poses[k, 2]), np.cos(poses[old, 2] - poses[k, 2]))))
+        dyaw = np.degrees(np.abs(wrap_angle(poses[old, 2] - poses[k, 2])))
         dist = np.where(dyaw <= c.max_heading_difference_deg, dist, np.inf)
         near = old[dist < c.distance_gate_m]
         for i in near[np.argsort(dist[dist < c.distance_gate_m])][: c.max_candidates]:
@@ -139,7 +140,7 @@ class LoopCloser:
                 if d <= c.descriptor_max_distance:
                     # k rolled by `shift` sectors matches i: a bearing in i = bearing in k + yaw
                     yaw = shift * 2 * math.pi / c.descriptor_sectors
-                    out.append((int(i), "descriptor", np.array([0.0, 0.0, math.atan2(math.sin(yaw), math.cos(yaw))])))
+                    out.append((int(i), "descriptor", np.array([0.0, 0.0, float(wrap_angle(yaw))])))
         return out
 
     def _select(self, sols: list[np.ndarray], target: np.ndarray, src: np.ndarray, guess: np.ndarray,
@@ -189,14 +190,14 @@ class LoopCloser:
         # carries no arbitrary pull
         W = np.linalg.inv(chain_cov + 1e-6 * np.eye(3)) if chain_cov is not None else np.diag([1.0, 1.0, 100.0])
         corr = np.array([between(guess, p) for p in near])
-        corr[:, 2] = np.arctan2(np.sin(corr[:, 2]), np.cos(corr[:, 2]))
+        corr[:, 2] = wrap_angle(corr[:, 2])
         d2 = np.einsum("ni,ij,nj->n", corr, W, corr)
         best = near[int(np.argmin(d2))]
         if chain_cov is not None:
             # a look-alike the graph's drift cannot reach (the parallel corridor 3 m across)
             # is a different place, not a spread of this one
             near = near[(d2 <= c.lookalike_gate_chi2) | (d2 == d2.min())]
-        dyaw = np.arctan2(np.sin(near[:, 2] - best[2]), np.cos(near[:, 2] - best[2]))
+        dyaw = wrap_angle(near[:, 2] - best[2])
         dev = np.column_stack([near[:, :2] - best[:2], dyaw])
         # the look-alikes bound the flat direction: their summed scatter, not its mean (a
         # handful of starts underestimates how far a flat basin extends)
@@ -239,7 +240,7 @@ class LoopCloser:
             self.n_rejected += 1
             return None
         pose, spread = self._select(sols, target, src, guess, chain_cov)
-        if pose is None or abs(math.degrees(math.atan2(math.sin(pose[2]), math.cos(pose[2])))) > c.max_heading_difference_deg:
+        if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
             # (a descriptor match may propose views far apart in heading: the same rule)
             self.n_rejected += 1
             return None
@@ -248,7 +249,7 @@ class LoopCloser:
         est = between(poses[i], poses[k])
         corr = between(est, pose)
         path = float(np.sum(np.hypot(*np.diff(poses[i : k + 1, :2], axis=0).T)))
-        if abs(math.degrees(math.atan2(math.sin(corr[2]), math.cos(corr[2])))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(corr[0], corr[1]) > max(c.distance_gate_m, c.drift_per_m * path):
+        if abs(math.degrees(wrap_angle(corr[2]))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(corr[0], corr[1]) > max(c.distance_gate_m, c.drift_per_m * path):
             log.debug("loop %d-%d (%s): implausible correction %s", i, k, source, np.round(corr, 3))
             self.n_rejected += 1
             return None
@@ -257,7 +258,7 @@ class LoopCloser:
         if chain_cov is not None:
             # the correction against what the graph says about the relative pose: a place that
             # only looks alike lies far outside the drift the graph can have accumulated
-            corr[2] = math.atan2(math.sin(corr[2]), math.cos(corr[2]))
+            corr[2] = wrap_angle(corr[2])
             try:
                 d2 = float(corr @ np.linalg.solve(chain_cov + cov, corr))
             except np.linalg.LinAlgError:
@@ -280,11 +281,9 @@ class LoopCloser:
                 wv, V = np.linalg.eigh(cov[:2, :2])
                 T = np.eye(3)
                 T[:2, :2] = V
-                D = np.diag([wv[0], max(wv[1], c.ambiguous_sigma_m**2), cov[2, 2]])
-                cov_rot = T.T @ cov @ T
-                cov_rot[1, 1] = D[1, 1]
-                cov_rot[1, 0] = cov_rot[0, 1] = 0.0
-                cov_rot[1, 2] = cov_rot[2, 1] = 0.0
+                cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
+                cov_rot[1, :] = cov_rot[:, 1] = 0.0
+                cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
                 cov = T @ cov_rot @ T.T
         log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
                   i, k, source, res.fitness, res.n_inliers, sig_tight, sig_loose, sig_yaw, ok)

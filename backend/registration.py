@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 from radarslam.backend.config import RegistrationConfig
 from radarslam.backend.keyframes import compose as _compose
 from radarslam.backend.keyframes import se2_from_matrix, se2_matrix, transform_xy
+from radarslam.backend.odometry import wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -188,11 +189,11 @@ def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pos
         pose[2] += dx[2]
         if np.linalg.norm(dx) < 1e-6:
             break
-    pose[2] = math.atan2(math.sin(pose[2]), math.cos(pose[2]))
+    pose[2] = float(wrap_angle(pose[2]))
     # a polish of ICP's solution, not a new search: a diverged step (sparse scans, a handful
     # of associations: the hand-held TI bag's graph became indeterminate) keeps ICP's pose
     step = np.asarray(pose) - np.asarray(start)
-    if not np.all(np.isfinite(pose)) or np.hypot(step[0], step[1]) > max_step_m or abs(math.atan2(math.sin(step[2]), math.cos(step[2]))) > math.radians(max_step_deg):
+    if not np.all(np.isfinite(pose)) or np.hypot(step[0], step[1]) > max_step_m or abs(wrap_angle(step[2])) > math.radians(max_step_deg):
         return np.asarray(start, dtype=float).copy()
     return pose
 
@@ -309,14 +310,14 @@ class ScanToMapRegistration:
         # not by information, while kiss-icp's starts stay where the flat basin let them
         near_icp = np.array([sol[3] for sol in sols if sol[0] >= c.multistart_ratio * best_n])
         yaw0 = near[0, 2]
-        dyaw = np.arctan2(np.sin(near[:, 2] - yaw0), np.cos(near[:, 2] - yaw0))
+        dyaw = wrap_angle(near[:, 2] - yaw0)
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
         res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
         if len(near_icp) > 1:
             # spread in the scan's own frame (the factor's tangent convention)
             c_, s_ = math.cos(pose[2]), math.sin(pose[2])
             Rt = np.array([[c_, s_], [-s_, c_]])
-            dyaw_icp = np.arctan2(np.sin(near_icp[:, 2] - yaw0), np.cos(near_icp[:, 2] - yaw0))
+            dyaw_icp = wrap_angle(near_icp[:, 2] - yaw0)
             local = np.column_stack([(near_icp[:, :2] - near_icp[:, :2].mean(axis=0)) @ Rt.T, dyaw_icp - dyaw_icp.mean()])
             res.cov = res.cov + local.T @ local / (len(near_icp) - 1)
         T_best = sols[0][2]

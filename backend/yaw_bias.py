@@ -22,6 +22,8 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from radarslam.backend.odometry import wrap_angle
+
 
 class YawRateBiasFilter:
     """Scalar random walk b (rad/s). Holds only the filter state."""
@@ -61,7 +63,7 @@ class YawRateBiasFilter:
         model is more likely a bad alignment than a bias change)."""
         if dt_s <= 0 or not np.isfinite(var_rad2) or var_rad2 <= 0:
             return False
-        r = math.atan2(math.sin(dyaw_odometry_rad - dyaw_registration_rad), math.cos(dyaw_odometry_rad - dyaw_registration_rad))
+        r = float(wrap_angle(dyaw_odometry_rad - dyaw_registration_rad))
         z = r / dt_s
         R = var_rad2 / dt_s**2
         s2 = float(self.kf.P[0, 0]) + R
