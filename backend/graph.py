@@ -9,6 +9,7 @@ No file I/O here except through :mod:`radarslam.backend.g2o`.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import gtsam
@@ -31,6 +32,13 @@ def pose2(xyyaw: np.ndarray) -> gtsam.Pose2:
 
 def xyyaw(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
+
+
+def _xyyaw_all(values: gtsam.Values, n: int) -> np.ndarray:
+    """(n, 3) poses X(0..n-1) of ``values``, which hold exactly those keys."""
+    if values.size() == n and (n == 0 or (values.exists(X(0)) and values.exists(X(n - 1)))):
+        return np.asarray(gtsam.utilities.extractPose2(values), dtype=float).reshape(-1, 3)
+    return np.array([xyyaw(values.atPose2(X(k))) for k in range(n)]).reshape(-1, 3)
 
 
 def valid_covariance(cov: np.ndarray) -> bool:
@@ -93,6 +101,9 @@ class KeyframeGraph:
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
         self.n_isam_restarts = 0
+        #: wall-clock seconds of the last optimize_batch's parts, and its iteration counts
+        self.batch_timing_s: dict[str, float] = {}
+        self.batch_stats: dict = {}
 
     def __len__(self) -> int:
         return self.initial.size()
@@ -196,6 +207,12 @@ class KeyframeGraph:
 
     def poses(self) -> np.ndarray:
         """(K, 3) current estimate of every keyframe, in keyframe order."""
+        est = self.estimate()
+        if est.size() == len(self):
+            # one C++ pass (Values are ordered by key, X(k) by k): the pipeline calls this after
+            # every closure and every few keyframes, and a Python loop over the keys cost several
+            # microseconds a pose
+            return _xyyaw_all(est, len(self))
         return np.array([self.pose(k) for k in range(len(self))]).reshape(-1, 3)
 
     def optimize_batch(self) -> tuple[np.ndarray, dict]:
@@ -203,6 +220,7 @@ class KeyframeGraph:
 
         Returns (K, 3) poses and a dict with initial/final error and iterations.
         """
+        self.batch_timing_s, self.batch_stats = {}, {}
         self.update()
         start = gtsam.Values(self.estimate())
         for k in range(len(self)):
@@ -220,23 +238,38 @@ class KeyframeGraph:
                 log.warning("final %s batch failed (%s); falling back to Levenberg-Marquardt", self.config.final_optimizer, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
                 info = {"fallback": f"lm after {self.config.final_optimizer} failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"}
         if values is None:
+            t0 = time.perf_counter()
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
+            self.batch_timing_s["final_lm"] = time.perf_counter() - t0
             values = res.values
             info = {**info, "optimizer": "lm", "initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
-        poses = np.array([xyyaw(values.atPose2(X(k))) for k in range(len(self))]).reshape(-1, 3)
-        return poses, info
+        info.update(self.batch_stats)
+        return _xyyaw_all(values, len(self)), info
 
-    def _consistent_loops(self, start: gtsam.Values) -> list[int]:
-        """Loop slots whose measurement agrees with the graph without any loop closure, within
-        the chi-square gate of the two poses' marginals plus the closure's own covariance (the
-        drift a closure may correct is what the odometry chain's uncertainty allows)."""
+    def _loop_free_graph(self) -> gtsam.NonlinearFactorGraph:
         loops = set(self._loop_slots)
         odo = gtsam.NonlinearFactorGraph()
         for i in range(self.plain.size()):
             if i not in loops:
                 odo.add(self.plain.at(i))
-        est = optimize_lm(odo, start).values
+        return odo
+
+    def _consistent_loops(self, start: gtsam.Values) -> list[int]:
+        """Loop slots whose measurement agrees with the graph without any loop closure, within
+        the chi-square gate of the two poses' marginals plus the closure's own covariance (the
+        drift a closure may correct is what the odometry chain's uncertainty allows)."""
+        odo = self._loop_free_graph()
+        t0 = time.perf_counter()
+        # LM from the composed chain: from the iSAM2 estimate (closures already applied) LM
+        # needs iterations that grow with the log (3 at one lap of the loop scenario, 30 at 16
+        # chained laps); from the composed chain it needs ~2 whatever the length, same optimum
+        chain = chain_start(odo, len(self))
+        res = optimize_lm(odo, chain if chain is not None else start)
+        est = res.values
         self._loop_free = est
+        self.batch_stats["loop_free_lm_iterations"] = res.iterations
+        self.batch_stats["loop_free_start"] = "chain" if chain is not None else "isam2"
+        t1 = time.perf_counter()
         marg = gtsam.Marginals(odo, est)
         keep = []
         for slot in self._loop_slots:
@@ -250,6 +283,8 @@ class KeyframeGraph:
                 keep.append(slot)
             else:
                 log.info("loop closure %s rejected: inconsistent with the odometry chain (d2 %.1f)", tuple(int(gtsam.Symbol(k).index()) for k in (ki, kj)), d2)
+        self.batch_timing_s["loop_free_lm"] = t1 - t0
+        self.batch_timing_s["marginals_gate"] = time.perf_counter() - t1
         return keep
 
     def _gnc(self, start: gtsam.Values, use_gnc: bool = True) -> tuple[gtsam.Values, dict]:
@@ -275,19 +310,17 @@ class KeyframeGraph:
             graph.add(self.plain.at(i))
         n_inconsistent = len(self._loop_slots) - len(kept)
         if not kept or not use_gnc:
+            t0 = time.perf_counter()
             res = optimize_lm(graph, start, max_iterations=self.config.lm_max_iterations)
+            self.batch_timing_s["final_lm"] = time.perf_counter() - t0
             self.loop_weights = np.array([1.0 if sl in kept else 0.0 for sl in self._loop_slots])
             return res.values, {"optimizer": "gnc" if use_gnc else "gated", "initial_error": res.initial_error,
                                 "final_error": res.final_error, "iterations": res.iterations,
                                 "loops_kept": len(kept), "loops_rejected": n_inconsistent, "loops_inconsistent": n_inconsistent}
-        params = gtsam.GncLMParams()
-        params.setKnownInliers(inliers)
-        opt = gtsam.GncLMOptimizer(graph, start, params)
-        # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
-        # the chi-square quantile of the factor's dimension instead
-        opt.setInlierCostThresholdsAtProbability(self.config.gnc_inlier_probability)
-        values = opt.optimize()
-        w = np.asarray(opt.getWeights())
+        t0 = time.perf_counter()
+        values, w, base = _gnc_optimize(graph, start, inliers, self.config.gnc_inlier_probability)
+        self.batch_timing_s["gnc"] = time.perf_counter() - t0
+        self.batch_stats["gnc_base"] = base
         loop_w = w[new_loop_slots]
         self.loop_weights = loop_w
         return values, {
@@ -308,6 +341,89 @@ class KeyframeGraph:
 
 
 # ----------------------------------------------------------------------------- optimisation
+def chain_start(graph: gtsam.NonlinearFactorGraph, n: int) -> gtsam.Values | None:
+    """Initial guess for a graph over X(0..n-1) that is a chain: one prior on X(0) and only
+    BetweenFactorPose2 from X(k-1) to X(k), every k reached. The factors of each step are fused
+    (information-weighted mean in the tangent space of the first one) and composed from the
+    prior's mean. A chain has no cycle, so this is the optimum up to the fusion's second-order
+    terms; LM from it converges in one or two iterations. None when the graph is not such a chain.
+    """
+    steps: list[list] = [[] for _ in range(n)]
+    prior = None
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if isinstance(f, gtsam.BetweenFactorPose2):
+            ki, kj = (int(gtsam.Symbol(k).index()) for k in f.keys())
+            if kj != ki + 1 or not 0 < kj < n:
+                return None
+            steps[kj].append(f)
+        elif isinstance(f, gtsam.PriorFactorPose2) and prior is None and int(gtsam.Symbol(f.keys()[0]).index()) == 0:
+            prior = f.prior()
+        else:
+            return None
+    if prior is None or any(not s for s in steps[1:]):
+        return None
+    values = gtsam.Values()
+    pose = prior
+    values.insert(X(0), pose)
+    for k in range(1, n):
+        fs = steps[k]
+        d0 = fs[0].measured()
+        if len(fs) > 1:
+            info_sum = np.zeros((3, 3))
+            rhs = np.zeros(3)
+            for f in fs:
+                lam = f.noiseModel().information()
+                info_sum += lam
+                rhs += lam @ gtsam.Pose2.Logmap(d0.between(f.measured()))
+            d0 = d0.compose(gtsam.Pose2.Expmap(np.linalg.solve(info_sum, rhs)))
+        pose = pose.compose(d0)
+        values.insert(X(k), pose)
+    return values
+
+
+def _weighted_error(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, weights: np.ndarray) -> float:
+    return float(sum(w * graph.at(i).error(values) for i, w in enumerate(weights) if w > 0))
+
+
+def _gnc_optimize(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inliers: list[int], inlier_probability: float) -> tuple[gtsam.Values, np.ndarray, str]:
+    """gtsam's graduated non-convexity (TLS) with ``inliers`` known, from ``start``.
+
+    gtsam's GNC restarts every inner optimisation from ``start``; with Levenberg-Marquardt as the
+    inner optimiser each run needed trials that grow with the log (3 per run at one lap of the
+    loop scenario, 12 at 16 chained laps: the lambda-damped steps crawl along the long, weakly
+    constrained modes of a chain). Gauss-Newton takes them in one step each: same weights and
+    poses to ~0.002 mm on the loop replays, 4x less time at 16 laps. Gauss-Newton has no step
+    control, so its result is kept only when it is finite and lowers the weighted error from
+    ``start``; otherwise (or when its linear system is singular) GNC runs again with LM.
+
+    Returns (values, weights per factor of ``graph``, inner optimiser name).
+    """
+    for name, params_cls, opt_cls in (("gauss-newton", gtsam.GncGaussNewtonParams, gtsam.GncGaussNewtonOptimizer),
+                                      ("lm", gtsam.GncLMParams, gtsam.GncLMOptimizer)):
+        params = params_cls()
+        params.setKnownInliers(inliers)
+        opt = opt_cls(graph, start, params)
+        # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
+        # the chi-square quantile of the factor's dimension instead
+        opt.setInlierCostThresholdsAtProbability(inlier_probability)
+        try:
+            values = opt.optimize()
+        except RuntimeError as exc:
+            if name == "lm":
+                raise
+            log.info("GNC with Gauss-Newton failed (%s); again with Levenberg-Marquardt", str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            continue
+        w = np.asarray(opt.getWeights(), dtype=float)
+        if name == "lm":
+            return values, w, name
+        after = _weighted_error(graph, values, w)
+        if np.isfinite(after) and after <= _weighted_error(graph, start, w):
+            return values, w, name
+        log.info("GNC with Gauss-Newton did not lower the weighted error; again with Levenberg-Marquardt")
+    raise AssertionError("unreachable")
+
+
 @dataclass
 class LmResult:
     values: gtsam.Values

@@ -7,9 +7,14 @@ cost grows with log length.
 2. Growth: the factor stream of one run of the loop scenario (oracle scans; odometry,
    registration and loop-closure factors as the pipeline made them) replayed 1x, 4x and 16x
    (laps chained, each lap closed to the previous one at every tenth keyframe) through the
-   pipeline's own :class:`KeyframeGraph` (iSAM2 per keyframe, final batch). Reported: seconds
-   per keyframe at each length and the growth exponent log(t16 / t1) / log(16) (1 = linear,
-   2 = quadratic).
+   pipeline's own :class:`KeyframeGraph`, with the calls the pipeline's graph stage makes (see
+   :func:`replay`). Reported: milliseconds per keyframe at each length and the growth exponent
+   log(t16 / t1) / log(16) (1 = linear, 2 = quadratic), overall and for each part of the stage
+   (iSAM2 update, ``latest``, the estimate after a closure, the final batch's loop-free LM,
+   marginals and GNC), so that a reader sees where the time goes and which part grows.
+   Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
+   16 laps chained without the lap-to-lap closures (treewidth constant, elimination O(n)) show
+   the growth of the code itself. x1 has no lap-to-lap closures in either case.
 """
 
 from __future__ import annotations
@@ -66,9 +71,34 @@ def _factor_stream(quick: bool):
     return res, cfg
 
 
-def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict[str, float]:
-    """Feed ``reps`` chained copies of the run's factor stream to a fresh KeyframeGraph
-    (``lap_closures``: each lap also closed to the previous one every tenth keyframe)."""
+#: parts of the graph stage, in the order they are printed (incremental, then final batch)
+INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "poses_after_loop")
+BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
+LABEL = {
+    "add": "add_pose / add_between (Python, gtsam containers)",
+    "latest": "latest(k-1): iSAM2 estimate of one pose",
+    "isam2_update": "iSAM2 update per keyframe",
+    "isam2_after_loop": "iSAM2 update(extra_iterations=2) after a closure",
+    "poses_after_loop": "poses() after a closure",
+    "loop_free_lm": "batch: loop-free LM (chain start + LM)",
+    "marginals_gate": "batch: loop-free Marginals + closure gate",
+    "gnc": "batch: GNC over the whole graph",
+    "final_lm": "batch: LM (no GNC)",
+    "batch_other": "batch: graph copies, iSAM2 estimate",
+}
+
+
+def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
+    """Feed ``reps`` chained copies of the run's factor stream to a fresh KeyframeGraph, with the
+    calls the pipeline's graph stage makes per keyframe (backend/pipeline.py): ``latest(k-1)``
+    for the guess, ``add_pose``, odometry and registration ``add_between``, ``update()``; after a
+    closure ``update(extra_iterations=2)`` and ``poses()``; at the end ``optimize_batch()``.
+    ``lap_closures``: each lap also closed to the previous one every tenth keyframe.
+
+    Returns seconds per part (keys of INCREMENTAL and BATCH), ``keyframes``, ``loops``, the
+    batch's iteration counts, and ``cov_bound_ms``: the cost of one ``relative_cov_bound``
+    (two iSAM2 marginals; the loop-closure stage calls it per candidate) at the final length.
+    """
     from radarslam.backend.graph import KeyframeGraph
     from radarslam.backend.keyframes import compose
 
@@ -79,62 +109,122 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict[str, float]:
     first_odo = next(e for e in res.graph.edges if e.kind == "odometry")
     g = KeyframeGraph(cfg.graph)
     guess = res.keyframe_poses[0].copy()
-    t_inc = 0.0
-    n = 0
+    t = dict.fromkeys(INCREMENTAL + BATCH, 0.0)
+    clock = time.perf_counter
+    n = n_loops = 0
     for r in range(reps):
         for k in range(K):
             gid = r * K + k
-            t0 = time.perf_counter()
+            loops = []
             if gid == 0:
+                t0 = clock()
                 g.add_pose(0, guess, prior_sigmas=np.asarray(cfg.graph.prior_sigmas))
+                t["add"] += clock() - t0
             else:
                 edges = by_j.get(k, []) if k > 0 else []
                 odo = next((e for e in edges if e.kind == "odometry"), first_odo)
-                guess = compose(g.latest(gid - 1), odo.delta)
-                g.add_pose(gid, guess)
+                t0 = clock()
+                prev = g.latest(gid - 1)
+                t1 = clock()
+                g.add_pose(gid, compose(prev, odo.delta))
                 g.add_between("odometry", gid - 1, gid, odo.delta, odo.cov)
                 for e in edges:
                     if e.kind == "registration":
                         g.add_between("registration", gid - 1, gid, e.delta, e.cov)
-                    elif e.kind == "loop":
-                        g.add_between("loop", r * K + e.i, r * K + e.j, e.delta, e.cov, robust=True)
+                t["latest"] += t1 - t0
+                t["add"] += clock() - t1
+                loops = [(r * K + e.i, r * K + e.j, e.delta, e.cov) for e in edges if e.kind == "loop"]
                 if lap_closures and r > 0 and k % 10 == 0:
                     # the same place one lap earlier (laps are copies)
-                    g.add_between("loop", (r - 1) * K + k, gid, np.zeros(3), np.diag([1e-3, 1e-3, 1e-4]), robust=True)
+                    loops.append(((r - 1) * K + k, gid, np.zeros(3), np.diag([1e-3, 1e-3, 1e-4])))
+            t0 = clock()
             g.update()
-            t_inc += time.perf_counter() - t0
+            t["isam2_update"] += clock() - t0
+            if loops:
+                t0 = clock()
+                for i, j, delta, cov in loops:
+                    g.add_between("loop", i, j, delta, cov, robust=True)
+                t1 = clock()
+                g.update(extra_iterations=2)
+                t2 = clock()
+                g.poses()
+                t["add"] += t1 - t0
+                t["isam2_after_loop"] += t2 - t1
+                t["poses_after_loop"] += clock() - t2
+                n_loops += len(loops)
             n += 1
-    t0 = time.perf_counter()
-    g.optimize_batch()
-    t_batch = time.perf_counter() - t0
-    return {"keyframes": n, "incremental_s": t_inc, "batch_s": t_batch}
+    # one relative_cov_bound at the final length, between poses one lap apart
+    probes = [(max(0, n - 1 - q - K), n - 1 - q) for q in range(0, 40, 2)]
+    t0 = clock()
+    for i, j in probes:
+        g.relative_cov_bound(i, j)
+    cov_bound_ms = 1e3 * (clock() - t0) / len(probes)
+    t0 = clock()
+    _, info = g.optimize_batch()
+    t_batch = clock() - t0
+    for name, sec in g.batch_timing_s.items():
+        t[name] += sec
+    t["batch_other"] = t_batch - sum(g.batch_timing_s.values())
+    return {**t, "keyframes": n, "loops": n_loops, "cov_bound_ms": cov_bound_ms,
+            "loop_free_lm_iterations": info.get("loop_free_lm_iterations"), "gnc_base": info.get("gnc_base"),
+            "loops_kept": info.get("loops_kept")}
+
+
+def _total(o: dict) -> float:
+    return sum(o[p] for p in INCREMENTAL + BATCH)
+
+
+def _exp(a: float, b: float, ratio: float) -> float:
+    return math.log(b / a) / math.log(ratio) if a > 0 and b > 0 else float("nan")
 
 
 def growth_rows(quick: bool) -> list[dict]:
     res, cfg = _factor_stream(quick)
     reps = (1, 4) if quick else (1, 4, 16)
-    out = {r: replay(res, cfg, r) for r in reps}
-    rows = []
-    base = out[1]
-    for r in reps:
-        o = out[r]
-        rows.append(_row(f"loop x{r}: keyframes", o["keyframes"]))
-        rows.append(_row(f"loop x{r}: graph stage per keyframe", 1e3 * (o["incremental_s"] + o["batch_s"]) / o["keyframes"], "ms"))
     hi = reps[-1]
-    tot = lambda o: o["incremental_s"] + o["batch_s"]  # noqa: E731
-    rows.append(_row(f"graph cost growth exponent (x1 -> x{hi})", math.log(tot(out[hi]) / tot(base)) / math.log(hi), "(1 linear, 2 quadratic)"))
-    rows.append(_row(f"graph cost ratio x{hi} / x1", tot(out[hi]) / tot(base), f"x (linear would be {hi})"))
-    if hi > 4:
-        # x1 has no lap-to-lap closures; from x4 on every lap has them, so x4 -> x16 is the
-        # growth at a fixed kind of workload
-        rows.append(_row(f"graph cost growth exponent (x4 -> x{hi})", math.log(tot(out[hi]) / tot(out[4])) / math.log(hi / 4), "(1 linear, 2 quadratic)"))
+    # one throw-away run first: the first calls into gtsam pay one-off costs that would make
+    # x1 look slow and flatter the exponents; the short runs are then repeated and the fastest
+    # kept (x16 runs once), so the machine's load can only steepen the growth, not hide it
+    replay(res, cfg, 1)
+    repeat = {1: 3, 4: 2}
+
+    def best(r: int, lap_closures: bool) -> dict:
+        return min((replay(res, cfg, r, lap_closures) for _ in range(repeat.get(r, 1))), key=_total)
+
+    out = {r: best(r, True) for r in reps}
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
     # elimination costs at best n^1.5 (nested dissection): that is the graph, not the code.
-    # The same laps chained without lap-to-lap closures (only each lap's own closures) show
-    # what the pipeline's own bookkeeping adds.
-    chain = replay(res, cfg, hi, lap_closures=False)
-    rows.append(_row(f"loop x{hi} without lap-to-lap closures: graph stage per keyframe", 1e3 * tot(chain) / chain["keyframes"], "ms"))
-    rows.append(_row(f"graph cost growth exponent without lap-to-lap closures (x1 -> x{hi})", math.log(tot(chain) / tot(base)) / math.log(hi), "(1 linear, 2 quadratic)"))
+    # The same laps chained without lap-to-lap closures (only each lap's own closures) have
+    # constant treewidth: elimination is O(n), so what grows faster there is the code's.
+    # x1 has no lap-to-lap closures either, so x1 -> x16 is one kind of workload here.
+    chain = {r: (out[r] if r == 1 else best(r, False)) for r in reps}
+    rows = []
+    for name, runs, what in (("with lap-to-lap closures", out, "x1 has none, x4/x16 one every 10th keyframe"),
+                             ("without lap-to-lap closures", chain, "each lap's own closures only")):
+        for r in reps:
+            o = runs[r]
+            rows.append(_row(f"loop x{r} {name}: keyframes / closures", f"{o['keyframes']} / {o['loops']}", what))
+            rows.append(_row(f"loop x{r} {name}: graph stage per keyframe", 1e3 * _total(o) / o["keyframes"], "ms"))
+        lo, top = runs[reps[0]], runs[hi]
+        rows.append(_row(f"{name}: graph cost growth exponent (x1 -> x{hi})", _exp(_total(lo), _total(top), hi), "(1 linear, 2 quadratic)"))
+        rows.append(_row(f"{name}: graph cost ratio x{hi} / x1", _total(top) / _total(lo), f"x (linear would be {hi})"))
+        if hi > 4:
+            rows.append(_row(f"{name}: graph cost growth exponent (x4 -> x{hi})", _exp(_total(runs[4]), _total(top), hi / 4), "(1 linear, 2 quadratic)"))
+        # where the time goes: each part per keyframe at each length, and its own exponent
+        for part in INCREMENTAL + BATCH:
+            per_kf = [1e3 * runs[r][part] / runs[r]["keyframes"] for r in reps]
+            if max(per_kf) == 0:
+                continue
+            share = top[part] / _total(top)
+            exps = f"exp x1->x{hi} {_exp(lo[part], top[part], hi):.2f}"
+            if hi > 4:
+                exps += f", x4->x{hi} {_exp(runs[4][part], top[part], hi / 4):.2f}"
+            rows.append(_row(f"  {name}: {LABEL[part]} (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
+                             " / ".join(f"{v:.3f}" for v in per_kf), f"{exps}; {100 * share:.0f} % at x{hi}"))
+        rows.append(_row(f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
+                         " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps), f"GNC inner optimiser {top['gnc_base']}"))
+        rows.append(_row(f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
+                         " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps), "ms (loop-closure stage, per candidate; not in the graph stage)"))
     return rows
 
 

@@ -136,3 +136,88 @@ def test_invalid_covariance_and_nan_are_skipped_and_counted():
     assert kg.n_invalid == 3 and len(kg.edges) == n_edges
     kg.update()
     assert np.all(np.isfinite(kg.poses()))
+
+
+def _ring_with_two_factors_per_step(n=60, seed=5):
+    """A ring driven twice around with odometry and a second (registration-like) factor per step
+    that disagree by their noise, a true closure and a confident false one."""
+    from gtsam.symbol_shorthand import X
+
+    rng = np.random.default_rng(seed)
+    step = gtsam.Pose2(1.0, 0.0, 4 * np.pi / n)
+    true = [gtsam.Pose2()]
+    for _ in range(1, n):
+        true.append(true[-1].compose(step))
+    cov_o, cov_r = np.diag([0.02**2, 0.02**2, 0.01**2]), np.diag([0.01**2, 0.03**2, 0.004**2])
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose2(X(0), true[0], gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4]))))
+    for k in range(1, n):
+        d = true[k - 1].between(true[k])
+        for cov in (cov_o, cov_r):
+            noisy = d.compose(gtsam.Pose2.Expmap(rng.multivariate_normal(np.zeros(3), cov)))
+            graph.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), noisy, gtsam.noiseModel.Gaussian.Covariance(cov)))
+    n_chain = graph.size()
+    tight = gtsam.noiseModel.Gaussian.Covariance(np.diag([0.01**2, 0.01**2, 0.002**2]))
+    half = n // 2
+    graph.add(gtsam.BetweenFactorPose2(X(0), X(half), true[0].between(true[half]), tight))  # true: lap 2 over lap 1
+    graph.add(gtsam.BetweenFactorPose2(X(5), X(half // 2), gtsam.Pose2(), tight))  # false: opposite sides
+    return graph, n_chain, true
+
+
+def test_chain_start_is_the_loop_free_optimum():
+    """The composed chain start is gtsam LM's optimum of the loop-free graph (its cost already
+    that of the optimum; LM from it moves by less than LM's own tolerance, in <= 2 iterations)."""
+    from gtsam.symbol_shorthand import X
+
+    from radarslam.backend.graph import chain_start, optimize_lm
+
+    graph, n_chain, true = _ring_with_two_factors_per_step()
+    chain = gtsam.NonlinearFactorGraph()
+    for i in range(n_chain):
+        chain.add(graph.at(i))
+    n = len(true)
+    start = chain_start(chain, n)
+    assert start is not None and start.size() == n
+    poor = gtsam.Values()
+    for k in range(n):
+        poor.insert(X(k), gtsam.Pose2(true[k].x() + 0.5 * np.sin(k), true[k].y() - 0.3, true[k].theta() + 0.2))
+    ref = optimize_lm(chain, poor)
+    fast = optimize_lm(chain, start)
+    assert fast.iterations <= 2
+    assert fast.initial_error == pytest.approx(ref.final_error, rel=1e-3)
+    assert fast.final_error == pytest.approx(ref.final_error, rel=1e-6)
+    for k in range(n):
+        a, b = ref.values.atPose2(X(k)), fast.values.atPose2(X(k))
+        assert np.hypot(a.x() - b.x(), a.y() - b.y()) < 1e-5 and abs(a.theta() - b.theta()) < 1e-6
+    # not a chain: a closure in the graph, or a step without a factor
+    assert chain_start(graph, n) is None
+    assert chain_start(chain, n + 1) is None
+
+
+def test_gnc_with_gauss_newton_matches_gtsam_gnc_with_lm():
+    """The final batch's GNC (Gauss-Newton inner steps) keeps and rejects the same closures as
+    gtsam's GncLMOptimizer and ends at the same poses."""
+    from gtsam.symbol_shorthand import X
+
+    from radarslam.backend.graph import _gnc_optimize, chain_start, optimize_lm
+
+    graph, n_chain, true = _ring_with_two_factors_per_step()
+    n = len(true)
+    chain = gtsam.NonlinearFactorGraph()
+    for i in range(n_chain):
+        chain.add(graph.at(i))
+    start = optimize_lm(chain, chain_start(chain, n)).values
+    inliers = list(range(n_chain))
+    values, w, base = _gnc_optimize(graph, start, inliers, 0.99)
+    params = gtsam.GncLMParams()
+    params.setKnownInliers(inliers)
+    opt = gtsam.GncLMOptimizer(graph, start, params)
+    opt.setInlierCostThresholdsAtProbability(0.99)
+    ref = opt.optimize()
+    w_ref = np.asarray(opt.getWeights())
+    assert base == "gauss-newton"
+    np.testing.assert_array_equal(w[n_chain:] > 0.5, w_ref[n_chain:] > 0.5)
+    assert list(w[n_chain:] > 0.5) == [True, False]  # the true closure kept, the false one not
+    for k in range(n):
+        a, b = ref.atPose2(X(k)), values.atPose2(X(k))
+        assert np.hypot(a.x() - b.x(), a.y() - b.y()) < 1e-4 and abs(a.theta() - b.theta()) < 1e-5
