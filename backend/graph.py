@@ -88,6 +88,9 @@ class KeyframeGraph:
     Levenberg-Marquardt and for export) and the edge list.
     """
 
+    #: clock of ``batch_timing_s`` (a benchmark on a shared machine may set time.process_time)
+    clock = staticmethod(time.perf_counter)
+
     def __init__(self, config: GraphConfig):
         self.config = config
         self.isam = gtsam.ISAM2(_isam2_params(config))
@@ -101,7 +104,7 @@ class KeyframeGraph:
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
         self.n_isam_restarts = 0
-        #: wall-clock seconds of the last optimize_batch's parts, and its iteration counts
+        #: seconds (``clock``) of the last optimize_batch's parts, and its iteration counts
         self.batch_timing_s: dict[str, float] = {}
         self.batch_stats: dict = {}
 
@@ -238,9 +241,9 @@ class KeyframeGraph:
                 log.warning("final %s batch failed (%s); falling back to Levenberg-Marquardt", self.config.final_optimizer, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
                 info = {"fallback": f"lm after {self.config.final_optimizer} failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"}
         if values is None:
-            t0 = time.perf_counter()
+            t0 = self.clock()
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
-            self.batch_timing_s["final_lm"] = time.perf_counter() - t0
+            self.batch_timing_s["final_lm"] = self.clock() - t0
             values = res.values
             info = {**info, "optimizer": "lm", "initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
         info.update(self.batch_stats)
@@ -259,7 +262,7 @@ class KeyframeGraph:
         the chi-square gate of the two poses' marginals plus the closure's own covariance (the
         drift a closure may correct is what the odometry chain's uncertainty allows)."""
         odo = self._loop_free_graph()
-        t0 = time.perf_counter()
+        t0 = self.clock()
         # LM from the composed chain: from the iSAM2 estimate (closures already applied) LM
         # needs iterations that grow with the log (3 at one lap of the loop scenario, 30 at 16
         # chained laps); from the composed chain it needs ~2 whatever the length, same optimum
@@ -269,7 +272,7 @@ class KeyframeGraph:
         self._loop_free = est
         self.batch_stats["loop_free_lm_iterations"] = res.iterations
         self.batch_stats["loop_free_start"] = "chain" if chain is not None else "isam2"
-        t1 = time.perf_counter()
+        t1 = self.clock()
         marg = gtsam.Marginals(odo, est)
         keep = []
         for slot in self._loop_slots:
@@ -284,7 +287,7 @@ class KeyframeGraph:
             else:
                 log.info("loop closure %s rejected: inconsistent with the odometry chain (d2 %.1f)", tuple(int(gtsam.Symbol(k).index()) for k in (ki, kj)), d2)
         self.batch_timing_s["loop_free_lm"] = t1 - t0
-        self.batch_timing_s["marginals_gate"] = time.perf_counter() - t1
+        self.batch_timing_s["marginals_gate"] = self.clock() - t1
         return keep
 
     def _gnc(self, start: gtsam.Values, use_gnc: bool = True) -> tuple[gtsam.Values, dict]:
@@ -310,16 +313,16 @@ class KeyframeGraph:
             graph.add(self.plain.at(i))
         n_inconsistent = len(self._loop_slots) - len(kept)
         if not kept or not use_gnc:
-            t0 = time.perf_counter()
+            t0 = self.clock()
             res = optimize_lm(graph, start, max_iterations=self.config.lm_max_iterations)
-            self.batch_timing_s["final_lm"] = time.perf_counter() - t0
+            self.batch_timing_s["final_lm"] = self.clock() - t0
             self.loop_weights = np.array([1.0 if sl in kept else 0.0 for sl in self._loop_slots])
             return res.values, {"optimizer": "gnc" if use_gnc else "gated", "initial_error": res.initial_error,
                                 "final_error": res.final_error, "iterations": res.iterations,
                                 "loops_kept": len(kept), "loops_rejected": n_inconsistent, "loops_inconsistent": n_inconsistent}
-        t0 = time.perf_counter()
+        t0 = self.clock()
         values, w, base = _gnc_optimize(graph, start, inliers, self.config.gnc_inlier_probability)
-        self.batch_timing_s["gnc"] = time.perf_counter() - t0
+        self.batch_timing_s["gnc"] = self.clock() - t0
         self.batch_stats["gnc_base"] = base
         loop_w = w[new_loop_slots]
         self.loop_weights = loop_w

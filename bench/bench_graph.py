@@ -95,7 +95,7 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     closure ``update(extra_iterations=2)`` and ``poses()``; at the end ``optimize_batch()``.
     ``lap_closures``: each lap also closed to the previous one every tenth keyframe.
 
-    Returns seconds per part (keys of INCREMENTAL and BATCH), ``keyframes``, ``loops``, the
+    Returns CPU seconds per part (keys of INCREMENTAL and BATCH), ``keyframes``, ``loops``, the
     batch's iteration counts, and ``cov_bound_ms``: the cost of one ``relative_cov_bound``
     (two iSAM2 marginals; the loop-closure stage calls it per candidate) at the final length.
     """
@@ -107,10 +107,13 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     for e in res.graph.edges:
         by_j.setdefault(e.j if e.kind != "loop" else max(e.i, e.j), []).append(e)
     first_odo = next(e for e in res.graph.edges if e.kind == "odometry")
+    # CPU time of this process: the machine is shared, and waiting for a core is not the
+    # graph's cost
+    clock = time.process_time
     g = KeyframeGraph(cfg.graph)
+    g.clock = clock
     guess = res.keyframe_poses[0].copy()
     t = dict.fromkeys(INCREMENTAL + BATCH, 0.0)
-    clock = time.perf_counter
     n = n_loops = 0
     for r in range(reps):
         for k in range(K):
@@ -164,10 +167,38 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     t_batch = clock() - t0
     for name, sec in g.batch_timing_s.items():
         t[name] += sec
-    t["batch_other"] = t_batch - sum(g.batch_timing_s.values())
+    t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
     return {**t, "keyframes": n, "loops": n_loops, "cov_bound_ms": cov_bound_ms,
             "loop_free_lm_iterations": info.get("loop_free_lm_iterations"), "gnc_base": info.get("gnc_base"),
             "loops_kept": info.get("loops_kept")}
+
+
+def isam2_chain_reference(cfg, n: int) -> float:
+    """CPU seconds for ``n`` bare gtsam iSAM2 updates of a pure odometry chain (a prior, one
+    BetweenFactorPose2 a step, fresh containers per update, the pipeline's ISAM2Params), no
+    project code: the dependency's own per-update cost at that length. (gtsam 4.3 walks the
+    whole Bayes tree in the destructor of the temporary tree of each update, PR #1441, so even
+    this grows faster than linearly.)"""
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    from radarslam.backend.graph import _isam2_params
+
+    isam = gtsam.ISAM2(_isam2_params(cfg.graph))
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.02, 0.02, 0.005]))
+    step = gtsam.Pose2(0.5, 0.0, 0.02)
+    pose = gtsam.Pose2()
+    t0 = time.process_time()
+    for k in range(n):
+        f, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            f.add(gtsam.PriorFactorPose2(X(0), pose, noise))
+        else:
+            f.add(gtsam.BetweenFactorPose2(X(k - 1), X(k), step, noise))
+            pose = isam.calculateEstimatePose2(X(k - 1)).compose(step)
+        v.insert(X(k), pose)
+        isam.update(f, v)
+    return time.process_time() - t0
 
 
 def _total(o: dict) -> float:
@@ -183,13 +214,15 @@ def growth_rows(quick: bool) -> list[dict]:
     reps = (1, 4) if quick else (1, 4, 16)
     hi = reps[-1]
     # one throw-away run first: the first calls into gtsam pay one-off costs that would make
-    # x1 look slow and flatter the exponents; the short runs are then repeated and the fastest
-    # kept (x16 runs once), so the machine's load can only steepen the growth, not hide it
+    # x1 look slow and flatter the exponents; each length is then run a few times and each
+    # part's fastest kept (x1 more often than x16: the machine's load can steepen the growth
+    # figures, not hide growth)
     replay(res, cfg, 1)
-    repeat = {1: 3, 4: 2}
+    repeat = {1: 5, 4: 3, 16: 3}
 
     def best(r: int, lap_closures: bool) -> dict:
-        return min((replay(res, cfg, r, lap_closures) for _ in range(repeat.get(r, 1))), key=_total)
+        runs = [replay(res, cfg, r, lap_closures) for _ in range(repeat.get(r, 1))]
+        return {**runs[0], **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)}}
 
     out = {r: best(r, True) for r in reps}
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
@@ -225,6 +258,12 @@ def growth_rows(quick: bool) -> list[dict]:
                          " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps), f"GNC inner optimiser {top['gnc_base']}"))
         rows.append(_row(f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
                          " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps), "ms (loop-closure stage, per candidate; not in the graph stage)"))
+    K = out[1]["keyframes"]
+    ref = {r: min(isam2_chain_reference(cfg, r * K) for _ in range(repeat.get(r, 1))) for r in reps}
+    rows.append(_row("bare gtsam iSAM2, pure chain, update + one-pose estimate (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
+                     " / ".join(f"{1e3 * ref[r] / (r * K):.3f}" for r in reps),
+                     f"exp x1->x{hi} {_exp(ref[1], ref[hi], hi):.2f}" + (f", x4->x{hi} {_exp(ref[4], ref[hi], hi / 4):.2f}" if hi > 4 else "")
+                     + " (the dependency alone at the same lengths)"))
     return rows
 
 
@@ -234,4 +273,4 @@ def run(quick: bool = False) -> list[dict]:
 
 if __name__ == "__main__":
     for r in run(quick=False):
-        print(f"{r['figure']:<55} {r['value']!s:>14} {r['unit']}")
+        print(f"{r['figure']:<104} {r['value']!s:>22} {r['unit']}")
