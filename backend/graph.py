@@ -219,9 +219,14 @@ class KeyframeGraph:
         return np.array([self.pose(k) for k in range(len(self))]).reshape(-1, 3)
 
     def optimize_batch(self) -> tuple[np.ndarray, dict]:
-        """Final Levenberg-Marquardt over the whole graph, from the iSAM2 estimate.
+        """Final batch over the whole graph: with loop closures and ``final_optimizer`` "gnc"
+        or "gated", the closure gate against the loop-free optimum and then GNC (or LM over the
+        kept closures); otherwise Levenberg-Marquardt from the iSAM2 estimate.
 
-        Returns (K, 3) poses and a dict with initial/final error and iterations.
+        Returns (K, 3) poses and a dict with initial/final error, the closures kept and
+        rejected, and how the batch ran (``loop_free_lm_iterations``, ``loop_free_start``
+        "chain" or "isam2", ``gnc_base`` "gauss-newton" or "lm"); ``batch_timing_s`` holds the
+        seconds of its parts.
         """
         self.batch_timing_s, self.batch_stats = {}, {}
         self.update()
