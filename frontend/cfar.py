@@ -36,6 +36,10 @@ class Detections:
     range_bin: np.ndarray
     power: np.ndarray  # channel-summed linear power at the peak
     noise: np.ndarray  # CFAR noise estimate: mean noise power of a cell (same units)
+    #: side (-1, +1; 0: none) of the stronger range / Doppler neighbour that is also above the
+    #: threshold (a two-cell plateau may be two targets, see :mod:`.plateau`); None: not known
+    range_neighbour: np.ndarray | None = None
+    doppler_neighbour: np.ndarray | None = None
 
     @property
     def snr_db(self) -> np.ndarray:
@@ -60,6 +64,49 @@ def _block_var(rho: np.ndarray, offsets: np.ndarray) -> float:
     lag = np.abs(offsets[:, None] - offsets[None, :])
     r = np.where(lag < rho.size, rho[np.minimum(lag, rho.size - 1)], 0.0)
     return float(r.sum())
+
+
+def kernel(w: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Complex response of the normalised windowed DFT (window ``w``, ``sum w`` scaling) to a tone
+    ``delta`` bins away from the cell: K(delta) = sum_n w[n] exp(j 2 pi delta n / N) / sum_n w[n]."""
+    n = np.arange(w.size)
+    return np.exp(2j * np.pi * np.asarray(delta, dtype=float)[..., None] * n / w.size) @ (w / w.sum())
+
+
+class WindowKernel:
+    """:func:`kernel` of one window in closed form: a cosine-sum window (rect, Hann, Hamming,
+    Blackman) has a few DFT coefficients W_c, and K(delta) = sum_c W_c D(delta + c) / W_0 with
+    the Dirichlet kernel D(x) = exp(j pi x (N - 1) / N) sin(pi x) / (N sin(pi x / N))."""
+
+    def __init__(self, w: np.ndarray):
+        self.w = np.asarray(w, dtype=float)
+        self.n = n = self.w.size
+        W = np.fft.fft(self.w)
+        c = np.nonzero(np.abs(W) > 1e-10 * np.abs(W[0]))[0]
+        self.closed = c.size <= 9
+        self.coef = W[c] / W[0]
+        self.shift = np.where(c > n // 2, c - n, c).astype(float)
+
+    def __call__(self, delta: np.ndarray) -> np.ndarray:
+        delta = np.asarray(delta, dtype=float)
+        if not self.closed:
+            return kernel(self.w, delta)
+        n = self.n
+        x = delta[..., None] + self.shift  # (..., C)
+        s = np.sin(np.pi * x / n)
+        small = np.abs(s) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            amp = np.where(small, 1.0, np.sin(np.pi * x) / (n * np.where(small, 1.0, s)))
+        return (np.exp(1j * np.pi * x * ((n - 1) / n)) * amp) @ self.coef
+
+
+def sidelobe_envelope(w: np.ndarray, max_lag: int) -> np.ndarray:
+    """(max_lag + 1,) worst power of the cell ``k`` bins from a lone target's peak cell, relative to
+    that peak cell, over the target's offset within its cell: max_phi |K(k - phi)|^2 / |K(-phi)|^2."""
+    phi = np.linspace(-0.5, 0.5, 41)
+    k = np.arange(max_lag + 1)
+    ratio = np.abs(kernel(w, k[:, None] - phi[None, :])) ** 2 / np.abs(kernel(w, -phi))[None, :] ** 2
+    return ratio.max(axis=1)
 
 
 @dataclass(frozen=True)
@@ -139,6 +186,18 @@ class Cfar:
         side = np.arange(c.guard_doppler + 1, c.guard_doppler + c.train_doppler + 1)
         off_d = np.concatenate([-side[::-1], side])
         self.w_doppler = _Window(off_d.size, self.m * off_d.size**2 / _block_var(rho_d, off_d))
+        # sidelobe levels per lag along range and Doppler: the configured floor, or the window's
+        # own sidelobe envelope plus a margin for the noise where that is higher (rect: -9.5 dB
+        # two bins away, still -21 dB six bins away); the span reaches as far as it matters
+        floor = 10.0 ** (-c.sidelobe_rejection_db / 10.0)
+        self._sidelobe_level = []
+        for w in (range_window, doppler_window):
+            env = sidelobe_envelope(w, min(64, w.size // 2)) * 10.0 ** (c.sidelobe_margin_db / 10.0)
+            level = np.maximum(env, floor)
+            level[:2] = floor  # 3x3 local maxima already dominate their direct neighbours
+            above = np.nonzero(env > floor)[0]
+            span = max(c.sidelobe_span, int(above.max()) if above.size else 0)
+            self._sidelobe_level.append(level[: span + 1] if span > 0 else level[:1])
         kind, rank = c.kind, c.os_rank
         wr, wd = self.w_range, self.w_doppler
         #: threshold factors for the window sets available: all three, one range side missing
@@ -246,15 +305,32 @@ class Cfar:
                 if dd == 0 and dr == 0:
                     continue
                 is_max &= pk >= power[d_nb, np.clip(r + dr, 0, n_r - 1)]
-        d, r, pk, noise_vals = d[is_max], r[is_max], pk[is_max], noise_vals[is_max]
-        span = self.config.sidelobe_span
-        if self.config.sidelobe_rejection_db > 0 and span > 0 and d.size > 1:
-            off = np.arange(-span, span + 1)
-            row = power[d[:, None], np.clip(r[:, None] + off[None, :], 0, n_r - 1)].max(axis=1)
-            col = power[(d[:, None] + off[None, :]) % n_d, r[:, None]].max(axis=1)
-            keep = pk >= np.maximum(row, col) * 10.0 ** (-self.config.sidelobe_rejection_db / 10.0)
-            d, r, pk, noise_vals = d[keep], r[keep], pk[keep], noise_vals[keep]
-        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise_vals.astype(np.float64))
+        d, r, pk, noise_vals, ds = d[is_max], r[is_max], pk[is_max], noise_vals[is_max], ds[is_max]
+        # the stronger range / Doppler neighbour, when above its own threshold (band rows
+        # ds +- 1 exist: the band keeps the Doppler training span beyond its inner rows)
+        n_b = band.shape[0]
+        rm, rp = np.clip(r - 1, 0, n_r - 1), np.clip(r + 1, 0, n_r - 1)
+        p_rm, p_rp = power[d, rm], power[d, rp]
+        up_rm = (p_rm > thr[ds, rm]) & (r > 0)
+        up_rp = (p_rp > thr[ds, rp]) & (r < n_r - 1)
+        nb_r = np.where(up_rp & (~up_rm | (p_rp >= p_rm)), 1, np.where(up_rm, -1, 0)).astype(np.int8)
+        dsm, dsp = (ds - 1) % n_b, (ds + 1) % n_b
+        p_dm, p_dp = band[dsm, r], band[dsp, r]
+        up_dm, up_dp = p_dm > thr[dsm, r], p_dp > thr[dsp, r]
+        nb_d = np.where(up_dp & (~up_dm | (p_dp >= p_dm)), 1, np.where(up_dm, -1, 0)).astype(np.int8)
+        lev_r, lev_d = self._sidelobe_level
+        if self.config.sidelobe_rejection_db > 0 and self.config.sidelobe_span > 0 and d.size > 1:
+            sr, sd = lev_r.size - 1, lev_d.size - 1
+            off = np.arange(-sr, sr + 1)
+            rr = r[:, None] + off[None, :]
+            inside = (rr >= 0) & (rr < n_r)
+            row = (power[d[:, None], np.clip(rr, 0, n_r - 1)] * inside * lev_r[np.abs(off)][None, :]).max(axis=1)
+            off = np.arange(-sd, sd + 1)
+            col = (power[(d[:, None] + off[None, :]) % n_d, r[:, None]] * lev_d[np.abs(off)][None, :]).max(axis=1)
+            keep = pk >= np.maximum(row, col)
+            d, r, pk, noise_vals, nb_r, nb_d = d[keep], r[keep], pk[keep], noise_vals[keep], nb_r[keep], nb_d[keep]
+        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise_vals.astype(np.float64),
+                          range_neighbour=nb_r, doppler_neighbour=nb_d)
 
     def false_alarm_mask(self, power: np.ndarray) -> np.ndarray:
         """Raw threshold crossings (before peak grouping), for false-alarm measurements."""

@@ -37,6 +37,22 @@ class RangeDopplerConfig(_Section):
     doppler_unresolved_null: bool = False
 
 
+class PlateauSplitConfig(_Section):
+    """Two targets about one bin apart in range or Doppler from one two-cell plateau
+    (:mod:`radarslam.frontend.plateau`): a fit of the window's kernel, one target vs two."""
+
+    enabled: bool = True
+    #: false-alarm probability of each chi-square test (one-target residual, two-vs-one ratio)
+    pfa: float = Field(1e-4, gt=0.0, lt=0.5)
+    #: the two-target model must also explain this share of the cells' energy more than one
+    #: target (the separable kernel misses a little of a single target: range migration)
+    model_error: float = Field(0.01, ge=0.0, lt=1.0)
+    #: closest pair of offsets the two-target search tries (bins)
+    min_separation_bins: float = Field(0.5, gt=0.0, le=2.0)
+    #: offset grid of the search (bins)
+    grid_step: float = Field(0.1, gt=0.0, le=0.25)
+
+
 class CfarConfig(_Section):
     """CFAR on the channel-summed power map (Gamma(M)-distributed noise).
 
@@ -59,9 +75,16 @@ class CfarConfig(_Section):
     #: or same range column) by more than this are window sidelobes (Hann: -31.5 dB)
     sidelobe_rejection_db: float = Field(27.0, ge=0.0)
     sidelobe_span: int = Field(6, ge=0)
+    #: also below the window's own sidelobe envelope (worst case over the target's offset in its
+    #: cell) plus this margin, within the lags where that envelope exceeds the floor above
+    #: (the rectangular window's sinc tails: -9.5 dB at two bins, -27 dB only at twelve)
+    sidelobe_margin_db: float = Field(3.0, ge=0.0)
     #: Doppler bins beyond this radial velocity are not searched (the robot drives <= 8 m/s and
     #: people walk <= 3 m/s; the short mode spans +-40 m/s). None searches every bin.
     max_radial_velocity_mps: float | None = Field(12.0, gt=0.0)
+    #: a detection whose range or Doppler neighbour is also above the threshold may be two
+    #: targets one bin apart (the 3x3 grouping keeps one cell of such a plateau)
+    plateau_split: PlateauSplitConfig = PlateauSplitConfig()
 
 
 class InterpolationConfig(_Section):

@@ -29,6 +29,7 @@ from .ego_velocity import (
 from .fusion import compensate_offset, fuse
 from .interpolation import ArrayInterpolator
 from .mimo import tdm_phase_compensation, virtual_snapshots
+from .plateau import PlateauSplitter
 from .range_doppler import RangeDoppler, _interp, signed_doppler_index
 
 log = logging.getLogger(__name__)
@@ -74,6 +75,8 @@ class ModeProcessor:
         self.rd = RangeDoppler(mode, config.range_doppler, config.cfar)
         self.cfar = Cfar(config.cfar, mode.n_virtual, self.rd.w_range, self.rd.w_doppler)
         self.interp = ArrayInterpolator(mode, config.interpolation)
+        ps = config.cfar.plateau_split
+        self.splitter = PlateauSplitter(self.rd.w_range, self.rd.w_doppler, mode.n_virtual, ps) if ps.enabled else None
         self.angle = AngleEstimator(mode, config.angle, self.interp)
         # the 2D-FFT peak sits at the range of the burst's mean chirp time, and the beat
         # frequency carries 2 v / lambda: both are removed to give the range at the burst start
@@ -119,22 +122,38 @@ class ModeProcessor:
             raise ValueError(f"{mode.name} cube: sample magnitudes too large (the power map overflows float32)")
         t1 = time.perf_counter()
         det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect, self._max_doppler_bin)
+        split = self.splitter.split(spec, det) if self.splitter is not None else None
+        if split is not None:
+            det = split.detections
         t2 = time.perf_counter()
         # a neighbouring peak in range is another target: no sub-bin shift towards it
         key = det.doppler_bin * (power.shape[1] + 2) + det.range_bin
         skip = np.isin(key + 1, key) | np.isin(key - 1, key)
         off_d, off_r = self.rd.refine(power, det.doppler_bin, det.range_bin, skip)
+        noise_ch = det.noise / mode.n_virtual
+        if split is not None:
+            # a plateau's sub-targets: the fitted offset along the split axis (the power profile
+            # there holds both targets), the fitted amplitudes as the snapshot
+            by_range, by_doppler = split.axis == 1, split.axis == 2
+            off_r = np.where(by_range, split.offset, off_r)
+            off_d = np.where(by_doppler, split.offset, off_d)
+            noise_ch = noise_ch * split.noise_gain
         k_signed = signed_doppler_index(det.doppler_bin, mode.n_chirps_per_tx) + off_d
         vel = k_signed * self.rd.velocity_resolution_mps
         rng = (det.range_bin + off_r) * mode.range_bin_m - vel * (self._doppler_range_m_per_mps + self._t_mid_s)
         x = virtual_snapshots(mode, spec, det.doppler_bin, det.range_bin, vel)
+        if split is not None and split.axis.any():
+            s = np.nonzero(split.axis)[0]
+            x[s] = split.snapshot[s] * tdm_phase_compensation(mode, vel[s]) if mode.n_tx > 1 else split.snapshot[s]
         t3 = time.perf_counter()
-        ang = self.angle.estimate(x, det.snr_db, det.noise / mode.n_virtual)
+        ang = self.angle.estimate(x, det.snr_db, noise_ch)
         t4 = time.perf_counter()
         i = ang.detection
         vel_t, rng_t = vel[i], rng[i]
         if self.config.range_doppler.refine and self.config.range_doppler.doppler_per_target and i.size:
             off_t = self.target_doppler_offsets(spec, det, i, ang.azimuth_rad, vel_t)
+            if split is not None:  # a Doppler plateau's beam profile holds both of its targets
+                off_t = np.where(split.axis[i] == 2, split.offset[i], off_t)
             vel_t = (signed_doppler_index(det.doppler_bin[i], mode.n_chirps_per_tx) + off_t) * self.rd.velocity_resolution_mps
             rng_t = rng_t - (vel_t - vel[i]) * (self._doppler_range_m_per_mps + self._t_mid_s)
         t5 = time.perf_counter()
