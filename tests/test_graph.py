@@ -221,3 +221,33 @@ def test_gnc_with_gauss_newton_matches_gtsam_gnc_with_lm():
     for k in range(n):
         a, b = ref.atPose2(X(k)), values.atPose2(X(k))
         assert np.hypot(a.x() - b.x(), a.y() - b.y()) < 1e-4 and abs(a.theta() - b.theta()) < 1e-5
+
+
+def test_gnc_falls_back_to_lm_when_gauss_newton_fails(monkeypatch):
+    """A singular Gauss-Newton step (gtsam raises IndeterminantLinearSystemException, a
+    RuntimeError) does not fail the batch: GNC runs again with Levenberg-Marquardt."""
+    from gtsam.symbol_shorthand import X
+
+    from radarslam.backend.graph import _gnc_optimize, chain_start, optimize_lm
+
+    graph, n_chain, true = _ring_with_two_factors_per_step(n=40)
+    chain = gtsam.NonlinearFactorGraph()
+    for i in range(n_chain):
+        chain.add(graph.at(i))
+    start = optimize_lm(chain, chain_start(chain, len(true))).values
+
+    class Singular:
+        def __init__(self, *args):
+            pass
+
+        def setInlierCostThresholdsAtProbability(self, p):
+            pass
+
+        def optimize(self):
+            raise RuntimeError("Indeterminant linear system detected while working near variable x7")
+
+    monkeypatch.setattr(gtsam, "GncGaussNewtonOptimizer", Singular)
+    values, w, base = _gnc_optimize(graph, start, list(range(n_chain)), 0.99)
+    assert base == "lm"
+    assert list(w[n_chain:] > 0.5) == [True, False]
+    assert np.isfinite(values.atPose2(X(len(true) - 1)).x())
