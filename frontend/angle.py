@@ -71,6 +71,11 @@ class AngleEstimator:
         self._max_newton_step = float(np.sin(np.radians(config.grid_step_deg)))
         # a single-target cell's residual energy: 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1))
         self._deflate_chi2 = float(scipy.special.gammainccinv(self.positions.size - 1, 1e-3))
+        # a two-source cell's residual energy: chi2(2 (M - 2))
+        self._pair_chi2 = float(scipy.special.gammainccinv(max(self.positions.size - 2, 1), 1e-3))
+        self.n_pair_search_replaced = 0
+        # energy a searched pair must explain beyond the current model, in noise powers
+        self._pair_gain = 20.0
         self._outside_peak_share = 1.0  # out-of-FOV pair check: the coarse peak lies beyond the FOV
         self.fov_rad = np.radians(mode.fov_deg)
         self.fov_limit_rad = np.radians(mode.fov_deg + config.fov_margin_deg)
@@ -151,9 +156,14 @@ class AngleEstimator:
         g = cand.argmax(axis=1)
         # energy from inside the FOV must be comparable with the strongest direction
         ok = cand[np.arange(K), g] >= pmax * 10.0 ** (-3.0 / 10.0)
+        rescued = None
+        if noise_power is not None and cfg.max_targets_per_cell == 2 and cfg.pair_search and not ok.all():
+            rescued = self._pairs_of_weak_cells(x, ~ok, noise_power, snr_db)
         sector = self.interp.sector_index(self.coarse_grid[g])
         idx = np.nonzero(ok)[0]
         if idx.size == 0:
+            if rescued is not None and rescued[0].size:
+                return AngleEstimates(*rescued)
             return AngleEstimates(np.zeros(0, int), np.zeros(0), np.zeros(0))
         sec = sector[idx]
         grids = self._grids_all[sec]  # (K', G)
@@ -191,6 +201,8 @@ class AngleEstimator:
                 det = np.concatenate([det, det[rows]])
                 az = np.concatenate([az, a2])
                 rel = np.concatenate([rel, r2])
+        if noise_power is not None and cfg.max_targets_per_cell == 2 and cfg.pair_search and det.size:
+            det, az, rel = self._pair_search(x, det, az, rel, noise_power, snr_db)
         if noise_power is not None and cfg.outside_fov_pairs and det.size:
             # first row of each cell (rows are grouped by cell): its strongest in-FOV source
             cells, first = np.unique(det, return_index=True)
@@ -200,6 +212,8 @@ class AngleEstimator:
                 hit = np.isin(det, cells[changed])
                 az[hit] = np.nan  # the cell's other rows were sources of the in-FOV fit
                 az[first[changed]] = new_az[changed]
+        if rescued is not None and rescued[0].size:
+            det, az, rel = (np.concatenate([a, b]) for a, b in zip((det, az, rel), rescued))
         keep = np.abs(az) <= self.fov_rad  # NaN (a cell explained by sources outside the FOV) drops
         order = np.lexsort((-rel[keep], det[keep]))
         return AngleEstimates(det[keep][order], az[keep][order], rel[keep][order])
@@ -269,6 +283,127 @@ class AngleEstimator:
             keep[c[~accept]] = False
             cand, th1, th2, rel = cand[keep], th1[keep], th2[keep], rel[keep]
         return cand, th1, th2, np.minimum(rel, 0.0)  # rel: to the cell's strongest peak
+
+    def _pair_search(self, x, det, az, rel, noise_power, snr_db):
+        """Cells whose current targets (one, or the pair from two spectrum peaks) leave more
+        residual energy than noise allows, searched for the best pair of sources inside the FOV
+        (a grid search of the ML criterion, then joint refinement). The search's pair replaces
+        the cell's targets when it leaves at most half the residual and passes the two-source
+        test. Why: two sources in one cell (a corridor's two walls at the same range and
+        Doppler) can sum on the short mode's 4 elements to a single peak between them, or to
+        two peaks far from both; refinement from those peaks stays in the wrong optimum.
+        Returns (det, az, rel) grouped by cell, strongest first."""
+        lam = self.mode.wavelength_m
+        M = self.positions.size
+        cells, first, counts = np.unique(det, return_index=True, return_counts=True)
+        ok = counts <= 2
+        if snr_db is not None:
+            ok &= snr_db[cells] >= self.config.second_target_min_snr_db
+        cells, first, counts = cells[ok], first[ok], counts[ok]
+        if cells.size == 0:
+            return det, az, rel
+        xc = x[cells]
+        e_x = np.einsum("km,km->k", xc.conj(), xc).real
+        th_a = az[first]
+        th_b = np.where(counts == 2, az[np.minimum(first + 1, az.size - 1)], az[first])
+        # current model's residual: one source, or the two sources of a two-peak cell
+        A = np.stack([_steer_rows(self.positions, th_a, lam), _steer_rows(self.positions, th_b, lam)], axis=2)
+        A[counts == 1, :, 1] = 0.0
+        Gm = np.einsum("kmi,kmj->kij", A.conj(), A) + 1e-9 * np.eye(2)
+        Gm[counts == 1, 1, 1] = 1.0  # the empty second column: amplitude 0, first one unbiased
+        amp = np.linalg.solve(Gm, np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
+        res = xc - np.einsum("kmi,ki->km", A, amp)
+        e_cur = np.einsum("km,km->k", res.conj(), res).real
+        chi2 = np.where(counts == 1, self._deflate_chi2, self._pair_chi2)
+        cand = np.nonzero((e_cur > noise_power[cells] * chi2) & (e_cur > 0.04 * e_x))[0]
+        if cand.size == 0:
+            return det, az, rel
+        G, I, J, g_re, g_im, dt, both_in = self._pair_grid()
+        I, J, g_re, g_im, dt = I[both_in], J[both_in], g_re[both_in], g_im[both_in], dt[both_in]
+        b = np.einsum("cm,mg->cg", xc[cand], G.conj())
+        ab = b.real**2 + b.imag**2
+        t = b[:, I].conj() * b[:, J]
+        f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / dt
+        best = f.argmax(axis=1)
+        t1, t2 = self.joint_refine(xc[cand], self._pair_angles[I[best]], self._pair_angles[J[best]], search=False, rounds=0)
+        aperture = self.positions.max() - self.positions.min()
+        sep = np.arcsin(min(1.0, lam / aperture))
+        accept, r2 = self._two_source_test(xc[cand], t1, t2, noise_power[cells[cand]], 2.0 * e_cur[cand], sep,
+                                            max_rel_db=self.config.pair_search_max_rel_db)
+        # the pair must also beat the current model by half its residual
+        A2 = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
+        G2 = np.einsum("kmi,kmj->kij", A2.conj(), A2) + 1e-9 * np.eye(2)
+        amp2 = np.linalg.solve(G2, np.einsum("kmi,km->ki", A2.conj(), xc[cand])[..., None])[..., 0]
+        res2 = xc[cand] - np.einsum("kmi,ki->km", A2, amp2)
+        e_new = np.einsum("km,km->k", res2.conj(), res2).real
+        # the pair must also beat the current model by half its residual and by far more than
+        # the two extra sources' worth of noise (4 elements: a pair fits almost any snapshot)
+        accept &= (e_new < 0.5 * e_cur[cand]) & (e_cur[cand] - e_new >= self._pair_gain * noise_power[cells[cand]])
+        # both sources significant on their own (a noise cell's second source is weak)
+        accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cells[cand]] * 10.0 ** (self.config.second_target_min_snr_db / 10.0)
+        if not accept.any():
+            return det, az, rel
+        c = cand[accept]
+        self.n_pair_search_replaced += int(c.size)
+        t1, t2, r2 = t1[accept], t2[accept], r2[accept]
+        strong_first = r2 <= 0.0  # r2: second source's power relative to the first's, dB
+        a_new = np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)])
+        rel_new = np.concatenate([np.zeros(c.size), -np.abs(r2)])
+        drop = np.isin(det, cells[c])
+        det = np.concatenate([det[~drop], cells[c], cells[c]])
+        az = np.concatenate([az[~drop], a_new])
+        rel = np.concatenate([rel[~drop], rel_new])
+        order = np.lexsort((-rel, det))
+        return det[order], az[order], rel[order]
+
+    def _pairs_of_weak_cells(self, x, weak, noise_power, snr_db):
+        """Cells whose coarse spectrum peaks outside the FOV (otherwise dropped): two sources
+        inside the FOV can sum on a sparse array (the short mode's {0, 1, 4, 6} at +-20 deg) to
+        a pattern that peaks beyond it. Such a cell yields the best pair of the full pair grid
+        when both of its sources lie in the FOV, pass the two-source test and explain the cell
+        down to the noise. Returns (det, az, rel) of the accepted pairs."""
+        lam = self.mode.wavelength_m
+        M = self.positions.size
+        cand = np.nonzero(weak)[0]
+        if snr_db is not None:
+            cand = cand[snr_db[cand] >= self.config.second_target_min_snr_db]
+        empty = (np.zeros(0, int), np.zeros(0), np.zeros(0))
+        if cand.size == 0:
+            return empty
+        xc = x[cand]
+        e_x = np.einsum("km,km->k", xc.conj(), xc).real
+        G, I, J, g_re, g_im, dt, both_in = self._pair_grid()
+        b = np.einsum("cm,mg->cg", xc, G.conj())
+        ab = b.real**2 + b.imag**2
+        t = b[:, I].conj() * b[:, J]
+        f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / dt
+        best = f.argmax(axis=1)
+        sel = both_in[best]
+        if not sel.any():
+            return empty
+        cand, xc, e_x, best = cand[sel], xc[sel], e_x[sel], best[sel]
+        t1, t2 = self.joint_refine(xc, self._pair_angles[I[best]], self._pair_angles[J[best]], search=False, rounds=0)
+        A2 = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
+        G2 = np.einsum("kmi,kmj->kij", A2.conj(), A2) + 1e-9 * np.eye(2)
+        amp2 = np.linalg.solve(G2, np.einsum("kmi,km->ki", A2.conj(), xc)[..., None])[..., 0]
+        res2 = xc - np.einsum("kmi,ki->km", A2, amp2)
+        e_new = np.einsum("km,km->k", res2.conj(), res2).real
+        aperture = self.positions.max() - self.positions.min()
+        sep = np.arcsin(min(1.0, lam / aperture))
+        accept, r2 = self._two_source_test(xc, t1, t2, noise_power[cand], 2.0 * e_x, sep,
+                                           max_rel_db=self.config.pair_search_max_rel_db)
+        accept &= e_new <= noise_power[cand] * self._pair_chi2
+        # ... and far better than the best single source anywhere (one source beyond the FOV)
+        e_one = e_x - (np.abs(np.einsum("km,mg->kg", xc, self._coarse_B)) ** 2).max(axis=1) / M
+        accept &= e_one - e_new >= self._pair_gain * noise_power[cand]
+        accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cand] * 10.0 ** (self.config.second_target_min_snr_db / 10.0)
+        if not accept.any():
+            return empty
+        c, t1, t2, r2 = cand[accept], t1[accept], t2[accept], r2[accept]
+        self.n_pair_search_replaced += int(c.size)
+        strong_first = r2 <= 0.0
+        return (np.concatenate([c, c]), np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)]),
+                np.concatenate([np.zeros(c.size), -np.abs(r2)]))
 
     def _outside_fov_pairs(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray,
                            coarse: np.ndarray) -> np.ndarray:
@@ -356,9 +491,10 @@ class AngleEstimator:
         a2 = _steer_rows(self.positions, th2, lam)
         return np.abs(np.einsum("km,km->k", a1.conj(), a2)) / self.positions.size
 
-    def _two_source_test(self, xc, th1, th2, noise_power, e_r, sep):
-        """(accept, rel_db): the second source is not much weaker, clearly above noise, explains
-        the single-target residual, and both lie in the FOV, apart."""
+    def _two_source_test(self, xc, th1, th2, noise_power, e_r, sep, max_rel_db: float | None = None):
+        """(accept, rel_db): the second source is not much weaker (``max_rel_db``, default
+        ``second_peak_db``), clearly above noise, explains the single-target residual, and both
+        lie in the FOV, apart."""
         lam = self.mode.wavelength_m
         M = self.positions.size
         A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
@@ -369,7 +505,7 @@ class AngleEstimator:
         e2 = np.einsum("km,km->k", res.conj(), res).real
         rel = 10.0 * np.log10(np.maximum(p2, 1e-300) / np.maximum(p1, 1e-300))
         accept = (
-            (rel >= -self.config.second_peak_db) & (rel <= self.config.second_peak_db)
+            (np.abs(rel) <= (self.config.second_peak_db if max_rel_db is None else max_rel_db))
             & (M * p2 >= 4.0 * noise_power) & (e2 < 0.5 * e_r)
             & (np.abs(th1) <= self.fov_rad) & (np.abs(th2) <= self.fov_rad)
             & (np.abs(np.sin(th1) - np.sin(th2)) >= np.sin(sep) * 0.5)

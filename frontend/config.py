@@ -117,6 +117,12 @@ class AngleConfig(_Section):
     #: a single-target cell better explained by a source pair with one outside the FOV keeps
     #: only the in-FOV source (or no point): out-of-FOV wall pairs otherwise alias inside it
     outside_fov_pairs: bool = True
+    #: a cell whose targets leave more residual than noise is searched for the best pair of
+    #: sources inside the FOV (two walls at one range and Doppler)
+    pair_search: bool = True
+    #: the weaker source of a searched pair may be this much weaker (its power must also be
+    #: 4 noise powers or more: significance, not the spectrum's peak ratio, decides)
+    pair_search_max_rel_db: float = Field(15.0, ge=0.0)
     capon_loading: float = Field(1e-2, gt=0.0)
     #: sub-array length of forward-backward spatial smoothing (fraction of the uniform array)
     smoothing_fraction: float = Field(0.6, gt=0.2, le=1.0)
