@@ -107,9 +107,10 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     for e in res.graph.edges:
         by_j.setdefault(e.j if e.kind != "loop" else max(e.i, e.j), []).append(e)
     first_odo = next(e for e in res.graph.edges if e.kind == "odometry")
-    # CPU time of this process: the machine is shared, and waiting for a core is not the
-    # graph's cost
-    clock = time.process_time
+    # CPU time of this thread (gtsam here runs single-threaded): the machine is shared, and
+    # waiting for a core is not the graph's cost; process time would also count numpy's
+    # OpenBLAS threads spinning after a call (seen: the same GNC at 1x or 2x the CPU time)
+    clock = time.thread_time
     g = KeyframeGraph(cfg.graph)
     g.clock = clock
     guess = res.keyframe_poses[0].copy()
@@ -188,7 +189,7 @@ def isam2_chain_reference(cfg, n: int) -> float:
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.02, 0.02, 0.005]))
     step = gtsam.Pose2(0.5, 0.0, 0.02)
     pose = gtsam.Pose2()
-    t0 = time.process_time()
+    t0 = time.thread_time()
     for k in range(n):
         f, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if k == 0:
@@ -198,7 +199,7 @@ def isam2_chain_reference(cfg, n: int) -> float:
             pose = isam.calculateEstimatePose2(X(k - 1)).compose(step)
         v.insert(X(k), pose)
         isam.update(f, v)
-    return time.process_time() - t0
+    return time.thread_time() - t0
 
 
 def _total(o: dict) -> float:
