@@ -207,6 +207,9 @@ class LoopClosureConfig(_Section):
     gate_chi2: float = 16.27
     #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
     min_keyframe_gap: int = 10
+    #: which verified closures of one keyframe enter the graph: information (the most
+    #: informative one), fitness (the best overlap) or all
+    select: Literal["information", "fitness", "all"] = "information"
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)
     cooldown_keyframes: int = 1
     #: refresh the full estimate used for candidate gating every N keyframes

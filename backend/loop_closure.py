@@ -78,6 +78,18 @@ class LoopClosure:
     source: str  # "distance" | "descriptor"
 
 
+def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
+    """The verified closures of one new keyframe that enter the graph: ``information`` the one
+    with the largest information (smallest covariance determinant: an ambiguous closure,
+    loose along a corridor, loses to one that pins every direction), ``fitness`` the one with
+    the best overlap, ``all`` every one."""
+    if not closures or how == "all":
+        return list(closures)
+    if how == "fitness":
+        return [max(closures, key=lambda lc: lc.fitness)]
+    return [min(closures, key=lambda lc: np.linalg.slogdet(lc.cov)[1])]
+
+
 class LoopCloser:
     """Keeps per-keyframe descriptors; proposes and verifies closures for a new keyframe."""
 

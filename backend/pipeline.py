@@ -19,7 +19,7 @@ import numpy as np
 from radarslam.backend.config import PipelineConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe, KeyframeSelector, between, compose, transform_xy
-from radarslam.backend.loop_closure import LoopCloser, LoopClosure
+from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.registration import ScanToMapRegistration
 from radarslam.backend.scans import make_scan_source
@@ -208,14 +208,14 @@ class SlamPipeline:
                     cooldown -= 1
                 elif len(src) >= cfg.keyframes.min_points:
                     tarr = np.asarray(times)
-                    best = None
+                    verified = []
                     for i, how, guess in closer.candidates(k, tarr, est):
                         lc = closer.verify(i, k, guess, scans, est, how, chain_cov=graph.relative_cov_bound(i, k))
-                        if lc is not None and (best is None or lc.fitness > best.fitness):
-                            best = lc
-                    if best is not None:
-                        if graph.add_between("loop", best.i, best.j, best.delta, best.cov, robust=True):
-                            loops.append(best)
+                        if lc is not None:
+                            verified.append(lc)
+                    for lc in select_closures(verified, cfg.loop_closure.select):
+                        if graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
+                            loops.append(lc)
                             found = True
                             cooldown = cfg.loop_closure.cooldown_keyframes
                 timers["loop_closure"] += time.perf_counter() - t0

@@ -111,3 +111,19 @@ def test_false_closure_barely_moves_the_trajectory(loop_run):
     res = optimize_lm(g.plain, g.estimate())
     naive = np.array([xyyaw(res.values.atPose2(X(k))) for k in range(K)])
     assert np.hypot(*(naive[:, :2] - base[:, :2]).T).max() > 1.0
+
+
+def test_closure_selection_prefers_the_one_that_pins_every_direction():
+    """Two verified closures of one keyframe: a corridor-ambiguous one (loose along x, best
+    overlap) and a tight one. ``information`` keeps the tight one, ``fitness`` the overlap,
+    ``all`` both; the pipeline's default is ``information``."""
+    from radarslam.backend.config import LoopClosureConfig
+    from radarslam.backend.loop_closure import LoopClosure, select_closures
+
+    loose = LoopClosure(2, 167, np.array([-1.5, 0.0, 0.0]), np.diag([5.0**2, 0.08**2, 0.007**2]), 0.9, 300, "distance")
+    tight = LoopClosure(0, 167, np.array([-0.5, 0.0, 0.0]), np.diag([0.12**2, 0.02**2, 0.006**2]), 0.8, 250, "distance")
+    assert select_closures([loose, tight], "information") == [tight]
+    assert select_closures([loose, tight], "fitness") == [loose]
+    assert select_closures([loose, tight], "all") == [loose, tight]
+    assert select_closures([], "information") == []
+    assert LoopClosureConfig().select == "information"
