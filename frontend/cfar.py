@@ -109,6 +109,14 @@ def sidelobe_envelope(w: np.ndarray, max_lag: int) -> np.ndarray:
     return ratio.max(axis=1)
 
 
+def main_lobe_half_width(w: np.ndarray) -> int:
+    """Bins from the peak to the first null of the window's kernel (rect 1, Hann 2, Blackman 3)."""
+    delta = np.linspace(0.0, 8.0, 801)
+    a = np.abs(kernel(w, delta))
+    minima = np.nonzero((a[1:-1] <= a[:-2]) & (a[1:-1] <= a[2:]))[0]
+    return int(np.ceil(delta[minima[0] + 1] - 1e-6)) if minima.size else 1
+
+
 @dataclass(frozen=True)
 class _Window:
     """A training window: n cells, Gamma shape k_eff of their sum (n M if independent)."""
@@ -192,12 +200,18 @@ class Cfar:
         floor = 10.0 ** (-c.sidelobe_rejection_db / 10.0)
         self._sidelobe_level = []
         for w in (range_window, doppler_window):
-            env = sidelobe_envelope(w, min(64, w.size // 2)) * 10.0 ** (c.sidelobe_margin_db / 10.0)
+            env = sidelobe_envelope(w, w.size // 2) * 10.0 ** (c.sidelobe_margin_db / 10.0)
             level = np.maximum(env, floor)
-            level[:2] = floor  # 3x3 local maxima already dominate their direct neighbours
-            above = np.nonzero(env > floor)[0]
+            # inside the main lobe a lone target's response falls too steeply for noise to make
+            # a local maximum there: a peak that close is another target
+            level[: main_lobe_half_width(w) + 1] = floor
+            # the span reaches 10 dB beyond where the envelope crosses the floor (rect: 40 bins)
+            above = np.nonzero(env > 0.1 * floor)[0]
             span = max(c.sidelobe_span, int(above.max()) if above.size else 0)
-            self._sidelobe_level.append(level[: span + 1] if span > 0 else level[:1])
+            level = level[: span + 1] if span > 0 else level[:1]
+            off = np.arange(-(level.size - 1), level.size)
+            self._sidelobe_level.append((off, level[np.abs(off)]))  # lags, level per lag
+        self._sidelobe_envelope_active = any(bool((lv > floor).any()) for _, lv in self._sidelobe_level)
         kind, rank = c.kind, c.os_rank
         wr, wd = self.w_range, self.w_doppler
         #: threshold factors for the window sets available: all three, one range side missing
@@ -273,10 +287,12 @@ class Cfar:
         return noise, alpha[None, :] * noise
 
     # ---- detection -------------------------------------------------------------------------
-    def detect(self, power: np.ndarray, range_lo: int, range_hi: int, max_doppler_bin: int | None = None) -> Detections:
+    def detect(self, power: np.ndarray, range_lo: int, range_hi: int, max_doppler_bin: int | None = None,
+               neighbours: bool = True) -> Detections:
         """Threshold crossings that are 3x3 local maxima (Doppler wraps) and not window sidelobes
         of a stronger peak, restricted to range bins [range_lo, range_hi) and, when given, to
-        signed Doppler bins |k| <= max_doppler_bin.
+        signed Doppler bins |k| <= max_doppler_bin. With ``neighbours`` each detection notes its
+        stronger above-threshold range and Doppler neighbour (for :mod:`.plateau`).
 
         The band is cut from the map cyclically with the Doppler window's span on either side,
         so its thresholds equal those of the whole cyclic map."""
@@ -306,31 +322,36 @@ class Cfar:
                     continue
                 is_max &= pk >= power[d_nb, np.clip(r + dr, 0, n_r - 1)]
         d, r, pk, noise_vals, ds = d[is_max], r[is_max], pk[is_max], noise_vals[is_max], ds[is_max]
-        # the stronger range / Doppler neighbour, when above its own threshold (band rows
-        # ds +- 1 exist: the band keeps the Doppler training span beyond its inner rows)
-        n_b = band.shape[0]
-        rm, rp = np.clip(r - 1, 0, n_r - 1), np.clip(r + 1, 0, n_r - 1)
-        p_rm, p_rp = power[d, rm], power[d, rp]
-        up_rm = (p_rm > thr[ds, rm]) & (r > 0)
-        up_rp = (p_rp > thr[ds, rp]) & (r < n_r - 1)
-        nb_r = np.where(up_rp & (~up_rm | (p_rp >= p_rm)), 1, np.where(up_rm, -1, 0)).astype(np.int8)
-        dsm, dsp = (ds - 1) % n_b, (ds + 1) % n_b
-        p_dm, p_dp = band[dsm, r], band[dsp, r]
-        up_dm, up_dp = p_dm > thr[dsm, r], p_dp > thr[dsp, r]
-        nb_d = np.where(up_dp & (~up_dm | (p_dp >= p_dm)), 1, np.where(up_dm, -1, 0)).astype(np.int8)
-        lev_r, lev_d = self._sidelobe_level
+        nb_r = nb_d = np.zeros(d.size, dtype=np.int8)
+        if neighbours:
+            # the stronger range / Doppler neighbour, when above its own threshold (band rows
+            # ds +- 1 exist: the band keeps the Doppler training span beyond its inner rows)
+            n_b = band.shape[0]
+            rm, rp = np.clip(r - 1, 0, n_r - 1), np.clip(r + 1, 0, n_r - 1)
+            p_rm, p_rp = power[d, rm], power[d, rp]
+            up_rm = (p_rm > thr[ds, rm]) & (r > 0)
+            up_rp = (p_rp > thr[ds, rp]) & (r < n_r - 1)
+            nb_r = np.where(up_rp & (~up_rm | (p_rp >= p_rm)), 1, np.where(up_rm, -1, 0)).astype(np.int8)
+            dsm, dsp = (ds - 1) % n_b, (ds + 1) % n_b
+            p_dm, p_dp = band[dsm, r], band[dsp, r]
+            up_dm, up_dp = p_dm > thr[dsm, r], p_dp > thr[dsp, r]
+            nb_d = np.where(up_dp & (~up_dm | (p_dp >= p_dm)), 1, np.where(up_dm, -1, 0)).astype(np.int8)
         if self.config.sidelobe_rejection_db > 0 and self.config.sidelobe_span > 0 and d.size > 1:
-            sr, sd = lev_r.size - 1, lev_d.size - 1
-            off = np.arange(-sr, sr + 1)
-            rr = r[:, None] + off[None, :]
-            inside = (rr >= 0) & (rr < n_r)
-            row = (power[d[:, None], np.clip(rr, 0, n_r - 1)] * inside * lev_r[np.abs(off)][None, :]).max(axis=1)
-            off = np.arange(-sd, sd + 1)
-            col = (power[(d[:, None] + off[None, :]) % n_d, r[:, None]] * lev_d[np.abs(off)][None, :]).max(axis=1)
-            keep = pk >= np.maximum(row, col)
+            (off_r, lev_r), (off_d, lev_d) = self._sidelobe_level
+            # (range clipped at the map's edges: the edge cell again, at a level <= 1)
+            row = (power[d[:, None], np.clip(r[:, None] + off_r, 0, n_r - 1)] * lev_r).max(axis=1)
+            col = (power[(d[:, None] + off_d) % n_d, r[:, None]] * lev_d).max(axis=1)
+            leak = np.maximum(row, col)
+            if self._sidelobe_envelope_active:
+                # where the window's own envelope is the limit (rect), a sidelobe is the leak
+                # plus the cell's noise: sum over M channels of |l + n|^2 reaches
+                # P_leak + N (1 + 4 / sqrt(M)) + 4 sqrt(2 P_leak N / M) at 4 sigma
+                nz = noise_vals.astype(np.float64)
+                leak = leak + nz * (1.0 + 4.0 / np.sqrt(self.m)) + 4.0 * np.sqrt(2.0 * leak * nz / self.m)
+            keep = pk >= leak
             d, r, pk, noise_vals, nb_r, nb_d = d[keep], r[keep], pk[keep], noise_vals[keep], nb_r[keep], nb_d[keep]
         return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise_vals.astype(np.float64),
-                          range_neighbour=nb_r, doppler_neighbour=nb_d)
+                          range_neighbour=nb_r if neighbours else None, doppler_neighbour=nb_d if neighbours else None)
 
     def false_alarm_mask(self, power: np.ndarray) -> np.ndarray:
         """Raw threshold crossings (before peak grouping), for false-alarm measurements."""

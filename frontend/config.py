@@ -38,10 +38,14 @@ class RangeDopplerConfig(_Section):
 
 
 class PlateauSplitConfig(_Section):
-    """Two targets about one bin apart in range or Doppler from one two-cell plateau
-    (:mod:`radarslam.frontend.plateau`): a fit of the window's kernel, one target vs two."""
+    """Two targets one to three bins apart in range or Doppler (:mod:`radarslam.frontend.plateau`):
+    a fit of the window's kernel to the complex cells, one target vs two."""
 
-    enabled: bool = True
+    #: "rect_window": when the range or the Doppler window is rectangular (default); "always";
+    #: "never". Not by default with the Hann window: on the corridor its splits add 3 points a
+    #: frame, static points kept 98.47 -> 98.02 %, mover points removed 97.02 -> 96.55 % (ego-
+    #: velocity RMS 8.2 -> 8.0 mm/s); a rectangular window needs them for its one-bin resolution
+    when: Literal["rect_window", "always", "never"] = "rect_window"
     #: false-alarm probability of each chi-square test (one-target residual, two-vs-one ratio)
     pfa: float = Field(1e-4, gt=0.0, lt=0.5)
     #: the two-target model must also explain this share of the cells' energy more than one

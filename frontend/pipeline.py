@@ -76,7 +76,9 @@ class ModeProcessor:
         self.cfar = Cfar(config.cfar, mode.n_virtual, self.rd.w_range, self.rd.w_doppler)
         self.interp = ArrayInterpolator(mode, config.interpolation)
         ps = config.cfar.plateau_split
-        self.splitter = PlateauSplitter(self.rd.w_range, self.rd.w_doppler, mode.n_virtual, ps) if ps.enabled else None
+        rect = "rect" in (config.range_doppler.range_window, config.range_doppler.doppler_window)
+        use = ps.when == "always" or (ps.when == "rect_window" and rect)
+        self.splitter = PlateauSplitter(self.rd.w_range, self.rd.w_doppler, mode.n_virtual, ps) if use else None
         self.angle = AngleEstimator(mode, config.angle, self.interp)
         # the 2D-FFT peak sits at the range of the burst's mean chirp time, and the beat
         # frequency carries 2 v / lambda: both are removed to give the range at the burst start
@@ -121,7 +123,8 @@ class ModeProcessor:
                 raise ValueError(f"{mode.name} cube: contains Inf samples")
             raise ValueError(f"{mode.name} cube: sample magnitudes too large (the power map overflows float32)")
         t1 = time.perf_counter()
-        det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect, self._max_doppler_bin)
+        det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect, self._max_doppler_bin,
+                               neighbours=self.splitter is not None)
         split = self.splitter.split(spec, det) if self.splitter is not None else None
         if split is not None:
             det = split.detections

@@ -63,7 +63,7 @@ class _AxisModel:
         self.white = scipy.linalg.solve_triangular(L, np.eye(J), lower=True)  # C^{-1/2}
         # one target anywhere on the plateau (cells _MARGIN, _MARGIN + 1) or a cell beyond:
         # E1(g) = k^H Gram k / |k|^2 = Re(vec(Gram) . vec(conj(k) k^T)) / |k|^2, fine grid
-        self.grid1 = np.arange(_MARGIN - 1.0, _MARGIN + 2.0 + 1e-9, 0.25 * config.grid_step)
+        self.grid1 = np.arange(_MARGIN - 1.0, _MARGIN + 2.0 + 1e-9, 0.125 * config.grid_step)
         Kw = self.kernels(self.grid1)
         W1 = (Kw.conj()[:, :, None] * Kw[:, None, :]).reshape(self.grid1.size, J * J)
         self.W1 = W1 / np.sum(np.abs(Kw) ** 2, axis=1)[:, None]  # (G1, J*J)
@@ -104,13 +104,17 @@ class _AxisModel:
 
 #: a Hermitian J x J matrix as J^2 reals: diagonal, then real and imaginary upper triangle
 _IU = np.triu_indices(_J, 1)
+_FEAT_RE = np.concatenate([np.arange(_J) * (_J + 1), _IU[0] * _J + _IU[1], np.zeros(_IU[0].size, int)])
+_FEAT_IM = np.concatenate([np.zeros(_J + _IU[0].size, int), _IU[0] * _J + _IU[1]])
+_FEAT_SCALE = np.concatenate([np.ones(_J), np.full(_IU[0].size, 2.0), np.zeros(_IU[0].size)])
+_FEAT_IM_SCALE = np.concatenate([np.zeros(_J + _IU[0].size), np.full(_IU[0].size, 2.0)])
 
 
-def _hermitian_features(G: np.ndarray) -> np.ndarray:
-    """(k, J^2) real features of Hermitian Grams (k, J, J): Re(sum_ij G_ij W_ij) = f(G) . w(W)."""
-    d = np.einsum("kii->ki", G).real
-    u = G[:, _IU[0], _IU[1]]
-    return np.concatenate([d, 2.0 * u.real, 2.0 * u.imag], axis=1)
+def _hermitian_features(Y: np.ndarray) -> np.ndarray:
+    """(k, J^2) real features of the Grams G = Y Y^H of cells Y (k, J, M), Hermitian:
+    Re(sum_ij G_ij W_ij) = f(G) . w(W) for Hermitian W (see :func:`_stack_weights`)."""
+    G = (Y @ np.conj(np.swapaxes(Y, 1, 2))).reshape(Y.shape[0], _J * _J)
+    return G[:, _FEAT_RE].real * _FEAT_SCALE + G[:, _FEAT_IM].imag * _FEAT_IM_SCALE
 
 
 def _stack_weights(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -189,15 +193,9 @@ class PlateauSplitter:
         return E.reshape(k, 2, G2 // 2)[np.arange(k), a]
 
     def _best_one(self, gram: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """(k,) largest energy a single target explains (grid max refined by a parabola)."""
-        E = self._half(gram @ self._W1, a)
-        g = np.clip(E.argmax(axis=1), 1, E.shape[1] - 2)
-        k = np.arange(E.shape[0])
-        em, e0, ep = E[k, g - 1], E[k, g], E[k, g + 1]
-        den = em - 2.0 * e0 + ep
-        with np.errstate(divide="ignore", invalid="ignore"):
-            peak = np.where(den < 0, e0 - 0.125 * (em - ep) ** 2 / den, e0)
-        return np.maximum(peak, E.max(axis=1))
+        """(k,) largest energy a single target explains (on a grid of an eighth of the pair
+        search's step: the energy it misses, < 1e-4 of a rect kernel's, is no split)."""
+        return self._half(gram @ self._W1, a).max(axis=1)
 
     def _best_pair(self, gram: np.ndarray, a: np.ndarray, D: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(E2 (k,), positions (k, 2), grid pair (k,), refinement step (k, 2)): the best
@@ -284,7 +282,7 @@ class PlateauSplitter:
                      spec[:, d[ji][:, None], np.clip(lo[:, None] + j[None, :], 0, n_r - 1)],
                      spec[:, (lo[:, None] + j[None, :]) % n_d, r[ji][:, None]])  # (M, k, J)
         Y = self._white[jax] @ np.transpose(X, (1, 2, 0)).astype(np.complex128)
-        gram = _hermitian_features(Y @ np.conj(np.swapaxes(Y, 1, 2)))  # (k, J^2) real
+        gram = _hermitian_features(Y)  # (k, J^2) real
         # plateaus: one target unless its residual is too large for the noise and two targets
         # explain significantly more
         test = jpart < 0
