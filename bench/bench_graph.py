@@ -14,7 +14,9 @@ cost grows with log length.
    marginals and GNC), so that a reader sees where the time goes and which part grows.
    Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
    16 laps chained without the lap-to-lap closures (treewidth constant, elimination O(n)) show
-   the growth of the code itself. x1 has no lap-to-lap closures in either case.
+   the growth of the code itself. x1 has no lap-to-lap closures in either case. A bare gtsam
+   iSAM2 chain at the same lengths is the dependency's own reference. Times are this thread's
+   CPU time (gtsam runs single-threaded here), each part's fastest of a few runs.
 """
 
 from __future__ import annotations
