@@ -93,6 +93,7 @@ class WindowKernel:
             return kernel(self.w, delta)
         n = self.n
         x = delta[..., None] + self.shift  # (..., C)
+        x = x - n * np.round(x / n)  # D is N-periodic; the closed form's 0/0 is only at x = 0
         s = np.sin(np.pi * x / n)
         small = np.abs(s) < 1e-12
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -3,7 +3,7 @@
 Two equal targets one bin apart give the power map one plateau of two adjacent cells, and the
 3x3 local-maximum grouping keeps one of them; two or three bins apart they give two peaks whose
 3-bin power interpolation is pulled by the other target. Here the complex cells of every channel
-along that axis are fitted with the window's own kernel,
+along that axis (a window of J = 8 cells) are fitted with the window's own kernel,
 
     X[m, j] = sum_t a_{t,m} K(f_t - j),   K(delta) = sum_n w[n] exp(j 2 pi delta n / N) / sum_n w[n]
 
@@ -18,17 +18,19 @@ chi-square.
   threshold. If the one-target model leaves more residual than noise allows (chi-square,
   ``pfa``), the two-target model is tried, and two targets are accepted when the generalised
   likelihood ratio 2 (E_2 - E_1) / sigma^2 exceeds the chi-square quantile of its extra
-  parameters (M complex amplitudes and one offset) at ``pfa`` *and* the gain exceeds
-  ``model_error`` of the cells' energy (what the separable kernel misses of a lone target, e.g.
-  range migration over the burst).
+  parameters (M complex amplitudes and one offset) at ``pfa``, the gain exceeds ``model_error``
+  of the cells' energy (what the separable kernel misses of a lone target, e.g. range migration
+  over the burst) and the two offsets are resolved (not at the search's closest separation).
 - *Close pair*: two detections 1 to 3 cells apart on the same Doppler row (or range column)
   are fitted jointly with the two-target model (no test: both are detections already).
 
 Either way each target gets its own sub-bin offset and its own per-channel amplitudes, which
 are the angle step's snapshot. Fits are skipped where a third detection lies in the window or
 leaks into it above the noise (the window's sidelobe envelope). The offsets are searched on a
-grid (``grid_step`` bins) through precomputed projectors (the energy of every model is one real
-matrix product with the cells' Gram matrices), then refined by a parabola per offset.
+grid (``grid_step`` bins, each within +-1 cell of its cell) through precomputed projectors: the
+energy of every model is one real matrix product with the cells' Gram matrices; then a parabola
+per offset. Cost: only detections with an above-threshold neighbour enter, both axes in one
+batch, and only those one target does not explain reach the two-target search.
 """
 
 from __future__ import annotations
@@ -169,15 +171,6 @@ class PlateauSplitter:
         self._B = {D: np.stack([mr.B[D], md.B[D]]) for D in _PAIR_DISTANCES}  # (2, P, J, 2)
         self._dB = {D: np.stack([mr.dB[D], md.dB[D]]) for D in _PAIR_DISTANCES}
         self._grid_step = config.grid_step
-        kr, kd = mr.kernel, md.kernel
-        self._closed = kr.closed and kd.closed
-        if self._closed:  # the two kernels' closed forms, padded to the same number of terms
-            C = max(kr.coef.size, kd.coef.size)
-            self._kn = np.array([kr.n, kd.n], dtype=float)
-            self._kcoef = np.zeros((2, C), complex)
-            self._kshift = np.zeros((2, C))
-            for a, k in enumerate((kr, kd)):
-                self._kcoef[a, : k.coef.size], self._kshift[a, : k.coef.size] = k.coef, k.shift
         self._env = np.stack([sidelobe_envelope(range_window, 64), sidelobe_envelope(doppler_window, 64)])
         # one target: 2 R / sigma^2 ~ chi2(2 M (J - 1)) (less one for the offset, ignored)
         self._chi2_one = float(2.0 * scipy.special.gammainccinv(M * (_J - 1), config.pfa))

@@ -167,28 +167,71 @@ def test_rect_window_resolves_one_range_bin_and_one_doppler_bin(mode_name):
     assert row[j2 - 1] < 0.05 * peak and row[j3 + 1] < 0.05 * peak
 
 
-def _resolved(fe, mode_name, R, v, rng, trials=6):
+RECT = {"range_doppler": {"range_window": "rect", "doppler_window": "rect"}}
+
+
+def pair_cube(fe, mode_name, axis, sep_bins, rng, phase, angles=(4.0, 4.0), snr_db=30.0):
+    """Two equal targets ``sep_bins`` apart along ``axis`` ("range" or "doppler"), the pair at a
+    random offset within its cells, relative phase ``phase``. Returns (cube, R (2,), v (2,))."""
     mode = RC.mode(mode_name)
-    ok = 0
-    for _ in range(trials):
-        pts = fe.mode_products(mode_name, cube(mode, R, v, [4.0, 4.0], amplitude(mode, 30), rng)).points
-        hit = [np.any((np.abs(pts["range"] - Ri) < 0.5 * mode.range_bin_m) & (np.abs(pts["radial_velocity"] - vi) < 0.5 * mode.velocity_resolution_mps)) for Ri, vi in zip(R, v)]
-        ok += all(hit)
-    return ok == trials
+    proc = fe.modes[mode_name]
+    b, vb = mode.range_bin_m, proc.rd.velocity_resolution_mps
+    f_r, f_v = rng.uniform(0.0, 1.0, 2)
+    v = (3.0 + f_v) * vb + (np.array([0.0, sep_bins]) * vb if axis == "doppler" else np.zeros(2))
+    # the range the front-end reports is the range at the burst start (its Doppler terms undone)
+    R = (50.0 + f_r + (np.array([0.0, sep_bins]) if axis == "range" else np.zeros(2))) * b
+    R = R - v * (proc._doppler_range_m_per_mps + proc._t_mid_s)
+    c = cube(mode, R, v, list(angles), amplitude(mode, snr_db), rng, phases=[0.0, phase])
+    return c, R, v
+
+
+def both_found(points, mode_name, R, v, fe) -> bool:
+    """Every target has a point within half a bin in range and in velocity."""
+    b, vb = RC.mode(mode_name).range_bin_m, fe.modes[mode_name].rd.velocity_resolution_mps
+    return all(np.any((np.abs(points["range"] - Ri) < 0.5 * b) & (np.abs(points["radial_velocity"] - vi) < 0.5 * vb))
+               for Ri, vi in zip(R, v))
 
 
 @pytest.mark.parametrize("mode_name", ["long", "short"])
-def test_detector_resolution_with_rect_and_default_window(mode_name):
-    """Detection level (after the 3x3 peak grouping, which needs a dip between two peaks):
-    the rectangular window separates targets 2 bins apart, the default Hann window 2.5 bins
-    (0.25 m / 0.125 m in range, 0.79 m/s in velocity), both for any phases."""
-    mode = RC.mode(mode_name)
+def test_detector_resolves_one_bin_with_the_rect_window(mode_name):
+    """Detection level (points out of ``mode_products``): two equal targets at 30 dB one range
+    bin apart (0.10 m long / 0.05 m short), and separately one Doppler bin (0.315 m/s) apart, at
+    random offsets within their cells and relative phases around the whole circle: two points,
+    each within half a bin of its target, with a rectangular window. The 3x3 grouping keeps one
+    cell of their plateau; the window-kernel fit (``cfar.plateau_split``, on by default for a
+    rect window) splits it. (Without the split the rect window needed 2 bins.) A pair at
+    different angles keeps each target's own angle: the angle step takes the fitted per-channel
+    amplitudes of each target as its snapshot."""
+    fe = DualModeFrontend(RC, FrontendConfig.from_dict(RECT))
     rng = np.random.default_rng(8)
-    b, vb = mode.range_bin_m, mode.velocity_resolution_mps
-    rect = DualModeFrontend(RC, FrontendConfig.from_dict({"range_doppler": {"range_window": "rect", "doppler_window": "rect"}}))
-    for fe, sep in ((rect, 2.0), (FE, 2.5)):
-        assert _resolved(fe, mode_name, [5.0, 5.0 + sep * b], [0.6, 0.6], rng), f"range, {sep} bins"
-        assert _resolved(fe, mode_name, [5.0, 5.0], [0.6, 0.6 + sep * vb], rng), f"velocity, {sep} bins"
+    for axis in ("range", "doppler"):
+        for phase in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
+            c, R, v = pair_cube(fe, mode_name, axis, 1.0, rng, phase)
+            assert both_found(fe.mode_products(mode_name, c).points, mode_name, R, v, fe), (axis, phase)
+        angles = (-8.0, 10.0)
+        for phase in (0.0, np.pi / 2, np.pi):
+            c, R, v = pair_cube(fe, mode_name, axis, 1.0, rng, phase, angles=angles)
+            pts = fe.mode_products(mode_name, c).points
+            assert both_found(pts, mode_name, R, v, fe), (axis, phase, angles)
+            for Ri, th in zip(R, angles):
+                near = pts[np.abs(pts["range"] - Ri) < 0.5 * RC.mode(mode_name).range_bin_m]
+                assert np.min(np.abs(np.degrees(near["azimuth"]) - th)) < 1.0, (axis, phase, np.degrees(near["azimuth"]), th)
+
+
+@pytest.mark.parametrize("mode_name", ["long", "short"])
+def test_detector_resolution_of_the_default_hann_window(mode_name):
+    """Default configuration (Hann window, no plateau split: see ``PlateauSplitConfig.when``):
+    2.5 bins (0.25 m / 0.125 m in range, 0.79 m/s in velocity) for any phase; at 1.5 bins it
+    fails for about half the phases (measured 6-8 of 16). With ``cfar.plateau_split.when:
+    always`` the Hann window resolves 1 bin (0.10 m / 0.05 m, 0.315 m/s) at 30 dB for any phase
+    (measured 16 of 16 at 1, 1.25, 1.5, 2 and 2.5 bins, both axes, both modes)."""
+    rng = np.random.default_rng(12)
+    split = DualModeFrontend(RC, FrontendConfig.from_dict({"cfar": {"plateau_split": {"when": "always"}}}))
+    for fe, sep in ((FE, 2.5), (split, 1.0)):
+        for axis in ("range", "doppler"):
+            for phase in np.linspace(0.0, 2 * np.pi, 6, endpoint=False):
+                c, R, v = pair_cube(fe, mode_name, axis, sep, rng, phase)
+                assert both_found(fe.mode_products(mode_name, c).points, mode_name, R, v, fe), (sep, axis, phase)
 
 
 @pytest.mark.parametrize("mode_name,angles", [("long", (-8.0, 9.0)), ("long", (-15.0, 5.0)), ("short", (-35.0, 35.0))])
