@@ -42,9 +42,10 @@ class PlateauSplitConfig(_Section):
     a fit of the window's kernel to the complex cells, one target vs two."""
 
     #: "rect_window": when the range or the Doppler window is rectangular (default); "always";
-    #: "never". Not by default with the Hann window: on the corridor its splits add 3 points a
-    #: frame, static points kept 98.47 -> 98.02 %, mover points removed 97.02 -> 96.55 % (ego-
-    #: velocity RMS 8.2 -> 8.0 mm/s); a rectangular window needs them for its one-bin resolution
+    #: "never". Not by default with the Hann window: on the corridor (bench_frontend's frames) its
+    #: splits add 3.3 points a frame, static points kept 98.58 -> 98.19 %, mover points removed
+    #: 98.27 -> 97.55 % (ego-velocity RMS 7.0 -> 6.9 mm/s) and the split costs about as much as
+    #: the CFAR itself; a rectangular window needs it for its one-bin resolution
     when: Literal["rect_window", "always", "never"] = "rect_window"
     #: false-alarm probability of each chi-square test (one-target residual, two-vs-one ratio)
     pfa: float = Field(1e-4, gt=0.0, lt=0.5)

@@ -27,7 +27,7 @@ chi-square.
 Either way each target gets its own sub-bin offset and its own per-channel amplitudes, which
 are the angle step's snapshot. Fits are skipped where a third detection lies in the window or
 leaks into it above the noise (the window's sidelobe envelope). The offsets are searched on a
-grid (``grid_step`` bins, each within +-1 cell of its cell) through precomputed projectors: the
+grid (``grid_step`` bins, each within +-0.8 cell of its cell) through precomputed projectors: the
 energy of every model is one real matrix product with the cells' Gram matrices; then a parabola
 per offset. Cost: only detections with an above-threshold neighbour enter, both axes in one
 batch, and only those one target does not explain reach the two-target search.
@@ -45,7 +45,7 @@ from .cfar import Detections, WindowKernel, sidelobe_envelope
 from .config import PlateauSplitConfig
 
 #: fit window: J cells along the axis; the lower target's cell is _MARGIN, the upper one's
-#: _MARGIN + D with D = 1 (plateau), 2 or 3 (close pairs); positions searched within +-1 cell
+#: _MARGIN + D with D = 1 (plateau), 2 or 3 (close pairs); positions searched within +-0.8 cell
 _MARGIN = 2
 _J = 8
 _PAIR_DISTANCES = (1, 2, 3)
@@ -69,10 +69,10 @@ class _AxisModel:
         Kw = self.kernels(self.grid1)
         W1 = (Kw.conj()[:, :, None] * Kw[:, None, :]).reshape(self.grid1.size, J * J)
         self.W1 = W1 / np.sum(np.abs(Kw) ** 2, axis=1)[:, None]  # (G1, J*J)
-        # two targets D cells apart: offsets within +-1 cell of cells _MARGIN and _MARGIN + D,
+        # two targets D cells apart: offsets within +-0.8 cell of cells _MARGIN and _MARGIN + D,
         # at least min_separation apart; projector on [k1, k2]
         h = config.grid_step
-        u = np.arange(-1.0, 1.0 + 1e-9, h)
+        u = np.arange(-0.8, 0.8 + 1e-9, h)
         G = u.size
         self.pairs, self.pair_neighbours, self.W2, self.B, self.dB = {}, {}, {}, {}, {}
         for D in _PAIR_DISTANCES:
