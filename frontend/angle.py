@@ -190,7 +190,8 @@ class AngleEstimator:
                 first = np.searchsorted(det, pairs)  # det is grouped: rows come out of _peaks in order
                 t1, t2 = self.joint_refine(x[pairs], az[first], az[first + 1], search=False)
                 az[first], az[first + 1] = t1, t2
-        if noise_power is not None and cfg.max_targets_per_cell > 1 and det.size:
+        if noise_power is not None and cfg.max_targets_per_cell > 1 and det.size and not (cfg.pair_search and cfg.max_targets_per_cell == 2):
+            # (the pair search below covers these cells with a global two-source fit)
             single = np.bincount(det, minlength=K)[det] == 1
             if snr_db is not None:
                 single &= snr_db[det] >= cfg.second_target_min_snr_db
@@ -318,14 +319,20 @@ class AngleEstimator:
         cand = np.nonzero((e_cur > noise_power[cells] * chi2) & (e_cur > 0.04 * e_x))[0]
         if cand.size == 0:
             return det, az, rel
-        G, I, J, g_re, g_im, dt, both_in = self._pair_grid()
-        I, J, g_re, g_im, dt = I[both_in], J[both_in], g_re[both_in], g_im[both_in], dt[both_in]
+        G, angles, I, J, g_re, g_im, dt = self._search_pair_grid()
         b = np.einsum("cm,mg->cg", xc[cand], G.conj())
         ab = b.real**2 + b.imag**2
         t = b[:, I].conj() * b[:, J]
         f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / dt
         best = f.argmax(axis=1)
-        t1, t2 = self.joint_refine(xc[cand], self._pair_angles[I[best]], self._pair_angles[J[best]], search=False, rounds=0)
+        # refinement only moves a grid pair by a fraction of a beam: a grid pair that is not
+        # already close to the acceptance below will not pass it (most cells stop here)
+        e_grid = e_x[cand] - f[np.arange(cand.size), best]
+        promising = (e_grid < 0.75 * e_cur[cand]) & (e_cur[cand] - e_grid >= 0.5 * self._pair_gain * noise_power[cells[cand]])
+        if not promising.any():
+            return det, az, rel
+        cand, best = cand[promising], best[promising]
+        t1, t2 = self.joint_refine(xc[cand], angles[I[best]], angles[J[best]], search=False, rounds=0)
         aperture = self.positions.max() - self.positions.min()
         sep = np.arcsin(min(1.0, lam / aperture))
         accept, r2 = self._two_source_test(xc[cand], t1, t2, noise_power[cells[cand]], 2.0 * e_cur[cand], sep,
@@ -483,6 +490,28 @@ class AngleEstimator:
             in_fov = np.abs(self._pair_angles) <= self.fov_rad + 1e-9
             self._pair_cache = (G, I, J, g.real, g.imag, M * M - np.abs(g) ** 2, in_fov[I] & in_fov[J])
         return self._pair_cache
+
+    def _search_pair_grid(self):
+        """The in-FOV pair grid of the pair search (cached): a tenth of the beam width (the
+        null-to-null half width lambda / aperture) per step, at least 2 deg (coarser grids
+        let mirror pairs at +-30 deg in the short mode converge to the wrong pair); the joint
+        refinement's Newton steps finish from there. Returns
+        (steering (M, n), angles (n,), I, J, Re / Im of a_i^H a_j, M^2 - |a_i^H a_j|^2)."""
+        if getattr(self, "_search_cache", None) is None:
+            lam = self.mode.wavelength_m
+            M = self.positions.size
+            beam_deg = np.degrees(np.arcsin(min(1.0, lam / (self.positions.max() - self.positions.min()))))
+            step = max(2.0, beam_deg / 10.0)
+            n = int(np.floor(2 * self.mode.fov_deg / step)) + 1
+            angles = np.radians(np.linspace(-self.mode.fov_deg, self.mode.fov_deg, n))
+            G = steering_vector(self.positions, angles, lam)
+            g12 = G.conj().T @ G
+            I, J = np.triu_indices(angles.size, k=1)
+            ok = np.abs(g12[I, J]) / M < 0.9
+            I, J = I[ok], J[ok]
+            g = g12[I, J]
+            self._search_cache = (G, angles, I, J, g.real, g.imag, M * M - np.abs(g) ** 2)
+        return self._search_cache
 
     def _coupling(self, th1: np.ndarray, th2: np.ndarray) -> np.ndarray:
         """(K,) |a(theta_1)^H a(theta_2)| / M of the real array."""
