@@ -95,8 +95,9 @@ class RangeDoppler:
         The Doppler profile is the power summed over the 3 range bins around the peak (range
         migration over a burst moves energy between range bins, which would distort a single
         bin's Doppler profile), the range profile the power summed over the 3 Doppler bins.
-        Hann windows use the exact 3-bin magnitude interpolator of the Hann kernel,
-        other windows a Gaussian fit (parabola on log power). Doppler wraps. Where a range
+        Hann windows use the exact 3-bin magnitude interpolator of the Hann kernel, the
+        rectangular window the exact 2-bin ratio of the Dirichlet kernel, other windows a
+        Gaussian fit (parabola on log power). Doppler wraps. Where a range
         neighbour is itself a detected peak (``skip_range``) the range offset stays 0.
         """
         n_d, n_r = power.shape
@@ -122,6 +123,13 @@ def _interp(pm: np.ndarray, p0: np.ndarray, pp: np.ndarray, window_name: str) ->
         with np.errstate(divide="ignore", invalid="ignore"):
             off = np.where(a0 > 0, 2.0 * (ap - am) / (am + 2.0 * a0 + ap), 0.0)
         return np.clip(off, -0.5, 0.5)
+    if window_name == "rect":
+        # the Dirichlet kernel's magnitudes sin(pi phi) / (pi |k - phi|) give phi exactly from
+        # the peak and its larger neighbour (a log-parabola pulls it towards the bin centre)
+        am, a0, ap = (np.sqrt(np.maximum(p, 0.0)) for p in (pm, p0, pp))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            off = np.where(ap >= am, ap / (a0 + ap), -am / (a0 + am))
+        return np.clip(np.nan_to_num(off), -0.5, 0.5)
     tiny = np.finfo(np.float64).tiny
     return _vertex(np.log(np.maximum(pm, tiny)), np.log(np.maximum(p0, tiny)), np.log(np.maximum(pp, tiny)))
 

@@ -82,3 +82,30 @@ def test_split_targets_keep_their_own_position_and_angle(win, mode_name):
                 err = (p["range"] - Ri) / b if axis == "range" else (p["radial_velocity"] - vi) / vb
                 assert abs(err) < 0.05, (axis, phase, err)
                 assert abs(np.degrees(p["azimuth"]) - th) < 0.3, (axis, phase, np.degrees(p["azimuth"]), th)
+
+
+@pytest.mark.parametrize("mode_name", ["long", "short"])
+def test_rect_window_sub_bin_offsets_are_not_pulled_to_the_bin_centre(mode_name):
+    """Single targets at 30 dB, offsets uniform within their range and Doppler cells, rect window:
+    the estimate is not pulled towards the bin centre (mean of error x sign(offset) within 0.04
+    bin; the log-parabola read -0.11 bin, and the corridor's speed 11 % low), every error within
+    0.25 bin (magnitudes alone cannot tell the sign of an offset near a rect bin's centre, whose
+    two neighbours are both ~0)."""
+    fe = DualModeFrontend(RC, FrontendConfig.from_dict({"range_doppler": {"range_window": "rect", "doppler_window": "rect"}}))
+    mode = RC.mode(mode_name)
+    proc = fe.modes[mode_name]
+    b, vb = mode.range_bin_m, proc.rd.velocity_resolution_mps
+    shift = proc._doppler_range_m_per_mps + proc._t_mid_s
+    rng = np.random.default_rng(24)
+    pull_r, pull_v = [], []
+    for _ in range(24):
+        fr, fv = rng.uniform(-0.5, 0.5, 2)
+        v = (round(rng.uniform(-8, 8)) + fv) * vb
+        R = (round(rng.uniform(20, 150)) + fr) * b - v * shift
+        pts = fe.mode_products(mode_name, cube(mode, R, v, rng.uniform(-10, 10), amplitude(mode, 30), rng)).points
+        p = pts[np.argmin(np.abs(pts["range"] - R) / b + np.abs(pts["radial_velocity"] - v) / vb)]
+        er, ev = (p["range"] - R) / b, (p["radial_velocity"] - v) / vb
+        assert abs(er) < 0.25 and abs(ev) < 0.25, (fr, fv, er, ev)
+        pull_r.append(er * np.sign(fr))
+        pull_v.append(ev * np.sign(fv))
+    assert abs(np.mean(pull_r)) < 0.04 and abs(np.mean(pull_v)) < 0.04, (np.mean(pull_r), np.mean(pull_v))
