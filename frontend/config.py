@@ -43,9 +43,10 @@ class PlateauSplitConfig(_Section):
 
     #: "rect_window": when the range or the Doppler window is rectangular (default); "always";
     #: "never". Not by default with the Hann window: on the corridor (bench_frontend's frames) its
-    #: splits add 3.3 points a frame, static points kept 98.58 -> 98.19 %, mover points removed
-    #: 98.27 -> 97.55 % (ego-velocity RMS 7.0 -> 6.9 mm/s) and the split costs about as much as
-    #: the CFAR itself; a rectangular window needs it for its one-bin resolution
+    #: splits add 3.1 points a frame, static points kept 98.72 -> 98.27 % (movers removed 97.69 ->
+    #: 98.00 %, ego-velocity RMS 7.2 -> 7.3 mm/s; 98.58 -> 98.19 % and 98.27 -> 97.55 % with the
+    #: angle step before its pair search), and the split costs about as much as the CFAR itself
+    #: (0.7 ms a mode); a rectangular window needs it for its one-bin resolution
     when: Literal["rect_window", "always", "never"] = "rect_window"
     #: false-alarm probability of each chi-square test (one-target residual, two-vs-one ratio)
     pfa: float = Field(1e-4, gt=0.0, lt=0.5)

@@ -339,7 +339,8 @@ class DualModeFrontend:
         return power, p.rd.range_axis_m.copy(), np.fft.fftshift(p.rd.velocity_axis_mps)
 
     def cfar_detections(self, mode: str, cube: np.ndarray) -> Detections:
-        """CFAR peaks (integer cells, FFT-order Doppler) of one mode."""
+        """CFAR peaks (integer cells, FFT-order Doppler) of one mode, after the plateau split
+        when it runs (``cfar.plateau_split``: a split plateau is two rows)."""
         return self._proc(mode).products(cube).detections
 
     def mode_products(self, mode: str, cube: np.ndarray) -> ModeProducts:
