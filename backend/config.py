@@ -144,6 +144,13 @@ class GraphConfig(_Section):
     #: same for registration factors (accumulated points are not independent; mean chi2 of
     #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
     registration_cov_scale: float = 1.5
+    #: a registration factor joins keyframe k to the accepted registration this many keyframes
+    #: back (1: the previous keyframe; see pipeline._registration_anchor), unless the two
+    #: headings differ by more than the rotation limit (a turn: the previous keyframe). Cached
+    #: front-end scans, SLAM ATE with 1 / 5 / 10: corridor 0.052 / 0.031 / 0.029 m, loop
+    #: 0.041 / 0.047 / 0.030 m (loop start/end 0.036 / 0.032 / 0.032 m)
+    registration_anchor_keyframes: int = Field(10, ge=1)
+    registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
     #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
     #: random walk, gate (sigmas)

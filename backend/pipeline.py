@@ -20,6 +20,7 @@ from radarslam.backend.config import PipelineConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe, KeyframeSelector, between, compose, transform_xy
 from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
+from radarslam.backend.odometry import wrap_angle
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.registration import ScanToMapRegistration
 from radarslam.backend.scans import make_scan_source
@@ -124,6 +125,7 @@ class SlamPipeline:
         times: list[float] = []
         est = np.zeros((0, 3))  # cached graph estimate for candidate gating
         T_reg_prev = None
+        reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
         loops: list[LoopClosure] = []
         cooldown = 0
         error: str | None = None
@@ -151,6 +153,7 @@ class SlamPipeline:
                 graph.add_pose(0, T_ekf, prior_sigmas=np.asarray(cfg.graph.prior_sigmas))
                 guess_reg = T_ekf.copy()
                 delta_reg = None
+                reg_accepted[0] = T_ekf.copy()  # the map's frame starts at the first keyframe
             else:
                 cov = cfg.graph.odometry_cov_scale * cov + np.diag(cfg.graph.odometry_cov_floor)
                 graph.add_pose(k, compose(graph.latest(k - 1), delta))
@@ -178,10 +181,17 @@ class SlamPipeline:
                     reason = _reject_reason(res, cfg, delta, cov, T_reg_prev)
                     if reason is None:
                         T_reg = res.pose
-                        delta_reg = (between(T_reg_prev, res.pose), cfg.graph.registration_cov_scale * res.cov)
-                        counts["registrations_accepted"] += 1
+                        reg_cov = cfg.graph.registration_cov_scale * res.cov
                         if yaw_bias is not None:
-                            yaw_bias.update(delta_raw[2], delta_reg[0][2], cov_raw[2, 2] + delta_reg[1][2, 2], dt_kf)
+                            yaw_bias.update(delta_raw[2], between(T_reg_prev, res.pose)[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)
+                        anchor = _registration_anchor(k, reg_accepted, cfg.graph.registration_anchor_keyframes, res.pose,
+                                                      math.radians(cfg.graph.registration_anchor_max_rotation_deg))
+                        if anchor is None:
+                            delta_reg = (k - 1, between(T_reg_prev, res.pose), reg_cov)
+                        else:
+                            delta_reg = (anchor, between(reg_accepted[anchor], res.pose), reg_cov)
+                        reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
+                        counts["registrations_accepted"] += 1
                     else:
                         counts[f"registrations_rejected_{reason}"] += 1
                         counts["registrations_rejected"] += 1
@@ -190,7 +200,7 @@ class SlamPipeline:
             timers["registration"] += time.perf_counter() - t0
 
             t0 = time.perf_counter()
-            if delta_reg is not None and not graph.add_between("registration", k - 1, k, *delta_reg):
+            if delta_reg is not None and not graph.add_between("registration", delta_reg[0], k, *delta_reg[1:]):
                 counts["invalid_registration_factors"] += 1
             graph.update()
             timers["graph"] += time.perf_counter() - t0
@@ -365,6 +375,23 @@ class SlamPipeline:
             floorplan=getattr(log_obj, "floorplan", None),
             error=error,
         )
+
+
+def _registration_anchor(k: int, accepted: dict[int, np.ndarray], lag: int, pose: np.ndarray, max_rotation_rad: float) -> int | None:
+    """The earlier keyframe a registration factor of keyframe k starts from: the accepted
+    registration ``lag`` keyframes back (or the nearest accepted one between lag and 2 lag
+    back). Scan-to-map poses share the map frame, so between(T_a, T_k) holds; its error is
+    the two alignments' jitter, not the sum of the lag's consecutive jitters, and consecutive
+    factors' errors (jitter_k - jitter_k-1) are anti-correlated, which a graph of independent
+    factors would add up as a random walk. None: the consecutive factor from the previous
+    keyframe's pose (``lag`` 1, no accepted registration far enough back, or the anchor's
+    heading more than ``max_rotation_rad`` away: in a turn the two views share little map)."""
+    if lag <= 1:
+        return None
+    for a in range(k - lag, max(k - 2 * lag, -1), -1):
+        if a in accepted:
+            return a if abs(float(wrap_angle(accepted[a][2] - pose[2]))) <= max_rotation_rad else None
+    return None
 
 
 def _reject_reason(res, cfg: PipelineConfig, delta_ekf, cov_ekf, T_reg_prev) -> str | None:
