@@ -31,9 +31,6 @@ from radarslam.types import OdometrySamples, Trajectory2D
 log = logging.getLogger(__name__)
 
 
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
-
 
 @dataclass
 class SlamResult:
@@ -331,7 +328,7 @@ class SlamPipeline:
             for n, k in enumerate(frame_kf):
                 k = min(k, len(kf_poses) - 1)
                 out[n] = compose(kf_poses[k], between(keyframes[k].T_world_robot_ekf, ekf_arr[n]))
-            out[:, 2] = [_wrap(a) for a in out[:, 2]]
+            out[:, 2] = wrap_angle(out[:, 2])
             slam_traj = Trajectory2D(ft, out[:, 0], out[:, 1], out[:, 2])
         odo_traj = None
         if odo_t and len(ft):
@@ -404,7 +401,7 @@ def _reject_reason(res, cfg: PipelineConfig, delta_ekf, cov_ekf, T_reg_prev) -> 
     if res.fitness < c.min_fitness:
         return "fitness"
     d = between(delta_ekf, between(T_reg_prev, res.pose))
-    d[2] = _wrap(d[2])
+    d[2] = float(wrap_angle(d[2]))
     S = cov_ekf + res.cov
     try:
         d2 = float(d @ np.linalg.solve(S, d))

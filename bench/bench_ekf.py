@@ -15,8 +15,8 @@ Figures, all measured in this run, trajectory metrics with evo's own tools (evo 
   the full front-end (``DualModeFrontend.process``) on the same machine.
 
 Radar ego-velocity: the true velocity of the radar frame (simulator twist through the mount) plus
-white noise of 0.03 m/s per axis (an early front-end's level; it is now about 4 / 8 mm/s in v_x / v_y
-with a -0.2..-0.4 % bias) unless a row says "front-end".
+white noise of 0.03 m/s per axis (an early front-end's level; it is now about 3 / 6.5 mm/s in v_x / v_y
+with a -0.3 % bias) unless a row says "front-end".
 
 Front-end rows ("ekf/front-end/<scenario>"): the EKF on the ego-velocity and covariance of the
 real DSP front-end (``DualModeFrontend.process`` on the simulated cubes of the whole scenario,
