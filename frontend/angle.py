@@ -332,7 +332,7 @@ class AngleEstimator:
         if not promising.any():
             return det, az, rel
         cand, best = cand[promising], best[promising]
-        t1, t2 = self.joint_refine(xc[cand], angles[I[best]], angles[J[best]], search=False, rounds=0, iterations=2)
+        t1, t2 = self.joint_refine(xc[cand], angles[I[best]], angles[J[best]], search=False, rounds=0)
         aperture = self.positions.max() - self.positions.min()
         sep = np.arcsin(min(1.0, lam / aperture))
         accept, r2 = self._two_source_test(xc[cand], t1, t2, noise_power[cells[cand]], 2.0 * e_cur[cand], sep,
@@ -389,7 +389,7 @@ class AngleEstimator:
         if not sel.any():
             return empty
         cand, xc, e_x, best = cand[sel], xc[sel], e_x[sel], best[sel]
-        t1, t2 = self.joint_refine(xc, self._pair_angles[I[best]], self._pair_angles[J[best]], search=False, rounds=0, iterations=2)
+        t1, t2 = self.joint_refine(xc, self._pair_angles[I[best]], self._pair_angles[J[best]], search=False, rounds=0)
         A2 = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
         G2 = np.einsum("kmi,kmj->kij", A2.conj(), A2) + 1e-9 * np.eye(2)
         amp2 = np.linalg.solve(G2, np.einsum("kmi,km->ki", A2.conj(), xc)[..., None])[..., 0]
