@@ -148,8 +148,9 @@ class GraphConfig(_Section):
     #: back (1: the previous keyframe; see pipeline._registration_anchor), unless the two
     #: headings differ by more than the rotation limit (a turn: the previous keyframe). Cached
     #: front-end scans, SLAM ATE with 1 / 5 / 10: corridor 0.052 / 0.031 / 0.029 m, loop
-    #: 0.041 / 0.047 / 0.030 m (loop start/end 0.036 / 0.032 / 0.032 m)
-    registration_anchor_keyframes: int = Field(10, ge=1)
+    #: 0.041 / 0.047 / 0.030 m (loop start/end 0.036 / 0.032 / 0.032 m); on the loop scans of
+    #: two earlier front-end versions 5 closed one of them, 10 neither, 1 the other one
+    registration_anchor_keyframes: int = Field(5, ge=1)
     registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
     #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
