@@ -58,6 +58,14 @@ def _log_vertex(ym, y0, yp):
     return np.minimum(np.maximum(off, -0.5), 0.5)
 
 
+def _pair_rows(cells: np.ndarray, t1: np.ndarray, t2: np.ndarray, rel2_db: np.ndarray):
+    """(det, az, rel) rows of accepted source pairs, strongest first: ``rel2_db`` (K,) is the
+    second source's power relative to the first's."""
+    strong_first = rel2_db <= 0.0
+    return (np.concatenate([cells, cells]), np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)]),
+            np.concatenate([np.zeros(cells.size), -np.abs(rel2_db)]))
+
+
 class AngleEstimator:
     """Angle estimation of one mode (holds the cached steering and sector matrices)."""
 
@@ -76,6 +84,8 @@ class AngleEstimator:
         self.n_pair_search_replaced = 0
         # energy a searched pair must explain beyond the current model, in noise powers
         self._pair_gain = 20.0
+        # the null-to-null half width of the aperture: nearer than that is the same lobe
+        self._sep_rad = float(np.arcsin(min(1.0, mode.wavelength_m / (self.positions.max() - self.positions.min()))))
         self._outside_peak_share = 1.0  # out-of-FOV pair check: the coarse peak lies beyond the FOV
         self.fov_rad = np.radians(mode.fov_deg)
         self.fov_limit_rad = np.radians(mode.fov_deg + config.fov_margin_deg)
@@ -156,8 +166,10 @@ class AngleEstimator:
         g = cand.argmax(axis=1)
         # energy from inside the FOV must be comparable with the strongest direction
         ok = cand[np.arange(K), g] >= pmax * 10.0 ** (-3.0 / 10.0)
+        # the pair search (and, without it, the residual-spectrum deflation) needs noise powers
+        pair_search = noise_power is not None and cfg.pair_search and cfg.max_targets_per_cell == 2
         rescued = None
-        if noise_power is not None and cfg.max_targets_per_cell == 2 and cfg.pair_search and not ok.all():
+        if pair_search and not ok.all():
             rescued = self._pairs_of_weak_cells(x, ~ok, noise_power, snr_db)
         sector = self.interp.sector_index(self.coarse_grid[g])
         idx = np.nonzero(ok)[0]
@@ -190,7 +202,7 @@ class AngleEstimator:
                 first = np.searchsorted(det, pairs)  # det is grouped: rows come out of _peaks in order
                 t1, t2 = self.joint_refine(x[pairs], az[first], az[first + 1], search=False)
                 az[first], az[first + 1] = t1, t2
-        if noise_power is not None and cfg.max_targets_per_cell > 1 and det.size and not (cfg.pair_search and cfg.max_targets_per_cell == 2):
+        if noise_power is not None and cfg.max_targets_per_cell > 1 and det.size and not pair_search:
             # (the pair search below covers these cells with a global two-source fit)
             single = np.bincount(det, minlength=K)[det] == 1
             if snr_db is not None:
@@ -202,7 +214,7 @@ class AngleEstimator:
                 det = np.concatenate([det, det[rows]])
                 az = np.concatenate([az, a2])
                 rel = np.concatenate([rel, r2])
-        if noise_power is not None and cfg.max_targets_per_cell == 2 and cfg.pair_search and det.size:
+        if pair_search and det.size:
             det, az, rel = self._pair_search(x, det, az, rel, noise_power, snr_db)
         if noise_power is not None and cfg.outside_fov_pairs and det.size:
             # first row of each cell (rows are grouped by cell): its strongest in-FOV source
@@ -257,9 +269,7 @@ class AngleEstimator:
         if cand.size == 0:
             return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
         pc = np.abs(np.einsum("km,mg->kg", r[cand], self._coarse_B)) ** 2  # residual's coarse spectrum
-        # the null-to-null half width of the aperture: nearer than that is the same lobe
-        aperture = self.positions.max() - self.positions.min()
-        sep = np.arcsin(min(1.0, lam / aperture))
+        sep = self._sep_rad
         g = self.coarse_grid[None, :]
         ok = (np.abs(g) <= self.fov_rad) & (np.abs(np.sin(g) - np.sin(az1[cand, None])) >= np.sin(sep) * 0.7)
         j = np.where(ok, pc, -1.0).argmax(axis=1)
@@ -269,7 +279,7 @@ class AngleEstimator:
         xc = x[cand]
         # cheap alternating round first; the Newton polish only for the cells that pass
         th1, th2 = self.joint_refine(xc, th1, th2, search=True, iterations=0)
-        accept, rel = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
+        accept, rel, _, _ = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
         cand, xc, th1, th2, rel = cand[accept], xc[accept], th1[accept], th2[accept], rel[accept]
         # Newton polish where the two steering vectors are correlated enough to bias each other
         # (|a1^H a2| / M > 0.2; the short mode's sparse array stays correlated far apart)
@@ -278,7 +288,7 @@ class AngleEstimator:
             c = np.nonzero(coupled)[0]
             t1, t2 = self.joint_refine(xc[c], th1[c], th2[c], search=False, rounds=0)
             th1[c], th2[c] = t1, t2
-            accept, rel_c = self._two_source_test(xc[c], t1, t2, noise_power[cand[c]], e_r[cand[c]], sep)
+            accept, rel_c, _, _ = self._two_source_test(xc[c], t1, t2, noise_power[cand[c]], e_r[cand[c]], sep)
             rel[c] = rel_c
             keep = np.ones(cand.size, dtype=bool)
             keep[c[~accept]] = False
@@ -295,7 +305,6 @@ class AngleEstimator:
         two peaks far from both; refinement from those peaks stays in the wrong optimum.
         Returns (det, az, rel) grouped by cell, strongest first."""
         lam = self.mode.wavelength_m
-        M = self.positions.size
         cells, first, counts = np.unique(det, return_index=True, return_counts=True)
         ok = counts <= 2
         if snr_db is not None:
@@ -319,11 +328,9 @@ class AngleEstimator:
         cand = np.nonzero((e_cur > noise_power[cells] * chi2) & (e_cur > 0.04 * e_x))[0]
         if cand.size == 0:
             return det, az, rel
-        G, angles, I, J, g_re, g_im, dt = self._search_pair_grid()
-        b = np.einsum("cm,mg->cg", xc[cand], G.conj())
-        ab = b.real**2 + b.imag**2
-        t = b[:, I].conj() * b[:, J]
-        f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / dt
+        grid = self._search_pair_grid()
+        angles, I, J = grid[1], grid[2], grid[3]
+        f = self._pair_energy(xc[cand], grid)
         best = f.argmax(axis=1)
         # refinement only moves a grid pair by a fraction of a beam: a grid pair that is not
         # already close to the acceptance below will not pass it (most cells stop here)
@@ -333,16 +340,8 @@ class AngleEstimator:
             return det, az, rel
         cand, best = cand[promising], best[promising]
         t1, t2 = self.joint_refine(xc[cand], angles[I[best]], angles[J[best]], search=False, rounds=0)
-        aperture = self.positions.max() - self.positions.min()
-        sep = np.arcsin(min(1.0, lam / aperture))
-        accept, r2 = self._two_source_test(xc[cand], t1, t2, noise_power[cells[cand]], 2.0 * e_cur[cand], sep,
-                                            max_rel_db=self.config.pair_search_max_rel_db)
-        # the pair must also beat the current model by half its residual
-        A2 = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
-        G2 = np.einsum("kmi,kmj->kij", A2.conj(), A2) + 1e-9 * np.eye(2)
-        amp2 = np.linalg.solve(G2, np.einsum("kmi,km->ki", A2.conj(), xc[cand])[..., None])[..., 0]
-        res2 = xc[cand] - np.einsum("kmi,ki->km", A2, amp2)
-        e_new = np.einsum("km,km->k", res2.conj(), res2).real
+        accept, r2, amp2, e_new = self._two_source_test(xc[cand], t1, t2, noise_power[cells[cand]], 2.0 * e_cur[cand],
+                                                        self._sep_rad, max_rel_db=self.config.pair_search_max_rel_db)
         # the pair must also beat the current model by half its residual and by far more than
         # the two extra sources' worth of noise (4 elements: a pair fits almost any snapshot)
         accept &= (e_new < 0.5 * e_cur[cand]) & (e_cur[cand] - e_new >= self._pair_gain * noise_power[cells[cand]])
@@ -353,13 +352,9 @@ class AngleEstimator:
         c = cand[accept]
         self.n_pair_search_replaced += int(c.size)
         t1, t2, r2 = t1[accept], t2[accept], r2[accept]
-        strong_first = r2 <= 0.0  # r2: second source's power relative to the first's, dB
-        a_new = np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)])
-        rel_new = np.concatenate([np.zeros(c.size), -np.abs(r2)])
+        new = _pair_rows(cells[c], t1, t2, r2)
         drop = np.isin(det, cells[c])
-        det = np.concatenate([det[~drop], cells[c], cells[c]])
-        az = np.concatenate([az[~drop], a_new])
-        rel = np.concatenate([rel[~drop], rel_new])
+        det, az, rel = (np.concatenate([a[~drop], b]) for a, b in zip((det, az, rel), new))
         order = np.lexsort((-rel, det))
         return det[order], az[order], rel[order]
 
@@ -369,7 +364,6 @@ class AngleEstimator:
         a pattern that peaks beyond it. Such a cell yields the best pair of the full pair grid
         when both of its sources lie in the FOV, pass the two-source test and explain the cell
         down to the noise. Returns (det, az, rel) of the accepted pairs."""
-        lam = self.mode.wavelength_m
         M = self.positions.size
         cand = np.nonzero(weak)[0]
         if snr_db is not None:
@@ -379,26 +373,17 @@ class AngleEstimator:
             return empty
         xc = x[cand]
         e_x = np.einsum("km,km->k", xc.conj(), xc).real
-        G, I, J, g_re, g_im, dt, both_in = self._pair_grid()
-        b = np.einsum("cm,mg->cg", xc, G.conj())
-        ab = b.real**2 + b.imag**2
-        t = b[:, I].conj() * b[:, J]
-        f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / dt
+        grid = self._pair_grid()
+        I, J, both_in = grid[2], grid[3], grid[7]
+        f = self._pair_energy(xc, grid)
         best = f.argmax(axis=1)
         sel = both_in[best]
         if not sel.any():
             return empty
         cand, xc, e_x, best = cand[sel], xc[sel], e_x[sel], best[sel]
-        t1, t2 = self.joint_refine(xc, self._pair_angles[I[best]], self._pair_angles[J[best]], search=False, rounds=0)
-        A2 = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
-        G2 = np.einsum("kmi,kmj->kij", A2.conj(), A2) + 1e-9 * np.eye(2)
-        amp2 = np.linalg.solve(G2, np.einsum("kmi,km->ki", A2.conj(), xc)[..., None])[..., 0]
-        res2 = xc - np.einsum("kmi,ki->km", A2, amp2)
-        e_new = np.einsum("km,km->k", res2.conj(), res2).real
-        aperture = self.positions.max() - self.positions.min()
-        sep = np.arcsin(min(1.0, lam / aperture))
-        accept, r2 = self._two_source_test(xc, t1, t2, noise_power[cand], 2.0 * e_x, sep,
-                                           max_rel_db=self.config.pair_search_max_rel_db)
+        t1, t2 = self.joint_refine(xc, grid[1][I[best]], grid[1][J[best]], search=False, rounds=0)
+        accept, r2, amp2, e_new = self._two_source_test(xc, t1, t2, noise_power[cand], 2.0 * e_x, self._sep_rad,
+                                                        max_rel_db=self.config.pair_search_max_rel_db)
         accept &= e_new <= noise_power[cand] * self._pair_chi2
         # ... and far better than the best single source anywhere (one source beyond the FOV)
         e_one = e_x - (np.abs(np.einsum("km,mg->kg", xc, self._coarse_B)) ** 2).max(axis=1) / M
@@ -408,9 +393,7 @@ class AngleEstimator:
             return empty
         c, t1, t2, r2 = cand[accept], t1[accept], t2[accept], r2[accept]
         self.n_pair_search_replaced += int(c.size)
-        strong_first = r2 <= 0.0
-        return (np.concatenate([c, c]), np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)]),
-                np.concatenate([np.zeros(c.size), -np.abs(r2)]))
+        return _pair_rows(c, t1, t2, r2)
 
     def _outside_fov_pairs(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray,
                            coarse: np.ndarray) -> np.ndarray:
@@ -441,12 +424,9 @@ class AngleEstimator:
                           & (e_r > noise_power * self._deflate_chi2) & (e_r > 0.08 * e_x))[0]
         if cand.size == 0:
             return out
-        G, I, J, g_re, g_im, det, both_in = self._pair_grid()
-        b = np.einsum("cm,mg->cg", x[cand], G.conj())  # (C, n_grid): a_g^H x
-        ab = b.real ** 2 + b.imag ** 2
-        t = b[:, I].conj() * b[:, J]  # (C, P)
-        # projection energy of x on [a_i, a_j] per cell and pair (amplitudes eliminated)
-        f = (M * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / det
+        grid = self._pair_grid()
+        I, J, both_in = grid[2], grid[3], grid[7]
+        f = self._pair_energy(x[cand], grid)
         i_all = f.argmax(axis=1)
         i_in = np.where(both_in[None, :], f, -np.inf).argmax(axis=1)
         rows = np.arange(cand.size)
@@ -457,60 +437,56 @@ class AngleEstimator:
             return out
         c = cand[outside]
         gi, gj = I[i_all[outside]], J[i_all[outside]]
-        th1, th2 = self._pair_angles[gi], self._pair_angles[gj]
+        th1, th2 = grid[1][gi], grid[1][gj]
         t1, t2 = self.joint_refine(x[c], th1, th2, search=False, rounds=0)
-        A = np.stack([_steer_rows(self.positions, t1, lam), _steer_rows(self.positions, t2, lam)], axis=2)
-        Gm = np.einsum("kmi,kmj->kij", A.conj(), A)
-        amp = np.linalg.solve(Gm + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), x[c])[..., None])[..., 0]
+        amp, _ = self._two_source_fit(x[c], t1, t2)
         strong = M * np.abs(amp) ** 2 >= 4.0 * noise_power[c, None]  # (C', 2)
         inside = np.column_stack([np.abs(t1) <= self.fov_rad, np.abs(t2) <= self.fov_rad]) & strong
         pick = np.where(inside[:, 0] & (~inside[:, 1] | (np.abs(amp[:, 0]) >= np.abs(amp[:, 1]))), t1, t2)
         out[c] = np.where(inside.any(axis=1), pick, np.nan)
         return out
 
-    def _pair_grid(self):
-        """The two-source search grid (cached): 2 deg inside the FOV, 3 deg beyond (a start for
-        the joint refinement; the beams are >= 8 deg wide), the steering matrix (M, n), the
-        resolvable pairs i < j (|a_i^H a_j| / M < 0.9): indices I, J, Re / Im of a_i^H a_j,
-        M^2 - |a_i^H a_j|^2, and whether both lie in the FOV."""
+    def _pairs_of(self, angles_rad: np.ndarray) -> tuple:
+        """A two-source grid on ``angles_rad`` (n,): (steering (M, n), angles, the resolvable
+        pairs i < j (|a_i^H a_j| / M < 0.9) as indices I, J, Re / Im of a_i^H a_j,
+        M^2 - |a_i^H a_j|^2, whether both lie in the FOV)."""
+        M = self.positions.size
+        G = steering_vector(self.positions, angles_rad, self.mode.wavelength_m)
+        g12 = G.conj().T @ G
+        I, J = np.triu_indices(angles_rad.size, k=1)
+        ok = np.abs(g12[I, J]) / M < 0.9
+        I, J = I[ok], J[ok]
+        g = g12[I, J]
+        in_fov = np.abs(angles_rad) <= self.fov_rad + 1e-9
+        return (G, angles_rad, I, J, g.real, g.imag, M * M - np.abs(g) ** 2, in_fov[I] & in_fov[J])
+
+    def _pair_energy(self, x: np.ndarray, grid: tuple) -> np.ndarray:
+        """(C, P) projection energy of cells x (C, M) on [a_i, a_j] for every pair of ``grid``
+        (:meth:`_pairs_of`), amplitudes eliminated: the ML criterion."""
+        G, _, I, J, g_re, g_im, det, _ = grid
+        b = np.einsum("cm,mg->cg", x, G.conj())  # (C, n): a_g^H x
+        ab = b.real**2 + b.imag**2
+        t = b[:, I].conj() * b[:, J]
+        return (self.positions.size * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / det
+
+    def _pair_grid(self) -> tuple:
+        """The out-of-FOV checks' pair grid over +-90 deg (cached): 2 deg inside the FOV, 3 deg
+        beyond (a start for the joint refinement; the beams are >= 8 deg wide)."""
         if getattr(self, "_pair_cache", None) is None:
-            lam = self.mode.wavelength_m
-            M = self.positions.size
             fov = self.mode.fov_deg
             inner = np.arange(-fov, fov + 1e-9, 2.0)
             outer = np.arange(fov + 3.0, 90.0 + 1e-9, 3.0)
-            self._pair_angles = np.radians(np.concatenate([-outer[::-1], inner, outer]))
-            G = steering_vector(self.positions, self._pair_angles, lam)  # (M, n)
-            g12 = G.conj().T @ G
-            n = self._pair_angles.size
-            I, J = np.triu_indices(n, k=1)
-            ok = np.abs(g12[I, J]) / M < 0.9
-            I, J = I[ok], J[ok]
-            g = g12[I, J]
-            in_fov = np.abs(self._pair_angles) <= self.fov_rad + 1e-9
-            self._pair_cache = (G, I, J, g.real, g.imag, M * M - np.abs(g) ** 2, in_fov[I] & in_fov[J])
+            self._pair_cache = self._pairs_of(np.radians(np.concatenate([-outer[::-1], inner, outer])))
         return self._pair_cache
 
-    def _search_pair_grid(self):
-        """The in-FOV pair grid of the pair search (cached): a tenth of the beam width (the
-        null-to-null half width lambda / aperture) per step, at least 2 deg (coarser grids
-        let mirror pairs at +-30 deg in the short mode converge to the wrong pair); the joint
-        refinement's Newton steps finish from there. Returns
-        (steering (M, n), angles (n,), I, J, Re / Im of a_i^H a_j, M^2 - |a_i^H a_j|^2)."""
+    def _search_pair_grid(self) -> tuple:
+        """The pair search's grid inside the FOV (cached): a tenth of the beam width per step, at
+        least 2 deg (coarser grids let mirror pairs at +-30 deg in the short mode converge to the
+        wrong pair); the joint refinement's Newton steps finish from there."""
         if getattr(self, "_search_cache", None) is None:
-            lam = self.mode.wavelength_m
-            M = self.positions.size
-            beam_deg = np.degrees(np.arcsin(min(1.0, lam / (self.positions.max() - self.positions.min()))))
-            step = max(2.0, beam_deg / 10.0)
+            step = max(2.0, np.degrees(self._sep_rad) / 10.0)
             n = int(np.floor(2 * self.mode.fov_deg / step)) + 1
-            angles = np.radians(np.linspace(-self.mode.fov_deg, self.mode.fov_deg, n))
-            G = steering_vector(self.positions, angles, lam)
-            g12 = G.conj().T @ G
-            I, J = np.triu_indices(angles.size, k=1)
-            ok = np.abs(g12[I, J]) / M < 0.9
-            I, J = I[ok], J[ok]
-            g = g12[I, J]
-            self._search_cache = (G, angles, I, J, g.real, g.imag, M * M - np.abs(g) ** 2)
+            self._search_cache = self._pairs_of(np.radians(np.linspace(-self.mode.fov_deg, self.mode.fov_deg, n)))
         return self._search_cache
 
     def _coupling(self, th1: np.ndarray, th2: np.ndarray) -> np.ndarray:
@@ -521,17 +497,12 @@ class AngleEstimator:
         return np.abs(np.einsum("km,km->k", a1.conj(), a2)) / self.positions.size
 
     def _two_source_test(self, xc, th1, th2, noise_power, e_r, sep, max_rel_db: float | None = None):
-        """(accept, rel_db): the second source is not much weaker (``max_rel_db``, default
-        ``second_peak_db``), clearly above noise, explains the single-target residual, and both
-        lie in the FOV, apart."""
-        lam = self.mode.wavelength_m
+        """(accept, rel_db, amplitudes (K, 2), residual energy (K,)): the second source is not
+        much weaker (``max_rel_db``, default ``second_peak_db``), clearly above noise, explains
+        the single-target residual, and both lie in the FOV, apart."""
         M = self.positions.size
-        A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
-        G = np.einsum("kmi,kmj->kij", A.conj(), A)
-        amp = np.linalg.solve(G + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
+        amp, e2 = self._two_source_fit(xc, th1, th2)
         p1, p2 = np.abs(amp[:, 0]) ** 2, np.abs(amp[:, 1]) ** 2
-        res = xc - np.einsum("kmi,ki->km", A, amp)
-        e2 = np.einsum("km,km->k", res.conj(), res).real
         rel = 10.0 * np.log10(np.maximum(p2, 1e-300) / np.maximum(p1, 1e-300))
         accept = (
             (np.abs(rel) <= (self.config.second_peak_db if max_rel_db is None else max_rel_db))
@@ -539,7 +510,17 @@ class AngleEstimator:
             & (np.abs(th1) <= self.fov_rad) & (np.abs(th2) <= self.fov_rad)
             & (np.abs(np.sin(th1) - np.sin(th2)) >= np.sin(sep) * 0.5)
         )
-        return accept, rel
+        return accept, rel, amp, e2
+
+    def _two_source_fit(self, xc: np.ndarray, th1: np.ndarray, th2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Least-squares amplitudes (K, 2) of sources at th1, th2 (K,) in cells xc (K, M), and
+        the residual energy (K,)."""
+        lam = self.mode.wavelength_m
+        A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
+        G = np.einsum("kmi,kmj->kij", A.conj(), A)
+        amp = np.linalg.solve(G + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
+        res = xc - np.einsum("kmi,ki->km", A, amp)
+        return amp, np.einsum("km,km->k", res.conj(), res).real
 
     def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, iterations: int = 4, rounds: int | None = None):
         """Two-source angles of cells x (K, M): maximise the energy of x projected on
