@@ -31,7 +31,6 @@ from radarslam.types import OdometrySamples, Trajectory2D
 log = logging.getLogger(__name__)
 
 
-
 @dataclass
 class SlamResult:
     """Everything a run computed. Trajectories are T_world_robot at frame (or keyframe) times."""
@@ -179,12 +178,13 @@ class SlamPipeline:
                     if reason is None:
                         T_reg = res.pose
                         reg_cov = cfg.graph.registration_cov_scale * res.cov
+                        step = between(T_reg_prev, res.pose)
                         if yaw_bias is not None:
-                            yaw_bias.update(delta_raw[2], between(T_reg_prev, res.pose)[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)
+                            yaw_bias.update(delta_raw[2], step[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)
                         anchor = _registration_anchor(k, reg_accepted, cfg.graph.registration_anchor_keyframes, res.pose,
                                                       math.radians(cfg.graph.registration_anchor_max_rotation_deg))
                         if anchor is None:
-                            delta_reg = (k - 1, between(T_reg_prev, res.pose), reg_cov)
+                            delta_reg = (k - 1, step, reg_cov)
                         else:
                             delta_reg = (anchor, between(reg_accepted[anchor], res.pose), reg_cov)
                         reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
