@@ -170,7 +170,7 @@ class AngleEstimator:
         pair_search = noise_power is not None and cfg.pair_search and cfg.max_targets_per_cell == 2
         rescued = None
         if pair_search and not ok.all():
-            rescued = self._pairs_of_weak_cells(x, ~ok, noise_power, snr_db)
+            rescued = self._pairs_of_weak_cells(x, ~ok, noise_power, snr_db, pc)
         sector = self.interp.sector_index(self.coarse_grid[g])
         idx = np.nonzero(ok)[0]
         if idx.size == 0:
@@ -358,12 +358,13 @@ class AngleEstimator:
         order = np.lexsort((-rel, det))
         return det[order], az[order], rel[order]
 
-    def _pairs_of_weak_cells(self, x, weak, noise_power, snr_db):
+    def _pairs_of_weak_cells(self, x, weak, noise_power, snr_db, coarse):
         """Cells whose coarse spectrum peaks outside the FOV (otherwise dropped): two sources
         inside the FOV can sum on a sparse array (the short mode's {0, 1, 4, 6} at +-20 deg) to
         a pattern that peaks beyond it. Such a cell yields the best pair of the full pair grid
         when both of its sources lie in the FOV, pass the two-source test and explain the cell
-        down to the noise. Returns (det, az, rel) of the accepted pairs."""
+        down to the noise. ``coarse``: the cells' coarse spectrum (K, Gc). Returns (det, az,
+        rel) of the accepted pairs."""
         M = self.positions.size
         cand = np.nonzero(weak)[0]
         if snr_db is not None:
@@ -381,12 +382,13 @@ class AngleEstimator:
         if not sel.any():
             return empty
         cand, xc, e_x, best = cand[sel], xc[sel], e_x[sel], best[sel]
+        # the best single source anywhere: |a^H x|^2 / M = M x the coarse spectrum's maximum
+        e_one = e_x - M * coarse[cand].max(axis=1)
         t1, t2 = self.joint_refine(xc, grid[1][I[best]], grid[1][J[best]], search=False, rounds=0)
         accept, r2, amp2, e_new = self._two_source_test(xc, t1, t2, noise_power[cand], 2.0 * e_x, self._sep_rad,
                                                         max_rel_db=self.config.pair_search_max_rel_db)
         accept &= e_new <= noise_power[cand] * self._pair_chi2
         # ... and far better than the best single source anywhere (one source beyond the FOV)
-        e_one = e_x - (np.abs(np.einsum("km,mg->kg", xc, self._coarse_B)) ** 2).max(axis=1) / M
         accept &= e_one - e_new >= self._pair_gain * noise_power[cand]
         accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cand] * 10.0 ** (self.config.second_target_min_snr_db / 10.0)
         if not accept.any():
