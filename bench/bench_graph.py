@@ -97,9 +97,14 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     closure ``update(extra_iterations=2)`` and ``poses()``; at the end ``optimize_batch()``.
     ``lap_closures``: each lap also closed to the previous one every tenth keyframe.
 
+    Each edge keeps its own keyframes, offset by the lap: a registration factor joins keyframe
+    k to the anchor the pipeline chose (k - ``graph.registration_anchor_keyframes``, or k - 1 in
+    turns), so that a 1x replay is the pipeline's own graph (tests/test_backend_graph_replay.py).
+
     Returns CPU seconds per part (keys of INCREMENTAL and BATCH), ``keyframes``, ``loops``, the
-    batch's iteration counts, and ``cov_bound_ms``: the cost of one ``relative_cov_bound``
-    (two iSAM2 marginals; the loop-closure stage calls it per candidate) at the final length.
+    batch's iteration counts, ``cov_bound_ms``: the cost of one ``relative_cov_bound`` (two
+    iSAM2 marginals; the loop-closure stage calls it per candidate) at the final length, and
+    the batch's ``poses`` (K, 3), ``info`` and the replayed ``graph``.
     """
     from radarslam.backend.graph import KeyframeGraph
     from radarslam.backend.keyframes import compose
@@ -136,7 +141,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
                 g.add_between("odometry", gid - 1, gid, odo.delta, odo.cov)
                 for e in edges:
                     if e.kind == "registration":
-                        g.add_between("registration", gid - 1, gid, e.delta, e.cov)
+                        # anchored: from the keyframe the pipeline chose (k-5, or k-1 in turns)
+                        g.add_between("registration", r * K + e.i, gid, e.delta, e.cov)
                 t["latest"] += t1 - t0
                 t["add"] += clock() - t1
                 loops = [(r * K + e.i, r * K + e.j, e.delta, e.cov) for e in edges if e.kind == "loop"]
@@ -166,14 +172,14 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         g.relative_cov_bound(i, j)
     cov_bound_ms = 1e3 * (clock() - t0) / len(probes)
     t0 = clock()
-    _, info = g.optimize_batch()
+    poses, info = g.optimize_batch()
     t_batch = clock() - t0
     for name, sec in g.batch_timing_s.items():
         t[name] += sec
     t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
     return {**t, "keyframes": n, "loops": n_loops, "cov_bound_ms": cov_bound_ms,
             "loop_free_lm_iterations": info.get("loop_free_lm_iterations"), "gnc_base": info.get("gnc_base"),
-            "loops_kept": info.get("loops_kept")}
+            "loops_kept": info.get("loops_kept"), "poses": poses, "info": info, "graph": g}
 
 
 def isam2_chain_reference(cfg, n: int) -> float:
