@@ -552,34 +552,48 @@ class AngleEstimator:
                     th1 = th
                 else:
                     th2 = th
-        u = np.column_stack([np.sin(th1), np.sin(th2)])  # (K, 2)
-        h = 0.25 * self._max_newton_step
-        o = np.array([-h, 0.0, h])
-        kd = self._kd
-        # a(u + o) = a(u) exp(j k d o): the 3 offsets of each angle from one exp per angle
-        offs = np.exp(1j * o[:, None] * kd[None, :])  # (3, M)
+        u = np.stack([np.sin(th1), np.sin(th2)], axis=1)  # (K, 2)
+        offs_c, cross_offs, stencil, lim = self._newton_pair_constants()
+        kd, K = self._kd, u.shape[0]
         for _ in range(iterations):
-            a1 = np.exp(1j * u[:, :1] * kd)[:, None, :] * offs  # (K, 3, M)
-            a2 = np.exp(1j * u[:, 1:] * kd)[:, None, :] * offs
-            b1 = np.einsum("kim,km->ki", a1.conj(), x)  # (K, 3)
-            b2 = np.einsum("kjm,km->kj", a2.conj(), x)
-            g12 = np.einsum("kim,kjm->kij", a1.conj(), a2)  # (K, 3, 3): offsets (i of u1, j of u2)
-            det = M * M - np.abs(g12) ** 2
-            f = (M * (np.abs(b1[:, :, None]) ** 2 + np.abs(b2[:, None, :]) ** 2)
-                 - 2.0 * (b1.conj()[:, :, None] * g12 * b2[:, None, :]).real) / np.maximum(det, 1e-9)
-            g = np.column_stack([(f[:, 2, 1] - f[:, 0, 1]) / (2 * h), (f[:, 1, 2] - f[:, 1, 0]) / (2 * h)])
-            H11 = (f[:, 2, 1] - 2 * f[:, 1, 1] + f[:, 0, 1]) / h**2
-            H22 = (f[:, 1, 2] - 2 * f[:, 1, 1] + f[:, 1, 0]) / h**2
-            H12 = (f[:, 2, 2] - f[:, 2, 0] - f[:, 0, 2] + f[:, 0, 0]) / (4 * h * h)
+            # b[k, s, i] = a(u_s + o_i)^H x: one exp per angle, the offsets' phases precomputed
+            b = (np.exp(-1j * u[:, :, None] * kd) * x[:, None, :]) @ offs_c  # (K, 2, 3)
+            p = b.real**2 + b.imag**2
+            # a(u1 + o_i)^H a(u2 + o_j) depends on u2 - u1 and the offsets only
+            g12 = (np.exp(1j * (u[:, 1:] - u[:, :1]) * kd) @ cross_offs).reshape(K, 3, 3)
+            den = np.maximum(M * M - (g12.real**2 + g12.imag**2), 1e-9)
+            cross = (b[:, 0, :, None].conj() * g12 * b[:, 1, None, :]).real
+            f = (M * (p[:, 0, :, None] + p[:, 1, None, :]) - 2.0 * cross) / den  # (K, 3 of u1, 3 of u2)
+            g1, g2, H11, H22, H12 = (f.reshape(K, 9) @ stencil).T
             detH = H11 * H22 - H12 * H12
             concave = (H11 < 0) & (detH > 0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s1 = np.where(concave, -(H22 * g[:, 0] - H12 * g[:, 1]) / detH, 0.0)
-                s2 = np.where(concave, -(-H12 * g[:, 0] + H11 * g[:, 1]) / detH, 0.0)
-            step = np.column_stack([s1, s2])
-            u = u + np.clip(np.nan_to_num(step), -2 * self._max_newton_step, 2 * self._max_newton_step)
+            inv = np.where(concave, -1.0 / np.where(concave, detH, 1.0), 0.0)
+            step = np.stack([(H22 * g1 - H12 * g2) * inv, (H11 * g2 - H12 * g1) * inv], axis=1)
+            step = np.minimum(np.maximum(step, -lim), lim)
+            u = u + np.where(step == step, step, 0.0)  # (a NaN step: no step)
         u = np.clip(u, -1.0, 1.0)
         return np.arcsin(u[:, 0]), np.arcsin(u[:, 1])
+
+    def _newton_pair_constants(self):
+        """Cached constants of :meth:`joint_refine`'s Newton steps: the stencil offsets' phases
+        (M, 3), the cross-offset phases conj(a_i) a_j (M, 9), the (9, 5) map from the 3 x 3
+        stencil of f (flat index i * 3 + j: offset i of u1, j of u2) to (g1, g2, H11, H22, H12),
+        and the step bound."""
+        if getattr(self, "_newton_cache", None) is None:
+            kd = self._kd
+            h = 0.25 * self._max_newton_step
+            o = np.array([-h, 0.0, h])
+            offs_c = np.exp(-1j * o[None, :] * kd[:, None])  # (M, 3)
+            cross = np.exp(1j * (o[None, :, None] - o[:, None, None]) * kd[None, None, :]).reshape(9, kd.size).T
+            D = np.zeros((9, 5))
+            c1, c2, c12 = 1.0 / (2.0 * h), 1.0 / h**2, 1.0 / (4.0 * h * h)
+            D[[7, 1], 0] = c1, -c1  # df/du1: f(+h, 0) - f(-h, 0)
+            D[[5, 3], 1] = c1, -c1  # df/du2: f(0, +h) - f(0, -h)
+            D[[7, 4, 1], 2] = c2, -2.0 * c2, c2
+            D[[5, 4, 3], 3] = c2, -2.0 * c2, c2
+            D[[8, 6, 2, 0], 4] = c12, -c12, -c12, c12
+            self._newton_cache = (offs_c, cross, D, 2.0 * self._max_newton_step)
+        return self._newton_cache
 
     def refine_real(self, x: np.ndarray, az0: np.ndarray, iterations: int = 3) -> np.ndarray:
         """Maximise the real-array Bartlett spectrum |a(theta)^H x|^2 near ``az0`` (K,), rad.

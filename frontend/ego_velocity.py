@@ -89,6 +89,18 @@ def _thresholds(cfg: EgoVelocityConfig, v: np.ndarray, sv: np.ndarray, asig: flo
     return thr[:, 0] if np.ndim(v) == 1 else thr
 
 
+def _smallest_keys(keys: np.ndarray, p: int) -> np.ndarray:
+    """(I, p) column indices of the p smallest entries of each row of ``keys`` (I, n), smallest
+    first: the set ``np.argpartition(keys, p - 1)[:, :p]`` holds (the same order for p = 2), by
+    p argmin passes, several times faster for p << n. Overwrites ``keys``."""
+    rows = np.arange(keys.shape[0])
+    out = np.empty((keys.shape[0], p), dtype=np.intp)
+    for j in range(p):
+        out[:, j] = keys.argmin(axis=1)
+        keys[rows, out[:, j]] = np.inf
+    return out
+
+
 def estimate_ego_velocity(
     points: np.ndarray,
     *,
@@ -138,7 +150,7 @@ def estimate_ego_velocity(
     # ---- hypotheses: minimal samples, solved all at once ---------------------------------
     n_it = cfg.ransac_iterations
     # minimal samples without repeats: the p smallest of random keys per row
-    samples = np.argpartition(rng.random((n_it, n)), p - 1, axis=1)[:, :p] if n > p else np.tile(np.arange(n), (n_it, 1))
+    samples = _smallest_keys(rng.random((n_it, n)), p) if n > p else np.tile(np.arange(n), (n_it, 1))
     As = A[samples]  # (I, p, p)
     bs = b[samples]  # (I, p)
     det = np.linalg.det(As)
