@@ -451,7 +451,8 @@ class AngleEstimator:
     def _pairs_of(self, angles_rad: np.ndarray) -> tuple:
         """A two-source grid on ``angles_rad`` (n,): (steering (M, n), angles, the resolvable
         pairs i < j (|a_i^H a_j| / M < 0.9) as indices I, J, Re / Im of a_i^H a_j,
-        M^2 - |a_i^H a_j|^2, whether both lie in the FOV)."""
+        M^2 - |a_i^H a_j|^2, whether both lie in the FOV, and a tuple of the same for
+        :meth:`_pair_energy`)."""
         M = self.positions.size
         G = steering_vector(self.positions, angles_rad, self.mode.wavelength_m)
         g12 = G.conj().T @ G
@@ -460,16 +461,25 @@ class AngleEstimator:
         I, J = I[ok], J[ok]
         g = g12[I, J]
         in_fov = np.abs(angles_rad) <= self.fov_rad + 1e-9
-        return (G, angles_rad, I, J, g.real, g.imag, M * M - np.abs(g) ** 2, in_fov[I] & in_fov[J])
+        det = M * M - np.abs(g) ** 2
+        # the same, arranged for _pair_energy's in-place arithmetic
+        fast = (np.ascontiguousarray(G.conj()), I, J, 2.0 * g.real, 2.0 * g.imag, 1.0 / det)
+        return (G, angles_rad, I, J, g.real, g.imag, det, in_fov[I] & in_fov[J], fast)
 
     def _pair_energy(self, x: np.ndarray, grid: tuple) -> np.ndarray:
         """(C, P) projection energy of cells x (C, M) on [a_i, a_j] for every pair of ``grid``
         (:meth:`_pairs_of`), amplitudes eliminated: the ML criterion."""
-        G, _, I, J, g_re, g_im, det, _ = grid
-        b = np.einsum("cm,mg->cg", x, G.conj())  # (C, n): a_g^H x
-        ab = b.real**2 + b.imag**2
-        t = b[:, I].conj() * b[:, J]
-        return (self.positions.size * (ab[:, I] + ab[:, J]) - 2.0 * (t.real * g_re - t.imag * g_im)) / det
+        G_c, I, J, g2_re, g2_im, inv_det = grid[8]
+        b = x @ G_c  # (C, n): a_g^H x
+        ab = self.positions.size * (b.real**2 + b.imag**2)
+        t = np.conjugate(b[:, I])
+        t *= b[:, J]
+        f = ab[:, I]
+        f += ab[:, J]
+        f -= t.real * g2_re
+        f += t.imag * g2_im
+        f *= inv_det
+        return f
 
     def _pair_grid(self) -> tuple:
         """The out-of-FOV checks' pair grid over +-90 deg (cached): 2 deg inside the FOV, 3 deg
@@ -604,16 +614,19 @@ class AngleEstimator:
         of a lobe several degrees wide).
         """
         kd = self._kd  # (M,) 2 pi d_m / lambda
-        K = np.column_stack([np.ones_like(kd), kd, kd * kd])  # (M, 3): moments of the phase slope
+        if getattr(self, "_moments", None) is None:
+            self._moments = np.column_stack([np.ones_like(kd), kd, kd * kd]).astype(complex)  # (M, 3)
         u = np.sin(az0)
         max_step = self._max_newton_step
         for _ in range(iterations):
-            e = np.exp(np.outer(u, -1j * kd)) * x  # (K, M)
-            m = np.einsum("km,mj->kj", e, K)  # b, j b' and -b'' up to the factors below
-            b, b1, b2 = m[:, 0], -1j * m[:, 1], -m[:, 2]
-            f1 = 2.0 * (b.conj() * b1).real
-            f2 = 2.0 * ((b1.conj() * b1).real + (b.conj() * b2).real)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                step = np.where(f2 < 0, -f1 / f2, 0.0)
+            e = np.exp(np.outer(u, -1j * kd))
+            e *= x  # (K, M)
+            # m = (b, j b', -b''): f'/2 = Im(b* m1), f''/2 = |m1|^2 - Re(b* m2)
+            m = e @ self._moments
+            b_c = m[:, 0].conj()
+            half_f1 = (b_c * m[:, 1]).imag
+            half_f2 = m[:, 1].real ** 2 + m[:, 1].imag ** 2 - (b_c * m[:, 2]).real
+            concave = half_f2 < 0
+            step = np.where(concave, -half_f1 / np.where(concave, half_f2, -1.0), 0.0)
             u = u + np.minimum(np.maximum(step, -max_step), max_step)
         return np.arcsin(np.minimum(np.maximum(u, -1.0), 1.0))
