@@ -111,8 +111,8 @@ class AngleEstimator:
     # ---- spectra ------------------------------------------------------------------------
     def coarse_spectrum(self, x: np.ndarray) -> np.ndarray:
         """(K, Gc) real-array Bartlett spectrum over +-90 deg at ``coarse_step_deg``."""
-        # einsum, not BLAS: these (K, M) x (M, G) products are several times faster unthreaded
-        return np.abs(np.einsum("km,mg->kg", x, self._coarse_B)) ** 2 / self.positions.size**2
+        b = x @ self._coarse_B  # (BLAS: several times faster than einsum on complex operands)
+        return (b.real**2 + b.imag**2) / self.positions.size**2
 
     def fine_spectrum(self, x: np.ndarray, sector: int) -> np.ndarray:
         """(K, G) spectrum of the configured method on the sector's interpolated array."""
@@ -268,7 +268,7 @@ class AngleEstimator:
         cand = np.nonzero((e_r > limit) & (e_r > 0.08 * e_x))[0]
         if cand.size == 0:
             return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
-        pc = np.abs(np.einsum("km,mg->kg", r[cand], self._coarse_B)) ** 2  # residual's coarse spectrum
+        pc = np.abs(r[cand] @ self._coarse_B) ** 2  # residual's coarse spectrum
         sep = self._sep_rad
         g = self.coarse_grid[None, :]
         ok = (np.abs(g) <= self.fov_rad) & (np.abs(np.sin(g) - np.sin(az1[cand, None])) >= np.sin(sep) * 0.7)
@@ -553,7 +553,7 @@ class AngleEstimator:
                 a_o = _steer_rows(self.positions, th2 if which == 0 else th1, lam)  # (K, M)
                 r = x - a_o * (np.einsum("km,km->k", a_o.conj(), x) / M)[:, None]
                 if search:
-                    pc = np.where(in_fov[None, :], np.abs(np.einsum("km,mg->kg", r, self._coarse_B)) ** 2, -1.0)
+                    pc = np.where(in_fov[None, :], np.abs(r @ self._coarse_B) ** 2, -1.0)
                     start = self.coarse_grid[pc.argmax(axis=1)]
                 else:
                     start = th1 if which == 0 else th2

@@ -225,30 +225,31 @@ class Cfar:
             self._os_scale_doppler = self.m / _os_mean(wd, self.m, rank)
 
     # ---- window estimates ------------------------------------------------------------------
-    def _ca_windows(self, power: np.ndarray):
-        """Lead, lag (range) and Doppler window means, (n_doppler, n_range) each, from running
-        means (scipy.ndimage, double precision). Range windows off the map are +inf."""
+    def _ca_noise(self, power: np.ndarray) -> np.ndarray:
+        """(n_doppler, n_range) smallest of the lead, lag (range) and Doppler window means, from
+        running means (scipy.ndimage, double precision inside); a range window off the map
+        does not count (the cell takes the smallest of the others)."""
         c = self.config
         n_d, n_r = power.shape
         g, t = c.guard_range, c.train_range
-        # the running mean of size t at index i averages [i - t//2, i - t//2 + t)
-        u = scipy.ndimage.uniform_filter1d(power, t, axis=1, mode="constant")
-        lead = np.full((n_d, n_r), np.inf, dtype=power.dtype)
-        lag = np.full((n_d, n_r), np.inf, dtype=power.dtype)
-        a = g + t  # CUT r >= a has its lead window [r - g - t, r - g) on the map
-        if a < n_r:
-            lead[:, a:] = u[:, t // 2 : t // 2 + n_r - a]
-        b = n_r - g - t  # CUT r < b has its lag window [r + g + 1, r + g + t + 1) on the map
-        if b > 0:
-            lag[:, :b] = u[:, g + 1 + t // 2 : g + 1 + t // 2 + b]
         gd, td = c.guard_doppler, c.train_doppler
         n_out, n_in = 2 * (gd + td) + 1, 2 * gd + 1
-        outer = scipy.ndimage.uniform_filter1d(power, n_out, axis=0, mode="wrap")
-        inner = scipy.ndimage.uniform_filter1d(power, n_in, axis=0, mode="wrap") if gd else power
-        dop = (outer * np.float32(n_out) - inner * np.float32(n_in)) * np.float32(1.0 / (2 * td))
+        # Doppler: the outer running sum minus the guard cells' (in place, float32)
+        noise = scipy.ndimage.uniform_filter1d(power, n_out, axis=0, mode="wrap")
+        noise *= np.float32(n_out)
+        noise -= scipy.ndimage.uniform_filter1d(power, n_in, axis=0, mode="wrap") * np.float32(n_in) if gd else power * np.float32(n_in)
+        noise *= np.float32(1.0 / (2 * td))
         # the difference of two running sums can dip below 0 by rounding next to a huge target
-        np.maximum(dop, np.float32(0.0), out=dop)
-        return lead, lag, dop
+        np.maximum(noise, np.float32(0.0), out=noise)
+        # the running mean of size t at index i averages [i - t//2, i - t//2 + t)
+        u = scipy.ndimage.uniform_filter1d(power, t, axis=1, mode="constant")
+        a = g + t  # CUT r >= a has its lead window [r - g - t, r - g) on the map
+        if a < n_r:
+            np.minimum(noise[:, a:], u[:, t // 2 : t // 2 + n_r - a], out=noise[:, a:])
+        b = n_r - g - t  # CUT r < b has its lag window [r + g + 1, r + g + t + 1) on the map
+        if b > 0:
+            np.minimum(noise[:, :b], u[:, g + 1 + t // 2 : g + 1 + t // 2 + b], out=noise[:, :b])
+        return noise
 
     def _os_windows(self, power: np.ndarray):
         c = self.config
@@ -275,15 +276,17 @@ class Cfar:
         """(noise mean estimate, threshold) maps, both (n_doppler, n_range)."""
         c = self.config
         # float32 maps: scipy.ndimage's running means accumulate in double precision
-        lead, lag, dop = self._ca_windows(power) if c.kind == "ca" else self._os_windows(power)
         n_r = power.shape[1]
         r = np.arange(n_r)
         lead_ok = r - c.guard_range - c.train_range >= 0
         lag_ok = r + c.guard_range + c.train_range + 1 <= n_r
-        if c.kind == "os":
+        if c.kind == "ca":
+            noise = self._ca_noise(power)
+        else:
+            lead, lag, dop = self._os_windows(power)
             lead = np.where(lead_ok, lead, np.inf)
             lag = np.where(lag_ok, lag, np.inf)
-        noise = np.minimum(np.minimum(lead, lag), dop)
+            noise = np.minimum(np.minimum(lead, lag), dop)
         alpha = np.where(lead_ok & lag_ok, self.alpha, self.alpha_edge).astype(noise.dtype)
         return noise, alpha[None, :] * noise
 
