@@ -41,6 +41,12 @@ def _xyyaw_all(values: gtsam.Values, n: int) -> np.ndarray:
     return np.array([xyyaw(values.atPose2(X(k))) for k in range(n)]).reshape(-1, 3)
 
 
+def exc_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message, else its type's name (gtsam's
+    IndeterminantLinearSystemException message starts with a newline)."""
+    return next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
+
+
 def valid_covariance(cov: np.ndarray) -> bool:
     """Finite, symmetric positive definite 3x3."""
     cov = np.asarray(cov, dtype=float)
@@ -166,7 +172,7 @@ class KeyframeGraph:
             # nearly singular step (seen on the hand-held TI bag, odometry sigmas from mm to m
             # in one factor); a batch Levenberg-Marquardt over the whole graph, which damps the
             # system, restarts iSAM2 from its solution. Counted; a second failure propagates.
-            log.warning("iSAM2 update failed (%s); restarting it from a batch solution", str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            log.warning("iSAM2 update failed (%s); restarting it from a batch solution", exc_line(exc))
             start = gtsam.Values(self.initial)
             if self.isam.size():
                 est = self.isam.calculateEstimate()
@@ -243,8 +249,8 @@ class KeyframeGraph:
                 # gtsam raises IndeterminantLinearSystemException (a RuntimeError) when the
                 # loop-free marginals are singular (seen on the hand-held TI bag); the plain LM
                 # over the robust-kernel graph still solves it, so fall back and say so.
-                log.warning("final %s batch failed (%s); falling back to Levenberg-Marquardt", self.config.final_optimizer, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-                info = {"fallback": f"lm after {self.config.final_optimizer} failed: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"}
+                log.warning("final %s batch failed (%s); falling back to Levenberg-Marquardt", self.config.final_optimizer, exc_line(exc))
+                info = {"fallback": f"lm after {self.config.final_optimizer} failed: {exc_line(exc)}"}
         if values is None:
             t0 = self.clock()
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
@@ -268,10 +274,11 @@ class KeyframeGraph:
         drift a closure may correct is what the odometry chain's uncertainty allows)."""
         odo = self._loop_free_graph()
         t0 = self.clock()
-        # LM from the composed chain: from the iSAM2 estimate (closures already applied) LM
-        # needs iterations that grow with the log (3 at one lap of the loop scenario, 30 at 16
-        # chained laps); from the composed chain it needs ~2 whatever the length, same optimum
-        chain = chain_start(odo, len(self))
+        # LM from the composed consecutive factors: from the iSAM2 estimate (closures already
+        # applied) LM needs iterations that grow with the log (loop scenario replays, anchored
+        # registration factors: 3 / 4 / 9 at 1 / 4 / 16 chained laps); from the composed chain
+        # 3 / 3 / 4, same optimum (bench/bench_graph.py)
+        chain = chain_start(odo, len(self), consecutive_only=True)
         res = optimize_lm(odo, chain if chain is not None else start)
         est = res.values
         self._loop_free = est
@@ -349,12 +356,25 @@ class KeyframeGraph:
 
 
 # ----------------------------------------------------------------------------- optimisation
-def chain_start(graph: gtsam.NonlinearFactorGraph, n: int) -> gtsam.Values | None:
-    """Initial guess for a graph over X(0..n-1) that is a chain: one prior on X(0) and only
-    BetweenFactorPose2 from X(k-1) to X(k), every k reached. The factors of each step are fused
+def chain_start(graph: gtsam.NonlinearFactorGraph, n: int, consecutive_only: bool = False) -> gtsam.Values | None:
+    """Initial guess for a graph over X(0..n-1) with one prior on X(0) and BetweenFactorPose2
+    only, every X(k) reached by a factor from X(k-1): the factors of each step are fused
     (information-weighted mean in the tangent space of the first one) and composed from the
-    prior's mean. A chain has no cycle, so this is the optimum up to the fusion's second-order
-    terms; LM from it converges in one or two iterations. None when the graph is not such a chain.
+    prior's mean.
+
+    A pure chain (only k-1 -> k factors) has no cycle, so this is its optimum up to the
+    fusion's second-order terms and LM from it converges in one or two iterations. With
+    ``consecutive_only``, factors joining non-consecutive poses (the pipeline's anchored
+    registration factors, k-5 -> k) are left out of the guess, not out of the graph: the guess
+    is then the composed odometry, whose distance from the optimum is each step's disagreement
+    with the anchored factors, so LM needs a few iterations more, about as many at any length
+    (3 / 3 / 4 at 1 / 4 / 16 chained laps of the loop scenario; from the iSAM2 estimate with
+    its closures 3 / 4 / 9). Composing the anchored factors into the guess too (fused, or the
+    most informative one per pose) made it no closer: 3 / 3 / 5.
+
+    None when the graph holds any other factor (a second prior, a non-Pose2 factor, a factor
+    backwards or out of range, or without ``consecutive_only`` a non-consecutive one) or a step
+    has no consecutive factor.
     """
     steps: list[list] = [[] for _ in range(n)]
     prior = None
@@ -362,9 +382,12 @@ def chain_start(graph: gtsam.NonlinearFactorGraph, n: int) -> gtsam.Values | Non
         f = graph.at(i)
         if isinstance(f, gtsam.BetweenFactorPose2):
             ki, kj = (int(gtsam.Symbol(k).index()) for k in f.keys())
-            if kj != ki + 1 or not 0 < kj < n:
+            if not 0 <= ki < kj < n:
                 return None
-            steps[kj].append(f)
+            if kj == ki + 1:
+                steps[kj].append(f)
+            elif not consecutive_only:
+                return None
         elif isinstance(f, gtsam.PriorFactorPose2) and prior is None and int(gtsam.Symbol(f.keys()[0]).index()) == 0:
             prior = f.prior()
         else:
@@ -420,7 +443,7 @@ def _gnc_optimize(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inlier
         except RuntimeError as exc:
             if name == "lm":
                 raise
-            log.info("GNC with Gauss-Newton failed (%s); again with Levenberg-Marquardt", str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+            log.info("GNC with Gauss-Newton failed (%s); again with Levenberg-Marquardt", exc_line(exc))
             continue
         w = np.asarray(opt.getWeights(), dtype=float)
         if name == "lm":
