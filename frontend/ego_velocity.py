@@ -89,6 +89,20 @@ def _thresholds(cfg: EgoVelocityConfig, v: np.ndarray, sv: np.ndarray, asig: flo
     return thr[:, 0] if np.ndim(v) == 1 else thr
 
 
+def _lstsq(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(p,) least-squares solution of A v = b, A (n, p) with n >= p. For p = 2 the normal
+    equations in closed form (a fraction of the SVD solver's cost) when their determinant is
+    far from 0 (1 / condition number above 1e-10); otherwise the SVD solver."""
+    if A.shape[1] == 2:
+        N = A.T @ A
+        c = A.T @ b
+        det = N[0, 0] * N[1, 1] - N[0, 1] * N[1, 0]
+        tr = N[0, 0] + N[1, 1]
+        if det > 1e-10 * tr * tr:
+            return np.array([N[1, 1] * c[0] - N[0, 1] * c[1], N[0, 0] * c[1] - N[1, 0] * c[0]]) / det
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
 def _smallest_keys(keys: np.ndarray, p: int) -> np.ndarray:
     """(I, p) column indices of the p smallest entries of each row of ``keys`` (I, n), smallest
     first: the set ``np.argpartition(keys, p - 1)[:, :p]`` holds (the same order for p = 2), by
@@ -153,9 +167,16 @@ def estimate_ego_velocity(
     samples = _smallest_keys(rng.random((n_it, n)), p) if n > p else np.tile(np.arange(n), (n_it, 1))
     As = A[samples]  # (I, p, p)
     bs = b[samples]  # (I, p)
-    det = np.linalg.det(As)
-    good = np.abs(det) > 1e-3
-    hyps = np.linalg.solve(As[good], bs[good][..., None])[..., 0] if good.any() else np.zeros((0, p))
+    if p == 2:  # Cramer's rule: the batched LAPACK calls cost more than the 2 x 2 algebra
+        det = As[:, 0, 0] * As[:, 1, 1] - As[:, 0, 1] * As[:, 1, 0]
+        good = np.abs(det) > 1e-3
+        a, d_ = As[good], det[good]
+        bg = bs[good]
+        hyps = np.stack([a[:, 1, 1] * bg[:, 0] - a[:, 0, 1] * bg[:, 1], a[:, 0, 0] * bg[:, 1] - a[:, 1, 0] * bg[:, 0]], axis=1) / d_[:, None]
+    else:
+        det = np.linalg.det(As)
+        good = np.abs(det) > 1e-3
+        hyps = np.linalg.solve(As[good], bs[good][..., None])[..., 0] if good.any() else np.zeros((0, p))
     if hint_v is not None:
         hyps = np.vstack([hint_v[None, :], hyps])
         near = np.linalg.norm(hyps - hint_v[None, :], axis=1) <= cfg.hint_gate_mps
@@ -185,7 +206,7 @@ def estimate_ego_velocity(
             # read |v_r| low) count less than the bulk; row factor sqrt((1 - z^2)^2)
             z = (A[inl] @ v - b[inl]) / thr[inl] * (cfg.n_sigma / cfg.biweight_c)
             row = row * (1.0 - np.minimum(z * z, 1.0))
-        v, *_ = np.linalg.lstsq(A[inl] * row[:, None], b[inl] * row, rcond=None)
+        v = _lstsq(A[inl] * row[:, None], b[inl] * row)
         if hint_v is not None and np.linalg.norm(v - hint_v) > cfg.hint_gate_mps:
             break
         thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)

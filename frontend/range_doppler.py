@@ -55,6 +55,9 @@ class RangeDoppler:
         w_d = self.w_doppler / self.w_doppler.sum()
         # both windows act on different axes before any FFT: one separable 2D window, one pass
         self._w_2d = (w_d[:, None] * w_r[None, :]).astype(np.float32)
+        # the same, each value twice: multiplies the cube's interleaved (re, im) floats directly
+        # (float32 x float32 runs faster than numpy's complex64 x float32 loop, same values)
+        self._w_2d_iq = np.repeat(self._w_2d, 2, axis=1)
         self.noise_power_per_cell = float((w_r**2).sum() * (w_d**2).sum())
         self.range_axis_m = mode.range_axis_m()[: self.n_range]
         # The chirp-to-chirp phase of a range bin is measured at the centre of the sampled sweep,
@@ -72,10 +75,11 @@ class RangeDoppler:
         2 MB allocation and page faults per frame); the result is then a view into it, valid
         until the next call with the same buffer.
         """
-        if work is not None:
-            x = np.multiply(cube, self._w_2d, out=work)
+        x = np.empty(cube.shape, dtype=np.complex64) if work is None else work
+        if cube.dtype == np.complex64 and cube.flags.c_contiguous:
+            np.multiply(cube.view(np.float32), self._w_2d_iq, out=x.view(np.float32))
         else:
-            x = cube * self._w_2d
+            np.multiply(cube, self._w_2d, out=x)
         x = scipy.fft.fft(x, axis=2, workers=1, overwrite_x=True)
         # in place on the kept bins: the result is a (non-contiguous) view into the range-FFT buffer
         return scipy.fft.fft(x[:, :, : self.n_range], axis=1, workers=1, overwrite_x=True)
