@@ -11,7 +11,7 @@ Unknown keys are an error naming the key.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -70,6 +70,13 @@ class FrontendSection(_Section):
     z_min_m: float = -0.5
     z_max_m: float = 0.5
     min_range_m: float = 0.2
+    #: worker processes that run the DSP front-end's state-free half (reading and decoding the
+    #: cubes, range-Doppler, CFAR, angles, fusion) ahead of the loop, which keeps the stateful
+    #: half (ego-velocity with the EKF hint, mover memory); the scans are the same bit for bit.
+    #: 0: all in this process. "auto": 1 on a machine with more than one core, else 0.
+    workers: Literal["auto"] | Annotated[int, Field(ge=0)] = "auto"
+    #: frames handed to the workers ahead of the loop at most (bounds the memory held in flight)
+    prefetch_frames: int = Field(6, ge=1)
 
 
 class KeyframeConfig(_Section):

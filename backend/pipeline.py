@@ -232,7 +232,8 @@ class SlamPipeline:
                     est = graph.poses()
                     timers["graph"] += time.perf_counter() - t0
 
-        iterator = iter(log_obj)
+        # a scan source with ``frames`` may compute its front-end ahead in worker processes
+        iterator = scan_source.frames(log_obj, n_total, timers) if hasattr(scan_source, "frames") else iter(log_obj)
         bar = _progress(n_total, progress, f"SLAM {source_name}")
         try:
             for n, frame in enumerate(iterator):
@@ -299,6 +300,8 @@ class SlamPipeline:
             frame_kf = [min(k, len(keyframes) - 1) for k in frame_kf]
         finally:
             bar.close()
+            if hasattr(iterator, "close"):
+                iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
 
         # ---- final batch optimisation and map
         kf_poses = np.zeros((0, 3))

@@ -7,9 +7,17 @@ Every source returns a :class:`FrameScan`: POINT_DTYPE points in the radar frame
 
 from __future__ import annotations
 
+import copy
+import itertools
 import logging
 import math
+import os
+import pickle
+import subprocess
+import time
+from collections import deque
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
@@ -102,23 +110,327 @@ class OracleScans:
 
 
 class FrontendScans:
-    """The DSP front-end on the frame's cubes."""
+    """The DSP front-end on the frame's cubes.
+
+    With ``frontend.workers`` > 0 (default "auto": one worker on a multi-core machine) and the
+    frames taken through :meth:`frames`, the front-end's state-free half
+    (:meth:`DualModeFrontend.detect`: decoding, range-Doppler, CFAR, angles, fusion) runs in
+    worker processes up to ``frontend.prefetch_frames`` frames ahead of the loop, and the
+    stateful half (:meth:`DualModeFrontend.classify`: ego-velocity with the EKF's hint, mover
+    memory) here, in frame order, with the hint of that frame: the scans are those of the
+    inline path bit for bit. A native log's workers read their frames' cubes themselves
+    (``NativeLog.read_cubes``) and this process streams the log without cubes; other logs'
+    cubes are sent to the workers through a pipe.
+
+    Timers (added to the ``timers`` dict given to :meth:`frames`, seconds):
+    ``frontend_wait`` this process waiting for the workers' results (part of the loop's
+    ``frontend``), ``frontend_workers_cpu`` the workers' CPU time on the state-free half
+    (cube reading and decoding included), ``frontend_workers_read_cpu`` the reading and
+    decoding alone.
+    """
 
     def __init__(self, config: FrontendSection, radar_config):
-        from radarslam.frontend import DualModeFrontend  # imported here: heavy, and optional
-
-        self.fe = DualModeFrontend(radar_config, config.dsp)
+        self.config = config
+        self.radar_config = radar_config
+        self._fe = None
         self._hint: np.ndarray | None = None
+        self._pool: _FrontendWorkers | None = None
+        self._handed: tuple[int, Frame, BaseException | None] | None = None  # the frame last yielded
+        self._timers: dict[str, float] = {}
+
+    @property
+    def fe(self):
+        if self._fe is None:
+            from radarslam.frontend import DualModeFrontend  # imported here: heavy, and optional
+
+            self._fe = DualModeFrontend(self.radar_config, self.config.dsp)
+        return self._fe
 
     def set_hint(self, v_radar: np.ndarray | None) -> None:
         self._hint = v_radar
 
+    @property
+    def n_workers(self) -> int:
+        w = self.config.workers
+        if w == "auto":
+            return 1 if (os.cpu_count() or 1) > 1 else 0
+        return int(w)
+
+    def frames(self, log_obj, limit: int | None = None, timers: dict | None = None) -> Iterator[Frame]:
+        """The log's frames for the loop (at most ``limit``); each is then passed to ``self``.
+        With workers, their front-end half is computed ahead; close the iterator (or exhaust
+        it) to stop the workers."""
+        if self.n_workers <= 0:
+            return iter(log_obj) if limit is None else itertools.islice(log_obj, limit)
+        return self._prefetched(log_obj, limit, timers if timers is not None else {})
+
     def __call__(self, frame: Frame) -> FrameScan:
+        if self._handed is not None and frame is self._handed[1]:
+            det = self._result(*self._handed)
+            scan = self.fe.classify(det, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
+            return FrameScan(scan.points, scan.ego_velocity, scan.ego_velocity_cov)
         if frame.cubes is None:
             raise RadarSlamError(f"frame {frame.index}: frontend.source 'cubes' but the frame has no cubes")
         # the frame time lets the front-end's mover memory carry labels across frames
         scan = self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
         return FrameScan(scan.points, scan.ego_velocity, scan.ego_velocity_cov)
+
+    def close(self) -> None:
+        """Stop the worker processes (idempotent)."""
+        self._handed = None
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.close()
+
+    # ---- prefetching ---------------------------------------------------------------------
+    def _prefetched(self, log_obj, limit: int | None, timers: dict) -> Iterator[Frame]:
+        from radarslam.datasets.native import NativeLog
+
+        self._timers = timers
+        for key in ("frontend_wait", "frontend_workers_cpu", "frontend_workers_read_cpu"):
+            timers.setdefault(key, 0.0)
+        name = str(getattr(log_obj, "path", "") or "log")
+        # a native log's workers read the cubes themselves: 2 MB of int16 a frame need not be
+        # read, decoded and pickled through a pipe here
+        native = isinstance(log_obj, NativeLog) and log_obj.cube_info is not None and log_obj.with_cubes
+        source = log_obj
+        if native:
+            source = copy.copy(log_obj)
+            source.with_cubes = False
+        t0 = time.perf_counter()
+        pool = self._pool = _FrontendWorkers(self.n_workers, name)
+        try:
+            pool.send_all(("frontend", self.fe))  # built while the workers import
+            pool.send_all(("log", log_obj.path if native else None))
+            log.debug("%s: front-end in %d worker process(es), %d frames ahead (start-up %.2f s)",
+                      name, pool.n, self.config.prefetch_frames, time.perf_counter() - t0)
+            ahead: deque = deque()
+            read_error: BaseException | None = None
+            it = iter(source)
+            q = 0
+            while limit is None or q < limit:
+                try:
+                    frame = next(it)
+                except StopIteration:
+                    break
+                except _LOOP_ERRORS as exc:  # the frames before it are still handed out first
+                    read_error = exc
+                    break
+                problem = None
+                if native:
+                    pool.submit(q, frame.index, None)
+                elif frame.cubes is None:
+                    problem = RadarSlamError(f"frame {frame.index}: frontend.source 'cubes' but the frame has no cubes")
+                else:
+                    pool.submit(q, frame.index, frame.cubes)
+                ahead.append((q, frame, problem))
+                q += 1
+                if len(ahead) > self.config.prefetch_frames:
+                    self._handed = ahead.popleft()
+                    yield self._handed[1]
+            while ahead:
+                self._handed = ahead.popleft()
+                yield self._handed[1]
+            if read_error is not None:
+                raise read_error
+        finally:
+            self.close()
+
+    def _result(self, q: int, frame: Frame, problem: BaseException | None):
+        if problem is not None:
+            raise problem
+        t0 = time.perf_counter()
+        det, cpu_s, read_s = self._pool.result(q, frame.index)
+        self._timers["frontend_wait"] += time.perf_counter() - t0
+        self._timers["frontend_workers_cpu"] += cpu_s
+        self._timers["frontend_workers_read_cpu"] += read_s
+        return det
+
+
+#: the exceptions the pipeline records as the run's error (it keeps what it computed)
+_LOOP_ERRORS = (RadarSlamError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError, OSError)
+
+#: a worker's numpy runs single-threaded: the workers and the loop share the machine's cores
+_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: SIGINT ignored first: Ctrl-C goes to the loop, whose clean-up closes the worker's stdin
+_WORKER_CODE = (
+    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
+    "from radarslam.backend.scans import _frontend_worker_main; _frontend_worker_main(int(sys.argv[1]))"
+)
+
+
+class _FrontendWorkers:
+    """Worker processes running ``DualModeFrontend.detect``; frame position q goes to worker
+    q % n, each serves its frames in order.
+
+    A worker is a plain ``python -c`` subprocess (like the simulator's prefetch workers), not a
+    multiprocessing spawn / forkserver child: those re-import the caller's main script (a
+    script without a ``__main__`` guard would run again in every worker), and fork is unsafe
+    once gtsam's and OpenBLAS's threads run. It reads pickled messages on its stdin and writes
+    pickled results to a pipe; it exits when its stdin closes, so the end of the run, an
+    error, Ctrl-C or the death of this process stop it.
+    """
+
+    def __init__(self, n: int, name: str):
+        self.n, self.name = int(n), name
+        self.procs: list = []
+        try:
+            for _ in range(self.n):
+                self.procs.append(_start_frontend_worker())
+        except BaseException:
+            self.close()
+            raise
+
+    def send_all(self, msg) -> None:
+        for k in range(self.n):
+            self._send(k, msg)
+
+    def submit(self, q: int, index: int, cubes: dict | None) -> None:
+        self._send(q % self.n, ("task", q, index, cubes))
+
+    def _send(self, k: int, msg) -> None:
+        proc = self.procs[k][0]
+        try:
+            pickle.dump(msg, proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            proc.stdin.flush()
+        except OSError:
+            pass  # the worker is gone: reading its next result says so, naming the frame
+
+    def result(self, q: int, index: int):
+        """(FrameDetections, worker CPU s, of which reading s) of frame position q."""
+        proc, rfile = self.procs[q % self.n]
+        while True:
+            try:
+                item = pickle.load(rfile)
+            except (EOFError, OSError, pickle.UnpicklingError):
+                raise RadarSlamError(
+                    f"{self.name}, frame {index}: the front-end worker process died (exit code {_exit_code(proc)})"
+                ) from None
+            kind, pos = item[0], item[1]
+            if kind == "error" and (pos == q or pos < 0):
+                _, _, exc_type, message, tb = item
+                log.debug("front-end worker traceback:\n%s", tb)
+                what = "could not start" if pos < 0 else "failed"
+                raise RadarSlamError(f"{self.name}, frame {index}: the front-end worker {what}: {exc_type}: {message}")
+            if pos == q:
+                return item[2], item[3], item[4]
+            # a result of a frame the loop never asked for (it moved on): dropped
+
+    def close(self) -> None:
+        """Close every worker's pipes (each exits at EOF of its stdin), then reap them."""
+        procs, self.procs = self.procs, []
+        for proc, rfile in procs:
+            for f in (proc.stdin, rfile):
+                try:
+                    f.close()
+                except OSError:
+                    pass
+        for proc, _ in procs:
+            try:
+                proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _set_pipe_size(fd: int, size: int = 1 << 20) -> None:
+    """Enlarge a pipe (Linux) so that a message rarely waits for the reader."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
+    except (ImportError, AttributeError, OSError):
+        pass
+
+
+def _start_frontend_worker():
+    """(Popen, result pipe reader) of one worker process."""
+    import sys
+
+    r_fd, w_fd = os.pipe()
+    _set_pipe_size(w_fd)
+    env = dict(os.environ, **_WORKER_ENV)
+    # the worker imports radarslam from wherever this process did
+    env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd,), env=env)
+    except BaseException:
+        os.close(r_fd)
+        raise
+    finally:
+        os.close(w_fd)
+    _set_pipe_size(proc.stdin.fileno())
+    return proc, os.fdopen(r_fd, "rb", buffering=1 << 20)
+
+
+def _exit_code(proc) -> int | None:
+    try:
+        return proc.wait(timeout=2.0)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def _frontend_worker_main(data_fd: int) -> None:
+    """Entry point of a front-end worker process: messages from stdin (``("frontend", fe)``,
+    ``("log", native log path or None)``, ``("task", position, index, cubes or None)``),
+    results ``("ok", position, FrameDetections, cpu_s, read_cpu_s)`` or ``("error", position,
+    type, message, traceback)`` pickled to ``data_fd`` in task order."""
+    import queue
+    import sys
+    import threading
+    import traceback
+
+    inp = sys.stdin.buffer
+    out = os.fdopen(data_fd, "wb", buffering=1 << 20)
+    inbox: queue.Queue = queue.Queue()
+
+    def receive() -> None:
+        # a thread of its own: the loop's (large) cube messages are taken while a frame computes
+        try:
+            while True:
+                inbox.put(pickle.load(inp))
+        except (EOFError, OSError, pickle.UnpicklingError):
+            pass
+        os._exit(0)  # stdin closed: the loop is done, interrupted or dead; nothing to clean up
+
+    def send(item) -> None:
+        try:
+            pickle.dump(item, out, protocol=pickle.HIGHEST_PROTOCOL)
+            out.flush()
+        except OSError:  # the loop closed the pipe
+            os._exit(0)
+
+    threading.Thread(target=receive, daemon=True).start()
+    fe = native = None
+    while True:
+        msg = inbox.get()
+        kind = msg[0]
+        try:
+            if kind == "frontend":
+                fe = msg[1]
+                continue
+            if kind == "log":
+                if msg[1] is not None:
+                    from radarslam.datasets.native import NativeLog
+
+                    native = NativeLog(msg[1])
+                continue
+        except Exception as exc:  # noqa: BLE001 - reported to the loop, which raises it
+            send(("error", -1, type(exc).__name__, str(exc), traceback.format_exc()))
+            os._exit(1)
+        _, q, index, cubes = msg
+        c0 = time.process_time()
+        read_s = 0.0
+        try:
+            if cubes is None:
+                cubes = native.read_cubes(q)
+                read_s = time.process_time() - c0
+            det = fe.detect(cubes)
+            item = ("ok", q, det, time.process_time() - c0, read_s)
+        except Exception as exc:  # noqa: BLE001 - reported to the loop, which names the frame
+            item = ("error", q, type(exc).__name__, str(exc), traceback.format_exc())
+        del cubes
+        send(item)
 
 
 class PointScans:
@@ -180,14 +492,59 @@ class AutoScans:
         if self._impl is not None:
             self._impl.set_hint(v_radar)
 
+    def _choose(self, has_cubes: bool) -> None:
+        if has_cubes:
+            self.chosen, self._impl = "cubes", FrontendScans(self.config, self.log_obj.radar_config)
+        else:
+            self.chosen, self._impl = "points", _point_scans(self.config, self.log_obj)
+        self._impl.set_hint(self._hint)
+
+    def frames(self, log_obj, limit: int | None = None, timers: dict | None = None) -> Iterator[Frame]:
+        """The log's frames, with the chosen source's prefetching (see ``FrontendScans.frames``)."""
+        from radarslam.datasets.native import NativeLog
+
+        if self._impl is None and isinstance(log_obj, NativeLog):  # the manifest says, no frame read
+            self._choose(log_obj.cube_info is not None and log_obj.with_cubes)
+        if self._impl is not None:
+            return self._impl.frames(log_obj, limit, timers) if hasattr(self._impl, "frames") else iter(log_obj)
+        return self._first_frame_decides(log_obj, limit, timers)
+
+    def _first_frame_decides(self, log_obj, limit, timers) -> Iterator[Frame]:
+        it = iter(log_obj)
+        first = next(it, None)
+        if first is None:
+            return
+        self._choose(first.cubes is not None)
+        if not hasattr(self._impl, "frames"):
+            yield first
+            yield from it
+            return
+        inner = self._impl.frames(_Chained(first, it, log_obj), limit, timers)
+        try:
+            yield from inner
+        finally:
+            close = getattr(inner, "close", None)
+            if close is not None:
+                close()
+
     def __call__(self, frame: Frame) -> FrameScan:
         if self._impl is None:
-            if frame.cubes is not None:
-                self.chosen, self._impl = "cubes", FrontendScans(self.config, self.log_obj.radar_config)
-            else:
-                self.chosen, self._impl = "points", _point_scans(self.config, self.log_obj)
-            self._impl.set_hint(self._hint)
+            self._choose(frame.cubes is not None)
         return self._impl(frame)
+
+
+class _Chained:
+    """A log whose iteration continues an iterator already started (its first frame read)."""
+
+    def __init__(self, first: Frame, rest: Iterator[Frame], log_obj):
+        self._first, self._rest, self._log = first, rest, log_obj
+
+    def __getattr__(self, name: str):
+        return getattr(self._log, name)
+
+    def __iter__(self) -> Iterator[Frame]:
+        yield self._first
+        yield from self._rest
 
 
 def make_scan_source(config: FrontendSection, log_obj):

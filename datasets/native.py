@@ -893,6 +893,79 @@ class NativeLog:
     def __len__(self) -> int:
         return self.n_frames if self.max_frames is None else min(self.n_frames, self.max_frames)
 
+    def read_cubes(self, position: int) -> dict[str, np.ndarray] | None:
+        """The ADC cubes of the frame at ``position`` (0-based place in the log), bit-identical
+        to what iteration yields, or None when the log stores no cubes.
+
+        Random access for a reader that takes frames out of order or in another process (the
+        front-end's worker processes, ``backend.scans``); the chunk last read stays open until
+        another chunk is asked for or :meth:`close_cubes`.
+
+        Raises:
+            IndexError: ``position`` outside the log.
+            LogFormatError: the member is missing, damaged or of the wrong shape (names the frame).
+        """
+        if self.cube_info is None:
+            return None
+        if not 0 <= position < self.n_frames:
+            raise IndexError(f"{self.path}: frame position {position} outside 0..{self.n_frames - 1}")
+        import bisect
+
+        c = self.chunks[bisect.bisect_right([ch["first_frame"] for ch in self.chunks], position) - 1]
+        path = self.root / c["file"]
+        fmt = self.cube_info["format"]
+        modes = list(self.cube_info["modes"])
+        cached = self.__dict__.get("_cube_chunk")
+        if cached is None or cached[0] != path:
+            self.close_cubes()
+            try:
+                zf = zipfile.ZipFile(path, "r")
+            except FileNotFoundError:
+                raise LogFormatError(path, "chunk file missing", frame=position) from None
+            except _DAMAGE_ERRORS as exc:
+                raise LogFormatError(path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=position) from None
+            self._cube_chunk = (path, zf, {})
+            if fmt == "int16":
+                for m in modes:
+                    self._cube_chunk[2][m] = self._cube_member(zf, path, f"scale_{m}.npy", position)
+        _, zf, scales = self._cube_chunk
+        j = position - int(c["first_frame"])
+        cubes = {}
+        for m in modes:
+            arr = self._cube_member(zf, path, f"{position:06d}/cube_{m}.npy", position)
+            want = tuple(self.cube_info["shapes"][m]) + ((2,) if fmt == "int16" else ())
+            want_dtype = np.int16 if fmt == "int16" else np.complex64
+            if arr.shape != want or arr.dtype != want_dtype:
+                raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
+            if fmt == "int16":
+                if scales[m].shape[:1] != (int(c["n_frames"]),):
+                    raise LogFormatError(path, f"scale_{m} holds {scales[m].shape[:1]} entries, the chunk has {c['n_frames']} frames",
+                                         frame=position)
+                cubes[m] = decode_cube_int16(arr, float(scales[m][j]))
+            else:
+                cubes[m] = arr
+        return cubes
+
+    @staticmethod
+    def _cube_member(zf: zipfile.ZipFile, path: Path, name: str, frame: int) -> np.ndarray:
+        try:
+            return _read_member(zf, name)
+        except KeyError:
+            raise LogFormatError(path, f"member {name} missing", frame=frame) from None
+        except _DAMAGE_ERRORS as exc:
+            raise LogFormatError(path, f"damaged chunk: {name}: {type(exc).__name__}: {exc}", frame=frame) from None
+
+    def close_cubes(self) -> None:
+        """Close the chunk :meth:`read_cubes` keeps open (if any)."""
+        cached = self.__dict__.pop("_cube_chunk", None)
+        if cached is not None:
+            cached[1].close()
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_cube_chunk", None)  # an open zip does not pickle; a copy reopens on demand
+        return state
+
     def __repr__(self) -> str:
         return f"NativeLog({self.path!r}, {self.n_frames} frames)"
 

@@ -66,6 +66,23 @@ class ModeProducts:
     points: np.ndarray  # POINT_DTYPE of this mode (before fusion)
 
 
+@dataclass
+class FrameDetections:
+    """The state-free half of one frame (:meth:`DualModeFrontend.detect`), picklable.
+
+    Attributes:
+        points: (N,) POINT_DTYPE fused points of both modes, radar frame, ``stationary`` True.
+        stats: detections / points per mode, ``points_both``.
+        timings: per-mode step timings and ``fusion_ms`` (ms).
+        elapsed_ms: wall time of the half (ms).
+    """
+
+    points: np.ndarray
+    stats: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    elapsed_ms: float = 0.0
+
+
 class ModeProcessor:
     """Range-Doppler, CFAR, TDM-MIMO, interpolation and angle estimation of one mode."""
 
@@ -355,11 +372,22 @@ class DualModeFrontend:
                 t_s: float | None = None) -> Scan:
         """One frame: cubes {"long": ..., "short": ...} (either may be absent) -> Scan.
 
+        ``detect`` (state-free) then ``classify`` (the state across frames).
+
         Args:
             hint_velocity_radar_mps: (2,) predicted radar velocity (radar frame, m/s), optional.
             t_s: frame time (s), optional. Given for consecutive frames, it enables the temporal
                 mover cue (:class:`MoverMemory`, ``ego_velocity.mover_memory_s``); without it
                 (or after a gap longer than the memory) each frame is classified on its own.
+        """
+        return self.classify(self.detect(cubes), hint_velocity_radar_mps, t_s)
+
+    def detect(self, cubes: dict[str, np.ndarray]) -> FrameDetections:
+        """The state-free half of :meth:`process`: cubes -> fused points of both modes.
+
+        Depends on the cubes and the configuration only (no hint, no frame time, no memory),
+        so frames may run in any order or in other processes (``backend.scans`` does); the
+        result is picklable.
         """
         if not isinstance(cubes, dict):
             raise ValueError(f"cubes: expected a dict {{mode: cube}}, got {type(cubes).__name__}")
@@ -377,10 +405,22 @@ class DualModeFrontend:
         t0 = time.perf_counter()
         long_pts = per_mode["long"].points if "long" in per_mode else empty_points(0)
         short_pts = per_mode["short"].points if "short" in per_mode else empty_points(0)
-        vres = max(p.mode.velocity_resolution_mps for p in self.modes.values())
-        pts = fuse(long_pts, short_pts, self.config.fusion, self.config.fusion.velocity_tol_bins * vres)
+        pts = fuse(long_pts, short_pts, self.config.fusion, self.config.fusion.velocity_tol_bins * self._vres())
         stats["points_both"] = int((pts["mode"] == "both").sum())
         t1 = time.perf_counter()
+        timings["fusion_ms"] = 1e3 * (t1 - t0)
+        return FrameDetections(points=pts, stats=stats, timings=timings, elapsed_ms=1e3 * (t1 - t_start))
+
+    def classify(self, det: FrameDetections, hint_velocity_radar_mps: np.ndarray | None = None,
+                 t_s: float | None = None) -> Scan:
+        """The stateful half of :meth:`process`: ego-velocity (with the hint), stationary and
+        mover marking (the mover memory carries over frames: call it in frame order), burst
+        offset compensation. ``det`` is left unchanged. Args as :meth:`process`."""
+        t1 = time.perf_counter()
+        pts = det.points.copy()
+        stats = dict(det.stats)
+        timings = dict(det.timings)
+        vres = self._vres()
         hint = None if hint_velocity_radar_mps is None else np.asarray(hint_velocity_radar_mps, dtype=float)[:2]
         ego = estimate_ego_velocity(
             pts, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), hint=hint,
@@ -409,9 +449,8 @@ class DualModeFrontend:
             dt = self.radar_config.short.burst_offset_s - self.radar_config.long.burst_offset_s
             compensate_offset(pts, pts["mode"] == "short", v_use, dt)
         t2 = time.perf_counter()
-        timings["fusion_ms"] = 1e3 * (t1 - t0)
         timings["ego_velocity_ms"] = 1e3 * (t2 - t1)
-        timings["total_ms"] = 1e3 * (t2 - t_start)
+        timings["total_ms"] = det.elapsed_ms + 1e3 * (t2 - t1)
         stats.update(timings)
         stats["points"] = int(pts.size)
         stats["points_moving"] = int((~pts["stationary"]).sum())
@@ -432,3 +471,7 @@ class DualModeFrontend:
             stats=stats,
             ego=ego,
         )
+
+    def _vres(self) -> float:
+        """The coarser velocity resolution of the two modes (m/s): fusion and ego-velocity gates."""
+        return max(p.mode.velocity_resolution_mps for p in self.modes.values())
