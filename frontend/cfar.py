@@ -318,13 +318,8 @@ class Cfar:
         noise_vals = noise[ds, r]
         pk = power[d, r]
         # 3x3 local maximum, Doppler cyclic, range clipped (the few candidates only)
-        is_max = np.ones(d.size, dtype=bool)
-        for dd in (-1, 0, 1):
-            d_nb = (d + dd) % n_d
-            for dr in (-1, 0, 1):
-                if dd == 0 and dr == 0:
-                    continue
-                is_max &= pk >= power[d_nb, np.clip(r + dr, 0, n_r - 1)]
+        nb = power[(d[:, None] + _NB_D) % n_d, np.clip(r[:, None] + _NB_R, 0, n_r - 1)]  # (N, 8)
+        is_max = pk >= nb.max(axis=1)
         d, r, pk, noise_vals, ds = d[is_max], r[is_max], pk[is_max], noise_vals[is_max], ds[is_max]
         nb_r = nb_d = np.zeros(d.size, dtype=np.int8)
         if neighbours:
@@ -361,6 +356,10 @@ class Cfar:
         """Raw threshold crossings (before peak grouping), for false-alarm measurements."""
         _, thr = self.noise_and_threshold(power)
         return power > thr
+
+
+#: the 8 neighbours of a cell, (Doppler, range) offsets
+_NB_D, _NB_R = (np.array([o for o in np.ndindex(3, 3) if o != (1, 1)]).T - 1)
 
 
 def _empty() -> Detections:

@@ -225,8 +225,8 @@ class ModeProcessor:
         dd_ = np.abs(d[:, None] - d[None, :])
         near = (np.minimum(dd_, n_d - dd_) <= 2) & (np.abs(r[:, None] - r[None, :]) <= 2)
         np.fill_diagonal(near, False)
-        coupling = np.abs(a.conj() @ a.T) / M
-        near &= coupling < 0.8
+        ii, jj = np.nonzero(near)  # (few: the coupling only where it matters)
+        near[ii, jj] = np.abs(np.einsum("km,km->k", a[ii].conj(), a[jj])) / M < 0.8
         n_nb = min(M - 1, self._max_nulls)
         strength = det.power[i]
         score = np.where(near, strength[None, :], -np.inf)
@@ -234,12 +234,11 @@ class ModeProcessor:
         valid = np.take_along_axis(score, nb, axis=1) > -np.inf  # (T, n_nb)
         comp = tdm_phase_compensation(mode, vel_mps) if mode.n_tx > 1 else None
         # the profile's 3 x 3 cells of every channel, (3 Doppler, 3 range, T, M)
-        X = np.empty((3, 3, T, M), dtype=complex)
-        for jd, od in enumerate((-1, 0, 1)):
-            dd = (d + od) % n_d
-            for jr, o_r in enumerate((-1, 0, 1)):  # range migration spreads a target over bins
-                x = spec[:, dd, np.clip(r + o_r, 0, n_r - 1)].T  # (T, M)
-                X[jd, jr] = x * comp if comp is not None else x
+        # (range migration spreads a target over range bins); one gather, (M, 3, 3, T)
+        o = np.array([-1, 0, 1])
+        cells = spec[:, ((d[None, :] + o[:, None]) % n_d)[:, None, :], np.clip(r[None, :] + o[:, None], 0, n_r - 1)[None, :, :]]
+        cells = np.moveaxis(cells, 0, -1)
+        X = np.multiply(cells, comp, order="C") if comp is not None else np.ascontiguousarray(cells, dtype=complex)
         a_nb = a[nb] * valid[..., None]  # (T, n_nb, M); absent neighbours: zero columns
         if self.config.range_doppler.doppler_unresolved_null and n_nb > 0:
             a_nb = self._null_unresolved(X, a, azimuth_rad, a_nb, valid, det.noise[i] / M)
