@@ -148,7 +148,7 @@ class ModeProcessor:
         t2 = time.perf_counter()
         # a neighbouring peak in range is another target: no sub-bin shift towards it
         key = det.doppler_bin * (power.shape[1] + 2) + det.range_bin
-        skip = np.isin(key + 1, key) | np.isin(key - 1, key)
+        skip = _contains(key, key + 1) | _contains(key, key - 1)
         off_d, off_r = self.rd.refine(power, det.doppler_bin, det.range_bin, skip)
         noise_ch = det.noise / mode.n_virtual
         if split is not None:
@@ -319,6 +319,16 @@ class ModeProcessor:
         b = np.exp(1j * np.sin(grid[j])[:, None] * est._kd[None, :])  # (C, M)
         out[cand[use], slot[cand[use]]] = b[use]
         return out
+
+def _contains(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(Q,) whether each query is among ``keys`` (np.isin for small integer arrays, by one sort
+    and a binary search: several times cheaper at a few hundred detections)."""
+    if keys.size == 0:
+        return np.zeros(queries.shape, dtype=bool)
+    s = np.sort(keys)
+    pos = np.minimum(np.searchsorted(s, queries), s.size - 1)
+    return s[pos] == queries
+
 
 class DualModeFrontend:
     """ADC cubes of both modes -> :class:`Scan` (DESIGN.md, "The seams").
