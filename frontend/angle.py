@@ -58,6 +58,22 @@ def _log_vertex(ym, y0, yp):
     return np.minimum(np.maximum(off, -0.5), 0.5)
 
 
+def _fit_pair(x: np.ndarray, a1: np.ndarray, a2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares amplitudes (K, 2) of x (K, M) on the steering rows a1, a2 (K, M) with
+    unit-modulus entries (a2 may be a zero row: no second source), ridge 1e-9, and the residual
+    energy (K,). The 2 x 2 normal equations in closed form (batched LAPACK solves of 2 x 2
+    systems cost more than the algebra)."""
+    d0 = a1.shape[1] + 1e-9
+    c1 = np.einsum("km,km->k", a1.conj(), x)
+    c2 = np.einsum("km,km->k", a2.conj(), x)
+    g = np.einsum("km,km->k", a1.conj(), a2)
+    det = d0 * d0 - (g.real**2 + g.imag**2)
+    s1 = (d0 * c1 - g * c2) / det
+    s2 = (d0 * c2 - g.conj() * c1) / det
+    res = x - a1 * s1[:, None] - a2 * s2[:, None]
+    return np.stack([s1, s2], axis=1), (res.real**2 + res.imag**2).sum(axis=1)
+
+
 def _pair_rows(cells: np.ndarray, t1: np.ndarray, t2: np.ndarray, rel2_db: np.ndarray):
     """(det, az, rel) rows of accepted source pairs, strongest first: ``rel2_db`` (K,) is the
     second source's power relative to the first's."""
@@ -317,13 +333,9 @@ class AngleEstimator:
         th_a = az[first]
         th_b = np.where(counts == 2, az[np.minimum(first + 1, az.size - 1)], az[first])
         # current model's residual: one source, or the two sources of a two-peak cell
-        A = np.stack([_steer_rows(self.positions, th_a, lam), _steer_rows(self.positions, th_b, lam)], axis=2)
-        A[counts == 1, :, 1] = 0.0
-        Gm = np.einsum("kmi,kmj->kij", A.conj(), A) + 1e-9 * np.eye(2)
-        Gm[counts == 1, 1, 1] = 1.0  # the empty second column: amplitude 0, first one unbiased
-        amp = np.linalg.solve(Gm, np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
-        res = xc - np.einsum("kmi,ki->km", A, amp)
-        e_cur = np.einsum("km,km->k", res.conj(), res).real
+        a_b = _steer_rows(self.positions, th_b, lam)
+        a_b[counts == 1] = 0.0  # no second source: amplitude 0, the first one unbiased
+        _, e_cur = _fit_pair(xc, _steer_rows(self.positions, th_a, lam), a_b)
         chi2 = np.where(counts == 1, self._deflate_chi2, self._pair_chi2)
         cand = np.nonzero((e_cur > noise_power[cells] * chi2) & (e_cur > 0.04 * e_x))[0]
         if cand.size == 0:
@@ -528,11 +540,7 @@ class AngleEstimator:
         """Least-squares amplitudes (K, 2) of sources at th1, th2 (K,) in cells xc (K, M), and
         the residual energy (K,)."""
         lam = self.mode.wavelength_m
-        A = np.stack([_steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam)], axis=2)
-        G = np.einsum("kmi,kmj->kij", A.conj(), A)
-        amp = np.linalg.solve(G + 1e-9 * np.eye(2), np.einsum("kmi,km->ki", A.conj(), xc)[..., None])[..., 0]
-        res = xc - np.einsum("kmi,ki->km", A, amp)
-        return amp, np.einsum("km,km->k", res.conj(), res).real
+        return _fit_pair(xc, _steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam))
 
     def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, iterations: int = 4, rounds: int | None = None):
         """Two-source angles of cells x (K, M): maximise the energy of x projected on
