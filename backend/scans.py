@@ -423,7 +423,7 @@ def _frontend_worker_main(data_fd: int) -> None:
         read_s = 0.0
         try:
             if cubes is None:
-                cubes = native.read_cubes(q)
+                cubes = native.read_cubes(q, reuse_buffers=True)  # detect is done with them before the next
                 read_s = time.process_time() - c0
             det = fe.detect(cubes)
             item = ("ok", q, det, time.process_time() - c0, read_s)

@@ -1,7 +1,11 @@
 """SLAM benchmark: the issue-5 table (ATE and final-pose error of wheel odometry, EKF, kiss-icp's
 own pipeline and the full SLAM) on the simulated corridor and loop, the loop closure and the
 start/end error, and the speed of the whole pipeline on the 1500-frame corridor from a stored
-cube log (frames per second per stage).
+cube log (frames per second per stage). With the front-end's workers (``frontend.workers``,
+``FRONTEND_WORKERS=0`` runs it inline) the stage ``frontend`` is the loop's time in the
+front-end (its stateful half and ``frontend_wait``, the wait for the workers' results), and
+``frontend_workers_cpu`` the workers' CPU time (``frontend_workers_read_cpu``: reading and
+decoding the cubes); its "share of wall time" is the cores it kept busy.
 
 ``quick``: the first frames only (a smoke check of the harness, not the goals).
 Accuracy runs use the DSP front-end on cubes when ``SCANS=cubes`` is given, else the oracle
@@ -100,15 +104,24 @@ def speed_rows(frames: int) -> list[dict]:
     from radarslam.backend.pipeline import SlamPipeline
     from radarslam.datasets import open_log
 
+    import resource
+
     path = stored_cube_log(frames)
     log = open_log(path)
-    cfg = load_config()
+    workers = os.environ.get("FRONTEND_WORKERS")  # e.g. 0: the front-end inline, for a before/after
+    cfg = load_config(overrides={"frontend": {"workers": workers if workers in (None, "auto") else int(workers)}} if workers else None)
+    cpu0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     t0 = time.perf_counter()
     res = SlamPipeline(cfg).run(log, progress=False)
     wall = time.perf_counter() - t0
+    cpu1 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     n = res.counts.get("frames", 0)
     rows = [
-        _row(f"corridor from stored cube log ({n} frames): wall time", wall, "s (goal < 60, stretch 20)"),
+        _row(f"corridor from stored cube log ({n} frames, frontend.workers={cfg.frontend.workers}): wall time", wall, "s (goal < 60, stretch 20)"),
+        # the workers are reaped at the end of the run, so their CPU time is in RUSAGE_CHILDREN
+        _row("corridor from stored cube log: user CPU time (this process + front-end workers)",
+             sum(b.ru_utime - a.ru_utime for a, b in zip(cpu0, cpu1)), "s"),
+        _row("corridor from stored cube log: system CPU time", sum(b.ru_stime - a.ru_stime for a, b in zip(cpu0, cpu1)), "s"),
         _row("corridor from stored cube log: pipeline rate", n / wall, "frames/s"),
         _row("corridor from stored cube log: real-time factor", (res.frame_t[-1] - res.frame_t[0]) / wall if n > 1 else float("nan"), "x real time"),
     ]

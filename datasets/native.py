@@ -893,13 +893,16 @@ class NativeLog:
     def __len__(self) -> int:
         return self.n_frames if self.max_frames is None else min(self.n_frames, self.max_frames)
 
-    def read_cubes(self, position: int) -> dict[str, np.ndarray] | None:
+    def read_cubes(self, position: int, reuse_buffers: bool = False) -> dict[str, np.ndarray] | None:
         """The ADC cubes of the frame at ``position`` (0-based place in the log), bit-identical
         to what iteration yields, or None when the log stores no cubes.
 
         Random access for a reader that takes frames out of order or in another process (the
         front-end's worker processes, ``backend.scans``); the chunk last read stays open until
-        another chunk is asked for or :meth:`close_cubes`.
+        another chunk is asked for or :meth:`close_cubes`. With ``reuse_buffers`` the cubes are
+        read and decoded into arrays of this object that the next call overwrites (no fresh
+        4 MB a frame: half the reading cost, most of it page faults), for a caller that is done
+        with a frame's cubes before it asks for the next.
 
         Raises:
             IndexError: ``position`` outside the log.
@@ -932,24 +935,63 @@ class NativeLog:
         j = position - int(c["first_frame"])
         cubes = {}
         for m in modes:
-            arr = self._cube_member(zf, path, f"{position:06d}/cube_{m}.npy", position)
             want = tuple(self.cube_info["shapes"][m]) + ((2,) if fmt == "int16" else ())
             want_dtype = np.int16 if fmt == "int16" else np.complex64
-            if arr.shape != want or arr.dtype != want_dtype:
-                raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
-            if fmt == "int16":
-                if scales[m].shape[:1] != (int(c["n_frames"]),):
-                    raise LogFormatError(path, f"scale_{m} holds {scales[m].shape[:1]} entries, the chunk has {c['n_frames']} frames",
-                                         frame=position)
-                cubes[m] = decode_cube_int16(arr, float(scales[m][j]))
-            else:
+            name = f"{position:06d}/cube_{m}.npy"
+            arr = self._cube_member_into(zf, path, name, position, want, want_dtype, m) if reuse_buffers else None
+            if arr is None:  # not reused, or not of the expected layout: read the checked way
+                arr = self._cube_member(zf, path, name, position)
+                if arr.shape != want or arr.dtype != want_dtype:
+                    raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
+            if fmt != "int16":
                 cubes[m] = arr
+                continue
+            if scales[m].shape[:1] != (int(c["n_frames"]),):
+                raise LogFormatError(path, f"scale_{m} holds {scales[m].shape[:1]} entries, the chunk has {c['n_frames']} frames",
+                                     frame=position)
+            if reuse_buffers:  # decode_cube_int16's arithmetic, into a reused array
+                out = self._cube_buffer(f"decoded_{m}", want, np.float32)
+                np.multiply(arr, np.float32(float(scales[m][j])), out=out, casting="unsafe")
+                cubes[m] = out.view(np.complex64).reshape(want[:-1])
+            else:
+                cubes[m] = decode_cube_int16(arr, float(scales[m][j]))
         return cubes
 
     @staticmethod
     def _cube_member(zf: zipfile.ZipFile, path: Path, name: str, frame: int) -> np.ndarray:
         try:
             return _read_member(zf, name)
+        except KeyError:
+            raise LogFormatError(path, f"member {name} missing", frame=frame) from None
+        except _DAMAGE_ERRORS as exc:
+            raise LogFormatError(path, f"damaged chunk: {name}: {type(exc).__name__}: {exc}", frame=frame) from None
+
+    def _cube_buffer(self, key: str, shape: tuple, dtype) -> np.ndarray:
+        bufs = self.__dict__.setdefault("_cube_buffers", {})
+        buf = bufs.get(key)
+        if buf is None or buf.shape != shape or buf.dtype != dtype:
+            buf = bufs[key] = np.empty(shape, dtype=dtype)
+        return buf
+
+    def _cube_member_into(self, zf: zipfile.ZipFile, path: Path, name: str, frame: int, shape: tuple, dtype, key: str):
+        """The member read into a reused buffer, or None when it is not a C-order ``dtype`` array
+        of ``shape`` (the caller then reads it the checked way, which reports the problem)."""
+        try:
+            info = zf.getinfo(name)
+            with zf.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                if version != (1, 0):
+                    return None
+                m_shape, fortran, m_dtype = np.lib.format.read_array_header_1_0(f)
+                if fortran or tuple(m_shape) != shape or m_dtype != np.dtype(dtype) or not m_dtype.isnative:
+                    return None
+                buf = self._cube_buffer(key, shape, m_dtype)
+                if f.tell() + buf.nbytes != info.file_size:
+                    return None
+                n = f.readinto(memoryview(buf).cast("B"))
+                if n != buf.nbytes or f.read(1):
+                    raise ValueError(f"member holds {n} bytes of data, its header says {buf.nbytes}")
+                return buf
         except KeyError:
             raise LogFormatError(path, f"member {name} missing", frame=frame) from None
         except _DAMAGE_ERRORS as exc:
@@ -964,6 +1006,7 @@ class NativeLog:
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state.pop("_cube_chunk", None)  # an open zip does not pickle; a copy reopens on demand
+        state.pop("_cube_buffers", None)
         return state
 
     def __repr__(self) -> str:

@@ -228,3 +228,22 @@ def test_sources_without_cubes_start_no_worker(cube_log):
     assert res.error is None and res.frontend_source == "oracle"
     assert "frontend_workers_cpu" not in res.stage_seconds
     assert _children() <= before
+
+
+def test_native_random_access_reads_the_iterated_cubes(cube_log):
+    """NativeLog.read_cubes (what a worker reads) gives the cubes iteration gives, bit for bit,
+    in any order and across chunks, with and without its reused buffers."""
+    log_obj = open_log(cube_log)
+    iterated = {f.index: f.cubes for f in log_obj}
+    other = open_log(cube_log)
+    for k in (33, 0, 15, 16, 17, 39, 2):
+        for reuse in (False, True):
+            got = other.read_cubes(k, reuse_buffers=reuse)
+            assert set(got) == set(iterated[k])
+            for m, cube in got.items():
+                assert cube.dtype == iterated[k][m].dtype and cube.shape == iterated[k][m].shape
+                assert cube.tobytes() == iterated[k][m].tobytes(), (k, m, reuse)
+    with pytest.raises(IndexError):
+        other.read_cubes(N_FRAMES)
+    assert open_log(cube_log, with_cubes=False).read_cubes(3) is not None  # the log has them
+    other.close_cubes()
