@@ -110,6 +110,9 @@ class KeyframeGraph:
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
         self.n_isam_restarts = 0
+        #: iSAM2 steps and the variables they re-eliminated and relinearised (summed): what an
+        #: update's cost follows (bench/bench_graph.py prints them per keyframe)
+        self.isam_stats = {"updates": 0, "reeliminated": 0, "relinearized": 0}
         #: seconds (``clock``) of the last optimize_batch's parts, and its iteration counts
         self.batch_timing_s: dict[str, float] = {}
         self.batch_stats: dict = {}
@@ -163,10 +166,14 @@ class KeyframeGraph:
         if self._new_factors.size() == 0 and self._new_values.size() == 0:
             return
         try:
-            self.isam.update(self._new_factors, self._new_values)
+            results = [self.isam.update(self._new_factors, self._new_values)]
             extra = self.config.isam2_extra_updates if extra_iterations is None else extra_iterations
             for _ in range(extra):
-                self.isam.update()
+                results.append(self.isam.update())
+            for r in results:
+                self.isam_stats["updates"] += 1
+                self.isam_stats["reeliminated"] += r.getVariablesReeliminated()
+                self.isam_stats["relinearized"] += r.getVariablesRelinearized()
         except RuntimeError as exc:
             # gtsam's IndeterminantLinearSystemException: iSAM2's incremental Cholesky met a
             # nearly singular step (seen on the hand-held TI bag, odometry sigmas from mm to m

@@ -15,8 +15,11 @@ cost grows with log length.
    Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
    16 laps chained without the lap-to-lap closures (treewidth constant, elimination O(n)) show
    the growth of the code itself. x1 has no lap-to-lap closures in either case. A bare gtsam
-   iSAM2 chain at the same lengths is the dependency's own reference. Times are this thread's
-   CPU time (gtsam runs single-threaded here), each part's fastest of a few runs.
+   iSAM2 chain at the same lengths is the dependency's own reference, and the variables
+   iSAM2 re-eliminates and relinearises per step show how much of the growth is gtsam's own
+   work on that graph. Times are this thread's CPU time (gtsam runs single-threaded here),
+   each part's fastest of a few runs, with the spread of whole runs. The pipeline run whose
+   stream is replayed is reported too (its closures kept, SLAM ATE and start/end error).
 """
 
 from __future__ import annotations
@@ -94,7 +97,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     """Feed ``reps`` chained copies of the run's factor stream to a fresh KeyframeGraph, with the
     calls the pipeline's graph stage makes per keyframe (backend/pipeline.py): ``latest(k-1)``
     for the guess, ``add_pose``, odometry and registration ``add_between``, ``update()``; after a
-    closure ``update(extra_iterations=2)`` and ``poses()``; at the end ``optimize_batch()``.
+    closure ``update(extra_iterations=2)`` and ``poses()``; at the end the closures the
+    pipeline deferred to the final batch (of every lap), then ``optimize_batch()``.
     ``lap_closures``: each lap also closed to the previous one every tenth keyframe.
 
     Each edge keeps its own keyframes, offset by the lap: a registration factor joins keyframe
@@ -110,9 +114,21 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     from radarslam.backend.keyframes import compose
 
     K = len(res.keyframe_poses)
+    # edges by the keyframe whose step added them; a closure the pipeline held back for the
+    # final batch (LoopClosure.deferred: added after the last keyframe, before optimize_batch)
+    # is replayed there, after every lap
+    held = {(lc.i, lc.j) for lc in getattr(res, "loops", []) if getattr(lc, "deferred", False)}
     by_j: dict[int, list] = {}
+    deferred = []
+    current = 0
     for e in res.graph.edges:
-        by_j.setdefault(e.j if e.kind != "loop" else max(e.i, e.j), []).append(e)
+        if e.kind != "loop":
+            current = max(current, e.j)
+            by_j.setdefault(e.j, []).append(e)
+        elif (e.i, e.j) in held or max(e.i, e.j) < current:
+            deferred.append(e)
+        else:
+            by_j.setdefault(max(e.i, e.j), []).append(e)
     first_odo = next(e for e in res.graph.edges if e.kind == "odometry")
     # CPU time of this thread (gtsam here runs single-threaded): the machine is shared, and
     # waiting for a core is not the graph's cost; process time would also count numpy's
@@ -172,6 +188,12 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         g.relative_cov_bound(i, j)
     cov_bound_ms = 1e3 * (clock() - t0) / len(probes)
     t0 = clock()
+    for r in range(reps):
+        for e in deferred:
+            g.add_between("loop", r * K + e.i, r * K + e.j, e.delta, e.cov, robust=True)
+    t["add"] += clock() - t0
+    n_loops += reps * len(deferred)
+    t0 = clock()
     poses, info = g.optimize_batch()
     t_batch = clock() - t0
     for name, sec in g.batch_timing_s.items():
@@ -179,7 +201,9 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
     return {**t, "keyframes": n, "loops": n_loops, "cov_bound_ms": cov_bound_ms,
             "loop_free_lm_iterations": info.get("loop_free_lm_iterations"), "gnc_base": info.get("gnc_base"),
-            "loops_kept": info.get("loops_kept"), "poses": poses, "info": info, "graph": g}
+            "loops_kept": info.get("loops_kept"), "poses": poses, "info": info, "graph": g,
+            "isam_reeliminated": g.isam_stats["reeliminated"] / max(1, g.isam_stats["updates"]),
+            "isam_relinearized": g.isam_stats["relinearized"] / max(1, g.isam_stats["updates"])}
 
 
 def isam2_chain_reference(cfg, n: int) -> float:
@@ -218,6 +242,24 @@ def _exp(a: float, b: float, ratio: float) -> float:
     return math.log(b / a) / math.log(ratio) if a > 0 and b > 0 else float("nan")
 
 
+def pipeline_rows(res) -> list[dict]:
+    """The run whose factor stream is replayed: its closures, and SLAM against ground truth."""
+    from radarslam.backend.keyframes import between
+    from radarslam.eval.trajectory import associate, ate, to_evo
+
+    gi = res.graph_info
+    rows = [_row("loop (oracle scans) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
+                 f"{res.counts.get('loop_closures', len(res.loops))} ({res.counts.get('loop_deferred', 0)}) / {gi.get('loops_kept')}",
+                 f"loop-free start {gi.get('loop_free_start')}, {gi.get('loop_free_lm_iterations')} LM iterations")]
+    if res.ground_truth is not None:
+        ref, est = associate(to_evo(res.ground_truth), to_evo(res.slam))
+        gt, sl = res.ground_truth, res.slam
+        g0, g1 = (gt.xyyaw[int(np.argmin(np.abs(gt.t - t)))] for t in (sl.t[0], sl.t[-1]))
+        se = between(sl.xyyaw[0], sl.xyyaw[-1])[:2] - between(g0, g1)[:2]
+        rows.append(_row("loop (oracle scans) pipeline: SLAM ATE / start-end error", f"{ate(ref, est)['rmse']:.3f} / {float(np.hypot(*se)):.3f}", "m"))
+    return rows
+
+
 def growth_rows(quick: bool) -> list[dict]:
     res, cfg = _factor_stream(quick)
     reps = (1, 4) if quick else (1, 4, 16)
@@ -230,8 +272,14 @@ def growth_rows(quick: bool) -> list[dict]:
     repeat = {1: 5, 4: 3, 16: 3}
 
     def best(r: int, lap_closures: bool) -> dict:
-        runs = [replay(res, cfg, r, lap_closures) for _ in range(repeat.get(r, 1))]
-        return {**runs[0], **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)}}
+        runs = []
+        for _ in range(repeat.get(r, 1)):
+            o = replay(res, cfg, r, lap_closures)
+            del o["graph"]  # a finished run's graph kept alive would load the next runs' heap
+            runs.append(o)
+        totals = [_total(o) for o in runs]
+        return {**runs[0], **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)},
+                "run_totals": totals}
 
     out = {r: best(r, True) for r in reps}
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
@@ -240,13 +288,15 @@ def growth_rows(quick: bool) -> list[dict]:
     # constant treewidth: elimination is O(n), so what grows faster there is the code's.
     # x1 has no lap-to-lap closures either, so x1 -> x16 is one kind of workload here.
     chain = {r: (out[r] if r == 1 else best(r, False)) for r in reps}
-    rows = []
+    rows = pipeline_rows(res)
     for name, runs, what in (("with lap-to-lap closures", out, "x1 has none, x4/x16 one every 10th keyframe"),
                              ("without lap-to-lap closures", chain, "each lap's own closures only")):
         for r in reps:
             o = runs[r]
             rows.append(_row(f"loop x{r} {name}: keyframes / closures", f"{o['keyframes']} / {o['loops']}", what))
-            rows.append(_row(f"loop x{r} {name}: graph stage per keyframe", 1e3 * _total(o) / o["keyframes"], "ms"))
+            spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
+            rows.append(_row(f"loop x{r} {name}: graph stage per keyframe", 1e3 * _total(o) / o["keyframes"],
+                             f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. {max(spread):.3f})"))
         lo, top = runs[reps[0]], runs[hi]
         rows.append(_row(f"{name}: graph cost growth exponent (x1 -> x{hi})", _exp(_total(lo), _total(top), hi), "(1 linear, 2 quadratic)"))
         rows.append(_row(f"{name}: graph cost ratio x{hi} / x1", _total(top) / _total(lo), f"x (linear would be {hi})"))
@@ -265,6 +315,9 @@ def growth_rows(quick: bool) -> list[dict]:
                              " / ".join(f"{v:.3f}" for v in per_kf), f"{exps}; {100 * share:.0f} % at x{hi}"))
         rows.append(_row(f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
                          " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps), f"GNC inner optimiser {top['gnc_base']}"))
+        rows.append(_row(f"  {name}: iSAM2 variables re-eliminated / relinearised per step (" + ", ".join(f"x{r}" for r in reps) + ")",
+                         " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
+                         "gtsam's own work per update: what its cost follows"))
         rows.append(_row(f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
                          " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps), "ms (loop-closure stage, per candidate; not in the graph stage)"))
     K = out[1]["keyframes"]
