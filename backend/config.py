@@ -73,7 +73,8 @@ class FrontendSection(_Section):
     #: worker processes that run the DSP front-end's state-free half (reading and decoding the
     #: cubes, range-Doppler, CFAR, angles, fusion) ahead of the loop, which keeps the stateful
     #: half (ego-velocity with the EKF hint, mover memory); the scans are the same bit for bit.
-    #: 0: all in this process. "auto": 1 on a machine with more than one core, else 0.
+    #: 0: all in this process. "auto": 1 on a machine with more than one core when the log is a
+    #: native cube log (the workers read the cubes themselves), else 0.
     workers: Literal["auto"] | Annotated[int, Field(ge=0)] = "auto"
     #: frames handed to the workers ahead of the loop at most (bounds the memory held in flight)
     prefetch_frames: int = Field(6, ge=1)

@@ -112,8 +112,8 @@ class OracleScans:
 class FrontendScans:
     """The DSP front-end on the frame's cubes.
 
-    With ``frontend.workers`` > 0 (default "auto": one worker on a multi-core machine) and the
-    frames taken through :meth:`frames`, the front-end's state-free half
+    With workers (``frontend.workers``, see :meth:`n_workers`) and the frames taken through
+    :meth:`frames`, the front-end's state-free half
     (:meth:`DualModeFrontend.detect`: decoding, range-Doppler, CFAR, angles, fusion) runs in
     worker processes up to ``frontend.prefetch_frames`` frames ahead of the loop, and the
     stateful half (:meth:`DualModeFrontend.classify`: ego-velocity with the EKF's hint, mover
@@ -149,20 +149,24 @@ class FrontendScans:
     def set_hint(self, v_radar: np.ndarray | None) -> None:
         self._hint = v_radar
 
-    @property
-    def n_workers(self) -> int:
+    def n_workers(self, log_obj) -> int:
+        """Worker processes for this log: ``frontend.workers``; "auto" is 1 on a multi-core
+        machine for a log whose workers read the cubes themselves (a native cube log), else 0
+        (a simulated log's cubes come from its own prefetch workers: piping them on to another
+        process costs more CPU than it frees)."""
         w = self.config.workers
         if w == "auto":
-            return 1 if (os.cpu_count() or 1) > 1 else 0
+            return 1 if (os.cpu_count() or 1) > 1 and _random_access_cubes(log_obj) else 0
         return int(w)
 
     def frames(self, log_obj, limit: int | None = None, timers: dict | None = None) -> Iterator[Frame]:
         """The log's frames for the loop (at most ``limit``); each is then passed to ``self``.
         With workers, their front-end half is computed ahead; close the iterator (or exhaust
         it) to stop the workers."""
-        if self.n_workers <= 0:
+        n = self.n_workers(log_obj)
+        if n <= 0:
             return iter(log_obj) if limit is None else itertools.islice(log_obj, limit)
-        return self._prefetched(log_obj, limit, timers if timers is not None else {})
+        return self._prefetched(log_obj, n, limit, timers if timers is not None else {})
 
     def __call__(self, frame: Frame) -> FrameScan:
         if self._handed is not None and frame is self._handed[1]:
@@ -183,27 +187,25 @@ class FrontendScans:
             pool.close()
 
     # ---- prefetching ---------------------------------------------------------------------
-    def _prefetched(self, log_obj, limit: int | None, timers: dict) -> Iterator[Frame]:
-        from radarslam.datasets.native import NativeLog
-
+    def _prefetched(self, log_obj, n_workers: int, limit: int | None, timers: dict) -> Iterator[Frame]:
         self._timers = timers
         for key in ("frontend_wait", "frontend_workers_cpu", "frontend_workers_read_cpu"):
             timers.setdefault(key, 0.0)
         name = str(getattr(log_obj, "path", "") or "log")
         # a native log's workers read the cubes themselves: 2 MB of int16 a frame need not be
         # read, decoded and pickled through a pipe here
-        native = isinstance(log_obj, NativeLog) and log_obj.cube_info is not None and log_obj.with_cubes
+        native = _random_access_cubes(log_obj)
         source = log_obj
         if native:
             source = copy.copy(log_obj)
             source.with_cubes = False
         t0 = time.perf_counter()
-        pool = self._pool = _FrontendWorkers(self.n_workers, name)
+        pool = self._pool = _FrontendWorkers(n_workers, name)
         try:
             pool.send_all(("frontend", self.fe))  # built while the workers import
             pool.send_all(("log", log_obj.path if native else None))
-            log.debug("%s: front-end in %d worker process(es), %d frames ahead (start-up %.2f s)",
-                      name, pool.n, self.config.prefetch_frames, time.perf_counter() - t0)
+            log.debug("%s: front-end in %d worker process(es), %d frames ahead (%s; started in %.2f s)", name, pool.n,
+                      self.config.prefetch_frames, "they read the cubes" if native else "cubes sent", time.perf_counter() - t0)
             ahead: deque = deque()
             read_error: BaseException | None = None
             it = iter(source)
@@ -245,6 +247,13 @@ class FrontendScans:
         self._timers["frontend_workers_cpu"] += cpu_s
         self._timers["frontend_workers_read_cpu"] += read_s
         return det
+
+
+def _random_access_cubes(log_obj) -> bool:
+    """A native log with cubes: a worker reads a frame's cubes by position (``read_cubes``)."""
+    from radarslam.datasets.native import NativeLog
+
+    return isinstance(log_obj, NativeLog) and log_obj.cube_info is not None and log_obj.with_cubes
 
 
 #: the exceptions the pipeline records as the run's error (it keeps what it computed)

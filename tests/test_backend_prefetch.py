@@ -247,3 +247,15 @@ def test_native_random_access_reads_the_iterated_cubes(cube_log):
         other.read_cubes(N_FRAMES)
     assert open_log(cube_log, with_cubes=False).read_cubes(3) is not None  # the log has them
     other.close_cubes()
+
+
+def test_auto_workers_only_where_they_read_the_cubes(cube_log):
+    """workers: auto uses a worker for a native cube log (it reads its cubes itself), not for a
+    simulated log (its cubes would be piped on from its own prefetch workers)."""
+    from radarslam.backend.scans import FrontendScans
+
+    src = FrontendScans(load_config().frontend, None)
+    assert src.n_workers(open_log(cube_log)) == (1 if (os.cpu_count() or 1) > 1 else 0)
+    assert src.n_workers(open_log(SMOKE, with_cubes=True)) == 0
+    assert src.n_workers(open_log(cube_log, with_cubes=False)) == 0
+    assert FrontendScans(load_config(overrides={"frontend": {"workers": 2}}).frontend, None).n_workers(open_log(SMOKE)) == 2
