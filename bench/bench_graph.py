@@ -15,9 +15,10 @@ cost grows with log length.
    Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
    16 laps chained without the lap-to-lap closures (treewidth constant, elimination O(n)) show
    the growth of the code itself. x1 has no lap-to-lap closures in either case. A bare gtsam
-   iSAM2 chain at the same lengths is the dependency's own reference, and the variables
-   iSAM2 re-eliminates and relinearises per step show how much of the growth is gtsam's own
-   work on that graph. Times are this thread's CPU time (gtsam runs single-threaded here),
+   iSAM2 chain at the same lengths is the dependency's own reference; the variables iSAM2
+   re-eliminates and relinearises per step, and one bare gtsam batch solve of the same graph
+   (linearize + eliminate + back-substitute) at each length, show how much of the growth is
+   gtsam's incremental work and how much the graph's own elimination cost. Times are this thread's CPU time (gtsam runs single-threaded here),
    each part's fastest of a few runs, with the spread of whole runs. The pipeline run whose
    stream is replayed is reported too (its closures kept, SLAM ATE and start/end error).
 """
@@ -206,6 +207,25 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
             "isam_relinearized": g.isam_stats["relinearized"] / max(1, g.isam_stats["updates"])}
 
 
+def batch_solve_reference(g, poses: np.ndarray, repeat: int = 3) -> float:
+    """CPU seconds (fastest of ``repeat``) of one bare gtsam Gauss-Newton step over the whole
+    replayed graph at its optimum: linearize, multifrontal elimination (gtsam's default
+    ordering), back-substitution. What one full solve of that graph costs at that length,
+    whatever the incremental solver does."""
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    values = gtsam.Values()
+    for k, p in enumerate(poses):
+        values.insert(X(k), gtsam.Pose2(*map(float, p)))
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.thread_time()
+        g.plain.linearize(values).eliminateMultifrontal().optimize()
+        best = min(best, time.thread_time() - t0)
+    return best
+
+
 def isam2_chain_reference(cfg, n: int) -> float:
     """CPU seconds for ``n`` bare gtsam iSAM2 updates of a pure odometry chain (a prior, one
     BetweenFactorPose2 a step, fresh containers per update, the pipeline's ISAM2Params), no
@@ -275,6 +295,8 @@ def growth_rows(quick: bool) -> list[dict]:
         runs = []
         for _ in range(repeat.get(r, 1)):
             o = replay(res, cfg, r, lap_closures)
+            if not runs:
+                o["batch_solve_s"] = batch_solve_reference(o["graph"], o["poses"])
             del o["graph"]  # a finished run's graph kept alive would load the next runs' heap
             runs.append(o)
         totals = [_total(o) for o in runs]
@@ -318,6 +340,11 @@ def growth_rows(quick: bool) -> list[dict]:
         rows.append(_row(f"  {name}: iSAM2 variables re-eliminated / relinearised per step (" + ", ".join(f"x{r}" for r in reps) + ")",
                          " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
                          "gtsam's own work per update: what its cost follows"))
+        bs = [runs[r]["batch_solve_s"] for r in reps]
+        rows.append(_row(f"  {name}: bare gtsam batch solve of the same graph, once (ms at " + ", ".join(f"x{r}" for r in reps) + ")",
+                         " / ".join(f"{1e3 * v:.1f}" for v in bs),
+                         f"exp x1->x{hi} {_exp(bs[0], bs[-1], hi):.2f}" + (f", x4->x{hi} {_exp(bs[1], bs[-1], hi / 4):.2f}" if hi > 4 else "")
+                         + " (linearize + eliminate + back-substitute: the graph's own elimination cost)"))
         rows.append(_row(f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
                          " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps), "ms (loop-closure stage, per candidate; not in the graph stage)"))
     K = out[1]["keyframes"]
