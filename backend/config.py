@@ -76,8 +76,9 @@ class FrontendSection(_Section):
     #: 0: all in this process. "auto": 1 on a machine with more than one core when the log is a
     #: native cube log (the workers read the cubes themselves), else 0.
     workers: Literal["auto"] | Annotated[int, Field(ge=0)] = "auto"
-    #: frames handed to the workers ahead of the loop at most (bounds the memory held in flight)
-    prefetch_frames: int = Field(6, ge=1)
+    #: frames handed to the workers ahead of the loop at most (bounds the memory held in flight:
+    #: a result is ~30 kB, a piped frame 4 MB); enough to cover a keyframe's registration (~0.1 s)
+    prefetch_frames: int = Field(16, ge=1)
 
 
 class KeyframeConfig(_Section):
@@ -221,6 +222,10 @@ class LoopClosureConfig(_Section):
     max_sigma_yaw_deg: float = 1.0
     #: Mahalanobis gate of the closure's correction against the graph's marginals (chi2(3) 99.9 %)
     gate_chi2: float = 16.27
+    #: a closure that passes every check but that gate is kept aside and handed to the final
+    #: batch (its loop-free consistency gate and GNC decide), not dropped: one slightly wrong
+    #: closure accepted earlier makes the graph confident enough to gate the true ones out
+    defer_gated: bool = True
     #: a closure must not touch keyframes closer than this (in keyframe count) to the last one
     min_keyframe_gap: int = 10
     #: which verified closures of one keyframe enter the graph: information (the most

@@ -76,6 +76,8 @@ class LoopClosure:
     fitness: float
     n_inliers: int
     source: str  # "distance" | "descriptor"
+    #: outside the online drift gate: not in iSAM2, handed to the final batch (``defer_gated``)
+    deferred: bool = False
 
 
 def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
@@ -102,6 +104,7 @@ class LoopCloser:
         self.n_verified = 0
         self.n_rejected = 0
         self.n_ambiguous = 0
+        self.n_deferred = 0
 
     def submap(self, k: int, scans: list[np.ndarray], poses: np.ndarray) -> np.ndarray:
         """Points of keyframes k-n..k in the frame of keyframe k (current estimate)."""
@@ -219,7 +222,8 @@ class LoopCloser:
     def verify(self, i: int, k: int, guess: np.ndarray, scans: list[np.ndarray], poses: np.ndarray, source: str,
                chain_cov: np.ndarray | None = None) -> LoopClosure | None:
         """Register submap(k) to submap(i) from ``guess`` (pose of k in i); accept by fitness,
-        inlier count and covariance."""
+        inlier count and covariance. A closure that passes those but not the drift gate against
+        ``chain_cov`` comes back with ``deferred`` set when ``defer_gated`` (else None)."""
         c = self.config
         self.n_candidates += 1
         target = self.submap(i, scans, poses)
@@ -267,6 +271,7 @@ class LoopCloser:
             return None
         res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
         cov = res.cov + spread
+        deferred = False
         if chain_cov is not None:
             # the correction against what the graph says about the relative pose: a place that
             # only looks alike lies far outside the drift the graph can have accumulated
@@ -276,9 +281,12 @@ class LoopCloser:
             except np.linalg.LinAlgError:
                 d2 = math.inf
             if d2 > c.gate_chi2:
-                log.debug("loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)", i, k, source, np.round(corr, 3), d2)
-                self.n_rejected += 1
-                return None
+                log.debug("loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s", i, k, source,
+                          np.round(corr, 3), d2, ", deferred to the final batch" if c.defer_gated else "")
+                if not c.defer_gated:
+                    self.n_rejected += 1
+                    return None
+                deferred = True
         w = np.linalg.eigvalsh(cov[:2, :2])
         sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
         sig_yaw = math.degrees(math.sqrt(cov[2, 2]))
@@ -303,5 +311,8 @@ class LoopCloser:
             self.n_rejected += 1
             return None
         res.cov = cov
-        self.n_verified += 1
-        return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source)
+        if deferred:
+            self.n_deferred += 1
+        else:
+            self.n_verified += 1
+        return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)

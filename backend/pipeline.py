@@ -123,6 +123,7 @@ class SlamPipeline:
         T_reg_prev = None
         reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
         loops: list[LoopClosure] = []
+        deferred: list[LoopClosure] = []
         cooldown = 0
         error: str | None = None
         last_good = (0, 0.0)
@@ -220,11 +221,13 @@ class SlamPipeline:
                         lc = closer.verify(i, k, guess, scans, est, how, chain_cov=graph.relative_cov_bound(i, k))
                         if lc is not None:
                             verified.append(lc)
-                    for lc in select_closures(verified, cfg.loop_closure.select):
+                    for lc in select_closures([v for v in verified if not v.deferred], cfg.loop_closure.select):
                         if graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
                             loops.append(lc)
                             found = True
                             cooldown = cfg.loop_closure.cooldown_keyframes
+                    if not found:
+                        deferred.extend(select_closures([v for v in verified if v.deferred], cfg.loop_closure.select))
                 timers["loop_closure"] += time.perf_counter() - t0
                 if found:
                     t0 = time.perf_counter()
@@ -306,6 +309,12 @@ class SlamPipeline:
         # ---- final batch optimisation and map
         kf_poses = np.zeros((0, 3))
         graph_info: dict = {}
+        # closures the online drift gate held back: the final batch's loop-free gate and GNC
+        # judge them with the others (the online gate trusts a graph that an earlier, slightly
+        # wrong closure may have made confident)
+        for lc in deferred:
+            if graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
+                loops.append(lc)
         if len(graph):
             t0 = time.perf_counter()
             try:
@@ -351,6 +360,7 @@ class SlamPipeline:
         counts["keyframes"] = len(keyframes)
         counts["loop_candidates"] = closer.n_candidates
         counts["loop_closures"] = len(loops)
+        counts["loop_deferred"] = len(deferred)  # handed to the final batch
         counts["loop_rejected"] = closer.n_rejected
         counts["loop_ambiguous"] = closer.n_ambiguous
         counts["invalid_factors"] = graph.n_invalid

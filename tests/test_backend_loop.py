@@ -127,3 +127,25 @@ def test_closure_selection_prefers_the_one_that_pins_every_direction():
     assert select_closures([loose, tight], "all") == [loose, tight]
     assert select_closures([], "information") == []
     assert LoopClosureConfig().select == "information"
+
+
+@pytest.mark.parametrize("defer", [True, False])
+def test_closures_the_online_gate_holds_back_reach_the_final_batch(tmp_path, defer):
+    """An online drift gate so tight that every true closure fails it (as after a slightly
+    wrong closure has made the graph over-confident): deferred, the closures still enter the
+    final batch, whose loop-free gate and GNC keep the true ones; without deferral none is left."""
+    path = tmp_path / "small_loop.yaml"
+    path.write_text(SCENARIO)
+    cfg = load_config(overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False,
+                                 "loop_closure": {"min_time_gap_s": 30.0, "gate_chi2": 1e-9, "defer_gated": defer}})
+    r = SlamPipeline(cfg).run(open_log(path, with_cubes=False), progress=False)
+    assert r.error is None
+    if not defer:
+        assert r.counts["loop_closures"] == 0 and r.counts["loop_deferred"] == 0
+        return
+    assert r.counts["loop_deferred"] >= 1 and all(lc.deferred for lc in r.loops)
+    assert r.graph_info.get("loops_kept", 0) >= 1
+    gt_se = _start_end(r.ground_truth)
+    e_slam = np.hypot(*(_start_end(r.slam)[:2] - gt_se[:2]))
+    e_ekf = np.hypot(*(_start_end(r.ekf)[:2] - gt_se[:2]))
+    assert e_slam < 0.5 * e_ekf
