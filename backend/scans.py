@@ -244,6 +244,8 @@ class FrontendScans:
         t0 = time.perf_counter()
         det, cpu_s, read_s = self._pool.result(q, frame.index)
         self._timers["frontend_wait"] += time.perf_counter() - t0
+        if q == 0:
+            log.debug("first front-end result %.2f s after the workers' start", time.perf_counter() - self._pool.t_start)
         self._timers["frontend_workers_cpu"] += cpu_s
         self._timers["frontend_workers_read_cpu"] += read_s
         return det
@@ -283,6 +285,7 @@ class _FrontendWorkers:
     def __init__(self, n: int, name: str):
         self.n, self.name = int(n), name
         self.procs: list = []
+        self.t_start = time.perf_counter()
         try:
             for _ in range(self.n):
                 self.procs.append(_start_frontend_worker())
