@@ -118,15 +118,16 @@ class FrontendScans:
     worker processes up to ``frontend.prefetch_frames`` frames ahead of the loop, and the
     stateful half (:meth:`DualModeFrontend.classify`: ego-velocity with the EKF's hint, mover
     memory) here, in frame order, with the hint of that frame: the scans are those of the
-    inline path bit for bit. A native log's workers read their frames' cubes themselves
-    (``NativeLog.read_cubes``) and this process streams the log without cubes; other logs'
-    cubes are sent to the workers through a pipe.
+    inline path bit for bit. A native log is streamed here without cubes; its cubes are read
+    by the workers (``NativeLog.read_cubes``), or, while the loop has had to wait for the
+    workers' results (they are the bottleneck), by the loop, which sends them as stored (int16,
+    2 MB a frame) for the worker to decode. Other logs' cubes are sent through the pipe.
 
     Timers (added to the ``timers`` dict given to :meth:`frames`, seconds):
     ``frontend_wait`` this process waiting for the workers' results (part of the loop's
     ``frontend``), ``frontend_workers_cpu`` the workers' CPU time on the state-free half
-    (cube reading and decoding included), ``frontend_workers_read_cpu`` the reading and
-    decoding alone.
+    (cube reading and decoding included), ``frontend_workers_read_cpu`` their reading and
+    decoding alone, ``frontend_loop_read`` the loop reading cubes for the workers.
     """
 
     def __init__(self, config: FrontendSection, radar_config):
@@ -137,6 +138,7 @@ class FrontendScans:
         self._pool: _FrontendWorkers | None = None
         self._handed: tuple[int, Frame, BaseException | None] | None = None  # the frame last yielded
         self._timers: dict[str, float] = {}
+        self._loop_reads = False
 
     @property
     def fe(self):
@@ -189,8 +191,9 @@ class FrontendScans:
     # ---- prefetching ---------------------------------------------------------------------
     def _prefetched(self, log_obj, n_workers: int, limit: int | None, timers: dict) -> Iterator[Frame]:
         self._timers = timers
-        for key in ("frontend_wait", "frontend_workers_cpu", "frontend_workers_read_cpu"):
+        for key in ("frontend_wait", "frontend_workers_cpu", "frontend_workers_read_cpu", "frontend_loop_read"):
             timers.setdefault(key, 0.0)
+        self._loop_reads = False
         name = str(getattr(log_obj, "path", "") or "log")
         # a native log's workers read the cubes themselves: 2 MB of int16 a frame need not be
         # read, decoded and pickled through a pipe here
@@ -219,7 +222,16 @@ class FrontendScans:
                     read_error = exc
                     break
                 problem = None
-                if native:
+                if native and self._loop_reads:
+                    # the loop waited for the workers' last result: it has time to read this
+                    # frame's cubes (stored int16, half the bytes) and hand them over
+                    t_read = time.perf_counter()
+                    try:
+                        pool.submit(q, frame.index, ("stored", log_obj.read_stored_cubes(q, reuse_buffers=True)))
+                    except _LOOP_ERRORS as exc:  # raised at this frame's turn, like a worker's
+                        problem = exc
+                    timers["frontend_loop_read"] += time.perf_counter() - t_read
+                elif native:
                     pool.submit(q, frame.index, None)
                 elif frame.cubes is None:
                     problem = RadarSlamError(f"frame {frame.index}: frontend.source 'cubes' but the frame has no cubes")
@@ -243,7 +255,11 @@ class FrontendScans:
             raise problem
         t0 = time.perf_counter()
         det, cpu_s, read_s = self._pool.result(q, frame.index)
-        self._timers["frontend_wait"] += time.perf_counter() - t0
+        wait_s = time.perf_counter() - t0
+        self._timers["frontend_wait"] += wait_s
+        # who reads the next frames' cubes: the loop while it waits for the workers (they are
+        # the bottleneck), the workers once the loop finds its results ready
+        self._loop_reads = wait_s > _LOOP_READS_WAIT_S
         if q == 0:
             log.debug("first front-end result %.2f s after the workers' start", time.perf_counter() - self._pool.t_start)
         self._timers["frontend_workers_cpu"] += cpu_s
@@ -257,6 +273,9 @@ def _random_access_cubes(log_obj) -> bool:
 
     return isinstance(log_obj, NativeLog) and log_obj.cube_info is not None and log_obj.with_cubes
 
+
+#: the loop reads the next frames' cubes for the workers after waiting longer than this for a result
+_LOOP_READS_WAIT_S = 1e-3
 
 #: the exceptions the pipeline records as the run's error (it keeps what it computed)
 _LOOP_ERRORS = (RadarSlamError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError, OSError)
@@ -375,6 +394,14 @@ def _start_frontend_worker():
     return proc, os.fdopen(r_fd, "rb", buffering=1 << 20)
 
 
+def _buffer(buffers: dict, key: str, shape: tuple) -> np.ndarray:
+    """A float32 array of ``shape`` kept in ``buffers`` for the next frame (no fresh 4 MB a frame)."""
+    buf = buffers.get(key)
+    if buf is None or buf.shape != shape:
+        buf = buffers[key] = np.empty(shape, dtype=np.float32)
+    return buf
+
+
 def _exit_code(proc) -> int | None:
     try:
         return proc.wait(timeout=2.0)
@@ -413,7 +440,10 @@ def _frontend_worker_main(data_fd: int) -> None:
             os._exit(0)
 
     threading.Thread(target=receive, daemon=True).start()
+    from radarslam.datasets.native import decode_cube_int16
+
     fe = native = None
+    buffers: dict[str, np.ndarray] = {}
     while True:
         msg = inbox.get()
         kind = msg[0]
@@ -436,6 +466,10 @@ def _frontend_worker_main(data_fd: int) -> None:
         try:
             if cubes is None:
                 cubes = native.read_cubes(q, reuse_buffers=True)  # detect is done with them before the next
+                read_s = time.process_time() - c0
+            elif isinstance(cubes, tuple) and cubes[0] == "stored":  # as stored in a native log
+                cubes = {m: arr if scale is None else decode_cube_int16(arr, scale, out=_buffer(buffers, m, arr.shape))
+                         for m, (arr, scale) in cubes[1].items()}
                 read_s = time.process_time() - c0
             det = fe.detect(cubes)
             item = ("ok", q, det, time.process_time() - c0, read_s)

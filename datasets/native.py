@@ -129,9 +129,11 @@ def encode_cube_int16(cube: np.ndarray) -> tuple[np.ndarray, float]:
     return tmp.astype(np.int16), scale
 
 
-def decode_cube_int16(iq: np.ndarray, scale: float) -> np.ndarray:
-    """Inverse of ``encode_cube_int16``: int16 (..., 2) and scale -> complex64 (...)."""
-    out = np.empty(iq.shape, dtype=np.float32)
+def decode_cube_int16(iq: np.ndarray, scale: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of ``encode_cube_int16``: int16 (..., 2) and scale -> complex64 (...).
+    ``out``: a C-contiguous float32 array of ``iq``'s shape to decode into (reused buffers)."""
+    if out is None:
+        out = np.empty(iq.shape, dtype=np.float32)
     np.multiply(iq, np.float32(scale), out=out, casting="unsafe")  # int16 -> float32 exactly
     return out.view(np.complex64).reshape(iq.shape[:-1])
 
@@ -908,6 +910,23 @@ class NativeLog:
             IndexError: ``position`` outside the log.
             LogFormatError: the member is missing, damaged or of the wrong shape (names the frame).
         """
+        stored = self.read_stored_cubes(position, reuse_buffers)
+        if stored is None:
+            return None
+        cubes = {}
+        for m, (arr, scale) in stored.items():
+            if scale is None:
+                cubes[m] = arr
+            else:
+                out = self._cube_buffer(f"decoded_{m}", arr.shape, np.float32) if reuse_buffers else None
+                cubes[m] = decode_cube_int16(arr, scale, out=out)
+        return cubes
+
+    def read_stored_cubes(self, position: int, reuse_buffers: bool = False) -> dict[str, tuple[np.ndarray, float | None]] | None:
+        """The frame's cubes as stored: {mode: (int16 I/Q (..., 2), scale)} for int16 logs (decode
+        with ``decode_cube_int16``), {mode: (complex64 cube, None)} otherwise; None without cubes.
+        The zip CRC is checked. Half the bytes of the decoded cubes, for a reader that hands them
+        on (``backend.scans`` sends them to a worker). Args and errors as :meth:`read_cubes`."""
         if self.cube_info is None:
             return None
         if not 0 <= position < self.n_frames:
@@ -933,7 +952,7 @@ class NativeLog:
                     self._cube_chunk[2][m] = self._cube_member(zf, path, f"scale_{m}.npy", position)
         _, zf, scales = self._cube_chunk
         j = position - int(c["first_frame"])
-        cubes = {}
+        stored = {}
         for m in modes:
             want = tuple(self.cube_info["shapes"][m]) + ((2,) if fmt == "int16" else ())
             want_dtype = np.int16 if fmt == "int16" else np.complex64
@@ -944,18 +963,13 @@ class NativeLog:
                 if arr.shape != want or arr.dtype != want_dtype:
                     raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
             if fmt != "int16":
-                cubes[m] = arr
+                stored[m] = (arr, None)
                 continue
             if scales[m].shape[:1] != (int(c["n_frames"]),):
                 raise LogFormatError(path, f"scale_{m} holds {scales[m].shape[:1]} entries, the chunk has {c['n_frames']} frames",
                                      frame=position)
-            if reuse_buffers:  # decode_cube_int16's arithmetic, into a reused array
-                out = self._cube_buffer(f"decoded_{m}", want, np.float32)
-                np.multiply(arr, np.float32(float(scales[m][j])), out=out, casting="unsafe")
-                cubes[m] = out.view(np.complex64).reshape(want[:-1])
-            else:
-                cubes[m] = decode_cube_int16(arr, float(scales[m][j]))
-        return cubes
+            stored[m] = (arr, float(scales[m][j]))
+        return stored
 
     @staticmethod
     def _cube_member(zf: zipfile.ZipFile, path: Path, name: str, frame: int) -> np.ndarray:
