@@ -8,9 +8,11 @@ front-end (its stateful half and ``frontend_wait``, the wait for the workers' re
 decoding the cubes); its "share of wall time" is the cores it kept busy.
 
 ``quick``: the first frames only (a smoke check of the harness, not the goals).
-Accuracy runs use the DSP front-end on cubes when ``SCANS=cubes`` is given, else the oracle
-scans (the documented ablation: scans from the simulator's labelled scatterers, no DSP),
-because cube synthesis of the 3281-frame loop takes longer than the pipeline itself.
+Accuracy runs use the DSP front-end on cubes (the product path, the same figures as
+``radarslam run``; the loop's cubes are synthesised on the fly, about 5 CPU minutes).
+``SCANS=oracle`` runs the documented ablation instead: scans from the simulator's labelled
+scatterers, no DSP (faster; the back-end's defaults are tuned on the DSP scans, and on these
+the anchored registration factors do worse: see the README).
 """
 
 from __future__ import annotations
@@ -138,7 +140,7 @@ def speed_rows(frames: int) -> list[dict]:
 
 
 def run(quick: bool = False) -> list[dict]:
-    scans = os.environ.get("SCANS", "oracle")
+    scans = os.environ.get("SCANS", "cubes")
     if quick:
         return accuracy_rows("corridor", scans, 300) + accuracy_rows("loop", scans, 300)
     rows = accuracy_rows("corridor", scans, None) + accuracy_rows("loop", scans, None)
