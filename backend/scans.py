@@ -118,10 +118,12 @@ class FrontendScans:
     worker processes up to ``frontend.prefetch_frames`` frames ahead of the loop, and the
     stateful half (:meth:`DualModeFrontend.classify`: ego-velocity with the EKF's hint, mover
     memory) here, in frame order, with the hint of that frame: the scans are those of the
-    inline path bit for bit. A native log is streamed here without cubes; its cubes are read
-    by the workers (``NativeLog.read_cubes``), or, while the loop has had to wait for the
-    workers' results (they are the bottleneck), by the loop, which sends them as stored (int16,
-    2 MB a frame) for the worker to decode. Other logs' cubes are sent through the pipe.
+    inline path bit for bit. A native log is streamed here without cubes; this process reads
+    each frame's cubes as stored (``NativeLog.read_stored_cubes``: int16, the CRC checked) into
+    memory shared with the workers (an anonymous memfd, one slot per frame in flight), and a
+    worker decodes them; where that memory is not available (not Linux, complex64 logs) the
+    workers read the cubes themselves (``NativeLog.read_cubes``). Other logs' cubes are sent
+    through the pipe.
 
     Timers (added to the ``timers`` dict given to :meth:`frames`, seconds):
     ``frontend_wait`` this process waiting for the workers' results (part of the loop's
@@ -138,7 +140,6 @@ class FrontendScans:
         self._pool: _FrontendWorkers | None = None
         self._handed: tuple[int, Frame, BaseException | None] | None = None  # the frame last yielded
         self._timers: dict[str, float] = {}
-        self._loop_reads = False
 
     @property
     def fe(self):
@@ -193,7 +194,6 @@ class FrontendScans:
         self._timers = timers
         for key in ("frontend_wait", "frontend_workers_cpu", "frontend_workers_read_cpu", "frontend_loop_read"):
             timers.setdefault(key, 0.0)
-        self._loop_reads = False
         name = str(getattr(log_obj, "path", "") or "log")
         # a native log's workers read the cubes themselves: 2 MB of int16 a frame need not be
         # read, decoded and pickled through a pipe here
@@ -203,10 +203,16 @@ class FrontendScans:
             source = copy.copy(log_obj)
             source.with_cubes = False
         t0 = time.perf_counter()
-        pool = self._pool = _FrontendWorkers(n_workers, name)
+        # frames in flight, read by the loop: one slot each (a slot is written again only after
+        # its frame's result came back)
+        layout = _SlotLayout.of(log_obj, self.config.prefetch_frames + 2) if native and _SHARE_CUBES else None
+        pool = self._pool = _FrontendWorkers(n_workers, name, layout.total_bytes if layout is not None else 0)
+        slots = layout.bind(pool.shared) if layout is not None and pool.shared is not None else None
         try:
             pool.send_all(("frontend", self.fe))  # built while the workers import
             pool.send_all(("log", log_obj.path if native else None))
+            if slots is not None:
+                pool.send_all(("layout", layout))
             log.debug("%s: front-end in %d worker process(es), %d frames ahead (%s; started in %.2f s)", name, pool.n,
                       self.config.prefetch_frames, "they read the cubes" if native else "cubes sent", time.perf_counter() - t0)
             ahead: deque = deque()
@@ -222,12 +228,14 @@ class FrontendScans:
                     read_error = exc
                     break
                 problem = None
-                if native and self._loop_reads:
-                    # the loop waited for the workers' last result: it has time to read this
-                    # frame's cubes (stored int16, half the bytes) and hand them over
+                if slots is not None:
+                    # the loop reads the frame's cubes as stored (int16, the CRC checked) into the
+                    # memory it shares with the workers, which only decode them: 1.6 ms a frame
+                    # here instead of 2-4 ms there, and no 2 MB through a pipe
                     t_read = time.perf_counter()
                     try:
-                        pool.submit(q, frame.index, ("stored", log_obj.read_stored_cubes(q, reuse_buffers=True)))
+                        stored = log_obj.read_stored_cubes(q, into=slots.views(q))
+                        pool.submit(q, frame.index, ("shared", q % slots.n, {m: sc for m, (_, sc) in stored.items()}))
                     except _LOOP_ERRORS as exc:  # raised at this frame's turn, like a worker's
                         problem = exc
                     timers["frontend_loop_read"] += time.perf_counter() - t_read
@@ -255,16 +263,42 @@ class FrontendScans:
             raise problem
         t0 = time.perf_counter()
         det, cpu_s, read_s = self._pool.result(q, frame.index)
-        wait_s = time.perf_counter() - t0
-        self._timers["frontend_wait"] += wait_s
-        # who reads the next frames' cubes: the loop while it waits for the workers (they are
-        # the bottleneck), the workers once the loop finds its results ready
-        self._loop_reads = wait_s > _LOOP_READS_WAIT_S
+        self._timers["frontend_wait"] += time.perf_counter() - t0
         if q == 0:
             log.debug("first front-end result %.2f s after the workers' start", time.perf_counter() - self._pool.t_start)
         self._timers["frontend_workers_cpu"] += cpu_s
         self._timers["frontend_workers_read_cpu"] += read_s
         return det
+
+
+class _SlotLayout:
+    """Where frame slot k's stored int16 cubes lie in the memory shared with the workers."""
+
+    def __init__(self, n: int, shapes: dict[str, tuple], shared=None):
+        self.n, self.shapes = n, shapes
+        self.offsets, off = {}, 0
+        for m, shape in shapes.items():
+            self.offsets[m] = off
+            off += int(np.prod(shape)) * 2
+        self.slot_bytes = off
+        self.total_bytes = n * off
+        self.shared = shared
+
+    @classmethod
+    def of(cls, log_obj, n: int) -> "_SlotLayout | None":
+        info = log_obj.cube_info
+        if info is None or info.get("format") != "int16":
+            return None
+        return cls(n, {m: tuple(info["shapes"][m]) + (2,) for m in info["modes"]})
+
+    def bind(self, shared) -> "_SlotLayout":
+        return _SlotLayout(self.n, self.shapes, shared)
+
+    def views(self, q: int) -> dict[str, np.ndarray]:
+        """{mode: int16 array in the slot of frame position q}."""
+        base = (q % self.n) * self.slot_bytes
+        return {m: np.frombuffer(self.shared, dtype=np.int16, count=int(np.prod(shape)), offset=base + self.offsets[m]).reshape(shape)
+                for m, shape in self.shapes.items()}
 
 
 def _random_access_cubes(log_obj) -> bool:
@@ -274,8 +308,9 @@ def _random_access_cubes(log_obj) -> bool:
     return isinstance(log_obj, NativeLog) and log_obj.cube_info is not None and log_obj.with_cubes
 
 
-#: the loop reads the next frames' cubes for the workers after waiting longer than this for a result
-_LOOP_READS_WAIT_S = 1e-3
+#: a native int16 log's cubes are read by the loop into memory shared with the workers (else
+#: by the workers themselves)
+_SHARE_CUBES = True
 
 #: the exceptions the pipeline records as the run's error (it keeps what it computed)
 _LOOP_ERRORS = (RadarSlamError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError, OSError)
@@ -301,16 +336,31 @@ class _FrontendWorkers:
     error, Ctrl-C or the death of this process stop it.
     """
 
-    def __init__(self, n: int, name: str):
+    def __init__(self, n: int, name: str, shared_bytes: int = 0):
+        """``shared_bytes`` > 0: a memory area of that size shared with the workers (an
+        anonymous memfd passed to them; Linux), :attr:`shared`, else None."""
         self.n, self.name = int(n), name
         self.procs: list = []
+        self.shared = None
         self.t_start = time.perf_counter()
+        fd = None
         try:
+            if shared_bytes > 0 and hasattr(os, "memfd_create"):
+                import mmap
+
+                fd = os.memfd_create("radarslam-frontend-cubes")
+                os.ftruncate(fd, shared_bytes)
+                self.shared = mmap.mmap(fd, shared_bytes)
             for _ in range(self.n):
-                self.procs.append(_start_frontend_worker())
+                self.procs.append(_start_frontend_worker(() if fd is None else (fd,)))
+            if fd is not None:
+                self.send_all(("shared", fd, shared_bytes))  # the same descriptor number in each worker
         except BaseException:
             self.close()
             raise
+        finally:
+            if fd is not None:
+                os.close(fd)  # the mapping stays
 
     def send_all(self, msg) -> None:
         for k in range(self.n):
@@ -362,6 +412,12 @@ class _FrontendWorkers:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+        shared, self.shared = self.shared, None
+        if shared is not None:
+            try:
+                shared.close()
+            except BufferError:  # a view of it still exists: the mapping goes with the last one
+                pass
 
 
 def _set_pipe_size(fd: int, size: int = 1 << 20) -> None:
@@ -374,8 +430,8 @@ def _set_pipe_size(fd: int, size: int = 1 << 20) -> None:
         pass
 
 
-def _start_frontend_worker():
-    """(Popen, result pipe reader) of one worker process."""
+def _start_frontend_worker(extra_fds: tuple = ()):
+    """(Popen, result pipe reader) of one worker process (``extra_fds`` inherited)."""
     import sys
 
     r_fd, w_fd = os.pipe()
@@ -384,7 +440,7 @@ def _start_frontend_worker():
     # the worker imports radarslam from wherever this process did
     env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     try:
-        proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd,), env=env)
+        proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd, *extra_fds), env=env)
     except BaseException:
         os.close(r_fd)
         raise
@@ -442,7 +498,7 @@ def _frontend_worker_main(data_fd: int) -> None:
     threading.Thread(target=receive, daemon=True).start()
     from radarslam.datasets.native import decode_cube_int16
 
-    fe = native = None
+    fe = native = shared = slots = None
     buffers: dict[str, np.ndarray] = {}
     while True:
         msg = inbox.get()
@@ -450,6 +506,15 @@ def _frontend_worker_main(data_fd: int) -> None:
         try:
             if kind == "frontend":
                 fe = msg[1]
+                continue
+            if kind == "shared":
+                import mmap
+
+                shared = mmap.mmap(msg[1], msg[2])
+                os.close(msg[1])
+                continue
+            if kind == "layout":
+                slots = msg[1].bind(shared)
                 continue
             if kind == "log":
                 if msg[1] is not None:
@@ -467,9 +532,11 @@ def _frontend_worker_main(data_fd: int) -> None:
             if cubes is None:
                 cubes = native.read_cubes(q, reuse_buffers=True)  # detect is done with them before the next
                 read_s = time.process_time() - c0
-            elif isinstance(cubes, tuple) and cubes[0] == "stored":  # as stored in a native log
-                cubes = {m: arr if scale is None else decode_cube_int16(arr, scale, out=_buffer(buffers, m, arr.shape))
-                         for m, (arr, scale) in cubes[1].items()}
+            elif isinstance(cubes, tuple) and cubes[0] == "shared":  # int16 in a slot of the shared memory
+                views = slots.views(cubes[1])
+                cubes = {m: decode_cube_int16(views[m], scale, out=_buffer(buffers, m, views[m].shape))
+                         for m, scale in cubes[2].items()}
+                del views
                 read_s = time.process_time() - c0
             det = fe.detect(cubes)
             item = ("ok", q, det, time.process_time() - c0, read_s)

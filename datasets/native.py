@@ -922,11 +922,14 @@ class NativeLog:
                 cubes[m] = decode_cube_int16(arr, scale, out=out)
         return cubes
 
-    def read_stored_cubes(self, position: int, reuse_buffers: bool = False) -> dict[str, tuple[np.ndarray, float | None]] | None:
+    def read_stored_cubes(self, position: int, reuse_buffers: bool = False,
+                          into: dict[str, np.ndarray] | None = None) -> dict[str, tuple[np.ndarray, float | None]] | None:
         """The frame's cubes as stored: {mode: (int16 I/Q (..., 2), scale)} for int16 logs (decode
         with ``decode_cube_int16``), {mode: (complex64 cube, None)} otherwise; None without cubes.
         The zip CRC is checked. Half the bytes of the decoded cubes, for a reader that hands them
-        on (``backend.scans`` sends them to a worker). Args and errors as :meth:`read_cubes`."""
+        on (``backend.scans`` puts them in memory shared with a worker). ``into``: {mode: C-order
+        array of the stored shape and dtype} to read into (returned in place of a new array).
+        Other args and errors as :meth:`read_cubes`."""
         if self.cube_info is None:
             return None
         if not 0 <= position < self.n_frames:
@@ -957,11 +960,15 @@ class NativeLog:
             want = tuple(self.cube_info["shapes"][m]) + ((2,) if fmt == "int16" else ())
             want_dtype = np.int16 if fmt == "int16" else np.complex64
             name = f"{position:06d}/cube_{m}.npy"
-            arr = self._cube_member_into(zf, path, name, position, want, want_dtype, m) if reuse_buffers else None
+            dest = None if into is None else into.get(m)
+            arr = self._cube_member_into(zf, path, name, position, want, want_dtype, m, dest) if reuse_buffers or dest is not None else None
             if arr is None:  # not reused, or not of the expected layout: read the checked way
                 arr = self._cube_member(zf, path, name, position)
                 if arr.shape != want or arr.dtype != want_dtype:
                     raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
+                if dest is not None:
+                    dest[...] = arr
+                    arr = dest
             if fmt != "int16":
                 stored[m] = (arr, None)
                 continue
@@ -987,9 +994,11 @@ class NativeLog:
             buf = bufs[key] = np.empty(shape, dtype=dtype)
         return buf
 
-    def _cube_member_into(self, zf: zipfile.ZipFile, path: Path, name: str, frame: int, shape: tuple, dtype, key: str):
-        """The member read into a reused buffer, or None when it is not a C-order ``dtype`` array
-        of ``shape`` (the caller then reads it the checked way, which reports the problem)."""
+    def _cube_member_into(self, zf: zipfile.ZipFile, path: Path, name: str, frame: int, shape: tuple, dtype, key: str,
+                          buf: np.ndarray | None = None):
+        """The member read into a reused buffer (or ``buf``), or None when it is not a C-order
+        ``dtype`` array of ``shape`` (the caller then reads it the checked way, which reports the
+        problem)."""
         try:
             info = zf.getinfo(name)
             with zf.open(info) as f:
@@ -999,7 +1008,8 @@ class NativeLog:
                 m_shape, fortran, m_dtype = np.lib.format.read_array_header_1_0(f)
                 if fortran or tuple(m_shape) != shape or m_dtype != np.dtype(dtype) or not m_dtype.isnative:
                     return None
-                buf = self._cube_buffer(key, shape, m_dtype)
+                if buf is None:
+                    buf = self._cube_buffer(key, shape, m_dtype)
                 if f.tell() + buf.nbytes != info.file_size:
                     return None
                 n = f.readinto(memoryview(buf).cast("B"))

@@ -79,7 +79,7 @@ def _assert_same_scans(a, b) -> None:
             assert x.ego_velocity_cov.tobytes() == y.ego_velocity_cov.tobytes(), f"frame {i}"
 
 
-@pytest.mark.parametrize("who_reads", ["workers", "loop", "adaptive"])
+@pytest.mark.parametrize("who_reads", ["workers", "loop"])
 def test_workers_give_the_inline_scans_bit_for_bit(cube_log, who_reads, monkeypatch):
     log_obj = open_log(cube_log)
     inline, t0, _ = _scans(log_obj, 0)
@@ -89,11 +89,11 @@ def test_workers_give_the_inline_scans_bit_for_bit(cube_log, who_reads, monkeypa
     assert sum(fs.ego_velocity is not None for _, fs in inline) > N_FRAMES // 2
     assert sum(int((~fs.points["stationary"]).sum()) for _, fs in inline) > 0
     assert "frontend_workers_cpu" not in t0
-    # who reads a frame's cubes: the workers, or the loop (as stored, for a worker to decode)
-    # once it has waited for a result longer than this
+    # who reads a frame's cubes: the workers, or the loop (as stored, into memory shared with
+    # the workers, which decode them)
     import radarslam.backend.scans as scans
 
-    monkeypatch.setattr(scans, "_LOOP_READS_WAIT_S", {"workers": np.inf, "loop": -1.0, "adaptive": 1e-3}[who_reads])
+    monkeypatch.setattr(scans, "_SHARE_CUBES", who_reads == "loop")
     for workers in (1, 2):
         before = _children()
         got, timers, _ = _scans(open_log(cube_log), workers)
@@ -101,7 +101,7 @@ def test_workers_give_the_inline_scans_bit_for_bit(cube_log, who_reads, monkeypa
         assert timers["frontend_workers_read_cpu"] > 0 and timers["frontend_workers_cpu"] > timers["frontend_workers_read_cpu"]
         if who_reads == "workers":
             assert timers["frontend_loop_read"] == 0.0
-        if who_reads == "loop":  # all but the first frames (submitted before any result)
+        if who_reads == "loop":
             assert timers["frontend_loop_read"] > 0
         assert _children() <= before  # all workers reaped
 
