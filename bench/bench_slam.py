@@ -3,9 +3,11 @@ own pipeline and the full SLAM) on the simulated corridor and loop, the loop clo
 start/end error, and the speed of the whole pipeline on the 1500-frame corridor from a stored
 cube log (frames per second per stage). With the front-end's workers (``frontend.workers``,
 ``FRONTEND_WORKERS=0`` runs it inline) the stage ``frontend`` is the loop's time in the
-front-end (its stateful half and ``frontend_wait``, the wait for the workers' results), and
-``frontend_workers_cpu`` the workers' CPU time (``frontend_workers_read_cpu``: reading and
-decoding the cubes); its "share of wall time" is the cores it kept busy.
+front-end (its stateful half and ``frontend_wait``, the wait for the workers' results),
+``frontend_loop_read`` the loop reading the stored cubes into the memory it shares with the
+workers, and ``frontend_workers_cpu`` the workers' CPU time (``frontend_workers_read_cpu``:
+decoding, or reading too where they read the cubes); its "share of wall time" is the cores
+it kept busy.
 
 ``quick``: the first frames only (a smoke check of the harness, not the goals).
 Accuracy runs use the DSP front-end on cubes (the product path, the same figures as
