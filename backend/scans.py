@@ -466,8 +466,10 @@ def _exit_code(proc) -> int | None:
 
 
 def _frontend_worker_main(data_fd: int) -> None:
-    """Entry point of a front-end worker process: messages from stdin (``("frontend", fe)``,
-    ``("log", native log path or None)``, ``("task", position, index, cubes or None)``),
+    """Entry point of a front-end worker process: messages from stdin (``("shared", fd, bytes)``
+    the memory shared with the loop, ``("frontend", fe)``, ``("log", native log path or None)``,
+    ``("layout", _SlotLayout)``, ``("task", position, index, cubes)`` with cubes None (read them
+    from the log), ``("shared", slot, {mode: scale})`` (int16 in that slot) or {mode: cube}),
     results ``("ok", position, FrameDetections, cpu_s, read_cpu_s)`` or ``("error", position,
     type, message, traceback)`` pickled to ``data_fd`` in task order."""
     import queue
