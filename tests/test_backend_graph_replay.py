@@ -5,7 +5,6 @@ closure decisions, so that the growth figures it prints at 4x and 16x are the pi
 from __future__ import annotations
 
 import importlib.util
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -17,44 +16,9 @@ from radarslam.datasets import open_log
 
 REPO = Path(__file__).resolve().parents[1]
 
-# a 11 m x 7 m hallway loop (as tests/test_backend_loop.py), walked once: ~90 keyframes,
+# the 11 m x 7 m hallway loop of tests/test_backend_loop.py, walked once: ~90 keyframes,
 # anchored registration factors along the straights, a closure at the end
-SCENARIO = textwrap.dedent(
-    """
-    name: replay_loop
-    seed: 3
-    floorplan:
-      walls:
-        - {from: [0, 0], to: [8, 0], material: drywall}
-        - {from: [8, 0], to: [8, 4], material: concrete}
-        - {from: [8, 4], to: [0, 4], material: drywall}
-        - {from: [0, 4], to: [0, 0], material: concrete}
-        - {from: [-3, -3], to: [11, -3], material: concrete}
-        - {from: [11, -3], to: [11, 7], material: concrete}
-        - {from: [11, 7], to: [-3, 7], material: concrete}
-        - {from: [-3, 7], to: [-3, -3], material: concrete}
-    objects:
-      - {kind: pillar, center: [4.0, -2.7], size: [0.4, 0.4], yaw: 0}
-      - {kind: cart, center: [10.3, 2.0], size: [0.9, 0.5], yaw: 90}
-      - {kind: box, center: [3.0, 6.4], size: [0.6, 0.6], yaw: 0}
-      - {kind: chair, center: [-2.4, 3.0], size: [0.5, 0.5], yaw: 15}
-    robot:
-      start: [-1.5, -1.5, 0]
-      radar_mount: [0.15, 0, 0]
-      segments:
-        - {straight: 11.0, speed: 0.5}
-        - {rotate: 90, rate: 30}
-        - {straight: 7.0, speed: 0.5}
-        - {rotate: 90, rate: 30}
-        - {straight: 11.0, speed: 0.5}
-        - {rotate: 90, rate: 30}
-        - {straight: 7.0, speed: 0.5}
-        - {rotate: 90, rate: 30}
-    odometry_noise: {scale_error: 0.02, yaw_rate_bias: 0.1, speed_sigma: 0.01, yaw_rate_sigma: 0.5}
-    wheel_odometry: true
-    radar: {}
-    """
-)
+SCENARIO = (REPO / "tests" / "data" / "small_loop.yaml").read_text()
 
 
 def _bench_graph():

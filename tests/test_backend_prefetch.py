@@ -117,7 +117,7 @@ def test_workers_on_a_log_without_random_access(cube_log):
     assert src.chosen == "cubes"
     # a native log behind a wrapper (no random access): its cubes go through the pipe
     native, _, _ = _scans(open_log(cube_log), 2, limit=12)
-    piped, timers, _ = _scans(_NaNCubeLog(open_log(cube_log), bad=-1), 2, limit=12)
+    piped, timers, _ = _scans(_NaNCubeLog(open_log(cube_log), at=-1), 2, limit=12)
     _assert_same_scans(native, piped)
     assert timers["frontend_workers_read_cpu"] == 0.0
 
@@ -142,11 +142,11 @@ def test_pipeline_result_identical_with_workers(cube_log):
     assert "frontend_workers_cpu" not in a.stage_seconds
 
 
-class _NaNCubeLog:
-    """A log whose frame ``bad`` carries a NaN sample in its long cube."""
+class _WrappedLog:
+    """A log that hands every frame to :meth:`_frame` on the way (the rest delegated)."""
 
-    def __init__(self, log_obj, bad: int):
-        self._log, self.bad = log_obj, bad
+    def __init__(self, log_obj, at: int):
+        self._log, self.at = log_obj, at
 
     def __getattr__(self, name):
         return getattr(self._log, name)
@@ -156,10 +156,19 @@ class _NaNCubeLog:
 
     def __iter__(self):
         for frame in self._log:
-            if frame.index == self.bad:
-                frame.cubes["long"] = frame.cubes["long"].copy()
-                frame.cubes["long"][0, 3, 5] = np.nan
-            yield frame
+            yield self._frame(frame) if frame.index == self.at else frame
+
+    def _frame(self, frame):
+        raise NotImplementedError
+
+
+class _NaNCubeLog(_WrappedLog):
+    """A log whose frame ``at`` carries a NaN sample in its long cube."""
+
+    def _frame(self, frame):
+        frame.cubes["long"] = frame.cubes["long"].copy()
+        frame.cubes["long"][0, 3, 5] = np.nan
+        return frame
 
 
 def test_worker_error_names_the_frame_and_the_run_keeps_the_frames_before(cube_log):
@@ -193,23 +202,11 @@ def test_damaged_cube_member_read_by_a_worker(cube_log, tmp_path):
         _scans(open_log(bad), 1)
 
 
-class _InterruptedLog:
+class _InterruptedLog(_WrappedLog):
     """A log that raises KeyboardInterrupt (Ctrl-C) while the frame ``at`` is read."""
 
-    def __init__(self, log_obj, at: int):
-        self._log, self.at = log_obj, at
-
-    def __getattr__(self, name):
-        return getattr(self._log, name)
-
-    def __len__(self):
-        return len(self._log)
-
-    def __iter__(self):
-        for frame in self._log:
-            if frame.index == self.at:
-                raise KeyboardInterrupt
-            yield frame
+    def _frame(self, frame):
+        raise KeyboardInterrupt
 
 
 def test_ctrl_c_stops_the_workers(cube_log):
