@@ -13,7 +13,6 @@ import logging
 import math
 import os
 import pickle
-import subprocess
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ import numpy as np
 
 from radarslam.backend.config import FrontendSection
 from radarslam.errors import RadarSlamError
+from radarslam.workers import exit_code, start_worker, stop_workers
 from radarslam.types import LABEL_GHOST, LABEL_MOVER, LABEL_OBJECT, LABEL_STATIC, Frame, empty_points
 
 log = logging.getLogger(__name__)
@@ -315,8 +315,6 @@ _SHARE_CUBES = True
 #: the exceptions the pipeline records as the run's error (it keeps what it computed)
 _LOOP_ERRORS = (RadarSlamError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError, OSError)
 
-#: a worker's numpy runs single-threaded: the workers and the loop share the machine's cores
-_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: SIGINT ignored first: Ctrl-C goes to the loop, whose clean-up closes the worker's stdin
 _WORKER_CODE = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
@@ -352,7 +350,7 @@ class _FrontendWorkers:
                 os.ftruncate(fd, shared_bytes)
                 self.shared = mmap.mmap(fd, shared_bytes)
             for _ in range(self.n):
-                self.procs.append(_start_frontend_worker(() if fd is None else (fd,)))
+                self.procs.append(start_worker(_WORKER_CODE, () if fd is None else (fd,)))
             if fd is not None:
                 self.send_all(("shared", fd, shared_bytes))  # the same descriptor number in each worker
         except BaseException:
@@ -385,7 +383,7 @@ class _FrontendWorkers:
                 item = pickle.load(rfile)
             except (EOFError, OSError, pickle.UnpicklingError):
                 raise RadarSlamError(
-                    f"{self.name}, frame {index}: the front-end worker process died (exit code {_exit_code(proc)})"
+                    f"{self.name}, frame {index}: the front-end worker process died (exit code {exit_code(proc)})"
                 ) from None
             kind, pos = item[0], item[1]
             if kind == "error" and (pos == q or pos < 0):
@@ -400,18 +398,7 @@ class _FrontendWorkers:
     def close(self) -> None:
         """Close every worker's pipes (each exits at EOF of its stdin), then reap them."""
         procs, self.procs = self.procs, []
-        for proc, rfile in procs:
-            for f in (proc.stdin, rfile):
-                try:
-                    f.close()
-                except OSError:
-                    pass
-        for proc, _ in procs:
-            try:
-                proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_workers(procs)
         shared, self.shared = self.shared, None
         if shared is not None:
             try:
@@ -420,49 +407,12 @@ class _FrontendWorkers:
                 pass
 
 
-def _set_pipe_size(fd: int, size: int = 1 << 20) -> None:
-    """Enlarge a pipe (Linux) so that a message rarely waits for the reader."""
-    try:
-        import fcntl
-
-        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
-    except (ImportError, AttributeError, OSError):
-        pass
-
-
-def _start_frontend_worker(extra_fds: tuple = ()):
-    """(Popen, result pipe reader) of one worker process (``extra_fds`` inherited)."""
-    import sys
-
-    r_fd, w_fd = os.pipe()
-    _set_pipe_size(w_fd)
-    env = dict(os.environ, **_WORKER_ENV)
-    # the worker imports radarslam from wherever this process did
-    env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    try:
-        proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd, *extra_fds), env=env)
-    except BaseException:
-        os.close(r_fd)
-        raise
-    finally:
-        os.close(w_fd)
-    _set_pipe_size(proc.stdin.fileno())
-    return proc, os.fdopen(r_fd, "rb", buffering=1 << 20)
-
-
 def _buffer(buffers: dict, key: str, shape: tuple) -> np.ndarray:
     """A float32 array of ``shape`` kept in ``buffers`` for the next frame (no fresh 4 MB a frame)."""
     buf = buffers.get(key)
     if buf is None or buf.shape != shape:
         buf = buffers[key] = np.empty(shape, dtype=np.float32)
     return buf
-
-
-def _exit_code(proc) -> int | None:
-    try:
-        return proc.wait(timeout=2.0)
-    except subprocess.TimeoutExpired:
-        return None
 
 
 def _frontend_worker_main(data_fd: int) -> None:

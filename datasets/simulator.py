@@ -37,6 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from radarslam.datasets.registry import Reader, open_log, register_reader
 from radarslam.datasets.scenario import Scenario, load_scenario
 from radarslam.errors import RadarSlamError
+from radarslam.workers import exit_code, start_worker, stop_workers
 from radarslam.radar import MODES, ModeConfig, RadarConfig, amplitude_from_radar_equation, synthesize_cube
 from radarslam.types import (
     LABEL_GHOST,
@@ -443,7 +444,7 @@ class Simulator:
                 try:
                     kind, payload = pickle.load(rfile)
                 except (EOFError, OSError, pickle.UnpicklingError) as exc:
-                    code = _exit_code(proc)
+                    code = exit_code(proc)
                     if i < n_workers:  # this worker never delivered a frame: it did not start
                         log.warning("%s: a prefetch worker did not start (exit code %s, %s); simulating in this process", self.path, code, exc)
                         break
@@ -453,7 +454,7 @@ class Simulator:
                 yield payload
                 i += 1
         finally:
-            _stop_workers(workers)
+            stop_workers(workers)
         for j in range(i, n):  # only when a worker could not start
             yield self.frame(j)
 
@@ -679,8 +680,6 @@ PREFETCH_WORKERS = max(1, min(2, os.cpu_count() or 1))
 #: ``prefetch="auto"`` starts a worker only for logs at least this long
 PREFETCH_MIN_FRAMES = 100
 
-#: the worker has one core to itself: no BLAS / OpenMP thread pools competing with the consumer
-_WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: SIGINT ignored before anything else: Ctrl-C goes to the consumer, which closes our stdin
 _WORKER_CODE = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
@@ -702,68 +701,17 @@ def _prefetch_depth(prefetch: bool | int | str) -> int:
     return depth
 
 
-def _set_pipe_size(fd: int, size: int = 1 << 20) -> None:
-    """Enlarge a pipe (Linux): a 4 MB frame in fewer round trips, the 0.4 MB simulator sent
-    without waiting for the worker to finish its imports."""
-    try:
-        import fcntl
-
-        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, size)
-    except (ImportError, AttributeError, OSError):
-        pass
-
-
 def _start_worker(sim: "Simulator", start: int, step: int, depth: int):
     """(Popen, pipe reader) of a worker making frames start, start + step, ... of ``sim``."""
     import pickle
-    import subprocess
-    import sys
 
-    r_fd, w_fd = os.pipe()
-    _set_pipe_size(w_fd)
-    env = dict(os.environ, **_WORKER_ENV)
-    # the worker imports radarslam from wherever this process did
-    env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    try:
-        proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd,), env=env)
-    except BaseException:
-        os.close(r_fd)
-        raise
-    finally:
-        os.close(w_fd)
-    rfile = os.fdopen(r_fd, "rb", buffering=1 << 20)
-    _set_pipe_size(proc.stdin.fileno())
+    proc, rfile = start_worker(_WORKER_CODE)
     try:
         pickle.dump((sim, start, step, depth), proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
         proc.stdin.flush()
     except OSError:
         pass  # the worker is already gone: the first read reports it
     return proc, rfile
-
-
-def _stop_workers(workers: list) -> None:
-    """Close every worker's pipes (each exits on EOF of its stdin), then reap them."""
-    import subprocess
-
-    for proc, rfile in workers:
-        rfile.close()
-        try:
-            proc.stdin.close()
-        except OSError:
-            pass
-    for proc, _ in workers:
-        try:
-            proc.wait(timeout=10.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-def _exit_code(proc) -> int | None:
-    try:
-        return proc.wait(timeout=2.0)
-    except Exception:  # noqa: BLE001 - only for the message
-        return None
 
 
 def _prefetch_worker_main(data_fd: int) -> None:
