@@ -658,6 +658,26 @@ _DAMAGE_ERRORS = (
 )
 
 
+def _open_chunk(path: Path, frame: int) -> zipfile.ZipFile:
+    """The chunk file as a zip; LogFormatError naming it and ``frame`` when missing or damaged."""
+    try:
+        return zipfile.ZipFile(path, "r")
+    except FileNotFoundError:
+        raise LogFormatError(path, "chunk file missing", frame=frame) from None
+    except _DAMAGE_ERRORS as exc:
+        raise LogFormatError(path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=frame) from None
+
+
+def _checked_member(zf: zipfile.ZipFile, path: Path, name: str, frame: int) -> np.ndarray:
+    """:func:`_read_member`, its failures as LogFormatError naming the chunk, member and frame."""
+    try:
+        return _read_member(zf, name)
+    except KeyError:
+        raise LogFormatError(path, f"member {name} missing", frame=frame) from None
+    except _DAMAGE_ERRORS as exc:
+        raise LogFormatError(path, f"damaged chunk: {name}: {type(exc).__name__}: {exc}", frame=frame) from None
+
+
 def _read_member(zf: zipfile.ZipFile, name: str) -> np.ndarray:
     """One .npy member; its header is checked against the member size before any allocation,
     so a damaged header cannot ask for gigabytes. Raises KeyError (absent) or _DAMAGE_ERRORS."""
@@ -943,16 +963,11 @@ class NativeLog:
         cached = self.__dict__.get("_cube_chunk")
         if cached is None or cached[0] != path:
             self.close_cubes()
-            try:
-                zf = zipfile.ZipFile(path, "r")
-            except FileNotFoundError:
-                raise LogFormatError(path, "chunk file missing", frame=position) from None
-            except _DAMAGE_ERRORS as exc:
-                raise LogFormatError(path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=position) from None
+            zf = _open_chunk(path, position)
             self._cube_chunk = (path, zf, {})
             if fmt == "int16":
                 for m in modes:
-                    self._cube_chunk[2][m] = self._cube_member(zf, path, f"scale_{m}.npy", position)
+                    self._cube_chunk[2][m] = _checked_member(zf, path, f"scale_{m}.npy", position)
         _, zf, scales = self._cube_chunk
         j = position - int(c["first_frame"])
         stored = {}
@@ -963,7 +978,7 @@ class NativeLog:
             dest = None if into is None else into.get(m)
             arr = self._cube_member_into(zf, path, name, position, want, want_dtype, m, dest) if reuse_buffers or dest is not None else None
             if arr is None:  # not reused, or not of the expected layout: read the checked way
-                arr = self._cube_member(zf, path, name, position)
+                arr = _checked_member(zf, path, name, position)
                 if arr.shape != want or arr.dtype != want_dtype:
                     raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
                 if dest is not None:
@@ -977,15 +992,6 @@ class NativeLog:
                                      frame=position)
             stored[m] = (arr, float(scales[m][j]))
         return stored
-
-    @staticmethod
-    def _cube_member(zf: zipfile.ZipFile, path: Path, name: str, frame: int) -> np.ndarray:
-        try:
-            return _read_member(zf, name)
-        except KeyError:
-            raise LogFormatError(path, f"member {name} missing", frame=frame) from None
-        except _DAMAGE_ERRORS as exc:
-            raise LogFormatError(path, f"damaged chunk: {name}: {type(exc).__name__}: {exc}", frame=frame) from None
 
     def _cube_buffer(self, key: str, shape: tuple, dtype) -> np.ndarray:
         bufs = self.__dict__.setdefault("_cube_buffers", {})
@@ -1062,20 +1068,9 @@ class NativeLog:
         shapes = {m: tuple(s) for m, s in self.cube_info["shapes"].items()} if self.cube_info else {}
 
         def read(zf: zipfile.ZipFile, name: str, frame: int) -> np.ndarray:
-            try:
-                return _read_member(zf, name)
-            except KeyError:
-                raise LogFormatError(path, f"member {name} missing", frame=frame) from None
-            except _DAMAGE_ERRORS as exc:
-                raise LogFormatError(path, f"damaged chunk: {name}: {type(exc).__name__}: {exc}", frame=frame) from None
+            return _checked_member(zf, path, name, frame)
 
-        try:
-            zf = zipfile.ZipFile(path, "r")
-        except FileNotFoundError:
-            raise LogFormatError(path, "chunk file missing", frame=first) from None
-        except _DAMAGE_ERRORS as exc:
-            raise LogFormatError(path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=first) from None
-        with zf:
+        with _open_chunk(path, first) as zf:
             meta = {
                 key: read(zf, f"{key}.npy", first)
                 for key in ("index", "t", "pose_true", "has_pose_true", "has_points", "has_scatterers")
