@@ -26,6 +26,7 @@ Angles are radians, > 0 on the left (DESIGN.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.special
@@ -34,6 +35,19 @@ from radarslam.radar import ModeConfig, steering_vector
 
 from .config import AngleConfig
 from .interpolation import ArrayInterpolator
+
+
+class _PairGrid(NamedTuple):
+    """Source pairs (i, j) of an angle grid for the two-source ML criterion (:meth:`AngleEstimator._pairs_of`)."""
+
+    steering_conj: np.ndarray  # (M, n) conjugate steering vectors of the grid
+    angles: np.ndarray  # (n,) rad
+    I: np.ndarray  # (P,) first angle of each pair
+    J: np.ndarray  # (P,) second angle, J > I
+    two_re: np.ndarray  # (P,) 2 Re(a_i^H a_j)
+    two_im: np.ndarray  # (P,) 2 Im(a_i^H a_j)
+    inv_det: np.ndarray  # (P,) 1 / (M^2 - |a_i^H a_j|^2)
+    both_in: np.ndarray  # (P,) both angles inside the FOV
 
 
 @dataclass(frozen=True)
@@ -93,6 +107,9 @@ class AngleEstimator:
         self.positions = np.asarray(mode.virtual_positions_m)
         self._kd = 2.0 * np.pi * self.positions / lam
         self._max_newton_step = float(np.sin(np.radians(config.grid_step_deg)))
+        # refine_real's moments of the phase slope (M, 3), joint_refine's Newton constants
+        self._moments = np.column_stack([np.ones_like(self._kd), self._kd, self._kd**2]).astype(complex)
+        self._newton = self._newton_pair_constants()
         # a single-target cell's residual energy: 2 |r|^2 / sigma^2 ~ chi2(2 (M - 1))
         self._deflate_chi2 = float(scipy.special.gammainccinv(self.positions.size - 1, 1e-3))
         # a two-source cell's residual energy: chi2(2 (M - 2))
@@ -341,7 +358,7 @@ class AngleEstimator:
         if cand.size == 0:
             return det, az, rel
         grid = self._search_pair_grid()
-        angles, I, J = grid[1], grid[2], grid[3]
+        angles, I, J = grid.angles, grid.I, grid.J
         f = self._pair_energy(xc[cand], grid)
         best = f.argmax(axis=1)
         # refinement only moves a grid pair by a fraction of a beam: a grid pair that is not
@@ -387,7 +404,7 @@ class AngleEstimator:
         xc = x[cand]
         e_x = np.einsum("km,km->k", xc.conj(), xc).real
         grid = self._pair_grid()
-        I, J, both_in = grid[2], grid[3], grid[7]
+        I, J, both_in = grid.I, grid.J, grid.both_in
         f = self._pair_energy(xc, grid)
         best = f.argmax(axis=1)
         sel = both_in[best]
@@ -396,7 +413,7 @@ class AngleEstimator:
         cand, xc, e_x, best = cand[sel], xc[sel], e_x[sel], best[sel]
         # the best single source anywhere: |a^H x|^2 / M = M x the coarse spectrum's maximum
         e_one = e_x - M * coarse[cand].max(axis=1)
-        t1, t2 = self.joint_refine(xc, grid[1][I[best]], grid[1][J[best]], search=False, rounds=0)
+        t1, t2 = self.joint_refine(xc, grid.angles[I[best]], grid.angles[J[best]], search=False, rounds=0)
         accept, r2, amp2, e_new = self._two_source_test(xc, t1, t2, noise_power[cand], 2.0 * e_x, self._sep_rad,
                                                         max_rel_db=self.config.pair_search_max_rel_db)
         accept &= e_new <= noise_power[cand] * self._pair_chi2
@@ -439,7 +456,7 @@ class AngleEstimator:
         if cand.size == 0:
             return out
         grid = self._pair_grid()
-        I, J, both_in = grid[2], grid[3], grid[7]
+        I, J, both_in = grid.I, grid.J, grid.both_in
         f = self._pair_energy(x[cand], grid)
         i_all = f.argmax(axis=1)
         i_in = np.where(both_in[None, :], f, -np.inf).argmax(axis=1)
@@ -451,7 +468,7 @@ class AngleEstimator:
             return out
         c = cand[outside]
         gi, gj = I[i_all[outside]], J[i_all[outside]]
-        th1, th2 = grid[1][gi], grid[1][gj]
+        th1, th2 = grid.angles[gi], grid.angles[gj]
         t1, t2 = self.joint_refine(x[c], th1, th2, search=False, rounds=0)
         amp, _ = self._two_source_fit(x[c], t1, t2)
         strong = M * np.abs(amp) ** 2 >= 4.0 * noise_power[c, None]  # (C', 2)
@@ -460,11 +477,9 @@ class AngleEstimator:
         out[c] = np.where(inside.any(axis=1), pick, np.nan)
         return out
 
-    def _pairs_of(self, angles_rad: np.ndarray) -> tuple:
-        """A two-source grid on ``angles_rad`` (n,): (steering (M, n), angles, the resolvable
-        pairs i < j (|a_i^H a_j| / M < 0.9) as indices I, J, Re / Im of a_i^H a_j,
-        M^2 - |a_i^H a_j|^2, whether both lie in the FOV, and a tuple of the same for
-        :meth:`_pair_energy`)."""
+    def _pairs_of(self, angles_rad: np.ndarray) -> "_PairGrid":
+        """A two-source grid on ``angles_rad`` (n,): the resolvable pairs i < j
+        (|a_i^H a_j| / M < 0.9), arranged for :meth:`_pair_energy`."""
         M = self.positions.size
         G = steering_vector(self.positions, angles_rad, self.mode.wavelength_m)
         g12 = G.conj().T @ G
@@ -473,24 +488,22 @@ class AngleEstimator:
         I, J = I[ok], J[ok]
         g = g12[I, J]
         in_fov = np.abs(angles_rad) <= self.fov_rad + 1e-9
-        det = M * M - np.abs(g) ** 2
-        # the same, arranged for _pair_energy's in-place arithmetic
-        fast = (np.ascontiguousarray(G.conj()), I, J, 2.0 * g.real, 2.0 * g.imag, 1.0 / det)
-        return (G, angles_rad, I, J, g.real, g.imag, det, in_fov[I] & in_fov[J], fast)
+        return _PairGrid(np.ascontiguousarray(G.conj()), angles_rad, I, J, 2.0 * g.real, 2.0 * g.imag,
+                         1.0 / (M * M - np.abs(g) ** 2), in_fov[I] & in_fov[J])
 
-    def _pair_energy(self, x: np.ndarray, grid: tuple) -> np.ndarray:
+    def _pair_energy(self, x: np.ndarray, grid: "_PairGrid") -> np.ndarray:
         """(C, P) projection energy of cells x (C, M) on [a_i, a_j] for every pair of ``grid``
         (:meth:`_pairs_of`), amplitudes eliminated: the ML criterion."""
-        G_c, I, J, g2_re, g2_im, inv_det = grid[8]
-        b = x @ G_c  # (C, n): a_g^H x
+        I, J = grid.I, grid.J
+        b = x @ grid.steering_conj  # (C, n): a_g^H x
         ab = self.positions.size * (b.real**2 + b.imag**2)
         t = np.conjugate(b[:, I])
         t *= b[:, J]
         f = ab[:, I]
         f += ab[:, J]
-        f -= t.real * g2_re
-        f += t.imag * g2_im
-        f *= inv_det
+        f -= t.real * grid.two_re
+        f += t.imag * grid.two_im
+        f *= grid.inv_det
         return f
 
     def _pair_grid(self) -> tuple:
@@ -571,7 +584,7 @@ class AngleEstimator:
                 else:
                     th2 = th
         u = np.stack([np.sin(th1), np.sin(th2)], axis=1)  # (K, 2)
-        offs_c, cross_offs, stencil, lim = self._newton_pair_constants()
+        offs_c, cross_offs, stencil, lim = self._newton
         kd, K = self._kd, u.shape[0]
         for _ in range(iterations):
             # b[k, s, i] = a(u_s + o_i)^H x: one exp per angle, the offsets' phases precomputed
@@ -593,25 +606,23 @@ class AngleEstimator:
         return np.arcsin(u[:, 0]), np.arcsin(u[:, 1])
 
     def _newton_pair_constants(self):
-        """Cached constants of :meth:`joint_refine`'s Newton steps: the stencil offsets' phases
-        (M, 3), the cross-offset phases conj(a_i) a_j (M, 9), the (9, 5) map from the 3 x 3
-        stencil of f (flat index i * 3 + j: offset i of u1, j of u2) to (g1, g2, H11, H22, H12),
-        and the step bound."""
-        if getattr(self, "_newton_cache", None) is None:
-            kd = self._kd
-            h = 0.25 * self._max_newton_step
-            o = np.array([-h, 0.0, h])
-            offs_c = np.exp(-1j * o[None, :] * kd[:, None])  # (M, 3)
-            cross = np.exp(1j * (o[None, :, None] - o[:, None, None]) * kd[None, None, :]).reshape(9, kd.size).T
-            D = np.zeros((9, 5))
-            c1, c2, c12 = 1.0 / (2.0 * h), 1.0 / h**2, 1.0 / (4.0 * h * h)
-            D[[7, 1], 0] = c1, -c1  # df/du1: f(+h, 0) - f(-h, 0)
-            D[[5, 3], 1] = c1, -c1  # df/du2: f(0, +h) - f(0, -h)
-            D[[7, 4, 1], 2] = c2, -2.0 * c2, c2
-            D[[5, 4, 3], 3] = c2, -2.0 * c2, c2
-            D[[8, 6, 2, 0], 4] = c12, -c12, -c12, c12
-            self._newton_cache = (offs_c, cross, D, 2.0 * self._max_newton_step)
-        return self._newton_cache
+        """Constants of :meth:`joint_refine`'s Newton steps: the stencil offsets' phases (M, 3),
+        the cross-offset phases conj(a_i) a_j (M, 9), the (9, 5) map from the 3 x 3 stencil of f
+        (flat index i * 3 + j: offset i of u1, j of u2) to (g1, g2, H11, H22, H12), and the step
+        bound."""
+        kd = self._kd
+        h = 0.25 * self._max_newton_step
+        o = np.array([-h, 0.0, h])
+        offs_c = np.exp(-1j * o[None, :] * kd[:, None])  # (M, 3)
+        cross = np.exp(1j * (o[None, :, None] - o[:, None, None]) * kd[None, None, :]).reshape(9, kd.size).T
+        D = np.zeros((9, 5))
+        c1, c2, c12 = 1.0 / (2.0 * h), 1.0 / h**2, 1.0 / (4.0 * h * h)
+        D[[7, 1], 0] = c1, -c1  # df/du1: f(+h, 0) - f(-h, 0)
+        D[[5, 3], 1] = c1, -c1  # df/du2: f(0, +h) - f(0, -h)
+        D[[7, 4, 1], 2] = c2, -2.0 * c2, c2
+        D[[5, 4, 3], 3] = c2, -2.0 * c2, c2
+        D[[8, 6, 2, 0], 4] = c12, -c12, -c12, c12
+        return offs_c, cross, D, 2.0 * self._max_newton_step
 
     def refine_real(self, x: np.ndarray, az0: np.ndarray, iterations: int = 3) -> np.ndarray:
         """Maximise the real-array Bartlett spectrum |a(theta)^H x|^2 near ``az0`` (K,), rad.
@@ -622,8 +633,6 @@ class AngleEstimator:
         of a lobe several degrees wide).
         """
         kd = self._kd  # (M,) 2 pi d_m / lambda
-        if getattr(self, "_moments", None) is None:
-            self._moments = np.column_stack([np.ones_like(kd), kd, kd * kd]).astype(complex)  # (M, 3)
         u = np.sin(az0)
         max_step = self._max_newton_step
         for _ in range(iterations):
