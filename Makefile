@@ -1,25 +1,53 @@
-# Two set-up-and-go targets: `make demo` and `make test`. Each creates or reuses .venv and
-# installs the project (editable) with its pinned dependency ranges.
+# `make demo` and `make test` create or reuse .venv and install the project from the committed
+# lock (requirements.lock, exact versions of every dependency, transitive ones included), so a
+# fresh machine gets the environment the tests passed with. pyproject.toml keeps compatible
+# ranges for people who `pip install radarslam` into their own environment.
+#
+#   make lock         re-resolve the newest versions the ranges allow into requirements.lock
+#   make test-latest  the suite in .venv-latest with the newest versions the ranges allow
+#                     (run before `make lock`, and whenever a dependency has a new release)
 PY ?= python3
 VENV := .venv
+LOCK := requirements.lock
 STAMP := $(VENV)/.installed-stamp
+UV := $(VENV)/bin/uv
+# uv bootstraps itself with pip at the version the lock names
+UV_VERSION := $(shell sed -n 's/^uv==//p' $(LOCK))
+LOCK_PYTHON := 3.11
+LATEST := .venv-latest
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-latest lint bench lock clean
 
-$(STAMP): pyproject.toml
+$(UV):
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
-	$(VENV)/bin/python -m pip install --quiet --upgrade pip
-	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check 'uv==$(UV_VERSION)'
+
+$(STAMP): pyproject.toml $(LOCK) | $(UV)
+	$(UV) pip sync --quiet --python $(VENV)/bin/python $(LOCK)
+	$(UV) pip install --quiet --python $(VENV)/bin/python --no-deps -e .
 	touch $(STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/radarslam demo
 
-test: $(STAMP)
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: $(STAMP) lint
 	$(VENV)/bin/pytest -q tests
+
+test-latest: | $(UV)
+	test -x $(LATEST)/bin/python || $(PY) -m venv $(LATEST)
+	$(UV) pip install --quiet --python $(LATEST)/bin/python --refresh --upgrade -e '.[dev]'
+	$(UV) pip list --python $(LATEST)/bin/python | grep -i -E '^(numpy|scipy|gtsam|kiss-icp|finufft|open3d-cpu) '
+	$(LATEST)/bin/pytest -q tests
+
+lock: | $(UV)
+	$(UV) pip compile --quiet --upgrade --python-version $(LOCK_PYTHON) --extra dev pyproject.toml -o $(LOCK)
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(LATEST) build *.egg-info

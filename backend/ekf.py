@@ -650,12 +650,12 @@ def run_ekf(
     Raises:
         LogFormatError: out-of-order/duplicate timestamps or bad values, naming source and frame.
     """
-    from tqdm import tqdm
+    from radarslam.progress import progress as progress_bar
 
     ekf: OdometryEKF | None = None
     vel_iter = iter(ego_velocities) if ego_velocities is not None else None
     ts, poses, covs, calib = [], [], [], []
-    for frame in tqdm(log_frames, desc="EKF", unit="frame", disable=not progress):
+    for frame in progress_bar(desc="EKF", unit="frame", enabled=progress, iterable=log_frames):
         if ekf is None:
             # the start pose holds at the first frame or the first sample before it
             t0 = [float(frame.t)]

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from radarslam.atomic import write_text
 from radarslam.errors import LogFormatError
 
 #: gtsam keys are unsigned 64-bit; Symbol('x', i) keeps 56 bits for the index
@@ -188,20 +188,6 @@ def format_g2o(vertices: dict[int, np.ndarray], edges: list[G2oEdge]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write text to ``path`` through a temp file in the same folder and ``os.replace``."""
-    p = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are meant to be shared
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_g2o(path: str | os.PathLike, vertices: dict[int, np.ndarray], edges: list[G2oEdge]) -> None:
     """Write a 2D g2o file atomically."""
-    write_text_atomic(path, format_g2o(vertices, edges))
+    write_text(path, format_g2o(vertices, edges))

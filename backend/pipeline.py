@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from radarslam.backend.config import PipelineConfig
+from radarslam.progress import progress as progress_bar
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe, KeyframeSelector, between, compose, transform_xy
 from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
@@ -237,7 +238,7 @@ class SlamPipeline:
 
         # a scan source with ``frames`` may compute its front-end ahead in worker processes
         iterator = scan_source.frames(log_obj, n_total, timers) if hasattr(scan_source, "frames") else iter(log_obj)
-        bar = _progress(n_total, progress, f"SLAM {source_name}")
+        bar = progress_bar(total=n_total, desc=f"SLAM {source_name}", unit="frame", enabled=progress)
         try:
             for n, frame in enumerate(iterator):
                 if max_frames is not None and n >= max_frames:
@@ -439,20 +440,6 @@ def _nearest_modes(xy: np.ndarray, mode: np.ndarray, src: np.ndarray) -> np.ndar
 
     _, idx = cKDTree(xy).query(src, k=1)
     return np.asarray(mode)[idx]
-
-
-class _NoBar:
-    def update(self, n: int) -> None: ...
-
-    def close(self) -> None: ...
-
-
-def _progress(total: int, enabled: bool, desc: str):
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="frame")
 
 
 def _ekf_config_for(ekf_cfg, first_frame, log_obj):

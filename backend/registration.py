@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 
 from radarslam.backend.config import RegistrationConfig
 from radarslam.backend.keyframes import compose as _compose
-from radarslam.backend.keyframes import se2_from_matrix, se2_matrix, transform_xy
+from radarslam.backend.keyframes import se2_matrix, transform_xy
 from radarslam.backend.odometry import wrap_angle
 
 log = logging.getLogger(__name__)

@@ -11,8 +11,6 @@ from __future__ import annotations
 import io
 import json
 import logging
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -21,35 +19,11 @@ import numpy as np
 import yaml
 
 from radarslam.backend.config import PipelineConfig
-from radarslam.backend.g2o import write_g2o, write_text_atomic
+from radarslam.atomic import write_bytes, write_text
+from radarslam.backend.g2o import write_g2o
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
 
 log = logging.getLogger(__name__)
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _atomic_via(path: Path, writer) -> None:
-    """Call ``writer(tmp_path)`` on a temp file with the same suffix, then os.replace."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        writer(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def run_log(source: str | Path, out_dir: str | Path, config: PipelineConfig | None = None, progress: bool = True, log_options: dict | None = None, max_frames: int | None = None) -> tuple[SlamResult, dict]:
@@ -78,7 +52,7 @@ def run_log(source: str | Path, out_dir: str | Path, config: PipelineConfig | No
 
 def _write_config(path: Path, config: PipelineConfig, source: str) -> None:
     data = {"source": source, **config.model_dump(mode="json")}
-    write_text_atomic(path, yaml.safe_dump(data, sort_keys=False))
+    write_text(path, yaml.safe_dump(data, sort_keys=False))
 
 
 def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source: str, wall_s: float) -> dict[str, Any]:
@@ -103,7 +77,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
     if result.floorplan is not None:
         from radarslam.eval.io import floorplan_to_dict
 
-        attempt("floorplan.json", lambda: write_text_atomic(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)))
+        attempt("floorplan.json", lambda: write_text(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)))
     kf_t = np.array([k.t for k in result.keyframes[: len(result.keyframe_poses)]])
     if result.map is not None:
         attempt("map_points.npz", lambda: _write_npz(out / "map_points.npz", result, kf_t))
@@ -132,7 +106,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         "wall_seconds": wall_s,
         "keyframe_t": kf_t.tolist(),
     }
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1, default=float))
+    write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
     return summary
 
 
@@ -144,24 +118,25 @@ def _write_npz(path: Path, result: SlamResult, kf_t: np.ndarray) -> None:
     if mp.cluster is not None:
         arrays["cluster"] = mp.cluster
     np.savez(buf, **arrays)
-    _atomic_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())
 
 
 def _write_ply(path: Path, result: SlamResult) -> None:
-    from radarslam.o3d import import_open3d
-
-    o3d = import_open3d()
+    """The point map as a binary PLY (x, y, z float32; red, green, blue uint8; long mode blue,
+    short mode orange), written here rather than by open3d, which refuses an empty cloud."""
     mp = result.map
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([mp.xy, np.zeros(len(mp.xy))])))
-    colors = np.tile([0.2, 0.2, 0.8], (len(mp.xy), 1))
-    colors[mp.mode == "short"] = [0.9, 0.4, 0.1]
-    pc.colors = o3d.utility.Vector3dVector(colors)
-
-    def w(tmp: str) -> None:
-        if not o3d.io.write_point_cloud(tmp, pc, write_ascii=False):
-            raise OSError(f"open3d could not write {tmp}")
-
-    _atomic_via(path, w)
+    n = len(mp.xy)
+    rows = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    rows["x"], rows["y"] = mp.xy[:, 0], mp.xy[:, 1]
+    short = np.asarray(mp.mode) == "short"
+    rows["red"], rows["green"], rows["blue"] = np.where(short, 230, 51), np.where(short, 102, 51), np.where(short, 26, 204)
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {n}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    write_bytes(path, header.encode("ascii") + rows.tobytes())
 
 
 def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
@@ -192,4 +167,4 @@ def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     plt.close(fig)
-    _atomic_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())

@@ -66,5 +66,8 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     for row in run(quick="--quick" in sys.argv):
         print(row)

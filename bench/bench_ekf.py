@@ -524,6 +524,9 @@ def run(quick: bool = False, refresh: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     quick = "--quick" in sys.argv
     for row in run(quick=quick, refresh="--refresh-frontend" in sys.argv):
         v = row["value"]

@@ -361,5 +361,8 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     for r in run(quick=False):
         print(f"{r['figure']:<104} {r['value']!s:>22} {r['unit']}")

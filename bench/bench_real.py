@@ -135,6 +135,9 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     logging.basicConfig(level=logging.WARNING)
     for r in run():
         v = r["value"]

@@ -178,6 +178,9 @@ def _wall_snr_db(mode_name: str, distance_m: float) -> float:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     import sys
 
     for row in run(quick="--quick" in sys.argv):

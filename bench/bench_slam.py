@@ -150,6 +150,9 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     import sys
 
     for r in run(quick="--quick" in sys.argv):

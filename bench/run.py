@@ -68,10 +68,9 @@ def fmt(v: float | str) -> str:
 
 
 def write_json_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    from radarslam.atomic import write_text
+
+    write_text(path, json.dumps(payload, indent=1) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from rich.console import Console
     from rich.table import Table
+
+    from radarslam.environment import package_versions, versions_line
 
     # piped output (CI logs, files) gets a wide table instead of rich's 80-column default
     console = Console() if sys.stdout.isatty() else Console(width=150)
@@ -122,12 +123,14 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         table.add_row(r["bench"], r["figure"], fmt(r["value"]), r["unit"])
     console.print(table)
+    console.print(f"environment: {versions_line()}")
     write_json_atomic(
         args.out,
         {
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "quick": args.quick,
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+            "versions": package_versions(),
             "rows": rows,
         },
     )

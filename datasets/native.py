@@ -57,7 +57,8 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from radarslam.datasets.registry import Reader, register_reader
-from radarslam.datasets.tum import atomic_write_text, write_tum
+from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
+from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
 from radarslam.types import FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
 
@@ -90,7 +91,6 @@ SCALE_CONVENTION = (
     "is the smallest power of two with max(|I|, |Q|) <= 32767"
 )
 _INT16_MAX = 32767
-_TMP_MARK = ".tmp-"
 
 
 # ---- int16 cube quantisation ---------------------------------------------------------------
@@ -143,10 +143,6 @@ def decode_cube_int16(iq: np.ndarray, scale: float, out: np.ndarray | None = Non
 
 def _fmt(v: float) -> str:
     return "%.17g" % v
-
-
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}{_TMP_MARK}{os.getpid()}")
 
 
 def _fsync(path: Path) -> None:
@@ -210,7 +206,8 @@ class _CsvWriter:
 
     def __init__(self, path: Path, header: str):
         self.path = path
-        self.tmp = _tmp_path(path)
+        self.out = AtomicOutput(path)
+        self.tmp = self.out.tmp
         self.f = open(self.tmp, "w", encoding="utf-8", newline="\n")
         self.f.write(header + "\n")
         self.n = 0
@@ -224,7 +221,7 @@ class _CsvWriter:
         self.f.flush()
         os.fsync(self.f.fileno())
         self.f.close()
-        os.replace(self.tmp, self.path)
+        self.out.commit()
 
     def abort(self) -> None:
         if not self.f.closed:
@@ -237,7 +234,8 @@ class _ChunkWriter:
 
     def __init__(self, path: Path, first: int, cube_format: str | None, cube_modes: tuple[str, ...]):
         self.path = path
-        self.tmp = _tmp_path(path)
+        self.out = AtomicOutput(path)
+        self.tmp = self.out.tmp
         self.first = first
         self.cube_format = cube_format
         self.cube_modes = cube_modes
@@ -288,7 +286,7 @@ class _ChunkWriter:
         self.zf.close()
         # no fsync here: the kernel writes the chunk back while the next frames are made; all
         # chunks are fsynced once before the manifest is written (see write_native_log)
-        os.replace(self.tmp, self.path)
+        self.out.commit()
         return {
             "file": f"{FRAMES_DIR}/{self.path.name}",
             "first_frame": self.first,
@@ -337,9 +335,7 @@ def _prepare_out_dir(out: Path) -> None:
     frames = out / FRAMES_DIR
     frames.mkdir(exist_ok=True)
     for folder in (out, frames):
-        for p in folder.iterdir():
-            if _TMP_MARK in p.name and p.name.startswith("."):
-                p.unlink()  # temp files of an interrupted earlier run
+        remove_stale_temps(folder)  # temp files of an interrupted earlier run
 
 
 def write_native_log(
@@ -365,7 +361,7 @@ def write_native_log(
         scatterers: store the simulator's scatterer truth when frames carry it.
         cube_format: ``"int16"`` (I/Q with a power-of-two scale) or ``"complex64"`` (lossless).
         chunk_frames: frames per chunk file.
-        progress: show a tqdm bar over frames.
+        progress: show progress over frames (a bar on a terminal, plain lines elsewhere).
         max_frames: stop after this many frames (None: all).
         make_points: ``Frame -> POINT_DTYPE array`` for frames that carry cubes only.
 
@@ -376,7 +372,7 @@ def write_native_log(
         LogFormatError: the source breaks the frame contract (non-increasing times, odometry
             outside its frame interval, a missing cube) or the folder cannot take a log.
     """
-    from tqdm import tqdm
+    from radarslam.progress import progress as progress_bar
 
     if cube_format not in CUBE_FORMATS:
         raise ValueError(f"cube_format must be one of {CUBE_FORMATS}, got {cube_format!r}")
@@ -409,7 +405,7 @@ def write_native_log(
             total = None
         if max_frames is not None:
             total = max_frames if total is None else min(total, max_frames)
-        bar = tqdm(total=total, unit="frame", desc=f"writing {out.name}", disable=not progress, leave=False)
+        bar = progress_bar(total=total, unit="frame", desc=f"writing {out.name}", enabled=progress, leave=False)
         with bar:
             for frame in src if max_frames != 0 else ():
                 t = float(frame.t)
@@ -514,13 +510,13 @@ def write_native_log(
         rows = "\n".join(
             ",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw)
         )
-        atomic_write_text(out / GT_CSV_NAME, GT_HEADER + "\n" + rows + ("\n" if rows else ""))
+        write_text(out / GT_CSV_NAME, GT_HEADER + "\n" + rows + ("\n" if rows else ""))
     else:
         for name in (GT_TUM_NAME, GT_CSV_NAME):
             (out / name).unlink(missing_ok=True)
     fp = getattr(src, "floorplan", None)
     if fp is not None:
-        atomic_write_text(out / FLOORPLAN_NAME, json.dumps(_floorplan_to_json(fp), indent=1) + "\n")
+        write_text(out / FLOORPLAN_NAME, json.dumps(_floorplan_to_json(fp), indent=1) + "\n")
     else:
         (out / FLOORPLAN_NAME).unlink(missing_ok=True)
 
@@ -566,7 +562,7 @@ def write_native_log(
         "chunk_frames": chunk_frames,
         "chunks": chunks,
     }
-    atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
+    write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
     _fsync(out)
     log.info("wrote native log %s: %d frames in %d chunks", out, k, len(chunks))
     return out

@@ -70,6 +70,23 @@ MATERIALS: dict[str, dict[str, float]] = {
 OBJECT_FACE_MATERIAL = {"box": "box", "pillar": "concrete"}
 
 
+
+_BLAS = {}
+
+
+def _single_threaded_blas():
+    """Synthesis with one BLAS thread, in this process as in the prefetch workers.
+
+    OpenBLAS >= 0.3.30 splits a complex GEMM differently with more threads, so the same scenario
+    would give cubes that differ in the last bit between a prefetched and a serial stream; with
+    one thread everywhere a scenario's frames are one function of the scenario.
+    """
+    if "controller" not in _BLAS:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS["controller"] = ThreadpoolController()
+    return _BLAS["controller"].limit(limits=1, user_api="blas")
+
 class SimulatorOptions(BaseModel):
     """Knobs of the scene discretisation (not of the physics)."""
 
@@ -473,9 +490,10 @@ class Simulator:
             sc = self.scatterers(name, t + mode.burst_offset_s)
             parts.append(sc)
             if cubes is not None:
-                cubes[name] = synthesize_cube(
-                    mode, sc["range"], sc["radial_velocity"], sc["azimuth"], sc["amplitude"], rng=self._rng(i, k)
-                )
+                with _single_threaded_blas():
+                    cubes[name] = synthesize_cube(
+                        mode, sc["range"], sc["radial_velocity"], sc["azimuth"], sc["amplitude"], rng=self._rng(i, k)
+                    )
         return Frame(
             index=i,
             t=t,

@@ -9,35 +9,17 @@ frame, e.g. ``# T_world_robot, world frame``; evo skips ``#`` lines.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from radarslam.atomic import write_text
 from radarslam.errors import LogFormatError
 from radarslam.types import Trajectory2D
 
-__all__ = ["write_tum", "read_tum", "atomic_write_text", "yaw_from_quaternion"]
+__all__ = ["write_tum", "read_tum", "yaw_from_quaternion"]
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and os.replace.
-
-    A reader never sees a half-written file, and a failure leaves the old file (if any) intact.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
@@ -65,7 +47,7 @@ def write_tum(path: str | Path, trajectory: Trajectory2D, frame_comment: str = "
     lines = [f"# {line}" for line in frame_comment.splitlines() or [""]]
     lines.append("# t x y z qx qy qz qw")
     lines.extend(" ".join("%.17g" % v for v in row) for row in cols)
-    return atomic_write_text(path, "\n".join(lines) + "\n")
+    return write_text(path, "\n".join(lines) + "\n")
 
 
 def read_tum(path: str | Path) -> Trajectory2D:

@@ -18,6 +18,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from radarslam.atomic import write_text
+
 from radarslam.eval import io as eio
 from radarslam.eval import report
 
@@ -177,14 +179,14 @@ def run_batch(
         scheduler: a dask.distributed scheduler address (``tcp://host:8786``) or a ``Client``;
             each item becomes one task on that cluster.
     """
-    from tqdm import tqdm
+    from radarslam.progress import progress as progress_bar
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     taken: set[str] = set()
     jobs = [(str(it), str(out / _item_name(str(it), taken)), str(config_path) if config_path else None) for it in items]
     result = BatchResult()
-    bar = tqdm(total=len(jobs), desc="batch", unit="log", disable=not progress)
+    bar = progress_bar(total=len(jobs), desc="batch", unit="log", enabled=progress)
 
     def _collect(res: dict[str, Any]) -> None:
         if "error" in res:
@@ -205,7 +207,7 @@ def run_batch(
     result.ok = {k: result.ok[k] for k, _, _ in jobs if k in result.ok}
     result.summary = summarize(result.ok)
     eio.write_json_atomic(out / "batch_summary.json", {"summary": result.summary, "failed": result.failed, "logs": list(result.ok)})
-    eio.write_text_atomic(out / "batch_summary.md", "# radarslam batch summary\n\n" + summary_markdown(result) + "\n")
+    write_text(out / "batch_summary.md", "# radarslam batch summary\n\n" + summary_markdown(result) + "\n")
     return result
 
 

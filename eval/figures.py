@@ -6,13 +6,12 @@ Every figure: axes labelled in metres (or seconds), a legend, equal aspect for m
 from __future__ import annotations
 
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from radarslam.atomic import AtomicOutput
 from radarslam.eval import io as eio
 
 logger = logging.getLogger(__name__)
@@ -29,17 +28,9 @@ def _new_figure(w: float = 8.0, h: float = 6.0):
 
 def save_figure(fig, path: str | Path) -> Path:
     """Save a figure as PNG atomically (temp file + os.replace)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.stem}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, format="png", bbox_inches="tight", pad_inches=0.15)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    with AtomicOutput(path) as out:
+        fig.savefig(out.tmp, format="png", bbox_inches="tight", pad_inches=0.15)
+    return out.path
 
 
 def draw_floorplan(ax, fp) -> None:

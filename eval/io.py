@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+
+from radarslam.atomic import write_text
 
 from radarslam.errors import LogFormatError, RadarSlamError
 from radarslam.types import FloorPlan, Trajectory2D, Wall
@@ -101,26 +101,11 @@ def write_tum(path: str | Path, traj, header: str = "T_world_robot, world frame"
     q_xyzw = np.roll(t.orientations_quat_wxyz, -1, axis=1)
     data = np.column_stack([t.timestamps, t.positions_xyz, q_xyzw])
     lines = [f"# {header}"] + [" ".join(f"{v:.17g}" for v in row) for row in data]
-    return write_text_atomic(path, "\n".join(lines) + "\n")
-
-
-def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write text via a temp file in the same folder and ``os.replace``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return write_text(path, "\n".join(lines) + "\n")
 
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
-    return write_text_atomic(path, json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
+    return write_text(path, json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
 
 
 def _jsonable(obj: Any) -> Any:

@@ -12,6 +12,7 @@ import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from radarslam.atomic import write_text
 from radarslam.eval import io as eio
 
 logger = logging.getLogger(__name__)
@@ -214,6 +215,6 @@ def write_report(
             else:
                 parts += [f"### {caption}", "", f"![{caption}]({Path(path).relative_to(out)})", ""]
     report = out / "report.md"
-    eio.write_text_atomic(report, "\n".join(parts) + "\n")
+    write_text(report, "\n".join(parts) + "\n")
     logger.info("wrote %s", report)
     return report

@@ -16,6 +16,7 @@ Conventions:
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import threading
 from dataclasses import dataclass, field
@@ -324,13 +325,13 @@ def synthesize_cube(
         cube = np.zeros(mode.cube_shape, dtype=np.complex64)
     else:
         if method == "auto":
-            method = "nufft" if K >= NUFFT_MIN_SCATTERERS and _finufft() is not None else "gemm"
+            method = "nufft" if K >= NUFFT_MIN_SCATTERERS and nufft_usable() else "gemm"
         tol = np.full(K, float(coupling_tol))
         if noise and truncation_floor_db is not None:
             # invisible below the noise: relative tolerance floor / (|A| sqrt(N_s N_c))
             scale = np.abs(A) * math.sqrt(mode.n_samples * mode.n_chirps_per_tx)
             tol = np.maximum(tol, 10.0 ** (truncation_floor_db / 20.0) / np.maximum(scale, 1e-30))
-        if method == "nufft":
+        if method == "nufft" and nufft_usable():
             cube = _cube_nufft(mode, R, v, th, A, tol)
         else:
             cube = _cube_gemm(mode, R, v, th, A, tol)
@@ -343,8 +344,16 @@ def synthesize_cube(
 
 #: from this many scatterers on, ``synthesize_cube(method="auto")`` uses the NUFFT
 NUFFT_MIN_SCATTERERS = 120  # the CPU-time crossover measured on this machine
-#: requested relative accuracy of the NUFFT (single precision)
-NUFFT_EPS = 1e-5
+#: requested relative accuracy of the NUFFT (single precision). finufft >= 2.6 refuses 1e-5 for
+#: complex64 on these grids ("below cond#-limited achievable error 1.1e-05"); 2e-5 is accepted
+#: by 2.5 and 2.6 and keeps the cube within 3e-5 of the GEMM path (tests/test_signal_model.py).
+NUFFT_EPS = 2e-5
+#: finufft's upsampling factor: 1.5 is ~15 % faster than the standard 2.0 at this accuracy and is
+#: supported for single precision from finufft 2.5 (the range pyproject.toml admits)
+NUFFT_UPSAMPFAC = 1.5
+
+_log = logging.getLogger(__name__)
+_NUFFT_STATE: dict[str, bool] = {}
 
 
 def _finufft():
@@ -353,6 +362,32 @@ def _finufft():
     except ImportError:  # optional accelerator; the gemm path is always available
         return None
     return finufft
+
+
+def nufft_usable() -> bool:
+    """Whether finufft is installed and accepts this module's plan settings (checked once).
+
+    A finufft release that refuses ``NUFFT_EPS`` or ``NUFFT_UPSAMPFAC`` must never stop a
+    simulation: synthesis then takes the GEMM path (same cube to 1e-4, slower) and one warning
+    says why.
+    """
+    if "usable" not in _NUFFT_STATE:
+        ok = _finufft() is not None
+        if ok:
+            try:
+                _nufft_plan(NUFFT_BLOCK_CHIRPS, 16, 1)
+            except (RuntimeError, ValueError) as exc:  # finufft refuses a plan with RuntimeError
+                ok = False
+                version = getattr(_finufft(), "__version__", "?")
+                _log.warning(
+                    "finufft %s refuses eps=%g upsampfac=%g for complex64 (%s); simulating with the GEMM path",
+                    version,
+                    NUFFT_EPS,
+                    NUFFT_UPSAMPFAC,
+                    str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
+                )
+        _NUFFT_STATE["usable"] = ok
+    return _NUFFT_STATE["usable"]
 
 
 def _taylor_orders(eps_k: np.ndarray, tol: np.ndarray | float) -> np.ndarray:
@@ -460,7 +495,8 @@ def _nufft_plan(n1: int, n2: int, n_trans: int):
     key = (n1, n2, n_trans)
     if key not in cache:
         cache[key] = _finufft().Plan(
-            1, (n1, n2), n_trans=n_trans, eps=NUFFT_EPS, isign=1, dtype="complex64", nthreads=1, upsampfac=1.5
+            1, (n1, n2), n_trans=n_trans, eps=NUFFT_EPS, isign=1, dtype="complex64", nthreads=1,
+            upsampfac=NUFFT_UPSAMPFAC,
         )
     return cache[key]
 

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-from radarslam.backend.config import PipelineConfig, RegistrationConfig, load_config
-from radarslam.backend.keyframes import KeyframeSelector, between, compose, transform_xy
+from radarslam.backend.config import RegistrationConfig, load_config
+from radarslam.backend.keyframes import between, transform_xy
 from radarslam.backend.registration import ScanToMapRegistration
 
 

@@ -8,6 +8,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+
+from radarslam.atomic import write_text
 import pytest
 
 from radarslam.errors import LogFormatError
@@ -57,7 +59,7 @@ def make_run(d: Path, with_gt: bool = True, seed: int = 0, n: int = 240) -> Path
         eio.write_tum(d / eio.METHOD_FILES[m], traj)
     if with_gt:
         eio.write_tum(d / "ground_truth.tum", gt)
-    eio.write_text_atomic(d / "floorplan.json", json.dumps({"walls": WALLS, "objects": OBJECTS}))
+    write_text(d / "floorplan.json", json.dumps({"walls": WALLS, "objects": OBJECTS}))
     rng = np.random.default_rng(seed)
     xs = rng.uniform(0, 19.5, 600)
     ys = np.where(rng.random(600) < 0.5, -1.5, 1.5) + rng.normal(0, 0.03, 600)
@@ -76,8 +78,8 @@ def make_run(d: Path, with_gt: bool = True, seed: int = 0, n: int = 240) -> Path
         keyframe=keyframe,
         keyframe_t=gt.t[kf_idx],
     )
-    eio.write_text_atomic(d / "config.yaml", "source: null\n")
-    eio.write_text_atomic(d / "summary.json", json.dumps({"frames": n, "keyframes": n // 5}))
+    write_text(d / "config.yaml", "source: null\n")
+    write_text(d / "summary.json", json.dumps({"frames": n, "keyframes": n // 5}))
     return d
 
 

@@ -8,16 +8,20 @@ The FFT and Bartlett beamformer here are deliberately minimal and test-local.
 
 from __future__ import annotations
 
+import logging
 import math
+import threading
 
 import numpy as np
 import pytest
 
+from radarslam import radar
 from radarslam.radar import (
     SPEED_OF_LIGHT_MPS,
     RadarConfig,
     amplitude_from_radar_equation,
     beam_power_gain,
+    nufft_usable,
     synthesize_cube,
 )
 
@@ -54,6 +58,9 @@ def test_matches_brute_force_eq1(mode_name, method):
     v = rng.uniform(-8.0, 8.0, K)
     th = rng.uniform(-1.2, 1.2, K)
     A = rng.uniform(0.5, 2.0, K) * np.exp(1j * rng.uniform(0, 2 * np.pi, K))
+    if method == "nufft":
+        # the NUFFT path itself, not the GEMM fallback, must run with the installed finufft
+        assert nufft_usable(), "finufft refuses the NUFFT settings of radarslam.radar"
     got = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=1e-7, method=method)
     want = brute_force(mode, R, v, th, A)
     assert got.dtype == np.complex64 and got.shape == mode.cube_shape
@@ -70,7 +77,31 @@ def test_methods_agree_on_a_full_size_scene():
     A = rng.uniform(0.1, 1.0, K)
     a = synthesize_cube(mode, R, v, th, A, noise=False, method="gemm", coupling_tol=1e-6)
     b = synthesize_cube(mode, R, v, th, A, noise=False, method="nufft", coupling_tol=1e-6)
-    assert np.max(np.abs(a - b)) < 1e-4 * np.abs(a).max()
+    assert np.max(np.abs(a - b)) < 3e-5 * np.abs(a).max()
+
+
+def test_a_finufft_that_refuses_the_plan_falls_back_to_gemm_with_one_warning(monkeypatch, caplog):
+    class RefusingFinufft:
+        __version__ = "9.9"
+
+        @staticmethod
+        def Plan(*args, **kwargs):
+            raise RuntimeError("FINUFFT eps tolerance too small to achieve")
+
+    monkeypatch.setattr(radar, "_finufft", lambda: RefusingFinufft)
+    monkeypatch.setattr(radar, "_NUFFT_STATE", {})
+    monkeypatch.setattr(radar, "_PLANS", threading.local())
+    mode = CFG.long.replace(n_samples=32, n_chirps_per_tx=32)
+    rng = np.random.default_rng(5)
+    K = 200
+    R, v, th, A = rng.uniform(0.5, 9, K), rng.uniform(-1, 1, K), rng.uniform(-0.3, 0.3, K), np.ones(K)
+    with caplog.at_level(logging.WARNING, logger="radarslam.radar"):
+        auto = synthesize_cube(mode, R, v, th, A, noise=False, method="auto")
+        forced = synthesize_cube(mode, R, v, th, A, noise=False, method="nufft")
+    gemm = synthesize_cube(mode, R, v, th, A, noise=False, method="gemm")
+    assert np.array_equal(auto, gemm) and np.array_equal(forced, gemm)
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "finufft 9.9 refuses" in warnings[0].getMessage()
 
 
 def _range_doppler(cube):

@@ -32,6 +32,9 @@ def demo(
     (wheel odometry, EKF, radar-only kiss-icp, full SLAM)."""
     setup_logging(verbose)
     import logging
+    import time
+
+    t0 = time.perf_counter()
 
     from radarslam.datasets import open_log
     from radarslam.datasets.scenario import builtin_scenario
@@ -55,3 +58,4 @@ def demo(
         typer.echo(f"front-end mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}")
     # the demo ends with the comparison table
     print_comparison_table(met, title=f"radarslam demo: {src.stem}")
+    typer.echo(f"demo finished in {time.perf_counter() - t0:.0f} s wall")
