@@ -135,14 +135,22 @@ class EkfConfig(BaseModel):
     # robustness
     gate_probability: float = Field(0.997, gt=0, lt=1, description="chi-square gate on radar updates, 2 dof")
     radar_scale_sigma: float = Field(
-        0.0025, ge=0, description="1-sigma scale error of the radar ego-velocity, the speed reference (consider "
+        0.0025,
+        ge=0,
+        description="1-sigma scale error of the radar ego-velocity, the speed reference (consider "
         "parameter): the front-end's bias bound 0.5 % (tests/test_frontend_ego_bias.py) as 2 sigma; 0: exact",
     )
     radar_cov_scale: float = Field(
-        1.0, gt=0, description="multiplies the front-end's ego-velocity covariance (its calibration against the filter's innovations)"
+        1.0,
+        gt=0,
+        description=(
+            "multiplies the front-end's ego-velocity covariance (its calibration against the filter's innovations)"
+        ),
     )
     radar_sigma_floor_mps: float = Field(
-        0.005, ge=0, description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)"
+        0.005,
+        ge=0,
+        description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)",
     )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
 
@@ -676,8 +684,15 @@ def run_ekf(
         poses.append(ekf.pose)
         covs.append(ekf.pose_cov)
         P = ekf._kf.P
-        calib.append((ekf.scale, ekf.yaw_rate_bias_radps, math.sqrt(P[ISCALE, ISCALE]), math.sqrt(P[IBIAS, IBIAS]),
-                      ekf.wheel_scale_sigma))
+        calib.append(
+            (
+                ekf.scale,
+                ekf.yaw_rate_bias_radps,
+                math.sqrt(P[ISCALE, ISCALE]),
+                math.sqrt(P[IBIAS, IBIAS]),
+                ekf.wheel_scale_sigma,
+            )
+        )
     poses_a = np.array(poses).reshape(-1, 3)
     traj = Trajectory2D(np.array(ts), poses_a[:, 0], poses_a[:, 1], poses_a[:, 2])
     covs_a = np.array(covs).reshape(-1, 3, 3)

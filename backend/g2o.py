@@ -123,12 +123,18 @@ def parse_g2o(text: str, path: str | os.PathLike = "<memory>") -> G2oGraph:
                 raise LogFormatError(path, f"VERTEX_SE2 needs 4 fields (id x y theta), got {len(tok) - 1}", line=lineno)
             vid = _vertex_id(tok[1], path, lineno)
             if vid in g.vertices:
-                raise LogFormatError(path, f"vertex {vid} defined twice (first on line {vertex_lines[vid]})", line=lineno)
+                raise LogFormatError(
+                    path, f"vertex {vid} defined twice (first on line {vertex_lines[vid]})", line=lineno
+                )
             g.vertices[vid] = np.array(_floats(tok[2:5], path, lineno, "VERTEX_SE2"))
             vertex_lines[vid] = lineno
         elif tag == "EDGE_SE2":
             if len(tok) != 12:
-                raise LogFormatError(path, f"EDGE_SE2 needs 11 fields (i j dx dy dtheta + 6 information), got {len(tok) - 1}", line=lineno)
+                raise LogFormatError(
+                    path,
+                    f"EDGE_SE2 needs 11 fields (i j dx dy dtheta + 6 information), got {len(tok) - 1}",
+                    line=lineno,
+                )
             i = _vertex_id(tok[1], path, lineno)
             j = _vertex_id(tok[2], path, lineno)
             if i == j:

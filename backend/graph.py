@@ -141,7 +141,9 @@ class KeyframeGraph:
         cov = 0.5 * (np.asarray(cov, float) + np.asarray(cov, float).T)
         noise = gtsam.noiseModel.Gaussian.Covariance(cov)
         if robust:
-            noise = gtsam.noiseModel.Robust.Create(robust_kernel(self.config.robust_kernel, self.config.robust_param), noise)
+            noise = gtsam.noiseModel.Robust.Create(
+                robust_kernel(self.config.robust_kernel, self.config.robust_param), noise
+            )
         f = gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), noise)
         self.graph.add(f)
         if robust and not self.config.isam2_robust_loops:
@@ -149,7 +151,9 @@ class KeyframeGraph:
             # them as Gaussians so the streaming estimate closes the loop (a fixed robust
             # kernel would all but ignore a true closure after drift); the final batch checks
             # every closure again against the loop-free graph
-            self._new_factors.add(gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), gtsam.noiseModel.Gaussian.Covariance(cov)))
+            self._new_factors.add(
+                gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), gtsam.noiseModel.Gaussian.Covariance(cov))
+            )
         else:
             self._new_factors.add(f)
         # the same factor without the robust kernel, for the final GNC (which robustifies itself)
@@ -256,14 +260,24 @@ class KeyframeGraph:
                 # gtsam raises IndeterminantLinearSystemException (a RuntimeError) when the
                 # loop-free marginals are singular (seen on the hand-held TI bag); the plain LM
                 # over the robust-kernel graph still solves it, so fall back and say so.
-                log.warning("final %s batch failed (%s); falling back to Levenberg-Marquardt", self.config.final_optimizer, exc_line(exc))
+                log.warning(
+                    "final %s batch failed (%s); falling back to Levenberg-Marquardt",
+                    self.config.final_optimizer,
+                    exc_line(exc),
+                )
                 info = {"fallback": f"lm after {self.config.final_optimizer} failed: {exc_line(exc)}"}
         if values is None:
             t0 = self.clock()
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
             self.batch_timing_s["final_lm"] = self.clock() - t0
             values = res.values
-            info = {**info, "optimizer": "lm", "initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
+            info = {
+                **info,
+                "optimizer": "lm",
+                "initial_error": res.initial_error,
+                "final_error": res.final_error,
+                "iterations": res.iterations,
+            }
         info.update(self.batch_stats)
         return _xyyaw_all(values, len(self)), info
 
@@ -299,12 +313,18 @@ class KeyframeGraph:
             ki, kj = f.keys()
             pred = est.atPose2(ki).between(est.atPose2(kj))
             r = gtsam.Pose2.Logmap(pred.between(f.measured()))
-            S = self.config.loop_chain_cov_scale * (marg.marginalCovariance(ki) + marg.marginalCovariance(kj)) + np.linalg.inv(f.noiseModel().information())
+            S = self.config.loop_chain_cov_scale * (
+                marg.marginalCovariance(ki) + marg.marginalCovariance(kj)
+            ) + np.linalg.inv(f.noiseModel().information())
             d2 = float(r @ np.linalg.solve(S, r))
             if d2 <= self.config.loop_gate_chi2:
                 keep.append(slot)
             else:
-                log.info("loop closure %s rejected: inconsistent with the odometry chain (d2 %.1f)", tuple(int(gtsam.Symbol(k).index()) for k in (ki, kj)), d2)
+                log.info(
+                    "loop closure %s rejected: inconsistent with the odometry chain (d2 %.1f)",
+                    tuple(int(gtsam.Symbol(k).index()) for k in (ki, kj)),
+                    d2,
+                )
         self.batch_timing_s["loop_free_lm"] = t1 - t0
         self.batch_timing_s["marginals_gate"] = self.clock() - t1
         return keep
@@ -336,9 +356,15 @@ class KeyframeGraph:
             res = optimize_lm(graph, start, max_iterations=self.config.lm_max_iterations)
             self.batch_timing_s["final_lm"] = self.clock() - t0
             self.loop_weights = np.array([1.0 if sl in kept else 0.0 for sl in self._loop_slots])
-            return res.values, {"optimizer": "gnc" if use_gnc else "gated", "initial_error": res.initial_error,
-                                "final_error": res.final_error, "iterations": res.iterations,
-                                "loops_kept": len(kept), "loops_rejected": n_inconsistent, "loops_inconsistent": n_inconsistent}
+            return res.values, {
+                "optimizer": "gnc" if use_gnc else "gated",
+                "initial_error": res.initial_error,
+                "final_error": res.final_error,
+                "iterations": res.iterations,
+                "loops_kept": len(kept),
+                "loops_rejected": n_inconsistent,
+                "loops_inconsistent": n_inconsistent,
+            }
         t0 = self.clock()
         values, w, base = _gnc_optimize(graph, start, inliers, self.config.gnc_inlier_probability)
         self.batch_timing_s["gnc"] = self.clock() - t0
@@ -424,7 +450,9 @@ def _weighted_error(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, wei
     return float(sum(w * graph.at(i).error(values) for i, w in enumerate(weights) if w > 0))
 
 
-def _gnc_optimize(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inliers: list[int], inlier_probability: float) -> tuple[gtsam.Values, np.ndarray, str]:
+def _gnc_optimize(
+    graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inliers: list[int], inlier_probability: float
+) -> tuple[gtsam.Values, np.ndarray, str]:
     """gtsam's graduated non-convexity (TLS) with ``inliers`` known, from ``start``.
 
     gtsam's GNC restarts every inner optimisation from ``start``; with Levenberg-Marquardt as the
@@ -437,8 +465,10 @@ def _gnc_optimize(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inlier
 
     Returns (values, weights per factor of ``graph``, inner optimiser name).
     """
-    for name, params_cls, opt_cls in (("gauss-newton", gtsam.GncGaussNewtonParams, gtsam.GncGaussNewtonOptimizer),
-                                      ("lm", gtsam.GncLMParams, gtsam.GncLMOptimizer)):
+    for name, params_cls, opt_cls in (
+        ("gauss-newton", gtsam.GncGaussNewtonParams, gtsam.GncGaussNewtonOptimizer),
+        ("lm", gtsam.GncLMParams, gtsam.GncLMOptimizer),
+    ):
         params = params_cls()
         params.setKnownInliers(inliers)
         opt = opt_cls(graph, start, params)
@@ -472,7 +502,9 @@ class LmResult:
     tried: dict = field(default_factory=dict)
 
 
-def optimize_lm(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int | None = None) -> LmResult:
+def optimize_lm(
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_iterations: int | None = None
+) -> LmResult:
     """gtsam Levenberg-Marquardt with default parameters (optionally capped iterations)."""
     params = gtsam.LevenbergMarquardtParams()
     if max_iterations is not None:
@@ -616,7 +648,13 @@ def optimize_g2o(g: G2oGraph, init: str = "auto", max_iterations: int | None = N
         res = optimize_lm(graph, starts[name](), max_iterations)
         res.init = name
         tried[name] = {"initial_error": res.initial_error, "final_error": res.final_error, "iterations": res.iterations}
-        log.debug("init %-8s initial error %.6f final error %.6f (%d iterations)", name, res.initial_error, res.final_error, res.iterations)
+        log.debug(
+            "init %-8s initial error %.6f final error %.6f (%d iterations)",
+            name,
+            res.initial_error,
+            res.final_error,
+            res.iterations,
+        )
         if best is None or res.final_error < best.final_error * (1 - 1e-9):
             best = res
     assert best is not None

@@ -60,7 +60,9 @@ class KeyframeSelector:
         self._buffer: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []  # (frame, T_ekf, xy_robot, mode)
         self._last: tuple[float, np.ndarray] | None = None  # (t, T_ekf) of the last keyframe
 
-    def add_frame(self, frame_index: int, T_world_robot_ekf: np.ndarray, xy_robot: np.ndarray, mode: np.ndarray) -> None:
+    def add_frame(
+        self, frame_index: int, T_world_robot_ekf: np.ndarray, xy_robot: np.ndarray, mode: np.ndarray
+    ) -> None:
         self._buffer.append((frame_index, np.asarray(T_world_robot_ekf, float).copy(), xy_robot, mode))
 
     def due(self, t: float, T_world_robot_ekf: np.ndarray) -> bool:

@@ -158,8 +158,14 @@ class LoopCloser:
                     out.append((int(i), "descriptor", np.array([0.0, 0.0, float(wrap_angle(yaw))])))
         return out
 
-    def _select(self, sols: list[np.ndarray], target: np.ndarray, src: np.ndarray, guess: np.ndarray,
-                chain_cov: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray]:
+    def _select(
+        self,
+        sols: list[np.ndarray],
+        target: np.ndarray,
+        src: np.ndarray,
+        guess: np.ndarray,
+        chain_cov: np.ndarray | None,
+    ) -> tuple[np.ndarray | None, np.ndarray]:
         """The measurement among the multi-start solutions and the spread of its look-alikes.
 
         Each solution is scored on the overlap only: the source points that land in the
@@ -177,7 +183,12 @@ class LoopCloser:
         tree = cKDTree(target)
         cells = np.floor(target / c.overlap_cell_m).astype(np.int64)
         n = c.overlap_dilate_cells
-        occupied = {(int(a + da), int(b + db)) for a, b in np.unique(cells, axis=0) for da in range(-n, n + 1) for db in range(-n, n + 1)}
+        occupied = {
+            (int(a + da), int(b + db))
+            for a, b in np.unique(cells, axis=0)
+            for da in range(-n, n + 1)
+            for db in range(-n, n + 1)
+        }
         scored = []
         for pose in sols:
             q = transform_xy(pose, src)
@@ -187,7 +198,11 @@ class LoopCloser:
             if n_in < c.min_inliers:
                 continue
             d, _ = tree.query(q[inside], k=1)
-            n_eff = effective_count(q[inside], self.reg_config.independent_cell_m) if self.reg_config.independent_cell_m > 0 else n_in
+            n_eff = (
+                effective_count(q[inside], self.reg_config.independent_cell_m)
+                if self.reg_config.independent_cell_m > 0
+                else n_in
+            )
             scored.append((float(np.mean(d <= c.overlap_inlier_m)), n_in, pose, max(n_eff, 1)))
         if not scored:
             return None, np.zeros((3, 3))
@@ -219,8 +234,16 @@ class LoopCloser:
         spread = dev.T @ dev
         return best, spread
 
-    def verify(self, i: int, k: int, guess: np.ndarray, scans: list[np.ndarray], poses: np.ndarray, source: str,
-               chain_cov: np.ndarray | None = None) -> LoopClosure | None:
+    def verify(
+        self,
+        i: int,
+        k: int,
+        guess: np.ndarray,
+        scans: list[np.ndarray],
+        poses: np.ndarray,
+        source: str,
+        chain_cov: np.ndarray | None = None,
+    ) -> LoopClosure | None:
         """Register submap(k) to submap(i) from ``guess`` (pose of k in i); accept by fitness,
         inlier count and covariance. A closure that passes those but not the drift gate against
         ``chain_cov`` comes back with ``deferred`` set when ``defer_gated`` (else None)."""
@@ -245,7 +268,15 @@ class LoopCloser:
             for oy in offsets:
                 T = pose2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
                 for dmax in (c.coarse_distance_m, c.fine_distance_m):
-                    T = np.asarray(reg.align_points_to_map(points=to_xyz(src), voxel_map=vmap, initial_guess=T, max_correspondance_distance=dmax, kernel=dmax / 3))
+                    T = np.asarray(
+                        reg.align_points_to_map(
+                            points=to_xyz(src),
+                            voxel_map=vmap,
+                            initial_guess=T,
+                            max_correspondance_distance=dmax,
+                            kernel=dmax / 3,
+                        )
+                    )
                 if not np.all(np.isfinite(T)):
                     continue
                 pose = matrix4_to_pose2(T)
@@ -265,7 +296,9 @@ class LoopCloser:
         est = between(poses[i], poses[k])
         corr = between(est, pose)
         path = float(np.sum(np.hypot(*np.diff(poses[i : k + 1, :2], axis=0).T)))
-        if abs(math.degrees(wrap_angle(corr[2]))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(corr[0], corr[1]) > max(c.distance_gate_m, c.drift_per_m * path):
+        if abs(math.degrees(wrap_angle(corr[2]))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(
+            corr[0], corr[1]
+        ) > max(c.distance_gate_m, c.drift_per_m * path):
             log.debug("loop %d-%d (%s): implausible correction %s", i, k, source, np.round(corr, 3))
             self.n_rejected += 1
             return None
@@ -281,8 +314,15 @@ class LoopCloser:
             except np.linalg.LinAlgError:
                 d2 = math.inf
             if d2 > c.gate_chi2:
-                log.debug("loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s", i, k, source,
-                          np.round(corr, 3), d2, ", deferred to the final batch" if c.defer_gated else "")
+                log.debug(
+                    "loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s",
+                    i,
+                    k,
+                    source,
+                    np.round(corr, 3),
+                    d2,
+                    ", deferred to the final batch" if c.defer_gated else "",
+                )
                 if not c.defer_gated:
                     self.n_rejected += 1
                     return None
@@ -290,8 +330,12 @@ class LoopCloser:
         w = np.linalg.eigvalsh(cov[:2, :2])
         sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
         sig_yaw = math.degrees(math.sqrt(cov[2, 2]))
-        ok = (res.fitness >= c.min_fitness and res.n_inliers >= c.min_inliers and sig_tight <= c.max_sigma_m
-              and sig_yaw <= c.max_sigma_yaw_deg)
+        ok = (
+            res.fitness >= c.min_fitness
+            and res.n_inliers >= c.min_inliers
+            and sig_tight <= c.max_sigma_m
+            and sig_yaw <= c.max_sigma_yaw_deg
+        )
         if sig_loose > c.max_sigma_m:
             self.n_ambiguous += 1
             if c.ambiguous_sigma_m > 0:
@@ -305,8 +349,18 @@ class LoopCloser:
                 cov_rot[1, :] = cov_rot[:, 1] = 0.0
                 cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
                 cov = T @ cov_rot @ T.T
-        log.debug("loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
-                  i, k, source, res.fitness, res.n_inliers, sig_tight, sig_loose, sig_yaw, ok)
+        log.debug(
+            "loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
+            i,
+            k,
+            source,
+            res.fitness,
+            res.n_inliers,
+            sig_tight,
+            sig_loose,
+            sig_yaw,
+            ok,
+        )
         if not ok:
             self.n_rejected += 1
             return None

@@ -39,8 +39,7 @@ def check_increasing(t: np.ndarray, stream: str) -> None:
             i = int(bad[0]) + 1
             kind = "duplicate" if t[i] == t[i - 1] else "out of order"
             raise TimestampError(
-                f"{stream} stream: timestamp {t[i]!r} s (sample {i}) is not after the previous "
-                f"{t[i - 1]!r} s ({kind})"
+                f"{stream} stream: timestamp {t[i]!r} s (sample {i}) is not after the previous {t[i - 1]!r} s ({kind})"
             )
 
 

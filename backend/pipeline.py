@@ -17,16 +17,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from radarslam.backend.config import PipelineConfig
-from radarslam.progress import progress as progress_bar
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe, KeyframeSelector, between, compose, transform_xy
 from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
-from radarslam.backend.odometry import wrap_angle
 from radarslam.backend.mapping import MapPoints, build_map
+from radarslam.backend.odometry import wrap_angle
 from radarslam.backend.registration import ScanToMapRegistration
 from radarslam.backend.scans import make_scan_source
 from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.errors import RadarSlamError
+from radarslam.progress import progress as progress_bar
 from radarslam.types import OdometrySamples, Trajectory2D
 
 log = logging.getLogger(__name__)
@@ -107,8 +107,15 @@ class SlamPipeline:
         registration = ScanToMapRegistration(cfg.registration)
         graph = KeyframeGraph(cfg.graph)
         closer = LoopCloser(cfg.loop_closure, cfg.registration)
-        yaw_bias = YawRateBiasFilter(math.radians(cfg.graph.yaw_bias_prior_degps), math.radians(cfg.graph.yaw_bias_random_walk_degps_per_sqrt_s),
-                                     cfg.graph.yaw_bias_gate_sigmas) if cfg.graph.yaw_bias else None
+        yaw_bias = (
+            YawRateBiasFilter(
+                math.radians(cfg.graph.yaw_bias_prior_degps),
+                math.radians(cfg.graph.yaw_bias_random_walk_degps_per_sqrt_s),
+                cfg.graph.yaw_bias_gate_sigmas,
+            )
+            if cfg.graph.yaw_bias
+            else None
+        )
         peer = KissIcpPeer(cfg, start_pose) if cfg.kiss_icp_peer else None
 
         ekf = None
@@ -183,8 +190,13 @@ class SlamPipeline:
                         step = between(T_reg_prev, res.pose)
                         if yaw_bias is not None:
                             yaw_bias.update(delta_raw[2], step[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)
-                        anchor = _registration_anchor(k, reg_accepted, cfg.graph.registration_anchor_keyframes, res.pose,
-                                                      math.radians(cfg.graph.registration_anchor_max_rotation_deg))
+                        anchor = _registration_anchor(
+                            k,
+                            reg_accepted,
+                            cfg.graph.registration_anchor_keyframes,
+                            res.pose,
+                            math.radians(cfg.graph.registration_anchor_max_rotation_deg),
+                        )
                         if anchor is None:
                             delta_reg = (k - 1, step, reg_cov)
                         else:
@@ -245,8 +257,12 @@ class SlamPipeline:
                     break
                 t0 = time.perf_counter()
                 if ekf is None:
-                    t_start = [float(frame.t)] + [float(np.min(s.t)) for s in (frame.odometry, frame.imu) if s is not None and len(s)]
-                    ekf = OdometryEKF(_ekf_config_for(cfg.ekf, frame, log_obj), tuple(mount), start_pose, start_time_s=min(t_start))
+                    t_start = [float(frame.t)] + [
+                        float(np.min(s.t)) for s in (frame.odometry, frame.imu) if s is not None and len(s)
+                    ]
+                    ekf = OdometryEKF(
+                        _ekf_config_for(cfg.ekf, frame, log_obj), tuple(mount), start_pose, start_time_s=min(t_start)
+                    )
                 ekf.process_frame_inputs(frame.odometry, frame.imu, float(frame.t))
                 if frame.odometry is not None and len(frame.odometry):
                     odo_t.append(np.asarray(frame.odometry.t, float))
@@ -273,7 +289,12 @@ class SlamPipeline:
 
                 t0 = time.perf_counter()
                 pts = fs.points
-                ok = pts["stationary"] & np.isfinite(pts["x"]) & np.isfinite(pts["y"]) & (pts["range"] >= cfg.frontend.min_range_m)
+                ok = (
+                    pts["stationary"]
+                    & np.isfinite(pts["x"])
+                    & np.isfinite(pts["y"])
+                    & (pts["range"] >= cfg.frontend.min_range_m)
+                )
                 counts["points_nonstationary"] += int((~pts["stationary"]).sum())
                 pts = pts[ok]
                 if len(pts) == 0:
@@ -322,8 +343,12 @@ class SlamPipeline:
                 kf_poses, graph_info = graph.optimize_batch()
                 graph_info["isam2_restarts"] = graph.n_isam_restarts
                 if yaw_bias is not None:
-                    graph_info.update(yaw_bias_degps=math.degrees(yaw_bias.bias_radps), yaw_bias_sigma_degps=math.degrees(yaw_bias.sigma_radps),
-                                      yaw_bias_updates=yaw_bias.n_updates, yaw_bias_gated=yaw_bias.n_gated)
+                    graph_info.update(
+                        yaw_bias_degps=math.degrees(yaw_bias.bias_radps),
+                        yaw_bias_sigma_degps=math.degrees(yaw_bias.sigma_radps),
+                        yaw_bias_updates=yaw_bias.n_updates,
+                        yaw_bias_gated=yaw_bias.n_gated,
+                    )
             except RuntimeError as exc:  # gtsam raises RuntimeError (e.g. indeterminant system)
                 error = error or f"final optimisation failed: {exc}"
                 kf_poses = graph.poses()
@@ -388,7 +413,9 @@ class SlamPipeline:
         )
 
 
-def _registration_anchor(k: int, accepted: dict[int, np.ndarray], lag: int, pose: np.ndarray, max_rotation_rad: float) -> int | None:
+def _registration_anchor(
+    k: int, accepted: dict[int, np.ndarray], lag: int, pose: np.ndarray, max_rotation_rad: float
+) -> int | None:
     """The earlier keyframe a registration factor of keyframe k starts from: the accepted
     registration ``lag`` keyframes back (or the nearest accepted one between lag and 2 lag
     back). Scan-to-map poses share the map frame, so between(T_a, T_k) holds; its error is

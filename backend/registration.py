@@ -85,7 +85,9 @@ class RegistrationResult:
     converged: bool
 
 
-def gicp_hessian(tree: cKDTree, map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, cfg) -> tuple[np.ndarray, float]:
+def gicp_hessian(
+    tree: cKDTree, map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, cfg
+) -> tuple[np.ndarray, float]:
     """(3, 3) information of the alignment (before the variance factor) and the weighted
     residual sum ``sum r^T S^-1 r``, for source points (N, 2) placed at ``pose``."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
@@ -149,9 +151,17 @@ def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
     return MapDistributions(tree, mean, S_inv, n >= 3)
 
 
-def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, cfg,
-                                 iterations: int = 15, huber: float = 3.0, min_points: int = 3,
-                                 max_step_m: float = 2.0, max_step_deg: float = 15.0) -> np.ndarray:
+def refine_point_to_distribution(
+    dist: MapDistributions,
+    src_xy: np.ndarray,
+    pose: np.ndarray,
+    cfg,
+    iterations: int = 15,
+    huber: float = 3.0,
+    min_points: int = 3,
+    max_step_m: float = 2.0,
+    max_step_deg: float = 15.0,
+) -> np.ndarray:
     """Gauss-Newton on ``sum_i rho(r_i^T S_i^-1 r_i)`` from ``pose`` (3,), T_map_scan, with the
     source points (N, 2) associated to the nearest thinned map point within the neighbourhood
     radius; Huber weights at ``huber`` whitened units. Returns the refined pose (3,), or the
@@ -193,7 +203,11 @@ def refine_point_to_distribution(dist: MapDistributions, src_xy: np.ndarray, pos
     # a polish of ICP's solution, not a new search: a diverged step (sparse scans, a handful
     # of associations: the hand-held TI bag's graph became indeterminate) keeps ICP's pose
     step = np.asarray(pose) - np.asarray(start)
-    if not np.all(np.isfinite(pose)) or np.hypot(step[0], step[1]) > max_step_m or abs(wrap_angle(step[2])) > math.radians(max_step_deg):
+    if (
+        not np.all(np.isfinite(pose))
+        or np.hypot(step[0], step[1]) > max_step_m
+        or abs(wrap_angle(step[2])) > math.radians(max_step_deg)
+    ):
         return np.asarray(start, dtype=float).copy()
     return pose
 
@@ -222,7 +236,9 @@ def covariance_from_hessian(H: np.ndarray, chi2: float, n: int, cfg, n_eff: int 
     return 0.5 * (cov + cov.T)
 
 
-def evaluate_alignment(map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, inlier_distance_m: float, cfg, converged: bool = True) -> RegistrationResult:
+def evaluate_alignment(
+    map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, inlier_distance_m: float, cfg, converged: bool = True
+) -> RegistrationResult:
     """Fitness, RMSE and covariance of ``src_xy`` placed at ``pose`` against ``map_xy``."""
     tree = cKDTree(map_xy)
     d, _ = tree.query(transform_xy(pose, src_xy), k=1)
@@ -250,7 +266,11 @@ class ScanToMapRegistration:
         kcfg = KISSConfig(
             data={"max_range": config.max_range_m, "min_range": 0.0, "deskew": False},
             mapping={"voxel_size": config.voxel_size_m, "max_points_per_voxel": config.max_points_per_voxel},
-            registration={"max_num_iterations": config.max_iterations, "convergence_criterion": config.convergence_criterion, "max_num_threads": 1},
+            registration={
+                "max_num_iterations": config.max_iterations,
+                "convergence_criterion": config.convergence_criterion,
+                "max_num_threads": 1,
+            },
             adaptive_threshold={"initial_threshold": config.initial_threshold_m, "min_motion_th": config.min_motion_m},
         )
         self.map = VoxelHashMap(config.voxel_size_m, config.max_range_m, config.max_points_per_voxel)
@@ -280,16 +300,20 @@ class ScanToMapRegistration:
         tree = cKDTree(map_xy)
         dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
         r = c.multistart_radius_m
-        starts = [np.zeros(3)] + ([np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else [])
+        starts = [np.zeros(3)] + (
+            [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
+        )
         sols = []
         for off in starts:
-            Ts = np.asarray(self.registration.align_points_to_map(
-                points=to_xyz(src_xy),
-                voxel_map=self.map,
-                initial_guess=pose2_to_matrix4(_compose(guess, off)),
-                max_correspondance_distance=3.0 * sigma,
-                kernel=sigma,
-            ))
+            Ts = np.asarray(
+                self.registration.align_points_to_map(
+                    points=to_xyz(src_xy),
+                    voxel_map=self.map,
+                    initial_guess=pose2_to_matrix4(_compose(guess, off)),
+                    max_correspondance_distance=3.0 * sigma,
+                    kernel=sigma,
+                )
+            )
             if not np.all(np.isfinite(Ts)):
                 continue
             p_icp = matrix4_to_pose2(Ts)
@@ -318,7 +342,9 @@ class ScanToMapRegistration:
             c_, s_ = math.cos(pose[2]), math.sin(pose[2])
             Rt = np.array([[c_, s_], [-s_, c_]])
             dyaw_icp = wrap_angle(near_icp[:, 2] - yaw0)
-            local = np.column_stack([(near_icp[:, :2] - near_icp[:, :2].mean(axis=0)) @ Rt.T, dyaw_icp - dyaw_icp.mean()])
+            local = np.column_stack(
+                [(near_icp[:, :2] - near_icp[:, :2].mean(axis=0)) @ Rt.T, dyaw_icp - dyaw_icp.mean()]
+            )
             res.cov = res.cov + local.T @ local / (len(near_icp) - 1)
         T_best = sols[0][2]
         self.threshold.update_model_deviation(np.linalg.inv(T0) @ T_best)

@@ -18,15 +18,22 @@ from typing import Any
 import numpy as np
 import yaml
 
-from radarslam.backend.config import PipelineConfig
 from radarslam.atomic import write_bytes, write_text
+from radarslam.backend.config import PipelineConfig
 from radarslam.backend.g2o import write_g2o
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
 
 log = logging.getLogger(__name__)
 
 
-def run_log(source: str | Path, out_dir: str | Path, config: PipelineConfig | None = None, progress: bool = True, log_options: dict | None = None, max_frames: int | None = None) -> tuple[SlamResult, dict]:
+def run_log(
+    source: str | Path,
+    out_dir: str | Path,
+    config: PipelineConfig | None = None,
+    progress: bool = True,
+    log_options: dict | None = None,
+    max_frames: int | None = None,
+) -> tuple[SlamResult, dict]:
     """Open ``source`` with ``open_log``, run the pipeline, write the outputs into ``out_dir``.
 
     Returns (result, summary dict). Raises only for an unreadable source or config; a failure
@@ -70,19 +77,29 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             errors.append(f"{name}: {type(exc).__name__}: {exc}")
             log.error("could not write %s: %s", name, exc)
 
-    for name, traj in (("odometry", result.odometry), ("ekf", result.ekf), ("slam", result.slam), ("kiss_icp", result.kiss_icp), ("ground_truth", result.ground_truth)):
+    for name, traj in (
+        ("odometry", result.odometry),
+        ("ekf", result.ekf),
+        ("slam", result.slam),
+        ("kiss_icp", result.kiss_icp),
+        ("ground_truth", result.ground_truth),
+    ):
         if traj is not None and len(traj):
             comment = "T_world_robot, world frame" + (f" ({name})" if name != "ground_truth" else " (ground truth)")
             attempt(f"{name}.tum", lambda t=traj, n=name, c=comment: write_tum(out / f"{n}.tum", t, frame_comment=c))
     if result.floorplan is not None:
         from radarslam.eval.io import floorplan_to_dict
 
-        attempt("floorplan.json", lambda: write_text(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)))
+        attempt(
+            "floorplan.json",
+            lambda: write_text(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)),
+        )
     kf_t = np.array([k.t for k in result.keyframes[: len(result.keyframe_poses)]])
     if result.map is not None:
         attempt("map_points.npz", lambda: _write_npz(out / "map_points.npz", result, kf_t))
         attempt("map.ply", lambda: _write_ply(out / "map.ply", result))
     if result.graph is not None and len(result.keyframe_poses):
+
         def g2o():
             verts, edges = result.graph.to_g2o(result.keyframe_poses)
             write_g2o(out / "graph.g2o", verts, edges)
@@ -100,7 +117,10 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         "counts": result.counts,
         "ekf": result.ekf_stats,
         "graph": result.graph_info,
-        "loops": [{"i": lc.i, "j": lc.j, "source": lc.source, "fitness": lc.fitness, "inliers": lc.n_inliers} for lc in result.loops],
+        "loops": [
+            {"i": lc.i, "j": lc.j, "source": lc.source, "fitness": lc.fitness, "inliers": lc.n_inliers}
+            for lc in result.loops
+        ],
         "stage_seconds": st,
         "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
         "wall_seconds": wall_s,
@@ -113,8 +133,14 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
 def _write_npz(path: Path, result: SlamResult, kf_t: np.ndarray) -> None:
     mp = result.map
     buf = io.BytesIO()
-    arrays = {"x": mp.xy[:, 0], "y": mp.xy[:, 1], "mode": mp.mode.astype("U5"), "keyframe": mp.keyframe, "keyframe_t": kf_t,
-              "keyframe_poses": result.keyframe_poses}
+    arrays = {
+        "x": mp.xy[:, 0],
+        "y": mp.xy[:, 1],
+        "mode": mp.mode.astype("U5"),
+        "keyframe": mp.keyframe,
+        "keyframe_t": kf_t,
+        "keyframe_poses": result.keyframe_poses,
+    }
     if mp.cluster is not None:
         arrays["cluster"] = mp.cluster
     np.savez(buf, **arrays)
@@ -129,7 +155,11 @@ def _write_ply(path: Path, result: SlamResult) -> None:
     rows = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     rows["x"], rows["y"] = mp.xy[:, 0], mp.xy[:, 1]
     short = np.asarray(mp.mode) == "short"
-    rows["red"], rows["green"], rows["blue"] = np.where(short, 230, 51), np.where(short, 102, 51), np.where(short, 26, 204)
+    rows["red"], rows["green"], rows["blue"] = (
+        np.where(short, 230, 51),
+        np.where(short, 102, 51),
+        np.where(short, 26, 204),
+    )
     header = (
         "ply\nformat binary_little_endian 1.0\n"
         f"element vertex {n}\n"
@@ -153,7 +183,12 @@ def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
     H, ext = occupancy_grid(xy, config.map.grid_resolution_m, extra_xy=extra)
     fig, ax = plt.subplots(figsize=(9, 6))
     ax.imshow(H > 0, origin="lower", extent=ext, cmap="Greys", interpolation="nearest")
-    for traj, style, label in ((result.ground_truth, "g-", "ground truth"), (result.odometry, "r:", "wheel odometry"), (result.ekf, "c--", "EKF"), (result.slam, "b-", "SLAM")):
+    for traj, style, label in (
+        (result.ground_truth, "g-", "ground truth"),
+        (result.odometry, "r:", "wheel odometry"),
+        (result.ekf, "c--", "EKF"),
+        (result.slam, "b-", "SLAM"),
+    ):
         if traj is not None and len(traj):
             ax.plot(traj.x, traj.y, style, lw=1, label=label)
     for lc in result.loops:

@@ -22,8 +22,8 @@ import numpy as np
 
 from radarslam.backend.config import FrontendSection
 from radarslam.errors import RadarSlamError
-from radarslam.workers import exit_code, start_worker, stop_workers
 from radarslam.types import LABEL_GHOST, LABEL_MOVER, LABEL_OBJECT, LABEL_STATIC, Frame, empty_points
+from radarslam.workers import exit_code, start_worker, stop_workers
 
 log = logging.getLogger(__name__)
 
@@ -213,8 +213,14 @@ class FrontendScans:
             pool.send_all(("log", log_obj.path if native else None))
             if slots is not None:
                 pool.send_all(("layout", layout))
-            log.debug("%s: front-end in %d worker process(es), %d frames ahead (%s; started in %.2f s)", name, pool.n,
-                      self.config.prefetch_frames, "they read the cubes" if native else "cubes sent", time.perf_counter() - t0)
+            log.debug(
+                "%s: front-end in %d worker process(es), %d frames ahead (%s; started in %.2f s)",
+                name,
+                pool.n,
+                self.config.prefetch_frames,
+                "they read the cubes" if native else "cubes sent",
+                time.perf_counter() - t0,
+            )
             ahead: deque = deque()
             read_error: BaseException | None = None
             it = iter(source)
@@ -265,7 +271,9 @@ class FrontendScans:
         det, cpu_s, read_s = self._pool.result(q, frame.index)
         self._timers["frontend_wait"] += time.perf_counter() - t0
         if q == 0:
-            log.debug("first front-end result %.2f s after the workers' start", time.perf_counter() - self._pool.t_start)
+            log.debug(
+                "first front-end result %.2f s after the workers' start", time.perf_counter() - self._pool.t_start
+            )
         self._timers["frontend_workers_cpu"] += cpu_s
         self._timers["frontend_workers_read_cpu"] += read_s
         return det
@@ -297,8 +305,12 @@ class _SlotLayout:
     def views(self, q: int) -> dict[str, np.ndarray]:
         """{mode: int16 array in the slot of frame position q}."""
         base = (q % self.n) * self.slot_bytes
-        return {m: np.frombuffer(self.shared, dtype=np.int16, count=int(np.prod(shape)), offset=base + self.offsets[m]).reshape(shape)
-                for m, shape in self.shapes.items()}
+        return {
+            m: np.frombuffer(
+                self.shared, dtype=np.int16, count=int(np.prod(shape)), offset=base + self.offsets[m]
+            ).reshape(shape)
+            for m, shape in self.shapes.items()
+        }
 
 
 def _random_access_cubes(log_obj) -> bool:
@@ -486,8 +498,10 @@ def _frontend_worker_main(data_fd: int) -> None:
                 read_s = time.process_time() - c0
             elif isinstance(cubes, tuple) and cubes[0] == "shared":  # int16 in a slot of the shared memory
                 views = slots.views(cubes[1])
-                cubes = {m: decode_cube_int16(views[m], scale, out=_buffer(buffers, m, views[m].shape))
-                         for m, scale in cubes[2].items()}
+                cubes = {
+                    m: decode_cube_int16(views[m], scale, out=_buffer(buffers, m, views[m].shape))
+                    for m, scale in cubes[2].items()
+                }
                 del views
                 read_s = time.process_time() - c0
             det = fe.detect(cubes)

@@ -23,16 +23,29 @@ FRAME_RATE_HZ = 20.0  # the corridor's radar frame rate
 
 def _demo(frames: int, out: Path, prefetch: bool) -> tuple[float, float]:
     """(wall s, CPU s incl. the prefetch worker) of one ``radarslam demo`` process."""
-    cmd = [sys.executable, "-c", "from radarslam.cli import main; main()", "demo", "-o", str(out),
-           "--frames", str(frames), "--prefetch" if prefetch else "--no-prefetch"]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from radarslam.cli import main; main()",
+        "demo",
+        "-o",
+        str(out),
+        "--frames",
+        str(frames),
+        "--prefetch" if prefetch else "--no-prefetch",
+    ]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=dict(os.environ, TERM="dumb"))
+    proc = subprocess.run(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=dict(os.environ, TERM="dumb")
+    )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         tail = proc.stderr.strip().splitlines()[-1:] or ["no output"]
-        raise RuntimeError(f"radarslam demo --frames {frames} ({'prefetch' if prefetch else 'serial'}) failed: {tail[0]}")
+        raise RuntimeError(
+            f"radarslam demo --frames {frames} ({'prefetch' if prefetch else 'serial'}) failed: {tail[0]}"
+        )
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return wall, cpu
 
@@ -55,13 +68,28 @@ def run(quick: bool = False) -> list[dict]:
     return [
         {"bench": b, "figure": f"demo --frames {frames}, serial simulation: wall", "value": ws, "unit": "s"},
         {"bench": b, "figure": f"demo --frames {frames}, prefetch workers: wall", "value": wp, "unit": "s"},
-        {"bench": b, "figure": "speed-up of the prefetch workers (serial wall / prefetch wall)", "value": ws / wp, "unit": "x"},
+        {
+            "bench": b,
+            "figure": "speed-up of the prefetch workers (serial wall / prefetch wall)",
+            "value": ws / wp,
+            "unit": "x",
+        },
         {"bench": b, "figure": "frames per second, serial", "value": frames / ws, "unit": "frame/s"},
         {"bench": b, "figure": "frames per second, prefetch", "value": frames / wp, "unit": "frame/s"},
-        {"bench": b, "figure": "real time / wall, serial (> 1: faster than the 20 Hz radar)", "value": real_s / ws, "unit": "x"},
+        {
+            "bench": b,
+            "figure": "real time / wall, serial (> 1: faster than the 20 Hz radar)",
+            "value": real_s / ws,
+            "unit": "x",
+        },
         {"bench": b, "figure": "real time / wall, prefetch", "value": real_s / wp, "unit": "x"},
         {"bench": b, "figure": "CPU seconds, prefetch / serial (transfer overhead)", "value": cp / cs, "unit": "x"},
-        {"bench": b, "figure": "CPU use of the wall time, prefetch (2 = both cores)", "value": cp / wp, "unit": "cores"},
+        {
+            "bench": b,
+            "figure": "CPU use of the wall time, prefetch (2 = both cores)",
+            "value": cp / wp,
+            "unit": "cores",
+        },
     ]
 
 

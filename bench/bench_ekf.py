@@ -67,10 +67,7 @@ def open_sim(name: str, seed: int | None = None, **update):
 def light_frames(sim, n: int | None = None) -> list[Frame]:
     """Frames with odometry / gyro only (no scatterers: the EKF needs none)."""
     n = len(sim) if n is None else min(n, len(sim))
-    return [
-        Frame(index=i, t=float(sim.frame_times_s[i]), odometry=sim.odometry(i), imu=sim.imu(i))
-        for i in range(n)
-    ]
+    return [Frame(index=i, t=float(sim.frame_times_s[i]), odometry=sim.odometry(i), imu=sim.imu(i)) for i in range(n)]
 
 
 def radar_velocity_truth(sim, times: np.ndarray) -> np.ndarray:
@@ -164,8 +161,13 @@ def frontend_ego_cache(name: str, refresh: bool = False, progress: bool = True) 
         else:
             vs.append(np.asarray(scan.ego_velocity, float)[:2])
             covs.append(np.asarray(scan.ego_velocity_cov, float)[:2, :2])
-    d = {"t": np.array(ts), "v": np.array(vs), "cov": np.array(covs), "frontend_s": np.array(fe_s),
-         "frontend_sha": np.array(sha)}
+    d = {
+        "t": np.array(ts),
+        "v": np.array(vs),
+        "cov": np.array(covs),
+        "frontend_s": np.array(fe_s),
+        "frontend_sha": np.array(sha),
+    }
     CACHE.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **d)
@@ -184,7 +186,9 @@ def to_evo(traj: Trajectory2D):
 
     z = np.zeros_like(traj.x)
     q = np.column_stack([np.cos(traj.yaw / 2), z, z, np.sin(traj.yaw / 2)])
-    return PoseTrajectory3D(positions_xyz=np.column_stack([traj.x, traj.y, z]), orientations_quat_wxyz=q, timestamps=traj.t)
+    return PoseTrajectory3D(
+        positions_xyz=np.column_stack([traj.x, traj.y, z]), orientations_quat_wxyz=q, timestamps=traj.t
+    )
 
 
 def evo_metrics(truth: Trajectory2D, est: Trajectory2D) -> dict[str, float]:
@@ -224,8 +228,12 @@ def nees_inside(run: EkfRun, truth: Trajectory2D) -> float:
     Logmap(T_est^-1 T_true), the tangent in which the EKF reports its pose covariance."""
     import gtsam
 
-    e = np.array([gtsam.Pose2.Logmap(gtsam.Pose2(*a).between(gtsam.Pose2(*b)))
-                  for a, b in zip(run.trajectory.xyyaw, truth.xyyaw)])
+    e = np.array(
+        [
+            gtsam.Pose2.Logmap(gtsam.Pose2(*a).between(gtsam.Pose2(*b)))
+            for a, b in zip(run.trajectory.xyyaw, truth.xyyaw)
+        ]
+    )
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(run.covariances), e)[1:]
     lo, hi = chi2.ppf([0.025, 0.975], df=3)
     return float(np.mean((nees >= lo) & (nees <= hi)))
@@ -234,8 +242,15 @@ def nees_inside(run: EkfRun, truth: Trajectory2D) -> float:
 def run_case(sim, frames, ego, config: EkfConfig | None = None) -> EkfRun:
     hist = EkfRun(Trajectory2D(*(np.zeros(0),) * 4), np.zeros((0, 3, 3)), {})
     g = sim.ground_truth
-    run_ekf(frames, ego, config=config, radar_mount=sim.radar_mount, start_pose=(g.x[0], g.y[0], g.yaw[0]),
-            source=str(sim.path), history=hist)
+    run_ekf(
+        frames,
+        ego,
+        config=config,
+        radar_mount=sim.radar_mount,
+        start_pose=(g.x[0], g.y[0], g.yaw[0]),
+        source=str(sim.path),
+        history=hist,
+    )
     return hist
 
 
@@ -277,17 +292,41 @@ def cost_rows(frames, ego, mount, quick: bool) -> list[dict]:
 
     t_fft = _best_of(fft_pass, 10)
     rows = [
-        {"bench": "ekf", "figure": "EKF cost per radar frame (wheels 50 Hz + radar update)", "value": t_ekf * 1e3, "unit": "ms"},
-        {"bench": "ekf", "figure": "EKF cost / bare range-Doppler FFT of one frame", "value": t_ekf / t_fft, "unit": "ratio"},
+        {
+            "bench": "ekf",
+            "figure": "EKF cost per radar frame (wheels 50 Hz + radar update)",
+            "value": t_ekf * 1e3,
+            "unit": "ms",
+        },
+        {
+            "bench": "ekf",
+            "figure": "EKF cost / bare range-Doppler FFT of one frame",
+            "value": t_ekf / t_fft,
+            "unit": "ratio",
+        },
     ]
     try:
         from radarslam.frontend import DualModeFrontend
 
         fe = DualModeFrontend(cfg)
         t_fe = _best_of(lambda: fe.process(cubes), 2 if quick else 3)
-        rows.append({"bench": "ekf", "figure": "EKF cost / front-end (DualModeFrontend.process) of one frame", "value": t_ekf / t_fe, "unit": "ratio"})
+        rows.append(
+            {
+                "bench": "ekf",
+                "figure": "EKF cost / front-end (DualModeFrontend.process) of one frame",
+                "value": t_ekf / t_fe,
+                "unit": "ratio",
+            }
+        )
     except Exception as exc:  # noqa: BLE001 - the bench reports a missing peer as a row
-        rows.append({"bench": "ekf", "figure": "EKF cost / front-end", "value": f"n/a ({type(exc).__name__}: {exc})", "unit": ""})
+        rows.append(
+            {
+                "bench": "ekf",
+                "figure": "EKF cost / front-end",
+                "value": f"n/a ({type(exc).__name__}: {exc})",
+                "unit": "",
+            }
+        )
     return rows
 
 
@@ -309,11 +348,26 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
     k30 = int(np.searchsorted(truth.t, 30.0))
     B = f"ekf/{name}"
     rows = [
-        {"bench": B, "figure": f"frames ({truth.t[-1]:.0f} s); radar = truth + {RADAR_SIGMA_MPS} m/s white noise", "value": float(n), "unit": ""},
+        {
+            "bench": B,
+            "figure": f"frames ({truth.t[-1]:.0f} s); radar = truth + {RADAR_SIGMA_MPS} m/s white noise",
+            "value": float(n),
+            "unit": "",
+        },
         {"bench": B, "figure": "RPE 1 m wheel odometry", "value": mw["rpe_1m_m"] * 1e3, "unit": "mm"},
         {"bench": B, "figure": "RPE 1 m EKF", "value": me["rpe_1m_m"] * 1e3, "unit": "mm"},
-        {"bench": B, "figure": "RPE 1 m wheel / EKF (goal >= 3)", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
-        {"bench": B, "figure": "RPE 1 m EKF with full pose update (correct_pose=True)", "value": mf["rpe_1m_m"] * 1e3, "unit": "mm"},
+        {
+            "bench": B,
+            "figure": "RPE 1 m wheel / EKF (goal >= 3)",
+            "value": mw["rpe_1m_m"] / me["rpe_1m_m"],
+            "unit": "ratio",
+        },
+        {
+            "bench": B,
+            "figure": "RPE 1 m EKF with full pose update (correct_pose=True)",
+            "value": mf["rpe_1m_m"] * 1e3,
+            "unit": "mm",
+        },
         {"bench": B, "figure": "ATE wheel odometry", "value": mw["ate_m"], "unit": "m"},
         {"bench": B, "figure": "ATE EKF", "value": me["ate_m"], "unit": "m"},
         {"bench": B, "figure": "ATE EKF full pose update", "value": mf["ate_m"], "unit": "m"},
@@ -324,18 +378,67 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
     ]
     if after.any():
         rows += [
-            {"bench": B, "figure": "scale error at t = 30 s (truth 2 %; goal < 0.3 %)", "value": scale_err[k30] * 100, "unit": "%"},
-            {"bench": B, "figure": "scale error, max |err| over t > 30 s (strict reading)", "value": scale_err[after].max() * 100, "unit": "%"},
-            {"bench": B, "figure": "scale 1-sigma at t = 30 s (white 0.03 m/s: the goal is ~1 sigma)", "value": run.scale_sigma[k30] * 100, "unit": "%"},
-            {"bench": B, "figure": "  against the true speed (with radar_scale_sigma)", "value": run.wheel_scale_sigma[k30] * 100, "unit": "%"},
+            {
+                "bench": B,
+                "figure": "scale error at t = 30 s (truth 2 %; goal < 0.3 %)",
+                "value": scale_err[k30] * 100,
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": "scale error, max |err| over t > 30 s (strict reading)",
+                "value": scale_err[after].max() * 100,
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": "scale 1-sigma at t = 30 s (white 0.03 m/s: the goal is ~1 sigma)",
+                "value": run.scale_sigma[k30] * 100,
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": "  against the true speed (with radar_scale_sigma)",
+                "value": run.wheel_scale_sigma[k30] * 100,
+                "unit": "%",
+            },
         ]
     rows += [
         {"bench": B, "figure": "scale error at the end", "value": scale_err[-1] * 100, "unit": "%"},
-        {"bench": B, "figure": "yaw-rate bias estimate at the end (truth 0.1)", "value": run.yaw_rate_bias_radps[-1] * 180 / math.pi, "unit": "deg/s"},
-        {"bench": B, "figure": "yaw-rate bias 1-sigma at the end (prior 0.1)", "value": run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi, "unit": "deg/s"},
-        {"bench": B, "figure": "yaw-rate bias 1-sigma from the radar alone (prior removed)", "value": _info_only(run.yaw_rate_bias_sigma_radps[-1], EkfConfig().init_yaw_rate_bias_sigma_degps * math.pi / 180) * 180 / math.pi, "unit": "deg/s"},
-        {"bench": B, "figure": "frames with pose NEES inside 95 % bounds (goal >= 90 %)", "value": nees_inside(run, truth) * 100, "unit": "%"},
-        {"bench": B, "figure": "radar updates rejected by the gate", "value": float(run.stats["radar_rejected"]), "unit": "frames"},
+        {
+            "bench": B,
+            "figure": "yaw-rate bias estimate at the end (truth 0.1)",
+            "value": run.yaw_rate_bias_radps[-1] * 180 / math.pi,
+            "unit": "deg/s",
+        },
+        {
+            "bench": B,
+            "figure": "yaw-rate bias 1-sigma at the end (prior 0.1)",
+            "value": run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi,
+            "unit": "deg/s",
+        },
+        {
+            "bench": B,
+            "figure": "yaw-rate bias 1-sigma from the radar alone (prior removed)",
+            "value": _info_only(
+                run.yaw_rate_bias_sigma_radps[-1], EkfConfig().init_yaw_rate_bias_sigma_degps * math.pi / 180
+            )
+            * 180
+            / math.pi,
+            "unit": "deg/s",
+        },
+        {
+            "bench": B,
+            "figure": "frames with pose NEES inside 95 % bounds (goal >= 90 %)",
+            "value": nees_inside(run, truth) * 100,
+            "unit": "%",
+        },
+        {
+            "bench": B,
+            "figure": "radar updates rejected by the gate",
+            "value": float(run.stats["radar_rejected"]),
+            "unit": "frames",
+        },
     ]
     if not quick:
         # the same scenario over independent seeds: how typical the figures above are
@@ -352,7 +455,12 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
             s30.append(abs(r.scale[int(np.searchsorted(tr.t, 30.0))] - TRUE_SCALE))
         rows += [
             {"bench": B, "figure": "5 seeds: RPE ratio wheel / EKF, min", "value": min(ratios), "unit": "ratio"},
-            {"bench": B, "figure": "5 seeds: RPE ratio wheel / EKF, mean", "value": float(np.mean(ratios)), "unit": "ratio"},
+            {
+                "bench": B,
+                "figure": "5 seeds: RPE ratio wheel / EKF, mean",
+                "value": float(np.mean(ratios)),
+                "unit": "ratio",
+            },
             {"bench": B, "figure": "5 seeds: scale error at 30 s, max", "value": max(s30) * 100, "unit": "%"},
             {"bench": B, "figure": "5 seeds: NEES inside 95 % bounds, min", "value": min(nees_ok) * 100, "unit": "%"},
         ]
@@ -365,8 +473,12 @@ def no_wheel_rows(quick: bool) -> list[dict]:
 
     rows = []
     cases = [("smoke_gyro", open_sim("smoke_gyro"))]
-    cases.append(("corridor, wheels off, gyro", open_sim(
-        "corridor", wheel_odometry=False, imu=ImuSpec(rate=100, yaw_rate_bias=0.05, yaw_rate_sigma=0.2))))
+    cases.append(
+        (
+            "corridor, wheels off, gyro",
+            open_sim("corridor", wheel_odometry=False, imu=ImuSpec(rate=100, yaw_rate_bias=0.05, yaw_rate_sigma=0.2)),
+        )
+    )
     for label, sim in cases:
         n = min(len(sim), 600) if quick else len(sim)
         frames = light_frames(sim, n)
@@ -378,7 +490,12 @@ def no_wheel_rows(quick: bool) -> list[dict]:
         rows += [
             {"bench": B, "figure": f"{label}: ATE EKF (gyro + radar)", "value": m["ate_m"], "unit": "m"},
             {"bench": B, "figure": f"{label}: final position error", "value": m["final_m"], "unit": "m"},
-            {"bench": B, "figure": f"{label}: NEES inside 95 % bounds", "value": nees_inside(run, truth) * 100, "unit": "%"},
+            {
+                "bench": B,
+                "figure": f"{label}: NEES inside 95 % bounds",
+                "value": nees_inside(run, truth) * 100,
+                "unit": "%",
+            },
         ]
     return rows
 
@@ -427,13 +544,17 @@ def scale_information_bound(frames, ego, v_true, cfg: EkfConfig) -> tuple[float,
     return 1.0 / math.sqrt(held), 1.0 / math.sqrt(avg)
 
 
-def frontend_rows(name: str, quick: bool, refresh: bool = False, configs: dict[str, EkfConfig] | None = None) -> list[dict]:
+def frontend_rows(
+    name: str, quick: bool, refresh: bool = False, configs: dict[str, EkfConfig] | None = None
+) -> list[dict]:
     """The EKF on the real front-end's ego-velocity (DualModeFrontend.process on the simulated
     cubes of the whole scenario, cached): front-end calibration, scale factor, RPE, NEES."""
     B = f"ekf/front-end/{name}"
     path = CACHE / f"ekf_frontend_ego_{name}.npz"
     if quick and not path.exists() and not refresh:
-        return [{"bench": B, "figure": "front-end rows", "value": "n/a (no cache; run without --quick once)", "unit": ""}]
+        return [
+            {"bench": B, "figure": "front-end rows", "value": "n/a (no cache; run without --quick once)", "unit": ""}
+        ]
     d = frontend_ego_cache(name, refresh=refresh)
     sim = open_sim(name)
     n = len(d["t"])
@@ -455,32 +576,98 @@ def frontend_rows(name: str, quick: bool, refresh: bool = False, configs: dict[s
     R_ekf = default.radar_cov_scale * cov + np.eye(2) * default.radar_sigma_floor_mps**2
     moving = v_true[got] > 0.05
     rows = [
-        {"bench": B, "figure": f"frames ({truth.t[-1]:.0f} s), ego-velocity returned", "value": float(got.mean() * 100), "unit": "%"},
-        {"bench": B, "figure": "cache: front-end sources changed since it was made", "value": "yes (--refresh-frontend)" if d["stale"] else "no", "unit": ""},
-        {"bench": B, "figure": "front-end cost per frame (median, synthesised cubes)", "value": float(np.median(d["frontend_s"]) * 1e3), "unit": "ms"},
-        {"bench": B, "figure": "front-end ego-velocity error RMS (v_x, v_y)", "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.2f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.2f}", "unit": "mm/s"},
-        {"bench": B, "figure": "front-end ego-velocity mean error (v_x, v_y)", "value": f"{err[:, 0].mean() * 1e3:.2f}, {err[:, 1].mean() * 1e3:.2f}", "unit": "mm/s"},
-        {"bench": B, "figure": "front-end mean v_x error / mean true speed (scale error it leaves)", "value": float(err[moving, 0].mean() / v_true[got][moving].mean() * 100), "unit": "%"},
-        {"bench": B, "figure": "front-end reported 1-sigma, median (v_x, v_y)", "value": f"{np.median(np.sqrt(cov[:, 0, 0])) * 1e3:.2f}, {np.median(np.sqrt(cov[:, 1, 1])) * 1e3:.2f}", "unit": "mm/s"},
-        {"bench": B, "figure": "front-end covariance vs truth: mean 2D NEES (calibrated: 2)", "value": _ego_nees(err, cov), "unit": ""},
-        {"bench": B, "figure": "  per axis: std of error / reported sigma (v_x, v_y)", "value": f"{np.std(err[:, 0] / np.sqrt(cov[:, 0, 0])):.2f}, {np.std(err[:, 1] / np.sqrt(cov[:, 1, 1])):.2f}", "unit": ""},
-        {"bench": B, "figure": "EKF radar R (scale x cov + floor^2) vs truth: mean 2D NEES", "value": _ego_nees(err, R_ekf), "unit": ""},
+        {
+            "bench": B,
+            "figure": f"frames ({truth.t[-1]:.0f} s), ego-velocity returned",
+            "value": float(got.mean() * 100),
+            "unit": "%",
+        },
+        {
+            "bench": B,
+            "figure": "cache: front-end sources changed since it was made",
+            "value": "yes (--refresh-frontend)" if d["stale"] else "no",
+            "unit": "",
+        },
+        {
+            "bench": B,
+            "figure": "front-end cost per frame (median, synthesised cubes)",
+            "value": float(np.median(d["frontend_s"]) * 1e3),
+            "unit": "ms",
+        },
+        {
+            "bench": B,
+            "figure": "front-end ego-velocity error RMS (v_x, v_y)",
+            "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.2f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.2f}",
+            "unit": "mm/s",
+        },
+        {
+            "bench": B,
+            "figure": "front-end ego-velocity mean error (v_x, v_y)",
+            "value": f"{err[:, 0].mean() * 1e3:.2f}, {err[:, 1].mean() * 1e3:.2f}",
+            "unit": "mm/s",
+        },
+        {
+            "bench": B,
+            "figure": "front-end mean v_x error / mean true speed (scale error it leaves)",
+            "value": float(err[moving, 0].mean() / v_true[got][moving].mean() * 100),
+            "unit": "%",
+        },
+        {
+            "bench": B,
+            "figure": "front-end reported 1-sigma, median (v_x, v_y)",
+            "value": f"{np.median(np.sqrt(cov[:, 0, 0])) * 1e3:.2f}, {np.median(np.sqrt(cov[:, 1, 1])) * 1e3:.2f}",
+            "unit": "mm/s",
+        },
+        {
+            "bench": B,
+            "figure": "front-end covariance vs truth: mean 2D NEES (calibrated: 2)",
+            "value": _ego_nees(err, cov),
+            "unit": "",
+        },
+        {
+            "bench": B,
+            "figure": "  per axis: std of error / reported sigma (v_x, v_y)",
+            "value": (
+                f"{np.std(err[:, 0] / np.sqrt(cov[:, 0, 0])):.2f}, {np.std(err[:, 1] / np.sqrt(cov[:, 1, 1])):.2f}"
+            ),
+            "unit": "",
+        },
+        {
+            "bench": B,
+            "figure": "EKF radar R (scale x cov + floor^2) vs truth: mean 2D NEES",
+            "value": _ego_nees(err, R_ekf),
+            "unit": "",
+        },
     ]
     _, w_true = sim.motion.twist(truth.t)
     rot = np.abs(w_true[got]) > 0
     if rot.any():
         lx = sim.radar_mount[0]
         rows += [
-            {"bench": B, "figure": f"turning in place ({rot.sum()} frames): mean v_y error +- its standard error", "value": f"{err[rot, 1].mean() * 1e3:.2f} +- {err[rot, 1].std() / math.sqrt(rot.sum()) * 1e3:.2f}", "unit": "mm/s"},
-            {"bench": B, "figure": "  the same as a yaw-rate error through the lever arm (v_y / l_x)", "value": float(np.mean(err[rot, 1] * np.sign(w_true[got][rot])) / lx * 180 / math.pi), "unit": "deg/s (sign: along the turn)"},
+            {
+                "bench": B,
+                "figure": f"turning in place ({rot.sum()} frames): mean v_y error +- its standard error",
+                "value": f"{err[rot, 1].mean() * 1e3:.2f} +- {err[rot, 1].std() / math.sqrt(rot.sum()) * 1e3:.2f}",
+                "unit": "mm/s",
+            },
+            {
+                "bench": B,
+                "figure": "  the same as a yaw-rate error through the lever arm (v_y / l_x)",
+                "value": float(np.mean(err[rot, 1] * np.sign(w_true[got][rot])) / lx * 180 / math.pi),
+                "unit": "deg/s (sign: along the turn)",
+            },
         ]
     if configs is None:
         # the radar covariance calibrated from the filter's own innovations (no ground truth):
         # without the floor the lateral NIS is 1.8-1.9 on both scenarios, i.e. the front-end
         # reports about half the variance of v_y; scale 2 with a 1 mm/s floor brings both axes near 1
-        configs = {"defaults": default,
-                   "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001}),
-                   "radar_scale_sigma 0 (radar speed taken as exact)": default.model_copy(update={"radar_scale_sigma": 0.0})}
+        configs = {
+            "defaults": default,
+            "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(
+                update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001}
+            ),
+            "radar_scale_sigma 0 (radar speed taken as exact)": default.model_copy(update={"radar_scale_sigma": 0.0}),
+        }
     for label, cfg in configs.items():
         L = f"[{label}] "
         run = run_case(sim, frames, ego, cfg)
@@ -491,21 +678,94 @@ def frontend_rows(name: str, quick: bool, refresh: bool = False, configs: dict[s
         rw0 = run_case(sim, frames[: k30 + 1], ego[: k30 + 1], cfg.model_copy(update={"scale_rw_sigma": 0.0}))
         crb_held, crb_avg = scale_information_bound(frames[: k30 + 1], ego[: k30 + 1], v_true[: k30 + 1], cfg)
         rows += [
-            {"bench": B, "figure": L + "radar NIS mean (2 dof; per axis x, y: 1 each)", "value": f"{nis:.2f} ({nis_x:.2f}, {nis_y:.2f})", "unit": ""},
-            {"bench": B, "figure": L + "radar updates accepted / rejected by the gate", "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}", "unit": "frames"},
-            {"bench": B, "figure": L + "scale error at t = 30 s (goal < 0.3 %)", "value": abs(serr[k30]) * 100, "unit": "%"},
-            {"bench": B, "figure": L + "scale error, max |err| over t > 30 s (strict reading; goal < 0.3 %)", "value": float(np.abs(serr[after]).max() * 100), "unit": "%"},
+            {
+                "bench": B,
+                "figure": L + "radar NIS mean (2 dof; per axis x, y: 1 each)",
+                "value": f"{nis:.2f} ({nis_x:.2f}, {nis_y:.2f})",
+                "unit": "",
+            },
+            {
+                "bench": B,
+                "figure": L + "radar updates accepted / rejected by the gate",
+                "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}",
+                "unit": "frames",
+            },
+            {
+                "bench": B,
+                "figure": L + "scale error at t = 30 s (goal < 0.3 %)",
+                "value": abs(serr[k30]) * 100,
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": L + "scale error, max |err| over t > 30 s (strict reading; goal < 0.3 %)",
+                "value": float(np.abs(serr[after]).max() * 100),
+                "unit": "%",
+            },
             {"bench": B, "figure": L + "scale error at the end", "value": abs(serr[-1]) * 100, "unit": "%"},
-            {"bench": B, "figure": L + "scale 1-sigma at 30 s (filter: the ratio to the radar's speed)", "value": float(run.scale_sigma[k30] * 100), "unit": "%"},
-            {"bench": B, "figure": L + "  against the true speed (with the radar's own scale error)", "value": float(run.wheel_scale_sigma[k30] * 100), "unit": "%"},
-            {"bench": B, "figure": L + "scale 1-sigma at 30 s with no scale random walk", "value": float(rw0.scale_sigma[-1] * 100), "unit": "%"},
-            {"bench": B, "figure": L + "scale information bound at 30 s, one wheel sample per radar frame", "value": crb_held * 100, "unit": "%"},
-            {"bench": B, "figure": L + "scale information bound at 30 s, all wheel samples of a frame", "value": crb_avg * 100, "unit": "%"},
-            {"bench": B, "figure": L + "RPE 1 m wheel / EKF (goal >= 3)", "value": mw["rpe_1m_m"] / me["rpe_1m_m"], "unit": "ratio"},
-            {"bench": B, "figure": L + "ATE wheel / EKF", "value": f"{mw['ate_m']:.3f} / {me['ate_m']:.3f}", "unit": "m"},
-            {"bench": B, "figure": L + "final position error wheel / EKF", "value": f"{mw['final_m']:.3f} / {me['final_m']:.3f}", "unit": "m"},
-            {"bench": B, "figure": L + "yaw-rate bias at the end +- 1-sigma (truth 0.1)", "value": f"{run.yaw_rate_bias_radps[-1] * 180 / math.pi:.3f} +- {run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi:.3f}", "unit": "deg/s"},
-            {"bench": B, "figure": L + "frames with pose NEES inside 95 % bounds", "value": nees_inside(run, truth) * 100, "unit": "%"},
+            {
+                "bench": B,
+                "figure": L + "scale 1-sigma at 30 s (filter: the ratio to the radar's speed)",
+                "value": float(run.scale_sigma[k30] * 100),
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": L + "  against the true speed (with the radar's own scale error)",
+                "value": float(run.wheel_scale_sigma[k30] * 100),
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": L + "scale 1-sigma at 30 s with no scale random walk",
+                "value": float(rw0.scale_sigma[-1] * 100),
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": L + "scale information bound at 30 s, one wheel sample per radar frame",
+                "value": crb_held * 100,
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": L + "scale information bound at 30 s, all wheel samples of a frame",
+                "value": crb_avg * 100,
+                "unit": "%",
+            },
+            {
+                "bench": B,
+                "figure": L + "RPE 1 m wheel / EKF (goal >= 3)",
+                "value": mw["rpe_1m_m"] / me["rpe_1m_m"],
+                "unit": "ratio",
+            },
+            {
+                "bench": B,
+                "figure": L + "ATE wheel / EKF",
+                "value": f"{mw['ate_m']:.3f} / {me['ate_m']:.3f}",
+                "unit": "m",
+            },
+            {
+                "bench": B,
+                "figure": L + "final position error wheel / EKF",
+                "value": f"{mw['final_m']:.3f} / {me['final_m']:.3f}",
+                "unit": "m",
+            },
+            {
+                "bench": B,
+                "figure": L + "yaw-rate bias at the end +- 1-sigma (truth 0.1)",
+                "value": (
+                    f"{run.yaw_rate_bias_radps[-1] * 180 / math.pi:.3f} +- "
+                    f"{run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi:.3f}"
+                ),
+                "unit": "deg/s",
+            },
+            {
+                "bench": B,
+                "figure": L + "frames with pose NEES inside 95 % bounds",
+                "value": nees_inside(run, truth) * 100,
+                "unit": "%",
+            },
         ]
     return rows
 

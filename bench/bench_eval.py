@@ -24,7 +24,9 @@ def _pair(n: int):
     yaw = np.cumsum(rng.normal(0, 0.01, n))
     x, y = np.cumsum(0.02 * np.cos(yaw)), np.cumsum(0.02 * np.sin(yaw))
     gt = Trajectory2D(t, x, y, yaw)
-    est = Trajectory2D(t.copy(), 1.02 * x + rng.normal(0, 0.02, n), y + rng.normal(0, 0.02, n), yaw + 0.001 * np.arange(n) / n)
+    est = Trajectory2D(
+        t.copy(), 1.02 * x + rng.normal(0, 0.02, n), y + rng.normal(0, 0.02, n), yaw + 0.001 * np.arange(n) / n
+    )
     return gt, est
 
 
@@ -54,13 +56,26 @@ def run(quick: bool = False) -> list[dict]:
         r, e = sync.associate_trajectories(ref_e, est_e, max_diff=0.01)
         ape(r, e, metrics.PoseRelation.translation_part, align=True)
         for d in (1.0, 5.0, 10.0):
-            rpe(r, e, metrics.PoseRelation.translation_part, delta=d, delta_unit=metrics.Unit.meters, all_pairs=True, pairs_from_reference=True)
+            rpe(
+                r,
+                e,
+                metrics.PoseRelation.translation_part,
+                delta=d,
+                delta_unit=metrics.Unit.meters,
+                all_pairs=True,
+                pairs_from_reference=True,
+            )
 
     ours_s = _timed(lambda: et.evaluate_trajectory(gt, est), 2)
     evo_s = _timed(evo_calls, 2)
     rows = [
         {"bench": B, "figure": "poses in the trajectory pair", "value": n, "unit": "poses"},
-        {"bench": B, "figure": "full evaluate_trajectory (3 ATE, 2x5 RPE, drift, final) / evo ATE + 3 RPE(m)", "value": ours_s / evo_s, "unit": "ratio"},
+        {
+            "bench": B,
+            "figure": "full evaluate_trajectory (3 ATE, 2x5 RPE, drift, final) / evo ATE + 3 RPE(m)",
+            "value": ours_s / evo_s,
+            "unit": "ratio",
+        },
         {"bench": B, "figure": "full evaluate_trajectory", "value": n / ours_s, "unit": "poses/s"},
     ]
     from test_eval_run import make_run
@@ -72,10 +87,30 @@ def run(quick: bool = False) -> list[dict]:
         two = _timed(lambda: batch.run_batch(items, Path(tmp) / "o2", workers=2, progress=False))
         from dask.distributed import Client, LocalCluster
 
-        with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, protocol="tcp", host="127.0.0.1", dashboard_address=None) as cl, Client(cl) as c:
+        with (
+            LocalCluster(
+                n_workers=2,
+                processes=True,
+                threads_per_worker=1,
+                protocol="tcp",
+                host="127.0.0.1",
+                dashboard_address=None,
+            ) as cl,
+            Client(cl) as c,
+        ):
             dk = _timed(lambda: batch.run_batch(items, Path(tmp) / "o3", scheduler=c, progress=False))
     rows += [
-        {"bench": B, "figure": f"batch of {k} run folders: 1 worker / 2 workers (speed-up)", "value": one / two, "unit": "ratio"},
-        {"bench": B, "figure": f"batch of {k}: Dask LocalCluster (2 procs) / local 2 workers", "value": dk / two, "unit": "ratio"},
+        {
+            "bench": B,
+            "figure": f"batch of {k} run folders: 1 worker / 2 workers (speed-up)",
+            "value": one / two,
+            "unit": "ratio",
+        },
+        {
+            "bench": B,
+            "figure": f"batch of {k}: Dask LocalCluster (2 procs) / local 2 workers",
+            "value": dk / two,
+            "unit": "ratio",
+        },
     ]
     return rows

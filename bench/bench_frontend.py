@@ -86,7 +86,11 @@ def score_corridor(frames: list[int], fe: DualModeFrontend | None = None, log=No
         st = scan.points["stationary"]
         n_pts += scan.points.size
         n_unmatched += int((lab < 0).sum())
-        for name, mask in (("static", (lab == LABEL_STATIC) | (lab == LABEL_OBJECT)), ("mover", lab == LABEL_MOVER), ("ghost", lab == LABEL_GHOST)):
+        for name, mask in (
+            ("static", (lab == LABEL_STATIC) | (lab == LABEL_OBJECT)),
+            ("mover", lab == LABEL_MOVER),
+            ("ghost", lab == LABEL_GHOST),
+        ):
             counts[name][0] += int(mask.sum())
             counts[name][1] += int((mask & st).sum())
     e = np.asarray(errs).reshape(-1, 2)
@@ -187,8 +191,25 @@ def physics(fe: DualModeFrontend, quick: bool) -> list[dict]:
                     errs.append(float(np.min(np.abs(np.degrees(near["azimuth"]) - th))))
                 else:
                     missed += 1  # e.g. 59 deg estimated beyond the 60 deg FOV edge: dropped
-            rows.append({"bench": "frontend", "figure": f"{name}: angle RMSE over the FOV at 20 dB {label} ({len(errs)} found, {missed} not reported; goal < 0.5)", "value": round(float(np.sqrt(np.mean(np.square(errs)))), 3), "unit": "deg"})
-            rows.append({"bench": "frontend", "figure": f"{name}: Cramer-Rao bound, RMS over the FOV, same SNR (physics floor)", "value": round(float(np.degrees(np.sqrt(np.mean(crb**2)))), 3), "unit": "deg"})
+            rows.append(
+                {
+                    "bench": "frontend",
+                    "figure": (
+                        f"{name}: angle RMSE over the FOV at 20 dB {label} ({len(errs)} found, {missed} "
+                        "not reported; goal < 0.5)"
+                    ),
+                    "value": round(float(np.sqrt(np.mean(np.square(errs)))), 3),
+                    "unit": "deg",
+                }
+            )
+            rows.append(
+                {
+                    "bench": "frontend",
+                    "figure": f"{name}: Cramer-Rao bound, RMS over the FOV, same SNR (physics floor)",
+                    "value": round(float(np.degrees(np.sqrt(np.mean(crb**2)))), 3),
+                    "unit": "deg",
+                }
+            )
         pfa = 1e-4
         cfg = fe.config.with_overrides({"cfar": {"pfa": pfa}})
         cfar = Cfar(cfg.cfar, mode.n_virtual, wr, wd)
@@ -197,7 +218,14 @@ def physics(fe: DualModeFrontend, quick: bool) -> list[dict]:
             pw = proc.rd.power(proc.rd.spectrum(synthesize_cube(mode, [], [], [], [], rng)))
             alarms += int(cfar.false_alarm_mask(pw).sum())
             cells += pw.size
-        rows.append({"bench": "frontend", "figure": f"{name}: CFAR measured / configured false-alarm rate (pfa 1e-4; goal within 0.5..2)", "value": round(alarms / cells / pfa, 3), "unit": "x"})
+        rows.append(
+            {
+                "bench": "frontend",
+                "figure": f"{name}: CFAR measured / configured false-alarm rate (pfa 1e-4; goal within 0.5..2)",
+                "value": round(alarms / cells / pfa, 3),
+                "unit": "x",
+            }
+        )
     return rows
 
 
@@ -205,39 +233,157 @@ def run(quick: bool = False) -> list[dict]:
     log = open_log(builtin_scenario("corridor"))
     fe = DualModeFrontend(log.radar_config)
     rows = []
-    sp = speed(log, fe, [100, 420, 700, 1100] if quick else [50, 250, 420, 440, 600, 800, 1000, 1200, 1400], 3 if quick else 10)
+    sp = speed(
+        log, fe, [100, 420, 700, 1100] if quick else [50, 250, 420, 440, 600, 800, 1000, 1200, 1400], 3 if quick else 10
+    )
     period_ms = 1e3 * log.radar_config.frame_period_s
     rows += [
-        {"bench": "frontend", "figure": "bare scipy.fft fft2 of both cubes (complex64, 1 worker), CPU time", "value": round(sp["fft_ms"], 3), "unit": "ms"},
-        {"bench": "frontend", "figure": "numpy.fft fft2 of both cubes / scipy.fft", "value": round(sp["numpy_fft_ms"] / sp["fft_ms"], 2), "unit": "x"},
-        {"bench": "frontend", "figure": "whole front-end per frame (both modes, all steps), CPU time", "value": round(sp["frontend_ms"], 3), "unit": "ms"},
-        {"bench": "frontend", "figure": "front-end / bare 2D FFT, CPU time (goal <= 3)", "value": round(sp["ratio"], 2), "unit": "x"},
-        {"bench": "frontend", "figure": "front-end / bare 2D FFT, wall clock (shared machine)", "value": round(sp["wall_ratio"], 2), "unit": "x"},
-        {"bench": "frontend", "figure": "frame period / front-end CPU time (goal >= 5, stretch 10)", "value": round(period_ms / sp["frontend_ms"], 2), "unit": "x"},
+        {
+            "bench": "frontend",
+            "figure": "bare scipy.fft fft2 of both cubes (complex64, 1 worker), CPU time",
+            "value": round(sp["fft_ms"], 3),
+            "unit": "ms",
+        },
+        {
+            "bench": "frontend",
+            "figure": "numpy.fft fft2 of both cubes / scipy.fft",
+            "value": round(sp["numpy_fft_ms"] / sp["fft_ms"], 2),
+            "unit": "x",
+        },
+        {
+            "bench": "frontend",
+            "figure": "whole front-end per frame (both modes, all steps), CPU time",
+            "value": round(sp["frontend_ms"], 3),
+            "unit": "ms",
+        },
+        {
+            "bench": "frontend",
+            "figure": "front-end / bare 2D FFT, CPU time (goal <= 3)",
+            "value": round(sp["ratio"], 2),
+            "unit": "x",
+        },
+        {
+            "bench": "frontend",
+            "figure": "front-end / bare 2D FFT, wall clock (shared machine)",
+            "value": round(sp["wall_ratio"], 2),
+            "unit": "x",
+        },
+        {
+            "bench": "frontend",
+            "figure": "frame period / front-end CPU time (goal >= 5, stretch 10)",
+            "value": round(period_ms / sp["frontend_ms"], 2),
+            "unit": "x",
+        },
     ]
-    for k in ("long_fft_ms", "long_cfar_ms", "long_angle_ms", "long_doppler_ms", "short_fft_ms", "short_cfar_ms", "short_angle_ms", "short_doppler_ms", "ego_velocity_ms"):
+    for k in (
+        "long_fft_ms",
+        "long_cfar_ms",
+        "long_angle_ms",
+        "long_doppler_ms",
+        "short_fft_ms",
+        "short_cfar_ms",
+        "short_angle_ms",
+        "short_doppler_ms",
+        "ego_velocity_ms",
+    ):
         if k in sp["steps"]:
-            rows.append({"bench": "frontend", "figure": f"step {k[:-3]} / bare 2D FFT (wall clock)", "value": round(sp["steps"][k] / sp["wall_fft_ms"], 3), "unit": "x"})
+            rows.append(
+                {
+                    "bench": "frontend",
+                    "figure": f"step {k[:-3]} / bare 2D FFT (wall clock)",
+                    "value": round(sp["steps"][k] / sp["wall_fft_ms"], 3),
+                    "unit": "x",
+                }
+            )
     sc = score_corridor(corridor_frames(quick), fe, log)
     sc1 = score_corridor(corridor_frames(quick), fe, log, temporal=False)
     rows += [
-        {"bench": "frontend", "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)", "value": round(sc["ego_rms_mps"], 4), "unit": "m/s"},
-        {"bench": "frontend", "figure": "corridor ego-velocity error RMS, v_x / v_y", "value": f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}", "unit": "m/s"},
-        {"bench": "frontend", "figure": "corridor ego-velocity mean error (bias), v_x / v_y", "value": f"{sc['ego_bias_mps'][0]:+.4f} / {sc['ego_bias_mps'][1]:+.4f}", "unit": "m/s"},
-        {"bench": "frontend", "figure": "corridor ego-velocity bias, mean v_x error / mean true v_x (goal |.| < 0.005)", "value": f"{100 * sc['ego_bias_rel']:+.2f}", "unit": "%"},
-        {"bench": "frontend", "figure": f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)", "value": round(sc["mover_removed"], 4), "unit": "share"},
-        {"bench": "frontend", "figure": f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)", "value": round(sc["static_kept"], 4), "unit": "share"},
-        {"bench": "frontend", "figure": "corridor mover points removed / static kept by one-frame Doppler alone (no frame times: no mover memory; info)", "value": f"{sc1['mover_removed']:.4f} / {sc1['static_kept']:.4f}", "unit": "share"},
-        {"bench": "frontend", "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)", "value": round(sc["ghost_removed"], 4), "unit": "share"},
-        {"bench": "frontend", "figure": "corridor points per frame / unmatched share", "value": f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}", "unit": ""},
+        {
+            "bench": "frontend",
+            "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)",
+            "value": round(sc["ego_rms_mps"], 4),
+            "unit": "m/s",
+        },
+        {
+            "bench": "frontend",
+            "figure": "corridor ego-velocity error RMS, v_x / v_y",
+            "value": f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}",
+            "unit": "m/s",
+        },
+        {
+            "bench": "frontend",
+            "figure": "corridor ego-velocity mean error (bias), v_x / v_y",
+            "value": f"{sc['ego_bias_mps'][0]:+.4f} / {sc['ego_bias_mps'][1]:+.4f}",
+            "unit": "m/s",
+        },
+        {
+            "bench": "frontend",
+            "figure": "corridor ego-velocity bias, mean v_x error / mean true v_x (goal |.| < 0.005)",
+            "value": f"{100 * sc['ego_bias_rel']:+.2f}",
+            "unit": "%",
+        },
+        {
+            "bench": "frontend",
+            "figure": f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)",
+            "value": round(sc["mover_removed"], 4),
+            "unit": "share",
+        },
+        {
+            "bench": "frontend",
+            "figure": f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)",
+            "value": round(sc["static_kept"], 4),
+            "unit": "share",
+        },
+        {
+            "bench": "frontend",
+            "figure": (
+                "corridor mover points removed / static kept by one-frame Doppler alone (no frame times: "
+                "no mover memory; info)"
+            ),
+            "value": f"{sc1['mover_removed']:.4f} / {sc1['static_kept']:.4f}",
+            "unit": "share",
+        },
+        {
+            "bench": "frontend",
+            "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)",
+            "value": round(sc["ghost_removed"], 4),
+            "unit": "share",
+        },
+        {
+            "bench": "frontend",
+            "figure": "corridor points per frame / unmatched share",
+            "value": f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}",
+            "unit": "",
+        },
     ]
     if not quick:  # turns in place: lateral radar velocity from the lever arm (info)
         loop = open_log(builtin_scenario("loop"))
         sl = score_corridor(list(range(0, len(loop), len(loop) // 60)), DualModeFrontend(loop.radar_config), loop)
-        rows.append({"bench": "frontend", "figure": f"loop ego-velocity error RMS ({sl['accepted']}/{sl['frames']} frames; info)", "value": round(sl["ego_rms_mps"], 4), "unit": "m/s"})
-        rows.append({"bench": "frontend", "figure": "loop static points kept (info)", "value": round(sl["static_kept"], 4), "unit": "share"})
+        rows.append(
+            {
+                "bench": "frontend",
+                "figure": f"loop ego-velocity error RMS ({sl['accepted']}/{sl['frames']} frames; info)",
+                "value": round(sl["ego_rms_mps"], 4),
+                "unit": "m/s",
+            }
+        )
+        rows.append(
+            {
+                "bench": "frontend",
+                "figure": "loop static points kept (info)",
+                "value": round(sl["static_kept"], 4),
+                "unit": "share",
+            }
+        )
     for m, g in fe.interpolation_noise_gain().items():
-        rows.append({"bench": "frontend", "figure": f"{m}: worst noise-power gain of the interpolation matrices (info)", "value": round(g, 3), "unit": "x"})
+        rows.append(
+            {
+                "bench": "frontend",
+                "figure": f"{m}: worst noise-power gain of the interpolation matrices (info)",
+                "value": round(g, 3),
+                "unit": "x",
+            }
+        )
     rows += physics(fe, quick)
     return rows
 

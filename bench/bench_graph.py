@@ -18,7 +18,8 @@ cost grows with log length.
    iSAM2 chain at the same lengths is the dependency's own reference; the variables iSAM2
    re-eliminates and relinearises per step, and one bare gtsam batch solve of the same graph
    (linearize + eliminate + back-substitute) at each length, show how much of the growth is
-   gtsam's incremental work and how much the graph's own elimination cost. Times are this thread's CPU time (gtsam runs single-threaded here),
+   gtsam's incremental work and how much the graph's own elimination cost. Times are this thread's CPU time (gtsam
+   runs single-threaded here),
    each part's fastest of a few runs, with the spread of whole runs. The pipeline run whose
    stream is replayed is reported too (its closures kept, SLAM ATE and start/end error).
 """
@@ -200,11 +201,20 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     for name, sec in g.batch_timing_s.items():
         t[name] += sec
     t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
-    return {**t, "keyframes": n, "loops": n_loops, "cov_bound_ms": cov_bound_ms,
-            "loop_free_lm_iterations": info.get("loop_free_lm_iterations"), "gnc_base": info.get("gnc_base"),
-            "loops_kept": info.get("loops_kept"), "poses": poses, "info": info, "graph": g,
-            "isam_reeliminated": g.isam_stats["reeliminated"] / max(1, g.isam_stats["updates"]),
-            "isam_relinearized": g.isam_stats["relinearized"] / max(1, g.isam_stats["updates"])}
+    return {
+        **t,
+        "keyframes": n,
+        "loops": n_loops,
+        "cov_bound_ms": cov_bound_ms,
+        "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
+        "gnc_base": info.get("gnc_base"),
+        "loops_kept": info.get("loops_kept"),
+        "poses": poses,
+        "info": info,
+        "graph": g,
+        "isam_reeliminated": g.isam_stats["reeliminated"] / max(1, g.isam_stats["updates"]),
+        "isam_relinearized": g.isam_stats["relinearized"] / max(1, g.isam_stats["updates"]),
+    }
 
 
 def batch_solve_reference(g, poses: np.ndarray, repeat: int = 3) -> float:
@@ -268,15 +278,26 @@ def pipeline_rows(res) -> list[dict]:
     from radarslam.eval.trajectory import associate, ate, to_evo
 
     gi = res.graph_info
-    rows = [_row("loop (oracle scans) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
-                 f"{res.counts.get('loop_closures', len(res.loops))} ({res.counts.get('loop_deferred', 0)}) / {gi.get('loops_kept')}",
-                 f"loop-free start {gi.get('loop_free_start')}, {gi.get('loop_free_lm_iterations')} LM iterations")]
+    rows = [
+        _row(
+            "loop (oracle scans) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
+            f"{res.counts.get('loop_closures', len(res.loops))} ({res.counts.get('loop_deferred', 0)}) / "
+            f"{gi.get('loops_kept')}",
+            f"loop-free start {gi.get('loop_free_start')}, {gi.get('loop_free_lm_iterations')} LM iterations",
+        )
+    ]
     if res.ground_truth is not None:
         ref, est = associate(to_evo(res.ground_truth), to_evo(res.slam))
         gt, sl = res.ground_truth, res.slam
         g0, g1 = (gt.xyyaw[int(np.argmin(np.abs(gt.t - t)))] for t in (sl.t[0], sl.t[-1]))
         se = between(sl.xyyaw[0], sl.xyyaw[-1])[:2] - between(g0, g1)[:2]
-        rows.append(_row("loop (oracle scans) pipeline: SLAM ATE / start-end error", f"{ate(ref, est)['rmse']:.3f} / {float(np.hypot(*se)):.3f}", "m"))
+        rows.append(
+            _row(
+                "loop (oracle scans) pipeline: SLAM ATE / start-end error",
+                f"{ate(ref, est)['rmse']:.3f} / {float(np.hypot(*se)):.3f}",
+                "m",
+            )
+        )
     return rows
 
 
@@ -300,8 +321,11 @@ def growth_rows(quick: bool) -> list[dict]:
             del o["graph"]  # a finished run's graph kept alive would load the next runs' heap
             runs.append(o)
         totals = [_total(o) for o in runs]
-        return {**runs[0], **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)},
-                "run_totals": totals}
+        return {
+            **runs[0],
+            **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)},
+            "run_totals": totals,
+        }
 
     out = {r: best(r, True) for r in reps}
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
@@ -311,19 +335,39 @@ def growth_rows(quick: bool) -> list[dict]:
     # x1 has no lap-to-lap closures either, so x1 -> x16 is one kind of workload here.
     chain = {r: (out[r] if r == 1 else best(r, False)) for r in reps}
     rows = pipeline_rows(res)
-    for name, runs, what in (("with lap-to-lap closures", out, "x1 has none, x4/x16 one every 10th keyframe"),
-                             ("without lap-to-lap closures", chain, "each lap's own closures only")):
+    for name, runs, what in (
+        ("with lap-to-lap closures", out, "x1 has none, x4/x16 one every 10th keyframe"),
+        ("without lap-to-lap closures", chain, "each lap's own closures only"),
+    ):
         for r in reps:
             o = runs[r]
             rows.append(_row(f"loop x{r} {name}: keyframes / closures", f"{o['keyframes']} / {o['loops']}", what))
             spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
-            rows.append(_row(f"loop x{r} {name}: graph stage per keyframe", 1e3 * _total(o) / o["keyframes"],
-                             f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. {max(spread):.3f})"))
+            rows.append(
+                _row(
+                    f"loop x{r} {name}: graph stage per keyframe",
+                    1e3 * _total(o) / o["keyframes"],
+                    f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. "
+                    f"{max(spread):.3f})",
+                )
+            )
         lo, top = runs[reps[0]], runs[hi]
-        rows.append(_row(f"{name}: graph cost growth exponent (x1 -> x{hi})", _exp(_total(lo), _total(top), hi), "(1 linear, 2 quadratic)"))
+        rows.append(
+            _row(
+                f"{name}: graph cost growth exponent (x1 -> x{hi})",
+                _exp(_total(lo), _total(top), hi),
+                "(1 linear, 2 quadratic)",
+            )
+        )
         rows.append(_row(f"{name}: graph cost ratio x{hi} / x1", _total(top) / _total(lo), f"x (linear would be {hi})"))
         if hi > 4:
-            rows.append(_row(f"{name}: graph cost growth exponent (x4 -> x{hi})", _exp(_total(runs[4]), _total(top), hi / 4), "(1 linear, 2 quadratic)"))
+            rows.append(
+                _row(
+                    f"{name}: graph cost growth exponent (x4 -> x{hi})",
+                    _exp(_total(runs[4]), _total(top), hi / 4),
+                    "(1 linear, 2 quadratic)",
+                )
+            )
         # where the time goes: each part per keyframe at each length, and its own exponent
         for part in INCREMENTAL + BATCH:
             per_kf = [1e3 * runs[r][part] / runs[r]["keyframes"] for r in reps]
@@ -333,26 +377,61 @@ def growth_rows(quick: bool) -> list[dict]:
             exps = f"exp x1->x{hi} {_exp(lo[part], top[part], hi):.2f}"
             if hi > 4:
                 exps += f", x4->x{hi} {_exp(runs[4][part], top[part], hi / 4):.2f}"
-            rows.append(_row(f"  {name}: {LABEL[part]} (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
-                             " / ".join(f"{v:.3f}" for v in per_kf), f"{exps}; {100 * share:.0f} % at x{hi}"))
-        rows.append(_row(f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
-                         " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps), f"GNC inner optimiser {top['gnc_base']}"))
-        rows.append(_row(f"  {name}: iSAM2 variables re-eliminated / relinearised per step (" + ", ".join(f"x{r}" for r in reps) + ")",
-                         " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
-                         "gtsam's own work per update: what its cost follows"))
+            rows.append(
+                _row(
+                    f"  {name}: {LABEL[part]} (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
+                    " / ".join(f"{v:.3f}" for v in per_kf),
+                    f"{exps}; {100 * share:.0f} % at x{hi}",
+                )
+            )
+        rows.append(
+            _row(
+                f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
+                " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
+                f"GNC inner optimiser {top['gnc_base']}",
+            )
+        )
+        rows.append(
+            _row(
+                f"  {name}: iSAM2 variables re-eliminated / relinearised per step ("
+                + ", ".join(f"x{r}" for r in reps)
+                + ")",
+                " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
+                "gtsam's own work per update: what its cost follows",
+            )
+        )
         bs = [runs[r]["batch_solve_s"] for r in reps]
-        rows.append(_row(f"  {name}: bare gtsam batch solve of the same graph, once (ms at " + ", ".join(f"x{r}" for r in reps) + ")",
-                         " / ".join(f"{1e3 * v:.1f}" for v in bs),
-                         f"exp x1->x{hi} {_exp(bs[0], bs[-1], hi):.2f}" + (f", x4->x{hi} {_exp(bs[1], bs[-1], hi / 4):.2f}" if hi > 4 else "")
-                         + " (linearize + eliminate + back-substitute: the graph's own elimination cost)"))
-        rows.append(_row(f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
-                         " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps), "ms (loop-closure stage, per candidate; not in the graph stage)"))
+        rows.append(
+            _row(
+                f"  {name}: bare gtsam batch solve of the same graph, once (ms at "
+                + ", ".join(f"x{r}" for r in reps)
+                + ")",
+                " / ".join(f"{1e3 * v:.1f}" for v in bs),
+                f"exp x1->x{hi} {_exp(bs[0], bs[-1], hi):.2f}"
+                + (f", x4->x{hi} {_exp(bs[1], bs[-1], hi / 4):.2f}" if hi > 4 else "")
+                + " (linearize + eliminate + back-substitute: the graph's own elimination cost)",
+            )
+        )
+        rows.append(
+            _row(
+                f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
+                " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps),
+                "ms (loop-closure stage, per candidate; not in the graph stage)",
+            )
+        )
     K = out[1]["keyframes"]
     ref = {r: min(isam2_chain_reference(cfg, r * K) for _ in range(repeat.get(r, 1))) for r in reps}
-    rows.append(_row("bare gtsam iSAM2, pure chain, update + one-pose estimate (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
-                     " / ".join(f"{1e3 * ref[r] / (r * K):.3f}" for r in reps),
-                     f"exp x1->x{hi} {_exp(ref[1], ref[hi], hi):.2f}" + (f", x4->x{hi} {_exp(ref[4], ref[hi], hi / 4):.2f}" if hi > 4 else "")
-                     + " (the dependency alone at the same lengths)"))
+    rows.append(
+        _row(
+            "bare gtsam iSAM2, pure chain, update + one-pose estimate (ms/kf at "
+            + ", ".join(f"x{r}" for r in reps)
+            + ")",
+            " / ".join(f"{1e3 * ref[r] / (r * K):.3f}" for r in reps),
+            f"exp x1->x{hi} {_exp(ref[1], ref[hi], hi):.2f}"
+            + (f", x4->x{hi} {_exp(ref[4], ref[hi], hi / 4):.2f}" if hi > 4 else "")
+            + " (the dependency alone at the same lengths)",
+        )
+    )
     return rows
 
 

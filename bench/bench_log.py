@@ -146,25 +146,68 @@ def run(quick: bool = False) -> list[dict]:
             err_db.append(10 * np.log10(np.mean(np.abs(decode_cube_int16(iq, scale) - c) ** 2)))
     B = "log"
     return [
-        {"bench": B, "figure": "int16 quantisation error / noise power (worst cube)", "value": max(err_db), "unit": "dB"},
+        {
+            "bench": B,
+            "figure": "int16 quantisation error / noise power (worst cube)",
+            "value": max(err_db),
+            "unit": "dB",
+        },
         {"bench": B, "figure": "frames in the log (int16 cubes, both modes)", "value": n, "unit": "frames"},
         {"bench": B, "figure": "one decoded frame (complex64, both modes)", "value": frame_mb, "unit": "MiB"},
         {"bench": B, "figure": "log size on disk", "value": log_mb, "unit": "MiB"},
-        {"bench": B, "figure": "disk size / (frames x decoded frame)", "value": log_mb / (n * frame_mb), "unit": "ratio"},
+        {
+            "bench": B,
+            "figure": "disk size / (frames x decoded frame)",
+            "value": log_mb / (n * frame_mb),
+            "unit": "ratio",
+        },
         {"bench": B, "figure": "reader RSS after open (imports included)", "value": rss["open"], "unit": "MiB"},
-        {"bench": B, "figure": "ru_maxrss: after open -> after the last frame", "value": f"{rss['open']:.1f} -> {rss['end']:.1f}",
-         "unit": "MiB"},
+        {
+            "bench": B,
+            "figure": "ru_maxrss: after open -> after the last frame",
+            "value": f"{rss['open']:.1f} -> {rss['end']:.1f}",
+            "unit": "MiB",
+        },
         {"bench": B, "figure": "peak RSS growth while streaming (ru_maxrss)", "value": growth, "unit": "MiB"},
-        {"bench": B, "figure": "peak resident growth while streaming (sampled per frame)", "value": cur_growth, "unit": "MiB"},
-        {"bench": B, "figure": "peak resident growth / one decoded frame", "value": cur_growth / frame_mb, "unit": "ratio"},
+        {
+            "bench": B,
+            "figure": "peak resident growth while streaming (sampled per frame)",
+            "value": cur_growth,
+            "unit": "MiB",
+        },
+        {
+            "bench": B,
+            "figure": "peak resident growth / one decoded frame",
+            "value": cur_growth / frame_mb,
+            "unit": "ratio",
+        },
         {"bench": B, "figure": "peak resident growth / log size", "value": cur_growth / log_mb, "unit": "ratio"},
-        {"bench": B, "figure": "resident growth in the 2nd half / one frame", "value": (rss["cur_max"] - rss["cur_half"]) / frame_mb,
-         "unit": "ratio"},
+        {
+            "bench": B,
+            "figure": "resident growth in the 2nd half / one frame",
+            "value": (rss["cur_max"] - rss["cur_half"]) / frame_mb,
+            "unit": "ratio",
+        },
         {"bench": B, "figure": "write rate", "value": write_fps, "unit": "frames/s"},
-        {"bench": B, "figure": "write rate / radar frame rate (20 Hz)", "value": write_fps / rate_hz, "unit": "x real time"},
+        {
+            "bench": B,
+            "figure": "write rate / radar frame rate (20 Hz)",
+            "value": write_fps / rate_hz,
+            "unit": "x real time",
+        },
         {"bench": B, "figure": "read rate", "value": read_fps, "unit": "frames/s"},
-        {"bench": B, "figure": "read rate / radar frame rate (20 Hz)", "value": read_fps / rate_hz, "unit": "x real time"},
-        {"bench": B, "figure": "read rate / raw read() of the same files", "value": read_fps / raw_fps, "unit": "ratio"},
+        {
+            "bench": B,
+            "figure": "read rate / radar frame rate (20 Hz)",
+            "value": read_fps / rate_hz,
+            "unit": "x real time",
+        },
+        {
+            "bench": B,
+            "figure": "read rate / raw read() of the same files",
+            "value": read_fps / raw_fps,
+            "unit": "ratio",
+        },
     ]
 
 

@@ -24,8 +24,7 @@ import time
 import numpy as np
 
 from radarslam.datasets import open_log
-from radarslam.datasets.realdata import (CARMEN_FREIBURG_079, CARMEN_INTEL, TI_BAG, TI_CALIB, missing_message,
-                                         real_file)
+from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL, TI_BAG, TI_CALIB, missing_message, real_file
 
 log = logging.getLogger(__name__)
 
@@ -57,13 +56,15 @@ def ti_figures() -> list[dict]:
     speed = np.array([np.linalg.norm(r.velocity_mps) for r in fits])[acc]
     duration = frames[-1].t - frames[0].t
 
-    cfg = load_config(overrides={
-        "frontend": {"source": "points", "z_min_m": TI_HEIGHT_BAND_M[0], "z_max_m": TI_HEIGHT_BAND_M[1]},
-        "ekf": {"use_wheels": False, "use_gyro": True, "use_radar": True},
-        # the default final batch ("gnc", and "gated") raises gtsam's IndeterminateSystem on this
-        # hand-held graph (backend issue, reported); plain Levenberg-Marquardt solves it
-        "graph": {"final_optimizer": "lm"},
-    })
+    cfg = load_config(
+        overrides={
+            "frontend": {"source": "points", "z_min_m": TI_HEIGHT_BAND_M[0], "z_max_m": TI_HEIGHT_BAND_M[1]},
+            "ekf": {"use_wheels": False, "use_gyro": True, "use_radar": True},
+            # the default final batch ("gnc", and "gated") raises gtsam's IndeterminateSystem on this
+            # hand-held graph (backend issue, reported); plain Levenberg-Marquardt solves it
+            "graph": {"final_optimizer": "lm"},
+        }
+    )
     t0 = time.perf_counter()
     res = SlamPipeline(cfg).run(lg, progress=False)
     run_s = time.perf_counter() - t0
@@ -100,13 +101,14 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
     if p is None:
         return [_row(b, "skipped", "absent", missing_message(path_name))]
     lg = open_log(p, odometry="scan_poses", corrupt=CORRUPTION)
-    cfg = load_config(overrides={"frontend": {"source": "points"}})  # wheel scale pinned by the pipeline (no Doppler, no gyro)
+    cfg = load_config(
+        overrides={"frontend": {"source": "points"}}
+    )  # wheel scale pinned by the pipeline (no Doppler, no gyro)
     t0 = time.perf_counter()
     res = SlamPipeline(cfg).run(lg, progress=False, max_frames=max_frames)
     run_s = time.perf_counter() - t0
     gt = to_evo(lg.ground_truth)
-    rows = [_row(b, "frames", res.counts.get("frames", 0), "scans"),
-            _row(b, "SLAM run error", res.error or "none", "")]
+    rows = [_row(b, "frames", res.counts.get("frames", 0), "scans"), _row(b, "SLAM run error", res.error or "none", "")]
     ates = {}
     for what in ("odometry", "ekf", "slam"):
         tr = getattr(res, what)
@@ -117,10 +119,17 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
             rows.append(_row(b, f"ATE {label}", ates[what], "m"))
     if "odometry" in ates and "slam" in ates:
         rows.append(_row(b, "ATE corrupted odometry / ATE SLAM (goal >= 5)", ates["odometry"] / ates["slam"], "x"))
-    duration = float(lg.ground_truth.t[min(len(lg.ground_truth), res.counts.get("frames", 1)) - 1] - lg.ground_truth.t[0])
+    duration = float(
+        lg.ground_truth.t[min(len(lg.ground_truth), res.counts.get("frames", 1)) - 1] - lg.ground_truth.t[0]
+    )
     rows += [
         _row(b, "loop closures", res.counts.get("loop_closures", 0), "closures"),
-        _row(b, "registrations accepted", res.counts.get("registrations_accepted", 0) / max(res.counts.get("registrations", 0), 1), "share"),
+        _row(
+            b,
+            "registrations accepted",
+            res.counts.get("registrations_accepted", 0) / max(res.counts.get("registrations", 0), 1),
+            "share",
+        ),
         _row(b, "SLAM run time", run_s, "s"),
         _row(b, "SLAM run time / log duration", run_s / max(duration, 1e-9), "x real time"),
     ]

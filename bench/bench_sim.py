@@ -54,26 +54,43 @@ def run(quick: bool = False) -> list[dict]:
         for m, s in per_mode.items():
             counts[m].append(len(s))
 
-        def synth(method: str) -> None:
+        def synth(method: str, per_mode=per_mode) -> None:
             for m, s in per_mode.items():
-                synthesize_cube(cfg.mode(m), s["range"], s["radial_velocity"], s["azimuth"], s["amplitude"],
-                                rng=rng, method=method)
+                synthesize_cube(
+                    cfg.mode(m), s["range"], s["radial_velocity"], s["azimuth"], s["amplitude"], rng=rng, method=method
+                )
 
         # the machine is shared: per frame, the best of a few interleaved repetitions
         reps = 2 if quick else 3
-        best = [min(x) for x in zip(*[
-            (sum(_timed(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
-             _timed(lambda: synth("nufft")),
-             _timed(lambda: synth("gemm")),
-             _timed(lambda i=i: sim.frame(int(i))))
-            for _ in range(reps)])]
+        best = [
+            min(x)
+            for x in zip(
+                *[
+                    (
+                        sum(_timed(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
+                        _timed(lambda: synth("nufft")),
+                        _timed(lambda: synth("gemm")),
+                        _timed(lambda i=i: sim.frame(int(i))),
+                    )
+                    for _ in range(reps)
+                ]
+            )
+        ]
         for acc, value in zip((fft_s, nufft_s, gemm_s, frame_s), best):
             acc.append(value)
-        cpu_best = [min(x) for x in zip(*[
-            (sum(_cpu(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
-             _cpu(lambda i=i: sim.frame(int(i))),
-             _cpu(lambda: synth("nufft")))
-            for _ in range(reps)])]
+        cpu_best = [
+            min(x)
+            for x in zip(
+                *[
+                    (
+                        sum(_cpu(lambda z=z: scipy.fft.fft2(z)) for z in zeros.values()),
+                        _cpu(lambda i=i: sim.frame(int(i))),
+                        _cpu(lambda: synth("nufft")),
+                    )
+                    for _ in range(reps)
+                ]
+            )
+        ]
         cpu_fft_s.append(cpu_best[0])
         cpu_frame_s.append(cpu_best[1])
         cpu_synth_s.append(cpu_best[2])
@@ -82,26 +99,64 @@ def run(quick: bool = False) -> list[dict]:
     gemm_t = statistics.median(gemm_s)
     frame_t = statistics.median(frame_s)
     rows = [
-        {"bench": "sim", "figure": "synthesis both modes / fft2 both cubes (nufft)", "value": nufft_t / fft_t, "unit": "x"},
-        {"bench": "sim", "figure": "synthesis both modes / fft2 both cubes (gemm)", "value": gemm_t / fft_t, "unit": "x"},
+        {
+            "bench": "sim",
+            "figure": "synthesis both modes / fft2 both cubes (nufft)",
+            "value": nufft_t / fft_t,
+            "unit": "x",
+        },
+        {
+            "bench": "sim",
+            "figure": "synthesis both modes / fft2 both cubes (gemm)",
+            "value": gemm_t / fft_t,
+            "unit": "x",
+        },
         {"bench": "sim", "figure": "gemm / nufft synthesis", "value": gemm_t / nufft_t, "unit": "x"},
         {"bench": "sim", "figure": "whole frame / fft2 both cubes", "value": frame_t / fft_t, "unit": "x"},
-        {"bench": "sim", "figure": "whole frame / frame period (50 ms)", "value": frame_t / cfg.frame_period_s, "unit": "x"},
+        {
+            "bench": "sim",
+            "figure": "whole frame / frame period (50 ms)",
+            "value": frame_t / cfg.frame_period_s,
+            "unit": "x",
+        },
         {"bench": "sim", "figure": "synthesis both modes (nufft)", "value": nufft_t * 1e3, "unit": "ms"},
         {"bench": "sim", "figure": "whole frame", "value": frame_t * 1e3, "unit": "ms"},
         {"bench": "sim", "figure": "fft2 both cubes (reference)", "value": fft_t * 1e3, "unit": "ms"},
         {"bench": "sim", "figure": "frames per second (with cubes)", "value": 1.0 / frame_t, "unit": "1/s"},
-        {"bench": "sim", "figure": "whole frame / fft2 both cubes (CPU time)",
-         "value": statistics.median(cpu_frame_s) / statistics.median(cpu_fft_s), "unit": "x"},
-        {"bench": "sim", "figure": "whole frame (CPU time)", "value": statistics.median(cpu_frame_s) * 1e3, "unit": "ms"},
-        {"bench": "sim", "figure": "synthesis both modes / fft2 both cubes (nufft, CPU time)",
-         "value": statistics.median(cpu_synth_s) / statistics.median(cpu_fft_s), "unit": "x"},
-        {"bench": "sim", "figure": "synthesis both modes incl. noise (nufft, CPU time)",
-         "value": statistics.median(cpu_synth_s) * 1e3, "unit": "ms"},
+        {
+            "bench": "sim",
+            "figure": "whole frame / fft2 both cubes (CPU time)",
+            "value": statistics.median(cpu_frame_s) / statistics.median(cpu_fft_s),
+            "unit": "x",
+        },
+        {
+            "bench": "sim",
+            "figure": "whole frame (CPU time)",
+            "value": statistics.median(cpu_frame_s) * 1e3,
+            "unit": "ms",
+        },
+        {
+            "bench": "sim",
+            "figure": "synthesis both modes / fft2 both cubes (nufft, CPU time)",
+            "value": statistics.median(cpu_synth_s) / statistics.median(cpu_fft_s),
+            "unit": "x",
+        },
+        {
+            "bench": "sim",
+            "figure": "synthesis both modes incl. noise (nufft, CPU time)",
+            "value": statistics.median(cpu_synth_s) * 1e3,
+            "unit": "ms",
+        },
     ]
     for m, c in counts.items():
-        rows.append({"bench": "sim", "figure": f"scatterers per frame, {m} mode (median)",
-                     "value": float(statistics.median(c)), "unit": "count"})
+        rows.append(
+            {
+                "bench": "sim",
+                "figure": f"scatterers per frame, {m} mode (median)",
+                "value": float(statistics.median(c)),
+                "unit": "count",
+            }
+        )
     return rows + physics_rows()
 
 
@@ -115,8 +170,11 @@ def _brute_force(mode, R, v, th, A) -> np.ndarray:
         for l in range(mode.n_chirps_per_tx):
             t = (l * mode.n_tx + m // mode.n_rx) * mode.chirp_time_s
             for k in range(len(R)):
-                cyc = ((2 * S * (R[k] + v[k] * t) / c + 2 * v[k] / lam) * n * Ts + 2 * (R[k] + v[k] * t) / lam
-                       + d[m] * np.sin(th[k]) / lam)
+                cyc = (
+                    (2 * S * (R[k] + v[k] * t) / c + 2 * v[k] / lam) * n * Ts
+                    + 2 * (R[k] + v[k] * t) / lam
+                    + d[m] * np.sin(th[k]) / lam
+                )
                 out[m, l] += A[k] * np.exp(2j * np.pi * cyc)
     return out
 
@@ -133,8 +191,14 @@ def physics_rows() -> list[dict]:
         ref = _brute_force(mode, R, v, th, A)
         for method in ("gemm", "nufft"):
             got = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=1e-7, method=method)
-            rows.append({"bench": "sim", "figure": f"synthesis vs brute-force Eq. 1, {name}, {method} (max err / sum|A|)",
-                         "value": float(np.abs(got - ref).max() / np.abs(A).sum()), "unit": "rel"})
+            rows.append(
+                {
+                    "bench": "sim",
+                    "figure": f"synthesis vs brute-force Eq. 1, {name}, {method} (max err / sum|A|)",
+                    "value": float(np.abs(got - ref).max() / np.abs(A).sum()),
+                    "unit": "rel",
+                }
+            )
     worst = 0.0
     for name, R, az, rcs in (("long", 9.0, 0.0, 1.0), ("long", 15.0, 12.0, 0.5), ("short", 4.0, -30.0, 1.0)):
         mode = cfg.mode(name)
@@ -143,18 +207,33 @@ def physics_rows() -> list[dict]:
         A = amplitude_from_radar_equation(mode, np.array([R]), np.array([th]), np.array([rcs]))
         snr = []
         for seed in range(4):
-            rd = np.fft.fft(np.fft.fft(synthesize_cube(mode, [R], [0.0], [th], A, rng=np.random.default_rng(seed))[0], axis=-1), axis=-2)
-            noise = np.mean(np.abs(rd[mode.n_chirps_per_tx // 4: 3 * mode.n_chirps_per_tx // 4]) ** 2)
+            rd = np.fft.fft(
+                np.fft.fft(synthesize_cube(mode, [R], [0.0], [th], A, rng=np.random.default_rng(seed))[0], axis=-1),
+                axis=-2,
+            )
+            noise = np.mean(np.abs(rd[mode.n_chirps_per_tx // 4 : 3 * mode.n_chirps_per_tx // 4]) ** 2)
             snr.append(10 * np.log10(np.abs(rd[0, int(round(R / mode.range_bin_m))]) ** 2 / noise))
-        expected = (mode.snr_at_max_range_db + 10 * np.log10(rcs) + 40 * np.log10(mode.max_range_m / R)
-                    + 10 * np.log10(beam_power_gain(mode, th)))
+        expected = (
+            mode.snr_at_max_range_db
+            + 10 * np.log10(rcs)
+            + 40 * np.log10(mode.max_range_m / R)
+            + 10 * np.log10(beam_power_gain(mode, th))
+        )
         worst = max(worst, abs(float(np.mean(snr)) - expected))
-    rows.append({"bench": "sim", "figure": "measured SNR vs radar equation (worst of 3 targets)", "value": worst, "unit": "dB"})
+    rows.append(
+        {"bench": "sim", "figure": "measured SNR vs radar equation (worst of 3 targets)", "value": worst, "unit": "dB"}
+    )
     for name in ("long", "short"):
         max_range = cfg.mode(name).max_range_m
         for frac in (1.1, 0.55):
-            rows.append({"bench": "sim", "figure": f"concrete wall at {frac:g} x max range, 50 deg incidence, {name} (per channel)",
-                         "value": _wall_snr_db(name, frac * max_range), "unit": "dB"})
+            rows.append(
+                {
+                    "bench": "sim",
+                    "figure": f"concrete wall at {frac:g} x max range, 50 deg incidence, {name} (per channel)",
+                    "value": _wall_snr_db(name, frac * max_range),
+                    "unit": "dB",
+                }
+            )
     return rows
 
 
@@ -164,8 +243,14 @@ def _wall_snr_db(mode_name: str, distance_m: float) -> float:
 
     c = np.array([distance_m + 0.15, 0.0])
     u = np.array([np.cos(np.radians(140)), np.sin(np.radians(140))])
-    sc = Scenario.from_dict({"name": "wall", "floorplan": {"walls": [{"from": (c - u).tolist(), "to": (c + u).tolist()}]},
-                             "robot": {"segments": [{"wait": 1.0}]}}, source="bench")
+    sc = Scenario.from_dict(
+        {
+            "name": "wall",
+            "floorplan": {"walls": [{"from": (c - u).tolist(), "to": (c + u).tolist()}]},
+            "robot": {"segments": [{"wait": 1.0}]},
+        },
+        source="bench",
+    )
     sim = Simulator(sc)
     mode = sim.radar_config.mode(mode_name)
     f = sim.frame(0)
@@ -173,7 +258,7 @@ def _wall_snr_db(mode_name: str, distance_m: float) -> float:
     P = np.mean(np.abs(rd) ** 2, axis=0) / (mode.n_samples * mode.n_chirps_per_tx)
     s = f.scatterers[f.scatterers["mode"] == mode_name]
     bins = np.unique(np.round(s["range"] / mode.range_bin_m).astype(int))
-    noise = np.mean(P[:, 5: int((distance_m - 3) / mode.range_bin_m)])
+    noise = np.mean(P[:, 5 : int((distance_m - 3) / mode.range_bin_m)])
     return float(10 * np.log10(max(np.mean(P[0, bins]) / noise - 1.0, 1e-6)))
 
 

@@ -77,10 +77,21 @@ def accuracy_rows(name: str, scans: str, max_frames: int | None) -> list[dict]:
         rows.append(_row(f"{name} ({scans}): {m} ATE", e["ate_m"], "m"))
         rows.append(_row(f"{name} ({scans}): {m} final-pose error", e["final_m"], "m"))
     if "slam" in err and "odometry" in err:
-        rows.append(_row(f"{name} ({scans}): wheel odometry ATE / SLAM ATE", err["odometry"]["ate_m"] / err["slam"]["ate_m"], "x (goal >= 5)"))
+        rows.append(
+            _row(
+                f"{name} ({scans}): wheel odometry ATE / SLAM ATE",
+                err["odometry"]["ate_m"] / err["slam"]["ate_m"],
+                "x (goal >= 5)",
+            )
+        )
     rows.append(_row(f"{name} ({scans}): loop closures", res.counts.get("loop_closures", 0)))
     if "loops_kept" in res.graph_info:
-        rows.append(_row(f"{name} ({scans}): loop closures kept by the final batch ({res.graph_info['optimizer']})", res.graph_info["loops_kept"]))
+        rows.append(
+            _row(
+                f"{name} ({scans}): loop closures kept by the final batch ({res.graph_info['optimizer']})",
+                res.graph_info["loops_kept"],
+            )
+        )
     if name == "loop" and max_frames is None:
         rows.append(_row(f"{name} ({scans}): SLAM start/end error", start_end_error(res), "m (goal < 0.10)"))
     rows.append(_row(f"{name} ({scans}): frames", res.counts.get("frames", 0)))
@@ -104,16 +115,18 @@ def stored_cube_log(frames: int) -> Path:
 
 def speed_rows(frames: int) -> list[dict]:
     """The whole pipeline (front-end included) on the corridor read from a stored cube log."""
+    import resource
+
     from radarslam.backend.config import load_config
     from radarslam.backend.pipeline import SlamPipeline
     from radarslam.datasets import open_log
 
-    import resource
-
     path = stored_cube_log(frames)
     log = open_log(path)
     workers = os.environ.get("FRONTEND_WORKERS")  # e.g. 0: the front-end inline, for a before/after
-    cfg = load_config(overrides={"frontend": {"workers": workers if workers in (None, "auto") else int(workers)}} if workers else None)
+    cfg = load_config(
+        overrides={"frontend": {"workers": workers if workers in (None, "auto") else int(workers)}} if workers else None
+    )
     cpu0 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     t0 = time.perf_counter()
     res = SlamPipeline(cfg).run(log, progress=False)
@@ -121,13 +134,28 @@ def speed_rows(frames: int) -> list[dict]:
     cpu1 = [resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
     n = res.counts.get("frames", 0)
     rows = [
-        _row(f"corridor from stored cube log ({n} frames, frontend.workers={cfg.frontend.workers}): wall time", wall, "s (goal < 60, stretch 20)"),
+        _row(
+            f"corridor from stored cube log ({n} frames, frontend.workers={cfg.frontend.workers}): wall time",
+            wall,
+            "s (goal < 60, stretch 20)",
+        ),
         # the workers are reaped at the end of the run, so their CPU time is in RUSAGE_CHILDREN
-        _row("corridor from stored cube log: user CPU time (this process + front-end workers)",
-             sum(b.ru_utime - a.ru_utime for a, b in zip(cpu0, cpu1)), "s"),
-        _row("corridor from stored cube log: system CPU time", sum(b.ru_stime - a.ru_stime for a, b in zip(cpu0, cpu1)), "s"),
+        _row(
+            "corridor from stored cube log: user CPU time (this process + front-end workers)",
+            sum(b.ru_utime - a.ru_utime for a, b in zip(cpu0, cpu1)),
+            "s",
+        ),
+        _row(
+            "corridor from stored cube log: system CPU time",
+            sum(b.ru_stime - a.ru_stime for a, b in zip(cpu0, cpu1)),
+            "s",
+        ),
         _row("corridor from stored cube log: pipeline rate", n / wall, "frames/s"),
-        _row("corridor from stored cube log: real-time factor", (res.frame_t[-1] - res.frame_t[0]) / wall if n > 1 else float("nan"), "x real time"),
+        _row(
+            "corridor from stored cube log: real-time factor",
+            (res.frame_t[-1] - res.frame_t[0]) / wall if n > 1 else float("nan"),
+            "x real time",
+        ),
     ]
     for stage, sec in sorted(res.stage_seconds.items(), key=lambda kv: -kv[1]):
         rows.append(_row(f"stage {stage}: rate", n / sec if sec > 0 else float("inf"), "frames/s"))
@@ -135,7 +163,13 @@ def speed_rows(frames: int) -> list[dict]:
     try:
         err = trajectory_errors(res)
         rows.append(_row("corridor (cubes): SLAM ATE", err["slam"]["ate_m"], "m (goal <= 0.10)"))
-        rows.append(_row("corridor (cubes): wheel odometry ATE / SLAM ATE", err["odometry"]["ate_m"] / err["slam"]["ate_m"], "x (goal >= 5)"))
+        rows.append(
+            _row(
+                "corridor (cubes): wheel odometry ATE / SLAM ATE",
+                err["odometry"]["ate_m"] / err["slam"]["ate_m"],
+                "x (goal >= 5)",
+            )
+        )
     except (KeyError, ValueError) as exc:
         rows.append(_row("corridor (cubes): trajectory error", str(exc)))
     return rows
@@ -157,4 +191,8 @@ if __name__ == "__main__":
 
     for r in run(quick="--quick" in sys.argv):
         v = r["value"]
-        print(f"{r['figure']:<62} {v:>12.4f} {r['unit']}" if isinstance(v, float) else f"{r['figure']:<62} {v!s:>12} {r['unit']}")
+        print(
+            f"{r['figure']:<62} {v:>12.4f} {r['unit']}"
+            if isinstance(v, float)
+            else f"{r['figure']:<62} {v!s:>12} {r['unit']}"
+        )

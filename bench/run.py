@@ -27,7 +27,7 @@ REPO = HERE.parent
 
 def discover(folder: Path = HERE) -> dict[str, Path]:
     """{topic: path} of every bench_<topic>.py in ``folder``, sorted by topic."""
-    return {p.stem[len("bench_"):]: p for p in sorted(folder.glob("bench_*.py"))}
+    return {p.stem[len("bench_") :]: p for p in sorted(folder.glob("bench_*.py"))}
 
 
 def load(topic: str, path: Path):
@@ -52,8 +52,14 @@ def check_rows(topic: str, rows: object) -> list[dict]:
         if missing:
             raise TypeError(f"bench_{topic}.run() row {i} lacks {sorted(missing)}")
         v = r["value"]
-        out.append({"bench": str(r["bench"]), "figure": str(r["figure"]), "unit": str(r["unit"]),
-                    "value": v if isinstance(v, str) else float(v)})
+        out.append(
+            {
+                "bench": str(r["bench"]),
+                "figure": str(r["figure"]),
+                "unit": str(r["unit"]),
+                "value": v if isinstance(v, str) else float(v),
+            }
+        )
     return out
 
 
@@ -76,9 +82,13 @@ def write_json_atomic(path: Path, payload: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short runs (fewer frames), same figures")
-    ap.add_argument("--only", action="append", metavar="TOPIC", help="run only this topic (repeatable, or comma-separated)")
+    ap.add_argument(
+        "--only", action="append", metavar="TOPIC", help="run only this topic (repeatable, or comma-separated)"
+    )
     ap.add_argument("--list", action="store_true", help="list the topics and exit")
-    ap.add_argument("-o", "--out", type=Path, default=REPO / "out" / "bench.json", help="JSON results (default: out/bench.json)")
+    ap.add_argument(
+        "-o", "--out", type=Path, default=REPO / "out" / "bench.json", help="JSON results (default: out/bench.json)"
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 

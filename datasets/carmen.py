@@ -39,7 +39,8 @@ What is read:
 Broken clocks (rule, applied in file order, never reordering):
   Scan timestamps must increase strictly. A scan whose timestamp is not after the largest one
   seen so far, or after it by less than ``min_step_fraction`` (default 1 %) of the median step
-  (intel has two scans 10 ms after the previous one, 0.6 rad of turn apart), is re-timed: a run of k such scans between two good scans at t_a < t_b is spread
+  (intel has two scans 10 ms after the previous one, 0.6 rad of turn apart), is re-timed: a run of k such scans
+  between two good scans at t_a < t_b is spread
   evenly on (t_a, t_b); a run that reaches the end of the log continues from the last good scan
   with the median positive step between good scans (``nominal_step_s`` if there is none, e.g. a
   log printed with too few digits where every timestamp is equal). One warning gives the count.
@@ -76,12 +77,14 @@ _SCAN_TAGS = {"front": "FLASER", "rear": "RLASER"}
 
 def _claims(path: Path) -> bool:
     name = path.name.lower()
-    return path.is_file() and (name.endswith(".log") or name.endswith(".log.gz") or name.endswith(".clf")
-                               or name.endswith(".clf.gz"))
+    return path.is_file() and (
+        name.endswith(".log") or name.endswith(".log.gz") or name.endswith(".clf") or name.endswith(".clf.gz")
+    )
 
 
-def make_strictly_increasing(t: np.ndarray, nominal_step_s: float = 0.2,
-                             min_step_fraction: float = 0.0) -> tuple[np.ndarray, int]:
+def make_strictly_increasing(
+    t: np.ndarray, nominal_step_s: float = 0.2, min_step_fraction: float = 0.0
+) -> tuple[np.ndarray, int]:
     """Re-time, in file order, the entries of ``t`` (s) that are not after the running maximum
     (with ``min_step_fraction`` > 0: not after it by that fraction of the median positive step).
 
@@ -186,8 +189,13 @@ def _biarc(rel: tuple[float, float, float], dt: float) -> tuple[float, float, fl
     return None
 
 
-def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float = 1e-4,
-                        max_yaw_rate_radps: float = 2.0, rotate_translate_rotate: bool = True) -> OdometrySamples:
+def differentiate_poses(
+    t: np.ndarray,
+    poses: np.ndarray,
+    lateral_tol_m: float = 1e-4,
+    max_yaw_rate_radps: float = 2.0,
+    rotate_translate_rotate: bool = True,
+) -> OdometrySamples:
     """Odometry samples that carry a robot exactly through consecutive planar poses.
 
     Args:
@@ -262,7 +270,9 @@ def differentiate_poses(t: np.ndarray, poses: np.ndarray, lateral_tol_m: float =
             ts += [t0, t0 + h, t0 + 2 * h]
             vs += [0.0, sign * chord / h, 0.0]
             ws += [rot1 / h, 0.0, rot2 / h]
-    return OdometrySamples(t=np.array(ts, dtype=float), v_mps=np.array(vs, dtype=float), w_radps=np.array(ws, dtype=float))
+    return OdometrySamples(
+        t=np.array(ts, dtype=float), v_mps=np.array(vs, dtype=float), w_radps=np.array(ws, dtype=float)
+    )
 
 
 def resample_holds(odo: OdometrySamples, t_end: float, rate_hz: float) -> OdometrySamples:
@@ -385,8 +395,12 @@ class CarmenLog:
                 "%s: %d of %d scans have a broken timestamp (%d not after the one before, %d less than "
                 "%g of the median step after it); kept file order and re-timed them (spread evenly up "
                 "to the next good timestamp)",
-                self.path, self.times_retimed, len(index.scans), self.times_not_after,
-                self.times_retimed - self.times_not_after, min_step_fraction,
+                self.path,
+                self.times_retimed,
+                len(index.scans),
+                self.times_not_after,
+                self.times_retimed - self.times_not_after,
+                min_step_fraction,
             )
         gt = self._to_robot([s.laser_pose for s in index.scans])
         self.ground_truth = Trajectory2D(t=self._t.copy(), x=gt[:, 0], y=gt[:, 1], yaw=gt[:, 2])
@@ -422,7 +436,9 @@ class CarmenLog:
         try:
             n = int(tokens[1])
         except (ValueError, IndexError):
-            raise LogFormatError(self.path, f"{tokens[0]} needs an integer beam count as field 2", line=lineno) from None
+            raise LogFormatError(
+                self.path, f"{tokens[0]} needs an integer beam count as field 2", line=lineno
+            ) from None
         if n < 0:
             raise LogFormatError(self.path, f"{tokens[0]} beam count is negative ({n})", line=lineno)
         need = 2 + n + 7
@@ -525,27 +541,40 @@ class CarmenLog:
                 odo = OdometrySamples()
                 if self._odometry_mode == "scan_poses":
                     if k > 0:
-                        odo = differentiate_poses(np.array([self._t[k - 1], t1]),
-                                                  self._to_robot([self._scans[k - 1].odom_pose, scan.odom_pose]),
-                                                  max_yaw_rate_radps=self._wmax, rotate_translate_rotate=self._rtr)
+                        odo = differentiate_poses(
+                            np.array([self._t[k - 1], t1]),
+                            self._to_robot([self._scans[k - 1].odom_pose, scan.odom_pose]),
+                            max_yaw_rate_radps=self._wmax,
+                            rotate_translate_rotate=self._rtr,
+                        )
                 elif k > 0 and len(chain) > 1:
                     t0 = float(self._t[k - 1])
                     ts = _retime_interval(np.array(chain_t, dtype=float), t0, t1)
                     if np.any(np.diff(np.concatenate([[t0], ts])) <= 0):
-                        raise LogFormatError(self.path, "odometry timestamps cannot be made strictly increasing",
-                                             line=lineno)
-                    odo = differentiate_poses(np.concatenate([[t0], ts]), np.array(chain, dtype=float),
-                                              max_yaw_rate_radps=self._wmax, rotate_translate_rotate=self._rtr)
+                        raise LogFormatError(
+                            self.path, "odometry timestamps cannot be made strictly increasing", line=lineno
+                        )
+                    odo = differentiate_poses(
+                        np.concatenate([[t0], ts]),
+                        np.array(chain, dtype=float),
+                        max_yaw_rate_radps=self._wmax,
+                        rotate_translate_rotate=self._rtr,
+                    )
                     if ts[-1] < t1:  # no odometry after the last ODOM line: at rest until the scan
-                        odo = OdometrySamples(np.append(odo.t, ts[-1]), np.append(odo.v_mps, 0.0),
-                                              np.append(odo.w_radps, 0.0))
+                        odo = OdometrySamples(
+                            np.append(odo.t, ts[-1]), np.append(odo.v_mps, 0.0), np.append(odo.w_radps, 0.0)
+                        )
                 if self._rate_hz and k > 0:
                     odo = resample_holds(odo, t1, self._rate_hz)
                 odo = self._into_interval(odo, float(self._t[k - 1]) if k > 0 else t1)
-                if len(odo) and not (np.all(np.diff(odo.t) > 0) and odo.t[-1] <= t1
-                                     and (k == 0 or odo.t[0] > self._t[k - 1])):
-                    raise LogFormatError(self.path, "odometry times cannot be made strictly increasing at "
-                                         "this clock's precision", line=lineno)
+                if len(odo) and not (
+                    np.all(np.diff(odo.t) > 0) and odo.t[-1] <= t1 and (k == 0 or odo.t[0] > self._t[k - 1])
+                ):
+                    raise LogFormatError(
+                        self.path,
+                        "odometry times cannot be made strictly increasing at this clock's precision",
+                        line=lineno,
+                    )
                 chain = [chain[-1]] if chain else [scan.odom_pose]
                 chain_t = []
                 after_scan = scan
@@ -561,9 +590,19 @@ def _is_float(tok: str) -> bool:
     return True
 
 
-_OPTIONS = ("laser", "laser_fov_deg", "laser_min_range_m", "laser_max_range_m", "nominal_step_s", "min_step_fraction",
-            "laser_offset_m", "odometry", "max_yaw_rate_radps",
-            "rotate_translate_rotate", "odometry_rate_hz")
+_OPTIONS = (
+    "laser",
+    "laser_fov_deg",
+    "laser_min_range_m",
+    "laser_max_range_m",
+    "nominal_step_s",
+    "min_step_fraction",
+    "laser_offset_m",
+    "odometry",
+    "max_yaw_rate_radps",
+    "rotate_translate_rotate",
+    "odometry_rate_hz",
+)
 
 
 def open_carmen(path: str | Path, **options) -> CarmenLog:

@@ -122,9 +122,11 @@ def corrupt_from_options(log: Log, options: Mapping[str, Any] | OdometryCorrupti
         try:
             model = OdometryCorruption(**dict(options))
         except (ValidationError, TypeError) as exc:
-            problems = "; ".join(
-                f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
-            ) if isinstance(exc, ValidationError) else str(exc)
+            problems = (
+                "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+                if isinstance(exc, ValidationError)
+                else str(exc)
+            )
             raise LogFormatError(getattr(log, "path", "?"), f"invalid corrupt option ({problems})") from None
     if not getattr(log, "has_wheel_odometry", True):
         raise LogFormatError(getattr(log, "path", "?"), "corrupt: this log has no wheel odometry to corrupt")

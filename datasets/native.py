@@ -56,8 +56,8 @@ from typing import Annotated, Any, Callable, Iterator, Literal, Optional
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from radarslam.datasets.registry import Reader, register_reader
 from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
+from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
 from radarslam.types import FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
@@ -177,7 +177,11 @@ def _scenario_name(src: Any) -> str | None:
 def _floorplan_to_json(fp: FloorPlan) -> dict:
     return {
         "walls": [
-            {"from": [float(w.start[0]), float(w.start[1])], "to": [float(w.end[0]), float(w.end[1])], "material": w.material}
+            {
+                "from": [float(w.start[0]), float(w.start[1])],
+                "to": [float(w.end[0]), float(w.end[1])],
+                "material": w.material,
+            }
             for w in fp.walls
         ],
         "objects": [
@@ -194,7 +198,10 @@ def _floorplan_from_json(path: Path, data: Any) -> FloorPlan:
         return (float(v[0]), float(v[1]))
 
     try:
-        walls = [Wall(start=xy(w["from"]), end=xy(w["to"]), material=str(w.get("material", "concrete"))) for w in data["walls"]]
+        walls = [
+            Wall(start=xy(w["from"]), end=xy(w["to"]), material=str(w.get("material", "concrete")))
+            for w in data["walls"]
+        ]
         objects = [(str(o["kind"]), xy(o["center"]), xy(o["size"]), float(o["yaw"])) for o in data.get("objects", [])]
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise LogFormatError(path, f"malformed floor plan ({type(exc).__name__}: {exc})") from None
@@ -309,7 +316,9 @@ def _check_samples(
 ) -> None:
     """The contract of Frame.odometry / Frame.imu: strictly increasing, within (t_prev, t]."""
     if t.ndim != 1 or any(np.shape(v) != t.shape for v in values):
-        raise LogFormatError(src, f"{what} arrays have different shapes {[t.shape] + [np.shape(v) for v in values]}", frame=k)
+        raise LogFormatError(
+            src, f"{what} arrays have different shapes {[t.shape] + [np.shape(v) for v in values]}", frame=k
+        )
     if t.size == 0:
         return
     if not np.all(np.isfinite(t)) or not all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in values):
@@ -318,7 +327,9 @@ def _check_samples(
         raise LogFormatError(src, f"{what} timestamps do not increase strictly", frame=k)
     if t[0] <= t_prev or t[-1] > t_frame:
         raise LogFormatError(
-            src, f"{what} samples at t={t[0]!r}..{t[-1]!r} are outside the frame interval ({t_prev!r}, {t_frame!r}]", frame=k
+            src,
+            f"{what} samples at t={t[0]!r}..{t[-1]!r} are outside the frame interval ({t_prev!r}, {t_frame!r}]",
+            frame=k,
         )
 
 
@@ -422,11 +433,15 @@ def write_native_log(
                         )
                         cube_shapes = {m: list(np.shape(frame.cubes[m])) for m in cube_modes}
                     if set(frame.cubes) != set(cube_modes):
-                        raise LogFormatError(src_name, f"cube modes {sorted(frame.cubes)} differ from {list(cube_modes)}", frame=k)
+                        raise LogFormatError(
+                            src_name, f"cube modes {sorted(frame.cubes)} differ from {list(cube_modes)}", frame=k
+                        )
                     for m in cube_modes:
                         if list(np.shape(frame.cubes[m])) != cube_shapes[m]:
                             raise LogFormatError(
-                                src_name, f"{m} cube shape {np.shape(frame.cubes[m])} differs from {tuple(cube_shapes[m])}", frame=k
+                                src_name,
+                                f"{m} cube shape {np.shape(frame.cubes[m])} differs from {tuple(cube_shapes[m])}",
+                                frame=k,
                             )
                     fcubes = frame.cubes
                 fpoints = None
@@ -434,7 +449,9 @@ def write_native_log(
                     fpoints = frame.points
                     if fpoints is None:
                         if make_points is None:
-                            raise LogFormatError(src_name, "frame has no point scan and no make_points was given", frame=k)
+                            raise LogFormatError(
+                                src_name, "frame has no point scan and no make_points was given", frame=k
+                            )
                         fpoints = make_points(frame)
                     fpoints = np.asarray(fpoints)
                     if fpoints.dtype.hasobject:
@@ -507,9 +524,7 @@ def write_native_log(
     gt = getattr(src, "ground_truth", None)
     if gt is not None:
         write_tum(out / GT_TUM_NAME, gt, "T_world_robot, world frame (x forward, y left, yaw ccw)")
-        rows = "\n".join(
-            ",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw)
-        )
+        rows = "\n".join(",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw))
         write_text(out / GT_CSV_NAME, GT_HEADER + "\n" + rows + ("\n" if rows else ""))
     else:
         for name in (GT_TUM_NAME, GT_CSV_NAME):
@@ -544,8 +559,12 @@ def write_native_log(
         "t_last": chunks[-1]["t_last"],
         "data": {
             "cubes": (
-                {"format": cube_format, "modes": list(cube_modes or ()), "shapes": cube_shapes,
-                 "scale_convention": SCALE_CONVENTION if cube_format == "int16" else None}
+                {
+                    "format": cube_format,
+                    "modes": list(cube_modes or ()),
+                    "shapes": cube_shapes,
+                    "scale_convention": SCALE_CONVENTION if cube_format == "int16" else None,
+                }
                 if cubes
                 else None
             ),
@@ -556,7 +575,9 @@ def write_native_log(
         "wheel_odometry": {"file": ODOMETRY_NAME, "n_samples": odo_w.n} if odo_w is not None else None,
         "imu": {"file": IMU_NAME, "n_samples": imu_w.n} if imu_w is not None else None,
         "ground_truth": (
-            {"tum": GT_TUM_NAME, "exact": GT_CSV_NAME, "n_poses": len(gt), "frame": "T_world_robot"} if gt is not None else None
+            {"tum": GT_TUM_NAME, "exact": GT_CSV_NAME, "n_poses": len(gt), "frame": "T_world_robot"}
+            if gt is not None
+            else None
         ),
         "floorplan": FLOORPLAN_NAME if fp is not None else None,
         "chunk_frames": chunk_frames,
@@ -661,7 +682,9 @@ def _open_chunk(path: Path, frame: int) -> zipfile.ZipFile:
     except FileNotFoundError:
         raise LogFormatError(path, "chunk file missing", frame=frame) from None
     except _DAMAGE_ERRORS as exc:
-        raise LogFormatError(path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=frame) from None
+        raise LogFormatError(
+            path, f"damaged chunk (not a readable zip: {type(exc).__name__}: {exc})", frame=frame
+        ) from None
 
 
 def _checked_member(zf: zipfile.ZipFile, path: Path, name: str, frame: int) -> np.ndarray:
@@ -691,7 +714,9 @@ def _read_member(zf: zipfile.ZipFile, name: str) -> np.ndarray:
         raise ValueError("holds Python objects")
     n_bytes = math.prod(shape) * dtype.itemsize
     if header_len + n_bytes != info.file_size:
-        raise ValueError(f"header says {dtype}{shape} ({n_bytes} bytes), the member holds {info.file_size - header_len}")
+        raise ValueError(
+            f"header says {dtype}{shape} ({n_bytes} bytes), the member holds {info.file_size - header_len}"
+        )
     with zf.open(info) as f:
         return np.lib.format.read_array(f, allow_pickle=False)
 
@@ -718,7 +743,11 @@ def _check_radar_config(rc: Any) -> None:
             elif isinstance(d, float):
                 ok = isinstance(v, (int, float)) and math.isfinite(v)
             elif isinstance(d, tuple):
-                ok = isinstance(v, tuple) and len(v) > 0 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+                ok = (
+                    isinstance(v, tuple)
+                    and len(v) > 0
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+                )
             else:
                 ok = isinstance(v, type(d))
             if not ok:
@@ -824,7 +853,8 @@ class NativeLog:
             raise LogFormatError(mpath, "format_version missing or not an integer")
         if version > FORMAT_VERSION:
             raise LogFormatError(
-                mpath, f"format_version {version} is newer than this radarslam reads ({FORMAT_VERSION}); upgrade radarslam"
+                mpath,
+                f"format_version {version} is newer than this radarslam reads ({FORMAT_VERSION}); upgrade radarslam",
             )
         try:
             man = _Manifest.model_validate(m)
@@ -861,7 +891,9 @@ class NativeLog:
             for m, shape in (self.cube_info or {}).get("shapes", {}).items():
                 if m in self.radar_config.modes and tuple(shape) != self.radar_config.mode(m).cube_shape:
                     raise LogFormatError(
-                        mpath, f"data.cubes.shapes.{m} {shape} disagrees with radar_config {self.radar_config.mode(m).cube_shape}"
+                        mpath,
+                        f"data.cubes.shapes.{m} {shape} disagrees with radar_config "
+                        f"{self.radar_config.mode(m).cube_shape}",
                     )
         else:
             self.radar_config = None
@@ -869,14 +901,16 @@ class NativeLog:
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
-        for i, c in enumerate(self.chunks):
+        for c in self.chunks:
             p = self.root / c["file"]
             if not p.is_file():
                 raise LogFormatError(p, "chunk file missing", frame=c["first_frame"])
             size = p.stat().st_size
             if size != c["bytes"]:
                 raise LogFormatError(
-                    p, f"chunk truncated or altered: {size} bytes, the manifest says {c['bytes']}", frame=c["first_frame"]
+                    p,
+                    f"chunk truncated or altered: {size} bytes, the manifest says {c['bytes']}",
+                    frame=c["first_frame"],
                 )
         listed = [e.file for e in (odo, imu) if e is not None] + ([gt["tum"]] if gt is not None else [])
         for name in listed:
@@ -938,8 +972,9 @@ class NativeLog:
                 cubes[m] = decode_cube_int16(arr, scale, out=out)
         return cubes
 
-    def read_stored_cubes(self, position: int, reuse_buffers: bool = False,
-                          into: dict[str, np.ndarray] | None = None) -> dict[str, tuple[np.ndarray, float | None]] | None:
+    def read_stored_cubes(
+        self, position: int, reuse_buffers: bool = False, into: dict[str, np.ndarray] | None = None
+    ) -> dict[str, tuple[np.ndarray, float | None]] | None:
         """The frame's cubes as stored: {mode: (int16 I/Q (..., 2), scale)} for int16 logs (decode
         with ``decode_cube_int16``), {mode: (complex64 cube, None)} otherwise; None without cubes.
         The zip CRC is checked. Half the bytes of the decoded cubes, for a reader that hands them
@@ -972,11 +1007,19 @@ class NativeLog:
             want_dtype = np.int16 if fmt == "int16" else np.complex64
             name = f"{position:06d}/cube_{m}.npy"
             dest = None if into is None else into.get(m)
-            arr = self._cube_member_into(zf, path, name, position, want, want_dtype, m, dest) if reuse_buffers or dest is not None else None
+            arr = (
+                self._cube_member_into(zf, path, name, position, want, want_dtype, m, dest)
+                if reuse_buffers or dest is not None
+                else None
+            )
             if arr is None:  # not reused, or not of the expected layout: read the checked way
                 arr = _checked_member(zf, path, name, position)
                 if arr.shape != want or arr.dtype != want_dtype:
-                    raise LogFormatError(path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=position)
+                    raise LogFormatError(
+                        path,
+                        f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}",
+                        frame=position,
+                    )
                 if dest is not None:
                     dest[...] = arr
                     arr = dest
@@ -984,8 +1027,11 @@ class NativeLog:
                 stored[m] = (arr, None)
                 continue
             if scales[m].shape[:1] != (int(c["n_frames"]),):
-                raise LogFormatError(path, f"scale_{m} holds {scales[m].shape[:1]} entries, the chunk has {c['n_frames']} frames",
-                                     frame=position)
+                raise LogFormatError(
+                    path,
+                    f"scale_{m} holds {scales[m].shape[:1]} entries, the chunk has {c['n_frames']} frames",
+                    frame=position,
+                )
             stored[m] = (arr, float(scales[m][j]))
         return stored
 
@@ -996,8 +1042,17 @@ class NativeLog:
             buf = bufs[key] = np.empty(shape, dtype=dtype)
         return buf
 
-    def _cube_member_into(self, zf: zipfile.ZipFile, path: Path, name: str, frame: int, shape: tuple, dtype, key: str,
-                          buf: np.ndarray | None = None):
+    def _cube_member_into(
+        self,
+        zf: zipfile.ZipFile,
+        path: Path,
+        name: str,
+        frame: int,
+        shape: tuple,
+        dtype,
+        key: str,
+        buf: np.ndarray | None = None,
+    ):
         """The member read into a reused buffer (or ``buf``), or None when it is not a C-order
         ``dtype`` array of ``shape`` (the caller then reads it the checked way, which reports the
         problem)."""
@@ -1074,7 +1129,9 @@ class NativeLog:
             scales = {m: read(zf, f"scale_{m}.npy", first) for m in modes} if cube_fmt == "int16" else {}
             for key, arr in list(meta.items()) + list(scales.items()):
                 if arr.shape[:1] != (n,):
-                    raise LogFormatError(path, f"{key} holds {arr.shape[:1]} entries, the chunk has {n} frames", frame=first)
+                    raise LogFormatError(
+                        path, f"{key} holds {arr.shape[:1]} entries, the chunk has {n} frames", frame=first
+                    )
             t = meta["t"].astype(float)
             for j in range(n):
                 k = first + j
@@ -1094,7 +1151,9 @@ class NativeLog:
                         want_dtype = np.int16 if cube_fmt == "int16" else np.complex64
                         if arr.shape != want or arr.dtype != want_dtype:
                             raise LogFormatError(
-                                path, f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}", frame=k
+                                path,
+                                f"{m} cube is {arr.dtype}{arr.shape}, expected {np.dtype(want_dtype)}{want}",
+                                frame=k,
                             )
                         cubes[m] = decode_cube_int16(arr, float(scales[m][j])) if cube_fmt == "int16" else arr
                 points = read(zf, f"{k:06d}/points.npy", k) if meta["has_points"][j] else None

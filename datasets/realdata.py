@@ -42,6 +42,8 @@ def missing_message(name: str) -> str:
     """The one-line reason a test or benchmark skips when ``name`` is absent."""
     d = real_data_dir()
     if d is None:
-        return ("real-data folder absent (set RADARSLAM_REAL_DATA or provide "
-                f"{PROJECT_ROOT.parent / 'shared' / 'data' / 'real'})")
+        return (
+            "real-data folder absent (set RADARSLAM_REAL_DATA or provide "
+            f"{PROJECT_ROOT.parent / 'shared' / 'data' / 'real'})"
+        )
     return f"{name} not found in {d}"

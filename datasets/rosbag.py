@@ -24,7 +24,8 @@ BAG`` needs no option; ``calibration=PATH`` names one (a RIO calibration YAML: `
 ``q_b_r_*`` rotation of the radar frame in the body frame; RIO's radar frame has the boresight
 on its y axis, i.e. ti_mmwave's (x, y) = (y_rio, -x_rio), which is applied) or
 ``radar_extrinsic={"translation": [x, y, z], "quaternion_xyzw": [...]}`` (radar frame = the point
-cloud's frame, in the robot/body frame); ``calibration=None`` and no extrinsic: the identity. The 3D extrinsic R = R_z(yaw) R_tilt is split into its
+cloud's frame, in the robot/body frame); ``calibration=None`` and no extrinsic: the identity. The 3D extrinsic R =
+R_z(yaw) R_tilt is split into its
 heading and a tilt; points are delivered in the *levelled* radar frame (R_tilt applied: x the
 horizontal boresight, z up along the body z axis; Doppler is a scalar along the line of sight
 and is unchanged), so ``radar_mount = (l_x, l_y, yaw)`` is exact for the 2D back-end and
@@ -40,7 +41,8 @@ stamps on one clock, else the recording time of every message: drivers leave sta
 ``"header"`` force one. Odometry twist: ``odom_twist_hold="backward"`` (default) takes the twist
 of message k as the mean velocity over (t_{k-1}, t_k] (diff-drive controllers differentiate the
 wheels; on the TurtleBot MCAP this integrates to the pose field within 1 cm over 34 m, holding
-it forward gives 0.2 m): the sample starts at t_{k-1}, or just after a frame that came between. Within each topic times must increase strictly: a message
+it forward gives 0.2 m): the sample starts at t_{k-1}, or just after a frame that came between. Within each topic
+times must increase strictly: a message
 stamped at or before the previous one of its topic is moved to 1 us after it (one warning with
 the count per pass).
 """
@@ -135,13 +137,15 @@ def pointcloud2_array(msg: Any, path: str, frame: int) -> np.ndarray:
     data = np.asarray(msg.data, dtype=np.uint8)
     n = width * height
     if n == 0:
-        return np.zeros(0, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets,
-                                           "itemsize": max(step, 1)}))
+        return np.zeros(
+            0, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": max(step, 1)})
+        )
     if step <= 0 or any(o + np.dtype(fm).itemsize > step for o, fm in zip(offsets, formats)):
         raise LogFormatError(path, f"PointCloud2 fields do not fit in point_step {step}", frame=frame)
     if row_step < width * step or data.size < height * row_step:
-        raise LogFormatError(path, f"PointCloud2 data holds {data.size} bytes, needs {height} x {row_step}",
-                             frame=frame)
+        raise LogFormatError(
+            path, f"PointCloud2 data holds {data.size} bytes, needs {height} x {row_step}", frame=frame
+        )
     rows = data[: height * row_step].reshape(height, row_step)[:, : width * step]
     dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
     return np.frombuffer(np.ascontiguousarray(rows).tobytes(), dtype=dt)
@@ -186,8 +190,19 @@ class _GravityTracker:
         return self.up
 
 
-_OPTIONS = ("radar_topic", "odom_topic", "imu_topic", "field_map", "doppler_sign", "calibration",
-            "radar_extrinsic", "time_source", "imu_yaw_axis", "imu_gravity_tau_s", "odom_twist_hold")
+_OPTIONS = (
+    "radar_topic",
+    "odom_topic",
+    "imu_topic",
+    "field_map",
+    "doppler_sign",
+    "calibration",
+    "radar_extrinsic",
+    "time_source",
+    "imu_yaw_axis",
+    "imu_gravity_tau_s",
+    "odom_twist_hold",
+)
 
 
 class RosbagLog:
@@ -251,17 +266,19 @@ class RosbagLog:
                 t_br = np.asarray(radar_extrinsic.get("translation", [0.0, 0.0, 0.0]), dtype=float).reshape(3)
                 R_br = _quat_to_matrix(*radar_extrinsic.get("quaternion_xyzw", [0.0, 0.0, 0.0, 1.0]))
             except (TypeError, ValueError, AttributeError) as exc:
-                raise LogFormatError(path, f"radar_extrinsic needs translation [3] and quaternion_xyzw [4]: {exc}") from None
+                raise LogFormatError(
+                    path, f"radar_extrinsic needs translation [3] and quaternion_xyzw [4]: {exc}"
+                ) from None
         yaw, self.R_tilt = split_extrinsic(R_br)
         self.radar_mount = (float(t_br[0]), float(t_br[1]), float(yaw))
         self.radar_height_m = float(t_br[2])
 
         listing = ", ".join(f"{t} ({m}, {n})" for t, (m, n) in sorted(self.topics.items())) or "none"
-        self.radar_topic = self._pick(radar_topic, POINTCLOUD2, cal_topics.get("topic_radar_scan"), "radar",
-                                      required=True, listing=listing)
+        self.radar_topic = self._pick(
+            radar_topic, POINTCLOUD2, cal_topics.get("topic_radar_scan"), "radar", required=True, listing=listing
+        )
         self.odom_topic = self._pick(odom_topic, ODOMETRY, None, "odometry", required=False, listing=listing)
-        self.imu_topic = self._pick(imu_topic, IMU, cal_topics.get("topic_imu"), "IMU", required=False,
-                                    listing=listing)
+        self.imu_topic = self._pick(imu_topic, IMU, cal_topics.get("topic_imu"), "IMU", required=False, listing=listing)
         self.has_wheel_odometry = self.odom_topic is not None
         self.has_imu = self.imu_topic is not None
         if self.radar_topic is None and self.odom_topic is None:
@@ -291,8 +308,9 @@ class RosbagLog:
         except LogFormatError:
             raise
         except Exception as exc:  # rosbags raises its own ReaderError/AnyReaderError types per backend
-            raise LogFormatError(self.path, f"cannot read bag ({type(exc).__name__}: {exc}); "
-                                 "truncated or not a ROS bag?") from None
+            raise LogFormatError(
+                self.path, f"cannot read bag ({type(exc).__name__}: {exc}); truncated or not a ROS bag?"
+            ) from None
 
     def _find_calibration(self) -> Path | None:
         """A RIO calibration YAML beside the bag whose ``topic_radar_scan`` is one of its topics."""
@@ -336,8 +354,10 @@ class RosbagLog:
             if given not in self.topics:
                 raise LogFormatError(self.path, f"{what} topic {given!r} not in the bag; topics: {listing}")
             if self.topics[given][0] != msgtype:
-                raise LogFormatError(self.path, f"{what} topic {given!r} is {self.topics[given][0]}, "
-                                     f"expected {msgtype}; topics: {listing}")
+                raise LogFormatError(
+                    self.path,
+                    f"{what} topic {given!r} is {self.topics[given][0]}, expected {msgtype}; topics: {listing}",
+                )
             return given
         cands = sorted(t for t, (m, _) in self.topics.items() if m == msgtype)
         if from_cal in cands:
@@ -346,11 +366,16 @@ class RosbagLog:
             return cands[0]
         if not cands:
             if required:
-                raise LogFormatError(self.path, f"no {what} topic ({msgtype}) in the bag; topics: {listing} "
-                                     f"(radar_topic=False reads an odometry-only log)")
+                raise LogFormatError(
+                    self.path,
+                    f"no {what} topic ({msgtype}) in the bag; topics: {listing} "
+                    f"(radar_topic=False reads an odometry-only log)",
+                )
             return None
-        raise LogFormatError(self.path, f"several {what} topics ({', '.join(cands)}); choose one with "
-                             f"{what.lower()}_topic=...; topics: {listing}")
+        raise LogFormatError(
+            self.path,
+            f"several {what} topics ({', '.join(cands)}); choose one with {what.lower()}_topic=...; topics: {listing}",
+        )
 
     # -- decoding ------------------------------------------------------------------------------
 
@@ -362,25 +387,39 @@ class RosbagLog:
             if key in self.field_map:
                 name = self.field_map[key]
                 if name not in names:
-                    raise LogFormatError(self.path, f"{self.radar_topic}: field_map {key}={name!r} not among "
-                                         f"the PointCloud2 fields {sorted(names)}", frame=frame)
+                    raise LogFormatError(
+                        self.path,
+                        f"{self.radar_topic}: field_map {key}={name!r} not among "
+                        f"the PointCloud2 fields {sorted(names)}",
+                        frame=frame,
+                    )
                 chosen[key] = name
             else:
                 chosen[key] = next((c for c in cands if c in names), None)
         if chosen["x"] is None or chosen["y"] is None:
-            raise LogFormatError(self.path, f"{self.radar_topic}: PointCloud2 without x/y fields "
-                                 f"(has {sorted(names)}; map them with field_map)", frame=frame)
+            raise LogFormatError(
+                self.path,
+                f"{self.radar_topic}: PointCloud2 without x/y fields (has {sorted(names)}; map them with field_map)",
+                frame=frame,
+            )
         n = raw.size
-        p = np.column_stack([
-            raw[chosen["x"]].astype(float), raw[chosen["y"]].astype(float),
-            raw[chosen["z"]].astype(float) if chosen["z"] else np.zeros(n),
-        ]) @ self.R_tilt.T
+        p = (
+            np.column_stack(
+                [
+                    raw[chosen["x"]].astype(float),
+                    raw[chosen["y"]].astype(float),
+                    raw[chosen["z"]].astype(float) if chosen["z"] else np.zeros(n),
+                ]
+            )
+            @ self.R_tilt.T
+        )
         pts = empty_points(n)
         pts["x"], pts["y"], pts["z"] = p[:, 0], p[:, 1], p[:, 2]
         pts["range"] = np.linalg.norm(p, axis=1)
         pts["azimuth"] = np.arctan2(p[:, 1], p[:, 0])
-        pts["radial_velocity"] = (self.doppler_sign * raw[chosen["radial_velocity"]].astype(float)
-                                  if chosen["radial_velocity"] else np.nan)
+        pts["radial_velocity"] = (
+            self.doppler_sign * raw[chosen["radial_velocity"]].astype(float) if chosen["radial_velocity"] else np.nan
+        )
         if chosen["snr_db"]:
             pts["snr_db"] = raw[chosen["snr_db"]].astype(float)
         pts["mode"] = RADAR_MODE
@@ -404,8 +443,9 @@ class RosbagLog:
                     try:
                         msg = r.deserialize(raw, c.msgtype)
                     except Exception as exc:  # rosbags' deserialisation errors have no common base
-                        raise LogFormatError(self.path, f"{c.topic}: cannot decode message at "
-                                             f"t={t_ns * 1e-9:.9f} s ({exc})") from None
+                        raise LogFormatError(
+                            self.path, f"{c.topic}: cannot decode message at t={t_ns * 1e-9:.9f} s ({exc})"
+                        ) from None
                     yield c.topic, self._time(msg, t_ns), msg
         except LogFormatError:
             raise
@@ -425,7 +465,9 @@ class RosbagLog:
             nonlocal last_frame_t
             last_frame_t = t
             f = Frame(
-                index=k, t=t, points=points,
+                index=k,
+                t=t,
+                points=points,
                 odometry=OdometrySamples(np.array(odo_t), np.array(odo_v), np.array(odo_w)),
                 imu=ImuSamples(np.array(imu_t), np.array(imu_w)) if self.imu_topic else None,
             )
@@ -466,8 +508,9 @@ class RosbagLog:
                 # after the last frame when that came in between
                 t_start = t
                 if self.odom_twist_hold == "backward" and prev_odom_t is not None:
-                    t_start = (max(prev_odom_t, last_frame_t + _eps(last_frame_t)) if last_frame_t is not None
-                               else prev_odom_t)
+                    t_start = (
+                        max(prev_odom_t, last_frame_t + _eps(last_frame_t)) if last_frame_t is not None else prev_odom_t
+                    )
                     if odo_t and not t_start > odo_t[-1]:
                         t_start = t
                 prev_odom_t = t
@@ -481,8 +524,12 @@ class RosbagLog:
                 yield frame(t, self._points(msg, k))
                 k += 1
         if n_fixed:
-            log.warning("%s: %d messages had a time not after the previous one on their topic; "
-                        "moved to 1 us after it (file order kept)", self.path, n_fixed)
+            log.warning(
+                "%s: %d messages had a time not after the previous one on their topic; "
+                "moved to 1 us after it (file order kept)",
+                self.path,
+                n_fixed,
+            )
 
     def odometry_poses(self) -> Trajectory2D:
         """The pose field of the odometry messages (x, y, yaw of the child frame in the odometry

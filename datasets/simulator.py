@@ -37,7 +37,6 @@ from pydantic import BaseModel, ConfigDict, Field
 from radarslam.datasets.registry import Reader, open_log, register_reader
 from radarslam.datasets.scenario import Scenario, load_scenario
 from radarslam.errors import RadarSlamError
-from radarslam.workers import exit_code, start_worker, stop_workers
 from radarslam.radar import MODES, ModeConfig, RadarConfig, amplitude_from_radar_equation, synthesize_cube
 from radarslam.types import (
     LABEL_GHOST,
@@ -52,6 +51,7 @@ from radarslam.types import (
     Trajectory2D,
     Wall,
 )
+from radarslam.workers import exit_code, start_worker, stop_workers
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +70,6 @@ MATERIALS: dict[str, dict[str, float]] = {
 OBJECT_FACE_MATERIAL = {"box": "box", "pillar": "concrete"}
 
 
-
 _BLAS = {}
 
 
@@ -86,6 +85,7 @@ def _single_threaded_blas():
 
         _BLAS["controller"] = ThreadpoolController()
     return _BLAS["controller"].limit(limits=1, user_api="blas")
+
 
 class SimulatorOptions(BaseModel):
     """Knobs of the scene discretisation (not of the physics)."""
@@ -264,22 +264,50 @@ def _surface_points(seg, mat, ds, owner, label, one_sided, rng) -> _Points:
     pos = a + s[:, None] * u
     normal = np.array([u[1], -u[0]])  # right of a->b: outward for the CCW object faces
     rcs = np.column_stack([np.full(n, mat["diffuse"] * step), np.full(n, mat["specular"] * step)])
-    return _Points(pos, np.tile(normal, (n, 1)), rcs, np.full(n, label), np.full(n, owner), np.full(n, 2 if one_sided else 1))
+    return _Points(
+        pos, np.tile(normal, (n, 1)), rcs, np.full(n, label), np.full(n, owner), np.full(n, 2 if one_sided else 1)
+    )
 
 
 def _cluster(kind: str, center: np.ndarray, R: np.ndarray, hw: float, hh: float) -> _Points:
     """Chair: 4 thin legs, seat, backrest. Cart: metal frame corners, edges, handle."""
     if kind == "chair":
-        local = [(0.8 * hw, 0.8 * hh), (0.8 * hw, -0.8 * hh), (-0.8 * hw, 0.8 * hh), (-0.8 * hw, -0.8 * hh),
-                 (0.0, 0.0), (-0.9 * hw, 0.5 * hh), (-0.9 * hw, -0.5 * hh)]
+        local = [
+            (0.8 * hw, 0.8 * hh),
+            (0.8 * hw, -0.8 * hh),
+            (-0.8 * hw, 0.8 * hh),
+            (-0.8 * hw, -0.8 * hh),
+            (0.0, 0.0),
+            (-0.9 * hw, 0.5 * hh),
+            (-0.9 * hw, -0.5 * hh),
+        ]
         rcs = [0.02, 0.02, 0.02, 0.02, 0.1, 0.05, 0.05]
     else:  # cart
-        local = [(hw, hh), (hw, -hh), (-hw, hh), (-hw, -hh), (hw, 0.0), (-hw, 0.0), (0.0, hh), (0.0, -hh),
-                 (-1.2 * hw, 0.6 * hh), (-1.2 * hw, -0.6 * hh), (0.3 * hw, 0.2 * hh), (-0.3 * hw, -0.2 * hh)]
+        local = [
+            (hw, hh),
+            (hw, -hh),
+            (-hw, hh),
+            (-hw, -hh),
+            (hw, 0.0),
+            (-hw, 0.0),
+            (0.0, hh),
+            (0.0, -hh),
+            (-1.2 * hw, 0.6 * hh),
+            (-1.2 * hw, -0.6 * hh),
+            (0.3 * hw, 0.2 * hh),
+            (-0.3 * hw, -0.2 * hh),
+        ]
         rcs = [0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]
     pos = np.asarray(local) @ R.T + center
     k = len(local)
-    return _Points(pos, np.zeros((k, 2)), np.column_stack([rcs, np.zeros(k)]), np.full(k, LABEL_OBJECT), np.full(k, -1), np.zeros(k))
+    return _Points(
+        pos,
+        np.zeros((k, 2)),
+        np.column_stack([rcs, np.zeros(k)]),
+        np.full(k, LABEL_OBJECT),
+        np.full(k, -1),
+        np.zeros(k),
+    )
 
 
 class Movers:
@@ -410,8 +438,12 @@ class Simulator:
             self.prefetch = PREFETCH_DEPTH if self.n_frames >= PREFETCH_MIN_FRAMES and (os.cpu_count() or 1) > 1 else 0
         log.debug(
             "scenario %s: %d frames, %d walls, %d objects, %d movers, scene scatterers %s",
-            scenario.name, self.n_frames, len(scenario.floorplan.walls), len(scenario.objects),
-            len(scenario.movers), {m: p.pos.shape[0] for m, p in self.scene.static.items()},
+            scenario.name,
+            self.n_frames,
+            len(scenario.floorplan.walls),
+            len(scenario.objects),
+            len(scenario.movers),
+            {m: p.pos.shape[0] for m, p in self.scene.static.items()},
         )
 
     # -- Log protocol ----------------------------------------------------------------------
@@ -426,7 +458,10 @@ class Simulator:
             yield self.frame(i)
 
     def __repr__(self) -> str:
-        return f"Simulator({self.scenario.name!r}, n_frames={self.n_frames}, with_cubes={self.with_cubes}, prefetch={self.prefetch})"
+        return (
+            f"Simulator({self.scenario.name!r}, n_frames={self.n_frames}, with_cubes={self.with_cubes}, "
+            f"prefetch={self.prefetch})"
+        )
 
     def __getstate__(self) -> dict:
         # the copy a prefetch worker receives computes serially
@@ -463,9 +498,16 @@ class Simulator:
                 except (EOFError, OSError, pickle.UnpicklingError) as exc:
                     code = exit_code(proc)
                     if i < n_workers:  # this worker never delivered a frame: it did not start
-                        log.warning("%s: a prefetch worker did not start (exit code %s, %s); simulating in this process", self.path, code, exc)
+                        log.warning(
+                            "%s: a prefetch worker did not start (exit code %s, %s); simulating in this process",
+                            self.path,
+                            code,
+                            exc,
+                        )
                         break
-                    raise RadarSlamError(f"{self.path}, frame {i}: the simulator's prefetch worker process died (exit code {code})") from None
+                    raise RadarSlamError(
+                        f"{self.path}, frame {i}: the simulator's prefetch worker process died (exit code {code})"
+                    ) from None
                 if kind == "error":
                     raise payload
                 yield payload
@@ -567,7 +609,6 @@ class Simulator:
 
         max_range = (mode.n_samples - 1) * mode.range_bin_m
         max_az = math.radians(min(opt.beam_margin * mode.fov_deg, 90.0))
-        segs = self.scene.segments
 
         # --- direct returns ---
         d = pos - r_pos
@@ -578,12 +619,17 @@ class Simulator:
         facing = np.einsum("kj,kj->k", normal, -d)
         in_range &= (surface != 2) | (facing > 0)
         direct_mask = in_range & (np.abs(az) <= max_az)
-        src_mask = in_range & ((label == LABEL_OBJECT) | (label == LABEL_MOVER)) if opt.ghosts else np.zeros_like(in_range)
+        src_mask = (
+            in_range & ((label == LABEL_OBJECT) | (label == LABEL_MOVER)) if opt.ghosts else np.zeros_like(in_range)
+        )
         idx = np.nonzero(direct_mask | src_mask)[0]
         rcs = self._rcs(rcs2[idx], normal[idx], d[idx], rng_m[idx], surface[idx])
         # the cheap SNR bound first (no occlusion): most of the far wall never matters
         amp = amplitude_from_radar_equation(mode, rng_m[idx], np.where(direct_mask[idx], az[idx], 0.0), rcs)
-        loud = 10.0 * np.log10(np.maximum(amp * amp * mode.n_samples * mode.n_chirps_per_tx, 1e-30)) >= opt.min_scatterer_snr_db
+        loud = (
+            10.0 * np.log10(np.maximum(amp * amp * mode.n_samples * mode.n_chirps_per_tx, 1e-30))
+            >= opt.min_scatterer_snr_db
+        )
         loud |= src_mask[idx]  # a weak-looking source can still make a ghost in the beam
         idx, rcs = idx[loud], rcs[loud]
         rcs = rcs * self._transmission(np.broadcast_to(r_pos, (idx.size, 2)), pos[idx], owner[idx])
@@ -680,7 +726,9 @@ class Simulator:
         keep = rcs > 0
         if not np.any(keep):
             return None
-        return dict(pos=img[keep], vel=vel[keep], rcs=rcs[keep], label=np.full(int(keep.sum()), LABEL_GHOST, dtype=np.int8))
+        return dict(
+            pos=img[keep], vel=vel[keep], rcs=rcs[keep], label=np.full(int(keep.sum()), LABEL_GHOST, dtype=np.int8)
+        )
 
 
 def _wrapped(pose: np.ndarray) -> np.ndarray:

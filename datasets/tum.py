@@ -20,8 +20,6 @@ from radarslam.types import Trajectory2D
 __all__ = ["write_tum", "read_tum", "yaw_from_quaternion"]
 
 
-
-
 def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
     """Yaw (rad, in (-pi, pi]) of unit quaternions: the heading of the rotated x axis (ZYX)."""
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))

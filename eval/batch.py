@@ -19,7 +19,6 @@ from typing import Any, Sequence
 import numpy as np
 
 from radarslam.atomic import write_text
-
 from radarslam.eval import io as eio
 from radarslam.eval import report
 
@@ -76,7 +75,9 @@ def run_pipeline(
     from radarslam.backend.config import load_config
     from radarslam.backend.runner import run_log
 
-    _, summary = run_log(log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames, log_options=log_options)
+    _, summary = run_log(
+        log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames, log_options=log_options
+    )
     if summary.get("error"):
         if not (Path(out_dir) / "slam.tum").is_file():
             raise RadarSlamError(f"{log_path}: the run failed before any SLAM pose: {summary['error']}")
@@ -114,7 +115,11 @@ def summarize(metrics_by_item: dict[str, dict[str, Any]]) -> dict[str, dict[str,
         cols: dict[str, dict[str, float]] = {}
         for key in report.COLUMNS:
             vals = np.array(
-                [v for met in metrics_by_item.values() if (v := report.summary_row(met, method)[key]) is not None and math.isfinite(v)],
+                [
+                    v
+                    for met in metrics_by_item.values()
+                    if (v := report.summary_row(met, method)[key]) is not None and math.isfinite(v)
+                ],
                 float,
             )
             if vals.size:
@@ -206,7 +211,9 @@ def run_batch(
     # results arrive in completion order; the summary must not depend on it
     result.ok = {k: result.ok[k] for k, _, _ in jobs if k in result.ok}
     result.summary = summarize(result.ok)
-    eio.write_json_atomic(out / "batch_summary.json", {"summary": result.summary, "failed": result.failed, "logs": list(result.ok)})
+    eio.write_json_atomic(
+        out / "batch_summary.json", {"summary": result.summary, "failed": result.failed, "logs": list(result.ok)}
+    )
     write_text(out / "batch_summary.md", "# radarslam batch summary\n\n" + summary_markdown(result) + "\n")
     return result
 
@@ -232,7 +239,10 @@ def _run_dask(jobs, scheduler, collect) -> None:
     own = not isinstance(scheduler, Client)
     client = Client(scheduler) if own else scheduler
     try:
-        futs = [client.submit(evaluate_item, *job, key=f"radarslam-eval-{i}-{Path(job[0]).name}", pure=False) for i, job in enumerate(jobs)]
+        futs = [
+            client.submit(evaluate_item, *job, key=f"radarslam-eval-{i}-{Path(job[0]).name}", pure=False)
+            for i, job in enumerate(jobs)
+        ]
         item_of = {f.key: job[0] for f, job in zip(futs, jobs)}
         for fut in as_completed(futs):
             try:

@@ -38,11 +38,32 @@ def draw_floorplan(ax, fp) -> None:
     from matplotlib.patches import Polygon
 
     for i, w in enumerate(fp.walls):
-        ax.plot([w.start[0], w.end[0]], [w.start[1], w.end[1]], color="0.35", lw=2.5, solid_capstyle="butt", label="floor plan" if i == 0 else None, zorder=1)
-    for j, (kind, (cx, cy), (w, h), yaw) in enumerate(fp.objects):
+        ax.plot(
+            [w.start[0], w.end[0]],
+            [w.start[1], w.end[1]],
+            color="0.35",
+            lw=2.5,
+            solid_capstyle="butt",
+            label="floor plan" if i == 0 else None,
+            zorder=1,
+        )
+    for j, (_kind, (cx, cy), (w, h), yaw) in enumerate(fp.objects):
         c, s = np.cos(yaw), np.sin(yaw)
-        corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]]) @ np.array([[c, s], [-s, c]]) + [cx, cy]
-        ax.add_patch(Polygon(corners, closed=True, fill=False, edgecolor="0.2", hatch="///", lw=1.2, label="objects" if j == 0 else None, zorder=6))
+        corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]]) @ np.array(
+            [[c, s], [-s, c]]
+        ) + [cx, cy]
+        ax.add_patch(
+            Polygon(
+                corners,
+                closed=True,
+                fill=False,
+                edgecolor="0.2",
+                hatch="///",
+                lw=1.2,
+                label="objects" if j == 0 else None,
+                zorder=6,
+            )
+        )
 
 
 def _map_figure(xy: np.ndarray):
@@ -90,7 +111,14 @@ def trajectories_figure(run: eio.RunFolder, path: str | Path) -> Path:
         if t is None:
             continue
         xyz = t.positions_xyz
-        ax.plot(xyz[:, 0], xyz[:, 1], color=METHOD_COLOURS.get(method), lw=1.4, label=eio.METHOD_LABELS.get(method, method), zorder=4)
+        ax.plot(
+            xyz[:, 0],
+            xyz[:, 1],
+            color=METHOD_COLOURS.get(method),
+            lw=1.4,
+            label=eio.METHOD_LABELS.get(method, method),
+            zorder=4,
+        )
         ax.plot(xyz[-1, 0], xyz[-1, 1], "o", color=METHOD_COLOURS.get(method), ms=4, zorder=5)
     _finish_map_axes(ax, f"Trajectories over the floor plan ({run.path.name})")
     return save_figure(fig, path)
@@ -106,7 +134,15 @@ def map_by_mode_figure(run: eio.RunFolder, path: str | Path) -> Path:
     for mode in ("long", "short", "both"):
         sel = modes == mode
         if sel.any():
-            ax.scatter(mp["x"][sel], mp["y"][sel], s=2, color=MODE_COLOURS[mode], label=f"{mode} ({int(sel.sum())} pts)", zorder=2, linewidths=0)
+            ax.scatter(
+                mp["x"][sel],
+                mp["y"][sel],
+                s=2,
+                color=MODE_COLOURS[mode],
+                label=f"{mode} ({int(sel.sum())} pts)",
+                zorder=2,
+                linewidths=0,
+            )
     if run.trajectories.get("slam") is not None:
         xyz = run.trajectories["slam"].positions_xyz
         ax.plot(xyz[:, 0], xyz[:, 1], color="k", lw=0.8, alpha=0.6, label="SLAM trajectory", zorder=3)
@@ -170,13 +206,33 @@ def range_doppler_figure(
     im = ax.pcolormesh(v, r, rd_db, shading="nearest", cmap="viridis", rasterized=True)
     fig.colorbar(im, ax=ax, label="power [dB]")
     # zoom the velocity axis to what the robot's speed can produce (the full +-20 m/s is mostly empty)
-    v_det = np.abs(detections["velocity_mps"]) if detections is not None and len(detections.get("velocity_mps", [])) else np.zeros(1)
+    v_det = (
+        np.abs(detections["velocity_mps"])
+        if detections is not None and len(detections.get("velocity_mps", []))
+        else np.zeros(1)
+    )
     v_lim = min(float(np.max(np.abs(v))), max(3.0, float(np.max(v_det)) * 1.5 + 1.0))
     ax.set_xlim(-v_lim, v_lim)
     if detections is not None and len(detections.get("range_m", [])):
-        ax.scatter(detections["velocity_mps"], detections["range_m"], s=22, facecolors="none", edgecolors="r", linewidths=1.0, label=f"CFAR detections ({len(detections['range_m'])})")
+        ax.scatter(
+            detections["velocity_mps"],
+            detections["range_m"],
+            s=22,
+            facecolors="none",
+            edgecolors="r",
+            linewidths=1.0,
+            label=f"CFAR detections ({len(detections['range_m'])})",
+        )
     if movers is not None and len(movers.get("range_m", [])):
-        ax.scatter(movers["velocity_mps"], movers["range_m"], marker="x", s=30, color="w", linewidths=1.2, label=f"movers, simulator truth ({len(movers['range_m'])})")
+        ax.scatter(
+            movers["velocity_mps"],
+            movers["range_m"],
+            marker="x",
+            s=30,
+            color="w",
+            linewidths=1.2,
+            label=f"movers, simulator truth ({len(movers['range_m'])})",
+        )
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("radial velocity [m/s]")
@@ -185,7 +241,9 @@ def range_doppler_figure(
     return save_figure(fig, path)
 
 
-def make_all(run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], out: Path) -> list[tuple[str, Path | None, str]]:
+def make_all(
+    run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], out: Path
+) -> list[tuple[str, Path | None, str]]:
     """Draw every report figure into ``out/figures``; returns (caption, path or None, note)."""
     figs: list[tuple[str, Path | None, str]] = []
     fdir = out / "figures"
@@ -193,9 +251,21 @@ def make_all(run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], o
     for rd in run_dirs:
         run = eio.load_run(rd)
         tag = f"_{rd.name}" if multi else ""
-        figs.append((f"Trajectories over the floor plan{tag.replace('_', ' ')}", trajectories_figure(run, fdir / f"trajectories{tag}.png"), ""))
+        figs.append(
+            (
+                f"Trajectories over the floor plan{tag.replace('_', ' ')}",
+                trajectories_figure(run, fdir / f"trajectories{tag}.png"),
+                "",
+            )
+        )
         if run.map_points is not None and len(run.map_points["x"]):
-            figs.append((f"Map by radar mode{tag.replace('_', ' ')}", map_by_mode_figure(run, fdir / f"map_by_mode{tag}.png"), ""))
+            figs.append(
+                (
+                    f"Map by radar mode{tag.replace('_', ' ')}",
+                    map_by_mode_figure(run, fdir / f"map_by_mode{tag}.png"),
+                    "",
+                )
+            )
         else:
             figs.append(("Map by radar mode", None, "no map_points.npz"))
     p = error_over_time_figure(metrics_list, fdir / "error_over_time.png")
@@ -209,7 +279,9 @@ def make_all(run_dirs: Sequence[Path], metrics_list: Sequence[dict[str, Any]], o
     return figs
 
 
-def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_index: int | None = None, mode: str = "long") -> tuple[Path | None, str]:
+def range_doppler_from_run(
+    run_dir: Path, source: str | None, path: Path, frame_index: int | None = None, mode: str = "long"
+) -> tuple[Path | None, str]:
     """Re-run the front-end's 2D FFT and CFAR on one frame of the run's source log (by default one
     with a mover in view, else the middle one) and draw that mode's range-Doppler map with the
     detections."""
@@ -248,4 +320,3 @@ def range_doppler_from_run(run_dir: Path, source: str | None, path: Path, frame_
             truth = {"range_m": sc["range"], "velocity_mps": sc["radial_velocity"]}
         return range_doppler_figure(power_db, rd.range_axis_m, vel, det, path, title, truth), ""
     return None, f"frame {target} not found"
-

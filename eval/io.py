@@ -14,7 +14,6 @@ from typing import Any, Iterable
 import numpy as np
 
 from radarslam.atomic import write_text
-
 from radarslam.errors import LogFormatError, RadarSlamError
 from radarslam.types import FloorPlan, Trajectory2D, Wall
 
@@ -132,14 +131,20 @@ def floorplan_from_dict(data: dict, source: str | Path = "floorplan.json") -> Fl
     """
     try:
         walls = [
-            Wall(start=tuple(map(float, w["from"])), end=tuple(map(float, w["to"])), material=w.get("material", "concrete"))
+            Wall(
+                start=tuple(map(float, w["from"])),
+                end=tuple(map(float, w["to"])),
+                material=w.get("material", "concrete"),
+            )
             for w in data.get("walls", [])
         ]
         objects = []
         for o in data.get("objects", []):
             if isinstance(o, dict):
                 yaw = float(o.get("yaw_rad", math.radians(float(o.get("yaw", 0.0)))))
-                objects.append((str(o.get("kind", "object")), tuple(map(float, o["center"])), tuple(map(float, o["size"])), yaw))
+                objects.append(
+                    (str(o.get("kind", "object")), tuple(map(float, o["center"])), tuple(map(float, o["size"])), yaw)
+                )
             else:
                 kind, center, size, yaw = o
                 objects.append((str(kind), tuple(map(float, center)), tuple(map(float, size)), float(yaw)))
@@ -248,7 +253,6 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
         except yaml.YAMLError as exc:
             raise LogFormatError(cfg, f"invalid YAML ({exc})") from None
     return run
-
 
 
 def frames_at(log, indices: Iterable[int]):

@@ -75,7 +75,13 @@ def distance_stats(xy: np.ndarray, fp: FloorPlan, ghost_m: float = GHOST_DISTANC
     farther than ``ghost_m`` (ghost and clutter rate, 0..1)."""
     d = nearest_structure_distance(xy, fp)
     if d.size == 0:
-        return {"n_points": 0, "median_m": float("nan"), "p90_m": float("nan"), "mean_m": float("nan"), "ghost_rate": float("nan")}
+        return {
+            "n_points": 0,
+            "median_m": float("nan"),
+            "p90_m": float("nan"),
+            "mean_m": float("nan"),
+            "ghost_rate": float("nan"),
+        }
     return {
         "n_points": int(d.size),
         "median_m": float(np.median(d)),
@@ -134,7 +140,9 @@ def fit_line_ransac(
 
 @dataclass(frozen=True)
 class WallFitConfig:
-    band_m: float = 0.75  # points within this distance of a wall (and nearer to it than to any other) are its candidates
+    band_m: float = (
+        0.75  # points within this distance of a wall (and nearer to it than to any other) are its candidates
+    )
     inlier_m: float = 0.1
     min_points: int = 10
     min_length_m: float = 0.5  # shorter walls are not fitted (slope is meaningless)
@@ -167,15 +175,30 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
         # candidates: near this wall, nearest to it, and within its extent (corners belong to both)
         t = (xy - a) @ u if len(xy) else np.zeros(0)
         cand = (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length) if len(xy) else np.zeros(0, bool)
-        entry: dict[str, Any] = {"wall": k, "from": a.tolist(), "to": b.tolist(), "length_m": length, "n_candidates": int(cand.sum())}
+        entry: dict[str, Any] = {
+            "wall": k,
+            "from": a.tolist(),
+            "to": b.tolist(),
+            "length_m": length,
+            "n_candidates": int(cand.sum()),
+        }
         if length < cfg.min_length_m or cand.sum() < cfg.min_points:
-            why = f"shorter than {cfg.min_length_m:g} m" if length < cfg.min_length_m else f"{int(cand.sum())} map points near it"
+            why = (
+                f"shorter than {cfg.min_length_m:g} m"
+                if length < cfg.min_length_m
+                else f"{int(cand.sum())} map points near it"
+            )
             entry.update(fitted=False, reason=why)
             out.append(entry)
             continue
-        centroid, direction, inl = fit_line_ransac(xy[cand], cfg.inlier_m, cfg.iterations, seed=k, prior_direction=u, max_angle_deg=cfg.max_angle_deg)
+        centroid, direction, inl = fit_line_ransac(
+            xy[cand], cfg.inlier_m, cfg.iterations, seed=k, prior_direction=u, max_angle_deg=cfg.max_angle_deg
+        )
         if int(inl.sum()) < cfg.min_points:
-            entry.update(fitted=False, reason=f"only {int(inl.sum())} points on a line within {cfg.max_angle_deg:g} deg of the wall")
+            entry.update(
+                fitted=False,
+                reason=f"only {int(inl.sum())} points on a line within {cfg.max_angle_deg:g} deg of the wall",
+            )
             out.append(entry)
             continue
         if direction @ u < 0:
@@ -184,7 +207,11 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
         extent = float(np.ptp((xy[cand][inl] - a) @ u))
         angle = float(np.degrees(np.arccos(np.clip(direction @ u, -1.0, 1.0))))
         if angle > cfg.max_angle_deg or extent < cfg.min_extent_frac * length:
-            why = f"fitted line {angle:.0f} deg off the wall" if angle > cfg.max_angle_deg else f"points cover {extent:.2f} of {length:.2f} m"
+            why = (
+                f"fitted line {angle:.0f} deg off the wall"
+                if angle > cfg.max_angle_deg
+                else f"points cover {extent:.2f} of {length:.2f} m"
+            )
             entry.update(fitted=False, reason=why, n_inliers=int(inl.sum()))
             out.append(entry)
             continue
@@ -195,7 +222,9 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
         s = ((mid - centroid) @ u) / denom if abs(denom) > 1e-9 else 0.0
         on_line = centroid + s * direction
         offset_m = float((on_line - mid) @ normal)
-        entry.update(fitted=True, slope_error_deg=slope_deg, offset_m=offset_m, n_inliers=int(inl.sum()), extent_m=extent)
+        entry.update(
+            fitted=True, slope_error_deg=slope_deg, offset_m=offset_m, n_inliers=int(inl.sum()), extent_m=extent
+        )
         out.append(entry)
     return out
 
@@ -236,12 +265,22 @@ class MoverRemovalCounts:
     unmatched: int = 0
 
     def add(self, other: "MoverRemovalCounts") -> "MoverRemovalCounts":
-        return MoverRemovalCounts(*(getattr(self, f) + getattr(other, f) for f in ("tp", "fp", "fn", "tn", "unmatched")))
+        return MoverRemovalCounts(
+            *(getattr(self, f) + getattr(other, f) for f in ("tp", "fp", "fn", "tn", "unmatched"))
+        )
 
     def as_dict(self) -> dict[str, Any]:
         prec = self.tp / (self.tp + self.fp) if self.tp + self.fp else None
         rec = self.tp / (self.tp + self.fn) if self.tp + self.fn else None
-        return {"tp": self.tp, "fp": self.fp, "fn": self.fn, "tn": self.tn, "unmatched": self.unmatched, "precision": prec, "recall": rec}
+        return {
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+            "tn": self.tn,
+            "unmatched": self.unmatched,
+            "precision": prec,
+            "recall": rec,
+        }
 
 
 def score_mover_removal(points: np.ndarray, scatterers: np.ndarray, match_radius_m: float = 0.3) -> MoverRemovalCounts:

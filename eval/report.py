@@ -68,7 +68,11 @@ def summary_row(metrics: Mapping[str, Any], method: str) -> dict[str, float | No
 
 
 def methods_in(metrics: Mapping[str, Any]) -> list[str]:
-    present = set((metrics.get("methods") or {}).keys()) | set((metrics.get("maps") or {}).keys()) | set((metrics.get("trajectories") or {}).keys())
+    present = (
+        set((metrics.get("methods") or {}).keys())
+        | set((metrics.get("maps") or {}).keys())
+        | set((metrics.get("trajectories") or {}).keys())
+    )
     if metrics.get("map"):
         present.add(metrics["map"].get("method", "slam"))
     return [m for m in METHOD_ORDER if m in present] + sorted(present - set(METHOD_ORDER))
@@ -199,14 +203,29 @@ def write_report(
     for met in runs:
         mp = met.get("map")
         if mp and mp.get("walls"):
-            parts += ["", f"## Walls ({Path(str(met.get('run'))).name})", "", "| wall | from | to | points | slope err [deg] | offset [m] |", "|---|---|---|---|---|---|"]
+            parts += [
+                "",
+                f"## Walls ({Path(str(met.get('run'))).name})",
+                "",
+                "| wall | from | to | points | slope err [deg] | offset [m] |",
+                "|---|---|---|---|---|---|",
+            ]
             for w in mp["walls"]:
-                se = f"{w['slope_error_deg']:+.2f}" if w.get("fitted") else "not fitted" + (f" ({w['reason']})" if w.get("reason") else "")
+                se = (
+                    f"{w['slope_error_deg']:+.2f}"
+                    if w.get("fitted")
+                    else "not fitted" + (f" ({w['reason']})" if w.get("reason") else "")
+                )
                 off = f"{w['offset_m']:+.3f}" if w.get("fitted") else "-"
                 parts.append(f"| {w['wall']} | {w['from']} | {w['to']} | {w['n_candidates']} | {se} | {off} |")
         mv = met.get("movers")
         if mv:
-            parts += ["", f"Mover removal over {mv.get('frames')} frames: precision {_fmt(mv.get('precision'), '{:.3f}')}, recall {_fmt(mv.get('recall'), '{:.3f}')} (tp {mv['tp']}, fp {mv['fp']}, fn {mv['fn']})."]
+            parts += [
+                "",
+                f"Mover removal over {mv.get('frames')} frames: precision "
+                f"{_fmt(mv.get('precision'), '{:.3f}')}, recall {_fmt(mv.get('recall'), '{:.3f}')} "
+                f"(tp {mv['tp']}, fp {mv['fp']}, fn {mv['fn']}).",
+            ]
     if figures:
         parts += ["", "## Figures", ""]
         for caption, path, note in fig.make_all(run_dirs, runs, out):

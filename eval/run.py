@@ -59,7 +59,11 @@ def evaluate_run(
         "methods": {},
         # what each method wrote, with or without ground truth
         "trajectories": {
-            m: {"poses": int(t.num_poses), "path_length_m": float(t.path_length), "duration_s": float(t.timestamps[-1] - t.timestamps[0])}
+            m: {
+                "poses": int(t.num_poses),
+                "path_length_m": float(t.path_length),
+                "duration_s": float(t.timestamps[-1] - t.timestamps[0]),
+            }
             for m, t in run.trajectories.items()
         },
         "map": None,
@@ -94,7 +98,9 @@ def evaluate_run(
         xy = np.column_stack([run.map_points["x"], run.map_points["y"]])
         out["map"] = mq.map_quality(xy, run.floorplan)
         out["map"]["method"] = "slam"
-        out["map"]["points_by_mode"] = {m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))}
+        out["map"]["points_by_mode"] = {
+            m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))
+        }
         out["maps"] = {"slam": out["map"], **_method_maps(run, xy, notes)}
     if mover_frames > 0:
         out["movers"] = _mover_removal(out["source"], mover_frames, notes, run)
@@ -181,14 +187,16 @@ def pick_mover_frames(log, n_frames: int, n_run: int | None = None) -> np.ndarra
     return np.unique(np.concatenate([with_movers, rest]))
 
 
-def _mover_removal(source: str | None, n_frames: int, notes: list[str], run: eio.RunFolder | None = None) -> dict | None:
+def _mover_removal(
+    source: str | None, n_frames: int, notes: list[str], run: eio.RunFolder | None = None
+) -> dict | None:
     """Re-run the front-end on ``n_frames`` frames of a simulated log and score mover removal."""
     if not source:
         notes.append("mover removal not scored: config.yaml names no source log")
         return None
     try:
-        from radarslam.datasets import open_log
         import radarslam.frontend  # noqa: F401
+        from radarslam.datasets import open_log
     except ImportError as exc:
         notes.append(f"mover removal not scored: {exc}")
         return None

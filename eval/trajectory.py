@@ -173,7 +173,9 @@ def path_length_m(traj) -> float:
     return float(to_evo(traj).path_length)
 
 
-def kitti_drift(ref, est, fractions: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5), rel_tol: float = 0.1) -> dict[str, Any] | None:
+def kitti_drift(
+    ref, est, fractions: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5), rel_tol: float = 0.1
+) -> dict[str, Any] | None:
     """KITTI-style drift: mean translation error (% of segment length) and rotation error
     (deg / 100 m) over all segments of the lengths ``fractions`` x the reference path length.
 
@@ -256,7 +258,11 @@ def evaluate_trajectory(ref, est, config: TrajectoryEvalConfig | None = None) ->
     """
     cfg = config or TrajectoryEvalConfig()
     ref_s, est_s = associate(ref, est, cfg.max_diff_s, cfg.min_matches)
-    out: dict[str, Any] = {"matched": int(ref_s.num_poses), "est_poses": int(to_evo(est).num_poses), "max_diff_s": cfg.max_diff_s}
+    out: dict[str, Any] = {
+        "matched": int(ref_s.num_poses),
+        "est_poses": int(to_evo(est).num_poses),
+        "max_diff_s": cfg.max_diff_s,
+    }
     from evo.core.geometry import GeometryException
 
     for how in ("se2", "se3", "origin"):

@@ -22,7 +22,19 @@ from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_v
 from .pipeline import DualModeFrontend, ModeProducts, Scan
 
 __all__ = [
-    "RadarConfig", "ModeConfig", "DualModeFrontend", "FrontendConfig", "Scan", "ModeProducts",
-    "estimate_ego_velocity", "EgoVelocityResult", "classify_stationary", "RangeDopplerConfig",
-    "CfarConfig", "InterpolationConfig", "AngleConfig", "FusionConfig", "EgoVelocityConfig",
+    "RadarConfig",
+    "ModeConfig",
+    "DualModeFrontend",
+    "FrontendConfig",
+    "Scan",
+    "ModeProducts",
+    "estimate_ego_velocity",
+    "EgoVelocityResult",
+    "classify_stationary",
+    "RangeDopplerConfig",
+    "CfarConfig",
+    "InterpolationConfig",
+    "AngleConfig",
+    "FusionConfig",
+    "EgoVelocityConfig",
 ]

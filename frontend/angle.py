@@ -92,8 +92,11 @@ def _pair_rows(cells: np.ndarray, t1: np.ndarray, t2: np.ndarray, rel2_db: np.nd
     """(det, az, rel) rows of accepted source pairs, strongest first: ``rel2_db`` (K,) is the
     second source's power relative to the first's."""
     strong_first = rel2_db <= 0.0
-    return (np.concatenate([cells, cells]), np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)]),
-            np.concatenate([np.zeros(cells.size), -np.abs(rel2_db)]))
+    return (
+        np.concatenate([cells, cells]),
+        np.concatenate([np.where(strong_first, t1, t2), np.where(strong_first, t2, t1)]),
+        np.concatenate([np.zeros(cells.size), -np.abs(rel2_db)]),
+    )
 
 
 class AngleEstimator:
@@ -180,7 +183,9 @@ class AngleEstimator:
         return 0.5 * (R + J @ R.conj() @ J)
 
     # ---- estimation ---------------------------------------------------------------------
-    def estimate(self, x: np.ndarray, snr_db: np.ndarray | None = None, noise_power: np.ndarray | None = None) -> AngleEstimates:
+    def estimate(
+        self, x: np.ndarray, snr_db: np.ndarray | None = None, noise_power: np.ndarray | None = None
+    ) -> AngleEstimates:
         """Targets of K snapshots ``x`` (K, n_virtual); detections outside the FOV are dropped.
 
         Args:
@@ -364,18 +369,29 @@ class AngleEstimator:
         # refinement only moves a grid pair by a fraction of a beam: a grid pair that is not
         # already close to the acceptance below will not pass it (most cells stop here)
         e_grid = e_x[cand] - f[np.arange(cand.size), best]
-        promising = (e_grid < 0.75 * e_cur[cand]) & (e_cur[cand] - e_grid >= 0.5 * self._pair_gain * noise_power[cells[cand]])
+        promising = (e_grid < 0.75 * e_cur[cand]) & (
+            e_cur[cand] - e_grid >= 0.5 * self._pair_gain * noise_power[cells[cand]]
+        )
         if not promising.any():
             return det, az, rel
         cand, best = cand[promising], best[promising]
         t1, t2 = self.joint_refine(xc[cand], angles[I[best]], angles[J[best]], search=False, rounds=0)
-        accept, r2, amp2, e_new = self._two_source_test(xc[cand], t1, t2, noise_power[cells[cand]], 2.0 * e_cur[cand],
-                                                        self._sep_rad, max_rel_db=self.config.pair_search_max_rel_db)
+        accept, r2, amp2, e_new = self._two_source_test(
+            xc[cand],
+            t1,
+            t2,
+            noise_power[cells[cand]],
+            2.0 * e_cur[cand],
+            self._sep_rad,
+            max_rel_db=self.config.pair_search_max_rel_db,
+        )
         # the pair must also beat the current model by half its residual and by far more than
         # the two extra sources' worth of noise (4 elements: a pair fits almost any snapshot)
         accept &= (e_new < 0.5 * e_cur[cand]) & (e_cur[cand] - e_new >= self._pair_gain * noise_power[cells[cand]])
         # both sources significant on their own (a noise cell's second source is weak)
-        accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cells[cand]] * 10.0 ** (self.config.second_target_min_snr_db / 10.0)
+        accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cells[cand]] * 10.0 ** (
+            self.config.second_target_min_snr_db / 10.0
+        )
         if not accept.any():
             return det, az, rel
         c = cand[accept]
@@ -414,20 +430,24 @@ class AngleEstimator:
         # the best single source anywhere: |a^H x|^2 / M = M x the coarse spectrum's maximum
         e_one = e_x - M * coarse[cand].max(axis=1)
         t1, t2 = self.joint_refine(xc, grid.angles[I[best]], grid.angles[J[best]], search=False, rounds=0)
-        accept, r2, amp2, e_new = self._two_source_test(xc, t1, t2, noise_power[cand], 2.0 * e_x, self._sep_rad,
-                                                        max_rel_db=self.config.pair_search_max_rel_db)
+        accept, r2, amp2, e_new = self._two_source_test(
+            xc, t1, t2, noise_power[cand], 2.0 * e_x, self._sep_rad, max_rel_db=self.config.pair_search_max_rel_db
+        )
         accept &= e_new <= noise_power[cand] * self._pair_chi2
         # ... and far better than the best single source anywhere (one source beyond the FOV)
         accept &= e_one - e_new >= self._pair_gain * noise_power[cand]
-        accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cand] * 10.0 ** (self.config.second_target_min_snr_db / 10.0)
+        accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cand] * 10.0 ** (
+            self.config.second_target_min_snr_db / 10.0
+        )
         if not accept.any():
             return empty
         c, t1, t2, r2 = cand[accept], t1[accept], t2[accept], r2[accept]
         self.n_pair_search_replaced += int(c.size)
         return _pair_rows(c, t1, t2, r2)
 
-    def _outside_fov_pairs(self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray,
-                           coarse: np.ndarray) -> np.ndarray:
+    def _outside_fov_pairs(
+        self, x: np.ndarray, az1: np.ndarray, noise_power: np.ndarray, coarse: np.ndarray
+    ) -> np.ndarray:
         """(K,) azimuth of each cell's one target after the out-of-FOV pair check (NaN: none).
 
         A pair of sources beyond the FOV (the corridor's two walls at +-25 deg in long mode, at
@@ -451,8 +471,11 @@ class AngleEstimator:
         e_r = np.einsum("km,km->k", r.conj(), r).real
         e_x = np.einsum("km,km->k", x.conj(), x).real
         outside_peak = np.where(~self._coarse_in_fov[None, :], coarse, 0.0).max(axis=1)
-        cand = np.nonzero((outside_peak >= self._outside_peak_share * coarse.max(axis=1))
-                          & (e_r > noise_power * self._deflate_chi2) & (e_r > 0.08 * e_x))[0]
+        cand = np.nonzero(
+            (outside_peak >= self._outside_peak_share * coarse.max(axis=1))
+            & (e_r > noise_power * self._deflate_chi2)
+            & (e_r > 0.08 * e_x)
+        )[0]
         if cand.size == 0:
             return out
         grid = self._pair_grid()
@@ -488,8 +511,16 @@ class AngleEstimator:
         I, J = I[ok], J[ok]
         g = g12[I, J]
         in_fov = np.abs(angles_rad) <= self.fov_rad + 1e-9
-        return _PairGrid(np.ascontiguousarray(G.conj()), angles_rad, I, J, 2.0 * g.real, 2.0 * g.imag,
-                         1.0 / (M * M - np.abs(g) ** 2), in_fov[I] & in_fov[J])
+        return _PairGrid(
+            np.ascontiguousarray(G.conj()),
+            angles_rad,
+            I,
+            J,
+            2.0 * g.real,
+            2.0 * g.imag,
+            1.0 / (M * M - np.abs(g) ** 2),
+            in_fov[I] & in_fov[J],
+        )
 
     def _pair_energy(self, x: np.ndarray, grid: "_PairGrid") -> np.ndarray:
         """(C, P) projection energy of cells x (C, M) on [a_i, a_j] for every pair of ``grid``
@@ -543,8 +574,10 @@ class AngleEstimator:
         rel = 10.0 * np.log10(np.maximum(p2, 1e-300) / np.maximum(p1, 1e-300))
         accept = (
             (np.abs(rel) <= (self.config.second_peak_db if max_rel_db is None else max_rel_db))
-            & (M * p2 >= 4.0 * noise_power) & (e2 < 0.5 * e_r)
-            & (np.abs(th1) <= self.fov_rad) & (np.abs(th2) <= self.fov_rad)
+            & (M * p2 >= 4.0 * noise_power)
+            & (e2 < 0.5 * e_r)
+            & (np.abs(th1) <= self.fov_rad)
+            & (np.abs(th2) <= self.fov_rad)
             & (np.abs(np.sin(th1) - np.sin(th2)) >= np.sin(sep) * 0.5)
         )
         return accept, rel, amp, e2
@@ -555,7 +588,15 @@ class AngleEstimator:
         lam = self.mode.wavelength_m
         return _fit_pair(xc, _steer_rows(self.positions, th1, lam), _steer_rows(self.positions, th2, lam))
 
-    def joint_refine(self, x: np.ndarray, th1: np.ndarray, th2: np.ndarray, search: bool, iterations: int = 4, rounds: int | None = None):
+    def joint_refine(
+        self,
+        x: np.ndarray,
+        th1: np.ndarray,
+        th2: np.ndarray,
+        search: bool,
+        iterations: int = 4,
+        rounds: int | None = None,
+    ):
         """Two-source angles of cells x (K, M): maximise the energy of x projected on
         [a(u1), a(u2)] (the ML criterion, amplitudes eliminated), u = sin(theta).
 

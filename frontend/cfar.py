@@ -159,7 +159,10 @@ def _pfa(alpha: float, windows: tuple[_Window, ...], m: int, kind: str, rank: fl
 @lru_cache(maxsize=128)
 def threshold_factor(pfa: float, windows: tuple[_Window, ...], m: int, kind: str, rank: float) -> float:
     """alpha such that P(X > alpha * min_i Z_i) = pfa (see module doc)."""
-    g = lambda la: np.log(max(_pfa(np.exp(la), windows, m, kind, rank), 1e-300)) - np.log(pfa)
+
+    def g(la):
+        return np.log(max(_pfa(np.exp(la), windows, m, kind, rank), 1e-300)) - np.log(pfa)
+
     lo, hi = -3.0, 1.0
     while g(hi) > 0:
         hi += 1.0
@@ -171,7 +174,10 @@ def threshold_factor(pfa: float, windows: tuple[_Window, ...], m: int, kind: str
 @lru_cache(maxsize=128)
 def _os_mean(w: _Window, m: int, rank: float) -> float:
     """E[Y] of the order statistic over Gamma(M) noise, to turn it into a noise mean."""
-    f = lambda y: 1.0 - _cdf_os(np.array(y), w, m, rank)
+
+    def f(y):
+        return 1.0 - _cdf_os(np.array(y), w, m, rank)
+
     return float(scipy.integrate.quad(f, 0, np.inf, limit=200)[0])
 
 
@@ -237,7 +243,11 @@ class Cfar:
         # Doppler: the outer running sum minus the guard cells' (in place, float32)
         noise = scipy.ndimage.uniform_filter1d(power, n_out, axis=0, mode="wrap")
         noise *= np.float32(n_out)
-        noise -= scipy.ndimage.uniform_filter1d(power, n_in, axis=0, mode="wrap") * np.float32(n_in) if gd else power * np.float32(n_in)
+        noise -= (
+            scipy.ndimage.uniform_filter1d(power, n_in, axis=0, mode="wrap") * np.float32(n_in)
+            if gd
+            else power * np.float32(n_in)
+        )
         noise *= np.float32(1.0 / (2 * td))
         # the difference of two running sums can dip below 0 by rounding next to a huge target
         np.maximum(noise, np.float32(0.0), out=noise)
@@ -291,8 +301,14 @@ class Cfar:
         return noise, alpha[None, :] * noise
 
     # ---- detection -------------------------------------------------------------------------
-    def detect(self, power: np.ndarray, range_lo: int, range_hi: int, max_doppler_bin: int | None = None,
-               neighbours: bool = True) -> Detections:
+    def detect(
+        self,
+        power: np.ndarray,
+        range_lo: int,
+        range_hi: int,
+        max_doppler_bin: int | None = None,
+        neighbours: bool = True,
+    ) -> Detections:
         """Threshold crossings that are 3x3 local maxima (Doppler wraps) and not window sidelobes
         of a stronger peak, restricted to range bins [range_lo, range_hi) and, when given, to
         signed Doppler bins |k| <= max_doppler_bin. With ``neighbours`` each detection notes its
@@ -349,8 +365,14 @@ class Cfar:
                 leak = leak + nz * (1.0 + 4.0 / np.sqrt(self.m)) + 4.0 * np.sqrt(2.0 * leak * nz / self.m)
             keep = pk >= leak
             d, r, pk, noise_vals, nb_r, nb_d = d[keep], r[keep], pk[keep], noise_vals[keep], nb_r[keep], nb_d[keep]
-        return Detections(doppler_bin=d, range_bin=r, power=pk.astype(np.float64), noise=noise_vals.astype(np.float64),
-                          range_neighbour=nb_r if neighbours else None, doppler_neighbour=nb_d if neighbours else None)
+        return Detections(
+            doppler_bin=d,
+            range_bin=r,
+            power=pk.astype(np.float64),
+            noise=noise_vals.astype(np.float64),
+            range_neighbour=nb_r if neighbours else None,
+            doppler_neighbour=nb_d if neighbours else None,
+        )
 
     def false_alarm_mask(self, power: np.ndarray) -> np.ndarray:
         """Raw threshold crossings (before peak grouping), for false-alarm measurements."""
@@ -359,7 +381,7 @@ class Cfar:
 
 
 #: the 8 neighbours of a cell, (Doppler, range) offsets
-_NB_D, _NB_R = (np.array([o for o in np.ndindex(3, 3) if o != (1, 1)]).T - 1)
+_NB_D, _NB_R = np.array([o for o in np.ndindex(3, 3) if o != (1, 1)]).T - 1
 
 
 def _empty() -> Detections:

@@ -66,7 +66,9 @@ def directions(points: np.ndarray, use_z: bool = False) -> np.ndarray:
         return u / n
 
 
-def doppler_sigma(points: np.ndarray, velocity_resolution_mps: float, config: EgoVelocityConfig | None = None) -> np.ndarray:
+def doppler_sigma(
+    points: np.ndarray, velocity_resolution_mps: float, config: EgoVelocityConfig | None = None
+) -> np.ndarray:
     """(N,) per-point radial-velocity standard deviation (m/s) from the SNR (see module doc)."""
     cfg = config or EgoVelocityConfig()
     snr = 10.0 ** (np.asarray(points["snr_db"], dtype=float) / 10.0)
@@ -144,8 +146,9 @@ def estimate_ego_velocity(
 
     def reject(reason: str, v=nan_v, cov=nan_c, inl=inl_all, share=0.0, rms=float("nan"), cond=float("nan"), thr=None):
         log.debug("ego-velocity fit rejected: %s", reason)
-        return EgoVelocityResult(v, cov, inl, share, rms, False, cond, n_all, reason,
-                                 np.zeros(n_all) if thr is None else thr)
+        return EgoVelocityResult(
+            v, cov, inl, share, rms, False, cond, n_all, reason, np.zeros(n_all) if thr is None else thr
+        )
 
     if n_all == 0:
         return reject("no points")
@@ -172,7 +175,12 @@ def estimate_ego_velocity(
         good = np.abs(det) > 1e-3
         a, d_ = As[good], det[good]
         bg = bs[good]
-        hyps = np.stack([a[:, 1, 1] * bg[:, 0] - a[:, 0, 1] * bg[:, 1], a[:, 0, 0] * bg[:, 1] - a[:, 1, 0] * bg[:, 0]], axis=1) / d_[:, None]
+        hyps = (
+            np.stack(
+                [a[:, 1, 1] * bg[:, 0] - a[:, 0, 1] * bg[:, 1], a[:, 0, 0] * bg[:, 1] - a[:, 1, 0] * bg[:, 0]], axis=1
+            )
+            / d_[:, None]
+        )
     else:
         det = np.linalg.det(As)
         good = np.abs(det) > 1e-3
@@ -271,8 +279,14 @@ def classify_stationary(
     """
     v = np.asarray(velocity_mps, dtype=float)
     r = np.abs(-directions(points, use_z) @ v - points["radial_velocity"])
-    thr = inlier_gates(points, v, velocity_resolution_mps=velocity_resolution_mps, angle_sigma_rad=angle_sigma_rad,
-                       use_z=use_z, config=config)
+    thr = inlier_gates(
+        points,
+        v,
+        velocity_resolution_mps=velocity_resolution_mps,
+        angle_sigma_rad=angle_sigma_rad,
+        use_z=use_z,
+        config=config,
+    )
     return ~(r >= thr)
 
 
@@ -288,11 +302,14 @@ def inlier_gates(
     """(N,) per-point inlier gate (m/s) on |v_r - v_r,static| for a radar moving at ``velocity_mps``."""
     cfg = config or EgoVelocityConfig()
     v = np.asarray(velocity_mps, dtype=float)
-    return _thresholds(cfg, v, doppler_sigma(points, velocity_resolution_mps, cfg), angle_sigma_rad, directions(points, use_z))
+    return _thresholds(
+        cfg, v, doppler_sigma(points, velocity_resolution_mps, cfg), angle_sigma_rad, directions(points, use_z)
+    )
 
 
-def grow_movers(points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, radius_m: float,
-                use_z: bool = False) -> np.ndarray:
+def grow_movers(
+    points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, radius_m: float, use_z: bool = False
+) -> np.ndarray:
     """(N,) stationary flags after region growing from the clearly moving points.
 
     A stationary-classified point within ``radius_m`` of a moving point is re-labelled moving
@@ -351,8 +368,14 @@ class MoverMemory:
         self.gate = np.zeros(0)
         self.t_last_s: float | None = None
 
-    def update(self, points: np.ndarray, stationary: np.ndarray, velocity_mps: np.ndarray, threshold_mps: np.ndarray,
-               t_s: float) -> np.ndarray:
+    def update(
+        self,
+        points: np.ndarray,
+        stationary: np.ndarray,
+        velocity_mps: np.ndarray,
+        threshold_mps: np.ndarray,
+        t_s: float,
+    ) -> np.ndarray:
         """(N,) stationary flags after the temporal cue; remembers this frame's Doppler movers.
 
         Args:
@@ -374,7 +397,12 @@ class MoverMemory:
             self.xy = self.xy - v * (t_s - self.t_last_s)  # static world seen from the new pose
             keep = t_s - self.t <= self.memory_s + 1e-9
             self.xy, self.residual, self.clear, self.t, self.gate = (
-                self.xy[keep], self.residual[keep], self.clear[keep], self.t[keep], self.gate[keep])
+                self.xy[keep],
+                self.residual[keep],
+                self.clear[keep],
+                self.t[keep],
+                self.gate[keep],
+            )
         if self.t.size and self.clear.any():
             cand = np.nonzero(st & np.isfinite(res))[0]
             for j, nb in zip(cand, cKDTree(self.xy).query_ball_point(xy[cand], r=self.radius_m)):

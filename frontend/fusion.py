@@ -37,7 +37,9 @@ def fuse(long_pts: np.ndarray, short_pts: np.ndarray, config: FusionConfig, velo
         li = j_l[mutual]
         w_l = 10.0 ** (np.nan_to_num(long_pts["snr_db"][li], nan=0.0) / 10.0)
         w_s = 10.0 ** (np.nan_to_num(short_pts["snr_db"][mutual], nan=0.0) / 10.0)
-        out_long["radial_velocity"][li] = (w_l * long_pts["radial_velocity"][li] + w_s * short_pts["radial_velocity"][mutual]) / (w_l + w_s)
+        out_long["radial_velocity"][li] = (
+            w_l * long_pts["radial_velocity"][li] + w_s * short_pts["radial_velocity"][mutual]
+        ) / (w_l + w_s)
         out_long["snr_db"][li] = 10.0 * np.log10(w_l + w_s)
         out_long["mode"][li] = "both"
     keep = np.ones(short_pts.size, dtype=bool)

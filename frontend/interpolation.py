@@ -42,8 +42,13 @@ class ArrayInterpolator:
         self.mode = mode
         self.config = config
         self.uniform_positions_m, self.sectors = _design(
-            tuple(mode.virtual_positions_m), mode.wavelength_m, mode.fov_deg, config.sector_width_deg,
-            config.sector_margin_deg, config.regularisation, config.design_step_deg,
+            tuple(mode.virtual_positions_m),
+            mode.wavelength_m,
+            mode.fov_deg,
+            config.sector_width_deg,
+            config.sector_margin_deg,
+            config.regularisation,
+            config.design_step_deg,
         )
         self.centres_rad = np.array([s.centre_rad for s in self.sectors])
 
@@ -66,8 +71,15 @@ class ArrayInterpolator:
 
 
 @lru_cache(maxsize=16)
-def _design(positions: tuple, wavelength_m: float, fov_deg: float, width_deg: float, margin_deg: float,
-            reg: float, step_deg: float):
+def _design(
+    positions: tuple,
+    wavelength_m: float,
+    fov_deg: float,
+    width_deg: float,
+    margin_deg: float,
+    reg: float,
+    step_deg: float,
+):
     d = np.asarray(positions)
     d_r = wavelength_m / 2.0
     n_u = int(round(d.max() / d_r)) + 1
@@ -91,9 +103,17 @@ def _design(positions: tuple, wavelength_m: float, fov_deg: float, width_deg: fl
         mu = reg * np.trace(G).real / d.size
         T = A_u @ A_r.conj().T @ np.linalg.inv(G + mu * np.eye(d.size))
         check = np.radians(np.arange(c - half, c + half + 1e-9, step_deg / 2))
-        err = np.linalg.norm(T @ steering_vector(d, check, wavelength_m) - steering_vector(du, check, wavelength_m), axis=0)
-        sectors.append(Sector(
-            centre_rad=float(np.radians(c)), lo_rad=float(np.radians(c - half)), hi_rad=float(np.radians(c + half)),
-            T=T, max_rel_error=float(err.max() / np.sqrt(n_u)), noise_gain=float(np.linalg.norm(T) ** 2 / n_u),
-        ))
+        err = np.linalg.norm(
+            T @ steering_vector(d, check, wavelength_m) - steering_vector(du, check, wavelength_m), axis=0
+        )
+        sectors.append(
+            Sector(
+                centre_rad=float(np.radians(c)),
+                lo_rad=float(np.radians(c - half)),
+                hi_rad=float(np.radians(c + half)),
+                T=T,
+                max_rel_error=float(err.max() / np.sqrt(n_u)),
+                noise_gain=float(np.linalg.norm(T) ** 2 / n_u),
+            )
+        )
     return du, sectors

@@ -26,8 +26,13 @@ def tdm_phase_compensation(mode: ModeConfig, radial_velocity_mps: np.ndarray) ->
     return np.repeat(np.exp(1j * phase), mode.n_rx, axis=1)
 
 
-def virtual_snapshots(mode: ModeConfig, spectrum: np.ndarray, doppler_bin: np.ndarray, range_bin: np.ndarray,
-                      radial_velocity_mps: np.ndarray) -> np.ndarray:
+def virtual_snapshots(
+    mode: ModeConfig,
+    spectrum: np.ndarray,
+    doppler_bin: np.ndarray,
+    range_bin: np.ndarray,
+    radial_velocity_mps: np.ndarray,
+) -> np.ndarray:
     """(K, n_virtual) compensated snapshots x_k of the detected cells.
 
     Args:

@@ -117,7 +117,8 @@ class ModeProcessor:
             raise ValueError(f"{name} cube: expected a numpy array, got {type(cube).__name__}")
         if cube.shape != self.mode.cube_shape:
             raise ValueError(
-                f"{name} cube: shape {cube.shape}, expected (n_virtual, n_chirps_per_tx, n_samples) = {self.mode.cube_shape}"
+                f"{name} cube: shape {cube.shape}, expected (n_virtual, n_chirps_per_tx, n_samples) = "
+                f"{self.mode.cube_shape}"
             )
         if not np.issubdtype(cube.dtype, np.complexfloating):
             raise ValueError(f"{name} cube: dtype {cube.dtype}, expected complex64 I/Q samples")
@@ -140,8 +141,13 @@ class ModeProcessor:
                 raise ValueError(f"{mode.name} cube: contains Inf samples")
             raise ValueError(f"{mode.name} cube: sample magnitudes too large (the power map overflows float32)")
         t1 = time.perf_counter()
-        det = self.cfar.detect(power, self.rd.min_range_bin, self.rd.n_range_detect, self._max_doppler_bin,
-                               neighbours=self.splitter is not None)
+        det = self.cfar.detect(
+            power,
+            self.rd.min_range_bin,
+            self.rd.n_range_detect,
+            self._max_doppler_bin,
+            neighbours=self.splitter is not None,
+        )
         split = self.splitter.split(spec, det) if self.splitter is not None else None
         if split is not None:
             det = split.detections
@@ -174,7 +180,9 @@ class ModeProcessor:
             off_t = self.target_doppler_offsets(spec, det, i, ang.azimuth_rad, vel_t)
             if split is not None:  # a Doppler plateau's beam profile holds both of its targets
                 off_t = np.where(split.axis[i] == 2, split.offset[i], off_t)
-            vel_t = (signed_doppler_index(det.doppler_bin[i], mode.n_chirps_per_tx) + off_t) * self.rd.velocity_resolution_mps
+            vel_t = (
+                signed_doppler_index(det.doppler_bin[i], mode.n_chirps_per_tx) + off_t
+            ) * self.rd.velocity_resolution_mps
             rng_t = rng_t - (vel_t - vel[i]) * (self._doppler_range_m_per_mps + self._t_mid_s)
         t5 = time.perf_counter()
         pts = empty_points(i.size)
@@ -195,9 +203,9 @@ class ModeProcessor:
             timings[f"{mode.name}_doppler_ms"] = 1e3 * (t5 - t4)
         return ModeProducts(spec, power, det, rng, vel, pts)
 
-
-    def target_doppler_offsets(self, spec: np.ndarray, det: Detections, i: np.ndarray, azimuth_rad: np.ndarray,
-                               vel_mps: np.ndarray) -> np.ndarray:
+    def target_doppler_offsets(
+        self, spec: np.ndarray, det: Detections, i: np.ndarray, azimuth_rad: np.ndarray, vel_mps: np.ndarray
+    ) -> np.ndarray:
         """(T,) sub-bin Doppler offset of each target, from its own beam.
 
         The channel-summed power of a cell's Doppler neighbours also holds the other reflectors
@@ -216,8 +224,12 @@ class ModeProcessor:
         """
         mode = self.mode
         n_d, n_r = spec.shape[1], spec.shape[2]
-        a = np.exp(1j * (2.0 * np.pi / mode.wavelength_m) * np.sin(azimuth_rad)[:, None]
-                   * np.asarray(mode.virtual_positions_m)[None, :])  # (T, M)
+        a = np.exp(
+            1j
+            * (2.0 * np.pi / mode.wavelength_m)
+            * np.sin(azimuth_rad)[:, None]
+            * np.asarray(mode.virtual_positions_m)[None, :]
+        )  # (T, M)
         T, M = a.shape
         d, r = det.doppler_bin[i], det.range_bin[i]
         # neighbours: other targets whose Hann main lobe (+-2 bins) reaches the 3 x 3 profile and
@@ -236,7 +248,9 @@ class ModeProcessor:
         # the profile's 3 x 3 cells of every channel, (3 Doppler, 3 range, T, M)
         # (range migration spreads a target over range bins); one gather, (M, 3, 3, T)
         o = np.array([-1, 0, 1])
-        cells = spec[:, ((d[None, :] + o[:, None]) % n_d)[:, None, :], np.clip(r[None, :] + o[:, None], 0, n_r - 1)[None, :, :]]
+        cells = spec[
+            :, ((d[None, :] + o[:, None]) % n_d)[:, None, :], np.clip(r[None, :] + o[:, None], 0, n_r - 1)[None, :, :]
+        ]
         cells = np.moveaxis(cells, 0, -1)
         X = np.multiply(cells, comp, order="C") if comp is not None else np.ascontiguousarray(cells, dtype=complex)
         a_nb = a[nb] * valid[..., None]  # (T, n_nb, M); absent neighbours: zero columns
@@ -257,7 +271,6 @@ class ModeProcessor:
         if self.config.range_doppler.doppler_noise_subtraction:
             prof = [np.maximum(p - noise, 0.0) for p in prof]
         return _interp(*prof, self.config.range_doppler.doppler_window)
-
 
     def _lag_maps(self):
         """(M^2, L) sum of the covariance entries with the same element-position difference
@@ -297,7 +310,7 @@ class ModeProcessor:
         rows = np.arange(T)
         # |a^H x|^2 / M^2 <= |x|^2 / M: only cells whose residual energy allows a source above
         # the threshold at some angle need the spectrum (the same result, less work)
-        e_res = (Xp.real ** 2 + Xp.imag ** 2).sum(axis=-1).mean(axis=(0, 1)) / M  # (T,)
+        e_res = (Xp.real**2 + Xp.imag**2).sum(axis=-1).mean(axis=(0, 1)) / M  # (T,)
         cand = np.nonzero(free[rows, slot] & (e_res >= self._unresolved_null_snr * noise_ch))[0]
         out = a_nb.copy()
         if cand.size == 0:
@@ -312,13 +325,16 @@ class ModeProcessor:
         aperture = est.positions.max() - est.positions.min()
         lobe = np.arcsin(min(1.0, self.mode.wavelength_m / aperture))
         grid = est.coarse_grid
-        outside_lobe = np.abs(np.sin(grid)[None, :] - np.sin(azimuth_rad[cand])[:, None]) >= self._unresolved_null_lobe * np.sin(lobe)
+        outside_lobe = np.abs(
+            np.sin(grid)[None, :] - np.sin(azimuth_rad[cand])[:, None]
+        ) >= self._unresolved_null_lobe * np.sin(lobe)
         p = np.where(outside_lobe, p, 0.0)
         j = p.argmax(axis=1)
         use = p[np.arange(cand.size), j] >= self._unresolved_null_snr * noise_ch[cand]
         b = np.exp(1j * np.sin(grid[j])[:, None] * est._kd[None, :])  # (C, M)
         out[cand[use], slot[cand[use]]] = b[use]
         return out
+
 
 def _contains(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """(Q,) whether each query is among ``keys`` (np.isin for small integer arrays, by one sort
@@ -377,8 +393,9 @@ class DualModeFrontend:
         return {m: p.interp.noise_gain for m, p in self.modes.items()}
 
     # ---- one frame ----------------------------------------------------------------------
-    def process(self, cubes: dict[str, np.ndarray], hint_velocity_radar_mps: np.ndarray | None = None,
-                t_s: float | None = None) -> Scan:
+    def process(
+        self, cubes: dict[str, np.ndarray], hint_velocity_radar_mps: np.ndarray | None = None, t_s: float | None = None
+    ) -> Scan:
         """One frame: cubes {"long": ..., "short": ...} (either may be absent) -> Scan.
 
         ``detect`` (state-free) then ``classify`` (the state across frames).
@@ -420,8 +437,9 @@ class DualModeFrontend:
         timings["fusion_ms"] = 1e3 * (t1 - t0)
         return FrameDetections(points=pts, stats=stats, timings=timings, elapsed_ms=1e3 * (t1 - t_start))
 
-    def classify(self, det: FrameDetections, hint_velocity_radar_mps: np.ndarray | None = None,
-                 t_s: float | None = None) -> Scan:
+    def classify(
+        self, det: FrameDetections, hint_velocity_radar_mps: np.ndarray | None = None, t_s: float | None = None
+    ) -> Scan:
         """The stateful half of :meth:`process`: ego-velocity (with the hint), stationary and
         mover marking (the mover memory carries over frames: call it in frame order), burst
         offset compensation. ``det`` is left unchanged. Args as :meth:`process`."""
@@ -431,10 +449,17 @@ class DualModeFrontend:
         timings = dict(det.timings)
         vres = self._vres()
         hint = None if hint_velocity_radar_mps is None else np.asarray(hint_velocity_radar_mps, dtype=float)[:2]
-        ego = estimate_ego_velocity(
-            pts, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), hint=hint,
-            config=self.config.ego_velocity,
-        ) if pts.size else None
+        ego = (
+            estimate_ego_velocity(
+                pts,
+                velocity_resolution_mps=vres,
+                angle_sigma_rad=np.radians(1.0),
+                hint=hint,
+                config=self.config.ego_velocity,
+            )
+            if pts.size
+            else None
+        )
         v_use = None
         if ego is not None and ego.accepted:
             v_use = ego.velocity_mps
@@ -442,15 +467,24 @@ class DualModeFrontend:
         elif hint is not None and pts.size:
             v_use = hint
             pts["stationary"] = classify_stationary(
-                pts, hint, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=self.config.ego_velocity
+                pts,
+                hint,
+                velocity_resolution_mps=vres,
+                angle_sigma_rad=np.radians(1.0),
+                config=self.config.ego_velocity,
             )
         ev_cfg = self.config.ego_velocity
         if v_use is not None and ev_cfg.mover_neighbourhood_m > 0:
             pts["stationary"] = grow_movers(pts, pts["stationary"], v_use, ev_cfg.mover_neighbourhood_m)
         n_doppler_moving = int((~pts["stationary"]).sum())
         if v_use is not None and t_s is not None and ev_cfg.mover_memory_s > 0:
-            gates = ego.threshold_mps if v_use is not hint else inlier_gates(
-                pts, v_use, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=ev_cfg)
+            gates = (
+                ego.threshold_mps
+                if v_use is not hint
+                else inlier_gates(
+                    pts, v_use, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=ev_cfg
+                )
+            )
             pts["stationary"] = self.movers.update(pts, pts["stationary"], v_use, gates, float(t_s))
         else:
             self.movers.reset()  # no time or no velocity: the memory cannot be carried over

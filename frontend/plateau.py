@@ -158,7 +158,9 @@ class PlateauSplitter:
         config: the split section.
     """
 
-    def __init__(self, range_window: np.ndarray, doppler_window: np.ndarray, n_channels: int, config: PlateauSplitConfig):
+    def __init__(
+        self, range_window: np.ndarray, doppler_window: np.ndarray, n_channels: int, config: PlateauSplitConfig
+    ):
         self.config = config
         self.m = M = int(n_channels)
         mr, md = _AxisModel(range_window, config), _AxisModel(doppler_window, config)
@@ -190,7 +192,9 @@ class PlateauSplitter:
         search's step: the energy it misses, < 1e-4 of a rect kernel's, is no split)."""
         return self._half(gram @ self._W1, a).max(axis=1)
 
-    def _best_pair(self, gram: np.ndarray, a: np.ndarray, D: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _best_pair(
+        self, gram: np.ndarray, a: np.ndarray, D: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(E2 (k,), positions (k, 2), grid pair (k,), refinement step (k, 2)): the best
         two-target model D cells apart, each offset refined by a parabola."""
         E2 = self._half(gram @ self._W2[D], a)
@@ -205,7 +209,9 @@ class PlateauSplitter:
         step = self._grid_step * np.clip(off, -0.5, 0.5)
         return e, self._pairs[D][a, p] + step, p, step
 
-    def _amplitudes(self, Y: np.ndarray, a: np.ndarray, D: int, p: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _amplitudes(
+        self, Y: np.ndarray, a: np.ndarray, D: int, p: np.ndarray, step: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Least-squares amplitudes (k, 2, M) of the two targets of grid pair ``p`` moved by
         ``step`` (k, 2) cells, and their noise-power gains (k, 2) (diagonal of (B^H B)^-1,
         whitened noise of unit power)."""
@@ -230,8 +236,12 @@ class PlateauSplitter:
         # positions of every detection relative to every other along range (same Doppler row)
         # and along Doppler (same range column, cyclic), (2, K, K); other lines: far away
         far = 1 << 20
-        rel = np.stack([np.where(d[None, :] == d[:, None], r[None, :] - r[:, None], far),
-                        np.where(r[None, :] == r[:, None], (d[None, :] - d[:, None] + n_d // 2) % n_d - n_d // 2, far)])
+        rel = np.stack(
+            [
+                np.where(d[None, :] == d[:, None], r[None, :] - r[:, None], far),
+                np.where(r[None, :] == r[:, None], (d[None, :] - d[:, None] + n_d // 2) % n_d - n_d // 2, far),
+            ]
+        )
         # jobs: detection, axis (0 range, 1 Doppler), window start relative to its cell,
         # partner detection (-1: a plateau) and cell distance of the two targets
         claimed = np.zeros(K, dtype=bool)
@@ -271,9 +281,11 @@ class PlateauSplitter:
         ji, jax, jpart, jdist, lo = ji[sel], jax[sel], jpart[sel], jdist[sel], lo[sel]
         # the fit windows' cells of every channel, (k, J, M), whitened with the axis's C^{-1/2}
         j = np.arange(_J)
-        X = np.where((jax == 0)[None, :, None],
-                     spec[:, d[ji][:, None], np.clip(lo[:, None] + j[None, :], 0, n_r - 1)],
-                     spec[:, (lo[:, None] + j[None, :]) % n_d, r[ji][:, None]])  # (M, k, J)
+        X = np.where(
+            (jax == 0)[None, :, None],
+            spec[:, d[ji][:, None], np.clip(lo[:, None] + j[None, :], 0, n_r - 1)],
+            spec[:, (lo[:, None] + j[None, :]) % n_d, r[ji][:, None]],
+        )  # (M, k, J)
         Y = self._white[jax] @ np.transpose(X, (1, 2, 0)).astype(np.complex128)
         gram = _hermitian_features(Y)  # (k, J^2) real
         # plateaus: one target unless its residual is too large for the noise and two targets
@@ -301,7 +313,9 @@ class PlateauSplitter:
                 # place at opposite Doppler, are not two targets along this axis, and the offsets
                 # such a fit gives are pushed apart)
                 sep_ok = pos[:, 1] - pos[:, 0] > self.config.min_separation_bins + 1.5 * self._grid_step
-                acc = ~tg | ((2.0 * gain / sigma2[g] > self._chi2_two) & (gain > self.config.model_error * e_tot[g]) & sep_ok)
+                acc = ~tg | (
+                    (2.0 * gain / sigma2[g] > self._chi2_two) & (gain > self.config.model_error * e_tot[g]) & sep_ok
+                )
                 g, pos, tg, pidx, step = g[acc], pos[acc], tg[acc], pidx[acc], step[acc]
                 if g.size == 0:
                     continue
@@ -339,5 +353,6 @@ class PlateauSplitter:
             offset=np.concatenate([np.zeros(n_k), (p - cell).ravel()]),
             snapshot=np.concatenate([np.zeros((n_k, M), complex), A.reshape(-1, M)]),
             noise_gain=np.concatenate([np.ones(n_k), gain.ravel()]),
-            n_split=n_split, n_pairs=n_pairs,
+            n_split=n_split,
+            n_pairs=n_pairs,
         )

@@ -59,7 +59,9 @@ class AtomicOutput:
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}{TEMP_MARK}", suffix=self.path.suffix, dir=self.path.parent)
+            fd, tmp = tempfile.mkstemp(
+                prefix=f".{self.path.name}{TEMP_MARK}", suffix=self.path.suffix, dir=self.path.parent
+            )
         except OSError as exc:
             raise OutputError(self.path, exc) from None
         os.close(fd)

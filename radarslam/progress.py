@@ -22,8 +22,15 @@ T = TypeVar("T")
 class Progress:
     """The bar's interface: ``update(n)``, ``close()``, a context manager, iterable over ``iterable``."""
 
-    def __init__(self, total: int | None, desc: str, unit: str, stream: IO[str] | None, interval_s: float,
-                 iterable: Iterable | None = None):
+    def __init__(
+        self,
+        total: int | None,
+        desc: str,
+        unit: str,
+        stream: IO[str] | None,
+        interval_s: float,
+        iterable: Iterable | None = None,
+    ):
         self.total, self.desc, self.unit, self.stream = total, desc, unit, stream
         self.interval_s = interval_s
         self.iterable = iterable
@@ -66,8 +73,15 @@ class Progress:
         self.close()
 
 
-def progress(total: int | None = None, desc: str = "", unit: str = "frame", enabled: bool = True,
-             iterable: Iterable[T] | None = None, stream: IO[str] | None = None, leave: bool = True):
+def progress(
+    total: int | None = None,
+    desc: str = "",
+    unit: str = "frame",
+    enabled: bool = True,
+    iterable: Iterable[T] | None = None,
+    stream: IO[str] | None = None,
+    leave: bool = True,
+):
     """A tqdm bar when ``stream`` (default stderr) is a terminal, else a :class:`Progress` that
     writes a plain line every ``PLAIN_INTERVAL_S`` s; silent when not ``enabled``."""
     stream = sys.stderr if stream is None else stream

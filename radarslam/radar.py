@@ -495,7 +495,13 @@ def _nufft_plan(n1: int, n2: int, n_trans: int):
     key = (n1, n2, n_trans)
     if key not in cache:
         cache[key] = _finufft().Plan(
-            1, (n1, n2), n_trans=n_trans, eps=NUFFT_EPS, isign=1, dtype="complex64", nthreads=1,
+            1,
+            (n1, n2),
+            n_trans=n_trans,
+            eps=NUFFT_EPS,
+            isign=1,
+            dtype="complex64",
+            nthreads=1,
             upsampfac=NUFFT_UPSAMPFAC,
         )
     return cache[key]

@@ -35,7 +35,9 @@ def start_worker(code: str, extra_fds: tuple = ()):
     # the worker imports radarslam from wherever this process did
     env["PYTHONPATH"] = os.pathsep.join([p for p in sys.path if p] + [env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     try:
-        proc = subprocess.Popen([sys.executable, "-c", code, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd, *extra_fds), env=env)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code, str(w_fd)], stdin=subprocess.PIPE, pass_fds=(w_fd, *extra_fds), env=env
+        )
     except BaseException:
         os.close(r_fd)
         raise

@@ -27,7 +27,9 @@ def _chain(use_filter: bool, rng) -> tuple[KeyframeGraph, np.ndarray, YawRateBia
     truth = np.array(truth)
     cfg = GraphConfig()
     g = KeyframeGraph(cfg)
-    f = YawRateBiasFilter(math.radians(cfg.yaw_bias_prior_degps), math.radians(cfg.yaw_bias_random_walk_degps_per_sqrt_s))
+    f = YawRateBiasFilter(
+        math.radians(cfg.yaw_bias_prior_degps), math.radians(cfg.yaw_bias_random_walk_degps_per_sqrt_s)
+    )
     g.add_pose(0, truth[0], prior_sigmas=np.array([1e-3, 1e-3, 1e-4]))
     odo_cov = np.diag([0.005**2, 0.002**2, math.radians(0.05) ** 2])
     reg_cov = np.diag([0.02**2, 0.02**2, math.radians(0.4) ** 2])
@@ -50,7 +52,9 @@ def test_registrations_learn_the_odometry_yaw_rate_bias():
     for use in (False, True):
         g, truth, f = _chain(use, np.random.default_rng(4))
         poses, _ = g.optimize_batch()
-        errs[use] = abs(math.degrees(math.atan2(math.sin(poses[-1, 2] - truth[-1, 2]), math.cos(poses[-1, 2] - truth[-1, 2]))))
+        errs[use] = abs(
+            math.degrees(math.atan2(math.sin(poses[-1, 2] - truth[-1, 2]), math.cos(poses[-1, 2] - truth[-1, 2])))
+        )
         if use:
             b, sb = math.degrees(f.bias_radps), math.degrees(f.sigma_radps)
             assert abs(b - 0.1) < 3 * sb, (b, sb)

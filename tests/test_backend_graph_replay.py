@@ -32,7 +32,9 @@ def _bench_graph():
 def run(tmp_path_factory):
     path = tmp_path_factory.mktemp("replay") / "replay_loop.yaml"
     path.write_text(SCENARIO)
-    cfg = load_config(overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False, "loop_closure": {"min_time_gap_s": 30.0}})
+    cfg = load_config(
+        overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False, "loop_closure": {"min_time_gap_s": 30.0}}
+    )
     return SlamPipeline(cfg).run(open_log(path, with_cubes=False), progress=False), cfg
 
 

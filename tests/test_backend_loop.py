@@ -20,7 +20,9 @@ SCENARIO = (Path(__file__).parent / "data" / "small_loop.yaml").read_text()
 def loop_run(tmp_path_factory):
     path = tmp_path_factory.mktemp("loop") / "small_loop.yaml"
     path.write_text(SCENARIO)
-    cfg = load_config(overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False, "loop_closure": {"min_time_gap_s": 30.0}})
+    cfg = load_config(
+        overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False, "loop_closure": {"min_time_gap_s": 30.0}}
+    )
     log = open_log(path, with_cubes=False)
     return SlamPipeline(cfg).run(log, progress=False)
 
@@ -101,8 +103,13 @@ def test_closures_the_online_gate_holds_back_reach_the_final_batch(tmp_path, def
     final batch, whose loop-free gate and GNC keep the true ones; without deferral none is left."""
     path = tmp_path / "small_loop.yaml"
     path.write_text(SCENARIO)
-    cfg = load_config(overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False,
-                                 "loop_closure": {"min_time_gap_s": 30.0, "gate_chi2": 1e-9, "defer_gated": defer}})
+    cfg = load_config(
+        overrides={
+            "frontend": {"source": "oracle"},
+            "kiss_icp_peer": False,
+            "loop_closure": {"min_time_gap_s": 30.0, "gate_chi2": 1e-9, "defer_gated": defer},
+        }
+    )
     r = SlamPipeline(cfg).run(open_log(path, with_cubes=False), progress=False)
     assert r.error is None
     if not defer:

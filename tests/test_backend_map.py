@@ -34,12 +34,14 @@ def test_descriptor_recovers_relative_heading():
     """The same place seen with the robot turned by 36 deg: the best column shift gives it."""
     rng = np.random.default_rng(1)
     cfg = LoopClosureConfig()
-    room = np.vstack([
-        np.column_stack([rng.uniform(-5, 7, 300), np.full(300, -2.5)]),
-        np.column_stack([rng.uniform(-5, 7, 300), np.full(300, 3.0)]),
-        np.column_stack([np.full(150, 7.0), rng.uniform(-2.5, 3.0, 150)]),
-        np.column_stack([rng.uniform(1, 1.6, 40), rng.uniform(0.5, 1.1, 40)]),  # a box
-    ])
+    room = np.vstack(
+        [
+            np.column_stack([rng.uniform(-5, 7, 300), np.full(300, -2.5)]),
+            np.column_stack([rng.uniform(-5, 7, 300), np.full(300, 3.0)]),
+            np.column_stack([np.full(150, 7.0), rng.uniform(-2.5, 3.0, 150)]),
+            np.column_stack([rng.uniform(1, 1.6, 40), rng.uniform(0.5, 1.1, 40)]),  # a box
+        ]
+    )
     yaw = math.radians(36.0)
     A = polar_descriptor(room, cfg)
     B = polar_descriptor(transform_xy(between(np.array([0.0, 0.0, yaw]), np.zeros(3)), room), cfg)

@@ -26,7 +26,16 @@ class _Wrapped:
 
     def __init__(self, log, edit):
         self._log, self._edit = log, edit
-        for a in ("path", "radar_config", "radar_mount", "ground_truth", "floorplan", "has_wheel_odometry", "has_imu", "with_cubes"):
+        for a in (
+            "path",
+            "radar_config",
+            "radar_mount",
+            "ground_truth",
+            "floorplan",
+            "has_wheel_odometry",
+            "has_imu",
+            "with_cubes",
+        ):
             setattr(self, a, getattr(log, a, None))
 
     def __len__(self):
@@ -47,8 +56,20 @@ def _ate(result):
 def test_run_writes_every_output_and_they_read_back(tmp_path):
     cfg = load_config(overrides=ORACLE)
     result, summary = run_log(SMOKE, tmp_path, cfg, progress=False)
-    for name in ("odometry.tum", "ekf.tum", "slam.tum", "kiss_icp.tum", "ground_truth.tum", "floorplan.json", "map.ply",
-                 "map_points.npz", "graph.g2o", "config.yaml", "summary.json", "map.png"):
+    for name in (
+        "odometry.tum",
+        "ekf.tum",
+        "slam.tum",
+        "kiss_icp.tum",
+        "ground_truth.tum",
+        "floorplan.json",
+        "map.ply",
+        "map_points.npz",
+        "graph.g2o",
+        "config.yaml",
+        "summary.json",
+        "map.png",
+    ):
         assert (tmp_path / name).is_file(), name
     assert not list(tmp_path.glob(".*"))  # no temp files left behind
     s = json.loads((tmp_path / "summary.json").read_text())

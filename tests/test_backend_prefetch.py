@@ -98,7 +98,10 @@ def test_workers_give_the_inline_scans_bit_for_bit(cube_log, who_reads, monkeypa
         before = _children()
         got, timers, _ = _scans(open_log(cube_log), workers)
         _assert_same_scans(inline, got)
-        assert timers["frontend_workers_read_cpu"] > 0 and timers["frontend_workers_cpu"] > timers["frontend_workers_read_cpu"]
+        assert (
+            timers["frontend_workers_read_cpu"] > 0
+            and timers["frontend_workers_cpu"] > timers["frontend_workers_read_cpu"]
+        )
         if who_reads == "workers":
             assert timers["frontend_loop_read"] == 0.0
         if who_reads == "loop":
@@ -173,7 +176,9 @@ class _NaNCubeLog(_WrappedLog):
 
 def test_worker_error_names_the_frame_and_the_run_keeps_the_frames_before(cube_log):
     before = _children()
-    with pytest.raises(RadarSlamError, match=r"frame 7: the front-end worker failed: ValueError: long cube: contains NaN"):
+    with pytest.raises(
+        RadarSlamError, match=r"frame 7: the front-end worker failed: ValueError: long cube: contains NaN"
+    ):
         _scans(_NaNCubeLog(open_log(cube_log), 7), 1)
     assert _children() <= before
     # in the pipeline: the run stops at that frame with the error, keeping frames 0..6
@@ -229,7 +234,8 @@ def test_sources_without_cubes_start_no_worker(cube_log):
         else:
             assert not hasattr(src, "frames")
     res = SlamPipeline(load_config(overrides={"frontend": {"workers": 2, "source": "oracle"}})).run(
-        open_log(cube_log, with_cubes=False), progress=False)
+        open_log(cube_log, with_cubes=False), progress=False
+    )
     assert res.error is None and res.frontend_source == "oracle"
     assert "frontend_workers_cpu" not in res.stage_seconds
     assert _children() <= before
@@ -263,4 +269,7 @@ def test_auto_workers_only_where_they_read_the_cubes(cube_log):
     assert src.n_workers(open_log(cube_log)) == (1 if (os.cpu_count() or 1) > 1 else 0)
     assert src.n_workers(open_log(SMOKE, with_cubes=True)) == 0
     assert src.n_workers(open_log(cube_log, with_cubes=False)) == 0
-    assert FrontendScans(load_config(overrides={"frontend": {"workers": 2}}).frontend, None).n_workers(open_log(SMOKE)) == 2
+    assert (
+        FrontendScans(load_config(overrides={"frontend": {"workers": 2}}).frontend, None).n_workers(open_log(SMOKE))
+        == 2
+    )

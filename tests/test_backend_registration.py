@@ -11,9 +11,16 @@ from radarslam.backend.registration import ScanToMapRegistration
 
 def _room_points(rng, n_per_wall=150):
     """A 6 m x 4 m room with a box in it, points on the outline (world frame)."""
-    segs = [((0, 0), (6, 0)), ((6, 0), (6, 4)), ((6, 4), (0, 4)), ((0, 4), (0, 0)), ((2, 1), (2.6, 1)), ((2.6, 1), (2.6, 1.5))]
+    segs = [
+        ((0, 0), (6, 0)),
+        ((6, 0), (6, 4)),
+        ((6, 4), (0, 4)),
+        ((0, 4), (0, 0)),
+        ((2, 1), (2.6, 1)),
+        ((2.6, 1), (2.6, 1.5)),
+    ]
     pts = []
-    for (a, b) in segs:
+    for a, b in segs:
         t = rng.uniform(0, 1, n_per_wall)
         pts.append(np.outer(1 - t, a) + np.outer(t, b))
     return np.vstack(pts) + rng.normal(0, 0.01, (len(segs) * n_per_wall, 2))
@@ -50,7 +57,13 @@ def _corridor_scans(n_frames=160):
     from radarslam.datasets import open_log
 
     log = open_log("scenarios/corridor.yaml", with_cubes=False)
-    cfg = load_config(overrides={"frontend": {"source": "oracle", "oracle": {"azimuth_sigma_deg": AZ}}, "loop_closure": {"enabled": False}, "kiss_icp_peer": False})
+    cfg = load_config(
+        overrides={
+            "frontend": {"source": "oracle", "oracle": {"azimuth_sigma_deg": AZ}},
+            "loop_closure": {"enabled": False},
+            "kiss_icp_peer": False,
+        }
+    )
     return SlamPipeline(cfg).run(log, progress=False, max_frames=n_frames), cfg
 
 

@@ -144,7 +144,14 @@ def test_intel_odom_lines_are_real_odometry():
 
 
 def flaser(ranges, pose, odom, t):
-    return "FLASER %d %s %r %r %r %r %r %r %r host %r\n" % (len(ranges), " ".join(map(repr, ranges)), *pose, *odom, t, t)
+    return "FLASER %d %s %r %r %r %r %r %r %r host %r\n" % (
+        len(ranges),
+        " ".join(map(repr, ranges)),
+        *pose,
+        *odom,
+        t,
+        t,
+    )
 
 
 def write(tmp_path: Path, text: str, name="x.log") -> Path:
@@ -213,8 +220,11 @@ def test_sideways_step_is_reproduced(tmp_path):
     """Corrected logs hold sideways steps no unicycle makes; the samples still reach each pose."""
     poses = [(0.0, 0.0, 0.0), (0.5, 0.2, 0.1), (0.4, 0.6, 2.0), (0.0, 0.0, -3.0)]
     text = "".join(flaser([1.0] * 4, p, p, float(i)) for i, p in enumerate(poses))
-    frames = list(open_log(write(tmp_path, text), odometry="scan_poses", max_yaw_rate_radps=math.inf,
-                           rotate_translate_rotate=True))
+    frames = list(
+        open_log(
+            write(tmp_path, text), odometry="scan_poses", max_yaw_rate_radps=math.inf, rotate_translate_rotate=True
+        )
+    )
     assert np.allclose(integrate(poses[0], frames)[:, :2], np.array(poses)[:, :2], atol=1e-5)
 
 
@@ -250,15 +260,18 @@ def test_empty_and_damaged(tmp_path):
         open_log(write(tmp_path, text), lasr="front")
 
 
-_tokens = st.sampled_from(["FLASER", "RLASER", "ODOM", "PARAM", "#", "2", "3", "-1", "0", "1.5", "nan",
-                           "inf", "1e308", "x", "", "180"])
+_tokens = st.sampled_from(
+    ["FLASER", "RLASER", "ODOM", "PARAM", "#", "2", "3", "-1", "0", "1.5", "nan", "inf", "1e308", "x", "", "180"]
+)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.one_of(
-    st.text(max_size=300),
-    st.lists(st.lists(_tokens, max_size=12).map(" ".join), max_size=12).map("\n".join),
-))
+@given(
+    st.one_of(
+        st.text(max_size=300),
+        st.lists(st.lists(_tokens, max_size=12).map(" ".join), max_size=12).map("\n".join),
+    )
+)
 def test_fuzz_parser_gives_a_log_or_a_log_format_error(tmp_path, text):
     p = tmp_path / "fuzz.log"
     p.write_text(text, encoding="utf-8", errors="surrogatepass" if False else "replace")
@@ -271,14 +284,17 @@ def test_fuzz_parser_gives_a_log_or_a_log_format_error(tmp_path, text):
 
 
 _num = st.floats(allow_nan=True, allow_infinity=True).map(repr)
-_flaser = st.integers(0, 4).flatmap(lambda n: st.lists(_num, min_size=n + 7, max_size=n + 9).map(
-    lambda xs, n=n: f"FLASER {n} " + " ".join(xs)))
+_flaser = st.integers(0, 4).flatmap(
+    lambda n: st.lists(_num, min_size=n + 7, max_size=n + 9).map(lambda xs, n=n: f"FLASER {n} " + " ".join(xs))
+)
 _odom = st.lists(_num, min_size=6, max_size=9).map(lambda xs: "ODOM " + " ".join(xs))
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.lists(st.one_of(_flaser, _odom), min_size=1, max_size=8).map("\n".join),
-       st.sampled_from(["odom_lines", "scan_poses"]))
+@given(
+    st.lists(st.one_of(_flaser, _odom), min_size=1, max_size=8).map("\n".join),
+    st.sampled_from(["odom_lines", "scan_poses"]),
+)
 def test_fuzz_numeric_lines_give_a_log_or_a_log_format_error(tmp_path, text, mode):
     """Well-formed lines with any floats (huge, tiny, inf, nan, equal or backward times)."""
     p = tmp_path / "numbers.log"

@@ -64,7 +64,18 @@ def test_simulate_by_builtin_name_complex64_is_bit_identical_to_the_simulator(tm
 
 
 def test_simulate_vary_seed_writes_one_log_per_value(tmp_path):
-    r = invoke("simulate", SMOKE, "-o", tmp_path / "batch", "--vary", "seed=3..4", "--frames", "2", "--no-cubes", "--no-progress")
+    r = invoke(
+        "simulate",
+        SMOKE,
+        "-o",
+        tmp_path / "batch",
+        "--vary",
+        "seed=3..4",
+        "--frames",
+        "2",
+        "--no-cubes",
+        "--no-progress",
+    )
     assert r.exit_code == 0, r.output
     logs = {p.name: NativeLog(p) for p in sorted((tmp_path / "batch").iterdir())}
     assert list(logs) == ["seed_3", "seed_4"]
@@ -80,8 +91,18 @@ def test_simulate_vary_seed_writes_one_log_per_value(tmp_path):
 
 
 def test_simulate_vary_other_scalar_key(tmp_path):
-    r = invoke("simulate", SMOKE, "-o", tmp_path / "b", "--vary", "wheel_odometry=true,false", "--frames", "1", "--no-cubes",
-               "--no-progress")
+    r = invoke(
+        "simulate",
+        SMOKE,
+        "-o",
+        tmp_path / "b",
+        "--vary",
+        "wheel_odometry=true,false",
+        "--frames",
+        "1",
+        "--no-cubes",
+        "--no-progress",
+    )
     assert r.exit_code == 0, r.output
     assert NativeLog(tmp_path / "b" / "wheel_odometry_true").has_wheel_odometry
     assert not NativeLog(tmp_path / "b" / "wheel_odometry_false").has_wheel_odometry
@@ -97,7 +118,9 @@ def _one_line_error(r, *needles):
 
 
 def test_missing_scenario_is_one_line(tmp_path):
-    _one_line_error(invoke("simulate", tmp_path / "nope.yaml", "-o", tmp_path / "o"), "nope.yaml", "no such scenario file")
+    _one_line_error(
+        invoke("simulate", tmp_path / "nope.yaml", "-o", tmp_path / "o"), "nope.yaml", "no such scenario file"
+    )
 
 
 def test_unknown_builtin_is_one_line(tmp_path):

@@ -40,11 +40,13 @@ def truth_at(segments, times, start=(0.0, 0.0, 0.0)):
     """Exact pose and (v, w) for piecewise-constant segments [(duration_s, v_mps, w_radps)]."""
     t_edges = np.concatenate([[0.0], np.cumsum([s[0] for s in segments])])
     starts = [np.array(start, float)]
-    for (d, v, w) in segments:
+    for d, v, w in segments:
         x, y, yaw = starts[-1]
         dyaw = w * d
         chord = v * d * np.sinc(dyaw / (2 * np.pi))
-        starts.append(np.array([x + chord * math.cos(yaw + dyaw / 2), y + chord * math.sin(yaw + dyaw / 2), yaw + dyaw]))
+        starts.append(
+            np.array([x + chord * math.cos(yaw + dyaw / 2), y + chord * math.sin(yaw + dyaw / 2), yaw + dyaw])
+        )
     times = np.asarray(times, float)
     k = np.clip(np.searchsorted(t_edges, times, side="right") - 1, 0, len(segments) - 1)
     seg = np.array(segments, float)
@@ -130,7 +132,9 @@ def to_evo(traj: Trajectory2D):
 
     z = np.zeros_like(traj.x)
     q = np.column_stack([np.cos(traj.yaw / 2), z, z, np.sin(traj.yaw / 2)])
-    return PoseTrajectory3D(positions_xyz=np.column_stack([traj.x, traj.y, z]), orientations_quat_wxyz=q, timestamps=traj.t)
+    return PoseTrajectory3D(
+        positions_xyz=np.column_stack([traj.x, traj.y, z]), orientations_quat_wxyz=q, timestamps=traj.t
+    )
 
 
 def evo_rpe_1m(ref: Trajectory2D, est: Trajectory2D) -> float:
@@ -263,9 +267,9 @@ def test_gate_rejects_outliers_and_missing_ego_velocity_is_no_update():
 # ---- accuracy and consistency against ground truth ------------------------------------------------
 def pose_errors(traj: Trajectory2D, truth: Trajectory2D) -> np.ndarray:
     """(N, 3) xi = Logmap(T_est^-1 T_true) through gtsam: the convention of the EKF's pose covariance."""
-    return np.array([
-        gtsam.Pose2.Logmap(gtsam.Pose2(*e).between(gtsam.Pose2(*t))) for e, t in zip(traj.xyyaw, truth.xyyaw)
-    ]).reshape(-1, 3)
+    return np.array(
+        [gtsam.Pose2.Logmap(gtsam.Pose2(*e).between(gtsam.Pose2(*t))) for e, t in zip(traj.xyyaw, truth.xyyaw)]
+    ).reshape(-1, 3)
 
 
 def nees_pose(traj: Trajectory2D, covs: np.ndarray, truth: Trajectory2D) -> np.ndarray:
@@ -335,7 +339,11 @@ def sim_run(name, config=None, n=None, **update):
     hist = EkfRun(truth, np.zeros((0, 3, 3)), {})
     run_ekf(frames, ego, config=config, radar_mount=sim.radar_mount, start_pose=truth.xyyaw[0], history=hist)
     odo = [f.odometry for f in frames if len(f.odometry)]
-    samples = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps"))) if odo else OdometrySamples()
+    samples = (
+        OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps")))
+        if odo
+        else OdometrySamples()
+    )
     wheel = integrate_wheel_odometry(samples, truth.xyyaw[0], truth.t)
     return hist, truth, wheel, v
 

@@ -14,9 +14,9 @@ import gtsam
 import numpy as np
 import pytest
 from scipy.stats import chi2
+from test_ekf import loop_segments, make_log, nees_pose, pose_errors, sim_run
 
 from radarslam.backend.ekf import EkfConfig, OdometryEKF
-from test_ekf import loop_segments, make_log, nees_pose, pose_errors, sim_run
 
 DEG = math.pi / 180.0
 
@@ -30,7 +30,9 @@ def test_seeds_pose_nees_within_95_percent_bounds(name, seed):
     lo, hi = chi2.ppf([0.025, 0.975], df=3)
     inside = float(np.mean((nees >= lo) & (nees <= hi)))
     final_yaw_err = abs(pose_errors(run.trajectory, truth)[-1, 2]) / DEG
-    assert inside >= 0.90, f"{name} seed {seed}: NEES inside 95 % bounds for {inside:.1%} (final heading error {final_yaw_err:.1f} deg)"
+    assert inside >= 0.90, (
+        f"{name} seed {seed}: NEES inside 95 % bounds for {inside:.1%} (final heading error {final_yaw_err:.1f} deg)"
+    )
 
 
 def test_monte_carlo_nees_with_a_large_bias_drawn_from_the_prior():
@@ -52,7 +54,9 @@ def test_monte_carlo_nees_with_a_large_bias_drawn_from_the_prior():
         yaw_errs.append(abs(xi[2]) / DEG)
     lo, hi = chi2.ppf([0.005, 0.995], df=3 * len(nees))
     assert max(yaw_errs) > 30.0  # the regime this test is about: far from linear in Cartesian terms
-    assert lo <= sum(nees) <= hi, f"mean final NEES {np.mean(nees):.2f} (expected 3), heading errors {np.round(yaw_errs, 1)}"
+    assert lo <= sum(nees) <= hi, (
+        f"mean final NEES {np.mean(nees):.2f} (expected 3), heading errors {np.round(yaw_errs, 1)}"
+    )
 
 
 def test_prediction_moves_the_world_error_by_the_adjoint_of_the_twist_error():
@@ -68,7 +72,9 @@ def test_prediction_moves_the_world_error_by_the_adjoint_of_the_twist_error():
     xi = gtsam.Pose2.Logmap(eta)
     F = a._kf.F
     np.testing.assert_allclose(xi, F[0:3, 3:5] @ np.array([dv, dw]), rtol=2e-3, atol=1e-10)
-    T_mid = gtsam.Pose2(3.0 + 0.25 * dt * math.cos(0.7 + 0.15 * dt), -2.0 + 0.25 * dt * math.sin(0.7 + 0.15 * dt), 0.7 + 0.15 * dt)
+    T_mid = gtsam.Pose2(
+        3.0 + 0.25 * dt * math.cos(0.7 + 0.15 * dt), -2.0 + 0.25 * dt * math.sin(0.7 + 0.15 * dt), 0.7 + 0.15 * dt
+    )
     np.testing.assert_allclose(F[0:3, 3:5] / dt, T_mid.AdjointMap()[:, [0, 2]], atol=1e-12)
 
 
@@ -108,8 +114,10 @@ def test_monte_carlo_pose_nees_with_a_radar_scale_error_drawn_from_its_prior():
     runs = 16
     nees = {"with": [], "without": []}
     for k in range(runs):
-        log = _scaled(make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=300 + k, radar_sigma=0.01, bias_degps=0.0),
-                      float(rng.normal(0.0, 0.0025)))
+        log = _scaled(
+            make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=300 + k, radar_sigma=0.01, bias_degps=0.0),
+            float(rng.normal(0.0, 0.0025)),
+        )
         true_pose = gtsam.Pose2(*log.truth.xyyaw[-1])
         for name, sigma in (("with", 0.0025), ("without", 0.0)):
             ekf = _run(log, EkfConfig(radar_scale_sigma=sigma))

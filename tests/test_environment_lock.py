@@ -64,5 +64,7 @@ def test_the_lock_is_what_make_test_installed():
         pytest.skip("not running from `make test`'s .venv")
     pins = _lock()
     installed = package_versions(NUMERICAL_PACKAGES)
-    wrong = {k: (v, pins.get(canonicalize_name(k))) for k, v in installed.items() if v != pins.get(canonicalize_name(k))}
+    wrong = {
+        k: (v, pins.get(canonicalize_name(k))) for k, v in installed.items() if v != pins.get(canonicalize_name(k))
+    }
     assert not wrong, f"installed (version, locked) differ: {wrong}"

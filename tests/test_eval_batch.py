@@ -46,7 +46,12 @@ def test_dask_localcluster_batch_equals_local(runs, local, tmp_path):
 
     local, _ = local
     with LocalCluster(
-        n_workers=1, processes=False, threads_per_worker=1, protocol="tcp", host="127.0.0.1", dashboard_address="127.0.0.1:0"
+        n_workers=1,
+        processes=False,
+        threads_per_worker=1,
+        protocol="tcp",
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
     ) as cluster:
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         with Client(cluster) as client:

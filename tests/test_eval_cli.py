@@ -65,7 +65,17 @@ def test_demo_ends_with_the_comparison_table_and_writes_the_report(tmp_path):
     out = tmp_path / "demo"
     res = runner.invoke(app, ["demo", "-o", str(out), "--scenario", "smoke", "--frames", "30", "--movers", "1"])
     assert res.exit_code == 0, res.output
-    for label in ("wheel odometry", "EKF", "kiss-icp (radar)", "full SLAM", "ATE", "RPE 5 m", "final err", "wall slope", "pt-wall"):
+    for label in (
+        "wheel odometry",
+        "EKF",
+        "kiss-icp (radar)",
+        "full SLAM",
+        "ATE",
+        "RPE 5 m",
+        "final err",
+        "wall slope",
+        "pt-wall",
+    ):
         assert label in res.output
     assert res.output.rindex("full SLAM") > res.output.rindex("wrote")  # it ends with the table
     body = (out / "report.md").read_text()

@@ -37,7 +37,12 @@ def test_tilted_offset_wall_is_measured_to_a_hundredth_degree_and_a_millimetre(t
     north = _points_on_line((0, 1.5), (30, 1.5), 200, rng)
     # clutter 0.15-0.3 m off the tilted line, inside the wall's candidate band: RANSAC must reject it
     nrm = np.array([-u[1], u[0]])
-    clutter = mid + np.array([0.0, offset_m]) + rng.uniform(-8, 8, 30)[:, None] * u + rng.uniform(0.15, 0.3, 30)[:, None] * nrm
+    clutter = (
+        mid
+        + np.array([0.0, offset_m])
+        + rng.uniform(-8, 8, 30)[:, None] * u
+        + rng.uniform(0.15, 0.3, 30)[:, None] * nrm
+    )
     fits = mq.wall_fits(np.vstack([south, north, clutter]), fp)
     w = fits[0]
     assert w["fitted"]

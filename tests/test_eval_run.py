@@ -8,10 +8,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from radarslam.atomic import write_text
 import pytest
 
+from radarslam.atomic import write_text
 from radarslam.errors import LogFormatError
 from radarslam.eval import io as eio
 from radarslam.eval import report
@@ -43,7 +42,9 @@ def noisy(gt: Trajectory2D, scale: float, yaw_drift_rad: float, noise_m: float, 
     c, s = np.cos(drift), np.sin(drift)
     x = np.cumsum(scale * (c * dx - s * dy)) + gt.x[0]
     y = np.cumsum(scale * (s * dx + c * dy)) + gt.y[0]
-    return Trajectory2D(t=gt.t.copy(), x=x + rng.normal(0, noise_m, n), y=y + rng.normal(0, noise_m, n), yaw=gt.yaw + drift)
+    return Trajectory2D(
+        t=gt.t.copy(), x=x + rng.normal(0, noise_m, n), y=y + rng.normal(0, noise_m, n), yaw=gt.yaw + drift
+    )
 
 
 def make_run(d: Path, with_gt: bool = True, seed: int = 0, n: int = 240) -> Path:

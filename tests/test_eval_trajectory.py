@@ -32,7 +32,9 @@ def _corridor_loop(n: int = 400, seed: int = 0) -> Trajectory2D:
     return Trajectory2D(t=t, x=x - x[0], y=y - y[0], yaw=yaw)
 
 
-def _perturb(gt: Trajectory2D, offset=(2.0, -1.0, 0.3), noise_m=0.05, drift=0.02, seed=1, yaw_noise_rad=0.01) -> Trajectory2D:
+def _perturb(
+    gt: Trajectory2D, offset=(2.0, -1.0, 0.3), noise_m=0.05, drift=0.02, seed=1, yaw_noise_rad=0.01
+) -> Trajectory2D:
     """A known rigid offset plus noise plus heading drift: what an odometry would produce."""
     rng = np.random.default_rng(seed)
     n = len(gt)
@@ -41,7 +43,9 @@ def _perturb(gt: Trajectory2D, offset=(2.0, -1.0, 0.3), noise_m=0.05, drift=0.02
     c, s = np.cos(dth), np.sin(dth)
     x = c * gt.x - s * gt.y + dx + rng.normal(0, noise_m, n) + np.cumsum(np.full(n, drift * 0.01))
     y = s * gt.x + c * gt.y + dy + rng.normal(0, noise_m, n)
-    return Trajectory2D(t=gt.t + rng.uniform(-0.003, 0.003, n), x=x, y=y, yaw=gt.yaw + dth + yaw_drift + rng.normal(0, yaw_noise_rad, n))
+    return Trajectory2D(
+        t=gt.t + rng.uniform(-0.003, 0.003, n), x=x, y=y, yaw=gt.yaw + dth + yaw_drift + rng.normal(0, yaw_noise_rad, n)
+    )
 
 
 def _evo_pair(ref, est, max_diff=et.DEFAULT_MAX_DIFF_S):
@@ -89,7 +93,10 @@ def test_rpe_matches_evo_main_rpe(delta, unit):
     est = _perturb(gt)
     r, e = et.associate(gt, est)
     du = metrics.Unit.frames if unit == "frames" else metrics.Unit.meters
-    for rotation, rel in ((False, metrics.PoseRelation.translation_part), (True, metrics.PoseRelation.rotation_angle_deg)):
+    for rotation, rel in (
+        (False, metrics.PoseRelation.translation_part),
+        (True, metrics.PoseRelation.rotation_angle_deg),
+    ):
         ref_evo, est_evo = _evo_pair(gt, est)
         res = evo_rpe(ref_evo, est_evo, rel, delta=delta, delta_unit=du, all_pairs=True, pairs_from_reference=True)
         _assert_stats_equal(et.rpe(r, e, delta, unit, rotation=rotation), res.stats)
@@ -156,7 +163,9 @@ def test_real_turtlebot_odometry_matches_evo(tmp_path):
     xyz = est.positions_xyz.copy()
     xyz[:, 0] *= 1.03
     xyz[:, :2] += rng.normal(0, 0.02, (n, 2)) + np.array([0.4, -0.2])
-    est = type(est)(positions_xyz=xyz, orientations_quat_wxyz=est.orientations_quat_wxyz, timestamps=est.timestamps + 0.002)
+    est = type(est)(
+        positions_xyz=xyz, orientations_quat_wxyz=est.orientations_quat_wxyz, timestamps=est.timestamps + 0.002
+    )
     file_interface.write_tum_trajectory_file(str(tmp_path / "gt.tum"), ref)
     file_interface.write_tum_trajectory_file(str(tmp_path / "est.tum"), est)
     r_file, e_file = eio.read_tum(tmp_path / "gt.tum"), eio.read_tum(tmp_path / "est.tum")
@@ -166,10 +175,26 @@ def test_real_turtlebot_odometry_matches_evo(tmp_path):
     est_evo = file_interface.read_tum_trajectory_file(str(tmp_path / "est.tum"))
     pair = lambda: sync.associate_trajectories(ref_evo, est_evo, max_diff=0.01)  # noqa: E731
     _assert_stats_equal(et.ate(r, e, "se3"), evo_ape(*pair(), metrics.PoseRelation.translation_part, align=True).stats)
-    _assert_stats_equal(et.ate(r, e, "origin"), evo_ape(*pair(), metrics.PoseRelation.translation_part, align_origin=True).stats)
-    res = evo_rpe(*pair(), metrics.PoseRelation.translation_part, delta=1.0, delta_unit=metrics.Unit.meters, all_pairs=True, pairs_from_reference=True)
+    _assert_stats_equal(
+        et.ate(r, e, "origin"), evo_ape(*pair(), metrics.PoseRelation.translation_part, align_origin=True).stats
+    )
+    res = evo_rpe(
+        *pair(),
+        metrics.PoseRelation.translation_part,
+        delta=1.0,
+        delta_unit=metrics.Unit.meters,
+        all_pairs=True,
+        pairs_from_reference=True,
+    )
     _assert_stats_equal(et.rpe(r, e, 1.0, "m"), res.stats)
-    res = evo_rpe(*pair(), metrics.PoseRelation.translation_part, delta=1, delta_unit=metrics.Unit.frames, all_pairs=True, pairs_from_reference=True)
+    res = evo_rpe(
+        *pair(),
+        metrics.PoseRelation.translation_part,
+        delta=1,
+        delta_unit=metrics.Unit.frames,
+        all_pairs=True,
+        pairs_from_reference=True,
+    )
     _assert_stats_equal(et.rpe(r, e, 1, "frames"), res.stats)
 
 
@@ -182,9 +207,23 @@ def test_kitti_drift_equals_evo_rpe_per_segment_over_segment_length():
     r, e = et.associate(gt, est)
     length = 0.2 * r.path_length
     ours = et.kitti_drift(r, e, fractions=(0.2,))
-    m_t = metrics.RPE(metrics.PoseRelation.translation_part, length, metrics.Unit.meters, 0.1, all_pairs=True, pairs_from_reference=True)
+    m_t = metrics.RPE(
+        metrics.PoseRelation.translation_part,
+        length,
+        metrics.Unit.meters,
+        0.1,
+        all_pairs=True,
+        pairs_from_reference=True,
+    )
     m_t.process_data((r, e))
-    m_r = metrics.RPE(metrics.PoseRelation.rotation_angle_deg, length, metrics.Unit.meters, 0.1, all_pairs=True, pairs_from_reference=True)
+    m_r = metrics.RPE(
+        metrics.PoseRelation.rotation_angle_deg,
+        length,
+        metrics.Unit.meters,
+        0.1,
+        all_pairs=True,
+        pairs_from_reference=True,
+    )
     m_r.process_data((r, e))
     i, j = np.asarray(filter_pairs_by_path(r.poses_se3, length, 0.1 * length, all_pairs=True)).T
     seg = r.distances[j] - r.distances[i]
@@ -210,9 +249,7 @@ from hypothesis import strategies as st  # noqa: E402
 
 
 @settings(max_examples=15, deadline=None)
-@given(
-    dx=st.floats(-50, 50), dy=st.floats(-50, 50), dth=st.floats(-np.pi, np.pi), seed=st.integers(0, 2**16)
-)
+@given(dx=st.floats(-50, 50), dy=st.floats(-50, 50), dth=st.floats(-np.pi, np.pi), seed=st.integers(0, 2**16))
 def test_aligned_ate_and_rpe_do_not_depend_on_where_the_estimate_starts(dx, dy, dth, seed):
     """Physics: moving the whole estimate rigidly changes neither its aligned ATE nor its RPE."""
     gt = _corridor_loop(150)

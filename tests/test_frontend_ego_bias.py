@@ -70,8 +70,10 @@ def bias_violations(errors: dict[str, np.ndarray], bound: float = 0.005, noise_c
         allowed = np.maximum(bound, np.minimum(3.0 * se, noise_cap))
         for c, comp in enumerate("xy"):
             if abs(mean[c]) > allowed[c]:
-                bad.append(f"{name} v_{comp}: mean error {100 * mean[c]:+.2f} % (allowed {100 * allowed[c]:.2f} %, "
-                           f"frame spread {100 * e[:, c].std(ddof=1):.2f} %)")
+                bad.append(
+                    f"{name} v_{comp}: mean error {100 * mean[c]:+.2f} % (allowed {100 * allowed[c]:.2f} %, "
+                    f"frame spread {100 * e[:, c].std(ddof=1):.2f} %)"
+                )
     return bad
 
 
@@ -160,4 +162,6 @@ def test_lateral_velocity_of_a_turn_in_place_next_to_dense_walls():
         assert est is not None, f"frame {f}: ego-velocity rejected"
         err.append((est[1] - v[1]) / v[1])
     mean = float(np.mean(err))
-    assert abs(mean) < 0.04, f"mean v_y error {100 * mean:+.2f} % of v_y (se {100 * np.std(err) / np.sqrt(len(err)):.2f} %)"
+    assert abs(mean) < 0.04, (
+        f"mean v_y error {100 * mean:+.2f} % of v_y (se {100 * np.std(err) / np.sqrt(len(err)):.2f} %)"
+    )

@@ -61,13 +61,15 @@ def test_person_crossing_boresight_is_moving_only_with_the_memory():
     away from 0 right at the crossing: a point or two a frame can still be missed there.)"""
     cfg = EgoVelocityConfig()
     frames_0 = _run(None, 25, np.random.default_rng(0))
-    frames_m = _run(MoverMemory(cfg.mover_memory_s, cfg.mover_memory_radius_m, cfg.mover_seed_gates), 25, np.random.default_rng(0))
+    frames_m = _run(
+        MoverMemory(cfg.mover_memory_s, cfg.mover_memory_radius_m, cfg.mover_seed_gates), 25, np.random.default_rng(0)
+    )
     missed_0 = sum(int((st & person).sum()) for _, person, st in frames_0)
     missed_m = sum(int((st & person).sum()) for _, person, st in frames_m)
     n_person = sum(int(person.sum()) for _, person, _ in frames_m)
     assert missed_0 >= 6  # the physics: a tangential mover at boresight looks static
     assert missed_m <= 0.05 * n_person and missed_m < missed_0 / 2
-    for pts, person, st in frames_m:
+    for _pts, person, st in frames_m:
         assert st[~person].all()
 
 
@@ -105,21 +107,35 @@ def test_memory_expires_and_a_stopped_person_is_static_at_once():
     assert not any(stopped)
     # a gap longer than the memory empties it first
     mem.update(_points_with_residuals(place, [-0.06]), np.zeros(1, bool), V_RADAR, np.full(1, 0.02), 1.0)
-    st = mem.update(_points_with_residuals(place, [-0.02]), np.ones(1, bool), V_RADAR, np.full(1, 0.06),
-                    1.0 + 1.5 * cfg.mover_memory_s)
+    st = mem.update(
+        _points_with_residuals(place, [-0.02]),
+        np.ones(1, bool),
+        V_RADAR,
+        np.full(1, 0.06),
+        1.0 + 1.5 * cfg.mover_memory_s,
+    )
     assert st.all() and mem.t.size == 0
 
 
 def _crossing_scenario() -> Scenario:
     """Walls at y = +-1.5 m, a chair, the robot at 0.8 m/s, a person crossing 6 m ahead at 1.5 m/s."""
-    return Scenario.from_dict({
-        "name": "crossing", "seed": 2, "duration": 4.0,
-        "floorplan": {"walls": [{"from": [-1, -1.5], "to": [14, -1.5], "material": "concrete"},
-                                {"from": [-1, 1.5], "to": [14, 1.5], "material": "concrete"}]},
-        "objects": [{"kind": "chair", "center": [3.0, -0.9], "size": [0.5, 0.5], "yaw": 0}],
-        "movers": [{"kind": "person", "path": [[6.0, -1.4], [6.0, 1.4]], "speed": 1.5, "start": 1.0}],
-        "robot": {"start": [0, 0, 0], "radar_mount": [0.15, 0, 0], "segments": [{"straight": 3.5, "speed": 0.8}]},
-    }, source="<crossing test>")
+    return Scenario.from_dict(
+        {
+            "name": "crossing",
+            "seed": 2,
+            "duration": 4.0,
+            "floorplan": {
+                "walls": [
+                    {"from": [-1, -1.5], "to": [14, -1.5], "material": "concrete"},
+                    {"from": [-1, 1.5], "to": [14, 1.5], "material": "concrete"},
+                ]
+            },
+            "objects": [{"kind": "chair", "center": [3.0, -0.9], "size": [0.5, 0.5], "yaw": 0}],
+            "movers": [{"kind": "person", "path": [[6.0, -1.4], [6.0, 1.4]], "speed": 1.5, "start": 1.0}],
+            "robot": {"start": [0, 0, 0], "radar_mount": [0.15, 0, 0], "segments": [{"straight": 3.5, "speed": 0.8}]},
+        },
+        source="<crossing test>",
+    )
 
 
 def test_simulated_crossing_scored_against_the_simulator_labels():

@@ -139,7 +139,9 @@ def test_rect_window_resolves_one_range_bin_and_one_doppler_bin(mode_name):
     with a rectangular window each target's energy stays in its own cell (the paper's
     resolution), and the cells beyond the pair hold none of it."""
     mode = RC.mode(mode_name)
-    fe = DualModeFrontend(RC, FrontendConfig.from_dict({"range_doppler": {"range_window": "rect", "doppler_window": "rect"}}))
+    fe = DualModeFrontend(
+        RC, FrontendConfig.from_dict({"range_doppler": {"range_window": "rect", "doppler_window": "rect"}})
+    )
     rng = np.random.default_rng(7)
     b = mode.range_bin_m
     k0 = 50
@@ -157,8 +159,17 @@ def test_rect_window_resolves_one_range_bin_and_one_doppler_bin(mode_name):
     # Doppler: one bin apart at one range
     vb = proc.rd.velocity_resolution_mps
     Rc = k0 * b
-    c = cube(mode, [Rc - 2 * vb * (proc._doppler_range_m_per_mps + proc._t_mid_s), Rc - 3 * vb * (proc._doppler_range_m_per_mps + proc._t_mid_s)],
-             [2 * vb, 3 * vb], [3.0, 3.0], amp, rng)
+    c = cube(
+        mode,
+        [
+            Rc - 2 * vb * (proc._doppler_range_m_per_mps + proc._t_mid_s),
+            Rc - 3 * vb * (proc._doppler_range_m_per_mps + proc._t_mid_s),
+        ],
+        [2 * vb, 3 * vb],
+        [3.0, 3.0],
+        amp,
+        rng,
+    )
     power, r_axis, v_axis = fe.range_doppler(mode_name, c)
     row = power[k0]
     j2, j3 = np.argmin(np.abs(v_axis - 2 * vb)), np.argmin(np.abs(v_axis - 3 * vb))
@@ -188,8 +199,10 @@ def pair_cube(fe, mode_name, axis, sep_bins, rng, phase, angles=(4.0, 4.0), snr_
 def both_found(points, mode_name, R, v, fe) -> bool:
     """Every target has a point within half a bin in range and in velocity."""
     b, vb = RC.mode(mode_name).range_bin_m, fe.modes[mode_name].rd.velocity_resolution_mps
-    return all(np.any((np.abs(points["range"] - Ri) < 0.5 * b) & (np.abs(points["radial_velocity"] - vi) < 0.5 * vb))
-               for Ri, vi in zip(R, v))
+    return all(
+        np.any((np.abs(points["range"] - Ri) < 0.5 * b) & (np.abs(points["radial_velocity"] - vi) < 0.5 * vb))
+        for Ri, vi in zip(R, v)
+    )
 
 
 @pytest.mark.parametrize("mode_name", ["long", "short"])
@@ -215,7 +228,12 @@ def test_detector_resolves_one_bin_with_the_rect_window(mode_name):
             assert both_found(pts, mode_name, R, v, fe), (axis, phase, angles)
             for Ri, th in zip(R, angles):
                 near = pts[np.abs(pts["range"] - Ri) < 0.5 * RC.mode(mode_name).range_bin_m]
-                assert np.min(np.abs(np.degrees(near["azimuth"]) - th)) < 1.0, (axis, phase, np.degrees(near["azimuth"]), th)
+                assert np.min(np.abs(np.degrees(near["azimuth"]) - th)) < 1.0, (
+                    axis,
+                    phase,
+                    np.degrees(near["azimuth"]),
+                    th,
+                )
 
 
 @pytest.mark.parametrize("mode_name", ["long", "short"])

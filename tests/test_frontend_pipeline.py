@@ -20,7 +20,9 @@ def _cubes(rng, targets_long=(), targets_short=(), snr_db=30.0):
     for name, targets in (("long", targets_long), ("short", targets_short)):
         mode = RC.mode(name)
         t = np.asarray(targets, dtype=float).reshape(-1, 3)  # range, v_r, azimuth deg
-        A = np.sqrt(10 ** (snr_db / 10) / (mode.n_samples * mode.n_chirps_per_tx)) * np.exp(2j * np.pi * rng.random(len(t)))
+        A = np.sqrt(10 ** (snr_db / 10) / (mode.n_samples * mode.n_chirps_per_tx)) * np.exp(
+            2j * np.pi * rng.random(len(t))
+        )
         out[name] = synthesize_cube(mode, t[:, 0], t[:, 1], np.radians(t[:, 2]), A, rng)
     return out
 
@@ -59,7 +61,10 @@ def test_modes_are_fused_within_a_resolution_cell():
     both, wide, far = (5.0, 0.4, 6.0), (3.0, 0.4, 40.0), (15.0, 0.4, -6.0)
     scan = FE.process(_cubes(rng, [both, far], [both, wide]))
     pts = scan.points
-    near = lambda R, th: pts[(np.abs(pts["range"] - R) < 0.1) & (np.abs(np.degrees(pts["azimuth"]) - th) < 2)]
+
+    def near(R, th):
+        return pts[(np.abs(pts["range"] - R) < 0.1) & (np.abs(np.degrees(pts["azimuth"]) - th) < 2)]
+
     assert list(near(5.0, 6.0)["mode"]) == ["both"]
     assert list(near(3.0, 40.0)["mode"]) == ["short"]
     assert list(near(15.0, -6.0)["mode"]) == ["long"]

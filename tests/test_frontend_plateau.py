@@ -9,18 +9,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.fft
+from test_frontend_physics import RC, amplitude, cube, pair_cube
 
 from radarslam.frontend import DualModeFrontend, FrontendConfig
 from radarslam.frontend.cfar import WindowKernel
 from radarslam.frontend.range_doppler import window
-from test_frontend_physics import RC, amplitude, cube, pair_cube
 
 ALWAYS = {"cfar": {"plateau_split": {"when": "always"}}}
 
 
 def frontend(win: str) -> DualModeFrontend:
-    return DualModeFrontend(RC, FrontendConfig.from_dict(
-        {"range_doppler": {"range_window": win, "doppler_window": win}, **ALWAYS}))
+    return DualModeFrontend(
+        RC, FrontendConfig.from_dict({"range_doppler": {"range_window": win, "doppler_window": win}, **ALWAYS})
+    )
 
 
 @pytest.mark.parametrize("name", ["rect", "hann", "hamming", "blackman"])
@@ -91,7 +92,9 @@ def test_rect_window_sub_bin_offsets_are_not_pulled_to_the_bin_centre(mode_name)
     bin; the log-parabola read -0.11 bin, and the corridor's speed 11 % low), every error within
     0.25 bin (magnitudes alone cannot tell the sign of an offset near a rect bin's centre, whose
     two neighbours are both ~0)."""
-    fe = DualModeFrontend(RC, FrontendConfig.from_dict({"range_doppler": {"range_window": "rect", "doppler_window": "rect"}}))
+    fe = DualModeFrontend(
+        RC, FrontendConfig.from_dict({"range_doppler": {"range_window": "rect", "doppler_window": "rect"}})
+    )
     mode = RC.mode(mode_name)
     proc = fe.modes[mode_name]
     b, vb = mode.range_bin_m, proc.rd.velocity_resolution_mps

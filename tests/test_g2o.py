@@ -103,9 +103,9 @@ _tokens = st.one_of(
     st.text(max_size=6),
 )
 _line = st.lists(_tokens, max_size=13).map(" ".join)
-_valid_edge = st.tuples(st.integers(0, 5), st.integers(0, 5), st.lists(st.floats(-1e3, 1e3), min_size=9, max_size=9)).map(
-    lambda t: f"EDGE_SE2 {t[0]} {t[1]} " + " ".join(repr(v) for v in t[2])
-)
+_valid_edge = st.tuples(
+    st.integers(0, 5), st.integers(0, 5), st.lists(st.floats(-1e3, 1e3), min_size=9, max_size=9)
+).map(lambda t: f"EDGE_SE2 {t[0]} {t[1]} " + " ".join(repr(v) for v in t[2]))
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])

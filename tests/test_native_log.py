@@ -57,7 +57,10 @@ class SourceLog:
         self.t = np.arange(n_frames) * cfg.frame_period_s + 1.0 if t is None else np.asarray(t, float)
         rng = np.random.default_rng(seed)
         self.ground_truth = Trajectory2D(
-            t=self.t.copy(), x=rng.normal(size=n_frames), y=rng.normal(size=n_frames), yaw=rng.uniform(-np.pi, np.pi, n_frames)
+            t=self.t.copy(),
+            x=rng.normal(size=n_frames),
+            y=rng.normal(size=n_frames),
+            yaw=rng.uniform(-np.pi, np.pi, n_frames),
         )
         self.floorplan = FloorPlan(
             walls=[Wall((0.0, -1.5), (30.0, -1.5), "concrete"), Wall((0.0, 1.5), (30.0, 1.5), "glass")],
@@ -86,8 +89,13 @@ class SourceLog:
             t_odo = np.sort(rng.uniform(t_prev, max(self.t[k], t_prev), n_odo))
             t_odo[-1:] = self.t[k]  # a sample exactly at the frame time belongs to this frame
             n_pts = int(rng.integers(0, 6))
-            pts = points_from_xy(rng.normal(size=n_pts), rng.normal(size=n_pts), mode="short",
-                                 radial_velocity=rng.normal(size=n_pts), snr_db=rng.normal(20, 3, n_pts))
+            pts = points_from_xy(
+                rng.normal(size=n_pts),
+                rng.normal(size=n_pts),
+                mode="short",
+                radial_velocity=rng.normal(size=n_pts),
+                snr_db=rng.normal(20, 3, n_pts),
+            )
             scat = None
             if k != 4:
                 scat = np.zeros(int(rng.integers(1, 5)), dtype=SCATTERER_DTYPE)
@@ -98,8 +106,11 @@ class SourceLog:
                 t=float(self.t[k]),
                 cubes=cubes,
                 points=pts,
-                odometry=OdometrySamples(t=t_odo, v_mps=rng.normal(0.4, 0.01, n_odo), w_radps=rng.normal(0, 0.01, n_odo))
-                if self.has_wheel_odometry else OdometrySamples(),
+                odometry=OdometrySamples(
+                    t=t_odo, v_mps=rng.normal(0.4, 0.01, n_odo), w_radps=rng.normal(0, 0.01, n_odo)
+                )
+                if self.has_wheel_odometry
+                else OdometrySamples(),
                 imu=ImuSamples(t=t_odo.copy(), yaw_rate_radps=rng.normal(0, 0.01, n_odo)) if self.has_imu else None,
                 scatterers=scat,
                 T_world_robot_true=None if k == 5 else rng.normal(size=3),
@@ -128,7 +139,9 @@ def assert_frames_equal(a: Frame, b: Frame, cubes=True):
         assert (x is None) == (y is None), s
         if x is not None:
             for f in dataclasses.fields(x):
-                assert np.asarray(getattr(x, f.name), float).tobytes() == np.asarray(getattr(y, f.name), float).tobytes(), (s, f.name)
+                assert (
+                    np.asarray(getattr(x, f.name), float).tobytes() == np.asarray(getattr(y, f.name), float).tobytes()
+                ), (s, f.name)
 
 
 def assert_logs_equal(src, back, cubes=True):
@@ -152,7 +165,11 @@ def test_complex64_round_trip_is_bit_identical(tmp_path):
     back = open_log(out)
     assert isinstance(back, NativeLog)
     assert back.scenario_name == "unit"
-    assert sorted(p.name for p in (out / "frames").iterdir()) == ["chunk_000000.npz", "chunk_000003.npz", "chunk_000006.npz"]
+    assert sorted(p.name for p in (out / "frames").iterdir()) == [
+        "chunk_000000.npz",
+        "chunk_000003.npz",
+        "chunk_000006.npz",
+    ]
     assert_logs_equal(src, back)
 
 
@@ -341,14 +358,17 @@ def test_corrupted_chunk_names_the_frame(good_log):
     data[pos : pos + 4] = bytes(b ^ 0x5A for b in data[pos : pos + 4])
     p.write_bytes(bytes(data))
     frames = []
-    with pytest.raises(LogFormatError, match=r"chunk_000003\.npz, frame 4: damaged chunk: 000004/cube_short\.npy: .*Bad CRC-32"):
+    with pytest.raises(
+        LogFormatError, match=r"chunk_000003\.npz, frame 4: damaged chunk: 000004/cube_short\.npy: .*Bad CRC-32"
+    ):
         for f in open_log(good_log):
             frames.append(f.index)
     assert frames == [0, 1, 2, 3]  # everything before the damage streams out intact
 
 
 @pytest.mark.parametrize(
-    "name", ["manifest.json", "frames/chunk_000003.npz", "odometry.csv", "imu.csv", "floorplan.json", "ground_truth.tum"]
+    "name",
+    ["manifest.json", "frames/chunk_000003.npz", "odometry.csv", "imu.csv", "floorplan.json", "ground_truth.tum"],
 )
 def test_missing_file(good_log, name):
     (good_log / name).unlink()
@@ -360,7 +380,9 @@ def test_newer_format_version(good_log):
     m = json.loads((good_log / "manifest.json").read_text())
     m["format_version"] = 2
     (good_log / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(LogFormatError, match=r"manifest\.json: format_version 2 is newer than this radarslam reads \(1\)"):
+    with pytest.raises(
+        LogFormatError, match=r"manifest\.json: format_version 2 is newer than this radarslam reads \(1\)"
+    ):
         open_log(good_log)
 
 
@@ -370,7 +392,9 @@ def test_malformed_manifest(good_log):
         open_log(good_log)
 
 
-@pytest.mark.parametrize("bad_t, frame, what", [([1.0, 1.05, 1.02], 2, "non-monotonic"), ([1.15, 1.2, 1.25], 3, "duplicate")])
+@pytest.mark.parametrize(
+    "bad_t, frame, what", [([1.0, 1.05, 1.02], 2, "non-monotonic"), ([1.15, 1.2, 1.25], 3, "duplicate")]
+)
 def test_non_monotonic_or_duplicate_frame_times_on_read(good_log, bad_t, frame, what):
     # chunk 0 ends at t = 1.10 (frames 0..2); chunk 3 restarts at or before it
     if frame == 2:
@@ -443,8 +467,12 @@ def test_read_tum_of_an_evo_written_file(tmp_path):
 
 @pytest.mark.parametrize(
     "line, problem",
-    [("1.0 2 3 0 0 0 0", "expected 8 values"), ("1.0 2 x 0 0 0 0 1", "not a number"), ("0.5 0 0 0 0 0 0 1", "decreasing"),
-     ("2.0 0 0 0 0 0 0.5 0.5", "quaternion norm")],
+    [
+        ("1.0 2 3 0 0 0 0", "expected 8 values"),
+        ("1.0 2 x 0 0 0 0 1", "not a number"),
+        ("0.5 0 0 0 0 0 0 1", "decreasing"),
+        ("2.0 0 0 0 0 0 0.5 0.5", "quaternion norm"),
+    ],
 )
 def test_read_tum_malformed_line(tmp_path, line, problem):
     p = tmp_path / "t.tum"
@@ -525,7 +553,10 @@ def test_damage_sweep_over_a_whole_chunk(small_log_bytes):
     m0 = json.loads((out / "manifest.json").read_text())
     caught = 0
     try:
-        cases = [bytes(blob[:i]) + bytes([blob[i] ^ 0xA5]) + bytes(blob[i + 1:]) for i in np.linspace(0, len(blob) - 1, 400).astype(int)]
+        cases = [
+            bytes(blob[:i]) + bytes([blob[i] ^ 0xA5]) + bytes(blob[i + 1 :])
+            for i in np.linspace(0, len(blob) - 1, 400).astype(int)
+        ]
         cases += [bytes(blob[:i]) for i in np.linspace(0, len(blob) - 1, 100).astype(int)]
         for damaged in cases:
             chunk.write_bytes(damaged)
@@ -559,7 +590,9 @@ def _json_paths(o, pre=()):
 
 @pytest.fixture(scope="module")
 def manifest_log(tmp_path_factory):
-    out = write_native_log(SourceLog(n_frames=3), tmp_path_factory.mktemp("mfuzz") / "log", chunk_frames=2, progress=False)
+    out = write_native_log(
+        SourceLog(n_frames=3), tmp_path_factory.mktemp("mfuzz") / "log", chunk_frames=2, progress=False
+    )
     m = json.loads((out / "manifest.json").read_text())
     return out, m, sorted(_json_paths(m), key=str)
 
@@ -621,12 +654,16 @@ def test_manifest_error_names_the_key(good_log):
     m = json.loads((good_log / "manifest.json").read_text())
     m["chunks"][1]["file"] = "../../elsewhere.npz"
     (good_log / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(LogFormatError, match=r"manifest\.json: chunks\.1\.file: .*not a file name inside the log folder"):
+    with pytest.raises(
+        LogFormatError, match=r"manifest\.json: chunks\.1\.file: .*not a file name inside the log folder"
+    ):
         NativeLog(good_log)
     m["chunks"][1]["file"] = "frames/chunk_000003.npz"
     m["radar_config"]["long"]["n_samples"] = "many"
     (good_log / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(LogFormatError, match=r"manifest\.json: radar_config: long\.n_samples: 'many' is not a valid int"):
+    with pytest.raises(
+        LogFormatError, match=r"manifest\.json: radar_config: long\.n_samples: 'many' is not a valid int"
+    ):
         NativeLog(good_log)
 
 

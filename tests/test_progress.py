@@ -45,9 +45,19 @@ def test_a_run_into_a_file_has_no_carriage_return_bar(tmp_path):
     log = tmp_path / "run.log"
     with open(log, "w") as fh:
         r = subprocess.run(
-            [str(Path(sys.executable).parent / "radarslam"), "run", str(REPO / "scenarios" / "smoke.yaml"), "-o",
-             str(tmp_path / "out"), "--frames", "40"],
-            stdout=fh, stderr=subprocess.STDOUT, cwd=tmp_path, timeout=600,
+            [
+                str(Path(sys.executable).parent / "radarslam"),
+                "run",
+                str(REPO / "scenarios" / "smoke.yaml"),
+                "-o",
+                str(tmp_path / "out"),
+                "--frames",
+                "40",
+            ],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            cwd=tmp_path,
+            timeout=600,
         )
     text = log.read_text()
     assert r.returncode == 0, text

@@ -32,20 +32,24 @@ def test_ti_bag_end_to_end_with_gyro_and_radar_ego_velocity():
     acc = np.array([r.accepted for r in fits])
     rms = np.sqrt(np.mean(np.array([r.residual_rms_mps for r in fits])[acc] ** 2))
     speeds = np.array([np.linalg.norm(r.velocity_mps) for r in fits])[acc]
-    print(f"TI bag: ego-velocity accepted {acc.mean():.3f} of {len(frames)} scans, residual RMS {rms:.4f} m/s, "
-          f"max speed {speeds.max():.3f} m/s")
+    print(
+        f"TI bag: ego-velocity accepted {acc.mean():.3f} of {len(frames)} scans, residual RMS {rms:.4f} m/s, "
+        f"max speed {speeds.max():.3f} m/s"
+    )
     assert acc.mean() >= 0.8
     assert speeds.max() < 3.0  # hand-held
     # the residuals are those of a quantised Doppler (TI: 0.125 m/s steps), not of a wrong model
     assert 0.0 < rms < 0.125
 
-    cfg = load_config(overrides={
-        "frontend": {"source": "points", "z_min_m": -1.0, "z_max_m": 1.0},
-        "ekf": {"use_wheels": False, "use_gyro": True, "use_radar": True},
-        # the default final batch ("gnc", and "gated") raises gtsam's IndeterminateSystem on this
-        # hand-held graph (backend issue, reported); plain Levenberg-Marquardt solves it
-        "graph": {"final_optimizer": "lm"},
-    })
+    cfg = load_config(
+        overrides={
+            "frontend": {"source": "points", "z_min_m": -1.0, "z_max_m": 1.0},
+            "ekf": {"use_wheels": False, "use_gyro": True, "use_radar": True},
+            # the default final batch ("gnc", and "gated") raises gtsam's IndeterminateSystem on this
+            # hand-held graph (backend issue, reported); plain Levenberg-Marquardt solves it
+            "graph": {"final_optimizer": "lm"},
+        }
+    )
     res = SlamPipeline(cfg).run(lg, progress=False)
     assert res.error is None
     assert res.counts["frames"] == 412
@@ -68,16 +72,21 @@ def test_carmen_slam_beats_corrupted_odometry_and_closes_loops():
     from radarslam.eval.trajectory import ate, to_evo
 
     n = 300
-    lg = open_log(real(CARMEN_INTEL), odometry="scan_poses",
-                  corrupt={"scale_error": 0.02, "heading_drift_deg_per_m": 0.1, "seed": 0})
+    lg = open_log(
+        real(CARMEN_INTEL),
+        odometry="scan_poses",
+        corrupt={"scale_error": 0.02, "heading_drift_deg_per_m": 0.1, "seed": 0},
+    )
     res = SlamPipeline(load_config(overrides={"frontend": {"source": "points"}})).run(lg, progress=False, max_frames=n)
     assert res.error is None and res.counts["frames"] == n
     gt = lg.ground_truth
     ref = to_evo(type(gt)(gt.t[:n], gt.x[:n], gt.y[:n], gt.yaw[:n]))
     a_odo = ate(ref, to_evo(res.odometry), how="se2")["rmse"]
     a_slam = ate(ref, to_evo(res.slam), how="se2")["rmse"]
-    print(f"intel first {n} scans: ATE corrupted odometry {a_odo:.3f} m, SLAM {a_slam:.3f} m, "
-          f"loop closures {res.counts['loop_closures']}")
+    print(
+        f"intel first {n} scans: ATE corrupted odometry {a_odo:.3f} m, SLAM {a_slam:.3f} m, "
+        f"loop closures {res.counts['loop_closures']}"
+    )
     assert a_slam < 0.4 * a_odo
     assert res.counts["loop_closures"] > 0
 

@@ -146,7 +146,9 @@ def _dead_reckon(samples_t, v, w, start, query_t):
     for tq in query_t:
         while j < len(samples_t) and samples_t[j] <= tq:
             if t_cur is not None:
-                pose = pose.compose(gtsam.Pose2.Expmap(np.array([vw[0] * (samples_t[j] - t_cur), 0, vw[1] * (samples_t[j] - t_cur)])))
+                pose = pose.compose(
+                    gtsam.Pose2.Expmap(np.array([vw[0] * (samples_t[j] - t_cur), 0, vw[1] * (samples_t[j] - t_cur)]))
+                )
             t_cur, vw = samples_t[j], (v[j], w[j])
             j += 1
         dt = tq - t_cur if t_cur is not None else 0.0
@@ -191,10 +193,14 @@ def _cloud(fields, points_bytes, width, point_step, row_step=None, height=1, big
     PC = TS.types["sensor_msgs/msg/PointCloud2"]
     return PC(
         header=H(seq=0, stamp=T(sec=0, nanosec=0), frame_id="radar"),
-        height=height, width=width,
+        height=height,
+        width=width,
         fields=[PF(name=n, offset=o, datatype=d, count=1) for n, o, d in fields],
-        is_bigendian=bigendian, point_step=point_step, row_step=row_step or point_step * width,
-        data=np.frombuffer(points_bytes, dtype=np.uint8), is_dense=True,
+        is_bigendian=bigendian,
+        point_step=point_step,
+        row_step=row_step or point_step * width,
+        data=np.frombuffer(points_bytes, dtype=np.uint8),
+        is_dense=True,
     )
 
 
@@ -212,8 +218,14 @@ def test_field_table_offsets_padding_types_and_doppler_sign(tmp_path):
     positive driver into receding > 0."""
     rng = np.random.default_rng(0)
     n = 7
-    dt = np.dtype({"names": ["x", "y", "z", "snr", "doppler"], "formats": [">f4", ">f4", ">f4", ">f4", ">f8"],
-                   "offsets": [0, 4, 8, 16, 24], "itemsize": 40})
+    dt = np.dtype(
+        {
+            "names": ["x", "y", "z", "snr", "doppler"],
+            "formats": [">f4", ">f4", ">f4", ">f4", ">f8"],
+            "offsets": [0, 4, 8, 16, 24],
+            "itemsize": 40,
+        }
+    )
     rec = np.zeros(n, dtype=dt)
     rec["x"], rec["y"], rec["z"] = rng.uniform(1, 5, n), rng.uniform(-2, 2, n), rng.uniform(-0.5, 0.5, n)
     rec["snr"], rec["doppler"] = rng.uniform(5, 30, n), rng.uniform(-2, 2, n)
@@ -223,7 +235,9 @@ def test_field_table_offsets_padding_types_and_doppler_sign(tmp_path):
     pts = next(iter(open_log(bag, doppler_sign=-1))).points
     assert np.allclose(pts["x"], rec["x"]) and np.allclose(pts["y"], rec["y"]) and np.allclose(pts["z"], rec["z"])
     assert np.allclose(pts["radial_velocity"], -rec["doppler"]) and np.allclose(pts["snr_db"], rec["snr"])
-    assert np.allclose(pts["range"], np.linalg.norm(np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(float), axis=1))
+    assert np.allclose(
+        pts["range"], np.linalg.norm(np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(float), axis=1)
+    )
     # a custom name mapping reads a field the defaults would not pick
     pts2 = next(iter(open_log(bag, field_map={"radial_velocity": "snr"}))).points
     assert np.allclose(pts2["radial_velocity"], rec["snr"])
@@ -237,7 +251,9 @@ def test_ego_velocity_from_a_synthetic_3d_scene(tmp_path):
     p = np.column_stack([rng.uniform(1, 8, n), rng.uniform(-4, 4, n), rng.uniform(-1, 1, n)])
     u = p / np.linalg.norm(p, axis=1, keepdims=True)
     v_true = np.array([0.8, -0.3, 0.1])
-    dt = np.dtype({"names": ["x", "y", "z", "velocity"], "formats": ["<f4"] * 4, "offsets": [0, 4, 8, 12], "itemsize": 16})
+    dt = np.dtype(
+        {"names": ["x", "y", "z", "velocity"], "formats": ["<f4"] * 4, "offsets": [0, 4, 8, 12], "itemsize": 16}
+    )
     rec = np.zeros(n, dtype=dt)
     rec["x"], rec["y"], rec["z"], rec["velocity"] = p[:, 0], p[:, 1], p[:, 2], -u @ v_true
     fields = [("x", 0, FLOAT32), ("y", 4, FLOAT32), ("z", 8, FLOAT32), ("velocity", 12, FLOAT32)]
@@ -258,7 +274,9 @@ def test_bag_without_radar_topic_lists_topics():
 def test_pointcloud_without_xy_fields(tmp_path):
     fields = [("a", 0, FLOAT32), ("b", 4, FLOAT32)]
     bag = _write_bag(tmp_path / "noxy.bag", [_cloud(fields, np.zeros(8, np.float32).tobytes(), 4, 8)])
-    with pytest.raises(LogFormatError, match=r"noxy\.bag, frame 0: /radar/points: PointCloud2 without x/y fields \(has \['a', 'b'\]"):
+    with pytest.raises(
+        LogFormatError, match=r"noxy\.bag, frame 0: /radar/points: PointCloud2 without x/y fields \(has \['a', 'b'\]"
+    ):
         list(open_log(bag))
 
 
@@ -278,7 +296,9 @@ def test_empty_bag(tmp_path):
 
 
 def test_unknown_option_and_topic(tmp_path):
-    bag = _write_bag(tmp_path / "one.bag", [_cloud([("x", 0, FLOAT32), ("y", 4, FLOAT32)], np.ones(2, np.float32).tobytes(), 1, 8)])
+    bag = _write_bag(
+        tmp_path / "one.bag", [_cloud([("x", 0, FLOAT32), ("y", 4, FLOAT32)], np.ones(2, np.float32).tobytes(), 1, 8)]
+    )
     with pytest.raises(LogFormatError, match="unknown ROS bag reader option"):
         open_log(bag, radar_topik="/x")
     with pytest.raises(LogFormatError, match=r"radar topic '/nope' not in the bag; topics: /radar/points"):

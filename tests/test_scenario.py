@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from pydantic import ValidationError
 
 from radarslam.datasets.scenario import Scenario, builtin_scenario, load_scenario
 from radarslam.errors import ScenarioError
@@ -21,9 +22,15 @@ def _base() -> dict:
         "floorplan": {"walls": [{"from": [0, -1.5], "to": [10, -1.5], "material": "concrete"}]},
         "objects": [{"kind": "chair", "center": [3, 0.5], "size": [0.5, 0.5], "yaw": 0}],
         "movers": [{"kind": "person", "path": [[5, 1], [5, -1]], "speed": 1.0, "start": 0.0}],
-        "robot": {"start": [0, 0, 0], "radar_mount": [0.15, 0, 0],
-                  "segments": [{"straight": 2.0, "speed": 0.4}, {"rotate": 90, "rate": 30},
-                               {"arc": 1.0, "radius": 2.0, "speed": 0.3}]},
+        "robot": {
+            "start": [0, 0, 0],
+            "radar_mount": [0.15, 0, 0],
+            "segments": [
+                {"straight": 2.0, "speed": 0.4},
+                {"rotate": 90, "rate": 30},
+                {"arc": 1.0, "radius": 2.0, "speed": 0.3},
+            ],
+        },
     }
 
 
@@ -182,6 +189,6 @@ def test_missing_file_and_top_level(tmp_path):
 
 def test_scenario_is_read_only():
     sc = Scenario.from_dict(_base())
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         sc.seed = 5  # frozen: a validated scenario cannot drift
     assert np.isfinite(sc.duration_s)

@@ -40,8 +40,11 @@ def brute_force(mode, R, v, th, A):
         for l in range(mode.n_chirps_per_tx):
             t = (l * mode.n_tx + tx) * mode.chirp_time_s  # chirps back to back, TX interleaved
             for k in range(len(R)):
-                cycles = ((2 * S * (R[k] + v[k] * t) / c + 2 * v[k] / lam) * n * Ts
-                          + 2 * (R[k] + v[k] * t) / lam + d[m] * math.sin(th[k]) / lam)
+                cycles = (
+                    (2 * S * (R[k] + v[k] * t) / c + 2 * v[k] / lam) * n * Ts
+                    + 2 * (R[k] + v[k] * t) / lam
+                    + d[m] * math.sin(th[k]) / lam
+                )
                 out[m, l] += A[k] * np.exp(2j * np.pi * cycles)
     return out
 
@@ -130,8 +133,7 @@ def test_point_target_lands_where_the_formulas_say(mode_name, R, v, az_deg, meth
     lam = mode.wavelength_m
     # 40 dB integrated SNR per channel: high SNR, as the goal asks
     A = math.sqrt(1e4 / (mode.n_samples * mode.n_chirps_per_tx))
-    cube = synthesize_cube(mode, [R], [v], [math.radians(az_deg)], [A], rng=np.random.default_rng(0),
-                           method=method)
+    cube = synthesize_cube(mode, [R], [v], [math.radians(az_deg)], [A], rng=np.random.default_rng(0), method=method)
     rd = _range_doppler(cube)
     power = np.sum(np.abs(rd) ** 2, axis=0)
     i_dop, i_rng = np.unravel_index(np.argmax(power), power.shape)
@@ -173,8 +175,9 @@ def test_noise_is_unit_variance_complex_white():
     assert np.std(rd.mean(axis=0)) < 0.15
 
 
-@pytest.mark.parametrize("mode_name,R,az_deg,rcs", [("long", 9.0, 0.0, 1.0), ("long", 15.0, 12.0, 0.5),
-                                                    ("short", 4.0, -30.0, 1.0)])
+@pytest.mark.parametrize(
+    "mode_name,R,az_deg,rcs", [("long", 9.0, 0.0, 1.0), ("long", 15.0, 12.0, 0.5), ("short", 4.0, -30.0, 1.0)]
+)
 def test_measured_snr_matches_radar_equation_within_1db(mode_name, R, az_deg, rcs):
     mode = CFG.mode(mode_name)
     th = math.radians(az_deg)
@@ -186,20 +189,27 @@ def test_measured_snr_matches_radar_equation_within_1db(mode_name, R, az_deg, rc
         cube = synthesize_cube(mode, [R], [0.0], [th], A, rng=np.random.default_rng(seed))
         rd = _range_doppler(cube[0])
         peak = np.abs(rd[0, int(round(R / mode.range_bin_m))]) ** 2
-        noise = np.mean(np.abs(rd[mode.n_chirps_per_tx // 4: 3 * mode.n_chirps_per_tx // 4]) ** 2)
+        noise = np.mean(np.abs(rd[mode.n_chirps_per_tx // 4 : 3 * mode.n_chirps_per_tx // 4]) ** 2)
         snr_db.append(10 * np.log10(peak / noise))
-    expected = (mode.snr_at_max_range_db + 10 * np.log10(rcs) + 40 * np.log10(mode.max_range_m / R)
-                + 10 * np.log10(beam_power_gain(mode, th)))
+    expected = (
+        mode.snr_at_max_range_db
+        + 10 * np.log10(rcs)
+        + 40 * np.log10(mode.max_range_m / R)
+        + 10 * np.log10(beam_power_gain(mode, th))
+    )
     assert abs(np.mean(snr_db) - expected) < 1.0
 
 
 def test_one_square_metre_fades_at_max_range():
     # by the link budget: 1 m^2 on boresight has the reference SNR at max range, 12 dB more at half
     for mode in CFG.modes.values():
-        a_max, a_half = amplitude_from_radar_equation(mode, np.array([mode.max_range_m, mode.max_range_m / 2]),
-                                                      np.zeros(2), np.ones(2))
+        a_max, a_half = amplitude_from_radar_equation(
+            mode, np.array([mode.max_range_m, mode.max_range_m / 2]), np.zeros(2), np.ones(2)
+        )
         assert 20 * np.log10(a_half / a_max) == pytest.approx(40 * np.log10(2), abs=1e-9)
-        assert 10 * np.log10(beam_power_gain(mode, math.radians(mode.fov_deg))) == pytest.approx(-mode.beam_loss_at_fov_db)
+        assert 10 * np.log10(beam_power_gain(mode, math.radians(mode.fov_deg))) == pytest.approx(
+            -mode.beam_loss_at_fov_db
+        )
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -208,13 +218,14 @@ def test_taylor_terms_dropped_under_noise_stay_below_the_floor(method):
     # in every range-Doppler cell, while the coupling term itself is far above the noise
     mode = CFG.short
     R, v, th = [3.0, 6.5, 8.0], [7.5, -6.0, 2.0], [0.2, -0.4, 0.6]
-    A = np.full(3, math.sqrt(10 ** 4.5 / (mode.n_samples * mode.n_chirps_per_tx)))  # 45 dB
+    A = np.full(3, math.sqrt(10**4.5 / (mode.n_samples * mode.n_chirps_per_tx)))  # 45 dB
     exact = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=1e-9, method="gemm")
     cut = synthesize_cube(mode, R, v, th, A, rng=np.random.default_rng(0), method=method, coupling_tol=1e-9)
     noise = synthesize_cube(mode, [], [], [], [], rng=np.random.default_rng(0))
     per_cell = mode.n_samples * mode.n_chirps_per_tx  # noise power of one cell, unit-variance samples
     err = np.abs(_range_doppler(cut - noise - exact)) ** 2 / per_cell
     assert 10 * np.log10(err.max()) < -19.0
-    no_coupling = synthesize_cube(mode, R, v, th, A, noise=False, coupling_tol=10.0, method="gemm",
-                                  truncation_floor_db=None)
+    no_coupling = synthesize_cube(
+        mode, R, v, th, A, noise=False, coupling_tol=10.0, method="gemm", truncation_floor_db=None
+    )
     assert 10 * np.log10((np.abs(_range_doppler(no_coupling - exact)) ** 2 / per_cell).max()) > 10.0

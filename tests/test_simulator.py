@@ -49,8 +49,14 @@ def test_loop_returns_to_its_start_pose():
 
 
 def test_segments_end_where_they_say():
-    sc = _scenario(segments=[{"straight": 2.0, "speed": 0.5}, {"rotate": 90, "rate": 30},
-                             {"arc": 2 * math.pi, "radius": 2.0, "speed": 0.5}, {"rotate": -45, "rate": 45}])
+    sc = _scenario(
+        segments=[
+            {"straight": 2.0, "speed": 0.5},
+            {"rotate": 90, "rate": 30},
+            {"arc": 2 * math.pi, "radius": 2.0, "speed": 0.5},
+            {"rotate": -45, "rate": 45},
+        ]
+    )
     sim = Simulator(sc, with_cubes=False)
     # after the straight: (2, 0), heading 0; after the turn: heading +y; a half circle of radius 2
     # to the left around the origin ends at (-2, 0) heading -y; then 45 deg clockwise
@@ -62,7 +68,9 @@ def test_segments_end_where_they_say():
     v, w = sim.motion.twist(t)
     yaw_num = np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] + w[:-1]) * np.diff(t))])
     yaw_true = sim.motion.pose(t)[:, 2]
-    xn = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] * np.cos(yaw_true[1:]) + v[:-1] * np.cos(yaw_true[:-1])) * np.diff(t))])
+    xn = np.concatenate(
+        [[0.0], np.cumsum(0.5 * (v[1:] * np.cos(yaw_true[1:]) + v[:-1] * np.cos(yaw_true[:-1])) * np.diff(t))]
+    )
     assert np.max(np.abs(yaw_num - yaw_true)) < 2e-3
     assert np.max(np.abs(xn - sim.motion.pose(t)[:, 0])) < 2e-3
 
@@ -95,9 +103,16 @@ def test_odometry_samples_partition_the_50hz_grid():
 
 def test_odometry_error_model_statistics():
     noise = {"scale_error": 0.03, "yaw_rate_bias": 0.2, "speed_sigma": 0.02, "yaw_rate_sigma": 0.5}
-    sc = _scenario(segments=[{"straight": 20, "speed": 0.5}, {"rotate": 360, "rate": 20},
-                             {"arc": 10, "radius": 3, "speed": 0.25}, {"straight": 10, "speed": 1.0}],
-                   odometry_noise=noise, seed=11)
+    sc = _scenario(
+        segments=[
+            {"straight": 20, "speed": 0.5},
+            {"rotate": 360, "rate": 20},
+            {"arc": 10, "radius": 3, "speed": 0.25},
+            {"straight": 10, "speed": 1.0},
+        ],
+        odometry_noise=noise,
+        seed=11,
+    )
     sim = Simulator(sc, with_cubes=False)
     od = [sim.odometry(i) for i in range(len(sim))]
     t = np.concatenate([o.t for o in od])
@@ -169,8 +184,11 @@ def test_each_mode_sees_the_walls_at_its_own_burst_time():
 def test_static_radial_velocity_is_the_range_rate_incl_lever_arm():
     # turning in place with the radar 0.3 m ahead of the rotation centre: the radar moves sideways
     walls = [{"from": [6, -6], "to": [6, 6]}, {"from": [-6, 6], "to": [6, 6]}, {"from": [-6, -6], "to": [6, -6]}]
-    sc = _scenario(walls=walls, segments=[{"rotate": 90, "rate": 30}, {"arc": 2, "radius": 4, "speed": 0.5}],
-                   mount=[0.3, 0.05, 5.0])
+    sc = _scenario(
+        walls=walls,
+        segments=[{"rotate": 90, "rate": 30}, {"arc": 2, "radius": 4, "speed": 0.5}],
+        mount=[0.3, 0.05, 5.0],
+    )
     sim = Simulator(sc, with_cubes=False)
     for i in (10, 40, 65):
         f = sim.frame(i)
@@ -210,8 +228,12 @@ def test_scatterers_stay_in_beam_and_unambiguous_range():
 def test_opaque_wall_shadows_and_glass_does_not():
     def back_wall(material, y0=-0.5):
         # front wall at x = 3 (or moved out of the way with y0), a long wall behind it at x = 6
-        sc = _scenario(walls=[{"from": [3, y0], "to": [3, y0 + 1.0], "material": material},
-                              {"from": [6, -3], "to": [6, 3], "material": "concrete"}])
+        sc = _scenario(
+            walls=[
+                {"from": [3, y0], "to": [3, y0 + 1.0], "material": material},
+                {"from": [6, -3], "to": [6, 3], "material": "concrete"},
+            ]
+        )
         sim = Simulator(sc, with_cubes=False, options={"min_scatterer_snr_db": -60})
         s = sim.frame(0).scatterers
         s = s[s["mode"] == "long"]
@@ -229,8 +251,11 @@ def test_opaque_wall_shadows_and_glass_does_not():
     assert np.allclose(w_glass[shadow_g], w_open[shadow_o])
     ratio = s_glass["amplitude"][shadow_g] / s_open["amplitude"][shadow_o]
     assert np.all((ratio > 0.3) & (ratio < 0.95))
+
     # and the glass itself reflects much less than concrete in the same place
-    front = lambda s, w: s["amplitude"][np.abs(w[:, 0] - 3.0) < 1e-9]
+    def front(s, w):
+        return s["amplitude"][np.abs(w[:, 0] - 3.0) < 1e-9]
+
     s_c, w_c, _, _ = back_wall("concrete")
     assert np.median(front(s_glass, w_glass)) < 0.5 * np.median(front(s_c, w_c))
 
@@ -255,8 +280,9 @@ def test_multipath_ghosts_appear_outside_the_walls():
 
 
 def test_person_moves_with_its_velocity():
-    sc = _scenario(movers=[{"path": [[5, 1.5], [5, -1.5]], "speed": 1.0, "start": 0.5}],
-                   segments=[{"wait": 4.0}], mount=[0, 0, 0])
+    sc = _scenario(
+        movers=[{"path": [[5, 1.5], [5, -1.5]], "speed": 1.0, "start": 0.5}], segments=[{"wait": 4.0}], mount=[0, 0, 0]
+    )
     sim = Simulator(sc, with_cubes=False)
     assert not np.any(sim.frame(5).scatterers["label"] == LABEL_MOVER)  # not yet walking
     assert not np.any(sim.frame(79).scatterers["label"] == LABEL_MOVER)  # gone through the door
@@ -297,8 +323,11 @@ def test_wall_fades_beyond_max_range(mode_name):
 
 
 def test_person_walking_back_and_forth():
-    sc = _scenario(movers=[{"path": [[5, 1.0], [5, -1.0]], "speed": 1.0, "start": 0.0, "repeat": True}],
-                   segments=[{"wait": 4.0}], mount=[0, 0, 0])
+    sc = _scenario(
+        movers=[{"path": [[5, 1.0], [5, -1.0]], "speed": 1.0, "start": 0.0, "repeat": True}],
+        segments=[{"wait": 4.0}],
+        mount=[0, 0, 0],
+    )
     sim = Simulator(sc, with_cubes=False)
     for i, (y, vy) in {10: (0.5, -1.0), 50: (-0.5, 1.0), 70: (0.5, 1.0)}.items():  # t = 0.5, 2.5, 3.5 s
         m = sim.frame(i).scatterers

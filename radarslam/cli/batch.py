@@ -16,7 +16,9 @@ def batch(
     logs: List[Path] = typer.Argument(..., help="logs (any format `radarslam run` reads) or existing run folders"),
     output: Path = typer.Option(..., "-o", "--output", help="folder: one run folder per log + batch_summary.json/.md"),
     workers: int = typer.Option(2, "-j", "--workers", help="local worker processes"),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask.distributed scheduler address (tcp://host:8786); each log one task"),
+    scheduler: Optional[str] = typer.Option(
+        None, "--scheduler", help="dask.distributed scheduler address (tcp://host:8786); each log one task"
+    ),
     config: Optional[Path] = typer.Option(None, "--config", help="pipeline config YAML (partial overrides)"),
     verbose: bool = typer.Option(False, "-v", "--verbose"),
 ) -> None:

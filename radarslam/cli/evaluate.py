@@ -19,8 +19,12 @@ def _f(v: float | None) -> str:
 def eval_(
     run_dir: Path = typer.Argument(..., help="output folder of `radarslam run`"),
     max_diff: float = typer.Option(0.01, "--max-diff", help="timestamp association tolerance [s]"),
-    movers: int = typer.Option(0, "--movers", help="score the front-end's mover removal on N frames of a simulated source log (0: skip)"),
-    report: bool = typer.Option(True, "--report/--no-report", help="also write report.md and its figures into the run folder"),
+    movers: int = typer.Option(
+        0, "--movers", help="score the front-end's mover removal on N frames of a simulated source log (0: skip)"
+    ),
+    report: bool = typer.Option(
+        True, "--report/--no-report", help="also write report.md and its figures into the run folder"
+    ),
     verbose: bool = typer.Option(False, "-v", "--verbose"),
 ) -> None:
     """Evaluate a run folder: trajectory errors against ground truth, map against the floor plan.
@@ -34,7 +38,9 @@ def eval_(
     print_comparison_table(met, title=f"radarslam eval: {run_dir}")
     if met.get("movers"):
         mv = met["movers"]
-        typer.echo(f"mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}")
+        typer.echo(
+            f"mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}"
+        )
     typer.echo(f"wrote {Path(run_dir) / 'metrics.json'}")
     if report:
         typer.echo(f"wrote {write_report([run_dir], run_dir)}")

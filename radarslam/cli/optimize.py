@@ -15,7 +15,9 @@ from radarslam.cli._common import app, one_line_errors, setup_logging
 def optimize(
     graph_file: Path = typer.Argument(..., help="2D pose graph (VERTEX_SE2 / EDGE_SE2)"),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="optimised poses as TUM (t = vertex id)"),
-    init: str = typer.Option("auto", help="auto | odometry | vertices | lago | chordal (auto: best of odometry, LAGO and chordal)"),
+    init: str = typer.Option(
+        "auto", help="auto | odometry | vertices | lago | chordal (auto: best of odometry, LAGO and chordal)"
+    ),
     g2o_out: Optional[Path] = typer.Option(None, "--g2o-out", help="also write the optimised graph as g2o"),
     verbose: bool = typer.Option(False, "-v", "--verbose"),
 ) -> None:
@@ -31,9 +33,14 @@ def optimize(
     g = read_g2o(graph_file)
     res = optimize_g2o(g, init=init)
     for name, r in res.tried.items():
-        typer.echo(f"{name:>9} start: initial error {r['initial_error']:.6f}  final error {r['final_error']:.6f}  ({r['iterations']} iterations)")
-    typer.echo(f"{graph_file.name}: {len(g.vertex_ids)} poses, {len(g.edges)} edges, init {res.init}: "
-               f"initial error {res.initial_error:.6f}, final error {res.final_error:.6f}")
+        typer.echo(
+            f"{name:>9} start: initial error {r['initial_error']:.6f}  final error {r['final_error']:.6f}  "
+            f"({r['iterations']} iterations)"
+        )
+    typer.echo(
+        f"{graph_file.name}: {len(g.vertex_ids)} poses, {len(g.edges)} edges, init {res.init}: "
+        f"initial error {res.initial_error:.6f}, final error {res.final_error:.6f}"
+    )
     ids = g.vertex_ids
     poses = values_to_xyyaw(res.values, ids)
     if output is not None:

@@ -32,14 +32,19 @@ def _parse_set(items: list[str]) -> dict:
 @app.command()
 @one_line_errors
 def run(
-    source: Path = typer.Argument(..., help="native log, scenario .yaml, ROS bag, CARMEN log (anything open_log reads)"),
+    source: Path = typer.Argument(
+        ..., help="native log, scenario .yaml, ROS bag, CARMEN log (anything open_log reads)"
+    ),
     output: Path = typer.Option(..., "-o", "--output", help="output folder"),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML with partial overrides of the pipeline config"),
     set_: List[str] = typer.Option([], "--set", help="override one key, e.g. --set frontend.source=oracle"),
     log_option: List[str] = typer.Option(
         [],
         "--log-option",
-        help="reader option key=value (YAML value), e.g. --log-option 'corrupt={scale_error: 0.02, heading_drift_deg_per_m: 0.1, seed: 0}'",
+        help=(
+            "reader option key=value (YAML value), e.g. --log-option "
+            "'corrupt={scale_error: 0.02, heading_drift_deg_per_m: 0.1, seed: 0}'"
+        ),
     ),
     frames: Optional[int] = typer.Option(None, "--frames", help="only the first N frames"),
     no_eval: bool = typer.Option(False, "--no-eval", help="skip the evaluation table"),

@@ -30,7 +30,8 @@ def parse_vary(spec: str, scalar_keys: dict[str, type]) -> tuple[str, list[Any]]
         raise typer.BadParameter(f"{spec!r}: expected KEY=A..B or KEY=V1,V2,...", param_hint="--vary")
     if key not in scalar_keys:
         raise typer.BadParameter(
-            f"{key!r} is not a top-level scalar scenario key (one of: {', '.join(sorted(scalar_keys))})", param_hint="--vary"
+            f"{key!r} is not a top-level scalar scenario key (one of: {', '.join(sorted(scalar_keys))})",
+            param_hint="--vary",
         )
     if ".." in rhs:
         lo, _, hi = rhs.partition("..")
@@ -74,13 +75,21 @@ def _resolve_scenario(scenario: Path) -> Path:
 @app.command()
 @one_line_errors
 def simulate(
-    scenario: Path = typer.Argument(..., help="scenario YAML file, or a built-in scenario name (corridor, loop, smoke)"),
+    scenario: Path = typer.Argument(
+        ..., help="scenario YAML file, or a built-in scenario name (corridor, loop, smoke)"
+    ),
     out: Path = typer.Option(..., "-o", "--out", help="native log folder to write (with --vary: a folder of logs)"),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="write only the first N frames"),
-    no_cubes: bool = typer.Option(False, "--no-cubes", help="do not store ADC cubes (and skip their synthesis unless --points)"),
+    no_cubes: bool = typer.Option(
+        False, "--no-cubes", help="do not store ADC cubes (and skip their synthesis unless --points)"
+    ),
     points: bool = typer.Option(False, "--points", help="store point scans made by the front-end"),
-    cube_format: CubeFormat = typer.Option(CubeFormat.int16, "--cube-format", help="int16 I/Q with a scale, or lossless complex64"),
-    vary: Optional[str] = typer.Option(None, "--vary", help="one log per value, in OUT/<key>_<value>/: seed=0..9 or key=v1,v2"),
+    cube_format: CubeFormat = typer.Option(
+        CubeFormat.int16, "--cube-format", help="int16 I/Q with a scale, or lossless complex64"
+    ),
+    vary: Optional[str] = typer.Option(
+        None, "--vary", help="one log per value, in OUT/<key>_<value>/: seed=0..9 or key=v1,v2"
+    ),
     chunk_frames: int = typer.Option(50, "--chunk-frames", min=1, help="frames per chunk file"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show a progress bar"),
     verbose: bool = typer.Option(False, "-v", "--verbose"),
@@ -102,7 +111,9 @@ def simulate(
         except ImportError:
             from radarslam.errors import RadarSlamError
 
-            raise RadarSlamError("--points needs the front-end (radarslam.frontend.DualModeFrontend), which is not installed") from None
+            raise RadarSlamError(
+                "--points needs the front-end (radarslam.frontend.DualModeFrontend), which is not installed"
+            ) from None
         fe = None
 
         def make_points(frame):
