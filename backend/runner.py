@@ -22,6 +22,7 @@ from radarslam.atomic import write_bytes, write_text
 from radarslam.backend.config import PipelineConfig
 from radarslam.backend.g2o import write_g2o
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
+from radarslam.datasets.floorplan import write_floorplan
 
 log = logging.getLogger(__name__)
 
@@ -88,11 +89,9 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             comment = "T_world_robot, world frame" + (f" ({name})" if name != "ground_truth" else " (ground truth)")
             attempt(f"{name}.tum", lambda t=traj, n=name, c=comment: write_tum(out / f"{n}.tum", t, frame_comment=c))
     if result.floorplan is not None:
-        from radarslam.eval.io import floorplan_to_dict
-
         attempt(
             "floorplan.json",
-            lambda: write_text(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)),
+            lambda: write_floorplan(out / "floorplan.json", result.floorplan),
         )
     kf_t = np.array([k.t for k in result.keyframes[: len(result.keyframe_poses)]])
     if result.map is not None:

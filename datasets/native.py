@@ -8,7 +8,7 @@ Layout (format_version 1)::
       imu.csv              t,yaw_rate_radps         gyro (absent if none)
       ground_truth.tum     t x y z qx qy qz qw      T_world_robot, for evo_traj tum (unchanged)
       ground_truth.csv     t,x_m,y_m,yaw_rad        the same poses, yaw exact (what NativeLog reads)
-      floorplan.json       {"walls": [{"from","to","material"}], "objects": [{"kind","center","size","yaw"}]}
+      floorplan.json       the floor plan (schema: ``radarslam.datasets.floorplan``)
       frames/chunk_000000.npz, chunk_000050.npz, ...  radar data, ``chunk_frames`` frames each
 
 All floats in text files are written with ``%.17g`` (exact float64 round trip); times in s,
@@ -57,10 +57,11 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
+from radarslam.datasets.floorplan import floorplan_from_dict, write_floorplan
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
-from radarslam.types import FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
+from radarslam.types import Frame, ImuSamples, Log, OdometrySamples, Trajectory2D
 
 __all__ = [
     "FORMAT_VERSION",
@@ -172,40 +173,6 @@ def _scenario_name(src: Any) -> str | None:
     sc = getattr(src, "scenario", None)
     v = getattr(sc, "name", None)
     return v if isinstance(v, str) else None
-
-
-def _floorplan_to_json(fp: FloorPlan) -> dict:
-    return {
-        "walls": [
-            {
-                "from": [float(w.start[0]), float(w.start[1])],
-                "to": [float(w.end[0]), float(w.end[1])],
-                "material": w.material,
-            }
-            for w in fp.walls
-        ],
-        "objects": [
-            {"kind": k, "center": [float(c[0]), float(c[1])], "size": [float(s[0]), float(s[1])], "yaw": float(yaw)}
-            for (k, c, s, yaw) in fp.objects
-        ],
-    }
-
-
-def _floorplan_from_json(path: Path, data: Any) -> FloorPlan:
-    def xy(v: Any) -> tuple[float, float]:
-        if not isinstance(v, (list, tuple)) or len(v) != 2:
-            raise ValueError(f"{v!r} is not a pair of numbers")
-        return (float(v[0]), float(v[1]))
-
-    try:
-        walls = [
-            Wall(start=xy(w["from"]), end=xy(w["to"]), material=str(w.get("material", "concrete")))
-            for w in data["walls"]
-        ]
-        objects = [(str(o["kind"]), xy(o["center"]), xy(o["size"]), float(o["yaw"])) for o in data.get("objects", [])]
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise LogFormatError(path, f"malformed floor plan ({type(exc).__name__}: {exc})") from None
-    return FloorPlan(walls=walls, objects=objects)
 
 
 class _CsvWriter:
@@ -531,7 +498,7 @@ def write_native_log(
             (out / name).unlink(missing_ok=True)
     fp = getattr(src, "floorplan", None)
     if fp is not None:
-        write_text(out / FLOORPLAN_NAME, json.dumps(_floorplan_to_json(fp), indent=1) + "\n")
+        write_floorplan(out / FLOORPLAN_NAME, fp)
     else:
         (out / FLOORPLAN_NAME).unlink(missing_ok=True)
 
@@ -928,7 +895,7 @@ class NativeLog:
                 raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
             except (OSError, UnicodeDecodeError) as exc:
                 raise LogFormatError(fpath, f"cannot read: {exc}") from None
-            self.floorplan = _floorplan_from_json(fpath, fdata)
+            self.floorplan = floorplan_from_dict(fdata, fpath)
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
         exact = entry.get("exact")

@@ -17,7 +17,11 @@ from radarslam.atomic import write_text
 from radarslam.errors import LogFormatError
 from radarslam.types import Trajectory2D
 
-__all__ = ["write_tum", "read_tum", "yaw_from_quaternion"]
+__all__ = ["QUATERNION_NORM_TOLERANCE", "write_tum", "read_tum", "read_tum_rows", "yaw_from_quaternion"]
+
+#: a quaternion whose norm is further than this from 1 is not a rotation (written with 6 digits
+#: a unit quaternion is within 1e-5 of 1)
+QUATERNION_NORM_TOLERANCE = 1e-3
 
 
 def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
@@ -52,8 +56,23 @@ def read_tum(path: str | Path) -> Trajectory2D:
     """Read a TUM file into a planar trajectory (yaw from the quaternion; z, roll, pitch dropped).
 
     Raises:
+        LogFormatError: as :func:`read_tum_rows`.
+    """
+    a = read_tum_rows(path)
+    q = a[:, 4:8] / np.linalg.norm(a[:, 4:8], axis=1)[:, None] if a.size else a[:, 4:8]
+    yaw = yaw_from_quaternion(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
+    return Trajectory2D(t=a[:, 0].copy(), x=a[:, 1].copy(), y=a[:, 2].copy(), yaw=yaw)
+
+
+def read_tum_rows(path: str | Path) -> np.ndarray:
+    """The (N, 8) rows ``t x y z qx qy qz qw`` of a TUM file, under the one rule every reader of
+    radarslam applies: ``#`` comments and blank lines skipped, 8 finite numbers a line (spaces or
+    commas), unit quaternions (within ``QUATERNION_NORM_TOLERANCE``), strictly increasing times.
+
+    Raises:
         LogFormatError: the file is missing, a line does not hold 8 numbers, a value is not
-            finite, or the timestamps do not increase strictly; names the file and the line.
+            finite, a quaternion is not unit or the timestamps do not increase strictly; names
+            the file and the line.
     """
     path = Path(path)
     try:
@@ -70,7 +89,7 @@ def read_tum(path: str | Path) -> Trajectory2D:
             continue
         parts = s.replace(",", " ").split()
         if len(parts) != 8:
-            raise LogFormatError(path, f"expected 8 values 't x y z qx qy qz qw', got {len(parts)}", line=n)
+            raise LogFormatError(path, f"expected 8 numbers 't x y z qx qy qz qw', got {len(parts)}", line=n)
         try:
             vals = [float(p) for p in parts]
         except ValueError:
@@ -84,9 +103,7 @@ def read_tum(path: str | Path) -> Trajectory2D:
         line_numbers.append(n)
     a = np.asarray(rows, dtype=float).reshape(-1, 8)
     norm = np.linalg.norm(a[:, 4:8], axis=1)
-    bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE)
     if bad.size:
         raise LogFormatError(path, f"quaternion norm {norm[bad[0]]:.6g} is not 1", line=line_numbers[bad[0]])
-    q = a[:, 4:8] / norm[:, None] if a.size else a[:, 4:8]
-    yaw = yaw_from_quaternion(q[:, 0], q[:, 1], q[:, 2], q[:, 3])
-    return Trajectory2D(t=a[:, 0].copy(), x=a[:, 1].copy(), y=a[:, 2].copy(), yaw=yaw)
+    return a

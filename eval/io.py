@@ -14,8 +14,10 @@ from typing import Any, Iterable
 import numpy as np
 
 from radarslam.atomic import write_text
+from radarslam.datasets.floorplan import floorplan_from_dict, floorplan_to_dict, read_floorplan  # noqa: F401 (re-exported)
+from radarslam.datasets.tum import read_tum_rows
 from radarslam.errors import LogFormatError, RadarSlamError
-from radarslam.types import FloorPlan, Trajectory2D, Wall
+from radarslam.types import FloorPlan, Trajectory2D
 
 #: trajectory files of a run folder, by method name (CONTRIBUTING.md "Run outputs")
 METHOD_FILES = {
@@ -39,50 +41,19 @@ class RunFolderError(RadarSlamError, FileNotFoundError):
 
 
 def read_tum(path: str | Path):
-    """Read a TUM file ``t x y z qx qy qz qw`` into an evo ``PoseTrajectory3D``.
-
-    Every line is checked first, so that a malformed one is reported with its number
-    (evo's own reader only says the matrix is not N x 8). Unlike ``radarslam.datasets.tum.read_tum``
-    (planar ``Trajectory2D``), z, roll and pitch are kept: any TUM file, 3D ones included, must
-    give the numbers evo gives.
+    """Read a TUM file into an evo ``PoseTrajectory3D`` (z, roll and pitch kept, so any TUM file,
+    3D ones included, gives the numbers evo gives), under the rule of
+    ``radarslam.datasets.tum.read_tum_rows``, which names the file and line of a bad one.
 
     Raises:
-        LogFormatError: missing file, a line without 8 numbers, non-finite values, time going back,
-            or no pose at all.
+        LogFormatError: as ``read_tum_rows``, and for a file with no pose at all.
     """
     from evo.core.trajectory import PoseTrajectory3D
 
-    p = Path(path)
-    if not p.is_file():
-        raise LogFormatError(p, "no such trajectory file")
-    rows: list[list[float]] = []
-    with p.open("r", encoding="utf-8", errors="replace") as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) != 8:
-                raise LogFormatError(
-                    p, f"expected 8 numbers 't x y z qx qy qz qw', found {len(parts)}: {line[:60]!r}", line=lineno
-                )
-            try:
-                vals = [float(v) for v in parts]
-            except ValueError:
-                raise LogFormatError(p, f"not a number in {line[:60]!r}", line=lineno) from None
-            if not all(math.isfinite(v) for v in vals):
-                raise LogFormatError(p, "non-finite value (nan/inf)", line=lineno)
-            q_norm = math.sqrt(sum(v * v for v in vals[4:8]))
-            if not 0.5 < q_norm < 1.5:
-                raise LogFormatError(p, f"quaternion norm {q_norm:.3g} is not 1", line=lineno)
-            if rows and vals[0] < rows[-1][0]:
-                raise LogFormatError(p, f"timestamp {vals[0]!r} goes back in time", line=lineno)
-            rows.append(vals)
-    if not rows:
-        raise LogFormatError(p, "no poses in trajectory file")
-    mat = np.asarray(rows, dtype=float)
-    quat_xyzw = mat[:, 4:8]
-    quat_wxyz = np.roll(quat_xyzw, 1, axis=1)
+    mat = read_tum_rows(path)
+    if not len(mat):
+        raise LogFormatError(path, "no poses in trajectory file")
+    quat_wxyz = np.roll(mat[:, 4:8], 1, axis=1)
     quat_wxyz /= np.linalg.norm(quat_wxyz, axis=1, keepdims=True)
     return PoseTrajectory3D(positions_xyz=mat[:, 1:4], orientations_quat_wxyz=quat_wxyz, timestamps=mat[:, 0])
 
@@ -121,45 +92,6 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, np.bool_):
         return bool(obj)
     return obj
-
-
-def floorplan_from_dict(data: dict, source: str | Path = "floorplan.json") -> FloorPlan:
-    """Floor plan from the run folder's JSON: ``walls: [{from, to, material}], objects: [...]``.
-
-    Objects are ``{kind, center, size, yaw}`` (yaw in degrees, as in scenario files) or
-    ``[kind, center, size, yaw_rad]`` tuples (as in ``FloorPlan``).
-    """
-    try:
-        walls = [
-            Wall(
-                start=tuple(map(float, w["from"])),
-                end=tuple(map(float, w["to"])),
-                material=w.get("material", "concrete"),
-            )
-            for w in data.get("walls", [])
-        ]
-        objects = []
-        for o in data.get("objects", []):
-            if isinstance(o, dict):
-                yaw = float(o.get("yaw_rad", math.radians(float(o.get("yaw", 0.0)))))
-                objects.append(
-                    (str(o.get("kind", "object")), tuple(map(float, o["center"])), tuple(map(float, o["size"])), yaw)
-                )
-            else:
-                kind, center, size, yaw = o
-                objects.append((str(kind), tuple(map(float, center)), tuple(map(float, size)), float(yaw)))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise LogFormatError(source, f"malformed floor plan entry ({exc!r})") from None
-    return FloorPlan(walls=walls, objects=objects)
-
-
-def floorplan_to_dict(fp: FloorPlan) -> dict:
-    return {
-        "walls": [{"from": list(w.start), "to": list(w.end), "material": w.material} for w in fp.walls],
-        "objects": [
-            {"kind": k, "center": list(c), "size": list(s), "yaw_rad": float(y)} for (k, c, s, y) in fp.objects
-        ],
-    }
 
 
 @dataclass
@@ -208,10 +140,7 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
         run.missing.append(GROUND_TRUTH_FILE)
     fp_file = d / "floorplan.json"
     if fp_file.is_file():
-        try:
-            run.floorplan = floorplan_from_dict(json.loads(fp_file.read_text()), fp_file)
-        except json.JSONDecodeError as exc:
-            raise LogFormatError(fp_file, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+        run.floorplan = read_floorplan(fp_file)
     else:
         run.missing.append("floorplan.json")
     mp = d / "map_points.npz"

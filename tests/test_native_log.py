@@ -468,7 +468,7 @@ def test_read_tum_of_an_evo_written_file(tmp_path):
 @pytest.mark.parametrize(
     "line, problem",
     [
-        ("1.0 2 3 0 0 0 0", "expected 8 values"),
+        ("1.0 2 3 0 0 0 0", "expected 8 numbers"),
         ("1.0 2 x 0 0 0 0 1", "not a number"),
         ("0.5 0 0 0 0 0 0 1", "decreasing"),
         ("2.0 0 0 0 0 0 0.5 0.5", "quaternion norm"),
