@@ -26,6 +26,7 @@ Angles are radians, > 0 on the left (DESIGN.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -35,6 +36,16 @@ from radarslam.radar import ModeConfig, steering_vector
 
 from .config import AngleConfig
 from .interpolation import ArrayInterpolator
+
+#: energy a searched pair must explain beyond the current model, in noise powers
+PAIR_GAIN_NOISE_POWERS = 20.0
+#: a second target within ``second_peak_db`` leaves at least this share of a cell's energy in
+#: the one-source residual (>= ~15 % when 0.7 null widths apart); less is lobe smear
+PAIR_RESIDUAL_SHARE = 0.08
+#: a second source is looked for at least this many null-to-null half widths from the first
+PAIR_MIN_SEPARATION_LOBES = 0.7
+#: steering-vector coupling |a1^H a2| / M above which a pair gets the joint Newton polish
+PAIR_POLISH_COUPLING = 0.2
 
 
 class _PairGrid(NamedTuple):
@@ -117,9 +128,6 @@ class AngleEstimator:
         self._deflate_chi2 = float(scipy.special.gammainccinv(self.positions.size - 1, 1e-3))
         # a two-source cell's residual energy: chi2(2 (M - 2))
         self._pair_chi2 = float(scipy.special.gammainccinv(max(self.positions.size - 2, 1), 1e-3))
-        self.n_pair_search_replaced = 0
-        # energy a searched pair must explain beyond the current model, in noise powers
-        self._pair_gain = 20.0
         # the null-to-null half width of the aperture: nearer than that is the same lobe
         self._sep_rad = float(np.arcsin(min(1.0, mode.wavelength_m / (self.positions.max() - self.positions.min()))))
         self._outside_peak_share = 1.0  # out-of-FOV pair check: the coarse peak lies beyond the FOV
@@ -303,13 +311,15 @@ class AngleEstimator:
         # a second target within second_peak_db leaves a sizeable share of the energy in the
         # residual (>= ~15 % when 0.7 null widths apart); smaller residuals are lobe smear
         e_x = np.einsum("km,km->k", x.conj(), x).real
-        cand = np.nonzero((e_r > limit) & (e_r > 0.08 * e_x))[0]
+        cand = np.nonzero((e_r > limit) & (e_r > PAIR_RESIDUAL_SHARE * e_x))[0]
         if cand.size == 0:
             return np.zeros(0, int), np.zeros(0), np.zeros(0), np.zeros(0)
         pc = np.abs(r[cand] @ self._coarse_B) ** 2  # residual's coarse spectrum
         sep = self._sep_rad
         g = self.coarse_grid[None, :]
-        ok = (np.abs(g) <= self.fov_rad) & (np.abs(np.sin(g) - np.sin(az1[cand, None])) >= np.sin(sep) * 0.7)
+        ok = (np.abs(g) <= self.fov_rad) & (
+            np.abs(np.sin(g) - np.sin(az1[cand, None])) >= np.sin(sep) * PAIR_MIN_SEPARATION_LOBES
+        )
         j = np.where(ok, pc, -1.0).argmax(axis=1)
         valid = ok[np.arange(cand.size), j]
         cand, j = cand[valid], j[valid]
@@ -320,8 +330,9 @@ class AngleEstimator:
         accept, rel, _, _ = self._two_source_test(xc, th1, th2, noise_power[cand], e_r[cand], sep)
         cand, xc, th1, th2, rel = cand[accept], xc[accept], th1[accept], th2[accept], rel[accept]
         # Newton polish where the two steering vectors are correlated enough to bias each other
-        # (|a1^H a2| / M > 0.2; the short mode's sparse array stays correlated far apart)
-        coupled = self._coupling(th1, th2) > 0.2
+        # (|a1^H a2| / M > PAIR_POLISH_COUPLING; the short mode's sparse array stays correlated
+        # far apart)
+        coupled = self._coupling(th1, th2) > PAIR_POLISH_COUPLING
         if coupled.any():
             c = np.nonzero(coupled)[0]
             t1, t2 = self.joint_refine(xc[c], th1[c], th2[c], search=False, rounds=0)
@@ -362,7 +373,7 @@ class AngleEstimator:
         cand = np.nonzero((e_cur > noise_power[cells] * chi2) & (e_cur > 0.04 * e_x))[0]
         if cand.size == 0:
             return det, az, rel
-        grid = self._search_pair_grid()
+        grid = self._search_pair_grid
         angles, I, J = grid.angles, grid.I, grid.J
         f = self._pair_energy(xc[cand], grid)
         best = f.argmax(axis=1)
@@ -370,7 +381,7 @@ class AngleEstimator:
         # already close to the acceptance below will not pass it (most cells stop here)
         e_grid = e_x[cand] - f[np.arange(cand.size), best]
         promising = (e_grid < 0.75 * e_cur[cand]) & (
-            e_cur[cand] - e_grid >= 0.5 * self._pair_gain * noise_power[cells[cand]]
+            e_cur[cand] - e_grid >= 0.5 * PAIR_GAIN_NOISE_POWERS * noise_power[cells[cand]]
         )
         if not promising.any():
             return det, az, rel
@@ -387,7 +398,9 @@ class AngleEstimator:
         )
         # the pair must also beat the current model by half its residual and by far more than
         # the two extra sources' worth of noise (4 elements: a pair fits almost any snapshot)
-        accept &= (e_new < 0.5 * e_cur[cand]) & (e_cur[cand] - e_new >= self._pair_gain * noise_power[cells[cand]])
+        accept &= (e_new < 0.5 * e_cur[cand]) & (
+            e_cur[cand] - e_new >= PAIR_GAIN_NOISE_POWERS * noise_power[cells[cand]]
+        )
         # both sources significant on their own (a noise cell's second source is weak)
         accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cells[cand]] * 10.0 ** (
             self.config.second_target_min_snr_db / 10.0
@@ -395,7 +408,6 @@ class AngleEstimator:
         if not accept.any():
             return det, az, rel
         c = cand[accept]
-        self.n_pair_search_replaced += int(c.size)
         t1, t2, r2 = t1[accept], t2[accept], r2[accept]
         new = _pair_rows(cells[c], t1, t2, r2)
         drop = np.isin(det, cells[c])
@@ -419,7 +431,7 @@ class AngleEstimator:
             return empty
         xc = x[cand]
         e_x = np.einsum("km,km->k", xc.conj(), xc).real
-        grid = self._pair_grid()
+        grid = self._pair_grid
         I, J, both_in = grid.I, grid.J, grid.both_in
         f = self._pair_energy(xc, grid)
         best = f.argmax(axis=1)
@@ -435,14 +447,13 @@ class AngleEstimator:
         )
         accept &= e_new <= noise_power[cand] * self._pair_chi2
         # ... and far better than the best single source anywhere (one source beyond the FOV)
-        accept &= e_one - e_new >= self._pair_gain * noise_power[cand]
+        accept &= e_one - e_new >= PAIR_GAIN_NOISE_POWERS * noise_power[cand]
         accept &= np.abs(amp2).min(axis=1) ** 2 >= noise_power[cand] * 10.0 ** (
             self.config.second_target_min_snr_db / 10.0
         )
         if not accept.any():
             return empty
         c, t1, t2, r2 = cand[accept], t1[accept], t2[accept], r2[accept]
-        self.n_pair_search_replaced += int(c.size)
         return _pair_rows(c, t1, t2, r2)
 
     def _outside_fov_pairs(
@@ -474,11 +485,11 @@ class AngleEstimator:
         cand = np.nonzero(
             (outside_peak >= self._outside_peak_share * coarse.max(axis=1))
             & (e_r > noise_power * self._deflate_chi2)
-            & (e_r > 0.08 * e_x)
+            & (e_r > PAIR_RESIDUAL_SHARE * e_x)
         )[0]
         if cand.size == 0:
             return out
-        grid = self._pair_grid()
+        grid = self._pair_grid
         I, J, both_in = grid.I, grid.J, grid.both_in
         f = self._pair_energy(x[cand], grid)
         i_all = f.argmax(axis=1)
@@ -537,25 +548,28 @@ class AngleEstimator:
         f *= grid.inv_det
         return f
 
+    @property
+    def phase_slopes(self) -> np.ndarray:
+        """(M,) ``2 pi d_m / lambda`` of the real array's elements (rad per unit sin theta)."""
+        return self._kd
+
+    @cached_property
     def _pair_grid(self) -> tuple:
         """The out-of-FOV checks' pair grid over +-90 deg (cached): 2 deg inside the FOV, 3 deg
         beyond (a start for the joint refinement; the beams are >= 8 deg wide)."""
-        if getattr(self, "_pair_cache", None) is None:
-            fov = self.mode.fov_deg
-            inner = np.arange(-fov, fov + 1e-9, 2.0)
-            outer = np.arange(fov + 3.0, 90.0 + 1e-9, 3.0)
-            self._pair_cache = self._pairs_of(np.radians(np.concatenate([-outer[::-1], inner, outer])))
-        return self._pair_cache
+        fov = self.mode.fov_deg
+        inner = np.arange(-fov, fov + 1e-9, 2.0)
+        outer = np.arange(fov + 3.0, 90.0 + 1e-9, 3.0)
+        return self._pairs_of(np.radians(np.concatenate([-outer[::-1], inner, outer])))
 
+    @cached_property
     def _search_pair_grid(self) -> tuple:
         """The pair search's grid inside the FOV (cached): a tenth of the beam width per step, at
         least 2 deg (coarser grids let mirror pairs at +-30 deg in the short mode converge to the
         wrong pair); the joint refinement's Newton steps finish from there."""
-        if getattr(self, "_search_cache", None) is None:
-            step = max(2.0, np.degrees(self._sep_rad) / 10.0)
-            n = int(np.floor(2 * self.mode.fov_deg / step)) + 1
-            self._search_cache = self._pairs_of(np.radians(np.linspace(-self.mode.fov_deg, self.mode.fov_deg, n)))
-        return self._search_cache
+        step = max(2.0, np.degrees(self._sep_rad) / 10.0)
+        n = int(np.floor(2 * self.mode.fov_deg / step)) + 1
+        return self._pairs_of(np.radians(np.linspace(-self.mode.fov_deg, self.mode.fov_deg, n)))
 
     def _coupling(self, th1: np.ndarray, th2: np.ndarray) -> np.ndarray:
         """(K,) |a(theta_1)^H a(theta_2)| / M of the real array."""

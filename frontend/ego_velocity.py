@@ -164,27 +164,7 @@ def estimate_ego_velocity(
     rng = np.random.default_rng(cfg.seed)
     hint_v = None if hint is None else np.asarray(hint, dtype=float)[:p]
 
-    # ---- hypotheses: minimal samples, solved all at once ---------------------------------
-    n_it = cfg.ransac_iterations
-    # minimal samples without repeats: the p smallest of random keys per row
-    samples = _smallest_keys(rng.random((n_it, n)), p) if n > p else np.tile(np.arange(n), (n_it, 1))
-    As = A[samples]  # (I, p, p)
-    bs = b[samples]  # (I, p)
-    if p == 2:  # Cramer's rule: the batched LAPACK calls cost more than the 2 x 2 algebra
-        det = As[:, 0, 0] * As[:, 1, 1] - As[:, 0, 1] * As[:, 1, 0]
-        good = np.abs(det) > 1e-3
-        a, d_ = As[good], det[good]
-        bg = bs[good]
-        hyps = (
-            np.stack(
-                [a[:, 1, 1] * bg[:, 0] - a[:, 0, 1] * bg[:, 1], a[:, 0, 0] * bg[:, 1] - a[:, 1, 0] * bg[:, 0]], axis=1
-            )
-            / d_[:, None]
-        )
-    else:
-        det = np.linalg.det(As)
-        good = np.abs(det) > 1e-3
-        hyps = np.linalg.solve(As[good], bs[good][..., None])[..., 0] if good.any() else np.zeros((0, p))
+    hyps, good = _hypotheses(A, b, p, cfg.ransac_iterations, rng)
     if hint_v is not None:
         hyps = np.vstack([hint_v[None, :], hyps])
         near = np.linalg.norm(hyps - hint_v[None, :], axis=1) <= cfg.hint_gate_mps
@@ -199,16 +179,73 @@ def estimate_ego_velocity(
     # MSAC score: truncated squared residuals (lower is better)
     score = np.minimum(res / thr_h, 1.0) ** 2
     best = int(np.argmin(score.sum(axis=0)))
-    v = hyps[best]
+    v, inl = _refine_on_consensus(
+        A, b, hyps[best], res[:, best] < thr_h[:, best], thr_h[:, best], sv, angle_sigma_rad, hint_v, cfg
+    )
+    thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
+    n_in = int(inl.sum())
+    share = n_in / n
+    inl_all[idx[inl]] = True
+    thr_all = np.zeros(n_all)
+    thr_all[idx] = thr
+    if n_in < max(p + 1, cfg.min_inliers):
+        return reject(f"{n_in} inliers (< {max(p + 1, cfg.min_inliers)})", v, nan_c, inl_all, share, thr=thr_all)
+    r = A[inl] @ v - b[inl]
+    rms = float(np.sqrt(np.mean(r * r)))
+    cov, cond = _fit_covariance(A[inl], r, thr[inl], cfg)
+    if cov is None:
+        cov = nan_c
+    if cond > cfg.max_condition:
+        return reject(f"ill-conditioned directions (cond {cond:.3g})", v, cov, inl_all, share, rms, cond, thr_all)
+    if share < cfg.min_inlier_share:
+        return reject(f"inlier share {share:.2f} < {cfg.min_inlier_share}", v, cov, inl_all, share, rms, cond, thr_all)
+    return EgoVelocityResult(v, cov, inl_all, share, rms, True, cond, n_all, "", thr_all)
 
-    # ---- least squares on the consensus (weighted by 1 / sigma), re-gated ----------------
-    inl = res[:, best] < thr_h[:, best]
-    thr = thr_h[:, best]
-    for it in range(3 + cfg.robust_iterations):
+
+#: |det| of a minimal sample's direction matrix below which the sample is degenerate (two
+#: points at nearly the same azimuth determine no 2D velocity)
+MIN_SAMPLE_DET = 1e-3
+
+
+def _hypotheses(A: np.ndarray, b: np.ndarray, p: int, n_it: int, rng: np.random.Generator):
+    """RANSAC hypotheses from ``n_it`` minimal samples of the rows of ``v_r = A v``, solved all at
+    once; returns (hypotheses (H, p), mask of the non-degenerate samples (n_it,))."""
+    n = A.shape[0]
+    # minimal samples without repeats: the p smallest of random keys per row
+    samples = _smallest_keys(rng.random((n_it, n)), p) if n > p else np.tile(np.arange(n), (n_it, 1))
+    As = A[samples]  # (I, p, p)
+    bs = b[samples]  # (I, p)
+    if p == 2:  # Cramer's rule: the batched LAPACK calls cost more than the 2 x 2 algebra
+        det = As[:, 0, 0] * As[:, 1, 1] - As[:, 0, 1] * As[:, 1, 0]
+        good = np.abs(det) > MIN_SAMPLE_DET
+        a, d_ = As[good], det[good]
+        bg = bs[good]
+        hyps = (
+            np.stack(
+                [a[:, 1, 1] * bg[:, 0] - a[:, 0, 1] * bg[:, 1], a[:, 0, 0] * bg[:, 1] - a[:, 1, 0] * bg[:, 0]], axis=1
+            )
+            / d_[:, None]
+        )
+    else:
+        det = np.linalg.det(As)
+        good = np.abs(det) > MIN_SAMPLE_DET
+        hyps = np.linalg.solve(As[good], bs[good][..., None])[..., 0] if good.any() else np.zeros((0, p))
+    return hyps, good
+
+
+#: gated least-squares passes before the reweighted (biweight) ones
+N_GATED_PASSES = 3
+
+
+def _refine_on_consensus(A, b, v, inl, thr, sv, angle_sigma_rad, hint_v, cfg):
+    """Least squares on the consensus (weighted by 1 / sigma), re-gated, then Tukey-reweighted;
+    returns (velocity, inlier mask)."""
+    p = A.shape[1]
+    for it in range(N_GATED_PASSES + cfg.robust_iterations):
         if inl.sum() < p:
             break
         row = 1.0 / thr[inl]  # row weight 1 / sigma (the gate is n_sigma sigma)
-        if it >= 3:
+        if it >= N_GATED_PASSES:
             # then Tukey's biweight on z = r / (c sigma): points near the gate (a tail the hard
             # gate lets in, mostly one-sided: cells whose azimuth is pulled towards boresight
             # read |v_r| low) count less than the bulk; row factor sqrt((1 - z^2)^2)
@@ -219,28 +256,26 @@ def estimate_ego_velocity(
             break
         thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
         new = np.abs(A @ v - b) < thr
-        if it < 3 and np.array_equal(new, inl):
+        if it < N_GATED_PASSES and np.array_equal(new, inl):
             # the gated fit has settled: go on to the reweighted steps (or stop without them)
             if cfg.robust_iterations == 0:
                 break
         inl = new
-    thr = _thresholds(cfg, v, sv, angle_sigma_rad, -A)
-    n_in = int(inl.sum())
-    share = n_in / n
-    inl_all[idx[inl]] = True
-    thr_all = np.zeros(n_all)
-    thr_all[idx] = thr
-    if n_in < max(p + 1, cfg.min_inliers):
-        return reject(f"{n_in} inliers (< {max(p + 1, cfg.min_inliers)})", v, nan_c, inl_all, share, thr=thr_all)
-    Ai = A[inl]
-    r = Ai @ v - b[inl]
-    rms = float(np.sqrt(np.mean(r * r)))
-    # covariance of the weighted fit, scaled by the residuals (the weights fix only the shape).
-    # With the biweight it is Huber's M-estimator covariance (Robust Statistics, 1981, 7.10):
-    # K^2 [sum psi^2 / (n - p)] / mean(psi')^2 (A~^T A~)^-1 in the standardised residuals
-    # u = r / sigma, psi(u) = u (1 - (u/c)^2)^2, c = biweight_c (plain least squares: psi = u,
-    # K = 1). Without it the biweight's variance loss against least squares goes unreported.
-    w = 1.0 / thr[inl]
+    return v, inl
+
+
+def _fit_covariance(Ai: np.ndarray, r: np.ndarray, thr_in: np.ndarray, cfg) -> tuple[np.ndarray | None, float]:
+    """Covariance of the weighted fit on the inlier rows ``Ai`` with residuals ``r`` and gates
+    ``thr_in``, and the condition number of ``Ai^T Ai``; covariance None when singular.
+
+    Scaled by the residuals (the weights fix only the shape). With the biweight it is Huber's
+    M-estimator covariance (Robust Statistics, 1981, 7.10): K^2 [sum psi^2 / (n - p)] /
+    mean(psi')^2 (A~^T A~)^-1 in the standardised residuals u = r / sigma, psi(u) = u (1 -
+    (u/c)^2)^2, c = biweight_c (plain least squares: psi = u, K = 1). Without it the biweight's
+    variance loss against least squares goes unreported.
+    """
+    n_in, p = Ai.shape
+    w = 1.0 / thr_in
     Aw = Ai * w[:, None]
     N = Aw.T @ Aw
     ev = np.linalg.eigvalsh(Ai.T @ Ai)
@@ -255,12 +290,7 @@ def estimate_ego_velocity(
     m1 = max(float(np.mean(dpsi)), 0.1)  # (most points near the gate: a conservative floor)
     K = 1.0 + p / n_in * float(np.var(dpsi)) / (m1 * m1)
     sigma2 = K * K * float(psi @ psi) / max(n_in - p, 1) / (m1 * m1) / cfg.n_sigma**2
-    cov = sigma2 * np.linalg.inv(N) if ev[0] > 0 else nan_c
-    if cond > cfg.max_condition:
-        return reject(f"ill-conditioned directions (cond {cond:.3g})", v, cov, inl_all, share, rms, cond, thr_all)
-    if share < cfg.min_inlier_share:
-        return reject(f"inlier share {share:.2f} < {cfg.min_inlier_share}", v, cov, inl_all, share, rms, cond, thr_all)
-    return EgoVelocityResult(v, cov, inl_all, share, rms, True, cond, n_all, "", thr_all)
+    return (sigma2 * np.linalg.inv(N) if ev[0] > 0 else None), cond
 
 
 def classify_stationary(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -30,9 +31,22 @@ from .fusion import compensate_offset, fuse
 from .interpolation import ArrayInterpolator
 from .mimo import tdm_phase_compensation, virtual_snapshots
 from .plateau import PlateauSplitter
-from .range_doppler import RangeDoppler, _interp, signed_doppler_index
+from .range_doppler import RangeDoppler, peak_offset, signed_doppler_index
 
 log = logging.getLogger(__name__)
+
+#: per-target Doppler beam: nulls on at most this many neighbouring Doppler cells
+DOPPLER_BEAM_MAX_NULLS = 4
+#: relative diagonal loading of the Doppler beam's normal matrix
+DOPPLER_BEAM_RIDGE = 1e-2
+#: Doppler beam: an unreported source of its cells is nulled above this many noise powers ...
+UNRESOLVED_NULL_SNR = 2.0
+#: ... outside this fraction of the main-lobe half width (sin theta) around the target
+UNRESOLVED_NULL_LOBE = 0.7
+#: a neighbour's direction is resolvable from the target's below this coupling |a_t^H a_k| / M
+RESOLVABLE_COUPLING = 0.8
+#: azimuth error of the front-end's points (rad): widens the ego-velocity inlier gate by |v| sigma
+ANGLE_SIGMA_RAD = float(np.radians(1.0))
 
 
 @dataclass
@@ -103,12 +117,6 @@ class ModeProcessor:
         self._work: np.ndarray | None = None  # 2D-FFT buffer reused frame after frame
         vmax = config.cfar.max_radial_velocity_mps
         self._max_doppler_bin = None if vmax is None else int(np.ceil(vmax / self.rd.velocity_resolution_mps))
-        self._max_nulls = 4  # per-target Doppler beam: nulls on at most this many neighbours
-        self._null_ridge = 1e-2  # relative diagonal loading of that beam's normal matrix
-        # Doppler beam: an unreported source of its cells is nulled above this many noise powers,
-        # outside this fraction of the main-lobe half width (sin theta) around the target
-        self._unresolved_null_snr = 2.0
-        self._unresolved_null_lobe = 0.7
         self._doppler_range_m_per_mps = SPEED_OF_LIGHT_MPS / (mode.wavelength_m * mode.slope_hz_per_s)
 
     def validate(self, cube: np.ndarray) -> np.ndarray:
@@ -233,13 +241,14 @@ class ModeProcessor:
         T, M = a.shape
         d, r = det.doppler_bin[i], det.range_bin[i]
         # neighbours: other targets whose Hann main lobe (+-2 bins) reaches the 3 x 3 profile and
-        # whose direction is resolvable from the target's (coupling |a_t^H a_k| / M < 0.8)
+        # whose direction is resolvable from the target's (coupling |a_t^H a_k| / M below
+        # RESOLVABLE_COUPLING)
         dd_ = np.abs(d[:, None] - d[None, :])
         near = (np.minimum(dd_, n_d - dd_) <= 2) & (np.abs(r[:, None] - r[None, :]) <= 2)
         np.fill_diagonal(near, False)
         ii, jj = np.nonzero(near)  # (few: the coupling only where it matters)
-        near[ii, jj] = np.abs(np.einsum("km,km->k", a[ii].conj(), a[jj])) / M < 0.8
-        n_nb = min(M - 1, self._max_nulls)
+        near[ii, jj] = np.abs(np.einsum("km,km->k", a[ii].conj(), a[jj])) / M < RESOLVABLE_COUPLING
+        n_nb = min(M - 1, DOPPLER_BEAM_MAX_NULLS)
         strength = det.power[i]
         score = np.where(near, strength[None, :], -np.inf)
         nb = np.argsort(-score, axis=1)[:, :n_nb]  # strongest neighbours first
@@ -259,7 +268,7 @@ class ModeProcessor:
         # beamformer w_t = first row of (A^H A + lambda I)^-1 A^H, A = [a_t, a_neighbours]:
         # unit gain on the target, nulls on its neighbours (absent neighbours: zero columns)
         A = np.concatenate([a[:, None, :], a_nb], axis=1)  # (T, S, M)
-        G = np.einsum("tim,tjm->tij", A.conj(), A) + self._null_ridge * M * np.eye(A.shape[1])
+        G = np.einsum("tim,tjm->tij", A.conj(), A) + DOPPLER_BEAM_RIDGE * M * np.eye(A.shape[1])
         e0 = np.zeros((T, A.shape[1], 1), dtype=complex)
         e0[:, 0, 0] = 1.0
         row0 = np.linalg.solve(G, e0)[..., 0].conj()  # row 0 of G^-1 (G Hermitian)
@@ -270,21 +279,20 @@ class ModeProcessor:
         noise = 3.0 * (det.noise[i] / M) * noise_gain  # per-channel noise x beam gain, 3 range bins
         if self.config.range_doppler.doppler_noise_subtraction:
             prof = [np.maximum(p - noise, 0.0) for p in prof]
-        return _interp(*prof, self.config.range_doppler.doppler_window)
+        return peak_offset(*prof, self.config.range_doppler.doppler_window)
 
+    @cached_property
     def _lag_maps(self):
         """(M^2, L) sum of the covariance entries with the same element-position difference
         (lag) and the real and imaginary parts (L, Gc) each of exp(-j k lag sin(theta_g)) over the
         angle estimator's coarse grid."""
-        if getattr(self, "_lags", None) is None:
-            kd = self.angle._kd
-            diff = (kd[:, None] - kd[None, :]).ravel()  # (M^2,)
-            lags, inv = np.unique(np.round(diff, 9), return_inverse=True)
-            S = np.zeros((diff.size, lags.size))
-            S[np.arange(diff.size), inv.ravel()] = 1.0
-            E = np.exp(-1j * lags[:, None] * np.sin(self.angle.coarse_grid)[None, :])
-            self._lags = (S, (np.ascontiguousarray(E.real), np.ascontiguousarray(E.imag)))
-        return self._lags
+        kd = self.angle.phase_slopes
+        diff = (kd[:, None] - kd[None, :]).ravel()  # (M^2,)
+        lags, inv = np.unique(np.round(diff, 9), return_inverse=True)
+        S = np.zeros((diff.size, lags.size))
+        S[np.arange(diff.size), inv.ravel()] = 1.0
+        E = np.exp(-1j * lags[:, None] * np.sin(self.angle.coarse_grid)[None, :])
+        return (S, (np.ascontiguousarray(E.real), np.ascontiguousarray(E.imag)))
 
     def _null_unresolved(self, X, a, azimuth_rad, a_nb, valid, noise_ch) -> np.ndarray:
         """a_nb (T, S, M) with the strongest unresolved source of each target's profile added in
@@ -311,7 +319,7 @@ class ModeProcessor:
         # |a^H x|^2 / M^2 <= |x|^2 / M: only cells whose residual energy allows a source above
         # the threshold at some angle need the spectrum (the same result, less work)
         e_res = (Xp.real**2 + Xp.imag**2).sum(axis=-1).mean(axis=(0, 1)) / M  # (T,)
-        cand = np.nonzero(free[rows, slot] & (e_res >= self._unresolved_null_snr * noise_ch))[0]
+        cand = np.nonzero(free[rows, slot] & (e_res >= UNRESOLVED_NULL_SNR * noise_ch))[0]
         out = a_nb.copy()
         if cand.size == 0:
             return out
@@ -319,7 +327,7 @@ class ModeProcessor:
         # Fourier series over the array's difference lags: sum_l r_l exp(-j k l u_g)
         Xc = Xp[:, :, cand].reshape(9, cand.size, M)
         R = np.einsum("ktm,ktn->tmn", Xc, Xc.conj()).reshape(cand.size, M * M) / 9.0
-        S, E = self._lag_maps()
+        S, E = self._lag_maps
         RS = R @ S  # (BLAS: 5-10x faster than einsum here)
         p = (RS.real @ E[0] - RS.imag @ E[1]) / (M * M)
         aperture = est.positions.max() - est.positions.min()
@@ -327,10 +335,10 @@ class ModeProcessor:
         grid = est.coarse_grid
         outside_lobe = np.abs(
             np.sin(grid)[None, :] - np.sin(azimuth_rad[cand])[:, None]
-        ) >= self._unresolved_null_lobe * np.sin(lobe)
+        ) >= UNRESOLVED_NULL_LOBE * np.sin(lobe)
         p = np.where(outside_lobe, p, 0.0)
         j = p.argmax(axis=1)
-        use = p[np.arange(cand.size), j] >= self._unresolved_null_snr * noise_ch[cand]
+        use = p[np.arange(cand.size), j] >= UNRESOLVED_NULL_SNR * noise_ch[cand]
         b = np.exp(1j * np.sin(grid[j])[:, None] * est._kd[None, :])  # (C, M)
         out[cand[use], slot[cand[use]]] = b[use]
         return out
@@ -453,7 +461,7 @@ class DualModeFrontend:
             estimate_ego_velocity(
                 pts,
                 velocity_resolution_mps=vres,
-                angle_sigma_rad=np.radians(1.0),
+                angle_sigma_rad=ANGLE_SIGMA_RAD,
                 hint=hint,
                 config=self.config.ego_velocity,
             )
@@ -470,7 +478,7 @@ class DualModeFrontend:
                 pts,
                 hint,
                 velocity_resolution_mps=vres,
-                angle_sigma_rad=np.radians(1.0),
+                angle_sigma_rad=ANGLE_SIGMA_RAD,
                 config=self.config.ego_velocity,
             )
         ev_cfg = self.config.ego_velocity
@@ -482,7 +490,7 @@ class DualModeFrontend:
                 ego.threshold_mps
                 if v_use is not hint
                 else inlier_gates(
-                    pts, v_use, velocity_resolution_mps=vres, angle_sigma_rad=np.radians(1.0), config=ev_cfg
+                    pts, v_use, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, config=ev_cfg
                 )
             )
             pts["stationary"] = self.movers.update(pts, pts["stationary"], v_use, gates, float(t_s))

@@ -51,6 +51,10 @@ _J = 8
 _PAIR_DISTANCES = (1, 2, 3)
 
 
+#: relative position standing for "not on the same range row or Doppler column"
+_FAR_CELLS = 1 << 20
+
+
 class _AxisModel:
     """Whitening and model projectors of one axis (its window) over the J-cell fit window."""
 
@@ -221,21 +225,14 @@ class PlateauSplitter:
         return inv @ (Bh @ Y), np.einsum("kcc->kc", inv).real
 
     # ---- the fits --------------------------------------------------------------------------
-    def split(self, spec: np.ndarray, det: Detections) -> SplitResult | None:
-        """Fitted targets of the plateaus and close pairs; None when nothing was fitted.
-
-        Args:
-            spec: (M, n_doppler, n_range) 2D spectrum (FFT-order Doppler).
-            det: CFAR detections with their above-threshold neighbours.
-        """
-        K = len(det)
-        if K == 0 or det.range_neighbour is None:
-            return None
-        n_d, n_r = spec.shape[1], spec.shape[2]
+    def _fit_jobs(self, det: Detections, n_d: int):
+        """The fit windows to try: (rel, detection, axis, window start relative to its cell,
+        partner, cell distance) per job, or None when there is none. ``rel`` (2, K, K) holds the
+        position of every detection relative to every other along range and Doppler."""
         d, r = det.doppler_bin, det.range_bin
         # positions of every detection relative to every other along range (same Doppler row)
         # and along Doppler (same range column, cyclic), (2, K, K); other lines: far away
-        far = 1 << 20
+        far = _FAR_CELLS
         rel = np.stack(
             [
                 np.where(d[None, :] == d[:, None], r[None, :] - r[:, None], far),
@@ -244,7 +241,7 @@ class PlateauSplitter:
         )
         # jobs: detection, axis (0 range, 1 Doppler), window start relative to its cell,
         # partner detection (-1: a plateau) and cell distance of the two targets
-        claimed = np.zeros(K, dtype=bool)
+        claimed = np.zeros(len(det), dtype=bool)
         pair_jobs = []
         a_ax, a_i, a_j = np.nonzero((rel >= 1) & (rel <= max(_PAIR_DISTANCES)))
         if a_i.size:  # close pairs, closest first; each detection in one pair at most
@@ -264,6 +261,25 @@ class PlateauSplitter:
         jlo = np.concatenate([jobs[:, 2], np.minimum(nb[p_ax, p_i], 0) - _MARGIN])
         jpart = np.concatenate([jobs[:, 3], np.full(p_i.size, -1)])
         jdist = np.concatenate([jobs[:, 4], np.ones(p_i.size, np.int64)])
+        return rel, ji, jax, jlo, jpart, jdist
+
+    def split(self, spec: np.ndarray, det: Detections) -> SplitResult | None:
+        """Fitted targets of the plateaus and close pairs; None when nothing was fitted.
+
+        Args:
+            spec: (M, n_doppler, n_range) 2D spectrum (FFT-order Doppler).
+            det: CFAR detections with their above-threshold neighbours.
+        """
+        K = len(det)
+        if K == 0 or det.range_neighbour is None:
+            return None
+        n_d, n_r = spec.shape[1], spec.shape[2]
+        d, r = det.doppler_bin, det.range_bin
+        jobs = self._fit_jobs(det, n_d)
+        if jobs is None:
+            return None
+        rel, ji, jax, jlo, jpart, jdist = jobs
+        far = _FAR_CELLS
         # the window must be free of third detections, and of their leakage above the noise
         rj = rel[jax, ji]  # (n_jobs, K)
         gap = np.maximum(np.maximum(jlo[:, None] - rj, rj - (jlo[:, None] + _J - 1)), 0)

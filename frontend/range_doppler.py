@@ -113,15 +113,17 @@ class RangeDoppler:
         f8 = np.float64
         dop = [pw[dd, rm].astype(f8) + pw[dd, r] + pw[dd, rp] for dd in (dm, d, dp)]
         rng = [pw[dm, rr].astype(f8) + pw[d, rr] + pw[dp, rr] for rr in (rm, r, rp)]
-        off_d = _interp(*dop, self.config.doppler_window)
-        off_r = _interp(*rng, self.config.range_window)
+        off_d = peak_offset(*dop, self.config.doppler_window)
+        off_r = peak_offset(*rng, self.config.range_window)
         off_r[(r == 0) | (r == n_r - 1)] = 0.0
         if skip_range is not None:
             off_r[skip_range] = 0.0
         return off_d, off_r
 
 
-def _interp(pm: np.ndarray, p0: np.ndarray, pp: np.ndarray, window_name: str) -> np.ndarray:
+def peak_offset(pm: np.ndarray, p0: np.ndarray, pp: np.ndarray, window_name: str) -> np.ndarray:
+    """Sub-bin offset (bins, in [-0.5, 0.5]) of a spectral peak from its power and its two
+    neighbours' powers, exact for the window's kernel."""
     if window_name == "hann":
         am, a0, ap = np.sqrt(pm), np.sqrt(p0), np.sqrt(pp)
         with np.errstate(divide="ignore", invalid="ignore"):
