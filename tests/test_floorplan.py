@@ -27,7 +27,9 @@ def _cart_yaw(fp) -> float:
 
 def test_a_native_logs_floorplan_read_through_eval_has_the_scenarios_yaw(tmp_path):
     log = tmp_path / "log"
-    r = runner.invoke(app, ["simulate", str(SMOKE), "-o", str(log), "--frames", "30", "--points", "--no-cubes", "--no-progress"])
+    r = runner.invoke(
+        app, ["simulate", str(SMOKE), "-o", str(log), "--frames", "30", "--points", "--no-cubes", "--no-progress"]
+    )
     assert r.exit_code == 0, r.output
     want = math.radians(10.0)  # scenarios/smoke.yaml: the cart at yaw 10 deg
     assert _cart_yaw(open_log(log).floorplan) == pytest.approx(want, abs=1e-12)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import gtsam
 import numpy as np
 import pytest
@@ -13,21 +11,13 @@ from hypothesis import strategies as st
 from radarslam.backend.g2o import G2oEdge, parse_g2o, read_g2o, write_g2o
 from radarslam.errors import LogFormatError
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "posegraphs"
 GRAPHS = ["intel", "manhattan"]
 
 
-def _real(name: str) -> Path:
-    p = REAL / f"{name}.g2o"
-    if not p.exists():
-        pytest.skip(f"real pose graph {p} absent")
-    return p
-
-
 @pytest.mark.parametrize("name", GRAPHS)
-def test_parser_matches_gtsam_readg2o(name):
+def test_parser_matches_gtsam_readg2o(real, name):
     """Every edge's measurement and information equals what gtsam's own reader produces."""
-    path = _real(name)
+    path = real(f"posegraphs/{name}.g2o")
     g = read_g2o(path)
     peer, peer_values = gtsam.readG2o(str(path), False)
     assert len(g.edges) == peer.size()

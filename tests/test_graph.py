@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -14,21 +13,13 @@ from radarslam.backend.config import GraphConfig
 from radarslam.backend.g2o import G2oEdge, G2oGraph, read_g2o
 from radarslam.backend.graph import KeyframeGraph, optimize_g2o
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "posegraphs"
 #: ../shared/data/real/README.md: gtsam 4.3 LM, default parameters, from composed odometry
 REFERENCE = {"intel": 22.502117, "manhattan": 1774.520535}
 
 
-def _real(name: str) -> Path:
-    p = REAL / f"{name}.g2o"
-    if not p.exists():
-        pytest.skip(f"real pose graph {p} absent")
-    return p
-
-
 @pytest.mark.parametrize("name", sorted(REFERENCE))
-def test_real_graph_reaches_reference_error(name):
-    g = read_g2o(_real(name))
+def test_real_graph_reaches_reference_error(real, name):
+    g = read_g2o(real(f"posegraphs/{name}.g2o"))
     odo = optimize_g2o(g, init="odometry")
     assert f"{odo.final_error:.6f}" == f"{REFERENCE[name]:.6f}"
     auto = optimize_g2o(g, init="auto")
@@ -36,10 +27,10 @@ def test_real_graph_reaches_reference_error(name):
     assert set(auto.tried) == {"odometry", "lago", "chordal"}
 
 
-def test_cli_optimize_prints_six_digits_and_writes_tum(tmp_path):
+def test_cli_optimize_prints_six_digits_and_writes_tum(real, tmp_path):
     from radarslam.cli import app
 
-    path = _real("intel")
+    path = real("posegraphs/intel.g2o")
     out = tmp_path / "intel.tum"
     res = CliRunner().invoke(app, ["optimize", str(path), "-o", str(out)])
     assert res.exit_code == 0, res.output

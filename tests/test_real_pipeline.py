@@ -6,22 +6,14 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-import pytest
 
 from radarslam.datasets import open_log
-from radarslam.datasets.realdata import CARMEN_INTEL, TI_BAG, TI_CALIB, missing_message, real_file
+from radarslam.datasets.realdata import CARMEN_INTEL, TI_BAG, TI_CALIB
 
 log = logging.getLogger(__name__)
 
 
-def real(name):
-    p = real_file(name)
-    if p is None:
-        pytest.skip(missing_message(name))
-    return p
-
-
-def test_ti_bag_end_to_end_with_gyro_and_radar_ego_velocity():
+def test_ti_bag_end_to_end_with_gyro_and_radar_ego_velocity(real):
     from radarslam.backend.config import load_config
     from radarslam.backend.pipeline import SlamPipeline
     from radarslam.frontend import estimate_ego_velocity
@@ -63,7 +55,7 @@ def test_ti_bag_end_to_end_with_gyro_and_radar_ego_velocity():
     assert still.sum() > 50 and np.median(speed[still]) < 0.1 < np.median(speed[~still])
 
 
-def test_carmen_slam_beats_corrupted_odometry_and_closes_loops():
+def test_carmen_slam_beats_corrupted_odometry_and_closes_loops(real):
     """The first 300 scans of intel (about a third of the log, with its first loops), odometry
     corrupted by the issue's model: SLAM against the reference poses is far better than the
     corrupted odometry."""
@@ -91,7 +83,7 @@ def test_carmen_slam_beats_corrupted_odometry_and_closes_loops():
     assert res.counts["loop_closures"] > 0
 
 
-def test_ti_bag_runs_with_the_default_config_through_the_runner(tmp_path):
+def test_ti_bag_runs_with_the_default_config_through_the_runner(real, tmp_path):
     """`radarslam run BAG -o OUT` with no options: every scan processed, no error, outputs
     written (the automatic scan source must not feed the no-wheel EKF's own estimate back as
     the ego-velocity hint, which stalled the fit and broke the graph at frame 229)."""

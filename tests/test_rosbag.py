@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from radarslam.datasets import open_log
-from radarslam.datasets.realdata import TI_BAG, TI_CALIB, TURTLEBOT_MCAP, missing_message, real_file
+from radarslam.datasets.realdata import TI_BAG, TI_CALIB, TURTLEBOT_MCAP
 from radarslam.errors import LogFormatError
 from radarslam.frontend import estimate_ego_velocity
 
@@ -25,15 +25,8 @@ TS = get_typestore(Stores.ROS1_NOETIC)
 FLOAT32, FLOAT64 = 7, 8
 
 
-def real(name):
-    p = real_file(name)
-    if p is None:
-        pytest.skip(missing_message(name))
-    return p
-
-
 @pytest.fixture(scope="module")
-def ti():
+def ti(real):
     log = open_log(real(TI_BAG), calibration=real(TI_CALIB))
     return log, list(log)
 
@@ -108,7 +101,7 @@ def test_ti_doppler_sign_explains_how_the_scene_moves(ti):
     assert np.median(score[1]) < 0.85 * np.median(score[-1])
 
 
-def test_ti_gyro_yaw_rate_about_gravity(ti):
+def test_ti_gyro_yaw_rate_about_gravity(real, ti):
     """The yaw rate about the tracked up direction agrees with angular_velocity.z while the
     platform is roughly level, and differs from it (3D hand-held motion) by a measurable amount."""
     log, frames = ti
@@ -120,7 +113,7 @@ def test_ti_gyro_yaw_rate_about_gravity(ti):
     assert 0.0 < np.sqrt(np.mean((g - z) ** 2)) < 0.5 * np.std(z)
 
 
-def test_ti_points_are_levelled(ti):
+def test_ti_points_are_levelled(real, ti):
     """Levelled points keep their range (a rotation) and Doppler; the raw frame is upside down
     (the calibration's radar z points down), so without levelling the heights flip sign."""
     log, frames = ti
@@ -157,7 +150,7 @@ def _dead_reckon(samples_t, v, w, start, query_t):
     return np.array(out)
 
 
-def test_mcap_odometry_twist_integrates_to_its_pose_field():
+def test_mcap_odometry_twist_integrates_to_its_pose_field(real):
     """TOLERANCE: over the 34 m drive, the integrated twist stays within 2 cm and 0.5 deg of the
     pose field of the same messages (measured: 7 mm, 0.21 deg)."""
     path = real(TURTLEBOT_MCAP)
@@ -266,7 +259,7 @@ def test_ego_velocity_from_a_synthetic_3d_scene(tmp_path):
 # ---- bad input -------------------------------------------------------------------------------------
 
 
-def test_bag_without_radar_topic_lists_topics():
+def test_bag_without_radar_topic_lists_topics(real):
     with pytest.raises(LogFormatError, match=r"no radar topic .*topics: .*/odom \(nav_msgs/msg/Odometry, 2639\)"):
         open_log(real(TURTLEBOT_MCAP))
 
@@ -280,7 +273,7 @@ def test_pointcloud_without_xy_fields(tmp_path):
         list(open_log(bag))
 
 
-def test_truncated_bag(tmp_path):
+def test_truncated_bag(real, tmp_path):
     src = real(TI_BAG)
     dst = tmp_path / "cut.bag"
     with open(src, "rb") as fi, open(dst, "wb") as fo:
