@@ -245,7 +245,31 @@ class MapConfig(_Section):
     cluster: bool = False
     cluster_eps_m: float = 0.3
     cluster_min_points: int = 5
-    grid_resolution_m: float = 0.05
+
+
+class OccupancyConfig(_Section):
+    """The occupancy grid (radarslam.backend.occupancy): inverse sensor model and its clamps."""
+
+    resolution_m: float = Field(0.05, gt=0.0)
+    #: probability a cell in a hit's footprint is occupied, and one a ray crossed
+    p_hit: float = Field(0.7, gt=0.5, lt=1.0)
+    p_miss: float = Field(0.35, gt=0.0, lt=0.5)
+    #: log-odds clamps, as probabilities (OctoMap's 0.12 / 0.97): a cell stays able to change
+    p_clamp_min: float = Field(0.12, gt=0.0, lt=0.5)
+    p_clamp_max: float = Field(0.97, gt=0.5, lt=1.0)
+    #: a cell is occupied above, free below these probabilities (else unknown)
+    occupied_probability: float = Field(0.65, gt=0.5, lt=1.0)
+    free_probability: float = Field(0.25, gt=0.0, lt=0.5)
+    #: a hit's angular footprint as a fraction of the mode's -3 dB beam width (7.3 deg long,
+    #: 14.5 deg short): a detection's azimuth is estimated far inside its beam, and a full-beam
+    #: arc at grazing incidence stands across the wall (docs/occupancy.md measures it)
+    hit_width_beams: float = Field(0.1, gt=0.0)
+    #: beam of laser scans and of any point mode the log's radar config does not describe
+    laser_beam_width_deg: float = Field(0.5, gt=0.0)
+    laser_range_resolution_m: float = Field(0.05, gt=0.0)
+    #: grid border around the points and sensor positions (m); cell budget (coarser cells beyond)
+    margin_m: float = Field(1.0, ge=0.0)
+    max_cells: int = Field(4_000_000, ge=1)
 
 
 class PipelineConfig(_Section):
@@ -256,6 +280,7 @@ class PipelineConfig(_Section):
     graph: GraphConfig = Field(default_factory=GraphConfig)
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
     map: MapConfig = Field(default_factory=MapConfig)
+    occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     #: write kiss-icp's own pipeline on the same scans as the radar-only peer
     kiss_icp_peer: bool = True
 

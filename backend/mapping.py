@@ -52,31 +52,3 @@ def build_map(scans: list[np.ndarray], modes: list[np.ndarray], poses: np.ndarra
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy_a, np.zeros(len(xy_a))])))
         mp.cluster = np.asarray(pc.cluster_dbscan(eps=cfg.cluster_eps_m, min_points=cfg.cluster_min_points))
     return mp
-
-
-def occupancy_grid(
-    xy: np.ndarray,
-    resolution_m: float,
-    margin_m: float = 1.0,
-    extra_xy: np.ndarray | None = None,
-    max_cells: int = 4_000_000,
-):
-    """Hit-count grid of map points: (counts (H, W), extent (xmin, xmax, ymin, ymax)); the
-    resolution is coarsened when the extent would need more than ``max_cells`` cells."""
-    pts = xy if extra_xy is None or len(extra_xy) == 0 else np.vstack([xy, extra_xy])
-    if len(pts) == 0:
-        return np.zeros((1, 1)), (0.0, 1.0, 0.0, 1.0)
-    lo = pts.min(axis=0) - margin_m
-    hi = pts.max(axis=0) + margin_m
-    # coarser cells rather than an image of billions of cells (a diverged run, far outliers)
-    span = hi - lo
-    resolution_m = max(resolution_m, float(np.sqrt(span[0] * span[1] / max_cells)))
-    nx = max(1, int(np.ceil((hi[0] - lo[0]) / resolution_m)))
-    ny = max(1, int(np.ceil((hi[1] - lo[1]) / resolution_m)))
-    H, _, _ = np.histogram2d(
-        xy[:, 1],
-        xy[:, 0],
-        bins=(ny, nx),
-        range=((lo[1], lo[1] + ny * resolution_m), (lo[0], lo[0] + nx * resolution_m)),
-    )
-    return H, (lo[0], lo[0] + nx * resolution_m, lo[1], lo[1] + ny * resolution_m)

@@ -55,6 +55,8 @@ class SlamResult:
     ground_truth: Trajectory2D | None = None
     floorplan: object = None
     error: str | None = None
+    radar_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)  # T_robot_radar of the log
+    radar_config: object = None  # the log's RadarConfig, None for point-only sources
 
 
 class KissIcpPeer:
@@ -410,6 +412,8 @@ class SlamPipeline:
             ground_truth=gt,
             floorplan=getattr(log_obj, "floorplan", None),
             error=error,
+            radar_mount=tuple(float(v) for v in mount),
+            radar_config=getattr(log_obj, "radar_config", None),
         )
 
 

@@ -2,7 +2,8 @@
 
 Outputs (docs/CONTRIBUTING.md "Run outputs"): odometry.tum, ekf.tum, slam.tum, kiss_icp.tum,
 ground_truth.tum, floorplan.json, map.ply, map_points.npz, graph.g2o, config.yaml,
-summary.json, map.png (occupancy grid with the trajectories). Whatever the run computed is
+summary.json, map.pgm + map.yaml (ROS map_server occupancy grid), map.png (the grid with the
+trajectories). Whatever the run computed is
 written even when it stopped on an error; the error goes into summary.json.
 """
 
@@ -21,6 +22,7 @@ import yaml
 from radarslam.atomic import write_bytes, write_text
 from radarslam.backend.config import PipelineConfig
 from radarslam.backend.g2o import write_g2o
+from radarslam.backend.occupancy import OccupancyGrid, beam_models, build_occupancy, map_yaml, occupancy_rgb, to_pgm
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
 
 log = logging.getLogger(__name__)
@@ -105,7 +107,13 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             write_g2o(out / "graph.g2o", verts, edges)
 
         attempt("graph.g2o", g2o)
-    attempt("map.png", lambda: _write_png(out / "map.png", result, config))
+    grids = []
+    attempt("occupancy grid", lambda: grids.append(occupancy_of(result, config)))
+    grid = grids[0] if grids else None
+    if grid is not None:
+        attempt("map.pgm", lambda: write_bytes(out / "map.pgm", to_pgm(grid)))
+        attempt("map.yaml", lambda: write_text(out / "map.yaml", map_yaml(grid, "map.pgm")))
+    attempt("map.png", lambda: _write_png(out / "map.png", result, grid))
 
     st = result.stage_seconds
     n = max(result.counts.get("frames", 0), 1)
@@ -169,20 +177,25 @@ def _write_ply(path: Path, result: SlamResult) -> None:
     write_bytes(path, header.encode("ascii") + rows.tobytes())
 
 
-def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
-    import matplotlib
+def occupancy_of(result: SlamResult, config: PipelineConfig) -> OccupancyGrid | None:
+    """The occupancy grid of the run's map points seen from their keyframes (None: no map)."""
+    mp = result.map
+    if mp is None or len(mp.xy) == 0 or len(result.keyframe_poses) == 0:
+        return None
+    beams = beam_models(result.radar_config, config.occupancy)
+    return build_occupancy(
+        mp.xy, mp.mode, mp.keyframe, result.keyframe_poses, result.radar_mount, beams, config.occupancy
+    )
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    from radarslam.backend.mapping import occupancy_grid
+def _write_png(path: Path, result: SlamResult, grid: OccupancyGrid | None) -> None:
+    """The occupancy grid (free white, occupied black, unknown grey) with the trajectories."""
+    from matplotlib.figure import Figure
 
-    xy = result.map.xy if result.map is not None else np.zeros((0, 2))
-    trajs = [t for t in (result.slam, result.ground_truth) if t is not None and len(t)]
-    extra = np.vstack([np.column_stack([t.x, t.y]) for t in trajs]) if trajs else None
-    H, ext = occupancy_grid(xy, config.map.grid_resolution_m, extra_xy=extra)
-    fig, ax = plt.subplots(figsize=(9, 6))
-    ax.imshow(H > 0, origin="lower", extent=ext, cmap="Greys", interpolation="nearest")
+    fig = Figure(figsize=(9, 6))
+    ax = fig.add_subplot()
+    if grid is not None:
+        ax.imshow(occupancy_rgb(grid.classes()), origin="lower", extent=grid.extent(), interpolation="nearest")
     for traj, style, label in (
         (result.ground_truth, "g-", "ground truth"),
         (result.odometry, "r:", "wheel odometry"),
@@ -198,8 +211,9 @@ def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"occupancy ({config.map.grid_resolution_m} m cells), {len(result.loops)} loop closures")
+    cells = f"{grid.resolution_m:.3g} m cells" if grid is not None else "no map"
+    legend = "free white, occupied black, unknown grey"
+    ax.set_title(f"occupancy grid ({cells}: {legend}), {len(result.loops)} loop closures")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
     write_bytes(path, buf.getvalue())

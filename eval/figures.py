@@ -150,6 +150,32 @@ def map_by_mode_figure(run: eio.RunFolder, path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
+def occupancy_figure(run: eio.RunFolder, path: str | Path) -> Path | None:
+    """The run's occupancy grid (map.pgm as map_server reads it: free white, occupied black,
+    unknown grey) under the floor plan's walls and objects and the SLAM trajectory."""
+    if not (run.path / eio.OCCUPANCY_YAML).is_file():
+        return None
+    from radarslam.backend.occupancy import FREE, OCCUPIED, UNKNOWN, occupancy_rgb
+
+    grid = eio.read_occupancy_map(run.path / eio.OCCUPANCY_YAML)
+    ext = grid.extent
+    fig, ax = _map_figure(np.vstack([_extent_points(run), [[ext[0], ext[2]], [ext[1], ext[3]]]]))
+    ax.imshow(occupancy_rgb(grid.cells), origin="lower", extent=ext, interpolation="nearest", zorder=0)
+    if run.floorplan is not None:
+        draw_floorplan(ax, run.floorplan)
+        for line in ax.lines:  # walls thin and see-through: the grid under them must show
+            line.set(color="tab:red", lw=0.8, alpha=0.7)
+    if run.trajectories.get("slam") is not None:
+        xyz = run.trajectories["slam"].positions_xyz
+        ax.plot(xyz[:, 0], xyz[:, 1], color="tab:blue", lw=0.8, label="SLAM trajectory", zorder=3)
+    n = {code: int((grid.cells == code).sum()) for code in (FREE, OCCUPIED, UNKNOWN)}
+    for code, name in ((FREE, "free"), (OCCUPIED, "occupied"), (UNKNOWN, "unknown")):
+        colour = np.asarray(occupancy_rgb(np.array([[code]], dtype=np.int8))[0, 0]) / 255.0
+        ax.fill([], [], facecolor=colour, edgecolor="0.3", label=f"{name} ({n[code]} cells)")  # legend entry only
+    _finish_map_axes(ax, f"Occupancy grid over the floor plan ({grid.resolution_m:.3g} m cells, {run.path.name})")
+    return save_figure(fig, path)
+
+
 def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | Path) -> Path | None:
     """Position error over time (origin-aligned: drift from the start pose), one line per method (and per run)."""
     fig = _new_figure(8.0, 4.5)
@@ -268,6 +294,8 @@ def make_all(
             )
         else:
             figs.append(("Map by radar mode", None, "no map_points.npz"))
+        p = occupancy_figure(run, fdir / f"occupancy{tag}.png")
+        figs.append((f"Occupancy grid over the floor plan{tag.replace('_', ' ')}", p, "" if p else "no map.yaml"))
     p = error_over_time_figure(metrics_list, fdir / "error_over_time.png")
     figs.append(("Position error over time", p, "" if p else "no ground truth"))
     cap = "Range-Doppler map of one frame with CFAR detections"

@@ -178,6 +178,74 @@ class RunFolder:
     missing: list[str] = field(default_factory=list)  # optional files absent (said in the metrics)
 
 
+#: the map_server image of a run folder and its yaml (CONTRIBUTING.md "Run outputs")
+OCCUPANCY_YAML = "map.yaml"
+
+
+@dataclass
+class OccupancyMap:
+    """A map_server map as nav2 reads it: cell classes 100 occupied, 0 free, -1 unknown, row 0 at
+    the lowest y (the image's last row), and the world extent (xmin, xmax, ymin, ymax), m."""
+
+    cells: np.ndarray
+    extent: tuple[float, float, float, float]
+    resolution_m: float
+
+
+def read_occupancy_map(yaml_path: str | Path) -> OccupancyMap:
+    """Load a map.yaml + its PGM (binary P5, 8 bit) with nav2 map_io's trinary rule:
+    occ = (255 - v) / 255 (negate 0), occupied above occupied_thresh, free below free_thresh.
+
+    Raises:
+        LogFormatError: a key or the image is missing or malformed (names the file).
+    """
+    import yaml
+
+    yp = Path(yaml_path)
+    try:
+        meta = yaml.safe_load(yp.read_text())
+        img_path = yp.parent / meta["image"]
+        res, (x0, y0, _yaw) = float(meta["resolution"]), meta["origin"]
+        occ_t, free_t, negate = float(meta["occupied_thresh"]), float(meta["free_thresh"]), int(meta["negate"])
+    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+        raise LogFormatError(yp, f"not a map_server yaml ({type(exc).__name__}: {exc})") from None
+    img = _read_pgm(img_path)
+    shade = img.astype(float) / 255.0
+    occ = shade if negate else 1.0 - shade
+    cells = np.full(img.shape, -1, dtype=np.int8)
+    cells[occ > occ_t] = 100
+    cells[occ < free_t] = 0
+    h, w = img.shape
+    return OccupancyMap(cells[::-1], (float(x0), float(x0) + w * res, float(y0), float(y0) + h * res), res)
+
+
+def _read_pgm(path: Path) -> np.ndarray:
+    """A binary 8-bit PGM (P5) as an (H, W) uint8 array, first row the image's top."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogFormatError(path, f"cannot read ({exc.strerror})") from None
+    tokens, pos = [], 0
+    while len(tokens) < 4 and pos < len(data):
+        while pos < len(data) and data[pos : pos + 1].isspace():
+            pos += 1
+        if data[pos : pos + 1] == b"#":
+            pos = data.find(b"\n", pos) + 1 or len(data)
+            continue
+        end = pos
+        while end < len(data) and not data[end : end + 1].isspace():
+            end += 1
+        tokens.append(data[pos:end])
+        pos = end
+    if len(tokens) < 4 or tokens[0] != b"P5" or tokens[3] != b"255":
+        raise LogFormatError(path, "not a binary 8-bit PGM (P5, maxval 255)")
+    w, h = int(tokens[1]), int(tokens[2])
+    pixels = np.frombuffer(data, dtype=np.uint8, count=w * h, offset=pos + 1) if len(data) >= pos + 1 + w * h else None
+    if pixels is None:
+        raise LogFormatError(path, f"image data shorter than {w} x {h}")
+    return pixels.reshape(h, w)
+
+
 def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> RunFolder:
     """Load a run folder.
 

@@ -9,7 +9,7 @@ import numpy as np
 from radarslam.backend.config import LoopClosureConfig, MapConfig
 from radarslam.backend.keyframes import between, transform_xy
 from radarslam.backend.loop_closure import descriptor_distance, polar_descriptor
-from radarslam.backend.mapping import build_map, occupancy_grid
+from radarslam.backend.mapping import build_map
 
 
 def test_isolated_points_dropped_consistent_walls_kept():
@@ -26,8 +26,6 @@ def test_isolated_points_dropped_consistent_walls_kept():
     assert len(mp.xy) >= 390
     assert np.all(np.abs(mp.xy[:, 1] - 2.0) < 0.05)
     assert set(np.unique(mp.keyframe)) == {0, 1, 2}
-    H, ext = occupancy_grid(mp.xy, 0.05)
-    assert H.sum() == len(mp.xy) and ext[0] < 0 < 10 < ext[1]
 
 
 def test_descriptor_recovers_relative_heading():

@@ -177,6 +177,10 @@ def test_cli_run_prints_table_and_exit_code(tmp_path):
     assert r.exit_code == 0, r.output
     assert "ATE" in r.output and "full SLAM" in r.output
     assert (out / "metrics.json").is_file()
+    from radarslam.eval.io import read_occupancy_map
+
+    grid = read_occupancy_map(out / "map.yaml")  # map.pgm as nav2's map_server reads it
+    assert (out / "map.png").is_file() and {0, 100, -1} <= set(np.unique(grid.cells).tolist())
     r = CliRunner().invoke(app, ["run", SMOKE, "-o", str(out), "--set", "keyframes.nope=1"])
     assert r.exit_code == 1 and "keyframes.nope" in r.output
 

@@ -105,3 +105,4 @@ def test_ti_bag_runs_with_the_default_config_through_the_runner(tmp_path):
     assert summary["ekf"]["odometry_updates"] == 0 and summary["ekf"]["gyro_updates"] > 8000
     assert json.loads((tmp_path / "summary.json").read_text())["counts"]["frames"] == 412
     assert (tmp_path / "slam.tum").is_file() and (tmp_path / "map.ply").is_file()
+    assert (tmp_path / "map.pgm").is_file() and (tmp_path / "map.yaml").is_file()
