@@ -108,7 +108,9 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
 
         attempt("graph.g2o", g2o)
     grids = []
+    t0 = time.perf_counter()
     attempt("occupancy grid", lambda: grids.append(occupancy_of(result, config)))
+    occupancy_s = time.perf_counter() - t0
     grid = grids[0] if grids else None
     if grid is not None:
         attempt("map.pgm", lambda: write_bytes(out / "map.pgm", to_pgm(grid)))
@@ -132,6 +134,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         "stage_seconds": st,
         "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
         "wall_seconds": wall_s,
+        "occupancy_seconds": occupancy_s,
         "keyframe_t": kf_t.tolist(),
     }
     write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
