@@ -30,10 +30,9 @@ class RangeDopplerConfig(_Section):
     #: remove the expected noise power from the per-target Doppler profile before interpolating
     doppler_noise_subtraction: bool = True
     #: that beam also nulls the strongest source in the profile's cells that the angle
-    #: estimator did not report. Off by default: it halves the lateral-speed bias of a turn in
-    #: place (dense-wall test: -6.7 -> -2.5 % of v_y) but raises the loop's straight-driving v_y
-    #: bias (+0.39 -> +0.74 mm/s on 434 paired frames), which the lever arm turns into a
-    #: yaw-rate error of 0.13 deg/s for 150 s of straight driving, against 12 s of turning
+    #: estimator did not report. Off by default: it reduces the lateral-speed bias of a turn in
+    #: place but raises the straight-driving v_y bias, which the lever arm turns into a yaw-rate
+    #: error over long straight runs (docs/tuning.md)
     doppler_unresolved_null: bool = False
 
 
@@ -42,11 +41,9 @@ class PlateauSplitConfig(_Section):
     a fit of the window's kernel to the complex cells, one target vs two."""
 
     #: "rect_window": when the range or the Doppler window is rectangular (default); "always";
-    #: "never". Not by default with the Hann window: on the corridor (bench_frontend's frames) its
-    #: splits add 3.1 points a frame, static points kept 98.72 -> 98.27 % (movers removed 97.69 ->
-    #: 98.00 %, ego-velocity RMS 7.2 -> 7.3 mm/s; 98.58 -> 98.19 % and 98.27 -> 97.55 % with the
-    #: angle step before its pair search), and the split costs about as much as the CFAR itself
-    #: (0.7 ms a mode); a rectangular window needs it for its one-bin resolution
+    #: "never". Not by default with the Hann window, whose main lobe already separates such
+    #: pairs less often than the split mistakes noise for a second target, at about the cost of
+    #: the CFAR itself; a rectangular window needs it for its one-bin resolution (docs/tuning.md)
     when: Literal["rect_window", "always", "never"] = "rect_window"
     #: false-alarm probability of each chi-square test (one-target residual, two-vs-one ratio)
     pfa: float = Field(1e-4, gt=0.0, lt=0.5)
