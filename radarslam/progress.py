@@ -2,7 +2,9 @@
 
 tqdm redraws its bar with a carriage return per update; written into a file (CI, ``> run.log
 2>&1``, batch workers) that is one line per frame. Off a terminal, :func:`progress` instead writes
-a plain line at most every ``PLAIN_INTERVAL_S`` seconds, and one at the end.
+a plain line at most every ``PLAIN_INTERVAL_S`` seconds (and, in a long run, at most every
+``PLAIN_GROWTH`` x the time elapsed, so that an hour-long run still writes a few dozen lines),
+and one at the end.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ __all__ = ["PLAIN_INTERVAL_S", "progress", "Progress"]
 
 #: seconds between two plain progress lines off a terminal
 PLAIN_INTERVAL_S = 10.0
+#: ... or this share of the time elapsed, whichever is longer
+PLAIN_GROWTH = 0.1
 
 T = TypeVar("T")
 
@@ -41,7 +45,8 @@ class Progress:
     def update(self, n: int = 1) -> None:
         self.n += n
         now = time.monotonic()
-        if self.stream is not None and now - self._last >= self.interval_s:
+        gap = max(self.interval_s, PLAIN_GROWTH * (now - self._t0))
+        if self.stream is not None and now - self._last >= gap:
             self._last = now
             self._write(now)
 

@@ -35,6 +35,18 @@ def test_off_a_terminal_a_1500_frame_run_writes_a_few_plain_lines(monkeypatch):
     assert lines[-1].startswith("SLAM corridor: 1500/1500 frames") and lines[-1].endswith("done")
 
 
+def test_an_hour_long_run_off_a_terminal_still_writes_only_a_few_dozen_lines(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(progress_mod.time, "monotonic", clock)
+    stream = io.StringIO()
+    bar = progress_mod.progress(total=72000, desc="SLAM loop", unit="frame", stream=stream)
+    for _ in range(72000):
+        clock.t += 0.05
+        bar.update(1)
+    bar.close()
+    assert len(stream.getvalue().splitlines()) < 50
+
+
 def test_disabled_progress_writes_nothing_and_still_iterates():
     stream = io.StringIO()
     items = list(progress_mod.progress(desc="EKF", enabled=False, iterable=range(7), stream=stream))
