@@ -84,6 +84,9 @@ DIM_X = 12
 _IA = slice(IV, IGBIAS + 1)  # the velocity / calibration block, the only one measurements see
 _NA = IGBIAS + 1 - IV
 _DEG = math.pi / 180.0
+#: at most this many prediction sub-steps per call: a run costs what its samples cost, never what
+#: its time span costs (beyond 10 s at the default 20 ms steps, the steps grow instead)
+MAX_PREDICTION_STEPS = 500
 
 
 class EkfConfig(BaseModel):
@@ -385,7 +388,8 @@ class OdometryEKF:
             )
         remaining = t - self._t
         if remaining > 0.0:
-            n = max(1, math.ceil(remaining / self.config.max_step_s - 1e-9))
+            # a long gap (a paused recording, a broken clock) costs at most MAX_PREDICTION_STEPS
+            n = min(max(1, math.ceil(remaining / self.config.max_step_s - 1e-9)), MAX_PREDICTION_STEPS)
             dt = remaining / n
             for _ in range(n):
                 self._predict_step(dt)

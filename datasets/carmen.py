@@ -45,6 +45,10 @@ Broken clocks (rule, applied in file order, never reordering):
   with the median positive step between good scans (``nominal_step_s`` if there is none, e.g. a
   log printed with too few digits where every timestamp is equal). One warning gives the count.
   Odometry lines inside a frame interval follow the same rule between the two scan times.
+  When more than ``broken_clock_fraction`` (default 1/2) of the scans would need re-timing, the
+  clock is broken (every timestamp 0, or printed with ``%g``: 10,000 s resolution): every scan and
+  ODOM line is timed by its order in the file, ``line_step_s`` apart (default 0.2 s, CARMEN's
+  odometry rate), so no odometry is lost and no interval spans hours. One warning says so.
 
 Errors are :class:`~radarslam.errors.LogFormatError` naming the file and line: too few fields,
 a number that does not parse, a non-finite pose or time, a gzip file that is truncated, a log
@@ -73,6 +77,13 @@ log = logging.getLogger(__name__)
 LASER_MODE = "laser"
 
 _SCAN_TAGS = {"front": "FLASER", "rear": "RLASER"}
+
+#: the clock is broken when more than this fraction of the scans needs re-timing (every
+#: timestamp 0, or printed with ``%g`` so that thousands of seconds share one value)
+BROKEN_CLOCK_FRACTION = 0.5
+#: on a broken clock, the time between two consecutive timed lines (scans and ODOM), s: CARMEN
+#: logs odometry at about 5 Hz (intel's ODOM lines are 0.2 s apart)
+NOMINAL_LINE_STEP_S = 0.2
 
 
 def _claims(path: Path) -> bool:
@@ -320,6 +331,7 @@ class _Scan:
     t_raw: float
     laser_pose: tuple[float, float, float]
     odom_pose: tuple[float, float, float]
+    seq: int = 0  # position among the timed lines (scans and ODOM) of the file
 
 
 @dataclass
@@ -354,6 +366,8 @@ class CarmenLog:
         max_yaw_rate_radps: float = 2.0,
         rotate_translate_rotate: bool = False,
         odometry_rate_hz: float | None = 10.0,
+        broken_clock_fraction: float = BROKEN_CLOCK_FRACTION,
+        line_step_s: float = NOMINAL_LINE_STEP_S,
     ):
         self.path = str(path)
         if laser not in _SCAN_TAGS:
@@ -388,9 +402,22 @@ class CarmenLog:
         t_raw = np.array([s.t_raw for s in index.scans])
         self._t, self.times_retimed = make_strictly_increasing(t_raw, nominal_step_s, min_step_fraction)
         _, self.times_not_after = make_strictly_increasing(t_raw, nominal_step_s)
+        self._line_step_s = _line_step(path, line_step_s)
+        self.clock_broken = len(t_raw) > 1 and self.times_retimed > broken_clock_fraction * (len(t_raw) - 1)
+        if self.clock_broken:
+            self._t = self._line_time(np.array([s.seq for s in index.scans]))
+            log.warning(
+                "%s: the clock is broken (%d of %d scans have a timestamp not after the one before it "
+                "or too close to it); timed every scan and ODOM line by its order in the file, %g s "
+                "apart (line_step_s)",
+                self.path,
+                self.times_retimed,
+                len(index.scans),
+                self._line_step_s,
+            )
         if not np.all(np.isfinite(self._t)) or np.any(np.diff(self._t) <= 0):
             raise LogFormatError(path, "scan timestamps cannot be made strictly increasing (precision exhausted)")
-        if self.times_retimed:
+        if self.times_retimed and not self.clock_broken:
             log.warning(
                 "%s: %d of %d scans have a broken timestamp (%d not after the one before, %d less than "
                 "%g of the median step after it); kept file order and re-timed them (spread evenly up "
@@ -404,6 +431,10 @@ class CarmenLog:
             )
         gt = self._to_robot([s.laser_pose for s in index.scans])
         self.ground_truth = Trajectory2D(t=self._t.copy(), x=gt[:, 0], y=gt[:, 1], yaw=gt[:, 2])
+
+    def _line_time(self, seq):
+        """The time of the timed line number ``seq`` (0 for the first) on a broken clock."""
+        return (np.asarray(seq, dtype=float) + 1.0) * self._line_step_s
 
     # -- parsing ---------------------------------------------------------------------------------
 
@@ -463,13 +494,17 @@ class CarmenLog:
 
     def _index(self) -> _Index:
         idx = _Index()
+        seq = 0
         for lineno, tokens in self._lines():
             tag = tokens[0]
             if tag == self._tag:
                 idx.scans.append(self._parse_scan(tokens, lineno)[1])
+                idx.scans[-1].seq = seq
+                seq += 1
             elif tag == "ODOM":
                 self._parse_odom(tokens, lineno)
                 idx.n_odom += 1
+                seq += 1
             elif tag == "PARAM" and len(tokens) >= 3:
                 idx.params[tokens[1]] = tokens[2]
         return idx
@@ -516,10 +551,14 @@ class CarmenLog:
         chain: list[tuple[float, float, float]] = []  # odometry poses of this frame interval
         chain_t: list[float] = []  # raw times of chain[1:]
         after_scan: _Scan | None = None
+        seq = -1  # timed lines (scans and ODOM) so far
         for lineno, tokens in self._lines():
             tag = tokens[0]
+            seq += tag in ("ODOM", self._tag)
             if tag == "ODOM":
                 t, pose = self._parse_odom(tokens, lineno)
+                if self.clock_broken:
+                    t = float(self._line_time(seq))
                 if self._odometry_mode != "odom_lines":
                     continue
                 if after_scan is not None and pose == after_scan.odom_pose and chain and pose != chain[-1]:
@@ -582,6 +621,13 @@ class CarmenLog:
                 k += 1
 
 
+def _line_step(path, line_step_s) -> float:
+    step = float(line_step_s)
+    if not (math.isfinite(step) and step > 0):
+        raise LogFormatError(path, f"line_step_s must be a positive number of seconds, got {line_step_s!r}")
+    return step
+
+
 def _is_float(tok: str) -> bool:
     try:
         float(tok)
@@ -602,6 +648,8 @@ _OPTIONS = (
     "max_yaw_rate_radps",
     "rotate_translate_rotate",
     "odometry_rate_hz",
+    "broken_clock_fraction",
+    "line_step_s",
 )
 
 

@@ -423,3 +423,21 @@ def test_schmidt_update_changes_only_the_poses():
     assert np.abs(schmidt.pose - full.pose).max() > 1e-4
     # the zero-gain poses are less certain than the optimally corrected ones
     assert np.trace(schmidt.pose_cov) > np.trace(full.pose_cov)
+
+
+def test_a_paused_recording_costs_no_more_than_a_short_gap(monkeypatch):
+    """An hour-long gap between two samples (a paused recording, a broken clock) is predicted
+    with as many steps as a short gap, and a straight drive still ends v * T ahead."""
+    calls = []
+    real_step = OdometryEKF._predict_step
+    monkeypatch.setattr(OdometryEKF, "_predict_step", lambda self, dt: (calls.append(dt), real_step(self, dt)))
+    cost = {}
+    for gap_s in (10.0, 3600.0):
+        calls.clear()
+        ekf = OdometryEKF(EkfConfig(pin_scale_without_aiding=True))
+        ekf.process_odometry(OdometrySamples(np.array([0.0]), np.array([0.5]), np.array([0.0])))
+        ekf.predict_to(gap_s)
+        cost[gap_s] = len(calls)
+        assert ekf.pose[0] == pytest.approx(0.5 * gap_s, rel=1e-3)
+        assert np.all(np.isfinite(ekf.pose_cov))
+    assert cost[3600.0] <= cost[10.0]
