@@ -18,10 +18,11 @@ from typing import Any
 import numpy as np
 import yaml
 
-from radarslam.atomic import write_bytes, write_text
+from radarslam.atomic import OutputError, remove_stale_temps, write_bytes, write_text
 from radarslam.backend.config import PipelineConfig
 from radarslam.backend.g2o import write_g2o
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
+from radarslam.errors import RadarSlamError
 
 log = logging.getLogger(__name__)
 
@@ -43,18 +44,72 @@ def run_log(
 
     config = config or PipelineConfig()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    opts = dict(log_options or {})
     src = Path(source)
+    if max_frames is not None and max_frames < 1:
+        raise RadarSlamError(f"--frames {max_frames}: must be at least 1")
+    _check_output_folder(src, out)
+    opts = dict(log_options or {})
     if config.frontend.source == "oracle" and src.suffix in (".yaml", ".yml"):
         opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
     log_obj = open_log(source, **opts)
+    clear_run_outputs(out)
     _write_config(out / "config.yaml", config, str(source))
     t0 = time.perf_counter()
     result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
     wall = time.perf_counter() - t0
     summary = write_outputs(result, out, config, str(source), wall)
     return result, summary
+
+
+#: the files a run (and ``eval`` on it) writes into its folder: a new run removes them first, so
+#: that no result of an earlier run into the same folder survives beside the new ones
+RUN_OUTPUTS = (
+    "odometry.tum",
+    "ekf.tum",
+    "slam.tum",
+    "kiss_icp.tum",
+    "ground_truth.tum",
+    "floorplan.json",
+    "map.ply",
+    "map_points.npz",
+    "graph.g2o",
+    "config.yaml",
+    "summary.json",
+    "map.png",
+    "metrics.json",
+    "report.md",
+)
+#: ``eval``'s report figures, in ``figures/`` of the run folder
+RUN_FIGURE_GLOBS = ("trajectories*.png", "map_by_mode*.png", "error_over_time.png", "range_doppler.png")
+
+
+def _check_output_folder(source: Path, out: Path) -> None:
+    """Refuse an output folder that is a file, or is (or is inside) the input log."""
+    if out.exists() and not out.is_dir():
+        raise RadarSlamError(f"{out}: the output must be a folder, and this is an existing file")
+    src, dst = source.resolve(), out.resolve()
+    if dst == src or src in dst.parents:
+        raise RadarSlamError(f"{out}: the output folder is the input log {source} (or inside it); choose another")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(out, exc) from None
+
+
+def clear_run_outputs(out: Path) -> int:
+    """Remove what an earlier run wrote into ``out`` (``RUN_OUTPUTS``, eval's figures and stale
+    temporary files), never other files; returns how many were removed."""
+    try:
+        victims = [out / name for name in RUN_OUTPUTS]
+        victims += [f for g in RUN_FIGURE_GLOBS for f in (out / "figures").glob(g)]
+        n = 0
+        for f in victims:
+            if f.is_file():
+                f.unlink()
+                n += 1
+        return n + remove_stale_temps(out)
+    except OSError as exc:
+        raise OutputError(out, exc) from None
 
 
 def _write_config(path: Path, config: PipelineConfig, source: str) -> None:

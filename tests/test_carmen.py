@@ -335,3 +335,65 @@ def test_corruption_is_seeded_and_reachable_from_open_log(tmp_path):
     assert np.std(noise) == pytest.approx(0.05, rel=0.3)
     with pytest.raises(LogFormatError, match="scale_eror"):
         open_log(p, corrupt={"scale_eror": 0.02})
+
+
+# ---- broken clocks on real logs ----------------------------------------------------------------
+
+
+def _break_clock(src: Path, dst: Path, kind: str) -> Path:
+    """Rewrite every timestamp of a real log: ``zero`` sets them to 0; ``g`` prints them with
+    ``%g`` as absolute times (10,000 s resolution), with a rounding boundary 100 s into the log."""
+    with gzip.open(src, "rt") as fi, open(dst, "w") as fo:
+        for line in fi:
+            tok = line.split()
+            if tok and tok[0] in ("FLASER", "ODOM"):
+                i = 7 if tok[0] == "ODOM" else 8 + int(tok[1])
+                for j in (i, i + 2):
+                    tok[j] = "0" if kind == "zero" else "%g" % (float(tok[j]) + 1.134865e9 - 100.0)
+                line = " ".join(tok) + "\n"
+            fo.write(line)
+    return dst
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [CARMEN_INTEL, CARMEN_FREIBURG_079])
+def test_broken_clock_runs_like_the_original(name, tmp_path, caplog):
+    """Every timestamp 0, or printed with %g: the log is timed by line order with one warning,
+    no odometry is lost (dead reckoning and SLAM within 10 % of the original's ATE) and the
+    filter does no more work than on the original (its cost follows the samples, not the span)."""
+    from radarslam.backend.config import load_config
+    from radarslam.backend.pipeline import SlamPipeline
+    from radarslam.eval.trajectory import ate, to_evo
+
+    src, n = real(name), 80
+    cfg = load_config(overrides={"frontend": {"source": "points"}})
+    out = {}
+    for kind in ("original", "zero", "g"):
+        path = src if kind == "original" else _break_clock(src, tmp_path / f"{kind}.log", kind)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            lg = open_log(path)
+        assert lg.clock_broken == (kind != "original")
+        if kind != "original":
+            assert [r.getMessage() for r in caplog.records if "clock is broken" in r.getMessage()] != []
+            assert len([r for r in caplog.records if r.levelno >= logging.WARNING]) == 1
+        res = SlamPipeline(cfg).run(lg, progress=False, max_frames=n)
+        assert res.error is None and res.counts["frames"] == n
+        gt = lg.ground_truth
+        ref = to_evo(type(gt)(gt.t[:n], gt.x[:n], gt.y[:n], gt.yaw[:n]))
+        out[kind] = (
+            ate(ref, to_evo(res.odometry), how="se2")["rmse"],
+            ate(ref, to_evo(res.slam), how="se2")["rmse"],
+            res.ekf_stats["predictions"],
+        )
+        print(f"{name} {kind} clock, first {n} scans: ATE odometry, SLAM, EKF predictions: {out[kind]}")
+    odo0, slam0, cost0 = out["original"]
+    for kind in ("zero", "g"):
+        odo, slam, cost = out[kind]
+        # the original's irregular clock (ODOM lines 1 ms apart) caps some yaw rates: evenly timed
+        # odometry may be better, never more than 10 % worse
+        assert odo < 1.1 * odo0
+        assert slam < 1.1 * slam0
+        # at most a few times the original's prediction steps (freiburg logs odometry faster than
+        # the nominal 5 Hz, so its line-order span is longer), never the 10,000 s gaps
+        assert cost < 3 * cost0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from pathlib import Path
 from typing import Callable, TypeVar
 
 import typer
@@ -40,8 +41,21 @@ def one_line_errors(func: F) -> F:
 
         try:
             return func(*args, **kwargs)
-        except (RadarSlamError, FileNotFoundError) as exc:
+        except RadarSlamError as exc:
             typer.echo(f"radarslam: error: {exc}", err=True)
+            raise typer.Exit(code=1) from None
+        except OSError as exc:  # an unwritable folder, a missing file: the file and the reason
+            where = f"{exc.filename}: " if exc.filename else ""
+            typer.echo(f"radarslam: error: {where}{(exc.strerror or str(exc)).lower()}", err=True)
             raise typer.Exit(code=1) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def resolve_source(source: Path) -> Path:
+    """A path, or the name of a built-in scenario (``corridor``, ``loop``, ``smoke``...)."""
+    if source.exists() or source.suffix in (".yaml", ".yml") or len(source.parts) > 1:
+        return source
+    from radarslam.datasets.scenario import builtin_scenario
+
+    return builtin_scenario(str(source))

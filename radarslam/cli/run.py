@@ -7,7 +7,7 @@ from typing import List, Optional
 
 import typer
 
-from radarslam.cli._common import app, one_line_errors, setup_logging
+from radarslam.cli._common import app, one_line_errors, resolve_source, setup_logging
 
 
 def _parse_set(items: list[str]) -> dict:
@@ -33,7 +33,7 @@ def _parse_set(items: list[str]) -> dict:
 @one_line_errors
 def run(
     source: Path = typer.Argument(
-        ..., help="native log, scenario .yaml, ROS bag, CARMEN log (anything open_log reads)"
+        ..., help="native log, scenario .yaml or built-in name (smoke, corridor, loop), ROS bag, CARMEN log"
     ),
     output: Path = typer.Option(..., "-o", "--output", help="output folder"),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML with partial overrides of the pipeline config"),
@@ -56,6 +56,7 @@ def run(
     from radarslam.backend.runner import run_log
 
     cfg = load_config(config, _parse_set(set_))
+    source = resolve_source(source)
     result, summary = run_log(source, output, cfg, progress=True, log_options=_parse_set(log_option), max_frames=frames)
     c = summary["counts"]
     typer.echo(

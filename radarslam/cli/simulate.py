@@ -8,7 +8,7 @@ from typing import Any, Optional
 
 import typer
 
-from radarslam.cli._common import app, one_line_errors, setup_logging
+from radarslam.cli._common import app, one_line_errors, resolve_source, setup_logging
 
 
 class CubeFormat(str, enum.Enum):
@@ -63,15 +63,6 @@ def _scalar_keys() -> dict[str, type]:
     return scalar
 
 
-def _resolve_scenario(scenario: Path) -> Path:
-    """A path, or the name of a built-in scenario (``corridor``, ``loop``, ``smoke``...)."""
-    if scenario.exists() or scenario.suffix in (".yaml", ".yml") or len(scenario.parts) > 1:
-        return scenario
-    from radarslam.datasets.scenario import builtin_scenario
-
-    return builtin_scenario(str(scenario))
-
-
 @app.command()
 @one_line_errors
 def simulate(
@@ -102,7 +93,7 @@ def simulate(
     from radarslam.datasets.scenario import Scenario, load_scenario
     from radarslam.datasets.simulator import Simulator
 
-    path = _resolve_scenario(scenario)
+    path = resolve_source(scenario)
     base = load_scenario(path)  # validates, with errors naming the file and key
     make_points = None
     if points:

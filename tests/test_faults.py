@@ -1,0 +1,90 @@
+"""Promises kept under faults (issue 15), through the CLI: a run never destroys its input, never
+leaves an earlier run's results beside its own, says what went wrong in one line and exits 1,
+and leaves no process or temporary file behind when killed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from radarslam.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def one_line_error(r, *words: str) -> str:
+    """The run failed with exit code 1 and exactly one line on stderr naming ``words``."""
+    assert r.exit_code == 1, r.output
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("radarslam: error: ")]
+    assert len(errors) == 1 and "Traceback" not in r.output, r.output
+    for w in words:
+        assert w in errors[0], errors[0]
+    return errors[0]
+
+
+@pytest.fixture(scope="module")
+def smoke_log(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("log") / "smoke"
+    r = invoke("simulate", "smoke", "-o", out, "--frames", "6", "--no-progress")
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_run_into_its_own_log_is_refused_and_the_log_survives(smoke_log):
+    before = {p.name: p.read_bytes() for p in smoke_log.iterdir() if p.is_file()}
+    for out in (smoke_log, smoke_log / "run"):
+        one_line_error(invoke("run", smoke_log, "-o", out, "--no-eval"), str(out), "input log")
+    assert {p.name: p.read_bytes() for p in smoke_log.iterdir() if p.is_file()} == before
+    assert not (smoke_log / "run").exists()
+
+
+def test_run_accepts_builtin_scenario_names(tmp_path):
+    r = invoke("run", "smoke", "-o", tmp_path / "run", "--frames", "3", "--no-eval")
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["counts"]["frames"] == 3
+
+
+@pytest.mark.parametrize("frames", ["0", "-5"])
+def test_run_refuses_no_frames(smoke_log, tmp_path, frames):
+    one_line_error(invoke("run", smoke_log, "-o", tmp_path / "run", "--frames", frames), "--frames")
+    assert not (tmp_path / "run").exists()
+
+
+def test_run_into_an_existing_file_is_one_line(smoke_log, tmp_path):
+    f = tmp_path / "taken"
+    f.write_text("mine")
+    one_line_error(invoke("run", smoke_log, "-o", f, "--no-eval"), str(f))
+    assert f.read_text() == "mine"
+
+
+def test_reused_run_folder_keeps_no_stale_result_and_no_user_file_is_touched(smoke_log, tmp_path):
+    """A second run of a log without wheel odometry into the folder of a run with it: the earlier
+    odometry.tum, metrics.json, report.md and figures are gone; the user's notes stay."""
+    import yaml
+
+    out = tmp_path / "run"
+    r = invoke("run", smoke_log, "-o", out)
+    assert r.exit_code == 0, r.output
+    assert invoke("eval", out).exit_code == 0
+    assert (out / "odometry.tum").is_file() and (out / "report.md").is_file()
+    (out / "notes.txt").write_text("keep me")
+    (out / "figures" / "my_plot.png").write_bytes(b"mine")
+    scenario = yaml.safe_load((Path(__file__).parent / "data" / "small_loop.yaml").read_text())
+    scenario["wheel_odometry"] = False
+    scenario["imu"] = {"rate": 100, "yaw_rate_bias": 0.05, "yaw_rate_sigma": 0.2}
+    src = tmp_path / "nowheels.yaml"
+    src.write_text(yaml.safe_dump(scenario))
+    r = invoke("run", src, "-o", out, "--frames", "4", "--no-eval")
+    assert r.exit_code == 0, r.output
+    for stale in ("odometry.tum", "metrics.json", "report.md", "figures/trajectories.png"):
+        assert not (out / stale).exists(), stale
+    assert (out / "notes.txt").read_text() == "keep me"
+    assert (out / "figures" / "my_plot.png").read_bytes() == b"mine"
