@@ -4,7 +4,8 @@ mean and spread of every headline figure per method.
 
 An item is a log (anything ``open_log`` reads: it is run through the pipeline into
 ``OUT/<name>/`` first) or an existing run folder (it holds ``slam.tum``: evaluated as is). A failed
-item is reported with its error and skipped; the others go on.
+item (one that could not run, or a run that stopped early: its frames done are in the error) is
+reported with its error and kept out of the summary; the others go on.
 """
 
 from __future__ import annotations
@@ -79,9 +80,12 @@ def run_pipeline(
         log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames, log_options=log_options
     )
     if summary.get("error"):
-        if not (Path(out_dir) / "slam.tum").is_file():
-            raise RadarSlamError(f"{log_path}: the run failed before any SLAM pose: {summary['error']}")
-        logger.warning("%s: the run stopped early (%s); evaluating what it wrote", log_path, summary["error"])
+        # a partial run is a failure: its metrics would bias the mean; its folder keeps what it did
+        frames = summary.get("counts", {}).get("frames", 0)
+        raise RadarSlamError(
+            f"{log_path}: the run stopped early after {frames} frames (partial results in {out_dir}): "
+            f"{summary['error']}"
+        )
     return Path(out_dir)
 
 

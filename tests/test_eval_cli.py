@@ -54,7 +54,7 @@ def test_batch_command_skips_a_bad_log(tmp_path):
     a = make_run(tmp_path / "a", seed=1, n=120)
     bad = tmp_path / "missing.log"
     res = runner.invoke(app, ["batch", str(a), str(bad), "-o", str(tmp_path / "out"), "-j", "1"])
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 1, res.output  # any failed log fails the batch
     assert "1 of 2 logs" in res.output and "missing.log" in res.output
     summary = json.loads((tmp_path / "out" / "batch_summary.json").read_text())
     assert list(summary["failed"]) == [str(bad)]

@@ -5,6 +5,7 @@ and leaves no process or temporary file behind when killed."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -88,3 +89,25 @@ def test_reused_run_folder_keeps_no_stale_result_and_no_user_file_is_touched(smo
         assert not (out / stale).exists(), stale
     assert (out / "notes.txt").read_text() == "keep me"
     assert (out / "figures" / "my_plot.png").read_bytes() == b"mine"
+
+
+def test_batch_counts_a_partial_run_as_a_failure_and_exits_1(tmp_path):
+    """A log whose last chunk is damaged stops early: batch lists it as failed with the frames it
+    did, keeps its metrics out of the summary and exits 1."""
+    logs = []
+    for name in ("good", "damaged"):
+        out = tmp_path / name
+        r = invoke("simulate", "smoke", "-o", out, "--frames", "6", "--chunk-frames", "2", "--no-progress")
+        assert r.exit_code == 0, r.output
+        logs.append(out)
+    last = sorted(logs[1].glob("frames/chunk_*.npz"))[-1]
+    data = bytearray(last.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    last.write_bytes(bytes(data))
+    r = invoke("batch", *logs, "-o", tmp_path / "batch", "-j", "1")
+    assert r.exit_code == 1, r.output
+    summary = json.loads((tmp_path / "batch" / "batch_summary.json").read_text())
+    assert summary["logs"] == [str(logs[0])]
+    assert list(summary["failed"]) == [str(logs[1])]
+    # the damage is in the last chunk (frames 4 and 5): the frames before it were done
+    assert re.search(r"stopped early after [45] frames", summary["failed"][str(logs[1])])

@@ -23,7 +23,7 @@ def batch(
     verbose: bool = typer.Option(False, "-v", "--verbose"),
 ) -> None:
     """Run and evaluate every log in its own worker (or Dask task); a failed log is reported and
-    skipped; then the mean and spread of every figure per method."""
+    skipped; then the mean and spread of every figure per method. Exit 1 when any log failed."""
     setup_logging(verbose)
     from rich.console import Console
 
@@ -34,5 +34,5 @@ def batch(
     for item, err in res.failed.items():
         typer.echo(f"failed: {item}: {err}", err=True)
     typer.echo(f"wrote {output / 'batch_summary.json'} and batch_summary.md")
-    if not res.ok:
+    if res.failed:  # any failed log fails the batch (its summary still covers the others)
         raise typer.Exit(code=1)
