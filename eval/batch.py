@@ -227,14 +227,26 @@ def _run_local(jobs, workers: int, collect) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    # spawn: gtsam / open3d / BLAS threads do not survive fork reliably
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=mp.get_context("spawn")) as ex:
+    from radarslam.workers import die_with_parent
+
+    # spawn: gtsam / open3d / BLAS threads do not survive fork reliably; workers die with this
+    # process even when it is SIGKILLed
+    ex = ProcessPoolExecutor(
+        max_workers=max(1, workers), mp_context=mp.get_context("spawn"), initializer=die_with_parent
+    )
+    try:
         futs = {ex.submit(evaluate_item, *job): job[0] for job in jobs}
         for fut in as_completed(futs):
             try:
                 collect(fut.result())
             except BrokenProcessPool as exc:  # a worker died (crash in native code) on this log
                 collect({"item": futs[fut], "error": f"worker process died: {exc}"})
+    except BaseException:  # SIGTERM, Ctrl-C: stop the workers now instead of finishing every log
+        ex.shutdown(wait=False, cancel_futures=True)
+        for child in mp.active_children():
+            child.terminate()
+        raise
+    ex.shutdown(wait=True)
 
 
 def _run_dask(jobs, scheduler, collect) -> None:

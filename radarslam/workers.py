@@ -13,7 +13,25 @@ import subprocess
 import sys
 
 #: a worker's numpy runs single-threaded: the workers and the consumer share the machine's cores
+#: prctl option: the signal a process gets when its parent dies (linux/prctl.h)
+PR_SET_PDEATHSIG = 1
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (``prctl(PR_SET_PDEATHSIG)``), so
+    that a worker killed with its parent (``kill -KILL``) is not re-parented to PID 1 and left
+    running; a process-pool initializer. No effect where prctl is missing."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the request took effect
+        os._exit(1)
 
 
 def set_pipe_size(fd: int, size: int = 1 << 20) -> None:

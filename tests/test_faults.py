@@ -111,3 +111,69 @@ def test_batch_counts_a_partial_run_as_a_failure_and_exits_1(tmp_path):
     assert list(summary["failed"]) == [str(logs[1])]
     # the damage is in the last chunk (frames 4 and 5): the frames before it were done
     assert re.search(r"stopped early after [45] frames", summary["failed"][str(logs[1])])
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every live descendant of ``pid`` (from /proc), recursively."""
+    kids: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["TERM", "KILL"])
+@pytest.mark.parametrize("command", ["simulate", "batch"])
+def test_killed_command_leaves_no_process_and_no_temporary_file(tmp_path, command, sig):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from radarslam.datasets.scenario import builtin_scenario
+
+    exe = Path(sys.executable).with_name("radarslam")
+    out = tmp_path / "out"
+    smoke = builtin_scenario("smoke")
+    args = (
+        ["simulate", "smoke", "-o", out, "--no-progress"]
+        if command == "simulate"
+        else ["batch", smoke, smoke, "-o", out, "-j", "2"]
+    )
+    proc = subprocess.Popen([str(exe), *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seen: set[int] = set()
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and proc.poll() is None:
+        seen |= _descendants(proc.pid)
+        if command == "simulate" and list(out.rglob("*.tmp-*")):
+            break
+        if command == "batch" and len(seen) >= 3 and time.monotonic() > deadline - 45.0:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the command ended before it could be killed"
+    seen |= _descendants(proc.pid)
+    proc.send_signal(getattr(signal, f"SIG{sig}"))
+    proc.wait(timeout=30)
+    time.sleep(5.0)
+    assert [p for p in seen if _alive(p)] == []
+    if sig == "TERM":  # SIGKILL cannot clean up: the next writer into the folder does
+        assert proc.returncode == 143
+        assert list(out.rglob("*.tmp-*")) == []
