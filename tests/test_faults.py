@@ -177,3 +177,52 @@ def test_killed_command_leaves_no_process_and_no_temporary_file(tmp_path, comman
     if sig == "TERM":  # SIGKILL cannot clean up: the next writer into the folder does
         assert proc.returncode == 143
         assert list(out.rglob("*.tmp-*")) == []
+
+
+def test_full_disk_leaves_no_partial_output_and_exits_1_with_one_line(smoke_log, tmp_path, monkeypatch):
+    """Every write of the run raises ENOSPC halfway (as a full disk does): no output exists under
+    its final name, no temporary file is left, and the run says so in one line, exit 1."""
+    import builtins
+    import errno
+
+    import yaml
+
+    real_open = builtins.open
+    out = tmp_path / "run"
+
+    class FullDisk:
+        def __init__(self, fh):
+            self._fh = fh
+
+        def write(self, data):
+            self._fh.write(data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __getattr__(self, name):
+            return getattr(self._fh, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self._fh.close()
+
+    def full_open(file, mode="r", *args, **kwargs):
+        fh = real_open(file, mode, *args, **kwargs)
+        # the disk fills after the config: the run's results (map.ply, summary.json...) hit it
+        full = str(file).startswith(str(out)) and "config.yaml" not in str(file) and ("w" in mode or "a" in mode)
+        return FullDisk(fh) if full else fh
+
+    monkeypatch.setattr(builtins, "open", full_open)
+    r = invoke("run", smoke_log, "-o", out, "--no-eval")
+    line = one_line_error(r, "no space left on device")
+    assert str(out) in line
+    assert [p.name for p in out.rglob("*") if p.is_file()] == ["config.yaml"]
+    yaml.safe_load((out / "config.yaml").read_text())  # complete
+
+
+def test_readme_states_the_promises_these_tests_check():
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    section = text.split("## What radarslam promises", 1)[1]
+    for promise in ("Atomic outputs", "One-line errors", "Exit codes", "143", "partial run", "is inside"):
+        assert promise in section
