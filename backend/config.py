@@ -17,6 +17,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from radarslam.errors import RadarSlamError
+from radarslam.yamlio import load_yaml
 
 
 class _Section(BaseModel):
@@ -302,7 +303,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     if path is not None:
         p = Path(path)
         try:
-            loaded = yaml.safe_load(p.read_text())
+            loaded = load_yaml(p.read_text())
         except FileNotFoundError:
             raise RadarSlamError(f"{p}: no such config file") from None
         except yaml.YAMLError as exc:

@@ -132,7 +132,8 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         try:
             fn()
         except (OSError, ValueError, RuntimeError, ImportError, MemoryError) as exc:
-            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+            problem = str(exc) if isinstance(exc, RadarSlamError) else f"{out / name}: {type(exc).__name__}: {exc}"
+            errors.append(problem)
             log.error("could not write %s: %s", name, exc)
 
     for name, traj in (

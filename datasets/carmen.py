@@ -325,6 +325,14 @@ def _retime_interval(t_raw: np.ndarray, t0: float, t1: float) -> np.ndarray:
     return _spread_bad_runs(t_raw, good, t0, lambda left, k: left + (t1 - left) * np.arange(1, k + 1) / k)
 
 
+#: a pose coordinate beyond this (m) is a corrupted line, not a building (1e300 would turn every
+#: error figure into inf)
+MAX_COORDINATE_M = 1e6
+#: a heading beyond this (rad) is a corrupted line (CARMEN writes theta in (-pi, pi], some tools
+#: unwrapped)
+MAX_ANGLE_RAD = 1e4
+
+
 @dataclass
 class _Scan:
     line: int
@@ -461,7 +469,11 @@ class CarmenLog:
         return x
 
     def _pose(self, tokens: list[str], i: int, lineno: int, what: str) -> tuple[float, float, float]:
-        return tuple(self._float(tokens[i + k], lineno, f"{what} {n}") for k, n in enumerate(("x", "y", "theta")))
+        pose = tuple(self._float(tokens[i + k], lineno, f"{what} {n}") for k, n in enumerate(("x", "y", "theta")))
+        for value, name, bound in zip(pose, ("x", "y", "theta"), (MAX_COORDINATE_M, MAX_COORDINATE_M, MAX_ANGLE_RAD)):
+            if abs(value) > bound:
+                raise LogFormatError(self.path, f"{what} {name} {value:g} is beyond +-{bound:g}", line=lineno)
+        return pose
 
     def _scan_size(self, tokens: list[str], lineno: int) -> int:
         try:

@@ -200,7 +200,7 @@ class _CsvWriter:
     def abort(self) -> None:
         if not self.f.closed:
             self.f.close()
-        self.tmp.unlink(missing_ok=True)
+        self.out.abort()
 
 
 class _ChunkWriter:
@@ -275,7 +275,7 @@ class _ChunkWriter:
             self.zf.close()
         except Exception:  # closing a half-written zip may fail; the temp file goes anyway
             pass
-        self.tmp.unlink(missing_ok=True)
+        self.out.abort()
 
 
 def _check_samples(
@@ -557,6 +557,20 @@ def write_native_log(
 
 
 # ---- reading -------------------------------------------------------------------------------
+
+
+def _check_sample_count(path: Path, n_stated: int) -> None:
+    """A truncated or emptied sample file is an error naming it, not a run on part of it."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            next(f, None)  # the header
+            n = sum(1 for line in f if line.strip() and not line.lstrip().startswith("#"))
+    except FileNotFoundError:
+        raise LogFormatError(path, "missing (the manifest lists it)") from None
+    except OSError as exc:
+        raise LogFormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if n != n_stated:
+        raise LogFormatError(path, f"{n} samples, the manifest says {n_stated} (truncated or altered)")
 
 
 def _iter_csv(path: Path, header: str) -> Iterator[tuple[int, np.ndarray]]:
@@ -868,6 +882,9 @@ class NativeLog:
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
+        for entry, path in ((odo, self._odometry_file), (imu, self._imu_file)):
+            if entry is not None:
+                _check_sample_count(path, entry.n_samples)
         for c in self.chunks:
             p = self.root / c["file"]
             if not p.is_file():

@@ -41,6 +41,46 @@ def readers() -> list[Reader]:
     return list(_READERS)
 
 
+#: file signatures of the bag formats: (leading bytes, what it is, the suffix its reader wants)
+_BAG_MAGIC = (
+    (b"\x89MCAP", "an MCAP (ROS 2) bag", ".mcap"),
+    (b"#ROSBAG", "a ROS 1 bag", ".bag"),
+    (b"SQLite format 3\x00", "an SQLite (ROS 2) bag", ".db3"),
+)
+
+
+def _check_content(reader: Reader, path: Path) -> None:
+    """A bag renamed to a text log's suffix is named as what it is, not read as an empty log."""
+    if not path.is_file() or reader.name == "rosbag":
+        return
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError:
+        return  # the reader reports an unreadable file itself
+    for magic, what, suffix in _BAG_MAGIC:
+        if head.startswith(magic):
+            raise LogFormatError(
+                path, f"is {what} by its content, not a {reader.name} log; give it the suffix {suffix}"
+            )
+
+
+def _check_options(reader: Reader, path: Path, options: dict) -> None:
+    """An option the reader does not take is one error naming it, not a TypeError traceback."""
+    import inspect
+
+    try:
+        inspect.signature(reader.open).bind(path, **options)
+    except TypeError:
+        params = inspect.signature(reader.open).parameters
+        known = [n for n, q in params.items() if q.kind is q.KEYWORD_ONLY or (q.default is not q.empty)]
+        bad = sorted(set(options) - set(known))
+        listed = ", ".join(known + ["corrupt"])
+        raise LogFormatError(
+            path, f"the {reader.name} reader has no option {', '.join(map(repr, bad))} (options: {listed})"
+        ) from None
+
+
 def open_log(path: str | Path, **options: Any) -> Log:
     """Open any supported log: native log dir, scenario .yaml (simulated lazily), ROS 1 .bag,
     ROS 2 folder / .mcap / .db3, CARMEN .log / .log.gz.
@@ -58,6 +98,8 @@ def open_log(path: str | Path, **options: Any) -> Log:
     corrupt = options.pop("corrupt", None)
     for reader in readers():
         if reader.claims(p):
+            _check_content(reader, p)
+            _check_options(reader, p, options)
             log = reader.open(p, **options)
             if corrupt is not None and corrupt is not False:
                 from radarslam.datasets.corrupt import corrupt_from_options

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
 
 from radarslam.errors import ScenarioError
 from radarslam.radar import RadarConfig
+from radarslam.yamlio import load_yaml
 
 # numbers must be numbers (a quoted "0.4" is a mistake worth reporting); ints are accepted
 Num = Annotated[float, Field(strict=True)]
@@ -225,6 +226,7 @@ class Scenario(_Section):
             _check_radar_overrides(sc.radar)
         except ValueError as exc:
             raise ScenarioError(f"{source}: {exc}") from None
+        _check_duration(sc, source)
         sc._source = str(source)
         return sc
 
@@ -241,6 +243,32 @@ class Scenario(_Section):
         return float(self.duration) if self.duration is not None else self.segment_end_s
 
 
+#: the longest scenario radarslam simulates (s): a day of 20 Hz radar frames is 1.7 M frames; a
+#: typo such as ``speed: 1.0e-9`` would otherwise ask numpy for hundreds of GiB of sample times
+MAX_SCENARIO_DURATION_S = 86_400.0
+
+
+def _check_duration(sc: Scenario, source: str) -> None:
+    """A scenario that would last longer than ``MAX_SCENARIO_DURATION_S`` names its key."""
+    if sc.duration is not None and sc.duration > MAX_SCENARIO_DURATION_S:
+        raise ScenarioError(
+            f"{source}: duration: {sc.duration:g} s is longer than the "
+            f"{MAX_SCENARIO_DURATION_S:g} s a scenario may last"
+        )
+    for i, seg in enumerate(sc.robot.segments):
+        seg_s = seg.twist()[0]
+        if seg_s > MAX_SCENARIO_DURATION_S:
+            raise ScenarioError(
+                f"{source}: robot.segments[{i}] lasts {seg_s:.3g} s (its speed or rate is too small); "
+                f"a scenario may last at most {MAX_SCENARIO_DURATION_S:g} s"
+            )
+    if sc.duration is None and sc.segment_end_s > MAX_SCENARIO_DURATION_S:
+        raise ScenarioError(
+            f"{source}: robot.segments last {sc.segment_end_s:.3g} s, longer than the "
+            f"{MAX_SCENARIO_DURATION_S:g} s a scenario may last"
+        )
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario YAML file."""
     p = Path(path)
@@ -251,7 +279,7 @@ def load_scenario(path: str | Path) -> Scenario:
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{p}: cannot read: {exc}") from None
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f", line {mark.line + 1}" if mark is not None else ""

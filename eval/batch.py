@@ -79,6 +79,8 @@ def run_pipeline(
     _, summary = run_log(
         log_path, out_dir, load_config(config_path), progress=progress, max_frames=max_frames, log_options=log_options
     )
+    if summary.get("write_errors"):
+        raise RadarSlamError(f"{log_path}: outputs not written: {'; '.join(summary['write_errors'])}")
     if summary.get("error"):
         # a partial run is a failure: its metrics would bias the mean; its folder keeps what it did
         frames = summary.get("counts", {}).get("frames", 0)

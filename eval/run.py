@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from radarslam.errors import RadarSlamError
 from radarslam.eval import io as eio
 from radarslam.eval import map_quality as mq
 from radarslam.eval import trajectory as et
@@ -48,6 +49,8 @@ def evaluate_run(
     A method whose timestamps match too few ground-truth poses gets ``{"error": ...}`` (saying how
     many matched) instead of metrics, and the message goes into ``notes``.
     """
+    if not max_diff_s > 0:  # nothing would match: a metrics.json of errors would replace a good one
+        raise RadarSlamError(f"--max-diff {max_diff_s!r}: the association tolerance must be positive (s)")
     run = eio.load_run(run_dir)
     tcfg = trajectory_config or et.TrajectoryEvalConfig(max_diff_s=max_diff_s)
     notes: list[str] = []

@@ -51,14 +51,22 @@ def output_mode() -> int:
 class AtomicOutput:
     """A temporary file beside ``path`` that becomes ``path`` on :meth:`commit`.
 
-    ``tmp`` keeps the final suffix (open3d and matplotlib choose the format by it). As a context
-    manager it commits when the block succeeds and aborts when it raises.
+    Where the filesystem allows it (Linux ``O_TMPFILE``: ext4, xfs, tmpfs, btrfs) the temporary
+    file has no name until the commit links it in, so even SIGKILL or a power cut mid-write
+    leaves nothing behind; elsewhere it is a hidden ``.{name}.tmp-*`` file that :meth:`abort`
+    (and :func:`remove_stale_temps` after a kill) removes. Writers open ``tmp`` by path. As a
+    context manager it commits when the block succeeds and aborts when it raises.
     """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        self._fd: int | None = None
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fd = _anonymous_file(self.path.parent)
+            if self._fd is not None:
+                self.tmp = Path(f"/proc/self/fd/{self._fd}")
+                return
             fd, tmp = tempfile.mkstemp(
                 prefix=f".{self.path.name}{TEMP_MARK}", suffix=self.path.suffix, dir=self.path.parent
             )
@@ -69,15 +77,42 @@ class AtomicOutput:
 
     def commit(self) -> Path:
         try:
-            os.chmod(self.tmp, output_mode())
-            os.replace(self.tmp, self.path)
+            if self._fd is not None:
+                self._link_in()
+            else:
+                os.chmod(self.tmp, output_mode())
+                os.replace(self.tmp, self.path)
         except OSError as exc:
             self.abort()
             raise OutputError(self.path, exc) from None
+        self._close()
         return self.path
 
+    def _link_in(self) -> None:
+        """Give the anonymous file a (hidden) name, then move that over ``path``."""
+        os.fchmod(self._fd, output_mode())
+        name = f".{self.path.name}{TEMP_MARK}{os.getpid()}-{self._fd}"
+        dir_fd = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.link(f"/proc/self/fd/{self._fd}", name, dst_dir_fd=dir_fd, follow_symlinks=True)
+            try:
+                os.replace(name, self.path.name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+            except OSError:
+                os.unlink(name, dir_fd=dir_fd)
+                raise
+        finally:
+            os.close(dir_fd)
+
+    def _close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
     def abort(self) -> None:
-        self.tmp.unlink(missing_ok=True)
+        if self._fd is not None:
+            self._close()  # an anonymous file vanishes with its last descriptor
+        else:
+            self.tmp.unlink(missing_ok=True)
 
     def __enter__(self) -> AtomicOutput:
         return self
@@ -89,6 +124,20 @@ class AtomicOutput:
         self.abort()
         if isinstance(exc, OSError) and not isinstance(exc, OutputError):
             raise OutputError(self.path, exc) from None
+
+
+def _anonymous_file(folder: Path) -> int | None:
+    """A descriptor of a new unnamed file in ``folder`` (``O_TMPFILE``), or None where the OS
+    or the filesystem has none."""
+    flag = getattr(os, "O_TMPFILE", None)
+    if flag is None or not Path("/proc/self/fd").is_dir():
+        return None
+    try:
+        return os.open(folder, flag | os.O_RDWR, 0o600)
+    except OSError as exc:
+        if exc.errno in (errno.EOPNOTSUPP, errno.EISDIR, errno.EINVAL, errno.ENOENT):
+            return None
+        raise
 
 
 def remove_stale_temps(folder: str | os.PathLike) -> int:

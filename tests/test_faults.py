@@ -163,8 +163,8 @@ def test_killed_command_leaves_no_process_and_no_temporary_file(tmp_path, comman
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline and proc.poll() is None:
         seen |= _descendants(proc.pid)
-        if command == "simulate" and list(out.rglob("*.tmp-*")):
-            break
+        if command == "simulate" and (out / "frames").is_dir() and time.monotonic() > deadline - 57.0:
+            break  # writing its first chunk (an unnamed O_TMPFILE, or a hidden .tmp-* file)
         if command == "batch" and len(seen) >= 3 and time.monotonic() > deadline - 45.0:
             break
         time.sleep(0.2)
@@ -174,9 +174,11 @@ def test_killed_command_leaves_no_process_and_no_temporary_file(tmp_path, comman
     proc.wait(timeout=30)
     time.sleep(5.0)
     assert [p for p in seen if _alive(p)] == []
-    if sig == "TERM":  # SIGKILL cannot clean up: the next writer into the folder does
+    if sig == "TERM":
         assert proc.returncode == 143
-        assert list(out.rglob("*.tmp-*")) == []
+    # SIGKILL too: the temporary files have no name until they are complete (O_TMPFILE)
+    assert list(out.rglob("*.tmp-*")) == []
+    assert not (out / "manifest.json").exists()
 
 
 def test_full_disk_leaves_no_partial_output_and_exits_1_with_one_line(smoke_log, tmp_path, monkeypatch):

@@ -12,9 +12,8 @@ from radarslam.cli._common import app, one_line_errors, resolve_source, setup_lo
 
 def _parse_set(items: list[str]) -> dict:
     """``section.key=value`` (value parsed as YAML) into nested dicts."""
-    import yaml
-
     from radarslam.errors import RadarSlamError
+    from radarslam.yamlio import YAMLError, load_yaml
 
     out: dict = {}
     for item in items:
@@ -25,7 +24,11 @@ def _parse_set(items: list[str]) -> dict:
         parts = key.strip().split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
-        node[parts[-1]] = yaml.safe_load(value)
+        try:
+            node[parts[-1]] = load_yaml(value)
+        except YAMLError as exc:
+            problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+            raise RadarSlamError(f"{item!r}: the value is not valid YAML ({problem})") from None
     return out
 
 
@@ -65,14 +68,15 @@ def run(
         f"{c.get('loop_closures', 0)} loop closures ({result.frontend_source} scans), {summary['wall_seconds']:.1f} s"
     )
     if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
-        try:
-            from radarslam.eval import evaluate_run, print_comparison_table
-        except ImportError:  # eval not installed: the run's files are still complete
-            typer.echo("radarslam.eval not available: no metrics table")
-        else:
-            met = evaluate_run(output)
-            print_comparison_table(met, title=f"radarslam run: {source}")
+        from radarslam.eval import evaluate_run, print_comparison_table
+
+        met = evaluate_run(output)
+        print_comparison_table(met, title=f"radarslam run: {source}")
     typer.echo(f"wrote {output}")
     if summary.get("error"):
         typer.echo(f"radarslam: error: run stopped early: {summary['error']} (partial results written)", err=True)
+        raise typer.Exit(code=1)
+    if summary.get("write_errors"):
+        for problem in summary["write_errors"]:
+            typer.echo(f"radarslam: error: {problem}", err=True)
         raise typer.Exit(code=1)

@@ -22,7 +22,7 @@ def parse_vary(spec: str, scalar_keys: dict[str, type]) -> tuple[str, list[Any]]
     Raises:
         typer.BadParameter: bad syntax, or a key that is not a top-level scalar of a scenario.
     """
-    import yaml
+    from radarslam.yamlio import YAMLError, load_yaml
 
     key, sep, rhs = spec.partition("=")
     key, rhs = key.strip(), rhs.strip()
@@ -44,8 +44,8 @@ def parse_vary(spec: str, scalar_keys: dict[str, type]) -> tuple[str, list[Any]]
         values: list[Any] = list(range(a, b + 1))
     else:
         try:
-            values = [yaml.safe_load(v.strip()) for v in rhs.split(",") if v.strip()]
-        except yaml.YAMLError:
+            values = [load_yaml(v.strip()) for v in rhs.split(",") if v.strip()]
+        except YAMLError:
             raise typer.BadParameter(f"{spec!r}: values must be YAML scalars", param_hint="--vary") from None
     if not values:
         raise typer.BadParameter(f"{spec!r}: no values", param_hint="--vary")
@@ -87,11 +87,10 @@ def simulate(
 ) -> None:
     """Simulate a scenario (truth motion, wheel odometry, gyro, raw FMCW ADC cubes) into a native log."""
     setup_logging(verbose)
-    import yaml
-
     from radarslam.datasets.native import write_native_log
     from radarslam.datasets.scenario import Scenario, load_scenario
     from radarslam.datasets.simulator import Simulator
+    from radarslam.yamlio import load_yaml
 
     path = resolve_source(scenario)
     base = load_scenario(path)  # validates, with errors naming the file and key
@@ -116,7 +115,7 @@ def simulate(
     runs: list[tuple[Scenario, Path]] = [(base, out)]
     if vary is not None:
         key, values = parse_vary(vary, _scalar_keys())
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        raw = load_yaml(path.read_text(encoding="utf-8"))
         runs = []
         for v in values:
             data = dict(raw)
