@@ -64,7 +64,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import gtsam
 import numpy as np
@@ -72,8 +72,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.stats import chi2
 
-from radarslam.backend.odometry import TimestampError, check_increasing, wrap_angle
+from radarslam.backend.odometry import TimestampError, check_increasing
 from radarslam.errors import LogFormatError, RadarSlamError
+from radarslam.geometry import wrap_angle
 from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
 
 logger = logging.getLogger(__name__)
@@ -618,6 +619,49 @@ class OdometryEKF:
         return True
 
 
+class OdometryStage:
+    """The EKF's per-frame step, shared by :class:`~radarslam.backend.pipeline.SlamPipeline`
+    and :func:`run_ekf`: the filter starts at the first frame (its start pose holds at the
+    earliest of the frame time and the frame's first wheel or gyro sample), :meth:`predict`
+    fuses a frame's wheel and gyro samples merged in time up to the frame time, and
+    :meth:`update` the radar ego-velocity at the frame time.
+
+    Args:
+        config: filter settings, or a function of the first frame that returns them (the
+            pipeline pins the wheel scale when the log has no velocity aid).
+        radar_mount: (l_x_m, l_y_m, yaw_rad) of the radar in the robot frame.
+        start_pose: (x_m, y_m, yaw_rad) T_world_robot at the start.
+    """
+
+    def __init__(
+        self,
+        config: EkfConfig | Callable[[Frame], EkfConfig] | None,
+        radar_mount: Sequence[float] = (0.15, 0.0, 0.0),
+        start_pose: Sequence[float] = (0.0, 0.0, 0.0),
+    ):
+        self._config = config
+        self.radar_mount = radar_mount
+        self.start_pose = start_pose
+        self.ekf: OdometryEKF | None = None
+
+    def predict(self, frame: Frame) -> OdometryEKF:
+        """Start the filter at the first frame, then fuse the frame's wheel and gyro samples and
+        predict to the frame time."""
+        if self.ekf is None:
+            t_start = [float(frame.t)] + [
+                float(np.min(s.t)) for s in (frame.odometry, frame.imu) if s is not None and len(s)
+            ]
+            config = self._config(frame) if callable(self._config) else self._config
+            self.ekf = OdometryEKF(config, self.radar_mount, self.start_pose, start_time_s=min(t_start))
+        self.ekf.process_frame_inputs(frame.odometry, frame.imu, float(frame.t))
+        return self.ekf
+
+    def update(self, frame: Frame, velocity_radar_mps: np.ndarray | None, cov: np.ndarray | None) -> bool:
+        """Fuse the frame's radar ego-velocity (None: none found), as
+        :meth:`OdometryEKF.update_radar_velocity`."""
+        return self.ekf.update_radar_velocity(float(frame.t), velocity_radar_mps, cov)
+
+
 @dataclass
 class EkfRun:
     """What :func:`run_ekf` returns besides the trajectory (kept small and plain)."""
@@ -660,24 +704,14 @@ def run_ekf(
     """
     from radarslam.progress import progress as progress_bar
 
-    ekf: OdometryEKF | None = None
+    stage = OdometryStage(config, radar_mount, start_pose)
     vel_iter = iter(ego_velocities) if ego_velocities is not None else None
     ts, poses, covs, calib = [], [], [], []
     for frame in progress_bar(desc="EKF", unit="frame", enabled=progress, iterable=log_frames):
-        if ekf is None:
-            # the start pose holds at the first frame or the first sample before it
-            t0 = [float(frame.t)]
-            for samples in (frame.odometry, frame.imu):
-                if samples is not None and len(samples):
-                    t0.append(float(np.min(samples.t)))
-            ekf = OdometryEKF(config, radar_mount, start_pose, start_time_s=min(t0))
         ev = next(vel_iter, None) if vel_iter is not None else None
         try:
-            ekf.process_frame_inputs(frame.odometry, frame.imu)
-            if ev is None:
-                ekf.update_radar_velocity(frame.t, None)
-            else:
-                ekf.update_radar_velocity(frame.t, ev[0], ev[1])
+            ekf = stage.predict(frame)
+            stage.update(frame, *(ev if ev is not None else (None, None)))
         except RadarSlamError as exc:
             raise LogFormatError(source, str(exc), frame=frame.index) from exc
         ts.append(float(frame.t))
@@ -696,7 +730,7 @@ def run_ekf(
     poses_a = np.array(poses).reshape(-1, 3)
     traj = Trajectory2D(np.array(ts), poses_a[:, 0], poses_a[:, 1], poses_a[:, 2])
     covs_a = np.array(covs).reshape(-1, 3, 3)
-    stats = ekf.stats if ekf is not None else EkfStats().as_dict()
+    stats = stage.ekf.stats if stage.ekf is not None else EkfStats().as_dict()
     if history is not None:
         history.trajectory, history.covariances, history.stats = traj, covs_a, stats
         c = np.array(calib).reshape(-1, 5)

@@ -11,32 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from radarslam.backend.config import KeyframeConfig
-
-
-def se2_matrix(p: np.ndarray) -> np.ndarray:
-    """(3,) x, y, yaw -> (3, 3) homogeneous matrix."""
-    c, s = math.cos(p[2]), math.sin(p[2])
-    return np.array([[c, -s, p[0]], [s, c, p[1]], [0.0, 0.0, 1.0]])
-
-
-def se2_from_matrix(T: np.ndarray) -> np.ndarray:
-    return np.array([T[0, 2], T[1, 2], math.atan2(T[1, 0], T[0, 0])])
-
-
-def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose of b in the frame of a (both (3,) x, y, yaw)."""
-    return se2_from_matrix(np.linalg.inv(se2_matrix(a)) @ se2_matrix(b))
-
-
-def compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
-    return se2_from_matrix(se2_matrix(a) @ se2_matrix(d))
-
-
-def transform_xy(T: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Apply (3,) pose to (N, 2) points."""
-    c, s = math.cos(T[2]), math.sin(T[2])
-    R = np.array([[c, -s], [s, c]])
-    return xy @ R.T + T[:2]
+from radarslam.geometry import between, se2_from_matrix, se2_matrix, transform_xy
 
 
 @dataclass

@@ -20,17 +20,14 @@ from kiss_icp.registration import Registration
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
-from radarslam.backend.keyframes import between, compose, transform_xy
-from radarslam.backend.odometry import wrap_angle
 from radarslam.backend.registration import (
     effective_count,
     evaluate_alignment,
     map_distributions,
-    matrix4_to_pose2,
-    pose2_to_matrix4,
     refine_point_to_distribution,
     to_xyz,
 )
+from radarslam.geometry import between, compose, matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -266,7 +263,7 @@ class LoopCloser:
         offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
         for ox in offsets:
             for oy in offsets:
-                T = pose2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
+                T = se2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
                 for dmax in (c.coarse_distance_m, c.fine_distance_m):
                     T = np.asarray(
                         reg.align_points_to_map(
@@ -279,7 +276,7 @@ class LoopCloser:
                     )
                 if not np.all(np.isfinite(T)):
                     continue
-                pose = matrix4_to_pose2(T)
+                pose = matrix4_to_se2(T)
                 if dist is not None:
                     pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
                 sols.append(pose)

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import MapConfig
-from radarslam.backend.keyframes import transform_xy
+from radarslam.geometry import transform_xy
 
 
 @dataclass

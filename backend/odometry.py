@@ -13,6 +13,7 @@ import logging
 import numpy as np
 
 from radarslam.errors import RadarSlamError
+from radarslam.geometry import wrap_angle
 from radarslam.types import OdometrySamples, Trajectory2D
 
 logger = logging.getLogger(__name__)
@@ -20,11 +21,6 @@ logger = logging.getLogger(__name__)
 
 class TimestampError(RadarSlamError, ValueError):
     """A measurement stream has out-of-order or duplicate timestamps (names stream and time)."""
-
-
-def wrap_angle(a_rad):
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def check_increasing(t: np.ndarray, stream: str) -> None:

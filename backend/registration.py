@@ -42,9 +42,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import RegistrationConfig
-from radarslam.backend.keyframes import compose as _compose
-from radarslam.backend.keyframes import se2_matrix, transform_xy
-from radarslam.backend.odometry import wrap_angle
+from radarslam.geometry import compose, matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -54,17 +52,6 @@ def to_xyz(xy: np.ndarray) -> np.ndarray:
     out = np.zeros((len(xy), 3))
     out[:, :2] = xy
     return out
-
-
-def pose2_to_matrix4(p: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:2, :2] = se2_matrix(p)[:2, :2]
-    T[:2, 3] = p[:2]
-    return T
-
-
-def matrix4_to_pose2(T: np.ndarray) -> np.ndarray:
-    return np.array([T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])])
 
 
 def downsample(xy: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -295,7 +282,7 @@ class ScanToMapRegistration:
         """
         c = self.config
         sigma = float(self.threshold.get_threshold())
-        T0 = pose2_to_matrix4(guess)
+        T0 = se2_to_matrix4(guess)
         map_xy = self.map.point_cloud()[:, :2]
         tree = cKDTree(map_xy)
         dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
@@ -309,18 +296,18 @@ class ScanToMapRegistration:
                 self.registration.align_points_to_map(
                     points=to_xyz(src_xy),
                     voxel_map=self.map,
-                    initial_guess=pose2_to_matrix4(_compose(guess, off)),
+                    initial_guess=se2_to_matrix4(compose(guess, off)),
                     max_correspondance_distance=3.0 * sigma,
                     kernel=sigma,
                 )
             )
             if not np.all(np.isfinite(Ts)):
                 continue
-            p_icp = matrix4_to_pose2(Ts)
+            p_icp = matrix4_to_se2(Ts)
             p = p_icp
             if dist is not None:
                 p = refine_point_to_distribution(dist, src_xy, p_icp, c)
-                Ts = pose2_to_matrix4(p)
+                Ts = se2_to_matrix4(p)
             d, _ = tree.query(transform_xy(p, src_xy), k=1)
             sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts, p_icp))
         converged = bool(sols)
@@ -353,4 +340,4 @@ class ScanToMapRegistration:
     def add(self, src_xy: np.ndarray, pose: np.ndarray) -> None:
         """Insert the scan at ``pose`` (T_map_scan) and drop map points beyond max range."""
         if len(src_xy):
-            self.map.update(to_xyz(src_xy), pose2_to_matrix4(pose))
+            self.map.update(to_xyz(src_xy), se2_to_matrix4(pose))

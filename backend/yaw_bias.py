@@ -22,7 +22,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from radarslam.backend.odometry import wrap_angle
+from radarslam.geometry import wrap_angle
 
 
 class YawRateBiasFilter:

@@ -40,7 +40,8 @@ import numpy as np
 from scipy.stats import chi2
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, OdometryEKF, run_ekf
-from radarslam.backend.odometry import integrate_wheel_odometry, wrap_angle
+from radarslam.backend.odometry import integrate_wheel_odometry
+from radarslam.geometry import wrap_angle
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
 REPO = Path(__file__).resolve().parent.parent

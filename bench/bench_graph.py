@@ -113,7 +113,7 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     the batch's ``poses`` (K, 3), ``info`` and the replayed ``graph``.
     """
     from radarslam.backend.graph import KeyframeGraph
-    from radarslam.backend.keyframes import compose
+    from radarslam.geometry import compose
 
     K = len(res.keyframe_poses)
     # edges by the keyframe whose step added them; a closure the pipeline held back for the
@@ -274,8 +274,8 @@ def _exp(a: float, b: float, ratio: float) -> float:
 
 def pipeline_rows(res) -> list[dict]:
     """The run whose factor stream is replayed: its closures, and SLAM against ground truth."""
-    from radarslam.backend.keyframes import between
     from radarslam.eval.trajectory import associate, ate, to_evo
+    from radarslam.geometry import between
 
     gi = res.graph_info
     rows = [

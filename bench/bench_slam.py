@@ -52,7 +52,7 @@ def trajectory_errors(result) -> dict[str, dict[str, float]]:
 def start_end_error(result) -> float:
     """|T_start^-1 T_end| of the SLAM trajectory against the same of ground truth (m): the loop
     scenario returns to its start, so this is the closure error independent of alignment."""
-    from radarslam.backend.keyframes import between
+    from radarslam.geometry import between
 
     s, g = result.slam, result.ground_truth
     gi = [int(np.argmin(np.abs(g.t - s.t[0]))), int(np.argmin(np.abs(g.t - s.t[-1])))]

@@ -9,9 +9,9 @@ import numpy as np
 
 from radarslam.backend.config import GraphConfig, RegistrationConfig
 from radarslam.backend.graph import KeyframeGraph
-from radarslam.backend.keyframes import between, compose, transform_xy
 from radarslam.backend.registration import ScanToMapRegistration
 from radarslam.backend.yaw_bias import YawRateBiasFilter
+from radarslam.geometry import between, compose, transform_xy
 
 BIAS_RADPS = math.radians(0.1)
 

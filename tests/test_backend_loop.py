@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from radarslam.backend.config import load_config
-from radarslam.backend.keyframes import between
 from radarslam.backend.pipeline import SlamPipeline
 from radarslam.datasets import open_log
+from radarslam.geometry import between
 
 SCENARIO = (Path(__file__).parent / "data" / "small_loop.yaml").read_text()
 

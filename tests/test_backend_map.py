@@ -7,9 +7,9 @@ import math
 import numpy as np
 
 from radarslam.backend.config import LoopClosureConfig, MapConfig
-from radarslam.backend.keyframes import between, transform_xy
 from radarslam.backend.loop_closure import descriptor_distance, polar_descriptor
 from radarslam.backend.mapping import build_map, occupancy_grid
+from radarslam.geometry import between, transform_xy
 
 
 def test_isolated_points_dropped_consistent_walls_kept():

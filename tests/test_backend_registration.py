@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from radarslam.backend.config import RegistrationConfig, load_config
-from radarslam.backend.keyframes import between, transform_xy
 from radarslam.backend.registration import ScanToMapRegistration
+from radarslam.geometry import between, transform_xy
 
 
 def _room_points(rng, n_per_wall=150):

@@ -17,8 +17,9 @@ import pytest
 from scipy.stats import chi2
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, OdometryEKF, run_ekf
-from radarslam.backend.odometry import TimestampError, integrate_wheel_odometry, wrap_angle
+from radarslam.backend.odometry import TimestampError, integrate_wheel_odometry
 from radarslam.errors import LogFormatError, RadarSlamError
+from radarslam.geometry import wrap_angle
 from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
 
 DEG = math.pi / 180.0

@@ -1,0 +1,368 @@
+"""The keyframe back-end: one object that turns keyframes (a local scan and the EKF increment
+since the previous keyframe) into an optimised pose graph.
+
+It owns the graph, the scan-to-map registration, the acceptance gate against the EKF, the
+choice of each registration factor's anchor, the yaw-rate bias filter and the loop closer with
+its cooldown and deferral (kiss-icp's split: this is the core, :class:`SlamPipeline` the runner
+that feeds it). ``add_keyframe(keyframe, increment) -> KeyframeOutcome`` once per keyframe,
+then ``finish() -> (poses, info)``. Its collaborators (registration, loop closer, graph) can be
+passed in, so that a recorded run can be replayed through the same decisions
+(bench/bench_graph.py).
+
+The decisions are module functions, testable on synthetic factors: :func:`reject_reason` (the
+gate), :func:`registration_anchor`, :func:`split_closures` (deferral) and :class:`Cooldown`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from radarslam.backend.config import PipelineConfig, RegistrationConfig
+from radarslam.backend.graph import KeyframeGraph
+from radarslam.backend.keyframes import Keyframe
+from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
+from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
+from radarslam.backend.yaw_bias import YawRateBiasFilter
+from radarslam.geometry import between, compose, wrap_angle
+
+#: the registration status of the first keyframe (it starts the map; no factor)
+FIRST = "first"
+#: accepted registrations; every other status but FIRST names why there is no registration factor
+ACCEPTED = "accepted"
+
+
+@dataclass
+class KeyframeOutcome:
+    """What the back-end was given for one keyframe and what it decided."""
+
+    index: int
+    #: the EKF increment (delta (3,), cov (3, 3)) from the previous keyframe, as given (None: first)
+    increment: tuple[np.ndarray, np.ndarray] | None
+    #: FIRST, ACCEPTED, "too_few_points", "empty_map" or the gate's reject reason
+    registration_status: str
+    #: the scan-to-map result and the guess it started from (None when not registered)
+    registration: RegistrationResult | None = None
+    registration_guess: np.ndarray | None = None
+    #: the keyframe the registration factor starts from (None: no registration factor)
+    anchor: int | None = None
+    #: every verified closure candidate of this keyframe, and those that entered the graph / were deferred
+    verified: list[LoopClosure] = field(default_factory=list)
+    closures: list[LoopClosure] = field(default_factory=list)
+    deferred: list[LoopClosure] = field(default_factory=list)
+
+
+def reject_reason(
+    res: RegistrationResult, config: RegistrationConfig, delta_ekf, cov_ekf, T_reg_prev
+) -> str | None:
+    """None when the registration is accepted, else the reason (counted in the summary).
+
+    The gate against the EKF: the step ``between(T_reg_prev, res.pose)`` against the EKF
+    increment ``delta_ekf``, Mahalanobis with the sum of both covariances, chi-square 3 dof."""
+    if not res.converged or not np.all(np.isfinite(res.pose)) or not np.all(np.isfinite(res.cov)):
+        return "not_converged"
+    if res.n_inliers < config.min_inliers:
+        return "overlap"
+    if res.fitness < config.min_fitness:
+        return "fitness"
+    d = between(delta_ekf, between(T_reg_prev, res.pose))
+    d[2] = float(wrap_angle(d[2]))
+    S = cov_ekf + res.cov
+    try:
+        d2 = float(d @ np.linalg.solve(S, d))
+    except np.linalg.LinAlgError:
+        return "not_converged"
+    if d2 > config.gate_chi2:
+        return "ekf_gate"
+    return None
+
+
+def registration_anchor(
+    k: int, accepted: dict[int, np.ndarray], lag: int, pose: np.ndarray, max_rotation_rad: float
+) -> int | None:
+    """The earlier keyframe a registration factor of keyframe k starts from: the accepted
+    registration ``lag`` keyframes back (or the nearest accepted one between lag and 2 lag
+    back). Scan-to-map poses share the map frame, so between(T_a, T_k) holds; its error is
+    the two alignments' jitter, not the sum of the lag's consecutive jitters, and consecutive
+    factors' errors (jitter_k - jitter_k-1) are anti-correlated, which a graph of independent
+    factors would add up as a random walk. None: the consecutive factor from the previous
+    keyframe's pose (``lag`` 1, no accepted registration far enough back, or the anchor's
+    heading more than ``max_rotation_rad`` away: in a turn the two views share little map)."""
+    if lag <= 1:
+        return None
+    for a in range(k - lag, max(k - 2 * lag, -1), -1):
+        if a in accepted:
+            return a if abs(float(wrap_angle(accepted[a][2] - pose[2]))) <= max_rotation_rad else None
+    return None
+
+
+def split_closures(verified: list[LoopClosure], how: str) -> tuple[list[LoopClosure], list[LoopClosure]]:
+    """The closures of one keyframe to add online, and those held for the final batch: each
+    group (within / outside the online drift gate) reduced by ``select_closures(how)``. The
+    held ones are deferred only when none of the online ones enters the graph (the caller's
+    part): the online gate trusts a graph that an earlier, slightly wrong closure may have
+    made confident, and the final batch's loop-free gate and GNC judge them with the others."""
+    online = select_closures([v for v in verified if not v.deferred], how)
+    held = select_closures([v for v in verified if v.deferred], how)
+    return online, held
+
+
+class Cooldown:
+    """After an accepted closure, the loop search skips the next ``keyframes`` keyframes."""
+
+    def __init__(self, keyframes: int):
+        self.keyframes = int(keyframes)
+        self.remaining = 0
+
+    def ready(self) -> bool:
+        """Called once per keyframe: True when this keyframe may search (else one fewer to wait)."""
+        if self.remaining > 0:
+            self.remaining -= 1
+            return False
+        return True
+
+    def start(self) -> None:
+        self.remaining = self.keyframes
+
+
+def yaw_bias_filter(config: PipelineConfig) -> YawRateBiasFilter | None:
+    """The graph section's yaw-rate bias filter, or None when it is off."""
+    g = config.graph
+    if not g.yaw_bias:
+        return None
+    return YawRateBiasFilter(
+        math.radians(g.yaw_bias_prior_degps),
+        math.radians(g.yaw_bias_random_walk_degps_per_sqrt_s),
+        g.yaw_bias_gate_sigmas,
+    )
+
+
+class KeyframeBackend:
+    """Keyframes in, optimised keyframe poses out (see the module docstring).
+
+    Args:
+        config: the pipeline config (its keyframes, registration, graph and loop_closure sections).
+        counts, timers: where the counts and stage seconds go (shared with the runner's summary).
+        registration, closer, graph: collaborators; default the pipeline's own.
+    """
+
+    def __init__(
+        self,
+        config: PipelineConfig,
+        counts: dict[str, int] | None = None,
+        timers: dict[str, float] | None = None,
+        registration: ScanToMapRegistration | None = None,
+        closer: LoopCloser | None = None,
+        graph: KeyframeGraph | None = None,
+    ):
+        self.config = config
+        self.counts = counts if counts is not None else defaultdict(int)
+        self.timers = timers if timers is not None else defaultdict(float)
+        self.registration = registration or ScanToMapRegistration(config.registration)
+        self.graph = graph or KeyframeGraph(config.graph)
+        self.closer = closer or LoopCloser(config.loop_closure, config.registration)
+        self.yaw_bias = yaw_bias_filter(config)
+        self.cooldown = Cooldown(config.loop_closure.cooldown_keyframes)
+        self.scans: list[np.ndarray] = []  # down-sampled keyframe scans, robot frame
+        self.modes: list[np.ndarray] = []  # the mode of each scan point's nearest raw point
+        self.times: list[float] = []
+        self.loops: list[LoopClosure] = []
+        self.deferred: list[LoopClosure] = []
+        self.outcomes: list[KeyframeOutcome] = []
+        self._est = np.zeros((0, 3))  # cached graph estimate for candidate gating
+        self._T_reg_prev: np.ndarray | None = None
+        self._reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
+
+    def __len__(self) -> int:
+        return len(self.scans)
+
+    # ---- one keyframe ----------------------------------------------------------------------
+    def add_keyframe(self, kf: Keyframe, increment: tuple[np.ndarray, np.ndarray] | None) -> KeyframeOutcome:
+        """Add keyframe ``len(self)`` with the EKF increment (delta, cov) from the previous one
+        (ignored for the first): its pose and odometry factor, the registration against the
+        local map and its factor, the iSAM2 update, then the loop-closure search."""
+        k = len(self.scans)
+        src = self.registration.prepare(kf.xy_robot)
+        self.scans.append(src)
+        self.modes.append(_nearest_modes(kf.xy_robot, kf.mode, src))
+        self.times.append(kf.t)
+        out = KeyframeOutcome(k, None if k == 0 else increment, FIRST)
+        t0 = time.perf_counter()
+        odometry = self._add_odometry(k, kf, increment)
+        self.timers["graph"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        factor = self._register(k, kf, src, odometry, out)
+        self.timers["registration"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if factor is not None and not self.graph.add_between("registration", factor[0], k, *factor[1:]):
+            self.counts["invalid_registration_factors"] += 1
+        self.graph.update()
+        self.timers["graph"] += time.perf_counter() - t0
+        if self.config.loop_closure.enabled:
+            self._close_loops(k, src, out)
+        self.outcomes.append(out)
+        return out
+
+    def _add_odometry(self, k: int, kf: Keyframe, increment) -> tuple | None:
+        """The pose of keyframe k and its odometry factor (bias-corrected, covariance scaled and
+        floored). Returns (delta, cov, raw delta, raw cov, dt) for the registration step, None for k = 0."""
+        g = self.config.graph
+        if k == 0:
+            self.graph.add_pose(0, kf.T_world_robot_ekf, prior_sigmas=np.asarray(g.prior_sigmas))
+            return None
+        delta, cov = increment
+        cov = g.odometry_cov_scale * cov + np.diag(g.odometry_cov_floor)
+        self.graph.add_pose(k, compose(self.graph.latest(k - 1), delta))
+        dt_kf = self.times[k] - self.times[k - 1]
+        delta_raw, cov_raw = delta, cov
+        if self.yaw_bias is not None:
+            delta, cov = self.yaw_bias.correct(delta, cov, dt_kf)
+        if not self.graph.add_between("odometry", k - 1, k, delta, cov):
+            self.counts["invalid_odometry_factors"] += 1
+        return delta, cov, delta_raw, cov_raw, dt_kf
+
+    def _register(self, k: int, kf: Keyframe, src: np.ndarray, odometry, out: KeyframeOutcome) -> tuple | None:
+        """Scan-to-map registration of keyframe k from the odometry guess, the gate, the anchor;
+        the scan enters the map at the accepted pose (else at the guess). Returns the
+        registration factor (anchor, delta, cov) or None."""
+        if k == 0:
+            T_reg = kf.T_world_robot_ekf.copy()
+            self._reg_accepted[0] = T_reg.copy()  # the map's frame starts at the first keyframe
+            return self._map_add(src, T_reg, None)
+        delta, cov, delta_raw, cov_raw, dt_kf = odometry
+        guess = compose(self._T_reg_prev, delta)
+        if len(src) < self.config.keyframes.min_points:
+            out.registration_status = "too_few_points"
+            self.counts["keyframes_too_few_points"] += 1
+            return self._map_add(src, guess, None)
+        if self.registration.empty():
+            out.registration_status = "empty_map"
+            self.counts["registration_empty_map"] += 1
+            return self._map_add(src, guess, None)
+        res = self.registration.register(src, guess)
+        out.registration, out.registration_guess = res, guess
+        self.counts["registrations"] += 1
+        reason = reject_reason(res, self.config.registration, delta, cov, self._T_reg_prev)
+        if reason is not None:
+            out.registration_status = reason
+            self.counts[f"registrations_rejected_{reason}"] += 1
+            self.counts["registrations_rejected"] += 1
+            return self._map_add(src, guess, None)
+        out.registration_status = ACCEPTED
+        reg_cov = self.config.graph.registration_cov_scale * res.cov
+        step = between(self._T_reg_prev, res.pose)
+        if self.yaw_bias is not None:
+            self.yaw_bias.update(delta_raw[2], step[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)
+        g = self.config.graph
+        anchor = registration_anchor(
+            k,
+            self._reg_accepted,
+            g.registration_anchor_keyframes,
+            res.pose,
+            math.radians(g.registration_anchor_max_rotation_deg),
+        )
+        if anchor is None:
+            factor = (k - 1, step, reg_cov)
+        else:
+            factor = (anchor, between(self._reg_accepted[anchor], res.pose), reg_cov)
+        out.anchor = factor[0]
+        self._reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
+        self.counts["registrations_accepted"] += 1
+        return self._map_add(src, res.pose, factor)
+
+    def _map_add(self, src: np.ndarray, T_reg: np.ndarray, factor: tuple | None) -> tuple | None:
+        self.registration.add(src, T_reg)
+        self._T_reg_prev = T_reg
+        return factor
+
+    def _close_loops(self, k: int, src: np.ndarray, out: KeyframeOutcome) -> None:
+        """Refresh the estimate, search and verify closures of keyframe k (unless cooling down
+        or too few points), add the selected ones; defer the held ones when none was added."""
+        t0 = time.perf_counter()
+        lc_cfg = self.config.loop_closure
+        if k % lc_cfg.refresh_keyframes == 0 or len(self._est) < k:
+            self._est = self.graph.poses()
+        else:
+            self._est = np.vstack([self._est[:k], self.graph.latest(k)[None]])
+        self.closer.add_keyframe(k, self.scans, self._est)
+        if self.cooldown.ready() and len(src) >= self.config.keyframes.min_points:
+            out.verified = self._verified(k)
+            online, held = split_closures(out.verified, lc_cfg.select)
+            for lc in online:
+                if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
+                    self.loops.append(lc)
+                    out.closures.append(lc)
+                    self.cooldown.start()
+            if not out.closures:
+                out.deferred = held
+                self.deferred.extend(held)
+        self.timers["loop_closure"] += time.perf_counter() - t0
+        if out.closures:
+            t0 = time.perf_counter()
+            self.graph.update(extra_iterations=2)
+            self._est = self.graph.poses()
+            self.timers["graph"] += time.perf_counter() - t0
+
+    def _verified(self, k: int) -> list[LoopClosure]:
+        tarr = np.asarray(self.times)
+        verified = []
+        for i, how, guess in self.closer.candidates(k, tarr, self._est):
+            chain_cov = self.graph.relative_cov_bound(i, k)
+            lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=chain_cov)
+            if lc is not None:
+                verified.append(lc)
+        return verified
+
+    # ---- the end ---------------------------------------------------------------------------
+    def finish(self) -> tuple[np.ndarray, dict]:
+        """Add the deferred closures and run the final batch. Returns the (K, 3) optimised
+        keyframe poses and the graph's info (with the yaw-bias filter's). Raises gtsam's
+        RuntimeError when the batch fails (the runner falls back to :meth:`current_poses`)."""
+        for lc in self.deferred:
+            if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
+                self.loops.append(lc)
+        if not len(self.graph):
+            return np.zeros((0, 3)), {}
+        t0 = time.perf_counter()
+        try:
+            poses, info = self.graph.optimize_batch()
+        finally:
+            self.timers["graph"] += time.perf_counter() - t0
+        info["isam2_restarts"] = self.graph.n_isam_restarts
+        if self.yaw_bias is not None:
+            info.update(
+                yaw_bias_degps=math.degrees(self.yaw_bias.bias_radps),
+                yaw_bias_sigma_degps=math.degrees(self.yaw_bias.sigma_radps),
+                yaw_bias_updates=self.yaw_bias.n_updates,
+                yaw_bias_gated=self.yaw_bias.n_gated,
+            )
+        return poses, info
+
+    def current_poses(self) -> np.ndarray:
+        """(K, 3) the incremental estimate (when the final batch failed)."""
+        return self.graph.poses()
+
+    def summary_counts(self) -> dict[str, int]:
+        """The back-end's end-of-run counts for the summary."""
+        return {
+            "loop_candidates": self.closer.n_candidates,
+            "loop_closures": len(self.loops),
+            "loop_deferred": len(self.deferred),  # handed to the final batch
+            "loop_rejected": self.closer.n_rejected,
+            "loop_ambiguous": self.closer.n_ambiguous,
+            "invalid_factors": self.graph.n_invalid,
+        }
+
+
+def _nearest_modes(xy: np.ndarray, mode: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """The mode of each down-sampled point's nearest raw point (for the map)."""
+    if len(src) == 0:
+        return np.zeros(0, dtype="U5")
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(xy).query(src, k=1)
+    return np.asarray(mode)[idx]
