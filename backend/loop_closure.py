@@ -251,6 +251,63 @@ class LoopCloser:
         if len(target) < c.min_inliers or len(src) < c.min_inliers:
             self.n_rejected += 1
             return None
+        sols = self._aligned_starts(target, src, guess)
+        if not sols:
+            self.n_rejected += 1
+            return None
+        pose, spread = self._select(sols, target, src, guess, chain_cov)
+        if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
+            # (a descriptor match may propose views far apart in heading: the same rule)
+            self.n_rejected += 1
+            return None
+        corr = self._plausible_correction(i, k, poses, pose, source)
+        if corr is None:
+            self.n_rejected += 1
+            return None
+        res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
+        cov = res.cov + spread
+        deferred = self._outside_drift(corr, chain_cov, cov, i, k, source)
+        if deferred and not c.defer_gated:
+            self.n_rejected += 1
+            return None
+        w = np.linalg.eigvalsh(cov[:2, :2])
+        sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
+        sig_yaw = math.degrees(math.sqrt(cov[2, 2]))
+        ok = (
+            res.fitness >= c.min_fitness
+            and res.n_inliers >= c.min_inliers
+            and sig_tight <= c.max_sigma_m
+            and sig_yaw <= c.max_sigma_yaw_deg
+        )
+        if sig_loose > c.max_sigma_m:
+            self.n_ambiguous += 1
+            cov = self._widened_along_ambiguity(cov)
+        log.debug(
+            "loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
+            i,
+            k,
+            source,
+            res.fitness,
+            res.n_inliers,
+            sig_tight,
+            sig_loose,
+            sig_yaw,
+            ok,
+        )
+        if not ok:
+            self.n_rejected += 1
+            return None
+        res.cov = cov
+        if deferred:
+            self.n_deferred += 1
+        else:
+            self.n_verified += 1
+        return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)
+
+    def _aligned_starts(self, target: np.ndarray, src: np.ndarray, guess: np.ndarray) -> list[np.ndarray]:
+        """ICP of ``src`` to ``target`` from a grid of starts around ``guess`` (coarse, then
+        fine), each refined when ``refine`` is "distribution": the converged poses."""
+        c = self.config
         vmap = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
         vmap.add_points(to_xyz(target))
         reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
@@ -280,14 +337,12 @@ class LoopCloser:
                 if dist is not None:
                     pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
                 sols.append(pose)
-        if not sols:
-            self.n_rejected += 1
-            return None
-        pose, spread = self._select(sols, target, src, guess, chain_cov)
-        if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
-            # (a descriptor match may propose views far apart in heading: the same rule)
-            self.n_rejected += 1
-            return None
+        return sols
+
+    def _plausible_correction(self, i: int, k: int, poses: np.ndarray, pose: np.ndarray, source: str):
+        """The correction (3,) the closure implies to the estimate, or None when it is not a
+        plausible drift over the path between i and k."""
+        c = self.config
         # the correction it implies must be a plausible drift: in a rectangular hallway a
         # look-alike at 90 or 180 degrees fits as well as the true place
         est = between(poses[i], poses[k])
@@ -297,73 +352,48 @@ class LoopCloser:
             corr[0], corr[1]
         ) > max(c.distance_gate_m, c.drift_per_m * path):
             log.debug("loop %d-%d (%s): implausible correction %s", i, k, source, np.round(corr, 3))
-            self.n_rejected += 1
             return None
-        res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
-        cov = res.cov + spread
-        deferred = False
-        if chain_cov is not None:
-            # the correction against what the graph says about the relative pose: a place that
-            # only looks alike lies far outside the drift the graph can have accumulated
-            corr[2] = wrap_angle(corr[2])
-            try:
-                d2 = float(corr @ np.linalg.solve(chain_cov + cov, corr))
-            except np.linalg.LinAlgError:
-                d2 = math.inf
-            if d2 > c.gate_chi2:
-                log.debug(
-                    "loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s",
-                    i,
-                    k,
-                    source,
-                    np.round(corr, 3),
-                    d2,
-                    ", deferred to the final batch" if c.defer_gated else "",
-                )
-                if not c.defer_gated:
-                    self.n_rejected += 1
-                    return None
-                deferred = True
-        w = np.linalg.eigvalsh(cov[:2, :2])
-        sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
-        sig_yaw = math.degrees(math.sqrt(cov[2, 2]))
-        ok = (
-            res.fitness >= c.min_fitness
-            and res.n_inliers >= c.min_inliers
-            and sig_tight <= c.max_sigma_m
-            and sig_yaw <= c.max_sigma_yaw_deg
-        )
-        if sig_loose > c.max_sigma_m:
-            self.n_ambiguous += 1
-            if c.ambiguous_sigma_m > 0:
-                # look-alikes spread along one direction (a hallway): the place does not pin
-                # it, and the value picked along it still carries the guess's drift, so the
-                # closure constrains the other direction and the heading only
-                wv, V = np.linalg.eigh(cov[:2, :2])
-                T = np.eye(3)
-                T[:2, :2] = V
-                cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
-                cov_rot[1, :] = cov_rot[:, 1] = 0.0
-                cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
-                cov = T @ cov_rot @ T.T
-        log.debug(
-            "loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
-            i,
-            k,
-            source,
-            res.fitness,
-            res.n_inliers,
-            sig_tight,
-            sig_loose,
-            sig_yaw,
-            ok,
-        )
-        if not ok:
-            self.n_rejected += 1
-            return None
-        res.cov = cov
-        if deferred:
-            self.n_deferred += 1
-        else:
-            self.n_verified += 1
-        return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)
+        return corr
+
+    def _outside_drift(self, corr: np.ndarray, chain_cov, cov: np.ndarray, i: int, k: int, source: str) -> bool:
+        """True when the correction lies outside the drift the graph can have accumulated
+        (chi-square against ``chain_cov + cov``); False without ``chain_cov``. Wraps corr's yaw."""
+        c = self.config
+        if chain_cov is None:
+            return False
+        # the correction against what the graph says about the relative pose: a place that
+        # only looks alike lies far outside the drift the graph can have accumulated
+        corr[2] = wrap_angle(corr[2])
+        try:
+            d2 = float(corr @ np.linalg.solve(chain_cov + cov, corr))
+        except np.linalg.LinAlgError:
+            d2 = math.inf
+        if d2 > c.gate_chi2:
+            log.debug(
+                "loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s",
+                i,
+                k,
+                source,
+                np.round(corr, 3),
+                d2,
+                ", deferred to the final batch" if c.defer_gated else "",
+            )
+            return True
+        return False
+
+    def _widened_along_ambiguity(self, cov: np.ndarray) -> np.ndarray:
+        """With ``ambiguous_sigma_m`` > 0, the covariance loosened along its loose axis."""
+        c = self.config
+        if c.ambiguous_sigma_m <= 0:
+            return cov
+        # look-alikes spread along one direction (a hallway): the place does not pin
+        # it, and the value picked along it still carries the guess's drift, so the
+        # closure constrains the other direction and the heading only
+        wv, V = np.linalg.eigh(cov[:2, :2])
+        T = np.eye(3)
+        T[:2, :2] = V
+        cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
+        cov_rot[1, :] = cov_rot[:, 1] = 0.0
+        cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
+        cov = T @ cov_rot @ T.T
+        return cov
