@@ -56,9 +56,7 @@ class KeyframeOutcome:
     deferred: list[LoopClosure] = field(default_factory=list)
 
 
-def reject_reason(
-    res: RegistrationResult, config: RegistrationConfig, delta_ekf, cov_ekf, T_reg_prev
-) -> str | None:
+def reject_reason(res: RegistrationResult, config: RegistrationConfig, delta_ekf, cov_ekf, T_reg_prev) -> str | None:
     """None when the registration is accepted, else the reason (counted in the summary).
 
     The gate against the EKF: the step ``between(T_reg_prev, res.pose)`` against the EKF
