@@ -160,9 +160,9 @@ class KeyframeBackend:
         self.config = config
         self.counts = counts if counts is not None else defaultdict(int)
         self.timers = timers if timers is not None else defaultdict(float)
-        self.registration = registration or ScanToMapRegistration(config.registration)
-        self.graph = graph or KeyframeGraph(config.graph)
-        self.closer = closer or LoopCloser(config.loop_closure, config.registration)
+        self.registration = registration if registration is not None else ScanToMapRegistration(config.registration)
+        self.graph = graph if graph is not None else KeyframeGraph(config.graph)
+        self.closer = closer if closer is not None else LoopCloser(config.loop_closure, config.registration)
         self.yaw_bias = yaw_bias_filter(config)
         self.cooldown = Cooldown(config.loop_closure.cooldown_keyframes)
         self.scans: list[np.ndarray] = []  # down-sampled keyframe scans, robot frame

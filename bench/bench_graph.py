@@ -4,12 +4,12 @@ cost grows with log length.
 1. ``intel`` and ``manhattan`` (../shared/data/real/posegraphs/): g2o import through the
    project's parser, gtsam LM from composed odometry, final error against the data README's
    reference (six digits), and the ``auto`` robust start.
-2. Growth: the factor stream of one run of the loop scenario (oracle scans; odometry,
-   registration and loop-closure factors as the pipeline made them) replayed 1x, 4x and 16x
-   (laps chained, each lap closed to the previous one at every tenth keyframe) through the
-   pipeline's own :class:`KeyframeGraph`, with the calls the pipeline's graph stage makes (see
-   :func:`replay`). Reported: milliseconds per keyframe at each length and the growth exponent
-   log(t16 / t1) / log(16) (1 = linear, 2 = quadratic), overall and for each part of the stage
+2. Growth: the keyframe stream of one run of the loop scenario (oracle scans; its keyframes,
+   EKF increments, registrations and verified closures) replayed 1x, 4x and 16x (laps chained,
+   each lap closed to the previous one at every tenth keyframe) through the pipeline's own
+   :class:`KeyframeBackend` (see :func:`replay`). Reported: milliseconds per keyframe at each
+   length and the growth exponent log(t16 / t1) / log(16) (1 = linear, 2 = quadratic), overall
+   and for each part of the stage
    (iSAM2 update, ``latest``, the estimate after a closure, the final batch's loop-free LM,
    marginals and GNC), so that a reader sees where the time goes and which part grows.
    Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
@@ -79,110 +79,180 @@ def _factor_stream(quick: bool):
 
 
 #: parts of the graph stage, in the order they are printed (incremental, then final batch)
-INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "poses_after_loop")
+INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estimate")
 BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
 LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
     "latest": "latest(k-1): iSAM2 estimate of one pose",
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update(extra_iterations=2) after a closure",
-    "poses_after_loop": "poses() after a closure",
+    "full_estimate": "poses(): the full estimate (every refresh_keyframes and after a closure)",
     "loop_free_lm": "batch: loop-free LM (chain start + LM)",
     "marginals_gate": "batch: loop-free Marginals + closure gate",
     "gnc": "batch: GNC over the whole graph",
     "final_lm": "batch: LM (no GNC)",
     "batch_other": "batch: graph copies, iSAM2 estimate",
 }
+#: a lap-to-lap closure every this many keyframes, and its covariance (laps are copies)
+LAP_CLOSURE_EVERY = 10
+LAP_CLOSURE_COV = np.diag([1e-3, 1e-3, 1e-4])
+
+
+def _timed_graph_class():
+    from radarslam.backend.graph import KeyframeGraph
+
+    class TimedGraph(KeyframeGraph):
+        """The pipeline's graph, with this thread's CPU time per part of the graph stage
+        (``parts``; ``cov_bound`` is the loop-closure stage's, not in the totals). Inside
+        ``optimize_batch`` only its own ``batch_timing_s`` counts."""
+
+        def __init__(self, config, clock):
+            super().__init__(config)
+            self.clock = clock
+            self.parts = dict.fromkeys(INCREMENTAL + ("cov_bound",), 0.0)
+            self._in_batch = False
+
+        def _timed(self, part, fn, *args, **kwargs):
+            if self._in_batch:
+                return fn(*args, **kwargs)
+            t0 = self.clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.parts[part] += self.clock() - t0
+
+        def add_pose(self, *args, **kwargs):
+            return self._timed("add", super().add_pose, *args, **kwargs)
+
+        def add_between(self, *args, **kwargs):
+            return self._timed("add", super().add_between, *args, **kwargs)
+
+        def latest(self, k):
+            return self._timed("latest", super().latest, k)
+
+        def update(self, extra_iterations=None):
+            part = "isam2_after_loop" if extra_iterations else "isam2_update"
+            return self._timed(part, super().update, extra_iterations)
+
+        def poses(self):
+            return self._timed("full_estimate", super().poses)
+
+        def relative_cov_bound(self, i, k):
+            return self._timed("cov_bound", super().relative_cov_bound, i, k)
+
+        def optimize_batch(self):
+            self._in_batch = True
+            try:
+                return super().optimize_batch()
+            finally:
+                self._in_batch = False
+
+    return TimedGraph
+
+
+class _RecordedRegistration:
+    """Scan-to-map registration replayed from a run's outcomes (lap after lap): the recorded
+    result when the replay's guess is the recorded one, else the recorded correction applied
+    to the replay's guess. The back-end's gate and anchor decide on it again; no map is kept."""
+
+    def __init__(self, config, outcomes):
+        from radarslam.backend.registration import ScanToMapRegistration
+
+        self._prepare = ScanToMapRegistration(config).prepare
+        self.outcomes = outcomes
+        self.k = 0  # keyframes added so far
+
+    def prepare(self, xy):
+        return self._prepare(xy)
+
+    def _outcome(self):
+        return self.outcomes[self.k % len(self.outcomes)]
+
+    def empty(self) -> bool:
+        # no recorded result (an empty map, or a lap's first keyframe): no registration factor
+        return self._outcome().registration is None
+
+    def register(self, src, guess):
+        from dataclasses import replace
+
+        from radarslam.geometry import between, compose
+
+        o = self._outcome()
+        if np.array_equal(guess, o.registration_guess):
+            return o.registration
+        return replace(o.registration, pose=compose(guess, between(o.registration_guess, o.registration.pose)))
+
+    def add(self, src, pose) -> None:
+        self.k += 1
+
+
+class _RecordedCloser:
+    """The loop closer replayed from a run's outcomes: each keyframe's verified closures
+    (offset by the lap), and with ``lap_closures`` one to the same keyframe a lap earlier every
+    LAP_CLOSURE_EVERY keyframes; the back-end's selection, deferral and cooldown decide."""
+
+    def __init__(self, outcomes, lap_closures: bool):
+        self.outcomes, self.lap_closures = outcomes, lap_closures
+        self.n_candidates = self.n_rejected = self.n_ambiguous = 0
+        self._proposed: dict[int, object] = {}
+
+    def add_keyframe(self, k, scans, poses) -> None:
+        pass
+
+    def candidates(self, gid, times, poses):
+        from dataclasses import replace
+
+        from radarslam.backend.loop_closure import LoopClosure
+
+        K = len(self.outcomes)
+        r, k = divmod(gid, K)
+        self._proposed = {lc.i + r * K: replace(lc, i=lc.i + r * K, j=gid) for lc in self.outcomes[k].verified}
+        if self.lap_closures and r > 0 and k % LAP_CLOSURE_EVERY == 0:
+            i = (r - 1) * K + k
+            self._proposed[i] = LoopClosure(i, gid, np.zeros(3), LAP_CLOSURE_COV, 1.0, 0, "lap")
+        return [(i, lc.source, lc.delta) for i, lc in self._proposed.items()]
+
+    def verify(self, i, k, guess, scans, poses, how, chain_cov=None):
+        self.n_candidates += 1
+        return self._proposed[i]
 
 
 def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
-    """Feed ``reps`` chained copies of the run's factor stream to a fresh KeyframeGraph, with the
-    calls the pipeline's graph stage makes per keyframe (backend/pipeline.py): ``latest(k-1)``
-    for the guess, ``add_pose``, odometry and registration ``add_between``, ``update()``; after a
-    closure ``update(extra_iterations=2)`` and ``poses()``; at the end the closures the
-    pipeline deferred to the final batch (of every lap), then ``optimize_batch()``.
-    ``lap_closures``: each lap also closed to the previous one every tenth keyframe.
-
-    Each edge keeps its own keyframes, offset by the lap: a registration factor joins keyframe
-    k to the anchor the pipeline chose (k - ``graph.registration_anchor_keyframes``, or k - 1 in
-    turns), so that a 1x replay is the pipeline's own graph (tests/test_backend_graph_replay.py).
+    """Feed ``reps`` chained copies of the run's keyframe stream (its keyframes and EKF
+    increments) to a fresh :class:`KeyframeBackend`, the pipeline's own back-end object, with
+    the registration and the loop closer replayed from the run's outcomes (the gate, anchors,
+    yaw-bias filter, closure selection, deferral and cooldown run again); then ``finish()``.
+    A 1x replay is the pipeline's own graph (reported as the poses' difference).
 
     Returns CPU seconds per part (keys of INCREMENTAL and BATCH), ``keyframes``, ``loops``, the
     batch's iteration counts, ``cov_bound_ms``: the cost of one ``relative_cov_bound`` (two
     iSAM2 marginals; the loop-closure stage calls it per candidate) at the final length, and
     the batch's ``poses`` (K, 3), ``info`` and the replayed ``graph``.
     """
-    from radarslam.backend.graph import KeyframeGraph
-    from radarslam.geometry import compose
+    from radarslam.backend.keyframe_backend import KeyframeBackend
+    from radarslam.backend.keyframes import Keyframe
 
-    K = len(res.keyframe_poses)
-    # edges by the keyframe whose step added them; a closure the pipeline held back for the
-    # final batch (LoopClosure.deferred: added after the last keyframe, before optimize_batch)
-    # is replayed there, after every lap
-    held = {(lc.i, lc.j) for lc in getattr(res, "loops", []) if getattr(lc, "deferred", False)}
-    by_j: dict[int, list] = {}
-    deferred = []
-    current = 0
-    for e in res.graph.edges:
-        if e.kind != "loop":
-            current = max(current, e.j)
-            by_j.setdefault(e.j, []).append(e)
-        elif (e.i, e.j) in held or max(e.i, e.j) < current:
-            deferred.append(e)
-        else:
-            by_j.setdefault(max(e.i, e.j), []).append(e)
-    first_odo = next(e for e in res.graph.edges if e.kind == "odometry")
+    outcomes, kfs = res.outcomes, res.keyframes
+    K = len(outcomes)
+    lap_s = kfs[-1].t - kfs[0].t + (kfs[1].t - kfs[0].t)
     # CPU time of this thread (gtsam here runs single-threaded): the machine is shared, and
     # waiting for a core is not the graph's cost; process time would also count numpy's
     # OpenBLAS threads spinning after a call (seen: the same GNC at 1x or 2x the CPU time)
     clock = time.thread_time
-    g = KeyframeGraph(cfg.graph)
-    g.clock = clock
-    guess = res.keyframe_poses[0].copy()
-    t = dict.fromkeys(INCREMENTAL + BATCH, 0.0)
-    n = n_loops = 0
+    g = _timed_graph_class()(cfg.graph, clock)
+    be = KeyframeBackend(
+        cfg,
+        registration=_RecordedRegistration(cfg.registration, outcomes),
+        closer=_RecordedCloser(outcomes, lap_closures),
+        graph=g,
+    )
     for r in range(reps):
-        for k in range(K):
+        for k, kf in enumerate(kfs):
             gid = r * K + k
-            loops = []
-            if gid == 0:
-                t0 = clock()
-                g.add_pose(0, guess, prior_sigmas=np.asarray(cfg.graph.prior_sigmas))
-                t["add"] += clock() - t0
-            else:
-                edges = by_j.get(k, []) if k > 0 else []
-                odo = next((e for e in edges if e.kind == "odometry"), first_odo)
-                t0 = clock()
-                prev = g.latest(gid - 1)
-                t1 = clock()
-                g.add_pose(gid, compose(prev, odo.delta))
-                g.add_between("odometry", gid - 1, gid, odo.delta, odo.cov)
-                for e in edges:
-                    if e.kind == "registration":
-                        # anchored: from the keyframe the pipeline chose (k-5, or k-1 in turns)
-                        g.add_between("registration", r * K + e.i, gid, e.delta, e.cov)
-                t["latest"] += t1 - t0
-                t["add"] += clock() - t1
-                loops = [(r * K + e.i, r * K + e.j, e.delta, e.cov) for e in edges if e.kind == "loop"]
-                if lap_closures and r > 0 and k % 10 == 0:
-                    # the same place one lap earlier (laps are copies)
-                    loops.append(((r - 1) * K + k, gid, np.zeros(3), np.diag([1e-3, 1e-3, 1e-4])))
-            t0 = clock()
-            g.update()
-            t["isam2_update"] += clock() - t0
-            if loops:
-                t0 = clock()
-                for i, j, delta, cov in loops:
-                    g.add_between("loop", i, j, delta, cov, robust=True)
-                t1 = clock()
-                g.update(extra_iterations=2)
-                t2 = clock()
-                g.poses()
-                t["add"] += t1 - t0
-                t["isam2_after_loop"] += t2 - t1
-                t["poses_after_loop"] += clock() - t2
-                n_loops += len(loops)
-            n += 1
+            inc = outcomes[k].increment if k else outcomes[1].increment  # lap r starts where r - 1 ended
+            copy = Keyframe(gid, kf.frame_index, kf.t + r * lap_s, kf.T_world_robot_ekf, kf.xy_robot, kf.mode)
+            be.add_keyframe(copy, None if gid == 0 else inc)
+    n = len(be)
     # one relative_cov_bound at the final length, between poses one lap apart
     probes = [(max(0, n - 1 - q - K), n - 1 - q) for q in range(0, 40, 2)]
     t0 = clock()
@@ -190,21 +260,16 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         g.relative_cov_bound(i, j)
     cov_bound_ms = 1e3 * (clock() - t0) / len(probes)
     t0 = clock()
-    for r in range(reps):
-        for e in deferred:
-            g.add_between("loop", r * K + e.i, r * K + e.j, e.delta, e.cov, robust=True)
-    t["add"] += clock() - t0
-    n_loops += reps * len(deferred)
-    t0 = clock()
-    poses, info = g.optimize_batch()
+    poses, info = be.finish()
     t_batch = clock() - t0
+    t = {**{p: g.parts[p] for p in INCREMENTAL}, **dict.fromkeys(BATCH, 0.0)}
     for name, sec in g.batch_timing_s.items():
         t[name] += sec
     t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
     return {
         **t,
         "keyframes": n,
-        "loops": n_loops,
+        "loops": len(be.loops),
         "cov_bound_ms": cov_bound_ms,
         "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
         "gnc_base": info.get("gnc_base"),
@@ -328,6 +393,8 @@ def growth_rows(quick: bool) -> list[dict]:
         }
 
     out = {r: best(r, True) for r in reps}
+    x1 = replay(res, cfg, 1)
+    d = x1["poses"] - res.keyframe_poses
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
     # elimination costs at best n^1.5 (nested dissection): that is the graph, not the code.
     # The same laps chained without lap-to-lap closures (only each lap's own closures) have
@@ -335,6 +402,13 @@ def growth_rows(quick: bool) -> list[dict]:
     # x1 has no lap-to-lap closures either, so x1 -> x16 is one kind of workload here.
     chain = {r: (out[r] if r == 1 else best(r, False)) for r in reps}
     rows = pipeline_rows(res)
+    rows.append(
+        _row(
+            "x1 replay through KeyframeBackend vs the pipeline: max keyframe pose difference (xy / yaw)",
+            f"{np.abs(d[:, :2]).max():.1e} / {np.abs(d[:, 2]).max():.1e}",
+            f"m / rad; closures kept {x1['loops_kept']} vs {res.graph_info.get('loops_kept')}",
+        )
+    )
     for name, runs, what in (
         ("with lap-to-lap closures", out, "x1 has none, x4/x16 one every 10th keyframe"),
         ("without lap-to-lap closures", chain, "each lap's own closures only"),
