@@ -20,17 +20,14 @@ from kiss_icp.registration import Registration
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
-from radarslam.backend.keyframes import between, compose, transform_xy
-from radarslam.backend.odometry import wrap_angle
 from radarslam.backend.registration import (
     effective_count,
     evaluate_alignment,
     map_distributions,
-    matrix4_to_pose2,
-    pose2_to_matrix4,
     refine_point_to_distribution,
     to_xyz,
 )
+from radarslam.geometry import between, compose, matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 log = logging.getLogger(__name__)
 
@@ -254,35 +251,7 @@ class LoopCloser:
         if len(target) < c.min_inliers or len(src) < c.min_inliers:
             self.n_rejected += 1
             return None
-        vmap = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
-        vmap.add_points(to_xyz(target))
-        reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
-        # multi-start: the guess carries the drift, and along a hallway ICP from one start
-        # slides into a look-alike position with a high fitness; align from a grid of starts and
-        # score them on their overlap (see _select)
-        sols: list[np.ndarray] = []
-        dist = map_distributions(target, self.reg_config) if self.reg_config.refine == "distribution" else None
-        r = c.search_radius_m
-        offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
-        for ox in offsets:
-            for oy in offsets:
-                T = pose2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
-                for dmax in (c.coarse_distance_m, c.fine_distance_m):
-                    T = np.asarray(
-                        reg.align_points_to_map(
-                            points=to_xyz(src),
-                            voxel_map=vmap,
-                            initial_guess=T,
-                            max_correspondance_distance=dmax,
-                            kernel=dmax / 3,
-                        )
-                    )
-                if not np.all(np.isfinite(T)):
-                    continue
-                pose = matrix4_to_pose2(T)
-                if dist is not None:
-                    pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
-                sols.append(pose)
+        sols = self._aligned_starts(target, src, guess)
         if not sols:
             self.n_rejected += 1
             return None
@@ -291,42 +260,16 @@ class LoopCloser:
             # (a descriptor match may propose views far apart in heading: the same rule)
             self.n_rejected += 1
             return None
-        # the correction it implies must be a plausible drift: in a rectangular hallway a
-        # look-alike at 90 or 180 degrees fits as well as the true place
-        est = between(poses[i], poses[k])
-        corr = between(est, pose)
-        path = float(np.sum(np.hypot(*np.diff(poses[i : k + 1, :2], axis=0).T)))
-        if abs(math.degrees(wrap_angle(corr[2]))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(
-            corr[0], corr[1]
-        ) > max(c.distance_gate_m, c.drift_per_m * path):
-            log.debug("loop %d-%d (%s): implausible correction %s", i, k, source, np.round(corr, 3))
+        corr = self._plausible_correction(i, k, poses, pose, source)
+        if corr is None:
             self.n_rejected += 1
             return None
         res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
         cov = res.cov + spread
-        deferred = False
-        if chain_cov is not None:
-            # the correction against what the graph says about the relative pose: a place that
-            # only looks alike lies far outside the drift the graph can have accumulated
-            corr[2] = wrap_angle(corr[2])
-            try:
-                d2 = float(corr @ np.linalg.solve(chain_cov + cov, corr))
-            except np.linalg.LinAlgError:
-                d2 = math.inf
-            if d2 > c.gate_chi2:
-                log.debug(
-                    "loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s",
-                    i,
-                    k,
-                    source,
-                    np.round(corr, 3),
-                    d2,
-                    ", deferred to the final batch" if c.defer_gated else "",
-                )
-                if not c.defer_gated:
-                    self.n_rejected += 1
-                    return None
-                deferred = True
+        deferred = self._outside_drift(corr, chain_cov, cov, i, k, source)
+        if deferred and not c.defer_gated:
+            self.n_rejected += 1
+            return None
         w = np.linalg.eigvalsh(cov[:2, :2])
         sig_tight, sig_loose = math.sqrt(w[0]), math.sqrt(w[1])
         sig_yaw = math.degrees(math.sqrt(cov[2, 2]))
@@ -338,17 +281,7 @@ class LoopCloser:
         )
         if sig_loose > c.max_sigma_m:
             self.n_ambiguous += 1
-            if c.ambiguous_sigma_m > 0:
-                # look-alikes spread along one direction (a hallway): the place does not pin
-                # it, and the value picked along it still carries the guess's drift, so the
-                # closure constrains the other direction and the heading only
-                wv, V = np.linalg.eigh(cov[:2, :2])
-                T = np.eye(3)
-                T[:2, :2] = V
-                cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
-                cov_rot[1, :] = cov_rot[:, 1] = 0.0
-                cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
-                cov = T @ cov_rot @ T.T
+            cov = self._widened_along_ambiguity(cov)
         log.debug(
             "loop %d-%d (%s): fitness %.2f inliers %d sigma %.3f/%.3f m %.2f deg -> %s",
             i,
@@ -370,3 +303,97 @@ class LoopCloser:
         else:
             self.n_verified += 1
         return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)
+
+    def _aligned_starts(self, target: np.ndarray, src: np.ndarray, guess: np.ndarray) -> list[np.ndarray]:
+        """ICP of ``src`` to ``target`` from a grid of starts around ``guess`` (coarse, then
+        fine), each refined when ``refine`` is "distribution": the converged poses."""
+        c = self.config
+        vmap = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
+        vmap.add_points(to_xyz(target))
+        reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
+        # multi-start: the guess carries the drift, and along a hallway ICP from one start
+        # slides into a look-alike position with a high fitness; align from a grid of starts and
+        # score them on their overlap (see _select)
+        sols: list[np.ndarray] = []
+        dist = map_distributions(target, self.reg_config) if self.reg_config.refine == "distribution" else None
+        r = c.search_radius_m
+        offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
+        for ox in offsets:
+            for oy in offsets:
+                T = se2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
+                for dmax in (c.coarse_distance_m, c.fine_distance_m):
+                    T = np.asarray(
+                        reg.align_points_to_map(
+                            points=to_xyz(src),
+                            voxel_map=vmap,
+                            initial_guess=T,
+                            max_correspondance_distance=dmax,
+                            kernel=dmax / 3,
+                        )
+                    )
+                if not np.all(np.isfinite(T)):
+                    continue
+                pose = matrix4_to_se2(T)
+                if dist is not None:
+                    pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
+                sols.append(pose)
+        return sols
+
+    def _plausible_correction(self, i: int, k: int, poses: np.ndarray, pose: np.ndarray, source: str):
+        """The correction (3,) the closure implies to the estimate, or None when it is not a
+        plausible drift over the path between i and k."""
+        c = self.config
+        # the correction it implies must be a plausible drift: in a rectangular hallway a
+        # look-alike at 90 or 180 degrees fits as well as the true place
+        est = between(poses[i], poses[k])
+        corr = between(est, pose)
+        path = float(np.sum(np.hypot(*np.diff(poses[i : k + 1, :2], axis=0).T)))
+        if abs(math.degrees(wrap_angle(corr[2]))) > max(c.min_yaw_drift_deg, c.yaw_drift_deg_per_m * path) or np.hypot(
+            corr[0], corr[1]
+        ) > max(c.distance_gate_m, c.drift_per_m * path):
+            log.debug("loop %d-%d (%s): implausible correction %s", i, k, source, np.round(corr, 3))
+            return None
+        return corr
+
+    def _outside_drift(self, corr: np.ndarray, chain_cov, cov: np.ndarray, i: int, k: int, source: str) -> bool:
+        """True when the correction lies outside the drift the graph can have accumulated
+        (chi-square against ``chain_cov + cov``); False without ``chain_cov``. Wraps corr's yaw."""
+        c = self.config
+        if chain_cov is None:
+            return False
+        # the correction against what the graph says about the relative pose: a place that
+        # only looks alike lies far outside the drift the graph can have accumulated
+        corr[2] = wrap_angle(corr[2])
+        try:
+            d2 = float(corr @ np.linalg.solve(chain_cov + cov, corr))
+        except np.linalg.LinAlgError:
+            d2 = math.inf
+        if d2 > c.gate_chi2:
+            log.debug(
+                "loop %d-%d (%s): correction %s outside the graph's drift (d2 %.1f)%s",
+                i,
+                k,
+                source,
+                np.round(corr, 3),
+                d2,
+                ", deferred to the final batch" if c.defer_gated else "",
+            )
+            return True
+        return False
+
+    def _widened_along_ambiguity(self, cov: np.ndarray) -> np.ndarray:
+        """With ``ambiguous_sigma_m`` > 0, the covariance loosened along its loose axis."""
+        c = self.config
+        if c.ambiguous_sigma_m <= 0:
+            return cov
+        # look-alikes spread along one direction (a hallway): the place does not pin
+        # it, and the value picked along it still carries the guess's drift, so the
+        # closure constrains the other direction and the heading only
+        wv, V = np.linalg.eigh(cov[:2, :2])
+        T = np.eye(3)
+        T[:2, :2] = V
+        cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
+        cov_rot[1, :] = cov_rot[:, 1] = 0.0
+        cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
+        cov = T @ cov_rot @ T.T
+        return cov
