@@ -559,12 +559,16 @@ def write_native_log(
 # ---- reading -------------------------------------------------------------------------------
 
 
-def _check_sample_count(path: Path, n_stated: int) -> None:
-    """A truncated or emptied sample file is an error naming it, not a run on part of it."""
+def _check_sample_count(path: Path, header: str, n_stated: int) -> None:
+    """A truncated or emptied sample file is an error naming it, not a run on part of it (a
+    file without its header is left to the reader, which names that line)."""
     try:
-        with open(path, encoding="utf-8", errors="replace") as f:
-            next(f, None)  # the header
+        with open(path, encoding="utf-8") as f:
+            if next(f, "").strip().replace(" ", "") != header:
+                return
             n = sum(1 for line in f if line.strip() and not line.lstrip().startswith("#"))
+    except UnicodeDecodeError:
+        return  # the reader names the line that is not text
     except FileNotFoundError:
         raise LogFormatError(path, "missing (the manifest lists it)") from None
     except OSError as exc:
@@ -882,9 +886,9 @@ class NativeLog:
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
-        for entry, path in ((odo, self._odometry_file), (imu, self._imu_file)):
+        for entry, path, header in ((odo, self._odometry_file, ODOMETRY_HEADER), (imu, self._imu_file, IMU_HEADER)):
             if entry is not None:
-                _check_sample_count(path, entry.n_samples)
+                _check_sample_count(path, header, entry.n_samples)
         for c in self.chunks:
             p = self.root / c["file"]
             if not p.is_file():

@@ -216,6 +216,8 @@ def test_full_disk_leaves_no_partial_output_and_exits_1_with_one_line(smoke_log,
         return FullDisk(fh) if full else fh
 
     monkeypatch.setattr(builtins, "open", full_open)
+    # named temporary files, so that the disk can fill by name (test_atomic covers O_TMPFILE)
+    monkeypatch.setattr("radarslam.atomic._anonymous_file", lambda folder: None)
     r = invoke("run", smoke_log, "-o", out, "--no-eval")
     line = one_line_error(r, "no space left on device")
     assert str(out) in line
