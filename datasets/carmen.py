@@ -338,6 +338,7 @@ class CarmenLog:
     radar_config = None
     floorplan = None
     has_imu = False
+    scenario_yaml = None  # a recorded log
 
     def __init__(
         self,

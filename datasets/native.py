@@ -9,6 +9,7 @@ Layout (format_version 1)::
       ground_truth.tum     t x y z qx qy qz qw      T_world_robot, for evo_traj tum (unchanged)
       ground_truth.csv     t,x_m,y_m,yaw_rad        the same poses, yaw exact (what NativeLog reads)
       floorplan.json       {"walls": [{"from","to","material"}], "objects": [{"kind","center","size","yaw"}]}
+      scenario.yaml        the scenario a simulated log came from (replays it alone; absent if none)
       frames/chunk_000000.npz, chunk_000050.npz, ...  radar data, ``chunk_frames`` frames each
 
 All floats in text files are written with ``%.17g`` (exact float64 round trip); times in s,
@@ -82,6 +83,7 @@ IMU_NAME = "imu.csv"
 GT_TUM_NAME = "ground_truth.tum"
 GT_CSV_NAME = "ground_truth.csv"
 FLOORPLAN_NAME = "floorplan.json"
+SCENARIO_NAME = "scenario.yaml"
 CUBE_FORMATS = ("int16", "complex64")
 ODOMETRY_HEADER = "t,v_mps,w_radps"
 IMU_HEADER = "t,yaw_rate_radps"
@@ -535,6 +537,13 @@ def write_native_log(
     else:
         (out / FLOORPLAN_NAME).unlink(missing_ok=True)
 
+    # optional like the floor plan above: a source that is not a simulated log has no scenario
+    scenario_yaml = getattr(src, "scenario_yaml", None)
+    if scenario_yaml is not None:
+        write_text(out / SCENARIO_NAME, scenario_yaml)
+    else:
+        (out / SCENARIO_NAME).unlink(missing_ok=True)
+
     rc = getattr(src, "radar_config", None)
     from radarslam import __version__
 
@@ -929,6 +938,8 @@ class NativeLog:
             except (OSError, UnicodeDecodeError) as exc:
                 raise LogFormatError(fpath, f"cannot read: {exc}") from None
             self.floorplan = _floorplan_from_json(fpath, fdata)
+        spath = self.root / SCENARIO_NAME
+        self.scenario_yaml: str | None = spath.read_text(encoding="utf-8") if spath.is_file() else None
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
         exact = entry.get("exact")

@@ -21,6 +21,8 @@ class Reader:
     claims: Callable[[Path], bool]
     open: Callable[..., Log]
     description: str = ""
+    #: claims names that are not files (``family:NAME:SEED``): asked before the path must exist
+    virtual: bool = False
 
 
 _READERS: list[Reader] = []
@@ -42,7 +44,8 @@ def readers() -> list[Reader]:
 
 
 def open_log(path: str | Path, **options: Any) -> Log:
-    """Open any supported log: native log dir, scenario .yaml (simulated lazily), ROS 1 .bag,
+    """Open any supported log: native log dir, scenario .yaml or ``family:NAME:SEED`` (simulated
+    lazily), ROS 1 .bag,
     ROS 2 folder / .mcap / .db3, CARMEN .log / .log.gz.
 
     ``corrupt={...}`` (any reader) corrupts the odometry with the scenario error model, see
@@ -52,18 +55,26 @@ def open_log(path: str | Path, **options: Any) -> Log:
         LogFormatError: the path does not exist or no reader claims it.
     """
     p = Path(path)
-    if not p.exists():
-        raise LogFormatError(p, "no such file or directory")
     # generic option for every reader: corrupt={...} wraps the log's odometry (datasets/corrupt.py)
     corrupt = options.pop("corrupt", None)
-    for reader in readers():
-        if reader.claims(p):
-            log = reader.open(p, **options)
-            if corrupt is not None and corrupt is not False:
-                from radarslam.datasets.corrupt import corrupt_from_options
+    log = _claiming_reader(p).open(p, **options)
+    if corrupt is not None and corrupt is not False:
+        from radarslam.datasets.corrupt import corrupt_from_options
 
-                log = corrupt_from_options(log, corrupt)
-            return log
+        log = corrupt_from_options(log, corrupt)
+    return log
+
+
+def _claiming_reader(p: Path) -> Reader:
+    """The first reader claiming ``p``: virtual readers first, then (for an existing path) the rest."""
+    for reader in readers():
+        if reader.virtual and reader.claims(p):
+            return reader
+    if not p.exists():
+        raise LogFormatError(p, "no such file or directory")
+    for reader in readers():
+        if not reader.virtual and reader.claims(p):
+            return reader
     names = ", ".join(r.name for r in _READERS) or "none"
     raise LogFormatError(p, f"no reader recognises this path (readers: {names})")
 
@@ -73,6 +84,7 @@ _BUILTINS = (
     "radarslam.datasets.simulator",
     "radarslam.datasets.carmen",
     "radarslam.datasets.rosbag",
+    "radarslam.datasets.families",
 )
 _loaded = False
 

@@ -216,6 +216,7 @@ class RosbagLog:
     radar_config = None
     floorplan = None
     ground_truth = None
+    scenario_yaml = None  # a recorded log
 
     def __init__(
         self,

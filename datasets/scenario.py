@@ -260,6 +260,24 @@ def load_scenario(path: str | Path) -> Scenario:
     return Scenario.from_dict(data, source=str(p))
 
 
+def load_scenario_source(source: str | Path) -> Scenario:
+    """A scenario from a YAML path or a generated scene ``family:NAME:SEED``."""
+    from radarslam.datasets.families import family_scenario, is_family_source
+
+    return family_scenario(source) if is_family_source(source) else load_scenario(source)
+
+
+def scenario_to_dict(sc: Scenario) -> dict[str, Any]:
+    """The mapping a scenario file holds (degrees, the file's key names), re-read as the same Scenario."""
+    return sc.model_dump(mode="json", by_alias=True, exclude_none=True)
+
+
+def scenario_to_yaml(sc: Scenario) -> str:
+    """A scenario file's text; floats are written exactly, so re-reading it gives the same scene."""
+    body = yaml.safe_dump(scenario_to_dict(sc), sort_keys=False, default_flow_style=None, width=120)
+    return f"# scenario {sc.name!r} from {sc.source}; replay with: radarslam simulate THIS_FILE -o LOG\n{body}"
+
+
 def builtin_scenario(name: str) -> Path:
     """Path of a built-in scenario (``corridor``, ``loop``, ``smoke``, ``smoke_gyro``)."""
     stem = name[:-5] if name.endswith(".yaml") else name

@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from radarslam.datasets.registry import Reader, open_log, register_reader
-from radarslam.datasets.scenario import Scenario, load_scenario
+from radarslam.datasets.scenario import Scenario, load_scenario_source, scenario_to_yaml
 from radarslam.errors import RadarSlamError
 from radarslam.radar import MODES, ModeConfig, RadarConfig, amplitude_from_radar_equation, synthesize_cube
 from radarslam.types import (
@@ -432,6 +432,7 @@ class Simulator:
         )
         self.has_wheel_odometry = bool(scenario.wheel_odometry)
         self.has_imu = scenario.imu is not None
+        self.scenario_yaml: str | None = scenario_to_yaml(scenario)
         self.scene = Scene(scenario, self.radar_config, self.options)
         self.movers = Movers(scenario)
         if self.prefetch < 0:  # "auto"
@@ -831,11 +832,11 @@ def _prefetch_worker_main(data_fd: int) -> None:
 
 
 def open_scenario(path: str | Path, **options: Any) -> Simulator:
-    """Open a scenario file as a lazily simulated log (options: radar, with_cubes, options,
+    """Open a scenario file (or ``family:NAME:SEED``) as a lazily simulated log (options: radar, with_cubes, options,
     prefetch, prefetch_workers; the reader's default is ``prefetch="auto"``: worker processes
     synthesise frames ahead for logs of ``PREFETCH_MIN_FRAMES`` frames or more)."""
     options.setdefault("prefetch", "auto")
-    return Simulator(load_scenario(path), **options)
+    return Simulator(load_scenario_source(path), **options)
 
 
 def simulate(scenario_path: str | Path, out_dir: str | Path | None = None, **options: Any):

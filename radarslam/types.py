@@ -165,6 +165,8 @@ class Log(Protocol):
     floorplan: FloorPlan | None
     has_wheel_odometry: bool
     has_imu: bool
+    #: the scenario file a simulated log came from (replays it alone), None for recorded logs
+    scenario_yaml: str | None
 
     def __iter__(self) -> Iterator[Frame]: ...
 
