@@ -2,8 +2,9 @@
 
 Outputs (docs/CONTRIBUTING.md "Run outputs"): odometry.tum, ekf.tum, slam.tum, kiss_icp.tum,
 ground_truth.tum, floorplan.json, map.ply, map_points.npz, graph.g2o, config.yaml,
-summary.json, map.png (occupancy grid with the trajectories). Whatever the run computed is
-written even when it stopped on an error; the error goes into summary.json.
+scenario.yaml (simulated logs), summary.json, map.png (occupancy grid with the trajectories).
+Whatever the run computed is written even when it stopped on an error; the error goes into
+summary.json.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ def run_log(
         opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
     log_obj = open_log(source, **opts)
     _write_config(out / "config.yaml", config, str(source))
+    if log_obj.scenario_yaml is not None:  # a simulated log: the run can be replayed from its folder
+        write_text(out / "scenario.yaml", log_obj.scenario_yaml)
     t0 = time.perf_counter()
     result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
     wall = time.perf_counter() - t0

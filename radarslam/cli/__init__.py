@@ -10,7 +10,7 @@ import importlib
 
 from radarslam.cli._common import app
 
-_COMMAND_MODULES = ("simulate", "run", "evaluate", "batch", "optimize", "demo")
+_COMMAND_MODULES = ("simulate", "run", "evaluate", "batch", "optimize", "demo", "family")
 
 for _name in _COMMAND_MODULES:
     try:

@@ -76,7 +76,7 @@ def _resolve_scenario(scenario: Path) -> Path:
 @one_line_errors
 def simulate(
     scenario: Path = typer.Argument(
-        ..., help="scenario YAML file, or a built-in scenario name (corridor, loop, smoke)"
+        ..., help="scenario YAML file, a built-in scenario name (corridor, loop, smoke) or family:NAME:SEED"
     ),
     out: Path = typer.Option(..., "-o", "--out", help="native log folder to write (with --vary: a folder of logs)"),
     frames: Optional[int] = typer.Option(None, "--frames", min=1, help="write only the first N frames"),
@@ -98,12 +98,18 @@ def simulate(
     setup_logging(verbose)
     import yaml
 
+    from radarslam.datasets.families import family_scenario, is_family_source
     from radarslam.datasets.native import write_native_log
-    from radarslam.datasets.scenario import Scenario, load_scenario
+    from radarslam.datasets.scenario import Scenario, load_scenario, scenario_to_dict
     from radarslam.datasets.simulator import Simulator
 
-    path = _resolve_scenario(scenario)
-    base = load_scenario(path)  # validates, with errors naming the file and key
+    if is_family_source(scenario):
+        base = family_scenario(scenario)
+        raw = scenario_to_dict(base)
+    else:
+        path = _resolve_scenario(scenario)
+        base = load_scenario(path)  # validates, with errors naming the file and key
+        raw = None
     make_points = None
     if points:
         try:
@@ -125,13 +131,13 @@ def simulate(
     runs: list[tuple[Scenario, Path]] = [(base, out)]
     if vary is not None:
         key, values = parse_vary(vary, _scalar_keys())
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        raw = raw if raw is not None else yaml.safe_load(path.read_text(encoding="utf-8"))
         runs = []
         for v in values:
             data = dict(raw)
             data[key] = v
             label = str(v).lower() if isinstance(v, bool) else str(v)
-            runs.append((Scenario.from_dict(data, source=f"{path} [{key}={label}]"), out / f"{key}_{label}"))
+            runs.append((Scenario.from_dict(data, source=f"{scenario} [{key}={label}]"), out / f"{key}_{label}"))
     for sc, dest in runs:
         sim = Simulator(sc, with_cubes=(not no_cubes) or points)
         write_native_log(
