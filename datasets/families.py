@@ -144,6 +144,11 @@ def _grid(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
     return int(rng.integers(lo, hi + 1)) * GRID_M
 
 
+def _width(rng: np.random.Generator) -> float:
+    """A corridor width of whole raster cells on both sides of its centre line."""
+    return 2 * _grid(rng, (CORRIDOR_WIDTH_M[0] / 2, CORRIDOR_WIDTH_M[1] / 2))
+
+
 def _side_rooms(rng, x_lo: float, x_hi: float, y_wall: float, side: int, group0: int, n_max: int) -> tuple:
     """Rooms beside a corridor along x whose wall is at ``y = y_wall``, on ``side`` (+1 above, -1
     below), each with a door in the partition; returns (rooms, doors)."""
@@ -163,7 +168,7 @@ def _side_rooms(rng, x_lo: float, x_hi: float, y_wall: float, side: int, group0:
 
 
 def _corridor(rng: np.random.Generator) -> Layout:
-    length, width = _grid(rng, (18.0, 36.0)), _grid(rng, CORRIDOR_WIDTH_M)
+    length, width = _grid(rng, (18.0, 36.0)), _width(rng)
     h = width / 2
     rooms = [Room(0.0, -h, length, h)]
     side = 1 if rng.random() < 0.5 else -1
@@ -177,7 +182,7 @@ def _corridor(rng: np.random.Generator) -> Layout:
 
 
 def _l_corridor(rng: np.random.Generator) -> Layout:
-    a, b, width = _grid(rng, (12.0, 24.0)), _grid(rng, (8.0, 18.0)), _grid(rng, CORRIDOR_WIDTH_M)
+    a, b, width = _grid(rng, (12.0, 24.0)), _grid(rng, (8.0, 18.0)), _width(rng)
     h = width / 2
     rooms = [Room(0.0, -h, a, h), Room(a - width, -h, a, b)]
     extra, doors = _side_rooms(rng, 1.0, a - width - 1.0, -h, -1, 2, int(rng.integers(0, 3)))
@@ -187,7 +192,7 @@ def _l_corridor(rng: np.random.Generator) -> Layout:
 
 
 def _t_junction(rng: np.random.Generator) -> Layout:
-    a, b, width = _grid(rng, (16.0, 30.0)), _grid(rng, (6.0, 14.0)), _grid(rng, CORRIDOR_WIDTH_M)
+    a, b, width = _grid(rng, (16.0, 30.0)), _grid(rng, (6.0, 14.0)), _width(rng)
     h = width / 2
     c = round(_u(rng, (0.35, 0.65)) * a / GRID_M) * GRID_M
     rooms = [Room(0.0, -h, a, h), Room(c - h, -h, c + h, b)]
@@ -200,7 +205,7 @@ def _t_junction(rng: np.random.Generator) -> Layout:
 
 
 def _u_corridor(rng: np.random.Generator) -> Layout:
-    width = _grid(rng, CORRIDOR_WIDTH_M)
+    width = _width(rng)
     h = width / 2
     a, gap = _grid(rng, (12.0, 22.0)), _grid(rng, (width + 3.0, width + 8.0))
     rooms = [Room(0.0, -h, a + h, h), Room(a - h, -h, a + h, gap + h), Room(0.0, gap - h, a + h, gap + h)]
@@ -223,7 +228,7 @@ def _loop_route(rng: np.random.Generator, a: float, b: float) -> list[tuple[floa
 
 
 def _loop(rng: np.random.Generator) -> Layout:
-    a, b, width = _grid(rng, (14.0, 24.0)), _grid(rng, (8.0, 14.0)), _grid(rng, CORRIDOR_WIDTH_M)
+    a, b, width = _grid(rng, (14.0, 24.0)), _grid(rng, (8.0, 14.0)), _width(rng)
     h = width / 2
     extra, doors = _side_rooms(rng, 0.0, a, -h, -1, 2, int(rng.integers(0, 3)))
     more, more_doors = _side_rooms(rng, 0.0, a, b + h, 1, 2 + len(extra), int(rng.integers(0, 3)))
@@ -231,7 +236,7 @@ def _loop(rng: np.random.Generator) -> Layout:
 
 
 def _glass_loop(rng: np.random.Generator) -> Layout:
-    a, b, width = _grid(rng, (14.0, 24.0)), _grid(rng, (9.0, 14.0)), _grid(rng, CORRIDOR_WIDTH_M)
+    a, b, width = _grid(rng, (14.0, 24.0)), _grid(rng, (9.0, 14.0)), _width(rng)
     h = width / 2
     w, depth = _grid(rng, (4.0, min(10.0, a - width - 3.0))), _grid(rng, (2.5, b - width - 1.0))
     x0 = _grid(rng, (h + 1.0, a - h - w - 1.0))
@@ -297,7 +302,10 @@ class _Raster:
 
     @staticmethod
     def _index(v: float, origin: float) -> int:
-        return int(round((v - origin) / GRID_M))
+        k = (v - origin) / GRID_M
+        if abs(k - round(k)) > 1e-6:
+            raise ValueError(f"room edge {v} m is not on the {GRID_M} m raster")
+        return int(round(k))
 
     def group_at(self, xy: np.ndarray) -> np.ndarray:
         """Group of the cells holding the points ``xy`` (N, 2); 0 outside the raster."""
