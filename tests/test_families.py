@@ -173,7 +173,7 @@ def test_a_family_log_replayed_from_its_yaml_is_bit_identical_and_its_run_folder
     assert (a / "scenario.yaml").is_file() and NativeLog(a).scenario_yaml == (a / "scenario.yaml").read_text()
     assert invoke("simulate", a / "scenario.yaml", "-o", b, *common).exit_code == 0
     arrays_a, arrays_b = _chunk_arrays(a), _chunk_arrays(b)
-    assert arrays_a.keys() == arrays_b.keys() and any(k.endswith("points.npy") for k in arrays_a)
+    assert arrays_a.keys() == arrays_b.keys() and any(k.endswith("/points") for k in arrays_a)
     for key, value in arrays_a.items():
         assert value.dtype == arrays_b[key].dtype and value.tobytes() == arrays_b[key].tobytes(), key
     for name in ("odometry.csv", "ground_truth.csv", "floorplan.json"):
