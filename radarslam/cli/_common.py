@@ -54,8 +54,11 @@ def one_line_errors(func: F) -> F:
 
 
 def resolve_source(source: Path) -> Path:
-    """A path, or the name of a built-in scenario (``corridor``, ``loop``, ``smoke``...)."""
-    if source.exists() or source.suffix in (".yaml", ".yml") or len(source.parts) > 1:
+    """A path, a generated scene ``family:NAME:SEED`` (as is), or the name of a built-in scenario
+    (``corridor``, ``loop``, ``smoke``...)."""
+    from radarslam.datasets.families import is_family_source
+
+    if source.exists() or source.suffix in (".yaml", ".yml") or len(source.parts) > 1 or is_family_source(source):
         return source
     from radarslam.datasets.scenario import builtin_scenario
 
