@@ -152,21 +152,24 @@ def test_killed_command_leaves_no_process_and_no_temporary_file(tmp_path, comman
 
     exe = Path(sys.executable).with_name("radarslam")
     out = tmp_path / "out"
-    smoke = builtin_scenario("smoke")
+    # work that lasts a minute or more on any machine, so that the kill lands mid-way
+    corridor = builtin_scenario("corridor")
     args = (
-        ["simulate", "smoke", "-o", out, "--no-progress"]
+        ["simulate", "corridor", "-o", out, "--points", "--no-cubes", "--no-progress"]
         if command == "simulate"
-        else ["batch", smoke, smoke, "-o", out, "-j", "2"]
+        else ["batch", corridor, corridor, "-o", out, "-j", "2"]
     )
-    proc = subprocess.Popen([str(exe), *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    err_file = tmp_path / "stderr.txt"
+    with open(err_file, "w") as err:
+        proc = subprocess.Popen([str(exe), *map(str, args)], stdout=subprocess.DEVNULL, stderr=err)
     seen: set[int] = set()
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline and proc.poll() is None:
         seen |= _descendants(proc.pid)
-        if command == "simulate" and (out / "frames").is_dir() and time.monotonic() > deadline - 57.0:
+        if command == "simulate" and (out / "frames").is_dir() and time.monotonic() > deadline - 55.0:
             break  # writing its first chunk (an unnamed O_TMPFILE, or a hidden .tmp-* file)
-        if command == "batch" and len(seen) >= 3 and time.monotonic() > deadline - 45.0:
-            break
+        if command == "batch" and len(seen) >= 3 and time.monotonic() > deadline - 50.0:
+            break  # both pool workers and the resource tracker are up
         time.sleep(0.2)
     assert proc.poll() is None, "the command ended before it could be killed"
     seen |= _descendants(proc.pid)
@@ -175,7 +178,7 @@ def test_killed_command_leaves_no_process_and_no_temporary_file(tmp_path, comman
     time.sleep(5.0)
     assert [p for p in seen if _alive(p)] == []
     if sig == "TERM":
-        assert proc.returncode == 143
+        assert proc.returncode == 143, err_file.read_text()[-2000:]
     # SIGKILL too: the temporary files have no name until they are complete (O_TMPFILE)
     assert list(out.rglob("*.tmp-*")) == []
     assert not (out / "manifest.json").exists()
