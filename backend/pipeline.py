@@ -248,8 +248,8 @@ class SlamPipeline:
                     est = graph.poses()
                     timers["graph"] += time.perf_counter() - t0
 
-        # a scan source with ``frames`` may compute its front-end ahead in worker processes
-        iterator = scan_source.frames(log_obj, n_total, timers) if hasattr(scan_source, "frames") else iter(log_obj)
+        # the scan source may compute its front-end ahead in worker processes
+        iterator = scan_source.stream(log_obj, n_total, timers)
         bar = progress_bar(total=n_total, desc=f"SLAM {source_name}", unit="frame", enabled=progress)
         try:
             for n, frame in enumerate(iterator):
@@ -271,8 +271,7 @@ class SlamPipeline:
                 timers["ekf"] += time.perf_counter() - t0
 
                 t0 = time.perf_counter()
-                if hasattr(scan_source, "set_hint"):
-                    scan_source.set_hint(_radar_velocity(ekf.speed_mps, ekf.yaw_rate_radps, mount))
+                scan_source.set_hint(_radar_velocity(ekf.speed_mps, ekf.yaw_rate_radps, mount))
                 fs = scan_source(frame)
                 timers["frontend"] += time.perf_counter() - t0
 
@@ -325,8 +324,8 @@ class SlamPipeline:
             frame_kf = [min(k, len(keyframes) - 1) for k in frame_kf]
         finally:
             bar.close()
-            if hasattr(iterator, "close"):
-                iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
+            iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
+            scan_source.close()
 
         # ---- final batch optimisation and map
         kf_poses = np.zeros((0, 3))
@@ -392,7 +391,7 @@ class SlamPipeline:
         counts["invalid_factors"] = graph.n_invalid
         return SlamResult(
             source=str(getattr(log_obj, "path", "")),
-            frontend_source=getattr(scan_source, "chosen", None) or source_name,
+            frontend_source=scan_source.name,
             frame_t=ft,
             ekf=ekf_traj,
             slam=slam_traj,

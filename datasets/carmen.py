@@ -485,6 +485,10 @@ class CarmenLog:
     def __len__(self) -> int:
         return len(self._scans)
 
+    def cube_storage(self) -> None:
+        """None: laser scans: no cubes."""
+        return None
+
     def _points(self, tokens: list[str], n: int, lineno: int) -> np.ndarray:
         try:
             r = np.array(tokens[2 : 2 + n], dtype=float)

@@ -28,7 +28,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from radarslam.errors import LogFormatError
-from radarslam.types import Frame, Log, OdometrySamples
+from radarslam.types import CubeStorage, Frame, Log, OdometrySamples, cube_storage_of
 
 
 class OdometryCorruption(BaseModel):
@@ -57,6 +57,16 @@ class CorruptedOdometryLog:
 
     def __len__(self) -> int:
         return len(self._log)
+
+    def cube_storage(self) -> CubeStorage | None:
+        """The wrapped log's cube storage, with this log's frames: the corruption touches the
+        odometry only, so the cubes a frame carries are the wrapped log's."""
+        inner = cube_storage_of(self._log)
+        if inner is None:
+            return None
+        if inner.store is None:
+            return CubeStorage(self, None, self)
+        return CubeStorage(self, inner.store, CorruptedOdometryLog(inner.frames_without_cubes, self.corruption))
 
     def __iter__(self) -> Iterator[Frame]:
         m = self.corruption

@@ -43,6 +43,7 @@ log, or a folder that ``NativeLog`` refuses as incomplete, never a half-written 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
@@ -60,7 +61,7 @@ from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
-from radarslam.types import FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
+from radarslam.types import CubeStorage, FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
 
 __all__ = [
     "FORMAT_VERSION",
@@ -945,12 +946,34 @@ class NativeLog:
     def __len__(self) -> int:
         return self.n_frames if self.max_frames is None else min(self.n_frames, self.max_frames)
 
+    def cube_storage(self) -> CubeStorage:
+        """The manifest says whether the frames carry cubes; when they do, a copy of this log
+        that reads none on iteration is both the store (random access by position) and the
+        loop's frames (``frame.cubes`` None)."""
+        if self.cube_info is None or not self.with_cubes:
+            return CubeStorage(self, None, self)
+        view = copy.copy(self)
+        view.with_cubes = False
+        view.__dict__.pop("_cube_chunk", None)  # its own open chunk and buffers, not this log's
+        view.__dict__.pop("_cube_buffers", None)
+        return CubeStorage(self, view, view)
+
+    def stored_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """{mode: (shape, dtype)} of what :meth:`read_stored_cubes` returns ({} without cubes)."""
+        if self.cube_info is None:
+            return {}
+        int16 = self.cube_info["format"] == "int16"
+        return {
+            m: (tuple(shape) + ((2,) if int16 else ()), np.dtype(np.int16 if int16 else np.complex64))
+            for m, shape in self.cube_info["shapes"].items()
+        }
+
     def read_cubes(self, position: int, reuse_buffers: bool = False) -> dict[str, np.ndarray] | None:
         """The ADC cubes of the frame at ``position`` (0-based place in the log), bit-identical
         to what iteration yields, or None when the log stores no cubes.
 
         Random access for a reader that takes frames out of order or in another process (the
-        front-end's worker processes, ``backend.scans``); the chunk last read stays open until
+        front-end's worker processes, ``frontend.workers``); the chunk last read stays open until
         another chunk is asked for or :meth:`close_cubes`. With ``reuse_buffers`` the cubes are
         read and decoded into arrays of this object that the next call overwrites (no fresh
         4 MB a frame: half the reading cost, most of it page faults), for a caller that is done
@@ -978,7 +1001,7 @@ class NativeLog:
         """The frame's cubes as stored: {mode: (int16 I/Q (..., 2), scale)} for int16 logs (decode
         with ``decode_cube_int16``), {mode: (complex64 cube, None)} otherwise; None without cubes.
         The zip CRC is checked. Half the bytes of the decoded cubes, for a reader that hands them
-        on (``backend.scans`` puts them in memory shared with a worker). ``into``: {mode: C-order
+        on (``frontend.workers`` puts them in memory shared with a worker). ``into``: {mode: C-order
         array of the stored shape and dtype} to read into (returned in place of a new array).
         Other args and errors as :meth:`read_cubes`."""
         if self.cube_info is None:

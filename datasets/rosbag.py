@@ -434,6 +434,10 @@ class RosbagLog:
     def __len__(self) -> int:
         return self._n_frames
 
+    def cube_storage(self) -> None:
+        """None: a bag holds points, decoded from its messages on iteration: no cube store."""
+        return None
+
     def _messages(self) -> Iterator[tuple[str, float, Any]]:
         wanted = {t for t in (self.radar_topic, self.odom_topic, self.imu_topic) if t}
         try:

@@ -450,6 +450,10 @@ class Simulator:
     def __len__(self) -> int:
         return self.n_frames
 
+    def cube_storage(self) -> None:
+        """None: the cubes are synthesised on iteration (in the prefetch workers): no store to read them from."""
+        return None
+
     def __iter__(self) -> Iterator[Frame]:
         if self.prefetch > 0:
             yield from self._iter_prefetched(self.prefetch, self.prefetch_workers)

@@ -7,7 +7,7 @@ points are in the radar frame (x boresight, y left).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterator, Protocol, runtime_checkable
+from typing import Iterable, Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -152,6 +152,56 @@ class FloorPlan:
 
 
 @runtime_checkable
+class CubeStore(Protocol):
+    """Random access to a log's ADC cubes by frame position (0-based place in the log), for a
+    reader that takes them out of order or in another process (the front-end's worker
+    processes). Picklable: a worker process gets its own copy, which opens the files again."""
+
+    def stored_layout(self) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """{mode: (shape, dtype)} of the arrays :meth:`read_stored_cubes` returns."""
+        ...
+
+    def read_stored_cubes(
+        self, position: int, reuse_buffers: bool = False, into: dict[str, np.ndarray] | None = None
+    ) -> dict[str, tuple[np.ndarray, float | None]]:
+        """{mode: (array as stored, int16 scale or None)}; ``into``: {mode: array of the stored
+        layout} to read into."""
+        ...
+
+    def read_cubes(self, position: int, reuse_buffers: bool = False) -> dict[str, np.ndarray]:
+        """{mode: complex64 cube}, bit-identical to what iterating the log yields."""
+        ...
+
+
+@dataclass(frozen=True)
+class CubeStorage:
+    """What a log knows about its frames' ADC cubes without reading a frame.
+
+    Attributes:
+        log: the log this answer is about. A wrapper that forwards attributes to the log it
+            wraps (``__getattr__``) passes the wrapped log's answer on unchanged; that answer
+            names the wrapped log, so it does not vouch for the wrapper's frames (see
+            :func:`cube_storage_of`).
+        store: random access to the cubes the log's frames carry, or None when they carry none.
+        frames_without_cubes: the log's frames as iteration yields them, but without their
+            cubes (``frame.cubes`` None): for a loop that leaves the cubes to ``store``.
+    """
+
+    log: "Log"
+    store: CubeStore | None
+    frames_without_cubes: Iterable[Frame]
+
+
+def cube_storage_of(log: "Log") -> CubeStorage | None:
+    """``log.cube_storage()`` when it answers for ``log`` itself, else None (unknown: read a
+    frame). A wrapper that changes frames on their way (their cubes, say) but forwards the rest
+    through ``__getattr__`` would otherwise hand on the wrapped log's store, whose cubes are not
+    the ones its frames carry."""
+    storage = log.cube_storage()
+    return storage if storage is not None and storage.log is log else None
+
+
+@runtime_checkable
 class Log(Protocol):
     """What ``open_log`` returns: a stream of frames in time order plus metadata.
 
@@ -169,3 +219,10 @@ class Log(Protocol):
     def __iter__(self) -> Iterator[Frame]: ...
 
     def __len__(self) -> int: ...
+
+    def cube_storage(self) -> CubeStorage | None:
+        """Where the frames' cubes are stored, when the log knows without reading a frame (a
+        native log: its manifest), else None. A wrapper that keeps the cubes as they are
+        forwards it with its own frames (``CubeStorage(self, store, <its frames without
+        cubes>)``); one that changes them returns None."""
+        ...

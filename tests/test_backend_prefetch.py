@@ -56,7 +56,7 @@ def _scans(log_obj, workers: int, limit: int | None = None):
     _, src = make_scan_source(cfg, log_obj)
     timers: dict[str, float] = {}
     out, hint = [], None
-    it = src.frames(log_obj, limit, timers)
+    it = src.stream(log_obj, limit, timers)
     try:
         for frame in it:
             src.set_hint(hint)
@@ -64,7 +64,7 @@ def _scans(log_obj, workers: int, limit: int | None = None):
             out.append((frame.index, fs))
             hint = fs.ego_velocity
     finally:
-        getattr(it, "close", lambda: None)()
+        it.close()
     return out, timers, src
 
 
@@ -91,9 +91,9 @@ def test_workers_give_the_inline_scans_bit_for_bit(cube_log, who_reads, monkeypa
     assert "frontend_workers_cpu" not in t0
     # who reads a frame's cubes: the workers, or the loop (as stored, into memory shared with
     # the workers, which decode them)
-    import radarslam.backend.scans as scans
+    import radarslam.frontend.workers as workers_mod
 
-    monkeypatch.setattr(scans, "_SHARE_CUBES", who_reads == "loop")
+    monkeypatch.setattr(workers_mod, "SHARE_CUBES", who_reads == "loop")
     for workers in (1, 2):
         before = _children()
         got, timers, _ = _scans(open_log(cube_log), workers)
@@ -229,7 +229,7 @@ def test_sources_without_cubes_start_no_worker(cube_log):
         name, src = make_scan_source(cfg.frontend, open_log(cube_log, with_cubes=False))
         if source == "auto":
             log_obj = open_log(cube_log, with_cubes=False)
-            it = src.frames(log_obj, 5, {})
+            it = src.stream(log_obj, 5, {})
             assert src.chosen == "points" and next(iter(it)).cubes is None
         else:
             assert not hasattr(src, "frames")
