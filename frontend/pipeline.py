@@ -412,7 +412,7 @@ class DualModeFrontend:
         """The state-free half of :meth:`process`: cubes -> fused points of both modes.
 
         Depends on the cubes and the configuration only (no hint, no frame time, no memory),
-        so frames may run in any order or in other processes (``backend.scans`` does); the
+        so frames may run in any order or in other processes (``frontend.workers`` does); the
         result is picklable.
         """
         if not isinstance(cubes, dict):

@@ -273,3 +273,49 @@ def test_auto_workers_only_where_they_read_the_cubes(cube_log):
         FrontendScans(load_config(overrides={"frontend": {"workers": 2}}).frontend, None).n_workers(open_log(SMOKE))
         == 2
     )
+
+
+CORRUPT = {"scale_error": 0.02, "heading_drift_deg_per_m": 0.1, "seed": 0}
+
+
+def test_corrupted_native_log_keeps_the_worker_path(cube_log):
+    """The corrupt wrapper (``--log-option corrupt=...``) changes the odometry only, so it
+    forwards the native log's cube storage: the loop iterates its corrupted frames without
+    cubes, the stored cubes reach the workers (read by the loop into shared memory), and the
+    scans and the SLAM result are those of the inline front-end bit for bit."""
+    from radarslam.backend.scans import FrontendScans
+    from radarslam.types import cube_storage_of
+
+    wrapped = open_log(cube_log, corrupt=CORRUPT)
+    storage = cube_storage_of(wrapped)
+    assert storage is not None and storage.store is not None
+    # the frames the loop iterates are the wrapper's (corrupted odometry), without cubes
+    corrupted_differs = False
+    for lean, full, bare in zip(storage.frames_without_cubes, wrapped, open_log(cube_log, with_cubes=False)):
+        assert lean.index == full.index and lean.cubes is None and full.cubes is not None
+        assert lean.odometry.v_mps.tobytes() == full.odometry.v_mps.tobytes()
+        assert lean.odometry.w_radps.tobytes() == full.odometry.w_radps.tobytes()
+        corrupted_differs |= lean.odometry.v_mps.tobytes() != bare.odometry.v_mps.tobytes()
+    assert corrupted_differs
+    # a wrapper that changes the cubes but forwards attributes does not get the store
+    assert cube_storage_of(_NaNCubeLog(open_log(cube_log), at=3)) is None
+    # workers: auto uses one for the wrapped log as for the bare one
+    auto = FrontendScans(load_config().frontend, None)
+    assert auto.n_workers(wrapped) == auto.n_workers(open_log(cube_log)) == (1 if (os.cpu_count() or 1) > 1 else 0)
+
+    inline, _, _ = _scans(open_log(cube_log, corrupt=CORRUPT), 0)
+    got, timers, _ = _scans(open_log(cube_log, corrupt=CORRUPT), 1)
+    _assert_same_scans(inline, got)
+    assert timers["frontend_loop_read"] > 0 and timers["frontend_workers_cpu"] > 0
+
+    res = {}
+    for workers in (0, 1):
+        cfg = load_config(overrides={"frontend": {"workers": workers}})
+        res[workers] = SlamPipeline(cfg).run(open_log(cube_log, corrupt=CORRUPT), progress=False)
+    a, b = res[0], res[1]
+    assert a.error is None and b.error is None and a.counts == b.counts
+    for name in ("ekf", "slam", "odometry"):
+        assert getattr(a, name).xyyaw.tobytes() == getattr(b, name).xyyaw.tobytes(), name
+    assert a.keyframe_poses.tobytes() == b.keyframe_poses.tobytes()
+    assert a.map.xy.tobytes() == b.map.xy.tobytes()
+    assert b.stage_seconds["frontend_workers_cpu"] > 0 and "frontend_workers_cpu" not in a.stage_seconds
