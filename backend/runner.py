@@ -2,7 +2,8 @@
 
 Outputs (docs/CONTRIBUTING.md "Run outputs"): odometry.tum, ekf.tum, slam.tum, kiss_icp.tum,
 ground_truth.tum, floorplan.json, map.ply, map_points.npz, graph.g2o, config.yaml,
-summary.json, map.png (occupancy grid with the trajectories). Whatever the run computed is
+summary.json, map.pgm + map.yaml (ROS map_server occupancy grid), map.png (the grid with the
+trajectories). Whatever the run computed is
 written even when it stopped on an error; the error goes into summary.json.
 """
 
@@ -18,10 +19,13 @@ from typing import Any
 import numpy as np
 import yaml
 
-from radarslam.atomic import write_bytes, write_text
+from radarslam.atomic import OutputError, remove_stale_temps, write_bytes, write_text
 from radarslam.backend.config import PipelineConfig
 from radarslam.backend.g2o import write_g2o
+from radarslam.backend.occupancy import OccupancyGrid, beam_models, build_occupancy, map_yaml, occupancy_rgb, to_pgm
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
+from radarslam.datasets.floorplan import write_floorplan
+from radarslam.errors import RadarSlamError
 
 log = logging.getLogger(__name__)
 
@@ -43,18 +47,72 @@ def run_log(
 
     config = config or PipelineConfig()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    opts = dict(log_options or {})
     src = Path(source)
+    if max_frames is not None and max_frames < 1:
+        raise RadarSlamError(f"--frames {max_frames}: must be at least 1")
+    _check_output_folder(src, out)
+    opts = dict(log_options or {})
     if config.frontend.source == "oracle" and src.suffix in (".yaml", ".yml"):
         opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
     log_obj = open_log(source, **opts)
+    clear_run_outputs(out)
     _write_config(out / "config.yaml", config, str(source))
     t0 = time.perf_counter()
     result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
     wall = time.perf_counter() - t0
     summary = write_outputs(result, out, config, str(source), wall)
     return result, summary
+
+
+#: the files a run (and ``eval`` on it) writes into its folder: a new run removes them first, so
+#: that no result of an earlier run into the same folder survives beside the new ones
+RUN_OUTPUTS = (
+    "odometry.tum",
+    "ekf.tum",
+    "slam.tum",
+    "kiss_icp.tum",
+    "ground_truth.tum",
+    "floorplan.json",
+    "map.ply",
+    "map_points.npz",
+    "graph.g2o",
+    "config.yaml",
+    "summary.json",
+    "map.png",
+    "metrics.json",
+    "report.md",
+)
+#: ``eval``'s report figures, in ``figures/`` of the run folder
+RUN_FIGURE_GLOBS = ("trajectories*.png", "map_by_mode*.png", "error_over_time.png", "range_doppler.png")
+
+
+def _check_output_folder(source: Path, out: Path) -> None:
+    """Refuse an output folder that is a file, or is (or is inside) the input log."""
+    if out.exists() and not out.is_dir():
+        raise RadarSlamError(f"{out}: the output must be a folder, and this is an existing file")
+    src, dst = source.resolve(), out.resolve()
+    if dst == src or src in dst.parents:
+        raise RadarSlamError(f"{out}: the output folder is the input log {source} (or inside it); choose another")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(out, exc) from None
+
+
+def clear_run_outputs(out: Path) -> int:
+    """Remove what an earlier run wrote into ``out`` (``RUN_OUTPUTS``, eval's figures and stale
+    temporary files), never other files; returns how many were removed."""
+    try:
+        victims = [out / name for name in RUN_OUTPUTS]
+        victims += [f for g in RUN_FIGURE_GLOBS for f in (out / "figures").glob(g)]
+        n = 0
+        for f in victims:
+            if f.is_file():
+                f.unlink()
+                n += 1
+        return n + remove_stale_temps(out)
+    except OSError as exc:
+        raise OutputError(out, exc) from None
 
 
 def _write_config(path: Path, config: PipelineConfig, source: str) -> None:
@@ -74,7 +132,8 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         try:
             fn()
         except (OSError, ValueError, RuntimeError, ImportError, MemoryError) as exc:
-            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+            problem = str(exc) if isinstance(exc, RadarSlamError) else f"{out / name}: {type(exc).__name__}: {exc}"
+            errors.append(problem)
             log.error("could not write %s: %s", name, exc)
 
     for name, traj in (
@@ -88,11 +147,9 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             comment = "T_world_robot, world frame" + (f" ({name})" if name != "ground_truth" else " (ground truth)")
             attempt(f"{name}.tum", lambda t=traj, n=name, c=comment: write_tum(out / f"{n}.tum", t, frame_comment=c))
     if result.floorplan is not None:
-        from radarslam.eval.io import floorplan_to_dict
-
         attempt(
             "floorplan.json",
-            lambda: write_text(out / "floorplan.json", json.dumps(floorplan_to_dict(result.floorplan), indent=1)),
+            lambda: write_floorplan(out / "floorplan.json", result.floorplan),
         )
     kf_t = np.array([k.t for k in result.keyframes[: len(result.keyframe_poses)]])
     if result.map is not None:
@@ -105,7 +162,15 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             write_g2o(out / "graph.g2o", verts, edges)
 
         attempt("graph.g2o", g2o)
-    attempt("map.png", lambda: _write_png(out / "map.png", result, config))
+    grids = []
+    t0 = time.perf_counter()
+    attempt("occupancy grid", lambda: grids.append(occupancy_of(result, config)))
+    occupancy_s = time.perf_counter() - t0
+    grid = grids[0] if grids else None
+    if grid is not None:
+        attempt("map.pgm", lambda: write_bytes(out / "map.pgm", to_pgm(grid)))
+        attempt("map.yaml", lambda: write_text(out / "map.yaml", map_yaml(grid, "map.pgm")))
+    attempt("map.png", lambda: _write_png(out / "map.png", result, grid))
 
     st = result.stage_seconds
     n = max(result.counts.get("frames", 0), 1)
@@ -124,6 +189,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         "stage_seconds": st,
         "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
         "wall_seconds": wall_s,
+        "occupancy_seconds": occupancy_s,
         "keyframe_t": kf_t.tolist(),
     }
     write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
@@ -169,20 +235,25 @@ def _write_ply(path: Path, result: SlamResult) -> None:
     write_bytes(path, header.encode("ascii") + rows.tobytes())
 
 
-def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
-    import matplotlib
+def occupancy_of(result: SlamResult, config: PipelineConfig) -> OccupancyGrid | None:
+    """The occupancy grid of the run's map points seen from their keyframes (None: no map)."""
+    mp = result.map
+    if mp is None or len(mp.xy) == 0 or len(result.keyframe_poses) == 0:
+        return None
+    beams = beam_models(result.radar_config, config.occupancy)
+    return build_occupancy(
+        mp.xy, mp.mode, mp.keyframe, result.keyframe_poses, result.radar_mount, beams, config.occupancy
+    )
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    from radarslam.backend.mapping import occupancy_grid
+def _write_png(path: Path, result: SlamResult, grid: OccupancyGrid | None) -> None:
+    """The occupancy grid (free white, occupied black, unknown grey) with the trajectories."""
+    from matplotlib.figure import Figure
 
-    xy = result.map.xy if result.map is not None else np.zeros((0, 2))
-    trajs = [t for t in (result.slam, result.ground_truth) if t is not None and len(t)]
-    extra = np.vstack([np.column_stack([t.x, t.y]) for t in trajs]) if trajs else None
-    H, ext = occupancy_grid(xy, config.map.grid_resolution_m, extra_xy=extra)
-    fig, ax = plt.subplots(figsize=(9, 6))
-    ax.imshow(H > 0, origin="lower", extent=ext, cmap="Greys", interpolation="nearest")
+    fig = Figure(figsize=(9, 6))
+    ax = fig.add_subplot()
+    if grid is not None:
+        ax.imshow(occupancy_rgb(grid.classes()), origin="lower", extent=grid.extent(), interpolation="nearest")
     for traj, style, label in (
         (result.ground_truth, "g-", "ground truth"),
         (result.odometry, "r:", "wheel odometry"),
@@ -198,8 +269,9 @@ def _write_png(path: Path, result: SlamResult, config: PipelineConfig) -> None:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"occupancy ({config.map.grid_resolution_m} m cells), {len(result.loops)} loop closures")
+    cells = f"{grid.resolution_m:.3g} m cells" if grid is not None else "no map"
+    legend = "free white, occupied black, unknown grey"
+    ax.set_title(f"occupancy grid ({cells}: {legend}), {len(result.loops)} loop closures")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    plt.close(fig)
     write_bytes(path, buf.getvalue())

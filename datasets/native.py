@@ -8,7 +8,7 @@ Layout (format_version 1)::
       imu.csv              t,yaw_rate_radps         gyro (absent if none)
       ground_truth.tum     t x y z qx qy qz qw      T_world_robot, for evo_traj tum (unchanged)
       ground_truth.csv     t,x_m,y_m,yaw_rad        the same poses, yaw exact (what NativeLog reads)
-      floorplan.json       {"walls": [{"from","to","material"}], "objects": [{"kind","center","size","yaw"}]}
+      floorplan.json       the floor plan (schema: ``radarslam.datasets.floorplan``)
       frames/chunk_000000.npz, chunk_000050.npz, ...  radar data, ``chunk_frames`` frames each
 
 All floats in text files are written with ``%.17g`` (exact float64 round trip); times in s,
@@ -58,10 +58,11 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
+from radarslam.datasets.floorplan import floorplan_from_dict, write_floorplan
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
-from radarslam.types import CubeStorage, FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D, Wall
+from radarslam.types import CubeStorage, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D
 
 __all__ = [
     "FORMAT_VERSION",
@@ -175,40 +176,6 @@ def _scenario_name(src: Any) -> str | None:
     return v if isinstance(v, str) else None
 
 
-def _floorplan_to_json(fp: FloorPlan) -> dict:
-    return {
-        "walls": [
-            {
-                "from": [float(w.start[0]), float(w.start[1])],
-                "to": [float(w.end[0]), float(w.end[1])],
-                "material": w.material,
-            }
-            for w in fp.walls
-        ],
-        "objects": [
-            {"kind": k, "center": [float(c[0]), float(c[1])], "size": [float(s[0]), float(s[1])], "yaw": float(yaw)}
-            for (k, c, s, yaw) in fp.objects
-        ],
-    }
-
-
-def _floorplan_from_json(path: Path, data: Any) -> FloorPlan:
-    def xy(v: Any) -> tuple[float, float]:
-        if not isinstance(v, (list, tuple)) or len(v) != 2:
-            raise ValueError(f"{v!r} is not a pair of numbers")
-        return (float(v[0]), float(v[1]))
-
-    try:
-        walls = [
-            Wall(start=xy(w["from"]), end=xy(w["to"]), material=str(w.get("material", "concrete")))
-            for w in data["walls"]
-        ]
-        objects = [(str(o["kind"]), xy(o["center"]), xy(o["size"]), float(o["yaw"])) for o in data.get("objects", [])]
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise LogFormatError(path, f"malformed floor plan ({type(exc).__name__}: {exc})") from None
-    return FloorPlan(walls=walls, objects=objects)
-
-
 class _CsvWriter:
     """Stream rows of floats to a CSV through a temporary file; ``commit`` moves it in place."""
 
@@ -234,7 +201,7 @@ class _CsvWriter:
     def abort(self) -> None:
         if not self.f.closed:
             self.f.close()
-        self.tmp.unlink(missing_ok=True)
+        self.out.abort()
 
 
 class _ChunkWriter:
@@ -309,7 +276,7 @@ class _ChunkWriter:
             self.zf.close()
         except Exception:  # closing a half-written zip may fail; the temp file goes anyway
             pass
-        self.tmp.unlink(missing_ok=True)
+        self.out.abort()
 
 
 def _check_samples(
@@ -532,7 +499,7 @@ def write_native_log(
             (out / name).unlink(missing_ok=True)
     fp = getattr(src, "floorplan", None)
     if fp is not None:
-        write_text(out / FLOORPLAN_NAME, json.dumps(_floorplan_to_json(fp), indent=1) + "\n")
+        write_floorplan(out / FLOORPLAN_NAME, fp)
     else:
         (out / FLOORPLAN_NAME).unlink(missing_ok=True)
 
@@ -591,6 +558,20 @@ def write_native_log(
 
 
 # ---- reading -------------------------------------------------------------------------------
+
+
+def _check_sample_count(path: Path, n_stated: int) -> None:
+    """A truncated or emptied sample file is an error naming it, not a run on part of it."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            next(f, None)  # the header
+            n = sum(1 for line in f if line.strip() and not line.lstrip().startswith("#"))
+    except FileNotFoundError:
+        raise LogFormatError(path, "missing (the manifest lists it)") from None
+    except OSError as exc:
+        raise LogFormatError(path, f"cannot read: {exc.strerror or exc}") from None
+    if n != n_stated:
+        raise LogFormatError(path, f"{n} samples, the manifest says {n_stated} (truncated or altered)")
 
 
 def _iter_csv(path: Path, header: str) -> Iterator[tuple[int, np.ndarray]]:
@@ -902,6 +883,9 @@ class NativeLog:
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
+        for entry, path in ((odo, self._odometry_file), (imu, self._imu_file)):
+            if entry is not None:
+                _check_sample_count(path, entry.n_samples)
         for c in self.chunks:
             p = self.root / c["file"]
             if not p.is_file():
@@ -929,7 +913,7 @@ class NativeLog:
                 raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
             except (OSError, UnicodeDecodeError) as exc:
                 raise LogFormatError(fpath, f"cannot read: {exc}") from None
-            self.floorplan = _floorplan_from_json(fpath, fdata)
+            self.floorplan = floorplan_from_dict(fdata, fpath)
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
         exact = entry.get("exact")

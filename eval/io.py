@@ -14,8 +14,10 @@ from typing import Any, Iterable
 import numpy as np
 
 from radarslam.atomic import write_text
+from radarslam.datasets.floorplan import floorplan_from_dict, floorplan_to_dict, read_floorplan  # noqa: F401 (re-exported)
+from radarslam.datasets.tum import read_tum_rows
 from radarslam.errors import LogFormatError, RadarSlamError
-from radarslam.types import FloorPlan, Trajectory2D, Wall
+from radarslam.types import FloorPlan, Trajectory2D
 
 #: trajectory files of a run folder, by method name (CONTRIBUTING.md "Run outputs")
 METHOD_FILES = {
@@ -39,50 +41,19 @@ class RunFolderError(RadarSlamError, FileNotFoundError):
 
 
 def read_tum(path: str | Path):
-    """Read a TUM file ``t x y z qx qy qz qw`` into an evo ``PoseTrajectory3D``.
-
-    Every line is checked first, so that a malformed one is reported with its number
-    (evo's own reader only says the matrix is not N x 8). Unlike ``radarslam.datasets.tum.read_tum``
-    (planar ``Trajectory2D``), z, roll and pitch are kept: any TUM file, 3D ones included, must
-    give the numbers evo gives.
+    """Read a TUM file into an evo ``PoseTrajectory3D`` (z, roll and pitch kept, so any TUM file,
+    3D ones included, gives the numbers evo gives), under the rule of
+    ``radarslam.datasets.tum.read_tum_rows``, which names the file and line of a bad one.
 
     Raises:
-        LogFormatError: missing file, a line without 8 numbers, non-finite values, time going back,
-            or no pose at all.
+        LogFormatError: as ``read_tum_rows``, and for a file with no pose at all.
     """
     from evo.core.trajectory import PoseTrajectory3D
 
-    p = Path(path)
-    if not p.is_file():
-        raise LogFormatError(p, "no such trajectory file")
-    rows: list[list[float]] = []
-    with p.open("r", encoding="utf-8", errors="replace") as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) != 8:
-                raise LogFormatError(
-                    p, f"expected 8 numbers 't x y z qx qy qz qw', found {len(parts)}: {line[:60]!r}", line=lineno
-                )
-            try:
-                vals = [float(v) for v in parts]
-            except ValueError:
-                raise LogFormatError(p, f"not a number in {line[:60]!r}", line=lineno) from None
-            if not all(math.isfinite(v) for v in vals):
-                raise LogFormatError(p, "non-finite value (nan/inf)", line=lineno)
-            q_norm = math.sqrt(sum(v * v for v in vals[4:8]))
-            if not 0.5 < q_norm < 1.5:
-                raise LogFormatError(p, f"quaternion norm {q_norm:.3g} is not 1", line=lineno)
-            if rows and vals[0] < rows[-1][0]:
-                raise LogFormatError(p, f"timestamp {vals[0]!r} goes back in time", line=lineno)
-            rows.append(vals)
-    if not rows:
-        raise LogFormatError(p, "no poses in trajectory file")
-    mat = np.asarray(rows, dtype=float)
-    quat_xyzw = mat[:, 4:8]
-    quat_wxyz = np.roll(quat_xyzw, 1, axis=1)
+    mat = read_tum_rows(path)
+    if not len(mat):
+        raise LogFormatError(path, "no poses in trajectory file")
+    quat_wxyz = np.roll(mat[:, 4:8], 1, axis=1)
     quat_wxyz /= np.linalg.norm(quat_wxyz, axis=1, keepdims=True)
     return PoseTrajectory3D(positions_xyz=mat[:, 1:4], orientations_quat_wxyz=quat_wxyz, timestamps=mat[:, 0])
 
@@ -123,45 +94,6 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def floorplan_from_dict(data: dict, source: str | Path = "floorplan.json") -> FloorPlan:
-    """Floor plan from the run folder's JSON: ``walls: [{from, to, material}], objects: [...]``.
-
-    Objects are ``{kind, center, size, yaw}`` (yaw in degrees, as in scenario files) or
-    ``[kind, center, size, yaw_rad]`` tuples (as in ``FloorPlan``).
-    """
-    try:
-        walls = [
-            Wall(
-                start=tuple(map(float, w["from"])),
-                end=tuple(map(float, w["to"])),
-                material=w.get("material", "concrete"),
-            )
-            for w in data.get("walls", [])
-        ]
-        objects = []
-        for o in data.get("objects", []):
-            if isinstance(o, dict):
-                yaw = float(o.get("yaw_rad", math.radians(float(o.get("yaw", 0.0)))))
-                objects.append(
-                    (str(o.get("kind", "object")), tuple(map(float, o["center"])), tuple(map(float, o["size"])), yaw)
-                )
-            else:
-                kind, center, size, yaw = o
-                objects.append((str(kind), tuple(map(float, center)), tuple(map(float, size)), float(yaw)))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise LogFormatError(source, f"malformed floor plan entry ({exc!r})") from None
-    return FloorPlan(walls=walls, objects=objects)
-
-
-def floorplan_to_dict(fp: FloorPlan) -> dict:
-    return {
-        "walls": [{"from": list(w.start), "to": list(w.end), "material": w.material} for w in fp.walls],
-        "objects": [
-            {"kind": k, "center": list(c), "size": list(s), "yaw_rad": float(y)} for (k, c, s, y) in fp.objects
-        ],
-    }
-
-
 @dataclass
 class RunFolder:
     """What the evaluation reads from a ``radarslam run`` output folder (all optional but checked)."""
@@ -176,6 +108,74 @@ class RunFolder:
     summary: dict = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)  # optional files absent (said in the metrics)
+
+
+#: the map_server image of a run folder and its yaml (CONTRIBUTING.md "Run outputs")
+OCCUPANCY_YAML = "map.yaml"
+
+
+@dataclass
+class OccupancyMap:
+    """A map_server map as nav2 reads it: cell classes 100 occupied, 0 free, -1 unknown, row 0 at
+    the lowest y (the image's last row), and the world extent (xmin, xmax, ymin, ymax), m."""
+
+    cells: np.ndarray
+    extent: tuple[float, float, float, float]
+    resolution_m: float
+
+
+def read_occupancy_map(yaml_path: str | Path) -> OccupancyMap:
+    """Load a map.yaml + its PGM (binary P5, 8 bit) with nav2 map_io's trinary rule:
+    occ = (255 - v) / 255 (negate 0), occupied above occupied_thresh, free below free_thresh.
+
+    Raises:
+        LogFormatError: a key or the image is missing or malformed (names the file).
+    """
+    import yaml
+
+    yp = Path(yaml_path)
+    try:
+        meta = yaml.safe_load(yp.read_text())
+        img_path = yp.parent / meta["image"]
+        res, (x0, y0, _yaw) = float(meta["resolution"]), meta["origin"]
+        occ_t, free_t, negate = float(meta["occupied_thresh"]), float(meta["free_thresh"]), int(meta["negate"])
+    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+        raise LogFormatError(yp, f"not a map_server yaml ({type(exc).__name__}: {exc})") from None
+    img = _read_pgm(img_path)
+    shade = img.astype(float) / 255.0
+    occ = shade if negate else 1.0 - shade
+    cells = np.full(img.shape, -1, dtype=np.int8)
+    cells[occ > occ_t] = 100
+    cells[occ < free_t] = 0
+    h, w = img.shape
+    return OccupancyMap(cells[::-1], (float(x0), float(x0) + w * res, float(y0), float(y0) + h * res), res)
+
+
+def _read_pgm(path: Path) -> np.ndarray:
+    """A binary 8-bit PGM (P5) as an (H, W) uint8 array, first row the image's top."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise LogFormatError(path, f"cannot read ({exc.strerror})") from None
+    tokens, pos = [], 0
+    while len(tokens) < 4 and pos < len(data):
+        while pos < len(data) and data[pos : pos + 1].isspace():
+            pos += 1
+        if data[pos : pos + 1] == b"#":
+            pos = data.find(b"\n", pos) + 1 or len(data)
+            continue
+        end = pos
+        while end < len(data) and not data[end : end + 1].isspace():
+            end += 1
+        tokens.append(data[pos:end])
+        pos = end
+    if len(tokens) < 4 or tokens[0] != b"P5" or tokens[3] != b"255":
+        raise LogFormatError(path, "not a binary 8-bit PGM (P5, maxval 255)")
+    w, h = int(tokens[1]), int(tokens[2])
+    pixels = np.frombuffer(data, dtype=np.uint8, count=w * h, offset=pos + 1) if len(data) >= pos + 1 + w * h else None
+    if pixels is None:
+        raise LogFormatError(path, f"image data shorter than {w} x {h}")
+    return pixels.reshape(h, w)
 
 
 def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> RunFolder:
@@ -208,10 +208,7 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
         run.missing.append(GROUND_TRUTH_FILE)
     fp_file = d / "floorplan.json"
     if fp_file.is_file():
-        try:
-            run.floorplan = floorplan_from_dict(json.loads(fp_file.read_text()), fp_file)
-        except json.JSONDecodeError as exc:
-            raise LogFormatError(fp_file, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+        run.floorplan = read_floorplan(fp_file)
     else:
         run.missing.append("floorplan.json")
     mp = d / "map_points.npz"

@@ -7,14 +7,13 @@ from typing import List, Optional
 
 import typer
 
-from radarslam.cli._common import app, one_line_errors, setup_logging
+from radarslam.cli._common import app, one_line_errors, resolve_source, setup_logging
 
 
 def _parse_set(items: list[str]) -> dict:
     """``section.key=value`` (value parsed as YAML) into nested dicts."""
-    import yaml
-
     from radarslam.errors import RadarSlamError
+    from radarslam.yamlio import YAMLError, load_yaml
 
     out: dict = {}
     for item in items:
@@ -25,7 +24,11 @@ def _parse_set(items: list[str]) -> dict:
         parts = key.strip().split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
-        node[parts[-1]] = yaml.safe_load(value)
+        try:
+            node[parts[-1]] = load_yaml(value)
+        except YAMLError as exc:
+            problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+            raise RadarSlamError(f"{item!r}: the value is not valid YAML ({problem})") from None
     return out
 
 
@@ -33,7 +36,7 @@ def _parse_set(items: list[str]) -> dict:
 @one_line_errors
 def run(
     source: Path = typer.Argument(
-        ..., help="native log, scenario .yaml, ROS bag, CARMEN log (anything open_log reads)"
+        ..., help="native log, scenario .yaml or built-in name (smoke, corridor, loop), ROS bag, CARMEN log"
     ),
     output: Path = typer.Option(..., "-o", "--output", help="output folder"),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML with partial overrides of the pipeline config"),
@@ -56,6 +59,7 @@ def run(
     from radarslam.backend.runner import run_log
 
     cfg = load_config(config, _parse_set(set_))
+    source = resolve_source(source)
     result, summary = run_log(source, output, cfg, progress=True, log_options=_parse_set(log_option), max_frames=frames)
     c = summary["counts"]
     typer.echo(
@@ -64,14 +68,15 @@ def run(
         f"{c.get('loop_closures', 0)} loop closures ({result.frontend_source} scans), {summary['wall_seconds']:.1f} s"
     )
     if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
-        try:
-            from radarslam.eval import evaluate_run, print_comparison_table
-        except ImportError:  # eval not installed: the run's files are still complete
-            typer.echo("radarslam.eval not available: no metrics table")
-        else:
-            met = evaluate_run(output)
-            print_comparison_table(met, title=f"radarslam run: {source}")
+        from radarslam.eval import evaluate_run, print_comparison_table
+
+        met = evaluate_run(output)
+        print_comparison_table(met, title=f"radarslam run: {source}")
     typer.echo(f"wrote {output}")
     if summary.get("error"):
         typer.echo(f"radarslam: error: run stopped early: {summary['error']} (partial results written)", err=True)
+        raise typer.Exit(code=1)
+    if summary.get("write_errors"):
+        for problem in summary["write_errors"]:
+            typer.echo(f"radarslam: error: {problem}", err=True)
         raise typer.Exit(code=1)

@@ -8,7 +8,7 @@ from typing import Any, Optional
 
 import typer
 
-from radarslam.cli._common import app, one_line_errors, setup_logging
+from radarslam.cli._common import app, one_line_errors, resolve_source, setup_logging
 
 
 class CubeFormat(str, enum.Enum):
@@ -22,7 +22,7 @@ def parse_vary(spec: str, scalar_keys: dict[str, type]) -> tuple[str, list[Any]]
     Raises:
         typer.BadParameter: bad syntax, or a key that is not a top-level scalar of a scenario.
     """
-    import yaml
+    from radarslam.yamlio import YAMLError, load_yaml
 
     key, sep, rhs = spec.partition("=")
     key, rhs = key.strip(), rhs.strip()
@@ -44,8 +44,8 @@ def parse_vary(spec: str, scalar_keys: dict[str, type]) -> tuple[str, list[Any]]
         values: list[Any] = list(range(a, b + 1))
     else:
         try:
-            values = [yaml.safe_load(v.strip()) for v in rhs.split(",") if v.strip()]
-        except yaml.YAMLError:
+            values = [load_yaml(v.strip()) for v in rhs.split(",") if v.strip()]
+        except YAMLError:
             raise typer.BadParameter(f"{spec!r}: values must be YAML scalars", param_hint="--vary") from None
     if not values:
         raise typer.BadParameter(f"{spec!r}: no values", param_hint="--vary")
@@ -61,15 +61,6 @@ def _scalar_keys() -> dict[str, type]:
         if any(t in ann for t in ("int", "float", "bool", "str")) and "list" not in ann and "dict" not in ann:
             scalar[field.alias or name] = field.annotation
     return scalar
-
-
-def _resolve_scenario(scenario: Path) -> Path:
-    """A path, or the name of a built-in scenario (``corridor``, ``loop``, ``smoke``...)."""
-    if scenario.exists() or scenario.suffix in (".yaml", ".yml") or len(scenario.parts) > 1:
-        return scenario
-    from radarslam.datasets.scenario import builtin_scenario
-
-    return builtin_scenario(str(scenario))
 
 
 @app.command()
@@ -96,13 +87,12 @@ def simulate(
 ) -> None:
     """Simulate a scenario (truth motion, wheel odometry, gyro, raw FMCW ADC cubes) into a native log."""
     setup_logging(verbose)
-    import yaml
-
     from radarslam.datasets.native import write_native_log
     from radarslam.datasets.scenario import Scenario, load_scenario
     from radarslam.datasets.simulator import Simulator
+    from radarslam.yamlio import load_yaml
 
-    path = _resolve_scenario(scenario)
+    path = resolve_source(scenario)
     base = load_scenario(path)  # validates, with errors naming the file and key
     make_points = None
     if points:
@@ -125,7 +115,7 @@ def simulate(
     runs: list[tuple[Scenario, Path]] = [(base, out)]
     if vary is not None:
         key, values = parse_vary(vary, _scalar_keys())
-        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+        raw = load_yaml(path.read_text(encoding="utf-8"))
         runs = []
         for v in values:
             data = dict(raw)
