@@ -116,8 +116,8 @@ class SlamPipeline:
             run.stop(exc)
         finally:
             bar.close()
-            if hasattr(iterator, "close"):
-                iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
+            iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
+            run.scan_source.close()
         return run.result()
 
 
@@ -147,10 +147,8 @@ class _Run:
         self.last_good = (0, 0.0)
 
     def frames(self, n_total: int):
-        """The frames; a scan source with ``frames`` may compute its front-end ahead in workers."""
-        if hasattr(self.scan_source, "frames"):
-            return self.scan_source.frames(self.log_obj, n_total, self.timers)
-        return iter(self.log_obj)
+        """The frames (a generator); the scan source may compute its front-end ahead in workers."""
+        return self.scan_source.stream(self.log_obj, n_total, self.timers)
 
     # ---- the steps of one frame ------------------------------------------------------------
     def add_frame(self, frame: Frame) -> None:
@@ -163,8 +161,7 @@ class _Run:
             self.wheel.append(tuple(np.asarray(a, float) for a in (o.t, o.v_mps, o.w_radps)))
         self.timers["ekf"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        if hasattr(self.scan_source, "set_hint"):
-            self.scan_source.set_hint(radar_velocity((ekf.speed_mps, 0.0), ekf.yaw_rate_radps, self.mount))
+        self.scan_source.set_hint(radar_velocity((ekf.speed_mps, 0.0), ekf.yaw_rate_radps, self.mount))
         scan = self.scan_source(frame)
         self.timers["frontend"] += time.perf_counter() - t0
         T_ekf = self._radar_update(frame, scan)
@@ -251,7 +248,7 @@ class _Run:
         ekf = self.odometry.ekf
         return SlamResult(
             source=str(getattr(self.log_obj, "path", "")),
-            frontend_source=getattr(self.scan_source, "chosen", None) or self.source_name,
+            frontend_source=self.scan_source.name,
             frame_t=ft,
             ekf=ekf_traj,
             slam=self._slam_trajectory(ft, ekf_arr, kf_poses),
