@@ -16,7 +16,9 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from radarslam.backend.ekf import EkfConfig
 from radarslam.errors import RadarSlamError
+from radarslam.frontend import FrontendConfig
 from radarslam.yamlio import load_yaml
 
 
@@ -24,20 +26,11 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-try:  # the front-end's own section when it exists
-    from radarslam.frontend import FrontendConfig as _FrontendDsp  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - front-end not installed yet
+def _chi2_3dof(probability: float) -> float:
+    """The chi-square(3) quantile of a gate's probability: a 3-dof Mahalanobis distance squared."""
+    from scipy.stats import chi2
 
-    class _FrontendDsp(BaseModel):  # type: ignore[no-redef]
-        model_config = ConfigDict(extra="allow")
-
-
-try:  # the EKF engineer's section when it exists
-    from radarslam.backend.ekf import EkfConfig as _EkfConfig  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover
-
-    class _EkfConfig(BaseModel):  # type: ignore[no-redef]
-        model_config = ConfigDict(extra="allow")
+    return float(chi2.ppf(probability, df=3))
 
 
 class OracleConfig(_Section):
@@ -65,7 +58,7 @@ class FrontendSection(_Section):
     """
 
     source: Literal["auto", "cubes", "points", "oracle"] = "auto"
-    dsp: _FrontendDsp = Field(default_factory=_FrontendDsp)
+    dsp: FrontendConfig = Field(default_factory=FrontendConfig)
     oracle: OracleConfig = Field(default_factory=OracleConfig)
     #: height band (m, radar frame) kept when projecting 3D points to the plane
     z_min_m: float = -0.5
@@ -99,11 +92,12 @@ class RegistrationConfig(_Section):
     #: kiss-icp adaptive threshold: initial value (m) and minimum motion to update it
     initial_threshold_m: float = 0.1
     min_motion_m: float = 0.05
-    #: accept: inlier fraction, minimum inliers, Mahalanobis gate against the EKF increment
+    #: accept: inlier fraction, minimum inliers, and the probability of the 3-dof Mahalanobis
+    #: gate of the registration against the EKF increment
     min_fitness: float = 0.5
     min_inliers: int = 15
     inlier_distance_m: float = 0.3
-    gate_chi2: float = 16.27  # chi2(3) at 99.9 %
+    gate_probability: float = Field(0.999, gt=0.0, lt=1.0)
     #: covariance: map neighbourhood of a correspondence (radius, count), point noise, caps
     neighbourhood_m: float = 0.5
     neighbourhood_k: int = 10
@@ -122,6 +116,11 @@ class RegistrationConfig(_Section):
     #: on the point-to-distribution cost (heading no longer sticks to the EKF guess), "none" off
     refine: Literal["distribution", "none"] = "distribution"
 
+    @property
+    def gate_chi2(self) -> float:
+        """``gate_probability`` as a chi-square(3) bound on the Mahalanobis distance squared."""
+        return _chi2_3dof(self.gate_probability)
+
 
 class GraphConfig(_Section):
     prior_sigmas: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
@@ -138,28 +137,25 @@ class GraphConfig(_Section):
     #: gate, then LM with the kept ones as Gaussians) or "lm" (LM, robust kernel on closures)
     final_optimizer: Literal["gated", "gnc", "lm"] = "gnc"
     gnc_inlier_probability: float = 0.99
-    #: final check of each loop closure against the loop-free graph (chi2(3) 99.9 %)
-    loop_gate_chi2: float = 16.27
+    #: probability of the final 3-dof check of each loop closure against the loop-free graph
+    loop_gate_probability: float = Field(0.999, gt=0.0, lt=1.0)
     #: the chain's marginals are scaled by this in the loop gates: odometry and registration
-    #: biases make the graph's drift larger than its covariance says (on the loop scenario the
-    #: true end-of-loop correction sat at d2 ~ 20-40 with the raw marginals before the graph
-    #: modelled the yaw-rate bias; with it, 4 let a closure 2 m off along the hallway through)
+    #: biases make the graph's drift larger than its covariance says; too large a scale lets a
+    #: closure metres off along a hallway through (docs/tuning.md)
     loop_chain_cov_scale: float = 2.0
     #: floor added to the EKF increment covariance (m^2, m^2, rad^2) so it is never singular
     odometry_cov_floor: tuple[float, float, float] = (1e-6, 1e-6, 1e-8)
     #: the EKF increment covariance is multiplied by this: its wheel yaw-rate bias estimate
-    #: leaves a heading error per keyframe of the order of its own sigma (measured on the loop
-    #: scenario against ground truth), which a graph must not take as exact
+    #: leaves a heading error per keyframe of the order of its own sigma, which a graph must not
+    #: take as exact (set against ground truth on the built-in scenes, docs/tuning.md)
     odometry_cov_scale: float = 8.0
-    #: same for registration factors (accumulated points are not independent; mean chi2 of
-    #: the registration factors against truth was ~4 for 3 dof on the loop scenario)
+    #: same for registration factors (accumulated points are not independent, so the alignment's
+    #: covariance is optimistic; docs/tuning.md)
     registration_cov_scale: float = 1.5
     #: a registration factor joins keyframe k to the accepted registration this many keyframes
     #: back (1: the previous keyframe; see pipeline._registration_anchor), unless the two
-    #: headings differ by more than the rotation limit (a turn: the previous keyframe). Cached
-    #: front-end scans, SLAM ATE with 1 / 5 / 10: corridor 0.052 / 0.031 / 0.029 m, loop
-    #: 0.041 / 0.047 / 0.030 m (loop start/end 0.036 / 0.032 / 0.032 m); on the loop scans of
-    #: two earlier front-end versions 5 closed one of them, 10 neither, 1 the other one
+    #: headings differ by more than the rotation limit (a turn: the previous keyframe): scan-to-map
+    #: errors are each alignment's jitter, not a random walk (docs/tuning.md)
     registration_anchor_keyframes: int = Field(5, ge=1)
     registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
@@ -169,6 +165,11 @@ class GraphConfig(_Section):
     yaw_bias_prior_degps: float = 0.3
     yaw_bias_random_walk_degps_per_sqrt_s: float = 0.01
     yaw_bias_gate_sigmas: float = 4.0
+
+    @property
+    def loop_gate_chi2(self) -> float:
+        """``loop_gate_probability`` as a chi-square(3) bound on the Mahalanobis distance squared."""
+        return _chi2_3dof(self.loop_gate_probability)
 
 
 class LoopClosureConfig(_Section):
@@ -197,8 +198,8 @@ class LoopClosureConfig(_Section):
     search_radius_m: float = 1.0
     search_step_m: float = 1.0
     #: solutions scored on the overlap (source points in the target's occupied cells of this
-    #: size, dilated by this many cells): the share within overlap_inlier_m (one map voxel; on
-    #: the two loop scenarios 0.12-0.15 m closed both, 0.1 or 0.2-0.25 m one of them); those
+    #: size, dilated by this many cells): the share within overlap_inlier_m (one map voxel,
+    #: docs/tuning.md); those
     #: within ambiguity_margin, or ambiguity_z binomial sigmas, of the best are look-alikes that
     #: spread the covariance; overlaps below min_overlap_ratio of the largest are dropped
     overlap_cell_m: float = 1.0
@@ -208,8 +209,8 @@ class LoopClosureConfig(_Section):
     ambiguity_z: float = 2.0
     min_overlap_ratio: float = 0.5
     #: look-alikes farther from the guess than this (Mahalanobis, the graph's relative-pose
-    #: covariance) are other places, left out of the spread (measured: 16.3 or 100 each broke
-    #: one of the loop scenario with two front-end versions and the small test loop; 40 none)
+    #: covariance, chi-square(3) units: a distance squared, not an acceptance gate) are other
+    #: places, left out of the spread (docs/tuning.md)
     lookalike_gate_chi2: float = 40.0
     #: a closure whose loose direction exceeds max_sigma_m gets this sigma along it (0: keep)
     ambiguous_sigma_m: float = 5.0
@@ -221,8 +222,9 @@ class LoopClosureConfig(_Section):
     #: accept: the tightest translation direction and the heading pinned to these sigmas
     max_sigma_m: float = 0.3
     max_sigma_yaw_deg: float = 1.0
-    #: Mahalanobis gate of the closure's correction against the graph's marginals (chi2(3) 99.9 %)
-    gate_chi2: float = 16.27
+    #: probability of the 3-dof Mahalanobis gate of the closure's correction against the graph's
+    #: marginals
+    gate_probability: float = Field(0.999, gt=0.0, lt=1.0)
     #: a closure that passes every check but that gate is kept aside and handed to the final
     #: batch (its loop-free consistency gate and GNC decide), not dropped: one slightly wrong
     #: closure accepted earlier makes the graph confident enough to gate the true ones out
@@ -236,6 +238,11 @@ class LoopClosureConfig(_Section):
     cooldown_keyframes: int = 1
     #: refresh the full estimate used for candidate gating every N keyframes
     refresh_keyframes: int = 10
+
+    @property
+    def gate_chi2(self) -> float:
+        """``gate_probability`` as a chi-square(3) bound on the Mahalanobis distance squared."""
+        return _chi2_3dof(self.gate_probability)
 
 
 class MapConfig(_Section):
@@ -275,7 +282,7 @@ class OccupancyConfig(_Section):
 
 class PipelineConfig(_Section):
     frontend: FrontendSection = Field(default_factory=FrontendSection)
-    ekf: _EkfConfig = Field(default_factory=_EkfConfig)
+    ekf: EkfConfig = Field(default_factory=EkfConfig)
     keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)

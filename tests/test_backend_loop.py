@@ -107,7 +107,7 @@ def test_closures_the_online_gate_holds_back_reach_the_final_batch(tmp_path, def
         overrides={
             "frontend": {"source": "oracle"},
             "kiss_icp_peer": False,
-            "loop_closure": {"min_time_gap_s": 30.0, "gate_chi2": 1e-9, "defer_gated": defer},
+            "loop_closure": {"min_time_gap_s": 30.0, "gate_probability": 1e-9, "defer_gated": defer},
         }
     )
     r = SlamPipeline(cfg).run(open_log(path, with_cubes=False), progress=False)
