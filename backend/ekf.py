@@ -74,7 +74,7 @@ from scipy.stats import chi2
 
 from radarslam.backend.odometry import TimestampError, check_increasing
 from radarslam.errors import LogFormatError, RadarSlamError
-from radarslam.geometry import wrap_angle
+from radarslam.geometry import relative_pose, wrap_angle
 from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
 
 logger = logging.getLogger(__name__)
@@ -191,13 +191,6 @@ class _UnicycleEKF(ExtendedKalmanFilter):
 
 def _pose2(p: np.ndarray) -> gtsam.Pose2:
     return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
-
-
-def _between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose2 between(a, b) = a^-1 b as (dx, dy, dyaw), translation in a's frame."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(b[2] - a[2]))])
 
 
 class OdometryEKF:
@@ -366,7 +359,7 @@ class OdometryEKF:
         """
         x, P = self._kf.x, self._kf.P
         a, b = x[ICLONE], x[0:3]
-        delta = _between(a, b)
+        delta = relative_pose(a, b)
         # world-frame errors xi_a, xi_b: T_a^-1 Exp(-xi_a) Exp(xi_b) T_b = delta Exp(Ad(T_b^-1) (xi_b - xi_a))
         # to first order; xi_b - xi_a is the twist error integrated between the two, small even
         # when both carry a large common heading drift

@@ -15,6 +15,7 @@ __all__ = [
     "compose",
     "matrix4_to_se2",
     "radar_velocity",
+    "relative_pose",
     "se2_from_matrix",
     "se2_matrix",
     "se2_to_matrix4",
@@ -42,6 +43,14 @@ def se2_from_matrix(T: np.ndarray) -> np.ndarray:
 def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pose of b in the frame of a, ``a^-1 b`` (both (3,) x, y, yaw), as gtsam's Pose2.between."""
     return se2_from_matrix(np.linalg.inv(se2_matrix(a)) @ se2_matrix(b))
+
+
+def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a^-1 b`` like :func:`between`, in closed form with the heading difference wrapped
+    (the EKF's increments: no matrix inverse, exact yaw difference)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(b[2] - a[2]))])
 
 
 def compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
