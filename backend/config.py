@@ -273,6 +273,25 @@ class OccupancyConfig(_Section):
     max_cells: int = Field(4_000_000, ge=1)
 
 
+class GhostConfig(_Section):
+    """Ghost and clutter removal from the map (radarslam.backend.ghosts), on the occupancy grid
+    of the consistency-filtered points."""
+
+    enabled: bool = True
+    #: a cell above this occupancy probability blocks the rays that cross it
+    blocking_probability: float = Field(0.8, gt=0.5, lt=1.0)
+    #: a point this close behind the last blocking cell on its ray is kept: the wall's own band of
+    #: hits (range resolution, pose error, the keyframe's travel) is this thick (m)
+    behind_margin_m: float = Field(0.3, ge=0.0)
+    #: the surface through a blocking cell: the principal axes of the map points this close to it
+    #: (m); a line when the minor axis variance is below ``line_eigen_ratio`` x the major one
+    surface_radius_m: float = Field(0.6, gt=0.0)
+    line_eigen_ratio: float = Field(0.1, gt=0.0, le=1.0)
+    #: a point whose own cell is below this occupancy probability lies in space other keyframes
+    #: carved free (only effective above occupancy.p_clamp_min, the lowest a cell can reach)
+    free_probability: float = Field(0.125, gt=0.0, lt=0.5)
+
+
 class PipelineConfig(_Section):
     frontend: FrontendSection = Field(default_factory=FrontendSection)
     ekf: _EkfConfig = Field(default_factory=_EkfConfig)
@@ -282,6 +301,7 @@ class PipelineConfig(_Section):
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
     map: MapConfig = Field(default_factory=MapConfig)
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
+    ghosts: GhostConfig = Field(default_factory=GhostConfig)
     #: write kiss-icp's own pipeline on the same scans as the radar-only peer
     kiss_icp_peer: bool = True
 

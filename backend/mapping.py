@@ -1,17 +1,20 @@
 """The map: every keyframe's stationary points re-projected with the optimised poses, isolated
 points (seen by one keyframe only, like most multipath ghosts) removed by a multi-keyframe
-consistency check, optionally clustered into objects (scipy DBSCAN-like via open3d). No file
-I/O here: :mod:`radarslam.backend.runner` writes it.
+consistency check, then ghosts behind surfaces and clutter in free space removed
+(:mod:`radarslam.backend.ghosts`), optionally clustered into objects (scipy DBSCAN-like via
+open3d). The removed points are kept apart with the stage that removed them, so that the removal
+can be scored. No file I/O here: :mod:`radarslam.backend.runner` writes it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import MapConfig
+from radarslam.backend.ghosts import CONSISTENCY, KEPT, GhostContext, ghost_removal
 from radarslam.geometry import transform_xy
 
 
@@ -22,12 +25,32 @@ class MapPoints:
     keyframe: np.ndarray  # (N,) int
     cluster: np.ndarray | None = None  # (N,) int, -1 = noise
     n_raw: int = 0  # before the consistency filter
+    #: the points the filters removed (world frame, m), their mode, keyframe and removal code
+    #: (radarslam.backend.ghosts: CONSISTENCY, BEHIND_SURFACE, FREE_SPACE)
+    removed_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    removed_mode: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="U5"))
+    removed_keyframe: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    removed_by: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
 
 
-def build_map(scans: list[np.ndarray], modes: list[np.ndarray], poses: np.ndarray, cfg: MapConfig) -> MapPoints:
-    """Re-project keyframe scans (robot frame, (N_k, 2)) with poses (K, 3); keep a point when
-    points of at least ``min_keyframes`` distinct keyframes (itself included) lie within
-    ``consistency_radius_m``."""
+def consistent(xy: np.ndarray, keyframe: np.ndarray, cfg: MapConfig) -> np.ndarray:
+    """(N,) bool: points of at least ``min_keyframes`` distinct keyframes (itself included) lie
+    within ``consistency_radius_m``."""
+    if cfg.min_keyframes <= 1 or len(xy) == 0:
+        return np.ones(len(xy), bool)
+    neigh = cKDTree(xy).query_ball_point(xy, cfg.consistency_radius_m)
+    return np.array([len(set(keyframe[nb].tolist())) >= cfg.min_keyframes for nb in neigh], dtype=bool)
+
+
+def build_map(
+    scans: list[np.ndarray],
+    modes: list[np.ndarray],
+    poses: np.ndarray,
+    cfg: MapConfig,
+    ghosts: GhostContext | None = None,
+) -> MapPoints:
+    """Re-project keyframe scans (robot frame, (N_k, 2)) with poses (K, 3); keep the consistent
+    points (:func:`consistent`), then, with ``ghosts``, those the ghost tests keep."""
     xy, md, kf = [], [], []
     for k, (s, m) in enumerate(zip(scans, modes)):
         if k >= len(poses) or len(s) == 0:
@@ -38,17 +61,22 @@ def build_map(scans: list[np.ndarray], modes: list[np.ndarray], poses: np.ndarra
     if not xy:
         return MapPoints(np.zeros((0, 2)), np.zeros(0, dtype="U5"), np.zeros(0, dtype=int))
     xy_a, md_a, kf_a = np.concatenate(xy), np.concatenate(md), np.concatenate(kf)
-    n_raw = len(xy_a)
-    if cfg.min_keyframes > 1:
-        tree = cKDTree(xy_a)
-        neigh = tree.query_ball_point(xy_a, cfg.consistency_radius_m)
-        keep = np.array([len(set(kf_a[nb].tolist())) >= cfg.min_keyframes for nb in neigh], dtype=bool)
-        xy_a, md_a, kf_a = xy_a[keep], md_a[keep], kf_a[keep]
-    mp = MapPoints(xy_a, md_a, kf_a, None, n_raw)
-    if cfg.cluster and len(xy_a):
-        from radarslam.o3d import import_open3d
-
-        o3d = import_open3d()
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy_a, np.zeros(len(xy_a))])))
-        mp.cluster = np.asarray(pc.cluster_dbscan(eps=cfg.cluster_eps_m, min_points=cfg.cluster_min_points))
+    code = np.where(consistent(xy_a, kf_a, cfg), KEPT, CONSISTENCY).astype(np.int8)
+    if ghosts is not None:
+        sel = np.nonzero(code == KEPT)[0]
+        code[sel] = ghost_removal(xy_a[sel], md_a[sel], kf_a[sel], poses, ghosts)
+    keep = code == KEPT
+    mp = MapPoints(xy_a[keep], md_a[keep], kf_a[keep], None, len(xy_a))
+    mp.removed_xy, mp.removed_mode, mp.removed_keyframe = xy_a[~keep], md_a[~keep], kf_a[~keep]
+    mp.removed_by = code[~keep]
+    if cfg.cluster and keep.any():
+        mp.cluster = _clusters(mp.xy, cfg)
     return mp
+
+
+def _clusters(xy: np.ndarray, cfg: MapConfig) -> np.ndarray:
+    from radarslam.o3d import import_open3d
+
+    o3d = import_open3d()
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy, np.zeros(len(xy))])))
+    return np.asarray(pc.cluster_dbscan(eps=cfg.cluster_eps_m, min_points=cfg.cluster_min_points))

@@ -17,11 +17,13 @@ import numpy as np
 
 from radarslam.backend.config import PipelineConfig
 from radarslam.backend.ekf import OdometryStage
+from radarslam.backend.ghosts import GhostContext
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframe_backend import KeyframeBackend, KeyframeOutcome
 from radarslam.backend.keyframes import Keyframe, KeyframeSelector
 from radarslam.backend.loop_closure import LoopClosure
 from radarslam.backend.mapping import MapPoints, build_map
+from radarslam.backend.occupancy import beam_models
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
 from radarslam.geometry import between, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
@@ -238,7 +240,7 @@ class _Run:
         kf_poses, graph_info = self._final_poses()
         t0 = time.perf_counter()
         b = self.backend
-        mp = build_map(b.scans, b.modes, kf_poses, self.cfg.map) if len(kf_poses) else None
+        mp = build_map(b.scans, b.modes, kf_poses, self.cfg.map, self._ghost_context()) if len(kf_poses) else None
         self.timers["map"] += time.perf_counter() - t0
         ft = np.asarray(self.frame_t)
         ekf_arr = np.asarray(self.ekf_poses).reshape(-1, 3)
@@ -270,6 +272,10 @@ class _Run:
             radar_config=getattr(self.log_obj, "radar_config", None),
             outcomes=b.outcomes,
         )
+
+    def _ghost_context(self) -> GhostContext:
+        beams = beam_models(self.log_obj.radar_config, self.cfg.occupancy)
+        return GhostContext(tuple(float(v) for v in self.mount), beams, self.cfg.occupancy, self.cfg.ghosts)
 
     def _final_poses(self) -> tuple[np.ndarray, dict]:
         try:

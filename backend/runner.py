@@ -211,6 +211,14 @@ def _write_npz(path: Path, result: SlamResult, kf_t: np.ndarray) -> None:
     }
     if mp.cluster is not None:
         arrays["cluster"] = mp.cluster
+    # what the ghost and consistency filters removed, and which stage did (eval scores it)
+    arrays.update(
+        removed_x=mp.removed_xy[:, 0],
+        removed_y=mp.removed_xy[:, 1],
+        removed_mode=mp.removed_mode.astype("U5"),
+        removed_keyframe=mp.removed_keyframe,
+        removed_by=mp.removed_by,
+    )
     np.savez(buf, **arrays)
     write_bytes(path, buf.getvalue())
 

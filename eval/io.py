@@ -103,6 +103,7 @@ class RunFolder:
     ground_truth: Any = None  # evo PoseTrajectory3D or None
     floorplan: FloorPlan | None = None
     map_points: dict[str, np.ndarray] | None = None  # x, y (world, m), mode (str), keyframe (int)
+    removed_points: dict[str, np.ndarray] | None = None  # the same, removed by the map's filters, + removed_by
     keyframe_t: np.ndarray | None = None  # (K,) keyframe times (s), from map_points.npz or summary.json
     keyframe_poses: np.ndarray | None = None  # (K, 3) optimised keyframe poses the map was built with
     summary: dict = field(default_factory=dict)
@@ -224,6 +225,14 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
                     "mode": np.asarray(z["mode"]).astype(str) if "mode" in z else np.full(n, "long"),
                     "keyframe": np.asarray(z["keyframe"], int) if "keyframe" in z else np.full(n, -1),
                 }
+                if "removed_by" in z:  # what the map's filters removed (radarslam.backend.ghosts codes)
+                    run.removed_points = {
+                        "x": np.asarray(z["removed_x"], float),
+                        "y": np.asarray(z["removed_y"], float),
+                        "mode": np.asarray(z["removed_mode"]).astype(str),
+                        "keyframe": np.asarray(z["removed_keyframe"], int),
+                        "removed_by": np.asarray(z["removed_by"], int),
+                    }
                 if "keyframe_t" in z:
                     run.keyframe_t = np.asarray(z["keyframe_t"], float)
                 if "keyframe_poses" in z:

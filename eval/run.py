@@ -72,6 +72,7 @@ def evaluate_run(
         "map": None,
         "maps": {},
         "movers": None,
+        "ghost_removal": None,
         "notes": notes,
     }
     for fname in run.missing:
@@ -105,6 +106,7 @@ def evaluate_run(
             m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))
         }
         out["maps"] = {"slam": out["map"], **_method_maps(run, xy, notes)}
+        out["ghost_removal"] = ghost_removal_metrics(run, notes)
     if mover_frames > 0:
         out["movers"] = _mover_removal(out["source"], mover_frames, notes, run)
     for n in notes:  # each said once, here
@@ -112,6 +114,45 @@ def evaluate_run(
     if write:
         eio.write_json_atomic(run.path / METRICS_FILE, out)
     return out
+
+
+def ghost_removal_metrics(run: eio.RunFolder, notes: list[str]) -> dict[str, Any] | None:
+    """Removal of the map's filters (kept and removed points) scored per simulator label, with
+    the floor-plan ghost share before and after (``radarslam.eval.map_labels``)."""
+    from radarslam.eval import map_labels as ml
+
+    rp, mp = run.removed_points, run.map_points
+    if rp is None or run.keyframe_poses is None or run.keyframe_t is None:
+        notes.append("map_points.npz has no removed points or keyframe poses: ghost removal not scored")
+        return None
+    log = _simulated_log((run.config or {}).get("source"))
+    if log is None:
+        notes.append("ghost removal not scored: the source is not a simulated log")
+        return None
+    xy = np.concatenate([np.column_stack([mp["x"], mp["y"]]), np.column_stack([rp["x"], rp["y"]])])
+    mode = np.concatenate([mp["mode"], rp["mode"]])
+    kf = np.concatenate([mp["keyframe"], rp["keyframe"]])
+    removed_by = np.concatenate([np.zeros(len(mp["x"]), int), rp["removed_by"]])
+    labels = ml.label_map_points(xy, mode, kf, run.keyframe_poses, run.keyframe_t, log)
+    res = ml.removal_scores(labels, removed_by)
+    far = mq.nearest_structure_distance(xy, run.floorplan) > mq.GHOST_DISTANCE_M
+    res["floorplan_ghost_share_before"] = float(far.mean()) if len(far) else None
+    res["floorplan_ghost_share_after"] = float(far[removed_by == 0].mean()) if (removed_by == 0).any() else None
+    return res
+
+
+def _simulated_log(source: str | None):
+    """The run's source opened without cubes when it is a simulated scenario (its frames carry
+    the scatterers' labels), else None."""
+    if not source:
+        return None
+    from radarslam.datasets import open_log
+
+    try:
+        log = open_log(source, with_cubes=False)
+    except RadarSlamError:  # a reader without that option: a recorded log
+        return None
+    return log if log.scenario_yaml is not None else None
 
 
 def _method_maps(run: eio.RunFolder, xy: np.ndarray, notes: list[str]) -> dict[str, Any]:
