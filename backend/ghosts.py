@@ -10,8 +10,9 @@ cast from its keyframe's optimised pose through the radar mount:
   the point's ray more than ``behind_margin_m`` before it, and the point lies more than
   ``behind_margin_m`` behind the surface through that cell, measured along the surface's normal
   (the principal axes of the map points around the cell; cells whose points form no line, such
-  as a cart or a cluster of ghosts, block nothing). Measured along the ray, a wall point seen at grazing incidence would be far "behind" its own
-  wall's band of hits; across the wall it is within the band's thickness;
+  as a cart or a cluster of ghosts, block nothing). Measured along the ray, a wall point seen
+  at grazing incidence would be far "behind" its own wall's band of hits; across the wall it
+  is within the band's thickness;
 - **in free space**: the point's own cell has an occupancy probability below
   ``free_probability``: the misses of other keyframes' rays outweigh its hits.
 

@@ -41,6 +41,14 @@ def eval_(
         typer.echo(
             f"mover removal over {mv['frames']} frames: precision {_f(mv['precision'])}, recall {_f(mv['recall'])}"
         )
+    gr = met.get("ghost_removal")
+    if gr:
+        typer.echo(
+            f"ghost removal: floor-plan ghost share {_f(gr['floorplan_ghost_share_before'])} -> "
+            f"{_f(gr['floorplan_ghost_share_after'])}, static points kept {_f(gr['static_kept_share'])}, "
+            f"ghost points removed {_f(gr['labels']['ghost']['recall'])}, precision {_f(gr['precision'])}, "
+            f"recall {_f(gr['recall'])}"
+        )
     typer.echo(f"wrote {Path(run_dir) / 'metrics.json'}")
     if report:
         typer.echo(f"wrote {write_report([run_dir], run_dir)}")
