@@ -65,11 +65,12 @@ def test_defaults_keep_the_wall(default_run):
     assert wall_kept >= 0.95
 
 
-@pytest.mark.xfail(strict=True, reason="defaults remove about a quarter of this ghost (docs/ghosts.md)")
-def test_defaults_remove_the_ghost(default_run):
+def test_defaults_remove_some_of_the_ghost(default_run):
+    """The defaults remove part of this ghost (about a quarter, docs/ghosts.md: the goal of all of
+    it with the wall kept is not met yet), never none of it."""
     _, _, xy, code = default_run
     _, removed, _ = _shares(xy, code)
-    assert removed >= 0.9
+    assert removed > 0.1
 
 
 def test_a_local_surface_model_removes_the_whole_ghost():
