@@ -319,6 +319,282 @@ def _prepare_out_dir(out: Path) -> None:
         remove_stale_temps(folder)  # temp files of an interrupted earlier run
 
 
+def _check_write_args(cube_format: str, chunk_frames: int) -> None:
+    if cube_format not in CUBE_FORMATS:
+        raise ValueError(f"cube_format must be one of {CUBE_FORMATS}, got {cube_format!r}")
+    if chunk_frames < 1:
+        raise ValueError("chunk_frames must be >= 1")
+
+
+class _LogWriter:
+    """The frames part of one ``write_native_log``: checks each frame against the contract and
+    streams it into the sample files and chunks, remembering what the manifest will say."""
+
+    def __init__(
+        self,
+        src: Log,
+        src_name: Any,
+        out: Path,
+        *,
+        cubes: bool,
+        points: bool,
+        scatterers: bool,
+        cube_format: str,
+        chunk_frames: int,
+        make_points: Callable[[Frame], np.ndarray] | None,
+    ):
+        self.src_name = src_name
+        self.frames_dir = out / FRAMES_DIR
+        self.cubes, self.points, self.scatterers = cubes, points, scatterers
+        self.cube_format = cube_format
+        self.chunk_frames = chunk_frames
+        self.make_points = make_points
+        self.has_odo = bool(getattr(src, "has_wheel_odometry", True))
+        self.has_imu = bool(getattr(src, "has_imu", False))
+        self.odo_w = _CsvWriter(out / ODOMETRY_NAME, ODOMETRY_HEADER) if self.has_odo else None
+        self.imu_w = _CsvWriter(out / IMU_NAME, IMU_HEADER) if self.has_imu else None
+        self.chunk: _ChunkWriter | None = None
+        self.chunks: list[dict] = []
+        self.written: set[str] = set()
+        self.cube_modes: tuple[str, ...] | None = None
+        self.cube_shapes: dict[str, list[int]] = {}
+        self.any_points = self.any_scatterers = self.any_pose = False
+        self.t_prev = -math.inf
+        self.t_odo = self.t_imu = -math.inf
+        self.k = 0
+
+    def add(self, frame: Frame) -> None:
+        """Check one frame and write it (the frame time, radar data, samples, then the chunk)."""
+        t = float(frame.t)
+        if not math.isfinite(t) or t <= self.t_prev:
+            raise LogFormatError(
+                self.src_name, f"frame time {t!r} does not follow the previous {self.t_prev!r}", frame=self.k
+            )
+        fcubes = self._checked_cubes(frame) if self.cubes else None
+        fpoints = self._frame_points(frame) if self.points else None
+        if not self.scatterers:
+            frame = dataclasses.replace(frame, scatterers=None)
+        self._write_samples(frame, t)
+        self._add_to_chunk(frame, fcubes, fpoints)
+        self.t_prev = t
+        self.k += 1
+
+    def _checked_cubes(self, frame: Frame) -> dict[str, np.ndarray]:
+        """The frame's cubes; the first frame fixes the modes and shapes every later one must have."""
+        src_name, k = self.src_name, self.k
+        if not frame.cubes:
+            raise LogFormatError(src_name, "frame has no ADC cubes (write with cubes=False)", frame=k)
+        if self.cube_modes is None:
+            self.cube_modes = tuple(m for m in ("long", "short") if m in frame.cubes) + tuple(
+                sorted(m for m in frame.cubes if m not in ("long", "short"))
+            )
+            self.cube_shapes = {m: list(np.shape(frame.cubes[m])) for m in self.cube_modes}
+        if set(frame.cubes) != set(self.cube_modes):
+            raise LogFormatError(
+                src_name, f"cube modes {sorted(frame.cubes)} differ from {list(self.cube_modes)}", frame=k
+            )
+        for m in self.cube_modes:
+            if list(np.shape(frame.cubes[m])) != self.cube_shapes[m]:
+                raise LogFormatError(
+                    src_name,
+                    f"{m} cube shape {np.shape(frame.cubes[m])} differs from {tuple(self.cube_shapes[m])}",
+                    frame=k,
+                )
+        return frame.cubes
+
+    def _frame_points(self, frame: Frame) -> np.ndarray:
+        """The frame's point scan, made by ``make_points`` when the frame carries cubes only."""
+        fpoints = frame.points
+        if fpoints is None:
+            if self.make_points is None:
+                raise LogFormatError(
+                    self.src_name, "frame has no point scan and no make_points was given", frame=self.k
+                )
+            fpoints = self.make_points(frame)
+        fpoints = np.asarray(fpoints)
+        if fpoints.dtype.hasobject:
+            raise LogFormatError(self.src_name, "point array holds Python objects", frame=self.k)
+        return fpoints
+
+    def _write_samples(self, frame: Frame, t: float) -> None:
+        """The frame's odometry and IMU samples, checked against its interval (t_prev, t]."""
+        if self.odo_w is not None:
+            o = frame.odometry
+            ot = np.asarray(o.t, dtype=float)
+            _check_samples(self.src_name, self.k, "odometry", ot, self.t_prev, t, self.t_odo, o.v_mps, o.w_radps)
+            self.odo_w.write(ot, np.asarray(o.v_mps, dtype=float), np.asarray(o.w_radps, dtype=float))
+            if ot.size:
+                self.t_odo = float(ot[-1])
+        if self.imu_w is not None and frame.imu is not None:
+            it = np.asarray(frame.imu.t, dtype=float)
+            _check_samples(self.src_name, self.k, "imu", it, self.t_prev, t, self.t_imu, frame.imu.yaw_rate_radps)
+            self.imu_w.write(it, np.asarray(frame.imu.yaw_rate_radps, dtype=float))
+            if it.size:
+                self.t_imu = float(it[-1])
+
+    def _add_to_chunk(self, frame: Frame, fcubes: dict[str, np.ndarray] | None, fpoints: np.ndarray | None) -> None:
+        """Add the frame to the open chunk (a new one when none is open); a full chunk is committed."""
+        k = self.k
+        if self.chunk is None:
+            path = self.frames_dir / f"chunk_{k:06d}.npz"
+            self.chunk = _ChunkWriter(path, k, self.cube_format if self.cubes else None, self.cube_modes or ())
+        try:
+            self.chunk.add(k, frame, fcubes, fpoints)
+        except ValueError as exc:
+            raise LogFormatError(self.src_name, str(exc), frame=k) from None
+        self.any_points |= fpoints is not None
+        self.any_scatterers |= frame.scatterers is not None
+        self.any_pose |= frame.T_world_robot_true is not None
+        if len(self.chunk) >= self.chunk_frames:
+            self._commit_chunk()
+
+    def _commit_chunk(self) -> None:
+        self.chunks.append(self.chunk.commit())
+        self.written.add(self.chunk.path.name)
+        self.chunk = None
+
+    def finish(self) -> None:
+        """Commit the last chunk and the sample files; a log without frames is an error."""
+        if self.chunk is not None:
+            self._commit_chunk()
+        if self.k == 0:
+            raise LogFormatError(self.src_name, "the log has no frames")
+        for w in (self.odo_w, self.imu_w):
+            if w is not None:
+                w.commit()
+
+    def abort(self) -> None:
+        """Drop every temporary file still open (the committed chunks stay, the manifest is absent)."""
+        for w in (self.odo_w, self.imu_w):
+            if w is not None:
+                w.abort()
+        if self.chunk is not None:
+            self.chunk.abort()
+
+
+def _stream_frames(writer: _LogWriter, src: Log, out: Path, progress: bool, max_frames: int | None) -> None:
+    """Write the source's frames (up to ``max_frames``) with a progress bar; on any failure the
+    temporary files go and the exception propagates."""
+    from radarslam.progress import progress as progress_bar
+
+    try:
+        try:
+            total = len(src)
+        except TypeError:
+            total = None
+        if max_frames is not None:
+            total = max_frames if total is None else min(total, max_frames)
+        bar = progress_bar(total=total, unit="frame", desc=f"writing {out.name}", enabled=progress, leave=False)
+        with bar:
+            for frame in src if max_frames != 0 else ():
+                writer.add(frame)
+                bar.update(1)
+                if max_frames is not None and writer.k >= max_frames:
+                    break  # before the source makes (simulates) one more frame
+        writer.finish()
+    except BaseException:
+        writer.abort()
+        raise
+
+
+def _settle_frames(out: Path, writer: _LogWriter) -> None:
+    """Remove what an earlier log left that this one does not have, and put the chunks on disk."""
+    frames_dir = writer.frames_dir
+    # files of an earlier, longer log in the same folder
+    for p in frames_dir.glob("chunk_*.npz"):
+        if p.name not in writer.written:
+            p.unlink()
+    # the chunks are on disk before a manifest can say the log is complete
+    for name in writer.written:
+        _fsync(frames_dir / name)
+    _fsync(frames_dir)
+    for name, present in ((ODOMETRY_NAME, writer.has_odo), (IMU_NAME, writer.has_imu)):
+        if not present:
+            (out / name).unlink(missing_ok=True)
+
+
+def _write_side_files(out: Path, src: Log) -> tuple[Trajectory2D | None, Any]:
+    """Ground truth, floor plan and scenario of the source, each removed when the source has none.
+    Returns (ground truth, floor plan) for the manifest."""
+    gt = getattr(src, "ground_truth", None)
+    if gt is not None:
+        write_tum(out / GT_TUM_NAME, gt, "T_world_robot, world frame (x forward, y left, yaw ccw)")
+        rows = "\n".join(",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw))
+        write_text(out / GT_CSV_NAME, GT_HEADER + "\n" + rows + ("\n" if rows else ""))
+    else:
+        for name in (GT_TUM_NAME, GT_CSV_NAME):
+            (out / name).unlink(missing_ok=True)
+    fp = getattr(src, "floorplan", None)
+    if fp is not None:
+        write_floorplan(out / FLOORPLAN_NAME, fp)
+    else:
+        (out / FLOORPLAN_NAME).unlink(missing_ok=True)
+
+    # optional like the floor plan above: a source that is not a simulated log has no scenario
+    scenario_yaml = getattr(src, "scenario_yaml", None)
+    if scenario_yaml is not None:
+        write_text(out / SCENARIO_NAME, scenario_yaml)
+    else:
+        (out / SCENARIO_NAME).unlink(missing_ok=True)
+    return gt, fp
+
+
+def _cubes_entry(writer: _LogWriter) -> dict | None:
+    """The manifest's ``data.cubes``: storage format, modes and shapes (None without cubes)."""
+    if not writer.cubes:
+        return None
+    return {
+        "format": writer.cube_format,
+        "modes": list(writer.cube_modes or ()),
+        "shapes": writer.cube_shapes,
+        "scale_convention": SCALE_CONVENTION if writer.cube_format == "int16" else None,
+    }
+
+
+def _manifest(src: Log, writer: _LogWriter, gt: Trajectory2D | None, fp: Any) -> dict:
+    """The manifest of a written log (what ``NativeLog`` validates with ``_Manifest``)."""
+    rc = getattr(src, "radar_config", None)
+    from radarslam import __version__
+
+    odo_w, imu_w, chunks = writer.odo_w, writer.imu_w, writer.chunks
+    return {
+        "format": "radarslam-native-log",
+        "format_version": FORMAT_VERSION,
+        "created_by": f"radarslam {__version__}",
+        "scenario": _scenario_name(src),
+        "source": str(writer.src_name),
+        "units": {
+            "t": "s",
+            "x, y, range": "m",
+            "yaw, azimuth": "rad",
+            "v_mps, radial_velocity": "m/s",
+            "w_radps, yaw_rate_radps": "rad/s",
+            "cubes": "ADC counts, complex noise of unit variance per sample",
+        },
+        "radar_config": rc.to_dict() if hasattr(rc, "to_dict") else None,
+        "radar_mount": [float(v) for v in getattr(src, "radar_mount", (0.0, 0.0, 0.0))],
+        "n_frames": writer.k,
+        "t_first": chunks[0]["t_first"],
+        "t_last": chunks[-1]["t_last"],
+        "data": {
+            "cubes": _cubes_entry(writer),
+            "points": writer.any_points,
+            "scatterers": writer.any_scatterers,
+            "pose_true": writer.any_pose,
+        },
+        "wheel_odometry": {"file": ODOMETRY_NAME, "n_samples": odo_w.n} if odo_w is not None else None,
+        "imu": {"file": IMU_NAME, "n_samples": imu_w.n} if imu_w is not None else None,
+        "ground_truth": (
+            {"tum": GT_TUM_NAME, "exact": GT_CSV_NAME, "n_poses": len(gt), "frame": "T_world_robot"}
+            if gt is not None
+            else None
+        ),
+        "floorplan": FLOORPLAN_NAME if fp is not None else None,
+        "chunk_frames": writer.chunk_frames,
+        "chunks": chunks,
+    }
+
+
 def write_native_log(
     src: Log,
     out_dir: str | Path,
@@ -353,216 +629,30 @@ def write_native_log(
         LogFormatError: the source breaks the frame contract (non-increasing times, odometry
             outside its frame interval, a missing cube) or the folder cannot take a log.
     """
-    from radarslam.progress import progress as progress_bar
-
-    if cube_format not in CUBE_FORMATS:
-        raise ValueError(f"cube_format must be one of {CUBE_FORMATS}, got {cube_format!r}")
-    if chunk_frames < 1:
-        raise ValueError("chunk_frames must be >= 1")
+    _check_write_args(cube_format, chunk_frames)
     out = Path(out_dir)
     src_name = getattr(src, "path", None) or "log"
     if isinstance(src, NativeLog) and Path(src.path).resolve() == out.resolve():
         raise LogFormatError(out, "cannot rewrite a native log into its own folder; write to another folder")
     _prepare_out_dir(out)
-    frames_dir = out / FRAMES_DIR
-
-    has_odo = bool(getattr(src, "has_wheel_odometry", True))
-    has_imu = bool(getattr(src, "has_imu", False))
-    odo_w = _CsvWriter(out / ODOMETRY_NAME, ODOMETRY_HEADER) if has_odo else None
-    imu_w = _CsvWriter(out / IMU_NAME, IMU_HEADER) if has_imu else None
-    chunk: _ChunkWriter | None = None
-    chunks: list[dict] = []
-    written: set[str] = set()
-    cube_modes: tuple[str, ...] | None = None
-    cube_shapes: dict[str, list[int]] = {}
-    any_points = any_scatterers = any_pose = False
-    t_prev = -math.inf
-    t_odo = t_imu = -math.inf
-    k = 0
-    try:
-        try:
-            total = len(src)
-        except TypeError:
-            total = None
-        if max_frames is not None:
-            total = max_frames if total is None else min(total, max_frames)
-        bar = progress_bar(total=total, unit="frame", desc=f"writing {out.name}", enabled=progress, leave=False)
-        with bar:
-            for frame in src if max_frames != 0 else ():
-                t = float(frame.t)
-                if not math.isfinite(t) or t <= t_prev:
-                    raise LogFormatError(src_name, f"frame time {t!r} does not follow the previous {t_prev!r}", frame=k)
-                # -- radar data --
-                fcubes = None
-                if cubes:
-                    if not frame.cubes:
-                        raise LogFormatError(src_name, "frame has no ADC cubes (write with cubes=False)", frame=k)
-                    if cube_modes is None:
-                        cube_modes = tuple(m for m in ("long", "short") if m in frame.cubes) + tuple(
-                            sorted(m for m in frame.cubes if m not in ("long", "short"))
-                        )
-                        cube_shapes = {m: list(np.shape(frame.cubes[m])) for m in cube_modes}
-                    if set(frame.cubes) != set(cube_modes):
-                        raise LogFormatError(
-                            src_name, f"cube modes {sorted(frame.cubes)} differ from {list(cube_modes)}", frame=k
-                        )
-                    for m in cube_modes:
-                        if list(np.shape(frame.cubes[m])) != cube_shapes[m]:
-                            raise LogFormatError(
-                                src_name,
-                                f"{m} cube shape {np.shape(frame.cubes[m])} differs from {tuple(cube_shapes[m])}",
-                                frame=k,
-                            )
-                    fcubes = frame.cubes
-                fpoints = None
-                if points:
-                    fpoints = frame.points
-                    if fpoints is None:
-                        if make_points is None:
-                            raise LogFormatError(
-                                src_name, "frame has no point scan and no make_points was given", frame=k
-                            )
-                        fpoints = make_points(frame)
-                    fpoints = np.asarray(fpoints)
-                    if fpoints.dtype.hasobject:
-                        raise LogFormatError(src_name, "point array holds Python objects", frame=k)
-                if not scatterers:
-                    frame = dataclasses.replace(frame, scatterers=None)
-                # -- odometry / imu --
-                if odo_w is not None:
-                    o = frame.odometry
-                    ot = np.asarray(o.t, dtype=float)
-                    _check_samples(src_name, k, "odometry", ot, t_prev, t, t_odo, o.v_mps, o.w_radps)
-                    odo_w.write(ot, np.asarray(o.v_mps, dtype=float), np.asarray(o.w_radps, dtype=float))
-                    if ot.size:
-                        t_odo = float(ot[-1])
-                if imu_w is not None and frame.imu is not None:
-                    it = np.asarray(frame.imu.t, dtype=float)
-                    _check_samples(src_name, k, "imu", it, t_prev, t, t_imu, frame.imu.yaw_rate_radps)
-                    imu_w.write(it, np.asarray(frame.imu.yaw_rate_radps, dtype=float))
-                    if it.size:
-                        t_imu = float(it[-1])
-                # -- chunk --
-                if chunk is None:
-                    path = frames_dir / f"chunk_{k:06d}.npz"
-                    chunk = _ChunkWriter(path, k, cube_format if cubes else None, cube_modes or ())
-                try:
-                    chunk.add(k, frame, fcubes, fpoints)
-                except ValueError as exc:
-                    raise LogFormatError(src_name, str(exc), frame=k) from None
-                any_points |= fpoints is not None
-                any_scatterers |= frame.scatterers is not None
-                any_pose |= frame.T_world_robot_true is not None
-                if len(chunk) >= chunk_frames:
-                    chunks.append(chunk.commit())
-                    written.add(chunk.path.name)
-                    chunk = None
-                t_prev = t
-                k += 1
-                bar.update(1)
-                if max_frames is not None and k >= max_frames:
-                    break  # before the source makes (simulates) one more frame
-        if chunk is not None:
-            chunks.append(chunk.commit())
-            written.add(chunk.path.name)
-            chunk = None
-        if k == 0:
-            raise LogFormatError(src_name, "the log has no frames")
-        for w in (odo_w, imu_w):
-            if w is not None:
-                w.commit()
-    except BaseException:
-        for w in (odo_w, imu_w):
-            if w is not None:
-                w.abort()
-        if chunk is not None:
-            chunk.abort()
-        raise
-
-    # files of an earlier, longer log in the same folder
-    for p in frames_dir.glob("chunk_*.npz"):
-        if p.name not in written:
-            p.unlink()
-    # the chunks are on disk before a manifest can say the log is complete
-    for name in written:
-        _fsync(frames_dir / name)
-    _fsync(frames_dir)
-    for name, present in ((ODOMETRY_NAME, has_odo), (IMU_NAME, has_imu)):
-        if not present:
-            (out / name).unlink(missing_ok=True)
-
-    gt = getattr(src, "ground_truth", None)
-    if gt is not None:
-        write_tum(out / GT_TUM_NAME, gt, "T_world_robot, world frame (x forward, y left, yaw ccw)")
-        rows = "\n".join(",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw))
-        write_text(out / GT_CSV_NAME, GT_HEADER + "\n" + rows + ("\n" if rows else ""))
-    else:
-        for name in (GT_TUM_NAME, GT_CSV_NAME):
-            (out / name).unlink(missing_ok=True)
-    fp = getattr(src, "floorplan", None)
-    if fp is not None:
-        write_floorplan(out / FLOORPLAN_NAME, fp)
-    else:
-        (out / FLOORPLAN_NAME).unlink(missing_ok=True)
-
-    # optional like the floor plan above: a source that is not a simulated log has no scenario
-    scenario_yaml = getattr(src, "scenario_yaml", None)
-    if scenario_yaml is not None:
-        write_text(out / SCENARIO_NAME, scenario_yaml)
-    else:
-        (out / SCENARIO_NAME).unlink(missing_ok=True)
-
-    rc = getattr(src, "radar_config", None)
-    from radarslam import __version__
-
-    manifest = {
-        "format": "radarslam-native-log",
-        "format_version": FORMAT_VERSION,
-        "created_by": f"radarslam {__version__}",
-        "scenario": _scenario_name(src),
-        "source": str(src_name),
-        "units": {
-            "t": "s",
-            "x, y, range": "m",
-            "yaw, azimuth": "rad",
-            "v_mps, radial_velocity": "m/s",
-            "w_radps, yaw_rate_radps": "rad/s",
-            "cubes": "ADC counts, complex noise of unit variance per sample",
-        },
-        "radar_config": rc.to_dict() if hasattr(rc, "to_dict") else None,
-        "radar_mount": [float(v) for v in getattr(src, "radar_mount", (0.0, 0.0, 0.0))],
-        "n_frames": k,
-        "t_first": chunks[0]["t_first"],
-        "t_last": chunks[-1]["t_last"],
-        "data": {
-            "cubes": (
-                {
-                    "format": cube_format,
-                    "modes": list(cube_modes or ()),
-                    "shapes": cube_shapes,
-                    "scale_convention": SCALE_CONVENTION if cube_format == "int16" else None,
-                }
-                if cubes
-                else None
-            ),
-            "points": any_points,
-            "scatterers": any_scatterers,
-            "pose_true": any_pose,
-        },
-        "wheel_odometry": {"file": ODOMETRY_NAME, "n_samples": odo_w.n} if odo_w is not None else None,
-        "imu": {"file": IMU_NAME, "n_samples": imu_w.n} if imu_w is not None else None,
-        "ground_truth": (
-            {"tum": GT_TUM_NAME, "exact": GT_CSV_NAME, "n_poses": len(gt), "frame": "T_world_robot"}
-            if gt is not None
-            else None
-        ),
-        "floorplan": FLOORPLAN_NAME if fp is not None else None,
-        "chunk_frames": chunk_frames,
-        "chunks": chunks,
-    }
+    writer = _LogWriter(
+        src,
+        src_name,
+        out,
+        cubes=cubes,
+        points=points,
+        scatterers=scatterers,
+        cube_format=cube_format,
+        chunk_frames=chunk_frames,
+        make_points=make_points,
+    )
+    _stream_frames(writer, src, out, progress, max_frames)
+    _settle_frames(out, writer)
+    gt, fp = _write_side_files(out, src)
+    manifest = _manifest(src, writer, gt, fp)
     write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1) + "\n")
     _fsync(out)
-    log.info("wrote native log %s: %d frames in %d chunks", out, k, len(chunks))
+    log.info("wrote native log %s: %d frames in %d chunks", out, writer.k, len(writer.chunks))
     return out
 
 
