@@ -53,7 +53,7 @@ import os
 import tokenize
 import zipfile
 from pathlib import Path
-from typing import Annotated, Any, Callable, Iterator, Literal, Optional
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Iterator, Literal, Optional
 
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -63,7 +63,10 @@ from radarslam.datasets.floorplan import floorplan_from_dict, write_floorplan
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
-from radarslam.types import CubeStorage, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D
+from radarslam.types import CubeStorage, FloorPlan, Frame, ImuSamples, Log, OdometrySamples, Trajectory2D
+
+if TYPE_CHECKING:
+    from radarslam.radar import RadarConfig
 
 __all__ = [
     "FORMAT_VERSION",
@@ -513,7 +516,7 @@ def _settle_frames(out: Path, writer: _LogWriter) -> None:
             (out / name).unlink(missing_ok=True)
 
 
-def _write_side_files(out: Path, src: Log) -> tuple[Trajectory2D | None, Any]:
+def _write_side_files(out: Path, src: Log) -> tuple[Trajectory2D | None, FloorPlan | None]:
     """Ground truth, floor plan and scenario of the source, each removed when the source has none.
     Returns (ground truth, floor plan) for the manifest."""
     gt = getattr(src, "ground_truth", None)
@@ -551,7 +554,7 @@ def _cubes_entry(writer: _LogWriter) -> dict | None:
     }
 
 
-def _manifest(src: Log, writer: _LogWriter, gt: Trajectory2D | None, fp: Any) -> dict:
+def _manifest(src: Log, writer: _LogWriter, gt: Trajectory2D | None, fp: FloorPlan | None) -> dict:
     """The manifest of a written log (what ``NativeLog`` validates with ``_Manifest``)."""
     rc = getattr(src, "radar_config", None)
     from radarslam import __version__
@@ -908,6 +911,90 @@ class _Manifest(_Entry):
     chunks: list[_Chunk]
 
 
+def _read_manifest_json(mpath: Path) -> dict:
+    """The manifest as a JSON object; a missing one means the write did not finish."""
+    if not mpath.is_file():
+        raise LogFormatError(mpath, "missing: not a complete native log (was the write interrupted?)")
+    try:
+        m = json.loads(mpath.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise LogFormatError(mpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LogFormatError(mpath, f"cannot read: {exc}") from None
+    if not isinstance(m, dict):
+        raise LogFormatError(mpath, "not a JSON object")
+    return m
+
+
+def _check_format_version(mpath: Path, m: dict) -> int:
+    """The manifest's format version, refused when it is newer than this reader (checked before
+    the schema, so a newer log gets "upgrade", not a schema error)."""
+    version = m.get("format_version")
+    if not isinstance(version, int):
+        raise LogFormatError(mpath, "format_version missing or not an integer")
+    if version > FORMAT_VERSION:
+        raise LogFormatError(
+            mpath,
+            f"format_version {version} is newer than this radarslam reads ({FORMAT_VERSION}); upgrade radarslam",
+        )
+    return version
+
+
+def _validate_manifest(mpath: Path, m: dict) -> _Manifest:
+    """The manifest checked against the schema; the first violation names its key."""
+    try:
+        return _Manifest.model_validate(m)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        key = ".".join(str(k) for k in err["loc"]) or "(top level)"
+        raise LogFormatError(mpath, f"{key}: {err['msg']}") from None
+
+
+def _check_chunk_sequence(mpath: Path, chunks: list[dict], n_frames: int) -> None:
+    """The chunks follow each other without gap or overlap and hold ``n_frames`` in all."""
+    first = 0
+    for i, c in enumerate(chunks):
+        if c["first_frame"] != first:
+            raise LogFormatError(mpath, f"chunks.{i}.first_frame is {c['first_frame']}, expected {first}")
+        first += c["n_frames"]
+    if first != n_frames:
+        raise LogFormatError(mpath, f"chunks hold {first} frames, n_frames says {n_frames}")
+
+
+def _read_radar_config(mpath: Path, rc: dict | None, cube_info: dict | None) -> RadarConfig | None:
+    """The manifest's radar configuration (None when absent), checked field by field and
+    against the stored cube shapes."""
+    if rc is None:
+        return None
+    from radarslam.radar import RadarConfig
+
+    try:
+        radar_config = RadarConfig.from_dict(rc)
+        _check_radar_config(radar_config)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise LogFormatError(mpath, f"radar_config: {exc}") from None
+    for m, shape in (cube_info or {}).get("shapes", {}).items():
+        if m in radar_config.modes and tuple(shape) != radar_config.mode(m).cube_shape:
+            raise LogFormatError(
+                mpath,
+                f"data.cubes.shapes.{m} {shape} disagrees with radar_config {radar_config.mode(m).cube_shape}",
+            )
+    return radar_config
+
+
+def _read_floorplan(fpath: Path) -> FloorPlan:
+    """The floor plan file the manifest lists, parsed by ``radarslam.datasets.floorplan``."""
+    try:
+        fdata = json.loads(fpath.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise LogFormatError(fpath, "missing (the manifest lists it)") from None
+    except json.JSONDecodeError as exc:
+        raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LogFormatError(fpath, f"cannot read: {exc}") from None
+    return floorplan_from_dict(fdata, fpath)
+
+
 class NativeLog:
     """A native log folder opened for streaming (implements radarslam.types.Log).
 
@@ -923,69 +1010,33 @@ class NativeLog:
         self.max_frames = max_frames
         self.with_cubes = bool(with_cubes)
         mpath = self.root / MANIFEST_NAME
-        if not mpath.is_file():
-            raise LogFormatError(mpath, "missing: not a complete native log (was the write interrupted?)")
-        try:
-            m = json.loads(mpath.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise LogFormatError(mpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise LogFormatError(mpath, f"cannot read: {exc}") from None
-        if not isinstance(m, dict):
-            raise LogFormatError(mpath, "not a JSON object")
-        version = m.get("format_version")
-        if not isinstance(version, int):
-            raise LogFormatError(mpath, "format_version missing or not an integer")
-        if version > FORMAT_VERSION:
-            raise LogFormatError(
-                mpath,
-                f"format_version {version} is newer than this radarslam reads ({FORMAT_VERSION}); upgrade radarslam",
-            )
-        try:
-            man = _Manifest.model_validate(m)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            key = ".".join(str(k) for k in err["loc"]) or "(top level)"
-            raise LogFormatError(mpath, f"{key}: {err['msg']}") from None
+        m = _read_manifest_json(mpath)
+        version = _check_format_version(mpath, m)
+        man = _validate_manifest(mpath, m)
         self.n_frames = man.n_frames
         self.chunks = [c.model_dump() for c in man.chunks]
         self.radar_mount = tuple(man.radar_mount)
         self.cube_info = man.data.cubes.model_dump() if man.data.cubes is not None else None
-        rc = man.radar_config
         odo, imu = man.wheel_odometry, man.imu
         gt = man.ground_truth.model_dump() if man.ground_truth is not None else None
-        fp = man.floorplan
-        first = 0
-        for i, c in enumerate(self.chunks):
-            if c["first_frame"] != first:
-                raise LogFormatError(mpath, f"chunks.{i}.first_frame is {c['first_frame']}, expected {first}")
-            first += c["n_frames"]
-        if first != self.n_frames:
-            raise LogFormatError(mpath, f"chunks hold {first} frames, n_frames says {self.n_frames}")
+        _check_chunk_sequence(mpath, self.chunks, self.n_frames)
         self.manifest = m
         self.format_version = version
         self.scenario_name = m.get("scenario")
-        if rc is not None:
-            from radarslam.radar import RadarConfig
-
-            try:
-                self.radar_config = RadarConfig.from_dict(rc)
-                _check_radar_config(self.radar_config)
-            except (KeyError, TypeError, ValueError, AttributeError) as exc:
-                raise LogFormatError(mpath, f"radar_config: {exc}") from None
-            for m, shape in (self.cube_info or {}).get("shapes", {}).items():
-                if m in self.radar_config.modes and tuple(shape) != self.radar_config.mode(m).cube_shape:
-                    raise LogFormatError(
-                        mpath,
-                        f"data.cubes.shapes.{m} {shape} disagrees with radar_config "
-                        f"{self.radar_config.mode(m).cube_shape}",
-                    )
-        else:
-            self.radar_config = None
+        self.radar_config = _read_radar_config(mpath, man.radar_config, self.cube_info)
         self.has_wheel_odometry = odo is not None
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
+        self._check_listed_files(odo, imu, gt)
+        self.ground_truth = self._read_ground_truth(gt) if gt is not None else None
+        self.floorplan = _read_floorplan(self.root / man.floorplan) if man.floorplan is not None else None
+        spath = self.root / SCENARIO_NAME
+        self.scenario_yaml: str | None = spath.read_text(encoding="utf-8") if spath.is_file() else None
+
+    def _check_listed_files(self, odo: _Samples | None, imu: _Samples | None, gt: dict | None) -> None:
+        """Every file the manifest lists exists, sample files hold their stated sample count and
+        chunks their recorded size."""
         for entry, path, header in ((odo, self._odometry_file, ODOMETRY_HEADER), (imu, self._imu_file, IMU_HEADER)):
             if entry is not None:
                 _check_sample_count(path, header, entry.n_samples)
@@ -1004,21 +1055,6 @@ class NativeLog:
         for name in listed:
             if not (self.root / name).is_file():
                 raise LogFormatError(self.root / name, "missing (the manifest lists it)")
-        self.ground_truth = self._read_ground_truth(gt) if gt is not None else None
-        self.floorplan = None
-        if fp is not None:
-            fpath = self.root / fp
-            try:
-                fdata = json.loads(fpath.read_text(encoding="utf-8"))
-            except FileNotFoundError:
-                raise LogFormatError(fpath, "missing (the manifest lists it)") from None
-            except json.JSONDecodeError as exc:
-                raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
-            except (OSError, UnicodeDecodeError) as exc:
-                raise LogFormatError(fpath, f"cannot read: {exc}") from None
-            self.floorplan = floorplan_from_dict(fdata, fpath)
-        spath = self.root / SCENARIO_NAME
-        self.scenario_yaml: str | None = spath.read_text(encoding="utf-8") if spath.is_file() else None
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
         exact = entry.get("exact")
