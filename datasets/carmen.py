@@ -69,6 +69,7 @@ import numpy as np
 
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.errors import LogFormatError
+from radarslam.geometry import wrap_angle
 from radarslam.types import Frame, OdometrySamples, Trajectory2D, points_from_xy
 
 log = logging.getLogger(__name__)
@@ -154,10 +155,6 @@ def _spread_bad_runs(t: np.ndarray, good: np.ndarray, first_left: float, trailin
     return out
 
 
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 def _arc(v: float, w: float, h: float) -> tuple[float, float]:
     """End point (x, y) of a constant-twist arc of duration h from the origin, heading +x."""
     a = w * h
@@ -234,7 +231,7 @@ def differentiate_poses(
             dt = t1 - t0
             (x0, y0, th0), (x1, y1, th1) = poses[k - 1], poses[k]
             dx, dy = x1 - x0, y1 - y0
-            dth = float(_wrap(th1 - th0))
+            dth = float(wrap_angle(th1 - th0))
             mid = th0 + dth / 2
             fwd = dx * np.cos(mid) + dy * np.sin(mid)
             lat = -dx * np.sin(mid) + dy * np.cos(mid)
@@ -265,11 +262,11 @@ def differentiate_poses(
             chord = float(np.hypot(dx, dy))
             heading = float(np.arctan2(dy, dx))
             sign = 1.0
-            rot1 = float(_wrap(heading - th0))
+            rot1 = float(wrap_angle(heading - th0))
             if abs(rot1) > np.pi / 2:  # moving backwards: the shorter turn
                 heading, sign = heading + np.pi, -1.0
-                rot1 = float(_wrap(heading - th0))
-            rot2 = float(_wrap(th1 - heading))
+                rot1 = float(wrap_angle(heading - th0))
+            rot2 = float(wrap_angle(th1 - heading))
             h = dt / 3
             if max(abs(rot1), abs(rot2)) / h > max(max_yaw_rate_radps, abs(dth / dt)):
                 # no plausible motion makes this sideways step (pose jitter of a scan matcher, a

@@ -37,6 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from radarslam.datasets.registry import Reader, open_log, register_reader
 from radarslam.datasets.scenario import Scenario, load_scenario_source, scenario_to_yaml
 from radarslam.errors import RadarSlamError
+from radarslam.geometry import wrap_angle
 from radarslam.radar import MODES, ModeConfig, RadarConfig, amplitude_from_radar_equation, synthesize_cube
 from radarslam.types import (
     LABEL_GHOST,
@@ -166,10 +167,6 @@ def _integrate(x, y, yaw, v, w, dt):
     xa = x + v / w_safe * (np.sin(yaw1) - np.sin(yaw))
     ya = y - v / w_safe * (np.cos(yaw1) - np.cos(yaw))
     return np.where(straight, xs, xa), np.where(straight, ys, ya), yaw1
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 # ---- the scene -------------------------------------------------------------------------------
