@@ -59,7 +59,7 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
-from radarslam.datasets.floorplan import floorplan_from_dict, write_floorplan
+from radarslam.datasets.floorplan import read_floorplan, write_floorplan
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
 from radarslam.errors import LogFormatError
@@ -983,16 +983,10 @@ def _read_radar_config(mpath: Path, rc: dict | None, cube_info: dict | None) -> 
 
 
 def _read_floorplan(fpath: Path) -> FloorPlan:
-    """The floor plan file the manifest lists, parsed by ``radarslam.datasets.floorplan``."""
-    try:
-        fdata = json.loads(fpath.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LogFormatError(fpath, "missing (the manifest lists it)") from None
-    except json.JSONDecodeError as exc:
-        raise LogFormatError(fpath, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LogFormatError(fpath, f"cannot read: {exc}") from None
-    return floorplan_from_dict(fdata, fpath)
+    """The floor plan file the manifest lists, read by ``radarslam.datasets.floorplan``."""
+    if not fpath.is_file():
+        raise LogFormatError(fpath, "missing (the manifest lists it)")
+    return read_floorplan(fpath)
 
 
 class NativeLog:
