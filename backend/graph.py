@@ -103,6 +103,11 @@ class KeyframeGraph:
         self.graph = gtsam.NonlinearFactorGraph()
         self.plain = gtsam.NonlinearFactorGraph()
         self._loop_slots: list[int] = []
+        #: after ``optimize_batch``: the final weight of every loop closure, in the order they were
+        #: added (``add_between(..., robust=True)``, which is the order of the back-end's
+        #: ``loops``): 0 for one the gate rejected, GNC's weight (> 0.5 kept) for the others;
+        #: None when the batch ran without the gate (``final_optimizer`` lm, or its fallback)
+        self.loop_weights: np.ndarray | None = None
         self.initial = gtsam.Values()
         self.edges: list[GraphEdge] = []
         self._new_factors = gtsam.NonlinearFactorGraph()
@@ -246,6 +251,7 @@ class KeyframeGraph:
         seconds of its parts.
         """
         self.batch_timing_s, self.batch_stats = {}, {}
+        self.loop_weights = None
         self.update()
         start = gtsam.Values(self.estimate())
         for k in range(len(self)):
@@ -266,6 +272,7 @@ class KeyframeGraph:
                     exc_line(exc),
                 )
                 info = {"fallback": f"lm after {self.config.final_optimizer} failed: {exc_line(exc)}"}
+                self.loop_weights = None
         if values is None:
             t0 = self.clock()
             res = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations)
@@ -370,7 +377,9 @@ class KeyframeGraph:
         self.batch_timing_s["gnc"] = self.clock() - t0
         self.batch_stats["gnc_base"] = base
         loop_w = w[new_loop_slots]
-        self.loop_weights = loop_w
+        # GNC saw only the closures the gate kept: spread its weights back over every slot
+        self.loop_weights = np.zeros(len(self._loop_slots))
+        self.loop_weights[[self._loop_slots.index(sl) for sl in kept]] = loop_w
         return values, {
             "optimizer": "gnc",
             "initial_error": float(graph.error(start)),

@@ -184,10 +184,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         "counts": result.counts,
         "ekf": result.ekf_stats,
         "graph": result.graph_info,
-        "loops": [
-            {"i": lc.i, "j": lc.j, "source": lc.source, "fitness": lc.fitness, "inliers": lc.n_inliers}
-            for lc in result.loops
-        ],
+        "loops": _loop_entries(result),
         "stage_seconds": st,
         "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
         "wall_seconds": wall_s,
@@ -196,6 +193,32 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
     }
     write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
     return summary
+
+
+#: a closure whose final GNC weight exceeds this is kept (GNC's weights converge to 0 or 1)
+KEPT_WEIGHT = 0.5
+
+
+def _loop_entries(result: SlamResult) -> list[dict[str, Any]]:
+    """Every loop closure the graph was given: keyframes, measured ``delta`` (pose of j in i,
+    x_m, y_m, yaw_rad) and whether the final batch ``kept`` it (its weight > 0.5; None when the
+    batch ran without the closure gate), so that eval can judge the kept ones against the truth."""
+    weights = result.graph.loop_weights if result.graph is not None else None
+    if weights is not None and len(weights) != len(result.loops):
+        log.warning("%d loop weights for %d closures: kept not recorded", len(weights), len(result.loops))
+        weights = None
+    return [
+        {
+            "i": lc.i,
+            "j": lc.j,
+            "source": lc.source,
+            "fitness": lc.fitness,
+            "inliers": lc.n_inliers,
+            "delta": [float(v) for v in lc.delta],
+            "kept": None if weights is None else bool(weights[n] > KEPT_WEIGHT),
+        }
+        for n, lc in enumerate(result.loops)
+    ]
 
 
 def _write_npz(path: Path, result: SlamResult, kf_t: np.ndarray) -> None:

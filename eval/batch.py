@@ -1,11 +1,15 @@
 """Batch evaluation over many logs: each log run and evaluated in its own task, locally in worker
-processes (concurrent.futures) or on a Dask distributed cluster; then one summary table with the
-mean and spread of every headline figure per method.
+processes (concurrent.futures) or on a Dask distributed cluster; then one summary table of the
+distribution of every headline figure per method: median, 90th percentile and worst (mean and
+std beside them: alone they hide the failures users meet), the failed runs, the kept loop
+closures that are false against ground truth, the worst scenes by SLAM ATE and a PNG of the ATE
+distribution (CDF) per method.
 
 An item is a log (anything ``open_log`` reads: it is run through the pipeline into
 ``OUT/<name>/`` first) or an existing run folder (it holds ``slam.tum``: evaluated as is). A failed
 item (one that could not run, or a run that stopped early: its frames done are in the error) is
-reported with its error and kept out of the summary; the others go on.
+reported with its error, counted and kept out of the summary; the others go on. So is a run
+folder whose ``summary.json`` says the run stopped early.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 
 from radarslam.atomic import write_text
 from radarslam.eval import io as eio
+from radarslam.eval import loops as el
 from radarslam.eval import report
 
 logger = logging.getLogger(__name__)
@@ -33,6 +38,8 @@ class BatchResult:
     ok: dict[str, dict[str, Any]] = field(default_factory=dict)  # item -> metrics
     failed: dict[str, str] = field(default_factory=dict)  # item -> one-line error
     summary: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    loops: dict[str, Any] = field(default_factory=dict)  # ``loop_totals``
+    worst: list[tuple[str, float]] = field(default_factory=list)  # ``worst_scenes``
 
 
 def is_run_folder(p: Path) -> bool:
@@ -40,7 +47,7 @@ def is_run_folder(p: Path) -> bool:
 
 
 def _item_name(item: str, taken: set[str]) -> str:
-    p = Path(item)
+    p = Path(item.replace(":", "_"))  # family:NAME:SEED -> family_NAME_SEED
     stem = p.name
     for suf in (".gz", ".log", ".yaml", ".yml", ".bag", ".mcap", ".db3"):
         if stem.endswith(suf):
@@ -91,15 +98,46 @@ def run_pipeline(
     return Path(out_dir)
 
 
-def evaluate_item(item: str, out_dir: str, config_path: str | None = None) -> dict[str, Any]:
-    """One batch task (runs in a worker): run (if a log) and evaluate. Never raises: errors
-    come back as ``{"item", "error"}`` so that one bad log does not stop the batch."""
+def check_complete(run_dir: Path) -> None:
+    """Raise when a run folder's ``summary.json`` says the run stopped early or lost outputs: its
+    metrics would cover only part of the log and bias the distribution.
+
+    Raises:
+        RadarSlamError: naming the folder, the frames done and the run's error.
+    """
+    import json
+
+    from radarslam.errors import LogFormatError, RadarSlamError
+
+    f = run_dir / "summary.json"
+    if not f.is_file():
+        return
+    try:
+        summary = json.loads(f.read_text())
+    except json.JSONDecodeError as exc:
+        raise LogFormatError(f, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    if summary.get("error") or summary.get("write_errors"):
+        frames = (summary.get("counts") or {}).get("frames", 0)
+        problem = summary.get("error") or "; ".join(summary["write_errors"])
+        raise RadarSlamError(f"{f}: the run stopped early after {frames} frames: {problem}")
+
+
+def evaluate_item(
+    item: str, out_dir: str, config_path: str | None = None, max_frames: int | None = None
+) -> dict[str, Any]:
+    """One batch task (runs in a worker): run (if a log; its first ``max_frames`` frames) and
+    evaluate. Never raises: errors come back as ``{"item", "error"}`` so that one bad log does
+    not stop the batch."""
     from radarslam.errors import RadarSlamError
     from radarslam.eval.run import evaluate_run
 
     try:
         p = Path(item)
-        run_dir = p if is_run_folder(p) else run_pipeline(p, out_dir, config_path)
+        if is_run_folder(p):
+            check_complete(p)
+            run_dir = p
+        else:
+            run_dir = run_pipeline(p, out_dir, config_path, max_frames=max_frames)
         return {"item": item, "run": str(run_dir), "metrics": evaluate_run(run_dir)}
     except (RadarSlamError, OSError, ValueError, ImportError) as exc:
         return {"item": item, "error": f"{type(exc).__name__}: {exc}"}
@@ -108,69 +146,153 @@ def evaluate_item(item: str, out_dir: str, config_path: str | None = None) -> di
         return {"item": item, "error": f"{type(exc).__name__}: {exc} ({tb})"}
 
 
-def summarize(metrics_by_item: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
-    """Per method, per headline column: mean, sample std (ddof=1; 0 for one log), min, max, n."""
-    out: dict[str, dict[str, dict[str, float]]] = {}
+#: the percentile the summary reports beside the median and the worst (numpy's linear rule)
+TAIL_PERCENTILE = 90.0
+#: how many of the worst scenes (highest SLAM ATE) the summary names
+N_WORST_SCENES = 3
+
+
+def _method_order(metrics_by_item: dict[str, dict[str, Any]]) -> list[str]:
     methods: list[str] = []
     for met in metrics_by_item.values():
         for m in report.methods_in(met):
             if m not in methods:
                 methods.append(m)
-    order = [m for m in report.METHOD_ORDER if m in methods] + [m for m in methods if m not in report.METHOD_ORDER]
-    for method in order:
-        cols: dict[str, dict[str, float]] = {}
-        for key in report.COLUMNS:
-            vals = np.array(
-                [
-                    v
-                    for met in metrics_by_item.values()
-                    if (v := report.summary_row(met, method)[key]) is not None and math.isfinite(v)
-                ],
-                float,
-            )
-            if vals.size:
-                cols[key] = {
-                    "mean": float(vals.mean()),
-                    "std": float(vals.std(ddof=1)) if vals.size > 1 else 0.0,
-                    "min": float(vals.min()),
-                    "max": float(vals.max()),
-                    "n": int(vals.size),
-                }
-        out[method] = cols
+    return [m for m in report.METHOD_ORDER if m in methods] + [m for m in methods if m not in report.METHOD_ORDER]
+
+
+def column_values(metrics_by_item: dict[str, dict[str, Any]], method: str, key: str) -> dict[str, float]:
+    """item -> the finite value of one headline column of one method (items without it left out)."""
+    out: dict[str, float] = {}
+    for item, met in metrics_by_item.items():
+        v = report.summary_row(met, method)[key]
+        if v is not None and math.isfinite(v):
+            out[item] = float(v)
     return out
 
 
-def summary_table(result: BatchResult, title: str = "radarslam batch: mean ± std over logs"):
-    """A rich Table of ``result.summary`` (one row per method)."""
+def distribution(values: Sequence[float]) -> dict[str, float]:
+    """median, ``TAIL_PERCENTILE`` percentile (``p90``), worst (the largest: every headline figure
+    is an error), mean, sample std (ddof=1; 0 for one log), best and n of the values."""
+    v = np.asarray(values, float)
+    return {
+        "median": float(np.median(v)),
+        "p90": float(np.percentile(v, TAIL_PERCENTILE)),
+        "worst": float(v.max()),
+        "mean": float(v.mean()),
+        "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+        "best": float(v.min()),
+        "n": int(v.size),
+    }
+
+
+def summarize(metrics_by_item: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per method, per headline column (``report.COLUMNS``): its ``distribution`` over the logs."""
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for method in _method_order(metrics_by_item):
+        out[method] = {
+            key: distribution(list(vals.values()))
+            for key in report.COLUMNS
+            if (vals := column_values(metrics_by_item, method, key))
+        }
+    return out
+
+
+def per_log_rows(metrics_by_item: dict[str, dict[str, Any]]) -> dict[str, dict[str, dict[str, float | None]]]:
+    """item -> method -> its headline figures (``report.summary_row``), for per-scene comparisons."""
+    return {
+        item: {m: report.summary_row(met, m) for m in report.methods_in(met)} for item, met in metrics_by_item.items()
+    }
+
+
+def worst_scenes(
+    metrics_by_item: dict[str, dict[str, Any]], method: str = "slam", n: int = N_WORST_SCENES
+) -> list[tuple[str, float]]:
+    """The ``n`` items with the highest ATE of ``method``, worst first, with that ATE (m)."""
+    vals = column_values(metrics_by_item, method, "ate_rmse_m")
+    return sorted(vals.items(), key=lambda kv: -kv[1])[:n]
+
+
+def loop_totals(metrics_by_item: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Kept loop closures and the false ones among them (``metrics.json`` ``loop_closures``), summed
+    over the logs; ``false_pairs`` per item; ``runs`` how many logs had closures judged."""
+    tot: dict[str, Any] = {"kept": 0, "false": 0, "unjudged": 0, "runs": 0, "false_pairs": {}}
+    for item, met in metrics_by_item.items():
+        lc = met.get("loop_closures")
+        if not lc:
+            continue
+        tot["runs"] += 1
+        for k in ("kept", "false", "unjudged"):
+            tot[k] += int(lc.get(k, 0))
+        if lc.get("false_pairs"):
+            tot["false_pairs"][item] = lc["false_pairs"]
+    return tot
+
+
+#: the statistics a summary cell shows, in order
+HEADLINE_STATS = ("median", "p90", "worst")
+
+
+def _cell(c: dict[str, float] | None, fmt: str, sep: str = " / ") -> str:
+    """``median / p90 / worst`` of one column (``sep`` between them)."""
+    return "-" if c is None else sep.join(fmt.format(c[k]) for k in HEADLINE_STATS)
+
+
+def _caption(result: BatchResult) -> str:
+    lc = result.loops
+    parts = [
+        f"failed runs: {len(result.failed)}",
+        f"loop closures kept: {lc.get('kept', 0)}, false (> {el.FALSE_TRANSLATION_M:g} m or "
+        f"> {el.FALSE_ROTATION_DEG:g} deg from the truth): {lc.get('false', 0)}",
+    ]
+    if result.worst:
+        parts.append("worst SLAM ATE: " + ", ".join(f"{Path(k).name} {v:.3f} m" for k, v in result.worst))
+    if result.failed:
+        parts.append("failed: " + "; ".join(f"{Path(k).name}: {v}" for k, v in result.failed.items()))
+    return "\n".join(parts)
+
+
+def summary_table(result: BatchResult, title: str = "radarslam batch: median / p90 / worst over logs"):
+    """A rich Table of ``result.summary`` (one row per method, median / p90 / worst per column),
+    the failed runs, false closures and worst scenes in the caption."""
     from rich.markup import escape
     from rich.table import Table
 
     n_ok, n_all = len(result.ok), len(result.ok) + len(result.failed)
-    table = Table(title=f"{title} ({n_ok} of {n_all} logs)")
+    table = Table(title=f"{title} ({n_ok} of {n_all} logs)", show_lines=True)
     table.add_column("method", no_wrap=True)
+    table.add_column("")
     for header, unit, _ in report.COLUMNS.values():
         table.add_column(escape(f"{header}\n[{unit}]"), justify="right")
     for method, cols in result.summary.items():
-        cells = []
-        for key, (_, _, fmt) in report.COLUMNS.items():
-            c = cols.get(key)
-            cells.append("-" if c is None else f"{fmt.format(c['mean'])} ± {fmt.format(c['std'])}")
-        table.add_row(report.SHORT_LABELS.get(method, method), *cells)
-    if result.failed:
-        table.caption = "failed: " + "; ".join(f"{Path(k).name}: {v}" for k, v in result.failed.items())
+        cells = [_cell(cols.get(key), fmt, "\n") for key, (_, _, fmt) in report.COLUMNS.items()]
+        table.add_row(report.SHORT_LABELS.get(method, method), "\n".join(HEADLINE_STATS), *cells)
+    table.caption = _caption(result)
     return table
 
 
 def summary_markdown(result: BatchResult) -> str:
+    """The summary as markdown: median / p90 / worst per column, then mean ± std (n), then the caption."""
     heads = ["method"] + [f"{h} [{u}]" for h, u, _ in report.COLUMNS.values()]
     lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    spread = list(lines)
     for method, cols in result.summary.items():
+        label = [report.SHORT_LABELS.get(method, method)]
+        cells = [_cell(cols.get(k), f) for k, (_, _, f) in report.COLUMNS.items()]
+        lines.append("| " + " | ".join(label + cells) + " |")
         cells = [
             "-" if (c := cols.get(k)) is None else f"{f.format(c['mean'])} ± {f.format(c['std'])} (n={c['n']})"
             for k, (_, _, f) in report.COLUMNS.items()
         ]
-        lines.append("| " + " | ".join([report.SHORT_LABELS.get(method, method)] + cells) + " |")
-    return "\n".join(lines)
+        spread.append("| " + " | ".join(label + cells) + " |")
+    return "\n".join(
+        ["Median / 90th percentile / worst:", ""]
+        + lines
+        + ["", "Mean ± std:", ""]
+        + spread
+        + [""]
+        + [f"- {line}" for line in _caption(result).splitlines()]
+    )
 
 
 def run_batch(
@@ -181,21 +303,25 @@ def run_batch(
     scheduler: str | None = None,
     config_path: str | Path | None = None,
     progress: bool = True,
+    max_frames: int | None = None,
 ) -> BatchResult:
-    """Run and evaluate every item; write ``batch_summary.json`` and ``batch_summary.md`` into ``out_dir``.
+    """Run and evaluate every item; write ``batch_summary.json``, ``batch_summary.md`` and
+    ``ate_cdf.png`` into ``out_dir``.
 
     Args:
         items: logs or run folders.
         workers: local worker processes (ignored with ``scheduler``).
         scheduler: a dask.distributed scheduler address (``tcp://host:8786``) or a ``Client``;
             each item becomes one task on that cluster.
+        max_frames: run only the first N frames of each log (run folders are taken as they are).
     """
     from radarslam.progress import progress as progress_bar
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     taken: set[str] = set()
-    jobs = [(str(it), str(out / _item_name(str(it), taken)), str(config_path) if config_path else None) for it in items]
+    cfg = str(config_path) if config_path else None
+    jobs = [(str(it), str(out / _item_name(str(it), taken)), cfg, max_frames) for it in items]
     result = BatchResult()
     bar = progress_bar(total=len(jobs), desc="batch", unit="log", enabled=progress)
 
@@ -215,13 +341,35 @@ def run_batch(
     finally:
         bar.close()
     # results arrive in completion order; the summary must not depend on it
-    result.ok = {k: result.ok[k] for k, _, _ in jobs if k in result.ok}
+    result.ok = {job[0]: result.ok[job[0]] for job in jobs if job[0] in result.ok}
     result.summary = summarize(result.ok)
+    result.loops = loop_totals(result.ok)
+    result.worst = worst_scenes(result.ok)
+    write_batch_outputs(result, out)
+    return result
+
+
+def write_batch_outputs(result: BatchResult, out: Path) -> None:
+    """``batch_summary.json`` (summary, failed runs, per-log rows, loop closures, worst scenes),
+    ``batch_summary.md`` and ``ate_cdf.png`` (skipped when no log has an ATE)."""
+    from radarslam.eval.figures import ate_cdf_figure
+
     eio.write_json_atomic(
-        out / "batch_summary.json", {"summary": result.summary, "failed": result.failed, "logs": list(result.ok)}
+        out / "batch_summary.json",
+        {
+            "summary": result.summary,
+            "failed": result.failed,
+            "n_failed": len(result.failed),
+            "logs": list(result.ok),
+            "per_log": per_log_rows(result.ok),
+            "loop_closures": result.loops,
+            "worst_slam_ate": [{"log": k, "ate_rmse_m": v} for k, v in result.worst],
+        },
     )
     write_text(out / "batch_summary.md", "# radarslam batch summary\n\n" + summary_markdown(result) + "\n")
-    return result
+    ate = {m: list(column_values(result.ok, m, "ate_rmse_m").values()) for m in result.summary}
+    n_all = len(result.ok) + len(result.failed)
+    ate_cdf_figure(ate, out / "ate_cdf.png", f"ATE distribution over {len(result.ok)} of {n_all} logs")
 
 
 def _run_local(jobs, workers: int, collect) -> None:

@@ -208,6 +208,33 @@ def error_over_time_figure(metrics_list: Sequence[dict[str, Any]], path: str | P
     return save_figure(fig, path)
 
 
+def ate_cdf_figure(ate_by_method: dict[str, Sequence[float]], path: str | Path, title: str = "") -> Path | None:
+    """Empirical CDF of the per-log ATE, one step line per method (share of logs with ATE <= x);
+    a log axis when the methods' errors span more than a decade. None when no method has a value."""
+    fig = _new_figure(8.0, 4.5)
+    ax = fig.add_subplot()
+    spans: list[float] = []
+    for method, vals in ate_by_method.items():
+        v = np.sort(np.asarray([x for x in vals if x is not None and np.isfinite(x)], float))
+        if not v.size:
+            continue
+        share = np.arange(1, v.size + 1) / v.size
+        label = f"{eio.METHOD_LABELS.get(method, method)} (n={v.size}, median {np.median(v):.3f} m)"
+        ax.step(np.r_[v[0], v], np.r_[0.0, share], where="post", color=METHOD_COLOURS.get(method), lw=1.5, label=label)
+        spans += [float(v[0]), float(v[-1])]
+    if not spans:
+        return None
+    if min(spans) > 0 and max(spans) > 10 * min(spans):
+        ax.set_xscale("log")
+    ax.set_xlabel("ATE (SE(2)-aligned RMSE) [m]" + (" (log)" if ax.get_xscale() == "log" else ""))
+    ax.set_ylabel("share of logs with ATE <= x")
+    ax.set_ylim(0.0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(title or "ATE distribution over the logs")
+    ax.legend(loc="lower right", fontsize=8)
+    return save_figure(fig, path)
+
+
 def range_doppler_figure(
     rd_db: np.ndarray,
     range_axis_m: np.ndarray,

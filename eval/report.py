@@ -20,7 +20,9 @@ logger = logging.getLogger(__name__)
 #: headline columns: key -> (header, unit, format)
 COLUMNS: dict[str, tuple[str, str, str]] = {
     "ate_rmse_m": ("ATE", "m", "{:.3f}"),
+    "rpe_1m_m": ("RPE 1 m", "m", "{:.4f}"),
     "rpe_5m_m": ("RPE 5 m", "m", "{:.3f}"),
+    "heading_rmse_deg": ("heading", "deg", "{:.2f}"),
     "final_error_pct": ("final err", "%", "{:.2f}"),
     "drift_pct": ("drift", "%", "{:.2f}"),
     "wall_slope_deg": ("wall slope", "deg", "{:.2f}"),
@@ -43,14 +45,17 @@ def _get(d: Any, *keys: str) -> Any:
 def summary_row(metrics: Mapping[str, Any], method: str) -> dict[str, float | None]:
     """Headline figures of ``method`` in one run's metrics (None where not available).
 
-    ATE is SE(2)-aligned RMSE; RPE 5 m is the RMSE of the translation error over 5 m of
-    reference path; final error is % of distance travelled; map columns belong to the method
-    whose map was evaluated (the SLAM map).
+    ATE is SE(2)-aligned RMSE; RPE 1 m / 5 m the RMSE of the translation error over 1 m / 5 m of
+    reference path; heading the RMSE of the heading error after the same SE(2) alignment; final
+    error is % of distance travelled; map columns belong to the method whose map was evaluated
+    (the SLAM map).
     """
     m = _get(metrics, "methods", method) or {}
     row: dict[str, float | None] = {
         "ate_rmse_m": _get(m, "ate_se2", "rmse"),
+        "rpe_1m_m": _get(m, "rpe_trans_1m", "rmse"),
         "rpe_5m_m": _get(m, "rpe_trans_5m", "rmse"),
+        "heading_rmse_deg": _get(m, "ate_rot_se2_deg", "rmse"),
         "final_error_pct": _get(m, "final", "final_error_pct"),
         "drift_pct": _get(m, "drift", "translation_pct"),
         "wall_slope_deg": None,
@@ -189,8 +194,9 @@ def write_report(
         parts.append(f"- run `{r}`" + (f", source log `{src}`" if src else ""))
     parts += ["", "## Comparison", "", markdown_table(runs), ""]
     parts.append(
-        "ATE: SE(2)-aligned RMSE (evo Umeyama). RPE 5 m: RMSE of the translation error over 5 m of "
-        "reference path (all pairs). Final error: origin-aligned final position error as % of the "
+        "ATE: SE(2)-aligned RMSE (evo Umeyama). RPE 1 m / 5 m: RMSE of the translation error over "
+        "1 m / 5 m of reference path (all pairs). Heading: RMSE of the heading error after the SE(2) "
+        "alignment. Final error: origin-aligned final position error as % of the "
         "distance travelled. Drift: KITTI-style translation error over segments of 10-50 % of the "
         "path. Wall slope: length-weighted mean absolute slope error of the "
         "RANSAC line fitted to each wall's map points. Point-to-wall: median distance of the map points "

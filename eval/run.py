@@ -12,6 +12,7 @@ import numpy as np
 
 from radarslam.errors import RadarSlamError
 from radarslam.eval import io as eio
+from radarslam.eval import loops as el
 from radarslam.eval import map_quality as mq
 from radarslam.eval import trajectory as et
 
@@ -40,7 +41,9 @@ def evaluate_run(
     Returns:
         ``{"run", "source", "has_ground_truth", "notes", "methods": {method: trajectory metrics},
         "map": the SLAM map's metrics or None, "maps": {method: map metrics} (other methods: the
-        SLAM keyframe scans re-projected with their poses), "movers": counts or None}``.
+        SLAM keyframe scans re-projected with their poses), "movers": counts or None,
+        "loop_closures": the kept closures and the false ones among them (``loops.judge_loops``)
+        or None}``.
 
     Raises:
         RunFolderError: the folder or ``slam.tum`` is missing (named).
@@ -72,6 +75,7 @@ def evaluate_run(
         "map": None,
         "maps": {},
         "movers": None,
+        "loop_closures": None,
         "notes": notes,
     }
     for fname in run.missing:
@@ -93,6 +97,7 @@ def evaluate_run(
                 continue
             res["errors_over_time"] = _errors_over_time(gt, traj, tcfg)
             out["methods"][method] = res
+        out["loop_closures"] = _loop_closures(run, notes)
     if run.floorplan is None:
         notes.append("no floor plan (floorplan.json absent): no map metrics")
     elif run.map_points is None:
@@ -112,6 +117,18 @@ def evaluate_run(
     if write:
         eio.write_json_atomic(run.path / METRICS_FILE, out)
     return out
+
+
+def _loop_closures(run: eio.RunFolder, notes: list[str]) -> dict[str, Any] | None:
+    """The run's loop closures (summary.json ``loops``) judged against the ground truth at the
+    keyframe times; None when the summary lists none or the keyframe times are absent."""
+    loops = run.summary.get("loops")
+    if not isinstance(loops, list):
+        return None
+    if run.keyframe_t is None:
+        notes.append("no keyframe times (summary.json keyframe_t): loop closures not judged")
+        return None
+    return el.judge_loops(loops, et.poses_at(run.ground_truth, run.keyframe_t))
 
 
 def _method_maps(run: eio.RunFolder, xy: np.ndarray, notes: list[str]) -> dict[str, Any]:

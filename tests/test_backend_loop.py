@@ -57,6 +57,23 @@ def test_loop_is_closed_and_drift_removed(loop_run):
     assert _ate(r, "slam") < _ate(r, "odometry") / 3
 
 
+def test_summary_marks_each_closure_kept_and_the_kept_ones_are_true(loop_run):
+    """summary.json's loop entries (runner): one per closure in the order of ``result.loops``,
+    ``kept`` from the final batch's weights; judged against the simulator's ground truth at the
+    keyframe times, none of the kept ones is false."""
+    from radarslam.backend.runner import _loop_entries
+    from radarslam.eval.loops import judge_loops
+
+    r = loop_run
+    entries = _loop_entries(r)
+    assert [(e["i"], e["j"]) for e in entries] == [(lc.i, lc.j) for lc in r.loops]
+    assert sum(e["kept"] for e in entries) == r.graph_info["loops_kept"] >= 1
+    gt = r.ground_truth
+    T = np.array([gt.xyyaw[np.argmin(np.abs(gt.t - kf.t))] for kf in r.keyframes])
+    judged = judge_loops(entries, T)
+    assert judged["kept"] == r.graph_info["loops_kept"] and judged["false"] == 0 and judged["unjudged"] == 0
+
+
 def test_false_closure_barely_moves_the_trajectory(loop_run):
     r = loop_run
     g = r.graph
@@ -71,6 +88,8 @@ def test_false_closure_barely_moves_the_trajectory(loop_run):
     moved = np.hypot(*(poses[:, :2] - base[:, :2]).T)
     assert info["loops_rejected"] >= 1
     assert moved.max() < 0.10, moved.max()
+    # one weight per closure slot, the false one (added last) rejected
+    assert len(g.loop_weights) == len(r.loops) + 1 and g.loop_weights[-1] <= 0.5
     # the same closure taken at face value (plain Gaussian LM) drags the map by metres: the
     # test above is not vacuous
     from radarslam.backend.graph import X, optimize_lm, xyyaw

@@ -36,9 +36,9 @@ def test_local_batch_reports_and_skips_a_bad_log(runs, local):
     ate = res.summary["slam"]["ate_rmse_m"]
     per_log = [batch.report.summary_row(m, "slam")["ate_rmse_m"] for m in res.ok.values()]
     assert ate["n"] == 3 and ate["mean"] == pytest.approx(sum(per_log) / 3, rel=1e-12)
-    assert ate["min"] <= ate["mean"] <= ate["max"] and ate["std"] > 0
+    assert ate["best"] <= ate["median"] <= ate["p90"] <= ate["worst"] and ate["std"] > 0
     assert (out / "batch_summary.json").is_file()
-    assert "± " in (out / "batch_summary.md").read_text()
+    assert "± " in (out / "batch_summary.md").read_text() and (out / "ate_cdf.png").is_file()
 
 
 def test_dask_localcluster_batch_equals_local(runs, local, tmp_path):
