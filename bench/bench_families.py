@@ -1,0 +1,168 @@
+"""Train / test bench on the scene families (issue 16): ``radarslam batch`` (2 workers) over family
+seeds below 1000 (train: the only ones tuning may look at) and from 1000 up (test: reported,
+never tuned on), spread over the families, cubes through the DSP front-end, default config. Prints
+both tables side by side: per method median / p90 / worst ATE, median RPE 1 m, median heading
+RMSE; the scenes where SLAM's ATE is >= 5x lower than the wheels'; the scenes where the EKF's
+ATE and heading RMSE are no worse than the wheels'; false loop closures kept; failed runs; wall
+time.
+
+``quick``: one seed per family and split, the first ``QUICK_FRAMES`` frames of each (a check of
+the harness and a first look, not the goals). Full: ``FULL_SCENES`` seeds per split, the first
+``FULL_FRAMES`` frames of each: family scenes run 1250-8000 frames (mean about 3700), and a
+corridor scene with cubes measured about 0.09 CPU s a frame (docs/bench_families.md), so whole
+scenes would need over an hour for the 30 test seeds on this 2-core machine; the frame budget is
+set so that the 30-scene test batch fits the issue's 30 minutes, and the bench prints it and the
+projected time of the full run from the frames per CPU second it measured.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "out" / "bench_families"
+WORKERS = 2
+QUICK_FRAMES = 600
+#: per-scene frame budget of the full run: 30 scenes x 1000 frames / (2 workers x ~11 frames a
+#: CPU second, the rate measured on a corridor scene with cubes) ~ 23 min, plus start-up and eval
+FULL_FRAMES = 1000
+FULL_SCENES = 30
+#: the issue's time budget of the 30-scene test batch (s)
+BUDGET_S = 30 * 60.0
+TRAIN_BASE, TEST_BASE = 1, 1000
+#: SLAM "much better than the wheels": ATE at least this many times lower (issue 16)
+WHEEL_RATIO = 5.0
+METHODS = ("odometry", "ekf", "slam")
+
+
+def sources(n: int, base: int) -> list[str]:
+    """``n`` family sources, round-robin over the families, seeds from ``base`` up."""
+    from radarslam.datasets.families import FAMILIES
+
+    names = list(FAMILIES)
+    return [f"family:{names[k % len(names)]}:{base + k // len(names)}" for k in range(n)]
+
+
+def run_split(name: str, items: list[str], frames: int, out: Path) -> tuple[dict, float, float]:
+    """``radarslam batch`` over ``items`` into ``out/name``; returns (batch_summary.json, wall
+    seconds, CPU seconds of the batch and its workers)."""
+    dest = out / name
+    exe = Path(sys.executable).with_name("radarslam")  # the console script of this environment
+    cmd = [str(exe), "batch", *items, "-o", str(dest), "-j", str(WORKERS)]
+    cmd += ["--frames", str(frames)]
+    t0, c0 = time.perf_counter(), os.times()
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=4 * BUDGET_S)
+    wall, c1 = time.perf_counter() - t0, os.times()
+    summary_file = dest / "batch_summary.json"
+    if not summary_file.is_file():
+        raise RuntimeError(f"radarslam batch ({name}) wrote no summary: {proc.stderr.strip()[-400:]}")
+    return (
+        json.loads(summary_file.read_text()),
+        wall,
+        (c1.children_user - c0.children_user) + (c1.children_system - c0.children_system),
+    )
+
+
+def _col(per_log: dict, method: str, key: str) -> dict[str, float]:
+    return {k: v[method][key] for k, v in per_log.items() if v.get(method, {}).get(key) is not None}
+
+
+def split_figures(summary: dict) -> dict[str, float | str]:
+    """The bench's figures of one split from its batch_summary.json."""
+    per_log = summary["per_log"]
+    fig: dict[str, float | str] = {}
+    for m in METHODS:
+        s = summary["summary"].get(m, {})
+        ate = s.get("ate_rmse_m")
+        if ate:
+            for stat in ("median", "p90", "worst"):
+                fig[f"{m} ATE {stat} [m]"] = ate[stat]
+        for key, label in (("rpe_1m_m", "RPE 1 m median [m]"), ("heading_rmse_deg", "heading RMSE median [deg]")):
+            if s.get(key):
+                fig[f"{m} {label}"] = s[key]["median"]
+    wheel, slam, ekf = (_col(per_log, m, "ate_rmse_m") for m in METHODS)
+    wheel_h, ekf_h = _col(per_log, "odometry", "heading_rmse_deg"), _col(per_log, "ekf", "heading_rmse_deg")
+    both = [k for k in slam if k in wheel]
+    fig[f"scenes SLAM ATE >= {WHEEL_RATIO:g}x lower than wheels"] = (
+        f"{sum(wheel[k] >= WHEEL_RATIO * slam[k] for k in both)} of {len(both)}"
+    )
+    pairs = [k for k in ekf if k in wheel and k in ekf_h and k in wheel_h]
+    no_worse = sum(ekf[k] <= wheel[k] and ekf_h[k] <= wheel_h[k] for k in pairs)
+    fig["scenes EKF ATE and heading no worse than wheels"] = f"{no_worse} of {len(pairs)}"
+    if "rpe_1m_m" in summary["summary"].get("ekf", {}) and "rpe_1m_m" in summary["summary"].get("odometry", {}):
+        fig["wheel / EKF median RPE 1 m"] = (
+            summary["summary"]["odometry"]["rpe_1m_m"]["median"] / summary["summary"]["ekf"]["rpe_1m_m"]["median"]
+        )
+    lc = summary.get("loop_closures", {})
+    fig["loop closures kept"] = lc.get("kept", 0)
+    fig["false loop closures kept"] = lc.get("false", 0)
+    fig["failed runs"] = summary.get("n_failed", 0)
+    worst = summary.get("worst_slam_ate") or []
+    fig["worst SLAM scenes"] = ", ".join(f"{w['log'].split(':', 1)[-1]} {w['ate_rmse_m']:.3f} m" for w in worst)
+    return fig
+
+
+def _print_side_by_side(figs: dict[str, dict], title: str) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("figure")
+    for split in figs:
+        table.add_column(split, justify="right")
+    keys = list(dict.fromkeys(k for f in figs.values() for k in f))
+    for k in keys:
+        cells = [f[k] if isinstance(f.get(k), str) else ("-" if k not in f else f"{f[k]:.4g}") for f in figs.values()]
+        table.add_row(escape(k), *cells)
+    Console(width=150).print(table)
+
+
+def run(quick: bool = False) -> list[dict]:
+    from radarslam.datasets.families import FAMILIES
+
+    n = len(FAMILIES) if quick else FULL_SCENES
+    frames = QUICK_FRAMES if quick else FULL_FRAMES
+    out = OUT / ("quick" if quick else "full")
+    figs: dict[str, dict] = {}
+    rows: list[dict] = []
+    total_cpu = 0.0
+    for split, base in (("train", TRAIN_BASE), ("test", TEST_BASE)):
+        items = sources(n, base)
+        summary, wall, cpu = run_split(split, items, frames, out)
+        f = split_figures(summary)
+        f["scenes"] = len(items)
+        f["frames per scene (budget)"] = frames
+        f["wall time [s]"] = wall
+        figs[f"{split} (seeds {base}..)"] = f
+        total_cpu += cpu
+        rows += [{"bench": "families", "figure": f"{split}: {k}", "value": v, "unit": ""} for k, v in f.items()]
+    # scaling a whole scene's CPU (start-up and eval included) by the frame ratio overestimates
+    # the full run a little: a conservative projection
+    cpu_per_scene = total_cpu / (2 * n)
+    projected = FULL_SCENES * cpu_per_scene * (FULL_FRAMES / frames) / WORKERS
+    row = {"bench": "families", "figure": "CPU seconds a scene (run + eval)", "value": cpu_per_scene, "unit": "s"}
+    rows.append(row)
+    rows.append(
+        {
+            "bench": "families",
+            "figure": f"projected full test batch ({FULL_SCENES} x {FULL_FRAMES} frames, {WORKERS} workers)",
+            "value": projected,
+            "unit": f"s (budget {BUDGET_S:.0f})",
+        }
+    )
+    _print_side_by_side(figs, f"scene families, train vs test{' (quick)' if quick else ''}: default config, cubes")
+    return rows
+
+
+if __name__ == "__main__":
+    for r in run(quick="--quick" in sys.argv):
+        v = r["value"]
+        print(f"{r['figure']:<70} {v if isinstance(v, str) else np.round(v, 4)} {r['unit']}")
