@@ -90,12 +90,13 @@ def split_figures(summary: dict) -> dict[str, float | str]:
     wheel, slam, ekf = (_col(per_log, m, "ate_rmse_m") for m in METHODS)
     wheel_h, ekf_h = _col(per_log, "odometry", "heading_rmse_deg"), _col(per_log, "ekf", "heading_rmse_deg")
     both = [k for k in slam if k in wheel]
-    fig[f"scenes SLAM ATE >= {WHEEL_RATIO:g}x lower than wheels"] = (
+    # scenes without wheels (a family option) have no wheel trajectory: counted out of those with
+    fig[f"scenes SLAM ATE >= {WHEEL_RATIO:g}x lower than wheels (of scenes with wheels)"] = (
         f"{sum(wheel[k] >= WHEEL_RATIO * slam[k] for k in both)} of {len(both)}"
     )
     pairs = [k for k in ekf if k in wheel and k in ekf_h and k in wheel_h]
     no_worse = sum(ekf[k] <= wheel[k] and ekf_h[k] <= wheel_h[k] for k in pairs)
-    fig["scenes EKF ATE and heading no worse than wheels"] = f"{no_worse} of {len(pairs)}"
+    fig["scenes EKF ATE and heading no worse than wheels (of scenes with wheels)"] = f"{no_worse} of {len(pairs)}"
     if "rpe_1m_m" in summary["summary"].get("ekf", {}) and "rpe_1m_m" in summary["summary"].get("odometry", {}):
         fig["wheel / EKF median RPE 1 m"] = (
             summary["summary"]["odometry"]["rpe_1m_m"]["median"] / summary["summary"]["ekf"]["rpe_1m_m"]["median"]
