@@ -26,6 +26,7 @@ from radarslam.backend.config import PipelineConfig, RegistrationConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe
 from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
+from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
 from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.geometry import between, compose, wrap_angle
@@ -160,9 +161,15 @@ class KeyframeBackend:
         self.config = config
         self.counts = counts if counts is not None else defaultdict(int)
         self.timers = timers if timers is not None else defaultdict(float)
-        self.registration = registration if registration is not None else ScanToMapRegistration(config.registration)
+        #: per-call counts and seconds of the sub-steps (shared with the default collaborators)
+        self.profile = CallProfile()
+        self.registration = (
+            registration if registration is not None else ScanToMapRegistration(config.registration, self.profile)
+        )
         self.graph = graph if graph is not None else KeyframeGraph(config.graph)
-        self.closer = closer if closer is not None else LoopCloser(config.loop_closure, config.registration)
+        self.closer = (
+            closer if closer is not None else LoopCloser(config.loop_closure, config.registration, self.profile)
+        )
         self.yaw_bias = yaw_bias_filter(config)
         self.cooldown = Cooldown(config.loop_closure.cooldown_keyframes)
         self.scans: list[np.ndarray] = []  # down-sampled keyframe scans, robot frame
@@ -308,8 +315,11 @@ class KeyframeBackend:
     def _verified(self, k: int) -> list[LoopClosure]:
         tarr = np.asarray(self.times)
         verified = []
-        for i, how, guess in self.closer.candidates(k, tarr, self._est):
-            chain_cov = self.graph.relative_cov_bound(i, k)
+        with self.profile("loop.candidates"):
+            candidates = self.closer.candidates(k, tarr, self._est)
+        for i, how, guess in candidates:
+            with self.profile("loop.chain_covariance"):
+                chain_cov = self.graph.relative_cov_bound(i, k)
             lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=chain_cov)
             if lc is not None:
                 verified.append(lc)
@@ -343,6 +353,11 @@ class KeyframeBackend:
     def current_poses(self) -> np.ndarray:
         """(K, 3) the incremental estimate (when the final batch failed)."""
         return self.graph.poses()
+
+    def call_profile(self) -> dict[str, dict[str, float]]:
+        """The sub-steps' calls and seconds (those of the default collaborators, which share
+        :attr:`profile`; an injected collaborator reports nothing here)."""
+        return self.profile.as_dict()
 
     def summary_counts(self) -> dict[str, int]:
         """The back-end's end-of-run counts for the summary."""

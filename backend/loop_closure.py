@@ -20,6 +20,7 @@ from kiss_icp.registration import Registration
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
+from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import (
     effective_count,
     evaluate_alignment,
@@ -92,9 +93,10 @@ def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
 class LoopCloser:
     """Keeps per-keyframe descriptors; proposes and verifies closures for a new keyframe."""
 
-    def __init__(self, config: LoopClosureConfig, registration: RegistrationConfig):
+    def __init__(self, config: LoopClosureConfig, registration: RegistrationConfig, profile: CallProfile | None = None):
         self.config = config
         self.reg_config = registration
+        self.profile = profile if profile is not None else CallProfile()
         self.descriptors: list[np.ndarray] = []
         self.ring_keys: list[np.ndarray] = []
         self.n_candidates = 0
@@ -112,7 +114,8 @@ class LoopCloser:
         return np.concatenate(parts) if parts else np.zeros((0, 2))
 
     def add_keyframe(self, k: int, scans: list[np.ndarray], poses: np.ndarray) -> None:
-        D = polar_descriptor(self.submap(k, scans, poses), self.config)
+        with self.profile("loop.descriptor"):
+            D = polar_descriptor(self.submap(k, scans, poses), self.config)
         self.descriptors.append(D)
         self.ring_keys.append(D.mean(axis=1))
 
@@ -245,17 +248,21 @@ class LoopCloser:
         inlier count and covariance. A closure that passes those but not the drift gate against
         ``chain_cov`` comes back with ``deferred`` set when ``defer_gated`` (else None)."""
         c = self.config
+        prof = self.profile
         self.n_candidates += 1
-        target = self.submap(i, scans, poses)
-        src = self.submap(k, scans, poses)
+        with prof("loop.submaps"):
+            target = self.submap(i, scans, poses)
+            src = self.submap(k, scans, poses)
         if len(target) < c.min_inliers or len(src) < c.min_inliers:
             self.n_rejected += 1
             return None
-        sols = self._aligned_starts(target, src, guess)
+        with prof("loop.aligned_starts"):
+            sols = self._aligned_starts(target, src, guess)
         if not sols:
             self.n_rejected += 1
             return None
-        pose, spread = self._select(sols, target, src, guess, chain_cov)
+        with prof("loop.select"):
+            pose, spread = self._select(sols, target, src, guess, chain_cov)
         if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
             # (a descriptor match may propose views far apart in heading: the same rule)
             self.n_rejected += 1
@@ -264,7 +271,8 @@ class LoopCloser:
         if corr is None:
             self.n_rejected += 1
             return None
-        res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
+        with prof("loop.covariance"):
+            res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
         cov = res.cov + spread
         deferred = self._outside_drift(corr, chain_cov, cov, i, k, source)
         if deferred and not c.defer_gated:
@@ -315,27 +323,31 @@ class LoopCloser:
         # slides into a look-alike position with a high fitness; align from a grid of starts and
         # score them on their overlap (see _select)
         sols: list[np.ndarray] = []
-        dist = map_distributions(target, self.reg_config) if self.reg_config.refine == "distribution" else None
+        prof = self.profile
+        with prof("loop.target_statistics"):
+            dist = map_distributions(target, self.reg_config) if self.reg_config.refine == "distribution" else None
         r = c.search_radius_m
         offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
         for ox in offsets:
             for oy in offsets:
                 T = se2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
                 for dmax in (c.coarse_distance_m, c.fine_distance_m):
-                    T = np.asarray(
-                        reg.align_points_to_map(
-                            points=to_xyz(src),
-                            voxel_map=vmap,
-                            initial_guess=T,
-                            max_correspondance_distance=dmax,
-                            kernel=dmax / 3,
+                    with prof("loop.icp"):
+                        T = np.asarray(
+                            reg.align_points_to_map(
+                                points=to_xyz(src),
+                                voxel_map=vmap,
+                                initial_guess=T,
+                                max_correspondance_distance=dmax,
+                                kernel=dmax / 3,
+                            )
                         )
-                    )
                 if not np.all(np.isfinite(T)):
                     continue
                 pose = matrix4_to_se2(T)
                 if dist is not None:
-                    pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
+                    with prof("loop.refine"):
+                        pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
                 sols.append(pose)
         return sols
 

@@ -49,6 +49,8 @@ class SlamResult:
     map: MapPoints | None
     counts: dict[str, int]
     stage_seconds: dict[str, float]
+    #: the back-end's sub-steps: {name: {calls, seconds, ms_per_call}} (registration.*, loop.*)
+    call_profile: dict = field(default_factory=dict)
     graph_info: dict = field(default_factory=dict)
     ekf_stats: dict = field(default_factory=dict)
     ground_truth: Trajectory2D | None = None
@@ -261,6 +263,7 @@ class _Run:
             map=mp,
             counts=dict(self.counts),
             stage_seconds=dict(self.timers),
+            call_profile=b.call_profile(),
             graph_info=graph_info,
             ekf_stats=dict(ekf.stats) if ekf is not None else {},
             ground_truth=self.log_obj.ground_truth,

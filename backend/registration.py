@@ -42,6 +42,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import RegistrationConfig
+from radarslam.backend.profiling import CallProfile
 from radarslam.geometry import compose, matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 log = logging.getLogger(__name__)
@@ -248,8 +249,9 @@ class ScanToMapRegistration:
     Holds only algorithm state (map, registration, threshold).
     """
 
-    def __init__(self, config: RegistrationConfig):
+    def __init__(self, config: RegistrationConfig, profile: CallProfile | None = None):
         self.config = config
+        self.profile = profile if profile is not None else CallProfile()
         kcfg = KISSConfig(
             data={"max_range": config.max_range_m, "min_range": 0.0, "deskew": False},
             mapping={"voxel_size": config.voxel_size_m, "max_points_per_voxel": config.max_points_per_voxel},
@@ -283,30 +285,34 @@ class ScanToMapRegistration:
         c = self.config
         sigma = float(self.threshold.get_threshold())
         T0 = se2_to_matrix4(guess)
-        map_xy = self.map.point_cloud()[:, :2]
-        tree = cKDTree(map_xy)
-        dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
+        prof = self.profile
+        with prof("registration.map_statistics"):
+            map_xy = self.map.point_cloud()[:, :2]
+            tree = cKDTree(map_xy)
+            dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
         )
         sols = []
         for off in starts:
-            Ts = np.asarray(
-                self.registration.align_points_to_map(
-                    points=to_xyz(src_xy),
-                    voxel_map=self.map,
-                    initial_guess=se2_to_matrix4(compose(guess, off)),
-                    max_correspondance_distance=3.0 * sigma,
-                    kernel=sigma,
+            with prof("registration.icp"):
+                Ts = np.asarray(
+                    self.registration.align_points_to_map(
+                        points=to_xyz(src_xy),
+                        voxel_map=self.map,
+                        initial_guess=se2_to_matrix4(compose(guess, off)),
+                        max_correspondance_distance=3.0 * sigma,
+                        kernel=sigma,
+                    )
                 )
-            )
             if not np.all(np.isfinite(Ts)):
                 continue
             p_icp = matrix4_to_se2(Ts)
             p = p_icp
             if dist is not None:
-                p = refine_point_to_distribution(dist, src_xy, p_icp, c)
+                with prof("registration.refine"):
+                    p = refine_point_to_distribution(dist, src_xy, p_icp, c)
                 Ts = se2_to_matrix4(p)
             d, _ = tree.query(transform_xy(p, src_xy), k=1)
             sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts, p_icp))
@@ -323,7 +329,8 @@ class ScanToMapRegistration:
         yaw0 = near[0, 2]
         dyaw = wrap_angle(near[:, 2] - yaw0)
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
-        res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
+        with prof("registration.covariance"):
+            res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
         if len(near_icp) > 1:
             # spread in the scan's own frame (the factor's tangent convention)
             c_, s_ = math.cos(pose[2]), math.sin(pose[2])
@@ -340,4 +347,5 @@ class ScanToMapRegistration:
     def add(self, src_xy: np.ndarray, pose: np.ndarray) -> None:
         """Insert the scan at ``pose`` (T_map_scan) and drop map points beyond max range."""
         if len(src_xy):
-            self.map.update(to_xyz(src_xy), se2_to_matrix4(pose))
+            with self.profile("registration.map_update"):
+                self.map.update(to_xyz(src_xy), se2_to_matrix4(pose))

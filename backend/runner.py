@@ -189,6 +189,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             for lc in result.loops
         ],
         "stage_seconds": st,
+        "call_profile": result.call_profile,
         "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
         "wall_seconds": wall_s,
         "occupancy_seconds": occupancy_s,
