@@ -105,10 +105,25 @@ def gicp_hessian(
     J[:, :, 0] = R[:, 0]
     J[:, :, 1] = R[:, 1]
     J[:, :, 2] = (R @ np.column_stack([-src_xy[:, 1], src_xy[:, 0]]).T).T
-    J, S_inv, r = J[use], S_inv[use], r[use]
-    H = np.einsum("nai,nab,nbj->ij", J, S_inv, J)
-    chi2 = float(np.einsum("na,nab,nb->", r, S_inv, r))
+    H, _, chi2 = normal_equations(J[use], S_inv[use], r[use])
     return H, chi2
+
+
+def normal_equations(
+    J: np.ndarray, S_inv: np.ndarray, r: np.ndarray, w: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``H = sum w J^T S J`` (3, 3), ``b = sum w J^T S r`` (3,) and ``sum w r^T S r`` for
+    Jacobians (N, 2, 3), weights S_inv (N, 2, 2) and residuals (N, 2); as batched products
+    (numpy's einsum over four operands without a contraction path is ~10x slower)."""
+    JtS = np.matmul(J.transpose(0, 2, 1), S_inv)  # (N, 3, 2)
+    if w is not None:
+        JtS = JtS * w[:, None, None]
+    H = np.tensordot(JtS, J, axes=([0, 2], [0, 1]))
+    b = np.tensordot(JtS, r, axes=([0, 2], [0, 1]))
+    Sr = np.matmul(S_inv, r[:, :, None])[:, :, 0]
+    m2 = np.sum(r * Sr, axis=1)
+    chi2 = float(np.sum(m2 if w is None else w * m2))
+    return H, b, chi2
 
 
 @dataclass
@@ -175,10 +190,9 @@ def refine_point_to_distribution(
         J[:, :, 0] = R[:, 0]
         J[:, :, 1] = R[:, 1]
         J[:, :, 2] = cross[ok] @ R.T
-        m2 = np.einsum("na,nab,nb->n", r, S, r)
+        m2 = np.sum(r * np.matmul(S, r[:, :, None])[:, :, 0], axis=1)
         wt = np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
-        H = np.einsum("n,nai,nab,nbj->ij", wt, J, S, J)
-        b = np.einsum("n,nai,nab,nb->i", wt, J, S, r)
+        H, b, _ = normal_equations(J, S, r, wt)
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(3), b)
         except np.linalg.LinAlgError:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from radarslam.backend.config import RegistrationConfig, load_config
 from radarslam.backend.registration import ScanToMapRegistration
@@ -86,3 +87,20 @@ def test_corridor_covariance_is_loose_along_and_tight_across():
         ratios.append(np.sqrt(w[-1] / w[0]))
         reg.add(reg.prepare(kfs[k].xy_robot), T[k])
     assert min(ratios) > 2.0, ratios
+
+
+def test_normal_equations_match_the_direct_sums():
+    """The batched normal equations against numpy's einsum of the definition."""
+    from radarslam.backend.registration import normal_equations
+
+    rng = np.random.default_rng(3)
+    n = 200
+    J = rng.normal(size=(n, 2, 3))
+    A = rng.normal(size=(n, 2, 2))
+    S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(2)
+    r = rng.normal(size=(n, 2))
+    w = rng.random(n)
+    H, b, chi2 = normal_equations(J, S, r, w)
+    np.testing.assert_allclose(H, np.einsum("n,nai,nab,nbj->ij", w, J, S, J), rtol=1e-10)
+    np.testing.assert_allclose(b, np.einsum("n,nai,nab,nb->i", w, J, S, r), rtol=1e-10)
+    assert chi2 == pytest.approx(float(np.einsum("n,na,nab,nb->", w, r, S, r)), rel=1e-10)
