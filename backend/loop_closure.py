@@ -65,6 +65,30 @@ def descriptor_distance(A: np.ndarray, B: np.ndarray) -> tuple[float, int]:
     return best, best_shift
 
 
+class OccupiedCells:
+    """The cells of size ``cell_m`` holding a point of ``xy`` (N, 2), dilated by ``dilate``
+    cells, as a dense boolean grid over their bounding box (a vectorised lookup)."""
+
+    def __init__(self, xy: np.ndarray, cell_m: float, dilate: int):
+        self.cell_m = float(cell_m)
+        cells = np.floor(xy / self.cell_m).astype(np.int64)
+        self.origin = cells.min(axis=0) - dilate
+        shape = cells.max(axis=0) - self.origin + dilate + 1
+        self.grid = np.zeros(tuple(int(v) for v in shape), bool)
+        rel = cells - self.origin
+        for da in range(-dilate, dilate + 1):
+            for db in range(-dilate, dilate + 1):
+                self.grid[rel[:, 0] + da, rel[:, 1] + db] = True
+
+    def contains(self, q: np.ndarray) -> np.ndarray:
+        """(M,) bool: the points (M, 2) that fall in an occupied cell."""
+        rel = np.floor(q / self.cell_m).astype(np.int64) - self.origin
+        ok = np.all((rel >= 0) & (rel < np.array(self.grid.shape)), axis=1)
+        out = np.zeros(len(q), bool)
+        out[ok] = self.grid[rel[ok, 0], rel[ok, 1]]
+        return out
+
+
 @dataclass
 class LoopClosure:
     i: int  # older keyframe
@@ -181,19 +205,11 @@ class LoopCloser:
         """
         c = self.config
         tree = cKDTree(target)
-        cells = np.floor(target / c.overlap_cell_m).astype(np.int64)
-        n = c.overlap_dilate_cells
-        occupied = {
-            (int(a + da), int(b + db))
-            for a, b in np.unique(cells, axis=0)
-            for da in range(-n, n + 1)
-            for db in range(-n, n + 1)
-        }
+        occupied = OccupiedCells(target, c.overlap_cell_m, c.overlap_dilate_cells)
         scored = []
         for pose in sols:
             q = transform_xy(pose, src)
-            qc = np.floor(q / c.overlap_cell_m).astype(np.int64)
-            inside = np.fromiter(((int(a), int(b)) in occupied for a, b in qc), bool, len(qc))
+            inside = occupied.contains(q)
             n_in = int(inside.sum())
             if n_in < c.min_inliers:
                 continue

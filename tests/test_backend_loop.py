@@ -121,3 +121,18 @@ def test_closures_the_online_gate_holds_back_reach_the_final_batch(tmp_path, def
     e_slam = np.hypot(*(_start_end(r.slam)[:2] - gt_se[:2]))
     e_ekf = np.hypot(*(_start_end(r.ekf)[:2] - gt_se[:2]))
     assert e_slam < 0.5 * e_ekf
+
+
+def test_occupied_cells_match_a_set_of_dilated_cells():
+    """The dense grid lookup against the set of dilated integer cells it stands for."""
+    from radarslam.backend.loop_closure import OccupiedCells
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-6, 9, size=(300, 2))
+    q = rng.uniform(-12, 15, size=(2000, 2))
+    cells = {tuple(c) for c in np.floor(xy / 0.7).astype(int)}
+    near = [(da, db) for da in (-1, 0, 1) for db in (-1, 0, 1)]
+    want = np.array([any((a + da, b + db) in cells for da, db in near) for a, b in np.floor(q / 0.7).astype(int)])
+    got = OccupiedCells(xy, 0.7, 1).contains(q)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < len(q)
