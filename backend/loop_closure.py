@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from collections import OrderedDict
+from dataclasses import dataclass, field
 
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
@@ -22,6 +23,7 @@ from scipy.spatial import cKDTree
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import (
+    MapDistributions,
     effective_count,
     evaluate_alignment,
     map_distributions,
@@ -31,6 +33,13 @@ from radarslam.backend.registration import (
 from radarslam.geometry import between, compose, matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 log = logging.getLogger(__name__)
+
+#: verification targets kept for reuse (a keyframe near a revisited place is the target of
+#: several later keyframes' candidates)
+SUBMAP_CACHE_SIZE = 64
+#: a cached target is reused while its keyframes' relative poses moved less than this (m, rad):
+#: far below the registration's own noise, so the reuse does not change a verification
+SUBMAP_REUSE_TOLERANCE = 1e-4
 
 
 def polar_descriptor(xy: np.ndarray, cfg: LoopClosureConfig) -> np.ndarray:
@@ -89,6 +98,45 @@ class OccupiedCells:
         return out
 
 
+class KeyframeIndex:
+    """Keyframe positions in a k-d tree (scipy cKDTree), for the candidates within a radius.
+
+    The tree covers the positions as of its last build; keyframes added since are checked one
+    by one, and it is rebuilt when that tail reaches ``rebuild_keyframes`` or when the indexed
+    positions changed (the graph's estimate moved, e.g. after a closure). The answer is exactly
+    that of a scan over all positions."""
+
+    def __init__(self, rebuild_keyframes: int):
+        self.rebuild_keyframes = max(int(rebuild_keyframes), 1)
+        self._xy = np.zeros((0, 2))
+        self._tree: cKDTree | None = None
+
+    def within(self, xy: np.ndarray, centre: np.ndarray, radius_m: float) -> np.ndarray:
+        """Sorted indices of the positions ``xy`` (K, 2) within ``radius_m`` of ``centre``."""
+        n = len(self._xy)
+        if n > len(xy) or len(xy) - n >= self.rebuild_keyframes or not np.array_equal(xy[:n], self._xy):
+            self._xy = np.array(xy, dtype=float)
+            self._tree = cKDTree(self._xy) if len(self._xy) else None
+            n = len(self._xy)
+        hits = np.asarray(self._tree.query_ball_point(centre, radius_m), dtype=int) if self._tree is not None else []
+        tail = np.arange(n, len(xy))
+        tail = tail[np.hypot(*(xy[tail] - centre).T) <= radius_m] if len(tail) else tail
+        return np.sort(np.concatenate([np.asarray(hits, dtype=int), tail]))
+
+
+@dataclass
+class TargetSubmap:
+    """A verification target: its points (keyframe frame) and what registration builds on them,
+    each made on first use and kept while the submap's relative poses do not move."""
+
+    xy: np.ndarray
+    relative_poses: np.ndarray  # (m, 3) of the submap's keyframes in the target keyframe's frame
+    voxel_map: VoxelHashMap | None = None
+    distributions: MapDistributions | None = None
+    tree: cKDTree | None = None
+    occupied: OccupiedCells | None = field(default=None, repr=False)
+
+
 @dataclass
 class LoopClosure:
     i: int  # older keyframe
@@ -128,6 +176,29 @@ class LoopCloser:
         self.n_rejected = 0
         self.n_ambiguous = 0
         self.n_deferred = 0
+        self.n_target_reused = 0
+        self._targets: OrderedDict[int, TargetSubmap] = OrderedDict()
+        self._index = KeyframeIndex(config.refresh_keyframes)
+
+    def target(self, i: int, scans: list[np.ndarray], poses: np.ndarray) -> TargetSubmap:
+        """Submap(i) as a verification target, reused from the cache while its keyframes'
+        relative poses are unchanged (within SUBMAP_REUSE_TOLERANCE)."""
+        ms = range(max(0, i - self.config.submap_keyframes), i + 1)
+        rel = np.array([between(poses[i], poses[m]) for m in ms])
+        cached = self._targets.get(i)
+        if cached is not None and cached.relative_poses.shape == rel.shape:
+            d = rel - cached.relative_poses
+            d[:, 2] = wrap_angle(d[:, 2])
+            if np.max(np.abs(d)) <= SUBMAP_REUSE_TOLERANCE:
+                self._targets.move_to_end(i)
+                self.n_target_reused += 1
+                return cached
+        parts = [transform_xy(p, scans[m]) for p, m in zip(rel, ms) if len(scans[m])]
+        t = TargetSubmap(np.concatenate(parts) if parts else np.zeros((0, 2)), rel)
+        self._targets[i] = t
+        if len(self._targets) > SUBMAP_CACHE_SIZE:
+            self._targets.popitem(last=False)
+        return t
 
     def submap(self, k: int, scans: list[np.ndarray], poses: np.ndarray) -> np.ndarray:
         """Points of keyframes k-n..k in the frame of keyframe k (current estimate)."""
@@ -149,11 +220,13 @@ class LoopCloser:
         last = k - c.min_keyframe_gap
         if last < 0:
             return []
-        old = np.arange(0, last + 1)
-        old = old[times[k] - times[old] >= c.min_time_gap_s]
-        if old.size == 0:
+        # keyframe times increase: the keyframes old enough are a prefix
+        n_old = min(last + 1, int(np.searchsorted(times[: last + 1], times[k] - c.min_time_gap_s, side="right")))
+        if n_old <= 0:
             return []
         out: list[tuple[int, str, np.ndarray]] = []
+        xy_old = poses[:n_old, :2]
+        old = self._index.within(xy_old, poses[k, :2], c.distance_gate_m)
         dist = np.hypot(*(poses[old, :2] - poses[k, :2]).T)
         # a forward-looking radar shares little of the scene between views far apart in
         # heading (+-60 deg FOV: 75 deg apart they share a corner seen from two sides)
@@ -166,6 +239,7 @@ class LoopCloser:
             # plausible drift: a place match farther away than drift_per_m of the path travelled
             # since then is a look-alike (corridors are self-similar), not a revisit
             path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poses[: k + 1, :2], axis=0).T))])
+            old = self._index.within(xy_old, poses[k, :2], max(c.distance_gate_m, c.drift_per_m * path[k]))
             jump = np.hypot(*(poses[old, :2] - poses[k, :2]).T)
             old = old[jump <= np.maximum(c.distance_gate_m, c.drift_per_m * (path[k] - path[old]))]
         if c.descriptor and len(self.ring_keys) > k and old.size:
@@ -185,7 +259,7 @@ class LoopCloser:
     def _select(
         self,
         sols: list[np.ndarray],
-        target: np.ndarray,
+        tgt: TargetSubmap,
         src: np.ndarray,
         guess: np.ndarray,
         chain_cov: np.ndarray | None,
@@ -204,8 +278,10 @@ class LoopCloser:
         their spread enters the covariance, so the closure pins what the place pins.
         """
         c = self.config
-        tree = cKDTree(target)
-        occupied = OccupiedCells(target, c.overlap_cell_m, c.overlap_dilate_cells)
+        if tgt.tree is None:
+            tgt.tree = cKDTree(tgt.xy)
+            tgt.occupied = OccupiedCells(tgt.xy, c.overlap_cell_m, c.overlap_dilate_cells)
+        tree, occupied = tgt.tree, tgt.occupied
         scored = []
         for pose in sols:
             q = transform_xy(pose, src)
@@ -267,18 +343,19 @@ class LoopCloser:
         prof = self.profile
         self.n_candidates += 1
         with prof("loop.submaps"):
-            target = self.submap(i, scans, poses)
+            tgt = self.target(i, scans, poses)
+            target = tgt.xy
             src = self.submap(k, scans, poses)
         if len(target) < c.min_inliers or len(src) < c.min_inliers:
             self.n_rejected += 1
             return None
         with prof("loop.aligned_starts"):
-            sols = self._aligned_starts(target, src, guess)
+            sols = self._aligned_starts(tgt, src, guess)
         if not sols:
             self.n_rejected += 1
             return None
         with prof("loop.select"):
-            pose, spread = self._select(sols, target, src, guess, chain_cov)
+            pose, spread = self._select(sols, tgt, src, guess, chain_cov)
         if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
             # (a descriptor match may propose views far apart in heading: the same rule)
             self.n_rejected += 1
@@ -328,20 +405,23 @@ class LoopCloser:
             self.n_verified += 1
         return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)
 
-    def _aligned_starts(self, target: np.ndarray, src: np.ndarray, guess: np.ndarray) -> list[np.ndarray]:
-        """ICP of ``src`` to ``target`` from a grid of starts around ``guess`` (coarse, then
+    def _aligned_starts(self, tgt: TargetSubmap, src: np.ndarray, guess: np.ndarray) -> list[np.ndarray]:
+        """ICP of ``src`` to the target from a grid of starts around ``guess`` (coarse, then
         fine), each refined when ``refine`` is "distribution": the converged poses."""
         c = self.config
-        vmap = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
-        vmap.add_points(to_xyz(target))
+        prof = self.profile
+        with prof("loop.target_statistics"):
+            if tgt.voxel_map is None:
+                tgt.voxel_map = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
+                tgt.voxel_map.add_points(to_xyz(tgt.xy))
+            if tgt.distributions is None and self.reg_config.refine == "distribution":
+                tgt.distributions = map_distributions(tgt.xy, self.reg_config)
+        vmap, dist = tgt.voxel_map, tgt.distributions
         reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
         # multi-start: the guess carries the drift, and along a hallway ICP from one start
         # slides into a look-alike position with a high fitness; align from a grid of starts and
         # score them on their overlap (see _select)
         sols: list[np.ndarray] = []
-        prof = self.profile
-        with prof("loop.target_statistics"):
-            dist = map_distributions(target, self.reg_config) if self.reg_config.refine == "distribution" else None
         r = c.search_radius_m
         offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
         for ox in offsets:
