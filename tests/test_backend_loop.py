@@ -136,3 +136,17 @@ def test_occupied_cells_match_a_set_of_dilated_cells():
     got = OccupiedCells(xy, 0.7, 1).contains(q)
     np.testing.assert_array_equal(got, want)
     assert 0 < want.sum() < len(q)
+
+
+def test_keyframe_index_answers_as_a_scan_over_all_positions():
+    """Radius queries on a growing, sometimes moved set of positions against brute force."""
+    from radarslam.backend.loop_closure import KeyframeIndex
+
+    rng = np.random.default_rng(8)
+    walk = np.cumsum(rng.normal(scale=0.7, size=(400, 2)), axis=0)
+    index = KeyframeIndex(10)
+    for k in range(1, len(walk)):
+        xy = walk[:k] + (0.5 if k > 250 else 0.0)  # the estimate moves once (a closure)
+        centre, radius = walk[k], 3.0 + (k % 5)
+        want = np.flatnonzero(np.hypot(*(xy - centre).T) <= radius)
+        np.testing.assert_array_equal(index.within(xy, centre, radius), want)
