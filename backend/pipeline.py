@@ -24,7 +24,7 @@ from radarslam.backend.loop_closure import LoopClosure
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
-from radarslam.geometry import between, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
+from radarslam.geometry import between, blend_poses, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
 from radarslam.progress import progress as progress_bar
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
@@ -282,13 +282,24 @@ class _Run:
             return self.backend.current_poses(), {}
 
     def _slam_trajectory(self, ft: np.ndarray, ekf_arr: np.ndarray, kf_poses: np.ndarray) -> Trajectory2D | None:
-        """Every frame: its keyframe's optimised pose composed with the EKF motion since it."""
+        """Every frame, interpolated along the optimised keyframes: a frame between keyframes
+        k-1 and k (the one its points went to) is placed by the EKF motion from each of the
+        two, and the two placements are blended by its time between them, so the trajectory
+        is continuous at keyframes however sparse they are."""
         if not (len(kf_poses) and len(ft) and self.frame_kf and min(self.frame_kf) >= 0):
             return None
         out = np.zeros((len(ft), 3))
         for n, k in enumerate(self.frame_kf):
             k = min(k, len(kf_poses) - 1)
-            out[n] = compose(kf_poses[k], between(self.keyframes[k].T_world_robot_ekf, ekf_arr[n]))
+            kf = self.keyframes[k]
+            after = compose(kf_poses[k], between(kf.T_world_robot_ekf, ekf_arr[n]))
+            if k == 0 or ft[n] >= kf.t:
+                out[n] = after
+                continue
+            prev = self.keyframes[k - 1]
+            before = compose(kf_poses[k - 1], between(prev.T_world_robot_ekf, ekf_arr[n]))
+            s = (ft[n] - prev.t) / max(kf.t - prev.t, 1e-9)
+            out[n] = blend_poses(before, after, float(np.clip(s, 0.0, 1.0)))
         out[:, 2] = wrap_angle(out[:, 2])
         return Trajectory2D(ft, out[:, 0], out[:, 1], out[:, 2])
 

@@ -49,6 +49,14 @@ def compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
     return se2_from_matrix(se2_matrix(a) @ se2_matrix(d))
 
 
+def blend_poses(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """(1 - s) a + s b for two (3,) poses that are estimates of the same pose: the positions
+    linearly, the heading along the shorter way from a to b (wrapped)."""
+    out = (1.0 - s) * np.asarray(a, float) + s * np.asarray(b, float)
+    out[2] = wrap_angle(a[2] + s * wrap_angle(b[2] - a[2]))
+    return out
+
+
 def transform_xy(T: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Apply the (3,) pose T to (N, 2) points."""
     c, s = math.cos(T[2]), math.sin(T[2])
