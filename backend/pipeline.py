@@ -58,6 +58,8 @@ class SlamResult:
     error: str | None = None
     radar_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)  # T_robot_radar of the log
     radar_config: object = None  # the log's RadarConfig, None for point-only sources
+    #: what made the scans, "radar" or "laser" (the log's)
+    sensor: str = "radar"
     #: what the keyframe back-end was given and decided, per keyframe
     outcomes: list[KeyframeOutcome] = field(default_factory=list)
 
@@ -272,6 +274,7 @@ class _Run:
             radar_mount=tuple(float(v) for v in self.mount),
             radar_config=getattr(self.log_obj, "radar_config", None),
             outcomes=b.outcomes,
+            sensor=self.log_obj.sensor,
         )
 
     def _final_poses(self) -> tuple[np.ndarray, dict]:

@@ -179,6 +179,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
     summary = {
         "source": source,
         "frontend_source": result.frontend_source,
+        "sensor": result.sensor,
         "error": result.error,
         "write_errors": errors,
         "counts": result.counts,

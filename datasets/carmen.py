@@ -358,6 +358,7 @@ class CarmenLog:
     radar_config = None
     floorplan = None
     has_imu = False
+    sensor = "laser"
     scenario_yaml = None  # a recorded log
 
     def __init__(

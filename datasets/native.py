@@ -825,6 +825,8 @@ class NativeLog:
     checked to exist with its recorded size; frames are read one at a time on iteration.
     """
 
+    sensor = "radar"  # what made the scans (Log protocol)
+
     def __init__(self, path: str | Path, *, max_frames: int | None = None, with_cubes: bool = True):
         """Args: path: the log folder; max_frames: stream only the first N frames; with_cubes:
         False skips reading the ADC cubes (``frame.cubes`` None), as ``Simulator(with_cubes=False)``."""

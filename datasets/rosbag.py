@@ -218,6 +218,8 @@ class RosbagLog:
     ground_truth = None
     scenario_yaml = None  # a recorded log
 
+    sensor = "radar"  # what made the scans (Log protocol)
+
     def __init__(
         self,
         path: str | Path,

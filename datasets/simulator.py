@@ -399,6 +399,8 @@ class Simulator:
             front-end and back-end, so one worker alone would keep the consumer waiting.
     """
 
+    sensor = "radar"  # what made the scans (Log protocol)
+
     def __init__(
         self,
         scenario: Scenario,

@@ -32,6 +32,13 @@ METHOD_ORDER = ("odometry", "ekf", "kiss_icp", "slam")
 SHORT_LABELS = {"odometry": "wheel odometry", "ekf": "EKF", "kiss_icp": "kiss-icp (radar)", "slam": "full SLAM"}
 
 
+def method_label(method: str, metrics: Mapping | None = None) -> str:
+    """The table's name of a method; the kiss-icp peer by the sensor of the run (``sensor``)."""
+    if method == "kiss_icp" and metrics is not None:
+        return f"kiss-icp ({metrics.get('sensor') or 'radar'})"
+    return SHORT_LABELS.get(method, method)
+
+
 def _get(d: Any, *keys: str) -> Any:
     for k in keys:
         if not isinstance(d, Mapping) or d.get(k) is None:
@@ -120,7 +127,7 @@ def comparison_table(items: Any, title: str | None = None):
             row = summary_row(met, method)
             cells = [_fmt(row[k], f) for k, (_, _, f) in COLUMNS.items()]
             lead = [Path(str(met.get("run", "?"))).name] if multi else []
-            table.add_row(*lead, SHORT_LABELS.get(method, method), *cells)
+            table.add_row(*lead, method_label(method, met), *cells)
     notes = sorted({n for met in runs for n in met.get("notes", [])})
     if notes:
         table.caption = "; ".join(notes)

@@ -58,6 +58,7 @@ def evaluate_run(
         "run": str(run.path),
         "source": (run.config or {}).get("source"),
         "has_ground_truth": run.ground_truth is not None,
+        "sensor": (run.summary or {}).get("sensor", "radar"),
         "max_diff_s": tcfg.max_diff_s,
         "methods": {},
         # what each method wrote, with or without ground truth

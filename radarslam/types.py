@@ -215,6 +215,8 @@ class Log(Protocol):
     floorplan: FloorPlan | None
     has_wheel_odometry: bool
     has_imu: bool
+    #: what made the scans, "radar" or "laser" (labels the kiss-icp peer in eval's tables)
+    sensor: str
     #: the scenario file a simulated log came from (replays it alone), None for recorded logs
     scenario_yaml: str | None
 

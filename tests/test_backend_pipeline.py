@@ -34,6 +34,7 @@ class _Wrapped:
             "floorplan",
             "has_wheel_odometry",
             "has_imu",
+            "sensor",
             "with_cubes",
         ):
             setattr(self, a, getattr(log, a, None))
