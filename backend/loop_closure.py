@@ -59,19 +59,20 @@ def polar_descriptor(xy: np.ndarray, cfg: LoopClosureConfig) -> np.ndarray:
 def descriptor_distance(A: np.ndarray, B: np.ndarray) -> tuple[float, int]:
     """Scan-Context distance: mean (1 - cosine) over non-empty sector columns, minimised over
     column shifts of B. Returns (distance in [0, 1], shift in sectors: B rolled by shift ~ A)."""
-    best, best_shift = 1.0, 0
-    na = np.linalg.norm(A, axis=0)
-    for shift in range(A.shape[1]):
-        Bs = np.roll(B, shift, axis=1)
-        nb = np.linalg.norm(Bs, axis=0)
-        both = (na > 0) & (nb > 0)
-        if both.sum() < 3:
-            continue
-        cos = np.sum(A[:, both] * Bs[:, both], axis=0) / (na[both] * nb[both])
-        d = float(np.mean(1.0 - cos))
-        if d < best:
-            best, best_shift = d, shift
-    return best, best_shift
+    n_sec = A.shape[1]
+    shifts = np.arange(n_sec)
+    Ball = B[:, (np.arange(n_sec)[None, :] - shifts[:, None]) % n_sec]  # (rings, shift, sector)
+    na = np.linalg.norm(A, axis=0)  # (sector,)
+    nb = np.linalg.norm(Ball, axis=0)  # (shift, sector)
+    both = (na[None, :] > 0) & (nb > 0)
+    dot = np.einsum("rj,rsj->sj", A, Ball)
+    one_minus_cos = np.where(both, 1.0 - dot / np.where(both, na[None, :] * nb, 1.0), 0.0)
+    n_both = both.sum(axis=1)
+    d = np.where(n_both >= 3, one_minus_cos.sum(axis=1) / np.maximum(n_both, 1), np.inf)
+    best = int(np.argmin(d))
+    if not d[best] < 1.0:
+        return 1.0, 0
+    return float(d[best]), best
 
 
 class OccupiedCells:

@@ -150,3 +150,29 @@ def test_keyframe_index_answers_as_a_scan_over_all_positions():
         centre, radius = walk[k], 3.0 + (k % 5)
         want = np.flatnonzero(np.hypot(*(xy - centre).T) <= radius)
         np.testing.assert_array_equal(index.within(xy, centre, radius), want)
+
+
+def test_descriptor_distance_is_the_best_roll_by_the_definition():
+    """The vectorised distance against the definition, one roll of B at a time."""
+    from radarslam.backend.loop_closure import descriptor_distance
+
+    def by_rolls(A, B):
+        best, best_shift = 1.0, 0
+        na = np.linalg.norm(A, axis=0)
+        for shift in range(A.shape[1]):
+            Bs = np.roll(B, shift, axis=1)
+            nb = np.linalg.norm(Bs, axis=0)
+            both = (na > 0) & (nb > 0)
+            if both.sum() >= 3:
+                d = float(np.mean(1.0 - np.sum(A[:, both] * Bs[:, both], axis=0) / (na[both] * nb[both])))
+                if d < best:
+                    best, best_shift = d, shift
+        return best, best_shift
+
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        A = (rng.random((20, 60)) < 0.3 * rng.random()).astype(float)
+        B = np.roll(A, rng.integers(60), axis=1) * (rng.random((20, 60)) < 0.8)
+        want, got = by_rolls(A, B), descriptor_distance(A, B)
+        assert got[0] == pytest.approx(want[0], abs=1e-12)
+        assert got[1] == want[1] or want[0] == 1.0
