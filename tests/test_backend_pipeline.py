@@ -205,8 +205,8 @@ def test_non_converging_registration_is_rejected_and_counted(monkeypatch):
 
     real = reg_mod.ScanToMapRegistration.__init__
 
-    def init(self, config):
-        real(self, config)
+    def init(self, config, profile=None):
+        real(self, config, profile)
 
         class Diverging:
             def align_points_to_map(self, **kwargs):
