@@ -2,7 +2,7 @@
 next keyframe alone (the pipeline before issue 18) and against the keyframes alone: ATE
 (SE(2)-aligned RMSE) of each against the run's ground_truth.tum.
 
-    python bench/bench_interpolation.py OUT      # OUT from `radarslam run ... -o OUT`
+    python bench/interpolation_check.py OUT      # OUT from `radarslam run ... -o OUT`
 """
 
 from __future__ import annotations
