@@ -26,7 +26,7 @@ from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.occupancy import beam_models
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
-from radarslam.geometry import between, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
+from radarslam.geometry import between, blend_poses, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
 from radarslam.progress import progress as progress_bar
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
@@ -51,6 +51,8 @@ class SlamResult:
     map: MapPoints | None
     counts: dict[str, int]
     stage_seconds: dict[str, float]
+    #: the back-end's sub-steps: {name: {calls, seconds, ms_per_call}} (registration.*, loop.*)
+    call_profile: dict = field(default_factory=dict)
     graph_info: dict = field(default_factory=dict)
     ekf_stats: dict = field(default_factory=dict)
     ground_truth: Trajectory2D | None = None
@@ -58,6 +60,8 @@ class SlamResult:
     error: str | None = None
     radar_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)  # T_robot_radar of the log
     radar_config: object = None  # the log's RadarConfig, None for point-only sources
+    #: what made the scans, "radar" or "laser" (the log's)
+    sensor: str = "radar"
     #: what the keyframe back-end was given and decided, per keyframe
     outcomes: list[KeyframeOutcome] = field(default_factory=list)
 
@@ -263,6 +267,7 @@ class _Run:
             map=mp,
             counts=dict(self.counts),
             stage_seconds=dict(self.timers),
+            call_profile=b.call_profile(),
             graph_info=graph_info,
             ekf_stats=dict(ekf.stats) if ekf is not None else {},
             ground_truth=self.log_obj.ground_truth,
@@ -271,6 +276,7 @@ class _Run:
             radar_mount=tuple(float(v) for v in self.mount),
             radar_config=getattr(self.log_obj, "radar_config", None),
             outcomes=b.outcomes,
+            sensor=self.log_obj.sensor,
         )
 
     def _ghost_context(self) -> GhostContext:
@@ -285,13 +291,24 @@ class _Run:
             return self.backend.current_poses(), {}
 
     def _slam_trajectory(self, ft: np.ndarray, ekf_arr: np.ndarray, kf_poses: np.ndarray) -> Trajectory2D | None:
-        """Every frame: its keyframe's optimised pose composed with the EKF motion since it."""
+        """Every frame, interpolated along the optimised keyframes: a frame between keyframes
+        k-1 and k (the one its points went to) is placed by the EKF motion from each of the
+        two, and the two placements are blended by its time between them, so the trajectory
+        is continuous at keyframes however sparse they are."""
         if not (len(kf_poses) and len(ft) and self.frame_kf and min(self.frame_kf) >= 0):
             return None
         out = np.zeros((len(ft), 3))
         for n, k in enumerate(self.frame_kf):
             k = min(k, len(kf_poses) - 1)
-            out[n] = compose(kf_poses[k], between(self.keyframes[k].T_world_robot_ekf, ekf_arr[n]))
+            kf = self.keyframes[k]
+            after = compose(kf_poses[k], between(kf.T_world_robot_ekf, ekf_arr[n]))
+            if k == 0 or ft[n] >= kf.t:
+                out[n] = after
+                continue
+            prev = self.keyframes[k - 1]
+            before = compose(kf_poses[k - 1], between(prev.T_world_robot_ekf, ekf_arr[n]))
+            s = (ft[n] - prev.t) / max(kf.t - prev.t, 1e-9)
+            out[n] = blend_poses(before, after, float(np.clip(s, 0.0, 1.0)))
         out[:, 2] = wrap_angle(out[:, 2])
         return Trajectory2D(ft, out[:, 0], out[:, 1], out[:, 2])
 

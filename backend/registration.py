@@ -42,6 +42,7 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import RegistrationConfig
+from radarslam.backend.profiling import CallProfile
 from radarslam.geometry import compose, matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 log = logging.getLogger(__name__)
@@ -104,10 +105,25 @@ def gicp_hessian(
     J[:, :, 0] = R[:, 0]
     J[:, :, 1] = R[:, 1]
     J[:, :, 2] = (R @ np.column_stack([-src_xy[:, 1], src_xy[:, 0]]).T).T
-    J, S_inv, r = J[use], S_inv[use], r[use]
-    H = np.einsum("nai,nab,nbj->ij", J, S_inv, J)
-    chi2 = float(np.einsum("na,nab,nb->", r, S_inv, r))
+    H, _, chi2 = normal_equations(J[use], S_inv[use], r[use])
     return H, chi2
+
+
+def normal_equations(
+    J: np.ndarray, S_inv: np.ndarray, r: np.ndarray, w: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``H = sum w J^T S J`` (3, 3), ``b = sum w J^T S r`` (3,) and ``sum w r^T S r`` for
+    Jacobians (N, 2, 3), weights S_inv (N, 2, 2) and residuals (N, 2); as batched products
+    (numpy's einsum over four operands without a contraction path is ~10x slower)."""
+    JtS = np.matmul(J.transpose(0, 2, 1), S_inv)  # (N, 3, 2)
+    if w is not None:
+        JtS = JtS * w[:, None, None]
+    H = np.tensordot(JtS, J, axes=([0, 2], [0, 1]))
+    b = np.tensordot(JtS, r, axes=([0, 2], [0, 1]))
+    Sr = np.matmul(S_inv, r[:, :, None])[:, :, 0]
+    m2 = np.sum(r * Sr, axis=1)
+    chi2 = float(np.sum(m2 if w is None else w * m2))
+    return H, b, chi2
 
 
 @dataclass
@@ -174,10 +190,9 @@ def refine_point_to_distribution(
         J[:, :, 0] = R[:, 0]
         J[:, :, 1] = R[:, 1]
         J[:, :, 2] = cross[ok] @ R.T
-        m2 = np.einsum("na,nab,nb->n", r, S, r)
+        m2 = np.sum(r * np.matmul(S, r[:, :, None])[:, :, 0], axis=1)
         wt = np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
-        H = np.einsum("n,nai,nab,nbj->ij", wt, J, S, J)
-        b = np.einsum("n,nai,nab,nb->i", wt, J, S, r)
+        H, b, _ = normal_equations(J, S, r, wt)
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(3), b)
         except np.linalg.LinAlgError:
@@ -248,8 +263,9 @@ class ScanToMapRegistration:
     Holds only algorithm state (map, registration, threshold).
     """
 
-    def __init__(self, config: RegistrationConfig):
+    def __init__(self, config: RegistrationConfig, profile: CallProfile | None = None):
         self.config = config
+        self.profile = profile if profile is not None else CallProfile()
         kcfg = KISSConfig(
             data={"max_range": config.max_range_m, "min_range": 0.0, "deskew": False},
             mapping={"voxel_size": config.voxel_size_m, "max_points_per_voxel": config.max_points_per_voxel},
@@ -283,30 +299,34 @@ class ScanToMapRegistration:
         c = self.config
         sigma = float(self.threshold.get_threshold())
         T0 = se2_to_matrix4(guess)
-        map_xy = self.map.point_cloud()[:, :2]
-        tree = cKDTree(map_xy)
-        dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
+        prof = self.profile
+        with prof("registration.map_statistics"):
+            map_xy = self.map.point_cloud()[:, :2]
+            tree = cKDTree(map_xy)
+            dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
         )
         sols = []
         for off in starts:
-            Ts = np.asarray(
-                self.registration.align_points_to_map(
-                    points=to_xyz(src_xy),
-                    voxel_map=self.map,
-                    initial_guess=se2_to_matrix4(compose(guess, off)),
-                    max_correspondance_distance=3.0 * sigma,
-                    kernel=sigma,
+            with prof("registration.icp"):
+                Ts = np.asarray(
+                    self.registration.align_points_to_map(
+                        points=to_xyz(src_xy),
+                        voxel_map=self.map,
+                        initial_guess=se2_to_matrix4(compose(guess, off)),
+                        max_correspondance_distance=3.0 * sigma,
+                        kernel=sigma,
+                    )
                 )
-            )
             if not np.all(np.isfinite(Ts)):
                 continue
             p_icp = matrix4_to_se2(Ts)
             p = p_icp
             if dist is not None:
-                p = refine_point_to_distribution(dist, src_xy, p_icp, c)
+                with prof("registration.refine"):
+                    p = refine_point_to_distribution(dist, src_xy, p_icp, c)
                 Ts = se2_to_matrix4(p)
             d, _ = tree.query(transform_xy(p, src_xy), k=1)
             sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts, p_icp))
@@ -323,7 +343,8 @@ class ScanToMapRegistration:
         yaw0 = near[0, 2]
         dyaw = wrap_angle(near[:, 2] - yaw0)
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
-        res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
+        with prof("registration.covariance"):
+            res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
         if len(near_icp) > 1:
             # spread in the scan's own frame (the factor's tangent convention)
             c_, s_ = math.cos(pose[2]), math.sin(pose[2])
@@ -340,4 +361,5 @@ class ScanToMapRegistration:
     def add(self, src_xy: np.ndarray, pose: np.ndarray) -> None:
         """Insert the scan at ``pose`` (T_map_scan) and drop map points beyond max range."""
         if len(src_xy):
-            self.map.update(to_xyz(src_xy), se2_to_matrix4(pose))
+            with self.profile("registration.map_update"):
+                self.map.update(to_xyz(src_xy), se2_to_matrix4(pose))

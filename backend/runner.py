@@ -179,6 +179,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
     summary = {
         "source": source,
         "frontend_source": result.frontend_source,
+        "sensor": result.sensor,
         "error": result.error,
         "write_errors": errors,
         "counts": result.counts,
@@ -186,6 +187,7 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
         "graph": result.graph_info,
         "loops": _loop_entries(result),
         "stage_seconds": st,
+        "call_profile": result.call_profile,
         "frames_per_second": {k: (n / v if v > 0 else None) for k, v in st.items()},
         "wall_seconds": wall_s,
         "occupancy_seconds": occupancy_s,

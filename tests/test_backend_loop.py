@@ -142,6 +142,21 @@ def test_closures_the_online_gate_holds_back_reach_the_final_batch(tmp_path, def
     assert e_slam < 0.5 * e_ekf
 
 
+def test_occupied_cells_match_a_set_of_dilated_cells():
+    """The dense grid lookup against the set of dilated integer cells it stands for."""
+    from radarslam.backend.loop_closure import OccupiedCells
+
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-6, 9, size=(300, 2))
+    q = rng.uniform(-12, 15, size=(2000, 2))
+    cells = {tuple(c) for c in np.floor(xy / 0.7).astype(int)}
+    near = [(da, db) for da in (-1, 0, 1) for db in (-1, 0, 1)]
+    want = np.array([any((a + da, b + db) in cells for da, db in near) for a, b in np.floor(q / 0.7).astype(int)])
+    got = OccupiedCells(xy, 0.7, 1).contains(q)
+    np.testing.assert_array_equal(got, want)
+    assert 0 < want.sum() < len(q)
+
+
 def test_keyframe_index_answers_as_a_scan_over_all_positions():
     """Radius queries on a growing, sometimes moved set of positions against brute force."""
     from radarslam.backend.loop_closure import KeyframeIndex
@@ -154,3 +169,29 @@ def test_keyframe_index_answers_as_a_scan_over_all_positions():
         centre, radius = walk[k], 3.0 + (k % 5)
         want = np.flatnonzero(np.hypot(*(xy - centre).T) <= radius)
         np.testing.assert_array_equal(index.within(xy, centre, radius), want)
+
+
+def test_descriptor_distance_is_the_best_roll_by_the_definition():
+    """The vectorised distance against the definition, one roll of B at a time."""
+    from radarslam.backend.loop_closure import descriptor_distance
+
+    def by_rolls(A, B):
+        best, best_shift = 1.0, 0
+        na = np.linalg.norm(A, axis=0)
+        for shift in range(A.shape[1]):
+            Bs = np.roll(B, shift, axis=1)
+            nb = np.linalg.norm(Bs, axis=0)
+            both = (na > 0) & (nb > 0)
+            if both.sum() >= 3:
+                d = float(np.mean(1.0 - np.sum(A[:, both] * Bs[:, both], axis=0) / (na[both] * nb[both])))
+                if d < best:
+                    best, best_shift = d, shift
+        return best, best_shift
+
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        A = (rng.random((20, 60)) < 0.3 * rng.random()).astype(float)
+        B = np.roll(A, rng.integers(60), axis=1) * (rng.random((20, 60)) < 0.8)
+        want, got = by_rolls(A, B), descriptor_distance(A, B)
+        assert got[0] == pytest.approx(want[0], abs=1e-12)
+        assert got[1] == want[1] or want[0] == 1.0
