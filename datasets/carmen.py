@@ -52,7 +52,10 @@ Broken clocks (rule, applied in file order, never reordering):
 
 Errors are :class:`~radarslam.errors.LogFormatError` naming the file and line: too few fields,
 a number that does not parse, a non-finite pose or time, a gzip file that is truncated, a log
-without scans.
+without scans, and (at open) odometry that does not cover the scans: the rules of
+:mod:`radarslam.datasets.odometry_check`, applied to the ODOM lines by their line numbers (the
+order the frames take them in, whatever the clock), or with ``odometry="scan_poses"`` to the
+scans' odometry poses.
 """
 
 from __future__ import annotations
@@ -67,6 +70,7 @@ from typing import Iterator
 
 import numpy as np
 
+from radarslam.datasets import odometry_check as oc
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.errors import LogFormatError
 from radarslam.geometry import wrap_angle
@@ -340,17 +344,32 @@ class _Scan:
 
 
 @dataclass
+class _Odom:
+    line: int
+    t_raw: float
+    pose: tuple[float, float, float]
+    seq: int  # position among the timed lines
+    reanchors: bool  # right after a scan and equal to its odometry pose: restarts the chain
+
+
+@dataclass
 class _Index:
     scans: list[_Scan] = field(default_factory=list)
     n_odom: int = 0
     params: dict[str, str] = field(default_factory=dict)
+    odom: list[_Odom] = field(default_factory=list)
 
 
 class CarmenLog:
     """A CARMEN log opened for streaming (see the module docstring for the rules).
 
-    Attributes follow :class:`radarslam.types.Log`; ``times_retimed`` counts re-timed scans.
+    Attributes follow :class:`radarslam.types.Log`; ``times_retimed`` counts re-timed scans;
+    ``odometry_coverage`` (:class:`~radarslam.datasets.odometry_check.OdometryCoverage`) is the
+    check made at open; ``odometry_lines_delivered`` counts the ODOM lines the last iteration
+    handed to a frame (0 with ``odometry="scan_poses"``, which does not read them).
     """
+
+    odometry_lines_delivered = 0
 
     radar_config = None
     floorplan = None
@@ -438,6 +457,28 @@ class CarmenLog:
             )
         gt = self._to_robot([s.laser_pose for s in index.scans])
         self.ground_truth = Trajectory2D(t=self._t.copy(), x=gt[:, 0], y=gt[:, 1], yaw=gt[:, 2])
+        self.odometry_coverage = self._check_odometry(index)
+
+    def _check_odometry(self, index: _Index) -> oc.OdometryCoverage:
+        """The odometry this reader will use covers the scans (see radarslam.datasets.odometry_check):
+        ODOM lines by file order (the order the frames take them in), or the scans' own poses."""
+        if self._odometry_mode == "scan_poses":
+            scans = index.scans
+            oc.check_pose_steps(self.path, [s.odom_pose[:2] for s in scans], where=lambda i: {"line": scans[i].line})
+            return oc.OdometryCoverage(len(scans), len(scans), 1.0)
+        odom = index.odom
+        if not odom:
+            return oc.OdometryCoverage(0, 0, 0.0)
+
+        def where(i: int) -> dict:
+            return {"line": odom[i].line}
+
+        oc.check_pose_steps(self.path, [o.pose[:2] for o in odom], [o.reanchors for o in odom], where)
+        if not self.clock_broken:  # on a broken clock every time is equal: a standing robot repeats
+            oc.check_duplicates(self.path, [o.t_raw for o in odom], [o.pose for o in odom], where)
+        lines = np.array([o.line for o in odom], dtype=float)
+        span = (float(index.scans[0].line), float(index.scans[-1].line))
+        return oc.check_coverage(self.path, lines, span, first_frame_takes_earlier=False, where=where, unit="line")
 
     def _line_time(self, seq):
         """The time of the timed line number ``seq`` (0 for the first) on a broken clock."""
@@ -513,7 +554,9 @@ class CarmenLog:
                 idx.scans[-1].seq = seq
                 seq += 1
             elif tag == "ODOM":
-                self._parse_odom(tokens, lineno)
+                t, pose = self._parse_odom(tokens, lineno)
+                prev = idx.scans[-1] if idx.scans and idx.scans[-1].seq == seq - 1 else None
+                idx.odom.append(_Odom(lineno, t, pose, seq, prev is not None and pose == prev.odom_pose))
                 idx.n_odom += 1
                 seq += 1
             elif tag == "PARAM" and len(tokens) >= 3:
@@ -567,10 +610,13 @@ class CarmenLog:
         chain_t: list[float] = []  # raw times of chain[1:]
         after_scan: _Scan | None = None
         seq = -1  # timed lines (scans and ODOM) so far
+        pending = 0  # ODOM lines since the last scan, after the first one
+        self.odometry_lines_delivered = 0
         for lineno, tokens in self._lines():
             tag = tokens[0]
             seq += tag in ("ODOM", self._tag)
             if tag == "ODOM":
+                pending += k > 0
                 t, pose = self._parse_odom(tokens, lineno)
                 if self.clock_broken:
                     t = float(self._line_time(seq))
@@ -632,6 +678,9 @@ class CarmenLog:
                 chain = [chain[-1]] if chain else [scan.odom_pose]
                 chain_t = []
                 after_scan = scan
+                if self._odometry_mode == "odom_lines":
+                    self.odometry_lines_delivered += pending
+                pending = 0
                 yield Frame(index=k, t=t1, points=pts, odometry=odo, imu=None)
                 k += 1
 
