@@ -476,9 +476,12 @@ class CarmenLog:
         oc.check_pose_steps(self.path, [o.pose[:2] for o in odom], [o.reanchors for o in odom], where)
         if not self.clock_broken:  # on a broken clock every time is equal: a standing robot repeats
             oc.check_duplicates(self.path, [o.t_raw for o in odom], [o.pose for o in odom], where)
-        lines = np.array([o.line for o in odom], dtype=float)
-        span = (float(index.scans[0].line), float(index.scans[-1].line))
-        return oc.check_coverage(self.path, lines, span, first_frame_takes_earlier=False, where=where, unit="line")
+        # times in scans: an ODOM line between scans k-1 and k is at k - 0.5, scan k at k (the
+        # order the frames take them in, whatever the clock)
+        scan_seq = np.array([sc.seq for sc in index.scans])
+        pos = np.searchsorted(scan_seq, [o.seq for o in odom]) - 0.5
+        span = (0.0, float(len(scan_seq) - 1))
+        return oc.check_coverage(self.path, pos, span, first_frame_takes_earlier=False, where=where, unit="scan")
 
     def _line_time(self, seq):
         """The time of the timed line number ``seq`` (0 for the first) on a broken clock."""

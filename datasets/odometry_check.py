@@ -15,8 +15,8 @@ file, the line or sample and the problem:
 - a sample no wheel odometry can report (see :data:`MAX_SPEED_MPS`, :data:`MAX_YAW_RATE_RADPS`,
   :data:`MAX_POSE_STEP_M`).
 
-Times may be seconds or, for readers that time by file order, line numbers: the rules only
-compare times with times.
+Times may be seconds or, for a reader that takes odometry by file order (CARMEN), positions
+counted in scans: the rules only compare times with times.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def check_coverage(
         frame_span: (first, last) frame time, same clock as ``t``.
         first_frame_takes_earlier: the reader hands samples before the first frame to it (native
             logs and bags); else they are dropped (CARMEN: only the last one seeds the chain).
-        unit: of the times, for the message ("s", or "line" for line numbers as times).
+        unit: of the times, for the message ("s", or "scan" for times counted in scans).
     """
     t = np.asarray(t, dtype=float)
     n = int(t.size)
@@ -130,7 +130,7 @@ def check_coverage(
 
 
 def _span(a: float, b: float, unit: str) -> str:
-    return f"lines {a:.0f}..{b:.0f}" if unit == "line" else f"{a:g}..{b:g} {unit}"
+    return f"scans {a:g}..{b:g}" if unit == "scan" else f"{a:g}..{b:g} {unit}"
 
 
 def _span_covered(t: np.ndarray, f0: float, f1: float) -> float:
