@@ -59,6 +59,7 @@ import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from radarslam.atomic import AtomicOutput, remove_stale_temps, write_text
+from radarslam.datasets import odometry_check as oc
 from radarslam.datasets.floorplan import read_floorplan, write_floorplan
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.datasets.tum import write_tum
@@ -662,22 +663,16 @@ def write_native_log(
 # ---- reading -------------------------------------------------------------------------------
 
 
-def _check_sample_count(path: Path, header: str, n_stated: int) -> None:
-    """A truncated or emptied sample file is an error naming it, not a run on part of it (a
-    file without its header is left to the reader, which names that line)."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            if next(f, "").strip().replace(" ", "") != header:
-                return
-            n = sum(1 for line in f if line.strip() and not line.lstrip().startswith("#"))
-    except UnicodeDecodeError:
-        return  # the reader names the line that is not text
-    except FileNotFoundError:
-        raise LogFormatError(path, "missing (the manifest lists it)") from None
-    except OSError as exc:
-        raise LogFormatError(path, f"cannot read: {exc.strerror or exc}") from None
-    if n != n_stated:
-        raise LogFormatError(path, f"{n} samples, the manifest says {n_stated} (truncated or altered)")
+def _read_samples(path: Path, header: str, n_stated: int) -> tuple[np.ndarray, np.ndarray]:
+    """A sample CSV read once, at open: (values (N, columns), their line numbers (N,)). A
+    truncated or emptied file is an error naming it, not a run on part of it."""
+    n_cols = header.count(",") + 1
+    rows, lines = [], []
+    for lineno, vals in _iter_csv(path, header):
+        rows.append(vals), lines.append(lineno)
+    if len(rows) != n_stated:
+        raise LogFormatError(path, f"{len(rows)} samples, the manifest says {n_stated} (truncated or altered)")
+    return np.array(rows, dtype=float).reshape(-1, n_cols), np.array(lines, dtype=int)
 
 
 def _iter_csv(path: Path, header: str) -> Iterator[tuple[int, np.ndarray]]:
@@ -687,6 +682,8 @@ def _iter_csv(path: Path, header: str) -> Iterator[tuple[int, np.ndarray]]:
         f = open(path, encoding="utf-8")
     except FileNotFoundError:
         raise LogFormatError(path, "missing (the manifest lists it)") from None
+    except OSError as exc:
+        raise LogFormatError(path, f"cannot read: {exc.strerror or exc}") from None
     with f:
         t_last = -math.inf
         n = 0
@@ -723,28 +720,17 @@ def _iter_csv(path: Path, header: str) -> Iterator[tuple[int, np.ndarray]]:
 
 
 class _SampleStream:
-    """Hands out the CSV samples with t in (t_prev, t] frame by frame, reading ahead one line."""
+    """Hands out the samples (rows read at open) with t in (t_prev, t] frame by frame."""
 
-    def __init__(self, path: Path, header: str):
-        self.it = _iter_csv(path, header)
-        n_cols = header.count(",") + 1
-        self.pending: np.ndarray | None = None
-        self.done = False
-        self.n_cols = n_cols
+    def __init__(self, rows: np.ndarray):
+        self.rows = rows
+        self.next = 0
 
     def take(self, t: float) -> np.ndarray:
-        rows = []
-        while True:
-            if self.pending is None and not self.done:
-                try:
-                    _, self.pending = next(self.it)
-                except StopIteration:
-                    self.done = True
-            if self.pending is None or self.pending[0] > t:
-                break
-            rows.append(self.pending)
-            self.pending = None
-        return np.array(rows, dtype=float).reshape(-1, self.n_cols)
+        end = self.next + int(np.searchsorted(self.rows[self.next :, 0], t, side="right"))
+        out = self.rows[self.next : end]
+        self.next = end
+        return out
 
 
 #: what a damaged zip member can raise from zipfile or from numpy's .npy header parser
@@ -1024,18 +1010,23 @@ class NativeLog:
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
-        self._check_listed_files(odo, imu, gt)
+        self._odometry, self._imu = self._check_listed_files(odo, imu, gt)
+        self.odometry_coverage = self._check_odometry()
         self.ground_truth = self._read_ground_truth(gt) if gt is not None else None
         self.floorplan = _read_floorplan(self.root / man.floorplan) if man.floorplan is not None else None
         spath = self.root / SCENARIO_NAME
         self.scenario_yaml: str | None = spath.read_text(encoding="utf-8") if spath.is_file() else None
 
-    def _check_listed_files(self, odo: _Samples | None, imu: _Samples | None, gt: dict | None) -> None:
+    def _check_listed_files(
+        self, odo: _Samples | None, imu: _Samples | None, gt: dict | None
+    ) -> tuple[tuple[np.ndarray, np.ndarray] | None, tuple[np.ndarray, np.ndarray] | None]:
         """Every file the manifest lists exists, sample files hold their stated sample count and
-        chunks their recorded size."""
-        for entry, path, header in ((odo, self._odometry_file, ODOMETRY_HEADER), (imu, self._imu_file, IMU_HEADER)):
-            if entry is not None:
-                _check_sample_count(path, header, entry.n_samples)
+        chunks their recorded size. Returns the odometry and IMU samples (rows, line numbers),
+        read here once, or None."""
+        samples = [
+            _read_samples(path, header, entry.n_samples) if entry is not None else None
+            for entry, path, header in ((odo, self._odometry_file, ODOMETRY_HEADER), (imu, self._imu_file, IMU_HEADER))
+        ]
         for c in self.chunks:
             p = self.root / c["file"]
             if not p.is_file():
@@ -1051,6 +1042,22 @@ class NativeLog:
         for name in listed:
             if not (self.root / name).is_file():
                 raise LogFormatError(self.root / name, "missing (the manifest lists it)")
+        return samples[0], samples[1]
+
+    def _check_odometry(self) -> oc.OdometryCoverage | None:
+        """The wheel odometry covers the frames (radarslam.datasets.odometry_check): frame 0 takes
+        every sample up to its time, samples after the last frame are never used."""
+        if self._odometry is None:
+            return None
+        rows, lines = self._odometry
+
+        def where(i: int) -> dict:
+            return {"line": int(lines[i])}
+
+        path = self._odometry_file
+        oc.check_twists(path, rows[:, 1], rows[:, 2], where)
+        span = (float(self.chunks[0]["t_first"]), float(self.chunks[-1]["t_last"])) if self.chunks else (0.0, 0.0)
+        return oc.check_coverage(path, rows[:, 0], span, first_frame_takes_earlier=True, where=where)
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
         exact = entry.get("exact")
@@ -1238,8 +1245,8 @@ class NativeLog:
         return f"NativeLog({self.path!r}, {self.n_frames} frames)"
 
     def __iter__(self) -> Iterator[Frame]:
-        odo = _SampleStream(self._odometry_file, ODOMETRY_HEADER) if self.has_wheel_odometry else None
-        imu = _SampleStream(self._imu_file, IMU_HEADER) if self.has_imu else None
+        odo = _SampleStream(self._odometry[0]) if self._odometry is not None else None
+        imu = _SampleStream(self._imu[0]) if self._imu is not None else None
         t_prev = -math.inf
         limit = len(self)
         for c in self.chunks:

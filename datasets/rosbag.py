@@ -41,10 +41,11 @@ stamps on one clock, else the recording time of every message: drivers leave sta
 ``"header"`` force one. Odometry twist: ``odom_twist_hold="backward"`` (default) takes the twist
 of message k as the mean velocity over (t_{k-1}, t_k] (diff-drive controllers differentiate the
 wheels; on the TurtleBot MCAP this integrates to the pose field within 1 cm over 34 m, holding
-it forward gives 0.2 m): the sample starts at t_{k-1}, or just after a frame that came between. Within each topic
-times must increase strictly: a message
-stamped at or before the previous one of its topic is moved to 1 us after it (one warning with
-the count per pass).
+it forward gives 0.2 m): the sample starts at t_{k-1}, or just after a frame that came between.
+At open the odometry topic must cover the radar frames (the rules of
+:mod:`radarslam.datasets.odometry_check`, on the recording clock). Within each topic times must
+increase strictly: a message stamped at or before the previous one of its topic is moved to 1 us
+after it (one warning with the count per pass).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ from typing import Any, Iterator
 import numpy as np
 import yaml
 
+from radarslam.datasets import odometry_check as oc
 from radarslam.datasets.registry import Reader, register_reader
 from radarslam.errors import LogFormatError
 from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D, empty_points
@@ -292,6 +294,33 @@ class RosbagLog:
         self._n_frames = self.topics[clock][1]
         if self._n_frames == 0:
             raise LogFormatError(path, f"empty log: topic {clock} has no messages")
+        self.odometry_coverage = self._check_odometry()
+
+    def _check_odometry(self) -> oc.OdometryCoverage | None:
+        """The odometry topic covers the radar frames (radarslam.datasets.odometry_check), judged
+        on the recording clock (the order the frames take the messages in); every twist is one a
+        ground robot reports. Reads the odometry messages and the radar messages' times once."""
+        if self.odom_topic is None:
+            return None
+        t_odo, t_radar, values = [], [], []
+        try:
+            with self._reader() as r:
+                conns = [c for c in r.connections if c.topic in (self.odom_topic, self.radar_topic)]
+                for c, t_ns, raw in r.messages(connections=conns):
+                    if c.topic == self.radar_topic:
+                        t_radar.append(t_ns * 1e-9)
+                        continue
+                    tw = r.deserialize(raw, c.msgtype).twist.twist
+                    t_odo.append(t_ns * 1e-9)
+                    values.append((float(tw.linear.x), float(tw.angular.z)))
+        except Exception as exc:  # rosbags' read and deserialisation errors have no common base
+            raise LogFormatError(self.path, f"cannot read odometry ({type(exc).__name__}: {exc})") from None
+        v = np.array(values, dtype=float).reshape(-1, 2)
+        oc.check_twists(self.path, v[:, 0], v[:, 1])
+        oc.check_duplicates(self.path, t_odo, v)
+        t_frames = t_radar or t_odo  # an odometry-only log: its frames are the odometry messages
+        span = (min(t_frames), max(t_frames))
+        return oc.check_coverage(self.path, np.sort(t_odo), span, first_frame_takes_earlier=True)
 
     # -- opening -------------------------------------------------------------------------------
 

@@ -14,10 +14,9 @@ import pytest
 from typer.testing import CliRunner
 
 from radarslam.cli import app
-from radarslam.datasets import open_log
 from radarslam.datasets import odometry_check as oc
+from radarslam.datasets import open_log
 from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL
-from radarslam.errors import LogFormatError
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +83,10 @@ def test_a_broken_clock_copy_delivers_every_odom_line_the_original_does(real, tm
     assert counts[0] == counts[1]
     # every ODOM line between the first and the last scan reaches a frame
     n_odom = sum(1 for r in rows if r and r[0] == "ODOM")
-    first, last = _line_of(rows, lambda r: r[0] == "FLASER"), len(rows) - _line_of(rows[::-1], lambda r: r[0] == "FLASER")
+    first, last = (
+        _line_of(rows, lambda r: r[0] == "FLASER"),
+        len(rows) - _line_of(rows[::-1], lambda r: r[0] == "FLASER"),
+    )
     between = sum(1 for i in range(first, last) if _tag(rows, i) == "ODOM")
     assert counts[0][1] == between and n_odom - between >= 170  # intel's 170 lines before its first scan
 
@@ -98,9 +100,9 @@ def test_the_built_in_scenarios_pass(tmp_path, scenario):
 
 
 def test_the_shared_nav2_bag_passes(real):
-    from radarslam.datasets.realdata import ROS2_NAV2_MCAP
+    from radarslam.datasets.realdata import TURTLEBOT_MCAP
 
-    lg = open_log(real(ROS2_NAV2_MCAP), radar_topic=False)
+    lg = open_log(real(TURTLEBOT_MCAP), radar_topic=False)
     assert lg.odometry_coverage.used == lg.odometry_coverage.present == len(lg)
 
 
@@ -199,8 +201,72 @@ def test_a_native_odometry_sample_far_off_is_one_line_naming_it(native_log, tmp_
 def test_native_log_reads_its_odometry_once_and_delivers_every_sample(native_log):
     lg = open_log(native_log)
     n = json.loads((native_log / "manifest.json").read_text())["wheel_odometry"]["n_samples"]
-    got = np.concatenate([f.odometry.t for f in lg])
+    frames = list(lg)
+    got = np.concatenate([f.odometry.t for f in frames])
     csv_t = np.loadtxt(native_log / "odometry.csv", delimiter=",", skiprows=1)[:, 0]
     assert lg.odometry_coverage.present == n == len(csv_t)
-    # every sample up to the last frame, each once, in order
-    assert np.array_equal(got, csv_t[csv_t <= lg.last_frame_t_s])
+    # every sample up to the last frame, each once, in order, each frame's in (t_prev, t]
+    assert np.array_equal(got, csv_t[csv_t <= frames[-1].t])
+    for prev, f in zip(frames, frames[1:]):
+        assert np.all((f.odometry.t > prev.t) & (f.odometry.t <= f.t))
+
+
+# ---- ROS bags -----------------------------------------------------------------------------------
+
+
+def _bag(path: Path, odom_until_s: float, bad_speed_at: int | None = None) -> Path:
+    """A ROS 1 bag: 40 radar clouds at 10 Hz (three points ahead) and nav_msgs/Odometry at 20 Hz
+    until ``odom_until_s`` (0.5 m/s straight on), one message's speed set to 1000 m/s."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T, H = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"]
+    PF, PC = ts.types["sensor_msgs/msg/PointField"], ts.types["sensor_msgs/msg/PointCloud2"]
+    gm = ts.types
+    V3 = gm["geometry_msgs/msg/Vector3"]
+    pts = np.array([[3.0, y, 0.0, -0.5] for y in (-1.0, 0.0, 1.0)], dtype="<f4")
+    t0 = 1_000_000_000
+    with Writer(path) as w:
+        radar = w.add_connection("/radar/points", PC.__msgtype__, typestore=ts)
+        odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        msgs = []
+        for k in range(40):
+            header = H(seq=k, stamp=T(sec=0, nanosec=0), frame_id="radar")
+            fields = [PF(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("x y z velocity".split())]
+            pc = PC(header, 1, 3, fields, False, 16, 48, np.frombuffer(pts.tobytes(), np.uint8), True)
+            msgs.append((t0 + k * 100_000_000, radar, ts.serialize_ros1(pc, PC.__msgtype__)))
+        for k in range(int(odom_until_s * 20)):
+            v = 1000.0 if k == bad_speed_at else 0.5
+            pose = gm["geometry_msgs/msg/PoseWithCovariance"](
+                gm["geometry_msgs/msg/Pose"](
+                    gm["geometry_msgs/msg/Point"](0.025 * k, 0.0, 0.0), gm["geometry_msgs/msg/Quaternion"](0, 0, 0, 1)
+                ),
+                np.zeros(36),
+            )
+            twist = gm["geometry_msgs/msg/TwistWithCovariance"](
+                gm["geometry_msgs/msg/Twist"](
+                    gm["geometry_msgs/msg/Vector3"](v, 0, 0), gm["geometry_msgs/msg/Vector3"](0, 0, 0)
+                ),
+                np.zeros(36),
+            )
+            msg = gm["nav_msgs/msg/Odometry"](H(seq=k, stamp=T(sec=0, nanosec=0), frame_id="odom"), "base", pose, twist)
+            msgs.append((t0 + k * 50_000_000 + 1000, odom, ts.serialize_ros1(msg, "nav_msgs/msg/Odometry")))
+        for t, conn, raw in sorted(msgs, key=lambda m: m[0]):
+            w.write(conn, t, raw)
+    return path
+
+
+def test_a_bag_with_full_odometry_passes(tmp_path):
+    lg = open_log(_bag(tmp_path / "ok.bag", 4.0))
+    assert lg.odometry_coverage.used_fraction >= 0.95 and lg.odometry_coverage.span_covered == 1.0
+
+
+def test_bag_odometry_that_stops_early_is_one_line(tmp_path):
+    res = _run(_bag(tmp_path / "lost.bag", 1.0), tmp_path)
+    _one_line(res, "lost.bag", "covers", "of the frames' span")
+
+
+def test_a_bag_odometry_twist_far_off_is_one_line_naming_the_sample(tmp_path):
+    res = _run(_bag(tmp_path / "fast.bag", 4.0, bad_speed_at=7), tmp_path)
+    _one_line(res, "fast.bag", "odometry sample 7 is inconsistent", "1000 m/s")
