@@ -224,7 +224,6 @@ def _bag(path: Path, odom_until_s: float, bad_speed_at: int | None = None) -> Pa
     T, H = ts.types["builtin_interfaces/msg/Time"], ts.types["std_msgs/msg/Header"]
     PF, PC = ts.types["sensor_msgs/msg/PointField"], ts.types["sensor_msgs/msg/PointCloud2"]
     gm = ts.types
-    V3 = gm["geometry_msgs/msg/Vector3"]
     pts = np.array([[3.0, y, 0.0, -0.5] for y in (-1.0, 0.0, 1.0)], dtype="<f4")
     t0 = 1_000_000_000
     with Writer(path) as w:
