@@ -133,13 +133,8 @@ def rows_of(name: str, res: dict[str, dict]) -> list[dict]:
         used = r["odom_lines_used"]
         rows += [
             _row(b, f"{kind} clock: wall time / original's (goal about 1)", r["wall_s"] / o["wall_s"], "x"),
-            _row(b, f"{kind} clock: ODOM lines used / present", r["odom_lines_used"] / r["odom_lines_present"], "x"),
-            _row(
-                b,
-                f"{kind} clock: ODOM lines used / original's (goal 1)",
-                r["odom_lines_used"] / o["odom_lines_used"],
-                "x",
-            ),
+            _row(b, f"{kind} clock: ODOM lines used / present", used / r["odom_lines_present"], "x"),
+            _row(b, f"{kind} clock: ODOM lines used / original's (goal 1)", used / o["odom_lines_used"], "x"),
             _row(b, f"{kind} clock: ATE SLAM / original's (goal <= 1.10)", r["ate_slam_m"] / o["ate_slam_m"], "x"),
         ]
     return rows
