@@ -10,6 +10,7 @@ Unknown keys are an error naming the key.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -26,8 +27,11 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+@functools.lru_cache(maxsize=64)
 def _chi2_3dof(probability: float) -> float:
-    """The chi-square(3) quantile of a gate's probability: a 3-dof Mahalanobis distance squared."""
+    """The chi-square(3) quantile of a gate's probability: a 3-dof Mahalanobis distance squared.
+    Cached by probability: the gates read it per candidate, and a property keyed by the field's
+    value stays derived from it when the field changes."""
     from scipy.stats import chi2
 
     return float(chi2.ppf(probability, df=3))
