@@ -5,7 +5,7 @@ used and SLAM ATE, each copy against the original in the same run.
 The copies are made in a temporary folder from the shared intel and freiburg-079 logs. Every run
 uses the corruption of bench/bench_speed.py (``odometry=scan_poses`` and its ``corrupt=``
 option, seed 0). Odometry used / present is counted by the reader itself: the ODOM lines its
-frames take against those in the file up to the last scan run (``odometry="odom_lines"``, where a
+frames take against those in the file between the first and the last scan run (``odometry="odom_lines"``, where a
 broken clock used to lose them), and the scan intervals that carry odometry in the run's own
 ``scan_poses`` mode. Goals: wall time about the original's, every odometry sample the original
 uses used, SLAM ATE within 10 % of the original's.
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
+import logging
 import subprocess
 import sys
 import tempfile
@@ -57,24 +58,31 @@ def break_clock(src: Path, dst: Path, kind: str) -> Path:
 
 
 def odometry_used(path: Path, frames: int | None) -> dict:
-    """What the reader hands the first ``frames`` scans: ODOM lines taken / present up to the
-    last of them (odom_lines), scan intervals with odometry / intervals (scan_poses)."""
+    """What the reader hands the first ``frames`` scans: ODOM lines taken / present between the
+    first and the last of them (odom_lines; lines before the first scan only seed the chain and
+    are counted apart), scan intervals with odometry / intervals (scan_poses)."""
     lg = open_log(path, odometry="odom_lines")
     n = len(lg) if frames is None else min(frames, len(lg))
     for k, _ in enumerate(lg):
         if k + 1 >= n:
             break
     delivered = lg.odometry_lines_delivered
-    present = _odom_lines_before_scan(path, n)
+    before, between = _odom_lines_before_scan(path, n)
     lg = open_log(path, odometry="scan_poses")
     with_odo = sum(1 for k, f in zip(range(n), lg) if k > 0 and len(f.odometry) > 0)
-    return {"odom_lines_used": delivered, "odom_lines_present": present, "intervals": with_odo, "of": n - 1}
+    return {
+        "odom_lines_used": delivered,
+        "odom_lines_present": between,
+        "odom_lines_before_first_scan": before,
+        "intervals": with_odo,
+        "of": n - 1,
+    }
 
 
-def _odom_lines_before_scan(path: Path, n: int) -> int:
-    """ODOM lines in the file before its n-th FLASER line (all of them when it has fewer)."""
+def _odom_lines_before_scan(path: Path, n: int) -> tuple[int, int]:
+    """ODOM lines in the file (before the first FLASER line, between it and the n-th one)."""
     opener = gzip.open if path.name.endswith(".gz") else open
-    count = scans = 0
+    before = between = scans = 0
     with opener(path, "rt") as f:
         for line in f:
             tag = line.split(maxsplit=1)[:1]
@@ -83,8 +91,9 @@ def _odom_lines_before_scan(path: Path, n: int) -> int:
                 if scans == n:
                     break
             elif tag == ["ODOM"]:
-                count += 1
-    return count
+                before += scans == 0
+                between += scans > 0
+    return before, between
 
 
 def slam_run(path: Path, frames: int | None, out: Path) -> dict:
@@ -158,7 +167,7 @@ def print_log(name: str, res: dict[str, dict]) -> None:
     for kind, r in res.items():
         line = (
             f"{name} {kind:8s}: {r['frames']} scans, {r['wall_s']:7.1f} s, ODOM lines used {r['odom_lines_used']} / "
-            f"{r['odom_lines_present']}, scan intervals with odometry {r['intervals']} / {r['of']}, EKF odometry "
+            f"{r['odom_lines_present']} (+{r['odom_lines_before_first_scan']} before the first scan), scan intervals with odometry {r['intervals']} / {r['of']}, EKF odometry "
             f"updates {r['ekf_odometry_updates']}, ATE odometry {r['ate_odometry_m']:.4f} m, "
             f"SLAM {r['ate_slam_m']:.4f} m"
         )
@@ -178,6 +187,8 @@ def main() -> None:
     from radarslam.environment import versions_line
 
     print(f"environment: {versions_line()}", flush=True)
+    # the reader's one warning per open (clock broken, scans re-timed) is the runs' business
+    logging.getLogger("radarslam.datasets.carmen").setLevel(logging.ERROR)
     for name in a.logs:
         if real_file(LOGS[name]) is None:
             print(f"{name}: skipped, {missing_message(LOGS[name])}")
