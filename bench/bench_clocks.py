@@ -167,7 +167,8 @@ def print_log(name: str, res: dict[str, dict]) -> None:
     for kind, r in res.items():
         line = (
             f"{name} {kind:8s}: {r['frames']} scans, {r['wall_s']:7.1f} s, ODOM lines used {r['odom_lines_used']} / "
-            f"{r['odom_lines_present']} (+{r['odom_lines_before_first_scan']} before the first scan), scan intervals with odometry {r['intervals']} / {r['of']}, EKF odometry "
+            f"{r['odom_lines_present']} (+{r['odom_lines_before_first_scan']} before the first scan), "
+            f"scan intervals with odometry {r['intervals']} / {r['of']}, EKF odometry "
             f"updates {r['ekf_odometry_updates']}, ATE odometry {r['ate_odometry_m']:.4f} m, "
             f"SLAM {r['ate_slam_m']:.4f} m"
         )
