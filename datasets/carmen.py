@@ -577,6 +577,10 @@ class CarmenLog:
     def __len__(self) -> int:
         return len(self._scans)
 
+    def scene_truth(self) -> None:
+        """None: a recorded log."""
+        return None
+
     def cube_storage(self) -> None:
         """None: laser scans: no cubes."""
         return None

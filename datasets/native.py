@@ -1074,6 +1074,11 @@ class NativeLog:
     def __len__(self) -> int:
         return self.n_frames if self.max_frames is None else min(self.n_frames, self.max_frames)
 
+    def scene_truth(self) -> None:
+        """None: a stored log keeps no per-frame scene to re-create the labelled scatterers from
+        (even one that carries its scenario.yaml: its frame times are the stored ones)."""
+        return None
+
     def cube_storage(self) -> CubeStorage:
         """The manifest says whether the frames carry cubes; when they do, a copy of this log
         that reads none on iteration is both the store (random access by position) and the

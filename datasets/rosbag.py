@@ -466,6 +466,10 @@ class RosbagLog:
     def __len__(self) -> int:
         return self._n_frames
 
+    def scene_truth(self) -> None:
+        """None: a recorded log."""
+        return None
+
     def cube_storage(self) -> None:
         """None: a bag holds points, decoded from its messages on iteration: no cube store."""
         return None

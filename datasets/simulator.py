@@ -450,6 +450,10 @@ class Simulator:
     def __len__(self) -> int:
         return self.n_frames
 
+    def scene_truth(self) -> "Simulator":
+        """Itself: it re-creates the labelled scatterers of any frame."""
+        return self
+
     def cube_storage(self) -> None:
         """None: the cubes are synthesised on iteration (in the prefetch workers): no store to read them from."""
         return None

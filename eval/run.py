@@ -158,11 +158,8 @@ def _simulated_log(source: str | None):
         log = open_log(source, with_cubes=False)
     except RadarSlamError:  # a reader without that option: a recorded log
         return None
-    from radarslam.datasets.simulator import Simulator
-
-    # labels come from re-simulating the scene's scatterers frame by frame: a scenario source (a
-    # native log, even one carrying its scenario.yaml, stores no per-frame times to match them)
-    return log if isinstance(log, Simulator) else None
+    # labels come from re-simulating the scene's scatterers frame by frame
+    return log.scene_truth()
 
 
 def _loop_closures(run: eio.RunFolder, notes: list[str]) -> dict[str, Any] | None:

@@ -224,6 +224,12 @@ class Log(Protocol):
 
     def __len__(self) -> int: ...
 
+    def scene_truth(self) -> object | None:
+        """The simulator that re-creates any frame's labelled scatterers (its ``frame_times_s``
+        and ``scatterers(mode, t)``, what eval labels map points with) when the log is a scenario
+        simulated on demand, else None (a recorded or stored log)."""
+        ...
+
     def cube_storage(self) -> CubeStorage | None:
         """Where the frames' cubes are stored, when the log knows without reading a frame (a
         native log: its manifest), else None. A wrapper that keeps the cubes as they are

@@ -185,3 +185,25 @@ def test_a_method_with_too_few_matching_stamps_is_reported_not_fatal(tmp_path):
     assert "only 2 of 120 poses matched" in met["methods"]["kiss_icp"]["error"]
     assert any("only 2 of 120" in n for n in met["notes"])
     assert met["methods"]["slam"]["ate_se2"]["rmse"] < 0.1
+
+
+def test_ghost_removal_is_scored_for_a_scenario_source_only(tmp_path):
+    """A run of a built-in scenario (simulated on demand) re-creates its labelled scatterers and
+    gets ghost-removal scores; the same scenario stored as a native log gets a note instead."""
+    from typer.testing import CliRunner
+
+    from radarslam.cli import app
+
+    runner = CliRunner()
+    log = tmp_path / "log"
+    res = runner.invoke(app, ["simulate", "smoke", "-o", str(log), "--frames", "12", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    scored = {}
+    for name, source in (("scenario", "smoke"), ("native", str(log))):
+        out = tmp_path / name
+        res = runner.invoke(app, ["run", source, "-o", str(out), "--frames", "12"])
+        assert res.exit_code == 0, res.output
+        scored[name] = json.loads((out / "metrics.json").read_text())
+    assert scored["scenario"]["ghost_removal"] is not None
+    assert scored["native"]["ghost_removal"] is None
+    assert any("not a simulated log" in n for n in scored["native"].get("notes", []))
