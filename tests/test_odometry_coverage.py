@@ -269,3 +269,8 @@ def test_bag_odometry_that_stops_early_is_one_line(tmp_path):
 def test_a_bag_odometry_twist_far_off_is_one_line_naming_the_sample(tmp_path):
     res = _run(_bag(tmp_path / "fast.bag", 4.0, bad_speed_at=7), tmp_path)
     _one_line(res, "fast.bag", "odometry sample 7 is inconsistent", "1000 m/s")
+
+
+def test_readme_states_the_odometry_promise_these_tests_check():
+    section = (ROOT / "README.md").read_text().split("## What radarslam promises", 1)[1]
+    assert "Odometry covers the scans, or the log is refused" in section.split("\n## ", 1)[0]
