@@ -481,7 +481,9 @@ class CarmenLog:
         scan_seq = np.array([sc.seq for sc in index.scans])
         pos = np.searchsorted(scan_seq, [o.seq for o in odom]) - 0.5
         span = (0.0, float(len(scan_seq) - 1))
-        return oc.check_coverage(self.path, pos, span, first_frame_takes_earlier=False, where=where, unit="scan")
+        return oc.check_coverage(
+            self.path, pos, span, len(scan_seq), first_frame_takes_earlier=False, where=where, unit="scan"
+        )
 
     def _line_time(self, seq):
         """The time of the timed line number ``seq`` (0 for the first) on a broken clock."""

@@ -1057,7 +1057,7 @@ class NativeLog:
         path = self._odometry_file
         oc.check_twists(path, rows[:, 1], rows[:, 2], where)
         span = (float(self.chunks[0]["t_first"]), float(self.chunks[-1]["t_last"])) if self.chunks else (0.0, 0.0)
-        return oc.check_coverage(path, rows[:, 0], span, first_frame_takes_earlier=True, where=where)
+        return oc.check_coverage(path, rows[:, 0], span, self.n_frames, first_frame_takes_earlier=True, where=where)
 
     def _read_ground_truth(self, entry: dict) -> Trajectory2D:
         exact = entry.get("exact")

@@ -32,8 +32,9 @@ from radarslam.errors import LogFormatError
 #: 98.5 %, its ODOM lines before the first and after the last scan are unused; freiburg-079:
 #: 99.97 %)
 MIN_USED_FRACTION = 0.9
-#: the odometry span, widened by one median sample step either side (a held sample lasts until
-#: the next one), must cover at least this share of the frames' span
+#: the odometry span, widened either side by one median sample step or one mean frame step,
+#: whichever is longer (a held sample lasts until the next one; one frame interval without a
+#: sample at either end is no loss), must cover at least this share of the frames' span
 MIN_SPAN_COVERED_FRACTION = 0.9
 #: at most this share of samples may repeat the one before exactly (intel: 32 of 14541 ODOM lines)
 MAX_DUPLICATE_FRACTION = 0.05
@@ -86,6 +87,7 @@ def check_coverage(
     path,
     t: np.ndarray,
     frame_span: tuple[float, float],
+    n_frames: int,
     *,
     first_frame_takes_earlier: bool,
     where: Locate = _no_location,
@@ -96,6 +98,7 @@ def check_coverage(
     Args:
         t: (N,) sample times after re-timing, strictly increasing.
         frame_span: (first, last) frame time, same clock as ``t``.
+        n_frames: frames in that span (their mean step widens the odometry span).
         first_frame_takes_earlier: the reader hands samples before the first frame to it (native
             logs and bags); else they are dropped (CARMEN: only the last one seeds the chain).
         unit: of the times, for the message ("s", or "scan" for times counted in scans).
@@ -107,7 +110,8 @@ def check_coverage(
     f0, f1 = (float(frame_span[0]), float(frame_span[1]))
     reach = t <= f1 if first_frame_takes_earlier else (t > f0) & (t <= f1)
     used = int(reach.sum())
-    cov = OdometryCoverage(n, used, _span_covered(t, f0, f1))
+    frame_step = (f1 - f0) / (n_frames - 1) if n_frames > 1 else 0.0
+    cov = OdometryCoverage(n, used, _span_covered(t, f0, f1, frame_step))
     if cov.used_fraction < MIN_USED_FRACTION:
         i = int(np.flatnonzero(~reach)[0])
         raise LogFormatError(
@@ -133,8 +137,8 @@ def _span(a: float, b: float, unit: str) -> str:
     return f"scans {a:g}..{b:g}" if unit == "scan" else f"{a:g}..{b:g} {unit}"
 
 
-def _span_covered(t: np.ndarray, f0: float, f1: float) -> float:
-    step = _median_step(t)
+def _span_covered(t: np.ndarray, f0: float, f1: float, frame_step: float) -> float:
+    step = max(_median_step(t), frame_step)
     lo, hi = t[0] - step, t[-1] + step
     if not f1 > f0:
         return 1.0 if lo <= f0 <= hi else 0.0

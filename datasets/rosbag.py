@@ -320,7 +320,7 @@ class RosbagLog:
         oc.check_duplicates(self.path, t_odo, v)
         t_frames = t_radar or t_odo  # an odometry-only log: its frames are the odometry messages
         span = (min(t_frames), max(t_frames))
-        return oc.check_coverage(self.path, np.sort(t_odo), span, first_frame_takes_earlier=True)
+        return oc.check_coverage(self.path, np.sort(t_odo), span, len(t_frames), first_frame_takes_earlier=True)
 
     # -- opening -------------------------------------------------------------------------------
 
