@@ -5,7 +5,6 @@ them (times after any re-timing, in the order the frames use) and the span of it
 back an :class:`OdometryCoverage` or a :class:`~radarslam.errors.LogFormatError` that names the
 file, the line or sample and the problem:
 
-- times that do not increase strictly (after the reader's own re-timing);
 - fewer than :data:`MIN_USED_FRACTION` of the samples reaching a frame (samples after the last
   frame, or before the first one where the reader drops those, are never used);
 - an odometry span that covers less than :data:`MIN_SPAN_COVERED_FRACTION` of the frames' span
@@ -14,6 +13,10 @@ file, the line or sample and the problem:
   time and same values: a log written twice, merged or replayed into itself);
 - a sample no wheel odometry can report (see :data:`MAX_SPEED_MPS`, :data:`MAX_YAW_RATE_RADPS`,
   :data:`MAX_POSE_STEP_M`).
+
+Times that do not increase strictly after the reader's own re-timing are each reader's error,
+named where it finds them: a native log's CSV line at open, a CARMEN frame interval whose ODOM
+lines the clock's precision cannot order (a bag moves a repeated stamp 1 us on and warns).
 
 Times may be seconds or, for a reader that takes odometry by file order (CARMEN), positions
 counted in scans: the rules only compare times with times.
@@ -72,15 +75,6 @@ def _no_location(i: int) -> dict:
 def _median_step(t: np.ndarray) -> float:
     d = np.diff(t)
     return float(np.median(d)) if d.size else 0.0
-
-
-def check_increasing(path, t: np.ndarray, where: Locate = _no_location) -> None:
-    """Sample times after re-timing increase strictly; else an error naming the first that does not."""
-    bad = np.flatnonzero(~(np.diff(t) > 0))
-    if bad.size:
-        i = int(bad[0]) + 1
-        what = "duplicate" if t[i] == t[i - 1] else "non-monotonic"
-        raise LogFormatError(path, f"{what} odometry time {t[i]!r} after {t[i - 1]!r} (sample {i})", **where(i))
 
 
 def check_coverage(

@@ -106,6 +106,13 @@ def test_the_shared_nav2_bag_passes(real):
     assert lg.odometry_coverage.used == lg.odometry_coverage.present == len(lg)
 
 
+def test_the_shared_ti_bag_without_odometry_opens(real):
+    from radarslam.datasets.realdata import TI_BAG
+
+    lg = open_log(real(TI_BAG))
+    assert not lg.has_wheel_odometry and lg.odometry_coverage is None
+
+
 # ---- CARMEN -------------------------------------------------------------------------------------
 
 
@@ -187,6 +194,16 @@ def test_native_odometry_on_another_clock_is_one_line(native_log, tmp_path):
     log = _edit_odometry(native_log, tmp_path / "log", lambda rows: [[r[0] + 3600.0, r[1], r[2]] for r in rows])
     res = _run(log, tmp_path)
     _one_line(res, "odometry.csv", "reach a frame", "line 2:")
+
+
+def test_native_odometry_going_back_in_time_is_one_line_before_the_run(native_log, tmp_path):
+    def edit(rows):
+        rows[20], rows[21] = rows[21], rows[20]
+        return rows
+
+    res = _run(_edit_odometry(native_log, tmp_path / "log", edit), tmp_path)
+    _one_line(res, "odometry.csv", "line 23:", "decreasing timestamp")
+    assert not (tmp_path / "out" / "summary.json").exists()  # refused at open: no run
 
 
 def test_a_native_odometry_sample_far_off_is_one_line_naming_it(native_log, tmp_path):
