@@ -31,23 +31,23 @@ import numpy as np
 
 from radarslam.errors import LogFormatError
 
-#: at least this share of a log's odometry samples must reach a frame (the shared intel log:
-#: 98.5 %, its ODOM lines before the first and after the last scan are unused; freiburg-079:
-#: 99.97 %)
+#: at least this share of a log's odometry samples must reach a frame (a recorder that starts
+#: the odometry before the laser loses a few; the shared logs' shares: docs/clocks.md)
 MIN_USED_FRACTION = 0.9
 #: the odometry span, widened either side by one median sample step or one mean frame step,
 #: whichever is longer (a held sample lasts until the next one; one frame interval without a
 #: sample at either end is no loss), must cover at least this share of the frames' span
 MIN_SPAN_COVERED_FRACTION = 0.9
-#: at most this share of samples may repeat the one before exactly (intel: 32 of 14541 ODOM lines)
+#: at most this share of samples may repeat the one before exactly (real logs repeat a line now
+#: and then: docs/clocks.md)
 MAX_DUPLICATE_FRACTION = 0.05
 #: a wheel speed beyond this (m/s) is a corrupted sample, not a ground robot (the radar's
 #: unambiguous velocity in long mode is 20.2 m/s)
 MAX_SPEED_MPS = 50.0
 #: a yaw rate beyond this (rad/s) is a corrupted sample (about 10 turns a second)
 MAX_YAW_RATE_RADPS = 60.0
-#: two consecutive odometry poses further apart than this (m) are a corrupted line: the shared
-#: CARMEN logs' largest step between ODOM lines is 0.33 m
+#: two consecutive odometry poses further apart than this (m) are a corrupted line (about 30
+#: times the shared CARMEN logs' largest step: docs/clocks.md)
 MAX_POSE_STEP_M = 10.0
 
 
