@@ -53,9 +53,9 @@ Broken clocks (rule, applied in file order, never reordering):
 Errors are :class:`~radarslam.errors.LogFormatError` naming the file and line: too few fields,
 a number that does not parse, a non-finite pose or time, a gzip file that is truncated, a log
 without scans, and (at open) odometry that does not cover the scans: the rules of
-:mod:`radarslam.datasets.odometry_check`, applied to the ODOM lines by their line numbers (the
-order the frames take them in, whatever the clock), or with ``odometry="scan_poses"`` to the
-scans' odometry poses.
+:mod:`radarslam.datasets.odometry_check`, applied to the ODOM lines placed by their order among
+the scans (the order the frames take them in, whatever the clock), or with
+``odometry="scan_poses"`` to the scans' odometry poses.
 """
 
 from __future__ import annotations

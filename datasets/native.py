@@ -35,6 +35,9 @@ Cube storage (``manifest.data.cubes.format``):
 
 Frame odometry and IMU samples are those with t in (previous frame t, frame t] (the first
 frame takes every sample up to its t). Frame times, odometry and IMU times increase strictly.
+The sample files (a few numbers a sample, small next to the cubes) are read once, at open: their
+count against the manifest, and the odometry against the frames' span (the rules of
+:mod:`radarslam.datasets.odometry_check`), are checked before any frame is read.
 
 Writing streams: ``write_native_log`` never holds more than one frame; each file goes to a
 temporary name and is moved in place with ``os.replace``; an existing manifest is removed first
@@ -1010,23 +1013,23 @@ class NativeLog:
         self.has_imu = imu is not None
         self._odometry_file = self.root / (odo.file if odo is not None else ODOMETRY_NAME)
         self._imu_file = self.root / (imu.file if imu is not None else IMU_NAME)
-        self._odometry, self._imu = self._check_listed_files(odo, imu, gt)
+        self._odometry = self._read_sample_file(odo, self._odometry_file, ODOMETRY_HEADER)
+        self._imu = self._read_sample_file(imu, self._imu_file, IMU_HEADER)
+        self._check_listed_files(odo, imu, gt)
         self.odometry_coverage = self._check_odometry()
         self.ground_truth = self._read_ground_truth(gt) if gt is not None else None
         self.floorplan = _read_floorplan(self.root / man.floorplan) if man.floorplan is not None else None
         spath = self.root / SCENARIO_NAME
         self.scenario_yaml: str | None = spath.read_text(encoding="utf-8") if spath.is_file() else None
 
-    def _check_listed_files(
-        self, odo: _Samples | None, imu: _Samples | None, gt: dict | None
-    ) -> tuple[tuple[np.ndarray, np.ndarray] | None, tuple[np.ndarray, np.ndarray] | None]:
-        """Every file the manifest lists exists, sample files hold their stated sample count and
-        chunks their recorded size. Returns the odometry and IMU samples (rows, line numbers),
-        read here once, or None."""
-        samples = [
-            _read_samples(path, header, entry.n_samples) if entry is not None else None
-            for entry, path, header in ((odo, self._odometry_file, ODOMETRY_HEADER), (imu, self._imu_file, IMU_HEADER))
-        ]
+    @staticmethod
+    def _read_sample_file(entry: _Samples | None, path: Path, header: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(rows, line numbers) of a sample file the manifest lists, with its stated count; None
+        when it lists none."""
+        return _read_samples(path, header, entry.n_samples) if entry is not None else None
+
+    def _check_listed_files(self, odo: _Samples | None, imu: _Samples | None, gt: dict | None) -> None:
+        """Every file the manifest lists exists and chunks hold their recorded size."""
         for c in self.chunks:
             p = self.root / c["file"]
             if not p.is_file():
@@ -1042,7 +1045,6 @@ class NativeLog:
         for name in listed:
             if not (self.root / name).is_file():
                 raise LogFormatError(self.root / name, "missing (the manifest lists it)")
-        return samples[0], samples[1]
 
     def _check_odometry(self) -> oc.OdometryCoverage | None:
         """The wheel odometry covers the frames (radarslam.datasets.odometry_check): frame 0 takes
