@@ -81,6 +81,12 @@ class KeyframeConfig(_Section):
     time_s: float = 5.0
     #: a keyframe scan with fewer points is not registered (its odometry factor still enters)
     min_points: int = 20
+    #: the keyframe's scan: the stationary points of every frame since the previous keyframe,
+    #: motion-compensated (True: one radar frame holds tens of points), or the keyframe's own
+    #: frame alone (False: one laser scan covers the scene, and the in-between scans would only
+    #: grow the scan every registration and verification pays for); the frames in between keep
+    #: their poses by interpolation either way
+    accumulate: bool = True
 
 
 class RegistrationConfig(_Section):
@@ -197,6 +203,13 @@ class LoopClosureConfig(_Section):
     #: multi-start grid around the guess (m): half-width and step
     search_radius_m: float = 1.0
     search_step_m: float = 1.0
+    #: the grid's half-width is the smaller of search_radius_m and this many sigmas of the
+    #: graph's relative-pose uncertainty (its largest position axis): where the prior pins the
+    #: place to well inside one grid step, one start suffices (0: always the full grid; on
+    #: the radar loops the graph's covariance understates the guess's error, so radar keeps it)
+    search_sigmas: float = Field(0.0, ge=0.0)
+    #: verifications per keyframe at most (the nearest candidates first; 0: every candidate)
+    max_verifications: int = Field(0, ge=0)
     #: solutions scored on the overlap (source points in the target's occupied cells of this
     #: size, dilated by this many cells): the share within overlap_inlier_m (one map voxel,
     #: docs/tuning.md); those
@@ -311,6 +324,41 @@ class PipelineConfig(_Section):
     ghosts: GhostConfig = Field(default_factory=GhostConfig)
     #: write kiss-icp's own pipeline on the same scans as the radar-only peer
     kiss_icp_peer: bool = True
+    #: per sensor (the log's ``sensor``: "radar", "laser"), overrides of these defaults applied
+    #: under the user's own settings when a run opens its log (:func:`for_sensor`)
+    sensor_defaults: dict[str, dict[str, Any]] = Field(default_factory=lambda: _copy(SENSOR_DEFAULTS))
+    #: the sensor whose defaults were applied (None: not resolved yet); set by :func:`for_sensor`
+    sensor: str | None = None
+
+
+#: a laser scan (180-360 beams, centimetre noise) covers the scene alone, and dense logs hold a
+#: scan every few centimetres: one scan per keyframe, keyframes by motion, and a bounded loop
+#: search (docs/tuning.md "Dense laser logs (issue 18)" measures each)
+SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
+    "laser": {
+        "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
+        "loop_closure": {"max_verifications": 1, "cooldown_keyframes": 3, "search_sigmas": 3.0},
+    },
+}
+
+
+def _copy(d: dict) -> dict:
+    return {k: _copy(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+
+def for_sensor(config: PipelineConfig, sensor: str) -> PipelineConfig:
+    """``config`` with ``config.sensor_defaults[sensor]`` under the keys the user set (a key set
+    in a file or by --set wins); idempotent, and ``sensor`` recorded in the result."""
+    if config.sensor == sensor:
+        return config
+    user = config.model_dump(exclude_unset=True)
+    data = _merge(config.sensor_defaults.get(sensor, {}), user)
+    data["sensor"] = sensor
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        errs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise RadarSlamError(f"sensor_defaults.{sensor}: {errs}") from None
 
 
 def _merge(base: dict, over: dict) -> dict:

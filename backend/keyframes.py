@@ -1,6 +1,7 @@
 """Keyframes: chosen by travelled distance, rotation and time; the stationary points of the
 frames since the previous keyframe are accumulated into the new keyframe's local scan,
-motion-compensated with the EKF poses (one radar frame holds only tens to hundreds of points).
+motion-compensated with the EKF poses (one radar frame holds only tens to hundreds of points),
+or, with ``accumulate`` off (a laser scan covers the scene alone), the keyframe's own frame.
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ class KeyframeSelector:
         T_kf = np.asarray(T_world_robot_ekf, float)
         inv = np.linalg.inv(se2_matrix(T_kf))
         xy, modes, frames = [], [], []
-        for fi, T_f, pts, mode in self._buffer:
+        held = self._buffer if self.config.accumulate else self._buffer[-1:]
+        for fi, T_f, pts, mode in held:
             frames.append(fi)
             if len(pts):
                 rel = se2_from_matrix(inv @ se2_matrix(T_f))

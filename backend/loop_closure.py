@@ -163,6 +163,19 @@ def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
     return [min(closures, key=lambda lc: np.linalg.slogdet(lc.cov)[1])]
 
 
+def start_offsets(cfg: LoopClosureConfig, chain_cov: np.ndarray | None) -> np.ndarray:
+    """The verification's start grid along each axis (m, around the guess): half-width
+    ``search_radius_m``, narrowed to ``search_sigmas`` sigmas of the guess's position
+    uncertainty ``chain_cov`` (its largest axis; None: unknown, the full grid), in steps of
+    ``search_step_m``; one start at the guess when the prior is tighter than a step."""
+    r = cfg.search_radius_m
+    if chain_cov is not None and cfg.search_sigmas > 0:
+        sigma_m = math.sqrt(max(float(np.linalg.eigvalsh(chain_cov[:2, :2])[-1]), 0.0))
+        r = min(r, cfg.search_sigmas * sigma_m)
+    n = int(math.floor(r / cfg.search_step_m + 1e-9)) if r > 0 and cfg.search_step_m > 0 else 0
+    return np.arange(-n, n + 1) * cfg.search_step_m
+
+
 class LoopCloser:
     """Keeps per-keyframe descriptors; proposes and verifies closures for a new keyframe."""
 
@@ -255,7 +268,8 @@ class LoopCloser:
                     # k rolled by `shift` sectors matches i: a bearing in i = bearing in k + yaw
                     yaw = shift * 2 * math.pi / c.descriptor_sectors
                     out.append((int(i), "descriptor", np.array([0.0, 0.0, float(wrap_angle(yaw))])))
-        return out
+        # the nearest by the estimate first, then the best place matches: a bound on the work
+        return out[: c.max_verifications] if c.max_verifications > 0 else out
 
     def _select(
         self,
@@ -351,7 +365,7 @@ class LoopCloser:
             self.n_rejected += 1
             return None
         with prof("loop.aligned_starts"):
-            sols = self._aligned_starts(tgt, src, guess)
+            sols = self._aligned_starts(tgt, src, guess, start_offsets(c, chain_cov if source == "distance" else None))
         if not sols:
             self.n_rejected += 1
             return None
@@ -366,7 +380,9 @@ class LoopCloser:
             self.n_rejected += 1
             return None
         with prof("loop.covariance"):
-            res = evaluate_alignment(target, src, pose, c.inlier_distance_m, self.reg_config)
+            res = evaluate_alignment(
+                target, src, pose, c.inlier_distance_m, self.reg_config, tree=tgt.tree, stats=tgt.distributions
+            )
         cov = res.cov + spread
         deferred = self._outside_drift(corr, chain_cov, cov, i, k, source)
         if deferred and not c.defer_gated:
@@ -406,9 +422,12 @@ class LoopCloser:
             self.n_verified += 1
         return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)
 
-    def _aligned_starts(self, tgt: TargetSubmap, src: np.ndarray, guess: np.ndarray) -> list[np.ndarray]:
-        """ICP of ``src`` to the target from a grid of starts around ``guess`` (coarse, then
-        fine), each refined when ``refine`` is "distribution": the converged poses."""
+    def _aligned_starts(
+        self, tgt: TargetSubmap, src: np.ndarray, guess: np.ndarray, offsets: np.ndarray
+    ) -> list[np.ndarray]:
+        """ICP of ``src`` to the target from the grid of starts ``offsets`` (per axis, m) around
+        ``guess`` (coarse, then fine), each refined when ``refine`` is "distribution": the
+        converged poses."""
         c = self.config
         prof = self.profile
         with prof("loop.target_statistics"):
@@ -423,8 +442,6 @@ class LoopCloser:
         # slides into a look-alike position with a high fitness; align from a grid of starts and
         # score them on their overlap (see _select)
         sols: list[np.ndarray] = []
-        r = c.search_radius_m
-        offsets = np.arange(-r, r + 1e-9, c.search_step_m) if r > 0 else np.zeros(1)
         for ox in offsets:
             for oy in offsets:
                 T = se2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from radarslam.backend.config import PipelineConfig
+from radarslam.backend.config import PipelineConfig, for_sensor
 from radarslam.backend.ekf import OdometryStage
 from radarslam.backend.ghosts import GhostContext
 from radarslam.backend.graph import KeyframeGraph
@@ -106,7 +106,7 @@ class SlamPipeline:
 
     def run(self, log_obj, progress: bool = True, max_frames: int | None = None) -> SlamResult:
         """Frames -> odometry, scans, keyframes -> the keyframe back-end -> trajectories and map."""
-        run = _Run(self.config, log_obj)
+        run = _Run(for_sensor(self.config, log_obj.sensor), log_obj)
         n_total = len(log_obj) if max_frames is None else min(len(log_obj), max_frames)
         iterator = run.frames(n_total)
         bar = progress_bar(total=n_total, desc=f"SLAM {run.source_name}", unit="frame", enabled=progress)

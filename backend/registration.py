@@ -73,33 +73,72 @@ class RegistrationResult:
     converged: bool
 
 
-def gicp_hessian(
-    tree: cKDTree, map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, cfg
-) -> tuple[np.ndarray, float]:
+def neighbourhood_scatter(
+    tree: cKDTree, points: np.ndarray, query: np.ndarray, cfg
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For query points (N, 2): the mean (N, 2) and scatter (N, 2, 2) of their map neighbours
+    (up to ``neighbourhood_k`` within ``neighbourhood_m`` among ``points``, indexed by
+    ``tree``), their count (N,), and the nearest neighbour (N, 2)."""
+    k = max(min(cfg.neighbourhood_k, len(points)), 1)
+    d, idx = tree.query(query, k=k, distance_upper_bound=cfg.neighbourhood_m)
+    d, idx = d.reshape(len(query), k), idx.reshape(len(query), k)
+    valid = np.isfinite(d)
+    n = valid.sum(axis=1)
+    P = points[np.where(valid, idx, 0)]  # (N, k, 2); invalid rows masked below
+    w = valid[..., None].astype(float)
+    mean = (P * w).sum(axis=1) / np.maximum(n, 1)[:, None]
+    D = (P - mean[:, None, :]) * w
+    C = np.einsum("nki,nkj->nij", D, D) / np.maximum(n - 1, 1)[:, None, None]
+    return mean, C, n, P[:, 0, :]
+
+
+class MapDistributions:
+    """The map thinned to ``neighbourhood_m / 4`` (so that k neighbours span the neighbourhood:
+    kiss-icp keeps up to 20 points per voxel, k raw neighbours would all sit in one voxel),
+    its k-d tree, and per thinned point the mean and inverse scatter of its neighbourhood for
+    the point-to-distribution cost. Those are computed on first use, for the points a scan
+    associates with only: a scan touches a small part of the map, and the whole map's
+    statistics cost more than the registration itself."""
+
+    def __init__(self, map_xy: np.ndarray, cfg):
+        self.cfg = cfg
+        self.points = downsample(map_xy, cfg.neighbourhood_m / 4)
+        self.tree = cKDTree(self.points)
+        m = len(self.points)
+        self.mean = np.zeros((m, 2))
+        self.S_inv = np.zeros((m, 2, 2))
+        self.usable = np.zeros(m, bool)  # at least 3 neighbours
+        self._done = np.zeros(m, bool)
+
+    def ensure(self, j: np.ndarray) -> None:
+        """Compute the statistics of the thinned points ``j`` not computed yet."""
+        todo = np.unique(j[~self._done[j]])
+        if not len(todo):
+            return
+        mean, C, n, _ = neighbourhood_scatter(self.tree, self.points, self.points[todo], self.cfg)
+        self.mean[todo] = mean
+        self.S_inv[todo] = np.linalg.inv(C + self.cfg.point_sigma_m**2 * np.eye(2))
+        self.usable[todo] = n >= 3
+        self._done[todo] = True
+
+
+def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
+    """Neighbourhood statistics of a (thinned) map for the point-to-distribution cost."""
+    return MapDistributions(map_xy, cfg)
+
+
+def gicp_hessian(stats: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, cfg) -> tuple[np.ndarray, float]:
     """(3, 3) information of the alignment (before the variance factor) and the weighted
-    residual sum ``sum r^T S^-1 r``, for source points (N, 2) placed at ``pose``."""
+    residual sum ``sum r^T S^-1 r``, for source points (N, 2) placed at ``pose``; the scatter
+    around each placed point over the thinned map of ``stats``."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
     R = np.array([[c, -s], [s, c]])
     q = src_xy @ R.T + pose[:2]
-    # the scatter is taken over a thinned map so that k neighbours span the neighbourhood
-    # (kiss-icp keeps up to 20 points per voxel: k raw neighbours would all sit in one voxel)
-    map_xy = downsample(map_xy, cfg.neighbourhood_m / 4)
-    tree = cKDTree(map_xy)
-    k = cfg.neighbourhood_k
-    d, idx = tree.query(q, k=k, distance_upper_bound=cfg.neighbourhood_m)
-    d = d.reshape(len(q), k)
-    idx = idx.reshape(len(q), k)
-    valid = np.isfinite(d)
-    n_nb = valid.sum(axis=1)
+    _, C, n_nb, nearest = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     use = n_nb > 0
-    P = map_xy[np.where(valid, idx, 0)]  # (N, k, 2); invalid rows masked below
-    w = valid[..., None].astype(float)
-    mean = (P * w).sum(axis=1) / np.maximum(n_nb, 1)[:, None]
-    D = (P - mean[:, None, :]) * w
-    C = np.einsum("nki,nkj->nij", D, D) / np.maximum(n_nb - 1, 1)[:, None, None]
     C[n_nb < 3] = 0.0
     S_inv = np.linalg.inv(C + cfg.point_sigma_m**2 * np.eye(2))
-    r = q - P[:, 0, :]  # residual to the nearest neighbour
+    r = q - nearest  # residual to the nearest neighbour
     # d q / d xi (right perturbation) = R [I | (-p_y, p_x)]
     J = np.zeros((len(q), 2, 3))
     J[:, :, 0] = R[:, 0]
@@ -124,34 +163,6 @@ def normal_equations(
     m2 = np.sum(r * Sr, axis=1)
     chi2 = float(np.sum(m2 if w is None else w * m2))
     return H, b, chi2
-
-
-@dataclass
-class MapDistributions:
-    """Per map point: the mean (M, 2) and inverse scatter (M, 2, 2) of its neighbourhood."""
-
-    tree: cKDTree
-    mean: np.ndarray
-    S_inv: np.ndarray
-    usable: np.ndarray  # (M,) bool: at least 3 neighbours
-
-
-def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
-    """Neighbourhood statistics of a (thinned) map for the point-to-distribution cost."""
-    M = downsample(map_xy, cfg.neighbourhood_m / 4)
-    tree = cKDTree(M)
-    k = min(cfg.neighbourhood_k, len(M))
-    d, idx = tree.query(M, k=k, distance_upper_bound=cfg.neighbourhood_m)
-    d, idx = d.reshape(len(M), k), idx.reshape(len(M), k)
-    valid = np.isfinite(d)
-    n = valid.sum(axis=1)
-    P = M[np.where(valid, idx, 0)]
-    w = valid[..., None].astype(float)
-    mean = (P * w).sum(axis=1) / np.maximum(n, 1)[:, None]
-    D = (P - mean[:, None, :]) * w
-    C = np.einsum("nki,nkj->nij", D, D) / np.maximum(n - 1, 1)[:, None, None]
-    S_inv = np.linalg.inv(C + cfg.point_sigma_m**2 * np.eye(2))
-    return MapDistributions(tree, mean, S_inv, n >= 3)
 
 
 def refine_point_to_distribution(
@@ -180,6 +191,7 @@ def refine_point_to_distribution(
         q = src_xy @ R.T + pose[:2]
         d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
         ok = np.isfinite(d)
+        dist.ensure(j[ok])
         ok[ok] = dist.usable[j[ok]]
         if ok.sum() < min_points:
             break
@@ -239,15 +251,24 @@ def covariance_from_hessian(H: np.ndarray, chi2: float, n: int, cfg, n_eff: int 
 
 
 def evaluate_alignment(
-    map_xy: np.ndarray, src_xy: np.ndarray, pose: np.ndarray, inlier_distance_m: float, cfg, converged: bool = True
+    map_xy: np.ndarray,
+    src_xy: np.ndarray,
+    pose: np.ndarray,
+    inlier_distance_m: float,
+    cfg,
+    converged: bool = True,
+    tree: cKDTree | None = None,
+    stats: MapDistributions | None = None,
 ) -> RegistrationResult:
-    """Fitness, RMSE and covariance of ``src_xy`` placed at ``pose`` against ``map_xy``."""
-    tree = cKDTree(map_xy)
+    """Fitness, RMSE and covariance of ``src_xy`` placed at ``pose`` against ``map_xy``; the
+    map's k-d tree and statistics are built unless given (the caller's, on the same map)."""
+    tree = tree if tree is not None else cKDTree(map_xy)
     d, _ = tree.query(transform_xy(pose, src_xy), k=1)
     inl = d <= inlier_distance_m
     n_in = int(inl.sum())
     if n_in >= 3:
-        H, chi2 = gicp_hessian(tree, map_xy, src_xy[inl], pose, cfg)
+        stats = stats if stats is not None else MapDistributions(map_xy, cfg)
+        H, chi2 = gicp_hessian(stats, src_xy[inl], pose, cfg)
         n_eff = effective_count(src_xy[inl], cfg.independent_cell_m) if cfg.independent_cell_m > 0 else None
         cov = covariance_from_hessian(H, chi2, n_in, cfg, n_eff)
         rmse = float(np.sqrt(np.mean(d[inl] ** 2)))
@@ -303,7 +324,8 @@ class ScanToMapRegistration:
         with prof("registration.map_statistics"):
             map_xy = self.map.point_cloud()[:, :2]
             tree = cKDTree(map_xy)
-            dist = map_distributions(map_xy, c) if c.refine == "distribution" else None
+            stats = MapDistributions(map_xy, c)
+            dist = stats if c.refine == "distribution" else None
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
@@ -332,8 +354,8 @@ class ScanToMapRegistration:
             sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts, p_icp))
         converged = bool(sols)
         if not converged:
-            res = evaluate_alignment(map_xy, src_xy, np.asarray(guess, float), c.inlier_distance_m, c, False)
-            return res
+            guess = np.asarray(guess, float)
+            return evaluate_alignment(map_xy, src_xy, guess, c.inlier_distance_m, c, False, tree, stats)
         best_n = max(sol[0] for sol in sols)
         near = np.array([sol[1] for sol in sols if sol[0] >= c.multistart_ratio * best_n])
         # the spread is taken before the refinement: along a wall the refinement pulls every
@@ -344,7 +366,7 @@ class ScanToMapRegistration:
         dyaw = wrap_angle(near[:, 2] - yaw0)
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
         with prof("registration.covariance"):
-            res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True)
+            res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True, tree, stats)
         if len(near_icp) > 1:
             # spread in the scan's own frame (the factor's tangent convention)
             c_, s_ = math.cos(pose[2]), math.sin(pose[2])

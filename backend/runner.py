@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 
 from radarslam.atomic import OutputError, remove_stale_temps, write_bytes, write_text
-from radarslam.backend.config import PipelineConfig
+from radarslam.backend.config import PipelineConfig, for_sensor
 from radarslam.backend.g2o import write_g2o
 from radarslam.backend.occupancy import OccupancyGrid, beam_models, build_occupancy, map_yaml, occupancy_rgb, to_pgm
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
@@ -55,6 +55,7 @@ def run_log(
     if config.frontend.source == "oracle" and src.suffix in (".yaml", ".yml"):
         opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
     log_obj = open_log(source, **opts)
+    config = for_sensor(config, log_obj.sensor)  # config.yaml records the resolved defaults
     clear_run_outputs(out)
     _write_config(out / "config.yaml", config, str(source))
     if log_obj.scenario_yaml is not None:  # a simulated log: the run can be replayed from its folder
