@@ -337,6 +337,7 @@ class PipelineConfig(_Section):
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
+        "ekf": {"max_step_s": 0.25},
         "loop_closure": {"max_verifications": 1, "cooldown_keyframes": 3, "search_sigmas": 3.0},
     },
 }

@@ -24,6 +24,7 @@ from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import (
     MapDistributions,
+    SolutionMemo,
     effective_count,
     evaluate_alignment,
     map_distributions,
@@ -442,6 +443,7 @@ class LoopCloser:
         # slides into a look-alike position with a high fitness; align from a grid of starts and
         # score them on their overlap (see _select)
         sols: list[np.ndarray] = []
+        memo = SolutionMemo()
         for ox in offsets:
             for oy in offsets:
                 T = se2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
@@ -460,10 +462,13 @@ class LoopCloser:
                     continue
                 pose = matrix4_to_se2(T)
                 if dist is not None:
-                    with prof("loop.refine"):
-                        pose = refine_point_to_distribution(dist, src, pose, self.reg_config)
+                    pose = memo.get(pose, lambda p=pose: self._refined(dist, src, p))
                 sols.append(pose)
         return sols
+
+    def _refined(self, dist: MapDistributions, src: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        with self.profile("loop.refine"):
+            return refine_point_to_distribution(dist, src, pose, self.reg_config)
 
     def _plausible_correction(self, i: int, k: int, poses: np.ndarray, pose: np.ndarray, source: str):
         """The correction (3,) the closure implies to the estimate, or None when it is not a

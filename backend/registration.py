@@ -226,6 +226,31 @@ def refine_point_to_distribution(
     return pose
 
 
+#: ICP solutions of one scan within this (m, and rad) of each other share one refinement: starts
+#: that fell into the same basin end within kiss-icp's convergence criterion of each other, far
+#: below a registration's noise, and a refinement costs more than the ICP that found the basin
+SAME_SOLUTION_TOLERANCE = 1e-3
+
+
+class SolutionMemo:
+    """What was computed from the ICP solutions of one scan so far, by solution."""
+
+    def __init__(self):
+        self._seen: list[tuple[np.ndarray, object]] = []
+
+    def get(self, pose: np.ndarray, compute):
+        """``compute()``'s value for a solution within SAME_SOLUTION_TOLERANCE of ``pose`` (3,)
+        already seen, else ``compute()`` (kept for the next ones)."""
+        for seen, value in self._seen:
+            d = np.asarray(pose, float) - seen
+            d[2] = wrap_angle(d[2])
+            if np.max(np.abs(d)) <= SAME_SOLUTION_TOLERANCE:
+                return value
+        value = compute()
+        self._seen.append((np.asarray(pose, float).copy(), value))
+        return value
+
+
 def effective_count(xy: np.ndarray, cell_m: float) -> int:
     """Number of occupied ``cell_m`` cells: points of an accumulated scan within one cell come
     from the same scatterers over many frames and share their errors, so they count once."""
@@ -331,6 +356,7 @@ class ScanToMapRegistration:
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
         )
         sols = []
+        memo = SolutionMemo()
         for off in starts:
             with prof("registration.icp"):
                 Ts = np.asarray(
@@ -345,13 +371,8 @@ class ScanToMapRegistration:
             if not np.all(np.isfinite(Ts)):
                 continue
             p_icp = matrix4_to_se2(Ts)
-            p = p_icp
-            if dist is not None:
-                with prof("registration.refine"):
-                    p = refine_point_to_distribution(dist, src_xy, p_icp, c)
-                Ts = se2_to_matrix4(p)
-            d, _ = tree.query(transform_xy(p, src_xy), k=1)
-            sols.append((int(np.sum(d <= c.inlier_distance_m)), p, Ts, p_icp))
+            n_in, p = memo.get(p_icp, lambda p_icp=p_icp: self._refined(dist, tree, src_xy, p_icp))
+            sols.append((n_in, p, se2_to_matrix4(p) if dist is not None else Ts, p_icp))
         converged = bool(sols)
         if not converged:
             guess = np.asarray(guess, float)
@@ -379,6 +400,15 @@ class ScanToMapRegistration:
         T_best = sols[0][2]
         self.threshold.update_model_deviation(np.linalg.inv(T0) @ T_best)
         return res
+
+    def _refined(self, dist: MapDistributions | None, tree: cKDTree, src_xy: np.ndarray, p_icp: np.ndarray):
+        """(inliers, pose): ICP's solution refined (when ``dist``), and its inlier count."""
+        p = p_icp
+        if dist is not None:
+            with self.profile("registration.refine"):
+                p = refine_point_to_distribution(dist, src_xy, p_icp, self.config)
+        d, _ = tree.query(transform_xy(p, src_xy), k=1)
+        return int(np.sum(d <= self.config.inlier_distance_m)), p
 
     def add(self, src_xy: np.ndarray, pose: np.ndarray) -> None:
         """Insert the scan at ``pose`` (T_map_scan) and drop map points beyond max range."""
