@@ -332,13 +332,16 @@ class PipelineConfig(_Section):
 
 
 #: a laser scan (180-360 beams, centimetre noise) covers the scene alone, and dense logs hold a
-#: scan every few centimetres: one scan per keyframe, keyframes by motion, and a bounded loop
-#: search (docs/tuning.md "Dense laser logs (issue 18)" measures each)
+#: scan every few centimetres: one scan per keyframe, keyframes by motion, one ICP start in
+#: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
+#: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
+#: inputs are constant between samples); docs/tuning.md "Dense laser logs (issue 18)" measures each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25},
-        "loop_closure": {"max_verifications": 1, "cooldown_keyframes": 3, "search_sigmas": 3.0},
+        "registration": {"multistart_radius_m": 0.0},
+        "loop_closure": {"search_radius_m": 0.0, "max_verifications": 3, "cooldown_keyframes": 1},
     },
 }
 
