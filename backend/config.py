@@ -341,7 +341,12 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25},
         "registration": {"multistart_radius_m": 0.0},
-        "loop_closure": {"search_radius_m": 0.0, "max_verifications": 3, "cooldown_keyframes": 1},
+        "loop_closure": {
+            "search_radius_m": 0.0,
+            "max_verifications": 3,
+            "cooldown_keyframes": 1,
+            "submap_keyframes": 1,
+        },
     },
 }
 

@@ -17,6 +17,10 @@ from radarslam.backend.config import MapConfig
 from radarslam.backend.ghosts import CONSISTENCY, KEPT, GhostContext, ghost_removal
 from radarslam.geometry import transform_xy
 
+#: neighbours the consistency check asks for first (a keyframe's down-sampled scan holds about
+#: a dozen points within the radius; more are asked for the few points that need them)
+CONSISTENCY_NEIGHBOURS = 16
+
 
 @dataclass
 class MapPoints:
@@ -38,8 +42,23 @@ def consistent(xy: np.ndarray, keyframe: np.ndarray, cfg: MapConfig) -> np.ndarr
     within ``consistency_radius_m``."""
     if cfg.min_keyframes <= 1 or len(xy) == 0:
         return np.ones(len(xy), bool)
-    neigh = cKDTree(xy).query_ball_point(xy, cfg.consistency_radius_m)
-    return np.array([len(set(keyframe[nb].tolist())) >= cfg.min_keyframes for nb in neigh], dtype=bool)
+    tree = cKDTree(xy)
+    kf = np.append(np.asarray(keyframe, dtype=np.int64), -1)  # -1: the tree's "no neighbour"
+    out = np.zeros(len(xy), bool)
+    todo = np.arange(len(xy))
+    k = CONSISTENCY_NEIGHBOURS
+    # the k nearest decide a point when they hold enough keyframes or reach beyond the radius;
+    # the few still open (more than k points of few keyframes within the radius) ask for more
+    while len(todo):
+        k = min(k, len(xy))
+        d, idx = tree.query(xy[todo], k=k, distance_upper_bound=cfg.consistency_radius_m)
+        idx = idx.reshape(len(todo), k)
+        ks = np.sort(kf[idx], axis=1)
+        distinct = (ks[:, :1] >= 0).sum(axis=1) + ((ks[:, 1:] != ks[:, :-1]) & (ks[:, 1:] >= 0)).sum(axis=1)
+        out[todo] = distinct >= cfg.min_keyframes
+        open_ = (distinct < cfg.min_keyframes) & np.isfinite(d.reshape(len(todo), k)[:, -1]) & (k < len(xy))
+        todo, k = todo[open_], 2 * k
+    return out
 
 
 def build_map(
