@@ -24,7 +24,6 @@ from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import (
     MapDistributions,
-    SolutionMemo,
     effective_count,
     evaluate_alignment,
     map_distributions,
@@ -443,7 +442,6 @@ class LoopCloser:
         # slides into a look-alike position with a high fitness; align from a grid of starts and
         # score them on their overlap (see _select)
         sols: list[np.ndarray] = []
-        memo = SolutionMemo()
         for ox in offsets:
             for oy in offsets:
                 T = se2_to_matrix4(compose(np.array([ox, oy, 0.0]), guess))
@@ -462,7 +460,7 @@ class LoopCloser:
                     continue
                 pose = matrix4_to_se2(T)
                 if dist is not None:
-                    pose = memo.get(pose, lambda p=pose: self._refined(dist, src, p))
+                    pose = self._refined(dist, src, pose)
                 sols.append(pose)
         return sols
 

@@ -226,31 +226,6 @@ def refine_point_to_distribution(
     return pose
 
 
-#: ICP solutions of one scan within this (m, and rad) of each other share one refinement: starts
-#: that fell into the same basin end within kiss-icp's convergence criterion of each other, far
-#: below a registration's noise, and a refinement costs more than the ICP that found the basin
-SAME_SOLUTION_TOLERANCE = 1e-3
-
-
-class SolutionMemo:
-    """What was computed from the ICP solutions of one scan so far, by solution."""
-
-    def __init__(self):
-        self._seen: list[tuple[np.ndarray, object]] = []
-
-    def get(self, pose: np.ndarray, compute):
-        """``compute()``'s value for a solution within SAME_SOLUTION_TOLERANCE of ``pose`` (3,)
-        already seen, else ``compute()`` (kept for the next ones)."""
-        for seen, value in self._seen:
-            d = np.asarray(pose, float) - seen
-            d[2] = wrap_angle(d[2])
-            if np.max(np.abs(d)) <= SAME_SOLUTION_TOLERANCE:
-                return value
-        value = compute()
-        self._seen.append((np.asarray(pose, float).copy(), value))
-        return value
-
-
 def effective_count(xy: np.ndarray, cell_m: float) -> int:
     """Number of occupied ``cell_m`` cells: points of an accumulated scan within one cell come
     from the same scatterers over many frames and share their errors, so they count once."""
@@ -356,7 +331,6 @@ class ScanToMapRegistration:
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
         )
         sols = []
-        memo = SolutionMemo()
         for off in starts:
             with prof("registration.icp"):
                 Ts = np.asarray(
@@ -371,7 +345,7 @@ class ScanToMapRegistration:
             if not np.all(np.isfinite(Ts)):
                 continue
             p_icp = matrix4_to_se2(Ts)
-            n_in, p = memo.get(p_icp, lambda p_icp=p_icp: self._refined(dist, tree, src_xy, p_icp))
+            n_in, p = self._refined(dist, tree, src_xy, p_icp)
             sols.append((n_in, p, se2_to_matrix4(p) if dist is not None else Ts, p_icp))
         converged = bool(sols)
         if not converged:
