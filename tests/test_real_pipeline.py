@@ -80,6 +80,9 @@ def test_carmen_slam_beats_corrupted_odometry_and_closes_loops(real):
         f"loop closures {res.counts['loop_closures']}"
     )
     assert a_slam < 0.4 * a_odo
+    # issue 18's bound for dense laser logs (the laser defaults: one scan a keyframe, 1 m apart)
+    assert a_slam <= 0.10
+    assert res.counts["keyframes"] < n
     assert res.counts["loop_closures"] > 0
 
 
