@@ -88,7 +88,11 @@ def test_run_writes_every_output_and_they_read_back(tmp_path):
 
     data = yaml.safe_load((tmp_path / "config.yaml").read_text())
     assert data.pop("source") == SMOKE
-    assert load_config(overrides=data) == cfg
+    # (resolved against the log's sensor: the simulated smoke log is a radar log)
+    from radarslam.backend.config import for_sensor
+
+    assert data["sensor"] == "radar"
+    assert load_config(overrides=data) == for_sensor(cfg, "radar")
     # open3d reads the map back with the same number of points as map_points.npz
     from radarslam.o3d import import_open3d
 
