@@ -359,14 +359,20 @@ def _break_clock(src: Path, dst: Path, kind: str) -> Path:
 @pytest.mark.parametrize("name", [CARMEN_INTEL, CARMEN_FREIBURG_079])
 def test_broken_clock_runs_like_the_original(name, tmp_path, caplog):
     """Every timestamp 0, or printed with %g: the log is timed by line order with one warning,
-    no odometry is lost (dead reckoning and SLAM within 10 % of the original's ATE) and the
-    filter does no more work than on the original (its cost follows the samples, not the span)."""
+    no odometry is lost (dead reckoning within 10 % of the original's ATE), the filter does no
+    more work than on the original (its cost follows the samples, not the span), and SLAM on the
+    scan poses with the issue's corruption (2 %, 0.1 deg/m) stays within 10 % of the original's.
+
+    SLAM is compared on the corrupted scan poses, not on the raw ODOM lines: on intel's raw
+    odometry (8 m ATE over 80 scans) SLAM does not converge on either clock, and two failures
+    differ by chance."""
     from radarslam.backend.config import load_config
     from radarslam.backend.pipeline import SlamPipeline
     from radarslam.eval.trajectory import ate, to_evo
 
     src, n = real(name), 80
     cfg = load_config(overrides={"frontend": {"source": "points"}})
+    corrupt = {"scale_error": 0.02, "heading_drift_deg_per_m": 0.1, "seed": 0}
     out = {}
     for kind in ("original", "zero", "g"):
         path = src if kind == "original" else _break_clock(src, tmp_path / f"{kind}.log", kind)
@@ -377,16 +383,20 @@ def test_broken_clock_runs_like_the_original(name, tmp_path, caplog):
         if kind != "original":
             assert [r.getMessage() for r in caplog.records if "clock is broken" in r.getMessage()] != []
             assert len([r for r in caplog.records if r.levelno >= logging.WARNING]) == 1
-        res = SlamPipeline(cfg).run(lg, progress=False, max_frames=n)
-        assert res.error is None and res.counts["frames"] == n
         gt = lg.ground_truth
         ref = to_evo(type(gt)(gt.t[:n], gt.x[:n], gt.y[:n], gt.yaw[:n]))
+        res = SlamPipeline(cfg).run(lg, progress=False, max_frames=n)
+        assert res.error is None and res.counts["frames"] == n
+        corrupted = SlamPipeline(cfg).run(
+            open_log(path, odometry="scan_poses", corrupt=corrupt), progress=False, max_frames=n
+        )
+        assert corrupted.error is None and corrupted.counts["frames"] == n
         out[kind] = (
             ate(ref, to_evo(res.odometry), how="se2")["rmse"],
-            ate(ref, to_evo(res.slam), how="se2")["rmse"],
+            ate(ref, to_evo(corrupted.slam), how="se2")["rmse"],
             res.ekf_stats["predictions"],
         )
-        print(f"{name} {kind} clock, first {n} scans: ATE odometry, SLAM, EKF predictions: {out[kind]}")
+        print(f"{name} {kind} clock, first {n} scans: ATE odometry, SLAM (corrupted), EKF steps: {out[kind]}")
     odo0, slam0, cost0 = out["original"]
     for kind in ("zero", "g"):
         odo, slam, cost = out[kind]
