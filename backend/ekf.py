@@ -1,8 +1,8 @@
 """Odometry EKF: wheel odometry + radar ego-velocity (+ an optional gyro), built on filterpy.
 
-filterpy's ``ExtendedKalmanFilter`` does the covariance algebra (``P = F P F^T + Q``, the Joseph
-form update); this module supplies the nonlinear unicycle prediction, the Jacobians and the
-measurement models. :class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
+filterpy's ``ExtendedKalmanFilter`` does the prediction's covariance algebra (``P = F P F^T + Q``);
+this module supplies the nonlinear unicycle prediction, the Jacobians, the measurement models and
+the Joseph form update with a gain on the estimated rows only (:meth:`OdometryEKF._update`). :class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
 
 State ``x`` (12,), units SI, frames as in DESIGN.md:
 
@@ -17,6 +17,8 @@ State ``x`` (12,), units SI, frames as in DESIGN.md:
   8   radar scale e                the speed reference's own scale error: true speed = (1 - e) v;
                                    never measured (a consider parameter), see below
  9-11 keyframe clone               T_world_robot at the last ``mark_keyframe()``
+  12  radar v_y offset b (m/s)     the front-end's lateral ego-velocity bias (consider parameter)
+  13  radar v_y scale k            its lateral scale error in turns (consider parameter)
 ====  ===========================  ===============================================
 
 The clone (stochastic cloning) is constant in the prediction and shares the covariance
@@ -34,7 +36,7 @@ body-frame twist at T, seen from the world frame). :attr:`OdometryEKF.pose_cov` 
 gtsam's right perturbation ``T_true = T_est Exp(xi_body)`` (what gtsam's marginals report).
 
 Update (``EkfConfig.correct_pose``): every measurement sees only the velocity / calibration
-block (3-7). By default the poses take zero gain (Schmidt "consider" update): the pose is the
+block (3-7) and the radar's consider parameters (12-13). By default the poses take zero gain (Schmidt "consider" update): the pose is the
 integral of the filtered twist and is never corrected backwards through its correlation with
 the weakly observed yaw-rate bias or an early scale estimate. That keeps the odometry locally
 accurate (RPE over 1 m in bench_ekf: about 4 mm, against about 50-90 mm with the full update),
@@ -53,9 +55,22 @@ estimates) while its variance reaches the pose covariance. Its variance is switc
 first radar update (logs without radar keep the wheels as the speed reference); the wheel
 scale's error against the true speed then has the variance P_scale + P_e (:attr:`OdometryEKF.wheel_scale_sigma`).
 
+Radar lateral bias b, k: the lever arm makes the radar's lateral velocity ``v_y = l_x w`` a yaw-rate
+measurement, and averaged over minutes of driving it would pin the yaw-rate biases far below
+their priors. But the front-end's v_y carries systematic errors of that same size: an offset of a
+few tenths of a mm/s while driving straight (0.4 mm/s is 0.15 deg/s through a 0.15 m arm, the size
+of the wheel bias itself) and a scale error of a few percent in turns (docs/tuning.md). An
+estimate of the wheel (or gyro) bias fed by it turned a whole office loop by 30 deg. The radar
+measurement therefore carries a constant offset b and scale error k of its v_y, zero-mean with
+1-sigma ``EkfConfig.radar_vy_bias_sigma_mps`` / ``radar_vy_scale_sigma``, as Schmidt consider
+parameters: never updated (no measurement separates b from l_x times the yaw-rate bias), but their
+variance enters every radar innovation and its correlation with the estimated states is carried,
+so the radar informs a yaw-rate bias only to the level b and k allow and the bias stays near its
+prior where the lever arm cannot observe it.
+
 Measurements: wheels ``z = ((1 + scale) v, w + bias)``; gyro ``z = w + bias_gyro``; radar
-ego-velocity of the radar frame, in the radar frame, ``z = R_mount^T (v_robot + w x l)`` with
-``v_robot = (v, 0)``, ``w x l = (-w l_y, w l_x)``. No measurement is an angle, so the residual
+ego-velocity of the radar frame, in the radar frame, ``z = u + (0, k u_y + b)`` with
+``u = R_mount^T (v_robot + w x l)``, ``v_robot = (v, 0)``, ``w x l = (-w l_y, w l_x)``. No measurement is an angle, so the residual
 is the plain difference; yaw (state and increments) is wrapped after every step.
 """
 
@@ -81,9 +96,10 @@ logger = logging.getLogger(__name__)
 
 IX, IY, IYAW, IV, IW, ISCALE, IBIAS, IGBIAS, IRSCALE = range(9)
 ICLONE = slice(9, 12)
-DIM_X = 12
-_IA = slice(IV, IGBIAS + 1)  # the velocity / calibration block, the only one measurements see
-_NA = IGBIAS + 1 - IV
+IRVY, IRKY = 12, 13
+DIM_X = 14
+_IA = slice(IV, IGBIAS + 1)  # the velocity / calibration block, the only one the updates estimate
+_RADAR_CONSIDER = [IRVY, IRKY]  # enter the radar measurement, never estimated
 _DEG = math.pi / 180.0
 #: at most this many prediction sub-steps per call: a run costs what its samples cost, never what
 #: its time span costs (beyond 10 s at the default 20 ms steps, the steps grow instead)
@@ -123,6 +139,12 @@ class EkfConfig(BaseModel):
     accel_sigma_mps2: float = Field(0.05, gt=0, description="forward acceleration between samples, m/s^2/sqrt(Hz)")
     yaw_accel_sigma_degps2: float = Field(3.0, gt=0, description="yaw acceleration between samples, deg/s^2/sqrt(Hz)")
     hold_timeout_s: float = Field(0.25, gt=0, description="a stream older than this no longer holds the twist")
+    yaw_rate_same_instant_s: float = Field(
+        0.001,
+        ge=0,
+        description="a yaw-rate sample within this time of the last yaw-rate step sees the same yaw rate "
+        "(no new step): co-timed wheel and gyro samples then observe the difference of their biases",
+    )
     scale_rw_sigma: float = Field(1e-5, ge=0, description="scale random walk, 1/sqrt(s)")
     yaw_rate_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="bias random walk, deg/s/sqrt(s)")
     gyro_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="gyro bias random walk, deg/s/sqrt(s)")
@@ -155,6 +177,17 @@ class EkfConfig(BaseModel):
         0.005,
         ge=0,
         description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)",
+    )
+    radar_vy_bias_sigma_mps: float = Field(
+        0.0005,
+        ge=0,
+        description="1-sigma constant offset of the radar's lateral ego-velocity (consider parameter, "
+        "see the module docstring); 0: exact",
+    )
+    radar_vy_scale_sigma: float = Field(
+        0.05,
+        ge=0,
+        description="1-sigma scale error of the radar's lateral ego-velocity (consider parameter); 0: exact",
     )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
 
@@ -229,6 +262,7 @@ class OdometryEKF:
         self._H_radar = np.zeros((2, DIM_X))
         self._H_radar[:, IV] = Rt @ np.array([1.0, 0.0])
         self._H_radar[:, IW] = Rt @ np.array([-ly, lx])
+        self._H_radar[1, IRVY] = 1.0
         self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
         self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
         self._R_radar_floor = np.eye(2) * cfg.radar_sigma_floor_mps**2
@@ -257,6 +291,8 @@ class OdometryEKF:
         sig[ISCALE] = cfg.init_scale_sigma
         sig[IBIAS] = cfg.init_yaw_rate_bias_sigma_degps * _DEG
         sig[IGBIAS] = cfg.init_gyro_bias_sigma_degps * _DEG
+        sig[IRVY] = cfg.radar_vy_bias_sigma_mps
+        sig[IRKY] = cfg.radar_vy_scale_sigma
         P = np.diag(sig**2)
         # the start pose uncertainty is given in the robot frame; the filter's error is world-frame
         A0 = _pose2(x[0:3]).AdjointMap()
@@ -266,14 +302,19 @@ class OdometryEKF:
         P[0:3, ICLONE] = P[0:3, 0:3]
         kf.P = P
         self._kf = kf
-        self._kf_block = ExtendedKalmanFilter(dim_x=_NA, dim_z=2)  # update algebra of the Schmidt mode
+        # rows that take a gain: the velocity block, and the poses when correct_pose
+        self._gain_rows = np.zeros(DIM_X, dtype=bool)
+        self._gain_rows[_IA] = True
+        if cfg.correct_pose:
+            self._gain_rows[0:3] = self._gain_rows[ICLONE] = self._gain_rows[IRSCALE] = True
+        self._I = np.eye(DIM_X)
         self._F = np.eye(DIM_X)
         self._Q_cache: dict[float, np.ndarray] = {}
-        self._I_block = np.eye(_NA)
         self._t: float | None = None if start_time_s is None else float(start_time_s)
         self._last_t = {"odometry": -math.inf, "imu": -math.inf, "radar": -math.inf}
         self._stats = EkfStats()
         self._radar_is_reference = False
+        self._last_w_step_t = -math.inf
         #: (innovation (2,), innovation covariance (2,2)) of the last radar measurement, gated or not
         self.last_radar_innovation: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -342,8 +383,17 @@ class OdometryEKF:
         return float(self._kf.x[IGBIAS])
 
     @property
-    def stats(self) -> dict[str, int]:
-        return self._stats.as_dict()
+    def stats(self) -> dict[str, float]:
+        """The counts of :class:`EkfStats` and the current calibration estimates with their
+        1-sigma (wheel scale, wheel and gyro yaw-rate bias in deg/s), to set against the truth."""
+        P = self._kf.P
+        x = self._kf.x
+        out: dict[str, float] = self._stats.as_dict()
+        out["scale"], out["scale_sigma"] = float(x[ISCALE]), self.wheel_scale_sigma
+        for key, i in (("yaw_rate_bias", IBIAS), ("gyro_bias", IGBIAS)):
+            out[f"{key}_degps"] = math.degrees(float(x[i]))
+            out[f"{key}_sigma_degps"] = math.degrees(math.sqrt(P[i, i]))
+        return out
 
     # ---- keyframe increments ---------------------------------------------------------------
     def mark_keyframe(self) -> None:
@@ -449,42 +499,44 @@ class OdometryEKF:
         self._last_t[stream] = t
 
     def _update(self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray) -> None:
-        """Fuse one measurement; every measurement depends on the velocity block (v..gyro bias) only."""
+        """Fuse one measurement: the optimal gain on the rows that take one, zero on the others.
+
+        Schmidt ("consider") update: rows without gain (the poses by default, the radar's v_y
+        bias and scale always) keep their estimate, and the Joseph form
+        ``P = (I - K H) P (I - K H)^T + K R K^T`` keeps the covariance exact for that gain, so
+        their variance and correlations still reach the estimated rows. With zero gain on the
+        poses they are the integral of the filtered velocities: weak, noisy evidence on the
+        yaw-rate bias does not make them jump.
+        """
         kf = self._kf
+        P = kf.P
+        PHt = P @ H.T
+        K = np.linalg.solve(H @ PHt + R, PHt.T).T
+        K[~self._gain_rows] = 0.0
+        before = kf.x.copy()
+        kf.x = before + K @ (z - hx)
+        IKH = self._I - K @ H
+        P = IKH @ P @ IKH.T + K @ R @ K.T
+        kf.P = 0.5 * (P + P.T)
         if self.config.correct_pose:
-            before = kf.x.copy()
-            kf.update(z, HJacobian=lambda _x: H, Hx=lambda _x: hx, R=R, residual=np.subtract)
-            # the pose rows of K x y are world-frame tangent corrections: retract T <- Exp(d) T
+            # the pose rows of K y are world-frame tangent corrections: retract T <- Exp(d) T
             for ip in (slice(0, 3), ICLONE):
                 d = kf.x[ip] - before[ip]
                 T = gtsam.Pose2.Expmap(d).compose(_pose2(before[ip]))
                 kf.x[ip] = (T.x(), T.y(), T.theta())
-        else:
-            # Schmidt ("consider") update: the velocity block gets filterpy's optimal update, the
-            # poses (current and clone) get zero gain, and their cross-covariance the Joseph form
-            # P_pa (I - K_a H_a)^T, exact for that gain. The pose is then the integral of the
-            # filtered velocities, so weak, noisy evidence on the yaw-rate bias does not make it jump.
-            kb, P = self._kf_block, kf.P
-            Ha = H[:, _IA]
-            kb.x = kf.x[_IA].copy()
-            kb.P = P[_IA, _IA].copy()
-            kb.update(z, HJacobian=lambda _x: Ha, Hx=lambda _x: hx, R=R, residual=np.subtract)
-            A_T = (self._I_block - kb.K @ Ha).T
-            kf.x[_IA] = kb.x
-            P[_IA, _IA] = kb.P
-            for ip in (slice(0, 3), ICLONE):
-                Ppa = P[ip, _IA] @ A_T
-                P[ip, _IA] = Ppa
-                P[_IA, ip] = Ppa.T
-        kf.P = 0.5 * (kf.P + kf.P.T)
 
     def _step_twist(self, speed: bool, yaw_rate: bool) -> None:
-        """Allow the held twist to change at a sample: variance added to v and/or w."""
+        """Allow the held twist to change at a sample: variance added to v and/or w.
+
+        The yaw rate steps at most once per instant: if the wheels and the gyro both stepped it,
+        each would see a fresh yaw rate and nothing would compare them, leaving the difference of
+        their biases to the radar's lever arm alone."""
         P = self._kf.P
         if speed:
             P[IV, IV] += self._var_v_step
-        if yaw_rate:
+        if yaw_rate and self._t - self._last_w_step_t > self.config.yaw_rate_same_instant_s:
             P[IW, IW] += self._var_w_step
+            self._last_w_step_t = self._t
 
     def _recent(self, stream: str) -> bool:
         return self._t is not None and self._t - self._last_t[stream] <= self.config.hold_timeout_s
@@ -603,8 +655,11 @@ class OdometryEKF:
         wheels = self.config.use_wheels and self._recent("odometry")
         gyro = self.config.use_gyro and self._recent("imu")
         self._step_twist(not wheels, not (wheels or gyro))
-        kf, H = self._kf, self._H_radar
-        hx = H @ kf.x
+        kf, H = self._kf, self._H_radar.copy()
+        u = H[:, _IA] @ kf.x[_IA]  # the radar-frame velocity of the twist
+        u_rot = H[1, IW] * kf.x[IW]  # the part of its v_y the rotation makes
+        H[1, IRKY] = u_rot
+        hx = u + np.array([0.0, kf.x[IRKY] * u_rot + kf.x[IRVY]])
         y = z - hx
         S = H @ kf.P @ H.T + R
         self.last_radar_innovation = (y, S)
@@ -672,7 +727,7 @@ class EkfRun:
 
     trajectory: Trajectory2D
     covariances: np.ndarray  # (N, 3, 3) pose covariance at each frame
-    stats: dict[str, int]
+    stats: dict[str, float]
     scale: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) scale estimate per frame
     yaw_rate_bias_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,)
     scale_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) 1-sigma of the scale state
@@ -690,7 +745,7 @@ def run_ekf(
     source: str = "log",
     progress: bool = False,
     history: EkfRun | None = None,
-) -> tuple[Trajectory2D, np.ndarray, dict[str, int]]:
+) -> tuple[Trajectory2D, np.ndarray, dict[str, float]]:
     """Run the EKF over frames; one pose per frame, after that frame's radar update.
 
     Args:

@@ -1,0 +1,188 @@
+"""EKF against wheel odometry on family scenes (issue 16 item 4), with each bias against the truth.
+
+Per scene: ATE (m) and heading RMSE (deg) after SE(2) alignment, RPE over 1 m (m), for wheel dead
+reckoning and the EKF (evo through radarslam.eval), and the filter's final wheel scale, wheel
+yaw-rate bias and gyro bias with their 1-sigma next to the scenario's truth.
+
+Radar ego-velocity, two sources:
+
+- ``--logs DIR``: point-scan logs made once with ``radarslam simulate family:NAME:SEED -o
+  DIR/NAME_SEED --points --no-cubes --frames N`` (the DSP front-end's points); the ego-velocity
+  is the front-end's estimator on them (``backend.scans.PointScans``, the wheels as the hint);
+- otherwise ``family:NAME:SEED`` sources simulated without cubes, and the true radar-frame
+  velocity plus white noise (3 / 6.5 mm/s in v_x / v_y, the front-end's level).
+
+``python bench/bench_ekf_families.py [--logs DIR] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from radarslam.backend.ekf import EkfConfig, EkfRun, run_ekf
+from radarslam.backend.odometry import integrate_wheel_odometry
+from radarslam.types import Frame, OdometrySamples, Trajectory2D
+
+TRAIN = [
+    f"family:{f}:{s}"
+    for s in (1, 2)
+    for f in ("office", "loop", "corridor", "l_corridor", "glass_loop", "t_junction", "u_corridor")
+]
+NOISE_MPS = (0.003, 0.0065)
+
+
+def _metrics(gt: Trajectory2D, est: Trajectory2D) -> tuple[float, float, float]:
+    from radarslam.eval.trajectory import ate, rpe, to_evo
+
+    ref, e = to_evo(gt), to_evo(est)
+    r = rpe(ref, e, 1.0, unit="m")
+    return ate(ref, e)["rmse"], ate(ref, e, rotation=True)["rmse"], (r["rmse"] if r else math.nan)
+
+
+def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float = 0.0):
+    rng = np.random.default_rng(seed)
+    t = np.array([f.t for f in frames])
+    v, w = sim.motion.twist(t)
+    lx, ly, myaw = sim.radar_mount
+    c, s = math.cos(myaw), math.sin(myaw)
+    vr = np.column_stack([v - w * ly, w * lx]) @ np.array([[c, s], [-s, c]]).T
+    vr[:, 1] = (1.0 + vy_scale) * vr[:, 1] + vy_bias_mps
+    vr = vr + rng.normal(0.0, 1.0, vr.shape) * np.array(NOISE_MPS)
+    cov = np.diag(np.square(NOISE_MPS))
+    return [(x, cov) for x in vr]
+
+
+def _log_ego(log, frames):
+    """The DSP front-end's ego-velocity on its stored points: its estimator and covariance as in
+    ``DualModeFrontend.classify`` (without the point-scan path's 2 cm/s floor), the wheels as the hint."""
+    from radarslam.backend.config import FrontendSection
+    from radarslam.backend.scans import PointScans
+    from radarslam.frontend import estimate_ego_velocity
+    from radarslam.frontend.pipeline import ANGLE_SIGMA_RAD
+    from radarslam.geometry import radar_velocity
+
+    vres = PointScans(FrontendSection(), log.radar_config)._v_res
+    out = []
+    for f in frames:
+        o = f.odometry
+        hint = None
+        if o is not None and len(o):
+            hint = radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
+        pts = f.points[np.isfinite(f.points["radial_velocity"])]
+        res = estimate_ego_velocity(pts, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint)
+        ok = res.accepted and np.all(np.isfinite(res.velocity_mps))
+        out.append((np.asarray(res.velocity_mps, float)[:2], np.asarray(res.cov, float)[:2, :2]) if ok else None)
+    return out
+
+
+def _open(source: str, logs: Path | None, n: int | None):
+    from radarslam.datasets import open_log
+
+    if logs is not None:
+        _, fam, seed = source.split(":")
+        log = open_log(str(logs / f"{fam}_{seed}"))
+    else:
+        log = open_log(source, with_cubes=False)
+    n = len(log) if n is None else min(n, len(log))
+    if logs is not None:
+        return log, list(itertools.islice(iter(log), n))
+    # the EKF needs no scatterers: frames with the wheel and gyro samples only
+    t = log.frame_times_s
+    return log, [Frame(index=i, t=float(t[i]), odometry=log.odometry(i), imu=log.imu(i)) for i in range(n)]
+
+
+def scene_row(source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=(0.0, 0.0)) -> dict:
+    from radarslam.datasets.families import generate
+
+    _, fam, seed = source.split(":")
+    sc = generate(fam, int(seed))
+    log, frames = _open(source, logs, n)
+    ego = _log_ego(log, frames) if logs is not None else _truth_ego(log, frames, int(seed), *vy)
+    gt_all = log.ground_truth
+    t = np.array([f.t for f in frames])
+    gt = Trajectory2D(t, *(np.interp(t, gt_all.t, a) for a in (gt_all.x, gt_all.y, np.unwrap(gt_all.yaw))))
+    start = (gt.x[0], gt.y[0], gt.yaw[0])
+    hist = EkfRun(trajectory=gt, covariances=np.zeros(0), stats={})
+    ekf_traj, _, stats = run_ekf(frames, ego, cfg, tuple(log.radar_mount), start, history=hist)
+    odo = [f.odometry for f in frames if f.odometry is not None and len(f.odometry)]
+    allo = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps")))
+    wheel = integrate_wheel_odometry(allo, start, times=t)
+    noise = sc.odometry_noise
+    return {
+        "scene": source,
+        "frames": len(frames),
+        "gyro": sc.imu is not None,
+        "wheel": _metrics(gt, wheel),
+        "ekf": _metrics(gt, ekf_traj),
+        "scale": (
+            stats.get("scale", hist.scale[-1]),
+            stats.get("scale_sigma", hist.scale_sigma[-1]),
+            noise.scale_error,
+        ),
+        "bias": (
+            stats.get("yaw_rate_bias_degps", math.degrees(hist.yaw_rate_bias_radps[-1])),
+            stats.get("yaw_rate_bias_sigma_degps", math.degrees(hist.yaw_rate_bias_sigma_radps[-1])),
+            noise.yaw_rate_bias,
+        ),
+        "gbias": (
+            stats.get("gyro_bias_degps", math.nan),
+            stats.get("gyro_bias_sigma_degps", math.nan),
+            sc.imu.yaw_rate_bias if sc.imu is not None else math.nan,
+        ),
+        "radar": (stats["radar_accepted"], stats["radar_rejected"]),
+    }
+
+
+def _fmt(r: dict) -> str:
+    w, e = r["wheel"], r["ekf"]
+    flag = "" if (e[0] <= w[0] and e[1] <= w[1]) else "  WORSE"
+    return (
+        f"{r['scene']:24s} {r['frames']:5d} {'g' if r['gyro'] else '-'} | wheel {w[0]:.3f} m {w[1]:5.2f} deg {w[2]:.4f} | "
+        f"ekf {e[0]:.3f} m {e[1]:5.2f} deg {e[2]:.4f} x{w[2] / e[2]:4.1f} | "
+        f"scale {r['scale'][0]:+.4f}+-{r['scale'][1]:.4f} ({r['scale'][2]:+.4f}) "
+        f"bias {r['bias'][0]:+.3f}+-{r['bias'][1]:.3f} ({r['bias'][2]:+.3f}) "
+        f"gyro {r['gbias'][0]:+.3f}+-{r['gbias'][1]:.3f} ({r['gbias'][2]:+.3f}) "
+        f"radar {r['radar'][0]}/{r['radar'][1]}{flag}"
+    )
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("sources", nargs="*", default=TRAIN)
+    ap.add_argument("--logs", type=Path)
+    ap.add_argument("--frames", type=int)
+    ap.add_argument("--vy-bias-mps", type=float, default=0.0, help="truth inputs: radar v_y offset")
+    ap.add_argument("--vy-scale", type=float, default=0.0, help="truth inputs: radar v_y scale error")
+    ap.add_argument("--set", action="append", default=[], help="ekf.KEY=VALUE (EkfConfig field)")
+    a = ap.parse_args(argv)
+    import yaml
+
+    upd = {}
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        upd[k.removeprefix("ekf.")] = yaml.safe_load(v)
+    cfg = EkfConfig(**upd)
+    rows = []
+    for s in a.sources:
+        if a.logs is not None and not (a.logs / "_".join(s.split(":")[1:]) / "manifest.json").exists():
+            continue
+        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale))
+        rows.append(r)
+        print(_fmt(r), flush=True)
+    if rows:
+        ratio = np.median([r["wheel"][2] for r in rows]) / np.median([r["ekf"][2] for r in rows])
+        worse = sum(not (r["ekf"][0] <= r["wheel"][0] and r["ekf"][1] <= r["wheel"][1]) for r in rows)
+        print(
+            f"scenes {len(rows)}, EKF worse than wheels (ATE or heading) on {worse}; median RPE 1 m wheel/EKF {ratio:.1f}x"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
