@@ -2,7 +2,8 @@
 
 filterpy's ``ExtendedKalmanFilter`` does the prediction's covariance algebra (``P = F P F^T + Q``);
 this module supplies the nonlinear unicycle prediction, the Jacobians, the measurement models and
-the Joseph form update with a gain on the estimated rows only (:meth:`OdometryEKF._update`). :class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
+the Joseph form update with a gain on the estimated rows only (:meth:`OdometryEKF._update`).
+:class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
 
 State ``x`` (12,), units SI, frames as in DESIGN.md:
 
@@ -36,11 +37,12 @@ body-frame twist at T, seen from the world frame). :attr:`OdometryEKF.pose_cov` 
 gtsam's right perturbation ``T_true = T_est Exp(xi_body)`` (what gtsam's marginals report).
 
 Update (``EkfConfig.correct_pose``): every measurement sees only the velocity / calibration
-block (3-7) and the radar's consider parameters (12-13). By default the poses take zero gain (Schmidt "consider" update): the pose is the
-integral of the filtered twist and is never corrected backwards through its correlation with
-the weakly observed yaw-rate bias or an early scale estimate. That keeps the odometry locally
-accurate (RPE over 1 m in bench_ekf: about 4 mm, against about 50-90 mm with the full update),
-which is what the graph's odometry factors need; the covariance stays exact for that gain.
+block (3-7) and the radar's consider parameters (12-13). By default the poses take zero gain
+(Schmidt "consider" update): the pose is the integral of the filtered twist and is never
+corrected backwards through its correlation with the weakly observed yaw-rate bias or an early
+scale estimate. That keeps the odometry locally accurate (RPE over 1 m in bench_ekf: about 4 mm,
+against about 50-90 mm with the full update), which is what the graph's odometry factors need;
+the covariance stays exact for that gain.
 The velocity / calibration estimates are the same in both modes.
 
 Radar scale e: wheels and radar observe only the ratio of their speed scales, so a scale error
@@ -70,8 +72,9 @@ prior where the lever arm cannot observe it.
 
 Measurements: wheels ``z = ((1 + scale) v, w + bias)``; gyro ``z = w + bias_gyro``; radar
 ego-velocity of the radar frame, in the radar frame, ``z = u + (0, k u_y + b)`` with
-``u = R_mount^T (v_robot + w x l)``, ``v_robot = (v, 0)``, ``w x l = (-w l_y, w l_x)``. No measurement is an angle, so the residual
-is the plain difference; yaw (state and increments) is wrapped after every step.
+``u = R_mount^T (v_robot + w x l)``, ``v_robot = (v, 0)``, ``w x l = (-w l_y, w l_x)`` and ``u_y``
+here the part of u's v_y that the rotation makes (``R_mount^T (w x l)``).
+No measurement is an angle, so the residual is the plain difference; yaw (state and increments) is wrapped after every step.
 """
 
 from __future__ import annotations
@@ -145,6 +148,12 @@ class EkfConfig(BaseModel):
         description="a yaw-rate sample within this time of the last yaw-rate step sees the same yaw rate "
         "(no new step): co-timed wheel and gyro samples then observe the difference of their biases",
     )
+    yaw_rate_step_gate_probability: float = Field(
+        0.999,
+        gt=0,
+        lt=1,
+        description="chi-square gate (1 dof) on such a sample's yaw-rate innovation: beyond it the yaw rate steps",
+    )
     scale_rw_sigma: float = Field(1e-5, ge=0, description="scale random walk, 1/sqrt(s)")
     yaw_rate_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="bias random walk, deg/s/sqrt(s)")
     gyro_bias_rw_sigma_degps: float = Field(1e-4, ge=0, description="gyro bias random walk, deg/s/sqrt(s)")
@@ -179,13 +188,13 @@ class EkfConfig(BaseModel):
         description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)",
     )
     radar_vy_bias_sigma_mps: float = Field(
-        0.0005,
+        0.005,
         ge=0,
         description="1-sigma constant offset of the radar's lateral ego-velocity (consider parameter, "
         "see the module docstring); 0: exact",
     )
     radar_vy_scale_sigma: float = Field(
-        0.05,
+        0.1,
         ge=0,
         description="1-sigma scale error of the radar's lateral ego-velocity (consider parameter); 0: exact",
     )
@@ -264,6 +273,7 @@ class OdometryEKF:
         self._H_radar[:, IW] = Rt @ np.array([-ly, lx])
         self._H_radar[1, IRVY] = 1.0
         self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
+        self._w_gate_d2 = float(chi2.ppf(cfg.yaw_rate_step_gate_probability, df=1))
         self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
         self._R_radar_floor = np.eye(2) * cfg.radar_sigma_floor_mps**2
         self._R_gyro = np.array([[(cfg.gyro_yaw_rate_sigma_degps * _DEG) ** 2]])
@@ -526,23 +536,34 @@ class OdometryEKF:
                 kf.x[ip] = (T.x(), T.y(), T.theta())
 
     def _step_twist(self, speed: bool, yaw_rate: bool) -> None:
-        """Allow the held twist to change at a sample: variance added to v and/or w.
-
-        The yaw rate steps at most once per instant: if the wheels and the gyro both stepped it,
-        each would see a fresh yaw rate and nothing would compare them, leaving the difference of
-        their biases to the radar's lever arm alone."""
+        """Allow the held twist to change at a sample: variance added to v and/or w."""
         P = self._kf.P
         if speed:
             P[IV, IV] += self._var_v_step
-        if yaw_rate and self._t - self._last_w_step_t > self.config.yaw_rate_same_instant_s:
+        if yaw_rate:
             P[IW, IW] += self._var_w_step
             self._last_w_step_t = self._t
+
+    def _step_yaw_rate(self, y_radps: float, H_row: np.ndarray, var_meas: float) -> None:
+        """Let the yaw rate step at a wheel or gyro sample, at most once per instant.
+
+        If the wheels and the gyro both stepped it at one instant, each would see a fresh yaw
+        rate and nothing would compare them: the difference of their biases would be left to
+        the radar's lever arm alone. A sample within ``yaw_rate_same_instant_s`` of the last step
+        sees the same yaw rate, unless its innovation fails the chi-square gate
+        ``yaw_rate_step_gate_probability`` (the yaw rate changed in between: step after all).
+        """
+        P = self._kf.P
+        recent = self._t - self._last_w_step_t <= self.config.yaw_rate_same_instant_s
+        if recent and y_radps**2 <= self._w_gate_d2 * (H_row @ P @ H_row + var_meas):
+            return
+        self._step_twist(False, True)
 
     def _recent(self, stream: str) -> bool:
         return self._t is not None and self._t - self._last_t[stream] <= self.config.hold_timeout_s
 
     def _wheel_update(self, v_meas: float, w_meas: float) -> None:
-        self._step_twist(True, True)
+        self._step_twist(True, False)
         x = self._kf.x
         H = np.zeros((2, DIM_X))
         H[0, IV] = 1.0 + x[ISCALE]
@@ -550,15 +571,16 @@ class OdometryEKF:
         H[1, IW] = 1.0
         H[1, IBIAS] = 1.0
         hx = np.array([(1.0 + x[ISCALE]) * x[IV], x[IW] + x[IBIAS]])
+        self._step_yaw_rate(w_meas - hx[1], H[1], self._R_wheel[1, 1])
         self._update(np.array([v_meas, w_meas]), H, hx, self._R_wheel)
         self._stats.odometry_updates += 1
 
     def _gyro_update(self, w_meas: float) -> None:
-        self._step_twist(False, True)
         x = self._kf.x
         H = np.zeros((1, DIM_X))
         H[0, IW] = 1.0
         H[0, IGBIAS] = 1.0
+        self._step_yaw_rate(w_meas - x[IW] - x[IGBIAS], H[0], self._R_gyro[0, 0])
         self._update(np.array([w_meas]), H, np.array([x[IW] + x[IGBIAS]]), self._R_gyro)
         self._stats.gyro_updates += 1
 

@@ -10,7 +10,8 @@ Radar ego-velocity, two sources:
   DIR/NAME_SEED --points --no-cubes --frames N`` (the DSP front-end's points); the ego-velocity
   is the front-end's estimator on them (``backend.scans.PointScans``, the wheels as the hint);
 - otherwise ``family:NAME:SEED`` sources simulated without cubes, and the true radar-frame
-  velocity plus white noise (3 / 6.5 mm/s in v_x / v_y, the front-end's level).
+  velocity plus white noise (2.2 / 10.6 mm/s in v_x / v_y, the front-end's level), optionally an
+  offset and a scale error of v_y (``--vy-bias-mps``, ``--vy-scale``: the front-end's systematic errors).
 
 ``python bench/bench_ekf_families.py [--logs DIR] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
 """
@@ -34,7 +35,7 @@ TRAIN = [
     for s in (1, 2)
     for f in ("office", "loop", "corridor", "l_corridor", "glass_loop", "t_junction", "u_corridor")
 ]
-NOISE_MPS = (0.003, 0.0065)
+NOISE_MPS = (0.0022, 0.0106)  # the front-end on family:office:1 / loop:1 points, sd per axis
 
 
 def _metrics(gt: Trajectory2D, est: Trajectory2D) -> tuple[float, float, float]:
