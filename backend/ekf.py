@@ -74,7 +74,8 @@ Measurements: wheels ``z = ((1 + scale) v, w + bias)``; gyro ``z = w + bias_gyro
 ego-velocity of the radar frame, in the radar frame, ``z = u + (0, k u_y + b)`` with
 ``u = R_mount^T (v_robot + w x l)``, ``v_robot = (v, 0)``, ``w x l = (-w l_y, w l_x)`` and ``u_y``
 here the part of u's v_y that the rotation makes (``R_mount^T (w x l)``).
-No measurement is an angle, so the residual is the plain difference; yaw (state and increments) is wrapped after every step.
+No measurement is an angle, so the residual is the plain difference; yaw (state and increments)
+is wrapped after every step.
 """
 
 from __future__ import annotations

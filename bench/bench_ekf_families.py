@@ -112,14 +112,16 @@ def scene_row(source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=
     hist = EkfRun(trajectory=gt, covariances=np.zeros(0), stats={})
     ekf_traj, _, stats = run_ekf(frames, ego, cfg, tuple(log.radar_mount), start, history=hist)
     odo = [f.odometry for f in frames if f.odometry is not None and len(f.odometry)]
-    allo = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps")))
-    wheel = integrate_wheel_odometry(allo, start, times=t)
+    wheel = None  # a scene without wheels has no wheel row
+    if odo:
+        allo = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps")))
+        wheel = integrate_wheel_odometry(allo, start, times=t)
     noise = sc.odometry_noise
     return {
         "scene": source,
         "frames": len(frames),
         "gyro": sc.imu is not None,
-        "wheel": _metrics(gt, wheel),
+        "wheel": _metrics(gt, wheel) if wheel is not None else (math.nan,) * 3,
         "ekf": _metrics(gt, ekf_traj),
         "scale": (
             stats.get("scale", hist.scale[-1]),
@@ -140,11 +142,17 @@ def scene_row(source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=
     }
 
 
+def _worse(r: dict) -> bool:
+    """EKF ATE or heading RMSE above the wheels' (False without wheels)."""
+    return bool(r["ekf"][0] > r["wheel"][0] or r["ekf"][1] > r["wheel"][1])
+
+
 def _fmt(r: dict) -> str:
     w, e = r["wheel"], r["ekf"]
-    flag = "" if (e[0] <= w[0] and e[1] <= w[1]) else "  WORSE"
+    flag = "  WORSE" if _worse(r) else ""
     return (
-        f"{r['scene']:24s} {r['frames']:5d} {'g' if r['gyro'] else '-'} | wheel {w[0]:.3f} m {w[1]:5.2f} deg {w[2]:.4f} | "
+        f"{r['scene']:24s} {r['frames']:5d} {'g' if r['gyro'] else '-'} | "
+        f"wheel {w[0]:.3f} m {w[1]:5.2f} deg {w[2]:.4f} | "
         f"ekf {e[0]:.3f} m {e[1]:5.2f} deg {e[2]:.4f} x{w[2] / e[2]:4.1f} | "
         f"scale {r['scale'][0]:+.4f}+-{r['scale'][1]:.4f} ({r['scale'][2]:+.4f}) "
         f"bias {r['bias'][0]:+.3f}+-{r['bias'][1]:.3f} ({r['bias'][2]:+.3f}) "
@@ -177,10 +185,12 @@ def main(argv: list[str]) -> int:
         rows.append(r)
         print(_fmt(r), flush=True)
     if rows:
-        ratio = np.median([r["wheel"][2] for r in rows]) / np.median([r["ekf"][2] for r in rows])
-        worse = sum(not (r["ekf"][0] <= r["wheel"][0] and r["ekf"][1] <= r["wheel"][1]) for r in rows)
+        wheeled = [r for r in rows if math.isfinite(r["wheel"][0])]
+        ratio = np.median([r["wheel"][2] for r in wheeled]) / np.median([r["ekf"][2] for r in wheeled])
+        worse = sum(_worse(r) for r in wheeled)
         print(
-            f"scenes {len(rows)}, EKF worse than wheels (ATE or heading) on {worse}; median RPE 1 m wheel/EKF {ratio:.1f}x"
+            f"scenes {len(rows)} ({len(wheeled)} with wheels), EKF worse than wheels (ATE or heading) on "
+            f"{worse}; median RPE 1 m wheel/EKF {ratio:.1f}x"
         )
     return 0
 
