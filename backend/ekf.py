@@ -189,15 +189,17 @@ class EkfConfig(BaseModel):
         description="added in quadrature to the front-end's ego-velocity sigma (Doppler quantisation, model error)",
     )
     radar_vy_bias_sigma_mps: float = Field(
-        0.005,
+        0.05,
         ge=0,
-        description="1-sigma constant offset of the radar's lateral ego-velocity (consider parameter, "
-        "see the module docstring); 0: exact",
+        description="1-sigma constant offset of the radar's lateral ego-velocity (consider parameter, see the "
+        "module docstring): the front-end's v_y errors (docs/tuning.md) exceed the 0.26 mm/s that a 0.1 deg/s "
+        "bias makes through a 0.15 m arm, so the lever arm must not inform the yaw-rate biases; 0: exact",
     )
     radar_vy_scale_sigma: float = Field(
         0.1,
         ge=0,
-        description="1-sigma scale error of the radar's lateral ego-velocity (consider parameter); 0: exact",
+        description="1-sigma scale error of the rotation's part of the radar's lateral ego-velocity (consider "
+        "parameter): the front-end's turns measured -7.5 and -12 % (docs/tuning.md); 0: exact",
     )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
 
