@@ -38,7 +38,9 @@ def test_seeds_pose_nees_within_95_percent_bounds(name, seed):
 def test_monte_carlo_nees_with_a_large_bias_drawn_from_the_prior():
     """Bias drawn from a 0.5 deg/s prior (heading errors up to ~50 deg over 100 s): the sum of the
     final pose NEES over the runs lies in its chi-square(3 n) 99 % interval."""
-    cfg = EkfConfig(init_yaw_rate_bias_sigma_degps=0.5)
+    # the synthetic radar's v_y is exact (no front-end offset), and the filter is told so: the
+    # lever arm then observes the bias, whose prior is 5x the default here
+    cfg = EkfConfig(init_yaw_rate_bias_sigma_degps=0.5, radar_vy_bias_sigma_mps=0.0, radar_vy_scale_sigma=0.0)
     rng = np.random.default_rng(7)
     nees, yaw_errs = [], []
     for k in range(16):
