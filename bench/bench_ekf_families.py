@@ -82,12 +82,22 @@ def _log_ego(log, frames):
     return out
 
 
+def _log_dir(logs: Path, source: str) -> Path:
+    """``LOGS/NAME_SEED`` for ``family:NAME:SEED``, ``LOGS/NAME`` for a built-in scene."""
+    return logs / "_".join(source.split(":")[1:]) if ":" in source else logs / source
+
+
+def _scenario(source: str):
+    from radarslam.datasets.scenario import builtin_scenario, load_scenario_source
+
+    return load_scenario_source(source if ":" in source or source.endswith(".yaml") else builtin_scenario(source))
+
+
 def _open(source: str, logs: Path | None, n: int | None):
     from radarslam.datasets import open_log
 
     if logs is not None:
-        _, fam, seed = source.split(":")
-        log = open_log(str(logs / f"{fam}_{seed}"))
+        log = open_log(str(_log_dir(logs, source)))
     else:
         log = open_log(source, with_cubes=False)
     n = len(log) if n is None else min(n, len(log))
@@ -99,10 +109,8 @@ def _open(source: str, logs: Path | None, n: int | None):
 
 
 def scene_row(source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=(0.0, 0.0)) -> dict:
-    from radarslam.datasets.families import generate
-
-    _, fam, seed = source.split(":")
-    sc = generate(fam, int(seed))
+    sc = _scenario(source)
+    seed = sc.seed
     log, frames = _open(source, logs, n)
     ego = _log_ego(log, frames) if logs is not None else _truth_ego(log, frames, int(seed), *vy)
     gt_all = log.ground_truth
@@ -179,7 +187,7 @@ def main(argv: list[str]) -> int:
     cfg = EkfConfig(**upd)
     rows = []
     for s in a.sources:
-        if a.logs is not None and not (a.logs / "_".join(s.split(":")[1:]) / "manifest.json").exists():
+        if a.logs is not None and not (_log_dir(a.logs, s) / "manifest.json").exists():
             continue
         r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale))
         rows.append(r)

@@ -17,17 +17,24 @@ projected time of the full run from the frames per CPU second it measured.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "out" / "bench_families"
+#: point scans made once from the cubes by the DSP front-end, one native log per scene
+POINTS_CACHE = REPO / "out" / "bench_families_points"
+#: the code that makes a scene's point scans (simulator, radar model, front-end): its hash keys the cache
+POINTS_CODE = ("datasets", "frontend", "radarslam")
 WORKERS = 2
 QUICK_FRAMES = 600
 #: per-scene frame budget of the full run: 30 scenes x 1000 frames / (2 workers x ~11 frames a
@@ -50,12 +57,63 @@ def sources(n: int, base: int) -> list[str]:
     return [f"family:{names[k % len(names)]}:{base + k // len(names)}" for k in range(n)]
 
 
-def run_split(name: str, items: list[str], frames: int, out: Path) -> tuple[dict, float, float]:
-    """``radarslam batch`` over ``items`` into ``out/name``; returns (batch_summary.json, wall
-    seconds, CPU seconds of the batch and its workers)."""
+def _exe() -> str:
+    return str(Path(sys.executable).with_name("radarslam"))  # the console script of this environment
+
+
+def points_code_hash() -> str:
+    """12 hex digits over the source files that make point scans and the numeric libraries' versions:
+    a change to any of them makes new cache entries (old ones are never reused)."""
+    import numpy
+    import scipy
+
+    h = hashlib.sha256(f"numpy {numpy.__version__} scipy {scipy.__version__}".encode())
+    for top in POINTS_CODE:
+        for f in sorted((REPO / top).rglob("*.py")):
+            h.update(str(f.relative_to(REPO)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def points_log(source: str, frames: int, code: str) -> Path:
+    """The cached point-scan log of ``source``'s first ``frames`` frames (cubes simulated and run
+    through the DSP front-end once, ``radarslam simulate --points --no-cubes``). Written to a temporary folder and
+    renamed, so an interrupted run leaves no half log under the final name."""
+    dest = POINTS_CACHE / code / f"{source.replace(':', '_')}_{frames}"
+    if (dest / "manifest.json").is_file():
+        return dest
+    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [_exe(), "simulate", source, "-o", str(tmp), "--points", "--no-cubes", "--frames", str(frames)]
+    proc = subprocess.run([*cmd, "--no-progress"], capture_output=True, text=True, timeout=4 * BUDGET_S)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.strip()[-400:]}")
+    os.replace(tmp, dest)
+    return dest
+
+
+def cached_points(items: list[str], frames: int) -> tuple[list[Path], float, float]:
+    """Point-scan logs of ``items`` (made where missing, ``WORKERS`` at a time); returns (logs,
+    wall seconds, CPU seconds of the scenes made now)."""
+    code = points_code_hash()
+    before = _children_cpu()
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(WORKERS) as pool:
+        logs = list(pool.map(lambda s: points_log(s, frames, code), items))
+    return logs, time.perf_counter() - t0, _children_cpu() - before
+
+
+def _children_cpu() -> float:
+    c = os.times()
+    return c.children_user + c.children_system
+
+
+def run_split(name: str, items: list, frames: int, out: Path) -> tuple[dict, float, float]:
+    """``radarslam batch`` over ``items`` (sources or logs) into ``out/name``; returns
+    (batch_summary.json, wall seconds, CPU seconds of the batch and its workers)."""
     dest = out / name
-    exe = Path(sys.executable).with_name("radarslam")  # the console script of this environment
-    cmd = [str(exe), "batch", *items, "-o", str(dest), "-j", str(WORKERS)]
+    cmd = [_exe(), "batch", *map(str, items), "-o", str(dest), "-j", str(WORKERS)]
     cmd += ["--frames", str(frames)]
     t0, c0 = time.perf_counter(), os.times()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=4 * BUDGET_S)
@@ -126,7 +184,12 @@ def _print_side_by_side(figs: dict[str, dict], title: str) -> None:
     Console(width=150).print(table)
 
 
-def run(quick: bool = False) -> list[dict]:
+SPLITS = {"train": TRAIN_BASE, "test": TEST_BASE}
+
+
+def run(quick: bool = False, splits: tuple[str, ...] = tuple(SPLITS), points_only: bool = False) -> list[dict]:
+    """Both splits (or ``splits``): point scans from the cache (made where missing), then ``radarslam
+    batch`` on them; ``points_only`` fills the cache and runs nothing else."""
     from radarslam.datasets.families import FAMILIES
 
     n = len(FAMILIES) if quick else FULL_SCENES
@@ -134,36 +197,31 @@ def run(quick: bool = False) -> list[dict]:
     out = OUT / ("quick" if quick else "full")
     figs: dict[str, dict] = {}
     rows: list[dict] = []
-    total_cpu = 0.0
-    for split, base in (("train", TRAIN_BASE), ("test", TEST_BASE)):
+    for split in splits:
+        base = SPLITS[split]
         items = sources(n, base)
-        summary, wall, cpu = run_split(split, items, frames, out)
+        logs, made_wall, made_cpu = cached_points(items, frames)
+        if points_only:
+            row = {"bench": "families", "figure": f"{split}: point scans made now", "value": made_cpu}
+            rows.append({**row, "unit": "CPU s"})
+            continue
+        summary, wall, cpu = run_split(split, logs, frames, out)
         f = split_figures(summary)
         f["scenes"] = len(items)
         f["frames per scene (budget)"] = frames
-        f["wall time [s]"] = wall
+        f["point scans made now: wall [s] (0: cached)"] = made_wall
+        f["batch wall time [s] (back-end + eval, 2 workers)"] = wall
+        f["batch CPU s a scene"] = cpu / len(items)
         figs[f"{split} (seeds {base}..)"] = f
-        total_cpu += cpu
         rows += [{"bench": "families", "figure": f"{split}: {k}", "value": v, "unit": ""} for k, v in f.items()]
-    # scaling a whole scene's CPU (start-up and eval included) by the frame ratio overestimates
-    # the full run a little: a conservative projection
-    cpu_per_scene = total_cpu / (2 * n)
-    projected = FULL_SCENES * cpu_per_scene * (FULL_FRAMES / frames) / WORKERS
-    row = {"bench": "families", "figure": "CPU seconds a scene (run + eval)", "value": cpu_per_scene, "unit": "s"}
-    rows.append(row)
-    rows.append(
-        {
-            "bench": "families",
-            "figure": f"projected full test batch ({FULL_SCENES} x {FULL_FRAMES} frames, {WORKERS} workers)",
-            "value": projected,
-            "unit": f"s (budget {BUDGET_S:.0f})",
-        }
-    )
-    _print_side_by_side(figs, f"scene families, train vs test{' (quick)' if quick else ''}: default config, cubes")
+    if figs:
+        title = f"scene families, train vs test{' (quick)' if quick else ''}: default config, cubes -> DSP points"
+        _print_side_by_side(figs, title)
     return rows
 
 
 if __name__ == "__main__":
-    for r in run(quick="--quick" in sys.argv):
+    chosen = tuple(a.removeprefix("--split=") for a in sys.argv[1:] if a.startswith("--split=")) or tuple(SPLITS)
+    for r in run(quick="--quick" in sys.argv, splits=chosen, points_only="--points-only" in sys.argv):
         v = r["value"]
         print(f"{r['figure']:<70} {v if isinstance(v, str) else np.round(v, 4)} {r['unit']}")
