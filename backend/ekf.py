@@ -201,6 +201,13 @@ class EkfConfig(BaseModel):
         description="1-sigma scale error of the rotation's part of the radar's lateral ego-velocity (consider "
         "parameter): the front-end's turns measured -7.5 and -12 % (docs/tuning.md); 0: exact",
     )
+    radar_updates_yaw_rate_biases: bool = Field(
+        False,
+        description="False: radar updates give the wheel and gyro yaw-rate biases zero gain (Schmidt, the "
+        "covariance stays exact), so a bias nothing else observes stays at its prior: the front-end's v_y "
+        "offset (-0.5..+1.0 mm/s on train scenes, docs/tuning.md) exceeds the 0.26 mm/s a 0.1 deg/s bias "
+        "makes through a 0.15 m lever arm. True: the lever arm informs them (exact only for an unbiased v_y)",
+    )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
 
 
@@ -313,6 +320,10 @@ class OdometryEKF:
         self._gain_rows[_IA] = True
         if cfg.correct_pose:
             self._gain_rows[0:3] = self._gain_rows[ICLONE] = self._gain_rows[IRSCALE] = True
+        # the radar's rows: without the yaw-rate biases unless radar_updates_yaw_rate_biases
+        self._radar_gain_rows = self._gain_rows.copy()
+        if not cfg.radar_updates_yaw_rate_biases:
+            self._radar_gain_rows[[IBIAS, IGBIAS]] = False
         self._I = np.eye(DIM_X)
         self._F = np.eye(DIM_X)
         self._Q_cache: dict[float, np.ndarray] = {}
@@ -504,7 +515,9 @@ class OdometryEKF:
         self.predict_to(t)
         self._last_t[stream] = t
 
-    def _update(self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray) -> None:
+    def _update(
+        self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, gain_rows: np.ndarray | None = None
+    ) -> None:
         """Fuse one measurement: the optimal gain on the rows that take one, zero on the others.
 
         Schmidt ("consider") update: rows without gain (the poses by default, the radar's v_y
@@ -518,7 +531,7 @@ class OdometryEKF:
         P = kf.P
         PHt = P @ H.T
         K = np.linalg.solve(H @ PHt + R, PHt.T).T
-        K[~self._gain_rows] = 0.0
+        K[~(self._gain_rows if gain_rows is None else gain_rows)] = 0.0
         before = kf.x.copy()
         kf.x = before + K @ (z - hx)
         IKH = self._I - K @ H
@@ -686,7 +699,7 @@ class OdometryEKF:
             self._stats.radar_rejected += 1
             logger.debug("radar ego-velocity at t=%.3f s gated out (d2=%.1f > %.1f)", t, d2, self._gate_d2)
             return False
-        self._update(z, H, hx, R)
+        self._update(z, H, hx, R, self._radar_gain_rows)
         self._stats.radar_accepted += 1
         if not self._radar_is_reference:
             # from now on the speed is on the radar's scale: its scale error reaches the poses

@@ -93,13 +93,42 @@ def _scenario(source: str):
     return load_scenario_source(source if ":" in source or source.endswith(".yaml") else builtin_scenario(source))
 
 
+def _truth_source(source: str) -> str:
+    from radarslam.datasets.scenario import builtin_scenario
+
+    return source if ":" in source or source.endswith(".yaml") else str(builtin_scenario(source))
+
+
+def _vy_errors(source: str, frames, ego) -> tuple[float, float, float]:
+    """The front-end's radar-frame velocity against the simulator's: mean v_y error (mm/s) while
+    driving straight, the v_y scale error in turns (least squares of the error on the true v_y)
+    and the v_x scale error, from the frames with an ego-velocity."""
+    from radarslam.datasets import open_log
+
+    sim = open_log(_truth_source(source), with_cubes=False)
+    keep = [i for i, e in enumerate(ego) if e is not None]
+    t = np.array([frames[i].t for i in keep])
+    z = np.array([ego[i][0] for i in keep]).reshape(-1, 2)
+    v, w = sim.motion.twist(t)
+    lx, ly, myaw = sim.radar_mount
+    c, s = math.cos(myaw), math.sin(myaw)
+    u = np.column_stack([v - w * ly, w * lx]) @ np.array([[c, s], [-s, c]]).T
+    err = z - u
+    straight = (np.abs(w) < 0.01) & (v > 0.1)
+    turn = np.abs(w) > 0.1
+    vy_off = 1e3 * float(np.mean(err[straight, 1])) if straight.any() else math.nan
+    k = float(err[turn, 1] @ u[turn, 1] / (u[turn, 1] @ u[turn, 1])) if turn.any() else math.nan
+    e = float(err[straight, 0] @ u[straight, 0] / (u[straight, 0] @ u[straight, 0])) if straight.any() else math.nan
+    return vy_off, k, e
+
+
 def _open(source: str, logs: Path | None, n: int | None):
     from radarslam.datasets import open_log
 
     if logs is not None:
         log = open_log(str(_log_dir(logs, source)))
     else:
-        log = open_log(source, with_cubes=False)
+        log = open_log(_truth_source(source), with_cubes=False)
     n = len(log) if n is None else min(n, len(log))
     if logs is not None:
         return log, list(itertools.islice(iter(log), n))
@@ -147,6 +176,7 @@ def scene_row(source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=
             sc.imu.yaw_rate_bias if sc.imu is not None else math.nan,
         ),
         "radar": (stats["radar_accepted"], stats["radar_rejected"]),
+        "vy": _vy_errors(source, frames, ego),
     }
 
 
@@ -165,7 +195,8 @@ def _fmt(r: dict) -> str:
         f"scale {r['scale'][0]:+.4f}+-{r['scale'][1]:.4f} ({r['scale'][2]:+.4f}) "
         f"bias {r['bias'][0]:+.3f}+-{r['bias'][1]:.3f} ({r['bias'][2]:+.3f}) "
         f"gyro {r['gbias'][0]:+.3f}+-{r['gbias'][1]:.3f} ({r['gbias'][2]:+.3f}) "
-        f"radar {r['radar'][0]}/{r['radar'][1]}{flag}"
+        f"radar {r['radar'][0]}/{r['radar'][1]} | v_y off {r['vy'][0]:+.2f} mm/s turn {100 * r['vy'][1]:+.1f} % "
+        f"v_x {100 * r['vy'][2]:+.2f} %{flag}"
     )
 
 

@@ -37,15 +37,22 @@ POINTS_CACHE = REPO / "out" / "bench_families_points"
 POINTS_CODE = ("datasets", "frontend", "radarslam")
 WORKERS = 2
 QUICK_FRAMES = 600
-#: per-scene frame budget of the full run: 30 scenes x 1000 frames / (2 workers x ~11 frames a
-#: CPU second, the rate measured on a corridor scene with cubes) ~ 23 min, plus start-up and eval
-FULL_FRAMES = 1000
+#: per-scene frame budget of the full run (``--frames=N`` overrides it): the first 600 frames (30 s
+#: of driving) of each scene. Whole scenes (about 3700 frames on average) cost ~0.065 CPU s a frame
+#: to make point scans from the cubes once and ~0.03 a frame for the back-end; the points of 60
+#: whole scenes (train and test) are some 4 CPU hours, more than this shared machine had for the
+#: run recorded in docs/bench_families.md
+FULL_FRAMES = 600
 FULL_SCENES = 30
 #: the issue's time budget of the 30-scene test batch (s)
 BUDGET_S = 30 * 60.0
 TRAIN_BASE, TEST_BASE = 1, 1000
 #: SLAM "much better than the wheels": ATE at least this many times lower (issue 16)
 WHEEL_RATIO = 5.0
+#: "no worse" to the resolution the reports print (ATE 1 mm, heading 0.01 deg): where nothing
+#: observes the wheel yaw-rate bias the EKF's heading is the wheels' own, and the two heading
+#: RMSEs then differ in the fourth digit through the position alignment alone
+PARITY_ATE_M, PARITY_HEADING_DEG = 0.001, 0.01
 METHODS = ("odometry", "ekf", "slam")
 
 
@@ -79,9 +86,12 @@ def points_log(source: str, frames: int, code: str) -> Path:
     """The cached point-scan log of ``source``'s first ``frames`` frames (cubes simulated and run
     through the DSP front-end once, ``radarslam simulate --points --no-cubes``). Written to a temporary folder and
     renamed, so an interrupted run leaves no half log under the final name."""
-    dest = POINTS_CACHE / code / f"{source.replace(':', '_')}_{frames}"
-    if (dest / "manifest.json").is_file():
-        return dest
+    stem = source.replace(":", "_")
+    dest = POINTS_CACHE / code / f"{stem}_{frames}"
+    # a longer cached log of the scene serves too (the batch runs its first ``frames`` frames)
+    for have in sorted((POINTS_CACHE / code).glob(f"{stem}_*"), key=lambda p: int(p.name.rsplit("_", 1)[1])):
+        if int(have.name.rsplit("_", 1)[1]) >= frames and (have / "manifest.json").is_file():
+            return have
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.parent.mkdir(parents=True, exist_ok=True)
@@ -155,6 +165,12 @@ def split_figures(summary: dict) -> dict[str, float | str]:
     pairs = [k for k in ekf if k in wheel and k in ekf_h and k in wheel_h]
     no_worse = sum(ekf[k] <= wheel[k] and ekf_h[k] <= wheel_h[k] for k in pairs)
     fig["scenes EKF ATE and heading no worse than wheels (of scenes with wheels)"] = f"{no_worse} of {len(pairs)}"
+    at_par = sum(ekf[k] <= wheel[k] + PARITY_ATE_M and ekf_h[k] <= wheel_h[k] + PARITY_HEADING_DEG for k in pairs)
+    fig["  the same to 1 mm / 0.01 deg"] = f"{at_par} of {len(pairs)}"
+    worse = [k for k in pairs if ekf[k] > wheel[k] + PARITY_ATE_M or ekf_h[k] > wheel_h[k] + PARITY_HEADING_DEG]
+    fig["  EKF worse (ATE m, heading deg: EKF / wheels)"] = ", ".join(
+        f"{Path(k).name} {ekf[k]:.3f}/{wheel[k]:.3f} {ekf_h[k]:.2f}/{wheel_h[k]:.2f}" for k in worse
+    )
     if "rpe_1m_m" in summary["summary"].get("ekf", {}) and "rpe_1m_m" in summary["summary"].get("odometry", {}):
         fig["wheel / EKF median RPE 1 m"] = (
             summary["summary"]["odometry"]["rpe_1m_m"]["median"] / summary["summary"]["ekf"]["rpe_1m_m"]["median"]
@@ -187,19 +203,25 @@ def _print_side_by_side(figs: dict[str, dict], title: str) -> None:
 SPLITS = {"train": TRAIN_BASE, "test": TEST_BASE}
 
 
-def run(quick: bool = False, splits: tuple[str, ...] = tuple(SPLITS), points_only: bool = False) -> list[dict]:
+def run(
+    quick: bool = False,
+    splits: tuple[str, ...] = tuple(SPLITS),
+    points_only: bool = False,
+    frames: int | None = None,
+    scenes: dict[str, int] | None = None,
+) -> list[dict]:
     """Both splits (or ``splits``): point scans from the cache (made where missing), then ``radarslam
     batch`` on them; ``points_only`` fills the cache and runs nothing else."""
     from radarslam.datasets.families import FAMILIES
 
     n = len(FAMILIES) if quick else FULL_SCENES
-    frames = QUICK_FRAMES if quick else FULL_FRAMES
-    out = OUT / ("quick" if quick else "full")
+    frames = frames or (QUICK_FRAMES if quick else FULL_FRAMES)
+    out = OUT / ("quick" if quick else f"full_{frames}")
     figs: dict[str, dict] = {}
     rows: list[dict] = []
     for split in splits:
         base = SPLITS[split]
-        items = sources(n, base)
+        items = sources((scenes or {}).get(split, n), base)
         logs, made_wall, made_cpu = cached_points(items, frames)
         if points_only:
             row = {"bench": "families", "figure": f"{split}: point scans made now", "value": made_cpu}
@@ -221,7 +243,10 @@ def run(quick: bool = False, splits: tuple[str, ...] = tuple(SPLITS), points_onl
 
 
 if __name__ == "__main__":
-    chosen = tuple(a.removeprefix("--split=") for a in sys.argv[1:] if a.startswith("--split=")) or tuple(SPLITS)
-    for r in run(quick="--quick" in sys.argv, splits=chosen, points_only="--points-only" in sys.argv):
+    opts = dict(a.removeprefix("--").split("=", 1) for a in sys.argv[1:] if "=" in a)
+    chosen = tuple(opts["split"].split(",")) if "split" in opts else tuple(SPLITS)
+    n_frames = int(opts["frames"]) if "frames" in opts else None
+    n_scenes = {k.removesuffix("-scenes"): int(v) for k, v in opts.items() if k.endswith("-scenes")}
+    for r in run("--quick" in sys.argv, chosen, "--points-only" in sys.argv, n_frames, n_scenes):
         v = r["value"]
         print(f"{r['figure']:<70} {v if isinstance(v, str) else np.round(v, 4)} {r['unit']}")

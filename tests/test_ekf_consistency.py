@@ -40,7 +40,12 @@ def test_monte_carlo_nees_with_a_large_bias_drawn_from_the_prior():
     final pose NEES over the runs lies in its chi-square(3 n) 99 % interval."""
     # the synthetic radar's v_y is exact (no front-end offset), and the filter is told so: the
     # lever arm then observes the bias, whose prior is 5x the default here
-    cfg = EkfConfig(init_yaw_rate_bias_sigma_degps=0.5, radar_vy_bias_sigma_mps=0.0, radar_vy_scale_sigma=0.0)
+    cfg = EkfConfig(
+        init_yaw_rate_bias_sigma_degps=0.5,
+        radar_vy_bias_sigma_mps=0.0,
+        radar_vy_scale_sigma=0.0,
+        radar_updates_yaw_rate_biases=True,
+    )
     rng = np.random.default_rng(7)
     nees, yaw_errs = [], []
     for k in range(16):

@@ -53,7 +53,8 @@ def test_without_the_offset_model_the_same_offset_turns_the_heading():
     """The failure mode the consider parameter removes: with an exact radar v_y model the offset
     drags the bias estimate towards -0.57 deg/s and the heading error beyond the wheels'."""
     log = make_log(corridor_segments(2), seed=3, bias_degps=0.1, radar_sigma=RADAR_SIGMA)
-    run = _run(log, EkfConfig(radar_vy_bias_sigma_mps=0.0, radar_vy_scale_sigma=0.0), VY_OFFSET_MPS)
+    exact = EkfConfig(radar_vy_bias_sigma_mps=0.0, radar_vy_scale_sigma=0.0, radar_updates_yaw_rate_biases=True)
+    run = _run(log, exact, VY_OFFSET_MPS)
     wheel = integrate_wheel_odometry(log.odometry, log.truth.xyyaw[0], log.truth.t)
     assert run.yaw_rate_bias_radps[-1] / DEG < -0.1
     assert _heading_rmse_deg(run.trajectory, log.truth) > _heading_rmse_deg(wheel, log.truth)
