@@ -6,13 +6,18 @@ RMSE; the scenes where SLAM's ATE is >= 5x lower than the wheels'; the scenes wh
 ATE and heading RMSE are no worse than the wheels'; false loop closures kept; failed runs; wall
 time.
 
+Cubes are simulated and run through the DSP front-end once per scene and frame budget: the
+point scans are cached as native logs under ``out/bench_families_points/<code hash>/`` (the hash
+covers the simulator, radar model and front-end sources and the numpy/scipy versions, so a change
+there makes new entries), and ``radarslam batch`` runs the back-end and eval on them. The batch is
+what the issue's 30-minute budget is measured on; the bench prints the time spent making points too.
+
 ``quick``: one seed per family and split, the first ``QUICK_FRAMES`` frames of each (a check of
 the harness and a first look, not the goals). Full: ``FULL_SCENES`` seeds per split, the first
-``FULL_FRAMES`` frames of each: family scenes run 1250-8000 frames (mean about 3700), and a
-corridor scene with cubes measured about 0.09 CPU s a frame (docs/bench_families.md), so whole
-scenes would need over an hour for the 30 test seeds on this 2-core machine; the frame budget is
-set so that the 30-scene test batch fits the issue's 30 minutes, and the bench prints it and the
-projected time of the full run from the frames per CPU second it measured.
+``FULL_FRAMES`` frames of each (see there for why not whole scenes).
+
+``python bench/bench_families.py [--quick] [--frames=N] [--split=train,test] [--train-scenes=N]
+[--test-scenes=N] [--points-only]``
 """
 
 from __future__ import annotations
