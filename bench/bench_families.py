@@ -160,7 +160,7 @@ def split_figures(summary: dict) -> dict[str, float | str]:
         for key, label in (("rpe_1m_m", "RPE 1 m median [m]"), ("heading_rmse_deg", "heading RMSE median [deg]")):
             if s.get(key):
                 fig[f"{m} {label}"] = s[key]["median"]
-    wheel, slam, ekf = (_col(per_log, m, "ate_rmse_m") for m in METHODS)
+    wheel, ekf, slam = (_col(per_log, m, "ate_rmse_m") for m in METHODS)  # the order of METHODS
     wheel_h, ekf_h = _col(per_log, "odometry", "heading_rmse_deg"), _col(per_log, "ekf", "heading_rmse_deg")
     both = [k for k in slam if k in wheel]
     # scenes without wheels (a family option) have no wheel trajectory: counted out of those with
@@ -185,7 +185,8 @@ def split_figures(summary: dict) -> dict[str, float | str]:
     fig["false loop closures kept"] = lc.get("false", 0)
     fig["failed runs"] = summary.get("n_failed", 0)
     worst = summary.get("worst_slam_ate") or []
-    fig["worst SLAM scenes"] = ", ".join(f"{w['log'].split(':', 1)[-1]} {w['ate_rmse_m']:.3f} m" for w in worst)
+    names = [w["log"].rsplit("/", 1)[-1].split(":", 1)[-1] for w in worst]  # a log folder or a source
+    fig["worst SLAM scenes"] = ", ".join(f"{n} {w['ate_rmse_m']:.3f} m" for n, w in zip(names, worst))
     return fig
 
 
