@@ -20,10 +20,12 @@ SCENARIO = (Path(__file__).parent / "data" / "small_loop.yaml").read_text()
 def loop_run(tmp_path_factory):
     path = tmp_path_factory.mktemp("loop") / "small_loop.yaml"
     path.write_text(SCENARIO)
-    # the oracle's radar velocity is exact, so its lever arm may inform the yaw-rate bias (the
-    # default withholds that from the DSP front-end's v_y, whose offset exceeds the bias signal)
+    # the oracle's radar velocity is exact (no v_y offset or turn scale error), so its lever arm
+    # may inform the yaw-rate bias (the default withholds that from the DSP front-end's v_y, whose
+    # offset exceeds the bias signal)
     overrides = {"frontend": {"source": "oracle"}, "kiss_icp_peer": False, "loop_closure": {"min_time_gap_s": 30.0}}
-    overrides["ekf"] = {"radar_updates_yaw_rate_biases": True}
+    exact = {"radar_vy_bias_sigma_mps": 0.0, "radar_vy_scale_sigma": 0.0}
+    overrides["ekf"] = {"radar_updates_yaw_rate_biases": True, **exact}
     cfg = load_config(overrides=overrides)
     log = open_log(path, with_cubes=False)
     return SlamPipeline(cfg).run(log, progress=False)
