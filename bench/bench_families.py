@@ -6,39 +6,58 @@ RMSE; the scenes where SLAM's ATE is >= 5x lower than the wheels'; the scenes wh
 ATE and heading RMSE are no worse than the wheels'; false loop closures kept; failed runs; wall
 time.
 
+Cubes are simulated and run through the DSP front-end once per scene and frame budget: the
+point scans are cached as native logs under ``out/bench_families_points/<code hash>/`` (the hash
+covers the simulator, radar model and front-end sources and the numpy/scipy versions, so a change
+there makes new entries), and ``radarslam batch`` runs the back-end and eval on them. The batch is
+what the issue's 30-minute budget is measured on; the bench prints the time spent making points too.
+
 ``quick``: one seed per family and split, the first ``QUICK_FRAMES`` frames of each (a check of
 the harness and a first look, not the goals). Full: ``FULL_SCENES`` seeds per split, the first
-``FULL_FRAMES`` frames of each: family scenes run 1250-8000 frames (mean about 3700), and a
-corridor scene with cubes measured about 0.09 CPU s a frame (docs/bench_families.md), so whole
-scenes would need over an hour for the 30 test seeds on this 2-core machine; the frame budget is
-set so that the 30-scene test batch fits the issue's 30 minutes, and the bench prints it and the
-projected time of the full run from the frames per CPU second it measured.
+``FULL_FRAMES`` frames of each (see there for why not whole scenes).
+
+``python bench/bench_families.py [--quick] [--frames=N] [--split=train,test] [--train-scenes=N]
+[--test-scenes=N] [--points-only]``
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "out" / "bench_families"
+#: point scans made once from the cubes by the DSP front-end, one native log per scene
+POINTS_CACHE = REPO / "out" / "bench_families_points"
+#: the code that makes a scene's point scans (simulator, radar model, front-end): its hash keys the cache
+POINTS_CODE = ("datasets", "frontend", "radarslam")
 WORKERS = 2
 QUICK_FRAMES = 600
-#: per-scene frame budget of the full run: 30 scenes x 1000 frames / (2 workers x ~11 frames a
-#: CPU second, the rate measured on a corridor scene with cubes) ~ 23 min, plus start-up and eval
-FULL_FRAMES = 1000
+#: per-scene frame budget of the full run (``--frames=N`` overrides it): the first 600 frames (30 s
+#: of driving) of each scene. Whole scenes (about 3700 frames on average) cost ~0.065 CPU s a frame
+#: to make point scans from the cubes once and ~0.03 a frame for the back-end; the points of 60
+#: whole scenes (train and test) are some 4 CPU hours, more than this shared machine had for the
+#: run recorded in docs/bench_families.md
+FULL_FRAMES = 600
 FULL_SCENES = 30
 #: the issue's time budget of the 30-scene test batch (s)
 BUDGET_S = 30 * 60.0
 TRAIN_BASE, TEST_BASE = 1, 1000
 #: SLAM "much better than the wheels": ATE at least this many times lower (issue 16)
 WHEEL_RATIO = 5.0
+#: "no worse" to the resolution the reports print (ATE 1 mm, heading 0.01 deg): where nothing
+#: observes the wheel yaw-rate bias the EKF's heading is the wheels' own, and the two heading
+#: RMSEs then differ in the fourth digit through the position alignment alone
+PARITY_ATE_M, PARITY_HEADING_DEG = 0.001, 0.01
 METHODS = ("odometry", "ekf", "slam")
 
 
@@ -50,12 +69,66 @@ def sources(n: int, base: int) -> list[str]:
     return [f"family:{names[k % len(names)]}:{base + k // len(names)}" for k in range(n)]
 
 
-def run_split(name: str, items: list[str], frames: int, out: Path) -> tuple[dict, float, float]:
-    """``radarslam batch`` over ``items`` into ``out/name``; returns (batch_summary.json, wall
-    seconds, CPU seconds of the batch and its workers)."""
+def _exe() -> str:
+    return str(Path(sys.executable).with_name("radarslam"))  # the console script of this environment
+
+
+def points_code_hash() -> str:
+    """12 hex digits over the source files that make point scans and the numeric libraries' versions:
+    a change to any of them makes new cache entries (old ones are never reused)."""
+    import numpy
+    import scipy
+
+    h = hashlib.sha256(f"numpy {numpy.__version__} scipy {scipy.__version__}".encode())
+    for top in POINTS_CODE:
+        for f in sorted((REPO / top).rglob("*.py")):
+            h.update(str(f.relative_to(REPO)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def points_log(source: str, frames: int, code: str) -> Path:
+    """The cached point-scan log of ``source``'s first ``frames`` frames (cubes simulated and run
+    through the DSP front-end once, ``radarslam simulate --points --no-cubes``). Written to a temporary folder and
+    renamed, so an interrupted run leaves no half log under the final name."""
+    stem = source.replace(":", "_")
+    dest = POINTS_CACHE / code / f"{stem}_{frames}"
+    # a longer cached log of the scene serves too (the batch runs its first ``frames`` frames)
+    for have in sorted((POINTS_CACHE / code).glob(f"{stem}_*"), key=lambda p: int(p.name.rsplit("_", 1)[1])):
+        if int(have.name.rsplit("_", 1)[1]) >= frames and (have / "manifest.json").is_file():
+            return have
+    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [_exe(), "simulate", source, "-o", str(tmp), "--points", "--no-cubes", "--frames", str(frames)]
+    proc = subprocess.run([*cmd, "--no-progress"], capture_output=True, text=True, timeout=4 * BUDGET_S)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {proc.stderr.strip()[-400:]}")
+    os.replace(tmp, dest)
+    return dest
+
+
+def cached_points(items: list[str], frames: int) -> tuple[list[Path], float, float]:
+    """Point-scan logs of ``items`` (made where missing, ``WORKERS`` at a time); returns (logs,
+    wall seconds, CPU seconds of the scenes made now)."""
+    code = points_code_hash()
+    before = _children_cpu()
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(WORKERS) as pool:
+        logs = list(pool.map(lambda s: points_log(s, frames, code), items))
+    return logs, time.perf_counter() - t0, _children_cpu() - before
+
+
+def _children_cpu() -> float:
+    c = os.times()
+    return c.children_user + c.children_system
+
+
+def run_split(name: str, items: list, frames: int, out: Path) -> tuple[dict, float, float]:
+    """``radarslam batch`` over ``items`` (sources or logs) into ``out/name``; returns
+    (batch_summary.json, wall seconds, CPU seconds of the batch and its workers)."""
     dest = out / name
-    exe = Path(sys.executable).with_name("radarslam")  # the console script of this environment
-    cmd = [str(exe), "batch", *items, "-o", str(dest), "-j", str(WORKERS)]
+    cmd = [_exe(), "batch", *map(str, items), "-o", str(dest), "-j", str(WORKERS)]
     cmd += ["--frames", str(frames)]
     t0, c0 = time.perf_counter(), os.times()
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=4 * BUDGET_S)
@@ -87,7 +160,7 @@ def split_figures(summary: dict) -> dict[str, float | str]:
         for key, label in (("rpe_1m_m", "RPE 1 m median [m]"), ("heading_rmse_deg", "heading RMSE median [deg]")):
             if s.get(key):
                 fig[f"{m} {label}"] = s[key]["median"]
-    wheel, slam, ekf = (_col(per_log, m, "ate_rmse_m") for m in METHODS)
+    wheel, ekf, slam = (_col(per_log, m, "ate_rmse_m") for m in METHODS)  # the order of METHODS
     wheel_h, ekf_h = _col(per_log, "odometry", "heading_rmse_deg"), _col(per_log, "ekf", "heading_rmse_deg")
     both = [k for k in slam if k in wheel]
     # scenes without wheels (a family option) have no wheel trajectory: counted out of those with
@@ -97,6 +170,12 @@ def split_figures(summary: dict) -> dict[str, float | str]:
     pairs = [k for k in ekf if k in wheel and k in ekf_h and k in wheel_h]
     no_worse = sum(ekf[k] <= wheel[k] and ekf_h[k] <= wheel_h[k] for k in pairs)
     fig["scenes EKF ATE and heading no worse than wheels (of scenes with wheels)"] = f"{no_worse} of {len(pairs)}"
+    at_par = sum(ekf[k] <= wheel[k] + PARITY_ATE_M and ekf_h[k] <= wheel_h[k] + PARITY_HEADING_DEG for k in pairs)
+    fig["  the same to 1 mm / 0.01 deg"] = f"{at_par} of {len(pairs)}"
+    worse = [k for k in pairs if ekf[k] > wheel[k] + PARITY_ATE_M or ekf_h[k] > wheel_h[k] + PARITY_HEADING_DEG]
+    fig["  EKF worse (ATE m, heading deg: EKF / wheels)"] = ", ".join(
+        f"{Path(k).name} {ekf[k]:.3f}/{wheel[k]:.3f} {ekf_h[k]:.2f}/{wheel_h[k]:.2f}" for k in worse
+    )
     if "rpe_1m_m" in summary["summary"].get("ekf", {}) and "rpe_1m_m" in summary["summary"].get("odometry", {}):
         fig["wheel / EKF median RPE 1 m"] = (
             summary["summary"]["odometry"]["rpe_1m_m"]["median"] / summary["summary"]["ekf"]["rpe_1m_m"]["median"]
@@ -106,7 +185,8 @@ def split_figures(summary: dict) -> dict[str, float | str]:
     fig["false loop closures kept"] = lc.get("false", 0)
     fig["failed runs"] = summary.get("n_failed", 0)
     worst = summary.get("worst_slam_ate") or []
-    fig["worst SLAM scenes"] = ", ".join(f"{w['log'].split(':', 1)[-1]} {w['ate_rmse_m']:.3f} m" for w in worst)
+    names = [w["log"].rsplit("/", 1)[-1].split(":", 1)[-1] for w in worst]  # a log folder or a source
+    fig["worst SLAM scenes"] = ", ".join(f"{n} {w['ate_rmse_m']:.3f} m" for n, w in zip(names, worst))
     return fig
 
 
@@ -126,44 +206,53 @@ def _print_side_by_side(figs: dict[str, dict], title: str) -> None:
     Console(width=150).print(table)
 
 
-def run(quick: bool = False) -> list[dict]:
+SPLITS = {"train": TRAIN_BASE, "test": TEST_BASE}
+
+
+def run(
+    quick: bool = False,
+    splits: tuple[str, ...] = tuple(SPLITS),
+    points_only: bool = False,
+    frames: int | None = None,
+    scenes: dict[str, int] | None = None,
+) -> list[dict]:
+    """Both splits (or ``splits``): point scans from the cache (made where missing), then ``radarslam
+    batch`` on them; ``points_only`` fills the cache and runs nothing else."""
     from radarslam.datasets.families import FAMILIES
 
     n = len(FAMILIES) if quick else FULL_SCENES
-    frames = QUICK_FRAMES if quick else FULL_FRAMES
-    out = OUT / ("quick" if quick else "full")
+    frames = frames or (QUICK_FRAMES if quick else FULL_FRAMES)
+    out = OUT / ("quick" if quick else f"full_{frames}")
     figs: dict[str, dict] = {}
     rows: list[dict] = []
-    total_cpu = 0.0
-    for split, base in (("train", TRAIN_BASE), ("test", TEST_BASE)):
-        items = sources(n, base)
-        summary, wall, cpu = run_split(split, items, frames, out)
+    for split in splits:
+        base = SPLITS[split]
+        items = sources((scenes or {}).get(split, n), base)
+        logs, made_wall, made_cpu = cached_points(items, frames)
+        if points_only:
+            row = {"bench": "families", "figure": f"{split}: point scans made now", "value": made_cpu}
+            rows.append({**row, "unit": "CPU s"})
+            continue
+        summary, wall, cpu = run_split(split, logs, frames, out)
         f = split_figures(summary)
         f["scenes"] = len(items)
         f["frames per scene (budget)"] = frames
-        f["wall time [s]"] = wall
+        f["point scans made now: wall [s] (0: cached)"] = made_wall
+        f["batch wall time [s] (back-end + eval, 2 workers)"] = wall
+        f["batch CPU s a scene"] = cpu / len(items)
         figs[f"{split} (seeds {base}..)"] = f
-        total_cpu += cpu
         rows += [{"bench": "families", "figure": f"{split}: {k}", "value": v, "unit": ""} for k, v in f.items()]
-    # scaling a whole scene's CPU (start-up and eval included) by the frame ratio overestimates
-    # the full run a little: a conservative projection
-    cpu_per_scene = total_cpu / (2 * n)
-    projected = FULL_SCENES * cpu_per_scene * (FULL_FRAMES / frames) / WORKERS
-    row = {"bench": "families", "figure": "CPU seconds a scene (run + eval)", "value": cpu_per_scene, "unit": "s"}
-    rows.append(row)
-    rows.append(
-        {
-            "bench": "families",
-            "figure": f"projected full test batch ({FULL_SCENES} x {FULL_FRAMES} frames, {WORKERS} workers)",
-            "value": projected,
-            "unit": f"s (budget {BUDGET_S:.0f})",
-        }
-    )
-    _print_side_by_side(figs, f"scene families, train vs test{' (quick)' if quick else ''}: default config, cubes")
+    if figs:
+        title = f"scene families, train vs test{' (quick)' if quick else ''}: default config, cubes -> DSP points"
+        _print_side_by_side(figs, title)
     return rows
 
 
 if __name__ == "__main__":
-    for r in run(quick="--quick" in sys.argv):
+    opts = dict(a.removeprefix("--").split("=", 1) for a in sys.argv[1:] if "=" in a)
+    chosen = tuple(opts["split"].split(",")) if "split" in opts else tuple(SPLITS)
+    n_frames = int(opts["frames"]) if "frames" in opts else None
+    n_scenes = {k.removesuffix("-scenes"): int(v) for k, v in opts.items() if k.endswith("-scenes")}
+    for r in run("--quick" in sys.argv, chosen, "--points-only" in sys.argv, n_frames, n_scenes):
         v = r["value"]
         print(f"{r['figure']:<70} {v if isinstance(v, str) else np.round(v, 4)} {r['unit']}")
