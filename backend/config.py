@@ -289,7 +289,7 @@ class GhostConfig(_Section):
     blocking_probability: float = Field(0.8, gt=0.5, lt=1.0)
     #: a point this close behind the last blocking cell on its ray is kept: the wall's own band of
     #: hits (range resolution, pose error, the keyframe's travel) is this thick (m)
-    behind_margin_m: float = Field(0.3, ge=0.0)
+    behind_margin_m: float = Field(0.4, ge=0.0)
     #: the surface through a blocking cell: the principal axes of the map points this close to it
     #: (m); a line when the minor axis variance is below ``line_eigen_ratio`` x the major one
     surface_radius_m: float = Field(0.6, gt=0.0)
@@ -297,6 +297,22 @@ class GhostConfig(_Section):
     #: a point whose own cell is below this occupancy probability lies in space other keyframes
     #: carved free (only effective above occupancy.p_clamp_min, the lowest a cell can reach)
     free_probability: float = Field(0.125, gt=0.0, lt=0.5)
+    #: walls fitted to the points (RANSAC lines cut at gaps): a point this close to a line is on
+    #: it (half the band of hits a wall leaves, m)
+    wall_inlier_m: float = Field(0.15, gt=0.0)
+    #: the band of hits a wall leaves (range resolution, pose error): the points this close to a
+    #: fitted line belong to it and seed no other line (m)
+    wall_band_m: float = Field(0.4, gt=0.0)
+    #: a wall needs this many points over this length (m), with no gap longer than wall_gap_m
+    wall_min_points: int = Field(30, ge=3)
+    wall_min_length_m: float = Field(1.0, gt=0.0)
+    wall_gap_m: float = Field(0.5, gt=0.0)
+    #: share of a wall's length (in 0.25 m bins) that must hold points
+    wall_min_coverage: float = Field(0.7, ge=0.0, le=1.0)
+    #: line hypotheses join a point to a neighbour within this radius (m)
+    wall_pair_radius_m: float = Field(1.0, gt=0.0)
+    #: also the cell-neighbourhood surface test (normals of the grid's blocking cells)
+    surface_test: bool = False
 
 
 class PipelineConfig(_Section):

@@ -36,6 +36,13 @@ KEPT, CONSISTENCY, BEHIND_SURFACE, FREE_SPACE = 0, 1, 2, 3
 _RAY_BATCH = 2000
 #: ray samples per cell edge (2: no cell a ray crosses is skipped by more than a corner)
 _SAMPLES_PER_CELL = 2
+#: line hypotheses drawn per wall sought (pairs of nearby points; a wall's share of the pool
+#: is rarely under 1 %, so a few hundred seeds hit it many times)
+_WALL_HYPOTHESES = 300
+#: walls sought at most (the corridor's floor plan has about 30 segments)
+_MAX_WALLS = 200
+#: bin along a fitted line for its coverage (m): a quarter of a door opening
+_COVERAGE_BIN_M = 0.25
 
 
 @dataclass(frozen=True)
@@ -116,6 +123,122 @@ def _cell_index(grid: OccupancyGrid, xy: np.ndarray) -> np.ndarray:
     return np.where(inside, row * w + col, -1)
 
 
+def _line_hypotheses(xy: np.ndarray, rng: np.random.Generator, cfg: GhostConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate lines (point (M, 2), unit normal (M, 2)) through pairs of nearby points: a seed
+    point and one of its neighbours within ``wall_pair_radius_m`` lie on the same wall far more
+    often than two points drawn from the whole map."""
+    seeds = rng.choice(len(xy), min(_WALL_HYPOTHESES, len(xy)), replace=False)
+    tree = cKDTree(xy)
+    pts, nrm = [], []
+    for i, nb in zip(seeds, tree.query_ball_point(xy[seeds], cfg.wall_pair_radius_m)):
+        d = xy[nb] - xy[i]
+        far = np.hypot(d[:, 0], d[:, 1]) > cfg.wall_pair_radius_m / 2
+        if not far.any():
+            continue
+        v = d[far][rng.integers(int(far.sum()))]
+        pts.append(xy[i])
+        nrm.append(np.array([-v[1], v[0]]) / np.hypot(*v))
+    return np.asarray(pts).reshape(-1, 2), np.asarray(nrm).reshape(-1, 2)
+
+
+def _inlier_runs(t: np.ndarray, cfg: GhostConfig) -> list[np.ndarray]:
+    """Index sets of the inliers (positions ``t`` along the line, m) that form runs with no gap
+    over ``wall_gap_m`` (a door opening splits a wall) and are long and dense enough to be a wall
+    (a line drawn through scattered clutter is neither)."""
+    order = np.argsort(t)
+    breaks = np.nonzero(np.diff(t[order]) > cfg.wall_gap_m)[0] + 1
+    runs = []
+    for r in np.split(order, breaks):
+        length_m = np.ptp(t[r]) if len(r) else 0.0
+        if length_m < cfg.wall_min_length_m or len(r) < cfg.wall_min_points:
+            continue
+        # a wall's points cover it; a line through two dense blobs and sparse clutter does not
+        bins = np.floor((t[r] - t[r].min()) / _COVERAGE_BIN_M).astype(np.int64)
+        if len(np.unique(bins)) >= cfg.wall_min_coverage * (bins.max() + 1):
+            runs.append(r)
+    return runs
+
+
+def _crosses_path(seg: np.ndarray, path_xy: np.ndarray) -> bool:
+    """Whether the segment ``x0 y0 x1 y1`` crosses the polyline ``path_xy`` (K, 2): the robot
+    drove through it, so it is no wall (a cart's smear across the corridor, say)."""
+    if len(path_xy) < 2:
+        return False
+    a, b = seg[:2], seg[2:]
+    p, q = path_xy[:-1], path_xy[1:]
+
+    def side(o, d, x):  # sign of the cross product (d - o) x (x - o), rows of x
+        return np.sign(
+            (d[..., 0] - o[..., 0]) * (x[..., 1] - o[..., 1]) - (d[..., 1] - o[..., 1]) * (x[..., 0] - o[..., 0])
+        )
+
+    return bool(np.any((side(a, b, p) != side(a, b, q)) & (side(p, q, a) != side(p, q, b))))
+
+
+def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
+    """(L, 4) wall segments ``x0 y0 x1 y1`` (m) found in map points (N, 2): greedy RANSAC, the
+    line with most points within ``wall_inlier_m`` first, refined by total least squares on its
+    inliers, cut at gaps into runs (:func:`_inlier_runs`); the points of its band (``wall_band_m``) leave the pool and
+    the next line is sought, until no line has ``wall_min_points`` inliers. A segment that the
+    sensor's path ``path_xy`` (K, 2) crosses is dropped."""
+    rng = np.random.default_rng(seed)
+    pool = np.asarray(xy, float).reshape(-1, 2)
+    segs = []
+    for _ in range(_MAX_WALLS):
+        if len(pool) < cfg.wall_min_points:
+            break
+        p0, nrm = _line_hypotheses(pool, rng, cfg)
+        if len(p0) == 0:
+            break
+        counts = [(np.abs((pool - p) @ n) < cfg.wall_inlier_m).sum() for p, n in zip(p0, nrm)]
+        best = int(np.argmax(counts))
+        if counts[best] < cfg.wall_min_points:
+            break
+        inl = np.nonzero(np.abs((pool - p0[best]) @ nrm[best]) < cfg.wall_inlier_m)[0]
+        centroid = pool[inl].mean(axis=0)
+        direction = np.linalg.svd(pool[inl] - centroid, full_matrices=False)[2][0]
+        normal = np.array([-direction[1], direction[0]])
+        inl = np.nonzero(np.abs((pool - centroid) @ normal) < cfg.wall_inlier_m)[0]
+        t = (pool[inl] - centroid) @ direction
+        # the whole band of hits leaves the pool: no second line inside the same wall's band;
+        # a line's scattered inliers that form no wall are no other wall either
+        used = np.abs((pool - centroid) @ normal) < cfg.wall_band_m
+        for r in _inlier_runs(t, cfg):
+            seg = np.r_[centroid + t[r].min() * direction, centroid + t[r].max() * direction]
+            if path_xy is None or not _crosses_path(seg, path_xy):
+                segs.append(seg)
+        pool = pool[~used]
+    return np.asarray(segs, float).reshape(-1, 4)
+
+
+def behind_walls(xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, margin_m: float) -> np.ndarray:
+    """(N,) bool: the ray sensor -> point (world frame, one sensor position per point) crosses a
+    wall segment of ``walls`` (L, 4) and the point lies more than ``margin_m`` beyond its line."""
+    out = np.zeros(len(xy), bool)
+    for x0, y0, x1, y1 in walls:
+        a, u = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
+        length = np.hypot(*u)
+        u = u / max(length, 1e-12)
+        n = np.array([-u[1], u[0]])
+        s_p, s_s = (xy - a) @ n, (sensor_xy - a) @ n
+        cross = (np.sign(s_p) != np.sign(s_s)) & (np.abs(s_p) > margin_m)
+        # where the ray meets the wall's line, along the wall
+        frac = s_s / np.where(cross, s_s - s_p, 1.0)
+        t = ((sensor_xy - a) + frac[:, None] * (xy - sensor_xy)) @ u
+        out |= cross & (t >= 0) & (t <= length)
+    return out
+
+
+def near_walls(xy: np.ndarray, walls: np.ndarray, margin_m: float) -> np.ndarray:
+    """(N,) bool: the point lies within ``margin_m`` of a wall segment."""
+    out = np.zeros(len(xy), bool)
+    for x0, y0, x1, y1 in walls:
+        a, u = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
+        t = np.clip((xy - a) @ u / max(u @ u, 1e-12), 0.0, 1.0)
+        out |= np.hypot(*(xy - a - t[:, None] * u).T) < margin_m
+    return out
+
+
 def ghost_removal(
     xy_world: np.ndarray, mode: np.ndarray, keyframe: np.ndarray, keyframe_poses: np.ndarray, ctx: GhostContext
 ) -> np.ndarray:
@@ -128,10 +251,14 @@ def ghost_removal(
     sensors = np.array([compose(p, mount)[:2] for p in np.asarray(keyframe_poses, float).reshape(-1, 3)])
     ok = (keyframe >= 0) & (keyframe < len(sensors))
     idx = np.nonzero(ok)[0]
-    normals = surface_normals(grid, xy_world, ctx.ghosts)
-    for lo in range(0, len(idx), _RAY_BATCH):
-        b = idx[lo : lo + _RAY_BATCH]
-        out[b[behind_surface(xy_world[b], sensors[keyframe[b]], grid, normals, ctx.ghosts)]] = BEHIND_SURFACE
-    free = _cell_probability(grid, xy_world) < ctx.ghosts.free_probability
-    out[(out == KEPT) & free] = FREE_SPACE
+    g = ctx.ghosts
+    walls = fit_walls(xy_world, g, sensors)
+    out[idx[behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, g.behind_margin_m)]] = BEHIND_SURFACE
+    if g.surface_test:
+        normals = surface_normals(grid, xy_world, g)
+        for lo in range(0, len(idx), _RAY_BATCH):
+            b = idx[lo : lo + _RAY_BATCH]
+            out[b[behind_surface(xy_world[b], sensors[keyframe[b]], grid, normals, g)]] = BEHIND_SURFACE
+    free = _cell_probability(grid, xy_world) < g.free_probability
+    out[(out == KEPT) & free & ~near_walls(xy_world, walls, g.wall_band_m)] = FREE_SPACE
     return out
