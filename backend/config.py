@@ -250,9 +250,10 @@ class MapConfig(_Section):
     #: a point is kept when another keyframe saw a point within this radius
     consistency_radius_m: float = 0.15
     min_keyframes: int = 2
-    cluster: bool = False
+    #: cluster the points on no wall into objects (DBSCAN, radarslam.backend.objects)
+    cluster: bool = True
     cluster_eps_m: float = 0.3
-    cluster_min_points: int = 5
+    cluster_min_points: int = 10
 
 
 class OccupancyConfig(_Section):
@@ -311,6 +312,10 @@ class GhostConfig(_Section):
     wall_min_coverage: float = Field(0.7, ge=0.0, le=1.0)
     #: line hypotheses join a point to a neighbour within this radius (m)
     wall_pair_radius_m: float = Field(1.0, gt=0.0)
+    #: a point behind a wall is a ghost when its mirror image across the wall has this many map
+    #: points within this radius (m): the real reflector of a first-order multipath image
+    mirror_radius_m: float = Field(0.2, gt=0.0)
+    mirror_min_points: int = Field(5, ge=1)
     #: also the cell-neighbourhood surface test (normals of the grid's blocking cells)
     surface_test: bool = False
 

@@ -211,9 +211,15 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
     return np.asarray(segs, float).reshape(-1, 4)
 
 
-def behind_walls(xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, margin_m: float) -> np.ndarray:
-    """(N,) bool: the ray sensor -> point (world frame, one sensor position per point) crosses a
-    wall segment of ``walls`` (L, 4) and the point lies more than ``margin_m`` beyond its line."""
+def behind_walls(
+    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+) -> np.ndarray:
+    """(N,) bool: the point is a mirror image across a wall. The ray sensor -> point (world
+    frame, one sensor position per point) crosses a wall segment of ``walls`` (L, 4), the point
+    lies more than ``behind_margin_m`` beyond its line, and its mirror image across the line,
+    on the sensor's side, has ``mirror_min_points`` map points (``reflectors``) within
+    ``mirror_radius_m``: the real reflector a first-order multipath ghost is the image of. A
+    point behind a line of desks, or seen through a glass wall, has no such reflector."""
     out = np.zeros(len(xy), bool)
     for x0, y0, x1, y1 in walls:
         a, u = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
@@ -221,11 +227,16 @@ def behind_walls(xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, margi
         u = u / max(length, 1e-12)
         n = np.array([-u[1], u[0]])
         s_p, s_s = (xy - a) @ n, (sensor_xy - a) @ n
-        cross = (np.sign(s_p) != np.sign(s_s)) & (np.abs(s_p) > margin_m)
+        cross = (np.sign(s_p) != np.sign(s_s)) & (np.abs(s_p) > cfg.behind_margin_m)
         # where the ray meets the wall's line, along the wall
         frac = s_s / np.where(cross, s_s - s_p, 1.0)
         t = ((sensor_xy - a) + frac[:, None] * (xy - sensor_xy)) @ u
-        out |= cross & (t >= 0) & (t <= length)
+        cand = np.nonzero(cross & (t >= 0) & (t <= length) & ~out)[0]
+        if len(cand) == 0:
+            continue
+        mirror = xy[cand] - 2.0 * s_p[cand, None] * n
+        found = reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True)
+        out[cand[found >= cfg.mirror_min_points]] = True
     return out
 
 
@@ -253,7 +264,8 @@ def ghost_removal(
     idx = np.nonzero(ok)[0]
     g = ctx.ghosts
     walls = fit_walls(xy_world, g, sensors)
-    out[idx[behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, g.behind_margin_m)]] = BEHIND_SURFACE
+    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, cKDTree(xy_world), g)
+    out[idx[behind]] = BEHIND_SURFACE
     if g.surface_test:
         normals = surface_normals(grid, xy_world, g)
         for lo in range(0, len(idx), _RAY_BATCH):

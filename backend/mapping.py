@@ -1,8 +1,8 @@
 """The map: every keyframe's stationary points re-projected with the optimised poses, isolated
 points (seen by one keyframe only, like most multipath ghosts) removed by a multi-keyframe
 consistency check, then ghosts behind surfaces and clutter in free space removed
-(:mod:`radarslam.backend.ghosts`), optionally clustered into objects (scipy DBSCAN-like via
-open3d). The removed points are kept apart with the stage that removed them, so that the removal
+(:mod:`radarslam.backend.ghosts`), and the points on no fitted wall clustered into objects
+(:mod:`radarslam.backend.objects`). The removed points are kept apart with the stage that removed them, so that the removal
 can be scored. No file I/O here: :mod:`radarslam.backend.runner` writes it.
 """
 
@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from radarslam.backend.config import MapConfig
-from radarslam.backend.ghosts import CONSISTENCY, KEPT, GhostContext, ghost_removal
+from radarslam.backend.config import GhostConfig, MapConfig
+from radarslam.backend.ghosts import CONSISTENCY, KEPT, GhostContext, fit_walls, ghost_removal, near_walls
+from radarslam.backend.objects import NOISE, MapObject, cluster_objects, dbscan
 from radarslam.geometry import transform_xy
 
 
@@ -31,6 +32,8 @@ class MapPoints:
     removed_mode: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="U5"))
     removed_keyframe: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     removed_by: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    #: DBSCAN clusters of the points on no fitted wall (None: clustering off)
+    objects: list[MapObject] | None = None
 
 
 def consistent(xy: np.ndarray, keyframe: np.ndarray, cfg: MapConfig) -> np.ndarray:
@@ -70,13 +73,18 @@ def build_map(
     mp.removed_xy, mp.removed_mode, mp.removed_keyframe = xy_a[~keep], md_a[~keep], kf_a[~keep]
     mp.removed_by = code[~keep]
     if cfg.cluster and keep.any():
-        mp.cluster = _clusters(mp.xy, cfg)
+        mp.cluster, mp.objects = map_objects(mp.xy, mp.keyframe, poses, cfg, ghosts.ghosts if ghosts else GhostConfig())
     return mp
 
 
-def _clusters(xy: np.ndarray, cfg: MapConfig) -> np.ndarray:
-    from radarslam.o3d import import_open3d
-
-    o3d = import_open3d()
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.column_stack([xy, np.zeros(len(xy))])))
-    return np.asarray(pc.cluster_dbscan(eps=cfg.cluster_eps_m, min_points=cfg.cluster_min_points))
+def map_objects(
+    xy: np.ndarray, keyframe: np.ndarray, poses: np.ndarray, cfg: MapConfig, walls_cfg: GhostConfig
+) -> tuple[np.ndarray, list[MapObject]]:
+    """(N,) cluster index of each map point (``NOISE`` on walls and for noise) and the objects:
+    DBSCAN of the points farther than ``walls_cfg.wall_band_m`` from every fitted wall."""
+    path = np.asarray(poses, float).reshape(-1, 3)[:, :2]
+    off_wall = ~near_walls(xy, fit_walls(xy, walls_cfg, path), walls_cfg.wall_band_m)
+    cluster = np.full(len(xy), NOISE, dtype=np.int64)
+    lab = dbscan(xy[off_wall], cfg.cluster_eps_m, cfg.cluster_min_points)
+    cluster[off_wall] = lab
+    return cluster, cluster_objects(xy[off_wall], keyframe[off_wall], lab)

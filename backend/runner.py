@@ -77,6 +77,7 @@ RUN_OUTPUTS = (
     "floorplan.json",
     "map.ply",
     "map_points.npz",
+    "objects.json",
     "graph.g2o",
     "config.yaml",
     "summary.json",
@@ -157,6 +158,9 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
     if result.map is not None:
         attempt("map_points.npz", lambda: _write_npz(out / "map_points.npz", result, kf_t))
         attempt("map.ply", lambda: _write_ply(out / "map.ply", result))
+        if result.map.objects is not None:
+            objs = {"frame": "world", "objects": [o.as_dict() for o in result.map.objects]}
+            attempt("objects.json", lambda: write_text(out / "objects.json", json.dumps(objs, indent=1)))
     if result.graph is not None and len(result.keyframe_poses):
 
         def g2o():
