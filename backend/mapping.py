@@ -2,8 +2,8 @@
 points (seen by one keyframe only, like most multipath ghosts) removed by a multi-keyframe
 consistency check, then ghosts behind surfaces and clutter in free space removed
 (:mod:`radarslam.backend.ghosts`), and the points on no fitted wall clustered into objects
-(:mod:`radarslam.backend.objects`). The removed points are kept apart with the stage that removed them, so that the removal
-can be scored. No file I/O here: :mod:`radarslam.backend.runner` writes it.
+(:mod:`radarslam.backend.objects`). The removed points are kept apart with the stage that
+removed them, so that the removal can be scored. No file I/O here: :mod:`radarslam.backend.runner` writes it.
 """
 
 from __future__ import annotations

@@ -229,8 +229,47 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
     return out
 
 
-def map_quality(xy: np.ndarray, fp: FloorPlan, wall_config: WallFitConfig | None = None) -> dict[str, Any]:
-    """All map metrics of world-frame points ``xy`` (N, 2) against the floor plan."""
+#: walls this far from the start (m) are the "far walls" of issue 17: heading drift shows there
+FAR_WALL_DISTANCE_M = 20.0
+
+
+def far_wall_offsets(
+    xy: np.ndarray,
+    fp: FloorPlan,
+    start_xy: np.ndarray,
+    min_distance_m: float = FAR_WALL_DISTANCE_M,
+    config: WallFitConfig | None = None,
+) -> list[dict[str, Any]]:
+    """Per floor-plan wall with at least ``min_points`` map points farther than ``min_distance_m``
+    from ``start_xy``: the median signed offset (m, along the wall's left normal) of those points,
+    the ones nearer to this wall than to any other wall or object and within ``band_m`` of it."""
+    cfg = config or WallFitConfig()
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    walls = wall_segments(fp, with_objects=False)
+    if len(walls) == 0 or len(xy) == 0:
+        return []
+    far = np.hypot(*(xy - np.asarray(start_xy, float)).T) >= min_distance_m
+    d_all = point_segment_distances(xy, wall_segments(fp))
+    owner = d_all.argmin(axis=1)
+    out = []
+    for k, seg in enumerate(walls):
+        a, b = seg[:2], seg[2:]
+        length = float(np.hypot(*(b - a)))
+        u = (b - a) / max(length, 1e-12)
+        t = (xy - a) @ u
+        sel = far & (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length)
+        if sel.sum() < cfg.min_points:
+            continue
+        offset = float(np.median((xy[sel] - a) @ np.array([-u[1], u[0]])))
+        out.append({"wall": k, "from": a.tolist(), "to": b.tolist(), "n_points": int(sel.sum()), "offset_m": offset})
+    return out
+
+
+def map_quality(
+    xy: np.ndarray, fp: FloorPlan, wall_config: WallFitConfig | None = None, start_xy: np.ndarray | None = None
+) -> dict[str, Any]:
+    """All map metrics of world-frame points ``xy`` (N, 2) against the floor plan; with the
+    trajectory's start ``start_xy``, the far walls' offsets too."""
     fits = wall_fits(xy, fp, wall_config)
     fitted = [f for f in fits if f.get("fitted")]
     slopes = np.array([abs(f["slope_error_deg"]) for f in fitted])
@@ -247,6 +286,7 @@ def map_quality(xy: np.ndarray, fp: FloorPlan, wall_config: WallFitConfig | None
         "offset_m_mean_abs": float(offsets.mean()) if offsets.size else None,
         "offset_m_max_abs": float(offsets.max()) if offsets.size else None,
         "distance": distance_stats(xy, fp),
+        "far_walls": None if start_xy is None else far_wall_offsets(xy, fp, start_xy, config=wall_config),
     }
 
 

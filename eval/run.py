@@ -4,6 +4,7 @@ floor plan, and (for simulated logs, on request) the front-end's mover removal. 
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -77,6 +78,7 @@ def evaluate_run(
         "maps": {},
         "movers": None,
         "ghost_removal": None,
+        "objects": None,
         "loop_closures": None,
         "notes": notes,
     }
@@ -106,7 +108,9 @@ def evaluate_run(
         notes.append("map_points.npz absent: no map metrics")
     else:
         xy = np.column_stack([run.map_points["x"], run.map_points["y"]])
-        out["map"] = mq.map_quality(xy, run.floorplan)
+        start = None if run.ground_truth is None else run.ground_truth.positions_xyz[0, :2]
+        out["map"] = mq.map_quality(xy, run.floorplan, start_xy=start)
+        out["objects"] = _objects(run, notes)
         out["map"]["method"] = "slam"
         out["map"]["points_by_mode"] = {
             m: int(c) for m, c in zip(*np.unique(run.map_points["mode"], return_counts=True))
@@ -120,6 +124,18 @@ def evaluate_run(
     if write:
         eio.write_json_atomic(run.path / METRICS_FILE, out)
     return out
+
+
+def _objects(run: eio.RunFolder, notes: list[str]) -> dict[str, Any] | None:
+    """The run's objects.json matched against the floor plan's objects."""
+    from radarslam.eval.map_objects import match_objects
+
+    path = run.path / "objects.json"
+    if not path.exists():
+        notes.append("objects.json absent: objects not scored")
+        return None
+    objs = json.loads(path.read_text()).get("objects", [])
+    return match_objects(np.array([o["centroid_xy_m"] for o in objs], float).reshape(-1, 2), run.floorplan)
 
 
 def ghost_removal_metrics(run: eio.RunFolder, notes: list[str]) -> dict[str, Any] | None:

@@ -14,6 +14,22 @@ def _f(v: float | None) -> str:
     return "-" if v is None else f"{v:.3f}"
 
 
+def _echo_map_extras(met: dict) -> None:
+    """The far walls' offsets and the objects found, one line each."""
+    far = (met.get("map") or {}).get("far_walls")
+    if far:
+        typer.echo(
+            "far-wall offsets (20 m+ from the start): "
+            + ", ".join(f"wall {w['wall']} {w['offset_m']:+.3f} m" for w in far)
+        )
+    ob = met.get("objects")
+    if ob:
+        typer.echo(
+            f"objects: {ob['found']} found, {ob['missed']} missed of {ob['found'] + ob['missed']}, "
+            f"{ob['unmatched_clusters']} clusters matched none, centroid error median {_f(ob['centroid_error_m_median'])} m"
+        )
+
+
 @app.command("eval")
 @one_line_errors
 def eval_(
@@ -49,6 +65,7 @@ def eval_(
             f"ghost points removed {_f(gr['labels']['ghost']['recall'])}, precision {_f(gr['precision'])}, "
             f"recall {_f(gr['recall'])}"
         )
+    _echo_map_extras(met)
     typer.echo(f"wrote {Path(run_dir) / 'metrics.json'}")
     if report:
         typer.echo(f"wrote {write_report([run_dir], run_dir)}")
