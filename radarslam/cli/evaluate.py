@@ -26,7 +26,8 @@ def _echo_map_extras(met: dict) -> None:
     if ob:
         typer.echo(
             f"objects: {ob['found']} found, {ob['missed']} missed of {ob['found'] + ob['missed']}, "
-            f"{ob['unmatched_clusters']} clusters matched none, centroid error median {_f(ob['centroid_error_m_median'])} m"
+            f"{ob['unmatched_clusters']} clusters matched none, "
+            f"centroid error median {_f(ob['centroid_error_m_median'])} m"
         )
 
 
