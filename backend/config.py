@@ -290,7 +290,7 @@ class GhostConfig(_Section):
     blocking_probability: float = Field(0.8, gt=0.5, lt=1.0)
     #: a point this close behind the last blocking cell on its ray is kept: the wall's own band of
     #: hits (range resolution, pose error, the keyframe's travel) is this thick (m)
-    behind_margin_m: float = Field(0.4, ge=0.0)
+    behind_margin_m: float = Field(0.3, ge=0.0)
     #: the surface through a blocking cell: the principal axes of the map points this close to it
     #: (m); a line when the minor axis variance is below ``line_eigen_ratio`` x the major one
     surface_radius_m: float = Field(0.6, gt=0.0)
@@ -306,7 +306,7 @@ class GhostConfig(_Section):
     wall_band_m: float = Field(0.4, gt=0.0)
     #: a wall needs this many points over this length (m), with no gap longer than wall_gap_m
     wall_min_points: int = Field(30, ge=3)
-    wall_min_length_m: float = Field(1.0, gt=0.0)
+    wall_min_length_m: float = Field(2.0, gt=0.0)
     wall_gap_m: float = Field(0.5, gt=0.0)
     #: share of a wall's length (in 0.25 m bins) that must hold points
     wall_min_coverage: float = Field(0.7, ge=0.0, le=1.0)

@@ -264,7 +264,10 @@ def ghost_removal(
     idx = np.nonzero(ok)[0]
     g = ctx.ghosts
     walls = fit_walls(xy_world, g, sensors)
-    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, cKDTree(xy_world), g)
+    # the reflectors a ghost can be the image of: objects, not walls (a wall point mirrored
+    # across a cart's face lands on another wall, and is no ghost)
+    reflectors = cKDTree(xy_world[~near_walls(xy_world, walls, g.wall_inlier_m)])
+    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, reflectors, g)
     out[idx[behind]] = BEHIND_SURFACE
     if g.surface_test:
         normals = surface_normals(grid, xy_world, g)

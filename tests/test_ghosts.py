@@ -65,18 +65,44 @@ def test_defaults_keep_the_wall(default_run):
     assert wall_kept >= 0.95
 
 
-def test_defaults_remove_some_of_the_ghost(default_run):
-    """The defaults remove part of this ghost (about a quarter, docs/ghosts.md: the goal of all of
-    it with the wall kept is not met yet), never none of it."""
+def test_defaults_remove_the_ghost(default_run):
+    """The wall is fitted as a line, the ghost lies beyond it on its rays, and the cart it mirrors
+    is in front of the wall: the whole ghost goes, the wall stays (test above)."""
     _, _, xy, code = default_run
-    _, removed, _ = _shares(xy, code)
-    assert removed > 0.1
+    n, removed, _ = _shares(xy, code)
+    assert n >= 10 and removed >= 0.9
+
+
+def test_without_the_cart_nothing_behind_the_wall_is_a_ghost(default_run):
+    """The mirror test: with the cart's points taken out of the map, no point behind the wall
+    has a reflector in front of it, so the behind-wall test removes nothing."""
+    from scipy.spatial import cKDTree
+
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import behind_walls, fit_walls
+    from radarslam.geometry import compose
+
+    log, res, xy, code = default_run
+    mp = res.map
+    kf = np.concatenate([mp.keyframe, mp.removed_keyframe])
+    sensors = np.array([compose(p, np.asarray(log.radar_mount, float))[:2] for p in res.keyframe_poses])
+    cfg = GhostConfig()
+    behind = xy[:, 1] > BEHIND_Y_M
+    no_cart = np.abs(xy[:, 1] - 0.7) > 0.6  # the cart spans y 0.45-0.95
+    walls = fit_walls(xy[no_cart], cfg, sensors)
+    with_cart = behind_walls(xy[behind], sensors[kf[behind]], walls, cKDTree(xy), cfg)
+    without = behind_walls(xy[behind], sensors[kf[behind]], walls, cKDTree(xy[no_cart]), cfg)
+    assert with_cart.mean() >= 0.9
+    assert not without.any()
 
 
 def test_a_local_surface_model_removes_the_whole_ghost():
-    """With wall normals from a 0.3 m neighbourhood (the ghost's own points, 0.5 m behind the
-    wall, do not blur the wall's line) every point behind the wall goes; the wall pays for it."""
-    _, _, xy, code = _run({"blocking_probability": 0.6, "surface_radius_m": 0.3, "line_eigen_ratio": 0.3})
+    """With the cell-neighbourhood surface test and wall normals from a 0.3 m neighbourhood (the
+    ghost's own points, 0.5 m behind the wall, do not blur the wall's line) every point behind the
+    wall goes; the wall pays for it."""
+    _, _, xy, code = _run(
+        {"surface_test": True, "blocking_probability": 0.6, "surface_radius_m": 0.3, "line_eigen_ratio": 0.3}
+    )
     n, removed, wall_kept = _shares(xy, code)
     assert n >= 10 and removed >= 0.9
     assert wall_kept >= 0.6
