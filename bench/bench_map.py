@@ -1,0 +1,113 @@
+"""Map bench (issue 17): per scene, the floor-plan ghost share after removal, the share of the
+simulator's static-structure points kept, the length-weighted wall slope error, the point-to-wall
+median, the far walls' offsets (20 m+ from the start) and the objects found / missed against the
+floor plan. Scenes: the built-in corridor and loop and a few family train seeds (< 1000); with
+``--test``, once at the end, the same families' test seeds (>= 1000), reported, never tuned on.
+
+Each scene is ``radarslam run SOURCE --frames N --no-eval`` (two at a time), then evaluated here
+(``radarslam.eval.evaluate_run``). ``python bench/bench_map.py [--frames N] [--test]`` prints the
+table and the package versions; ``bench/run.py --only map`` runs the train scenes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "out" / "bench_map"
+WORKERS = 2
+FRAMES = 400
+QUICK_FRAMES = 200
+TRAIN = ("corridor", "loop", "family:corridor:1", "family:office:1", "family:loop:1")
+TEST = ("family:corridor:1000", "family:office:1000", "family:loop:1000")
+#: one scene's run may take this long (s) before the bench gives up on it
+RUN_TIMEOUT_S = 1200
+
+
+def run_scene(source: str, frames: int, out: Path) -> Path:
+    """``radarslam run`` of one source into ``out/<source>``; returns the run folder."""
+    dest = out / source.replace(":", "_")
+    exe = Path(sys.executable).with_name("radarslam")  # the console script of this environment
+    cmd = [str(exe), "run", source, "-o", str(dest), "--frames", str(frames), "--no-eval"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    if proc.returncode != 0:
+        raise RuntimeError(f"radarslam run {source} failed: {proc.stderr.strip()[-400:]}")
+    return dest
+
+
+def scene_figures(run_dir: Path) -> dict[str, float | str | None]:
+    """The bench's figures of one run folder (metrics.json written beside it)."""
+    from radarslam.eval import evaluate_run
+
+    met = evaluate_run(run_dir)
+    mp, gr, ob = met.get("map") or {}, met.get("ghost_removal") or {}, met.get("objects") or {}
+    far = mp.get("far_walls") or []
+    return {
+        "ghost share": gr.get("floorplan_ghost_share_after"),
+        "static kept": gr.get("static_kept_share"),
+        "wall slope deg": mp.get("slope_error_deg_weighted_abs"),
+        "pt-wall median m": (mp.get("distance") or {}).get("median_m"),
+        "far-wall offsets m": " ".join(f"{w['offset_m']:+.3f}" for w in far) or "-",
+        "far-wall max abs m": max((abs(w["offset_m"]) for w in far), default=None),
+        "objects found": ob.get("found"),
+        "objects missed": ob.get("missed"),
+    }
+
+
+def measure(sources: tuple[str, ...], frames: int, out: Path) -> dict[str, dict]:
+    """{source: figures} of every source, two runs at a time."""
+    with ThreadPoolExecutor(WORKERS) as pool:
+        runs = list(pool.map(lambda s: run_scene(s, frames, out), sources))
+    return {s: scene_figures(r) for s, r in zip(sources, runs)}
+
+
+def rows_of(figs: dict[str, dict], split: str) -> list[dict]:
+    rows = []
+    for source, f in figs.items():
+        for name, value in f.items():
+            unit = "m" if name.endswith(" m") else ("deg" if name.endswith("deg") else "")
+            rows.append(
+                {
+                    "bench": "map",
+                    "figure": f"{split} {source} {name.removesuffix(' m').removesuffix(' deg')}",
+                    "value": float("nan") if value is None else value,
+                    "unit": unit,
+                }
+            )
+    return rows
+
+
+def run(quick: bool = False, frames: int | None = None, test: bool = False) -> list[dict]:
+    n = frames or (QUICK_FRAMES if quick else FRAMES)
+    rows = rows_of(measure(TRAIN, n, OUT / "train"), "train")
+    if test:
+        rows += rows_of(measure(TEST, n, OUT / "test"), "test")
+    return rows
+
+
+def _print(rows: list[dict]) -> None:
+    from radarslam.environment import versions_line
+
+    width = max(len(r["figure"]) for r in rows)
+    for r in rows:
+        v = r["value"]
+        shown = v if isinstance(v, str) else ("nan" if v != v else f"{v:.4g}")
+        print(f"{r['figure']:<{width}}  {shown:>24} {r['unit']}")
+    print(f"environment: {versions_line()}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=FRAMES, help=f"frames of each scene (default {FRAMES})")
+    ap.add_argument("--test", action="store_true", help="also the test seeds (>= 1000), once, at the end")
+    args = ap.parse_args(argv)
+    _print(run(frames=args.frames, test=args.test))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
