@@ -109,3 +109,32 @@ def test_mover_removal_precision_recall_on_labelled_frame():
     assert (c["tp"], c["fp"], c["fn"], c["tn"], c["unmatched"]) == (1, 1, 1, 1, 1)
     assert c["precision"] == pytest.approx(0.5)
     assert c["recall"] == pytest.approx(0.5)
+
+
+def test_far_wall_offset_is_the_known_shift_of_the_far_part_only():
+    """The south wall's points beyond 20 m from the start are shifted 0.12 m outwards (-y), the
+    near ones not, the north wall's far part 0.05 m inwards (-y): the metric returns each far
+    part's shift, signed along the wall's left normal, and ignores the near parts."""
+    fp = _corridor()
+    rng = np.random.default_rng(11)
+    south = _points_on_line((0, -1.5), (30, -1.5), 600, rng, jitter=0.01)
+    north = _points_on_line((0, 1.5), (30, 1.5), 600, rng, jitter=0.01)
+    start = np.array([0.0, 0.0])
+    south[np.hypot(*(south - start).T) >= 20.0, 1] -= 0.12
+    north[np.hypot(*(north - start).T) >= 20.0, 1] -= 0.05
+    far = {w["wall"]: w for w in mq.far_wall_offsets(np.vstack([south, north]), fp, start)}
+    assert set(far) == {0, 1}  # the end wall has no points
+    # wall 0 runs +x: its left normal is +y; wall 1 too
+    assert far[0]["offset_m"] == pytest.approx(-0.12, abs=0.005)
+    assert far[1]["offset_m"] == pytest.approx(-0.05, abs=0.005)
+    assert far[0]["n_points"] == pytest.approx(600 * (30 * 0.95 - 20) / (30 * 0.9), rel=0.15)
+
+
+def test_objects_found_and_missed_against_the_floor_plan():
+    from radarslam.eval.map_objects import match_objects
+
+    fp = FloorPlan(objects=[("chair", (6.0, 0.8), (0.5, 0.5), 0.0), ("cart", (18.0, -0.9), (0.9, 0.5), 0.0)])
+    res = match_objects(np.array([[6.1, 0.75], [25.0, 0.0]]), fp)
+    assert (res["found"], res["missed"], res["unmatched_clusters"]) == (1, 1, 1)
+    assert res["objects"][0]["centroid_error_m"] == pytest.approx(np.hypot(0.1, 0.05))
+    assert not res["objects"][1]["found"]
