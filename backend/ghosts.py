@@ -236,7 +236,8 @@ def behind_walls(
             continue
         mirror = xy[cand] - 2.0 * s_p[cand, None] * n
         found = reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True)
-        out[cand[found >= cfg.mirror_min_points]] = True
+        # deep behind a wall the reflector may be out of the map (behind the radar, say)
+        out[cand[(found >= cfg.mirror_min_points) | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return out
 
 
