@@ -172,6 +172,29 @@ def markdown_table(items: Any) -> str:
     return "\n".join(lines)
 
 
+def _objects_and_far_walls(met: dict) -> list[str]:
+    """Report lines: the far walls' offsets and the objects against the floor plan."""
+    parts: list[str] = []
+    far = (met.get("map") or {}).get("far_walls")
+    if far:
+        parts += ["", "Far walls (map points 20 m+ from the start), median offset along the wall's left normal: "]
+        parts[-1] += ", ".join(f"wall {w['wall']} {w['offset_m']:+.3f} m ({w['n_points']} points)" for w in far) + "."
+    ob = met.get("objects")
+    if ob:
+        parts += [
+            "",
+            f"Objects (DBSCAN clusters of the points on no wall, objects.json): {ob['found']} of "
+            f"{ob['found'] + ob['missed']} floor-plan objects found, {ob['unmatched_clusters']} clusters match none.",
+            "",
+            "| object | centre | found | centroid error [m] |",
+            "|---|---|---|---|",
+        ]
+        for o in ob["objects"]:
+            err = _fmt(o["centroid_error_m"], "{:.3f}")
+            parts.append(f"| {o['kind']} | {o['center']} | {'yes' if o['found'] else 'no'} | {err} |")
+    return parts
+
+
 def write_report(
     run_dirs: Iterable[str | Path] | str | Path,
     out_dir: str | Path | None = None,
@@ -231,6 +254,7 @@ def write_report(
                 )
                 off = f"{w['offset_m']:+.3f}" if w.get("fitted") else "-"
                 parts.append(f"| {w['wall']} | {w['from']} | {w['to']} | {w['n_candidates']} | {se} | {off} |")
+        parts += _objects_and_far_walls(met)
         mv = met.get("movers")
         if mv:
             parts += [
