@@ -1,23 +1,27 @@
-"""Ghost and clutter removal against the occupancy grid of the map's own points.
+"""Ghost and clutter removal against the walls fitted to the map's own points and its occupancy grid.
 
-Multipath ghosts are mirror images of strong reflectors across walls: they lie behind a surface
-that the same keyframe's sensor sees in front of them. Clutter (sidelobes, remnants of movers)
-lies in space that other keyframes' rays carved free. Two tests on the grid of the
-consistency-filtered points (:func:`radarslam.backend.occupancy.build_occupancy`), each point
-cast from its keyframe's optimised pose through the radar mount:
+Multipath ghosts are mirror images of strong reflectors across walls: they lie behind a wall
+that the same keyframe's sensor sees in front of them, and the object they mirror lies in
+front of it. Clutter (sidelobes, remnants of movers) lies in space that other keyframes' rays
+carved free. The tests, on the consistency-filtered points, each point cast from its keyframe's
+optimised pose through the radar mount:
 
-- **behind a surface**: a cell with occupancy probability above ``blocking_probability`` lies on
-  the point's ray more than ``behind_margin_m`` before it, and the point lies more than
-  ``behind_margin_m`` behind the surface through that cell, measured along the surface's normal
-  (the principal axes of the map points around the cell; cells whose points form no line, such
-  as a cart or a cluster of ghosts, block nothing). Measured along the ray, a wall point seen
-  at grazing incidence would be far "behind" its own wall's band of hits; across the wall it
-  is within the band's thickness;
-- **in free space**: the point's own cell has an occupancy probability below
-  ``free_probability``: the misses of other keyframes' rays outweigh its hits.
+- **behind a wall** (:func:`fit_walls`, :func:`behind_walls`): walls are RANSAC lines of the
+  points cut at gaps into dense runs; a point is removed when its ray crosses a wall, it lies
+  more than ``behind_margin_m`` beyond the wall's line, and its mirror image across the line
+  has points on no wall around it (the reflector), or it lies more than ``deep_behind_m``
+  beyond. A point seen through glass, or behind a row of desks taken for a wall, has no
+  reflector;
+- **behind a surface** (optional, ``surface_test``): the same on the occupancy grid's blocking
+  cells, the surface's normal from the principal axes of the map points around the cell;
+- **in free space**: the point's own cell (:func:`radarslam.backend.occupancy.build_occupancy`)
+  has an occupancy probability below ``free_probability`` (the misses of other keyframes' rays
+  outweigh its hits), and the point is not within ``wall_band_m`` of a fitted wall (grazing rays
+  carve the near face of every wall's band of hits).
 
 Removal codes (``MapPoints.removed_by``): ``KEPT``, ``CONSISTENCY`` (the multi-keyframe filter
-of :mod:`radarslam.backend.mapping`), ``BEHIND_SURFACE``, ``FREE_SPACE``. No file I/O here.
+of :mod:`radarslam.backend.mapping`), ``BEHIND_SURFACE`` (either behind test), ``FREE_SPACE``.
+No file I/O here.
 """
 
 from __future__ import annotations
