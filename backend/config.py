@@ -267,9 +267,10 @@ class MapConfig(_Section):
     #: a point is kept when another keyframe saw a point within this radius
     consistency_radius_m: float = 0.15
     min_keyframes: int = 2
-    cluster: bool = False
+    #: cluster the points on no wall into objects (DBSCAN, radarslam.backend.objects)
+    cluster: bool = True
     cluster_eps_m: float = 0.3
-    cluster_min_points: int = 5
+    cluster_min_points: int = 10
 
 
 class OccupancyConfig(_Section):
@@ -314,6 +315,29 @@ class GhostConfig(_Section):
     #: a point whose own cell is below this occupancy probability lies in space other keyframes
     #: carved free (only effective above occupancy.p_clamp_min, the lowest a cell can reach)
     free_probability: float = Field(0.125, gt=0.0, lt=0.5)
+    #: walls fitted to the points (RANSAC lines cut at gaps): a point this close to a line is on
+    #: it (half the band of hits a wall leaves, m)
+    wall_inlier_m: float = Field(0.15, gt=0.0)
+    #: the band of hits a wall leaves (range resolution, pose error): the points this close to a
+    #: fitted line belong to it and seed no other line (m)
+    wall_band_m: float = Field(0.4, gt=0.0)
+    #: a wall needs this many points over this length (m), with no gap longer than wall_gap_m
+    wall_min_points: int = Field(30, ge=3)
+    wall_min_length_m: float = Field(2.0, gt=0.0)
+    wall_gap_m: float = Field(0.5, gt=0.0)
+    #: share of a wall's length (in 0.25 m bins) that must hold points
+    wall_min_coverage: float = Field(0.7, ge=0.0, le=1.0)
+    #: line hypotheses join a point to a neighbour within this radius (m)
+    wall_pair_radius_m: float = Field(1.0, gt=0.0)
+    #: a point behind a wall is a ghost when its mirror image across the wall has this many map
+    #: points within this radius (m): the real reflector of a first-order multipath image
+    mirror_radius_m: float = Field(0.2, gt=0.0)
+    mirror_min_points: int = Field(5, ge=1)
+    #: a point this far beyond a wall on its ray is a ghost with or without a reflector in the map
+    #: (the object a ghost mirrors may lie behind the radar, outside every scan) (m)
+    deep_behind_m: float = Field(3.0, gt=0.0)
+    #: also the cell-neighbourhood surface test (normals of the grid's blocking cells)
+    surface_test: bool = False
 
 
 class PipelineConfig(_Section):
