@@ -88,19 +88,7 @@ def evaluate_run(
     if run.ground_truth is None:
         notes.append("no ground truth (ground_truth.tum absent): map-only metrics")
     else:
-        gt = run.ground_truth
-        gt.name = "ground truth"
-        for method, traj in run.trajectories.items():
-            traj.name = method
-            try:
-                res = et.evaluate_trajectory(gt, traj, tcfg)
-            except et.TrajectoryMatchError as exc:
-                # one method's timestamps not matching must not hide the others' results
-                out["methods"][method] = {"error": str(exc)}
-                notes.append(str(exc))
-                continue
-            res["errors_over_time"] = _errors_over_time(gt, traj, tcfg)
-            out["methods"][method] = res
+        out["methods"] = _trajectory_metrics(run, tcfg, notes)
         out["loop_closures"] = _loop_closures(run, notes)
     if run.floorplan is None:
         notes.append("no floor plan (floorplan.json absent): no map metrics")
@@ -124,6 +112,26 @@ def evaluate_run(
     if write:
         eio.write_json_atomic(run.path / METRICS_FILE, out)
     return out
+
+
+def _trajectory_metrics(run: Any, tcfg: et.TrajectoryEvalConfig, notes: list[str]) -> dict[str, Any]:
+    """Each method's trajectory metrics against the ground truth (``{"error": ...}`` where its
+    timestamps match too few poses, said in ``notes``)."""
+    gt = run.ground_truth
+    gt.name = "ground truth"
+    methods: dict[str, Any] = {}
+    for method, traj in run.trajectories.items():
+        traj.name = method
+        try:
+            res = et.evaluate_trajectory(gt, traj, tcfg)
+        except et.TrajectoryMatchError as exc:
+            # one method's timestamps not matching must not hide the others' results
+            methods[method] = {"error": str(exc)}
+            notes.append(str(exc))
+            continue
+        res["errors_over_time"] = _errors_over_time(gt, traj, tcfg)
+        methods[method] = res
+    return methods
 
 
 def _objects(run: eio.RunFolder, notes: list[str]) -> dict[str, Any] | None:
