@@ -18,22 +18,18 @@ from __future__ import annotations
 
 import argparse
 import gzip
-import json
 import logging
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
+
+import bench_speed
 
 from radarslam.datasets import open_log
 from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL, missing_message, real_file
 
 LOGS = {"intel": CARMEN_INTEL, "freiburg079": CARMEN_FREIBURG_079}
 KINDS = ("zero", "g")
-#: the corruption of bench/bench_speed.py (the issue's error model)
-SCALE_ERROR = 0.02
-HEADING_DRIFT_DEG_PER_M = 0.1
+#: the seed of bench/bench_speed.py's corruption (the issue's error model)
 SEED = 0
 #: added to the logs' relative times before ``%g``: an absolute clock (Dec 2005) as real logs
 #: carry, 100 s short of a 10,000 s rounding boundary so that the copy's clock steps once
@@ -98,24 +94,7 @@ def _odom_lines_before_scan(path: Path, n: int) -> tuple[int, int]:
 
 def slam_run(path: Path, frames: int | None, out: Path) -> dict:
     """`radarslam run` with bench_speed's corruption, seed 0: wall clock, EKF updates, ATEs."""
-    corrupt = (
-        f"corrupt={{scale_error: {SCALE_ERROR}, heading_drift_deg_per_m: {HEADING_DRIFT_DEG_PER_M}, seed: {SEED}}}"
-    )
-    cli = str(Path(sys.executable).with_name("radarslam"))
-    cmd = [cli, "run", str(path), "-o", str(out), "--log-option", "odometry=scan_poses", "--log-option", corrupt]
-    cmd += ["--frames", str(frames)] if frames else []
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    wall_s = time.perf_counter() - t0
-    summary = json.loads((out / "summary.json").read_text())
-    methods = json.loads((out / "metrics.json").read_text())["methods"]
-    return {
-        "wall_s": wall_s,
-        "frames": summary["counts"]["frames"],
-        "ekf_odometry_updates": summary.get("ekf", {}).get("odometry_updates", 0),
-        "ate_odometry_m": methods["odometry"]["ate_se2"]["rmse"],
-        "ate_slam_m": methods["slam"]["ate_se2"]["rmse"],
-    }
+    return bench_speed.slam_run(path, SEED, frames, out, [])
 
 
 def measure(name: str, frames: int | None, tmp: Path) -> dict[str, dict]:

@@ -70,6 +70,7 @@ def slam_run(path: Path, seed: int, frames: int | None, out: Path, extra: list[s
         "wall_s": wall_s,
         "frames": summary["counts"]["frames"],
         "keyframes": summary["counts"]["keyframes"],
+        "ekf_odometry_updates": summary.get("ekf", {}).get("odometry_updates", 0),
         "loop_closures": summary["counts"].get("loop_closures", 0),
         "ate_odometry_m": methods["odometry"]["ate_se2"]["rmse"],
         "ate_slam_m": methods["slam"]["ate_se2"]["rmse"],
