@@ -15,26 +15,32 @@ UV := $(VENV)/bin/uv
 UV_VERSION := $(shell sed -n 's/^uv==//p' $(LOCK))
 LOCK_PYTHON := 3.11
 LATEST := .venv-latest
+SRC_DIRS := radarslam backend frontend eval datasets
 
-.PHONY: demo test test-latest lint bench lock clean
+.PHONY: demo test test-latest lint bench lock clean bytecode
 
 $(UV):
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check 'uv==$(UV_VERSION)'
 
 $(STAMP): pyproject.toml $(LOCK) | $(UV)
-	$(UV) pip sync --quiet --python $(VENV)/bin/python $(LOCK)
+	$(UV) pip sync --quiet --compile-bytecode --python $(VENV)/bin/python $(LOCK)
 	$(UV) pip install --quiet --python $(VENV)/bin/python --no-deps -e .
 	touch $(STAMP)
 
-demo: $(STAMP)
+# The project's own bytecode, refreshed where a source file changed: with PYTHONDONTWRITEBYTECODE
+# set (as on some machines) Python would otherwise compile every module again in every process.
+bytecode: $(STAMP)
+	$(VENV)/bin/python -m compileall -q $(SRC_DIRS)
+
+demo: bytecode
 	$(VENV)/bin/radarslam demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-test: $(STAMP) lint
+test: bytecode lint
 	$(VENV)/bin/pytest -q tests
 
 test-latest: | $(UV)
@@ -46,7 +52,7 @@ test-latest: | $(UV)
 lock: | $(UV)
 	$(UV) pip compile --quiet --upgrade --python-version $(LOCK_PYTHON) --extra dev pyproject.toml -o $(LOCK)
 
-bench: $(STAMP)
+bench: bytecode
 	$(VENV)/bin/python bench/run.py
 
 clean:
