@@ -88,6 +88,62 @@ def associate(ref, est, max_diff_s: float = DEFAULT_MAX_DIFF_S, min_matches: int
     return ref_s, est_s
 
 
+def _se3(traj) -> np.ndarray:
+    """(N, 4, 4) poses of an evo trajectory (its own ``poses_se3``), or an (N, 4, 4) array as is."""
+    if isinstance(traj, np.ndarray):
+        return traj
+    return np.asarray(traj.poses_se3, float).reshape(-1, 4, 4)
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    """Batched SE(3) inverse, as evo's ``lie.se3_inverse`` computes it (R^T, -R^T t)."""
+    out = np.zeros_like(T)
+    r_inv = np.swapaxes(T[:, :3, :3], 1, 2)
+    out[:, :3, :3] = r_inv
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", r_inv, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``lie.relative_se3(a, b)`` = a^-1 b."""
+    return _inverse(a) @ b
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    """(N,) rotation angle (deg) of (N, 3, 3) rotations: evo's ``so3_log_angle`` (scipy's rotation
+    vector), batched, without evo's per-matrix SO(3) check (the inputs are products of poses)."""
+    from scipy.spatial.transform import Rotation
+
+    if len(R) == 0:
+        return np.zeros(0)
+    return np.rad2deg(np.linalg.norm(Rotation.from_matrix(R).as_rotvec(), axis=1))
+
+
+def _transformed(T: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Every pose left-multiplied by ``T`` (4, 4): evo's ``PosePath3D.transform``."""
+    return T[None] @ poses
+
+
+def _aligned_se3(ref: np.ndarray, est: np.ndarray, how: Alignment) -> np.ndarray:
+    """(N, 4, 4) poses of ``est`` aligned to ``ref`` (associated, equal length); see :func:`align`."""
+    from evo.core import geometry, lie_algebra
+
+    if how == "se3":
+        r, t, _ = geometry.umeyama_alignment(est[:, :3, 3].T, ref[:, :3, 3].T, False)
+        return _transformed(lie_algebra.se3(r, t), est)
+    if how == "se2":
+        r2, t2, _ = geometry.umeyama_alignment(est[:, :2, 3].T, ref[:, :2, 3].T, False)
+        r3 = np.eye(3)
+        r3[:2, :2] = r2
+        return _transformed(lie_algebra.se3(r3, np.array([t2[0], t2[1], 0.0])), est)
+    if how == "origin":
+        return _transformed(ref[0] @ lie_algebra.se3_inverse(est[0]), est)
+    if how != "none":
+        raise ValueError(f"unknown alignment {how!r}")
+    return est
+
+
 def align(ref, est, how: Alignment):
     """Return a copy of ``est`` aligned to ``ref`` (already associated, equal length).
 
@@ -95,51 +151,81 @@ def align(ref, est, how: Alignment):
     about z only, the right choice for planar robots); ``origin``: first poses made equal (drift
     from the start); ``none``: as is.
     """
-    from evo.core import geometry, lie_algebra
+    from evo.core.trajectory import PoseTrajectory3D
 
-    est = copy.deepcopy(est)
-    if how == "se3":
-        est.align(ref, correct_scale=False)
-    elif how == "se2":
-        r2, t2, _ = geometry.umeyama_alignment(est.positions_xyz[:, :2].T, ref.positions_xyz[:, :2].T, False)
-        r3 = np.eye(3)
-        r3[:2, :2] = r2
-        est.transform(lie_algebra.se3(r3, np.array([t2[0], t2[1], 0.0])))
-    elif how == "origin":
-        est.align_origin(ref)
-    elif how != "none":
-        raise ValueError(f"unknown alignment {how!r}")
-    return est
+    poses = _aligned_se3(_se3(ref), _se3(est), how)
+    out = PoseTrajectory3D(poses_se3=list(poses), timestamps=np.array(est.timestamps, float))
+    out.name = est.name
+    return out
 
 
-def _stats(metric) -> dict[str, float]:
-    s = metric.get_all_statistics()
-    return {k: float(s[k]) for k in STAT_KEYS if k in s}
+def _stats_of(error: np.ndarray) -> dict[str, float]:
+    """evo's ``PE.get_all_statistics`` of an error array (same formulas)."""
+    return {
+        "rmse": float(np.sqrt(np.mean(np.power(error, 2)))),
+        "mean": float(np.mean(error)),
+        "median": float(np.median(error)),
+        "max": float(np.max(error)),
+        "std": float(np.std(error)),
+        "min": float(np.min(error)),
+    }
+
+
+def _ape_errors(ref: np.ndarray, est: np.ndarray, rotation: bool) -> np.ndarray:
+    """(N,) evo APE errors: translation (m, position distance) or rotation angle (deg) of
+    est^-1 ref."""
+    if rotation:
+        return _angle_deg(_relative(est, ref)[:, :3, :3])
+    return np.linalg.norm(est[:, :3, 3] - ref[:, :3, 3], axis=1)
 
 
 def ate(ref, est, how: Alignment = "se2", rotation: bool = False) -> dict[str, float]:
-    """Absolute trajectory error of associated ``ref``/``est`` after alignment ``how``.
+    """Absolute trajectory error of associated ``ref``/``est`` after alignment ``how``: evo's
+    ``APE`` (translation part or rotation angle), batched.
 
     Returns:
         statistics (rmse, mean, median, max, std, min) of the translation error (m), or of the
         rotation angle error (deg) when ``rotation``.
     """
-    from evo.core import metrics
-
-    est_a = align(ref, est, how)
-    rel = metrics.PoseRelation.rotation_angle_deg if rotation else metrics.PoseRelation.translation_part
-    m = metrics.APE(rel)
-    m.process_data((ref, est_a))
-    return _stats(m)
+    r = _se3(ref)
+    return _stats_of(_ape_errors(r, _aligned_se3(r, _se3(est), how), rotation))
 
 
 def ate_errors(ref, est, how: Alignment = "se2") -> np.ndarray:
     """(N,) per-pose translation error (m) after alignment, for error-over-time plots."""
-    from evo.core import metrics
+    r = _se3(ref)
+    return _ape_errors(r, _aligned_se3(r, _se3(est), how), rotation=False)
 
-    m = metrics.APE(metrics.PoseRelation.translation_part)
-    m.process_data((ref, align(ref, est, how)))
-    return np.asarray(m.error, float)
+
+def pairs_by_path(positions_xyz: np.ndarray, delta_m: float, tol_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) as evo's ``filter_pairs_by_path`` picks them with ``all_pairs``: for each
+    i, the first j > i whose travelled distance from i is nearest ``delta_m``, kept when within
+    ``tol_m`` of it; by binary search on the accumulated distances (O(n log n) instead of evo's
+    O(n^2)), the same floating-point comparisons on a few candidates around the crossing."""
+    from evo.core import geometry
+
+    d = geometry.accumulated_distances(np.asarray(positions_xyz, float))
+    n = d.size
+    i = np.arange(n - 1)
+    if len(i) == 0:
+        return i, i
+    k0 = np.searchsorted(d, d[i] + delta_m, side="left")
+    # the distance from i is monotone in j: its sign change around delta lies within a step of k0
+    cand = np.clip(k0[:, None] + np.arange(-2, 3)[None, :], (i + 1)[:, None], n - 1)
+    err = np.abs((d[cand] - d[i][:, None]) - delta_m)
+    best = cand[np.arange(len(i)), np.argmin(err, axis=1)]
+    # evo's argmin takes the first index among equal distances (a robot standing still)
+    j = np.maximum(np.searchsorted(d, d[best], side="left"), i + 1)
+    keep = np.abs((d[j] - d[i]) - delta_m) <= tol_m
+    return i[keep], j[keep]
+
+
+def _rpe_pairs(ref: np.ndarray, delta: float, unit: str, rel_delta_tol: float):
+    """(i, j) pairs on the reference poses for evo's RPE with ``all_pairs``."""
+    if unit == "frames":
+        i = np.arange(max(len(ref) - int(delta), 0))
+        return i, i + int(delta)
+    return pairs_by_path(ref[:, :3, 3], delta, delta * rel_delta_tol)
 
 
 def rpe(
@@ -154,23 +240,39 @@ def rpe(
     """Relative pose error over ``delta`` frames or metres, pairs chosen on the reference.
 
     Same as ``evo_rpe --pose_relation trans_part|angle_deg --delta D --delta_unit f|m
-    --all_pairs --pairs_from_reference``. Returns None when no pair of that length exists
-    (a log shorter than the delta).
+    --all_pairs --pairs_from_reference`` (evo's own ``RPE`` with consecutive pairs when not
+    ``all_pairs``; batched otherwise). Returns None when no pair of that length exists (a log
+    shorter than the delta).
     """
+    if not all_pairs:
+        return _rpe_evo(ref, est, delta, unit, rotation, rel_delta_tol)
+    r, e = _se3(ref), _se3(est)
+    i, j = _rpe_pairs(r, delta, unit, rel_delta_tol)
+    if len(i) == 0:
+        return None
+    E = _relative(_relative(r[i], r[j]), _relative(e[i], e[j]))
+    err = _angle_deg(E[:, :3, :3]) if rotation else np.linalg.norm(E[:, :3, 3], axis=1)
+    return _stats_of(err)
+
+
+def _rpe_evo(ref, est, delta: float, unit: str, rotation: bool, rel_delta_tol: float) -> dict[str, float] | None:
+    """evo's ``RPE`` with consecutive pairs."""
     from evo.core import filters, metrics
 
     rel = metrics.PoseRelation.rotation_angle_deg if rotation else metrics.PoseRelation.translation_part
     du = metrics.Unit.frames if unit == "frames" else metrics.Unit.meters
-    m = metrics.RPE(rel, delta, du, rel_delta_tol, all_pairs=all_pairs, pairs_from_reference=True)
+    m = metrics.RPE(rel, delta, du, rel_delta_tol, all_pairs=False, pairs_from_reference=True)
     try:
         m.process_data((ref, est))
     except filters.FilterException:
         return None
-    return _stats(m)
+    return _stats_of(np.asarray(m.error, float))
 
 
 def path_length_m(traj) -> float:
-    return float(to_evo(traj).path_length)
+    from evo.core.trajectory import PosePath3D
+
+    return float((traj if isinstance(traj, PosePath3D) else to_evo(traj)).path_length)
 
 
 def kitti_drift(
@@ -183,33 +285,27 @@ def kitti_drift(
     metric meaningful on a 30 m corridor. Segments are picked on the reference with evo's path
     filter; each error is divided by the segment's own reference length.
     """
-    from evo.core import filters, metrics
-    from scipy.spatial.transform import Rotation
-
     total = path_length_m(ref)
     if total <= 0:
         return None
-    ref_poses, est_poses = np.asarray(ref.poses_se3), np.asarray(est.poses_se3)
+    ref_poses, est_poses = _se3(ref), _se3(est)
     dists = ref.distances
     t_pct: list[np.ndarray] = []
     r_deg100: list[np.ndarray] = []
     lengths = []
     for f in fractions:
         length = f * total
-        try:
-            pairs = metrics.id_pairs_from_delta(list(ref_poses), length, metrics.Unit.meters, rel_tol, all_pairs=True)
-        except filters.FilterException:
+        i, j = pairs_by_path(ref_poses[:, :3, 3], length, length * rel_tol)
+        if len(i) == 0:
             continue
         lengths.append(length)
-        i, j = np.asarray(pairs, int).T
         seg = dists[j] - dists[i]
         ok = seg > 0
         i, j, seg = i[ok], j[ok], seg[ok]
         # evo's RPE error pose E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j), batched (thousands of segments)
-        inv = np.linalg.inv
-        E = inv(inv(ref_poses[i]) @ ref_poses[j]) @ (inv(est_poses[i]) @ est_poses[j])
+        E = _relative(_relative(ref_poses[i], ref_poses[j]), _relative(est_poses[i], est_poses[j]))
         t_pct.append(100.0 * np.linalg.norm(E[:, :3, 3], axis=1) / seg)
-        r_deg100.append(100.0 * np.degrees(Rotation.from_matrix(E[:, :3, :3]).magnitude()) / seg)
+        r_deg100.append(100.0 * _angle_deg(E[:, :3, :3]) / seg)
     t_pct = np.concatenate(t_pct) if t_pct else np.zeros(0)
     r_deg100 = np.concatenate(r_deg100) if r_deg100 else np.zeros(0)
     if t_pct.size == 0:
@@ -225,8 +321,8 @@ def kitti_drift(
 def final_error(ref, est) -> dict[str, float]:
     """Final-pose error after origin alignment, absolute (m) and as % of distance travelled
     (reference path length), plus the mean position error as % of distance (the paper's 5 %)."""
-    est_o = align(ref, est, "origin")
-    d = np.linalg.norm(est_o.positions_xyz - ref.positions_xyz, axis=1)
+    r = _se3(ref)
+    d = np.linalg.norm(_aligned_se3(r, _se3(est), "origin")[:, :3, 3] - r[:, :3, 3], axis=1)
     total = path_length_m(ref)
     pct = (lambda v: float(100.0 * v / total)) if total > 0 else (lambda v: float("nan"))
     return {
@@ -265,24 +361,25 @@ def evaluate_trajectory(ref, est, config: TrajectoryEvalConfig | None = None) ->
     }
     from evo.core.geometry import GeometryException
 
+    r, e = _se3(ref_s), _se3(est_s)  # the poses once, for every metric
     for how in ("se2", "se3", "origin"):
         try:
-            out[f"ate_{how}"] = ate(ref_s, est_s, how)
+            out[f"ate_{how}"] = ate(r, e, how)
         except GeometryException as exc:
             # a straight drive: 3D Umeyama is rank-deficient (the planar one still works)
             out[f"ate_{how}"] = None
             out[f"ate_{how}_note"] = f"not computed: {exc}"
             logger.debug("%s: ATE %s not computed: %s", getattr(est, "name", "") or "estimate", how, exc)
-    out["ate_rot_se2_deg"] = ate(ref_s, est_s, "se2", rotation=True)
+    out["ate_rot_se2_deg"] = ate(r, e, "se2", rotation=True)
     for k in cfg.rpe_frames:
-        out[f"rpe_trans_{k}f"] = rpe(ref_s, est_s, k, "frames")
-        out[f"rpe_rot_{k}f_deg"] = rpe(ref_s, est_s, k, "frames", rotation=True)
+        out[f"rpe_trans_{k}f"] = rpe(r, e, k, "frames")
+        out[f"rpe_rot_{k}f_deg"] = rpe(r, e, k, "frames", rotation=True)
     for d in cfg.rpe_meters:
         tag = f"{d:g}m"
-        out[f"rpe_trans_{tag}"] = rpe(ref_s, est_s, d, "m")
-        out[f"rpe_rot_{tag}_deg"] = rpe(ref_s, est_s, d, "m", rotation=True)
+        out[f"rpe_trans_{tag}"] = rpe(r, e, d, "m")
+        out[f"rpe_rot_{tag}_deg"] = rpe(r, e, d, "m", rotation=True)
     out["drift"] = kitti_drift(ref_s, est_s, cfg.drift_fractions)
-    out["final"] = final_error(ref_s, est_s)
+    out["final"] = final_error(ref_s, e)
     return out
 
 

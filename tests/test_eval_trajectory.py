@@ -260,3 +260,58 @@ def test_aligned_ate_and_rpe_do_not_depend_on_where_the_estimate_starts(dx, dy, 
     r2, m = et.associate(gt, moved)
     assert et.ate(r2, m, "se2")["rmse"] == pytest.approx(et.ate(r, e, "se2")["rmse"], rel=1e-7, abs=1e-9)
     assert et.rpe(r2, m, 5.0, "m")["rmse"] == pytest.approx(et.rpe(r, e, 5.0, "m")["rmse"], rel=1e-7, abs=1e-9)
+
+
+def _evo_metric(kind, relation, ref, est, **kw):
+    m = kind(relation, **kw) if kind is metrics.APE else kind(relation, all_pairs=True, pairs_from_reference=True, **kw)
+    m.process_data((ref, est))
+    return m.get_all_statistics()
+
+
+def test_batched_metrics_equal_evo_on_the_intel_trajectory(real):
+    """The batched ATE / RPE (all pairs, metre and frame deltas) and drift equal evo's own metrics
+    on a real trajectory (intel's 910 corrected poses, with stops) against a drifting, noisy copy."""
+    from radarslam.datasets import open_log
+    from radarslam.datasets.realdata import CARMEN_INTEL
+
+    gt = open_log(real(CARMEN_INTEL), odometry="scan_poses").ground_truth
+    rng = np.random.default_rng(3)
+    n = len(gt)
+    yaw_drift = np.cumsum(rng.normal(0.0, 0.002, n))
+    est = Trajectory2D(
+        t=gt.t.copy(), x=1.02 * gt.x + rng.normal(0, 0.03, n), y=gt.y + rng.normal(0, 0.03, n), yaw=gt.yaw + yaw_drift
+    )
+    r, e = et.associate(gt, est)
+    assert r.num_poses == n
+    trans, rot = metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_deg
+    for delta in (1.0, 5.0, 10.0):
+        kw = {"delta": delta, "delta_unit": metrics.Unit.meters}
+        _assert_stats_equal(et.rpe(r, e, delta, "m"), _evo_metric(metrics.RPE, trans, r, e, **kw))
+        _assert_stats_equal(et.rpe(r, e, delta, "m", rotation=True), _evo_metric(metrics.RPE, rot, r, e, **kw))
+    for k in (1, 10):
+        kw = {"delta": k, "delta_unit": metrics.Unit.frames}
+        _assert_stats_equal(et.rpe(r, e, k), _evo_metric(metrics.RPE, trans, r, e, **kw))
+        _assert_stats_equal(et.rpe(r, e, k, rotation=True), _evo_metric(metrics.RPE, rot, r, e, **kw))
+    e_se3 = copy.deepcopy(e)
+    e_se3.align(r)
+    _assert_stats_equal(et.ate(r, e, "se3"), _evo_metric(metrics.APE, trans, r, e_se3))
+    _assert_stats_equal(et.ate(r, e, "se3", rotation=True), _evo_metric(metrics.APE, rot, r, e_se3))
+    e_o = copy.deepcopy(e)
+    e_o.align_origin(r)
+    _assert_stats_equal(et.ate(r, e, "origin"), _evo_metric(metrics.APE, trans, r, e_o))
+
+
+def test_path_pairs_equal_evo_filter_with_stops_and_ties():
+    """Pairs by travelled distance equal evo's ``filter_pairs_by_path(all_pairs=True)`` where the
+    path stands still (repeated accumulated distances) and deltas fall exactly between poses."""
+    from evo.core.filters import filter_pairs_by_path
+    from evo.core.lie_algebra import se3
+
+    rng = np.random.default_rng(5)
+    steps = rng.choice([0.0, 0.1, 0.25], size=300)  # stops, and steps that tie at the deltas
+    x = np.cumsum(steps)
+    poses = [se3(np.eye(3), np.array([v, 0.0, 0.0])) for v in x]
+    for delta, tol in ((0.5, 0.05), (1.0, 0.0), (0.35, 0.1), (3.0, 0.3), (100.0, 1.0)):
+        i, j = et.pairs_by_path(np.column_stack([x, np.zeros((len(x), 2))]), delta, tol)
+        ref_pairs = filter_pairs_by_path(poses, delta, tol, all_pairs=True)
+        assert list(zip(i.tolist(), j.tolist())) == ref_pairs, delta
