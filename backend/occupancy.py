@@ -152,19 +152,38 @@ def _keyframe_wedges(r, az, mode, beams: dict[str, BeamModel], default: BeamMode
 
 
 class _Frame:
-    """Cell indexing of the grid: world xy -> flat cell index (or -1 outside)."""
+    """Cell indexing of the grid: world xy -> flat cell index (or -1 outside), and the distinct
+    cells of a batch of samples in linear time (two scratch arrays of the grid's size instead of
+    a sort per keyframe)."""
 
     def __init__(self, origin_xy_m: np.ndarray, resolution_m: float, shape: tuple[int, int]):
         self.origin, self.res, self.shape = origin_xy_m, resolution_m, shape
+        self._stamp = np.zeros(shape[0] * shape[1], dtype=np.int64)
+        self._mark = np.zeros(shape[0] * shape[1], dtype=bool)
 
     def cells(self, sensor_pose: np.ndarray, r: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """Unique flat indices of the cells holding polar samples (r, a) of the sensor frame."""
+        """Distinct flat indices (in no particular order) of the cells holding polar samples
+        (r, a) of the sensor frame."""
         ang = sensor_pose[2] + a
         col = np.floor((sensor_pose[0] + r * np.cos(ang) - self.origin[0]) / self.res).astype(np.int64)
         row = np.floor((sensor_pose[1] + r * np.sin(ang) - self.origin[1]) / self.res).astype(np.int64)
         h, w = self.shape
         inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        return np.unique(row[inside] * w + col[inside])
+        return self.distinct(row[inside] * w + col[inside])
+
+    def distinct(self, flat: np.ndarray) -> np.ndarray:
+        """Each cell of ``flat`` once: every sample writes its position into its cell's stamp,
+        and exactly one sample per cell finds its own position there afterwards."""
+        pos = np.arange(len(flat))
+        self._stamp[flat] = pos
+        return flat[self._stamp[flat] == pos]
+
+    def without(self, cells: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """``cells`` not in ``other`` (both distinct flat indices)."""
+        self._mark[other] = True
+        out = cells[~self._mark[cells]]
+        self._mark[other] = False
+        return out
 
 
 def _grid_layout(xy: np.ndarray, sensors: np.ndarray, cfg: OccupancyConfig, reach_m: float):
@@ -215,7 +234,7 @@ def build_occupancy(
         hits, rays, sectors = _keyframe_wedges(r, az, mode[sel], beams, default, res)
         hit_cells = frame.cells(S, *_wedge_samples(*hits, step))
         free_r, free_a = (np.concatenate(v) for v in zip(_wedge_samples(*rays, step), _wedge_samples(*sectors, step)))
-        free_cells = np.setdiff1d(frame.cells(S, free_r, free_a), hit_cells, assume_unique=True)
+        free_cells = frame.without(frame.cells(S, free_r, free_a), hit_cells)
         log_odds[free_cells] = np.maximum(log_odds[free_cells] + l_miss, l_min)
         log_odds[hit_cells] = np.minimum(log_odds[hit_cells] + l_hit, l_max)
     origin_xy_m = (float(origin[0]), float(origin[1]))

@@ -109,3 +109,24 @@ def test_laser_points_narrow_beam_and_their_own_field_of_view(tmp_path):
     assert at(WALL_X_M + 0.01, 1.0) == "occ" and at(3.0, 1.0) == "free"
     assert at(3.0, 2.5) == "unknown"  # 40 deg off boresight: outside the scan's +-30 deg
     assert at(WALL_X_M + 0.2, 0.0) == "unknown"
+
+
+def test_linear_time_cell_sets_give_the_grid_of_sorted_sets(monkeypatch):
+    """The stamp-array dedup and difference of cells give bit for bit the grid that numpy's
+    sorting ``unique`` / ``setdiff1d`` give, on random scans from random poses (overlapping rays,
+    clamping, points outside the field of view)."""
+    from radarslam.backend import occupancy as occ
+
+    rng = np.random.default_rng(4)
+    poses = np.column_stack([rng.uniform(-3, 3, 40), rng.uniform(-3, 3, 40), rng.uniform(-np.pi, np.pi, 40)])
+    kf = np.repeat(np.arange(40), 150)
+    xy = poses[kf, :2] + rng.normal(0.0, 3.0, (len(kf), 2))
+    mode = np.where(rng.random(len(kf)) < 0.5, "long", "short")
+    cfg = OccupancyConfig(resolution_m=0.1)
+    beams = beam_models(RadarConfig.default(), cfg)
+    fast = build_occupancy(xy, mode, kf, poses, MOUNT, beams, cfg)
+    monkeypatch.setattr(occ._Frame, "distinct", lambda self, flat: np.unique(flat))
+    monkeypatch.setattr(occ._Frame, "without", lambda self, c, o: np.setdiff1d(c, o, assume_unique=True))
+    sorted_sets = build_occupancy(xy, mode, kf, poses, MOUNT, beams, cfg)
+    assert np.array_equal(fast.log_odds, sorted_sets.log_odds)
+    assert (fast.log_odds != 0).mean() > 0.1
