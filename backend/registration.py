@@ -122,6 +122,43 @@ class MapDistributions:
         self._done[todo] = True
 
 
+class BoundedNearest:
+    """Nearest-map-point distances that are exact up to ``bound_m`` (inf beyond it), for inlier
+    tests: each query builds a k-d tree over only the map points within ``bound_m`` of the
+    query's bounding box. A scan covers a small part of the local map, and a tree over the whole
+    map cost more than the alignment. ``query`` answers like ``cKDTree.query(q, k=1)`` for every
+    distance within the bound (the index is into the map)."""
+
+    def __init__(self, map_xy: np.ndarray, bound_m: float):
+        self.map_xy = np.asarray(map_xy, float).reshape(-1, 2)
+        self.bound_m = float(bound_m)
+        self._last: tuple[bytes, np.ndarray, np.ndarray] | None = None
+
+    def query(self, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        q = np.asarray(q, float).reshape(-1, 2)
+        # the inlier count and the covariance ask at the same pose when a single start wins
+        key = q.tobytes()
+        if self._last is None or self._last[0] != key:
+            self._last = (key, *self._query(q))
+        return self._last[1].copy(), self._last[2].copy()
+
+    def _query(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = np.full(len(q), np.inf)
+        idx = np.full(len(q), len(self.map_xy))
+        if len(q) == 0 or len(self.map_xy) == 0:
+            return d, idx
+        reach = self.bound_m * (1.0 + 1e-9) + 1e-9  # a point exactly at the bound stays in
+        lo, hi = q.min(axis=0) - reach, q.max(axis=0) + reach
+        m = self.map_xy
+        near = np.nonzero((m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0]) & (m[:, 1] >= lo[1]) & (m[:, 1] <= hi[1]))[0]
+        if len(near) == 0:
+            return d, idx
+        dd, j = cKDTree(m[near]).query(q, k=1, distance_upper_bound=reach)
+        ok = np.isfinite(dd)
+        d[ok], idx[ok] = dd[ok], near[j[ok]]
+        return d, idx
+
+
 def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
     """Neighbourhood statistics of a (thinned) map for the point-to-distribution cost."""
     return MapDistributions(map_xy, cfg)
@@ -257,7 +294,7 @@ def evaluate_alignment(
     inlier_distance_m: float,
     cfg,
     converged: bool = True,
-    tree: cKDTree | None = None,
+    tree: cKDTree | BoundedNearest | None = None,
     stats: MapDistributions | None = None,
 ) -> RegistrationResult:
     """Fitness, RMSE and covariance of ``src_xy`` placed at ``pose`` against ``map_xy``; the
@@ -323,7 +360,7 @@ class ScanToMapRegistration:
         prof = self.profile
         with prof("registration.map_statistics"):
             map_xy = self.map.point_cloud()[:, :2]
-            tree = cKDTree(map_xy)
+            tree = BoundedNearest(map_xy, c.inlier_distance_m)
             stats = MapDistributions(map_xy, c)
             dist = stats if c.refine == "distribution" else None
         r = c.multistart_radius_m
@@ -375,7 +412,7 @@ class ScanToMapRegistration:
         self.threshold.update_model_deviation(np.linalg.inv(T0) @ T_best)
         return res
 
-    def _refined(self, dist: MapDistributions | None, tree: cKDTree, src_xy: np.ndarray, p_icp: np.ndarray):
+    def _refined(self, dist: MapDistributions | None, tree: BoundedNearest, src_xy: np.ndarray, p_icp: np.ndarray):
         """(inliers, pose): ICP's solution refined (when ``dist``), and its inlier count."""
         p = p_icp
         if dist is not None:

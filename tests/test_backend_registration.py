@@ -104,3 +104,22 @@ def test_normal_equations_match_the_direct_sums():
     np.testing.assert_allclose(H, np.einsum("n,nai,nab,nbj->ij", w, J, S, J), rtol=1e-10)
     np.testing.assert_allclose(b, np.einsum("n,nai,nab,nb->i", w, J, S, r), rtol=1e-10)
     assert chi2 == pytest.approx(float(np.einsum("n,na,nab,nb->", w, r, S, r)), rel=1e-10)
+
+
+def test_bounded_nearest_equals_a_whole_map_tree_within_the_bound():
+    """Distances from the cropped per-query tree equal scipy's whole-map k-d tree wherever they
+    are within the bound (also a point exactly at the bound), and are inf beyond it."""
+    from scipy.spatial import cKDTree
+
+    from radarslam.backend.registration import BoundedNearest
+
+    rng = np.random.default_rng(2)
+    map_xy = rng.uniform(-20, 20, (5000, 2))
+    q = np.vstack([rng.uniform(-3, 5, (300, 2)), map_xy[:3] + np.array([0.3, 0.0])])
+    d_ref, i_ref = cKDTree(map_xy).query(q, k=1)
+    d, i = BoundedNearest(map_xy, 0.3).query(q)
+    within = d_ref <= 0.3 + 1e-6  # the three points at the bound (0.3 up to rounding) count
+    assert within.sum() > 50 and (~within).sum() > 50 and within[-3:].all()
+    assert np.array_equal(d[within], d_ref[within])
+    assert np.array_equal(i[within], i_ref[within])
+    assert np.all(np.isinf(d[~within]))
