@@ -14,7 +14,9 @@ RMSE, metrics.json) of the corrupted odometry and of SLAM and their ratio, then 
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -30,6 +32,24 @@ LOGS = {"intel": CARMEN_INTEL, "freiburg079": CARMEN_FREIBURG_079}
 #: the issue's error model
 SCALE_ERROR = 0.02
 HEADING_DRIFT_DEG_PER_M = 0.1
+
+
+def precompile() -> float:
+    """Write the bytecode of the project and its environment once (seconds taken), as ``pip
+    install`` does: ``uv pip sync`` does not compile by default and with PYTHONDONTWRITEBYTECODE
+    set every ``radarslam run`` would compile its ~2500 imported modules from source again (on this
+    machine 12 s of imports against 5 s with bytecode, docs/tuning.md)."""
+    import site
+
+    t0 = time.perf_counter()
+    root = Path(__file__).resolve().parents[1]
+    dirs = [root / d for d in ("radarslam", "backend", "frontend", "eval", "datasets")] + [
+        Path(p) for p in site.getsitepackages()
+    ]
+    for d in dirs:
+        if d.is_dir():
+            compileall.compile_dir(str(d), quiet=2, workers=1)
+    return time.perf_counter() - t0
 
 
 def kiss_icp_rate(path: Path, frames: int | None) -> tuple[float, int]:
@@ -80,6 +100,12 @@ def slam_run(path: Path, seed: int, frames: int | None, out: Path, extra: list[s
     }
 
 
+def _load() -> str:
+    """The machine's 1 / 5 minute load averages (the cores are shared: wall clock depends on them)."""
+    one, five, _ = os.getloadavg()
+    return f"{one:.1f} / {five:.1f}"
+
+
 def print_profile(r: dict) -> None:
     for k, v in sorted(r["stage_seconds"].items(), key=lambda kv: -kv[1]):
         print(f"    stage {k:34s} {v:8.2f} s")
@@ -95,6 +121,7 @@ def run(quick: bool = False) -> list[dict]:
     """bench/run.py's rows: per log, kiss-icp's own rate, then per seed the run's rate and ATEs
     (quick: intel's first 250 scans, seed 0)."""
     logs, seeds, frames = (["intel"], [0], 250) if quick else (list(LOGS), [0, 1, 2, 3, 4], None)
+    precompile()
     rows = []
     for name in logs:
         b = f"speed_{name}"
@@ -123,10 +150,13 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=None, help="only the first N scans")
     ap.add_argument("--profile", action="store_true", help="print stage seconds and the per-call profile")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="passed to radarslam run --set")
+    ap.add_argument("--no-precompile", action="store_true", help="time the runs without writing bytecode first")
     a = ap.parse_args()
     from radarslam.environment import versions_line
 
     print(f"environment: {versions_line()}")
+    if not a.no_precompile:
+        print(f"bytecode written in {precompile():.1f} s (kept: later runs read it)")
     extra = [x for s in a.sets for x in ("--set", s)]
     for name in a.logs:
         path = real_file(LOGS[name])
@@ -134,7 +164,7 @@ def main() -> None:
             print(f"{name}: skipped, {missing_message(LOGS[name])}")
             continue
         rate, n = kiss_icp_rate(path, a.frames)
-        print(f"{name}: kiss-icp's own odometry {rate:8.1f} scans/s ({n} scans)")
+        print(f"{name}: kiss-icp's own odometry {rate:8.1f} scans/s ({n} scans), load {_load()}")
         for seed in a.seeds:
             with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
                 r = slam_run(path, seed, a.frames, Path(tmp) / "run", extra)
@@ -143,7 +173,7 @@ def main() -> None:
                 f"({r['frames']} scans, {r['keyframes']} keyframes, {r['wall_s']:.1f} s), "
                 f"ATE odometry {r['ate_odometry_m']:.3f} m, SLAM {r['ate_slam_m']:.3f} m "
                 f"({r['ate_odometry_m'] / r['ate_slam_m']:.1f}x), {r['loop_closures']} closures, "
-                f"slam.tum {r['slam_poses']} poses"
+                f"slam.tum {r['slam_poses']} poses, load {_load()}"
             )
             if a.profile:
                 print_profile(r)
