@@ -78,13 +78,28 @@ def surface_normals(grid: OccupancyGrid, xy: np.ndarray, cfg: GhostConfig) -> np
         return out
     res = grid.resolution_m
     centre = np.column_stack([(cells % w + 0.5) * res, (cells // w + 0.5) * res]) + np.asarray(grid.origin_xy_m)
-    for c, nb in zip(cells, cKDTree(xy).query_ball_point(centre, cfg.surface_radius_m)):
-        if len(nb) < 3:
-            continue
-        evals, evecs = np.linalg.eigh(np.cov(xy[nb].T))
-        if evals[0] <= cfg.line_eigen_ratio * evals[1]:
-            out[c] = evecs[:, 0]
+    nb = cKDTree(xy).query_ball_point(centre, cfg.surface_radius_m)
+    count = np.fromiter((len(n) for n in nb), dtype=np.int64, count=len(nb))
+    line = count >= 3
+    if not line.any():
+        return out
+    evals, evecs = np.linalg.eigh(_scatter_matrices(xy, [nb[i] for i in np.nonzero(line)[0]]))
+    thin = evals[:, 0] <= cfg.line_eigen_ratio * evals[:, 1]
+    out[cells[line][thin]] = evecs[thin, :, 0]
     return out
+
+
+def _scatter_matrices(xy: np.ndarray, groups: list[list[int]]) -> np.ndarray:
+    """(G, 2, 2) sample covariance (``np.cov``, n - 1) of the points ``xy[g]`` of each index group,
+    batched: one gather and segment sums instead of a covariance call per group."""
+    count = np.array([len(g) for g in groups], dtype=np.int64)
+    flat = np.fromiter((i for g in groups for i in g), dtype=np.int64, count=int(count.sum()))
+    start = np.cumsum(count) - count
+    pts = xy[flat]
+    mean = np.add.reduceat(pts, start, axis=0) / count[:, None]
+    d = pts - np.repeat(mean, count, axis=0)
+    outer = d[:, :, None] * d[:, None, :]
+    return np.add.reduceat(outer, start, axis=0) / (count - 1)[:, None, None]
 
 
 def behind_surface(

@@ -106,3 +106,36 @@ def test_a_local_surface_model_removes_the_whole_ghost():
     n, removed, wall_kept = _shares(xy, code)
     assert n >= 10 and removed >= 0.9
     assert wall_kept >= 0.6
+
+
+def test_batched_surface_normals_equal_one_covariance_per_cell():
+    """The batched normals equal, up to sign and rounding, the principal axis of ``np.cov`` of
+    each blocking cell's neighbours computed one cell at a time; NaN at the same cells."""
+    from scipy.spatial import cKDTree
+
+    from radarslam.backend.config import GhostConfig, OccupancyConfig
+    from radarslam.backend.ghosts import surface_normals
+    from radarslam.backend.occupancy import build_occupancy
+
+    rng = np.random.default_rng(6)
+    wall = np.column_stack([rng.uniform(0, 8, 3000), 3.0 + rng.normal(0, 0.02, 3000)])
+    blob = rng.normal([4.0, 1.5], 0.15, (200, 2))  # a cart: no line
+    xy = np.vstack([wall, blob])
+    poses = np.array([[x, 0.0, np.pi / 2] for x in np.linspace(0.5, 7.5, 8)])
+    kf = np.argmin(np.abs(xy[:, :1] - poses[None, :, 0]), axis=1)
+    grid = build_occupancy(xy, np.full(len(xy), "laser"), kf, poses, (0.0, 0.0, 0.0), {}, OccupancyConfig())
+    cfg = GhostConfig()
+    ours = surface_normals(grid, xy, cfg)
+    ref = np.full_like(ours, np.nan)
+    h, w = grid.log_odds.shape
+    cells = np.nonzero(grid.probability.ravel() > cfg.blocking_probability)[0]
+    centre = np.column_stack([(cells % w + 0.5), (cells // w + 0.5)]) * grid.resolution_m + grid.origin_xy_m
+    for c, nb in zip(cells, cKDTree(xy).query_ball_point(centre, cfg.surface_radius_m)):
+        if len(nb) >= 3:
+            evals, evecs = np.linalg.eigh(np.cov(xy[nb].T))
+            if evals[0] <= cfg.line_eigen_ratio * evals[1]:
+                ref[c] = evecs[:, 0]
+    assert np.array_equal(np.isnan(ours[:, 0]), np.isnan(ref[:, 0]))
+    ok = ~np.isnan(ref[:, 0])
+    assert ok.sum() > 20 and (np.isnan(ref[cells, 0])).sum() > 0
+    assert np.allclose(np.abs(np.sum(ours[ok] * ref[ok], axis=1)), 1.0, atol=1e-12)
