@@ -129,6 +129,18 @@ def _wedge_samples(r0, r1, a0, a1, step_m: float):
     return r, a
 
 
+def _ray_samples(r0, r1, a, step_m: float):
+    """:func:`_wedge_samples` of zero-width wedges (rays, ``a0 == a1 == a``) without a trig call
+    per sample: (range of each sample, the ray's azimuth, each sample's ray)."""
+    ok = r1 >= r0
+    r0, r1, a = r0[ok], r1[ok], a[ok]
+    n_r = np.floor((r1 - r0) / step_m).astype(np.int64) + 1
+    owner = np.repeat(np.arange(len(r0)), n_r)
+    local = np.arange(int(n_r.sum())) - np.repeat(np.cumsum(n_r) - n_r, n_r)
+    r = r0[owner] + (r1 - r0)[owner] * local / np.maximum(n_r[owner] - 1, 1)
+    return r, a, owner
+
+
 def _keyframe_wedges(r, az, mode, beams: dict[str, BeamModel], default: BeamModel, cell_m: float):
     """Hit footprints, detection rays and field-of-view sectors of one keyframe's points in its
     sensor frame: three (r0, r1, a0, a1) tuples of arrays."""
@@ -165,11 +177,21 @@ class _Frame:
         """Distinct flat indices (in no particular order) of the cells holding polar samples
         (r, a) of the sensor frame."""
         ang = sensor_pose[2] + a
-        col = np.floor((sensor_pose[0] + r * np.cos(ang) - self.origin[0]) / self.res).astype(np.int64)
-        row = np.floor((sensor_pose[1] + r * np.sin(ang) - self.origin[1]) / self.res).astype(np.int64)
+        return self.distinct(self._flat(sensor_pose, r, np.cos(ang), np.sin(ang)))
+
+    def ray_cells(self, sensor_pose: np.ndarray, r: np.ndarray, a_ray: np.ndarray, owner: np.ndarray) -> np.ndarray:
+        """:meth:`cells` of ray samples (:func:`_ray_samples`): one cosine and sine per ray (the
+        same values a per-sample call computes, so the same cells)."""
+        ang = sensor_pose[2] + a_ray
+        return self._flat(sensor_pose, r, np.cos(ang)[owner], np.sin(ang)[owner])
+
+    def _flat(self, sensor_pose: np.ndarray, r: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> np.ndarray:
+        """Flat indices of the samples inside the grid (repeats kept)."""
+        col = np.floor((sensor_pose[0] + r * cos_a - self.origin[0]) / self.res).astype(np.int64)
+        row = np.floor((sensor_pose[1] + r * sin_a - self.origin[1]) / self.res).astype(np.int64)
         h, w = self.shape
         inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-        return self.distinct(row[inside] * w + col[inside])
+        return row[inside] * w + col[inside]
 
     def distinct(self, flat: np.ndarray) -> np.ndarray:
         """Each cell of ``flat`` once: every sample writes its position into its cell's stamp,
@@ -223,18 +245,22 @@ def build_occupancy(
     l_hit, l_miss = _logit(cfg.p_hit), _logit(cfg.p_miss)
     l_min, l_max = _logit(cfg.p_clamp_min), _logit(cfg.p_clamp_max)
     step = res / _SAMPLES_PER_CELL
-    for k in np.unique(keyframe):
-        if k < 0 or k >= len(sensors):
+    order = np.argsort(keyframe, kind="stable")  # each keyframe's points, in their order
+    bounds = np.searchsorted(keyframe[order], np.arange(len(sensors) + 1))
+    for k in range(len(sensors)):
+        sel = order[bounds[k] : bounds[k + 1]]
+        if len(sel) == 0:
             continue
-        sel = keyframe == k
         S = sensors[k]
         d = xy_world[sel] - S[:2]
         r = np.hypot(d[:, 0], d[:, 1])
         az = wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - S[2])
         hits, rays, sectors = _keyframe_wedges(r, az, mode[sel], beams, default, res)
         hit_cells = frame.cells(S, *_wedge_samples(*hits, step))
-        free_r, free_a = (np.concatenate(v) for v in zip(_wedge_samples(*rays, step), _wedge_samples(*sectors, step)))
-        free_cells = frame.without(frame.cells(S, free_r, free_a), hit_cells)
+        ray_r0, ray_r1, ray_a, _ = rays
+        ray_cells = frame.ray_cells(S, *_ray_samples(ray_r0, ray_r1, ray_a, step))
+        sector_cells = frame.cells(S, *_wedge_samples(*sectors, step))
+        free_cells = frame.without(frame.distinct(np.concatenate([ray_cells, sector_cells])), hit_cells)
         log_odds[free_cells] = np.maximum(log_odds[free_cells] + l_miss, l_min)
         log_odds[hit_cells] = np.minimum(log_odds[hit_cells] + l_hit, l_max)
     origin_xy_m = (float(origin[0]), float(origin[1]))
