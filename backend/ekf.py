@@ -80,6 +80,7 @@ is wrapped after every step.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -87,9 +88,7 @@ from typing import Callable, Iterable, Sequence
 
 import gtsam
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.stats import chi2
 
 from radarslam.backend.odometry import TimestampError, check_increasing
 from radarslam.errors import LogFormatError, RadarSlamError
@@ -227,18 +226,27 @@ class EkfStats:
         return dict(self.__dict__)
 
 
-class _UnicycleEKF(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear state prediction; F and Q are set before ``predict``."""
+@functools.cache
+def _unicycle_ekf_class() -> type:
+    """filterpy's EKF with the nonlinear state prediction, defined on first use: importing
+    filterpy imports scipy.stats (about a second), which commands without a filter (``radarslam
+    eval``, the figures) need not pay."""
+    from filterpy.kalman import ExtendedKalmanFilter
 
-    dt_s = 0.0
+    class _UnicycleEKF(ExtendedKalmanFilter):
+        """filterpy's EKF with the nonlinear state prediction; F and Q are set before ``predict``."""
 
-    def predict_x(self, u=0):
-        x = self.x
-        dt = self.dt_s
-        yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
-        x[IX] += x[IV] * dt * math.cos(yaw_mid)
-        x[IY] += x[IV] * dt * math.sin(yaw_mid)
-        x[IYAW] = wrap_angle(x[IYAW] + x[IW] * dt)
+        dt_s = 0.0
+
+        def predict_x(self, u=0):
+            x = self.x
+            dt = self.dt_s
+            yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
+            x[IX] += x[IV] * dt * math.cos(yaw_mid)
+            x[IY] += x[IV] * dt * math.sin(yaw_mid)
+            x[IYAW] = wrap_angle(x[IYAW] + x[IW] * dt)
+
+    return _UnicycleEKF
 
 
 def _pose2(p: np.ndarray) -> gtsam.Pose2:
@@ -275,6 +283,8 @@ class OdometryEKF:
         self._H_radar[:, IV] = Rt @ np.array([1.0, 0.0])
         self._H_radar[:, IW] = Rt @ np.array([-ly, lx])
         self._H_radar[1, IRVY] = 1.0
+        from scipy.stats import chi2
+
         self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
         self._w_gate_d2 = float(chi2.ppf(cfg.yaw_rate_step_gate_probability, df=1))
         self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
@@ -290,7 +300,7 @@ class OdometryEKF:
         self._q_density[IBIAS] = (cfg.yaw_rate_bias_rw_sigma_degps * _DEG) ** 2
         self._q_density[IGBIAS] = (cfg.gyro_bias_rw_sigma_degps * _DEG) ** 2
 
-        kf = _UnicycleEKF(dim_x=DIM_X, dim_z=2)
+        kf = _unicycle_ekf_class()(dim_x=DIM_X, dim_z=2)
         x = np.zeros(DIM_X)
         x[0:3] = [float(a) for a in start_pose]
         x[IYAW] = float(wrap_angle(x[IYAW]))
