@@ -27,6 +27,8 @@ Alignment = Literal["se2", "se3", "origin", "none"]
 #: default association tolerance (s): evo's own default; frame times of one log match exactly
 DEFAULT_MAX_DIFF_S = 0.01
 STAT_KEYS = ("rmse", "mean", "median", "max", "std", "min")
+#: evo's ``transformations._EPS``: a quaternion with a smaller squared norm is the identity
+_QUAT_EPS = np.finfo(float).eps * 4.0
 
 
 class TrajectoryMatchError(RadarSlamError):
@@ -89,10 +91,29 @@ def associate(ref, est, max_diff_s: float = DEFAULT_MAX_DIFF_S, min_matches: int
 
 
 def _se3(traj) -> np.ndarray:
-    """(N, 4, 4) poses of an evo trajectory (its own ``poses_se3``), or an (N, 4, 4) array as is."""
+    """(N, 4, 4) poses of an evo trajectory from its positions and unit quaternions (w, x, y, z),
+    by the formula of evo's ``transformations.quaternion_matrix``, batched (evo builds one matrix
+    per pose in Python); an (N, 4, 4) array is returned as is."""
     if isinstance(traj, np.ndarray):
         return traj
-    return np.asarray(traj.poses_se3, float).reshape(-1, 4, 4)
+    q = np.array(traj.orientations_quat_wxyz, dtype=float).reshape(-1, 4)
+    n = np.einsum("ij,ij->i", q, q)
+    q *= np.sqrt(2.0 / np.where(n < _QUAT_EPS, 1.0, n))[:, None]
+    o = q[:, :, None] * q[:, None, :]
+    out = np.zeros((len(q), 4, 4))
+    out[:, 0, 0] = 1.0 - o[:, 2, 2] - o[:, 3, 3]
+    out[:, 0, 1] = o[:, 1, 2] - o[:, 3, 0]
+    out[:, 0, 2] = o[:, 1, 3] + o[:, 2, 0]
+    out[:, 1, 0] = o[:, 1, 2] + o[:, 3, 0]
+    out[:, 1, 1] = 1.0 - o[:, 1, 1] - o[:, 3, 3]
+    out[:, 1, 2] = o[:, 2, 3] - o[:, 1, 0]
+    out[:, 2, 0] = o[:, 1, 3] - o[:, 2, 0]
+    out[:, 2, 1] = o[:, 2, 3] + o[:, 1, 0]
+    out[:, 2, 2] = 1.0 - o[:, 1, 1] - o[:, 2, 2]
+    out[n < _QUAT_EPS, :3, :3] = np.eye(3)  # evo: a zero quaternion is the identity
+    out[:, :3, 3] = traj.positions_xyz
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def _inverse(T: np.ndarray) -> np.ndarray:
