@@ -204,15 +204,81 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
         normal = np.array([-direction[1], direction[0]])
         inl = np.nonzero(np.abs((pool - centroid) @ normal) < cfg.wall_inlier_m)[0]
         t = (pool[inl] - centroid) @ direction
-        # the whole band of hits leaves the pool: no second line inside the same wall's band;
-        # a line's scattered inliers that form no wall are no other wall either
-        used = np.abs((pool - centroid) @ normal) < cfg.wall_band_m
-        for r in _inlier_runs(t, cfg):
+        runs = _inlier_runs(t, cfg)
+        for r in runs:
             seg = np.r_[centroid + t[r].min() * direction, centroid + t[r].max() * direction]
             if path_xy is None or not _crosses_path(seg, path_xy):
                 segs.append(seg)
-        pool = pool[~used]
+        pool = pool[~_used_by_line(pool, centroid, direction, [t[r] for r in runs], cfg)]
     return np.asarray(segs, float).reshape(-1, 4)
+
+
+def _used_by_line(
+    pool: np.ndarray, centroid: np.ndarray, direction: np.ndarray, runs_t: list[np.ndarray], cfg: GhostConfig
+) -> np.ndarray:
+    """(N,) bool: the points of ``pool`` a fitted line takes out of the pool. Along each of its
+    runs (positions ``runs_t`` along the line, m) the whole band of hits (``wall_band_m``): no
+    second line inside the same wall's band; off its runs only its own inliers
+    (``wall_inlier_m``): a line's scattered inliers form no other wall either, but the band of an
+    infinite line through a row of desks would cut a strip out of every wall it crosses (the end
+    wall of a corridor, seen sparsely from far away, no longer holds a run)."""
+    normal = np.array([-direction[1], direction[0]])
+    across = np.abs((pool - centroid) @ normal)
+    along = (pool - centroid) @ direction
+    used = across < cfg.wall_inlier_m
+    for t in runs_t:
+        used |= (across < cfg.wall_band_m) & (along >= t.min() - cfg.wall_band_m) & (along <= t.max() + cfg.wall_band_m)
+    return used
+
+
+def _beyond_segment(
+    xy: np.ndarray, sensor_xy: np.ndarray, seg: np.ndarray, margin_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which points (N, 2) a wall segment ``x0 y0 x1 y1`` hides from their sensors (N, 2): the
+    ray sensor -> point crosses the segment and the point lies more than ``margin_m`` beyond its
+    line. Returns that mask and each point's signed distance to the line along its left normal."""
+    a, u = seg[:2], seg[2:] - seg[:2]
+    length = np.hypot(*u)
+    u = u / max(length, 1e-12)
+    n = np.array([-u[1], u[0]])
+    s_p, s_s = (xy - a) @ n, (sensor_xy - a) @ n
+    cross = (np.sign(s_p) != np.sign(s_s)) & (np.abs(s_p) > margin_m)
+    # where the ray meets the wall's line, along the wall
+    frac = s_s / np.where(cross, s_s - s_p, 1.0)
+    t = ((sensor_xy - a) + frac[:, None] * (xy - sensor_xy)) @ u
+    return cross & (t >= 0) & (t <= length), s_p
+
+
+def _mirror_images(
+    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+) -> np.ndarray:
+    """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the
+    segment's line) across the line of ``seg`` has ``mirror_min_points`` ``reflectors`` within
+    ``mirror_radius_m``: the real reflector a first-order multipath ghost is the image of."""
+    if len(xy) == 0:
+        return np.zeros(0, bool)
+    u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
+    mirror = xy - 2.0 * s_p[:, None] * np.array([-u[1], u[0]])
+    return reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True) >= cfg.mirror_min_points
+
+
+def blocking_walls(
+    walls: np.ndarray, xy: np.ndarray, sensor_xy: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+) -> np.ndarray:
+    """The wall segments (L, 4) that block: of the map points (N, 2, each with its sensor
+    position) on a segment (within ``wall_inlier_m``) or seen through it (hidden by it,
+    :func:`_beyond_segment`, and no mirror image of a reflector), at most
+    ``wall_see_through_share`` are seen through it. Behind a wall the sensor sees ghosts (mirror
+    images) and a room through glass, a few against the wall's own hits; through a row of desks
+    or a line of clutter across the corridor it sees the walls beyond, as many as on the line."""
+    keep = []
+    for seg in walls:
+        hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
+        idx = np.nonzero(hidden)[0]
+        through = len(idx) - int(_mirror_images(xy[idx], seg, s_p[idx], reflectors, cfg).sum())
+        on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
+        keep.append(through <= cfg.wall_see_through_share * (through + on))
+    return walls[np.asarray(keep, bool)] if len(walls) else walls
 
 
 def behind_walls(
@@ -221,27 +287,15 @@ def behind_walls(
     """(N,) bool: the point is a mirror image across a wall. The ray sensor -> point (world
     frame, one sensor position per point) crosses a wall segment of ``walls`` (L, 4), the point
     lies more than ``behind_margin_m`` beyond its line, and its mirror image across the line,
-    on the sensor's side, has ``mirror_min_points`` map points (``reflectors``) within
-    ``mirror_radius_m``: the real reflector a first-order multipath ghost is the image of. A
-    point behind a line of desks, or seen through a glass wall, has no such reflector."""
+    on the sensor's side, has reflectors around it (:func:`_mirror_images`), or it lies more
+    than ``deep_behind_m`` beyond (the reflector may be out of the map: behind the radar, say).
+    A point behind a line of desks, or seen through a glass wall, has no such reflector."""
     out = np.zeros(len(xy), bool)
-    for x0, y0, x1, y1 in walls:
-        a, u = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
-        length = np.hypot(*u)
-        u = u / max(length, 1e-12)
-        n = np.array([-u[1], u[0]])
-        s_p, s_s = (xy - a) @ n, (sensor_xy - a) @ n
-        cross = (np.sign(s_p) != np.sign(s_s)) & (np.abs(s_p) > cfg.behind_margin_m)
-        # where the ray meets the wall's line, along the wall
-        frac = s_s / np.where(cross, s_s - s_p, 1.0)
-        t = ((sensor_xy - a) + frac[:, None] * (xy - sensor_xy)) @ u
-        cand = np.nonzero(cross & (t >= 0) & (t <= length) & ~out)[0]
-        if len(cand) == 0:
-            continue
-        mirror = xy[cand] - 2.0 * s_p[cand, None] * n
-        found = reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True)
-        # deep behind a wall the reflector may be out of the map (behind the radar, say)
-        out[cand[(found >= cfg.mirror_min_points) | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
+    for seg in walls:
+        hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
+        cand = np.nonzero(hidden & ~out)[0]
+        mirrored = _mirror_images(xy[cand], seg, s_p[cand], reflectors, cfg)
+        out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return out
 
 
@@ -272,7 +326,12 @@ def ghost_removal(
     # the reflectors a ghost can be the image of: objects, not walls (a wall point mirrored
     # across a cart's face lands on another wall, and is no ghost)
     reflectors = cKDTree(xy_world[~near_walls(xy_world, walls, g.wall_inlier_m)])
+    walls = blocking_walls(walls, xy_world[idx], sensors[keyframe[idx]], reflectors, g)
     behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, reflectors, g)
+    if g.behind_spares_walls:
+        # a point on a fitted wall is structure (the real wall behind a row of desks taken for a
+        # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls
+        behind &= ~near_walls(xy_world[idx], walls, g.wall_inlier_m)
     out[idx[behind]] = BEHIND_SURFACE
     if g.surface_test:
         normals = surface_normals(grid, xy_world, g)
