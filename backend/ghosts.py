@@ -311,11 +311,13 @@ def near_walls(xy: np.ndarray, walls: np.ndarray, margin_m: float) -> np.ndarray
 
 def ghost_removal(
     xy_world: np.ndarray, mode: np.ndarray, keyframe: np.ndarray, keyframe_poses: np.ndarray, ctx: GhostContext
-) -> np.ndarray:
-    """(N,) int8 removal code (``KEPT``, ``BEHIND_SURFACE``, ``FREE_SPACE``) of each point."""
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N,) int8 removal code (``KEPT``, ``BEHIND_SURFACE``, ``FREE_SPACE``) of each point, and
+    the blocking walls (L, 4) fitted to the points (None: removal off), which the map's object
+    clustering reuses."""
     out = np.full(len(xy_world), KEPT, dtype=np.int8)
     if len(xy_world) == 0 or not ctx.ghosts.enabled:
-        return out
+        return out, None
     grid = build_occupancy(xy_world, mode, keyframe, keyframe_poses, ctx.radar_mount, ctx.beams, ctx.occupancy)
     mount = np.asarray(ctx.radar_mount, float)
     sensors = np.array([compose(p, mount)[:2] for p in np.asarray(keyframe_poses, float).reshape(-1, 3)])
@@ -340,4 +342,4 @@ def ghost_removal(
             out[b[behind_surface(xy_world[b], sensors[keyframe[b]], grid, normals, g)]] = BEHIND_SURFACE
     free = _cell_probability(grid, xy_world) < g.free_probability
     out[(out == KEPT) & free & ~near_walls(xy_world, walls, g.wall_band_m)] = FREE_SPACE
-    return out
+    return out, walls

@@ -84,25 +84,34 @@ def build_map(
         return MapPoints(np.zeros((0, 2)), np.zeros(0, dtype="U5"), np.zeros(0, dtype=int))
     xy_a, md_a, kf_a = np.concatenate(xy), np.concatenate(md), np.concatenate(kf)
     code = np.where(consistent(xy_a, kf_a, cfg), KEPT, CONSISTENCY).astype(np.int8)
+    walls = None
     if ghosts is not None:
         sel = np.nonzero(code == KEPT)[0]
-        code[sel] = ghost_removal(xy_a[sel], md_a[sel], kf_a[sel], poses, ghosts)
+        code[sel], walls = ghost_removal(xy_a[sel], md_a[sel], kf_a[sel], poses, ghosts)
     keep = code == KEPT
     mp = MapPoints(xy_a[keep], md_a[keep], kf_a[keep], None, len(xy_a))
     mp.removed_xy, mp.removed_mode, mp.removed_keyframe = xy_a[~keep], md_a[~keep], kf_a[~keep]
     mp.removed_by = code[~keep]
     if cfg.cluster and keep.any():
-        mp.cluster, mp.objects = map_objects(mp.xy, mp.keyframe, poses, cfg, ghosts.ghosts if ghosts else GhostConfig())
+        walls_cfg = ghosts.ghosts if ghosts else GhostConfig()
+        mp.cluster, mp.objects = map_objects(mp.xy, mp.keyframe, poses, cfg, walls_cfg, walls)
     return mp
 
 
 def map_objects(
-    xy: np.ndarray, keyframe: np.ndarray, poses: np.ndarray, cfg: MapConfig, walls_cfg: GhostConfig
+    xy: np.ndarray,
+    keyframe: np.ndarray,
+    poses: np.ndarray,
+    cfg: MapConfig,
+    walls_cfg: GhostConfig,
+    walls: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[MapObject]]:
     """(N,) cluster index of each map point (``NOISE`` on walls and for noise) and the objects:
-    DBSCAN of the points farther than ``walls_cfg.wall_band_m`` from every fitted wall."""
-    path = np.asarray(poses, float).reshape(-1, 3)[:, :2]
-    off_wall = ~near_walls(xy, fit_walls(xy, walls_cfg, path), walls_cfg.wall_band_m)
+    DBSCAN of the points farther than ``walls_cfg.wall_band_m`` from every wall, the ``walls``
+    (L, 4) the ghost removal fitted, or (None) walls fitted here to ``xy``."""
+    if walls is None:
+        walls = fit_walls(xy, walls_cfg, np.asarray(poses, float).reshape(-1, 3)[:, :2])
+    off_wall = ~near_walls(xy, walls, walls_cfg.wall_band_m)
     cluster = np.full(len(xy), NOISE, dtype=np.int64)
     lab = dbscan(xy[off_wall], cfg.cluster_eps_m, cfg.cluster_min_points)
     cluster[off_wall] = lab

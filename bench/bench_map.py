@@ -1,12 +1,13 @@
 """Map bench (issue 17): per scene, the floor-plan ghost share after removal, the share of the
 simulator's static-structure points kept, the length-weighted wall slope error, the point-to-wall
 median, the far walls' offsets (20 m+ from the start) and the objects found / missed against the
-floor plan. Scenes: the built-in corridor and loop and a few family train seeds (< 1000); with
+floor plan. Scenes: the built-in corridor and loop and the families' train seeds (< 1000); with
 ``--test``, once at the end, the same families' test seeds (>= 1000), reported, never tuned on.
+Over each split's family scenes it prints the median, the p90 and the worst of every figure.
 
 Each scene is ``radarslam run SOURCE --frames N --no-eval`` (two at a time), then evaluated here
-(``radarslam.eval.evaluate_run``). ``python bench/bench_map.py [--frames N] [--test]`` prints the
-table and the package versions; ``bench/run.py --only map`` runs the train scenes.
+(``radarslam.eval.evaluate_run``). ``python bench/bench_map.py [--frames N] [--seeds K] [--test]``
+prints the table and the package versions; ``bench/run.py --only map`` runs the train scenes.
 """
 
 from __future__ import annotations
@@ -17,13 +18,19 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "out" / "bench_map"
 WORKERS = 2
 FRAMES = 400
 QUICK_FRAMES = 200
-TRAIN = ("corridor", "loop", "family:corridor:1", "family:office:1", "family:loop:1")
-TEST = ("family:corridor:1000", "family:office:1000", "family:loop:1000")
+BUILT_IN = ("corridor", "loop")
+FAMILIES = ("corridor", "office", "loop")
+#: seeds per family (train from 1, test from 1000)
+SEEDS = 2
+#: figures whose worst is the lowest (the rest: the highest); strings are not summarised
+LOWER_IS_WORSE = ("static kept", "objects found")
 #: one scene's run may take this long (s) before the bench gives up on it
 RUN_TIMEOUT_S = 1200
 
@@ -81,11 +88,38 @@ def rows_of(figs: dict[str, dict], split: str) -> list[dict]:
     return rows
 
 
-def run(quick: bool = False, frames: int | None = None, test: bool = False) -> list[dict]:
+def family_sources(first_seed: int, seeds: int) -> tuple[str, ...]:
+    return tuple(f"family:{f}:{first_seed + k}" for f in FAMILIES for k in range(seeds))
+
+
+def summary_rows(figs: dict[str, dict], split: str) -> list[dict]:
+    """Median, p90 and worst of every numeric figure over the family scenes of ``figs``."""
+    fam = [f for s, f in figs.items() if s.startswith("family:")]
+    rows = []
+    for name in fam[0] if fam else []:
+        vals = np.array([f[name] for f in fam if isinstance(f[name], (int, float))], float)
+        if len(vals) == 0:
+            continue
+        low = name in LOWER_IS_WORSE
+        stats = {
+            "median": np.median(vals),
+            "p90": np.percentile(vals, 10 if low else 90),
+            "worst": vals.min() if low else vals.max(),
+        }
+        unit = "m" if name.endswith(" m") else ("deg" if name.endswith("deg") else "")
+        short = name.removesuffix(" m").removesuffix(" deg")
+        for stat, v in stats.items():
+            rows.append({"bench": "map", "figure": f"{split} families {short} {stat}", "value": float(v), "unit": unit})
+    return rows
+
+
+def run(quick: bool = False, frames: int | None = None, test: bool = False, seeds: int = SEEDS) -> list[dict]:
     n = frames or (QUICK_FRAMES if quick else FRAMES)
-    rows = rows_of(measure(TRAIN, n, OUT / "train"), "train")
+    train = measure(BUILT_IN + family_sources(1, seeds), n, OUT / "train")
+    rows = rows_of(train, "train") + summary_rows(train, "train")
     if test:
-        rows += rows_of(measure(TEST, n, OUT / "test"), "test")
+        held_out = measure(family_sources(1000, seeds), n, OUT / "test")
+        rows += rows_of(held_out, "test") + summary_rows(held_out, "test")
     return rows
 
 
@@ -103,9 +137,10 @@ def _print(rows: list[dict]) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=FRAMES, help=f"frames of each scene (default {FRAMES})")
+    ap.add_argument("--seeds", type=int, default=SEEDS, help=f"seeds per family (default {SEEDS})")
     ap.add_argument("--test", action="store_true", help="also the test seeds (>= 1000), once, at the end")
     args = ap.parse_args(argv)
-    _print(run(frames=args.frames, test=args.test))
+    _print(run(frames=args.frames, test=args.test, seeds=args.seeds))
     return 0
 
 

@@ -53,12 +53,16 @@ def main(argv: list[str]) -> int:
         ctx = GhostContext(log.radar_mount, beams, cfg.occupancy, GhostConfig(**variant))
         code = np.where(cons, KEPT, CONSISTENCY).astype(np.int8)
         sel = np.nonzero(code == KEPT)[0]
-        code[sel] = ghost_removal(xy[sel], mode[sel], kf[sel], poses, ctx)
+        code[sel] = ghost_removal(xy[sel], mode[sel], kf[sel], poses, ctx)[0]
         sc = ml.removal_scores(labels, code)
         by_stage = {n: sc["labels"][n]["by_stage"] for n in ("static", "ghost", "unmatched")}
+        q = mq.map_quality(xy[code == KEPT], log.floorplan, start_xy=poses[0, :2])
+        offsets = " ".join(f"{w['offset_m']:+.3f}" for w in q["far_walls"]) or "-"
         print(
             f"{variant} ghost share {np.mean(far[code == KEPT]):.3f} static kept {sc['static_kept_share']:.3f} "
-            f"ghost removed {sc['labels']['ghost']['recall'] or 0:.2f} removed by stage {by_stage}"
+            f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg pt-wall median {q['distance']['median_m']:.3f} m "
+            f"far walls {offsets} m ghost removed {sc['labels']['ghost']['recall'] or 0:.2f} "
+            f"removed by stage {by_stage}"
         )
     return 0
 

@@ -148,7 +148,15 @@ class WallFitConfig:
     min_length_m: float = 0.5  # shorter walls are not fitted (slope is meaningless)
     iterations: int = 200
     max_angle_deg: float = 20.0  # RANSAC hypotheses within this angle of the wall (the paper's errors are < 3 deg)
-    min_extent_frac: float = 0.3  # the inliers must cover this share of the wall's length
+    min_extent_frac: float = 0.3  # the inliers must cover this share of the wall's length (in coverage_bin_m bins)
+    coverage_bin_m: float = 0.25  # bin along a wall for its coverage: a quarter of a door opening
+
+
+def _coverage(t: np.ndarray, length_m: float, bin_m: float) -> float:
+    """Share of a wall's ``bin_m`` bins (positions ``t`` along it, m, 0..``length_m``) that hold
+    a point."""
+    n_bins = max(int(np.ceil(length_m / bin_m)), 1)
+    return len(np.unique(np.clip(np.floor(t / bin_m), 0, n_bins - 1))) / n_bins
 
 
 def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None) -> list[dict[str, Any]]:
@@ -203,14 +211,16 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
             continue
         if direction @ u < 0:
             direction = -direction
-        # a blob of points (a corner, an object against the wall) is not a wall line
+        # a blob of points (a corner, an object against the wall) is not a wall line, nor is a
+        # blob and a stray point or two far along the wall: the inliers must cover the wall
         extent = float(np.ptp((xy[cand][inl] - a) @ u))
+        coverage = _coverage((xy[cand][inl] - a) @ u, length, cfg.coverage_bin_m)
         angle = float(np.degrees(np.arccos(np.clip(direction @ u, -1.0, 1.0))))
-        if angle > cfg.max_angle_deg or extent < cfg.min_extent_frac * length:
+        if angle > cfg.max_angle_deg or coverage < cfg.min_extent_frac:
             why = (
                 f"fitted line {angle:.0f} deg off the wall"
                 if angle > cfg.max_angle_deg
-                else f"points cover {extent:.2f} of {length:.2f} m"
+                else f"points cover {coverage:.2f} of its {length:.2f} m"
             )
             entry.update(fitted=False, reason=why, n_inliers=int(inl.sum()))
             out.append(entry)
@@ -223,7 +233,12 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
         on_line = centroid + s * direction
         offset_m = float((on_line - mid) @ normal)
         entry.update(
-            fitted=True, slope_error_deg=slope_deg, offset_m=offset_m, n_inliers=int(inl.sum()), extent_m=extent
+            fitted=True,
+            slope_error_deg=slope_deg,
+            offset_m=offset_m,
+            n_inliers=int(inl.sum()),
+            extent_m=extent,
+            coverage=coverage,
         )
         out.append(entry)
     return out

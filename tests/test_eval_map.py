@@ -138,3 +138,25 @@ def test_objects_found_and_missed_against_the_floor_plan():
     assert (res["found"], res["missed"], res["unmatched_clusters"]) == (1, 1, 1)
     assert res["objects"][0]["centroid_error_m"] == pytest.approx(np.hypot(0.1, 0.05))
     assert not res["objects"][1]["found"]
+
+
+def test_a_corner_blob_and_two_stray_points_are_no_fit_of_the_side_wall():
+    """A side wall meeting the corridor wall at a T, hidden behind it: its only candidates are
+    the corridor wall's band of hits at the corner (within its extent by a few cm) and two stray
+    points 1.85 m up. Their ptp spans 0.46 of the wall, but they cover 2 of its 16 bins: the map
+    shows no such wall, and a 12 deg "slope" would be the blob's; a wall seen along its length
+    (tilted 1 deg) is still fitted to that slope."""
+    fp = FloorPlan(walls=[Wall((0.0, 1.5), (20.0, 1.5)), Wall((11.0, 1.5), (11.0, 5.5))], objects=[])
+    rng = np.random.default_rng(7)
+    corridor = _points_on_line((0, 1.5), (20, 1.5), 400, rng, jitter=0.02)
+    blob = np.column_stack([11.0 + rng.uniform(-0.04, 0.04, 12), 1.5 + rng.uniform(0.02, 0.13, 12)])
+    stray = np.array([[11.34, 3.35], [11.40, 3.35]])
+    blob_fit = mq.wall_fits(np.vstack([corridor, blob, stray]), fp)[1]
+    assert blob_fit["n_candidates"] >= 10
+    assert not blob_fit["fitted"]
+    th = np.radians(1.0)
+    s = rng.uniform(0.2, 3.8, 200)
+    side = np.column_stack([11.0 - s * np.sin(th), 1.5 + s * np.cos(th)])
+    side_fit = mq.wall_fits(np.vstack([corridor, side]), fp)[1]
+    assert side_fit["fitted"]
+    assert side_fit["slope_error_deg"] == pytest.approx(1.0, abs=0.1)
