@@ -339,6 +339,9 @@ class GhostConfig(_Section):
     #: a fitted wall blocks: at most this share of the points on it or hidden behind it
     #: (beyond behind_margin_m on rays that cross it) are hidden; else it is no wall (desks, clutter)
     wall_see_through_share: float = Field(0.3, gt=0.0, le=1.0)
+    #: the behind-wall test extends each fitted wall by this at both ends (m): a wall's run of
+    #: hits ends where something in front of it hides the rest (a desk against the end wall)
+    wall_extend_m: float = Field(1.0, ge=0.0)
     #: a point within wall_inlier_m of a fitted wall is never removed as behind another wall
     behind_spares_walls: bool = True
     #: also the cell-neighbourhood surface test (normals of the grid's blocking cells)

@@ -249,25 +249,34 @@ def _beyond_segment(
     return cross & (t >= 0) & (t <= length), s_p
 
 
+def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
+    """The segment ``x0 y0 x1 y1`` lengthened by ``by_m`` at both ends."""
+    u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
+    return np.r_[seg[:2] - by_m * u, seg[2:] + by_m * u]
+
+
 def _mirror_images(
-    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
 ) -> np.ndarray:
     """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the
-    segment's line) across the line of ``seg`` has ``mirror_min_points`` ``reflectors`` within
-    ``mirror_radius_m``: the real reflector a first-order multipath ghost is the image of."""
+    segment's line) across the line of ``seg`` has ``mirror_min_points`` reflectors within
+    ``mirror_radius_m``: the real reflector a first-order multipath ghost is the image of. The
+    reflectors are the map points ``map_xy`` off this wall (a box against the end wall mirrors
+    across the side walls; its own wall's band of hits mirrors onto nothing)."""
     if len(xy) == 0:
         return np.zeros(0, bool)
+    reflectors = cKDTree(map_xy[~near_walls(map_xy, seg[None], cfg.wall_inlier_m)])
     u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
     mirror = xy - 2.0 * s_p[:, None] * np.array([-u[1], u[0]])
     return reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True) >= cfg.mirror_min_points
 
 
 def blocking_walls(
-    walls: np.ndarray, xy: np.ndarray, sensor_xy: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+    walls: np.ndarray, xy: np.ndarray, sensor_xy: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
 ) -> np.ndarray:
     """The wall segments (L, 4) that block: of the map points (N, 2, each with its sensor
     position) on a segment (within ``wall_inlier_m``) or seen through it (hidden by it,
-    :func:`_beyond_segment`, and no mirror image of a reflector), at most
+    :func:`_beyond_segment`, and no mirror image of a reflector among ``map_xy``), at most
     ``wall_see_through_share`` are seen through it. Behind a wall the sensor sees ghosts (mirror
     images) and a room through glass, a few against the wall's own hits; through a row of desks
     or a line of clutter across the corridor it sees the walls beyond, as many as on the line."""
@@ -275,26 +284,27 @@ def blocking_walls(
     for seg in walls:
         hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
         idx = np.nonzero(hidden)[0]
-        through = len(idx) - int(_mirror_images(xy[idx], seg, s_p[idx], reflectors, cfg).sum())
+        through = len(idx) - int(_mirror_images(xy[idx], seg, s_p[idx], map_xy, cfg).sum())
         on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
         keep.append(through <= cfg.wall_see_through_share * (through + on))
     return walls[np.asarray(keep, bool)] if len(walls) else walls
 
 
 def behind_walls(
-    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
 ) -> np.ndarray:
     """(N,) bool: the point is a mirror image across a wall. The ray sensor -> point (world
-    frame, one sensor position per point) crosses a wall segment of ``walls`` (L, 4), the point
-    lies more than ``behind_margin_m`` beyond its line, and its mirror image across the line,
-    on the sensor's side, has reflectors around it (:func:`_mirror_images`), or it lies more
-    than ``deep_behind_m`` beyond (the reflector may be out of the map: behind the radar, say).
-    A point behind a line of desks, or seen through a glass wall, has no such reflector."""
+    frame, one sensor position per point) crosses a wall segment of ``walls`` (L, 4), lengthened
+    by ``wall_extend_m``, the point lies more than ``behind_margin_m`` beyond its line, and its
+    mirror image across the line, on the sensor's side, has reflectors among the map points
+    ``map_xy`` around it (:func:`_mirror_images`), or it lies more than ``deep_behind_m`` beyond
+    (the reflector may be out of the map: behind the radar, say). A point behind a line of
+    desks, or seen through a glass wall, has no such reflector."""
     out = np.zeros(len(xy), bool)
     for seg in walls:
-        hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
+        hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
         cand = np.nonzero(hidden & ~out)[0]
-        mirrored = _mirror_images(xy[cand], seg, s_p[cand], reflectors, cfg)
+        mirrored = _mirror_images(xy[cand], seg, s_p[cand], map_xy, cfg)
         out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return out
 
@@ -324,12 +334,8 @@ def ghost_removal(
     ok = (keyframe >= 0) & (keyframe < len(sensors))
     idx = np.nonzero(ok)[0]
     g = ctx.ghosts
-    walls = fit_walls(xy_world, g, sensors)
-    # the reflectors a ghost can be the image of: objects, not walls (a wall point mirrored
-    # across a cart's face lands on another wall, and is no ghost)
-    reflectors = cKDTree(xy_world[~near_walls(xy_world, walls, g.wall_inlier_m)])
-    walls = blocking_walls(walls, xy_world[idx], sensors[keyframe[idx]], reflectors, g)
-    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, reflectors, g)
+    walls = blocking_walls(fit_walls(xy_world, g, sensors), xy_world[idx], sensors[keyframe[idx]], xy_world, g)
+    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
     if g.behind_spares_walls:
         # a point on a fitted wall is structure (the real wall behind a row of desks taken for a
         # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls

@@ -76,8 +76,6 @@ def test_defaults_remove_the_ghost(default_run):
 def test_without_the_cart_nothing_behind_the_wall_is_a_ghost(default_run):
     """The mirror test: with the cart's points taken out of the map, no point behind the wall
     has a reflector in front of it, so the behind-wall test removes nothing."""
-    from scipy.spatial import cKDTree
-
     from radarslam.backend.config import GhostConfig
     from radarslam.backend.ghosts import behind_walls, fit_walls
     from radarslam.geometry import compose
@@ -90,8 +88,8 @@ def test_without_the_cart_nothing_behind_the_wall_is_a_ghost(default_run):
     behind = xy[:, 1] > BEHIND_Y_M
     no_cart = np.abs(xy[:, 1] - 0.7) > 0.6  # the cart spans y 0.45-0.95
     walls = fit_walls(xy[no_cart], cfg, sensors)
-    with_cart = behind_walls(xy[behind], sensors[kf[behind]], walls, cKDTree(xy), cfg)
-    without = behind_walls(xy[behind], sensors[kf[behind]], walls, cKDTree(xy[no_cart]), cfg)
+    with_cart = behind_walls(xy[behind], sensors[kf[behind]], walls, xy, cfg)
+    without = behind_walls(xy[behind], sensors[kf[behind]], walls, xy[no_cart], cfg)
     assert with_cart.mean() >= 0.9
     assert not without.any()
 
