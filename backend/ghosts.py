@@ -47,6 +47,9 @@ _WALL_HYPOTHESES = 300
 _MAX_WALLS = 200
 #: bin along a fitted line for its coverage (m): a quarter of a door opening
 _COVERAGE_BIN_M = 0.25
+#: walls within this angle of each other are parallel: one mirrored across the other is no
+#: reflector's image (deg)
+_PARALLEL_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -255,17 +258,29 @@ def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
     return np.r_[seg[:2] - by_m * u, seg[2:] + by_m * u]
 
 
+def _reflectors(map_xy: np.ndarray, seg: np.ndarray, walls: np.ndarray, cfg: GhostConfig) -> cKDTree:
+    """The map points (``map_xy``) that can be the reflector of a mirror image across ``seg``:
+    those off the band of hits (``wall_band_m``) of this wall and of every wall of ``walls``
+    within ``_PARALLEL_DEG`` of it. A box
+    against the end wall mirrors across the side walls; a wall mirrored across a parallel wall
+    lands on another parallel wall (the room behind a corridor's glass onto the far corridor
+    wall), which the simulator, mirroring objects and people only, never makes a ghost of."""
+    u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
+    d = walls[:, 2:] - walls[:, :2]
+    cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+    parallel = np.vstack([seg[None], walls[cos > np.cos(np.radians(_PARALLEL_DEG))]])
+    return cKDTree(map_xy[~near_walls(map_xy, parallel, cfg.wall_band_m)])
+
+
 def _mirror_images(
-    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
+    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
 ) -> np.ndarray:
     """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the
-    segment's line) across the line of ``seg`` has ``mirror_min_points`` reflectors within
-    ``mirror_radius_m``: the real reflector a first-order multipath ghost is the image of. The
-    reflectors are the map points ``map_xy`` off this wall (a box against the end wall mirrors
-    across the side walls; its own wall's band of hits mirrors onto nothing)."""
+    segment's line) across the line of ``seg`` has ``mirror_min_points`` ``reflectors``
+    (:func:`_reflectors`) within ``mirror_radius_m``: the real reflector a first-order multipath
+    ghost is the image of."""
     if len(xy) == 0:
         return np.zeros(0, bool)
-    reflectors = cKDTree(map_xy[~near_walls(map_xy, seg[None], cfg.wall_inlier_m)])
     u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
     mirror = xy - 2.0 * s_p[:, None] * np.array([-u[1], u[0]])
     return reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True) >= cfg.mirror_min_points
@@ -284,7 +299,8 @@ def blocking_walls(
     for seg in walls:
         hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
         idx = np.nonzero(hidden)[0]
-        through = len(idx) - int(_mirror_images(xy[idx], seg, s_p[idx], map_xy, cfg).sum())
+        mirrored = _mirror_images(xy[idx], seg, s_p[idx], _reflectors(map_xy, seg, walls, cfg), cfg)
+        through = len(idx) - int(mirrored.sum())
         on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
         keep.append(through <= cfg.wall_see_through_share * (through + on))
     return walls[np.asarray(keep, bool)] if len(walls) else walls
@@ -304,7 +320,7 @@ def behind_walls(
     for seg in walls:
         hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
         cand = np.nonzero(hidden & ~out)[0]
-        mirrored = _mirror_images(xy[cand], seg, s_p[cand], map_xy, cfg)
+        mirrored = _mirror_images(xy[cand], seg, s_p[cand], _reflectors(map_xy, seg, walls, cfg), cfg)
         out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return out
 
