@@ -336,6 +336,9 @@ class GhostConfig(_Section):
     #: a point this far beyond a wall on its ray is a ghost with or without a reflector in the map
     #: (the object a ghost mirrors may lie behind the radar, outside every scan) (m)
     deep_behind_m: float = Field(3.0, gt=0.0)
+    #: map points this close to a wall, or to a wall parallel to it, are its band of hits, no
+    #: reflector of a mirror image across it (m)
+    reflector_band_m: float = Field(0.15, gt=0.0)
     #: a fitted wall blocks: at most this share of the points on it or hidden behind it
     #: (beyond behind_margin_m on rays that cross it) are hidden; else it is no wall (desks, clutter)
     wall_see_through_share: float = Field(0.3, gt=0.0, le=1.0)

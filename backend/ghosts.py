@@ -260,7 +260,7 @@ def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
 
 def _reflectors(map_xy: np.ndarray, seg: np.ndarray, walls: np.ndarray, cfg: GhostConfig) -> cKDTree:
     """The map points (``map_xy``) that can be the reflector of a mirror image across ``seg``:
-    those off the band of hits (``wall_band_m``) of this wall and of every wall of ``walls``
+    those off the band of hits (``reflector_band_m``) of this wall and of every wall of ``walls``
     within ``_PARALLEL_DEG`` of it. A box
     against the end wall mirrors across the side walls; a wall mirrored across a parallel wall
     lands on another parallel wall (the room behind a corridor's glass onto the far corridor
@@ -269,7 +269,7 @@ def _reflectors(map_xy: np.ndarray, seg: np.ndarray, walls: np.ndarray, cfg: Gho
     d = walls[:, 2:] - walls[:, :2]
     cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
     parallel = np.vstack([seg[None], walls[cos > np.cos(np.radians(_PARALLEL_DEG))]])
-    return cKDTree(map_xy[~near_walls(map_xy, parallel, cfg.wall_band_m)])
+    return cKDTree(map_xy[~near_walls(map_xy, parallel, cfg.reflector_band_m)])
 
 
 def _mirror_images(

@@ -104,3 +104,70 @@ def test_a_local_surface_model_removes_the_whole_ghost():
     n, removed, wall_kept = _shares(xy, code)
     assert n >= 10 and removed >= 0.9
     assert wall_kept >= 0.6
+
+
+def _line(a, b, n, rng, jitter_m=0.03):
+    s = rng.uniform(0.0, 1.0, n)
+    return np.asarray(a) + s[:, None] * (np.asarray(b) - np.asarray(a)) + rng.normal(0.0, jitter_m, (n, 2))
+
+
+def _corridor_with_desks(rng):
+    """A corridor's walls y = -1.5 and y = +1.5 (x 0-20), a row of desks 0.5 m in front of the
+    left wall (y = 1.0, x 5-9) through whose gaps the wall is seen, and a sensor per point on
+    the centre line 2-6 m before it (along x)."""
+    right = _line((0, -1.5), (20, -1.5), 1500, rng)
+    left = _line((0, 1.5), (20, 1.5), 1500, rng)
+    desks = _line((5, 1.0), (9, 1.0), 600, rng)
+    xy = np.vstack([right, left, desks])
+    sensor = np.column_stack([np.clip(xy[:, 0] - rng.uniform(2, 6, len(xy)), 0, None), np.zeros(len(xy))])
+    return xy, sensor
+
+
+def test_a_row_of_desks_is_no_blocking_wall_the_corridor_walls_are():
+    """The desks fit as a line with a dense 4 m run, but the wall behind them is seen through
+    it, as many points as on the line: no wall. The corridor walls hide nothing."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import blocking_walls
+
+    rng = np.random.default_rng(0)
+    xy, sensor = _corridor_with_desks(rng)
+    desks = np.array([[5.0, 1.0, 9.0, 1.0]])
+    walls = np.array([[0.0, -1.5, 20.0, -1.5], [0.0, 1.5, 20.0, 1.5]])
+    kept = blocking_walls(np.vstack([walls, desks]), xy, sensor, xy, GhostConfig())
+    assert kept.tolist() == walls.tolist()
+
+
+def test_a_box_against_the_end_wall_is_the_reflector_of_its_image_behind_a_side_wall():
+    """A box in the corner against the end wall x = 20 (its points within the end wall's band)
+    mirrors across the side wall y = -1.5: its image 1 m behind the side wall is removed,
+    while the end wall's own band of hits mirrors onto nothing across it."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import behind_walls
+
+    rng = np.random.default_rng(1)
+    walls = np.array([[0.0, -1.5, 20.0, -1.5], [0.0, 1.5, 20.0, 1.5], [20.0, -1.5, 20.0, 1.5]])
+    box = np.array([19.85, -0.5]) + rng.normal(0, 0.05, (40, 2))
+    image = box * np.array([1.0, -1.0]) + np.array([0.0, -3.0])  # mirrored across y = -1.5
+    behind_end = np.column_stack([rng.uniform(20.5, 21.0, 20), rng.uniform(-1.0, 1.0, 20)])  # no reflector
+    wall_pts = np.vstack([_line(w[:2], w[2:], 800, rng) for w in walls])
+    xy = np.vstack([wall_pts, box, image, behind_end])
+    sensor = np.tile([12.0, 0.0], (len(xy), 1))
+    out = behind_walls(xy, sensor, walls, xy, GhostConfig())
+    n0 = len(wall_pts) + len(box)
+    assert out[n0 : n0 + len(image)].mean() > 0.9
+    assert not out[n0 + len(image) :].any()
+    assert not out[:n0].any()
+
+
+def test_a_desk_line_does_not_cut_the_far_end_wall_out_of_the_pool():
+    """The band of a line fitted to a row of desks leaves the pool along its run only: the end
+    wall its infinite line crosses 10 m on, seen sparsely, is still fitted."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import fit_walls
+
+    rng = np.random.default_rng(2)
+    desks = _line((5, 1.0), (9, 0.75), 700, rng)  # tilted: the line reaches x = 25 at y = 0
+    end = _line((25, -1.5), (25, 1.5), 160, rng)
+    walls = fit_walls(np.vstack([desks, end]), GhostConfig())
+    vertical = [w for w in walls if abs(w[2] - w[0]) < 0.3 and abs(w[0] - 25) < 0.2]
+    assert vertical and abs(vertical[0][3] - vertical[0][1]) > 2.5
