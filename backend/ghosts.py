@@ -6,12 +6,13 @@ front of it. Clutter (sidelobes, remnants of movers) lies in space that other ke
 carved free. The tests, on the consistency-filtered points, each point cast from its keyframe's
 optimised pose through the radar mount:
 
-- **behind a wall** (:func:`fit_walls`, :func:`behind_walls`): walls are RANSAC lines of the
-  points cut at gaps into dense runs; a point is removed when its ray crosses a wall, it lies
-  more than ``behind_margin_m`` beyond the wall's line, and its mirror image across the line
-  has points on no wall around it (the reflector), or it lies more than ``deep_behind_m``
-  beyond. A point seen through glass, or behind a row of desks taken for a wall, has no
-  reflector;
+- **behind a wall** (:func:`fit_walls`, :func:`blocking_walls`, :func:`behind_walls`): walls
+  are RANSAC lines of the points cut at gaps into dense runs, kept when they block (few points
+  are seen through them: a row of desks is no wall); a point is removed when its ray crosses a
+  wall, it lies more than ``behind_margin_m`` beyond the wall's line, and its mirror image
+  across the line has points off that wall's band around it (the reflector,
+  :func:`_reflectors`), or it lies more than ``deep_behind_m`` beyond. A point seen through
+  glass has no reflector, and a point on another fitted wall is structure;
 - **behind a surface** (optional, ``surface_test``): the same on the occupancy grid's blocking
   cells, the surface's normal from the principal axes of the map points around the cell;
 - **in free space**: the point's own cell (:func:`radarslam.backend.occupancy.build_occupancy`)
