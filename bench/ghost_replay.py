@@ -4,8 +4,8 @@
 ``map_points.npz`` holds the kept and the removed points), SOURCE the simulated source it ran
 (labels by the simulator's scatterers, cached as RUN/labels_all.npy); each JSON is a partial
 ``ghosts`` config. Prints, per variant (the defaults first), the floor-plan ghost share after
-removal, the share of static-structure points kept and the removal per stage and label
-(docs/ghosts.md).
+removal, the share of static-structure points kept, the kept points' length-weighted wall slope,
+point-to-wall median and far-wall offsets, and the removal per stage and label (docs/ghosts.md).
 """
 
 from __future__ import annotations
