@@ -162,6 +162,10 @@ class GraphConfig(_Section):
     #: same for registration factors (accumulated points are not independent, so the alignment's
     #: covariance is optimistic; docs/tuning.md)
     registration_cov_scale: float = 1.5
+    #: same for loop-closure factors (the verification's alignment covariance plus its
+    #: look-alikes' spread): a laser scan's points are not independent either, and its
+    #: closures came out ~10x overconfident against the logs' reference poses (docs/tuning.md)
+    loop_cov_scale: float = Field(1.0, gt=0.0)
     #: a registration factor joins keyframe k to the accepted registration this many keyframes
     #: back (1: the previous keyframe; see pipeline._registration_anchor), unless the two
     #: headings differ by more than the rotation limit (a turn: the previous keyframe): scan-to-map
@@ -251,6 +255,13 @@ class LoopClosureConfig(_Section):
     #: which verified closures of one keyframe enter the graph: information (the most
     #: informative one), fitness (the best overlap) or all
     select: Literal["information", "fitness", "all"] = "information"
+    #: a verified closure enters the graph only when it would pull the relative pose of its two
+    #: keyframes at least this fraction of the way to its measurement along some direction (the
+    #: largest eigenvalue of its Kalman gain: the graph's relative covariance against the
+    #: closure's); 0.5: skip a closure whose relative pose the graph already knows to within
+    #: the closure's own noise (it adds little but iSAM2 work, on revisited lattices ~n^1.5);
+    #: 0: every closure. Closures deferred to the final batch are not gated.
+    min_gain: float = Field(0.5, ge=0.0, lt=1.0)
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)
     cooldown_keyframes: int = 1
     #: refresh the full estimate used for candidate gating every N keyframes
@@ -363,11 +374,13 @@ class PipelineConfig(_Section):
 #: scan every few centimetres: one scan per keyframe, keyframes by motion, one ICP start in
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
-#: inputs are constant between samples); docs/tuning.md "Dense laser logs (issue 18)" measures each
+#: inputs are constant between samples), the closures' and the odometry's covariances scaled to
+#: what the logs' reference poses show; docs/tuning.md "Dense laser logs (issue 18)" measures each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25},
+        "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0},
         "registration": {"multistart_radius_m": 0.0},
         "loop_closure": {
             "search_radius_m": 0.0,

@@ -25,7 +25,7 @@ import numpy as np
 from radarslam.backend.config import PipelineConfig, RegistrationConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe
-from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
+from radarslam.backend.loop_closure import LoopCloser, LoopClosure, closure_gain, select_closures
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
 from radarslam.backend.yaw_bias import YawRateBiasFilter
@@ -178,7 +178,11 @@ class KeyframeBackend:
         self.loops: list[LoopClosure] = []
         self.deferred: list[LoopClosure] = []
         self.outcomes: list[KeyframeOutcome] = []
-        self._est = np.zeros((0, 3))  # cached graph estimate for candidate gating
+        # the graph's estimate for candidate gating, each row as iSAM2 last gave it (rows are
+        # re-read round robin and where a candidate needs them, never all at once: a full
+        # estimate per keyframe is a back-substitution over the whole graph)
+        self._est_rows = np.zeros((64, 3))
+        self._refresh_next = 0
         self._T_reg_prev: np.ndarray | None = None
         self._reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
 
@@ -284,20 +288,40 @@ class KeyframeBackend:
         self._T_reg_prev = T_reg
         return factor
 
+    @property
+    def _est(self) -> np.ndarray:
+        """(k + 1, 3) the estimate rows of the keyframes searched so far (a view)."""
+        return self._est_rows[: len(self.scans)]
+
+    def _refresh(self, rows) -> None:
+        """Re-read these keyframes' rows of the estimate from iSAM2 (one pose each)."""
+        for m in rows:
+            self._est_rows[m] = self.graph.latest(m)
+
+    def _track_estimate(self, k: int) -> None:
+        """Row k of the estimate, and ``refresh_keyframes`` older rows re-read round robin."""
+        if k >= len(self._est_rows):
+            self._est_rows = np.vstack([self._est_rows, np.zeros_like(self._est_rows)])
+        n = self.config.loop_closure.refresh_keyframes
+        old = [(self._refresh_next + q) % k for q in range(min(n, k))] if k else []
+        self._refresh_next = (old[-1] + 1) % k if old else 0
+        self._refresh([*old, k])
+
     def _close_loops(self, k: int, src: np.ndarray, out: KeyframeOutcome) -> None:
-        """Refresh the estimate, search and verify closures of keyframe k (unless cooling down
-        or too few points), add the selected ones; defer the held ones when none was added."""
+        """Track the estimate, search and verify closures of keyframe k (unless cooling down
+        or too few points), add the selected ones that carry information (``min_gain``); defer
+        the held ones when none was added."""
         t0 = time.perf_counter()
         lc_cfg = self.config.loop_closure
-        if k % lc_cfg.refresh_keyframes == 0 or len(self._est) < k:
-            self._est = self.graph.poses()
-        else:
-            self._est = np.vstack([self._est[:k], self.graph.latest(k)[None]])
+        self._track_estimate(k)
         self.closer.add_keyframe(k, self.scans, self._est)
         if self.cooldown.ready() and len(src) >= self.config.keyframes.min_points:
             out.verified = self._verified(k)
             online, held = split_closures(out.verified, lc_cfg.select)
             for lc in online:
+                if self._redundant(lc):
+                    self.counts["loop_redundant"] += 1
+                    continue
                 if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
                     self.loops.append(lc)
                     out.closures.append(lc)
@@ -309,14 +333,30 @@ class KeyframeBackend:
         if out.closures:
             t0 = time.perf_counter()
             self.graph.update(extra_iterations=2)
-            self._est = self.graph.poses()
+            self._refresh(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
             self.timers["graph"] += time.perf_counter() - t0
+
+    def _redundant(self, lc: LoopClosure) -> bool:
+        """True when the graph already knows the closure's relative pose so well that the
+        closure would pull it less than ``min_gain`` of the way along every direction."""
+        min_gain = self.config.loop_closure.min_gain
+        if min_gain <= 0:
+            return False
+        with self.profile("loop.gain_gate"):
+            rel = self.graph.relative_covariance(lc.i, lc.j)
+        return rel is not None and closure_gain(rel, self.config.graph.loop_cov_scale * lc.cov) < min_gain
 
     def _verified(self, k: int) -> list[LoopClosure]:
         tarr = np.asarray(self.times)
         verified = []
+        s = self.config.loop_closure.submap_keyframes
         with self.profile("loop.candidates"):
             candidates = self.closer.candidates(k, tarr, self._est)
+            if candidates:
+                # the candidates' submaps and guesses from their current estimate, then the
+                # candidates again (an old row may have moved since it was last read)
+                self._refresh(sorted({m for i, _, _ in candidates for m in range(max(0, i - s), i + 1)}))
+                candidates = self.closer.candidates(k, tarr, self._est)
         for i, how, guess in candidates:
             with self.profile("loop.chain_covariance"):
                 chain_cov = self.graph.relative_cov_bound(i, k)

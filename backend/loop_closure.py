@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
+from scipy.linalg import eigh
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
@@ -103,9 +104,10 @@ class KeyframeIndex:
     """Keyframe positions in a k-d tree (scipy cKDTree), for the candidates within a radius.
 
     The tree covers the positions as of its last build; keyframes added since are checked one
-    by one, and it is rebuilt when that tail reaches ``rebuild_keyframes`` or when the indexed
-    positions changed (the graph's estimate moved, e.g. after a closure). The answer is exactly
-    that of a scan over all positions."""
+    by one, and positions that moved since (the estimate's rows are re-read from the graph) are
+    covered by widening the tree's query by the largest move, then checking every hit at its
+    current position. It is rebuilt when the tail reaches ``rebuild_keyframes`` or a move
+    exceeds the radius. The answer is exactly that of a scan over all positions."""
 
     def __init__(self, rebuild_keyframes: int):
         self.rebuild_keyframes = max(int(rebuild_keyframes), 1)
@@ -115,14 +117,15 @@ class KeyframeIndex:
     def within(self, xy: np.ndarray, centre: np.ndarray, radius_m: float) -> np.ndarray:
         """Sorted indices of the positions ``xy`` (K, 2) within ``radius_m`` of ``centre``."""
         n = len(self._xy)
-        if n > len(xy) or len(xy) - n >= self.rebuild_keyframes or not np.array_equal(xy[:n], self._xy):
+        moved = float(np.max(np.hypot(*(xy[:n] - self._xy).T))) if 0 < n <= len(xy) else 0.0
+        if n > len(xy) or len(xy) - n >= self.rebuild_keyframes or moved > radius_m:
             self._xy = np.array(xy, dtype=float)
             self._tree = cKDTree(self._xy) if len(self._xy) else None
-            n = len(self._xy)
-        hits = np.asarray(self._tree.query_ball_point(centre, radius_m), dtype=int) if self._tree is not None else []
-        tail = np.arange(n, len(xy))
-        tail = tail[np.hypot(*(xy[tail] - centre).T) <= radius_m] if len(tail) else tail
-        return np.sort(np.concatenate([np.asarray(hits, dtype=int), tail]))
+            n, moved = len(self._xy), 0.0
+        hits = self._tree.query_ball_point(centre, radius_m + moved) if self._tree is not None else []
+        idx = np.concatenate([np.asarray(hits, dtype=int), np.arange(n, len(xy))])
+        idx = idx[np.hypot(*(xy[idx] - centre).T) <= radius_m] if len(idx) else idx
+        return np.sort(idx)
 
 
 @dataclass
@@ -161,6 +164,17 @@ def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
     if how == "fitness":
         return [max(closures, key=lambda lc: lc.fitness)]
     return [min(closures, key=lambda lc: np.linalg.slogdet(lc.cov)[1])]
+
+
+def closure_gain(graph_cov: np.ndarray, closure_cov: np.ndarray) -> float:
+    """The largest eigenvalue of a closure's Kalman gain on the relative pose it measures,
+    ``graph_cov (graph_cov + closure_cov)^-1``: the fraction of the way to its measurement the
+    closure would pull that relative pose along its most informative direction (0: the graph
+    already knows it exactly, 1: the graph knows nothing of it). Its eigenvalues are
+    ``l / (1 + l)`` for the generalised eigenvalues ``l`` of ``graph_cov`` against ``closure_cov``."""
+    lam = eigh(0.5 * (graph_cov + graph_cov.T), 0.5 * (closure_cov + closure_cov.T), eigvals_only=True)
+    top = max(float(lam[-1]), 0.0)
+    return top / (1.0 + top)
 
 
 def start_offsets(cfg: LoopClosureConfig, chain_cov: np.ndarray | None) -> np.ndarray:

@@ -79,14 +79,15 @@ def _factor_stream(quick: bool):
 
 
 #: parts of the graph stage, in the order they are printed (incremental, then final batch)
-INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estimate")
+INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estimate", "gain_gate")
 BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
 LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
     "latest": "latest(k-1): iSAM2 estimate of one pose",
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update(extra_iterations=2) after a closure",
-    "full_estimate": "poses(): the full estimate (every refresh_keyframes and after a closure)",
+    "full_estimate": "poses(): the full estimate (only when the final batch fails)",
+    "gain_gate": "relative_covariance: a closure's information gate (joint marginal)",
     "loop_free_lm": "batch: loop-free LM (chain start + LM)",
     "marginals_gate": "batch: loop-free Marginals + closure gate",
     "gnc": "batch: GNC over the whole graph",
@@ -136,6 +137,9 @@ def _timed_graph_class():
 
         def poses(self):
             return self._timed("full_estimate", super().poses)
+
+        def relative_covariance(self, i, k):
+            return self._timed("gain_gate", super().relative_covariance, i, k)
 
         def relative_cov_bound(self, i, k):
             return self._timed("cov_bound", super().relative_cov_bound, i, k)
