@@ -175,6 +175,22 @@ def test_keyframe_index_answers_as_a_scan_over_all_positions():
         np.testing.assert_array_equal(index.within(xy, centre, radius), want)
 
 
+def test_keyframe_index_with_rows_moved_one_by_one():
+    """The back-end re-reads single rows of the estimate (round robin, candidates): radius
+    queries stay those of a scan over the current positions, moves small and large."""
+    from radarslam.backend.loop_closure import KeyframeIndex
+
+    rng = np.random.default_rng(9)
+    xy = np.cumsum(rng.normal(scale=0.7, size=(400, 2)), axis=0)
+    index = KeyframeIndex(10)
+    for k in range(1, len(xy)):
+        rows = rng.integers(0, k, size=3)
+        xy[rows] += rng.normal(scale=0.05 if k % 50 else 4.0, size=(3, 2))
+        centre, radius = xy[k], 3.0
+        want = np.flatnonzero(np.hypot(*(xy[:k] - centre).T) <= radius)
+        np.testing.assert_array_equal(index.within(xy[:k], centre, radius), want)
+
+
 def test_descriptor_distance_is_the_best_roll_by_the_definition():
     """The vectorised distance against the definition, one roll of B at a time."""
     from radarslam.backend.loop_closure import descriptor_distance
