@@ -375,7 +375,9 @@ class PipelineConfig(_Section):
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
-#: what the logs' reference poses show; docs/tuning.md "Dense laser logs (issue 18)" measures each
+#: what the logs' reference poses show, and every verified closure (no information gate: the
+#: odometry stays overconfident there, so the graph's own covariance misjudges what a closure
+#: adds); docs/tuning.md "Dense laser logs (issue 18)" measures each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
@@ -387,6 +389,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
             "max_verifications": 3,
             "cooldown_keyframes": 1,
             "submap_keyframes": 1,
+            "min_gain": 0.0,
         },
     },
 }
