@@ -67,13 +67,14 @@ def real_graph_rows() -> list[dict]:
     return rows
 
 
-def _factor_stream(quick: bool):
-    from radarslam.backend.config import load_config
+def _factor_stream(quick: bool, overrides: dict | None = None):
+    from radarslam.backend.config import _merge, load_config
     from radarslam.backend.pipeline import SlamPipeline
     from radarslam.datasets import open_log
 
     log = open_log(REPO / "scenarios" / "loop.yaml", with_cubes=False)
-    cfg = load_config(overrides={"frontend": {"source": "oracle"}, "kiss_icp_peer": False})
+    base = {"frontend": {"source": "oracle"}, "kiss_icp_peer": False}
+    cfg = load_config(overrides=_merge(base, overrides or {}))
     res = SlamPipeline(cfg).run(log, progress=False, max_frames=800 if quick else None)
     return res, cfg
 
@@ -370,8 +371,8 @@ def pipeline_rows(res) -> list[dict]:
     return rows
 
 
-def growth_rows(quick: bool) -> list[dict]:
-    res, cfg = _factor_stream(quick)
+def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
+    res, cfg = _factor_stream(quick, overrides)
     reps = (1, 4) if quick else (1, 4, 16)
     hi = reps[-1]
     # one throw-away run first: the first calls into gtsam pay one-off costs that would make
@@ -513,13 +514,35 @@ def growth_rows(quick: bool) -> list[dict]:
     return rows
 
 
-def run(quick: bool = False) -> list[dict]:
-    return real_graph_rows() + growth_rows(quick)
+def run(quick: bool = False, overrides: dict | None = None) -> list[dict]:
+    return real_graph_rows() + growth_rows(quick, overrides)
+
+
+def _overrides(sets: list[str]) -> dict:
+    """``--set section.key=value`` (YAML value) as nested overrides of the replayed run's config."""
+    import yaml
+
+    out: dict = {}
+    for item in sets:
+        key, _, value = item.partition("=")
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = yaml.safe_load(value)
+    return out
 
 
 if __name__ == "__main__":
+    import argparse
+
     from radarslam.environment import versions_line
 
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--set", dest="sets", action="append", default=[], help="config override, e.g. loop_closure.min_gain=0.75"
+    )
+    a = ap.parse_args()
     print(f"environment: {versions_line()}")
-    for r in run(quick=False):
+    for r in run(quick=False, overrides=_overrides(a.sets)):
         print(f"{r['figure']:<104} {r['value']!s:>22} {r['unit']}")
