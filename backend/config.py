@@ -264,8 +264,10 @@ class LoopClosureConfig(_Section):
     min_gain: float = Field(0.5, ge=0.0, lt=1.0)
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)
     cooldown_keyframes: int = 1
-    #: refresh the full estimate used for candidate gating every N keyframes
-    refresh_keyframes: int = 10
+    #: the estimate used for candidate gating: this many of its rows re-read from iSAM2 a
+    #: keyframe (round robin, one pose each; the candidates' own rows are re-read before
+    #: verification), and the keyframe index rebuilt every this many keyframes
+    refresh_keyframes: int = Field(10, ge=1)
 
     @property
     def gate_chi2(self) -> float:
