@@ -8,8 +8,8 @@ time.
 
 Cubes are simulated and run through the DSP front-end once per scene and frame budget: the
 point scans are cached as native logs under ``out/bench_families_points/<code hash>/`` (the hash
-covers the simulator, radar model and front-end sources and the numpy/scipy versions, so a change
-there makes new entries), and ``radarslam batch`` runs the back-end and eval on them. The batch is
+covers the source files the points depend on, ``POINTS_CODE``, and the numpy/scipy versions, so a
+change there makes new entries), and ``radarslam batch`` runs the back-end and eval on them. The batch is
 what the issue's 30-minute budget is measured on; the bench prints the time spent making points too.
 
 ``quick``: one seed per family and split, the first ``QUICK_FRAMES`` frames of each (a check of
@@ -38,8 +38,38 @@ REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "out" / "bench_families"
 #: point scans made once from the cubes by the DSP front-end, one native log per scene
 POINTS_CACHE = REPO / "out" / "bench_families_points"
-#: the code that makes a scene's point scans (simulator, radar model, front-end): its hash keys the cache
-POINTS_CODE = ("datasets", "frontend", "radarslam")
+#: the source files that make a scene's point scans (scenario and family generator, simulator,
+#: radar model, front-end, the native log writer and ``simulate --points``): their hash keys the
+#: cache, so a change to a log reader, the back-end, eval or another CLI command keeps it
+POINTS_CODE = (
+    "datasets/families.py",
+    "datasets/floorplan.py",
+    "datasets/native.py",
+    "datasets/odometry_check.py",
+    "datasets/scenario.py",
+    "datasets/simulator.py",
+    "datasets/tum.py",
+    "frontend/*.py",
+    "radarslam/geometry.py",
+    "radarslam/radar.py",
+    "radarslam/types.py",
+    "radarslam/yamlio.py",
+    "radarslam/cli/simulate.py",
+)
+#: modules ``radarslam simulate --points`` loads that do not change the points it writes (package
+#: init files, the other CLI commands, the log-reader registry, errors, progress lines, the
+#: atomic rename, worker start-up); tests/test_bench_families.py checks that every module the
+#: command loads is in one of the two lists
+POINTS_CODE_EXEMPT = (
+    "datasets/__init__.py",
+    "datasets/registry.py",
+    "radarslam/__init__.py",
+    "radarslam/atomic.py",
+    "radarslam/errors.py",
+    "radarslam/progress.py",
+    "radarslam/workers.py",
+    "radarslam/cli/*.py",
+)
 WORKERS = 2
 QUICK_FRAMES = 600
 #: per-scene frame budget of the full run (``--frames=N`` overrides it): the first 600 frames (30 s
@@ -80,11 +110,22 @@ def points_code_hash() -> str:
     import scipy
 
     h = hashlib.sha256(f"numpy {numpy.__version__} scipy {scipy.__version__}".encode())
-    for top in POINTS_CODE:
-        for f in sorted((REPO / top).rglob("*.py")):
-            h.update(str(f.relative_to(REPO)).encode())
-            h.update(f.read_bytes())
+    for f in points_code_files():
+        h.update(str(f.relative_to(REPO)).encode())
+        h.update(f.read_bytes())
     return h.hexdigest()[:12]
+
+
+def points_code_files() -> list[Path]:
+    """The files of ``POINTS_CODE``, sorted (a pattern that matches nothing is an error: a moved file
+    must not drop out of the hash unnoticed)."""
+    files: set[Path] = set()
+    for pattern in POINTS_CODE:
+        found = sorted(REPO.glob(pattern))
+        if not found:
+            raise FileNotFoundError(f"bench_families.POINTS_CODE: {pattern} matches no file under {REPO}")
+        files.update(found)
+    return sorted(files)
 
 
 def points_log(source: str, frames: int, code: str) -> Path:
@@ -248,7 +289,13 @@ def run(
     return rows
 
 
+_FLAGS = ("--quick", "--points-only")
+_OPTIONS = ("split", "frames", "train-scenes", "test-scenes")
+
 if __name__ == "__main__":
+    unknown = [a for a in sys.argv[1:] if a not in _FLAGS and a.removeprefix("--").split("=", 1)[0] not in _OPTIONS]
+    if unknown:  # e.g. --help: print the usage rather than start an hour of simulation
+        raise SystemExit(f"bench_families.py: unknown argument {unknown[0]}\n{__doc__.rsplit(chr(10) * 2, 1)[-1]}")
     opts = dict(a.removeprefix("--").split("=", 1) for a in sys.argv[1:] if "=" in a)
     chosen = tuple(opts["split"].split(",")) if "split" in opts else tuple(SPLITS)
     n_frames = int(opts["frames"]) if "frames" in opts else None
