@@ -50,10 +50,11 @@ of the front-end's ego-velocity (its estimator's bias: 0.2-0.4 % on the simulate
 at 0.5 % by tests/test_frontend_ego_bias.py) passes unseen into the wheel scale and the distance
 travelled. The filter's speed v is therefore the radar's speed (the wheel scale is estimated
 against it, the observable ratio), and the poses integrate the true speed (1 - e) v with e a
-zero-mean constant of 1-sigma ``EkfConfig.radar_scale_sigma``. e enters the prediction only,
-linearly, and no measurement, so it is never updated (a Schmidt consider parameter without the
+constant of mean ``EkfConfig.radar_scale_mean`` (a known bias of the front-end; 0 by default,
+docs/tuning.md) and 1-sigma ``EkfConfig.radar_scale_sigma``.
+e enters the prediction only and no measurement, so it is never updated (a Schmidt consider parameter without the
 spurious information an estimated unobservable state picks up from Jacobians evaluated at moving
-estimates) while its variance reaches the pose covariance. Its variance is switched on at the
+estimates) while its variance reaches the pose covariance. Its mean and variance are switched on at the
 first radar update (logs without radar keep the wheels as the speed reference); the wheel
 scale's error against the true speed then has the variance P_scale + P_e (:attr:`OdometryEKF.wheel_scale_sigma`).
 
@@ -176,6 +177,15 @@ class EkfConfig(BaseModel):
         description="1-sigma scale error of the radar ego-velocity, the speed reference (consider "
         "parameter): the front-end's bias bound 0.5 % (tests/test_frontend_ego_bias.py) as 2 sigma; 0: exact",
     )
+    radar_scale_mean: float = Field(
+        0.0,
+        gt=-0.05,
+        lt=0.05,
+        description="mean of the radar ego-velocity's scale error e (the consider parameter: true speed = "
+        "(1 - e) v), a known systematic speed bias of the front-end. 0 (default): the DSP front-end's v_x "
+        "comes out -0.10..-0.45 % low on the stored train scenes, but -0.0024 helped the EKF at 30 s and "
+        "hurt it at 15 s (docs/tuning.md)",
+    )
     radar_cov_scale: float = Field(
         1.0,
         gt=0,
@@ -236,8 +246,9 @@ class _UnicycleEKF(ExtendedKalmanFilter):
         x = self.x
         dt = self.dt_s
         yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
-        x[IX] += x[IV] * dt * math.cos(yaw_mid)
-        x[IY] += x[IV] * dt * math.sin(yaw_mid)
+        v_true = (1.0 - x[IRSCALE]) * x[IV]  # the speed reference's scale error (0 until the radar is it)
+        x[IX] += v_true * dt * math.cos(yaw_mid)
+        x[IY] += v_true * dt * math.sin(yaw_mid)
         x[IYAW] = wrap_angle(x[IYAW] + x[IW] * dt)
 
 
@@ -469,14 +480,15 @@ class OdometryEKF:
         yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
         cm, sm = math.cos(yaw_mid), math.sin(yaw_mid)
         v = x[IV]
-        x_mid = x[IX] + 0.5 * v * dt * cm
-        y_mid = x[IY] + 0.5 * v * dt * sm
+        k_true = 1.0 - x[IRSCALE]
+        x_mid = x[IX] + 0.5 * k_true * v * dt * cm
+        y_mid = x[IY] + 0.5 * k_true * v * dt * sm
         # world-frame pose error: xi_{k+1} = xi_k + Ad(T_mid) (dv dt, 0, dw dt), where
         # Ad(T) = [[R, (y, -x)^T], [0, 1]] (gtsam Pose2.AdjointMap); the midpoint pose stands for
         # T_k J_l(u dt) of the step. F is the identity except these columns of the pose rows.
         F = self._F
-        F[IX, IV] = dt * cm
-        F[IY, IV] = dt * sm
+        F[IX, IV] = k_true * dt * cm
+        F[IY, IV] = k_true * dt * sm
         F[IX, IW] = dt * y_mid
         F[IY, IW] = -dt * x_mid
         F[IYAW, IW] = dt
@@ -705,6 +717,7 @@ class OdometryEKF:
             # from now on the speed is on the radar's scale: its scale error reaches the poses
             # (e is uncorrelated with everything so far: setting its variance now is consistent)
             self._radar_is_reference = True
+            kf.x[IRSCALE] = self.config.radar_scale_mean
             kf.P[IRSCALE, IRSCALE] = self.config.radar_scale_sigma**2
         return True
 

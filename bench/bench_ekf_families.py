@@ -8,12 +8,14 @@ Radar ego-velocity, two sources:
 
 - ``--logs DIR``: point-scan logs made once with ``radarslam simulate family:NAME:SEED -o
   DIR/NAME_SEED --points --no-cubes --frames N`` (the DSP front-end's points); the ego-velocity
-  is the front-end's estimator on them (``backend.scans.PointScans``, the wheels as the hint);
+  is the front-end's estimator on them, the wheels as the hint, with the covariance of the cube
+  path (``--ego frontend``) or of the batch on stored points (``--ego points``:
+  ``backend.scans.PointScans``, the estimator without the angle sigma, floored at 2 cm/s);
 - otherwise ``family:NAME:SEED`` sources simulated without cubes, and the true radar-frame
   velocity plus white noise (2.2 / 10.6 mm/s in v_x / v_y, the front-end's level), optionally an
   offset and a scale error of v_y (``--vy-bias-mps``, ``--vy-scale``: the front-end's systematic errors).
 
-``python bench/bench_ekf_families.py [--logs DIR] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
+``python bench/bench_ekf_families.py [--logs DIR [--ego points]] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
 """
 
 from __future__ import annotations
@@ -82,6 +84,27 @@ def _log_ego(log, frames):
     return out
 
 
+def _points_ego(log, frames):
+    """The ego-velocity the batch's point-scan path gives the EKF (``backend.scans.PointScans``:
+    the estimator without the angle sigma, its covariance floored at
+    ``EGO_VELOCITY_SIGMA_FLOOR_MPS``), the wheels as the hint."""
+    from radarslam.backend.config import FrontendSection
+    from radarslam.backend.scans import PointScans
+    from radarslam.geometry import radar_velocity
+
+    source = PointScans(FrontendSection(), log.radar_config)
+    out = []
+    for f in frames:
+        o = f.odometry
+        hint = None
+        if o is not None and len(o):
+            hint = radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
+        source.set_hint(hint)
+        scan = source(f)
+        out.append(None if scan.ego_velocity is None else (scan.ego_velocity, scan.ego_velocity_cov))
+    return out
+
+
 def _log_dir(logs: Path, source: str) -> Path:
     """``LOGS/NAME_SEED`` for ``family:NAME:SEED``, ``LOGS/NAME`` for a built-in scene."""
     return logs / "_".join(source.split(":")[1:]) if ":" in source else logs / source
@@ -137,11 +160,16 @@ def _open(source: str, logs: Path | None, n: int | None):
     return log, [Frame(index=i, t=float(t[i]), odometry=log.odometry(i), imu=log.imu(i)) for i in range(n)]
 
 
-def scene_row(source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=(0.0, 0.0)) -> dict:
+def scene_row(
+    source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=(0.0, 0.0), ego_path: str = "frontend"
+) -> dict:
     sc = _scenario(source)
     seed = sc.seed
     log, frames = _open(source, logs, n)
-    ego = _log_ego(log, frames) if logs is not None else _truth_ego(log, frames, int(seed), *vy)
+    if logs is None:
+        ego = _truth_ego(log, frames, int(seed), *vy)
+    else:
+        ego = _points_ego(log, frames) if ego_path == "points" else _log_ego(log, frames)
     gt_all = log.ground_truth
     t = np.array([f.t for f in frames])
     gt = Trajectory2D(t, *(np.interp(t, gt_all.t, a) for a in (gt_all.x, gt_all.y, np.unwrap(gt_all.yaw))))
@@ -205,6 +233,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("sources", nargs="*", default=TRAIN)
     ap.add_argument("--logs", type=Path)
     ap.add_argument("--frames", type=int)
+    ap.add_argument(
+        "--ego",
+        choices=("frontend", "points"),
+        default="frontend",
+        help="with --logs: the cube path's ego-velocity covariance (frontend) or the batch's point-scan path (points)",
+    )
     ap.add_argument("--vy-bias-mps", type=float, default=0.0, help="truth inputs: radar v_y offset")
     ap.add_argument("--vy-scale", type=float, default=0.0, help="truth inputs: radar v_y scale error")
     ap.add_argument("--set", action="append", default=[], help="ekf.KEY=VALUE (EkfConfig field)")
@@ -220,16 +254,19 @@ def main(argv: list[str]) -> int:
     for s in a.sources:
         if a.logs is not None and not (_log_dir(a.logs, s) / "manifest.json").exists():
             continue
-        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale))
+        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale), a.ego)
         rows.append(r)
         print(_fmt(r), flush=True)
     if rows:
         wheeled = [r for r in rows if math.isfinite(r["wheel"][0])]
         ratio = np.median([r["wheel"][2] for r in wheeled]) / np.median([r["ekf"][2] for r in wheeled])
         worse = sum(_worse(r) for r in wheeled)
+        # the front-end's speed scale error over the scenes: what ekf.radar_scale_mean is set to
+        v_x = [r["vy"][2] for r in rows if math.isfinite(r["vy"][2])]
         print(
             f"scenes {len(rows)} ({len(wheeled)} with wheels), EKF worse than wheels (ATE or heading) on "
-            f"{worse}; median RPE 1 m wheel/EKF {ratio:.1f}x"
+            f"{worse}; median RPE 1 m wheel/EKF {ratio:.1f}x; front-end v_x scale error mean "
+            f"{100 * np.mean(v_x):+.3f} % (sd {100 * np.std(v_x):.3f} %)"
         )
     return 0
 

@@ -115,7 +115,7 @@ def test_radar_scale_error_goes_unseen_into_the_wheel_scale_and_its_sigma_covers
 
 
 def test_monte_carlo_pose_nees_with_a_radar_scale_error_drawn_from_its_prior():
-    """Radar scale errors drawn from N(0, 0.25 %): the final pose NEES sum is in its chi-square
+    """Radar scale errors drawn from the prior N(radar_scale_mean, 0.25 %): the final pose NEES sum is in its chi-square
     99 % interval with the consider parameter and above it without (radar_scale_sigma = 0)."""
     rng = np.random.default_rng(5)
     runs = 16
@@ -123,7 +123,7 @@ def test_monte_carlo_pose_nees_with_a_radar_scale_error_drawn_from_its_prior():
     for k in range(runs):
         log = _scaled(
             make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=300 + k, radar_sigma=0.01, bias_degps=0.0),
-            float(rng.normal(0.0, 0.0025)),
+            float(rng.normal(EkfConfig().radar_scale_mean, 0.0025)),
         )
         true_pose = gtsam.Pose2(*log.truth.xyyaw[-1])
         for name, sigma in (("with", 0.0025), ("without", 0.0)):
@@ -135,6 +135,18 @@ def test_monte_carlo_pose_nees_with_a_radar_scale_error_drawn_from_its_prior():
     assert sum(nees["without"]) > hi, f"without the radar scale error: mean NEES {np.mean(nees['without']):.2f}"
 
 
+def test_the_radar_scale_mean_removes_a_known_front_end_speed_bias_from_the_distance():
+    """A radar 0.3 % slow, straight at 0.5 m/s for 60 s: with that bias as the consider parameter's
+    mean the distance is right to a fraction of the bias, with an unbiased prior it is short by it."""
+    e = -0.003
+    log = _scaled(make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=13, radar_sigma=0.01, bias_degps=0.0), e)
+    true_x = log.truth.xyyaw[-1][0]
+    short = _run(log, EkfConfig(radar_scale_mean=0.0)).pose[0] - true_x
+    known = _run(log, EkfConfig(radar_scale_mean=e)).pose[0] - true_x
+    assert short == pytest.approx(e * true_x, rel=0.3)
+    assert abs(known) < 0.2 * abs(short)
+
+
 def test_without_radar_the_wheels_stay_the_speed_reference():
     """No radar update: the radar's scale error must not reach the poses (its variance stays off)."""
     log = make_log([(2.0, 0.0, 0.0), (20.0, 0.5, 0.1)], seed=12)
@@ -142,3 +154,6 @@ def test_without_radar_the_wheels_stay_the_speed_reference():
     a, b = _run(log, EkfConfig(radar_scale_sigma=0.0)), _run(log, EkfConfig(radar_scale_sigma=0.01))
     np.testing.assert_array_equal(a.pose_cov, b.pose_cov)
     assert b.wheel_scale_sigma == pytest.approx(math.sqrt(b.state_cov[5, 5]))
+    # nor its mean: the poses are the wheels' with any radar_scale_mean
+    c = _run(log, EkfConfig(radar_scale_sigma=0.01, radar_scale_mean=0.0))
+    np.testing.assert_array_equal(b.pose, c.pose)
