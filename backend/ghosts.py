@@ -274,18 +274,29 @@ def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
     return np.r_[seg[:2] - by_m * u, seg[2:] + by_m * u]
 
 
-def _reflectors(map_xy: np.ndarray, seg: np.ndarray, walls: np.ndarray, cfg: GhostConfig) -> cKDTree:
-    """The map points (``map_xy``) that can be the reflector of a mirror image across ``seg``:
-    those off the band of hits (``reflector_band_m``) of this wall and of every wall of ``walls``
-    within ``_PARALLEL_DEG`` of it. A box
+def _wall_bands(map_xy: np.ndarray, walls: np.ndarray, cfg: GhostConfig) -> np.ndarray:
+    """(L, N) bool: the map points within ``reflector_band_m`` of each wall of ``walls`` (L, 4),
+    computed once for the reflector sets of every wall (:func:`_reflectors`)."""
+    bands = np.zeros((len(walls), len(map_xy)), bool)
+    for i, w in enumerate(walls):
+        bands[i] = near_walls(map_xy, w[None], cfg.reflector_band_m)
+    return bands
+
+
+def _reflectors(map_xy: np.ndarray, i: int, walls: np.ndarray, bands: np.ndarray) -> cKDTree:
+    """The map points (``map_xy``) that can be the reflector of a mirror image across wall ``i``
+    of ``walls``: those off the band of hits (``bands``, :func:`_wall_bands`) of this wall and of
+    every wall within ``_PARALLEL_DEG`` of it. A box
     against the end wall mirrors across the side walls; a wall mirrored across a parallel wall
     lands on another parallel wall (the room behind a corridor's glass onto the far corridor
     wall), which the simulator, mirroring objects and people only, never makes a ghost of."""
+    seg = walls[i]
     u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
     d = walls[:, 2:] - walls[:, :2]
     cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    parallel = np.vstack([seg[None], walls[cos > np.cos(np.radians(_PARALLEL_DEG))]])
-    return cKDTree(map_xy[~near_walls(map_xy, parallel, cfg.reflector_band_m)])
+    parallel = cos > np.cos(np.radians(_PARALLEL_DEG))
+    parallel[i] = True
+    return cKDTree(map_xy[~bands[parallel].any(axis=0)])
 
 
 def _mirror_images(
@@ -312,10 +323,11 @@ def blocking_walls(
     images) and a room through glass, a few against the wall's own hits; through a row of desks
     or a line of clutter across the corridor it sees the walls beyond, as many as on the line."""
     keep = []
-    for seg in walls:
+    bands = _wall_bands(map_xy, walls, cfg)
+    for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
         idx = np.nonzero(hidden)[0]
-        mirrored = _mirror_images(xy[idx], seg, s_p[idx], _reflectors(map_xy, seg, walls, cfg), cfg)
+        mirrored = _mirror_images(xy[idx], seg, s_p[idx], _reflectors(map_xy, i, walls, bands), cfg)
         through = len(idx) - int(mirrored.sum())
         on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
         keep.append(through <= cfg.wall_see_through_share * (through + on))
@@ -333,10 +345,11 @@ def behind_walls(
     (the reflector may be out of the map: behind the radar, say). A point behind a line of
     desks, or seen through a glass wall, has no such reflector."""
     out = np.zeros(len(xy), bool)
-    for seg in walls:
+    bands = _wall_bands(map_xy, walls, cfg)
+    for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
         cand = np.nonzero(hidden & ~out)[0]
-        mirrored = _mirror_images(xy[cand], seg, s_p[cand], _reflectors(map_xy, seg, walls, cfg), cfg)
+        mirrored = _mirror_images(xy[cand], seg, s_p[cand], _reflectors(map_xy, i, walls, bands), cfg)
         out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return out
 
