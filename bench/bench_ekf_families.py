@@ -61,6 +61,17 @@ def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float
     return [(x, cov) for x in vr]
 
 
+def _wheel_hint(log, frame):
+    """The radar velocity the frame's mean wheel speed and yaw rate give (the estimator's hint),
+    or None without wheel samples."""
+    from radarslam.geometry import radar_velocity
+
+    o = frame.odometry
+    if o is None or not len(o):
+        return None
+    return radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
+
+
 def _log_ego(log, frames):
     """The DSP front-end's ego-velocity on its stored points: its estimator and covariance as in
     ``DualModeFrontend.classify`` (without the point-scan path's 2 cm/s floor), the wheels as the hint."""
@@ -68,15 +79,11 @@ def _log_ego(log, frames):
     from radarslam.backend.scans import PointScans
     from radarslam.frontend import estimate_ego_velocity
     from radarslam.frontend.pipeline import ANGLE_SIGMA_RAD
-    from radarslam.geometry import radar_velocity
 
     vres = PointScans(FrontendSection(), log.radar_config)._v_res
     out = []
     for f in frames:
-        o = f.odometry
-        hint = None
-        if o is not None and len(o):
-            hint = radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
+        hint = _wheel_hint(log, f)
         pts = f.points[np.isfinite(f.points["radial_velocity"])]
         res = estimate_ego_velocity(pts, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint)
         ok = res.accepted and np.all(np.isfinite(res.velocity_mps))
@@ -90,15 +97,11 @@ def _points_ego(log, frames):
     ``EGO_VELOCITY_SIGMA_FLOOR_MPS``), the wheels as the hint."""
     from radarslam.backend.config import FrontendSection
     from radarslam.backend.scans import PointScans
-    from radarslam.geometry import radar_velocity
 
     source = PointScans(FrontendSection(), log.radar_config)
     out = []
     for f in frames:
-        o = f.odometry
-        hint = None
-        if o is not None and len(o):
-            hint = radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
+        hint = _wheel_hint(log, f)
         source.set_hint(hint)
         scan = source(f)
         out.append(None if scan.ego_velocity is None else (scan.ego_velocity, scan.ego_velocity_cov))
