@@ -253,7 +253,7 @@ class _Run:
         self.counts.update(b.summary_counts())
         ekf = self.odometry.ekf
         return SlamResult(
-            source=str(getattr(self.log_obj, "path", "")),
+            source=str(self.log_obj.path),
             frontend_source=self.scan_source.name,
             frame_t=ft,
             ekf=ekf_traj,
@@ -271,10 +271,10 @@ class _Run:
             graph_info=graph_info,
             ekf_stats=dict(ekf.stats) if ekf is not None else {},
             ground_truth=self.log_obj.ground_truth,
-            floorplan=getattr(self.log_obj, "floorplan", None),
+            floorplan=self.log_obj.floorplan,
             error=self.error,
             radar_mount=tuple(float(v) for v in self.mount),
-            radar_config=getattr(self.log_obj, "radar_config", None),
+            radar_config=self.log_obj.radar_config,
             outcomes=b.outcomes,
             sensor=self.log_obj.sensor,
         )

@@ -356,8 +356,8 @@ class _LogWriter:
         self.cube_format = cube_format
         self.chunk_frames = chunk_frames
         self.make_points = make_points
-        self.has_odo = bool(getattr(src, "has_wheel_odometry", True))
-        self.has_imu = bool(getattr(src, "has_imu", False))
+        self.has_odo = bool(src.has_wheel_odometry)
+        self.has_imu = bool(src.has_imu)
         self.odo_w = _CsvWriter(out / ODOMETRY_NAME, ODOMETRY_HEADER) if self.has_odo else None
         self.imu_w = _CsvWriter(out / IMU_NAME, IMU_HEADER) if self.has_imu else None
         self.chunk: _ChunkWriter | None = None
@@ -523,7 +523,7 @@ def _settle_frames(out: Path, writer: _LogWriter) -> None:
 def _write_side_files(out: Path, src: Log) -> tuple[Trajectory2D | None, FloorPlan | None]:
     """Ground truth, floor plan and scenario of the source, each removed when the source has none.
     Returns (ground truth, floor plan) for the manifest."""
-    gt = getattr(src, "ground_truth", None)
+    gt = src.ground_truth
     if gt is not None:
         write_tum(out / GT_TUM_NAME, gt, "T_world_robot, world frame (x forward, y left, yaw ccw)")
         rows = "\n".join(",".join(_fmt(float(v)) for v in row) for row in zip(gt.t, gt.x, gt.y, gt.yaw))
@@ -531,14 +531,14 @@ def _write_side_files(out: Path, src: Log) -> tuple[Trajectory2D | None, FloorPl
     else:
         for name in (GT_TUM_NAME, GT_CSV_NAME):
             (out / name).unlink(missing_ok=True)
-    fp = getattr(src, "floorplan", None)
+    fp = src.floorplan
     if fp is not None:
         write_floorplan(out / FLOORPLAN_NAME, fp)
     else:
         (out / FLOORPLAN_NAME).unlink(missing_ok=True)
 
     # optional like the floor plan above: a source that is not a simulated log has no scenario
-    scenario_yaml = getattr(src, "scenario_yaml", None)
+    scenario_yaml = src.scenario_yaml
     if scenario_yaml is not None:
         write_text(out / SCENARIO_NAME, scenario_yaml)
     else:
@@ -560,7 +560,7 @@ def _cubes_entry(writer: _LogWriter) -> dict | None:
 
 def _manifest(src: Log, writer: _LogWriter, gt: Trajectory2D | None, fp: FloorPlan | None) -> dict:
     """The manifest of a written log (what ``NativeLog`` validates with ``_Manifest``)."""
-    rc = getattr(src, "radar_config", None)
+    rc = src.radar_config
     from radarslam import __version__
 
     odo_w, imu_w, chunks = writer.odo_w, writer.imu_w, writer.chunks
@@ -578,8 +578,8 @@ def _manifest(src: Log, writer: _LogWriter, gt: Trajectory2D | None, fp: FloorPl
             "w_radps, yaw_rate_radps": "rad/s",
             "cubes": "ADC counts, complex noise of unit variance per sample",
         },
-        "radar_config": rc.to_dict() if hasattr(rc, "to_dict") else None,
-        "radar_mount": [float(v) for v in getattr(src, "radar_mount", (0.0, 0.0, 0.0))],
+        "radar_config": rc.to_dict() if rc is not None else None,
+        "radar_mount": [float(v) for v in src.radar_mount],
         "n_frames": writer.k,
         "t_first": chunks[0]["t_first"],
         "t_last": chunks[-1]["t_last"],
@@ -638,7 +638,7 @@ def write_native_log(
     """
     _check_write_args(cube_format, chunk_frames)
     out = Path(out_dir)
-    src_name = getattr(src, "path", None) or "log"
+    src_name = src.path or "log"
     if isinstance(src, NativeLog) and Path(src.path).resolve() == out.resolve():
         raise LogFormatError(out, "cannot rewrite a native log into its own folder; write to another folder")
     _prepare_out_dir(out)

@@ -262,13 +262,13 @@ def load_run(run_dir: str | Path, require: tuple[str, ...] = ("slam.tum",)) -> R
 
 
 def frames_at(log, indices: Iterable[int]):
-    """Frames of ``log`` at ``indices`` (ascending): random access where the log has it (the
-    simulator's ``frame(i)``), else by streaming."""
+    """Frames of ``log`` at ``indices`` (ascending): random access where the log is a simulated
+    scene (its ``scene_truth()``'s ``frame(i)``), else by streaming."""
     want = sorted(set(int(i) for i in indices))
-    getter = getattr(log, "frame", None)
-    if callable(getter):
+    truth = log.scene_truth()
+    if truth is not None:
         for i in want:
-            yield getter(i)
+            yield truth.frame(i)
         return
     pending = iter(want)
     nxt = next(pending, None)

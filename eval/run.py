@@ -251,10 +251,10 @@ def frames_with_movers(log, n_run: int | None = None) -> list[int]:
     the long mode; [] for logs without simulator truth. Uses the simulator's cheap scatterer
     list, no cubes."""
     n = min(len(log), n_run or len(log))
-    scat = getattr(log, "scatterers", None)
-    times = getattr(log, "frame_times_s", None)
-    if not callable(scat) or times is None:
+    truth = log.scene_truth()
+    if truth is None:
         return []
+    scat, times = truth.scatterers, truth.frame_times_s
     from radarslam.types import LABEL_MOVER
 
     step = max(1, n // 300)

@@ -226,8 +226,9 @@ class Log(Protocol):
 
     def scene_truth(self) -> object | None:
         """The simulator that re-creates any frame's labelled scatterers (its ``frame_times_s``
-        and ``scatterers(mode, t)``, what eval labels map points with) when the log is a scenario
-        simulated on demand, else None (a recorded or stored log)."""
+        and ``scatterers(mode, t)``, what eval labels map points with, and ``frame(i)``, any
+        frame by index) when the log is a scenario simulated on demand, else None (a recorded or
+        stored log)."""
         ...
 
     def cube_storage(self) -> CubeStorage | None:

@@ -51,6 +51,8 @@ class SourceLog:
         self.has_wheel_odometry = wheels
         self.has_imu = imu
         self.scenario_name = "unit"
+        self.scenario_yaml = None
+        self.sensor = "radar"
         self.n = n_frames
         self.seed = seed
         self.fail_at = fail_at
