@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rows import make_rows
 from scipy.stats import chi2
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, OdometryEKF, run_ekf
@@ -292,20 +293,13 @@ def cost_rows(frames, ego, mount, quick: bool) -> list[dict]:
             scipy.fft.fft2(c, axes=(1, 2), workers=1)
 
     t_fft = _best_of(fft_pass, 10)
-    rows = [
-        {
-            "bench": "ekf",
-            "figure": "EKF cost per radar frame (wheels 50 Hz + radar update)",
-            "value": t_ekf * 1e3,
-            "unit": "ms",
-        },
-        {
-            "bench": "ekf",
-            "figure": "EKF cost / bare range-Doppler FFT of one frame",
-            "value": t_ekf / t_fft,
-            "unit": "ratio",
-        },
-    ]
+    rows = make_rows(
+        "ekf",
+        [
+            ("EKF cost per radar frame (wheels 50 Hz + radar update)", t_ekf * 1e3, "ms"),
+            ("EKF cost / bare range-Doppler FFT of one frame", t_ekf / t_fft, "ratio"),
+        ],
+    )
     try:
         from radarslam.frontend import DualModeFrontend
 
@@ -348,99 +342,56 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
     scale_err = np.abs(run.scale - TRUE_SCALE)
     k30 = int(np.searchsorted(truth.t, 30.0))
     B = f"ekf/{name}"
-    rows = [
-        {
-            "bench": B,
-            "figure": f"frames ({truth.t[-1]:.0f} s); radar = truth + {RADAR_SIGMA_MPS} m/s white noise",
-            "value": float(n),
-            "unit": "",
-        },
-        {"bench": B, "figure": "RPE 1 m wheel odometry", "value": mw["rpe_1m_m"] * 1e3, "unit": "mm"},
-        {"bench": B, "figure": "RPE 1 m EKF", "value": me["rpe_1m_m"] * 1e3, "unit": "mm"},
-        {
-            "bench": B,
-            "figure": "RPE 1 m wheel / EKF (goal >= 3)",
-            "value": mw["rpe_1m_m"] / me["rpe_1m_m"],
-            "unit": "ratio",
-        },
-        {
-            "bench": B,
-            "figure": "RPE 1 m EKF with full pose update (correct_pose=True)",
-            "value": mf["rpe_1m_m"] * 1e3,
-            "unit": "mm",
-        },
-        {"bench": B, "figure": "ATE wheel odometry", "value": mw["ate_m"], "unit": "m"},
-        {"bench": B, "figure": "ATE EKF", "value": me["ate_m"], "unit": "m"},
-        {"bench": B, "figure": "ATE EKF full pose update", "value": mf["ate_m"], "unit": "m"},
-        {"bench": B, "figure": "final position error wheel", "value": mw["final_m"], "unit": "m"},
-        {"bench": B, "figure": "final position error EKF", "value": me["final_m"], "unit": "m"},
-        {"bench": B, "figure": "final heading error wheel", "value": mw["final_deg"], "unit": "deg"},
-        {"bench": B, "figure": "final heading error EKF", "value": me["final_deg"], "unit": "deg"},
-    ]
+    rows = make_rows(
+        B,
+        [
+            (f"frames ({truth.t[-1]:.0f} s); radar = truth + {RADAR_SIGMA_MPS} m/s white noise", float(n), ""),
+            ("RPE 1 m wheel odometry", mw["rpe_1m_m"] * 1e3, "mm"),
+            ("RPE 1 m EKF", me["rpe_1m_m"] * 1e3, "mm"),
+            ("RPE 1 m wheel / EKF (goal >= 3)", mw["rpe_1m_m"] / me["rpe_1m_m"], "ratio"),
+            ("RPE 1 m EKF with full pose update (correct_pose=True)", mf["rpe_1m_m"] * 1e3, "mm"),
+            ("ATE wheel odometry", mw["ate_m"], "m"),
+            ("ATE EKF", me["ate_m"], "m"),
+            ("ATE EKF full pose update", mf["ate_m"], "m"),
+            ("final position error wheel", mw["final_m"], "m"),
+            ("final position error EKF", me["final_m"], "m"),
+            ("final heading error wheel", mw["final_deg"], "deg"),
+            ("final heading error EKF", me["final_deg"], "deg"),
+        ],
+    )
     if after.any():
-        rows += [
-            {
-                "bench": B,
-                "figure": "scale error at t = 30 s (truth 2 %; goal < 0.3 %)",
-                "value": scale_err[k30] * 100,
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": "scale error, max |err| over t > 30 s (strict reading)",
-                "value": scale_err[after].max() * 100,
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": "scale 1-sigma at t = 30 s (white 0.03 m/s: the goal is ~1 sigma)",
-                "value": run.scale_sigma[k30] * 100,
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": "  against the true speed (with radar_scale_sigma)",
-                "value": run.wheel_scale_sigma[k30] * 100,
-                "unit": "%",
-            },
-        ]
-    rows += [
-        {"bench": B, "figure": "scale error at the end", "value": scale_err[-1] * 100, "unit": "%"},
-        {
-            "bench": B,
-            "figure": "yaw-rate bias estimate at the end (truth 0.1)",
-            "value": run.yaw_rate_bias_radps[-1] * 180 / math.pi,
-            "unit": "deg/s",
-        },
-        {
-            "bench": B,
-            "figure": "yaw-rate bias 1-sigma at the end (prior 0.1)",
-            "value": run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi,
-            "unit": "deg/s",
-        },
-        {
-            "bench": B,
-            "figure": "yaw-rate bias 1-sigma from the radar alone (prior removed)",
-            "value": _info_only(
-                run.yaw_rate_bias_sigma_radps[-1], EkfConfig().init_yaw_rate_bias_sigma_degps * math.pi / 180
-            )
-            * 180
-            / math.pi,
-            "unit": "deg/s",
-        },
-        {
-            "bench": B,
-            "figure": "frames with pose NEES inside 95 % bounds (goal >= 90 %)",
-            "value": nees_inside(run, truth) * 100,
-            "unit": "%",
-        },
-        {
-            "bench": B,
-            "figure": "radar updates rejected by the gate",
-            "value": float(run.stats["radar_rejected"]),
-            "unit": "frames",
-        },
-    ]
+        rows += make_rows(
+            B,
+            [
+                ("scale error at t = 30 s (truth 2 %; goal < 0.3 %)", scale_err[k30] * 100, "%"),
+                ("scale error, max |err| over t > 30 s (strict reading)", scale_err[after].max() * 100, "%"),
+                ("scale 1-sigma at t = 30 s (white 0.03 m/s: the goal is ~1 sigma)", run.scale_sigma[k30] * 100, "%"),
+                ("  against the true speed (with radar_scale_sigma)", run.wheel_scale_sigma[k30] * 100, "%"),
+            ],
+        )
+    rows += make_rows(
+        B,
+        [
+            ("scale error at the end", scale_err[-1] * 100, "%"),
+            ("yaw-rate bias estimate at the end (truth 0.1)", run.yaw_rate_bias_radps[-1] * 180 / math.pi, "deg/s"),
+            (
+                "yaw-rate bias 1-sigma at the end (prior 0.1)",
+                run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi,
+                "deg/s",
+            ),
+            (
+                "yaw-rate bias 1-sigma from the radar alone (prior removed)",
+                _info_only(
+                    run.yaw_rate_bias_sigma_radps[-1], EkfConfig().init_yaw_rate_bias_sigma_degps * math.pi / 180
+                )
+                * 180
+                / math.pi,
+                "deg/s",
+            ),
+            ("frames with pose NEES inside 95 % bounds (goal >= 90 %)", nees_inside(run, truth) * 100, "%"),
+            ("radar updates rejected by the gate", float(run.stats["radar_rejected"]), "frames"),
+        ],
+    )
     if not quick:
         # the same scenario over independent seeds: how typical the figures above are
         ratios, nees_ok, s30 = [], [], []
@@ -454,17 +405,15 @@ def scenario_rows(name: str, quick: bool) -> list[dict]:
             ratios.append(evo_metrics(tr, wh)["rpe_1m_m"] / evo_metrics(tr, r.trajectory)["rpe_1m_m"])
             nees_ok.append(nees_inside(r, tr))
             s30.append(abs(r.scale[int(np.searchsorted(tr.t, 30.0))] - TRUE_SCALE))
-        rows += [
-            {"bench": B, "figure": "5 seeds: RPE ratio wheel / EKF, min", "value": min(ratios), "unit": "ratio"},
-            {
-                "bench": B,
-                "figure": "5 seeds: RPE ratio wheel / EKF, mean",
-                "value": float(np.mean(ratios)),
-                "unit": "ratio",
-            },
-            {"bench": B, "figure": "5 seeds: scale error at 30 s, max", "value": max(s30) * 100, "unit": "%"},
-            {"bench": B, "figure": "5 seeds: NEES inside 95 % bounds, min", "value": min(nees_ok) * 100, "unit": "%"},
-        ]
+        rows += make_rows(
+            B,
+            [
+                ("5 seeds: RPE ratio wheel / EKF, min", min(ratios), "ratio"),
+                ("5 seeds: RPE ratio wheel / EKF, mean", float(np.mean(ratios)), "ratio"),
+                ("5 seeds: scale error at 30 s, max", max(s30) * 100, "%"),
+                ("5 seeds: NEES inside 95 % bounds, min", min(nees_ok) * 100, "%"),
+            ],
+        )
     return rows
 
 
@@ -488,16 +437,14 @@ def no_wheel_rows(quick: bool) -> list[dict]:
         run = run_case(sim, frames, ego, EkfConfig(use_wheels=False))
         m = evo_metrics(truth, run.trajectory)
         B = "ekf/no-wheels"
-        rows += [
-            {"bench": B, "figure": f"{label}: ATE EKF (gyro + radar)", "value": m["ate_m"], "unit": "m"},
-            {"bench": B, "figure": f"{label}: final position error", "value": m["final_m"], "unit": "m"},
-            {
-                "bench": B,
-                "figure": f"{label}: NEES inside 95 % bounds",
-                "value": nees_inside(run, truth) * 100,
-                "unit": "%",
-            },
-        ]
+        rows += make_rows(
+            B,
+            [
+                (f"{label}: ATE EKF (gyro + radar)", m["ate_m"], "m"),
+                (f"{label}: final position error", m["final_m"], "m"),
+                (f"{label}: NEES inside 95 % bounds", nees_inside(run, truth) * 100, "%"),
+            ],
+        )
     return rows
 
 
@@ -545,6 +492,77 @@ def scale_information_bound(frames, ego, v_true, cfg: EkfConfig) -> tuple[float,
     return 1.0 / math.sqrt(held), 1.0 / math.sqrt(avg)
 
 
+def _config_rows(B: str, label: str, cfg: EkfConfig, sim, frames, ego, truth: Trajectory2D, mw: dict) -> list[dict]:
+    """The EKF with ``cfg`` on the front-end's ego-velocity: NIS, gate, scale error and its
+    bounds at 30 s, RPE/ATE against the wheels, yaw-rate bias, NEES."""
+    L = f"[{label}] "
+    v_true, _ = sim.motion.twist(truth.t)
+    k30 = int(np.searchsorted(truth.t, 30.0))
+    after = truth.t > 30.0
+    run = run_case(sim, frames, ego, cfg)
+    me = evo_metrics(truth, run.trajectory)
+    serr = run.scale - TRUE_SCALE
+    nis, nis_x, nis_y = radar_nis(sim, frames, ego, cfg)
+    # is the scale random walk too loose? the same filter without it, over 0..30 s
+    rw0 = run_case(sim, frames[: k30 + 1], ego[: k30 + 1], cfg.model_copy(update={"scale_rw_sigma": 0.0}))
+    crb_held, crb_avg = scale_information_bound(frames[: k30 + 1], ego[: k30 + 1], v_true[: k30 + 1], cfg)
+    return make_rows(
+        B,
+        [
+            (L + "radar NIS mean (2 dof; per axis x, y: 1 each)", f"{nis:.2f} ({nis_x:.2f}, {nis_y:.2f})", ""),
+            (
+                L + "radar updates accepted / rejected by the gate",
+                f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}",
+                "frames",
+            ),
+            (L + "scale error at t = 30 s (goal < 0.3 %)", abs(serr[k30]) * 100, "%"),
+            (
+                L + "scale error, max |err| over t > 30 s (strict reading; goal < 0.3 %)",
+                float(np.abs(serr[after]).max() * 100),
+                "%",
+            ),
+            (L + "scale error at the end", abs(serr[-1]) * 100, "%"),
+            (
+                L + "scale 1-sigma at 30 s (filter: the ratio to the radar's speed)",
+                float(run.scale_sigma[k30] * 100),
+                "%",
+            ),
+            (
+                L + "  against the true speed (with the radar's own scale error)",
+                float(run.wheel_scale_sigma[k30] * 100),
+                "%",
+            ),
+            (L + "scale 1-sigma at 30 s with no scale random walk", float(rw0.scale_sigma[-1] * 100), "%"),
+            (L + "scale information bound at 30 s, one wheel sample per radar frame", crb_held * 100, "%"),
+            (L + "scale information bound at 30 s, all wheel samples of a frame", crb_avg * 100, "%"),
+            (L + "RPE 1 m wheel / EKF (goal >= 3)", mw["rpe_1m_m"] / me["rpe_1m_m"], "ratio"),
+            (L + "ATE wheel / EKF", f"{mw['ate_m']:.3f} / {me['ate_m']:.3f}", "m"),
+            (L + "final position error wheel / EKF", f"{mw['final_m']:.3f} / {me['final_m']:.3f}", "m"),
+            (
+                L + "yaw-rate bias at the end +- 1-sigma (truth 0.1)",
+                f"{run.yaw_rate_bias_radps[-1] * 180 / math.pi:.3f} +- "
+                f"{run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi:.3f}",
+                "deg/s",
+            ),
+            (L + "frames with pose NEES inside 95 % bounds", nees_inside(run, truth) * 100, "%"),
+        ],
+    )
+
+
+def _default_configs(default: EkfConfig) -> dict[str, EkfConfig]:
+    """The filter variants the front-end rows compare."""
+    # the radar covariance calibrated from the filter's own innovations (no ground truth):
+    # without the floor the lateral NIS is 1.8-1.9 on both scenarios, i.e. the front-end
+    # reports about half the variance of v_y; scale 2 with a 1 mm/s floor brings both axes near 1
+    return {
+        "defaults": default,
+        "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(
+            update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001}
+        ),
+        "radar_scale_sigma 0 (radar speed taken as exact)": default.model_copy(update={"radar_scale_sigma": 0.0}),
+    }
+
+
 def frontend_rows(
     name: str, quick: bool, refresh: bool = False, configs: dict[str, EkfConfig] | None = None
 ) -> list[dict]:
@@ -553,9 +571,7 @@ def frontend_rows(
     B = f"ekf/front-end/{name}"
     path = CACHE / f"ekf_frontend_ego_{name}.npz"
     if quick and not path.exists() and not refresh:
-        return [
-            {"bench": B, "figure": "front-end rows", "value": "n/a (no cache; run without --quick once)", "unit": ""}
-        ]
+        return make_rows(B, [("front-end rows", "n/a (no cache; run without --quick once)", "")])
     d = frontend_ego_cache(name, refresh=refresh)
     sim = open_sim(name)
     n = len(d["t"])
@@ -569,205 +585,73 @@ def frontend_rows(
     err = d["v"][got] - vr[got]
     cov = d["cov"][got]
     v_true, _ = sim.motion.twist(truth.t)
-    k30 = int(np.searchsorted(truth.t, 30.0))
-    after = truth.t > 30.0
     wheel = integrate_wheel_odometry(all_odometry(frames), (truth.x[0], truth.y[0], truth.yaw[0]), truth.t)
     mw = evo_metrics(truth, wheel)
     default = EkfConfig()
     R_ekf = default.radar_cov_scale * cov + np.eye(2) * default.radar_sigma_floor_mps**2
     moving = v_true[got] > 0.05
-    rows = [
-        {
-            "bench": B,
-            "figure": f"frames ({truth.t[-1]:.0f} s), ego-velocity returned",
-            "value": float(got.mean() * 100),
-            "unit": "%",
-        },
-        {
-            "bench": B,
-            "figure": "cache: front-end sources changed since it was made",
-            "value": "yes (--refresh-frontend)" if d["stale"] else "no",
-            "unit": "",
-        },
-        {
-            "bench": B,
-            "figure": "front-end cost per frame (median, synthesised cubes)",
-            "value": float(np.median(d["frontend_s"]) * 1e3),
-            "unit": "ms",
-        },
-        {
-            "bench": B,
-            "figure": "front-end ego-velocity error RMS (v_x, v_y)",
-            "value": f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.2f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.2f}",
-            "unit": "mm/s",
-        },
-        {
-            "bench": B,
-            "figure": "front-end ego-velocity mean error (v_x, v_y)",
-            "value": f"{err[:, 0].mean() * 1e3:.2f}, {err[:, 1].mean() * 1e3:.2f}",
-            "unit": "mm/s",
-        },
-        {
-            "bench": B,
-            "figure": "front-end mean v_x error / mean true speed (scale error it leaves)",
-            "value": float(err[moving, 0].mean() / v_true[got][moving].mean() * 100),
-            "unit": "%",
-        },
-        {
-            "bench": B,
-            "figure": "front-end reported 1-sigma, median (v_x, v_y)",
-            "value": f"{np.median(np.sqrt(cov[:, 0, 0])) * 1e3:.2f}, {np.median(np.sqrt(cov[:, 1, 1])) * 1e3:.2f}",
-            "unit": "mm/s",
-        },
-        {
-            "bench": B,
-            "figure": "front-end covariance vs truth: mean 2D NEES (calibrated: 2)",
-            "value": _ego_nees(err, cov),
-            "unit": "",
-        },
-        {
-            "bench": B,
-            "figure": "  per axis: std of error / reported sigma (v_x, v_y)",
-            "value": (
-                f"{np.std(err[:, 0] / np.sqrt(cov[:, 0, 0])):.2f}, {np.std(err[:, 1] / np.sqrt(cov[:, 1, 1])):.2f}"
+    rows = make_rows(
+        B,
+        [
+            (f"frames ({truth.t[-1]:.0f} s), ego-velocity returned", float(got.mean() * 100), "%"),
+            (
+                "cache: front-end sources changed since it was made",
+                "yes (--refresh-frontend)" if d["stale"] else "no",
+                "",
             ),
-            "unit": "",
-        },
-        {
-            "bench": B,
-            "figure": "EKF radar R (scale x cov + floor^2) vs truth: mean 2D NEES",
-            "value": _ego_nees(err, R_ekf),
-            "unit": "",
-        },
-    ]
+            ("front-end cost per frame (median, synthesised cubes)", float(np.median(d["frontend_s"]) * 1e3), "ms"),
+            (
+                "front-end ego-velocity error RMS (v_x, v_y)",
+                f"{np.sqrt(np.mean(err[:, 0] ** 2)) * 1e3:.2f}, {np.sqrt(np.mean(err[:, 1] ** 2)) * 1e3:.2f}",
+                "mm/s",
+            ),
+            (
+                "front-end ego-velocity mean error (v_x, v_y)",
+                f"{err[:, 0].mean() * 1e3:.2f}, {err[:, 1].mean() * 1e3:.2f}",
+                "mm/s",
+            ),
+            (
+                "front-end mean v_x error / mean true speed (scale error it leaves)",
+                float(err[moving, 0].mean() / v_true[got][moving].mean() * 100),
+                "%",
+            ),
+            (
+                "front-end reported 1-sigma, median (v_x, v_y)",
+                f"{np.median(np.sqrt(cov[:, 0, 0])) * 1e3:.2f}, {np.median(np.sqrt(cov[:, 1, 1])) * 1e3:.2f}",
+                "mm/s",
+            ),
+            ("front-end covariance vs truth: mean 2D NEES (calibrated: 2)", _ego_nees(err, cov), ""),
+            (
+                "  per axis: std of error / reported sigma (v_x, v_y)",
+                f"{np.std(err[:, 0] / np.sqrt(cov[:, 0, 0])):.2f}, {np.std(err[:, 1] / np.sqrt(cov[:, 1, 1])):.2f}",
+                "",
+            ),
+            ("EKF radar R (scale x cov + floor^2) vs truth: mean 2D NEES", _ego_nees(err, R_ekf), ""),
+        ],
+    )
     _, w_true = sim.motion.twist(truth.t)
     rot = np.abs(w_true[got]) > 0
     if rot.any():
         lx = sim.radar_mount[0]
-        rows += [
-            {
-                "bench": B,
-                "figure": f"turning in place ({rot.sum()} frames): mean v_y error +- its standard error",
-                "value": f"{err[rot, 1].mean() * 1e3:.2f} +- {err[rot, 1].std() / math.sqrt(rot.sum()) * 1e3:.2f}",
-                "unit": "mm/s",
-            },
-            {
-                "bench": B,
-                "figure": "  the same as a yaw-rate error through the lever arm (v_y / l_x)",
-                "value": float(np.mean(err[rot, 1] * np.sign(w_true[got][rot])) / lx * 180 / math.pi),
-                "unit": "deg/s (sign: along the turn)",
-            },
-        ]
-    if configs is None:
-        # the radar covariance calibrated from the filter's own innovations (no ground truth):
-        # without the floor the lateral NIS is 1.8-1.9 on both scenarios, i.e. the front-end
-        # reports about half the variance of v_y; scale 2 with a 1 mm/s floor brings both axes near 1
-        configs = {
-            "defaults": default,
-            "NIS-calibrated: radar_cov_scale 2, floor 1 mm/s": default.model_copy(
-                update={"radar_cov_scale": 2.0, "radar_sigma_floor_mps": 0.001}
-            ),
-            "radar_scale_sigma 0 (radar speed taken as exact)": default.model_copy(update={"radar_scale_sigma": 0.0}),
-        }
-    for label, cfg in configs.items():
-        L = f"[{label}] "
-        run = run_case(sim, frames, ego, cfg)
-        me = evo_metrics(truth, run.trajectory)
-        serr = run.scale - TRUE_SCALE
-        nis, nis_x, nis_y = radar_nis(sim, frames, ego, cfg)
-        # is the scale random walk too loose? the same filter without it, over 0..30 s
-        rw0 = run_case(sim, frames[: k30 + 1], ego[: k30 + 1], cfg.model_copy(update={"scale_rw_sigma": 0.0}))
-        crb_held, crb_avg = scale_information_bound(frames[: k30 + 1], ego[: k30 + 1], v_true[: k30 + 1], cfg)
-        rows += [
-            {
-                "bench": B,
-                "figure": L + "radar NIS mean (2 dof; per axis x, y: 1 each)",
-                "value": f"{nis:.2f} ({nis_x:.2f}, {nis_y:.2f})",
-                "unit": "",
-            },
-            {
-                "bench": B,
-                "figure": L + "radar updates accepted / rejected by the gate",
-                "value": f"{run.stats['radar_accepted']} / {run.stats['radar_rejected']}",
-                "unit": "frames",
-            },
-            {
-                "bench": B,
-                "figure": L + "scale error at t = 30 s (goal < 0.3 %)",
-                "value": abs(serr[k30]) * 100,
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": L + "scale error, max |err| over t > 30 s (strict reading; goal < 0.3 %)",
-                "value": float(np.abs(serr[after]).max() * 100),
-                "unit": "%",
-            },
-            {"bench": B, "figure": L + "scale error at the end", "value": abs(serr[-1]) * 100, "unit": "%"},
-            {
-                "bench": B,
-                "figure": L + "scale 1-sigma at 30 s (filter: the ratio to the radar's speed)",
-                "value": float(run.scale_sigma[k30] * 100),
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": L + "  against the true speed (with the radar's own scale error)",
-                "value": float(run.wheel_scale_sigma[k30] * 100),
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": L + "scale 1-sigma at 30 s with no scale random walk",
-                "value": float(rw0.scale_sigma[-1] * 100),
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": L + "scale information bound at 30 s, one wheel sample per radar frame",
-                "value": crb_held * 100,
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": L + "scale information bound at 30 s, all wheel samples of a frame",
-                "value": crb_avg * 100,
-                "unit": "%",
-            },
-            {
-                "bench": B,
-                "figure": L + "RPE 1 m wheel / EKF (goal >= 3)",
-                "value": mw["rpe_1m_m"] / me["rpe_1m_m"],
-                "unit": "ratio",
-            },
-            {
-                "bench": B,
-                "figure": L + "ATE wheel / EKF",
-                "value": f"{mw['ate_m']:.3f} / {me['ate_m']:.3f}",
-                "unit": "m",
-            },
-            {
-                "bench": B,
-                "figure": L + "final position error wheel / EKF",
-                "value": f"{mw['final_m']:.3f} / {me['final_m']:.3f}",
-                "unit": "m",
-            },
-            {
-                "bench": B,
-                "figure": L + "yaw-rate bias at the end +- 1-sigma (truth 0.1)",
-                "value": (
-                    f"{run.yaw_rate_bias_radps[-1] * 180 / math.pi:.3f} +- "
-                    f"{run.yaw_rate_bias_sigma_radps[-1] * 180 / math.pi:.3f}"
+        rows += make_rows(
+            B,
+            [
+                (
+                    f"turning in place ({rot.sum()} frames): mean v_y error +- its standard error",
+                    f"{err[rot, 1].mean() * 1e3:.2f} +- {err[rot, 1].std() / math.sqrt(rot.sum()) * 1e3:.2f}",
+                    "mm/s",
                 ),
-                "unit": "deg/s",
-            },
-            {
-                "bench": B,
-                "figure": L + "frames with pose NEES inside 95 % bounds",
-                "value": nees_inside(run, truth) * 100,
-                "unit": "%",
-            },
-        ]
+                (
+                    "  the same as a yaw-rate error through the lever arm (v_y / l_x)",
+                    float(np.mean(err[rot, 1] * np.sign(w_true[got][rot])) / lx * 180 / math.pi),
+                    "deg/s (sign: along the turn)",
+                ),
+            ],
+        )
+    if configs is None:
+        configs = _default_configs(default)
+    for label, cfg in configs.items():
+        rows += _config_rows(B, label, cfg, sim, frames, ego, truth, mw)
     return rows
 
 

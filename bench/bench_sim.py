@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import scipy.fft
+from rows import make_rows
 
 from radarslam.datasets.scenario import builtin_scenario, load_scenario
 from radarslam.datasets.simulator import Simulator
@@ -98,56 +99,32 @@ def run(quick: bool = False) -> list[dict]:
     nufft_t = statistics.median(nufft_s)
     gemm_t = statistics.median(gemm_s)
     frame_t = statistics.median(frame_s)
-    rows = [
-        {
-            "bench": "sim",
-            "figure": "synthesis both modes / fft2 both cubes (nufft)",
-            "value": nufft_t / fft_t,
-            "unit": "x",
-        },
-        {
-            "bench": "sim",
-            "figure": "synthesis both modes / fft2 both cubes (gemm)",
-            "value": gemm_t / fft_t,
-            "unit": "x",
-        },
-        {"bench": "sim", "figure": "gemm / nufft synthesis", "value": gemm_t / nufft_t, "unit": "x"},
-        {"bench": "sim", "figure": "whole frame / fft2 both cubes", "value": frame_t / fft_t, "unit": "x"},
-        {
-            "bench": "sim",
-            "figure": "whole frame / frame period (50 ms)",
-            "value": frame_t / cfg.frame_period_s,
-            "unit": "x",
-        },
-        {"bench": "sim", "figure": "synthesis both modes (nufft)", "value": nufft_t * 1e3, "unit": "ms"},
-        {"bench": "sim", "figure": "whole frame", "value": frame_t * 1e3, "unit": "ms"},
-        {"bench": "sim", "figure": "fft2 both cubes (reference)", "value": fft_t * 1e3, "unit": "ms"},
-        {"bench": "sim", "figure": "frames per second (with cubes)", "value": 1.0 / frame_t, "unit": "1/s"},
-        {
-            "bench": "sim",
-            "figure": "whole frame / fft2 both cubes (CPU time)",
-            "value": statistics.median(cpu_frame_s) / statistics.median(cpu_fft_s),
-            "unit": "x",
-        },
-        {
-            "bench": "sim",
-            "figure": "whole frame (CPU time)",
-            "value": statistics.median(cpu_frame_s) * 1e3,
-            "unit": "ms",
-        },
-        {
-            "bench": "sim",
-            "figure": "synthesis both modes / fft2 both cubes (nufft, CPU time)",
-            "value": statistics.median(cpu_synth_s) / statistics.median(cpu_fft_s),
-            "unit": "x",
-        },
-        {
-            "bench": "sim",
-            "figure": "synthesis both modes incl. noise (nufft, CPU time)",
-            "value": statistics.median(cpu_synth_s) * 1e3,
-            "unit": "ms",
-        },
-    ]
+    rows = make_rows(
+        "sim",
+        [
+            ("synthesis both modes / fft2 both cubes (nufft)", nufft_t / fft_t, "x"),
+            ("synthesis both modes / fft2 both cubes (gemm)", gemm_t / fft_t, "x"),
+            ("gemm / nufft synthesis", gemm_t / nufft_t, "x"),
+            ("whole frame / fft2 both cubes", frame_t / fft_t, "x"),
+            ("whole frame / frame period (50 ms)", frame_t / cfg.frame_period_s, "x"),
+            ("synthesis both modes (nufft)", nufft_t * 1e3, "ms"),
+            ("whole frame", frame_t * 1e3, "ms"),
+            ("fft2 both cubes (reference)", fft_t * 1e3, "ms"),
+            ("frames per second (with cubes)", 1.0 / frame_t, "1/s"),
+            (
+                "whole frame / fft2 both cubes (CPU time)",
+                statistics.median(cpu_frame_s) / statistics.median(cpu_fft_s),
+                "x",
+            ),
+            ("whole frame (CPU time)", statistics.median(cpu_frame_s) * 1e3, "ms"),
+            (
+                "synthesis both modes / fft2 both cubes (nufft, CPU time)",
+                statistics.median(cpu_synth_s) / statistics.median(cpu_fft_s),
+                "x",
+            ),
+            ("synthesis both modes incl. noise (nufft, CPU time)", statistics.median(cpu_synth_s) * 1e3, "ms"),
+        ],
+    )
     for m, c in counts.items():
         rows.append(
             {
