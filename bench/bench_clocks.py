@@ -23,6 +23,7 @@ import tempfile
 from pathlib import Path
 
 import bench_speed
+from rows import row
 
 from radarslam.datasets import open_log
 from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL, missing_message, real_file
@@ -109,21 +110,17 @@ def measure(name: str, frames: int | None, tmp: Path) -> dict[str, dict]:
     return out
 
 
-def _row(bench: str, figure: str, value, unit: str) -> dict:
-    return {"bench": bench, "figure": figure, "value": value, "unit": unit}
-
-
 def rows_of(name: str, res: dict[str, dict]) -> list[dict]:
     b, o = f"clocks_{name}", res["original"]
-    rows = [_row(b, "original: wall time", o["wall_s"], "s"), _row(b, "original: ATE SLAM", o["ate_slam_m"], "m")]
+    rows = [row(b, "original: wall time", o["wall_s"], "s"), row(b, "original: ATE SLAM", o["ate_slam_m"], "m")]
     for kind in KINDS:
         r = res[kind]
         used = r["odom_lines_used"]
         rows += [
-            _row(b, f"{kind} clock: wall time / original's (goal about 1)", r["wall_s"] / o["wall_s"], "x"),
-            _row(b, f"{kind} clock: ODOM lines used / present", used / r["odom_lines_present"], "x"),
-            _row(b, f"{kind} clock: ODOM lines used / original's (goal 1)", used / o["odom_lines_used"], "x"),
-            _row(b, f"{kind} clock: ATE SLAM / original's (goal <= 1.10)", r["ate_slam_m"] / o["ate_slam_m"], "x"),
+            row(b, f"{kind} clock: wall time / original's (goal about 1)", r["wall_s"] / o["wall_s"], "x"),
+            row(b, f"{kind} clock: ODOM lines used / present", used / r["odom_lines_present"], "x"),
+            row(b, f"{kind} clock: ODOM lines used / original's (goal 1)", used / o["odom_lines_used"], "x"),
+            row(b, f"{kind} clock: ATE SLAM / original's (goal <= 1.10)", r["ate_slam_m"] / o["ate_slam_m"], "x"),
         ]
     return rows
 
@@ -134,7 +131,7 @@ def run(quick: bool = False) -> list[dict]:
     rows = []
     for name in logs:
         if real_file(LOGS[name]) is None:
-            rows.append(_row(f"clocks_{name}", "skipped", "absent", missing_message(LOGS[name])))
+            rows.append(row(f"clocks_{name}", "skipped", "absent", missing_message(LOGS[name])))
             continue
         with tempfile.TemporaryDirectory(prefix="bench_clocks_") as tmp:
             rows += rows_of(name, measure(name, frames, Path(tmp)))

@@ -22,6 +22,7 @@ import logging
 import time
 
 import numpy as np
+from rows import row
 
 from radarslam.datasets import open_log
 from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL, TI_BAG, TI_CALIB, missing_message, real_file
@@ -34,10 +35,6 @@ CORRUPTION = {"scale_error": 0.02, "heading_drift_deg_per_m": 0.1, "seed": 0}
 TI_HEIGHT_BAND_M = (-1.0, 1.0)
 
 
-def _row(bench: str, figure: str, value, unit: str) -> dict:
-    return {"bench": bench, "figure": figure, "value": value, "unit": unit}
-
-
 def ti_figures() -> list[dict]:
     from radarslam.backend.config import load_config
     from radarslam.backend.pipeline import SlamPipeline
@@ -46,7 +43,7 @@ def ti_figures() -> list[dict]:
     b = "real_ti_bag"
     bag, cal = real_file(TI_BAG), real_file(TI_CALIB)
     if bag is None or cal is None:
-        return [_row(b, "skipped", "absent", missing_message(TI_BAG))]
+        return [row(b, "skipped", "absent", missing_message(TI_BAG))]
     lg = open_log(bag, calibration=cal)
     frames = list(lg)
     with_v = [f for f in frames if f.points.size and np.all(np.isfinite(f.points["radial_velocity"]))]
@@ -75,19 +72,19 @@ def ti_figures() -> list[dict]:
         e = res.ekf
         ekf_speed = float(np.max(np.hypot(np.diff(e.x), np.diff(e.y)) / np.diff(e.t)))
     return [
-        _row(b, "scans read", len(frames), "scans"),
-        _row(b, "scans with velocities", len(with_v) / len(frames), "share"),
-        _row(b, "ego-velocity fit accepted (goal >= 0.8)", float(acc.mean()), "share"),
-        _row(b, "ego-velocity residual RMS", float(np.sqrt(np.mean(rms**2))), "m/s"),
-        _row(b, "largest estimated speed (goal < 3)", float(speed.max()), "m/s"),
-        _row(b, "median estimated speed while moving (> 0.05 m/s)", float(np.median(speed[speed > 0.05])), "m/s"),
-        _row(b, "SLAM run error", res.error or "none", ""),
-        _row(b, "SLAM frames processed", res.counts.get("frames", 0) / len(frames), "share"),
-        _row(b, "EKF radar velocity updates accepted", st.get("radar_accepted", 0) / max(n_radar, 1), "share"),
-        _row(b, "EKF largest speed", ekf_speed, "m/s"),
-        _row(b, "SLAM keyframes", res.counts.get("keyframes", 0), "keyframes"),
-        _row(b, "SLAM run time", run_s, "s"),
-        _row(b, "SLAM run time / log duration", run_s / duration, "x real time"),
+        row(b, "scans read", len(frames), "scans"),
+        row(b, "scans with velocities", len(with_v) / len(frames), "share"),
+        row(b, "ego-velocity fit accepted (goal >= 0.8)", float(acc.mean()), "share"),
+        row(b, "ego-velocity residual RMS", float(np.sqrt(np.mean(rms**2))), "m/s"),
+        row(b, "largest estimated speed (goal < 3)", float(speed.max()), "m/s"),
+        row(b, "median estimated speed while moving (> 0.05 m/s)", float(np.median(speed[speed > 0.05])), "m/s"),
+        row(b, "SLAM run error", res.error or "none", ""),
+        row(b, "SLAM frames processed", res.counts.get("frames", 0) / len(frames), "share"),
+        row(b, "EKF radar velocity updates accepted", st.get("radar_accepted", 0) / max(n_radar, 1), "share"),
+        row(b, "EKF largest speed", ekf_speed, "m/s"),
+        row(b, "SLAM keyframes", res.counts.get("keyframes", 0), "keyframes"),
+        row(b, "SLAM run time", run_s, "s"),
+        row(b, "SLAM run time / log duration", run_s / duration, "x real time"),
     ]
 
 
@@ -99,7 +96,7 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
     b = f"real_carmen_{name}"
     p = real_file(path_name)
     if p is None:
-        return [_row(b, "skipped", "absent", missing_message(path_name))]
+        return [row(b, "skipped", "absent", missing_message(path_name))]
     lg = open_log(p, odometry="scan_poses", corrupt=CORRUPTION)
     cfg = load_config(
         overrides={"frontend": {"source": "points"}}
@@ -108,7 +105,7 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
     res = SlamPipeline(cfg).run(lg, progress=False, max_frames=max_frames)
     run_s = time.perf_counter() - t0
     gt = to_evo(lg.ground_truth)
-    rows = [_row(b, "frames", res.counts.get("frames", 0), "scans"), _row(b, "SLAM run error", res.error or "none", "")]
+    rows = [row(b, "frames", res.counts.get("frames", 0), "scans"), row(b, "SLAM run error", res.error or "none", "")]
     ates = {}
     for what in ("odometry", "ekf", "slam"):
         tr = getattr(res, what)
@@ -116,22 +113,22 @@ def carmen_figures(name: str, path_name: str, max_frames: int | None = None) -> 
             ref_s, est_s = associate(gt, to_evo(tr))  # a run stopped early covers part of the log
             ates[what] = ate(ref_s, est_s, how="se2")["rmse"]
             label = "corrupted odometry" if what == "odometry" else what.upper()
-            rows.append(_row(b, f"ATE {label}", ates[what], "m"))
+            rows.append(row(b, f"ATE {label}", ates[what], "m"))
     if "odometry" in ates and "slam" in ates:
-        rows.append(_row(b, "ATE corrupted odometry / ATE SLAM (goal >= 5)", ates["odometry"] / ates["slam"], "x"))
+        rows.append(row(b, "ATE corrupted odometry / ATE SLAM (goal >= 5)", ates["odometry"] / ates["slam"], "x"))
     duration = float(
         lg.ground_truth.t[min(len(lg.ground_truth), res.counts.get("frames", 1)) - 1] - lg.ground_truth.t[0]
     )
     rows += [
-        _row(b, "loop closures", res.counts.get("loop_closures", 0), "closures"),
-        _row(
+        row(b, "loop closures", res.counts.get("loop_closures", 0), "closures"),
+        row(
             b,
             "registrations accepted",
             res.counts.get("registrations_accepted", 0) / max(res.counts.get("registrations", 0), 1),
             "share",
         ),
-        _row(b, "SLAM run time", run_s, "s"),
-        _row(b, "SLAM run time / log duration", run_s / max(duration, 1e-9), "x real time"),
+        row(b, "SLAM run time", run_s, "s"),
+        row(b, "SLAM run time / log duration", run_s / max(duration, 1e-9), "x real time"),
     ]
     return rows
 
