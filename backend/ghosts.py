@@ -11,7 +11,7 @@ optimised pose through the radar mount:
   are seen through them: a row of desks is no wall); a point is removed when its ray crosses a
   wall, it lies more than ``behind_margin_m`` beyond the wall's line, and its mirror image
   across the line has points off that wall's band around it (the reflector,
-  :func:`_reflectors`), or it lies more than ``deep_behind_m`` beyond. A point seen through
+  :class:`_Reflectors`), or it lies more than ``deep_behind_m`` beyond. A point seen through
   glass has no reflector, and a point on another fitted wall is structure;
 - **behind a surface** (optional, ``surface_test``): the same on the occupancy grid's blocking
   cells, the surface's normal from the principal axes of the map points around the cell;
@@ -44,6 +44,9 @@ _SAMPLES_PER_CELL = 2
 #: line hypotheses drawn per wall sought (pairs of nearby points; a wall's share of the pool
 #: is rarely under 1 %, so a few hundred seeds hit it many times)
 _WALL_HYPOTHESES = 300
+#: cell of the grid in which a line hypothesis looks for its inliers (m): a line's cells span
+#: 2 (wall_inlier_m + half a diagonal), about 1 m, of a map tens of metres across
+_GRID_CELL_M = 0.25
 #: walls sought at most (the corridor's floor plan has about 30 segments)
 _MAX_WALLS = 200
 #: bin along a fitted line for its coverage (m): a quarter of a door opening
@@ -146,22 +149,145 @@ def _cell_index(grid: OccupancyGrid, xy: np.ndarray) -> np.ndarray:
     return np.where(inside, row * w + col, -1)
 
 
-def _line_hypotheses(xy: np.ndarray, rng: np.random.Generator, cfg: GhostConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate lines (point (M, 2), unit normal (M, 2)) through pairs of nearby points: a seed
-    point and one of its neighbours within ``wall_pair_radius_m`` lie on the same wall far more
-    often than two points drawn from the whole map."""
-    seeds = rng.choice(len(xy), min(_WALL_HYPOTHESES, len(xy)), replace=False)
-    tree = cKDTree(xy)
-    pts, nrm = [], []
-    for i, nb in zip(seeds, tree.query_ball_point(xy[seeds], cfg.wall_pair_radius_m)):
-        d = xy[nb] - xy[i]
-        far = np.hypot(d[:, 0], d[:, 1]) > cfg.wall_pair_radius_m / 2
-        if not far.any():
-            continue
-        v = d[far][rng.integers(int(far.sum()))]
-        pts.append(xy[i])
-        nrm.append(np.array([-v[1], v[0]]) / np.hypot(*v))
-    return np.asarray(pts).reshape(-1, 2), np.asarray(nrm).reshape(-1, 2)
+class _PointGrid:
+    """A fixed point set (N, 2) bucketed in square cells of ``cell_m``, with the subset still in
+    a fit's pool: the lines and balls of :func:`fit_walls` look only at the cells they reach."""
+
+    def __init__(self, xy: np.ndarray, cell_m: float):
+        self.xy = xy
+        lo = xy.min(axis=0)
+        ij = np.floor((xy - lo) / cell_m).astype(np.int64)
+        cell = ij[:, 1] * (int(ij[:, 0].max()) + 1) + ij[:, 0]
+        self._order = np.argsort(cell, kind="stable")
+        occupied, self._rank = np.unique(cell[self._order], return_inverse=True)
+        w = int(ij[:, 0].max()) + 1
+        self.centres = lo + (np.column_stack([occupied % w, occupied // w]) + 0.5) * cell_m
+        self.half_diagonal_m = cell_m / np.sqrt(2.0)
+        self.tree = cKDTree(xy)
+        self.alive = np.ones(len(xy), bool)
+        self.members, self.start, self.count = self._order, np.zeros(0, np.int64), np.zeros(0, np.int64)
+        self.keep(np.arange(len(xy)))
+
+    def keep(self, idx: np.ndarray) -> None:
+        """The pool is now the points ``idx`` (indices into the fixed set)."""
+        self.alive[:] = False
+        self.alive[idx] = True
+        live = self.alive[self._order]
+        self.members = self._order[live]  # by cell, ascending index within a cell
+        self.count = np.bincount(self._rank[live], minlength=len(self.centres))
+        self.start = np.cumsum(self.count) - self.count
+
+
+class _PoolTree:
+    """A k-d tree over a superset of a shrinking pool of the points ``xy`` (N, 2), rebuilt when
+    the pool falls below half of it: the pairs a ball query returns for points no longer in the
+    pool cost less than a rebuild after every line."""
+
+    def __init__(self, xy: np.ndarray):
+        self.xy = xy
+        self.alive = np.ones(len(xy), bool)
+        self._build(np.arange(len(xy)))
+
+    def _build(self, idx: np.ndarray) -> None:
+        self.idx = idx
+        self.tree = cKDTree(self.xy[idx], balanced_tree=False, compact_nodes=False)
+
+    def keep(self, idx: np.ndarray) -> None:
+        """The pool is now the points ``idx`` (ascending indices into ``xy``)."""
+        self.alive[:] = False
+        self.alive[idx] = True
+        if len(idx) < len(self.idx) // 2:
+            self._build(idx)
+
+    def pairs(self, centres: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(centre, point) index pairs, the pool's points within ``radius_m`` of each centre
+        (M, 2), by centre and then by point."""
+        found = cKDTree(centres).sparse_distance_matrix(self.tree, radius_m, output_type="ndarray")
+        n = len(self.xy)
+        key = np.sort(found["i"].astype(np.int64) * n + self.idx[found["j"]])
+        owner, point = key // n, key % n
+        live = self.alive[point]
+        return owner[live], point[live]
+
+
+def _line_hypotheses(
+    pool_idx: np.ndarray, tree: _PoolTree, rng: np.random.Generator, cfg: GhostConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate lines (point (M, 2), unit normal (M, 2)) through pairs of nearby points of the
+    pool (the points ``pool_idx`` of ``tree``): a seed point and one of its neighbours within
+    ``wall_pair_radius_m`` lie on the same wall far more often than two points drawn from the
+    whole map."""
+    seeds = pool_idx[rng.choice(len(pool_idx), min(_WALL_HYPOTHESES, len(pool_idx)), replace=False)]
+    owner, point = tree.pairs(tree.xy[seeds], cfg.wall_pair_radius_m)
+    d = tree.xy[point] - tree.xy[seeds[owner]]
+    far = np.hypot(d[:, 0], d[:, 1]) > cfg.wall_pair_radius_m / 2
+    d, owner = d[far], owner[far]
+    n_far = np.bincount(owner, minlength=len(seeds))
+    first = np.cumsum(n_far) - n_far
+    has = np.nonzero(n_far)[0]
+    # one draw per seed with a far neighbour, in seed order: the generator's stream decides
+    v = d[[first[s] + rng.integers(int(n_far[s])) for s in has]].reshape(-1, 2)
+    nrm = np.column_stack([-v[:, 1], v[:, 0]]) / np.hypot(v[:, 0], v[:, 1])[:, None]
+    return tree.xy[seeds[has]].reshape(-1, 2), nrm.reshape(-1, 2)
+
+
+class _CellIndex:
+    """The points ``xy`` (N, 2) bucketed in square cells of ``cell_m``, those of a shrinking pool
+    among them (:meth:`keep`): the cells a line's band reaches hold all its inliers, so a line's
+    inliers are counted on a few of them."""
+
+    def __init__(self, xy: np.ndarray, cell_m: float):
+        self.xy = xy
+        lo = xy.min(axis=0)
+        ij = np.floor((xy - lo) / cell_m).astype(np.int64)
+        w = int(ij[:, 0].max()) + 1
+        cell = ij[:, 1] * w + ij[:, 0]
+        self._order = np.argsort(cell, kind="stable")  # point indices by cell
+        occupied, self._rank = np.unique(cell[self._order], return_inverse=True)
+        self._centres = lo + (np.column_stack([occupied % w, occupied // w]) + 0.5) * cell_m
+        self.half_diagonal_m = cell_m / np.sqrt(2.0)
+        self.keep(np.arange(len(xy)))
+
+    def keep(self, idx: np.ndarray) -> None:
+        """The pool is now the points ``idx`` (indices into ``xy``); only its cells are searched."""
+        alive = np.zeros(len(self.xy), bool)
+        alive[idx] = True
+        live = alive[self._order]
+        self.members = self._order[live]
+        count = np.bincount(self._rank[live], minlength=len(self._centres))
+        self.start = (np.cumsum(count) - count)[count > 0]
+        self.count, self.centres = count[count > 0], self._centres[count > 0]
+
+    def near_line(self, p0: np.ndarray, nrm: np.ndarray, margin_m: float) -> np.ndarray:
+        """(M, C) bool: cell c may hold points within ``margin_m`` of line m (point ``p0``, unit
+        normal ``nrm``, (M, 2)): its centre lies within ``margin_m`` plus half a diagonal."""
+        # outer products, not a (M, 2) @ (2, C) matmul: BLAS is slow at an inner dimension of 2
+        across = np.multiply.outer(nrm[:, 0], self.centres[:, 0]) + np.multiply.outer(nrm[:, 1], self.centres[:, 1])
+        across -= np.einsum("ij,ij->i", p0, nrm)[:, None]
+        return np.abs(across) < margin_m + self.half_diagonal_m + 1e-9
+
+    def points_of(self, cells: np.ndarray) -> np.ndarray:
+        """Indices into ``xy`` of the pool's points in ``cells`` (indices of the pool's cells)."""
+        n = self.count[cells]
+        return self.members[np.repeat(self.start[cells], n) + np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)]
+
+
+def _best_line(cells: _CellIndex, p0: np.ndarray, nrm: np.ndarray, inlier_m: float) -> tuple[int, int]:
+    """(index, inliers) of the line (point ``p0``, unit normal ``nrm``, (M, 2)) with most of the
+    pool's points (``cells``) within ``inlier_m``, the first of equals, as an argmax over every
+    line's count. Each line's points in the cells its band reaches bound its count from above;
+    the lines are counted exactly in order of that bound until the bound falls below the best."""
+    near = cells.near_line(p0, nrm, inlier_m)
+    bound = (near * cells.count).sum(axis=1)
+    best, best_count = -1, -1
+    for m in np.argsort(-bound, kind="stable"):
+        if bound[m] < best_count:
+            break
+        pts = cells.xy[cells.points_of(np.nonzero(near[m])[0])]
+        count = int((np.abs((pts - p0[m]) @ nrm[m]) < inlier_m).sum())
+        if count > best_count or (count == best_count and m < best):
+            best, best_count = int(m), count
+    return best, best_count
 
 
 def _inlier_runs(t: np.ndarray, cfg: GhostConfig) -> list[np.ndarray]:
@@ -206,16 +332,21 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
     sensor's path ``path_xy`` (K, 2) crosses is dropped."""
     rng = np.random.default_rng(seed)
     pool = np.asarray(xy, float).reshape(-1, 2)
-    segs = []
+    segs: list[np.ndarray] = []
+    if len(pool) < cfg.wall_min_points:
+        return np.zeros((0, 4))
+    pool_idx = np.arange(len(pool))  # the pool's points in xy
+    tree, cells = _PoolTree(pool), _CellIndex(pool, _GRID_CELL_M)
     for _ in range(_MAX_WALLS):
         if len(pool) < cfg.wall_min_points:
             break
-        p0, nrm = _line_hypotheses(pool, rng, cfg)
+        tree.keep(pool_idx)
+        cells.keep(pool_idx)
+        p0, nrm = _line_hypotheses(pool_idx, tree, rng, cfg)
         if len(p0) == 0:
             break
-        counts = [(np.abs((pool - p) @ n) < cfg.wall_inlier_m).sum() for p, n in zip(p0, nrm)]
-        best = int(np.argmax(counts))
-        if counts[best] < cfg.wall_min_points:
+        best, best_count = _best_line(cells, p0, nrm, cfg.wall_inlier_m)
+        if best_count < cfg.wall_min_points:
             break
         inl = np.nonzero(np.abs((pool - p0[best]) @ nrm[best]) < cfg.wall_inlier_m)[0]
         centroid = pool[inl].mean(axis=0)
@@ -228,7 +359,8 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
             seg = np.r_[centroid + t[r].min() * direction, centroid + t[r].max() * direction]
             if path_xy is None or not _crosses_path(seg, path_xy):
                 segs.append(seg)
-        pool = pool[~_used_by_line(pool, centroid, direction, [t[r] for r in runs], cfg)]
+        left = ~_used_by_line(pool, centroid, direction, [t[r] for r in runs], cfg)
+        pool, pool_idx = pool[left], pool_idx[left]
     return np.asarray(segs, float).reshape(-1, 4)
 
 
@@ -276,27 +408,37 @@ def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
 
 def _wall_bands(map_xy: np.ndarray, walls: np.ndarray, cfg: GhostConfig) -> np.ndarray:
     """(L, N) bool: the map points within ``reflector_band_m`` of each wall of ``walls`` (L, 4),
-    computed once for the reflector sets of every wall (:func:`_reflectors`)."""
+    computed once for the reflector sets of every wall (:class:`_Reflectors`)."""
     bands = np.zeros((len(walls), len(map_xy)), bool)
     for i, w in enumerate(walls):
         bands[i] = near_walls(map_xy, w[None], cfg.reflector_band_m)
     return bands
 
 
-def _reflectors(map_xy: np.ndarray, i: int, walls: np.ndarray, bands: np.ndarray) -> cKDTree:
+class _Reflectors:
     """The map points (``map_xy``) that can be the reflector of a mirror image across wall ``i``
-    of ``walls``: those off the band of hits (``bands``, :func:`_wall_bands`) of this wall and of
-    every wall within ``_PARALLEL_DEG`` of it. A box
-    against the end wall mirrors across the side walls; a wall mirrored across a parallel wall
-    lands on another parallel wall (the room behind a corridor's glass onto the far corridor
-    wall), which the simulator, mirroring objects and people only, never makes a ghost of."""
-    seg = walls[i]
-    u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
-    d = walls[:, 2:] - walls[:, :2]
-    cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    parallel = cos > np.cos(np.radians(_PARALLEL_DEG))
-    parallel[i] = True
-    return cKDTree(map_xy[~bands[parallel].any(axis=0)])
+    of ``walls`` (:meth:`of`): those off the band of hits (``bands``, :func:`_wall_bands`) of this
+    wall and of every wall within ``_PARALLEL_DEG`` of it. A box against the end wall mirrors
+    across the side walls; a wall mirrored across a parallel wall lands on another parallel wall
+    (the room behind a corridor's glass onto the far corridor wall), which the simulator,
+    mirroring objects and people only, never makes a ghost of. One tree per distinct set of
+    parallel walls: the walls of a building share a few directions."""
+
+    def __init__(self, map_xy: np.ndarray, walls: np.ndarray, bands: np.ndarray):
+        self.map_xy, self.walls, self.bands = map_xy, walls, bands
+        self._trees: dict[bytes, cKDTree] = {}
+
+    def of(self, i: int) -> cKDTree:
+        seg, walls = self.walls[i], self.walls
+        u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
+        d = walls[:, 2:] - walls[:, :2]
+        cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+        parallel = cos > np.cos(np.radians(_PARALLEL_DEG))
+        parallel[i] = True
+        key = np.packbits(parallel).tobytes()
+        if key not in self._trees:
+            self._trees[key] = cKDTree(self.map_xy[~self.bands[parallel].any(axis=0)])
+        return self._trees[key]
 
 
 def _mirror_images(
@@ -304,7 +446,7 @@ def _mirror_images(
 ) -> np.ndarray:
     """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the
     segment's line) across the line of ``seg`` has ``mirror_min_points`` ``reflectors``
-    (:func:`_reflectors`) within ``mirror_radius_m``: the real reflector a first-order multipath
+    (:class:`_Reflectors`) within ``mirror_radius_m``: the real reflector a first-order multipath
     ghost is the image of."""
     if len(xy) == 0:
         return np.zeros(0, bool)
@@ -323,12 +465,13 @@ def blocking_walls(
     images) and a room through glass, a few against the wall's own hits; through a row of desks
     or a line of clutter across the corridor it sees the walls beyond, as many as on the line."""
     keep = []
-    bands = _wall_bands(map_xy, walls, cfg)
+    reflectors = _Reflectors(map_xy, walls, _wall_bands(map_xy, walls, cfg))
     for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
         idx = np.nonzero(hidden)[0]
-        mirrored = _mirror_images(xy[idx], seg, s_p[idx], _reflectors(map_xy, i, walls, bands), cfg)
-        through = len(idx) - int(mirrored.sum())
+        through = len(idx)
+        if len(idx):
+            through -= int(_mirror_images(xy[idx], seg, s_p[idx], reflectors.of(i), cfg).sum())
         on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
         keep.append(through <= cfg.wall_see_through_share * (through + on))
     return walls[np.asarray(keep, bool)] if len(walls) else walls
@@ -345,11 +488,13 @@ def behind_walls(
     (the reflector may be out of the map: behind the radar, say). A point behind a line of
     desks, or seen through a glass wall, has no such reflector."""
     out = np.zeros(len(xy), bool)
-    bands = _wall_bands(map_xy, walls, cfg)
+    reflectors = _Reflectors(map_xy, walls, _wall_bands(map_xy, walls, cfg))
     for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
         cand = np.nonzero(hidden & ~out)[0]
-        mirrored = _mirror_images(xy[cand], seg, s_p[cand], _reflectors(map_xy, i, walls, bands), cfg)
+        if len(cand) == 0:
+            continue
+        mirrored = _mirror_images(xy[cand], seg, s_p[cand], reflectors.of(i), cfg)
         out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return out
 
@@ -358,9 +503,16 @@ def near_walls(xy: np.ndarray, walls: np.ndarray, margin_m: float) -> np.ndarray
     """(N,) bool: the point lies within ``margin_m`` of a wall segment."""
     out = np.zeros(len(xy), bool)
     for x0, y0, x1, y1 in walls:
-        a, u = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
-        t = np.clip((xy - a) @ u / max(u @ u, 1e-12), 0.0, 1.0)
-        out |= np.hypot(*(xy - a - t[:, None] * u).T) < margin_m
+        # only the points in the segment's box grown by the margin can be that close
+        box = np.nonzero(
+            (xy[:, 0] > min(x0, x1) - margin_m)
+            & (xy[:, 0] < max(x0, x1) + margin_m)
+            & (xy[:, 1] > min(y0, y1) - margin_m)
+            & (xy[:, 1] < max(y0, y1) + margin_m)
+        )[0]
+        a, u, p = np.array([x0, y0]), np.array([x1 - x0, y1 - y0]), xy[box]
+        t = np.clip((p - a) @ u / max(u @ u, 1e-12), 0.0, 1.0)
+        out[box[np.hypot(*(p - a - t[:, None] * u).T) < margin_m]] = True
     return out
 
 
