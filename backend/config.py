@@ -360,6 +360,9 @@ class GhostConfig(_Section):
     wall_extend_m: float = Field(1.0, ge=0.0)
     #: a point within wall_inlier_m of a fitted wall is never removed as behind another wall
     behind_spares_walls: bool = True
+    #: ... unless more than this share of that wall's points are mirror images across another
+    #: wall: the wall is then an image itself and spares nothing (1.0: every wall spares)
+    mirror_wall_share: float = Field(0.5, ge=0.0, le=1.0)
     #: also the cell-neighbourhood surface test (normals of the grid's blocking cells)
     surface_test: bool = False
 

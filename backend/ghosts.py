@@ -12,7 +12,8 @@ optimised pose through the radar mount:
   wall, it lies more than ``behind_margin_m`` beyond the wall's line, and its mirror image
   across the line has points off that wall's band around it (the reflector,
   :class:`_Reflectors`), or it lies more than ``deep_behind_m`` beyond. A point seen through
-  glass has no reflector, and a point on another fitted wall is structure;
+  glass has no reflector, and a point on another fitted wall is structure, unless most of that
+  wall's points are mirror images themselves (:func:`mirror_walls`: a cart's image is a line);
 - **behind a surface** (optional, ``surface_test``): the same on the occupancy grid's blocking
   cells, the surface's normal from the principal axes of the map points around the cell;
 - **in free space**: the point's own cell (:func:`radarslam.backend.occupancy.build_occupancy`)
@@ -487,15 +488,37 @@ def behind_walls(
     ``map_xy`` around it (:func:`_mirror_images`), or it lies more than ``deep_behind_m`` beyond
     (the reflector may be out of the map: behind the radar, say). A point behind a line of
     desks, or seen through a glass wall, has no such reflector."""
-    out = np.zeros(len(xy), bool)
+    mirrored, deep = mirrored_or_deep(xy, sensor_xy, walls, map_xy, cfg)
+    return mirrored | deep
+
+
+def mirrored_or_deep(
+    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The two reasons of :func:`behind_walls`, apart: (N,) bool the point is the mirror image of
+    a reflector across a wall, (N,) bool it lies beyond ``deep_behind_m`` (and is no such image
+    across an earlier wall of ``walls``)."""
+    mirrored, deep = np.zeros(len(xy), bool), np.zeros(len(xy), bool)
     reflectors = _Reflectors(map_xy, walls, _wall_bands(map_xy, walls, cfg))
     for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
-        cand = np.nonzero(hidden & ~out)[0]
+        cand = np.nonzero(hidden & ~mirrored & ~deep)[0]
         if len(cand) == 0:
             continue
-        mirrored = _mirror_images(xy[cand], seg, s_p[cand], reflectors.of(i), cfg)
-        out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
+        image = _mirror_images(xy[cand], seg, s_p[cand], reflectors.of(i), cfg)
+        mirrored[cand[image]] = True
+        deep[cand[~image & (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
+    return mirrored, deep
+
+
+def mirror_walls(walls: np.ndarray, xy: np.ndarray, mirrored: np.ndarray, cfg: GhostConfig) -> np.ndarray:
+    """(L,) bool: more than ``mirror_wall_share`` of the points (N, 2) on the wall (within
+    ``wall_inlier_m``) are mirror images across another wall (``mirrored``, :func:`mirrored_or_deep`):
+    the image of an extended reflector (a cart's side) fitted as a line, no structure."""
+    out = np.zeros(len(walls), bool)
+    for i, w in enumerate(walls):
+        on = near_walls(xy, w[None], cfg.wall_inlier_m)
+        out[i] = on.any() and mirrored[on].mean() > cfg.mirror_wall_share
     return out
 
 
@@ -532,10 +555,13 @@ def ghost_removal(
     idx = np.nonzero(ok)[0]
     g = ctx.ghosts
     walls = blocking_walls(fit_walls(xy_world, g, sensors), xy_world[idx], sensors[keyframe[idx]], xy_world, g)
-    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
+    mirrored, deep = mirrored_or_deep(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
+    behind = mirrored | deep
     if g.behind_spares_walls:
         # a point on a fitted wall is structure (the real wall behind a row of desks taken for a
-        # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls
+        # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls;
+        # unless the wall's own points are mirror images (a cart's image is a line too)
+        walls = walls[~mirror_walls(walls, xy_world[idx], mirrored, g)]
         behind &= ~near_walls(xy_world[idx], walls, g.wall_inlier_m)
     out[idx[behind]] = BEHIND_SURFACE
     if g.surface_test:

@@ -204,3 +204,41 @@ def test_a_desk_line_does_not_cut_the_far_end_wall_out_of_the_pool():
     walls = fit_walls(np.vstack([desks, end]), GhostConfig())
     vertical = [w for w in walls if abs(w[2] - w[0]) < 0.3 and abs(w[0] - 25) < 0.2]
     assert vertical and abs(vertical[0][3] - vertical[0][1]) > 2.5
+
+
+def _image_scene(rng):
+    """A side wall y = -1.5 (x 0-30, hidden by a diagonal reflector over x 15-18.5), the
+    reflector (15, 0.2) -> (16.6, -1.15), 40 deg to the wall, and its mirror image across the
+    wall, a line of its own behind it; the sensors on y = 1 a few metres before each point."""
+    wall = _line((0, -1.5), (30, -1.5), 3000, rng)
+    wall = wall[(wall[:, 0] < 15) | (wall[:, 0] > 18.5)]
+    reflector = _line((15, 0.2), (16.6, -1.15), 250, rng)
+    image = _line((15, -3.2), (16.6, -1.85), 250, rng)
+    xy = np.vstack([wall, reflector, image])
+    sensor_x = np.clip(np.round(xy[:, 0] - 4.0), 5, 14)
+    return xy, sensor_x, len(wall), len(reflector)
+
+
+def test_a_reflector_image_fitted_as_a_line_spares_nothing():
+    """A reflector's image behind a wall is a line too, fitted as a wall: with every fitted wall
+    sparing its points (mirror_wall_share 1) the image stays; its points are mirror images
+    across the side wall, so by default it is no wall and goes, the wall and the reflector stay."""
+    from radarslam.backend.config import GhostConfig, OccupancyConfig
+    from radarslam.backend.ghosts import KEPT, GhostContext, ghost_removal
+    from radarslam.backend.occupancy import beam_models
+    from radarslam.radar import RadarConfig
+
+    xy, sensor_x, n_wall, n_refl = _image_scene(np.random.default_rng(3))
+    poses = np.column_stack([np.arange(5.0, 15.0), np.ones(10), np.zeros(10)])
+    keyframe = (sensor_x - 5).astype(int)
+    occ = OccupancyConfig()
+    beams = beam_models(RadarConfig.default(), occ)
+    mode = np.full(len(xy), "long")
+    kept = {}
+    for share in (1.0, 0.5):
+        ctx = GhostContext((0.0, 0.0, 0.0), beams, occ, GhostConfig(mirror_wall_share=share))
+        kept[share] = ghost_removal(xy, mode, keyframe, poses, ctx)[0] == KEPT
+    image = slice(n_wall + n_refl, None)
+    assert kept[1.0][image].mean() > 0.8
+    assert kept[0.5][image].mean() < 0.2
+    assert kept[0.5][: n_wall + n_refl].mean() > 0.95
