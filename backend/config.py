@@ -363,6 +363,12 @@ class GhostConfig(_Section):
     #: ... unless more than this share of that wall's points are mirror images across another
     #: wall: the wall is then an image itself and spares nothing (1.0: every wall spares)
     mirror_wall_share: float = Field(0.5, ge=0.0, le=1.0)
+    #: a point seen through a stretch of fitted wall (bins of opaque_bin_m along it) that hides
+    #: at most wall_see_through_share of its points is behind it, reflector or not
+    behind_opaque: bool = True
+    opaque_bin_m: float = Field(0.5, gt=0.0)
+    #: ... except where the ray crosses the wall this close to one of its ends (m)
+    opaque_end_m: float = Field(0.5, ge=0.0)
     #: also the cell-neighbourhood surface test (normals of the grid's blocking cells)
     surface_test: bool = False
 

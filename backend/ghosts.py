@@ -389,6 +389,15 @@ def _beyond_segment(
     """Which points (N, 2) a wall segment ``x0 y0 x1 y1`` hides from their sensors (N, 2): the
     ray sensor -> point crosses the segment and the point lies more than ``margin_m`` beyond its
     line. Returns that mask and each point's signed distance to the line along its left normal."""
+    hidden, s_p, _ = _crossings(xy, sensor_xy, seg, margin_m)
+    return hidden, s_p
+
+
+def _crossings(
+    xy: np.ndarray, sensor_xy: np.ndarray, seg: np.ndarray, margin_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_beyond_segment`'s mask and signed distances, and where each ray meets the
+    segment's line (m along it from its first end)."""
     a, u = seg[:2], seg[2:] - seg[:2]
     length = np.hypot(*u)
     u = u / max(length, 1e-12)
@@ -398,7 +407,39 @@ def _beyond_segment(
     # where the ray meets the wall's line, along the wall
     frac = s_s / np.where(cross, s_s - s_p, 1.0)
     t = ((sensor_xy - a) + frac[:, None] * (xy - sensor_xy)) @ u
-    return cross & (t >= 0) & (t <= length), s_p
+    return cross & (t >= 0) & (t <= length), s_p, t
+
+
+def through_opaque(
+    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, mirrored: np.ndarray, cfg: GhostConfig
+) -> np.ndarray:
+    """(N,) bool: the point's ray crosses a stretch of a wall of ``walls`` that hides almost
+    nothing, more than ``behind_margin_m`` before the point: along each wall, in bins of
+    ``opaque_bin_m``, at most ``wall_see_through_share`` of the points on the bin (within
+    ``wall_inlier_m``) or seen through it (other than the mirror images, ``mirrored``) are seen
+    through it. A concrete wall's own detections smeared across it in azimuth land there; a glass
+    door's stretch, with the room behind it seen through it, is not opaque, nor is a door opening
+    (no points on it)."""
+    out = np.zeros(len(xy), bool)
+    for seg in walls:
+        hidden, _, t = _crossings(xy, sensor_xy, seg, cfg.behind_margin_m)
+        length = float(np.hypot(*(seg[2:] - seg[:2])))
+        n_bins = max(int(np.ceil(length / cfg.opaque_bin_m)), 1)
+        u = (seg[2:] - seg[:2]) / max(length, 1e-12)
+        on = near_walls(xy, seg[None], cfg.wall_inlier_m)
+        t_on = np.clip((xy[on] - seg[:2]) @ u, 0.0, length)
+
+        def bins(t_m: np.ndarray) -> np.ndarray:
+            return np.minimum((t_m / cfg.opaque_bin_m).astype(np.int64), n_bins - 1)
+
+        seen = hidden & ~mirrored
+        n_on = np.bincount(bins(t_on), minlength=n_bins)
+        n_through = np.bincount(bins(t[seen]), minlength=n_bins)
+        opaque = (n_on > 0) & (n_through <= cfg.wall_see_through_share * (n_through + n_on))
+        # the wall's ends are no stretch: a side room's wall is seen past the corner it makes
+        idx = np.nonzero(hidden & (t > cfg.opaque_end_m) & (t < length - cfg.opaque_end_m))[0]
+        out[idx[opaque[bins(t[idx])]]] = True
+    return out
 
 
 def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
@@ -557,6 +598,8 @@ def ghost_removal(
     walls = blocking_walls(fit_walls(xy_world, g, sensors), xy_world[idx], sensors[keyframe[idx]], xy_world, g)
     mirrored, deep = mirrored_or_deep(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
     behind = mirrored | deep
+    if g.behind_opaque:
+        behind |= through_opaque(xy_world[idx], sensors[keyframe[idx]], walls, mirrored, g)
     if g.behind_spares_walls:
         # a point on a fitted wall is structure (the real wall behind a row of desks taken for a
         # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls;

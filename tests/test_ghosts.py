@@ -242,3 +242,28 @@ def test_a_reflector_image_fitted_as_a_line_spares_nothing():
     assert kept[1.0][image].mean() > 0.8
     assert kept[0.5][image].mean() < 0.2
     assert kept[0.5][: n_wall + n_refl].mean() > 0.95
+
+
+def test_points_through_an_opaque_stretch_go_through_glass_and_a_doorway_stay():
+    """A wall y = 1.5 (x 0-20) with a glass stretch (x 8-10: few hits, a room seen through it)
+    and a doorway (x 14-15, no hits): points 0.3-0.8 m behind the concrete (the wall's own hits
+    smeared in azimuth, no reflector) are behind it; the room seen through the glass and
+    through the doorway is not."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import through_opaque
+
+    rng = np.random.default_rng(4)
+    concrete = _line((0, 1.5), (20, 1.5), 4000, rng)
+    concrete = concrete[((concrete[:, 0] < 8) | (concrete[:, 0] > 10)) & ((concrete[:, 0] < 14) | (concrete[:, 0] > 15))]
+    glass = _line((8, 1.5), (10, 1.5), 40, rng)
+    smear = np.column_stack([rng.uniform(1, 7, 60), rng.uniform(1.8, 2.3, 60)])
+    room = np.column_stack([rng.uniform(8.2, 9.8, 300), rng.uniform(3.0, 5.0, 300)])
+    door_room = np.column_stack([rng.uniform(14.2, 14.8, 100), rng.uniform(3.0, 4.0, 100)])
+    xy = np.vstack([concrete, glass, smear, room, door_room])
+    sensor = np.column_stack([xy[:, 0], np.zeros(len(xy))])  # seen square on from y = 0
+    walls = np.array([[0.0, 1.5, 14.0, 1.5], [15.0, 1.5, 20.0, 1.5]])  # runs cut at the doorway
+    out = through_opaque(xy, sensor, walls, np.zeros(len(xy), bool), GhostConfig())
+    n0 = len(concrete) + len(glass)
+    assert not out[:n0].any()
+    assert out[n0 : n0 + len(smear)].all()
+    assert not out[n0 + len(smear) :].any()
