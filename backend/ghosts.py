@@ -428,18 +428,19 @@ def through_opaque(
         u = (seg[2:] - seg[:2]) / max(length, 1e-12)
         on = near_walls(xy, seg[None], cfg.wall_inlier_m)
         t_on = np.clip((xy[on] - seg[:2]) @ u, 0.0, length)
-
-        def bins(t_m: np.ndarray) -> np.ndarray:
-            return np.minimum((t_m / cfg.opaque_bin_m).astype(np.int64), n_bins - 1)
-
         seen = hidden & ~mirrored
-        n_on = np.bincount(bins(t_on), minlength=n_bins)
-        n_through = np.bincount(bins(t[seen]), minlength=n_bins)
+        n_on = np.bincount(_bins(t_on, cfg.opaque_bin_m, n_bins), minlength=n_bins)
+        n_through = np.bincount(_bins(t[seen], cfg.opaque_bin_m, n_bins), minlength=n_bins)
         opaque = (n_on > 0) & (n_through <= cfg.wall_see_through_share * (n_through + n_on))
         # the wall's ends are no stretch: a side room's wall is seen past the corner it makes
         idx = np.nonzero(hidden & (t > cfg.opaque_end_m) & (t < length - cfg.opaque_end_m))[0]
-        out[idx[opaque[bins(t[idx])]]] = True
+        out[idx[opaque[_bins(t[idx], cfg.opaque_bin_m, n_bins)]]] = True
     return out
+
+
+def _bins(t_m: np.ndarray, bin_m: float, n_bins: int) -> np.ndarray:
+    """Bin index of positions ``t_m`` (m, >= 0) along a wall of ``n_bins`` bins of ``bin_m``."""
+    return np.minimum((t_m / bin_m).astype(np.int64), n_bins - 1)
 
 
 def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:

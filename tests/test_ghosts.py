@@ -254,7 +254,8 @@ def test_points_through_an_opaque_stretch_go_through_glass_and_a_doorway_stay():
 
     rng = np.random.default_rng(4)
     concrete = _line((0, 1.5), (20, 1.5), 4000, rng)
-    concrete = concrete[((concrete[:, 0] < 8) | (concrete[:, 0] > 10)) & ((concrete[:, 0] < 14) | (concrete[:, 0] > 15))]
+    x = concrete[:, 0]
+    concrete = concrete[((x < 8) | (x > 10)) & ((x < 14) | (x > 15))]
     glass = _line((8, 1.5), (10, 1.5), 40, rng)
     smear = np.column_stack([rng.uniform(1, 7, 60), rng.uniform(1.8, 2.3, 60)])
     room = np.column_stack([rng.uniform(8.2, 9.8, 300), rng.uniform(3.0, 5.0, 300)])
