@@ -113,12 +113,14 @@ def summary_rows(figs: dict[str, dict], split: str) -> list[dict]:
     return rows
 
 
-def run(quick: bool = False, frames: int | None = None, test: bool = False, seeds: int = SEEDS) -> list[dict]:
+def run(
+    quick: bool = False, frames: int | None = None, test: bool = False, seeds: int = SEEDS, out: Path = OUT
+) -> list[dict]:
     n = frames or (QUICK_FRAMES if quick else FRAMES)
-    train = measure(BUILT_IN + family_sources(1, seeds), n, OUT / "train")
+    train = measure(BUILT_IN + family_sources(1, seeds), n, out / "train")
     rows = rows_of(train, "train") + summary_rows(train, "train")
     if test:
-        held_out = measure(family_sources(1000, seeds), n, OUT / "test")
+        held_out = measure(family_sources(1000, seeds), n, out / "test")
         rows += rows_of(held_out, "test") + summary_rows(held_out, "test")
     return rows
 
@@ -139,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=FRAMES, help=f"frames of each scene (default {FRAMES})")
     ap.add_argument("--seeds", type=int, default=SEEDS, help=f"seeds per family (default {SEEDS})")
     ap.add_argument("--test", action="store_true", help="also the test seeds (>= 1000), once, at the end")
+    ap.add_argument("--out", type=Path, default=OUT, help=f"the scenes' run folders (default {OUT})")
     args = ap.parse_args(argv)
-    _print(run(frames=args.frames, test=args.test, seeds=args.seeds))
+    _print(run(frames=args.frames, test=args.test, seeds=args.seeds, out=args.out))
     return 0
 
 

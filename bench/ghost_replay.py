@@ -1,16 +1,25 @@
-"""Replay the map's ghost removal on one run's stored points with other ``ghosts`` settings.
+"""Replay the map's ghost removal on one run's points with other ``ghosts`` settings.
 
-``python bench/ghost_replay.py RUN SOURCE [JSON ...]``: RUN is a ``radarslam run`` folder (its
-``map_points.npz`` holds the kept and the removed points), SOURCE the simulated source it ran
-(labels by the simulator's scatterers, cached as RUN/labels_all.npy); each JSON is a partial
-``ghosts`` config. Prints, per variant (the defaults first), the floor-plan ghost share after
-removal, the share of static-structure points kept, the kept points' length-weighted wall slope,
-point-to-wall median and far-wall offsets, and the removal per stage and label (docs/ghosts.md).
+``python bench/ghost_replay.py RUN SOURCE [JSON ...]``: RUN is a ``radarslam run`` folder, SOURCE
+the simulated source it ran (labels by the simulator's scatterers, cached in RUN); each JSON is a
+partial ``ghosts`` config. Prints, per variant (the run's own settings first), the floor-plan
+ghost share after removal, the share of static-structure points kept, the kept points'
+length-weighted wall slope, point-to-wall median and far-wall offsets, and the removal per stage
+and label (docs/ghosts.md).
+
+The points come from RUN/build_map_args.pkl when the run was made with ``--record`` (the map
+stage's own arguments, in its order: the replay of the run's settings gives the run's figures
+exactly), else from RUN/map_points.npz (kept points first, then the removed: the wall fit's
+random draws fall on other points, so even the defaults give somewhat other figures).
+
+``python bench/ghost_replay.py --record SOURCE RUN [radarslam run options]`` makes such a run:
+``radarslam run SOURCE -o RUN ...`` with the map stage's arguments pickled into RUN.
 """
 
 from __future__ import annotations
 
 import json
+import pickle
 import sys
 from pathlib import Path
 
@@ -23,46 +32,93 @@ from radarslam.backend.occupancy import beam_models
 from radarslam.datasets import open_log
 from radarslam.eval import map_labels as ml
 from radarslam.eval import map_quality as mq
+from radarslam.geometry import transform_xy
+
+ARGS_FILE = "build_map_args.pkl"
+
+
+def record(source: str, run: Path, options: list[str]) -> int:
+    """``radarslam run SOURCE -o RUN OPTIONS`` with ``build_map``'s arguments pickled into RUN."""
+    import radarslam.backend.pipeline as pipeline
+    from radarslam.cli import main as cli_main
+
+    build_map = pipeline.build_map
+
+    def recording(*args, **kwargs):
+        run.mkdir(parents=True, exist_ok=True)
+        (run / ARGS_FILE).write_bytes(pickle.dumps((args, kwargs)))
+        return build_map(*args, **kwargs)
+
+    pipeline.build_map = recording
+    sys.argv = ["radarslam", "run", source, "-o", str(run), *options]
+    try:
+        cli_main()
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return 0
+
+
+def _from_args(run: Path):
+    """The map stage's points in its order, their mode, keyframe, the poses, the map config and
+    the run's ghost context."""
+    (scans, modes, poses, map_cfg, ctx), _ = pickle.loads((run / ARGS_FILE).read_bytes())
+    xy, mode, kf = [], [], []
+    for k, (s, m) in enumerate(zip(scans, modes)):
+        if k < len(poses) and len(s):
+            xy.append(transform_xy(poses[k], s))
+            mode.append(np.asarray(m))
+            kf.append(np.full(len(s), k))
+    return np.concatenate(xy), np.concatenate(mode), np.concatenate(kf), poses, map_cfg, ctx
 
 
 def load(run: Path, source: str):
     """All map points of the run (kept and removed), their mode, keyframe, the keyframe poses,
-    the log and the points' labels."""
+    the map config, the run's ghost context (None: defaults), the log and the points' labels."""
     z = np.load(run / "map_points.npz")
-    xy = np.column_stack([np.r_[z["x"], z["removed_x"]], np.r_[z["y"], z["removed_y"]]])
-    mode = np.r_[z["mode"].astype(str), z["removed_mode"].astype(str)]
-    kf = np.r_[z["keyframe"], z["removed_keyframe"]]
     log = open_log(source, with_cubes=False)
-    cache = run / "labels_all.npy"
+    if (run / ARGS_FILE).exists():
+        xy, mode, kf, poses, map_cfg, ctx = _from_args(run)
+        cache = run / "labels_args.npy"
+    else:
+        xy = np.column_stack([np.r_[z["x"], z["removed_x"]], np.r_[z["y"], z["removed_y"]]])
+        mode = np.r_[z["mode"].astype(str), z["removed_mode"].astype(str)]
+        kf = np.r_[z["keyframe"], z["removed_keyframe"]]
+        poses, map_cfg, ctx = z["keyframe_poses"], PipelineConfig().map, None
+        cache = run / "labels_all.npy"
     if cache.exists():
         labels = np.load(cache)
     else:
-        labels = ml.label_map_points(xy, mode, kf, z["keyframe_poses"], z["keyframe_t"], log)
+        labels = ml.label_map_points(xy, mode, kf, poses, z["keyframe_t"], log)
         np.save(cache, labels)
-    return xy, mode, kf, z["keyframe_poses"], log, labels
+    return xy, mode, kf, poses, map_cfg, ctx, log, labels
 
 
 def main(argv: list[str]) -> int:
+    if argv and argv[0] == "--record":
+        return record(argv[1], Path(argv[2]), argv[3:])
     run, source = Path(argv[0]), argv[1]
-    xy, mode, kf, poses, log, labels = load(run, source)
+    xy, mode, kf, poses, map_cfg, ctx, log, labels = load(run, source)
     far = mq.nearest_structure_distance(xy, log.floorplan) > mq.GHOST_DISTANCE_M
-    cfg = PipelineConfig()
-    beams = beam_models(log.radar_config, cfg.occupancy)
-    cons = consistent(xy, kf, cfg.map)
+    if ctx is None:
+        cfg = PipelineConfig()
+        ctx = GhostContext(log.radar_mount, beam_models(log.radar_config, cfg.occupancy), cfg.occupancy, GhostConfig())
+    base = ctx.ghosts.model_dump()
+    cons = consistent(xy, kf, map_cfg)
     for variant in [{}] + [json.loads(a) for a in argv[2:]]:
-        ctx = GhostContext(log.radar_mount, beams, cfg.occupancy, GhostConfig(**variant))
+        c = GhostContext(ctx.radar_mount, ctx.beams, ctx.occupancy, GhostConfig(**{**base, **variant}))
         code = np.where(cons, KEPT, CONSISTENCY).astype(np.int8)
         sel = np.nonzero(code == KEPT)[0]
-        code[sel] = ghost_removal(xy[sel], mode[sel], kf[sel], poses, ctx)[0]
+        code[sel] = ghost_removal(xy[sel], mode[sel], kf[sel], poses, c)[0]
         sc = ml.removal_scores(labels, code)
         by_stage = {n: sc["labels"][n]["by_stage"] for n in ("static", "ghost", "unmatched")}
         q = mq.map_quality(xy[code == KEPT], log.floorplan, start_xy=poses[0, :2])
         offsets = " ".join(f"{w['offset_m']:+.3f}" for w in q["far_walls"]) or "-"
         print(
-            f"{variant} ghost share {np.mean(far[code == KEPT]):.3f} static kept {sc['static_kept_share']:.3f} "
-            f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg pt-wall median {q['distance']['median_m']:.3f} m "
+            f"{variant} ghost share {np.mean(far[code == KEPT]):.4f} static kept {sc['static_kept_share']:.4f} "
+            f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg pt-wall median {q['distance']['median_m']:.4f} m "
             f"far walls {offsets} m ghost removed {sc['labels']['ghost']['recall'] or 0:.2f} "
-            f"removed by stage {by_stage}"
+            f"removed by stage {by_stage}",
+            flush=True,
         )
     return 0
 
