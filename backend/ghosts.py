@@ -11,8 +11,9 @@ optimised pose through the radar mount:
   are seen through them: a row of desks is no wall); a point is removed when its ray crosses a
   wall, it lies more than ``behind_margin_m`` beyond the wall's line, and its mirror image
   across the line has points off that wall's band around it (the reflector,
-  :func:`_reflectors`), or it lies more than ``deep_behind_m`` beyond. A point seen through
-  glass has no reflector, and a point on another fitted wall is structure;
+  :class:`_Reflectors`), or it lies more than ``deep_behind_m`` beyond. A point seen through
+  glass has no reflector, and a point on another fitted wall is structure, unless most of that
+  wall's points are mirror images themselves (:func:`mirror_walls`: a cart's image is a line);
 - **behind a surface** (optional, ``surface_test``): the same on the occupancy grid's blocking
   cells, the surface's normal from the principal axes of the map points around the cell;
 - **in free space**: the point's own cell (:func:`radarslam.backend.occupancy.build_occupancy`)
@@ -44,6 +45,9 @@ _SAMPLES_PER_CELL = 2
 #: line hypotheses drawn per wall sought (pairs of nearby points; a wall's share of the pool
 #: is rarely under 1 %, so a few hundred seeds hit it many times)
 _WALL_HYPOTHESES = 300
+#: cell of the grid in which a line hypothesis looks for its inliers (m): a line's cells span
+#: 2 (wall_inlier_m + half a diagonal), about 1 m, of a map tens of metres across
+_GRID_CELL_M = 0.25
 #: walls sought at most (the corridor's floor plan has about 30 segments)
 _MAX_WALLS = 200
 #: bin along a fitted line for its coverage (m): a quarter of a door opening
@@ -146,22 +150,145 @@ def _cell_index(grid: OccupancyGrid, xy: np.ndarray) -> np.ndarray:
     return np.where(inside, row * w + col, -1)
 
 
-def _line_hypotheses(xy: np.ndarray, rng: np.random.Generator, cfg: GhostConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate lines (point (M, 2), unit normal (M, 2)) through pairs of nearby points: a seed
-    point and one of its neighbours within ``wall_pair_radius_m`` lie on the same wall far more
-    often than two points drawn from the whole map."""
-    seeds = rng.choice(len(xy), min(_WALL_HYPOTHESES, len(xy)), replace=False)
-    tree = cKDTree(xy)
-    pts, nrm = [], []
-    for i, nb in zip(seeds, tree.query_ball_point(xy[seeds], cfg.wall_pair_radius_m)):
-        d = xy[nb] - xy[i]
-        far = np.hypot(d[:, 0], d[:, 1]) > cfg.wall_pair_radius_m / 2
-        if not far.any():
-            continue
-        v = d[far][rng.integers(int(far.sum()))]
-        pts.append(xy[i])
-        nrm.append(np.array([-v[1], v[0]]) / np.hypot(*v))
-    return np.asarray(pts).reshape(-1, 2), np.asarray(nrm).reshape(-1, 2)
+class _PointGrid:
+    """A fixed point set (N, 2) bucketed in square cells of ``cell_m``, with the subset still in
+    a fit's pool: the lines and balls of :func:`fit_walls` look only at the cells they reach."""
+
+    def __init__(self, xy: np.ndarray, cell_m: float):
+        self.xy = xy
+        lo = xy.min(axis=0)
+        ij = np.floor((xy - lo) / cell_m).astype(np.int64)
+        cell = ij[:, 1] * (int(ij[:, 0].max()) + 1) + ij[:, 0]
+        self._order = np.argsort(cell, kind="stable")
+        occupied, self._rank = np.unique(cell[self._order], return_inverse=True)
+        w = int(ij[:, 0].max()) + 1
+        self.centres = lo + (np.column_stack([occupied % w, occupied // w]) + 0.5) * cell_m
+        self.half_diagonal_m = cell_m / np.sqrt(2.0)
+        self.tree = cKDTree(xy)
+        self.alive = np.ones(len(xy), bool)
+        self.members, self.start, self.count = self._order, np.zeros(0, np.int64), np.zeros(0, np.int64)
+        self.keep(np.arange(len(xy)))
+
+    def keep(self, idx: np.ndarray) -> None:
+        """The pool is now the points ``idx`` (indices into the fixed set)."""
+        self.alive[:] = False
+        self.alive[idx] = True
+        live = self.alive[self._order]
+        self.members = self._order[live]  # by cell, ascending index within a cell
+        self.count = np.bincount(self._rank[live], minlength=len(self.centres))
+        self.start = np.cumsum(self.count) - self.count
+
+
+class _PoolTree:
+    """A k-d tree over a superset of a shrinking pool of the points ``xy`` (N, 2), rebuilt when
+    the pool falls below half of it: the pairs a ball query returns for points no longer in the
+    pool cost less than a rebuild after every line."""
+
+    def __init__(self, xy: np.ndarray):
+        self.xy = xy
+        self.alive = np.ones(len(xy), bool)
+        self._build(np.arange(len(xy)))
+
+    def _build(self, idx: np.ndarray) -> None:
+        self.idx = idx
+        self.tree = cKDTree(self.xy[idx], balanced_tree=False, compact_nodes=False)
+
+    def keep(self, idx: np.ndarray) -> None:
+        """The pool is now the points ``idx`` (ascending indices into ``xy``)."""
+        self.alive[:] = False
+        self.alive[idx] = True
+        if len(idx) < len(self.idx) // 2:
+            self._build(idx)
+
+    def pairs(self, centres: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(centre, point) index pairs, the pool's points within ``radius_m`` of each centre
+        (M, 2), by centre and then by point."""
+        found = cKDTree(centres).sparse_distance_matrix(self.tree, radius_m, output_type="ndarray")
+        n = len(self.xy)
+        key = np.sort(found["i"].astype(np.int64) * n + self.idx[found["j"]])
+        owner, point = key // n, key % n
+        live = self.alive[point]
+        return owner[live], point[live]
+
+
+def _line_hypotheses(
+    pool_idx: np.ndarray, tree: _PoolTree, rng: np.random.Generator, cfg: GhostConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate lines (point (M, 2), unit normal (M, 2)) through pairs of nearby points of the
+    pool (the points ``pool_idx`` of ``tree``): a seed point and one of its neighbours within
+    ``wall_pair_radius_m`` lie on the same wall far more often than two points drawn from the
+    whole map."""
+    seeds = pool_idx[rng.choice(len(pool_idx), min(_WALL_HYPOTHESES, len(pool_idx)), replace=False)]
+    owner, point = tree.pairs(tree.xy[seeds], cfg.wall_pair_radius_m)
+    d = tree.xy[point] - tree.xy[seeds[owner]]
+    far = np.hypot(d[:, 0], d[:, 1]) > cfg.wall_pair_radius_m / 2
+    d, owner = d[far], owner[far]
+    n_far = np.bincount(owner, minlength=len(seeds))
+    first = np.cumsum(n_far) - n_far
+    has = np.nonzero(n_far)[0]
+    # one draw per seed with a far neighbour, in seed order: the generator's stream decides
+    v = d[[first[s] + rng.integers(int(n_far[s])) for s in has]].reshape(-1, 2)
+    nrm = np.column_stack([-v[:, 1], v[:, 0]]) / np.hypot(v[:, 0], v[:, 1])[:, None]
+    return tree.xy[seeds[has]].reshape(-1, 2), nrm.reshape(-1, 2)
+
+
+class _CellIndex:
+    """The points ``xy`` (N, 2) bucketed in square cells of ``cell_m``, those of a shrinking pool
+    among them (:meth:`keep`): the cells a line's band reaches hold all its inliers, so a line's
+    inliers are counted on a few of them."""
+
+    def __init__(self, xy: np.ndarray, cell_m: float):
+        self.xy = xy
+        lo = xy.min(axis=0)
+        ij = np.floor((xy - lo) / cell_m).astype(np.int64)
+        w = int(ij[:, 0].max()) + 1
+        cell = ij[:, 1] * w + ij[:, 0]
+        self._order = np.argsort(cell, kind="stable")  # point indices by cell
+        occupied, self._rank = np.unique(cell[self._order], return_inverse=True)
+        self._centres = lo + (np.column_stack([occupied % w, occupied // w]) + 0.5) * cell_m
+        self.half_diagonal_m = cell_m / np.sqrt(2.0)
+        self.keep(np.arange(len(xy)))
+
+    def keep(self, idx: np.ndarray) -> None:
+        """The pool is now the points ``idx`` (indices into ``xy``); only its cells are searched."""
+        alive = np.zeros(len(self.xy), bool)
+        alive[idx] = True
+        live = alive[self._order]
+        self.members = self._order[live]
+        count = np.bincount(self._rank[live], minlength=len(self._centres))
+        self.start = (np.cumsum(count) - count)[count > 0]
+        self.count, self.centres = count[count > 0], self._centres[count > 0]
+
+    def near_line(self, p0: np.ndarray, nrm: np.ndarray, margin_m: float) -> np.ndarray:
+        """(M, C) bool: cell c may hold points within ``margin_m`` of line m (point ``p0``, unit
+        normal ``nrm``, (M, 2)): its centre lies within ``margin_m`` plus half a diagonal."""
+        # outer products, not a (M, 2) @ (2, C) matmul: BLAS is slow at an inner dimension of 2
+        across = np.multiply.outer(nrm[:, 0], self.centres[:, 0]) + np.multiply.outer(nrm[:, 1], self.centres[:, 1])
+        across -= np.einsum("ij,ij->i", p0, nrm)[:, None]
+        return np.abs(across) < margin_m + self.half_diagonal_m + 1e-9
+
+    def points_of(self, cells: np.ndarray) -> np.ndarray:
+        """Indices into ``xy`` of the pool's points in ``cells`` (indices of the pool's cells)."""
+        n = self.count[cells]
+        return self.members[np.repeat(self.start[cells], n) + np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)]
+
+
+def _best_line(cells: _CellIndex, p0: np.ndarray, nrm: np.ndarray, inlier_m: float) -> tuple[int, int]:
+    """(index, inliers) of the line (point ``p0``, unit normal ``nrm``, (M, 2)) with most of the
+    pool's points (``cells``) within ``inlier_m``, the first of equals, as an argmax over every
+    line's count. Each line's points in the cells its band reaches bound its count from above;
+    the lines are counted exactly in order of that bound until the bound falls below the best."""
+    near = cells.near_line(p0, nrm, inlier_m)
+    bound = (near * cells.count).sum(axis=1)
+    best, best_count = -1, -1
+    for m in np.argsort(-bound, kind="stable"):
+        if bound[m] < best_count:
+            break
+        pts = cells.xy[cells.points_of(np.nonzero(near[m])[0])]
+        count = int((np.abs((pts - p0[m]) @ nrm[m]) < inlier_m).sum())
+        if count > best_count or (count == best_count and m < best):
+            best, best_count = int(m), count
+    return best, best_count
 
 
 def _inlier_runs(t: np.ndarray, cfg: GhostConfig) -> list[np.ndarray]:
@@ -206,16 +333,21 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
     sensor's path ``path_xy`` (K, 2) crosses is dropped."""
     rng = np.random.default_rng(seed)
     pool = np.asarray(xy, float).reshape(-1, 2)
-    segs = []
+    segs: list[np.ndarray] = []
+    if len(pool) < cfg.wall_min_points:
+        return np.zeros((0, 4))
+    pool_idx = np.arange(len(pool))  # the pool's points in xy
+    tree, cells = _PoolTree(pool), _CellIndex(pool, _GRID_CELL_M)
     for _ in range(_MAX_WALLS):
         if len(pool) < cfg.wall_min_points:
             break
-        p0, nrm = _line_hypotheses(pool, rng, cfg)
+        tree.keep(pool_idx)
+        cells.keep(pool_idx)
+        p0, nrm = _line_hypotheses(pool_idx, tree, rng, cfg)
         if len(p0) == 0:
             break
-        counts = [(np.abs((pool - p) @ n) < cfg.wall_inlier_m).sum() for p, n in zip(p0, nrm)]
-        best = int(np.argmax(counts))
-        if counts[best] < cfg.wall_min_points:
+        best, best_count = _best_line(cells, p0, nrm, cfg.wall_inlier_m)
+        if best_count < cfg.wall_min_points:
             break
         inl = np.nonzero(np.abs((pool - p0[best]) @ nrm[best]) < cfg.wall_inlier_m)[0]
         centroid = pool[inl].mean(axis=0)
@@ -228,7 +360,8 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
             seg = np.r_[centroid + t[r].min() * direction, centroid + t[r].max() * direction]
             if path_xy is None or not _crosses_path(seg, path_xy):
                 segs.append(seg)
-        pool = pool[~_used_by_line(pool, centroid, direction, [t[r] for r in runs], cfg)]
+        left = ~_used_by_line(pool, centroid, direction, [t[r] for r in runs], cfg)
+        pool, pool_idx = pool[left], pool_idx[left]
     return np.asarray(segs, float).reshape(-1, 4)
 
 
@@ -256,6 +389,15 @@ def _beyond_segment(
     """Which points (N, 2) a wall segment ``x0 y0 x1 y1`` hides from their sensors (N, 2): the
     ray sensor -> point crosses the segment and the point lies more than ``margin_m`` beyond its
     line. Returns that mask and each point's signed distance to the line along its left normal."""
+    hidden, s_p, _ = _crossings(xy, sensor_xy, seg, margin_m)
+    return hidden, s_p
+
+
+def _crossings(
+    xy: np.ndarray, sensor_xy: np.ndarray, seg: np.ndarray, margin_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_beyond_segment`'s mask and signed distances, and where each ray meets the
+    segment's line (m along it from its first end)."""
     a, u = seg[:2], seg[2:] - seg[:2]
     length = np.hypot(*u)
     u = u / max(length, 1e-12)
@@ -265,7 +407,40 @@ def _beyond_segment(
     # where the ray meets the wall's line, along the wall
     frac = s_s / np.where(cross, s_s - s_p, 1.0)
     t = ((sensor_xy - a) + frac[:, None] * (xy - sensor_xy)) @ u
-    return cross & (t >= 0) & (t <= length), s_p
+    return cross & (t >= 0) & (t <= length), s_p, t
+
+
+def through_opaque(
+    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, mirrored: np.ndarray, cfg: GhostConfig
+) -> np.ndarray:
+    """(N,) bool: the point's ray crosses a stretch of a wall of ``walls`` that hides almost
+    nothing, more than ``behind_margin_m`` before the point: along each wall, in bins of
+    ``opaque_bin_m``, at most ``wall_see_through_share`` of the points on the bin (within
+    ``wall_inlier_m``) or seen through it (other than the mirror images, ``mirrored``) are seen
+    through it. A concrete wall's own detections smeared across it in azimuth land there; a glass
+    door's stretch, with the room behind it seen through it, is not opaque, nor is a door opening
+    (no points on it)."""
+    out = np.zeros(len(xy), bool)
+    for seg in walls:
+        hidden, _, t = _crossings(xy, sensor_xy, seg, cfg.behind_margin_m)
+        length = float(np.hypot(*(seg[2:] - seg[:2])))
+        n_bins = max(int(np.ceil(length / cfg.opaque_bin_m)), 1)
+        u = (seg[2:] - seg[:2]) / max(length, 1e-12)
+        on = near_walls(xy, seg[None], cfg.wall_inlier_m)
+        t_on = np.clip((xy[on] - seg[:2]) @ u, 0.0, length)
+        seen = hidden & ~mirrored
+        n_on = np.bincount(_bins(t_on, cfg.opaque_bin_m, n_bins), minlength=n_bins)
+        n_through = np.bincount(_bins(t[seen], cfg.opaque_bin_m, n_bins), minlength=n_bins)
+        opaque = (n_on > 0) & (n_through <= cfg.wall_see_through_share * (n_through + n_on))
+        # the wall's ends are no stretch: a side room's wall is seen past the corner it makes
+        idx = np.nonzero(hidden & (t > cfg.opaque_end_m) & (t < length - cfg.opaque_end_m))[0]
+        out[idx[opaque[_bins(t[idx], cfg.opaque_bin_m, n_bins)]]] = True
+    return out
+
+
+def _bins(t_m: np.ndarray, bin_m: float, n_bins: int) -> np.ndarray:
+    """Bin index of positions ``t_m`` (m, >= 0) along a wall of ``n_bins`` bins of ``bin_m``."""
+    return np.minimum((t_m / bin_m).astype(np.int64), n_bins - 1)
 
 
 def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
@@ -276,27 +451,37 @@ def _extended(seg: np.ndarray, by_m: float) -> np.ndarray:
 
 def _wall_bands(map_xy: np.ndarray, walls: np.ndarray, cfg: GhostConfig) -> np.ndarray:
     """(L, N) bool: the map points within ``reflector_band_m`` of each wall of ``walls`` (L, 4),
-    computed once for the reflector sets of every wall (:func:`_reflectors`)."""
+    computed once for the reflector sets of every wall (:class:`_Reflectors`)."""
     bands = np.zeros((len(walls), len(map_xy)), bool)
     for i, w in enumerate(walls):
         bands[i] = near_walls(map_xy, w[None], cfg.reflector_band_m)
     return bands
 
 
-def _reflectors(map_xy: np.ndarray, i: int, walls: np.ndarray, bands: np.ndarray) -> cKDTree:
+class _Reflectors:
     """The map points (``map_xy``) that can be the reflector of a mirror image across wall ``i``
-    of ``walls``: those off the band of hits (``bands``, :func:`_wall_bands`) of this wall and of
-    every wall within ``_PARALLEL_DEG`` of it. A box
-    against the end wall mirrors across the side walls; a wall mirrored across a parallel wall
-    lands on another parallel wall (the room behind a corridor's glass onto the far corridor
-    wall), which the simulator, mirroring objects and people only, never makes a ghost of."""
-    seg = walls[i]
-    u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
-    d = walls[:, 2:] - walls[:, :2]
-    cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    parallel = cos > np.cos(np.radians(_PARALLEL_DEG))
-    parallel[i] = True
-    return cKDTree(map_xy[~bands[parallel].any(axis=0)])
+    of ``walls`` (:meth:`of`): those off the band of hits (``bands``, :func:`_wall_bands`) of this
+    wall and of every wall within ``_PARALLEL_DEG`` of it. A box against the end wall mirrors
+    across the side walls; a wall mirrored across a parallel wall lands on another parallel wall
+    (the room behind a corridor's glass onto the far corridor wall), which the simulator,
+    mirroring objects and people only, never makes a ghost of. One tree per distinct set of
+    parallel walls: the walls of a building share a few directions."""
+
+    def __init__(self, map_xy: np.ndarray, walls: np.ndarray, bands: np.ndarray):
+        self.map_xy, self.walls, self.bands = map_xy, walls, bands
+        self._trees: dict[bytes, cKDTree] = {}
+
+    def of(self, i: int) -> cKDTree:
+        seg, walls = self.walls[i], self.walls
+        u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
+        d = walls[:, 2:] - walls[:, :2]
+        cos = np.abs(d @ u) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+        parallel = cos > np.cos(np.radians(_PARALLEL_DEG))
+        parallel[i] = True
+        key = np.packbits(parallel).tobytes()
+        if key not in self._trees:
+            self._trees[key] = cKDTree(self.map_xy[~self.bands[parallel].any(axis=0)])
+        return self._trees[key]
 
 
 def _mirror_images(
@@ -304,7 +489,7 @@ def _mirror_images(
 ) -> np.ndarray:
     """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the
     segment's line) across the line of ``seg`` has ``mirror_min_points`` ``reflectors``
-    (:func:`_reflectors`) within ``mirror_radius_m``: the real reflector a first-order multipath
+    (:class:`_Reflectors`) within ``mirror_radius_m``: the real reflector a first-order multipath
     ghost is the image of."""
     if len(xy) == 0:
         return np.zeros(0, bool)
@@ -323,12 +508,13 @@ def blocking_walls(
     images) and a room through glass, a few against the wall's own hits; through a row of desks
     or a line of clutter across the corridor it sees the walls beyond, as many as on the line."""
     keep = []
-    bands = _wall_bands(map_xy, walls, cfg)
+    reflectors = _Reflectors(map_xy, walls, _wall_bands(map_xy, walls, cfg))
     for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, seg, cfg.behind_margin_m)
         idx = np.nonzero(hidden)[0]
-        mirrored = _mirror_images(xy[idx], seg, s_p[idx], _reflectors(map_xy, i, walls, bands), cfg)
-        through = len(idx) - int(mirrored.sum())
+        through = len(idx)
+        if len(idx):
+            through -= int(_mirror_images(xy[idx], seg, s_p[idx], reflectors.of(i), cfg).sum())
         on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
         keep.append(through <= cfg.wall_see_through_share * (through + on))
     return walls[np.asarray(keep, bool)] if len(walls) else walls
@@ -344,13 +530,37 @@ def behind_walls(
     ``map_xy`` around it (:func:`_mirror_images`), or it lies more than ``deep_behind_m`` beyond
     (the reflector may be out of the map: behind the radar, say). A point behind a line of
     desks, or seen through a glass wall, has no such reflector."""
-    out = np.zeros(len(xy), bool)
-    bands = _wall_bands(map_xy, walls, cfg)
+    mirrored, deep = mirrored_or_deep(xy, sensor_xy, walls, map_xy, cfg)
+    return mirrored | deep
+
+
+def mirrored_or_deep(
+    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The two reasons of :func:`behind_walls`, apart: (N,) bool the point is the mirror image of
+    a reflector across a wall, (N,) bool it lies beyond ``deep_behind_m`` (and is no such image
+    across an earlier wall of ``walls``)."""
+    mirrored, deep = np.zeros(len(xy), bool), np.zeros(len(xy), bool)
+    reflectors = _Reflectors(map_xy, walls, _wall_bands(map_xy, walls, cfg))
     for i, seg in enumerate(walls):
         hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
-        cand = np.nonzero(hidden & ~out)[0]
-        mirrored = _mirror_images(xy[cand], seg, s_p[cand], _reflectors(map_xy, i, walls, bands), cfg)
-        out[cand[mirrored | (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
+        cand = np.nonzero(hidden & ~mirrored & ~deep)[0]
+        if len(cand) == 0:
+            continue
+        image = _mirror_images(xy[cand], seg, s_p[cand], reflectors.of(i), cfg)
+        mirrored[cand[image]] = True
+        deep[cand[~image & (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
+    return mirrored, deep
+
+
+def mirror_walls(walls: np.ndarray, xy: np.ndarray, mirrored: np.ndarray, cfg: GhostConfig) -> np.ndarray:
+    """(L,) bool: more than ``mirror_wall_share`` of the points (N, 2) on the wall (within
+    ``wall_inlier_m``) are mirror images across another wall (``mirrored``, :func:`mirrored_or_deep`):
+    the image of an extended reflector (a cart's side) fitted as a line, no structure."""
+    out = np.zeros(len(walls), bool)
+    for i, w in enumerate(walls):
+        on = near_walls(xy, w[None], cfg.wall_inlier_m)
+        out[i] = on.any() and mirrored[on].mean() > cfg.mirror_wall_share
     return out
 
 
@@ -358,9 +568,16 @@ def near_walls(xy: np.ndarray, walls: np.ndarray, margin_m: float) -> np.ndarray
     """(N,) bool: the point lies within ``margin_m`` of a wall segment."""
     out = np.zeros(len(xy), bool)
     for x0, y0, x1, y1 in walls:
-        a, u = np.array([x0, y0]), np.array([x1 - x0, y1 - y0])
-        t = np.clip((xy - a) @ u / max(u @ u, 1e-12), 0.0, 1.0)
-        out |= np.hypot(*(xy - a - t[:, None] * u).T) < margin_m
+        # only the points in the segment's box grown by the margin can be that close
+        box = np.nonzero(
+            (xy[:, 0] > min(x0, x1) - margin_m)
+            & (xy[:, 0] < max(x0, x1) + margin_m)
+            & (xy[:, 1] > min(y0, y1) - margin_m)
+            & (xy[:, 1] < max(y0, y1) + margin_m)
+        )[0]
+        a, u, p = np.array([x0, y0]), np.array([x1 - x0, y1 - y0]), xy[box]
+        t = np.clip((p - a) @ u / max(u @ u, 1e-12), 0.0, 1.0)
+        out[box[np.hypot(*(p - a - t[:, None] * u).T) < margin_m]] = True
     return out
 
 
@@ -380,10 +597,15 @@ def ghost_removal(
     idx = np.nonzero(ok)[0]
     g = ctx.ghosts
     walls = blocking_walls(fit_walls(xy_world, g, sensors), xy_world[idx], sensors[keyframe[idx]], xy_world, g)
-    behind = behind_walls(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
+    mirrored, deep = mirrored_or_deep(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
+    behind = mirrored | deep
+    if g.behind_opaque:
+        behind |= through_opaque(xy_world[idx], sensors[keyframe[idx]], walls, mirrored, g)
     if g.behind_spares_walls:
         # a point on a fitted wall is structure (the real wall behind a row of desks taken for a
-        # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls
+        # wall), not a mirror image: the simulator, like physics, mirrors objects, not walls;
+        # unless the wall's own points are mirror images (a cart's image is a line too)
+        walls = walls[~mirror_walls(walls, xy_world[idx], mirrored, g)]
         behind &= ~near_walls(xy_world[idx], walls, g.wall_inlier_m)
     out[idx[behind]] = BEHIND_SURFACE
     if g.surface_test:
