@@ -112,9 +112,10 @@ class MapDistributions:
 
     def ensure(self, j: np.ndarray) -> None:
         """Compute the statistics of the thinned points ``j`` not computed yet."""
-        todo = np.unique(j[~self._done[j]])
-        if not len(todo):
+        todo = j[~self._done[j]]
+        if not len(todo):  # after the first iteration of a refinement, usually: skip the sort
             return
+        todo = np.unique(todo)
         mean, C, n, _ = neighbourhood_scatter(self.tree, self.points, self.points[todo], self.cfg)
         self.mean[todo] = mean
         self.S_inv[todo] = np.linalg.inv(C + self.cfg.point_sigma_m**2 * np.eye(2))
@@ -191,15 +192,24 @@ def normal_equations(
     """``H = sum w J^T S J`` (3, 3), ``b = sum w J^T S r`` (3,) and ``sum w r^T S r`` for
     Jacobians (N, 2, 3), weights S_inv (N, 2, 2) and residuals (N, 2); as batched products
     (numpy's einsum over four operands without a contraction path is ~10x slower)."""
-    JtS = np.matmul(J.transpose(0, 2, 1), S_inv)  # (N, 3, 2)
-    if w is not None:
-        JtS = JtS * w[:, None, None]
-    H = np.tensordot(JtS, J, axes=([0, 2], [0, 1]))
-    b = np.tensordot(JtS, r, axes=([0, 2], [0, 1]))
+    H, b = hessian_gradient(J, S_inv, r, w)
     Sr = np.matmul(S_inv, r[:, :, None])[:, :, 0]
     m2 = np.sum(r * Sr, axis=1)
     chi2 = float(np.sum(m2 if w is None else w * m2))
     return H, b, chi2
+
+
+def hessian_gradient(
+    J: np.ndarray, S_inv: np.ndarray, r: np.ndarray, w: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``H`` and ``b`` of :func:`normal_equations`: the (3, 2N) matrix of the stacked ``w J^T S``
+    against the stacked Jacobians and residuals, two BLAS products (the operations of
+    ``np.tensordot`` over those axes, without its per-call bookkeeping)."""
+    JtS = np.matmul(J.transpose(0, 2, 1), S_inv)  # (N, 3, 2)
+    if w is not None:
+        JtS *= w[:, None, None]
+    A = JtS.transpose(1, 0, 2).reshape(3, -1)
+    return np.dot(A, J.reshape(-1, 3)), np.dot(A, r.reshape(-1))
 
 
 def refine_point_to_distribution(
@@ -241,7 +251,7 @@ def refine_point_to_distribution(
         J[:, :, 2] = cross[ok] @ R.T
         m2 = np.sum(r * np.matmul(S, r[:, :, None])[:, :, 0], axis=1)
         wt = np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
-        H, b, _ = normal_equations(J, S, r, wt)
+        H, b = hessian_gradient(J, S, r, wt)
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(3), b)
         except np.linalg.LinAlgError:
