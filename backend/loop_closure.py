@@ -10,6 +10,7 @@ than the distance gate.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import OrderedDict
@@ -61,12 +62,14 @@ def descriptor_distance(A: np.ndarray, B: np.ndarray) -> tuple[float, int]:
     """Scan-Context distance: mean (1 - cosine) over non-empty sector columns, minimised over
     column shifts of B. Returns (distance in [0, 1], shift in sectors: B rolled by shift ~ A)."""
     n_sec = A.shape[1]
-    shifts = np.arange(n_sec)
-    Ball = B[:, (np.arange(n_sec)[None, :] - shifts[:, None]) % n_sec]  # (rings, shift, sector)
+    cols = _shifted_columns(n_sec)  # (shift, sector): the column of B rolled by shift
     na = np.linalg.norm(A, axis=0)  # (sector,)
-    nb = np.linalg.norm(Ball, axis=0)  # (shift, sector)
+    nb = np.linalg.norm(B, axis=0)[cols]  # (shift, sector)
     both = (na[None, :] > 0) & (nb > 0)
-    dot = np.einsum("rj,rsj->sj", A, Ball)
+    # dot[s, j] = sum_r A[r, j] B[r, (j - s) % n]: one (sector x sector) product of the binary
+    # grids, then the shifted diagonals (sums of 0/1 products are exact in any order)
+    G = A.T @ B
+    dot = G[np.arange(n_sec)[None, :], cols]
     one_minus_cos = np.where(both, 1.0 - dot / np.where(both, na[None, :] * nb, 1.0), 0.0)
     n_both = both.sum(axis=1)
     d = np.where(n_both >= 3, one_minus_cos.sum(axis=1) / np.maximum(n_both, 1), np.inf)
@@ -74,6 +77,12 @@ def descriptor_distance(A: np.ndarray, B: np.ndarray) -> tuple[float, int]:
     if not d[best] < 1.0:
         return 1.0, 0
     return float(d[best]), best
+
+
+@functools.lru_cache(maxsize=4)
+def _shifted_columns(n_sec: int) -> np.ndarray:
+    """(shift, sector) the column index ``(sector - shift) % n_sec``."""
+    return (np.arange(n_sec)[None, :] - np.arange(n_sec)[:, None]) % n_sec
 
 
 class OccupiedCells:

@@ -278,7 +278,11 @@ def effective_count(xy: np.ndarray, cell_m: float) -> int:
     from the same scatterers over many frames and share their errors, so they count once."""
     if len(xy) == 0:
         return 0
-    return int(np.unique(np.floor(xy / cell_m).astype(np.int64), axis=0).shape[0])
+    cells = np.floor(xy / cell_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    # one integer per cell (row-major over the bounding box): a 1-D unique, not the row sort of
+    # ``np.unique(axis=0)``
+    return int(np.unique(cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]).size)
 
 
 def covariance_from_hessian(H: np.ndarray, chi2: float, n: int, cfg, n_eff: int | None = None) -> np.ndarray:
