@@ -26,6 +26,7 @@ from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import (
     MapDistributions,
+    build_tree,
     effective_count,
     evaluate_alignment,
     map_distributions,
@@ -317,7 +318,7 @@ class LoopCloser:
         """
         c = self.config
         if tgt.tree is None:
-            tgt.tree = cKDTree(tgt.xy)
+            tgt.tree = build_tree(tgt.xy)
             tgt.occupied = OccupiedCells(tgt.xy, c.overlap_cell_m, c.overlap_dilate_cells)
         tree, occupied = tgt.tree, tgt.occupied
         scored = []

@@ -73,6 +73,13 @@ class RegistrationResult:
     converged: bool
 
 
+def build_tree(xy: np.ndarray) -> cKDTree:
+    """A k-d tree for a few queries: split at the midpoint, not the median, and node boxes not
+    shrunk (``balanced_tree=False, compact_nodes=False``), which builds 2-3x faster on a local
+    map of thousands of points; its nearest neighbours are the same, its queries as fast."""
+    return cKDTree(xy, balanced_tree=False, compact_nodes=False)
+
+
 def neighbourhood_scatter(
     tree: cKDTree, points: np.ndarray, query: np.ndarray, cfg
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -103,7 +110,7 @@ class MapDistributions:
     def __init__(self, map_xy: np.ndarray, cfg):
         self.cfg = cfg
         self.points = downsample(map_xy, cfg.neighbourhood_m / 4)
-        self.tree = cKDTree(self.points)
+        self.tree = build_tree(self.points)
         m = len(self.points)
         self.mean = np.zeros((m, 2))
         self.S_inv = np.zeros((m, 2, 2))
@@ -154,7 +161,7 @@ class BoundedNearest:
         near = np.nonzero((m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0]) & (m[:, 1] >= lo[1]) & (m[:, 1] <= hi[1]))[0]
         if len(near) == 0:
             return d, idx
-        dd, j = cKDTree(m[near]).query(q, k=1, distance_upper_bound=reach)
+        dd, j = build_tree(m[near]).query(q, k=1, distance_upper_bound=reach)
         ok = np.isfinite(dd)
         d[ok], idx[ok] = dd[ok], near[j[ok]]
         return d, idx
@@ -238,9 +245,10 @@ def refine_point_to_distribution(
         q = src_xy @ R.T + pose[:2]
         d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
         ok = np.isfinite(d)
-        dist.ensure(j[ok])
-        ok[ok] = dist.usable[j[ok]]
-        if ok.sum() < min_points:
+        j_ok = j[ok]
+        dist.ensure(j_ok)
+        ok[ok] = dist.usable[j_ok]
+        if np.count_nonzero(ok) < min_points:
             break
         j = j[ok]
         r = q[ok] - dist.mean[j]

@@ -19,7 +19,20 @@ from .config import (
     RangeDopplerConfig,
 )
 from .ego_velocity import EgoVelocityResult, classify_stationary, estimate_ego_velocity
-from .pipeline import DualModeFrontend, ModeProducts, Scan
+from .scan import Scan
+
+#: names of the DSP chain (:mod:`.pipeline`: scipy.signal and friends), imported on first use:
+#: a laser or point log never runs it
+_PIPELINE_NAMES = ("DualModeFrontend", "ModeProducts")
+
+
+def __getattr__(name: str):
+    if name in _PIPELINE_NAMES:
+        from . import pipeline
+
+        return getattr(pipeline, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "RadarConfig",

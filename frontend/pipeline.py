@@ -20,7 +20,6 @@ from .angle import AngleEstimator
 from .cfar import Cfar, Detections
 from .config import FrontendConfig
 from .ego_velocity import (
-    EgoVelocityResult,
     MoverMemory,
     classify_stationary,
     estimate_ego_velocity,
@@ -32,6 +31,7 @@ from .interpolation import ArrayInterpolator
 from .mimo import tdm_phase_compensation, virtual_snapshots
 from .plateau import PlateauSplitter
 from .range_doppler import RangeDoppler, peak_offset, signed_doppler_index
+from .scan import Scan
 
 log = logging.getLogger(__name__)
 
@@ -47,25 +47,6 @@ UNRESOLVED_NULL_LOBE = 0.7
 RESOLVABLE_COUPLING = 0.8
 #: azimuth error of the front-end's points (rad): widens the ego-velocity inlier gate by |v| sigma
 ANGLE_SIGMA_RAD = float(np.radians(1.0))
-
-
-@dataclass
-class Scan:
-    """One frame's point scan, radar frame, at the frame time (the long burst start).
-
-    Attributes:
-        points: (N,) POINT_DTYPE; ``stationary`` False for points moving against the ego-velocity.
-        ego_velocity: (2,) (v_x, v_y) radar frame, m/s, or None when rejected.
-        ego_velocity_cov: (2, 2) (m/s)^2 or None.
-        stats: detections / points per mode, fused count, inlier share, timings (ms)...
-        ego: the full :class:`EgoVelocityResult` (also when rejected), or None for no points.
-    """
-
-    points: np.ndarray
-    ego_velocity: np.ndarray | None = None
-    ego_velocity_cov: np.ndarray | None = None
-    stats: dict = field(default_factory=dict)
-    ego: EgoVelocityResult | None = None
 
 
 @dataclass(frozen=True)
