@@ -177,25 +177,28 @@ def _biarc(rel: tuple[float, float, float], dt: float) -> tuple[float, float, fl
     h = dt / 2
     wb = dth / dt
 
-    def end(v, d):
+    def end(v, d) -> tuple[float, float]:
         x1, y1 = _arc(v, wb + d, h)
         x2, y2 = _arc(v, wb - d, h)
         a1 = (wb + d) * h
         c, s = float(np.cos(a1)), float(np.sin(a1))
-        return np.array([x1 + c * x2 - s * y2 - dxr, y1 + s * x2 + c * y2 - dyr])
+        return x1 + c * x2 - s * y2 - dxr, y1 + s * x2 + c * y2 - dyr
 
+    # scalar arithmetic, one 2x2 array for the solve: the same floating-point operations as on
+    # 2-vectors, without an array per evaluation (freiburg-079 fits ~4800 of these)
     v, d = math.hypot(dxr, dyr) / dt * (1.0 if dxr >= 0 else -1.0), 0.0
     for _ in range(30):
-        r = end(v, d)
-        if np.max(np.abs(r)) < 1e-10:
+        r0, r1 = end(v, d)
+        if abs(r0) < 1e-10 and abs(r1) < 1e-10:  # (False for NaN, as np.max would be)
             return (v, wb + d, wb - d) if abs(d * h) < np.pi / 2 else None
         ev, ed = 1e-7 * max(1.0, abs(v)), 1e-7 * max(1.0, abs(d))
-        J = np.column_stack([(end(v + ev, d) - r) / ev, (end(v, d + ed) - r) / ed])
+        (xa, ya), (xb, yb) = end(v + ev, d), end(v, d + ed)
+        J = np.array([[(xa - r0) / ev, (xb - r0) / ed], [(ya - r1) / ev, (yb - r1) / ed]])
         try:
-            step = np.linalg.solve(J, -r)
+            step = np.linalg.solve(J, np.array([-r0, -r1]))
         except np.linalg.LinAlgError:
             return None
-        if not np.all(np.isfinite(step)):
+        if not (math.isfinite(step[0]) and math.isfinite(step[1])):
             return None
         v, d = v + step[0], d + step[1]
     return None
