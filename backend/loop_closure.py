@@ -328,6 +328,10 @@ class LoopCloser:
             n_in = int(inside.sum())
             if n_in < c.min_inliers:
                 continue
+            if len(sols) == 1:
+                # one start: nothing to choose among and no look-alike spread, so the score below
+                # cannot change the answer (the laser defaults verify from one start)
+                return pose, np.zeros((3, 3))
             d, _ = tree.query(q[inside], k=1)
             n_eff = (
                 effective_count(q[inside], self.reg_config.independent_cell_m)
