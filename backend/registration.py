@@ -73,6 +73,13 @@ class RegistrationResult:
     converged: bool
 
 
+def build_tree(xy: np.ndarray) -> cKDTree:
+    """A k-d tree for a few queries: split at the midpoint, not the median, and node boxes not
+    shrunk (``balanced_tree=False, compact_nodes=False``), which builds 2-3x faster on a local
+    map of thousands of points; its nearest neighbours are the same, its queries as fast."""
+    return cKDTree(xy, balanced_tree=False, compact_nodes=False)
+
+
 def neighbourhood_scatter(
     tree: cKDTree, points: np.ndarray, query: np.ndarray, cfg
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -103,7 +110,7 @@ class MapDistributions:
     def __init__(self, map_xy: np.ndarray, cfg):
         self.cfg = cfg
         self.points = downsample(map_xy, cfg.neighbourhood_m / 4)
-        self.tree = cKDTree(self.points)
+        self.tree = build_tree(self.points)
         m = len(self.points)
         self.mean = np.zeros((m, 2))
         self.S_inv = np.zeros((m, 2, 2))
@@ -112,9 +119,10 @@ class MapDistributions:
 
     def ensure(self, j: np.ndarray) -> None:
         """Compute the statistics of the thinned points ``j`` not computed yet."""
-        todo = np.unique(j[~self._done[j]])
-        if not len(todo):
+        todo = j[~self._done[j]]
+        if not len(todo):  # after the first iteration of a refinement, usually: skip the sort
             return
+        todo = np.unique(todo)
         mean, C, n, _ = neighbourhood_scatter(self.tree, self.points, self.points[todo], self.cfg)
         self.mean[todo] = mean
         self.S_inv[todo] = np.linalg.inv(C + self.cfg.point_sigma_m**2 * np.eye(2))
@@ -153,7 +161,7 @@ class BoundedNearest:
         near = np.nonzero((m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0]) & (m[:, 1] >= lo[1]) & (m[:, 1] <= hi[1]))[0]
         if len(near) == 0:
             return d, idx
-        dd, j = cKDTree(m[near]).query(q, k=1, distance_upper_bound=reach)
+        dd, j = build_tree(m[near]).query(q, k=1, distance_upper_bound=reach)
         ok = np.isfinite(dd)
         d[ok], idx[ok] = dd[ok], near[j[ok]]
         return d, idx
@@ -191,15 +199,24 @@ def normal_equations(
     """``H = sum w J^T S J`` (3, 3), ``b = sum w J^T S r`` (3,) and ``sum w r^T S r`` for
     Jacobians (N, 2, 3), weights S_inv (N, 2, 2) and residuals (N, 2); as batched products
     (numpy's einsum over four operands without a contraction path is ~10x slower)."""
-    JtS = np.matmul(J.transpose(0, 2, 1), S_inv)  # (N, 3, 2)
-    if w is not None:
-        JtS = JtS * w[:, None, None]
-    H = np.tensordot(JtS, J, axes=([0, 2], [0, 1]))
-    b = np.tensordot(JtS, r, axes=([0, 2], [0, 1]))
+    H, b = hessian_gradient(J, S_inv, r, w)
     Sr = np.matmul(S_inv, r[:, :, None])[:, :, 0]
     m2 = np.sum(r * Sr, axis=1)
     chi2 = float(np.sum(m2 if w is None else w * m2))
     return H, b, chi2
+
+
+def hessian_gradient(
+    J: np.ndarray, S_inv: np.ndarray, r: np.ndarray, w: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``H`` and ``b`` of :func:`normal_equations`: the (3, 2N) matrix of the stacked ``w J^T S``
+    against the stacked Jacobians and residuals, two BLAS products (the operations of
+    ``np.tensordot`` over those axes, without its per-call bookkeeping)."""
+    JtS = np.matmul(J.transpose(0, 2, 1), S_inv)  # (N, 3, 2)
+    if w is not None:
+        JtS *= w[:, None, None]
+    A = JtS.transpose(1, 0, 2).reshape(3, -1)
+    return np.dot(A, J.reshape(-1, 3)), np.dot(A, r.reshape(-1))
 
 
 def refine_point_to_distribution(
@@ -228,9 +245,10 @@ def refine_point_to_distribution(
         q = src_xy @ R.T + pose[:2]
         d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
         ok = np.isfinite(d)
-        dist.ensure(j[ok])
-        ok[ok] = dist.usable[j[ok]]
-        if ok.sum() < min_points:
+        j_ok = j[ok]
+        dist.ensure(j_ok)
+        ok[ok] = dist.usable[j_ok]
+        if np.count_nonzero(ok) < min_points:
             break
         j = j[ok]
         r = q[ok] - dist.mean[j]
@@ -241,7 +259,7 @@ def refine_point_to_distribution(
         J[:, :, 2] = cross[ok] @ R.T
         m2 = np.sum(r * np.matmul(S, r[:, :, None])[:, :, 0], axis=1)
         wt = np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
-        H, b, _ = normal_equations(J, S, r, wt)
+        H, b = hessian_gradient(J, S, r, wt)
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(3), b)
         except np.linalg.LinAlgError:
@@ -268,7 +286,11 @@ def effective_count(xy: np.ndarray, cell_m: float) -> int:
     from the same scatterers over many frames and share their errors, so they count once."""
     if len(xy) == 0:
         return 0
-    return int(np.unique(np.floor(xy / cell_m).astype(np.int64), axis=0).shape[0])
+    cells = np.floor(xy / cell_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    # one integer per cell (row-major over the bounding box): a 1-D unique, not the row sort of
+    # ``np.unique(axis=0)``
+    return int(np.unique(cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]).size)
 
 
 def covariance_from_hessian(H: np.ndarray, chi2: float, n: int, cfg, n_eff: int | None = None) -> np.ndarray:
