@@ -115,6 +115,11 @@ class KeyframeGraph:
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
         self.n_isam_restarts = 0
+        #: slots in ``graph`` of the factors added with ``online=False`` (never in iSAM2)
+        self._offline_slots: set[int] = set()
+        #: keyframes added since the last iSAM2 update (:meth:`step` commits them in batches)
+        self._pending_keyframes = 0
+        self._extra_due = 0  # extra relinearisation steps the next update owes (a closure's)
         #: iSAM2 steps and the variables they re-eliminated and relinearised (summed): what an
         #: update's cost follows (bench/bench_graph.py prints them per keyframe)
         self.isam_stats = {"updates": 0, "reeliminated": 0, "relinearized": 0}
@@ -136,8 +141,11 @@ class KeyframeGraph:
             self.plain.add(f)
             self._new_factors.add(f)
 
-    def add_between(self, kind: str, i: int, j: int, delta: np.ndarray, cov: np.ndarray, robust: bool = False) -> bool:
-        """Add a relative-pose factor; returns False (and counts) when delta/cov are not usable."""
+    def add_between(
+        self, kind: str, i: int, j: int, delta: np.ndarray, cov: np.ndarray, robust: bool = False, online: bool = True
+    ) -> bool:
+        """Add a relative-pose factor; returns False (and counts) when delta/cov are not usable.
+        ``online`` False: the factor is in the graph (final batch, export) but not in iSAM2."""
         delta = np.asarray(delta, dtype=float)
         if delta.shape != (3,) or not np.all(np.isfinite(delta)) or not valid_covariance(cov):
             self.n_invalid += 1
@@ -153,7 +161,9 @@ class KeyframeGraph:
             )
         f = gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), noise)
         self.graph.add(f)
-        if robust and not self.config.isam2_robust_loops:
+        if not online:
+            self._offline_slots.add(self.graph.size() - 1)
+        elif robust and not self.config.isam2_robust_loops:
             # closures reach this point verified against the graph's marginals: iSAM2 takes
             # them as Gaussians so the streaming estimate closes the loop (a fixed robust
             # kernel would all but ignore a true closure after drift); the final batch checks
@@ -170,15 +180,34 @@ class KeyframeGraph:
         self.edges.append(GraphEdge(kind, i, j, delta, cov))
         return True
 
+    def step(self) -> None:
+        """One keyframe's factors are in: the iSAM2 update runs once ``isam2_batch_keyframes``
+        keyframes wait (each update walks the top of the Bayes tree and relinearises, whatever
+        it brings); any read of the estimate (:meth:`latest`, the covariances) commits earlier."""
+        self._pending_keyframes += 1
+        if self._pending_keyframes >= self.config.isam2_batch_keyframes:
+            self.update()
+
+    def extra_iterations_due(self, n: int) -> None:
+        """The next iSAM2 update runs at least ``n`` extra relinearisation steps."""
+        self._extra_due = max(self._extra_due, int(n))
+
+    @property
+    def pending_keyframes(self) -> int:
+        """Keyframes added since the last iSAM2 update."""
+        return self._pending_keyframes
+
     def update(self, extra_iterations: int | None = None) -> None:
         """One iSAM2 step with the factors and values added since the last one (fresh
         containers), then ``extra_iterations`` relinearisation steps (default from config;
         worth a few after a loop closure)."""
+        self._pending_keyframes = 0
         if self._new_factors.size() == 0 and self._new_values.size() == 0:
             return
         try:
             results = [self.isam.update(self._new_factors, self._new_values)]
             extra = self.config.isam2_extra_updates if extra_iterations is None else extra_iterations
+            extra, self._extra_due = max(extra, self._extra_due), 0
             for _ in range(extra):
                 results.append(self.isam.update())
             for r in results:
@@ -199,13 +228,18 @@ class KeyframeGraph:
             values = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations).values
             # QR: slower, but it does not square the condition number
             self.isam = gtsam.ISAM2(_isam2_params(self.config, factorization="QR"))
-            self.isam.update(self.graph, values)
+            online = gtsam.NonlinearFactorGraph()
+            for slot in range(self.graph.size()):
+                if slot not in self._offline_slots:
+                    online.add(self.graph.at(slot))
+            self.isam.update(online, values)
             self.n_isam_restarts += 1
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()
         self._estimate = None
 
     def estimate(self) -> gtsam.Values:
+        self.update()
         if self._estimate is None:
             self._estimate = self.isam.calculateEstimate() if self.isam.size() else gtsam.Values(self.initial)
         return self._estimate
@@ -217,6 +251,7 @@ class KeyframeGraph:
 
     def latest(self, k: int) -> np.ndarray:
         """iSAM2 estimate of one pose (cheap: no full-estimate back-substitution)."""
+        self.update()
         key = X(k)
         if self.isam.size() and self.isam.valueExists(key):
             return xyyaw(self.isam.calculateEstimatePose2(key))
@@ -226,6 +261,7 @@ class KeyframeGraph:
         """A conservative (3, 3) covariance of the pose of k relative to i: the sum of the two
         iSAM2 marginals (their correlation, which would shrink it, is ignored), times
         ``loop_chain_cov_scale``."""
+        self.update()
         try:
             cov = np.asarray(self.isam.marginalCovariance(X(k))) + np.asarray(self.isam.marginalCovariance(X(i)))
             return self.config.loop_chain_cov_scale * cov
@@ -237,6 +273,7 @@ class KeyframeGraph:
         tangent space of that relative pose, from iSAM2's joint marginal of the two (their
         correlation included: what the graph already knows about the relative pose, which a
         closure between them would measure). None when iSAM2 cannot compute it."""
+        self.update()
         try:
             joint = self.isam.jointMarginalCovariance([X(i), X(k)])
             est_i = self.isam.calculateEstimatePose2(X(i))

@@ -31,6 +31,8 @@ from radarslam.backend.registration import RegistrationResult, ScanToMapRegistra
 from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.geometry import between, compose, wrap_angle
 
+#: iSAM2 relinearisation steps after a closure enters it (the streaming estimate closes the loop)
+CLOSURE_EXTRA_ITERATIONS = 2
 #: the registration status of the first keyframe (it starts the map; no factor)
 FIRST = "first"
 #: accepted registrations; every other status but FIRST names why there is no registration factor
@@ -183,6 +185,8 @@ class KeyframeBackend:
         # estimate per keyframe is a back-substitution over the whole graph)
         self._est_rows = np.zeros((64, 3))
         self._refresh_next = 0
+        self._read_upto = -1  # rows after this one hold their guesses, not iSAM2's estimate
+        self._stale: set[int] = set()  # older rows to re-read at the next sync (a closure moved them)
         self._T_reg_prev: np.ndarray | None = None
         self._reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
 
@@ -209,7 +213,9 @@ class KeyframeBackend:
         t0 = time.perf_counter()
         if factor is not None and not self.graph.add_between("registration", factor[0], k, *factor[1:]):
             self.counts["invalid_registration_factors"] += 1
-        self.graph.update()
+        self.graph.step()
+        if not self.graph.pending_keyframes:
+            self._sync_estimate(k)  # iSAM2 has just solved: its estimate costs one back-substitution
         self.timers["graph"] += time.perf_counter() - t0
         if self.config.loop_closure.enabled:
             self._close_loops(k, src, out)
@@ -221,11 +227,15 @@ class KeyframeBackend:
         floored). Returns (delta, cov, raw delta, raw cov, dt) for the registration step, None for k = 0."""
         g = self.config.graph
         if k == 0:
+            self._predict_row(0, kf.T_world_robot_ekf)
             self.graph.add_pose(0, kf.T_world_robot_ekf, prior_sigmas=np.asarray(g.prior_sigmas))
             return None
         delta, cov = increment
         cov = g.odometry_cov_scale * cov + np.diag(g.odometry_cov_floor)
-        self.graph.add_pose(k, compose(self.graph.latest(k - 1), delta))
+        # the guess: the previous keyframe's row of the estimate (iSAM2's when it was read
+        # since, else its own guess: between reads the newest poses follow the odometry chain)
+        self._predict_row(k, compose(self._est_rows[k - 1], delta))
+        self.graph.add_pose(k, self._est_rows[k])
         dt_kf = self.times[k] - self.times[k - 1]
         delta_raw, cov_raw = delta, cov
         if self.yaw_bias is not None:
@@ -293,19 +303,32 @@ class KeyframeBackend:
         """(k + 1, 3) the estimate rows of the keyframes searched so far (a view)."""
         return self._est_rows[: len(self.scans)]
 
+    def _predict_row(self, k: int, pose: np.ndarray) -> None:
+        """Row k of the estimate before iSAM2 has solved for it: its initial guess."""
+        if k >= len(self._est_rows):
+            self._est_rows = np.vstack([self._est_rows, np.zeros_like(self._est_rows)])
+        self._est_rows[k] = pose
+
     def _refresh(self, rows) -> None:
         """Re-read these keyframes' rows of the estimate from iSAM2 (one pose each)."""
         for m in rows:
             self._est_rows[m] = self.graph.latest(m)
 
-    def _track_estimate(self, k: int) -> None:
-        """Row k of the estimate, and ``refresh_keyframes`` older rows re-read round robin."""
-        if k >= len(self._est_rows):
-            self._est_rows = np.vstack([self._est_rows, np.zeros_like(self._est_rows)])
-        n = self.config.loop_closure.refresh_keyframes
-        old = [(self._refresh_next + q) % k for q in range(min(n, k))] if k else []
-        self._refresh_next = (old[-1] + 1) % k if old else 0
-        self._refresh([*old, k])
+    def _sync_estimate(self, k: int) -> None:
+        """Re-read the rows added since the last read (up to k) and, for each of them,
+        ``refresh_keyframes`` older rows round robin."""
+        new = range(self._read_upto + 1, k + 1)
+        if not new and not self._stale:
+            return
+        m = self._read_upto + 1  # rows 0..m-1 are the older ones
+        n = self.config.loop_closure.refresh_keyframes * len(new)
+        old = [(self._refresh_next + q) % m for q in range(min(n, m))] if m else []
+        if old:
+            self._refresh_next = (old[-1] + 1) % m
+        stale = sorted(self._stale.difference(new, old))
+        self._stale.clear()
+        self._refresh([*old, *stale, *new])
+        self._read_upto = max(k, self._read_upto)
 
     def _close_loops(self, k: int, src: np.ndarray, out: KeyframeOutcome) -> None:
         """Track the estimate, search and verify closures of keyframe k (unless cooling down
@@ -313,28 +336,52 @@ class KeyframeBackend:
         the held ones when none was added."""
         t0 = time.perf_counter()
         lc_cfg = self.config.loop_closure
-        self._track_estimate(k)
+        moved = False  # a closure entered iSAM2
         self.closer.add_keyframe(k, self.scans, self._est)
         if self.cooldown.ready() and len(src) >= self.config.keyframes.min_points:
             out.verified = self._verified(k)
             online, held = split_closures(out.verified, lc_cfg.select)
             for lc in online:
-                if self._redundant(lc):
+                in_isam2 = not self._agrees(lc)
+                if in_isam2 and self._redundant(lc):
                     self.counts["loop_redundant"] += 1
                     continue
-                if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
+                if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True, online=in_isam2):
                     self.loops.append(lc)
                     out.closures.append(lc)
                     self.cooldown.start()
+                    moved = moved or in_isam2
+                    self.counts["loop_batch_only"] += not in_isam2
             if not out.closures:
                 out.deferred = held
                 self.deferred.extend(held)
         self.timers["loop_closure"] += time.perf_counter() - t0
-        if out.closures:
+        if moved and self.config.graph.isam2_closure_commit == "now":
             t0 = time.perf_counter()
-            self.graph.update(extra_iterations=2)
+            self.graph.update(extra_iterations=CLOSURE_EXTRA_ITERATIONS)
             self._refresh(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
             self.timers["graph"] += time.perf_counter() - t0
+        elif moved:
+            # with the next commit (the next batch or read): its relinearisation steps then,
+            # and this keyframe's submap rows re-read at the next sync
+            self.graph.extra_iterations_due(CLOSURE_EXTRA_ITERATIONS)
+            self._stale.update(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
+
+    def _agrees(self, lc: LoopClosure) -> bool:
+        """True when the online estimate (the two keyframes' rows, just re-read) already has the
+        closure's relative pose to within ``isam2_closure_tolerance_m`` / ``_deg``: the closure
+        would not move what the online estimate is for (candidate gating, verification guesses,
+        metres of tolerance), so it goes to the final batch only and iSAM2 is spared the
+        re-elimination and back-substitution from its two keyframes up (on revisited lattices a
+        growing share of the tree)."""
+        g = self.config.graph
+        if g.isam2_closure_tolerance_m <= 0 and g.isam2_closure_tolerance_deg <= 0:
+            return False
+        d = between(between(self._est_rows[lc.i], self._est_rows[lc.j]), lc.delta)
+        return bool(
+            math.hypot(d[0], d[1]) <= g.isam2_closure_tolerance_m
+            and abs(float(wrap_angle(d[2]))) <= math.radians(g.isam2_closure_tolerance_deg)
+        )
 
     def _redundant(self, lc: LoopClosure) -> bool:
         """True when the graph already knows the closure's relative pose so well that the
@@ -353,8 +400,10 @@ class KeyframeBackend:
         with self.profile("loop.candidates"):
             candidates = self.closer.candidates(k, tarr, self._est)
             if candidates:
-                # the candidates' submaps and guesses from their current estimate, then the
-                # candidates again (an old row may have moved since it was last read)
+                # the candidates' submaps and guesses from their current estimate (and this
+                # keyframe's, when it holds its guess), then the candidates again (an old row
+                # may have moved since it was last read)
+                self._sync_estimate(k)
                 self._refresh(sorted({m for i, _, _ in candidates for m in range(max(0, i - s), i + 1)}))
                 candidates = self.closer.candidates(k, tarr, self._est)
         for i, how, guess in candidates:

@@ -86,7 +86,7 @@ LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
     "latest": "latest(k-1): iSAM2 estimate of one pose",
     "isam2_update": "iSAM2 update per keyframe",
-    "isam2_after_loop": "iSAM2 update(extra_iterations=2) after a closure",
+    "isam2_after_loop": "iSAM2 update with a closure's extra relinearisation steps",
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
     "gain_gate": "relative_covariance: a closure's information gate (joint marginal)",
     "loop_free_lm": "batch: loop-free LM (chain start + LM)",
@@ -113,15 +113,22 @@ def _timed_graph_class():
             self.clock = clock
             self.parts = dict.fromkeys(INCREMENTAL + ("cov_bound",), 0.0)
             self._in_batch = False
+            self._inner = [0.0]  # seconds of timed calls nested in the current one
 
         def _timed(self, part, fn, *args, **kwargs):
+            # a read commits the pending iSAM2 update first: that update counts as an update,
+            # not as the read it is nested in
             if self._in_batch:
                 return fn(*args, **kwargs)
             t0 = self.clock()
+            self._inner.append(0.0)
             try:
                 return fn(*args, **kwargs)
             finally:
-                self.parts[part] += self.clock() - t0
+                dt = self.clock() - t0
+                inner = self._inner.pop()
+                self.parts[part] += dt - inner
+                self._inner[-1] += dt
 
         def add_pose(self, *args, **kwargs):
             return self._timed("add", super().add_pose, *args, **kwargs)
@@ -133,7 +140,9 @@ def _timed_graph_class():
             return self._timed("latest", super().latest, k)
 
         def update(self, extra_iterations=None):
-            part = "isam2_after_loop" if extra_iterations else "isam2_update"
+            part = "isam2_after_loop" if extra_iterations or self._extra_due else "isam2_update"
+            if not self._new_factors.size() and not self._new_values.size():
+                return super().update(extra_iterations)  # nothing pending: no update, not timed
             return self._timed(part, super().update, extra_iterations)
 
         def poses(self):
@@ -275,6 +284,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         **t,
         "keyframes": n,
         "loops": len(be.loops),
+        "loops_batch_only": be.counts.get("loop_batch_only", 0),
+        "loops_redundant": be.counts.get("loop_redundant", 0),
         "cov_bound_ms": cov_bound_ms,
         "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
         "gnc_base": info.get("gnc_base"),
