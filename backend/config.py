@@ -142,16 +142,20 @@ class GraphConfig(_Section):
     #: keyframes whose factors wait for one iSAM2 update (a read of the estimate, a closure
     #: or the final batch commits them earlier): each update walks the top of the Bayes tree
     #: whatever it brings, so on long logs fewer, larger updates cost less (docs/tuning.md)
-    isam2_batch_keyframes: int = Field(1, ge=1)
+    isam2_batch_keyframes: int = Field(10, ge=1)
     #: a verified online closure whose relative pose the online estimate already has to within
     #: both of these enters the final batch only, not iSAM2 (0 / 0: every one enters iSAM2);
-    #: the online estimate serves candidate gating and verification guesses (metres of slack)
-    isam2_closure_tolerance_m: float = Field(0.0, ge=0.0)
-    isam2_closure_tolerance_deg: float = Field(0.0, ge=0.0)
+    #: the online estimate serves candidate gating (3 m) and verification guesses (a 1 m start
+    #: grid on radar, ICP's 2 m coarse pass), so a third of a grid step and 3 deg (0.5 m at 10 m
+    #: range) are well inside what it needs
+    isam2_closure_tolerance_m: float = Field(0.3, ge=0.0)
+    isam2_closure_tolerance_deg: float = Field(3.0, ge=0.0)
     #: a closure that enters iSAM2: "now" (its update, with extra relinearisation steps, and
     #: the recent rows of the estimate re-read at once) or "next" (with the next commit: the
     #: next batch of keyframes or the next read, whichever comes first)
-    isam2_closure_commit: Literal["now", "next"] = "now"
+    isam2_closure_commit: Literal["now", "next"] = "next"
+    #: iSAM2 relinearisation steps after a closure entered it (the streaming estimate closes the loop)
+    isam2_closure_extra_updates: int = Field(2, ge=0)
     #: loop closures in iSAM2 with the robust kernel (True) or as Gaussians (False, default)
     isam2_robust_loops: bool = False
     lm_max_iterations: int = 100

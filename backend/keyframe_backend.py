@@ -31,8 +31,6 @@ from radarslam.backend.registration import RegistrationResult, ScanToMapRegistra
 from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.geometry import between, compose, wrap_angle
 
-#: iSAM2 relinearisation steps after a closure enters it (the streaming estimate closes the loop)
-CLOSURE_EXTRA_ITERATIONS = 2
 #: the registration status of the first keyframe (it starts the map; no factor)
 FIRST = "first"
 #: accepted registrations; every other status but FIRST names why there is no registration factor
@@ -358,13 +356,13 @@ class KeyframeBackend:
         self.timers["loop_closure"] += time.perf_counter() - t0
         if moved and self.config.graph.isam2_closure_commit == "now":
             t0 = time.perf_counter()
-            self.graph.update(extra_iterations=CLOSURE_EXTRA_ITERATIONS)
+            self.graph.update(extra_iterations=self.config.graph.isam2_closure_extra_updates)
             self._refresh(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
             self.timers["graph"] += time.perf_counter() - t0
         elif moved:
             # with the next commit (the next batch or read): its relinearisation steps then,
             # and this keyframe's submap rows re-read at the next sync
-            self.graph.extra_iterations_due(CLOSURE_EXTRA_ITERATIONS)
+            self.graph.extra_iterations_due(self.config.graph.isam2_closure_extra_updates)
             self._stale.update(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
 
     def _agrees(self, lc: LoopClosure) -> bool:

@@ -82,7 +82,7 @@ def test_auto_init_escapes_local_minimum_of_composed_odometry():
     assert auto.final_error == pytest.approx(best.final_error, rel=1e-4)
 
 
-def _chain_graph(cfg=None, n=30):
+def _chain_graph(cfg=None, n=30, batched=False):
     kg = KeyframeGraph(cfg or GraphConfig())
     rng = np.random.default_rng(3)
     truth = [np.zeros(3)]
@@ -97,8 +97,53 @@ def _chain_graph(cfg=None, n=30):
         guess = guess.compose(gtsam.Pose2(*meas))
         kg.add_pose(k, np.array([guess.x(), guess.y(), guess.theta()]))
         kg.add_between("odometry", k - 1, k, meas, cov)
-        kg.update()
+        if batched:
+            kg.step()
+        else:
+            kg.update()
     return kg, np.array(truth), cov
+
+
+def test_batched_isam2_updates_wait_and_a_read_commits_them():
+    """With isam2_batch_keyframes 10, 24 steps after the first pose make two iSAM2 updates and
+    leave 4 keyframes waiting;
+    the first read commits them, and iSAM2's estimate is then LM's batch optimum of the same
+    factors (a peer: gtsam's Levenberg-Marquardt over the whole graph)."""
+    from gtsam.symbol_shorthand import X
+
+    from radarslam.backend.graph import optimize_lm
+
+    kg, _, _ = _chain_graph(GraphConfig(isam2_batch_keyframes=10), n=25, batched=True)
+    assert kg.pending_keyframes == 4 and kg.isam.valueExists(X(20)) and not kg.isam.valueExists(X(21))
+    last = kg.latest(24)
+    assert kg.pending_keyframes == 0 and kg.isam.valueExists(X(24))
+    lm = optimize_lm(kg.graph, kg.initial).values
+    np.testing.assert_allclose(
+        last, np.array([lm.atPose2(X(24)).x(), lm.atPose2(X(24)).y(), lm.atPose2(X(24)).theta()]), atol=1e-6
+    )
+    np.testing.assert_allclose(kg.poses(), np.array([kg.latest(k) for k in range(25)]), atol=1e-12)
+
+
+def test_offline_closure_is_in_the_final_batch_only():
+    """A closure added with online=False leaves iSAM2's factors and estimate alone, and the final
+    batch closes the loop with it as with the same closure online."""
+    kg, truth, _ = _chain_graph()
+    n = len(truth)
+    d = gtsam.Pose2(*truth[-1]).between(gtsam.Pose2(*truth[0]))
+    delta, lcov = np.array([d.x(), d.y(), d.theta()]), np.diag([1e-4, 1e-4, 1e-5])
+    n_isam = kg.isam.getFactorsUnsafe().size()
+    before = kg.poses()
+    assert kg.add_between("loop", n - 1, 0, delta, lcov, robust=True, online=False)
+    kg.update(extra_iterations=3)
+    assert kg.isam.getFactorsUnsafe().size() == n_isam
+    np.testing.assert_allclose(kg.poses(), before, atol=1e-12)
+    batch, info = kg.optimize_batch()
+    online, _, _ = _chain_graph()
+    online.add_between("loop", n - 1, 0, delta, lcov, robust=True)
+    ref, _ = online.optimize_batch()
+    np.testing.assert_allclose(batch, ref, atol=1e-9)
+    assert info["loops_kept"] == 1
+    assert np.linalg.norm(batch[-1, :2] - truth[-1, :2]) < 0.5 * np.linalg.norm(before[-1, :2] - truth[-1, :2])
 
 
 def test_isam2_matches_batch_lm_and_loop_closure_corrects():
