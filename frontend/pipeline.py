@@ -45,6 +45,8 @@ UNRESOLVED_NULL_SNR = 2.0
 UNRESOLVED_NULL_LOBE = 0.7
 #: a neighbour's direction is resolvable from the target's below this coupling |a_t^H a_k| / M
 RESOLVABLE_COUPLING = 0.8
+#: per-target Doppler profile: the detected cell's Doppler bin +- this many bins
+DOPPLER_PROFILE_HALF_BINS = 2
 #: azimuth error of the front-end's points (rad): widens the ego-velocity inlier gate by |v| sigma
 ANGLE_SIGMA_RAD = float(np.radians(1.0))
 
@@ -254,17 +256,21 @@ class ModeProcessor:
         nb = np.argsort(-score, axis=1)[:, :n_nb]  # strongest neighbours first
         valid = np.take_along_axis(score, nb, axis=1) > -np.inf  # (T, n_nb)
         comp = tdm_phase_compensation(mode, vel_mps) if mode.n_tx > 1 else None
-        # the profile's 3 x 3 cells of every channel, (3 Doppler, 3 range, T, M)
-        # (range migration spreads a target over range bins); one gather, (M, 3, 3, T)
-        o = np.array([-1, 0, 1])
+        # the profile's 5 x 3 cells of every channel, (5 Doppler, 3 range, T, M): the cell's bin
+        # +-2, so that a target whose own peak is the next bin can be interpolated around it
+        # (range migration spreads a target over range bins); one gather, (M, 5, 3, T)
+        o_d, o_r = np.arange(-DOPPLER_PROFILE_HALF_BINS, DOPPLER_PROFILE_HALF_BINS + 1), np.array([-1, 0, 1])
         cells = spec[
-            :, ((d[None, :] + o[:, None]) % n_d)[:, None, :], np.clip(r[None, :] + o[:, None], 0, n_r - 1)[None, :, :]
+            :,
+            ((d[None, :] + o_d[:, None]) % n_d)[:, None, :],
+            np.clip(r[None, :] + o_r[:, None], 0, n_r - 1)[None, :, :],
         ]
         cells = np.moveaxis(cells, 0, -1)
         X = np.multiply(cells, comp, order="C") if comp is not None else np.ascontiguousarray(cells, dtype=complex)
         a_nb = a[nb] * valid[..., None]  # (T, n_nb, M); absent neighbours: zero columns
         if self.config.range_doppler.doppler_unresolved_null and n_nb > 0:
-            a_nb = self._null_unresolved(X, a, azimuth_rad, a_nb, valid, det.noise[i] / M)
+            h = DOPPLER_PROFILE_HALF_BINS
+            a_nb = self._null_unresolved(X[h - 1 : h + 2], a, azimuth_rad, a_nb, valid, det.noise[i] / M)
         # beamformer w_t = first row of (A^H A + lambda I)^-1 A^H, A = [a_t, a_neighbours]:
         # unit gain on the target, nulls on its neighbours (absent neighbours: zero columns)
         A = np.concatenate([a[:, None, :], a_nb], axis=1)  # (T, S, M)
@@ -275,11 +281,11 @@ class ModeProcessor:
         w = np.einsum("ts,tsm->tm", row0, A.conj())  # s_t = w_t . x
         noise_gain = np.sum(np.abs(w) ** 2, axis=1)
         # power of the beam output per Doppler bin, summed over the 3 range bins
-        prof = list((np.abs(np.einsum("tm,drtm->drt", w, X)) ** 2).sum(axis=1))
+        prof = (np.abs(np.einsum("tm,drtm->drt", w, X)) ** 2).sum(axis=1)  # (5, T)
         noise = 3.0 * (det.noise[i] / M) * noise_gain  # per-channel noise x beam gain, 3 range bins
         if self.config.range_doppler.doppler_noise_subtraction:
-            prof = [np.maximum(p - noise, 0.0) for p in prof]
-        return peak_offset(*prof, self.config.range_doppler.doppler_window)
+            prof = np.maximum(prof - noise[None, :], 0.0)
+        return recentred_peak_offset(prof, self.config.range_doppler.doppler_window)
 
     @cached_property
     def _lag_maps(self):
@@ -342,6 +348,25 @@ class ModeProcessor:
         b = np.exp(1j * np.sin(grid[j])[:, None] * est._kd[None, :])  # (C, M)
         out[cand[use], slot[cand[use]]] = b[use]
         return out
+
+
+def recentred_peak_offset(profile: np.ndarray, window_name: str) -> np.ndarray:
+    """(T,) sub-bin peak offset (bins) of each column of ``profile`` (2h + 1, T), the power at the
+    detected cell's Doppler bin +-h, relative to that bin.
+
+    A target's own peak need not be the cell's bin: the CFAR keeps one cell of a 3 x 3 group,
+    the strongest, and on the static ridge that is often a stronger reflector of the same range a
+    fraction of a bin away (a wall beyond the FOV, whose |v_r| = |v| cos theta is the smallest
+    of the ridge). Interpolating the target's beam around the cell's bin then clips its offset
+    at half a bin, always towards the ridge's smaller |v_r|: the ego-velocity read low
+    (docs/tuning.md, branch ego4). The interpolation is centred on the beam's own peak among the
+    cell's bin and its two neighbours, so the offset spans +-1.5 bins.
+    """
+    h = profile.shape[0] // 2
+    cols = np.arange(profile.shape[1])
+    c = np.argmax(profile[h - 1 : h + 2], axis=0) - 1  # (T,) -1, 0, +1: the beam's peak bin
+    pm, p0, pp = (profile[h + c + k, cols] for k in (-1, 0, 1))
+    return c + peak_offset(pm, p0, pp, window_name)
 
 
 def _contains(keys: np.ndarray, queries: np.ndarray) -> np.ndarray:

@@ -165,3 +165,43 @@ def test_lateral_velocity_of_a_turn_in_place_next_to_dense_walls():
     assert abs(mean) < 0.04, (
         f"mean v_y error {100 * mean:+.2f} % of v_y (se {100 * np.std(err) / np.sqrt(len(err)):.2f} %)"
     )
+
+
+# ---- a stronger static reflector of the same range just beyond the FOV ----------------------
+def _targets_with_wall_beyond_fov(mode, speed_mps: float, rng: np.random.Generator, wall_db: float):
+    """Cube of point reflectors inside the long mode's FOV, each with a reflector ``wall_db``
+    stronger at the same range and 26 deg (beyond the FOV, where a corridor's wall is). On the
+    static ridge the wall's |v_r| = |v| cos 26 deg is the smaller: at 0.48 m/s it is 1.39 bins,
+    the targets 1.48-1.55 bins. Returns the cube, the targets' ranges, azimuths and v_r."""
+    R = np.arange(1.0, mode.max_range_m - 0.5, 10 * mode.range_bin_m)
+    th = rng.uniform(-np.radians(15.0), np.radians(15.0), R.size)
+    RR = np.concatenate([R, R])
+    TH = np.concatenate([th, np.full(R.size, np.radians(26.0))])
+    rcs = 20.0 * np.concatenate([np.full(R.size, 1.0), np.full(R.size, 10.0 ** (wall_db / 10.0))])
+    amp = amplitude_from_radar_equation(mode, RR, TH, rcs) * np.exp(2j * np.pi * rng.random(RR.size))
+    v_r = -speed_mps * np.cos(TH)
+    return synthesize_cube(mode, RR, v_r, TH, amp, rng=rng), R, th, v_r[: R.size]
+
+
+def test_doppler_of_a_target_next_to_a_stronger_reflector_beyond_the_fov():
+    """The CFAR keeps the stronger reflector's cell, a bin away in Doppler from where the target's
+    own peak is; the target's beam profile interpolated around that cell clipped its offset at
+    half a bin, |v_r| 2.3 % low (at 0.48 m/s: -1.5 bins instead of -1.54). Interpolated around
+    the beam's own peak, the mean error of the well-localised targets (azimuth within 1 deg) is
+    within 0.3 % of |v_r| (and their mean signed error within 3 standard errors of 0)."""
+    radar = RadarConfig.default()
+    mode = radar.long
+    fe = DualModeFrontend(radar)
+    err = []
+    for f in range(8):
+        rng = np.random.default_rng(200 + f)
+        cube_l, R, th, v_r = _targets_with_wall_beyond_fov(mode, 0.48, rng, 10.0)
+        pts = fe.modes["long"].products(cube_l).points
+        for k in range(R.size):
+            j = np.argmin(np.abs(pts["range"] - R[k]) + np.abs(pts["azimuth"] - th[k]))
+            if abs(pts["range"][j] - R[k]) < 0.1 and abs(pts["azimuth"][j] - th[k]) < np.radians(1.0):
+                err.append((pts["radial_velocity"][j] - v_r[k]) / abs(v_r[k]))
+    err = np.array(err)
+    assert err.size >= 60, f"only {err.size} well-localised targets"
+    mean, se = float(err.mean()), float(err.std(ddof=1) / np.sqrt(err.size))
+    assert abs(mean) < max(0.003, 3.0 * se), f"mean Doppler error {100 * mean:+.2f} % of |v_r| (se {100 * se:.2f} %)"
