@@ -156,12 +156,6 @@ class EgoVelocityConfig(_Section):
     robust_iterations: int = Field(3, ge=0)
     #: the biweight's scale in sigmas (4.685: 95 % efficiency on Gaussian residuals)
     biweight_c: float = Field(4.685, gt=0.0)
-    #: angular spread (deg) of the scatterers behind one point of each mode: the fit regresses
-    #: v_r on their mean direction, exp(-sigma^2 / 2) times the unit one (``mean_directions``).
-    #: Short: the Doppler of its well-localised points on the train scenes reads |v_r| 0.25-0.3 %
-    #: low, sigma^2 / 2 at 4.3 deg (docs/tuning.md, branch ego4); long: within 0.03 %, none
-    direction_spread_long_deg: float = Field(0.0, ge=0.0, le=30.0)
-    direction_spread_short_deg: float = Field(4.3, ge=0.0, le=30.0)
     min_inliers: int = Field(6, ge=2)
     min_inlier_share: float = Field(0.3, ge=0.0, le=1.0)
     #: reject the fit when cond(A^T A) of the inlier directions exceeds this

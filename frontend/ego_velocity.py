@@ -66,26 +66,6 @@ def directions(points: np.ndarray, use_z: bool = False) -> np.ndarray:
         return u / n
 
 
-def mean_directions(points: np.ndarray, use_z: bool = False, config: EgoVelocityConfig | None = None) -> np.ndarray:
-    """(N, 2|3) the mean unit direction of the scatterers behind each point (radar frame).
-
-    A point's Doppler is the power-weighted mean of its cell's scatterers, v_r = -v . E[u], and
-    E[u] of directions spread by sigma about the point's azimuth is shorter than a unit vector,
-    |E[u]| = exp(-sigma^2 / 2) for a Gaussian spread: with unit directions the fit reads |v|
-    low by sigma^2 / 2 (the short mode's 4-element beam blends a wall over several degrees).
-    sigma per mode: ``direction_spread_long_deg`` / ``direction_spread_short_deg``; a point
-    both modes saw carries the mean of the two Doppler values, so the mean of the two factors;
-    any other mode (laser, a TI radar's points) none.
-    """
-    cfg = config or EgoVelocityConfig()
-    u = directions(points, use_z)
-    k_long = np.exp(-0.5 * np.radians(cfg.direction_spread_long_deg) ** 2)
-    k_short = np.exp(-0.5 * np.radians(cfg.direction_spread_short_deg) ** 2)
-    mode = np.asarray(points["mode"])
-    k = np.select([mode == "long", mode == "short", mode == "both"], [k_long, k_short, 0.5 * (k_long + k_short)], 1.0)
-    return u * k[:, None]
-
-
 def doppler_sigma(
     points: np.ndarray, velocity_resolution_mps: float, config: EgoVelocityConfig | None = None
 ) -> np.ndarray:
@@ -173,7 +153,7 @@ def estimate_ego_velocity(
     if n_all == 0:
         return reject("no points")
     vr_all = np.asarray(points["radial_velocity"], dtype=float)
-    U_all = mean_directions(points, use_z, cfg)
+    U_all = directions(points, use_z)
     valid = np.isfinite(vr_all) & np.all(np.isfinite(U_all), axis=1)
     idx = np.nonzero(valid)[0]
     n = idx.size

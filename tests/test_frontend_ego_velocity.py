@@ -161,38 +161,3 @@ def test_region_growing_marks_the_rest_of_a_mover():
     grown = grow_movers(allp, st, v, 0.5)
     assert not grown[-2] and not grown[-1]
     assert grown[:-3].all()  # static points are not dragged along
-
-
-def _blended_scan(v_true, spread_deg: float, mode: str, rng, n: int = 400, n_blend: int = 400):
-    """Points whose Doppler is that of a blend of scatterers: each point's v_r is the mean of
-    -v . u over directions spread N(0, spread) about its azimuth (plus 1 mm/s noise)."""
-    az = np.radians(rng.uniform(-55.0, 55.0, n))
-    th = az[:, None] + np.radians(spread_deg) * rng.standard_normal((n, n_blend))
-    v_r = -(np.cos(th) * v_true[0] + np.sin(th) * v_true[1]).mean(axis=1) + rng.normal(0.0, 0.001, n)
-    p = empty_points(n)
-    r = rng.uniform(1.0, 9.0, n)
-    p["x"], p["y"], p["range"], p["azimuth"] = r * np.cos(az), r * np.sin(az), r, az
-    p["radial_velocity"], p["snr_db"], p["mode"] = v_r, 30.0, mode
-    return p
-
-
-def test_doppler_of_a_blend_of_directions_is_not_read_as_a_low_speed():
-    """A short-mode point's Doppler is that of its cell's scatterers, whose mean direction is
-    exp(-sigma^2 / 2) long: regressed on unit directions the speed reads sigma^2 / 2 low (0.28 %
-    at 4.3 deg); on the mean directions within 0.05 % (20 scans). Long-mode and other points
-    keep unit directions."""
-    v = np.array([0.5, 0.03])
-    spread = EgoVelocityConfig().direction_spread_short_deg
-    err = {"mean": [], "unit": [], "long": []}
-    for f in range(20):
-        rng = np.random.default_rng(400 + f)
-        pts = _blended_scan(v, spread, "short", rng)
-        err["mean"].append(estimate_ego_velocity(pts).velocity_mps[0] / v[0] - 1.0)
-        unit = EgoVelocityConfig(direction_spread_short_deg=0.0)
-        err["unit"].append(estimate_ego_velocity(pts, config=unit).velocity_mps[0] / v[0] - 1.0)
-        pts_long = _blended_scan(v, 0.0, "long", rng)
-        err["long"].append(estimate_ego_velocity(pts_long).velocity_mps[0] / v[0] - 1.0)
-    shrink = 1.0 - np.exp(-0.5 * np.radians(spread) ** 2)
-    assert abs(np.mean(err["mean"])) < 5e-4, f"mean directions: {100 * np.mean(err['mean']):+.3f} %"
-    assert np.mean(err["unit"]) < -0.8 * shrink, f"unit directions: {100 * np.mean(err['unit']):+.3f} %"
-    assert abs(np.mean(err["long"])) < 5e-4, f"long mode: {100 * np.mean(err['long']):+.3f} %"
