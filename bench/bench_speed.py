@@ -2,9 +2,10 @@
 odometry, wall clock, next to kiss-icp's own rate on the same scans measured in the same run.
 
 For each log and corruption seed: scans/s of the whole `radarslam run` (a subprocess, wall
-clock, writing its run folder), the same for kiss-icp's own ``KissICP`` odometry on the log's
-scans (its defaults, 2D points at z = 0, only ``register_frame`` timed), ATE (SE(2)-aligned
-RMSE, metrics.json) of the corrupted odometry and of SLAM and their ratio, then the run's
+clock, writing its run folder; and its CPU seconds, which other processes on a shared machine
+inflate far less), the same for kiss-icp's own ``KissICP`` odometry on the log's scans (its
+defaults, 2D points at z = 0, only ``register_frame`` timed), ATE (SE(2)-aligned RMSE,
+metrics.json) of the corrupted odometry and of SLAM and their ratio, then the run's
 ``stage_seconds`` and the back-end's per-call profile (``call_profile`` in summary.json).
 
     python bench/bench_speed.py                         # intel + freiburg-079, seeds 0-4
@@ -17,6 +18,7 @@ import argparse
 import compileall
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -82,12 +84,17 @@ def slam_run(path: Path, seed: int, frames: int | None, out: Path, extra: list[s
     cmd = [cli, "run", str(path), "-o", str(out), "--log-option", "odometry=scan_poses"]
     cmd += ["--log-option", corrupt] + (["--frames", str(frames)] if frames else []) + extra
     t0 = time.perf_counter()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     wall_s = time.perf_counter() - t0
     summary = json.loads((out / "summary.json").read_text())
     methods = json.loads((out / "metrics.json").read_text())["methods"]
     return {
         "wall_s": wall_s,
+        # the run's own CPU seconds (user + system): on a shared machine its wall clock also
+        # counts the other processes' share of the cores
+        "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
         "frames": summary["counts"]["frames"],
         "keyframes": summary["counts"]["keyframes"],
         "ekf_odometry_updates": summary.get("ekf", {}).get("odometry_updates", 0),
@@ -170,7 +177,8 @@ def main() -> None:
                 r = slam_run(path, seed, a.frames, Path(tmp) / "run", extra)
             print(
                 f"{name} seed {seed}: radarslam run {r['frames'] / r['wall_s']:7.1f} scans/s "
-                f"({r['frames']} scans, {r['keyframes']} keyframes, {r['wall_s']:.1f} s), "
+                f"({r['frames']} scans, {r['keyframes']} keyframes, {r['wall_s']:.1f} s; CPU {r['cpu_s']:.1f} s, "
+                f"{r['frames'] / r['cpu_s']:.1f} scans per CPU second), "
                 f"ATE odometry {r['ate_odometry_m']:.3f} m, SLAM {r['ate_slam_m']:.3f} m "
                 f"({r['ate_odometry_m'] / r['ate_slam_m']:.1f}x), {r['loop_closures']} closures, "
                 f"slam.tum {r['slam_poses']} poses, load {_load()}"
