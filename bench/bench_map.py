@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from rows import row
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "out" / "bench_map"
@@ -77,14 +78,8 @@ def rows_of(figs: dict[str, dict], split: str) -> list[dict]:
     for source, f in figs.items():
         for name, value in f.items():
             unit = "m" if name.endswith(" m") else ("deg" if name.endswith("deg") else "")
-            rows.append(
-                {
-                    "bench": "map",
-                    "figure": f"{split} {source} {name.removesuffix(' m').removesuffix(' deg')}",
-                    "value": float("nan") if value is None else value,
-                    "unit": unit,
-                }
-            )
+            short = name.removesuffix(" m").removesuffix(" deg")
+            rows.append(row("map", f"{split} {source} {short}", float("nan") if value is None else value, unit))
     return rows
 
 
@@ -109,7 +104,7 @@ def summary_rows(figs: dict[str, dict], split: str) -> list[dict]:
         unit = "m" if name.endswith(" m") else ("deg" if name.endswith("deg") else "")
         short = name.removesuffix(" m").removesuffix(" deg")
         for stat, v in stats.items():
-            rows.append({"bench": "map", "figure": f"{split} families {short} {stat}", "value": float(v), "unit": unit})
+            rows.append(row("map", f"{split} families {short} {stat}", float(v), unit))
     return rows
 
 

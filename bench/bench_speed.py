@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rows import row
 
 from radarslam.datasets import open_log
 from radarslam.datasets.realdata import CARMEN_FREIBURG_079, CARMEN_INTEL, missing_message, real_file
@@ -120,10 +121,6 @@ def print_profile(r: dict) -> None:
         print(f"    call  {k:34s} {v['seconds']:8.2f} s {v['calls']:7d} calls {v['ms_per_call']:8.2f} ms/call")
 
 
-def _row(bench: str, figure: str, value, unit: str) -> dict:
-    return {"bench": bench, "figure": figure, "value": value, "unit": unit}
-
-
 def run(quick: bool = False) -> list[dict]:
     """bench/run.py's rows: per log, kiss-icp's own rate, then per seed the run's rate and ATEs
     (quick: intel's first 250 scans, seed 0)."""
@@ -134,18 +131,18 @@ def run(quick: bool = False) -> list[dict]:
         b = f"speed_{name}"
         path = real_file(LOGS[name])
         if path is None:
-            rows.append(_row(b, "skipped", "absent", missing_message(LOGS[name])))
+            rows.append(row(b, "skipped", "absent", missing_message(LOGS[name])))
             continue
         rate, _ = kiss_icp_rate(path, frames)
-        rows.append(_row(b, "kiss-icp's own odometry", rate, "scans/s"))
+        rows.append(row(b, "kiss-icp's own odometry", rate, "scans/s"))
         for seed in seeds:
             with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
                 r = slam_run(path, seed, frames, Path(tmp) / "run", [])
             rows += [
-                _row(b, f"seed {seed}: radarslam run (goal >= 50)", r["frames"] / r["wall_s"], "scans/s"),
-                _row(b, f"seed {seed}: ATE corrupted odometry", r["ate_odometry_m"], "m"),
-                _row(b, f"seed {seed}: ATE SLAM (goal <= 0.10)", r["ate_slam_m"], "m"),
-                _row(b, f"seed {seed}: ATE odometry / SLAM (goal >= 10)", r["ate_odometry_m"] / r["ate_slam_m"], "x"),
+                row(b, f"seed {seed}: radarslam run (goal >= 50)", r["frames"] / r["wall_s"], "scans/s"),
+                row(b, f"seed {seed}: ATE corrupted odometry", r["ate_odometry_m"], "m"),
+                row(b, f"seed {seed}: ATE SLAM (goal <= 0.10)", r["ate_slam_m"], "m"),
+                row(b, f"seed {seed}: ATE odometry / SLAM (goal >= 10)", r["ate_odometry_m"] / r["ate_slam_m"], "x"),
             ]
     return rows
 
