@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 import scipy.fft
+from rows import make_rows
 from scipy.spatial import cKDTree
 
 from radarslam.datasets import open_log
@@ -229,52 +230,24 @@ def physics(fe: DualModeFrontend, quick: bool) -> list[dict]:
     return rows
 
 
-def run(quick: bool = False) -> list[dict]:
-    log = open_log(builtin_scenario("corridor"))
-    fe = DualModeFrontend(log.radar_config)
+def speed_rows(log, fe, quick: bool) -> list[dict]:
+    """The front-end's cost against the bare 2D FFT, whole and per step."""
     rows = []
     sp = speed(
         log, fe, [100, 420, 700, 1100] if quick else [50, 250, 420, 440, 600, 800, 1000, 1200, 1400], 3 if quick else 10
     )
     period_ms = 1e3 * log.radar_config.frame_period_s
-    rows += [
-        {
-            "bench": "frontend",
-            "figure": "bare scipy.fft fft2 of both cubes (complex64, 1 worker), CPU time",
-            "value": round(sp["fft_ms"], 3),
-            "unit": "ms",
-        },
-        {
-            "bench": "frontend",
-            "figure": "numpy.fft fft2 of both cubes / scipy.fft",
-            "value": round(sp["numpy_fft_ms"] / sp["fft_ms"], 2),
-            "unit": "x",
-        },
-        {
-            "bench": "frontend",
-            "figure": "whole front-end per frame (both modes, all steps), CPU time",
-            "value": round(sp["frontend_ms"], 3),
-            "unit": "ms",
-        },
-        {
-            "bench": "frontend",
-            "figure": "front-end / bare 2D FFT, CPU time (goal <= 3)",
-            "value": round(sp["ratio"], 2),
-            "unit": "x",
-        },
-        {
-            "bench": "frontend",
-            "figure": "front-end / bare 2D FFT, wall clock (shared machine)",
-            "value": round(sp["wall_ratio"], 2),
-            "unit": "x",
-        },
-        {
-            "bench": "frontend",
-            "figure": "frame period / front-end CPU time (goal >= 5, stretch 10)",
-            "value": round(period_ms / sp["frontend_ms"], 2),
-            "unit": "x",
-        },
-    ]
+    rows += make_rows(
+        "frontend",
+        [
+            ("bare scipy.fft fft2 of both cubes (complex64, 1 worker), CPU time", round(sp["fft_ms"], 3), "ms"),
+            ("numpy.fft fft2 of both cubes / scipy.fft", round(sp["numpy_fft_ms"] / sp["fft_ms"], 2), "x"),
+            ("whole front-end per frame (both modes, all steps), CPU time", round(sp["frontend_ms"], 3), "ms"),
+            ("front-end / bare 2D FFT, CPU time (goal <= 3)", round(sp["ratio"], 2), "x"),
+            ("front-end / bare 2D FFT, wall clock (shared machine)", round(sp["wall_ratio"], 2), "x"),
+            ("frame period / front-end CPU time (goal >= 5, stretch 10)", round(period_ms / sp["frontend_ms"], 2), "x"),
+        ],
+    )
     for k in (
         "long_fft_ms",
         "long_cfar_ms",
@@ -295,68 +268,70 @@ def run(quick: bool = False) -> list[dict]:
                     "unit": "x",
                 }
             )
+    return rows
+
+
+def corridor_rows(log, fe, quick: bool) -> list[dict]:
+    """Ego-velocity, mover and ghost removal on the corridor against the simulator's truth."""
     sc = score_corridor(corridor_frames(quick), fe, log)
     sc1 = score_corridor(corridor_frames(quick), fe, log, temporal=False)
-    rows += [
-        {
-            "bench": "frontend",
-            "figure": f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)",
-            "value": round(sc["ego_rms_mps"], 4),
-            "unit": "m/s",
-        },
-        {
-            "bench": "frontend",
-            "figure": "corridor ego-velocity error RMS, v_x / v_y",
-            "value": f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}",
-            "unit": "m/s",
-        },
-        {
-            "bench": "frontend",
-            "figure": "corridor ego-velocity mean error (bias), v_x / v_y",
-            "value": f"{sc['ego_bias_mps'][0]:+.4f} / {sc['ego_bias_mps'][1]:+.4f}",
-            "unit": "m/s",
-        },
-        {
-            "bench": "frontend",
-            "figure": "corridor ego-velocity bias, mean v_x error / mean true v_x (goal |.| < 0.005)",
-            "value": f"{100 * sc['ego_bias_rel']:+.2f}",
-            "unit": "%",
-        },
-        {
-            "bench": "frontend",
-            "figure": f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)",
-            "value": round(sc["mover_removed"], 4),
-            "unit": "share",
-        },
-        {
-            "bench": "frontend",
-            "figure": f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)",
-            "value": round(sc["static_kept"], 4),
-            "unit": "share",
-        },
-        {
-            "bench": "frontend",
-            "figure": (
-                "corridor mover points removed / static kept by one-frame Doppler alone (no frame times: "
-                "no mover memory; info)"
+    return make_rows(
+        "frontend",
+        [
+            (
+                f"corridor ego-velocity error RMS ({sc['accepted']}/{sc['frames']} frames accepted; goal < 0.05)",
+                round(sc["ego_rms_mps"], 4),
+                "m/s",
             ),
-            "value": f"{sc1['mover_removed']:.4f} / {sc1['static_kept']:.4f}",
-            "unit": "share",
-        },
-        {
-            "bench": "frontend",
-            "figure": f"corridor ghost points removed ({sc['ghost_points']} points; info)",
-            "value": round(sc["ghost_removed"], 4),
-            "unit": "share",
-        },
-        {
-            "bench": "frontend",
-            "figure": "corridor points per frame / unmatched share",
-            "value": f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}",
-            "unit": "",
-        },
-    ]
-    if not quick:  # turns in place: lateral radar velocity from the lever arm (info)
+            (
+                "corridor ego-velocity error RMS, v_x / v_y",
+                f"{sc['ego_rms_x_mps']:.4f} / {sc['ego_rms_y_mps']:.4f}",
+                "m/s",
+            ),
+            (
+                "corridor ego-velocity mean error (bias), v_x / v_y",
+                f"{sc['ego_bias_mps'][0]:+.4f} / {sc['ego_bias_mps'][1]:+.4f}",
+                "m/s",
+            ),
+            (
+                "corridor ego-velocity bias, mean v_x error / mean true v_x (goal |.| < 0.005)",
+                f"{100 * sc['ego_bias_rel']:+.2f}",
+                "%",
+            ),
+            (
+                f"corridor mover points removed ({sc['mover_points']} points; goal >= 0.95)",
+                round(sc["mover_removed"], 4),
+                "share",
+            ),
+            (
+                f"corridor static points kept ({sc['static_points']} points; goal >= 0.95)",
+                round(sc["static_kept"], 4),
+                "share",
+            ),
+            (
+                "corridor mover points removed / static kept by one-frame Doppler alone (no frame times: "
+                "no mover memory; info)",
+                f"{sc1['mover_removed']:.4f} / {sc1['static_kept']:.4f}",
+                "share",
+            ),
+            (
+                f"corridor ghost points removed ({sc['ghost_points']} points; info)",
+                round(sc["ghost_removed"], 4),
+                "share",
+            ),
+            (
+                "corridor points per frame / unmatched share",
+                f"{sc['points_per_frame']:.1f} / {sc['unmatched_share']:.3f}",
+                "",
+            ),
+        ],
+    )
+
+
+def loop_and_gain_rows(fe, quick: bool) -> list[dict]:
+    """The loop's ego-velocity while turning (info) and the interpolation matrices' noise gain."""
+    rows = []
+    if not quick:  # turns in place: lateral radar velocity from the lever arm
         loop = open_log(builtin_scenario("loop"))
         sl = score_corridor(list(range(0, len(loop), len(loop) // 60)), DualModeFrontend(loop.radar_config), loop)
         rows.append(
@@ -384,8 +359,15 @@ def run(quick: bool = False) -> list[dict]:
                 "unit": "x",
             }
         )
-    rows += physics(fe, quick)
     return rows
+
+
+def run(quick: bool = False) -> list[dict]:
+    log = open_log(builtin_scenario("corridor"))
+    fe = DualModeFrontend(log.radar_config)
+    return (
+        speed_rows(log, fe, quick) + corridor_rows(log, fe, quick) + loop_and_gain_rows(fe, quick) + physics(fe, quick)
+    )
 
 
 if __name__ == "__main__":
