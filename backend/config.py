@@ -407,12 +407,19 @@ class PipelineConfig(_Section):
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
 #: what the logs' reference poses show, and every verified closure (no information gate: the
 #: odometry stays overconfident there, so the graph's own covariance misjudges what a closure
-#: adds); docs/tuning.md "Dense laser logs (issue 18)" measures each
+#: adds), and every closure into iSAM2 (verification from one start leans on the online
+#: estimate's guess, and a laser run's graph stage is small); docs/tuning.md "Dense laser logs
+#: (issue 18)" and "helper graph4" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25},
-        "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0},
+        "graph": {
+            "loop_cov_scale": 9.0,
+            "odometry_cov_scale": 32.0,
+            "isam2_closure_tolerance_m": 0.0,
+            "isam2_closure_tolerance_deg": 0.0,
+        },
         "registration": {"multistart_radius_m": 0.0},
         "loop_closure": {
             "search_radius_m": 0.0,
