@@ -195,7 +195,8 @@ class KeyframeBackend:
     def add_keyframe(self, kf: Keyframe, increment: tuple[np.ndarray, np.ndarray] | None) -> KeyframeOutcome:
         """Add keyframe ``len(self)`` with the EKF increment (delta, cov) from the previous one
         (ignored for the first): its pose and odometry factor, the registration against the
-        local map and its factor, the iSAM2 update, then the loop-closure search."""
+        local map and its factor, the iSAM2 step (an update every ``isam2_batch_keyframes``, and
+        then the estimate's rows re-read), then the loop-closure search."""
         k = len(self.scans)
         src = self.registration.prepare(kf.xy_robot)
         self.scans.append(src)
@@ -329,9 +330,10 @@ class KeyframeBackend:
         self._read_upto = max(k, self._read_upto)
 
     def _close_loops(self, k: int, src: np.ndarray, out: KeyframeOutcome) -> None:
-        """Track the estimate, search and verify closures of keyframe k (unless cooling down
-        or too few points), add the selected ones that carry information (``min_gain``); defer
-        the held ones when none was added."""
+        """Search and verify closures of keyframe k (unless cooling down or too few points), add
+        the selected ones that carry information (``min_gain``), into iSAM2 unless the online
+        estimate already agrees with them (:meth:`_agrees`); defer the held ones when none was
+        added."""
         t0 = time.perf_counter()
         lc_cfg = self.config.loop_closure
         moved = False  # a closure entered iSAM2
