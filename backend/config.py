@@ -144,12 +144,12 @@ class GraphConfig(_Section):
     #: whatever it brings, so on long logs fewer, larger updates cost less (docs/tuning.md)
     isam2_batch_keyframes: int = Field(10, ge=1)
     #: a verified online closure whose relative pose the online estimate already has to within
-    #: both of these enters the final batch only, not iSAM2 (0 / 0: every one enters iSAM2);
-    #: the online estimate serves candidate gating (3 m) and verification guesses (a 1 m start
-    #: grid on radar, ICP's 2 m coarse pass), so a third of a grid step and 3 deg (0.5 m at 10 m
-    #: range) are well inside what it needs
-    isam2_closure_tolerance_m: float = Field(0.3, ge=0.0)
-    isam2_closure_tolerance_deg: float = Field(3.0, ge=0.0)
+    #: both of these enters the final batch only, not iSAM2 (0 / 0, the default: every one
+    #: enters iSAM2). Off by default: on the built-in loop 0.3 m / 3 deg let the final batch keep
+    #: a closure 0.29 m off (SLAM ATE 0.041 -> 0.082 m) for no measurable change of the graph's
+    #: growth (docs/tuning.md, "Lead, session 8")
+    isam2_closure_tolerance_m: float = Field(0.0, ge=0.0)
+    isam2_closure_tolerance_deg: float = Field(0.0, ge=0.0)
     #: a closure that enters iSAM2: "now" (its update, with extra relinearisation steps, and
     #: the recent rows of the estimate re-read at once) or "next" (with the next commit: the
     #: next batch of keyframes or the next read, whichever comes first)
@@ -416,19 +416,12 @@ class PipelineConfig(_Section):
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
 #: what the logs' reference poses show, and every verified closure (no information gate: the
 #: odometry stays overconfident there, so the graph's own covariance misjudges what a closure
-#: adds), and every closure into iSAM2 (verification from one start leans on the online
-#: estimate's guess, and a laser run's graph stage is small); docs/tuning.md "Dense laser logs
-#: (issue 18)" and "helper graph4" measure each
+#: adds); docs/tuning.md "Dense laser logs (issue 18)" and "helper graph4" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25},
-        "graph": {
-            "loop_cov_scale": 9.0,
-            "odometry_cov_scale": 32.0,
-            "isam2_closure_tolerance_m": 0.0,
-            "isam2_closure_tolerance_deg": 0.0,
-        },
+        "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0},
         "registration": {"multistart_radius_m": 0.0},
         "loop_closure": {
             "search_radius_m": 0.0,
