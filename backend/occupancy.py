@@ -296,7 +296,9 @@ def map_yaml(grid: OccupancyGrid, image_name: str = "map.pgm") -> str:
 
 
 #: colours of :func:`occupancy_rgb`: free, occupied, unknown
-_RGB = {FREE: (255, 255, 255), OCCUPIED: (0, 0, 0), UNKNOWN: (190, 190, 200)}
+#: colour of unknown cells, and of the plot outside the grid (nothing was observed there either)
+UNKNOWN_RGB = (190, 190, 200)
+_RGB = {FREE: (255, 255, 255), OCCUPIED: (0, 0, 0), UNKNOWN: UNKNOWN_RGB}
 
 
 def occupancy_rgb(classes: np.ndarray) -> np.ndarray:

@@ -22,7 +22,15 @@ import yaml
 from radarslam.atomic import OutputError, remove_stale_temps, write_bytes, write_text
 from radarslam.backend.config import PipelineConfig, for_sensor
 from radarslam.backend.g2o import write_g2o
-from radarslam.backend.occupancy import OccupancyGrid, beam_models, build_occupancy, map_yaml, occupancy_rgb, to_pgm
+from radarslam.backend.occupancy import (
+    UNKNOWN_RGB,
+    OccupancyGrid,
+    beam_models,
+    build_occupancy,
+    map_yaml,
+    occupancy_rgb,
+    to_pgm,
+)
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
 from radarslam.datasets.floorplan import write_floorplan
 from radarslam.errors import RadarSlamError
@@ -294,6 +302,7 @@ def _write_png(path: Path, result: SlamResult, grid: OccupancyGrid | None) -> No
     ax = fig.add_subplot()
     if grid is not None:
         ax.imshow(occupancy_rgb(grid.classes()), origin="lower", extent=grid.extent(), interpolation="nearest")
+        ax.set_facecolor(np.asarray(UNKNOWN_RGB) / 255.0)  # beyond the grid: unknown, not free
     for traj, style, label in (
         (result.ground_truth, "g-", "ground truth"),
         (result.odometry, "r:", "wheel odometry"),
