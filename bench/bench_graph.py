@@ -382,6 +382,110 @@ def pipeline_rows(res) -> list[dict]:
     return rows
 
 
+def _best(res, cfg, r: int, lap_closures: bool, repeat: dict[int, int]) -> dict:
+    """The replay at ``r`` laps, run ``repeat[r]`` times: each part's fastest, the whole runs' totals."""
+    runs = []
+    for _ in range(repeat.get(r, 1)):
+        o = replay(res, cfg, r, lap_closures)
+        if not runs:
+            o["batch_solve_s"] = batch_solve_reference(o["graph"], o["poses"])
+        del o["graph"]  # a finished run's graph kept alive would load the next runs' heap
+        runs.append(o)
+    totals = [_total(o) for o in runs]
+    return {
+        **runs[0],
+        **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)},
+        "run_totals": totals,
+    }
+
+
+def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> list[dict]:
+    """One variant's rows (with or without the lap-to-lap closures): keyframes, cost per keyframe,
+    growth exponents, and each part per keyframe with its own exponent."""
+    hi = reps[-1]
+    rows = []
+    for r in reps:
+        o = runs[r]
+        rows.append(_row(f"loop x{r} {name}: keyframes / closures", f"{o['keyframes']} / {o['loops']}", what))
+        spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
+        rows.append(
+            _row(
+                f"loop x{r} {name}: graph stage per keyframe",
+                1e3 * _total(o) / o["keyframes"],
+                f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. {max(spread):.3f})",
+            )
+        )
+    lo, top = runs[reps[0]], runs[hi]
+    rows.append(
+        _row(
+            f"{name}: graph cost growth exponent (x1 -> x{hi})",
+            _exp(_total(lo), _total(top), hi),
+            "(1 linear, 2 quadratic)",
+        )
+    )
+    rows.append(_row(f"{name}: graph cost ratio x{hi} / x1", _total(top) / _total(lo), f"x (linear would be {hi})"))
+    if hi > 4:
+        rows.append(
+            _row(
+                f"{name}: graph cost growth exponent (x4 -> x{hi})",
+                _exp(_total(runs[4]), _total(top), hi / 4),
+                "(1 linear, 2 quadratic)",
+            )
+        )
+    # where the time goes: each part per keyframe at each length, and its own exponent
+    for part in INCREMENTAL + BATCH:
+        per_kf = [1e3 * runs[r][part] / runs[r]["keyframes"] for r in reps]
+        if max(per_kf) == 0:
+            continue
+        share = top[part] / _total(top)
+        exps = f"exp x1->x{hi} {_exp(lo[part], top[part], hi):.2f}"
+        if hi > 4:
+            exps += f", x4->x{hi} {_exp(runs[4][part], top[part], hi / 4):.2f}"
+        rows.append(
+            _row(
+                f"  {name}: {LABEL[part]} (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
+                " / ".join(f"{v:.3f}" for v in per_kf),
+                f"{exps}; {100 * share:.0f} % at x{hi}",
+            )
+        )
+    rows.append(
+        _row(
+            f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
+            " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
+            f"GNC inner optimiser {top['gnc_base']}",
+        )
+    )
+    rows.append(
+        _row(
+            f"  {name}: iSAM2 variables re-eliminated / relinearised per step ("
+            + ", ".join(f"x{r}" for r in reps)
+            + ")",
+            " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
+            "gtsam's own work per update: what its cost follows",
+        )
+    )
+    bs = [runs[r]["batch_solve_s"] for r in reps]
+    rows.append(
+        _row(
+            f"  {name}: bare gtsam batch solve of the same graph, once (ms at "
+            + ", ".join(f"x{r}" for r in reps)
+            + ")",
+            " / ".join(f"{1e3 * v:.1f}" for v in bs),
+            f"exp x1->x{hi} {_exp(bs[0], bs[-1], hi):.2f}"
+            + (f", x4->x{hi} {_exp(bs[1], bs[-1], hi / 4):.2f}" if hi > 4 else "")
+            + " (linearize + eliminate + back-substitute: the graph's own elimination cost)",
+        )
+    )
+    rows.append(
+        _row(
+            f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
+            " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps),
+            "ms (loop-closure stage, per candidate; not in the graph stage)",
+        )
+    )
+    return rows
+
+
 def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
     res, cfg = _factor_stream(quick, overrides)
     reps = (1, 4) if quick else (1, 4, 16)
@@ -393,22 +497,7 @@ def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
     replay(res, cfg, 1)
     repeat = {1: 5, 4: 3, 16: 3}
 
-    def best(r: int, lap_closures: bool) -> dict:
-        runs = []
-        for _ in range(repeat.get(r, 1)):
-            o = replay(res, cfg, r, lap_closures)
-            if not runs:
-                o["batch_solve_s"] = batch_solve_reference(o["graph"], o["poses"])
-            del o["graph"]  # a finished run's graph kept alive would load the next runs' heap
-            runs.append(o)
-        totals = [_total(o) for o in runs]
-        return {
-            **runs[0],
-            **{p: min(o[p] for o in runs) for p in INCREMENTAL + BATCH + ("cov_bound_ms",)},
-            "run_totals": totals,
-        }
-
-    out = {r: best(r, True) for r in reps}
+    out = {r: _best(res, cfg, r, True, repeat) for r in reps}
     x1 = replay(res, cfg, 1)
     d = x1["poses"] - res.keyframe_poses
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
@@ -416,7 +505,7 @@ def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
     # The same laps chained without lap-to-lap closures (only each lap's own closures) have
     # constant treewidth: elimination is O(n), so what grows faster there is the code's.
     # x1 has no lap-to-lap closures either, so x1 -> x16 is one kind of workload here.
-    chain = {r: (out[r] if r == 1 else best(r, False)) for r in reps}
+    chain = {r: (out[r] if r == 1 else _best(res, cfg, r, False, repeat)) for r in reps}
     rows = pipeline_rows(res)
     rows.append(
         _row(
@@ -429,86 +518,7 @@ def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
         ("with lap-to-lap closures", out, "x1 has none, x4/x16 one every 10th keyframe"),
         ("without lap-to-lap closures", chain, "each lap's own closures only"),
     ):
-        for r in reps:
-            o = runs[r]
-            rows.append(_row(f"loop x{r} {name}: keyframes / closures", f"{o['keyframes']} / {o['loops']}", what))
-            spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
-            rows.append(
-                _row(
-                    f"loop x{r} {name}: graph stage per keyframe",
-                    1e3 * _total(o) / o["keyframes"],
-                    f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. "
-                    f"{max(spread):.3f})",
-                )
-            )
-        lo, top = runs[reps[0]], runs[hi]
-        rows.append(
-            _row(
-                f"{name}: graph cost growth exponent (x1 -> x{hi})",
-                _exp(_total(lo), _total(top), hi),
-                "(1 linear, 2 quadratic)",
-            )
-        )
-        rows.append(_row(f"{name}: graph cost ratio x{hi} / x1", _total(top) / _total(lo), f"x (linear would be {hi})"))
-        if hi > 4:
-            rows.append(
-                _row(
-                    f"{name}: graph cost growth exponent (x4 -> x{hi})",
-                    _exp(_total(runs[4]), _total(top), hi / 4),
-                    "(1 linear, 2 quadratic)",
-                )
-            )
-        # where the time goes: each part per keyframe at each length, and its own exponent
-        for part in INCREMENTAL + BATCH:
-            per_kf = [1e3 * runs[r][part] / runs[r]["keyframes"] for r in reps]
-            if max(per_kf) == 0:
-                continue
-            share = top[part] / _total(top)
-            exps = f"exp x1->x{hi} {_exp(lo[part], top[part], hi):.2f}"
-            if hi > 4:
-                exps += f", x4->x{hi} {_exp(runs[4][part], top[part], hi / 4):.2f}"
-            rows.append(
-                _row(
-                    f"  {name}: {LABEL[part]} (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
-                    " / ".join(f"{v:.3f}" for v in per_kf),
-                    f"{exps}; {100 * share:.0f} % at x{hi}",
-                )
-            )
-        rows.append(
-            _row(
-                f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
-                " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
-                f"GNC inner optimiser {top['gnc_base']}",
-            )
-        )
-        rows.append(
-            _row(
-                f"  {name}: iSAM2 variables re-eliminated / relinearised per step ("
-                + ", ".join(f"x{r}" for r in reps)
-                + ")",
-                " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
-                "gtsam's own work per update: what its cost follows",
-            )
-        )
-        bs = [runs[r]["batch_solve_s"] for r in reps]
-        rows.append(
-            _row(
-                f"  {name}: bare gtsam batch solve of the same graph, once (ms at "
-                + ", ".join(f"x{r}" for r in reps)
-                + ")",
-                " / ".join(f"{1e3 * v:.1f}" for v in bs),
-                f"exp x1->x{hi} {_exp(bs[0], bs[-1], hi):.2f}"
-                + (f", x4->x{hi} {_exp(bs[1], bs[-1], hi / 4):.2f}" if hi > 4 else "")
-                + " (linearize + eliminate + back-substitute: the graph's own elimination cost)",
-            )
-        )
-        rows.append(
-            _row(
-                f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
-                " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps),
-                "ms (loop-closure stage, per candidate; not in the graph stage)",
-            )
-        )
+        rows += _variant_rows(name, runs, what, reps)
     K = out[1]["keyframes"]
     ref = {r: min(isam2_chain_reference(cfg, r * K) for _ in range(repeat.get(r, 1))) for r in reps}
     rows.append(
