@@ -403,6 +403,7 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
     """One variant's rows (with or without the lap-to-lap closures): keyframes, cost per keyframe,
     growth exponents, and each part per keyframe with its own exponent."""
     hi = reps[-1]
+    at = ", ".join(f"x{r}" for r in reps)  # the lengths, for the labels
     rows = []
     for r in reps:
         o = runs[r]
@@ -443,23 +444,21 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
             exps += f", x4->x{hi} {_exp(runs[4][part], top[part], hi / 4):.2f}"
         rows.append(
             _row(
-                f"  {name}: {LABEL[part]} (ms/kf at " + ", ".join(f"x{r}" for r in reps) + ")",
+                f"  {name}: {LABEL[part]} (ms/kf at {at})",
                 " / ".join(f"{v:.3f}" for v in per_kf),
                 f"{exps}; {100 * share:.0f} % at x{hi}",
             )
         )
     rows.append(
         _row(
-            f"  {name}: loop-free LM iterations (" + ", ".join(f"x{r}" for r in reps) + ")",
+            f"  {name}: loop-free LM iterations ({at})",
             " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
             f"GNC inner optimiser {top['gnc_base']}",
         )
     )
     rows.append(
         _row(
-            f"  {name}: iSAM2 variables re-eliminated / relinearised per step ("
-            + ", ".join(f"x{r}" for r in reps)
-            + ")",
+            f"  {name}: iSAM2 variables re-eliminated / relinearised per step ({at})",
             " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
             "gtsam's own work per update: what its cost follows",
         )
@@ -467,9 +466,7 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
     bs = [runs[r]["batch_solve_s"] for r in reps]
     rows.append(
         _row(
-            f"  {name}: bare gtsam batch solve of the same graph, once (ms at "
-            + ", ".join(f"x{r}" for r in reps)
-            + ")",
+            f"  {name}: bare gtsam batch solve of the same graph, once (ms at {at})",
             " / ".join(f"{1e3 * v:.1f}" for v in bs),
             f"exp x1->x{hi} {_exp(bs[0], bs[-1], hi):.2f}"
             + (f", x4->x{hi} {_exp(bs[1], bs[-1], hi / 4):.2f}" if hi > 4 else "")
@@ -478,7 +475,7 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
     )
     rows.append(
         _row(
-            f"  {name}: relative_cov_bound per call (" + ", ".join(f"x{r}" for r in reps) + ")",
+            f"  {name}: relative_cov_bound per call ({at})",
             " / ".join(f"{runs[r]['cov_bound_ms']:.3f}" for r in reps),
             "ms (loop-closure stage, per candidate; not in the graph stage)",
         )
