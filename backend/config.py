@@ -143,13 +143,6 @@ class GraphConfig(_Section):
     #: or the final batch commits them earlier): each update walks the top of the Bayes tree
     #: whatever it brings, so on long logs fewer, larger updates cost less (docs/tuning.md)
     isam2_batch_keyframes: int = Field(10, ge=1)
-    #: a verified online closure whose relative pose the online estimate already has to within
-    #: both of these enters the final batch only, not iSAM2 (0 / 0, the default: every one
-    #: enters iSAM2). Off by default: on the built-in loop 0.3 m / 3 deg let the final batch keep
-    #: a closure 0.29 m off (SLAM ATE 0.041 -> 0.082 m) for no measurable change of the graph's
-    #: growth (docs/tuning.md, "Lead, session 8")
-    isam2_closure_tolerance_m: float = Field(0.0, ge=0.0)
-    isam2_closure_tolerance_deg: float = Field(0.0, ge=0.0)
     #: a closure that enters iSAM2: "now" (its update, with extra relinearisation steps, and
     #: the recent rows of the estimate re-read at once) or "next" (with the next commit: the
     #: next batch of keyframes or the next read, whichever comes first)

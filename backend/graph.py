@@ -115,8 +115,6 @@ class KeyframeGraph:
         self._estimate: gtsam.Values | None = None
         self.n_invalid = 0
         self.n_isam_restarts = 0
-        #: slots in ``graph`` of the factors added with ``online=False`` (never in iSAM2)
-        self._offline_slots: set[int] = set()
         #: keyframes added since the last iSAM2 update (:meth:`step` commits them in batches)
         self._pending_keyframes = 0
         self._extra_due = 0  # extra relinearisation steps the next update owes (a closure's)
@@ -141,11 +139,8 @@ class KeyframeGraph:
             self.plain.add(f)
             self._new_factors.add(f)
 
-    def add_between(
-        self, kind: str, i: int, j: int, delta: np.ndarray, cov: np.ndarray, robust: bool = False, online: bool = True
-    ) -> bool:
-        """Add a relative-pose factor; returns False (and counts) when delta/cov are not usable.
-        ``online`` False: the factor is in the graph (final batch, export) but not in iSAM2."""
+    def add_between(self, kind: str, i: int, j: int, delta: np.ndarray, cov: np.ndarray, robust: bool = False) -> bool:
+        """Add a relative-pose factor; returns False (and counts) when delta/cov are not usable."""
         delta = np.asarray(delta, dtype=float)
         if delta.shape != (3,) or not np.all(np.isfinite(delta)) or not valid_covariance(cov):
             self.n_invalid += 1
@@ -161,9 +156,7 @@ class KeyframeGraph:
             )
         f = gtsam.BetweenFactorPose2(X(i), X(j), pose2(delta), noise)
         self.graph.add(f)
-        if not online:
-            self._offline_slots.add(self.graph.size() - 1)
-        elif robust and not self.config.isam2_robust_loops:
+        if robust and not self.config.isam2_robust_loops:
             # closures reach this point verified against the graph's marginals: iSAM2 takes
             # them as Gaussians so the streaming estimate closes the loop (a fixed robust
             # kernel would all but ignore a true closure after drift); the final batch checks
@@ -228,11 +221,7 @@ class KeyframeGraph:
             values = optimize_lm(self.graph, start, max_iterations=self.config.lm_max_iterations).values
             # QR: slower, but it does not square the condition number
             self.isam = gtsam.ISAM2(_isam2_params(self.config, factorization="QR"))
-            online = gtsam.NonlinearFactorGraph()
-            for slot in range(self.graph.size()):
-                if slot not in self._offline_slots:
-                    online.add(self.graph.at(slot))
-            self.isam.update(online, values)
+            self.isam.update(self.graph, values)
             self.n_isam_restarts += 1
         self._new_factors = gtsam.NonlinearFactorGraph()
         self._new_values = gtsam.Values()

@@ -331,57 +331,36 @@ class KeyframeBackend:
 
     def _close_loops(self, k: int, src: np.ndarray, out: KeyframeOutcome) -> None:
         """Search and verify closures of keyframe k (unless cooling down or too few points), add
-        the selected ones that carry information (``min_gain``), into iSAM2 unless the online
-        estimate already agrees with them (:meth:`_agrees`); defer the held ones when none was
+        the selected ones that carry information (``min_gain``); defer the held ones when none was
         added."""
         t0 = time.perf_counter()
         lc_cfg = self.config.loop_closure
-        moved = False  # a closure entered iSAM2
         self.closer.add_keyframe(k, self.scans, self._est)
         if self.cooldown.ready() and len(src) >= self.config.keyframes.min_points:
             out.verified = self._verified(k)
             online, held = split_closures(out.verified, lc_cfg.select)
             for lc in online:
-                in_isam2 = not self._agrees(lc)
-                if in_isam2 and self._redundant(lc):
+                if self._redundant(lc):
                     self.counts["loop_redundant"] += 1
                     continue
-                if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True, online=in_isam2):
+                if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
                     self.loops.append(lc)
                     out.closures.append(lc)
                     self.cooldown.start()
-                    moved = moved or in_isam2
-                    self.counts["loop_batch_only"] += not in_isam2
             if not out.closures:
                 out.deferred = held
                 self.deferred.extend(held)
         self.timers["loop_closure"] += time.perf_counter() - t0
-        if moved and self.config.graph.isam2_closure_commit == "now":
+        if out.closures and self.config.graph.isam2_closure_commit == "now":
             t0 = time.perf_counter()
             self.graph.update(extra_iterations=self.config.graph.isam2_closure_extra_updates)
             self._refresh(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
             self.timers["graph"] += time.perf_counter() - t0
-        elif moved:
+        elif out.closures:
             # with the next commit (the next batch or read): its relinearisation steps then,
             # and this keyframe's submap rows re-read at the next sync
             self.graph.extra_iterations_due(self.config.graph.isam2_closure_extra_updates)
             self._stale.update(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
-
-    def _agrees(self, lc: LoopClosure) -> bool:
-        """True when the online estimate (the two keyframes' rows, just re-read) already has the
-        closure's relative pose to within ``isam2_closure_tolerance_m`` / ``_deg``: the closure
-        would not move what the online estimate is for (candidate gating, verification guesses,
-        metres of tolerance), so it goes to the final batch only and iSAM2 is spared the
-        re-elimination and back-substitution from its two keyframes up (on revisited lattices a
-        growing share of the tree)."""
-        g = self.config.graph
-        if g.isam2_closure_tolerance_m <= 0 and g.isam2_closure_tolerance_deg <= 0:
-            return False
-        d = between(between(self._est_rows[lc.i], self._est_rows[lc.j]), lc.delta)
-        return bool(
-            math.hypot(d[0], d[1]) <= g.isam2_closure_tolerance_m
-            and abs(float(wrap_angle(d[2]))) <= math.radians(g.isam2_closure_tolerance_deg)
-        )
 
     def _redundant(self, lc: LoopClosure) -> bool:
         """True when the graph already knows the closure's relative pose so well that the

@@ -284,7 +284,6 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         **t,
         "keyframes": n,
         "loops": len(be.loops),
-        "loops_batch_only": be.counts.get("loop_batch_only", 0),
         "loops_redundant": be.counts.get("loop_redundant", 0),
         "cov_bound_ms": cov_bound_ms,
         "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),

@@ -124,28 +124,6 @@ def test_batched_isam2_updates_wait_and_a_read_commits_them():
     np.testing.assert_allclose(kg.poses(), np.array([kg.latest(k) for k in range(25)]), atol=1e-12)
 
 
-def test_offline_closure_is_in_the_final_batch_only():
-    """A closure added with online=False leaves iSAM2's factors and estimate alone, and the final
-    batch closes the loop with it as with the same closure online."""
-    kg, truth, _ = _chain_graph()
-    n = len(truth)
-    d = gtsam.Pose2(*truth[-1]).between(gtsam.Pose2(*truth[0]))
-    delta, lcov = np.array([d.x(), d.y(), d.theta()]), np.diag([1e-4, 1e-4, 1e-5])
-    n_isam = kg.isam.getFactorsUnsafe().size()
-    before = kg.poses()
-    assert kg.add_between("loop", n - 1, 0, delta, lcov, robust=True, online=False)
-    kg.update(extra_iterations=3)
-    assert kg.isam.getFactorsUnsafe().size() == n_isam
-    np.testing.assert_allclose(kg.poses(), before, atol=1e-12)
-    batch, info = kg.optimize_batch()
-    online, _, _ = _chain_graph()
-    online.add_between("loop", n - 1, 0, delta, lcov, robust=True)
-    ref, _ = online.optimize_batch()
-    np.testing.assert_allclose(batch, ref, atol=1e-9)
-    assert info["loops_kept"] == 1
-    assert np.linalg.norm(batch[-1, :2] - truth[-1, :2]) < 0.5 * np.linalg.norm(before[-1, :2] - truth[-1, :2])
-
-
 def test_isam2_matches_batch_lm_and_loop_closure_corrects():
     kg, truth, cov = _chain_graph()
     before = kg.poses()

@@ -168,36 +168,29 @@ def _isam2_closures(be) -> set[tuple[int, int]]:
     return pairs
 
 
-def test_closure_the_online_estimate_already_has_goes_to_the_final_batch_only():
-    """With a closure tolerance, a closure whose relative pose the online estimate already has
-    (here exactly: exact odometry) stays out of iSAM2 but is in the final batch; one 0.3 m off
-    enters iSAM2 and moves the estimate; batched updates and the later commit change neither."""
+def test_closure_committed_with_the_next_batch_moves_the_online_estimate():
+    """With batched iSAM2 updates and the closure committed by the next read, a closure 0.3 m
+    off the odometry enters iSAM2 and moves the estimate, and the final batch judges it."""
     cfg = load_config(
         overrides={
             "keyframes": {"min_points": 0},
             "loop_closure": {"cooldown_keyframes": 0},
-            "graph": {
-                "isam2_closure_tolerance_m": 0.1,
-                "isam2_closure_tolerance_deg": 1.0,
-                "isam2_batch_keyframes": 4,
-                "isam2_closure_commit": "next",
-            },
+            "graph": {"isam2_batch_keyframes": 4, "isam2_closure_commit": "next"},
         }
     )
     cov = np.diag([1e-4, 1e-4, 1e-6])
-    agree = LoopClosure(0, 10, np.array([5.0, 0.0, 0.0]), cov, 0.9, 100, "distance")
     off = LoopClosure(2, 14, np.array([5.7, 0.0, 0.0]), cov, 0.9, 100, "distance")
-    be = KeyframeBackend(cfg, closer=_StubCloser({10: [agree], 14: [off]}))
+    be = KeyframeBackend(cfg, closer=_StubCloser({14: [off]}))
     inc = (np.array([0.5, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-6]))
     for kf in _straight_keyframes(18):
         be.add_keyframe(kf, inc)
-    assert be.counts["loop_batch_only"] == 1 and [(lc.i, lc.j) for lc in be.loops] == [(0, 10), (2, 14)]
+    assert [(lc.i, lc.j) for lc in be.loops] == [(2, 14)]
     assert be.graph.pending_keyframes == 3  # the closure at 14 and keyframes 15-17 wait for a read
     online = np.array([be.graph.latest(k) for k in (2, 14)])
     assert _isam2_closures(be) == {(2, 14)}
     assert 5.7 < between(*online)[0] < 5.99  # iSAM2 moved the two towards the closure (odometry: 6 m)
     poses, info = be.finish()
-    assert info["loops_kept"] + info["loops_rejected"] == 2  # the batch judged both
+    assert info["loops_kept"] + info["loops_rejected"] == 1  # the batch judged it
 
 
 # ---- the object on a synthetic room -----------------------------------------------------------
