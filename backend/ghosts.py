@@ -150,35 +150,6 @@ def _cell_index(grid: OccupancyGrid, xy: np.ndarray) -> np.ndarray:
     return np.where(inside, row * w + col, -1)
 
 
-class _PointGrid:
-    """A fixed point set (N, 2) bucketed in square cells of ``cell_m``, with the subset still in
-    a fit's pool: the lines and balls of :func:`fit_walls` look only at the cells they reach."""
-
-    def __init__(self, xy: np.ndarray, cell_m: float):
-        self.xy = xy
-        lo = xy.min(axis=0)
-        ij = np.floor((xy - lo) / cell_m).astype(np.int64)
-        cell = ij[:, 1] * (int(ij[:, 0].max()) + 1) + ij[:, 0]
-        self._order = np.argsort(cell, kind="stable")
-        occupied, self._rank = np.unique(cell[self._order], return_inverse=True)
-        w = int(ij[:, 0].max()) + 1
-        self.centres = lo + (np.column_stack([occupied % w, occupied // w]) + 0.5) * cell_m
-        self.half_diagonal_m = cell_m / np.sqrt(2.0)
-        self.tree = cKDTree(xy)
-        self.alive = np.ones(len(xy), bool)
-        self.members, self.start, self.count = self._order, np.zeros(0, np.int64), np.zeros(0, np.int64)
-        self.keep(np.arange(len(xy)))
-
-    def keep(self, idx: np.ndarray) -> None:
-        """The pool is now the points ``idx`` (indices into the fixed set)."""
-        self.alive[:] = False
-        self.alive[idx] = True
-        live = self.alive[self._order]
-        self.members = self._order[live]  # by cell, ascending index within a cell
-        self.count = np.bincount(self._rank[live], minlength=len(self.centres))
-        self.start = np.cumsum(self.count) - self.count
-
-
 class _PoolTree:
     """A k-d tree over a superset of a shrinking pool of the points ``xy`` (N, 2), rebuilt when
     the pool falls below half of it: the pairs a ball query returns for points no longer in the
