@@ -42,7 +42,7 @@ from scipy.stats import chi2
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, OdometryEKF, run_ekf
 from radarslam.backend.odometry import integrate_wheel_odometry
-from radarslam.geometry import wrap_angle
+from radarslam.geometry import radar_velocity, wrap_angle
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
 REPO = Path(__file__).resolve().parent.parent
@@ -75,10 +75,7 @@ def light_frames(sim, n: int | None = None) -> list[Frame]:
 def radar_velocity_truth(sim, times: np.ndarray) -> np.ndarray:
     """(N, 2) true velocity of the radar frame in the radar frame: R_mount^T (v_robot + w x l)."""
     v, w = sim.motion.twist(np.asarray(times, float))
-    lx, ly, myaw = sim.radar_mount
-    c, s = math.cos(myaw), math.sin(myaw)
-    vr = np.column_stack([v - w * ly, w * lx])
-    return vr @ np.array([[c, s], [-s, c]]).T
+    return radar_velocity((v, np.zeros_like(v)), w, sim.radar_mount).T
 
 
 def noisy_ego(sim, times, seed: int, sigma=RADAR_SIGMA_MPS):
@@ -120,10 +117,7 @@ def wheel_hint(frame: Frame, mount) -> np.ndarray | None:
     o = frame.odometry
     if o is None or not len(o):
         return None
-    v, w = float(np.mean(o.v_mps)), float(np.mean(o.w_radps))
-    lx, ly, myaw = mount
-    c, s = math.cos(myaw), math.sin(myaw)
-    return np.array([[c, s], [-s, c]]) @ np.array([v - w * ly, w * lx])
+    return radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), mount)
 
 
 def frontend_ego_cache(name: str, refresh: bool = False, progress: bool = True) -> dict:

@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from bench_ekf import radar_velocity_truth, wheel_hint
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, run_ekf
 from radarslam.backend.odometry import integrate_wheel_odometry
@@ -50,26 +51,11 @@ def _metrics(gt: Trajectory2D, est: Trajectory2D) -> tuple[float, float, float]:
 
 def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float = 0.0):
     rng = np.random.default_rng(seed)
-    t = np.array([f.t for f in frames])
-    v, w = sim.motion.twist(t)
-    lx, ly, myaw = sim.radar_mount
-    c, s = math.cos(myaw), math.sin(myaw)
-    vr = np.column_stack([v - w * ly, w * lx]) @ np.array([[c, s], [-s, c]]).T
+    vr = radar_velocity_truth(sim, np.array([f.t for f in frames]))
     vr[:, 1] = (1.0 + vy_scale) * vr[:, 1] + vy_bias_mps
     vr = vr + rng.normal(0.0, 1.0, vr.shape) * np.array(NOISE_MPS)
     cov = np.diag(np.square(NOISE_MPS))
     return [(x, cov) for x in vr]
-
-
-def _wheel_hint(log, frame):
-    """The radar velocity the frame's mean wheel speed and yaw rate give (the estimator's hint),
-    or None without wheel samples."""
-    from radarslam.geometry import radar_velocity
-
-    o = frame.odometry
-    if o is None or not len(o):
-        return None
-    return radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
 
 
 def _log_ego(log, frames):
@@ -83,7 +69,7 @@ def _log_ego(log, frames):
     vres = PointScans(FrontendSection(), log.radar_config)._v_res
     out = []
     for f in frames:
-        hint = _wheel_hint(log, f)
+        hint = wheel_hint(f, log.radar_mount)
         pts = f.points[np.isfinite(f.points["radial_velocity"])]
         res = estimate_ego_velocity(pts, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint)
         ok = res.accepted and np.all(np.isfinite(res.velocity_mps))
@@ -101,7 +87,7 @@ def _points_ego(log, frames):
     source = PointScans(FrontendSection(), log.radar_config)
     out = []
     for f in frames:
-        hint = _wheel_hint(log, f)
+        hint = wheel_hint(f, log.radar_mount)
         source.set_hint(hint)
         scan = source(f)
         out.append(None if scan.ego_velocity is None else (scan.ego_velocity, scan.ego_velocity_cov))
@@ -136,9 +122,7 @@ def _vy_errors(source: str, frames, ego) -> tuple[float, float, float]:
     t = np.array([frames[i].t for i in keep])
     z = np.array([ego[i][0] for i in keep]).reshape(-1, 2)
     v, w = sim.motion.twist(t)
-    lx, ly, myaw = sim.radar_mount
-    c, s = math.cos(myaw), math.sin(myaw)
-    u = np.column_stack([v - w * ly, w * lx]) @ np.array([[c, s], [-s, c]]).T
+    u = radar_velocity_truth(sim, t)
     err = z - u
     straight = (np.abs(w) < 0.01) & (v > 0.1)
     turn = np.abs(w) > 0.1

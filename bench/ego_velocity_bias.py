@@ -17,6 +17,7 @@ import json
 import sys
 
 import numpy as np
+from bench_ekf import wheel_hint
 
 from radarslam.datasets import open_log
 from radarslam.frontend import DualModeFrontend, FrontendConfig, estimate_ego_velocity
@@ -26,19 +27,12 @@ from radarslam.geometry import radar_velocity
 SOURCES = ("long", "short", "fused")
 
 
-def _hint(log, frame):
-    o = frame.odometry
-    if o is None or not len(o):
-        return None
-    return radar_velocity((float(np.mean(o.v_mps)), 0.0), float(np.mean(o.w_radps)), log.radar_mount)
-
-
 def frame_errors(log, fe: DualModeFrontend, i: int) -> tuple[bool, dict[str, np.ndarray]]:
     """(straight, {source: (v_x relative error, v_y error m/s) or NaN}) of frame ``i``."""
     f = log.frame(i)
     v, w = log.motion.twist(np.array([f.t]))
     truth = radar_velocity((float(v[0]), 0.0), float(w[0]), log.radar_mount)
-    hint = _hint(log, f)
+    hint = wheel_hint(f, log.radar_mount)
     est = {}
     for m in ("long", "short"):
         r = estimate_ego_velocity(
