@@ -265,13 +265,6 @@ class LoopClosureConfig(_Section):
     #: which verified closures of one keyframe enter the graph: information (the most
     #: informative one), fitness (the best overlap) or all
     select: Literal["information", "fitness", "all"] = "information"
-    #: a verified closure enters the graph only when it would pull the relative pose of its two
-    #: keyframes at least this fraction of the way to its measurement along some direction (the
-    #: largest eigenvalue of its Kalman gain: the graph's relative covariance against the
-    #: closure's); 0.5: skip a closure whose relative pose the graph already knows to within
-    #: the closure's own noise (it adds little but iSAM2 work, on revisited lattices ~n^1.5);
-    #: 0: every closure. Closures deferred to the final batch are not gated.
-    min_gain: float = Field(0.5, ge=0.0, lt=1.0)
     #: after an accepted closure, skip the search for this many keyframes (bounds the cost)
     cooldown_keyframes: int = 1
     #: the estimate used for candidate gating: this many of its rows re-read from iSAM2 a
@@ -407,9 +400,8 @@ class PipelineConfig(_Section):
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
-#: what the logs' reference poses show, and every verified closure (no information gate: the
-#: odometry stays overconfident there, so the graph's own covariance misjudges what a closure
-#: adds); docs/tuning.md "Dense laser logs (issue 18)" and "helper graph4" measure each
+#: what the logs' reference poses show; docs/tuning.md "Dense laser logs (issue 18)" and
+#: "helper graph4" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
@@ -421,7 +413,6 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
             "max_verifications": 3,
             "cooldown_keyframes": 1,
             "submap_keyframes": 1,
-            "min_gain": 0.0,
         },
     },
 }

@@ -25,7 +25,7 @@ import numpy as np
 from radarslam.backend.config import PipelineConfig, RegistrationConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe
-from radarslam.backend.loop_closure import LoopCloser, LoopClosure, closure_gain, select_closures
+from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
 from radarslam.backend.yaw_bias import YawRateBiasFilter
@@ -331,8 +331,7 @@ class KeyframeBackend:
 
     def _close_loops(self, k: int, src: np.ndarray, out: KeyframeOutcome) -> None:
         """Search and verify closures of keyframe k (unless cooling down or too few points), add
-        the selected ones that carry information (``min_gain``); defer the held ones when none was
-        added."""
+        the selected ones; defer the held ones when none was added."""
         t0 = time.perf_counter()
         lc_cfg = self.config.loop_closure
         self.closer.add_keyframe(k, self.scans, self._est)
@@ -340,9 +339,6 @@ class KeyframeBackend:
             out.verified = self._verified(k)
             online, held = split_closures(out.verified, lc_cfg.select)
             for lc in online:
-                if self._redundant(lc):
-                    self.counts["loop_redundant"] += 1
-                    continue
                 if self.graph.add_between("loop", lc.i, lc.j, lc.delta, lc.cov, robust=True):
                     self.loops.append(lc)
                     out.closures.append(lc)
@@ -361,16 +357,6 @@ class KeyframeBackend:
             # and this keyframe's submap rows re-read at the next sync
             self.graph.extra_iterations_due(self.config.graph.isam2_closure_extra_updates)
             self._stale.update(range(max(0, k - lc_cfg.submap_keyframes), k + 1))
-
-    def _redundant(self, lc: LoopClosure) -> bool:
-        """True when the graph already knows the closure's relative pose so well that the
-        closure would pull it less than ``min_gain`` of the way along every direction."""
-        min_gain = self.config.loop_closure.min_gain
-        if min_gain <= 0:
-            return False
-        with self.profile("loop.gain_gate"):
-            rel = self.graph.relative_covariance(lc.i, lc.j)
-        return rel is not None and closure_gain(rel, self.config.graph.loop_cov_scale * lc.cov) < min_gain
 
     def _verified(self, k: int) -> list[LoopClosure]:
         tarr = np.asarray(self.times)

@@ -80,7 +80,7 @@ def _factor_stream(quick: bool, overrides: dict | None = None):
 
 
 #: parts of the graph stage, in the order they are printed (incremental, then final batch)
-INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estimate", "gain_gate")
+INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estimate")
 BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
 LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
@@ -88,7 +88,6 @@ LABEL = {
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update with a closure's extra relinearisation steps",
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
-    "gain_gate": "relative_covariance: a closure's information gate (joint marginal)",
     "loop_free_lm": "batch: loop-free LM (chain start + LM)",
     "marginals_gate": "batch: loop-free Marginals + closure gate",
     "gnc": "batch: GNC over the whole graph",
@@ -147,9 +146,6 @@ def _timed_graph_class():
 
         def poses(self):
             return self._timed("full_estimate", super().poses)
-
-        def relative_covariance(self, i, k):
-            return self._timed("gain_gate", super().relative_covariance, i, k)
 
         def relative_cov_bound(self, i, k):
             return self._timed("cov_bound", super().relative_cov_bound, i, k)
@@ -284,7 +280,6 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         **t,
         "keyframes": n,
         "loops": len(be.loops),
-        "loops_redundant": be.counts.get("loop_redundant", 0),
         "cov_bound_ms": cov_bound_ms,
         "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
         "gnc_base": info.get("gnc_base"),
@@ -557,7 +552,7 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
-        "--set", dest="sets", action="append", default=[], help="config override, e.g. loop_closure.min_gain=0.75"
+        "--set", dest="sets", action="append", default=[], help="config override, e.g. graph.isam2_batch_keyframes=1"
     )
     a = ap.parse_args()
     print(f"environment: {versions_line()}")
