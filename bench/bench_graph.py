@@ -6,7 +6,9 @@ cost grows with log length.
    reference (six digits), and the ``auto`` robust start.
 2. Growth: the keyframe stream of one run of the loop scenario (oracle scans; its keyframes,
    EKF increments, registrations and verified closures) replayed 1x, 4x and 16x (laps chained,
-   each lap closed to the previous one at every tenth keyframe) through the pipeline's own
+   each lap closed to the previous one at every tenth keyframe by a closure that measures the
+   two keyframes' true relative pose, with noise drawn from its own covariance: see
+   :func:`lap_deltas`) through the pipeline's own
    :class:`KeyframeBackend` (see :func:`replay`). Reported: milliseconds per keyframe at each
    length and the growth exponent log(t16 / t1) / log(16) (1 = linear, 2 = quadratic), overall
    and for each part of the stage
@@ -94,9 +96,41 @@ LABEL = {
     "final_lm": "batch: LM (no GNC)",
     "batch_other": "batch: graph copies, iSAM2 estimate",
 }
-#: a lap-to-lap closure every this many keyframes, and its covariance (laps are copies)
+#: a lap-to-lap closure every this many keyframes, and its covariance (3 cm, 0.57 deg; its
+#: measurement is the truth plus noise drawn from it)
 LAP_CLOSURE_EVERY = 10
 LAP_CLOSURE_COV = np.diag([1e-3, 1e-3, 1e-4])
+
+
+def lap_deltas(res) -> np.ndarray:
+    """(K, 3) the true pose of keyframe k of a replayed lap in keyframe k of the lap before.
+
+    The replay chains lap r from where lap r - 1 ended (its first step is the run's step 0 -> 1),
+    so in truth lap r is lap 0 moved by D, the true pose of lap 1's first keyframe in the
+    world: D = T_{K-1} step_01 T_0^-1 with T_k the ground truth at keyframe k. The relative pose
+    T_k^-1 D T_k is then the same for every pair of laps. The loop scenario ends where it
+    started, so these are a few centimetres; what puts lap r 0.5 m and degrees from lap r - 1
+    in the replay is the run's odometry drift, which the closures correct. Zeros without
+    ground truth."""
+    from radarslam.geometry import between, compose
+
+    truth = _lap_truth(res)
+    if truth is None:
+        return np.zeros((len(res.keyframes), 3))
+    T, D = truth
+    return np.array([between(t, compose(D, t)) for t in T])
+
+
+def _lap_truth(res) -> tuple[np.ndarray, np.ndarray] | None:
+    """(K, 3) the ground truth at the run's keyframes and D, the pose lap r + 1 is lap r moved
+    by (:func:`lap_deltas`); None without ground truth."""
+    from radarslam.geometry import between, compose
+
+    gt = res.ground_truth
+    if gt is None:
+        return None
+    T = np.array([gt.xyyaw[int(np.argmin(np.abs(gt.t - kf.t)))] for kf in res.keyframes])
+    return T, compose(compose(T[-1], between(T[0], T[1])), between(T[0], np.zeros(3)))
 
 
 def _timed_graph_class():
@@ -198,11 +232,14 @@ class _RecordedRegistration:
 
 class _RecordedCloser:
     """The loop closer replayed from a run's outcomes: each keyframe's verified closures
-    (offset by the lap), and with ``lap_closures`` one to the same keyframe a lap earlier every
-    LAP_CLOSURE_EVERY keyframes; the back-end's selection, deferral and cooldown decide."""
+    (offset by the lap), and with ``lap_closures`` (K, 3) one to the same keyframe a lap
+    earlier every LAP_CLOSURE_EVERY keyframes, measuring ``lap_closures[k]`` (:func:`lap_deltas`)
+    plus noise from LAP_CLOSURE_COV (seeded by the keyframe); the back-end's selection,
+    deferral and cooldown decide."""
 
-    def __init__(self, outcomes, lap_closures: bool):
+    def __init__(self, outcomes, lap_closures: np.ndarray | None):
         self.outcomes, self.lap_closures = outcomes, lap_closures
+        self._noise = np.linalg.cholesky(LAP_CLOSURE_COV)
         self.n_candidates = self.n_rejected = self.n_ambiguous = 0
         self._proposed: dict[int, object] = {}
 
@@ -213,13 +250,16 @@ class _RecordedCloser:
         from dataclasses import replace
 
         from radarslam.backend.loop_closure import LoopClosure
+        from radarslam.geometry import compose
 
         K = len(self.outcomes)
         r, k = divmod(gid, K)
         self._proposed = {lc.i + r * K: replace(lc, i=lc.i + r * K, j=gid) for lc in self.outcomes[k].verified}
-        if self.lap_closures and r > 0 and k % LAP_CLOSURE_EVERY == 0:
+        if self.lap_closures is not None and r > 0 and k % LAP_CLOSURE_EVERY == 0:
             i = (r - 1) * K + k
-            self._proposed[i] = LoopClosure(i, gid, np.zeros(3), LAP_CLOSURE_COV, 1.0, 0, "lap")
+            noise = self._noise @ np.random.default_rng(gid).standard_normal(3)
+            delta = compose(self.lap_closures[k], noise)
+            self._proposed[i] = LoopClosure(i, gid, delta, LAP_CLOSURE_COV, 1.0, 0, "lap")
         return [(i, lc.source, lc.delta) for i, lc in self._proposed.items()]
 
     def verify(self, i, k, guess, scans, poses, how, chain_cov=None):
@@ -239,6 +279,7 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     iSAM2 marginals; the loop-closure stage calls it per candidate) at the final length, and
     the batch's ``poses`` (K, 3), ``info`` and the replayed ``graph``.
     """
+    from radarslam.backend.graph import KeyframeGraph
     from radarslam.backend.keyframe_backend import KeyframeBackend
     from radarslam.backend.keyframes import Keyframe
 
@@ -253,7 +294,7 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     be = KeyframeBackend(
         cfg,
         registration=_RecordedRegistration(cfg.registration, outcomes),
-        closer=_RecordedCloser(outcomes, lap_closures),
+        closer=_RecordedCloser(outcomes, lap_deltas(res) if lap_closures else None),
         graph=g,
     )
     for r in range(reps):
@@ -276,8 +317,11 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
     for name, sec in g.batch_timing_s.items():
         t[name] += sec
     t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
+    online = KeyframeGraph.poses(g)  # after the timed parts: not a part of the stage
     return {
         **t,
+        "ate_final_m": _replay_ate(res, reps, poses),
+        "ate_online_m": _replay_ate(res, reps, online),
         "keyframes": n,
         "loops": len(be.loops),
         "cov_bound_ms": cov_bound_ms,
@@ -290,6 +334,29 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         "isam_reeliminated": g.isam_stats["reeliminated"] / max(1, g.isam_stats["updates"]),
         "isam_relinearized": g.isam_stats["relinearized"] / max(1, g.isam_stats["updates"]),
     }
+
+
+def _replay_ate(res, reps: int, poses: np.ndarray) -> float:
+    """Keyframe ATE (m, evo SE(2) alignment) of replayed poses against the replay's truth: lap r
+    is the run's ground truth at its keyframes moved by D^r (:func:`lap_deltas`). NaN without
+    ground truth."""
+    from radarslam.eval.trajectory import ate, to_evo
+    from radarslam.geometry import compose
+    from radarslam.types import Trajectory2D
+
+    truth = _lap_truth(res)
+    if truth is None:
+        return float("nan")
+    T, D = truth
+    laps, lap = [T], T
+    for _ in range(1, reps):
+        lap = np.array([compose(D, p) for p in lap])
+        laps.append(lap)
+    truth = np.vstack(laps)
+    t = np.arange(len(truth), dtype=float)
+    ref = Trajectory2D(t, truth[:, 0], truth[:, 1], truth[:, 2])
+    est = Trajectory2D(t, poses[:, 0], poses[:, 1], poses[:, 2])
+    return float(ate(to_evo(ref), to_evo(est))["rmse"])
 
 
 def batch_solve_reference(g, poses: np.ndarray, repeat: int = 3) -> float:
@@ -401,7 +468,13 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
     rows = []
     for r in reps:
         o = runs[r]
-        rows.append(_row(f"loop x{r} {name}: keyframes / closures", f"{o['keyframes']} / {o['loops']}", what))
+        rows.append(
+            _row(
+                f"loop x{r} {name}: keyframes / closures / kept by the final batch",
+                f"{o['keyframes']} / {o['loops']} / {o['loops_kept']}",
+                what,
+            )
+        )
         spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
         rows.append(
             _row(
@@ -448,6 +521,13 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
             f"  {name}: loop-free LM iterations ({at})",
             " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
             f"GNC inner optimiser {top['gnc_base']}",
+        )
+    )
+    rows.append(
+        _row(
+            f"  {name}: keyframe ATE against the replay's truth, final batch / online iSAM2 ({at})",
+            " / ".join(f"{runs[r]['ate_final_m']:.3f}, {runs[r]['ate_online_m']:.3f}" for r in reps),
+            "m (evo SE(2) alignment; the truth: lap_deltas)",
         )
     )
     rows.append(
