@@ -291,7 +291,7 @@ class KeyframeGraph:
 
         Returns (K, 3) poses and a dict with initial/final error, the closures kept and
         rejected, and how the batch ran (``loop_free_lm_iterations``, ``loop_free_start``
-        "lago", "chain" or "isam2", ``gnc_base`` "gauss-newton" or "lm"); ``batch_timing_s`` holds the
+        "chain" or "isam2", ``gnc_base`` "gauss-newton" or "lm"); ``batch_timing_s`` holds the
         seconds of its parts.
         """
         self.batch_timing_s, self.batch_stats = {}, {}
@@ -346,22 +346,16 @@ class KeyframeGraph:
         drift a closure may correct is what the odometry chain's uncertainty allows)."""
         odo = self._loop_free_graph()
         t0 = self.clock()
-        # LM from LAGO's linear orientations and positions: from the composed consecutive
-        # factors (the odometry, the anchored registration factors left out) LM needed
-        # iterations that grow with the log, 3 / 4 / 9 at 1 / 4 / 16 chained laps of the loop
-        # scenario (the heading disagreement accumulates along the chain and Gauss-Newton from
-        # there diverges), from LAGO 3 / 3 / 3, same optimum; from the iSAM2 estimate (closures
-        # applied) 3 / 11 / 100 (docs/tuning.md, helper graph5)
-        lf_start, how = lago_start(odo, len(self)), "lago"
-        if lf_start is None:
-            lf_start, how = chain_start(odo, len(self), consecutive_only=True), "chain"
-        if lf_start is None:
-            lf_start, how = start, "isam2"
-        res = optimize_lm(odo, lf_start)
+        # LM from the composed consecutive factors: from the iSAM2 estimate (closures already
+        # applied) LM needs iterations that grow with the log (loop scenario replays, anchored
+        # registration factors: 3 / 4 / 9 at 1 / 4 / 16 chained laps); from the composed chain
+        # 3 / 3 / 4, same optimum (bench/bench_graph.py)
+        chain = chain_start(odo, len(self), consecutive_only=True)
+        res = optimize_lm(odo, chain if chain is not None else start)
         est = res.values
         self._loop_free = est
         self.batch_stats["loop_free_lm_iterations"] = res.iterations
-        self.batch_stats["loop_free_start"] = how
+        self.batch_stats["loop_free_start"] = "chain" if chain is not None else "isam2"
         t1 = self.clock()
         marg = gtsam.Marginals(odo, est)
         keep = []
@@ -502,38 +496,6 @@ def chain_start(graph: gtsam.NonlinearFactorGraph, n: int, consecutive_only: boo
             d0 = d0.compose(gtsam.Pose2.Expmap(np.linalg.solve(info_sum, rhs)))
         pose = pose.compose(d0)
         values.insert(X(k), pose)
-    return values
-
-
-def lago_start(graph: gtsam.NonlinearFactorGraph, n: int) -> gtsam.Values | None:
-    """Initial guess for a graph over X(0..n-1) with a prior on X(0) and BetweenFactorPose2:
-    gtsam's LAGO (orientations from a linear least-squares over every factor's heading, then
-    positions linear given them) on a diagonal copy, moved so that X(0) sits at the prior's
-    mean. Unlike the composed chain it does not accumulate each step's heading disagreement
-    with the longer factors, so LM from it needs about as many iterations at any length.
-
-    None when the graph has no prior on X(0), LAGO fails or does not give all n poses.
-    """
-    prior = None
-    for i in range(graph.size()):
-        f = graph.at(i)
-        if isinstance(f, gtsam.PriorFactorPose2) and f.keys()[0] == X(0):
-            prior = f.prior()
-            break
-    if prior is None:
-        return None
-    try:
-        lago = lago_initial(graph, X(0))
-    except RuntimeError as exc:
-        log.info("LAGO start failed (%s)", exc_line(exc))
-        return None
-    if not all(lago.exists(X(k)) for k in range(n)):
-        return None
-    # LAGO pins X(0) at the origin: move the solution rigidly onto the prior
-    to_prior = prior.compose(lago.atPose2(X(0)).inverse())
-    values = gtsam.Values()
-    for k in range(n):
-        values.insert(X(k), to_prior.compose(lago.atPose2(X(k))))
     return values
 
 

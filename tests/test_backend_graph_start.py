@@ -1,6 +1,5 @@
 """The final batch's loop-free start on a graph with anchored registration factors (k-5 -> k, as
-the pipeline makes them), from the composed chain and from LAGO, and the one-line message of a
-gtsam exception."""
+the pipeline makes them), and the one-line message of a gtsam exception."""
 
 from __future__ import annotations
 
@@ -9,17 +8,14 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from radarslam.backend.graph import chain_start, exc_line, lago_start, optimize_lm
+from radarslam.backend.graph import chain_start, exc_line, optimize_lm
 
 
-def _anchored_graph(
-    n: int, lag: int = 5, seed: int = 0, origin: gtsam.Pose2 | None = None
-) -> gtsam.NonlinearFactorGraph:
-    """A prior at ``origin`` (default the identity), odometry k-1 -> k with a heading bias (it
-    drifts), and tight registration-like factors k-lag -> k from the true poses (as
-    scan-to-map registration against one map)."""
+def _anchored_graph(n: int, lag: int = 5, seed: int = 0) -> gtsam.NonlinearFactorGraph:
+    """A prior, odometry k-1 -> k with a heading bias (it drifts), and tight registration-like
+    factors k-lag -> k from the true poses (as scan-to-map registration against one map)."""
     rng = np.random.default_rng(seed)
-    true = [origin if origin is not None else gtsam.Pose2()]
+    true = [gtsam.Pose2()]
     for k in range(1, n):
         turn = 0.3 if k % 60 < 5 else 0.01  # a turn every 60 steps, gentle curvature between
         true.append(true[-1].compose(gtsam.Pose2(0.4, 0.0, turn)))
@@ -64,37 +60,6 @@ def test_consecutive_start_reaches_the_optimum_in_as_many_iterations_at_any_leng
         iterations[n] = res.iterations
     # 16x the length, about as many LM iterations (not more with the drift)
     assert iterations[2400] <= iterations[150] + 1 and iterations[2400] <= 6, iterations
-
-
-def test_lago_start_reaches_the_optimum_from_the_prior_in_few_iterations_at_any_length():
-    """LAGO's start sits on the prior (LAGO itself pins X(0) at the origin) and LM from it
-    reaches the optimum a tightly converged LM (the peer) finds, in about as many iterations at
-    16x the length and never more than from the composed chain."""
-    origin = gtsam.Pose2(3.0, -2.0, 2.5)
-    iterations = {}
-    for n in (150, 2400):
-        graph = _anchored_graph(n, seed=1, origin=origin)
-        start = lago_start(graph, n)
-        assert start is not None and start.size() == n
-        assert start.atPose2(X(0)).equals(origin, 1e-9)
-        res = optimize_lm(graph, start)
-        opt = _tight_lm(graph, start)
-        assert res.final_error == pytest.approx(graph.error(opt), rel=1e-5)
-        for k in range(0, n, 7):
-            a, b = res.values.atPose2(X(k)), opt.atPose2(X(k))
-            assert np.hypot(a.x() - b.x(), a.y() - b.y()) < 1e-3 and abs(a.theta() - b.theta()) < 1e-4
-        chain = optimize_lm(graph, chain_start(graph, n, consecutive_only=True))
-        assert res.iterations <= chain.iterations
-        iterations[n] = res.iterations
-    assert iterations[2400] <= iterations[150] + 1, iterations
-
-
-def test_lago_start_needs_a_prior_on_the_first_pose():
-    graph = _anchored_graph(30)
-    no_prior = gtsam.NonlinearFactorGraph()
-    for i in range(1, graph.size()):
-        no_prior.add(graph.at(i))
-    assert lago_start(no_prior, 30) is None
 
 
 def test_consecutive_start_of_a_pure_chain_is_the_chain_start():
