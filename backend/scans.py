@@ -97,7 +97,7 @@ class OracleScans:
         pass
 
     def _mode(self, name: str):
-        return getattr(self.radar_config, name, None) if self.radar_config is not None else None
+        return self.radar_config.mode(name) if self.radar_config is not None else None
 
     def __call__(self, frame: Frame) -> Scan:
         sc = frame.scatterers
@@ -245,8 +245,7 @@ class PointScans:
 
         self.cfg = config
         self._estimate = estimate_ego_velocity
-        mode = getattr(radar_config, "long", None) if radar_config is not None else None
-        self._v_res = float(getattr(mode, "velocity_resolution_mps", 0.315) or 0.315)
+        self._v_res = float(radar_config.long.velocity_resolution_mps) if radar_config is not None else 0.315
         self._hint: np.ndarray | None = None
         self.use_hint = bool(use_hint)
 

@@ -379,6 +379,7 @@ class CarmenLog:
     has_imu = False
     sensor = "laser"
     scenario_yaml = None  # a recorded log
+    scenario_name = None
 
     def __init__(
         self,

@@ -175,16 +175,6 @@ def _write_npy(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
         np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
 
 
-def _scenario_name(src: Any) -> str | None:
-    for attr in ("scenario_name", "name"):
-        v = getattr(src, attr, None)
-        if isinstance(v, str):
-            return v
-    sc = getattr(src, "scenario", None)
-    v = getattr(sc, "name", None)
-    return v if isinstance(v, str) else None
-
-
 class _CsvWriter:
     """Stream rows of floats to a CSV through a temporary file; ``commit`` moves it in place."""
 
@@ -568,7 +558,7 @@ def _manifest(src: Log, writer: _LogWriter, gt: Trajectory2D | None, fp: FloorPl
         "format": "radarslam-native-log",
         "format_version": FORMAT_VERSION,
         "created_by": f"radarslam {__version__}",
-        "scenario": _scenario_name(src),
+        "scenario": src.scenario_name,
         "source": str(writer.src_name),
         "units": {
             "t": "s",

@@ -219,6 +219,7 @@ class RosbagLog:
     floorplan = None
     ground_truth = None
     scenario_yaml = None  # a recorded log
+    scenario_name = None
 
     sensor = "radar"  # what made the scans (Log protocol)
 

@@ -432,6 +432,7 @@ class Simulator:
         self.has_wheel_odometry = bool(scenario.wheel_odometry)
         self.has_imu = scenario.imu is not None
         self.scenario_yaml: str | None = scenario_to_yaml(scenario)
+        self.scenario_name: str | None = scenario.name
         self.scene = Scene(scenario, self.radar_config, self.options)
         self.movers = Movers(scenario)
         if self.prefetch < 0:  # "auto"

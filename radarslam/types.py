@@ -219,6 +219,8 @@ class Log(Protocol):
     sensor: str
     #: the scenario file a simulated log came from (replays it alone), None for recorded logs
     scenario_yaml: str | None
+    #: the scenario's name (``corridor``, ``family:office:17``) for a simulated log, None for recorded logs
+    scenario_name: str | None
 
     def __iter__(self) -> Iterator[Frame]: ...
 
