@@ -285,6 +285,21 @@ class LoopClosureConfig(_Section):
         return _chi2_3dof(self.gate_probability)
 
 
+class RefineConfig(_Section):
+    """Map refinement after the final batch (radarslam.backend.refine): each keyframe scan
+    re-registered to the map of all keyframes at their optimised poses, the poses re-solved."""
+
+    enabled: bool = False
+    #: passes of alignment and re-solve (each starts from the previous pass's poses)
+    iterations: int = Field(2, ge=1)
+    #: the alignments' covariance (their Hessian's, as the registration computes it) times this
+    map_cov_scale: float = Field(1.0, gt=0.0)
+    #: the odometry factors' covariance (as in the graph) times this: an alignment against the
+    #: whole map pins a keyframe far better than the wheels relate it to its neighbour; the
+    #: odometry only carries keyframes whose alignment fails (docs/tuning.md, helper laser5)
+    odometry_cov_scale: float = Field(100.0, gt=0.0)
+
+
 class MapConfig(_Section):
     voxel_size_m: float = 0.05
     #: a point is kept when another keyframe saw a point within this radius
@@ -390,6 +405,7 @@ class PipelineConfig(_Section):
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
     map: MapConfig = Field(default_factory=MapConfig)
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     ghosts: GhostConfig = Field(default_factory=GhostConfig)
@@ -423,6 +439,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
             "submap_keyframes": 1,
             "min_gain": 0.0,
         },
+        "refine": {"enabled": True},
     },
 }
 

@@ -18,12 +18,13 @@ import numpy as np
 from radarslam.backend.config import PipelineConfig, for_sensor
 from radarslam.backend.ekf import OdometryStage
 from radarslam.backend.ghosts import GhostContext
-from radarslam.backend.graph import KeyframeGraph
+from radarslam.backend.graph import KeyframeGraph, exc_line
 from radarslam.backend.keyframe_backend import KeyframeBackend, KeyframeOutcome
 from radarslam.backend.keyframes import Keyframe, KeyframeSelector
 from radarslam.backend.loop_closure import LoopClosure
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.occupancy import beam_models
+from radarslam.backend.refine import refine_keyframe_poses
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
 from radarslam.geometry import between, blend_poses, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
@@ -242,6 +243,7 @@ class _Run:
     def result(self) -> SlamResult:
         """The final batch, the map and the trajectories."""
         kf_poses, graph_info = self._final_poses()
+        kf_poses = self._refined_poses(kf_poses, graph_info)
         t0 = time.perf_counter()
         b = self.backend
         mp = build_map(b.scans, b.modes, kf_poses, self.cfg.map, self._ghost_context()) if len(kf_poses) else None
@@ -289,6 +291,24 @@ class _Run:
         except RuntimeError as exc:  # gtsam raises RuntimeError (e.g. indeterminant system)
             self.error = self.error or f"final optimisation failed: {exc}"
             return self.backend.current_poses(), {}
+
+    def _refined_poses(self, kf_poses: np.ndarray, graph_info: dict) -> np.ndarray:
+        """The map refinement of the batch's keyframe poses (``refine.enabled``), its own stage
+        ("refine"); its counts go to the graph info. A failed solve keeps the batch's poses."""
+        if not self.cfg.refine.enabled or not len(kf_poses):
+            return kf_poses
+        t0 = time.perf_counter()
+        b = self.backend
+        odometry = [e for e in b.graph.edges if e.kind == "odometry"]
+        try:
+            poses, graph_info["refine"] = refine_keyframe_poses(
+                kf_poses, b.scans, odometry, self.cfg.registration, self.cfg.refine, b.profile
+            )
+        except RuntimeError as exc:  # gtsam's indeterminant system
+            graph_info["refine"] = {"error": exc_line(exc)}
+            poses = kf_poses
+        self.timers["refine"] += time.perf_counter() - t0
+        return poses
 
     def _slam_trajectory(self, ft: np.ndarray, ekf_arr: np.ndarray, kf_poses: np.ndarray) -> Trajectory2D | None:
         """Every frame, interpolated along the optimised keyframes: a frame between keyframes
