@@ -291,7 +291,7 @@ class RefineConfig(_Section):
 
     enabled: bool = False
     #: passes of alignment and re-solve (each starts from the previous pass's poses)
-    iterations: int = Field(2, ge=1)
+    iterations: int = Field(3, ge=1)
     #: the alignments' covariance (their Hessian's, as the registration computes it) times this
     map_cov_scale: float = Field(1.0, gt=0.0)
     #: the odometry factors' covariance (as in the graph) times this: an alignment against the
@@ -423,9 +423,11 @@ class PipelineConfig(_Section):
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
-#: what the logs' reference poses show, and every verified closure (no information gate: the
+#: what the logs' reference poses show, every verified closure (no information gate: the
 #: odometry stays overconfident there, so the graph's own covariance misjudges what a closure
-#: adds); docs/tuning.md "Dense laser logs (issue 18)" and "helper graph4" measure each
+#: adds), and the map refinement after the batch (a laser scan alone pins a keyframe against
+#: the whole map); docs/tuning.md "Dense laser logs (issue 18)", "helper graph4" and "helper
+#: laser5" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
