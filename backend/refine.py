@@ -8,16 +8,21 @@ drift between keyframes but leaves each keyframe's own misregistration (its fact
 it sat in that older map). Once the batch has placed every keyframe, the map of all of them
 is the best reference each scan has, as a user of kiss-icp + GTSAM would re-register against
 the optimised map and re-solve. Each pass is one point-to-distribution alignment a keyframe
-(the registration's own :func:`refine_point_to_distribution` from the batch's pose, against
-the whole map's neighbourhood statistics; the keyframe's own points are a small share of
-the map it meets) and one small Levenberg-Marquardt solve: each alignment is a pose prior
+(the cost of the registration's :func:`refine_point_to_distribution`, from the batch's pose,
+against the whole map's neighbourhood statistics, solved for all keyframes at once; the
+keyframe's own points are a small share of the map it meets) and one small
+Levenberg-Marquardt solve: each alignment is a pose prior
 in the map's frame (its Hessian covariance), the odometry factors join consecutive keyframes
 so that a keyframe whose alignment fails follows its neighbours.
 
+A run's keyframe poses, and so ``slam.tum``, the map and the vertices of ``graph.g2o`` (whose
+edges stay the streaming graph's factors), are the refined ones; ``summary.json`` holds the
+passes' counts under ``graph.refine`` and the stage's seconds as ``refine``.
+
 The map's frame is the batch's world frame: the priors hold the batch's global shape (the
-loop closures' work) and move each keyframe within it. Laser logs only by default (a radar
-keyframe holds tens of points, too few against the map's neighbourhoods; docs/tuning.md
-"helper laser5" measures it).
+loop closures' work) and move each keyframe within it. On for laser logs only (docs/tuning.md "helper
+laser5" measures it on the CARMEN logs); a radar keyframe holds tens of points, and the
+refinement was not tried on radar.
 """
 
 from __future__ import annotations
