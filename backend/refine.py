@@ -61,7 +61,7 @@ MAX_STEP_RAD = np.radians(15.0)
 
 def _per_keyframe(owner: np.ndarray, values: np.ndarray, n_keyframes: int) -> np.ndarray:
     """Sum of the rows of ``values`` (M, ...) per keyframe ``owner`` (M,): (K, ...)."""
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
     out = np.stack([np.bincount(owner, weights=flat[:, c], minlength=n_keyframes) for c in range(flat.shape[1])], 1)
     return out.reshape((n_keyframes, *values.shape[1:]))
 

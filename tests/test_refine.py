@@ -107,3 +107,11 @@ def test_iterations_are_counted(iterations):
         truth, scans, odometry, RegistrationConfig(), RefineConfig(enabled=True, iterations=iterations)
     )
     assert len(info["moved_m"]) == iterations
+
+
+def test_no_points_keeps_the_batch_poses():
+    truth, scans, odometry = keyframes(10)
+    empty = [np.zeros((0, 2)) for _ in scans]
+    poses, info = refine_keyframe_poses(truth, empty, odometry, RegistrationConfig(), RefineConfig(enabled=True))
+    assert info["aligned"] == 0
+    np.testing.assert_array_equal(poses, truth)
