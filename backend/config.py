@@ -285,6 +285,21 @@ class LoopClosureConfig(_Section):
         return _chi2_3dof(self.gate_probability)
 
 
+class RefineConfig(_Section):
+    """Map refinement after the final batch (radarslam.backend.refine): each keyframe scan
+    re-registered to the map of all keyframes at their optimised poses, the poses re-solved."""
+
+    enabled: bool = False
+    #: passes of alignment and re-solve (each starts from the previous pass's poses)
+    iterations: int = Field(3, ge=1)
+    #: the alignments' covariance (their Hessian's, as the registration computes it) times this
+    map_cov_scale: float = Field(1.0, gt=0.0)
+    #: the odometry factors' covariance (as in the graph) times this: an alignment against the
+    #: whole map pins a keyframe far better than the wheels relate it to its neighbour; the
+    #: odometry only carries keyframes whose alignment fails (docs/tuning.md, helper laser5)
+    odometry_cov_scale: float = Field(100.0, gt=0.0)
+
+
 class MapConfig(_Section):
     voxel_size_m: float = 0.05
     #: a point is kept when another keyframe saw a point within this radius
@@ -390,6 +405,7 @@ class PipelineConfig(_Section):
     registration: RegistrationConfig = Field(default_factory=RegistrationConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
+    refine: RefineConfig = Field(default_factory=RefineConfig)
     map: MapConfig = Field(default_factory=MapConfig)
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     ghosts: GhostConfig = Field(default_factory=GhostConfig)
@@ -407,9 +423,11 @@ class PipelineConfig(_Section):
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
-#: what the logs' reference poses show, and every verified closure (no information gate: the
+#: what the logs' reference poses show, every verified closure (no information gate: the
 #: odometry stays overconfident there, so the graph's own covariance misjudges what a closure
-#: adds); docs/tuning.md "Dense laser logs (issue 18)" and "helper graph4" measure each
+#: adds), and the map refinement after the batch (a laser scan alone pins a keyframe against
+#: the whole map); docs/tuning.md "Dense laser logs (issue 18)", "helper graph4" and "helper
+#: laser5" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
@@ -423,6 +441,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
             "submap_keyframes": 1,
             "min_gain": 0.0,
         },
+        "refine": {"enabled": True},
     },
 }
 
