@@ -441,6 +441,13 @@ class _Reflectors:
     def __init__(self, map_xy: np.ndarray, walls: np.ndarray, bands: np.ndarray):
         self.map_xy, self.walls, self.bands = map_xy, walls, bands
         self._trees: dict[bytes, cKDTree] = {}
+        self._all: cKDTree | None = None
+
+    def density(self, xy: np.ndarray, radius_m: float) -> np.ndarray:
+        """(N,) number of map points within ``radius_m`` of each point (N, 2), itself included."""
+        if self._all is None:
+            self._all = cKDTree(self.map_xy)
+        return self._all.query_ball_point(xy, radius_m, return_length=True)
 
     def of(self, i: int) -> cKDTree:
         seg, walls = self.walls[i], self.walls
@@ -456,17 +463,26 @@ class _Reflectors:
 
 
 def _mirror_images(
-    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, reflectors: cKDTree, cfg: GhostConfig
+    xy: np.ndarray, seg: np.ndarray, s_p: np.ndarray, reflectors: _Reflectors, i: int, cfg: GhostConfig
 ) -> np.ndarray:
-    """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the
-    segment's line) across the line of ``seg`` has ``mirror_min_points`` ``reflectors``
-    (:class:`_Reflectors`) within ``mirror_radius_m``: the real reflector a first-order multipath
-    ghost is the image of."""
+    """(N,) bool: the mirror image of each point (N, 2, its signed distance ``s_p`` to the line
+    of ``seg``, wall ``i`` of ``reflectors.walls``) across that line has ``mirror_min_points``
+    reflectors (:meth:`_Reflectors.of`) within ``mirror_radius_m``: the real reflector a
+    first-order multipath ghost is the image of; and at least ``mirror_density_ratio`` times as
+    many as the map holds around the point itself. An image comes back weaker than its reflector
+    (one bounce more, a longer path), so fewer of its detections pass CFAR; a side room's wall
+    seen through a glass stretch or past a corridor wall's end is denser than the clutter its
+    mirror image happens to land on."""
     if len(xy) == 0:
         return np.zeros(0, bool)
     u = (seg[2:] - seg[:2]) / max(np.hypot(*(seg[2:] - seg[:2])), 1e-12)
     mirror = xy - 2.0 * s_p[:, None] * np.array([-u[1], u[0]])
-    return reflectors.query_ball_point(mirror, cfg.mirror_radius_m, return_length=True) >= cfg.mirror_min_points
+    n_reflectors = reflectors.of(i).query_ball_point(mirror, cfg.mirror_radius_m, return_length=True)
+    image = n_reflectors >= cfg.mirror_min_points
+    if cfg.mirror_density_ratio > 0 and image.any():
+        own = reflectors.density(xy[image], cfg.mirror_radius_m)
+        image[np.nonzero(image)[0][n_reflectors[image] < cfg.mirror_density_ratio * own]] = False
+    return image
 
 
 def blocking_walls(
@@ -485,7 +501,7 @@ def blocking_walls(
         idx = np.nonzero(hidden)[0]
         through = len(idx)
         if len(idx):
-            through -= int(_mirror_images(xy[idx], seg, s_p[idx], reflectors.of(i), cfg).sum())
+            through -= int(_mirror_images(xy[idx], seg, s_p[idx], reflectors, i, cfg).sum())
         on = int(near_walls(xy, seg[None], cfg.wall_inlier_m).sum())
         keep.append(through <= cfg.wall_see_through_share * (through + on))
     return walls[np.asarray(keep, bool)] if len(walls) else walls
@@ -518,7 +534,7 @@ def mirrored_or_deep(
         cand = np.nonzero(hidden & ~mirrored & ~deep)[0]
         if len(cand) == 0:
             continue
-        image = _mirror_images(xy[cand], seg, s_p[cand], reflectors.of(i), cfg)
+        image = _mirror_images(xy[cand], seg, s_p[cand], reflectors, i, cfg)
         mirrored[cand[image]] = True
         deep[cand[~image & (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return mirrored, deep

@@ -268,3 +268,38 @@ def test_points_through_an_opaque_stretch_go_through_glass_and_a_doorway_stay():
     assert not out[:n0].any()
     assert out[n0 : n0 + len(smear)].all()
     assert not out[n0 + len(smear) :].any()
+
+
+def _side_room_scene(rng):
+    """A corridor wall y = 1.1 (x 0-20), a side room's wall x = 10.3 (y 1.4-3.9) seen past it, a
+    chair's few hits in the corridor at (10.3, -0.5), where the room wall's mirror image across
+    the corridor wall lands, and a box (5, 0.5) with its weaker image (5, 1.7) behind the wall;
+    each point seen from 3 m before it on the corridor's centre line."""
+    wall = _line((0, 1.1), (20, 1.1), 2000, rng)
+    room = _line((10.3, 1.4), (10.3, 3.9), 300, rng)
+    chair = np.array([10.3, -0.5]) + rng.normal(0, 0.05, (15, 2))
+    box = np.array([5.0, 0.5]) + rng.normal(0, 0.05, (60, 2))
+    image = np.array([5.0, 1.7]) + rng.normal(0, 0.05, (10, 2))
+    xy = np.vstack([wall, room, chair, box, image])
+    sensor = np.column_stack([xy[:, 0] - 3.0, np.zeros(len(xy))])
+    parts = np.cumsum([0, len(wall), len(room), len(chair), len(box), len(image)])
+    return xy, sensor, {n: slice(a, b) for n, a, b in zip(("wall", "room", "chair", "box", "image"), parts, parts[1:])}
+
+
+def test_a_side_room_wall_denser_than_the_clutter_at_its_mirror_image_is_no_ghost():
+    """The side room's wall behind the corridor wall has the chair's hits at its mirror image:
+    counted as a mirror image without the density test; it is far denser than the chair, which
+    an image of the chair cannot be (one bounce more), so it stays. The box's sparse image goes
+    with and without the test."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import behind_walls
+
+    xy, sensor, part = _side_room_scene(np.random.default_rng(5))
+    walls = np.array([[0.0, 1.1, 20.0, 1.1]])
+    without = behind_walls(xy, sensor, walls, xy, GhostConfig(mirror_density_ratio=0.0))
+    with_test = behind_walls(xy, sensor, walls, xy, GhostConfig(mirror_density_ratio=1.0))
+    assert without[part["room"]].sum() >= 20  # the chair's mirror band of the room wall
+    assert not with_test[part["room"]].any()
+    assert without[part["image"]].all() and with_test[part["image"]].all()
+    for name in ("wall", "chair", "box"):
+        assert not without[part[name]].any() and not with_test[part[name]].any()
