@@ -248,6 +248,17 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
 FAR_WALL_DISTANCE_M = 20.0
 
 
+def _near_stretch_m(a: np.ndarray, u: np.ndarray, length_m: float, centre_xy: np.ndarray, radius_m: float) -> float:
+    """Length (m) of the segment from ``a`` along unit ``u`` (``length_m`` long) that lies within
+    ``radius_m`` of ``centre_xy``."""
+    tc = float((centre_xy - a) @ u)
+    across2 = float(np.sum((centre_xy - a - tc * u) ** 2))
+    if across2 >= radius_m**2:
+        return 0.0
+    half = float(np.sqrt(radius_m**2 - across2))
+    return max(0.0, min(length_m, tc + half) - max(0.0, tc - half))
+
+
 def far_wall_offsets(
     xy: np.ndarray,
     fp: FloorPlan,
@@ -257,7 +268,10 @@ def far_wall_offsets(
 ) -> list[dict[str, Any]]:
     """Per floor-plan wall with at least ``min_points`` map points farther than ``min_distance_m``
     from ``start_xy``: the median signed offset (m, along the wall's left normal) of those points,
-    the ones nearer to this wall than to any other wall or object and within ``band_m`` of it."""
+    the ones nearer to this wall than to any other wall or object and within ``band_m`` of it.
+    As in :func:`wall_fits`, a blob is no wall: the points must cover ``min_extent_frac`` of the
+    wall's far stretch in ``coverage_bin_m`` bins (a recess's short wall seen edge-on from the
+    corridor holds only a corner's smear)."""
     cfg = config or WallFitConfig()
     xy = np.asarray(xy, float).reshape(-1, 2)
     walls = wall_segments(fp, with_objects=False)
@@ -275,8 +289,22 @@ def far_wall_offsets(
         sel = far & (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length)
         if sel.sum() < cfg.min_points:
             continue
+        far_length = length - _near_stretch_m(a, u, length, np.asarray(start_xy, float), min_distance_m)
+        n_bins = max(int(np.ceil(far_length / cfg.coverage_bin_m)), 1)
+        coverage = min(len(np.unique(np.floor(t[sel] / cfg.coverage_bin_m))) / n_bins, 1.0)
+        if coverage < cfg.min_extent_frac:
+            continue
         offset = float(np.median((xy[sel] - a) @ np.array([-u[1], u[0]])))
-        out.append({"wall": k, "from": a.tolist(), "to": b.tolist(), "n_points": int(sel.sum()), "offset_m": offset})
+        out.append(
+            {
+                "wall": k,
+                "from": a.tolist(),
+                "to": b.tolist(),
+                "n_points": int(sel.sum()),
+                "offset_m": offset,
+                "coverage": coverage,
+            }
+        )
     return out
 
 

@@ -160,3 +160,15 @@ def test_a_corner_blob_and_two_stray_points_are_no_fit_of_the_side_wall():
     side_fit = mq.wall_fits(np.vstack([corridor, side]), fp)[1]
     assert side_fit["fitted"]
     assert side_fit["slope_error_deg"] == pytest.approx(1.0, abs=0.1)
+
+
+def test_a_blob_at_the_far_end_is_no_far_wall_offset():
+    """The end wall x = 30 holds only a corner's blob (0.3 m of its 3 m): no offset for it, while
+    the side wall's far stretch, covered, still gets one."""
+    fp = _corridor()
+    rng = np.random.default_rng(12)
+    south = _points_on_line((0, -1.5), (30, -1.5), 600, rng, jitter=0.01)
+    blob = np.array([29.9, 1.3]) + rng.normal(0, 0.05, (40, 2))
+    far = {w["wall"]: w for w in mq.far_wall_offsets(np.vstack([south, blob]), fp, np.array([0.0, 0.0]))}
+    assert set(far) == {0}
+    assert far[0]["coverage"] > 0.8
