@@ -1,5 +1,6 @@
 """Map bench (issue 17): per scene, the floor-plan ghost share after removal, the share of the
-simulator's static-structure points kept, the length-weighted wall slope error, the point-to-wall
+simulator's static-structure points kept (all of them, those within the ghost distance of the
+floor plan, and the share of static points beyond it), the length-weighted wall slope error, the point-to-wall
 median, the far walls' offsets (20 m+ from the start) and the objects found / missed against the
 floor plan. Scenes: the built-in corridor and loop and the families' train seeds (< 1000); with
 ``--test``, once at the end, the same families' test seeds (>= 1000), reported, never tuned on.
@@ -31,7 +32,7 @@ FAMILIES = ("corridor", "office", "loop")
 #: seeds per family (train from 1, test from 1000)
 SEEDS = 2
 #: figures whose worst is the lowest (the rest: the highest); strings are not summarised
-LOWER_IS_WORSE = ("static kept", "objects found")
+LOWER_IS_WORSE = ("static kept", "static on plan kept", "objects found")
 #: one scene's run may take this long (s) before the bench gives up on it
 RUN_TIMEOUT_S = 1200
 
@@ -57,6 +58,8 @@ def scene_figures(run_dir: Path) -> dict[str, float | str | None]:
     return {
         "ghost share": gr.get("floorplan_ghost_share_after"),
         "static kept": gr.get("static_kept_share"),
+        "static on plan kept": gr.get("static_on_plan_kept_share"),
+        "static off plan": gr.get("static_off_plan_share"),
         "wall slope deg": mp.get("slope_error_deg_weighted_abs"),
         "pt-wall median m": (mp.get("distance") or {}).get("median_m"),
         "far-wall offsets m": " ".join(f"{w['offset_m']:+.3f}" for w in far) or "-",

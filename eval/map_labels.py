@@ -171,3 +171,20 @@ def removal_scores(labels: np.ndarray, removed_by: np.ndarray) -> dict[str, Any]
         "static_kept_share": per_label["static"]["kept"] / n_static if n_static else None,
         "clutter_labels": [label_name(c) for c in CLUTTER_LABELS],
     }
+
+
+def static_kept_by_plan_distance(labels: np.ndarray, removed_by: np.ndarray, far: np.ndarray) -> dict[str, Any]:
+    """The static-structure points split by the floor plan: the share of those on it (``far``
+    False: within the ghost distance of a wall or object) that the filters kept, and the share of
+    static points off it. The labeller's cell is a beam width wide, so a wall's detections smeared
+    0.3-1 m off it in azimuth are labelled static while the floor-plan ghost share counts them as
+    ghosts: both goals cannot be met on them, and the first figure shows what the filters do to
+    the points a map should keep."""
+    static = np.asarray(labels) == LABELS.index("static")
+    far = np.asarray(far, bool)
+    kept = np.asarray(removed_by) == 0
+    on_plan = static & ~far
+    return {
+        "static_on_plan_kept_share": float(kept[on_plan].mean()) if on_plan.any() else None,
+        "static_off_plan_share": float(far[static].mean()) if static.any() else None,
+    }

@@ -168,6 +168,7 @@ def ghost_removal_metrics(run: eio.RunFolder, notes: list[str]) -> dict[str, Any
     far = mq.nearest_structure_distance(xy, run.floorplan) > mq.GHOST_DISTANCE_M
     res["floorplan_ghost_share_before"] = float(far.mean()) if len(far) else None
     res["floorplan_ghost_share_after"] = float(far[removed_by == 0].mean()) if (removed_by == 0).any() else None
+    res.update(ml.static_kept_by_plan_distance(labels, removed_by, far))
     return res
 
 

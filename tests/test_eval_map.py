@@ -172,3 +172,17 @@ def test_a_blob_at_the_far_end_is_no_far_wall_offset():
     far = {w["wall"]: w for w in mq.far_wall_offsets(np.vstack([south, blob]), fp, np.array([0.0, 0.0]))}
     assert set(far) == {0}
     assert far[0]["coverage"] > 0.8
+
+
+def test_static_points_split_by_the_floor_plan():
+    """10 static points on the plan (2 removed), 5 static off it (all removed), 3 ghosts off it
+    (kept): 80 % of the on-plan static points kept, a third of the static points off the plan."""
+    from radarslam.eval import map_labels as ml
+    from radarslam.types import LABEL_GHOST
+
+    labels = np.array([LABEL_STATIC] * 15 + [LABEL_GHOST] * 3)
+    far = np.array([False] * 10 + [True] * 8)
+    removed_by = np.array([0] * 8 + [2] * 2 + [1] * 5 + [0] * 3)
+    out = ml.static_kept_by_plan_distance(labels, removed_by, far)
+    assert out["static_on_plan_kept_share"] == pytest.approx(0.8)
+    assert out["static_off_plan_share"] == pytest.approx(1 / 3)
