@@ -14,6 +14,10 @@ random draws fall on other points, so even the defaults give somewhat other figu
 
 ``python bench/ghost_replay.py --record SOURCE RUN [radarslam run options]`` makes such a run:
 ``radarslam run SOURCE -o RUN ...`` with the map stage's arguments pickled into RUN.
+
+``python bench/ghost_replay.py --true-poses RUN SOURCE [JSON ...]`` prints, per variant, the map
+figures of the same kept points re-projected with their keyframes' true poses as well: what is
+left of a figure then is the points' own (ranges, azimuths, the removal), the rest the trajectory's.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from radarslam.backend.occupancy import beam_models
 from radarslam.datasets import open_log
 from radarslam.eval import map_labels as ml
 from radarslam.eval import map_quality as mq
-from radarslam.geometry import transform_xy
+from radarslam.geometry import between, transform_xy
 
 ARGS_FILE = "build_map_args.pkl"
 
@@ -93,9 +97,37 @@ def load(run: Path, source: str):
     return xy, mode, kf, poses, map_cfg, ctx, log, labels
 
 
+def true_keyframe_poses(run: Path, log) -> np.ndarray:
+    """(K, 3) the ground truth at the run's keyframe times (summary.json ``keyframe_t``)."""
+    kt = np.asarray(json.loads((run / "summary.json").read_text())["keyframe_t"], float)
+    gt = log.ground_truth
+    return np.column_stack([np.interp(kt, gt.t, a) for a in (gt.x, gt.y, np.unwrap(gt.yaw))])
+
+
+def reprojected(xy: np.ndarray, keyframe: np.ndarray, poses: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """World points (N, 2) of keyframes posed at ``poses`` (K, 3), as the keyframes posed at
+    ``other`` (K, 3) would have put them."""
+    out = np.array(xy, float)
+    for k in np.unique(keyframe):
+        sel = keyframe == k
+        out[sel] = transform_xy(other[k], transform_xy(between(poses[k], np.zeros(3)), xy[sel]))
+    return out
+
+
+def _figures(xy: np.ndarray, log, start_xy: np.ndarray) -> str:
+    q = mq.map_quality(xy, log.floorplan, start_xy=start_xy)
+    offsets = " ".join(f"{w['offset_m']:+.3f}" for w in q["far_walls"]) or "-"
+    return (
+        f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg pt-wall median {q['distance']['median_m']:.4f} m "
+        f"far walls {offsets} m"
+    )
+
+
 def main(argv: list[str]) -> int:
     if argv and argv[0] == "--record":
         return record(argv[1], Path(argv[2]), argv[3:])
+    with_truth = bool(argv) and argv[0] == "--true-poses"
+    argv = argv[1:] if with_truth else argv
     run, source = Path(argv[0]), argv[1]
     xy, mode, kf, poses, map_cfg, ctx, log, labels = load(run, source)
     far = mq.nearest_structure_distance(xy, log.floorplan) > mq.GHOST_DISTANCE_M
@@ -111,15 +143,17 @@ def main(argv: list[str]) -> int:
         code[sel] = ghost_removal(xy[sel], mode[sel], kf[sel], poses, c)[0]
         sc = ml.removal_scores(labels, code)
         by_stage = {n: sc["labels"][n]["by_stage"] for n in ("static", "ghost", "unmatched")}
-        q = mq.map_quality(xy[code == KEPT], log.floorplan, start_xy=poses[0, :2])
-        offsets = " ".join(f"{w['offset_m']:+.3f}" for w in q["far_walls"]) or "-"
+        kept = code == KEPT
         print(
-            f"{variant} ghost share {np.mean(far[code == KEPT]):.4f} static kept {sc['static_kept_share']:.4f} "
-            f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg pt-wall median {q['distance']['median_m']:.4f} m "
-            f"far walls {offsets} m ghost removed {sc['labels']['ghost']['recall'] or 0:.2f} "
+            f"{variant} ghost share {np.mean(far[kept]):.4f} static kept {sc['static_kept_share']:.4f} "
+            f"{_figures(xy[kept], log, poses[0, :2])} ghost removed {sc['labels']['ghost']['recall'] or 0:.2f} "
             f"removed by stage {by_stage}",
             flush=True,
         )
+        if with_truth:
+            truth = true_keyframe_poses(run, log)
+            moved = reprojected(xy[kept], kf[kept], poses, truth)
+            print(f"{variant} with the true keyframe poses: {_figures(moved, log, poses[0, :2])}", flush=True)
     return 0
 
 
