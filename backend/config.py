@@ -357,7 +357,9 @@ class GhostConfig(_Section):
     mirror_radius_m: float = Field(0.2, gt=0.0)
     mirror_min_points: int = Field(5, ge=1)
     #: ... and at least this many times the map points within mirror_radius_m of the point
-    #: itself: an image is sparser than its reflector (0: no such test)
+    #: itself: an image is sparser than its reflector (0: no such test; off because at 0.5 the
+    #: side-room walls it keeps tilt the corridor's wall slope with the trajectory's heading,
+    #: docs/tuning.md "Branch map5")
     mirror_density_ratio: float = Field(0.0, ge=0.0)
     #: a point this far beyond a wall on its ray is a ghost with or without a reflector in the map
     #: (the object a ghost mirrors may lie behind the radar, outside every scan) (m)
