@@ -150,6 +150,7 @@ class WallFitConfig:
     max_angle_deg: float = 20.0  # RANSAC hypotheses within this angle of the wall (the paper's errors are < 3 deg)
     min_extent_frac: float = 0.3  # the inliers must cover this share of the wall's length (in coverage_bin_m bins)
     coverage_bin_m: float = 0.25  # bin along a wall for its coverage: a quarter of a door opening
+    far_wall_min_cover_m: float = 1.0  # ... or a far wall's points a metre of it (in those bins)
 
 
 def _coverage(t: np.ndarray, length_m: float, bin_m: float) -> float:
@@ -248,17 +249,6 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
 FAR_WALL_DISTANCE_M = 20.0
 
 
-def _near_stretch_m(a: np.ndarray, u: np.ndarray, length_m: float, centre_xy: np.ndarray, radius_m: float) -> float:
-    """Length (m) of the segment from ``a`` along unit ``u`` (``length_m`` long) that lies within
-    ``radius_m`` of ``centre_xy``."""
-    tc = float((centre_xy - a) @ u)
-    across2 = float(np.sum((centre_xy - a - tc * u) ** 2))
-    if across2 >= radius_m**2:
-        return 0.0
-    half = float(np.sqrt(radius_m**2 - across2))
-    return max(0.0, min(length_m, tc + half) - max(0.0, tc - half))
-
-
 def far_wall_offsets(
     xy: np.ndarray,
     fp: FloorPlan,
@@ -269,9 +259,10 @@ def far_wall_offsets(
     """Per floor-plan wall with at least ``min_points`` map points farther than ``min_distance_m``
     from ``start_xy``: the median signed offset (m, along the wall's left normal) of those points,
     the ones nearer to this wall than to any other wall or object and within ``band_m`` of it.
-    As in :func:`wall_fits`, a blob is no wall: the points must cover ``min_extent_frac`` of the
-    wall's far stretch in ``coverage_bin_m`` bins (a recess's short wall seen edge-on from the
-    corridor holds only a corner's smear)."""
+    As in :func:`wall_fits`, a blob is no wall: in ``coverage_bin_m`` bins the points must cover
+    ``min_extent_frac`` of the wall, or ``far_wall_min_cover_m`` of a longer one, whose far part
+    may be partly in range only (a recess's short wall seen edge-on from the corridor holds only
+    a corner's smear, a long wall at the edge of the range a clump of points smeared off it)."""
     cfg = config or WallFitConfig()
     xy = np.asarray(xy, float).reshape(-1, 2)
     walls = wall_segments(fp, with_objects=False)
@@ -289,10 +280,8 @@ def far_wall_offsets(
         sel = far & (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length)
         if sel.sum() < cfg.min_points:
             continue
-        far_length = length - _near_stretch_m(a, u, length, np.asarray(start_xy, float), min_distance_m)
-        n_bins = max(int(np.ceil(far_length / cfg.coverage_bin_m)), 1)
-        coverage = min(len(np.unique(np.floor(t[sel] / cfg.coverage_bin_m))) / n_bins, 1.0)
-        if coverage < cfg.min_extent_frac:
+        covered_m = len(np.unique(np.floor(t[sel] / cfg.coverage_bin_m))) * cfg.coverage_bin_m
+        if covered_m < min(cfg.far_wall_min_cover_m, cfg.min_extent_frac * length):
             continue
         offset = float(np.median((xy[sel] - a) @ np.array([-u[1], u[0]])))
         out.append(
@@ -302,7 +291,7 @@ def far_wall_offsets(
                 "to": b.tolist(),
                 "n_points": int(sel.sum()),
                 "offset_m": offset,
-                "coverage": coverage,
+                "covered_m": covered_m,
             }
         )
     return out

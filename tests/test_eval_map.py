@@ -171,7 +171,7 @@ def test_a_blob_at_the_far_end_is_no_far_wall_offset():
     blob = np.array([29.9, 1.3]) + rng.normal(0, 0.05, (40, 2))
     far = {w["wall"]: w for w in mq.far_wall_offsets(np.vstack([south, blob]), fp, np.array([0.0, 0.0]))}
     assert set(far) == {0}
-    assert far[0]["coverage"] > 0.8
+    assert far[0]["covered_m"] > 8.0
 
 
 def test_static_points_split_by_the_floor_plan():
