@@ -150,6 +150,7 @@ class WallFitConfig:
     max_angle_deg: float = 20.0  # RANSAC hypotheses within this angle of the wall (the paper's errors are < 3 deg)
     min_extent_frac: float = 0.3  # the inliers must cover this share of the wall's length (in coverage_bin_m bins)
     coverage_bin_m: float = 0.25  # bin along a wall for its coverage: a quarter of a door opening
+    far_wall_min_cover_m: float = 1.0  # ... or a far wall's points a metre of it (in those bins)
 
 
 def _coverage(t: np.ndarray, length_m: float, bin_m: float) -> float:
@@ -257,7 +258,11 @@ def far_wall_offsets(
 ) -> list[dict[str, Any]]:
     """Per floor-plan wall with at least ``min_points`` map points farther than ``min_distance_m``
     from ``start_xy``: the median signed offset (m, along the wall's left normal) of those points,
-    the ones nearer to this wall than to any other wall or object and within ``band_m`` of it."""
+    the ones nearer to this wall than to any other wall or object and within ``band_m`` of it.
+    As in :func:`wall_fits`, a blob is no wall: in ``coverage_bin_m`` bins the points must cover
+    ``min_extent_frac`` of the wall, or ``far_wall_min_cover_m`` of a longer one, whose far part
+    may be partly in range only (a recess's short wall seen edge-on from the corridor holds only
+    a corner's smear, a long wall at the edge of the range a clump of points smeared off it)."""
     cfg = config or WallFitConfig()
     xy = np.asarray(xy, float).reshape(-1, 2)
     walls = wall_segments(fp, with_objects=False)
@@ -275,8 +280,20 @@ def far_wall_offsets(
         sel = far & (owner == k) & (d_all[:, k] < cfg.band_m) & (t > 0) & (t < length)
         if sel.sum() < cfg.min_points:
             continue
+        covered_m = len(np.unique(np.floor(t[sel] / cfg.coverage_bin_m))) * cfg.coverage_bin_m
+        if covered_m < min(cfg.far_wall_min_cover_m, cfg.min_extent_frac * length):
+            continue
         offset = float(np.median((xy[sel] - a) @ np.array([-u[1], u[0]])))
-        out.append({"wall": k, "from": a.tolist(), "to": b.tolist(), "n_points": int(sel.sum()), "offset_m": offset})
+        out.append(
+            {
+                "wall": k,
+                "from": a.tolist(),
+                "to": b.tolist(),
+                "n_points": int(sel.sum()),
+                "offset_m": offset,
+                "covered_m": covered_m,
+            }
+        )
     return out
 
 
