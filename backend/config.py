@@ -395,6 +395,9 @@ class PipelineConfig(_Section):
     ghosts: GhostConfig = Field(default_factory=GhostConfig)
     #: write kiss-icp's own pipeline on the same scans as the radar-only peer
     kiss_icp_peer: bool = True
+    #: the peer in a worker process beside the run (nothing waits for it until the end; on a
+    #: machine with a free core it costs no time), else in this process; the same poses
+    kiss_icp_peer_worker: bool = True
     #: per sensor (the log's ``sensor``: "radar", "laser"), overrides of these defaults applied
     #: under the user's own settings when a run opens its log (:func:`for_sensor`)
     sensor_defaults: dict[str, dict[str, Any]] = Field(default_factory=lambda: _copy(SENSOR_DEFAULTS))

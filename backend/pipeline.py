@@ -24,9 +24,10 @@ from radarslam.backend.keyframes import Keyframe, KeyframeSelector
 from radarslam.backend.loop_closure import LoopClosure
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.occupancy import beam_models
+from radarslam.backend.peer import PeerSettings, start_peer
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
-from radarslam.geometry import between, blend_poses, compose, matrix4_to_se2, radar_velocity, transform_xy, wrap_angle
+from radarslam.geometry import between, blend_poses, compose, radar_velocity, transform_xy, wrap_angle
 from radarslam.progress import progress as progress_bar
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
@@ -64,34 +65,6 @@ class SlamResult:
     sensor: str = "radar"
     #: what the keyframe back-end was given and decided, per keyframe
     outcomes: list[KeyframeOutcome] = field(default_factory=list)
-
-
-class KissIcpPeer:
-    """kiss-icp's own KissICP pipeline (its preprocessing, double voxelisation and
-    constant-velocity guess) on the same keyframe scans: the radar-only peer."""
-
-    def __init__(self, config: PipelineConfig, start_pose: np.ndarray):
-        from kiss_icp.config import KISSConfig
-        from kiss_icp.kiss_icp import KissICP
-
-        r = config.registration
-        kcfg = KISSConfig(
-            data={"max_range": r.max_range_m, "min_range": 0.0, "deskew": False},
-            mapping={"voxel_size": r.voxel_size_m, "max_points_per_voxel": r.max_points_per_voxel},
-            registration={"max_num_threads": 1},
-            adaptive_threshold={"initial_threshold": r.initial_threshold_m, "min_motion_th": r.min_motion_m},
-        )
-        self.icp = KissICP(kcfg)
-        self.start = np.asarray(start_pose, float)
-        self.poses: list[np.ndarray] = []
-
-    def add(self, xy: np.ndarray) -> None:
-        pts = np.zeros((len(xy), 3))
-        pts[:, :2] = xy
-        if len(pts):
-            self.icp.register_frame(pts, np.zeros(len(pts)))
-        T = self.icp.last_pose
-        self.poses.append(compose(self.start, matrix4_to_se2(T)))
 
 
 #: errors that stop a run but keep what it computed (the runner writes it with the error)
@@ -143,7 +116,9 @@ class _Run:
         )
         self.selector = KeyframeSelector(cfg.keyframes)
         self.backend = KeyframeBackend(cfg, self.counts, self.timers)
-        self.peer = KissIcpPeer(cfg, self.start_pose) if cfg.kiss_icp_peer else None
+        self.peer = None
+        if cfg.kiss_icp_peer:
+            self.peer = start_peer(PeerSettings.of(cfg, self.start_pose), cfg.kiss_icp_peer_worker)
         self.frame_t: list[float] = []
         self.ekf_poses: list[np.ndarray] = []
         self.frame_kf: list[int] = []  # keyframe index that holds each frame
@@ -326,9 +301,18 @@ class _Run:
             return None
 
     def _peer_trajectory(self) -> Trajectory2D | None:
-        if self.peer is None or not self.peer.poses:
+        """kiss-icp's poses at the keyframe times (the peer's worker is done by now: it has
+        kept up with the keyframes while the final batch and the map ran here)."""
+        if self.peer is None:
             return None
-        kp = np.asarray(self.peer.poses)
+        t0 = time.perf_counter()
+        poses = self.peer.finish()
+        self.timers["kiss_icp_peer"] += time.perf_counter() - t0
+        if self.peer.in_worker:  # its CPU seconds there, beside this run's (inline: the timer's)
+            self.timers["kiss_icp_peer_worker"] = self.peer.seconds
+        if not poses:
+            return None
+        kp = np.asarray(poses)
         kt = np.asarray(self.backend.times[: len(kp)])
         return Trajectory2D(kt, kp[:, 0], kp[:, 1], kp[:, 2])
 
