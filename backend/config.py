@@ -398,6 +398,9 @@ class PipelineConfig(_Section):
     #: the peer in a worker process beside the run (nothing waits for it until the end; on a
     #: machine with a free core it costs no time), else in this process; the same poses
     kiss_icp_peer_worker: bool = True
+    #: the occupancy grid, map.pgm, map.yaml and map.png made in a worker process (started with
+    #: the run, it imports matplotlib meanwhile) while the other outputs are written; the same files
+    output_worker: bool = True
     #: per sensor (the log's ``sensor``: "radar", "laser"), overrides of these defaults applied
     #: under the user's own settings when a run opens its log (:func:`for_sensor`)
     sensor_defaults: dict[str, dict[str, Any]] = Field(default_factory=lambda: _copy(SENSOR_DEFAULTS))

@@ -22,15 +22,7 @@ import yaml
 from radarslam.atomic import OutputError, remove_stale_temps, write_bytes, write_text
 from radarslam.backend.config import PipelineConfig, for_sensor
 from radarslam.backend.g2o import write_g2o
-from radarslam.backend.occupancy import (
-    UNKNOWN_RGB,
-    OccupancyGrid,
-    beam_models,
-    build_occupancy,
-    map_yaml,
-    occupancy_rgb,
-    to_pgm,
-)
+from radarslam.backend.map_outputs import InlineMapWriter, MapJob, attempt_write, start_map_writer
 from radarslam.backend.pipeline import SlamPipeline, SlamResult
 from radarslam.datasets.floorplan import write_floorplan
 from radarslam.errors import RadarSlamError
@@ -68,10 +60,15 @@ def run_log(
     _write_config(out / "config.yaml", config, str(source))
     if log_obj.scenario_yaml is not None:  # a simulated log: the run can be replayed from its folder
         write_text(out / "scenario.yaml", log_obj.scenario_yaml)
-    t0 = time.perf_counter()
-    result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
-    wall = time.perf_counter() - t0
-    summary = write_outputs(result, out, config, str(source), wall)
+    # the occupancy outputs' worker imports what it needs while the pipeline runs
+    map_writer = start_map_writer(config.output_worker)
+    try:
+        t0 = time.perf_counter()
+        result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
+        wall = time.perf_counter() - t0
+        summary = write_outputs(result, out, config, str(source), wall, map_writer)
+    finally:
+        map_writer.close()
     return result, summary
 
 
@@ -132,22 +129,23 @@ def _write_config(path: Path, config: PipelineConfig, source: str) -> None:
     write_text(path, yaml.safe_dump(data, sort_keys=False))
 
 
-def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source: str, wall_s: float) -> dict[str, Any]:
+def write_outputs(
+    result: SlamResult, out: Path, config: PipelineConfig, source: str, wall_s: float, map_writer=None
+) -> dict[str, Any]:
     """Write every output of ``result`` into ``out``; each step is independent so one failing
-    writer does not lose the others (its error is listed in the summary)."""
+    writer does not lose the others (its error is listed in the summary). The occupancy grid,
+    map.pgm, map.yaml and map.png go to ``map_writer`` first (a worker process makes them while
+    the other files are written here; None: made in this process)."""
     from radarslam.datasets.tum import write_tum
 
     out = Path(out)
     errors: list[str] = []
 
     def attempt(name: str, fn) -> None:
-        try:
-            fn()
-        except (OSError, ValueError, RuntimeError, ImportError, MemoryError) as exc:
-            problem = str(exc) if isinstance(exc, RadarSlamError) else f"{out / name}: {type(exc).__name__}: {exc}"
-            errors.append(problem)
-            log.error("could not write %s: %s", name, exc)
+        attempt_write(errors, out, name, fn)
 
+    map_writer = map_writer if map_writer is not None else InlineMapWriter()
+    attempt("occupancy grid", lambda: map_writer.submit(MapJob.of(result, config, out)))
     for name, traj in (
         ("odometry", result.odometry),
         ("ekf", result.ekf),
@@ -177,15 +175,9 @@ def write_outputs(result: SlamResult, out: Path, config: PipelineConfig, source:
             write_g2o(out / "graph.g2o", verts, edges)
 
         attempt("graph.g2o", g2o)
-    grids = []
-    t0 = time.perf_counter()
-    attempt("occupancy grid", lambda: grids.append(occupancy_of(result, config)))
-    occupancy_s = time.perf_counter() - t0
-    grid = grids[0] if grids else None
-    if grid is not None:
-        attempt("map.pgm", lambda: write_bytes(out / "map.pgm", to_pgm(grid)))
-        attempt("map.yaml", lambda: write_text(out / "map.yaml", map_yaml(grid, "map.pgm")))
-    attempt("map.png", lambda: _write_png(out / "map.png", result, grid))
+    maps = map_writer.wait()
+    errors += maps.errors
+    occupancy_s = maps.occupancy_seconds
 
     st = result.stage_seconds
     n = max(result.counts.get("frames", 0), 1)
@@ -281,46 +273,3 @@ def _write_ply(path: Path, result: SlamResult) -> None:
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
     write_bytes(path, header.encode("ascii") + rows.tobytes())
-
-
-def occupancy_of(result: SlamResult, config: PipelineConfig) -> OccupancyGrid | None:
-    """The occupancy grid of the run's map points seen from their keyframes (None: no map)."""
-    mp = result.map
-    if mp is None or len(mp.xy) == 0 or len(result.keyframe_poses) == 0:
-        return None
-    beams = beam_models(result.radar_config, config.occupancy)
-    return build_occupancy(
-        mp.xy, mp.mode, mp.keyframe, result.keyframe_poses, result.radar_mount, beams, config.occupancy
-    )
-
-
-def _write_png(path: Path, result: SlamResult, grid: OccupancyGrid | None) -> None:
-    """The occupancy grid (free white, occupied black, unknown grey) with the trajectories."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(9, 6))
-    ax = fig.add_subplot()
-    if grid is not None:
-        ax.imshow(occupancy_rgb(grid.classes()), origin="lower", extent=grid.extent(), interpolation="nearest")
-        ax.set_facecolor(np.asarray(UNKNOWN_RGB) / 255.0)  # beyond the grid: unknown, not free
-    for traj, style, label in (
-        (result.ground_truth, "g-", "ground truth"),
-        (result.odometry, "r:", "wheel odometry"),
-        (result.ekf, "c--", "EKF"),
-        (result.slam, "b-", "SLAM"),
-    ):
-        if traj is not None and len(traj):
-            ax.plot(traj.x, traj.y, style, lw=1, label=label)
-    for lc in result.loops:
-        p, q = result.keyframe_poses[lc.i], result.keyframe_poses[lc.j]
-        ax.plot([p[0], q[0]], [p[1], q[1]], "m-", lw=0.8)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(loc="best", fontsize=8)
-    cells = f"{grid.resolution_m:.3g} m cells" if grid is not None else "no map"
-    legend = "free white, occupied black, unknown grey"
-    ax.set_title(f"occupancy grid ({cells}: {legend}), {len(result.loops)} loop closures")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    write_bytes(path, buf.getvalue())
