@@ -209,6 +209,11 @@ class LoopCloser:
         self.profile = profile if profile is not None else CallProfile()
         self.descriptors: list[np.ndarray] = []
         self.ring_keys: list[np.ndarray] = []
+        # the ring keys as rows of one array (grown by doubling), for the gate's gather
+        self._ring_key_rows = np.zeros((0, config.descriptor_rings))
+        # descriptor distances of the newest keyframe to older ones: ``candidates`` asks twice
+        # per keyframe (before and after its rows are re-read), and descriptors never change
+        self._distances: dict[tuple[int, int], tuple[float, int]] = {}
         self.n_candidates = 0
         self.n_verified = 0
         self.n_rejected = 0
@@ -251,6 +256,19 @@ class LoopCloser:
             D = polar_descriptor(self.submap(k, scans, poses), self.config)
         self.descriptors.append(D)
         self.ring_keys.append(D.mean(axis=1))
+        n = len(self.ring_keys)
+        if n > len(self._ring_key_rows):
+            rows = np.zeros((max(2 * len(self._ring_key_rows), 64), D.shape[0]))
+            rows[: n - 1] = self._ring_key_rows[: n - 1]
+            self._ring_key_rows = rows
+        self._ring_key_rows[n - 1] = self.ring_keys[-1]
+        self._distances.clear()
+
+    def _descriptor_distance(self, i: int, k: int) -> tuple[float, int]:
+        key = (i, k)
+        if key not in self._distances:
+            self._distances[key] = descriptor_distance(self.descriptors[i], self.descriptors[k])
+        return self._distances[key]
 
     def candidates(self, k: int, times: np.ndarray, poses: np.ndarray) -> list[tuple[int, str, np.ndarray]]:
         """(keyframe, source, guess of pose of k in that keyframe) for keyframe k."""
@@ -281,13 +299,12 @@ class LoopCloser:
             jump = np.hypot(*(poses[old, :2] - poses[k, :2]).T)
             old = old[jump <= np.maximum(c.distance_gate_m, c.drift_per_m * (path[k] - path[old]))]
         if c.descriptor and len(self.ring_keys) > k and old.size:
-            keys = np.array([self.ring_keys[i] for i in old])
-            rk = np.linalg.norm(keys - self.ring_keys[k], axis=1)
+            rk = np.linalg.norm(self._ring_key_rows[old] - self.ring_keys[k], axis=1)
             seen = {i for i, _, _ in out}
             for i in old[np.argsort(rk)][: c.max_candidates]:
                 if int(i) in seen:
                     continue
-                d, shift = descriptor_distance(self.descriptors[i], self.descriptors[k])
+                d, shift = self._descriptor_distance(int(i), k)
                 if d <= c.descriptor_max_distance:
                     # k rolled by `shift` sectors matches i: a bearing in i = bearing in k + yaw
                     yaw = shift * 2 * math.pi / c.descriptor_sectors
