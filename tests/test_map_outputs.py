@@ -60,3 +60,23 @@ def test_a_worker_closed_without_a_job_stops(tmp_path):
     worker.close()
     assert worker.proc.poll() is not None
     assert worker.wait().errors == []
+
+
+def test_batch_runs_default_the_helper_workers_off_and_keep_a_configs_choice(tmp_path, monkeypatch):
+    import radarslam.backend.runner as runner
+    from radarslam.eval import batch
+
+    seen = []
+
+    def fake_run_log(log_path, out_dir, cfg, **kw):
+        seen.append(cfg)
+        return None, {}
+
+    monkeypatch.setattr(runner, "run_log", fake_run_log)
+    monkeypatch.setattr("radarslam.datasets.open_log", lambda path: None)
+    batch.run_pipeline("log", tmp_path / "a")
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("output_worker: true\n")
+    batch.run_pipeline("log", tmp_path / "b", config_path=cfg_file)
+    assert (seen[0].output_worker, seen[0].kiss_icp_peer_worker) == (False, False)
+    assert (seen[1].output_worker, seen[1].kiss_icp_peer_worker) == (True, False)
