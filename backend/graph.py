@@ -257,23 +257,6 @@ class KeyframeGraph:
         except RuntimeError:
             return None
 
-    def relative_covariance(self, i: int, k: int) -> np.ndarray | None:
-        """(3, 3) covariance of the pose of k relative to i, ``between(X(i), X(k))`` in the
-        tangent space of that relative pose, from iSAM2's joint marginal of the two (their
-        correlation included: what the graph already knows about the relative pose, which a
-        closure between them would measure). None when iSAM2 cannot compute it."""
-        self.update()
-        try:
-            joint = self.isam.jointMarginalCovariance([X(i), X(k)])
-            est_i = self.isam.calculateEstimatePose2(X(i))
-            est_k = self.isam.calculateEstimatePose2(X(k))
-        except RuntimeError:
-            return None
-        # between = T_i^-1 T_k; a right perturbation of T_i enters as -Ad(between^-1), of T_k as I
-        A = np.hstack([-est_i.between(est_k).inverse().AdjointMap(), np.eye(3)])
-        blocks = [[joint.at(X(a), X(b)) for b in (i, k)] for a in (i, k)]
-        return A @ np.block(blocks) @ A.T
-
     def poses(self) -> np.ndarray:
         """(K, 3) current estimate of every keyframe, in keyframe order."""
         est = self.estimate()

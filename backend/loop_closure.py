@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
-from scipy.linalg import eigh
 from scipy.spatial import cKDTree
 
 from radarslam.backend.config import LoopClosureConfig, RegistrationConfig
@@ -174,17 +173,6 @@ def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
     if how == "fitness":
         return [max(closures, key=lambda lc: lc.fitness)]
     return [min(closures, key=lambda lc: np.linalg.slogdet(lc.cov)[1])]
-
-
-def closure_gain(graph_cov: np.ndarray, closure_cov: np.ndarray) -> float:
-    """The largest eigenvalue of a closure's Kalman gain on the relative pose it measures,
-    ``graph_cov (graph_cov + closure_cov)^-1``: the fraction of the way to its measurement the
-    closure would pull that relative pose along its most informative direction (0: the graph
-    already knows it exactly, 1: the graph knows nothing of it). Its eigenvalues are
-    ``l / (1 + l)`` for the generalised eigenvalues ``l`` of ``graph_cov`` against ``closure_cov``."""
-    lam = eigh(0.5 * (graph_cov + graph_cov.T), 0.5 * (closure_cov + closure_cov.T), eigvals_only=True)
-    top = max(float(lam[-1]), 0.0)
-    return top / (1.0 + top)
 
 
 def start_offsets(cfg: LoopClosureConfig, chain_cov: np.ndarray | None) -> np.ndarray:
