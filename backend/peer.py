@@ -94,6 +94,9 @@ class KissIcpPeer:
     def finish(self) -> list[np.ndarray]:
         return self.poses
 
+    def close(self) -> None:
+        pass
+
 
 class PeerWorker:
     """:class:`KissIcpPeer` in a worker process: ``add`` sends the scan (it returns at once),
@@ -137,6 +140,15 @@ class PeerWorker:
             return []
         self.seconds = reply.seconds
         return reply.poses
+
+    def close(self) -> None:
+        """Stop the worker at once (a run that ended early does not wait for its poses); a
+        worker that ``finish`` reaped is left as it is."""
+        from radarslam.workers import stop_workers
+
+        if self.proc.poll() is None:
+            self.proc.kill()
+        stop_workers([(self.proc, self.rfile)])
 
 
 def start_peer(settings: PeerSettings, worker: bool) -> KissIcpPeer | PeerWorker:

@@ -84,6 +84,16 @@ class SlamPipeline:
         n_total = len(log_obj) if max_frames is None else min(len(log_obj), max_frames)
         iterator = run.frames(n_total)
         bar = progress_bar(total=n_total, desc=f"SLAM {run.source_name}", unit="frame", enabled=progress)
+        try:
+            self._stream(run, iterator, bar, max_frames)
+            return run.result()
+        finally:
+            run.close_peer()  # at once on Ctrl-C or an error; a finished peer is already reaped
+
+    @staticmethod
+    def _stream(run: "_Run", iterator, bar, max_frames: int | None) -> None:
+        """Every frame through the run's stages; a stopping fault ends the stream, the run keeps
+        what it has computed."""
         frame = None
         try:
             for n, frame in enumerate(iterator):
@@ -98,7 +108,6 @@ class SlamPipeline:
             bar.close()
             iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
             run.scan_source.close()
-        return run.result()
 
 
 class _Run:
@@ -319,6 +328,10 @@ class _Run:
         except RadarSlamError as exc:
             self.error = self.error or f"wheel odometry: {exc}"
             return None
+
+    def close_peer(self) -> None:
+        if self.peer is not None:
+            self.peer.close()
 
     def _peer_trajectory(self) -> Trajectory2D | None:
         """kiss-icp's poses at the keyframe times (the peer's worker is done by now: it has
