@@ -35,9 +35,13 @@ from radarslam.backend.config import RefineConfig, RegistrationConfig
 from radarslam.backend.graph import GraphEdge, pose2, xyyaw
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import (
+    P2D_ITERATIONS,
+    P2D_MAX_STEP_DEG,
+    P2D_MAX_STEP_M,
     MapDistributions,
     covariance_from_hessian,
     effective_count,
+    huber_weights,
 )
 from radarslam.geometry import transform_xy, wrap_angle
 
@@ -48,15 +52,8 @@ def world_map(poses: np.ndarray, scans: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(placed) if placed else np.zeros((0, 2))
 
 
-#: Gauss-Newton iterations of the alignment at most, its Huber threshold (whitened units) and
-#: its largest step from the batch's pose (a polish, not a search), as the registration's
-#: :func:`refine_point_to_distribution` uses them
-GN_ITERATIONS = 15
-HUBER = 3.0
 #: a keyframe's alignment has converged when its step (m, m, rad together) is below this
 CONVERGED_STEP = 1e-4
-MAX_STEP_M = 2.0
-MAX_STEP_RAD = np.radians(15.0)
 
 
 def _per_keyframe(owner: np.ndarray, values: np.ndarray, n_keyframes: int) -> np.ndarray:
@@ -113,7 +110,7 @@ def _gauss_newton_step(stats: MapDistributions, pts: _Points, poses: np.ndarray,
     ok[ok] = stats.usable[j[ok]]
     j, owner = j[ok], pts.owner[sel[ok]]
     H, b, m2 = _normal_terms(J[ok], stats.S_inv[j], q[ok] - stats.mean[j])
-    wt = np.where(m2 > HUBER**2, HUBER / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
+    wt = huber_weights(m2)
     H = _per_keyframe(owner, H * wt[:, None, None], pts.n_keyframes)
     b = _per_keyframe(owner, b * wt[:, None], pts.n_keyframes)
     movable = active & (np.bincount(owner, minlength=pts.n_keyframes) >= 3)
@@ -129,7 +126,7 @@ def _gauss_newton(stats: MapDistributions, pts: _Points, poses: np.ndarray, reg:
     start = np.asarray(poses, dtype=float)
     pose = start.copy()
     active = np.ones(len(pose), bool)
-    for _ in range(GN_ITERATIONS):
+    for _ in range(P2D_ITERATIONS):
         dx, movable = _gauss_newton_step(stats, pts, pose, active, reg)
         c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
         pose[:, 0] += c * dx[:, 0] - s * dx[:, 1]  # right perturbation: the step is in the scan's frame
@@ -140,7 +137,10 @@ def _gauss_newton(stats: MapDistributions, pts: _Points, poses: np.ndarray, reg:
             break
     step = pose - start
     bad = ~np.all(np.isfinite(pose), axis=1)
-    bad |= (np.hypot(step[:, 0], step[:, 1]) > MAX_STEP_M) | (np.abs(wrap_angle(step[:, 2])) > MAX_STEP_RAD)
+    too_far = (np.hypot(step[:, 0], step[:, 1]) > P2D_MAX_STEP_M) | (
+        np.abs(wrap_angle(step[:, 2])) > np.radians(P2D_MAX_STEP_DEG)
+    )
+    bad |= too_far
     pose[bad] = start[bad]
     pose[:, 2] = wrap_angle(pose[:, 2])
     return pose

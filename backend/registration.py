@@ -219,16 +219,31 @@ def hessian_gradient(
     return np.dot(A, J.reshape(-1, 3)), np.dot(A, r.reshape(-1))
 
 
+#: the point-to-distribution polish (:func:`refine_point_to_distribution`, and its batched form
+#: over all keyframes in backend/refine.py): Gauss-Newton iterations at most, the Huber threshold
+#: (whitened units) and the largest step from the start (a polish of a pose, not a search)
+P2D_ITERATIONS = 15
+P2D_HUBER = 3.0
+P2D_MAX_STEP_M = 2.0
+P2D_MAX_STEP_DEG = 15.0
+
+
+def huber_weights(m2: np.ndarray, huber: float = P2D_HUBER) -> np.ndarray:
+    """IRLS weights of the Huber loss for squared whitened residuals ``m2``: 1 inside ``huber``,
+    ``huber / |r|`` beyond."""
+    return np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
+
+
 def refine_point_to_distribution(
     dist: MapDistributions,
     src_xy: np.ndarray,
     pose: np.ndarray,
     cfg,
-    iterations: int = 15,
-    huber: float = 3.0,
+    iterations: int = P2D_ITERATIONS,
+    huber: float = P2D_HUBER,
     min_points: int = 3,
-    max_step_m: float = 2.0,
-    max_step_deg: float = 15.0,
+    max_step_m: float = P2D_MAX_STEP_M,
+    max_step_deg: float = P2D_MAX_STEP_DEG,
 ) -> np.ndarray:
     """Gauss-Newton on ``sum_i rho(r_i^T S_i^-1 r_i)`` from ``pose`` (3,), T_map_scan, with the
     source points (N, 2) associated to the nearest thinned map point within the neighbourhood
@@ -258,8 +273,7 @@ def refine_point_to_distribution(
         J[:, :, 1] = R[:, 1]
         J[:, :, 2] = cross[ok] @ R.T
         m2 = np.sum(r * np.matmul(S, r[:, :, None])[:, :, 0], axis=1)
-        wt = np.where(m2 > huber**2, huber / np.sqrt(np.maximum(m2, 1e-12)), 1.0)
-        H, b = hessian_gradient(J, S, r, wt)
+        H, b = hessian_gradient(J, S, r, huber_weights(m2, huber))
         try:
             dx = -np.linalg.solve(H + 1e-9 * np.eye(3), b)
         except np.linalg.LinAlgError:
