@@ -24,13 +24,11 @@ from typing import Callable
 
 import numpy as np
 
+from radarslam.workers import worker_code
+
 log = logging.getLogger(__name__)
 
-#: SIGINT ignored first: Ctrl-C goes to the run, whose clean-up closes the worker's stdin
-_WORKER_CODE = (
-    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
-    "from radarslam.backend.map_outputs import worker_main; worker_main(int(sys.argv[1]))"
-)
+_WORKER_CODE = worker_code("radarslam.backend.map_outputs")
 
 #: the trajectories on map.png, in drawing order: (SlamResult field, matplotlib style, label)
 PNG_TRAJECTORIES = (
@@ -220,11 +218,12 @@ class MapWriterWorker:
         return self._done if self._done is not None else MapDone(0.0, [])
 
     def close(self) -> None:
-        from radarslam.workers import stop_workers
+        from radarslam.workers import kill_worker, stop_workers
 
-        if not self._submitted and self.proc.poll() is None:
-            self.proc.kill()  # no job came (the run stopped): its imports are not worth waiting for
-        stop_workers([(self.proc, self.rfile)])
+        if self._submitted:
+            stop_workers([(self.proc, self.rfile)])
+        else:
+            kill_worker(self.proc, self.rfile)  # no job came (the run stopped): its imports are not worth waiting for
 
 
 def start_map_writer(worker: bool) -> InlineMapWriter | MapWriterWorker:

@@ -24,13 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from radarslam.workers import worker_code
+
 log = logging.getLogger(__name__)
 
-#: SIGINT ignored first: Ctrl-C goes to the run, whose clean-up closes the worker's stdin
-_WORKER_CODE = (
-    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
-    "from radarslam.backend.peer import worker_main; worker_main(int(sys.argv[1]))"
-)
+_WORKER_CODE = worker_code("radarslam.backend.peer")
 
 
 @dataclass(frozen=True)
@@ -144,11 +142,9 @@ class PeerWorker:
     def close(self) -> None:
         """Stop the worker at once (a run that ended early does not wait for its poses); a
         worker that ``finish`` reaped is left as it is."""
-        from radarslam.workers import stop_workers
+        from radarslam.workers import kill_worker
 
-        if self.proc.poll() is None:
-            self.proc.kill()
-        stop_workers([(self.proc, self.rfile)])
+        kill_worker(self.proc, self.rfile)
 
 
 def start_peer(settings: PeerSettings, worker: bool) -> KissIcpPeer | PeerWorker:

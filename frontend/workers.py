@@ -36,7 +36,7 @@ import numpy as np
 
 from radarslam.errors import RadarSlamError
 from radarslam.types import CubeStore, Frame, Log, cube_storage_of
-from radarslam.workers import exit_code, start_worker, stop_workers
+from radarslam.workers import exit_code, start_worker, stop_workers, worker_code
 
 log = logging.getLogger(__name__)
 
@@ -54,11 +54,7 @@ _SPARE_SLOTS = 2
 #: slot offsets are multiples of this (bytes): every dtype a cube is stored in stays aligned
 _SLOT_ALIGN = 64
 
-#: SIGINT ignored first: Ctrl-C goes to the loop, whose clean-up closes the worker's stdin
-_WORKER_CODE = (
-    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
-    "from radarslam.frontend.workers import worker_main; worker_main(int(sys.argv[1]))"
-)
+_WORKER_CODE = worker_code("radarslam.frontend.workers")
 
 
 class _SlotLayout:

@@ -45,6 +45,15 @@ def set_pipe_size(fd: int, size: int = 1 << 20) -> None:
         pass
 
 
+def worker_code(module: str) -> str:
+    """The ``python -c`` code of a worker whose entry point is ``module.worker_main(data_fd)``.
+    SIGINT is ignored first: Ctrl-C goes to the run, whose clean-up closes the worker's stdin."""
+    return (
+        "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); import sys; "
+        f"from {module} import worker_main; worker_main(int(sys.argv[1]))"
+    )
+
+
 def start_worker(code: str, extra_fds: tuple = ()):
     """(Popen, result pipe reader) of one worker running ``code`` (``extra_fds`` inherited)."""
     r_fd, w_fd = os.pipe()
@@ -79,6 +88,14 @@ def stop_workers(workers: list) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def kill_worker(proc, rfile) -> None:
+    """Stop one worker at once (its result is not wanted: the run stopped) and reap it; a
+    worker that has exited already is only reaped."""
+    if proc.poll() is None:
+        proc.kill()
+    stop_workers([(proc, rfile)])
 
 
 def exit_code(proc) -> int | None:
