@@ -14,7 +14,7 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import yaml
@@ -37,14 +37,11 @@ def run_log(
     progress: bool = True,
     log_options: dict | None = None,
     max_frames: int | None = None,
-    before_map_wait: Callable[[dict], None] | None = None,
 ) -> tuple[SlamResult, dict]:
     """Open ``source`` with ``open_log``, run the pipeline, write the outputs into ``out_dir``.
 
     Returns (result, summary dict). Raises only for an unreadable source or config; a failure
     during the run is in ``summary["error"]`` with everything computed so far written.
-    ``before_map_wait`` (e.g. the CLI's evaluation) runs while the map worker finishes (see
-    :func:`write_outputs`).
     """
     from radarslam.datasets import open_log
 
@@ -69,7 +66,7 @@ def run_log(
         t0 = time.perf_counter()
         result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
         wall = time.perf_counter() - t0
-        summary = write_outputs(result, out, config, str(source), wall, map_writer, before_map_wait)
+        summary = write_outputs(result, out, config, str(source), wall, map_writer)
     finally:
         map_writer.close()
     return result, summary
@@ -139,15 +136,12 @@ def write_outputs(
     source: str,
     wall_s: float,
     map_writer=None,
-    before_map_wait: Callable[[dict], None] | None = None,
 ) -> dict[str, Any]:
     """Write every output of ``result`` into ``out``; each step is independent so one failing
     writer does not lose the others (its error is listed in the summary). The occupancy grid,
     map.pgm, map.yaml and map.png go to ``map_writer`` first (a worker process makes them while
-    the other files are written here; None: made in this process). With ``before_map_wait``,
-    summary.json is written once without the map worker's part (``occupancy_seconds`` null, its
-    write errors missing), ``before_map_wait(summary)`` runs (it must not need the map files),
-    then summary.json is written again, complete."""
+    the other files are written here; None: made in this process); summary.json, last, waits for
+    it and holds its time and write errors."""
     from radarslam.datasets.tum import write_tum
 
     out = Path(out)
@@ -206,9 +200,6 @@ def write_outputs(
         "occupancy_seconds": None,
         "keyframe_t": kf_t.tolist(),
     }
-    if before_map_wait is not None:
-        write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
-        before_map_wait(summary)
     maps = map_writer.wait()
     summary["write_errors"] = errors + maps.errors
     summary["occupancy_seconds"] = maps.occupancy_seconds

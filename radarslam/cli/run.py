@@ -60,31 +60,18 @@ def run(
 
     cfg = load_config(config, _parse_set(set_))
     source = resolve_source(source)
-
-    def report(summary: dict) -> None:
-        # while the map worker finishes map.png (the evaluation reads none of the map files)
-        c = summary["counts"]
-        typer.echo(
-            f"{c.get('frames', 0)} frames, {c.get('keyframes', 0)} keyframes, "
-            f"{c.get('registrations_accepted', 0)}/{c.get('registrations', 0)} registrations accepted, "
-            f"{c.get('loop_closures', 0)} loop closures ({summary['frontend_source']} scans), "
-            f"{summary['wall_seconds']:.1f} s"
-        )
-        if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
-            from radarslam.eval import evaluate_run, print_comparison_table
-
-            met = evaluate_run(output)
-            print_comparison_table(met, title=f"radarslam run: {source}")
-
-    _, summary = run_log(
-        source,
-        output,
-        cfg,
-        progress=True,
-        log_options=_parse_set(log_option),
-        max_frames=frames,
-        before_map_wait=report,
+    result, summary = run_log(source, output, cfg, progress=True, log_options=_parse_set(log_option), max_frames=frames)
+    c = summary["counts"]
+    typer.echo(
+        f"{c.get('frames', 0)} frames, {c.get('keyframes', 0)} keyframes, "
+        f"{c.get('registrations_accepted', 0)}/{c.get('registrations', 0)} registrations accepted, "
+        f"{c.get('loop_closures', 0)} loop closures ({result.frontend_source} scans), {summary['wall_seconds']:.1f} s"
     )
+    if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
+        from radarslam.eval import evaluate_run, print_comparison_table
+
+        met = evaluate_run(output)
+        print_comparison_table(met, title=f"radarslam run: {source}")
     typer.echo(f"wrote {output}")
     if summary.get("error"):
         typer.echo(f"radarslam: error: run stopped early: {summary['error']} (partial results written)", err=True)
