@@ -4,7 +4,10 @@ cost grows with log length.
 1. ``intel`` and ``manhattan`` (../shared/data/real/posegraphs/): g2o import through the
    project's parser, gtsam LM from composed odometry, final error against the data README's
    reference (six digits), and the ``auto`` robust start.
-2. Growth: the keyframe stream of one run of the loop scenario (oracle scans; its keyframes,
+2. Growth: the keyframe stream of one run of the loop scenario (by default the pipeline's own
+   run, ADC cubes through the DSP front-end, recorded once and cached under out/; ``--stream
+   oracle`` the run on oracle scans, whose registration factors are overconfident so the final
+   batch rejects the true lap closures; its keyframes,
    EKF increments, registrations and verified closures) replayed 1x, 4x and 16x (laps chained,
    each lap closed to the previous one at every tenth keyframe by a closure that measures the
    two keyframes' true relative pose, with noise drawn from its own covariance: see
@@ -28,9 +31,13 @@ cost grows with log length.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import pickle
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -69,16 +76,61 @@ def real_graph_rows() -> list[dict]:
     return rows
 
 
-def _factor_stream(quick: bool, overrides: dict | None = None):
+#: the replayed streams: ``dsp`` the pipeline's default run of the loop scenario (ADC cubes through
+#: the DSP front-end; recorded once and cached under out/, several minutes), ``oracle`` the same
+#: run on oracle scans (seconds, but its registration factors are overconfident: docs/tuning.md,
+#: "Branch graph6")
+STREAMS = ("dsp", "oracle")
+CACHE = REPO / "out" / "bench_graph"
+#: what a recorded stream depends on: a change to any of these files records it again
+STREAM_CODE = ("radarslam/**/*.py", "frontend/**/*.py", "backend/**/*.py", "datasets/**/*.py", "scenarios/loop.yaml")
+
+
+def stream_code_hash() -> str:
+    """12 hex digits over STREAM_CODE's files and the numerical libraries' versions."""
+    from radarslam.environment import versions_line
+
+    h = hashlib.sha256(versions_line().encode())
+    for f in sorted({f for pattern in STREAM_CODE for f in REPO.glob(pattern)}):
+        h.update(str(f.relative_to(REPO)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _factor_stream(quick: bool, overrides: dict | None = None, stream: str = "dsp"):
+    """(the run's stream, its config): keyframes, outcomes, ground truth and what
+    :func:`pipeline_rows` reports. ``dsp`` streams without overrides are cached (pickled,
+    keyed by :func:`stream_code_hash` and the overrides, written atomically)."""
     from radarslam.backend.config import _merge, load_config
+
+    if stream not in STREAMS:
+        raise ValueError(f"unknown stream {stream!r} (one of {', '.join(STREAMS)})")
+    base = {"kiss_icp_peer": False} | ({"frontend": {"source": "oracle"}} if stream == "oracle" else {})
+    cfg = load_config(overrides=_merge(base, overrides or {}))
+    frames = 800 if quick else None
+    if stream == "oracle":
+        return _record(cfg, frames, with_cubes=False), cfg
+    key = hashlib.sha256(json.dumps(overrides or {}, sort_keys=True).encode()).hexdigest()[:8]
+    path = CACHE / stream_code_hash() / f"loop_dsp_{frames or 'all'}_{key}.pkl"
+    if path.is_file():
+        return pickle.loads(path.read_bytes()), cfg
+    res = _record(cfg, frames, with_cubes=True)
+    from radarslam.atomic import write_bytes
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes(path, pickle.dumps(res))
+    return res, cfg
+
+
+def _record(cfg, frames: int | None, with_cubes: bool) -> SimpleNamespace:
+    """One pipeline run of the loop scenario, reduced to what the replay and its rows read."""
     from radarslam.backend.pipeline import SlamPipeline
     from radarslam.datasets import open_log
 
-    log = open_log(REPO / "scenarios" / "loop.yaml", with_cubes=False)
-    base = {"frontend": {"source": "oracle"}, "kiss_icp_peer": False}
-    cfg = load_config(overrides=_merge(base, overrides or {}))
-    res = SlamPipeline(cfg).run(log, progress=False, max_frames=800 if quick else None)
-    return res, cfg
+    log = open_log(REPO / "scenarios" / "loop.yaml", with_cubes=with_cubes)
+    full = SlamPipeline(cfg).run(log, progress=False, max_frames=frames)
+    keep = ("outcomes", "keyframes", "ground_truth", "keyframe_poses", "graph_info", "counts", "loops", "slam")
+    return SimpleNamespace(**{k: getattr(full, k) for k in keep})
 
 
 #: parts of the graph stage, in the order they are printed (incremental, then final batch)
@@ -318,6 +370,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         t[name] += sec
     t["batch_other"] = max(0.0, t_batch - sum(g.batch_timing_s.values()))
     online = KeyframeGraph.poses(g)  # after the timed parts: not a part of the stage
+    lap = np.array([lc.source == "lap" for lc in be.loops], dtype=bool)
+    weights = g.loop_weights if g.loop_weights is not None else np.ones(len(be.loops))
     return {
         **t,
         "ate_final_m": _replay_ate(res, reps, poses),
@@ -328,6 +382,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
         "gnc_base": info.get("gnc_base"),
         "loops_kept": info.get("loops_kept"),
+        "lap_closures": int(lap.sum()),
+        "lap_closures_kept": int(np.sum(weights[lap] > 0.5)),
         "poses": poses,
         "info": info,
         "graph": g,
@@ -414,7 +470,7 @@ def _exp(a: float, b: float, ratio: float) -> float:
     return math.log(b / a) / math.log(ratio) if a > 0 and b > 0 else float("nan")
 
 
-def pipeline_rows(res) -> list[dict]:
+def pipeline_rows(res, stream: str) -> list[dict]:
     """The run whose factor stream is replayed: its closures, and SLAM against ground truth."""
     from radarslam.eval.trajectory import associate, ate, to_evo
     from radarslam.geometry import between
@@ -422,7 +478,7 @@ def pipeline_rows(res) -> list[dict]:
     gi = res.graph_info
     rows = [
         _row(
-            "loop (oracle scans) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
+            f"loop ({stream} stream) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
             f"{res.counts.get('loop_closures', len(res.loops))} ({res.counts.get('loop_deferred', 0)}) / "
             f"{gi.get('loops_kept')}",
             f"loop-free start {gi.get('loop_free_start')}, {gi.get('loop_free_lm_iterations')} LM iterations",
@@ -435,7 +491,7 @@ def pipeline_rows(res) -> list[dict]:
         se = between(sl.xyyaw[0], sl.xyyaw[-1])[:2] - between(g0, g1)[:2]
         rows.append(
             _row(
-                "loop (oracle scans) pipeline: SLAM ATE / start-end error",
+                f"loop ({stream} stream) pipeline: SLAM ATE / start-end error",
                 f"{ate(ref, est)['rmse']:.3f} / {float(np.hypot(*se)):.3f}",
                 "m",
             )
@@ -473,6 +529,21 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
                 f"loop x{r} {name}: keyframes / closures / kept by the final batch",
                 f"{o['keyframes']} / {o['loops']} / {o['loops_kept']}",
                 what,
+            )
+        )
+        if o["lap_closures"]:
+            rows.append(
+                _row(
+                    f"loop x{r} {name}: lap-to-lap closures kept by the final batch",
+                    f"{o['lap_closures_kept']} of {o['lap_closures']}",
+                    "(true closures: a batch that drops them solves a cheaper problem)",
+                )
+            )
+        rows.append(
+            _row(
+                f"loop x{r} {name}: keyframe ATE, final batch / online iSAM2",
+                f"{o['ate_final_m']:.3f} / {o['ate_online_m']:.3f}",
+                "m, against the replay's truth (evo SE(2) alignment; lap_deltas)",
             )
         )
         spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
@@ -525,13 +596,6 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
     )
     rows.append(
         _row(
-            f"  {name}: keyframe ATE against the replay's truth, final batch / online iSAM2 ({at})",
-            " / ".join(f"{runs[r]['ate_final_m']:.3f}, {runs[r]['ate_online_m']:.3f}" for r in reps),
-            "m (evo SE(2) alignment; the truth: lap_deltas)",
-        )
-    )
-    rows.append(
-        _row(
             f"  {name}: iSAM2 variables re-eliminated / relinearised per step ({at})",
             " / ".join(f"{runs[r]['isam_reeliminated']:.0f}, {runs[r]['isam_relinearized']:.1f}" for r in reps),
             "gtsam's own work per update: what its cost follows",
@@ -557,8 +621,8 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
     return rows
 
 
-def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
-    res, cfg = _factor_stream(quick, overrides)
+def growth_rows(quick: bool, overrides: dict | None = None, stream: str = "dsp") -> list[dict]:
+    res, cfg = _factor_stream(quick, overrides, stream)
     reps = (1, 4) if quick else (1, 4, 16)
     hi = reps[-1]
     # one throw-away run first: the first calls into gtsam pay one-off costs that would make
@@ -577,7 +641,7 @@ def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
     # constant treewidth: elimination is O(n), so what grows faster there is the code's.
     # x1 has no lap-to-lap closures either, so x1 -> x16 is one kind of workload here.
     chain = {r: (out[r] if r == 1 else _best(res, cfg, r, False, repeat)) for r in reps}
-    rows = pipeline_rows(res)
+    rows = pipeline_rows(res, stream)
     rows.append(
         _row(
             "x1 replay through KeyframeBackend vs the pipeline: max keyframe pose difference (xy / yaw)",
@@ -606,8 +670,8 @@ def growth_rows(quick: bool, overrides: dict | None = None) -> list[dict]:
     return rows
 
 
-def run(quick: bool = False, overrides: dict | None = None) -> list[dict]:
-    return real_graph_rows() + growth_rows(quick, overrides)
+def run(quick: bool = False, overrides: dict | None = None, stream: str = "dsp") -> list[dict]:
+    return real_graph_rows() + growth_rows(quick, overrides, stream)
 
 
 def _overrides(sets: list[str]) -> dict:
@@ -634,7 +698,10 @@ if __name__ == "__main__":
     ap.add_argument(
         "--set", dest="sets", action="append", default=[], help="config override, e.g. graph.isam2_batch_keyframes=1"
     )
+    ap.add_argument(
+        "--stream", choices=STREAMS, default="dsp", help="the replayed run: dsp (default, cached) or oracle scans"
+    )
     a = ap.parse_args()
     print(f"environment: {versions_line()}")
-    for r in run(quick=False, overrides=_overrides(a.sets)):
+    for r in run(quick=False, overrides=_overrides(a.sets), stream=a.stream):
         print(f"{r['figure']:<104} {r['value']!s:>22} {r['unit']}")
