@@ -147,8 +147,11 @@ class GraphConfig(_Section):
     #: the recent rows of the estimate re-read at once) or "next" (with the next commit: the
     #: next batch of keyframes or the next read, whichever comes first)
     isam2_closure_commit: Literal["now", "next"] = "next"
-    #: iSAM2 relinearisation steps after a closure entered it (the streaming estimate closes the loop)
-    isam2_closure_extra_updates: int = Field(2, ge=0)
+    #: iSAM2 updates without new factors after a closure entered it (0: none). With
+    #: ``isam2_relinearize_skip`` 10 iSAM2 relinearises only in every 10th update, so such an
+    #: update is nearly always empty, while each still walks the Bayes tree (its cost grows with
+    #: the graph); the relinearisation comes with the regular updates (docs/tuning.md, graph6)
+    isam2_closure_extra_updates: int = Field(0, ge=0)
     #: loop closures in iSAM2 with the robust kernel (True) or as Gaussians (False, default)
     isam2_robust_loops: bool = False
     lm_max_iterations: int = 100

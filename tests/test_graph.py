@@ -7,6 +7,7 @@ import re
 import gtsam
 import numpy as np
 import pytest
+from gtsam.symbol_shorthand import X
 from typer.testing import CliRunner
 
 from radarslam.backend.config import GraphConfig
@@ -265,3 +266,29 @@ def test_gnc_falls_back_to_lm_when_gauss_newton_fails(monkeypatch):
     assert base == "lm"
     assert list(w[n_chain:] > 0.5) == [True, False]
     assert np.isfinite(values.atPose2(X(len(true) - 1)).x())
+
+
+def test_closure_without_extra_updates_still_closes_the_loop_online():
+    """The default closure handling (no extra iSAM2 updates, the closure committed with the next
+    batch): a circle of 60 keyframes whose last one closes to the first moves the online
+    estimate onto the batch optimum of the same factors (gtsam's Levenberg-Marquardt as the
+    peer), as three extra updates do, and the extra updates relinearise nothing more (with
+    ``isam2_relinearize_skip`` 10 an update without new factors is almost always empty)."""
+    from radarslam.backend.graph import optimize_lm
+
+    online, stats = {}, {}
+    for extra in (0, 3):
+        kg, truth, _ = _chain_graph(GraphConfig(isam2_closure_extra_updates=extra), n=60, batched=True)
+        d = gtsam.Pose2(*truth[-1]).between(gtsam.Pose2(*truth[0]))
+        kg.add_between("loop", 59, 0, np.array([d.x(), d.y(), d.theta()]), np.diag([1e-4, 1e-4, 1e-5]), robust=True)
+        kg.extra_iterations_due(kg.config.isam2_closure_extra_updates)
+        online[extra], stats[extra] = kg.poses(), dict(kg.isam_stats)
+        lm = optimize_lm(kg.graph, kg.initial).values
+        opt = np.array([[lm.atPose2(X(k)).x(), lm.atPose2(X(k)).y()] for k in range(60)])
+        drift = np.abs(_chain_graph(n=60)[0].poses()[:, :2] - opt).max()
+        assert drift > 0.5  # the closure had metres to correct
+        np.testing.assert_allclose(online[extra][:, :2], opt, atol=0.02 * drift)
+    assert GraphConfig().isam2_closure_extra_updates == 0
+    assert stats[3]["updates"] == stats[0]["updates"] + 3
+    assert stats[3]["relinearized"] == stats[0]["relinearized"]
+    np.testing.assert_array_equal(online[3], online[0])  # the three extra updates changed nothing
