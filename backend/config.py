@@ -248,6 +248,11 @@ class LoopClosureConfig(_Section):
     #: closures only between views at most this far apart in heading (candidates and result)
     max_heading_difference_deg: float = 45.0
     min_fitness: float = 0.6
+    #: a start whose ICP pose (before the refinement) holds fewer than this share of the
+    #: source points within ``inlier_distance_m`` is dropped there, without the refinement and
+    #: the covariance (0: off): the refinement moves fitness by a few points, so a start far
+    #: below ``min_fitness`` after ICP ends below it (docs/tuning.md "Branch speed6")
+    icp_min_fitness: float = Field(0.0, ge=0.0, le=1.0)
     min_inliers: int = 40
     inlier_distance_m: float = 0.25
     #: accept: the tightest translation direction and the heading pinned to these sigmas
@@ -427,9 +432,11 @@ class PipelineConfig(_Section):
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
-#: what the logs' reference poses show, and the map refinement after the batch (a laser scan
-#: alone pins a keyframe against the whole map); docs/tuning.md "Dense laser logs (issue 18)",
-#: "helper graph4" and "helper laser5" measure each
+#: what the logs' reference poses show, the map refinement after the batch (a laser scan
+#: alone pins a keyframe against the whole map), loop verification stopped after ICP for a
+#: start far from overlapping, and no ghost removal (a laser has no multipath: what it sees
+#: behind a wall it saw through a door); docs/tuning.md "Dense laser logs (issue 18)",
+#: "helper graph4", "helper laser5" and "Branch speed6" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
@@ -439,10 +446,12 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
         "loop_closure": {
             "search_radius_m": 0.0,
             "max_verifications": 3,
+            "icp_min_fitness": 0.45,
             "cooldown_keyframes": 1,
             "submap_keyframes": 1,
         },
         "refine": {"enabled": True},
+        "ghosts": {"enabled": False},
     },
 }
 

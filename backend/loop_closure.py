@@ -150,6 +150,13 @@ class TargetSubmap:
     occupied: OccupiedCells | None = field(default=None, repr=False)
 
 
+def target_tree(tgt: TargetSubmap) -> cKDTree:
+    """The target's k-d tree, built on first use."""
+    if tgt.tree is None:
+        tgt.tree = build_tree(tgt.xy)
+    return tgt.tree
+
+
 @dataclass
 class LoopClosure:
     i: int  # older keyframe
@@ -322,10 +329,9 @@ class LoopCloser:
         their spread enters the covariance, so the closure pins what the place pins.
         """
         c = self.config
-        if tgt.tree is None:
-            tgt.tree = build_tree(tgt.xy)
+        if tgt.occupied is None:
             tgt.occupied = OccupiedCells(tgt.xy, c.overlap_cell_m, c.overlap_dilate_cells)
-        tree, occupied = tgt.tree, tgt.occupied
+        tree, occupied = target_tree(tgt), tgt.occupied
         scored = []
         for pose in sols:
             q = transform_xy(pose, src)
@@ -492,10 +498,19 @@ class LoopCloser:
                 if not np.all(np.isfinite(T)):
                     continue
                 pose = matrix4_to_se2(T)
+                if c.icp_min_fitness > 0 and self._fitness(tgt, src, pose) < c.icp_min_fitness:
+                    continue
                 if dist is not None:
                     pose = self._refined(dist, src, pose)
                 sols.append(pose)
         return sols
+
+    def _fitness(self, tgt: TargetSubmap, src: np.ndarray, pose: np.ndarray) -> float:
+        """The share of ``src`` placed at ``pose`` within ``inlier_distance_m`` of the target (the
+        fitness :func:`evaluate_alignment` reports)."""
+        with self.profile("loop.icp_fitness"):
+            d, _ = target_tree(tgt).query(transform_xy(pose, src), k=1)
+            return int(np.count_nonzero(d <= self.config.inlier_distance_m)) / max(len(src), 1)
 
     def _refined(self, dist: MapDistributions, src: np.ndarray, pose: np.ndarray) -> np.ndarray:
         with self.profile("loop.refine"):
