@@ -93,3 +93,32 @@ def test_laser_defaults_sit_under_the_users_settings():
     assert laser.keyframes.accumulate is False  # the laser default fills the rest
     assert for_sensor(user, "radar").keyframes.accumulate is True
     assert for_sensor(laser, "laser") is laser
+
+
+def _verify(gate: float, guess: np.ndarray, k_pose: np.ndarray):
+    """Keyframe 1 (at ``k_pose``) verified against keyframe 0 (the origin) of the room from
+    ``guess`` with the laser's one-start settings and ``icp_min_fitness`` = ``gate``."""
+    walls = _wall_points()
+    poses = np.array([np.zeros(3), k_pose])
+    scans = [_scan(p, walls) for p in poses]
+    cfg = for_sensor(load_config(overrides={"loop_closure": {"icp_min_fitness": gate}}), "laser")
+    closer = LoopCloser(cfg.loop_closure.model_copy(update={"min_keyframe_gap": 0}), cfg.registration)
+    lc = closer.verify(0, 1, guess, scans, poses, "distance")
+    return lc, closer.profile.as_dict().get("loop.refine", {}).get("calls", 0)
+
+
+def test_icp_fitness_gate_keeps_true_closures_and_skips_the_polish_of_hopeless_starts():
+    k_pose = np.array([1.5, 0.4, 0.1])
+    truth = between(np.zeros(3), k_pose)
+    # a start near the truth: the gate changes nothing (same closure, polished)
+    near = truth + np.array([0.1, -0.05, 0.02])
+    (off, n_off), (on, n_on) = _verify(0.0, near, k_pose), _verify(0.45, near, k_pose)
+    assert off is not None and on is not None and n_off == n_on == 1
+    np.testing.assert_array_equal(on.delta, off.delta)
+    assert np.hypot(*(on.delta[:2] - truth[:2])) < 0.05
+    # a start ICP cannot bring back (rotated 40 deg, 3 m off along the room): rejected either
+    # way, and with the gate without the polish
+    far = truth + np.array([3.0, 1.5, math.radians(40.0)])
+    (off, n_off), (on, n_on) = _verify(0.0, far, k_pose), _verify(0.45, far, k_pose)
+    assert off is None and on is None
+    assert n_off == 1 and n_on == 0
