@@ -52,11 +52,13 @@ def dbscan(xy: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
     graph = coo_matrix((np.ones(len(cp)), (cp[:, 0], cp[:, 1])), shape=(n, n))
     _, comp = connected_components(graph, directed=False)
     out[core] = comp[core]
-    # border points: the cluster of a core neighbour (the first one found, as DBSCAN does)
-    for a, b in pairs[core[pairs[:, 0]] != core[pairs[:, 1]]]:
-        border, c = (b, a) if core[a] else (a, b)
-        if out[border] == NOISE:
-            out[border] = comp[c]
+    # border points: the cluster of a core neighbour (the first one found, as DBSCAN does):
+    # per border point its first pair with a core point, in the order of ``pairs``
+    mixed = pairs[core[pairs[:, 0]] != core[pairs[:, 1]]]
+    a_core = core[mixed[:, 0]]
+    border = np.where(a_core, mixed[:, 1], mixed[:, 0])
+    border_u, first = np.unique(border, return_index=True)
+    out[border_u] = comp[np.where(a_core, mixed[:, 0], mixed[:, 1])[first]]
     # renumber 0.. in order of first appearance
     labelled = out >= 0
     _, first, inv = np.unique(out[labelled], return_index=True, return_inverse=True)
