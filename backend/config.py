@@ -434,8 +434,9 @@ class PipelineConfig(_Section):
 #: inputs are constant between samples), the closures' and the odometry's covariances scaled to
 #: what the logs' reference poses show, the map refinement after the batch (a laser scan
 #: alone pins a keyframe against the whole map), loop verification stopped after ICP for a
-#: start far from overlapping, and no ghost removal (a laser has no multipath: what it sees
-#: behind a wall it saw through a door); docs/tuning.md "Dense laser logs (issue 18)",
+#: start far from overlapping, no ghost removal (a laser has no multipath: what it sees
+#: behind a wall it saw through a door) and no object clustering (DBSCAN at 0.3 m chains a
+#: laser map's dense points into wall-sized blobs, no objects); docs/tuning.md "Dense laser logs (issue 18)",
 #: "helper graph4", "helper laser5" and "Branch speed6" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
@@ -452,6 +453,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
         },
         "refine": {"enabled": True},
         "ghosts": {"enabled": False},
+        "map": {"cluster": False},
     },
 }
 
