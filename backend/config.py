@@ -186,6 +186,10 @@ class GraphConfig(_Section):
     #: back, above) or "matched" (the keyframes whose map points the scan's inliers landed on,
     #: radarslam.backend.anchors: each holding at least registration_anchor_min_share of them,
     #: at most registration_anchor_max of them, the registration's information split by share)
+    #: the poses at which the keyframe scans sit in the registration's local map: "registration"
+    #: (each scan where its own registration put it, kiss-icp's way) or "graph" (after each
+    #: iSAM2 update, the local map rebuilt from the graph's estimate of the keyframes in range)
+    registration_map: Literal["registration", "graph"] = "registration"
     registration_anchor: Literal["lag", "matched"] = "lag"
     registration_anchor_min_share: float = Field(0.2, gt=0.0, le=1.0)
     registration_anchor_max: int = Field(1, ge=1)

@@ -193,6 +193,8 @@ class KeyframeBackend:
         self._stale: set[int] = set()  # older rows to re-read at the next sync (a closure moved them)
         self._T_reg_prev: np.ndarray | None = None
         self._reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
+        self._map_poses: list[np.ndarray] = []  # keyframe -> the pose its scan sits at in the map
+        self._rebuilt_upto = 0  # the estimate rows read when the map was last rebuilt from them
         # which keyframe put each local-map point there ("matched" anchors only)
         self._origins = (
             MapOrigins(config.registration.max_range_m) if config.graph.registration_anchor == "matched" else None
@@ -263,6 +265,8 @@ class KeyframeBackend:
             self._reg_accepted[0] = T_reg.copy()  # the map's frame starts at the first keyframe
             return self._map_add(src, T_reg, None)
         delta, cov, delta_raw, cov_raw, dt_kf = odometry
+        if self.config.graph.registration_map == "graph" and self._read_upto > self._rebuilt_upto:
+            self._rebuild_map(k)
         guess = compose(self._T_reg_prev, delta)
         if len(src) < self.config.keyframes.min_points:
             out.registration_status = "too_few_points"
@@ -313,8 +317,26 @@ class KeyframeBackend:
             return [(k - 1, 1.0, step)]
         return [(anchor, 1.0, between(self._reg_accepted[anchor], pose))]
 
+    def _rebuild_map(self, k: int) -> None:
+        """The local map again from the graph's estimate of keyframes 0..k-1 (those within twice
+        the map's range of k-1: farther ones' points are out of range), each keyframe's map pose
+        (and accepted registration pose, the anchors' reference) moved to it."""
+        reach = 2.0 * self.config.registration.max_range_m
+        last = self._est_rows[k - 1]
+        rows = [a for a in range(k) if np.hypot(*(self._map_poses[a][:2] - last[:2])) <= reach]
+        self._refresh(rows)
+        for a in rows:
+            self._map_poses[a] = self._est_rows[a].copy()
+            if a in self._reg_accepted:
+                self._reg_accepted[a] = self._map_poses[a]
+        self.registration.rebuild([self.scans[a] for a in rows], [self._map_poses[a] for a in rows])
+        self._T_reg_prev = self._map_poses[k - 1]
+        self._rebuilt_upto = self._read_upto
+        self.counts["registration_map_rebuilds"] += 1
+
     def _map_add(self, src: np.ndarray, T_reg: np.ndarray, factor: list | None) -> list | None:
         self.registration.add(src, T_reg)
+        self._map_poses.append(np.asarray(T_reg, dtype=float).copy())
         if self._origins is not None:
             self._origins.add(len(self.scans) - 1, src, T_reg)
         self._T_reg_prev = T_reg

@@ -461,6 +461,13 @@ class ScanToMapRegistration:
         d, _ = tree.query(transform_xy(p, src_xy), k=1)
         return int(np.sum(d <= self.config.inlier_distance_m)), p
 
+    def rebuild(self, scans: list[np.ndarray], poses: np.ndarray) -> None:
+        """Clear the local map and insert ``scans`` (robot frame) at ``poses`` (T_map_scan), in
+        order, as :meth:`add` did them one by one (``graph.registration_map: graph``)."""
+        self.map.clear()
+        for src_xy, pose in zip(scans, poses):
+            self.add(src_xy, pose)
+
     def add(self, src_xy: np.ndarray, pose: np.ndarray) -> None:
         """Insert the scan at ``pose`` (T_map_scan) and drop map points beyond max range."""
         if len(src_xy):
