@@ -182,17 +182,10 @@ class GraphConfig(_Section):
     #: errors are each alignment's jitter, not a random walk (docs/tuning.md)
     registration_anchor_keyframes: int = Field(5, ge=1)
     registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
-    #: where a registration factor starts: "lag" (the keyframe registration_anchor_keyframes
-    #: back, above) or "matched" (the keyframes whose map points the scan's inliers landed on,
-    #: radarslam.backend.anchors: each holding at least registration_anchor_min_share of them,
-    #: at most registration_anchor_max of them, the registration's information split by share)
     #: the poses at which the keyframe scans sit in the registration's local map: "registration"
     #: (each scan where its own registration put it, kiss-icp's way) or "graph" (after each
     #: iSAM2 update, the local map rebuilt from the graph's estimate of the keyframes in range)
     registration_map: Literal["registration", "graph"] = "registration"
-    registration_anchor: Literal["lag", "matched"] = "lag"
-    registration_anchor_min_share: float = Field(0.2, gt=0.0, le=1.0)
-    registration_anchor_max: int = Field(1, ge=1)
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
     #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
     #: random walk, gate (sigmas)

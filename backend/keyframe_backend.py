@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from radarslam.backend.anchors import MapOrigins, matched_anchors
 from radarslam.backend.config import PipelineConfig, RegistrationConfig
 from radarslam.backend.graph import KeyframeGraph
 from radarslam.backend.keyframes import Keyframe
@@ -30,7 +29,7 @@ from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closu
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
 from radarslam.backend.yaw_bias import YawRateBiasFilter
-from radarslam.geometry import between, compose, transform_xy, wrap_angle
+from radarslam.geometry import between, compose, wrap_angle
 
 #: the registration status of the first keyframe (it starts the map; no factor)
 FIRST = "first"
@@ -50,13 +49,8 @@ class KeyframeOutcome:
     #: the scan-to-map result and the guess it started from (None when not registered)
     registration: RegistrationResult | None = None
     registration_guess: np.ndarray | None = None
-    #: the keyframe the registration factor starts from (None: no registration factor); with
-    #: several factors (``graph.registration_anchor: matched``) the most matched one
+    #: the keyframe the registration factor starts from (None: no registration factor)
     anchor: int | None = None
-    #: every registration factor's anchor and its share of the registration's information
-    anchors: list[tuple[int, float]] = field(default_factory=list)
-    #: {keyframe: scan points matched to its map points} ("matched" anchors only)
-    matched: dict[int, int] = field(default_factory=dict)
     #: every verified closure candidate of this keyframe, and those that entered the graph / were deferred
     verified: list[LoopClosure] = field(default_factory=list)
     closures: list[LoopClosure] = field(default_factory=list)
@@ -193,12 +187,8 @@ class KeyframeBackend:
         self._stale: set[int] = set()  # older rows to re-read at the next sync (a closure moved them)
         self._T_reg_prev: np.ndarray | None = None
         self._reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
-        self._map_poses: list[np.ndarray] = []  # keyframe -> the pose its scan sits at in the map
-        self._rebuilt_upto = 0  # the estimate rows read when the map was last rebuilt from them
-        # which keyframe put each local-map point there ("matched" anchors only)
-        self._origins = (
-            MapOrigins(config.registration.max_range_m) if config.graph.registration_anchor == "matched" else None
-        )
+        self._map_poses: list[np.ndarray] = []  # keyframe -> the pose its scan sits at in the local map
+        self._rebuilt_upto = 0  # the last estimate row read when the local map was rebuilt from the rows
 
     def __len__(self) -> int:
         return len(self.scans)
@@ -222,9 +212,8 @@ class KeyframeBackend:
         factor = self._register(k, kf, src, odometry, out)
         self.timers["registration"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        for a, delta, cov in factor or ():
-            if not self.graph.add_between("registration", a, k, delta, cov):
-                self.counts["invalid_registration_factors"] += 1
+        if factor is not None and not self.graph.add_between("registration", factor[0], k, *factor[1:]):
+            self.counts["invalid_registration_factors"] += 1
         self.graph.step()
         if not self.graph.pending_keyframes:
             self._sync_estimate(k)  # iSAM2 has just solved: its estimate costs one back-substitution
@@ -259,7 +248,7 @@ class KeyframeBackend:
     def _register(self, k: int, kf: Keyframe, src: np.ndarray, odometry, out: KeyframeOutcome) -> tuple | None:
         """Scan-to-map registration of keyframe k from the odometry guess, the gate, the anchor;
         the scan enters the map at the accepted pose (else at the guess). Returns the
-        registration factors [(anchor, delta, cov)] or None."""
+        registration factor (anchor, delta, cov) or None."""
         if k == 0:
             T_reg = kf.T_world_robot_ekf.copy()
             self._reg_accepted[0] = T_reg.copy()  # the map's frame starts at the first keyframe
@@ -290,37 +279,31 @@ class KeyframeBackend:
         step = between(self._T_reg_prev, res.pose)
         if self.yaw_bias is not None:
             self.yaw_bias.update(delta_raw[2], step[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)
-        factors = self._registration_factors(k, src, res.pose, step, reg_cov, out)
-        out.anchors = [(a, w) for a, w, _ in factors]
-        out.anchor = factors[0][0]
+        g = self.config.graph
+        anchor = registration_anchor(
+            k,
+            self._reg_accepted,
+            g.registration_anchor_keyframes,
+            res.pose,
+            math.radians(g.registration_anchor_max_rotation_deg),
+        )
+        if anchor is None:
+            factor = (k - 1, step, reg_cov)
+        else:
+            factor = (anchor, between(self._reg_accepted[anchor], res.pose), reg_cov)
+        out.anchor = factor[0]
         self._reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
         self.counts["registrations_accepted"] += 1
-        return self._map_add(src, res.pose, [(a, d, reg_cov / w) for a, w, d in factors])
-
-    def _registration_factors(self, k: int, src: np.ndarray, pose: np.ndarray, step, reg_cov, out) -> list:
-        """[(anchor, weight, delta)] of keyframe k's accepted registration at ``pose``: the
-        matched keyframes' (``graph.registration_anchor: matched``), else the one lag back, else
-        the consecutive step from the previous keyframe's map pose."""
-        g = self.config.graph
-        max_rot = math.radians(g.registration_anchor_max_rotation_deg)
-        if self._origins is not None:
-            inlier_m = self.config.registration.inlier_distance_m
-            counts = self._origins.matched_counts(self.registration.map_xy(), transform_xy(pose, src), inlier_m)
-            out.matched = counts
-            poses = self._origins.poses
-            share, most = g.registration_anchor_min_share, g.registration_anchor_max
-            found = matched_anchors(counts, poses, pose, share, most, max_rot)
-            if found:
-                return [(a, w, between(poses[a], pose)) for a, w in found]
-        anchor = registration_anchor(k, self._reg_accepted, g.registration_anchor_keyframes, pose, max_rot)
-        if anchor is None:
-            return [(k - 1, 1.0, step)]
-        return [(anchor, 1.0, between(self._reg_accepted[anchor], pose))]
+        return self._map_add(src, res.pose, factor)
 
     def _rebuild_map(self, k: int) -> None:
-        """The local map again from the graph's estimate of keyframes 0..k-1 (those within twice
-        the map's range of k-1: farther ones' points are out of range), each keyframe's map pose
-        (and accepted registration pose, the anchors' reference) moved to it."""
+        """The local map again, from the graph's estimate of keyframes 0..k-1 (those within twice
+        the map's range of k-1: a farther one's points are all out of the map's range): iSAM2
+        has just fused odometry and registration, and a scan placed where its own registration
+        put it carries that registration's error into every later alignment against it (the
+        registration chain then drifts like an odometry: docs/tuning.md "Branch drift6"). Each
+        keyframe's map pose, and the accepted registration pose a factor is anchored at, moves
+        to its estimate: a later factor measures against the scan where it now sits."""
         reach = 2.0 * self.config.registration.max_range_m
         last = self._est_rows[k - 1]
         rows = [a for a in range(k) if np.hypot(*(self._map_poses[a][:2] - last[:2])) <= reach]
@@ -334,11 +317,9 @@ class KeyframeBackend:
         self._rebuilt_upto = self._read_upto
         self.counts["registration_map_rebuilds"] += 1
 
-    def _map_add(self, src: np.ndarray, T_reg: np.ndarray, factor: list | None) -> list | None:
+    def _map_add(self, src: np.ndarray, T_reg: np.ndarray, factor: tuple | None) -> tuple | None:
         self.registration.add(src, T_reg)
         self._map_poses.append(np.asarray(T_reg, dtype=float).copy())
-        if self._origins is not None:
-            self._origins.add(len(self.scans) - 1, src, T_reg)
         self._T_reg_prev = T_reg
         return factor
 

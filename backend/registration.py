@@ -381,10 +381,6 @@ class ScanToMapRegistration:
     def empty(self) -> bool:
         return self.map.empty()
 
-    def map_xy(self) -> np.ndarray:
-        """(M, 2) the local map's points, world frame."""
-        return self.map.point_cloud()[:, :2]
-
     def register(self, src_xy: np.ndarray, guess: np.ndarray) -> RegistrationResult:
         """Align the (down-sampled) scan to the map from ``guess`` (3,), T_map_scan.
 

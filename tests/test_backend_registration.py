@@ -123,3 +123,28 @@ def test_bounded_nearest_equals_a_whole_map_tree_within_the_bound():
     assert np.array_equal(d[within], d_ref[within])
     assert np.array_equal(i[within], i_ref[within])
     assert np.all(np.isinf(d[~within]))
+
+
+def test_a_rebuilt_map_holds_what_adding_the_scans_one_by_one_made():
+    """``rebuild`` clears the map and inserts the scans in order: at the same poses the same
+    points (the range limit dropping the first scans' far points on the way), whatever the map
+    held before; at moved poses what adding them at those poses makes."""
+    rng = np.random.default_rng(4)
+    cfg = RegistrationConfig(max_range_m=6.0)
+    poses = [np.array([0.4 * k, 0.1 * np.sin(k), 0.03 * k]) for k in range(12)]
+    reg = ScanToMapRegistration(cfg)
+    scans = [reg.prepare(transform_xy(_inverse(T), _room_points(rng) * 1.5)) for T in poses]
+
+    def incremental(at):
+        r = ScanToMapRegistration(cfg)
+        for s, T in zip(scans, at):
+            r.add(s, T)
+        return np.sort(r.map.point_cloud()[:, :2], axis=0)
+
+    reg.add(scans[3], np.array([9.0, -4.0, 1.0]))  # a map that must go
+    for at in (poses, [T + np.array([0.05, -0.03, 0.01]) for T in poses]):
+        reg.rebuild(scans, at)
+        got = np.sort(reg.map.point_cloud()[:, :2], axis=0)
+        want = incremental(at)
+        assert len(want) < sum(map(len, scans))  # the range limit and the voxel caps dropped points
+        np.testing.assert_allclose(got, want, atol=1e-12)

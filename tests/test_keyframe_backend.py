@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from scipy.stats import chi2
 
 from radarslam.backend.config import RegistrationConfig, load_config
@@ -206,12 +207,16 @@ def _room(rng, spacing_m=0.03):
     return np.vstack(pts)
 
 
-def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_factors():
+@pytest.mark.parametrize("local_map", ["registration", "graph"])
+def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_factors(local_map):
     """Keyframes along the room with exact scans and EKF increments biased in heading: every
     registration passes the gate, factors are anchored lag keyframes back, and the optimised
-    poses follow the truth where the biased odometry alone drifts."""
+    poses follow the truth where the biased odometry alone drifts; with the local map rebuilt
+    from the graph's estimate after each iSAM2 update (every 4 keyframes here), each scan sits
+    in it at the estimate iSAM2 last gave its keyframe."""
     rng = np.random.default_rng(3)
-    cfg = load_config(overrides={"loop_closure": {"enabled": False}, "graph": {"yaw_bias": False}})
+    graph = {"yaw_bias": False, "registration_map": local_map, "isam2_batch_keyframes": 4}
+    cfg = load_config(overrides={"loop_closure": {"enabled": False}, "graph": graph})
     be = KeyframeBackend(cfg)
     truth = [np.array([1.0 + 0.25 * k, 2.5 + 0.4 * math.sin(0.15 * k), 0.06 * math.cos(0.15 * k)]) for k in range(22)]
     cov = np.diag([0.01**2, 0.01**2, math.radians(0.3) ** 2])
@@ -230,6 +235,10 @@ def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_facto
         if k:
             assert out.registration_status == ACCEPTED
             assert out.anchor == (k - 5 if k >= 5 else k - 1)
+    if local_map == "graph":
+        assert be.counts["registration_map_rebuilds"] == 5  # after the updates at keyframes 3, 7, ..., 19
+        rebuilt = range(be._rebuilt_upto + 1)
+        np.testing.assert_allclose([be._map_poses[a] for a in rebuilt], [be._est_rows[a] for a in rebuilt])
     poses, _ = be.finish()
     err = np.array([between(t, p) for t, p in zip(truth, poses)])
     assert np.abs(err[:, :2]).max() < 0.05 and np.degrees(np.abs(err[:, 2]).max()) < 1.0
