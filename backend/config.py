@@ -183,9 +183,11 @@ class GraphConfig(_Section):
     registration_anchor_keyframes: int = Field(5, ge=1)
     registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
     #: the poses at which the keyframe scans sit in the registration's local map: "registration"
-    #: (each scan where its own registration put it, kiss-icp's way) or "graph" (after each
-    #: iSAM2 update, the local map rebuilt from the graph's estimate of the keyframes in range)
-    registration_map: Literal["registration", "graph"] = "registration"
+    #: (each scan where its own registration put it, kiss-icp's way: the registration chain then
+    #: drifts like an odometry, 14 deg over the loop scenario) or "graph" (after each iSAM2
+    #: update, the local map rebuilt from the graph's estimate of the keyframes in range;
+    #: docs/tuning.md "Branch drift6"); laser keeps "registration" (not measured there)
+    registration_map: Literal["registration", "graph"] = "graph"
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
     #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
     #: random walk, gate (sigmas)
@@ -438,7 +440,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25},
-        "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0},
+        "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0, "registration_map": "registration"},
         "registration": {"multistart_radius_m": 0.0},
         "loop_closure": {
             "search_radius_m": 0.0,
