@@ -1,0 +1,147 @@
+"""The keyframe back-end replayed on a run's recorded keyframes, and its registrations against
+ground truth (docs/tuning.md "Branch drift6").
+
+``python bench/registration_replay.py --record SOURCE RUN REC.pkl [radarslam run options]``:
+``radarslam run SOURCE -o RUN ...`` with the back-end's inputs (keyframes, EKF increments and
+the per-frame state the result needs) pickled into REC.pkl.
+
+``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map]``: the
+keyframes through a fresh back-end with this config (front-end and EKF do not depend on the
+back-end, so this is what a full run with the same settings gives), the map stage, the outputs
+and ``radarslam eval OUT``; then, per keyframe, the scan-to-map pose and the optimised pose
+against the truth (along / across the true heading, yaw), and the registration factors' errors
+against the true relative poses with their NEES (3 dof: mean 3). ``--true-map``: every scan
+enters the registration's map at its keyframe's true pose (the registration's own error
+without the map's).
+"""
+
+from __future__ import annotations
+
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import radarslam.backend.pipeline as pipeline
+from radarslam.geometry import between, wrap_angle
+
+STATE = ("frame_t", "ekf_poses", "frame_kf", "wheel", "last_good", "error")
+
+
+def record(source: str, run: str, rec: str, options: list[str]) -> None:
+    from radarslam.cli import main as cli_main
+
+    increments: list = []
+    add, result = pipeline.KeyframeBackend.add_keyframe, pipeline._Run.result
+
+    def recording_add(self, kf, increment):
+        increments.append(increment)
+        return add(self, kf, increment)
+
+    def recording_result(self):
+        state = {k: getattr(self, k) for k in STATE}
+        state.update(keyframes=self.keyframes, increments=increments, counts=dict(self.counts))
+        Path(rec).write_bytes(pickle.dumps(state))
+        return result(self)
+
+    pipeline.KeyframeBackend.add_keyframe = recording_add
+    pipeline._Run.result = recording_result
+    sys.argv = ["radarslam", "run", source, "-o", run, *options]
+    cli_main()
+
+
+def truth_at(log_obj, t: np.ndarray) -> np.ndarray:
+    g = log_obj.ground_truth
+    yaw = np.unwrap(g.yaw)
+    return np.column_stack([np.interp(t, g.t, g.x), np.interp(t, g.t, g.y), np.interp(t, g.t, yaw)])
+
+
+def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool):
+    from radarslam.backend.config import for_sensor, load_config
+    from radarslam.backend.runner import _write_config, clear_run_outputs, write_outputs
+    from radarslam.cli.run import _parse_set
+    from radarslam.datasets import open_log
+
+    state = pickle.loads(Path(rec).read_bytes())
+    overrides = {"kiss_icp_peer": False, "output_worker": False, **_parse_set(sets)}
+    log_obj = open_log(source, with_cubes=False)
+    cfg = for_sensor(load_config(None, overrides), log_obj.sensor)
+    outp = Path(out)
+    outp.mkdir(parents=True, exist_ok=True)
+    clear_run_outputs(outp)
+    _write_config(outp / "config.yaml", cfg, source)
+    if log_obj.scenario_yaml is not None:
+        (outp / "scenario.yaml").write_text(log_obj.scenario_yaml)
+    run = pipeline._Run(cfg, log_obj)
+    for k in STATE:
+        setattr(run, k, state[k])
+    kf_t = np.array([kf.t for kf in state["keyframes"]])
+    if true_map:
+        truth = truth_at(log_obj, kf_t)
+        registration = run.backend.registration
+        add = registration.add
+        registration.add = lambda src, pose: add(src, truth[len(run.backend.scans) - 1])
+    for kf, increment in zip(state["keyframes"], state["increments"]):
+        run.keyframes.append(kf)
+        run.backend.add_keyframe(kf, increment)
+    result = run.result()
+    write_outputs(result, outp, cfg, source, 0.0)
+    return result, truth_at(log_obj, kf_t), cfg.graph.registration_cov_scale
+
+
+def error_in(T_true: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(along m, across m, yaw deg) of T - T_true in T_true's heading frame."""
+    c, s = np.cos(T_true[2]), np.sin(T_true[2])
+    d = T[:2] - T_true[:2]
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], np.degrees(wrap_angle(T[2] - T_true[2]))])
+
+
+def report(result, truth: np.ndarray, cov_scale: float) -> None:
+    """The registration factors (anchor -> k; the anchor's map pose taken as its registered
+    pose, or its guess when rejected) against the true relative poses; every 10th keyframe's
+    scan-to-map and optimised errors."""
+    outs = result.outcomes
+    at = {o.index: o.registration.pose for o in outs if o.registration is not None}
+    at[0] = result.keyframes[0].T_world_robot_ekf
+    z, nees = [], []
+    for o in outs:
+        if o.registration_status != "accepted" or o.anchor not in at:
+            continue
+        e = between(between(truth[o.anchor], truth[o.index]), between(at[o.anchor], o.registration.pose))
+        e[2] = wrap_angle(e[2])
+        C = cov_scale * o.registration.cov
+        nees.append(float(e @ np.linalg.solve(C, e)))
+        z.append(e / np.sqrt(np.diag(C)))
+    z2 = (np.array(z) ** 2).mean(axis=0)
+    print(
+        f"registration factors: {len(nees)}, NEES mean {np.mean(nees):.2f}, z^2 along / across / yaw "
+        f"{z2[0]:.2f} / {z2[1]:.2f} / {z2[2]:.2f}"
+    )
+    print("keyframe: scan-to-map error | optimised error (along m, across m, yaw deg)")
+    for o in outs[:: max(1, len(outs) // 12)]:
+        k = o.index
+        reg = error_in(truth[k], at[k]) if k in at else np.full(3, np.nan)
+        opt = error_in(truth[k], result.keyframe_poses[k])
+        print(f"  {k:4d}: {reg[0]:+.3f} {reg[1]:+.3f} {reg[2]:+.2f} | {opt[0]:+.3f} {opt[1]:+.3f} {opt[2]:+.2f}")
+
+
+def main(argv: list[str]) -> None:
+    if argv and argv[0] == "--record":
+        record(argv[1], argv[2], argv[3], argv[4:])
+        return
+    rec, source, out, rest = argv[0], argv[1], argv[2], argv[3:]
+    sets = [rest[i + 1] for i, a in enumerate(rest) if a == "--set"]
+    result, truth, cov_scale = replay(rec, source, out, sets, "--true-map" in rest)
+    from radarslam.cli import main as cli_main
+
+    sys.argv = ["radarslam", "eval", out]
+    try:
+        cli_main()
+    except SystemExit:
+        pass
+    report(result, truth, cov_scale)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
