@@ -184,7 +184,7 @@ class GraphConfig(_Section):
     registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
     #: the poses at which the keyframe scans sit in the registration's local map: "registration"
     #: (each scan where its own registration put it, kiss-icp's way: the registration chain then
-    #: drifts like an odometry, 14 deg over the loop scenario) or "graph" (after each iSAM2
+    #: drifts like an odometry) or "graph" (after each iSAM2
     #: update, the local map rebuilt from the graph's estimate of the keyframes in range;
     #: docs/tuning.md "Branch drift6"); laser keeps "registration" (not measured there)
     registration_map: Literal["registration", "graph"] = "graph"
