@@ -187,6 +187,8 @@ class KeyframeBackend:
         self._stale: set[int] = set()  # older rows to re-read at the next sync (a closure moved them)
         self._T_reg_prev: np.ndarray | None = None
         self._reg_accepted: dict[int, np.ndarray] = {}  # keyframe -> its accepted scan-to-map pose
+        self._map_poses: list[np.ndarray] = []  # keyframe -> the pose its scan sits at in the local map
+        self._rebuilt_upto = 0  # the last estimate row read when the local map was rebuilt from the rows
 
     def __len__(self) -> int:
         return len(self.scans)
@@ -252,6 +254,8 @@ class KeyframeBackend:
             self._reg_accepted[0] = T_reg.copy()  # the map's frame starts at the first keyframe
             return self._map_add(src, T_reg, None)
         delta, cov, delta_raw, cov_raw, dt_kf = odometry
+        if self.config.graph.registration_map == "graph" and self._read_upto > self._rebuilt_upto:
+            self._rebuild_map(k)
         guess = compose(self._T_reg_prev, delta)
         if len(src) < self.config.keyframes.min_points:
             out.registration_status = "too_few_points"
@@ -292,8 +296,30 @@ class KeyframeBackend:
         self.counts["registrations_accepted"] += 1
         return self._map_add(src, res.pose, factor)
 
+    def _rebuild_map(self, k: int) -> None:
+        """The local map again, from the graph's estimate of keyframes 0..k-1 (those within twice
+        the map's range of k-1: a farther one's points are all out of the map's range): iSAM2
+        has just fused odometry and registration, and a scan placed where its own registration
+        put it carries that registration's error into every later alignment against it (the
+        registration chain then drifts like an odometry: docs/tuning.md "Branch drift6"). Each
+        keyframe's map pose, and the accepted registration pose a factor is anchored at, moves
+        to its estimate: a later factor measures against the scan where it now sits."""
+        reach = 2.0 * self.config.registration.max_range_m
+        last = self._est_rows[k - 1]
+        rows = [a for a in range(k) if np.hypot(*(self._map_poses[a][:2] - last[:2])) <= reach]
+        self._refresh(rows)
+        for a in rows:
+            self._map_poses[a] = self._est_rows[a].copy()
+            if a in self._reg_accepted:
+                self._reg_accepted[a] = self._map_poses[a]
+        self.registration.rebuild([self.scans[a] for a in rows], [self._map_poses[a] for a in rows])
+        self._T_reg_prev = self._map_poses[k - 1]
+        self._rebuilt_upto = self._read_upto
+        self.counts["registration_map_rebuilds"] += 1
+
     def _map_add(self, src: np.ndarray, T_reg: np.ndarray, factor: tuple | None) -> tuple | None:
         self.registration.add(src, T_reg)
+        self._map_poses.append(np.asarray(T_reg, dtype=float).copy())
         self._T_reg_prev = T_reg
         return factor
 
