@@ -68,6 +68,14 @@ class FrontendSection(_Section):
     z_min_m: float = -0.5
     z_max_m: float = 0.5
     min_range_m: float = 0.2
+    #: the point modes whose Doppler gives the radar's forward speed (v_x) to the EKF, when a
+    #: scan also holds points of other modes; the fused scan's v_y, conditioned on that v_x,
+    #: keeps the wide short-mode aperture for the lateral velocity. The short mode's v_x reads
+    #: 0.2-0.6 % low on the train scenes (Doppler leaking from stronger reflectors beyond its
+    #: FOV through the 4-element beam), the long mode's (with the points both modes saw)
+    #: 0.04-0.2 %, the fused scan's 0.12-0.38 % (docs/tuning.md, branch ego6). Empty: the fused
+    #: scan's velocity as it is.
+    speed_modes: list[Literal["long", "short", "both"]] = Field(default_factory=lambda: ["long", "both"])
     #: worker processes that run the DSP front-end's state-free half (reading and decoding the
     #: cubes, range-Doppler, CFAR, angles, fusion) ahead of the loop, which keeps the stateful
     #: half (ego-velocity with the EKF hint, mover memory); the scans are the same bit for bit.

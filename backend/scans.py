@@ -39,6 +39,40 @@ from radarslam.types import (
 EGO_VELOCITY_SIGMA_FLOOR_MPS = 0.02
 
 
+def speed_from_modes(
+    points: np.ndarray,
+    velocity_mps: np.ndarray,
+    cov: np.ndarray,
+    modes: list[str],
+    fit,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's ego-velocity with its v_x from the points of ``modes`` alone (radar frame).
+
+    ``velocity_mps`` / ``cov`` (2,) / (2, 2): the fit on the whole scan; ``fit(points)`` the
+    estimator on a subset (:func:`radarslam.frontend.estimate_ego_velocity` with the source's
+    settings). The subset's v_x replaces the whole scan's, and v_y is the whole scan's fit
+    conditioned on it, v_y + C_yx / C_xx (v_x,modes - v_x), its covariance propagated with the
+    subset's v_x variance (the two fits share points; the conditional keeps the shape of the
+    whole scan's covariance). Why: the short mode's 4-element beam passes the Doppler of
+    stronger reflectors beyond its FOV, whose |v_r| is always below that of any point inside
+    it, so its v_x reads low; its wide aperture still carries v_y. Unchanged when the scan
+    holds no point of ``modes``, only such points, or their fit is rejected (v_x, v_y of a 3D
+    fit).
+    """
+    v, c = np.asarray(velocity_mps, float)[:2], np.asarray(cov, float)[:2, :2]
+    sel = np.isin(points["mode"], modes)
+    if not modes or sel.all() or not sel.any():
+        return v, c
+    res = fit(points[sel])
+    if not res.accepted or not np.all(np.isfinite(res.velocity_mps[:2])) or not np.all(np.isfinite(res.cov)):
+        return v, c
+    vx, var_x = float(res.velocity_mps[0]), float(res.cov[0, 0])
+    g = c[1, 0] / c[0, 0] if c[0, 0] > 0 else 0.0
+    vy = v[1] + g * (vx - v[0])
+    var_y = max(c[1, 1] - g * g * c[0, 0], 0.0) + g * g * var_x
+    return np.array([vx, vy]), np.array([[var_x, g * var_x], [g * var_x, var_y]])
+
+
 @runtime_checkable
 class ScanSource(Protocol):
     """A frame -> :class:`Scan` source. The loop takes the frames through :meth:`stream`, gives
@@ -216,11 +250,30 @@ class FrontendScans:
     def __call__(self, frame: Frame) -> Scan:
         det = self._prefetch.detections(frame) if self._prefetch is not None else None
         if det is not None:
-            return self.fe.classify(det, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
-        if frame.cubes is None:
+            scan = self.fe.classify(det, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
+        elif frame.cubes is None:
             raise RadarSlamError(f"frame {frame.index}: frontend.source 'cubes' but the frame has no cubes")
-        # the frame time lets the front-end's mover memory carry labels across frames
-        return self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
+        else:
+            # the frame time lets the front-end's mover memory carry labels across frames
+            scan = self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
+        if scan.ego_velocity is not None:
+            scan.ego_velocity, scan.ego_velocity_cov = speed_from_modes(
+                scan.points, scan.ego_velocity, scan.ego_velocity_cov, self.config.speed_modes, self._fit
+            )
+        return scan
+
+    def _fit(self, points: np.ndarray):
+        """The front-end's estimator with its own settings (``DualModeFrontend.classify``)."""
+        from radarslam.frontend import estimate_ego_velocity
+        from radarslam.frontend.pipeline import ANGLE_SIGMA_RAD
+
+        return estimate_ego_velocity(
+            points,
+            velocity_resolution_mps=self.fe._vres(),
+            angle_sigma_rad=ANGLE_SIGMA_RAD,
+            hint=self._hint,
+            config=self.fe.config.ego_velocity,
+        )
 
     def close(self) -> None:
         """Stop the worker processes (idempotent)."""
@@ -269,12 +322,15 @@ class PointScans:
             hint = None
             if self._hint is not None and self.use_hint:
                 hint = np.r_[self._hint, 0.0] if use_z else self._hint
-            res = self._estimate(pts, velocity_resolution_mps=self._v_res, hint=hint, use_z=use_z)
+
+            def fit(p: np.ndarray):
+                return self._estimate(p, velocity_resolution_mps=self._v_res, hint=hint, use_z=use_z)
+
+            res = fit(pts)
             pts = pts.copy()
             pts["stationary"] = res.inliers
             if res.accepted:
-                v = np.asarray(res.velocity_mps, float)[:2]
-                cov = np.asarray(res.cov, float)[:2, :2]
+                v, cov = speed_from_modes(pts, res.velocity_mps, res.cov, self.cfg.speed_modes, fit)
                 cov = 0.5 * (cov + cov.T) + np.eye(2) * EGO_VELOCITY_SIGMA_FLOOR_MPS**2
         band = (pts["z"] >= self.cfg.z_min_m) & (pts["z"] <= self.cfg.z_max_m)
         return Scan(pts[band], v, cov)

@@ -15,7 +15,8 @@ Radar ego-velocity, two sources:
   velocity plus white noise (2.2 / 10.6 mm/s in v_x / v_y, the front-end's level), optionally an
   offset and a scale error of v_y (``--vy-bias-mps``, ``--vy-scale``: the front-end's systematic errors).
 
-``python bench/bench_ekf_families.py [--logs DIR [--ego points]] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
+``python bench/bench_ekf_families.py [--logs DIR [--ego points] [--speed-modes long,both|fused]] [--frames N]
+[--set ekf.KEY=VALUE ...] [SOURCES]``
 """
 
 from __future__ import annotations
@@ -58,11 +59,12 @@ def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float
     return [(x, cov) for x in vr]
 
 
-def _log_ego(log, frames):
+def _log_ego(log, frames, speed_modes: list[str]):
     """The DSP front-end's ego-velocity on its stored points: its estimator and covariance as in
-    ``DualModeFrontend.classify`` (without the point-scan path's 2 cm/s floor), the wheels as the hint."""
+    ``DualModeFrontend.classify`` (without the point-scan path's 2 cm/s floor), v_x from the points
+    of ``speed_modes`` as ``backend.scans.FrontendScans`` gives it, the wheels as the hint."""
     from radarslam.backend.config import FrontendSection
-    from radarslam.backend.scans import PointScans
+    from radarslam.backend.scans import PointScans, speed_from_modes
     from radarslam.frontend import estimate_ego_velocity
     from radarslam.frontend.pipeline import ANGLE_SIGMA_RAD
 
@@ -71,20 +73,24 @@ def _log_ego(log, frames):
     for f in frames:
         hint = wheel_hint(f, log.radar_mount)
         pts = f.points[np.isfinite(f.points["radial_velocity"])]
-        res = estimate_ego_velocity(pts, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint)
+
+        def fit(p, hint=hint):
+            return estimate_ego_velocity(p, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint)
+
+        res = fit(pts)
         ok = res.accepted and np.all(np.isfinite(res.velocity_mps))
-        out.append((np.asarray(res.velocity_mps, float)[:2], np.asarray(res.cov, float)[:2, :2]) if ok else None)
+        out.append(speed_from_modes(pts, res.velocity_mps, res.cov, speed_modes, fit) if ok else None)
     return out
 
 
-def _points_ego(log, frames):
+def _points_ego(log, frames, speed_modes: list[str]):
     """The ego-velocity the batch's point-scan path gives the EKF (``backend.scans.PointScans``:
-    the estimator without the angle sigma, its covariance floored at
-    ``EGO_VELOCITY_SIGMA_FLOOR_MPS``), the wheels as the hint."""
+    the estimator without the angle sigma, v_x from the points of ``speed_modes``, its covariance
+    floored at ``EGO_VELOCITY_SIGMA_FLOOR_MPS``), the wheels as the hint."""
     from radarslam.backend.config import FrontendSection
     from radarslam.backend.scans import PointScans
 
-    source = PointScans(FrontendSection(), log.radar_config)
+    source = PointScans(FrontendSection(speed_modes=speed_modes), log.radar_config)
     out = []
     for f in frames:
         hint = wheel_hint(f, log.radar_mount)
@@ -148,15 +154,24 @@ def _open(source: str, logs: Path | None, n: int | None):
 
 
 def scene_row(
-    source: str, cfg: EkfConfig, logs: Path | None, n: int | None, vy=(0.0, 0.0), ego_path: str = "frontend"
+    source: str,
+    cfg: EkfConfig,
+    logs: Path | None,
+    n: int | None,
+    vy=(0.0, 0.0),
+    ego_path: str = "frontend",
+    speed_modes: list[str] | None = None,
 ) -> dict:
+    from radarslam.backend.config import FrontendSection
+
     sc = _scenario(source)
     seed = sc.seed
     log, frames = _open(source, logs, n)
     if logs is None:
         ego = _truth_ego(log, frames, int(seed), *vy)
     else:
-        ego = _points_ego(log, frames) if ego_path == "points" else _log_ego(log, frames)
+        modes = FrontendSection().speed_modes if speed_modes is None else speed_modes
+        ego = _points_ego(log, frames, modes) if ego_path == "points" else _log_ego(log, frames, modes)
     gt_all = log.ground_truth
     t = np.array([f.t for f in frames])
     gt = Trajectory2D(t, *(np.interp(t, gt_all.t, a) for a in (gt_all.x, gt_all.y, np.unwrap(gt_all.yaw))))
@@ -226,6 +241,11 @@ def main(argv: list[str]) -> int:
         default="frontend",
         help="with --logs: the cube path's ego-velocity covariance (frontend) or the batch's point-scan path (points)",
     )
+    ap.add_argument(
+        "--speed-modes",
+        help="with --logs: comma-separated point modes whose fit gives v_x (frontend.speed_modes; "
+        "'fused': the whole scan's); default: the config's",
+    )
     ap.add_argument("--vy-bias-mps", type=float, default=0.0, help="truth inputs: radar v_y offset")
     ap.add_argument("--vy-scale", type=float, default=0.0, help="truth inputs: radar v_y scale error")
     ap.add_argument("--set", action="append", default=[], help="ekf.KEY=VALUE (EkfConfig field)")
@@ -237,11 +257,12 @@ def main(argv: list[str]) -> int:
         k, v = kv.split("=", 1)
         upd[k.removeprefix("ekf.")] = yaml.safe_load(v)
     cfg = EkfConfig(**upd)
+    modes = None if a.speed_modes is None else ([] if a.speed_modes == "fused" else a.speed_modes.split(","))
     rows = []
     for s in a.sources:
         if a.logs is not None and not (_log_dir(a.logs, s) / "manifest.json").exists():
             continue
-        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale), a.ego)
+        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale), a.ego, modes)
         rows.append(r)
         print(_fmt(r), flush=True)
     if rows:
