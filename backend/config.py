@@ -76,6 +76,10 @@ class FrontendSection(_Section):
     #: 0.04-0.2 %, the fused scan's 0.12-0.38 % (docs/tuning.md, branch ego6). Empty: the fused
     #: scan's velocity as it is.
     speed_modes: list[Literal["long", "short", "both"]] = Field(default_factory=lambda: ["long", "both"])
+    #: a speed point (of ``speed_modes``, within the long mode's FOV) with another point of the
+    #: scan beyond that FOV within this range difference (m) is left out of the speed fit: the
+    #: reflector's Doppler leaks into its beam and reads low (1.5 long range cells; 0: keep all)
+    speed_same_range_m: float = Field(0.15, ge=0.0)
     #: worker processes that run the DSP front-end's state-free half (reading and decoding the
     #: cubes, range-Doppler, CFAR, angles, fusion) ahead of the loop, which keeps the stateful
     #: half (ego-velocity with the EKF hint, mover memory); the scans are the same bit for bit.

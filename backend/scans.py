@@ -39,29 +39,54 @@ from radarslam.types import (
 EGO_VELOCITY_SIGMA_FLOOR_MPS = 0.02
 
 
+def speed_points(points: np.ndarray, modes: list[str], fov_deg: float, same_range_m: float) -> np.ndarray:
+    """(N,) the points whose Doppler gives the forward speed: those of ``modes`` within
+    ``fov_deg`` of boresight, except where another point of the scan lies beyond ``fov_deg`` within
+    ``same_range_m`` of their range (0: no exclusion); every point when ``modes`` is empty or
+    every point is of ``modes``.
+
+    Why the exclusion: a reflector beyond the FOV in the same range cell leaks into the beam of a
+    point inside it, and its |v_r| is always the smaller (|v| cos theta), so it pulls the point's
+    Doppler low. Such reflectors are seen by the wider short mode; on the train scenes the long
+    points beside one read |v_r| 0.2-1.0 % low, the others 0.0-0.2 % (docs/tuning.md, branch ego6).
+    """
+    sel = np.isin(points["mode"], modes)
+    if (
+        not modes or sel.all()
+    ):  # no choice made, or a single-mode scan (a TI radar's points are all "long"): nothing to choose
+        return sel
+    az_deg = np.degrees(np.abs(np.arctan2(points["y"], points["x"])))
+    sel &= az_deg <= fov_deg
+    beyond = points["range"][az_deg > fov_deg]
+    if same_range_m > 0 and beyond.size and sel.any():
+        r = points["range"][sel]
+        near = np.abs(r[:, None] - beyond[None, :]).min(axis=1) <= same_range_m
+        sel[np.nonzero(sel)[0][near]] = False
+    return sel
+
+
 def speed_from_modes(
     points: np.ndarray,
     velocity_mps: np.ndarray,
     cov: np.ndarray,
-    modes: list[str],
+    sel: np.ndarray,
     fit,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The scan's ego-velocity with its v_x from the points of ``modes`` alone (radar frame).
+    """The scan's ego-velocity with its v_x from the points ``sel`` alone (radar frame).
 
-    ``velocity_mps`` / ``cov`` (2,) / (2, 2): the fit on the whole scan; ``fit(points)`` the
-    estimator on a subset (:func:`radarslam.frontend.estimate_ego_velocity` with the source's
-    settings). The subset's v_x replaces the whole scan's, and v_y is the whole scan's fit
-    conditioned on it, v_y + C_yx / C_xx (v_x,modes - v_x), its covariance propagated with the
-    subset's v_x variance (the two fits share points; the conditional keeps the shape of the
-    whole scan's covariance). Why: the short mode's 4-element beam passes the Doppler of
-    stronger reflectors beyond its FOV, whose |v_r| is always below that of any point inside
-    it, so its v_x reads low; its wide aperture still carries v_y. Unchanged when the scan
-    holds no point of ``modes``, only such points, or their fit is rejected (v_x, v_y of a 3D
-    fit).
+    ``velocity_mps`` / ``cov`` (2,) / (2, 2): the fit on the whole scan; ``sel`` (N,) bool, e.g.
+    :func:`speed_points`; ``fit(points)`` the estimator on a subset
+    (:func:`radarslam.frontend.estimate_ego_velocity` with the source's settings). The subset's
+    v_x replaces the whole scan's, and v_y is the whole scan's fit conditioned on it,
+    v_y + C_yx / C_xx (v_x,sel - v_x), its covariance propagated with the subset's v_x variance
+    (the two fits share points; the conditional keeps the shape of the whole scan's covariance).
+    Why: the short mode's 4-element beam passes the Doppler of stronger reflectors at other
+    azimuths in the same range cell, and those beyond its FOV always have the smaller |v_r|, so
+    its v_x reads low; its wide aperture still carries v_y. Unchanged when ``sel`` selects no
+    point or every point, or the subset's fit is rejected (v_x, v_y of a 3D fit).
     """
     v, c = np.asarray(velocity_mps, float)[:2], np.asarray(cov, float)[:2, :2]
-    sel = np.isin(points["mode"], modes)
-    if not modes or sel.all() or not sel.any():
+    if sel.all() or not sel.any():
         return v, c
     res = fit(points[sel])
     if not res.accepted or not np.all(np.isfinite(res.velocity_mps[:2])) or not np.all(np.isfinite(res.cov)):
@@ -256,9 +281,11 @@ class FrontendScans:
         else:
             # the frame time lets the front-end's mover memory carry labels across frames
             scan = self.fe.process(frame.cubes, hint_velocity_radar_mps=self._hint, t_s=float(frame.t))
-        if scan.ego_velocity is not None:
+        if scan.ego_velocity is not None and self.config.speed_modes:
+            fov_deg = self.fe.radar_config.long.fov_deg
+            sel = speed_points(scan.points, self.config.speed_modes, fov_deg, self.config.speed_same_range_m)
             scan.ego_velocity, scan.ego_velocity_cov = speed_from_modes(
-                scan.points, scan.ego_velocity, scan.ego_velocity_cov, self.config.speed_modes, self._fit
+                scan.points, scan.ego_velocity, scan.ego_velocity_cov, sel, self._fit
             )
         return scan
 
@@ -294,11 +321,14 @@ class PointScans:
     name = "points"
 
     def __init__(self, config: FrontendSection, radar_config=None, use_hint: bool = True):
-        from radarslam.frontend import estimate_ego_velocity
+        from radarslam.frontend import RadarConfig, estimate_ego_velocity
 
         self.cfg = config
         self._estimate = estimate_ego_velocity
         self._v_res = float(radar_config.long.velocity_resolution_mps) if radar_config is not None else 0.315
+        # the speed points' FOV: a source without a radar config (a TI bag's points are all
+        # "long") has no other mode, so the default radar's long FOV only bounds the selection
+        self._speed_fov_deg = float((radar_config or RadarConfig.default()).long.fov_deg)
         self._hint: np.ndarray | None = None
         self.use_hint = bool(use_hint)
 
@@ -330,7 +360,8 @@ class PointScans:
             pts = pts.copy()
             pts["stationary"] = res.inliers
             if res.accepted:
-                v, cov = speed_from_modes(pts, res.velocity_mps, res.cov, self.cfg.speed_modes, fit)
+                sel = speed_points(pts, self.cfg.speed_modes, self._speed_fov_deg, self.cfg.speed_same_range_m)
+                v, cov = speed_from_modes(pts, res.velocity_mps, res.cov, sel, fit)
                 cov = 0.5 * (cov + cov.T) + np.eye(2) * EGO_VELOCITY_SIGMA_FLOOR_MPS**2
         band = (pts["z"] >= self.cfg.z_min_m) & (pts["z"] <= self.cfg.z_max_m)
         return Scan(pts[band], v, cov)

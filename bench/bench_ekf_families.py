@@ -15,8 +15,8 @@ Radar ego-velocity, two sources:
   velocity plus white noise (2.2 / 10.6 mm/s in v_x / v_y, the front-end's level), optionally an
   offset and a scale error of v_y (``--vy-bias-mps``, ``--vy-scale``: the front-end's systematic errors).
 
-``python bench/bench_ekf_families.py [--logs DIR [--ego points] [--speed-modes long,both|fused]] [--frames N]
-[--set ekf.KEY=VALUE ...] [SOURCES]``
+``python bench/bench_ekf_families.py [--logs DIR [--ego points] [--speed-modes long,both|fused]
+[--speed-same-range-m M]] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
 """
 
 from __future__ import annotations
@@ -59,38 +59,39 @@ def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float
     return [(x, cov) for x in vr]
 
 
-def _log_ego(log, frames, speed_modes: list[str]):
+def _log_ego(log, frames, section):
     """The DSP front-end's ego-velocity on its stored points: its estimator and covariance as in
     ``DualModeFrontend.classify`` (without the point-scan path's 2 cm/s floor), v_x from the points
-    of ``speed_modes`` as ``backend.scans.FrontendScans`` gives it, the wheels as the hint."""
-    from radarslam.backend.config import FrontendSection
-    from radarslam.backend.scans import PointScans, speed_from_modes
+    of the section's ``speed_modes`` as ``backend.scans.FrontendScans`` gives it, the wheels as the hint."""
+    from radarslam.backend.scans import PointScans, speed_from_modes, speed_points
     from radarslam.frontend import estimate_ego_velocity
     from radarslam.frontend.pipeline import ANGLE_SIGMA_RAD
 
-    vres = PointScans(FrontendSection(), log.radar_config)._v_res
+    source = PointScans(section, log.radar_config)
     out = []
     for f in frames:
         hint = wheel_hint(f, log.radar_mount)
         pts = f.points[np.isfinite(f.points["radial_velocity"])]
 
         def fit(p, hint=hint):
-            return estimate_ego_velocity(p, velocity_resolution_mps=vres, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint)
+            return estimate_ego_velocity(
+                p, velocity_resolution_mps=source._v_res, angle_sigma_rad=ANGLE_SIGMA_RAD, hint=hint
+            )
 
         res = fit(pts)
         ok = res.accepted and np.all(np.isfinite(res.velocity_mps))
-        out.append(speed_from_modes(pts, res.velocity_mps, res.cov, speed_modes, fit) if ok else None)
+        sel = speed_points(pts, section.speed_modes, source._speed_fov_deg, section.speed_same_range_m)
+        out.append(speed_from_modes(pts, res.velocity_mps, res.cov, sel, fit) if ok else None)
     return out
 
 
-def _points_ego(log, frames, speed_modes: list[str]):
+def _points_ego(log, frames, section):
     """The ego-velocity the batch's point-scan path gives the EKF (``backend.scans.PointScans``:
-    the estimator without the angle sigma, v_x from the points of ``speed_modes``, its covariance
+    the estimator without the angle sigma, v_x from the section's speed points, its covariance
     floored at ``EGO_VELOCITY_SIGMA_FLOOR_MPS``), the wheels as the hint."""
-    from radarslam.backend.config import FrontendSection
     from radarslam.backend.scans import PointScans
 
-    source = PointScans(FrontendSection(speed_modes=speed_modes), log.radar_config)
+    source = PointScans(section, log.radar_config)
     out = []
     for f in frames:
         hint = wheel_hint(f, log.radar_mount)
@@ -160,7 +161,7 @@ def scene_row(
     n: int | None,
     vy=(0.0, 0.0),
     ego_path: str = "frontend",
-    speed_modes: list[str] | None = None,
+    section=None,
 ) -> dict:
     from radarslam.backend.config import FrontendSection
 
@@ -170,8 +171,8 @@ def scene_row(
     if logs is None:
         ego = _truth_ego(log, frames, int(seed), *vy)
     else:
-        modes = FrontendSection().speed_modes if speed_modes is None else speed_modes
-        ego = _points_ego(log, frames, modes) if ego_path == "points" else _log_ego(log, frames, modes)
+        section = FrontendSection() if section is None else section
+        ego = _points_ego(log, frames, section) if ego_path == "points" else _log_ego(log, frames, section)
     gt_all = log.ground_truth
     t = np.array([f.t for f in frames])
     gt = Trajectory2D(t, *(np.interp(t, gt_all.t, a) for a in (gt_all.x, gt_all.y, np.unwrap(gt_all.yaw))))
@@ -246,6 +247,7 @@ def main(argv: list[str]) -> int:
         help="with --logs: comma-separated point modes whose fit gives v_x (frontend.speed_modes; "
         "'fused': the whole scan's); default: the config's",
     )
+    ap.add_argument("--speed-same-range-m", type=float, help="with --logs: frontend.speed_same_range_m")
     ap.add_argument("--vy-bias-mps", type=float, default=0.0, help="truth inputs: radar v_y offset")
     ap.add_argument("--vy-scale", type=float, default=0.0, help="truth inputs: radar v_y scale error")
     ap.add_argument("--set", action="append", default=[], help="ekf.KEY=VALUE (EkfConfig field)")
@@ -257,12 +259,19 @@ def main(argv: list[str]) -> int:
         k, v = kv.split("=", 1)
         upd[k.removeprefix("ekf.")] = yaml.safe_load(v)
     cfg = EkfConfig(**upd)
-    modes = None if a.speed_modes is None else ([] if a.speed_modes == "fused" else a.speed_modes.split(","))
+    from radarslam.backend.config import FrontendSection
+
+    fe_upd = {}
+    if a.speed_modes is not None:
+        fe_upd["speed_modes"] = [] if a.speed_modes == "fused" else a.speed_modes.split(",")
+    if a.speed_same_range_m is not None:
+        fe_upd["speed_same_range_m"] = a.speed_same_range_m
+    section = FrontendSection(**fe_upd)
     rows = []
     for s in a.sources:
         if a.logs is not None and not (_log_dir(a.logs, s) / "manifest.json").exists():
             continue
-        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale), a.ego, modes)
+        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale), a.ego, section)
         rows.append(r)
         print(_fmt(r), flush=True)
     if rows:
