@@ -5,7 +5,8 @@ short mode's alone, the fused scan as ``DualModeFrontend.process`` gives it (the
 the hint) and the speed the back-end gives the EKF (``speed``: v_x from the default
 ``frontend.speed_modes`` points, ``backend.scans.speed_from_modes``), against the true
 radar-frame velocity (``geometry.radar_velocity`` of the scenario's twist). Printed over the
-frames driving straight (|w| < 0.01 rad/s, v > 0.1 m/s): the mean relative v_x error with its standard error, and the mean v_y error.
+frames driving straight (|w| < 0.01 rad/s, v > 0.1 m/s): the mean relative v_x error with its
+standard error, and the mean v_y error.
 
 ``python bench/ego_velocity_bias.py SOURCE [--frames N] [--stride S] [--frontend JSON]``, e.g.
 ``family:corridor:3 --frames 300 --stride 2`` (tuning seeds < 1000 only).
