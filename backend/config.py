@@ -78,8 +78,10 @@ class FrontendSection(_Section):
     speed_modes: list[Literal["long", "short", "both"]] = Field(default_factory=lambda: ["long", "both"])
     #: a speed point (of ``speed_modes``, within the long mode's FOV) with another point of the
     #: scan beyond that FOV within this range difference (m) is left out of the speed fit: the
-    #: reflector's Doppler leaks into its beam and reads low (1.5 long range cells; 0: keep all)
-    speed_same_range_m: float = Field(0.15, ge=0.0)
+    #: reflector's Doppler leaks into its beam and reads low. 0 (default): keep all. 0.15 (1.5
+    #: long range cells) took the train scenes' v_x error from -0.101 to -0.076 %, but the
+    #: built-in loop at RANSAC seed 0 then kept a false closure (docs/tuning.md, branch ego6)
+    speed_same_range_m: float = Field(0.0, ge=0.0)
     #: worker processes that run the DSP front-end's state-free half (reading and decoding the
     #: cubes, range-Doppler, CFAR, angles, fusion) ahead of the loop, which keeps the stateful
     #: half (ego-velocity with the EKF hint, mover memory); the scans are the same bit for bit.
