@@ -516,44 +516,49 @@ def _best(res, cfg, r: int, lap_closures: bool, repeat: dict[int, int]) -> dict:
     }
 
 
+def _length_rows(name: str, r: int, o: dict, what: str) -> list[dict]:
+    """The rows of one replay length: keyframes and closures, the lap closures kept, the ATE,
+    the graph stage per keyframe."""
+    rows = []
+    rows.append(
+        _row(
+            f"loop x{r} {name}: keyframes / closures / kept by the final batch",
+            f"{o['keyframes']} / {o['loops']} / {o['loops_kept']}",
+            what,
+        )
+    )
+    if o["lap_closures"]:
+        rows.append(
+            _row(
+                f"loop x{r} {name}: lap-to-lap closures kept by the final batch",
+                f"{o['lap_closures_kept']} of {o['lap_closures']}",
+                "(true closures: a batch that drops them solves a cheaper problem)",
+            )
+        )
+    rows.append(
+        _row(
+            f"loop x{r} {name}: keyframe ATE, final batch / online iSAM2",
+            f"{o['ate_final_m']:.3f} / {o['ate_online_m']:.3f}",
+            "m, against the replay's truth (evo SE(2) alignment; lap_deltas)",
+        )
+    )
+    spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
+    rows.append(
+        _row(
+            f"loop x{r} {name}: graph stage per keyframe",
+            1e3 * _total(o) / o["keyframes"],
+            f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. {max(spread):.3f})",
+        )
+    )
+    return rows
+
+
 def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> list[dict]:
     """One variant's rows (with or without the lap-to-lap closures): keyframes, cost per keyframe,
     growth exponents, and each part per keyframe with its own exponent."""
     hi = reps[-1]
     at = ", ".join(f"x{r}" for r in reps)  # the lengths, for the labels
-    rows = []
-    for r in reps:
-        o = runs[r]
-        rows.append(
-            _row(
-                f"loop x{r} {name}: keyframes / closures / kept by the final batch",
-                f"{o['keyframes']} / {o['loops']} / {o['loops_kept']}",
-                what,
-            )
-        )
-        if o["lap_closures"]:
-            rows.append(
-                _row(
-                    f"loop x{r} {name}: lap-to-lap closures kept by the final batch",
-                    f"{o['lap_closures_kept']} of {o['lap_closures']}",
-                    "(true closures: a batch that drops them solves a cheaper problem)",
-                )
-            )
-        rows.append(
-            _row(
-                f"loop x{r} {name}: keyframe ATE, final batch / online iSAM2",
-                f"{o['ate_final_m']:.3f} / {o['ate_online_m']:.3f}",
-                "m, against the replay's truth (evo SE(2) alignment; lap_deltas)",
-            )
-        )
-        spread = [1e3 * t / o["keyframes"] for t in o["run_totals"]]
-        rows.append(
-            _row(
-                f"loop x{r} {name}: graph stage per keyframe",
-                1e3 * _total(o) / o["keyframes"],
-                f"ms (each part's fastest of {len(spread)} runs; whole runs {min(spread):.3f} .. {max(spread):.3f})",
-            )
-        )
+    rows = [row for r in reps for row in _length_rows(name, r, runs[r], what)]
     lo, top = runs[reps[0]], runs[hi]
     rows.append(
         _row(
