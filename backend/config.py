@@ -73,9 +73,11 @@ class FrontendSection(_Section):
     #: keeps the wide short-mode aperture for the lateral velocity. The short mode's v_x reads
     #: 0.2-0.6 % low on the train scenes (Doppler leaking from stronger reflectors beyond its
     #: FOV through the 4-element beam), the long mode's (with the points both modes saw)
-    #: 0.04-0.2 %, the fused scan's 0.12-0.38 % (docs/tuning.md, branch ego6). Empty: the fused
-    #: scan's velocity as it is.
-    speed_modes: list[Literal["long", "short", "both"]] = Field(default_factory=lambda: ["long", "both"])
+    #: 0.04-0.2 %, the fused scan's 0.12-0.38 % (docs/tuning.md, branch ego6). Empty (default):
+    #: the fused scan's velocity as it is. ["long", "both"] makes the EKF better on the train
+    #: families, but the built-in corridor's SLAM and map worse with the registration map rebuilt
+    #: from the graph (docs/tuning.md, "Lead, session 10"), so it is not the default.
+    speed_modes: list[Literal["long", "short", "both"]] = Field(default_factory=list)
     #: a speed point (of ``speed_modes``, within the long mode's FOV) with another point of the
     #: scan beyond that FOV within this range difference (m) is left out of the speed fit: the
     #: reflector's Doppler leaks into its beam and reads low. 0 (default): keep all. 0.15 (1.5
