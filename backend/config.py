@@ -207,6 +207,11 @@ class GraphConfig(_Section):
     #: update, the local map rebuilt from the graph's estimate of the keyframes in range;
     #: docs/tuning.md "Branch drift6"); laser keeps "registration" (not measured there)
     registration_map: Literal["registration", "graph"] = "graph"
+    #: with ``registration_map: graph``, the rebuilt map holds at most this many keyframes (the
+    #: latest of those in range): on a building revisited lap after lap every keyframe stays in
+    #: range, and a rebuild from all of them costs in proportion to the whole run (quadratic
+    #: over it). 200 is more than the built-in loop's 168 keyframes, which are all in range.
+    registration_map_keyframes: int = Field(200, ge=1)
     #: the yaw-rate bias left in the EKF increments, learnt from the accepted registrations
     #: (radarslam.backend.yaw_bias) and removed from each new odometry factor: prior sigma,
     #: random walk, gate (sigmas)

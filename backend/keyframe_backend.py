@@ -306,7 +306,8 @@ class KeyframeBackend:
         to its estimate: a later factor measures against the scan where it now sits."""
         reach = 2.0 * self.config.registration.max_range_m
         last = self._est_rows[k - 1]
-        rows = [a for a in range(k) if np.hypot(*(self._map_poses[a][:2] - last[:2])) <= reach]
+        dist_m = np.hypot(*(np.asarray(self._map_poses[:k])[:, :2] - last[:2]).T)
+        rows = np.flatnonzero(dist_m <= reach)[-self.config.graph.registration_map_keyframes :].tolist()
         self._refresh(rows)
         for a in rows:
             self._map_poses[a] = self._est_rows[a].copy()

@@ -268,6 +268,10 @@ class _RecordedRegistration:
         # no recorded result (an empty map, or a lap's first keyframe): no registration factor
         return self._outcome().registration is None
 
+    def rebuild(self, scans, poses) -> None:
+        """Nothing to rebuild: the recorded results were aligned against the recorded run's map
+        (``graph.registration_map`` there); the back-end's re-reads of the rows stay timed."""
+
     def register(self, src, guess):
         from dataclasses import replace
 
