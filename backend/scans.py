@@ -285,22 +285,13 @@ class FrontendScans:
             fov_deg = self.fe.radar_config.long.fov_deg
             sel = speed_points(scan.points, self.config.speed_modes, fov_deg, self.config.speed_same_range_m)
             scan.ego_velocity, scan.ego_velocity_cov = speed_from_modes(
-                scan.points, scan.ego_velocity, scan.ego_velocity_cov, sel, self._fit
+                scan.points,
+                scan.ego_velocity,
+                scan.ego_velocity_cov,
+                sel,
+                lambda p: self.fe.ego_velocity(p, self._hint),
             )
         return scan
-
-    def _fit(self, points: np.ndarray):
-        """The front-end's estimator with its own settings (``DualModeFrontend.classify``)."""
-        from radarslam.frontend import estimate_ego_velocity
-        from radarslam.frontend.pipeline import ANGLE_SIGMA_RAD
-
-        return estimate_ego_velocity(
-            points,
-            velocity_resolution_mps=self.fe._vres(),
-            angle_sigma_rad=ANGLE_SIGMA_RAD,
-            hint=self._hint,
-            config=self.fe.config.ego_velocity,
-        )
 
     def close(self) -> None:
         """Stop the worker processes (idempotent)."""

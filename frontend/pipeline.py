@@ -463,17 +463,7 @@ class DualModeFrontend:
         timings = dict(det.timings)
         vres = self._vres()
         hint = None if hint_velocity_radar_mps is None else np.asarray(hint_velocity_radar_mps, dtype=float)[:2]
-        ego = (
-            estimate_ego_velocity(
-                pts,
-                velocity_resolution_mps=vres,
-                angle_sigma_rad=ANGLE_SIGMA_RAD,
-                hint=hint,
-                config=self.config.ego_velocity,
-            )
-            if pts.size
-            else None
-        )
+        ego = self.ego_velocity(pts, hint) if pts.size else None
         v_use = None
         if ego is not None and ego.accepted:
             v_use = ego.velocity_mps
@@ -527,6 +517,18 @@ class DualModeFrontend:
             ego_velocity_cov=ego.cov.copy() if accepted else None,
             stats=stats,
             ego=ego,
+        )
+
+    def ego_velocity(self, points: np.ndarray, hint_velocity_radar_mps: np.ndarray | None = None):
+        """The ego-velocity estimator on ``points`` with this front-end's settings (its velocity
+        resolution, angle sigma and ``ego_velocity`` config), as :meth:`classify` runs it."""
+        hint = None if hint_velocity_radar_mps is None else np.asarray(hint_velocity_radar_mps, dtype=float)[:2]
+        return estimate_ego_velocity(
+            points,
+            velocity_resolution_mps=self._vres(),
+            angle_sigma_rad=ANGLE_SIGMA_RAD,
+            hint=hint,
+            config=self.config.ego_velocity,
         )
 
     def _vres(self) -> float:
