@@ -29,6 +29,7 @@ from radarslam.backend.registration import (
     effective_count,
     evaluate_alignment,
     map_distributions,
+    nearest_inliers,
     refine_point_to_distribution,
     to_xyz,
 )
@@ -509,8 +510,8 @@ class LoopCloser:
         """The share of ``src`` placed at ``pose`` within ``inlier_distance_m`` of the target (the
         fitness :func:`evaluate_alignment` reports)."""
         with self.profile("loop.icp_fitness"):
-            d, _ = target_tree(tgt).query(transform_xy(pose, src), k=1)
-            return int(np.count_nonzero(d <= self.config.inlier_distance_m)) / max(len(src), 1)
+            _, inl = nearest_inliers(target_tree(tgt), src, pose, self.config.inlier_distance_m)
+            return int(inl.sum()) / max(len(src), 1)
 
     def _refined(self, dist: MapDistributions, src: np.ndarray, pose: np.ndarray) -> np.ndarray:
         with self.profile("loop.refine"):

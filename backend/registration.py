@@ -323,6 +323,16 @@ def covariance_from_hessian(H: np.ndarray, chi2: float, n: int, cfg, n_eff: int 
     return 0.5 * (cov + cov.T)
 
 
+def nearest_inliers(
+    tree, src_xy: np.ndarray, pose: np.ndarray, inlier_distance_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) each point of ``src_xy`` placed at ``pose``: its distance to the nearest point of
+    ``tree`` (a cKDTree or BoundedNearest over the map) and whether it is within
+    ``inlier_distance_m`` (the inliers that fitness counts)."""
+    d, _ = tree.query(transform_xy(pose, src_xy), k=1)
+    return d, d <= inlier_distance_m
+
+
 def evaluate_alignment(
     map_xy: np.ndarray,
     src_xy: np.ndarray,
@@ -336,8 +346,7 @@ def evaluate_alignment(
     """Fitness, RMSE and covariance of ``src_xy`` placed at ``pose`` against ``map_xy``; the
     map's k-d tree and statistics are built unless given (the caller's, on the same map)."""
     tree = tree if tree is not None else cKDTree(map_xy)
-    d, _ = tree.query(transform_xy(pose, src_xy), k=1)
-    inl = d <= inlier_distance_m
+    d, inl = nearest_inliers(tree, src_xy, pose, inlier_distance_m)
     n_in = int(inl.sum())
     if n_in >= 3:
         stats = stats if stats is not None else MapDistributions(map_xy, cfg)
@@ -454,8 +463,8 @@ class ScanToMapRegistration:
         if dist is not None:
             with self.profile("registration.refine"):
                 p = refine_point_to_distribution(dist, src_xy, p_icp, self.config)
-        d, _ = tree.query(transform_xy(p, src_xy), k=1)
-        return int(np.sum(d <= self.config.inlier_distance_m)), p
+        _, inl = nearest_inliers(tree, src_xy, p, self.config.inlier_distance_m)
+        return int(inl.sum()), p
 
     def rebuild(self, scans: list[np.ndarray], poses: np.ndarray) -> None:
         """Clear the local map and insert ``scans`` (robot frame) at ``poses`` (T_map_scan), in
