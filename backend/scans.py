@@ -51,9 +51,8 @@ def speed_points(points: np.ndarray, modes: list[str], fov_deg: float, same_rang
     points beside one read |v_r| 0.2-1.0 % low, the others 0.0-0.2 % (docs/tuning.md, branch ego6).
     """
     sel = np.isin(points["mode"], modes)
-    if (
-        not modes or sel.all()
-    ):  # no choice made, or a single-mode scan (a TI radar's points are all "long"): nothing to choose
+    # no choice made, or a single-mode scan (a TI radar's points are all "long"): nothing to choose
+    if not modes or sel.all():
         return sel
     az_deg = np.degrees(np.abs(np.arctan2(points["y"], points["x"])))
     sel &= az_deg <= fov_deg
