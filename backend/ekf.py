@@ -423,7 +423,12 @@ class OdometryEKF:
     @property
     def stats(self) -> dict[str, float]:
         """The counts of :class:`EkfStats` and the current calibration estimates with their
-        1-sigma (wheel scale, wheel and gyro yaw-rate bias in deg/s), to set against the truth."""
+        1-sigma (wheel scale, wheel and gyro yaw-rate bias in deg/s), to set against the truth.
+
+        With wheels and a gyro, also the two combinations of their biases that observability
+        separates: the difference ``bias_difference`` (what co-timed samples observe) and the
+        1-sigma of their mean ``bias_mean_sigma_degps`` (what nothing observes: it keeps its
+        prior, and the heading drifts with its error)."""
         P = self._kf.P
         x = self._kf.x
         out: dict[str, float] = self._stats.as_dict()
@@ -431,6 +436,11 @@ class OdometryEKF:
         for key, i in (("yaw_rate_bias", IBIAS), ("gyro_bias", IGBIAS)):
             out[f"{key}_degps"] = math.degrees(float(x[i]))
             out[f"{key}_sigma_degps"] = math.degrees(math.sqrt(P[i, i]))
+        var_diff = P[IBIAS, IBIAS] + P[IGBIAS, IGBIAS] - 2.0 * P[IBIAS, IGBIAS]
+        var_mean = 0.25 * (P[IBIAS, IBIAS] + P[IGBIAS, IGBIAS] + 2.0 * P[IBIAS, IGBIAS])
+        out["bias_difference_degps"] = math.degrees(float(x[IBIAS] - x[IGBIAS]))
+        out["bias_difference_sigma_degps"] = math.degrees(math.sqrt(max(var_diff, 0.0)))
+        out["bias_mean_sigma_degps"] = math.degrees(math.sqrt(max(var_mean, 0.0)))
         return out
 
     # ---- keyframe increments ---------------------------------------------------------------

@@ -13,10 +13,21 @@ Radar ego-velocity, two sources:
   ``backend.scans.PointScans``, the estimator without the angle sigma, floored at 2 cm/s);
 - otherwise ``family:NAME:SEED`` sources simulated without cubes, and the true radar-frame
   velocity plus white noise (2.2 / 10.6 mm/s in v_x / v_y, the front-end's level), optionally an
-  offset and a scale error of v_y (``--vy-bias-mps``, ``--vy-scale``: the front-end's systematic errors).
+  offset and a scale error of v_y (``--vy-bias-mps``, ``--vy-scale``: the front-end's systematic
+  errors) and a scale error of v_x (``--vx-scale``, the front-end's speed reads -0.1..-0.45 % low).
+  ``--seeds A:B`` runs every family at the train seeds A..B-1 this way (the radar does not reach
+  the heading, so the heading figures of many seeds need no cubes).
+
+Per scene, besides the figures: the information each calibration state took from the data,
+``1 - sigma_post^2 / sigma_prior^2`` (``info``: scale, wheel bias, gyro bias, and with a gyro the
+difference and mean of the two biases: co-timed samples observe the difference, nothing the mean),
+the ATE of the wheels had their scale been exact (``wheel@true scale``: where the wheels' own scale
+error offsets their heading drift the EKF's better speed loses ATE to them), and the wheels' final
+heading error beyond their bias (``wheel heading - bias t``: their noise and the forward hold's
+steps at turns, which can offset their bias drift).
 
 ``python bench/bench_ekf_families.py [--logs DIR [--ego points] [--speed-modes long,both|fused]
-[--speed-same-range-m M]] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
+[--speed-same-range-m M]] [--seeds A:B] [--frames N] [--set ekf.KEY=VALUE ...] [SOURCES]``
 """
 
 from __future__ import annotations
@@ -34,12 +45,11 @@ from radarslam.backend.ekf import EkfConfig, EkfRun, run_ekf
 from radarslam.backend.odometry import integrate_wheel_odometry
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
-TRAIN = [
-    f"family:{f}:{s}"
-    for s in (1, 2)
-    for f in ("office", "loop", "corridor", "l_corridor", "glass_loop", "t_junction", "u_corridor")
-]
+FAMILIES = ("office", "loop", "corridor", "l_corridor", "glass_loop", "t_junction", "u_corridor")
+TRAIN = [f"family:{f}:{s}" for s in (1, 2) for f in FAMILIES]
 NOISE_MPS = (0.0022, 0.0106)  # the front-end on family:office:1 / loop:1 points, sd per axis
+#: "no worse" to the resolution the reports print, as bench_families counts it
+PARITY_ATE_M, PARITY_HEADING_DEG = 0.001, 0.01
 
 
 def _metrics(gt: Trajectory2D, est: Trajectory2D) -> tuple[float, float, float]:
@@ -50,9 +60,10 @@ def _metrics(gt: Trajectory2D, est: Trajectory2D) -> tuple[float, float, float]:
     return ate(ref, e)["rmse"], ate(ref, e, rotation=True)["rmse"], (r["rmse"] if r else math.nan)
 
 
-def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float = 0.0):
+def _truth_ego(sim, frames, seed: int, vy_bias_mps: float = 0.0, vy_scale: float = 0.0, vx_scale: float = 0.0):
     rng = np.random.default_rng(seed)
     vr = radar_velocity_truth(sim, np.array([f.t for f in frames]))
+    vr[:, 0] = (1.0 + vx_scale) * vr[:, 0]
     vr[:, 1] = (1.0 + vy_scale) * vr[:, 1] + vy_bias_mps
     vr = vr + rng.normal(0.0, 1.0, vr.shape) * np.array(NOISE_MPS)
     cov = np.diag(np.square(NOISE_MPS))
@@ -154,12 +165,38 @@ def _open(source: str, logs: Path | None, n: int | None):
     return log, [Frame(index=i, t=float(t[i]), odometry=log.odometry(i), imu=log.imu(i)) for i in range(n)]
 
 
+def _information(stats: dict, cfg: EkfConfig, gyro: bool) -> dict[str, float]:
+    """``1 - sigma_post^2 / sigma_prior^2`` of each calibration state (0: nothing learnt, the
+    state kept its prior; 1: fully observed); with a gyro also of the biases' difference and mean."""
+    radar_var = cfg.radar_scale_sigma**2 if stats["radar_accepted"] else 0.0
+    priors = {
+        "scale": (stats["scale_sigma"], math.sqrt(cfg.init_scale_sigma**2 + radar_var)),
+        "bias": (stats["yaw_rate_bias_sigma_degps"], cfg.init_yaw_rate_bias_sigma_degps),
+    }
+    if gyro:
+        sw, sg = cfg.init_yaw_rate_bias_sigma_degps, cfg.init_gyro_bias_sigma_degps
+        priors["gyro"] = (stats["gyro_bias_sigma_degps"], sg)
+        priors["diff"] = (stats["bias_difference_sigma_degps"], math.hypot(sw, sg))
+        priors["mean"] = (stats["bias_mean_sigma_degps"], 0.5 * math.hypot(sw, sg))
+    return {k: 1.0 - (post / prior) ** 2 for k, (post, prior) in priors.items()}
+
+
+def _wheel_diagnostics(samples: OdometrySamples, start, gt: Trajectory2D, noise) -> tuple[float, float]:
+    """The wheels' ATE had their scale been exact, and their final heading error beyond their
+    bias drift (deg): the two pieces of luck that can put the wheels ahead of a better filter."""
+    exact = OdometrySamples(samples.t, samples.v_mps / (1.0 + noise.scale_error), samples.w_radps)
+    ate_exact = _metrics(gt, integrate_wheel_odometry(exact, start, times=gt.t))[0]
+    wheel = integrate_wheel_odometry(samples, start, times=gt.t)
+    final = math.degrees(math.remainder(wheel.yaw[-1] - gt.yaw[-1], 2.0 * math.pi))
+    return ate_exact, final - noise.yaw_rate_bias * (gt.t[-1] - gt.t[0])
+
+
 def scene_row(
     source: str,
     cfg: EkfConfig,
     logs: Path | None,
     n: int | None,
-    vy=(0.0, 0.0),
+    vy=(0.0, 0.0, 0.0),
     ego_path: str = "frontend",
     section=None,
 ) -> dict:
@@ -181,10 +218,12 @@ def scene_row(
     ekf_traj, _, stats = run_ekf(frames, ego, cfg, tuple(log.radar_mount), start, history=hist)
     odo = [f.odometry for f in frames if f.odometry is not None and len(f.odometry)]
     wheel = None  # a scene without wheels has no wheel row
+    noise = sc.odometry_noise
+    luck = (math.nan, math.nan)
     if odo:
         allo = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps")))
         wheel = integrate_wheel_odometry(allo, start, times=t)
-    noise = sc.odometry_noise
+        luck = _wheel_diagnostics(allo, start, gt, noise)
     return {
         "scene": source,
         "frames": len(frames),
@@ -206,29 +245,74 @@ def scene_row(
             stats.get("gyro_bias_sigma_degps", math.nan),
             sc.imu.yaw_rate_bias if sc.imu is not None else math.nan,
         ),
+        "diff": (
+            stats["bias_difference_degps"],
+            stats["bias_difference_sigma_degps"],
+            noise.yaw_rate_bias - sc.imu.yaw_rate_bias if sc.imu is not None else math.nan,
+        ),
+        "info": _information(stats, cfg, sc.imu is not None),
+        "luck": luck,
         "radar": (stats["radar_accepted"], stats["radar_rejected"]),
         "vy": _vy_errors(source, frames, ego),
     }
 
 
-def _worse(r: dict) -> bool:
-    """EKF ATE or heading RMSE above the wheels' (False without wheels)."""
-    return bool(r["ekf"][0] > r["wheel"][0] or r["ekf"][1] > r["wheel"][1])
+def _worse(r: dict, ate_tol_m: float = 0.0, heading_tol_deg: float = 0.0) -> tuple[bool, bool]:
+    """(EKF ATE above the wheels', EKF heading RMSE above the wheels') beyond the tolerances
+    (both False without wheels)."""
+    w, e = r["wheel"], r["ekf"]
+    return bool(e[0] > w[0] + ate_tol_m), bool(e[1] > w[1] + heading_tol_deg)
 
 
 def _fmt(r: dict) -> str:
     w, e = r["wheel"], r["ekf"]
-    flag = "  WORSE" if _worse(r) else ""
+    strict, par = _worse(r), _worse(r, PARITY_ATE_M, PARITY_HEADING_DEG)
+    flag = "".join(f"  WORSE {k}{'' if p else ' (tie)'}" for k, s, p in zip(("ATE", "heading"), strict, par) if s)
+    info = " ".join(f"{k} {v:.2f}" for k, v in r["info"].items())
+    gyro = (
+        f"gyro {r['gbias'][0]:+.3f}+-{r['gbias'][1]:.3f} ({r['gbias'][2]:+.3f}) "
+        f"diff {r['diff'][0]:+.3f}+-{r['diff'][1]:.3f} ({r['diff'][2]:+.3f}) "
+        if r["gyro"]
+        else ""
+    )
     return (
         f"{r['scene']:24s} {r['frames']:5d} {'g' if r['gyro'] else '-'} | "
         f"wheel {w[0]:.3f} m {w[1]:5.2f} deg {w[2]:.4f} | "
         f"ekf {e[0]:.3f} m {e[1]:5.2f} deg {e[2]:.4f} x{w[2] / e[2]:4.1f} | "
         f"scale {r['scale'][0]:+.4f}+-{r['scale'][1]:.4f} ({r['scale'][2]:+.4f}) "
-        f"bias {r['bias'][0]:+.3f}+-{r['bias'][1]:.3f} ({r['bias'][2]:+.3f}) "
-        f"gyro {r['gbias'][0]:+.3f}+-{r['gbias'][1]:.3f} ({r['gbias'][2]:+.3f}) "
+        f"bias {r['bias'][0]:+.3f}+-{r['bias'][1]:.3f} ({r['bias'][2]:+.3f}) {gyro}"
+        f"info {info} | wheel@true scale {r['luck'][0]:.3f} m, wheel heading - bias t {r['luck'][1]:+.2f} deg | "
         f"radar {r['radar'][0]}/{r['radar'][1]} | v_y off {r['vy'][0]:+.2f} mm/s turn {100 * r['vy'][1]:+.1f} % "
         f"v_x {100 * r['vy'][2]:+.2f} %{flag}"
     )
+
+
+def _summary(rows: list[dict]) -> str:
+    wheeled = [r for r in rows if math.isfinite(r["wheel"][0])]
+    if not wheeled:
+        return f"scenes {len(rows)}, none with wheels"
+    ratio = np.median([r["wheel"][2] for r in wheeled]) / np.median([r["ekf"][2] for r in wheeled])
+    strict = [_worse(r) for r in wheeled]
+    par = [_worse(r, PARITY_ATE_M, PARITY_HEADING_DEG) for r in wheeled]
+    # the front-end's speed scale error over the scenes: what ekf.radar_scale_mean is set to
+    v_x = [r["vy"][2] for r in rows if math.isfinite(r["vy"][2])]
+    return (
+        f"scenes {len(rows)} ({len(wheeled)} with wheels, {sum(r['gyro'] for r in wheeled)} of them with a gyro): "
+        f"EKF no worse than wheels (ATE and heading) on {sum(not any(w) for w in strict)}, "
+        f"to {1e3 * PARITY_ATE_M:.0f} mm / {PARITY_HEADING_DEG} deg on {sum(not any(w) for w in par)}; "
+        f"worse ATE {sum(w[0] for w in strict)} ({sum(w[0] for w in par)} beyond the tolerance), "
+        f"worse heading {sum(w[1] for w in strict)} ({sum(w[1] for w in par)}); "
+        f"median RPE 1 m wheel/EKF {ratio:.1f}x; front-end v_x scale error mean "
+        f"{100 * np.mean(v_x):+.3f} % (sd {100 * np.std(v_x):.3f} %)"
+    )
+
+
+def _seed_sources(spec: str) -> list[str]:
+    """``A:B``: every family at the train seeds A..B-1 (the test seeds, from 1000 up, are refused)."""
+    lo, hi = (int(v) for v in spec.split(":"))
+    if hi > 1000:
+        raise SystemExit("bench_ekf_families.py: --seeds reaches the test seeds (>= 1000); tune on seeds < 1000 only")
+    return [f"family:{f}:{s}" for s in range(lo, hi) for f in FAMILIES]
 
 
 def main(argv: list[str]) -> int:
@@ -250,6 +334,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--speed-same-range-m", type=float, help="with --logs: frontend.speed_same_range_m")
     ap.add_argument("--vy-bias-mps", type=float, default=0.0, help="truth inputs: radar v_y offset")
     ap.add_argument("--vy-scale", type=float, default=0.0, help="truth inputs: radar v_y scale error")
+    ap.add_argument("--vx-scale", type=float, default=0.0, help="truth inputs: radar v_x scale error")
+    ap.add_argument("--seeds", help="A:B, truth inputs: every family at the train seeds A..B-1 (instead of SOURCES)")
     ap.add_argument("--set", action="append", default=[], help="ekf.KEY=VALUE (EkfConfig field)")
     a = ap.parse_args(argv)
     import yaml
@@ -268,23 +354,14 @@ def main(argv: list[str]) -> int:
         fe_upd["speed_same_range_m"] = a.speed_same_range_m
     section = FrontendSection(**fe_upd)
     rows = []
-    for s in a.sources:
+    for s in _seed_sources(a.seeds) if a.seeds else a.sources:
         if a.logs is not None and not (_log_dir(a.logs, s) / "manifest.json").exists():
             continue
-        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale), a.ego, section)
+        r = scene_row(s, cfg, a.logs, a.frames, (a.vy_bias_mps, a.vy_scale, a.vx_scale), a.ego, section)
         rows.append(r)
         print(_fmt(r), flush=True)
     if rows:
-        wheeled = [r for r in rows if math.isfinite(r["wheel"][0])]
-        ratio = np.median([r["wheel"][2] for r in wheeled]) / np.median([r["ekf"][2] for r in wheeled])
-        worse = sum(_worse(r) for r in wheeled)
-        # the front-end's speed scale error over the scenes: what ekf.radar_scale_mean is set to
-        v_x = [r["vy"][2] for r in rows if math.isfinite(r["vy"][2])]
-        print(
-            f"scenes {len(rows)} ({len(wheeled)} with wheels), EKF worse than wheels (ATE or heading) on "
-            f"{worse}; median RPE 1 m wheel/EKF {ratio:.1f}x; front-end v_x scale error mean "
-            f"{100 * np.mean(v_x):+.3f} % (sd {100 * np.std(v_x):.3f} %)"
-        )
+        print(_summary(rows))
     return 0
 
 

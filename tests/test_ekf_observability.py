@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from test_ekf import corridor_segments, make_log
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, run_ekf
@@ -76,3 +77,20 @@ def test_co_timed_wheels_and_gyro_observe_the_difference_of_their_biases():
     diff = (x[IBIAS] - x[IGBIAS]) / DEG
     sigma = math.sqrt(P[IBIAS, IBIAS] + P[IGBIAS, IGBIAS] - 2 * P[IBIAS, IGBIAS]) / DEG
     assert abs(diff - 0.10) <= max(3 * sigma, 0.0) and abs(diff - 0.10) <= 0.02, (diff, sigma)
+
+
+def test_the_reported_bias_difference_is_observed_and_their_mean_keeps_its_prior():
+    """Co-timed wheels and gyro (wheel bias 0.15, gyro 0.05 deg/s): the filter's own report says
+    what it could learn. The difference's sigma falls far below its prior sqrt(0.1^2 + 0.1^2) and
+    the estimate is the true 0.10 deg/s within 3 sigma; the mean of the two, which nothing
+    observes, keeps its prior sigma 0.5 sqrt(0.1^2 + 0.1^2) and its estimate stays at the prior mean 0."""
+    log = make_log(corridor_segments(2), seed=5, bias_degps=0.15, gyro=(100.0, 0.05, 0.2), radar_sigma=RADAR_SIGMA)
+    cfg = EkfConfig(yaw_rate_same_instant_s=0.006)
+    hist = EkfRun(log.truth, np.zeros((0, 3, 3)), {})
+    _, _, stats = run_ekf(log.frames, log.ego, cfg, log.mount, log.truth.xyyaw[0], history=hist)
+    prior_diff = math.hypot(cfg.init_yaw_rate_bias_sigma_degps, cfg.init_gyro_bias_sigma_degps)
+    assert stats["bias_difference_sigma_degps"] < 0.2 * prior_diff
+    assert abs(stats["bias_difference_degps"] - 0.10) <= 3 * stats["bias_difference_sigma_degps"]
+    assert stats["bias_mean_sigma_degps"] == pytest.approx(0.5 * prior_diff, rel=0.02)
+    mean = 0.5 * (stats["yaw_rate_bias_degps"] + stats["gyro_bias_degps"])
+    assert abs(mean) <= 0.05 * stats["bias_mean_sigma_degps"]
