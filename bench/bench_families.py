@@ -231,6 +231,44 @@ def split_figures(summary: dict) -> dict[str, float | str]:
     return fig
 
 
+def calibration_rows(summary: dict, dest: Path) -> list[tuple[str, str, str, str]]:
+    """Per scene, what the EKF estimated for each calibration state against the scenario's truth
+    (issue 16 item 4): wheel scale error, wheel yaw-rate bias, gyro bias (deg/s), each
+    ``estimate +- 1 sigma (truth)``; read from every run folder's summary.json and scenario.yaml
+    under the batch's ``dest``."""
+    from radarslam.datasets.scenario import load_scenario
+
+    rows = []
+    for log in summary["per_log"]:
+        run_dir = dest / Path(log).name
+        if not (run_dir / "summary.json").is_file():
+            continue
+        ekf = json.loads((run_dir / "summary.json").read_text()).get("ekf") or {}
+        if not ekf:
+            continue
+        sc = load_scenario(run_dir / "scenario.yaml")
+        noise, imu = sc.odometry_noise, sc.imu
+        scale = f"{ekf['scale']:+.4f}+-{ekf['scale_sigma']:.4f} ({noise.scale_error:+.4f})"
+        bias = f"{ekf['yaw_rate_bias_degps']:+.3f}+-{ekf['yaw_rate_bias_sigma_degps']:.3f} ({noise.yaw_rate_bias:+.3f})"
+        gyro = "no gyro"
+        if imu is not None:
+            gyro = f"{ekf['gyro_bias_degps']:+.3f}+-{ekf['gyro_bias_sigma_degps']:.3f} ({imu.yaw_rate_bias:+.3f})"
+        rows.append((Path(log).name, scale, bias, gyro))
+    return rows
+
+
+def _print_calibration(name: str, summary: dict, dest: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{name}: EKF calibration estimate +- 1 sigma (truth)")
+    for col in ("scene", "wheel scale error", "wheel yaw-rate bias [deg/s]", "gyro bias [deg/s]"):
+        table.add_column(col)
+    for row in calibration_rows(summary, dest):
+        table.add_row(*row)
+    Console(width=150).print(table)
+
+
 def _print_side_by_side(figs: dict[str, dict], title: str) -> None:
     from rich.console import Console
     from rich.markup import escape
@@ -275,6 +313,7 @@ def run(
             rows.append({**row, "unit": "CPU s"})
             continue
         summary, wall, cpu = run_split(split, logs, frames, out)
+        _print_calibration(split, summary, out / split)
         f = split_figures(summary)
         f["scenes"] = len(items)
         f["frames per scene (budget)"] = frames
