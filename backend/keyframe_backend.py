@@ -51,6 +51,10 @@ class KeyframeOutcome:
     registration_guess: np.ndarray | None = None
     #: the keyframe the registration factor starts from (None: no registration factor)
     anchor: int | None = None
+    #: the registration factor's measured pose of this keyframe in the anchor's frame and its
+    #: covariance, as they entered the graph (None: no registration factor)
+    factor_delta: np.ndarray | None = None
+    factor_cov: np.ndarray | None = None
     #: every verified closure candidate of this keyframe, and those that entered the graph / were deferred
     verified: list[LoopClosure] = field(default_factory=list)
     closures: list[LoopClosure] = field(default_factory=list)
@@ -291,7 +295,7 @@ class KeyframeBackend:
             factor = (k - 1, step, reg_cov)
         else:
             factor = (anchor, between(self._reg_accepted[anchor], res.pose), reg_cov)
-        out.anchor = factor[0]
+        out.anchor, out.factor_delta, out.factor_cov = factor
         self._reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
         self.counts["registrations_accepted"] += 1
         return self._map_add(src, res.pose, factor)

@@ -87,7 +87,7 @@ def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool):
         run.backend.add_keyframe(kf, increment)
     result = run.result()
     write_outputs(result, outp, cfg, source, 0.0)
-    return result, truth_at(log_obj, kf_t), cfg.graph.registration_cov_scale
+    return result, truth_at(log_obj, kf_t)
 
 
 def error_in(T_true: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -97,20 +97,19 @@ def error_in(T_true: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], np.degrees(wrap_angle(T[2] - T_true[2]))])
 
 
-def report(result, truth: np.ndarray, cov_scale: float) -> None:
-    """The registration factors (anchor -> k; the anchor's map pose taken as its registered
-    pose, or its guess when rejected) against the true relative poses; every 10th keyframe's
-    scan-to-map and optimised errors."""
+def report(result, truth: np.ndarray) -> None:
+    """The registration factors (anchor -> k, as they entered the graph) against the true
+    relative poses; every 10th keyframe's scan-to-map and optimised errors."""
     outs = result.outcomes
     at = {o.index: o.registration.pose for o in outs if o.registration is not None}
     at[0] = result.keyframes[0].T_world_robot_ekf
     z, nees = [], []
     for o in outs:
-        if o.registration_status != "accepted" or o.anchor not in at:
+        if o.factor_delta is None:
             continue
-        e = between(between(truth[o.anchor], truth[o.index]), between(at[o.anchor], o.registration.pose))
+        e = between(between(truth[o.anchor], truth[o.index]), o.factor_delta)
         e[2] = wrap_angle(e[2])
-        C = cov_scale * o.registration.cov
+        C = o.factor_cov
         nees.append(float(e @ np.linalg.solve(C, e)))
         z.append(e / np.sqrt(np.diag(C)))
     z2 = (np.array(z) ** 2).mean(axis=0)
@@ -132,7 +131,7 @@ def main(argv: list[str]) -> None:
         return
     rec, source, out, rest = argv[0], argv[1], argv[2], argv[3:]
     sets = [rest[i + 1] for i, a in enumerate(rest) if a == "--set"]
-    result, truth, cov_scale = replay(rec, source, out, sets, "--true-map" in rest)
+    result, truth = replay(rec, source, out, sets, "--true-map" in rest)
     from radarslam.cli import main as cli_main
 
     sys.argv = ["radarslam", "eval", out]
@@ -140,7 +139,7 @@ def main(argv: list[str]) -> None:
         cli_main()
     except SystemExit:
         pass
-    report(result, truth, cov_scale)
+    report(result, truth)
 
 
 if __name__ == "__main__":

@@ -235,6 +235,11 @@ def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_facto
         if k:
             assert out.registration_status == ACCEPTED
             assert out.anchor == (k - 5 if k >= 5 else k - 1)
+            # the factor as it entered the graph measures the true relative pose, not the
+            # biased odometry's
+            e = between(between(truth[out.anchor], T), out.factor_delta)
+            assert np.hypot(e[0], e[1]) < 0.05 and math.degrees(abs(e[2])) < 1.0
+            assert out.factor_cov.shape == (3, 3)
     if local_map == "graph":
         assert be.counts["registration_map_rebuilds"] == 5  # after the updates at keyframes 3, 7, ..., 19
         rebuilt = range(be._rebuilt_upto + 1)
