@@ -5,12 +5,13 @@ ground truth (docs/tuning.md "Branch drift6").
 ``radarslam run SOURCE -o RUN ...`` with the back-end's inputs (keyframes, EKF increments and
 the per-frame state the result needs) pickled into REC.pkl.
 
-``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map]``: the
+``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map] [--every N]``: the
 keyframes through a fresh back-end with this config (front-end and EKF do not depend on the
 back-end, so this is what a full run with the same settings gives), the map stage, the outputs
-and ``radarslam eval OUT``; then, per keyframe, the scan-to-map pose and the optimised pose
-against the truth (along / across the true heading, yaw), and the registration factors' errors
-against the true relative poses with their NEES (3 dof: mean 3). ``--true-map``: every scan
+and ``radarslam eval OUT``; then the registration factors' errors (as they entered the graph)
+against the true relative poses with their NEES (3 dof: mean 3), and, every 12th keyframe (or
+every N-th with ``--every N``), its factor's error and sigma, its scan-to-map pose and its
+optimised pose against the truth (along / across the true heading, yaw). ``--true-map``: every scan
 enters the registration's map at its keyframe's true pose (the registration's own error
 without the map's).
 """
@@ -97,13 +98,14 @@ def error_in(T_true: np.ndarray, T: np.ndarray) -> np.ndarray:
     return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], np.degrees(wrap_angle(T[2] - T_true[2]))])
 
 
-def report(result, truth: np.ndarray) -> None:
+def report(result, truth: np.ndarray, every: int | None = None) -> None:
     """The registration factors (anchor -> k, as they entered the graph) against the true
-    relative poses; every 10th keyframe's scan-to-map and optimised errors."""
+    relative poses; every ``every``-th keyframe's (default: about 12 rows) factor error and
+    sigma (along / across m, yaw deg), scan-to-map and optimised errors."""
     outs = result.outcomes
     at = {o.index: o.registration.pose for o in outs if o.registration is not None}
     at[0] = result.keyframes[0].T_world_robot_ekf
-    z, nees = [], []
+    z, nees, rows = [], [], {}
     for o in outs:
         if o.factor_delta is None:
             continue
@@ -112,17 +114,27 @@ def report(result, truth: np.ndarray) -> None:
         C = o.factor_cov
         nees.append(float(e @ np.linalg.solve(C, e)))
         z.append(e / np.sqrt(np.diag(C)))
+        rows[o.index] = (e, np.sqrt(np.diag(C)))
     z2 = (np.array(z) ** 2).mean(axis=0)
     print(
         f"registration factors: {len(nees)}, NEES mean {np.mean(nees):.2f}, z^2 along / across / yaw "
         f"{z2[0]:.2f} / {z2[1]:.2f} / {z2[2]:.2f}"
     )
-    print("keyframe: scan-to-map error | optimised error (along m, across m, yaw deg)")
-    for o in outs[:: max(1, len(outs) // 12)]:
+    print("keyframe status anchor: factor error / sigma | scan-to-map error | optimised error")
+    print("  (each along m, across m, yaw deg)")
+    for o in outs[:: every or max(1, len(outs) // 12)]:
         k = o.index
         reg = error_in(truth[k], at[k]) if k in at else np.full(3, np.nan)
         opt = error_in(truth[k], result.keyframe_poses[k])
-        print(f"  {k:4d}: {reg[0]:+.3f} {reg[1]:+.3f} {reg[2]:+.2f} | {opt[0]:+.3f} {opt[1]:+.3f} {opt[2]:+.2f}")
+        fac = ""
+        if k in rows:
+            e, sig = rows[k]
+            fac = f"{e[0]:+.3f} {e[1]:+.3f} {np.degrees(e[2]):+.2f} / "
+            fac += f"{sig[0]:.3f} {sig[1]:.3f} {np.degrees(sig[2]):.2f}"
+        print(
+            f"  {k:4d} {o.registration_status[:8]:8s} {o.anchor!s:>4s}: {fac:44s} | {reg[0]:+.3f} {reg[1]:+.3f} "
+            f"{reg[2]:+.2f} | {opt[0]:+.3f} {opt[1]:+.3f} {opt[2]:+.2f}"
+        )
 
 
 def main(argv: list[str]) -> None:
@@ -139,7 +151,8 @@ def main(argv: list[str]) -> None:
         cli_main()
     except SystemExit:
         pass
-    report(result, truth)
+    every = int(rest[rest.index("--every") + 1]) if "--every" in rest else None
+    report(result, truth, every)
 
 
 if __name__ == "__main__":
