@@ -200,17 +200,6 @@ class GraphConfig(_Section):
     #: headings differ by more than the rotation limit (a turn: the previous keyframe): scan-to-map
     #: errors are each alignment's jitter, not a random walk (docs/tuning.md)
     registration_anchor_keyframes: int = Field(5, ge=1)
-    #: keyframes 1 .. this - 1 are not registered: their scans enter the local map at the
-    #: odometry guess and no registration factor joins them. A map of one or a few radar scans
-    #: seen from nearly one place pins a scan along a hallway by the wall points that move with
-    #: the sensor, and those first factors came out 5 cm short with a 2 cm sigma, a shortfall
-    #: the graph keeps for the rest of the leg (docs/tuning.md "Branch walls7"); 1: every
-    #: keyframe after the first is registered
-    registration_min_map_keyframes: int = Field(1, ge=1)
-    #: the registration factors of keyframes 1 .. ``registration_warmup_keyframes`` (against a
-    #: local map of that few scans) get their covariance times this (0 keyframes: none)
-    registration_warmup_keyframes: int = Field(0, ge=0)
-    registration_warmup_cov_scale: float = Field(1.0, ge=1.0)
     registration_anchor_max_rotation_deg: float = Field(30.0, gt=0.0)
     #: the poses at which the keyframe scans sit in the registration's local map: "registration"
     #: (each scan where its own registration put it, kiss-icp's way: the registration chain then

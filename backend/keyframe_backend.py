@@ -44,7 +44,7 @@ class KeyframeOutcome:
     index: int
     #: the EKF increment (delta (3,), cov (3, 3)) from the previous keyframe, as given (None: first)
     increment: tuple[np.ndarray, np.ndarray] | None
-    #: FIRST, ACCEPTED, "map_warmup", "too_few_points", "empty_map" or the gate's reject reason
+    #: FIRST, ACCEPTED, "too_few_points", "empty_map" or the gate's reject reason
     registration_status: str
     #: the scan-to-map result and the guess it started from (None when not registered)
     registration: RegistrationResult | None = None
@@ -261,10 +261,6 @@ class KeyframeBackend:
         if self.config.graph.registration_map == "graph" and self._read_upto > self._rebuilt_upto:
             self._rebuild_map(k)
         guess = compose(self._T_reg_prev, delta)
-        if k < self.config.graph.registration_min_map_keyframes:
-            out.registration_status = "map_warmup"
-            self.counts["registration_map_warmup"] += 1
-            return self._map_add(src, guess, None)
         if len(src) < self.config.keyframes.min_points:
             out.registration_status = "too_few_points"
             self.counts["keyframes_too_few_points"] += 1
@@ -284,8 +280,6 @@ class KeyframeBackend:
             return self._map_add(src, guess, None)
         out.registration_status = ACCEPTED
         reg_cov = self.config.graph.registration_cov_scale * res.cov
-        if k <= self.config.graph.registration_warmup_keyframes:
-            reg_cov = self.config.graph.registration_warmup_cov_scale * reg_cov
         step = between(self._T_reg_prev, res.pose)
         if self.yaw_bias is not None:
             self.yaw_bias.update(delta_raw[2], step[2], cov_raw[2, 2] + reg_cov[2, 2], dt_kf)

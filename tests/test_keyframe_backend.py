@@ -248,28 +248,3 @@ def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_facto
     err = np.array([between(t, p) for t, p in zip(truth, poses)])
     assert np.abs(err[:, :2]).max() < 0.05 and np.degrees(np.abs(err[:, 2]).max()) < 1.0
     assert math.degrees(abs(between(truth[-1], T_ekf)[2])) > 7.0  # what the odometry alone does
-
-
-def test_registration_waits_for_a_map_of_several_keyframes():
-    """With ``graph.registration_min_map_keyframes`` 3, keyframes 1 and 2 are not registered:
-    no registration factor, their scans in the local map at the odometry guess (exact here, so
-    the map is the room's outline); keyframe 3 is the first registered, against that map, and
-    its factor measures the true relative pose."""
-    rng = np.random.default_rng(5)
-    graph = {"yaw_bias": False, "registration_min_map_keyframes": 3}
-    cfg = load_config(overrides={"loop_closure": {"enabled": False}, "graph": graph})
-    be = KeyframeBackend(cfg)
-    truth = [np.array([1.0 + 0.3 * k, 2.5, 0.02 * k]) for k in range(5)]
-    cov = np.diag([0.01**2, 0.01**2, math.radians(0.3) ** 2])
-    outs = []
-    for k, T in enumerate(truth):
-        xy = transform_xy(between(T, np.zeros(3)), _room(rng))
-        kf = Keyframe(k, k, 0.5 * k, T.copy(), xy, np.full(len(xy), "long"))
-        outs.append(be.add_keyframe(kf, None if k == 0 else (between(truth[k - 1], T), cov)))
-    assert [o.registration_status for o in outs[1:3]] == ["map_warmup"] * 2
-    assert all(o.registration is None and o.factor_delta is None for o in outs[1:3])
-    assert be.counts["registration_map_warmup"] == 2
-    np.testing.assert_allclose(be._map_poses[1], truth[1], atol=1e-9)
-    assert [o.registration_status for o in outs[3:]] == [ACCEPTED] * 2
-    e = between(between(truth[outs[3].anchor], truth[3]), outs[3].factor_delta)
-    assert np.hypot(e[0], e[1]) < 0.02 and math.degrees(abs(e[2])) < 0.3
