@@ -5,7 +5,7 @@ ground truth (docs/tuning.md "Branch drift6").
 ``radarslam run SOURCE -o RUN ...`` with the back-end's inputs (keyframes, EKF increments and
 the per-frame state the result needs) pickled into REC.pkl.
 
-``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map] [--every N]``: the
+``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map] [--plan-scans] [--every N]``: the
 keyframes through a fresh back-end with this config (front-end and EKF do not depend on the
 back-end, so this is what a full run with the same settings gives), the map stage, the outputs
 and ``radarslam eval OUT``; then the registration factors' errors (as they entered the graph)
@@ -13,7 +13,9 @@ against the true relative poses with their NEES (3 dof: mean 3), and, every 12th
 every N-th with ``--every N``), its factor's error and sigma, its scan-to-map pose and its
 optimised pose against the truth (along / across the true heading, yaw). ``--true-map``: every scan
 enters the registration's map at its keyframe's true pose (the registration's own error
-without the map's).
+without the map's). ``--plan-scans``: every keyframe scan keeps only its points within 0.3 m
+of a floor-plan wall or object at its true pose (an oracle ghost filter: what the off-plan
+points cost the registration; docs/tuning.md "Branch walls7").
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 import radarslam.backend.pipeline as pipeline
-from radarslam.geometry import between, wrap_angle
+from radarslam.geometry import between, transform_xy, wrap_angle
 
 STATE = ("frame_t", "ekf_poses", "frame_kf", "wheel", "last_good", "error")
 
@@ -58,7 +60,21 @@ def truth_at(log_obj, t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.interp(t, g.t, g.x), np.interp(t, g.t, g.y), np.interp(t, g.t, yaw)])
 
 
-def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool):
+def keep_plan_points(keyframes: list, truth: np.ndarray, floorplan) -> int:
+    """An oracle ghost filter: each keyframe scan keeps only its points within the eval's ghost
+    distance of a floor-plan wall or object at the keyframe's true pose. Returns the count
+    removed."""
+    from radarslam.eval.map_quality import GHOST_DISTANCE_M, nearest_structure_distance
+
+    removed = 0
+    for kf, T in zip(keyframes, truth):
+        keep = nearest_structure_distance(transform_xy(T, kf.xy_robot), floorplan) <= GHOST_DISTANCE_M
+        removed += int((~keep).sum())
+        kf.xy_robot, kf.mode = kf.xy_robot[keep], np.asarray(kf.mode)[keep]
+    return removed
+
+
+def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool, plan_scans: bool = False):
     from radarslam.backend.config import for_sensor, load_config
     from radarslam.backend.runner import _write_config, clear_run_outputs, write_outputs
     from radarslam.cli.run import _parse_set
@@ -78,6 +94,9 @@ def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool):
     for k in STATE:
         setattr(run, k, state[k])
     kf_t = np.array([kf.t for kf in state["keyframes"]])
+    if plan_scans:
+        n = keep_plan_points(state["keyframes"], truth_at(log_obj, kf_t), log_obj.floorplan)
+        print(f"--plan-scans: {n} of the keyframe scans' points off the floor plan removed")
     if true_map:
         truth = truth_at(log_obj, kf_t)
         registration = run.backend.registration
@@ -143,7 +162,7 @@ def main(argv: list[str]) -> None:
         return
     rec, source, out, rest = argv[0], argv[1], argv[2], argv[3:]
     sets = [rest[i + 1] for i, a in enumerate(rest) if a == "--set"]
-    result, truth = replay(rec, source, out, sets, "--true-map" in rest)
+    result, truth = replay(rec, source, out, sets, "--true-map" in rest, "--plan-scans" in rest)
     from radarslam.cli import main as cli_main
 
     sys.argv = ["radarslam", "eval", out]
