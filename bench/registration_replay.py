@@ -1,21 +1,24 @@
 """The keyframe back-end replayed on a run's recorded keyframes, and its registrations against
-ground truth (docs/tuning.md "Branch drift6").
+ground truth (docs/tuning.md "Branch drift6", "Branch walls7").
 
 ``python bench/registration_replay.py --record SOURCE RUN REC.pkl [radarslam run options]``:
 ``radarslam run SOURCE -o RUN ...`` with the back-end's inputs (keyframes, EKF increments and
 the per-frame state the result needs) pickled into REC.pkl.
 
-``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map] [--plan-scans] [--every N]``: the
-keyframes through a fresh back-end with this config (front-end and EKF do not depend on the
-back-end, so this is what a full run with the same settings gives), the map stage, the outputs
-and ``radarslam eval OUT``; then the registration factors' errors (as they entered the graph)
-against the true relative poses with their NEES (3 dof: mean 3), and, every 12th keyframe (or
-every N-th with ``--every N``), its factor's error and sigma, its scan-to-map pose and its
-optimised pose against the truth (along / across the true heading, yaw). ``--true-map``: every scan
-enters the registration's map at its keyframe's true pose (the registration's own error
-without the map's). ``--plan-scans``: every keyframe scan keeps only its points within 0.3 m
-of a floor-plan wall or object at its true pose (an oracle ghost filter: what the off-plan
-points cost the registration; docs/tuning.md "Branch walls7").
+``python bench/registration_replay.py REC.pkl SOURCE OUT [--set k=v ...] [--true-map]
+[--plan-scans] [--every N]``: the keyframes through a fresh back-end with this config (front-end
+and EKF do not depend on the back-end, so this is what a full run with the same settings gives),
+the map stage, the outputs and ``radarslam eval OUT``; then the registration factors' errors (as
+they entered the graph) against the true relative poses with their NEES (3 dof: mean 3), and,
+every 12th keyframe (or every N-th with ``--every N``), its factor's error and sigma, its
+scan-to-map pose and its optimised pose against the truth (along / across the true heading,
+yaw).
+
+``--true-map``: every scan enters the registration's map at its keyframe's true pose (the
+registration's own error without the map's; with ``graph.registration_map: registration``, so
+that no rebuild moves them). ``--plan-scans``: every keyframe scan keeps only its points within
+0.3 m of a floor-plan wall or object at its true pose (an oracle ghost filter: what the
+off-plan points cost the registration; docs/tuning.md "Branch walls7").
 """
 
 from __future__ import annotations
@@ -82,6 +85,10 @@ def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool, pla
 
     state = pickle.loads(Path(rec).read_bytes())
     overrides = {"kiss_icp_peer": False, "output_worker": False, **_parse_set(sets)}
+    if true_map:
+        # the map's scans at the truth, each added once: a rebuild from the graph's estimate
+        # would put them back at the estimate
+        overrides.setdefault("graph", {})["registration_map"] = "registration"
     log_obj = open_log(source, with_cubes=False)
     cfg = for_sensor(load_config(None, overrides), log_obj.sensor)
     outp = Path(out)
