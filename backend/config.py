@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from radarslam.backend.chi2 import chi2_quantile
 from radarslam.backend.ekf import EkfConfig
 from radarslam.errors import RadarSlamError
 from radarslam.frontend import FrontendConfig
@@ -32,9 +33,7 @@ def _chi2_3dof(probability: float) -> float:
     """The chi-square(3) quantile of a gate's probability: a 3-dof Mahalanobis distance squared.
     Cached by probability: the gates read it per candidate, and a property keyed by the field's
     value stays derived from it when the field changes."""
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(probability, df=3))
+    return chi2_quantile(probability, 3)
 
 
 class OracleConfig(_Section):

@@ -81,7 +81,6 @@ is wrapped after every step.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -91,6 +90,7 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from radarslam.backend.chi2 import chi2_quantile
 from radarslam.backend.odometry import TimestampError, check_increasing
 from radarslam.errors import LogFormatError, RadarSlamError
 from radarslam.geometry import relative_pose, wrap_angle
@@ -236,28 +236,19 @@ class EkfStats:
         return dict(self.__dict__)
 
 
-@functools.cache
-def _unicycle_ekf_class() -> type:
-    """filterpy's EKF with the nonlinear state prediction, defined on first use: importing
-    filterpy imports scipy.stats (about a second), which commands without a filter (``radarslam
-    eval``, the figures) need not pay."""
-    from filterpy.kalman import ExtendedKalmanFilter
+class _FilterState:
+    """The filter's state ``x`` (DIM_X,), covariance ``P`` and the last prediction's Jacobian
+    ``F``: what filterpy's ``ExtendedKalmanFilter`` held for this filter. The prediction and
+    the updates are :class:`OdometryEKF`'s own; filterpy's general-purpose predict (a method
+    call per step, ``Q`` as a full matrix, copies of the prior) cost more than the 14-state
+    algebra itself on the dense logs' 27 000 wheel samples, and importing filterpy imports
+    scipy.stats (~0.4 s a run). tests/test_ekf_mechanics.py checks every step against filterpy's
+    filter, bit for bit."""
 
-    class _UnicycleEKF(ExtendedKalmanFilter):
-        """filterpy's EKF with the nonlinear state prediction; F and Q are set before ``predict``."""
+    __slots__ = ("x", "P", "F")
 
-        dt_s = 0.0
-
-        def predict_x(self, u=0):
-            x = self.x
-            dt = self.dt_s
-            yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
-            v_true = (1.0 - x[IRSCALE]) * x[IV]  # the speed reference's scale error (0 until the radar is it)
-            x[IX] += v_true * dt * math.cos(yaw_mid)
-            x[IY] += v_true * dt * math.sin(yaw_mid)
-            x[IYAW] = wrap_angle(x[IYAW] + x[IW] * dt)
-
-    return _UnicycleEKF
+    def __init__(self, x: np.ndarray, P: np.ndarray):
+        self.x, self.P, self.F = x, P, np.eye(DIM_X)
 
 
 def _pose2(p: np.ndarray) -> gtsam.Pose2:
@@ -294,10 +285,8 @@ class OdometryEKF:
         self._H_radar[:, IV] = Rt @ np.array([1.0, 0.0])
         self._H_radar[:, IW] = Rt @ np.array([-ly, lx])
         self._H_radar[1, IRVY] = 1.0
-        from scipy.stats import chi2
-
-        self._gate_d2 = float(chi2.ppf(cfg.gate_probability, df=2))
-        self._w_gate_d2 = float(chi2.ppf(cfg.yaw_rate_step_gate_probability, df=1))
+        self._gate_d2 = chi2_quantile(cfg.gate_probability, 2)
+        self._w_gate_d2 = chi2_quantile(cfg.yaw_rate_step_gate_probability, 1)
         self._R_wheel = np.diag([cfg.wheel_speed_sigma_mps**2, (cfg.wheel_yaw_rate_sigma_degps * _DEG) ** 2])
         self._R_radar_floor = np.eye(2) * cfg.radar_sigma_floor_mps**2
         self._R_gyro = np.array([[(cfg.gyro_yaw_rate_sigma_degps * _DEG) ** 2]])
@@ -311,12 +300,10 @@ class OdometryEKF:
         self._q_density[IBIAS] = (cfg.yaw_rate_bias_rw_sigma_degps * _DEG) ** 2
         self._q_density[IGBIAS] = (cfg.gyro_bias_rw_sigma_degps * _DEG) ** 2
 
-        kf = _unicycle_ekf_class()(dim_x=DIM_X, dim_z=2)
         x = np.zeros(DIM_X)
         x[0:3] = [float(a) for a in start_pose]
         x[IYAW] = float(wrap_angle(x[IYAW]))
         x[ICLONE] = x[0:3]
-        kf.x = x
         sig = np.zeros(DIM_X)
         sig[[IX, IY]] = cfg.init_xy_sigma_m
         sig[IYAW] = cfg.init_yaw_sigma_deg * _DEG
@@ -334,8 +321,7 @@ class OdometryEKF:
         P[ICLONE, ICLONE] = P[0:3, 0:3]
         P[ICLONE, 0:3] = P[0:3, 0:3]
         P[0:3, ICLONE] = P[0:3, 0:3]
-        kf.P = P
-        self._kf = kf
+        self._kf = _FilterState(x, P)
         # rows that take a gain: the velocity block, and the poses when correct_pose
         self._gain_rows = np.zeros(DIM_X, dtype=bool)
         self._gain_rows[_IA] = True
@@ -345,9 +331,13 @@ class OdometryEKF:
         self._radar_gain_rows = self._gain_rows.copy()
         if not cfg.radar_updates_yaw_rate_biases:
             self._radar_gain_rows[[IBIAS, IGBIAS]] = False
+        self._no_gain_rows = ~self._gain_rows
+        self._radar_no_gain_rows = ~self._radar_gain_rows
         self._I = np.eye(DIM_X)
         self._F = np.eye(DIM_X)
-        self._Q_cache: dict[float, np.ndarray] = {}
+        # the flat indices of the diagonal of P beyond the pose (the pose block's noise is the slip)
+        self._q_flat = np.arange(3, DIM_X) * (DIM_X + 1)
+        self._q_twist = self._q_density[3:].copy()
         self._t: float | None = None if start_time_s is None else float(start_time_s)
         self._last_t = {"odometry": -math.inf, "imu": -math.inf, "radar": -math.inf}
         self._stats = EkfStats()
@@ -487,12 +477,12 @@ class OdometryEKF:
     def _predict_step(self, dt: float) -> None:
         kf = self._kf
         x = kf.x
-        yaw_mid = x[IYAW] + 0.5 * x[IW] * dt
+        px, py, yaw, v, w, e = x[IX], x[IY], x[IYAW], x[IV], x[IW], x[IRSCALE]
+        yaw_mid = yaw + 0.5 * w * dt
         cm, sm = math.cos(yaw_mid), math.sin(yaw_mid)
-        v = x[IV]
-        k_true = 1.0 - x[IRSCALE]
-        x_mid = x[IX] + 0.5 * k_true * v * dt * cm
-        y_mid = x[IY] + 0.5 * k_true * v * dt * sm
+        k_true = 1.0 - e
+        x_mid = px + 0.5 * k_true * v * dt * cm
+        y_mid = py + 0.5 * k_true * v * dt * sm
         # world-frame pose error: xi_{k+1} = xi_k + Ad(T_mid) (dv dt, 0, dw dt), where
         # Ad(T) = [[R, (y, -x)^T], [0, 1]] (gtsam Pose2.AdjointMap); the midpoint pose stands for
         # T_k J_l(u dt) of the step. F is the identity except these columns of the pose rows.
@@ -506,19 +496,20 @@ class OdometryEKF:
         F[IX, IRSCALE] = -v * dt * cm
         F[IY, IRSCALE] = -v * dt * sm
         kf.F = F
-        Q = self._Q_cache.get(dt)
-        if Q is None:
-            Q = np.diag(self._q_density * dt)
-            if len(self._Q_cache) < 64:  # frame and sample periods repeat; cache a few
-                self._Q_cache[dt] = Q
-        # the pose slip is white noise on the body twist: in the world tangent Ad(T) S Ad(T)^T
+        # the nonlinear state prediction: midpoint heading, the true speed (1 - e) v (e is 0
+        # until the radar is the speed reference)
+        v_true = k_true * v
+        x[IX] = px + v_true * dt * cm
+        x[IY] = py + v_true * dt * sm
+        x[IYAW] = wrap_angle(yaw + w * dt)
+        # P = F P F^T + Q with Q diagonal (the twist and calibration random walks) except the
+        # pose block: the slip is white noise on the body twist, in the world tangent
+        # Ad(T) S Ad(T)^T
+        P = np.dot(F, kf.P).dot(F.T)
+        P.flat[self._q_flat] += self._q_twist * dt
         Ad = np.array([[cm, -sm, y_mid], [sm, cm, -x_mid], [0.0, 0.0, 1.0]])
-        Q = Q.copy()
-        Q[0:3, 0:3] = (Ad * (self._q_slip * dt)) @ Ad.T
-        kf.Q = Q
-        kf.dt_s = dt
-        kf.predict()
-        kf.P = 0.5 * (kf.P + kf.P.T)
+        P[0:3, 0:3] += (Ad * (self._q_slip * dt)) @ Ad.T
+        kf.P = 0.5 * (P + P.T)
         self._stats.predictions += 1
 
     # ---- measurements ------------------------------------------------------------------------
@@ -538,9 +529,10 @@ class OdometryEKF:
         self._last_t[stream] = t
 
     def _update(
-        self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, gain_rows: np.ndarray | None = None
+        self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, no_gain_rows: np.ndarray | None = None
     ) -> None:
-        """Fuse one measurement: the optimal gain on the rows that take one, zero on the others.
+        """Fuse one measurement: the optimal gain on the rows that take one, zero on the others
+        (``no_gain_rows``, a mask; default those of the wheels and gyro).
 
         Schmidt ("consider") update: rows without gain (the poses by default, the radar's v_y
         bias and scale always) keep their estimate, and the Joseph form
@@ -553,8 +545,8 @@ class OdometryEKF:
         P = kf.P
         PHt = P @ H.T
         K = np.linalg.solve(H @ PHt + R, PHt.T).T
-        K[~(self._gain_rows if gain_rows is None else gain_rows)] = 0.0
-        before = kf.x.copy()
+        K[self._no_gain_rows if no_gain_rows is None else no_gain_rows] = 0.0
+        before = kf.x
         kf.x = before + K @ (z - hx)
         IKH = self._I - K @ H
         P = IKH @ P @ IKH.T + K @ R @ K.T
@@ -721,7 +713,7 @@ class OdometryEKF:
             self._stats.radar_rejected += 1
             logger.debug("radar ego-velocity at t=%.3f s gated out (d2=%.1f > %.1f)", t, d2, self._gate_d2)
             return False
-        self._update(z, H, hx, R, self._radar_gain_rows)
+        self._update(z, H, hx, R, self._radar_no_gain_rows)
         self._stats.radar_accepted += 1
         if not self._radar_is_reference:
             # from now on the speed is on the radar's scale: its scale error reaches the poses

@@ -19,6 +19,7 @@ import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -398,13 +399,19 @@ class KeyframeBackend:
                 self._sync_estimate(k)
                 self._refresh(sorted({m for i, _, _ in candidates for m in range(max(0, i - s), i + 1)}))
                 candidates = self.closer.candidates(k, tarr, self._est)
+        if candidates:
+            # iSAM2 takes its pending factors here, where the first candidate's covariance
+            # took them; each candidate's covariance is computed only if verify asks for it
+            self.graph.update()
         for i, how, guess in candidates:
-            with self.profile("loop.chain_covariance"):
-                chain_cov = self.graph.relative_cov_bound(i, k)
-            lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=chain_cov)
+            lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=partial(self._chain_cov, i, k))
             if lc is not None:
                 verified.append(lc)
         return verified
+
+    def _chain_cov(self, i: int, k: int) -> np.ndarray | None:
+        with self.profile("loop.chain_covariance"):
+            return self.graph.relative_cov_bound(i, k)
 
     # ---- the end ---------------------------------------------------------------------------
     def finish(self) -> tuple[np.ndarray, dict]:

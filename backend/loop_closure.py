@@ -14,6 +14,7 @@ import functools
 import logging
 import math
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -181,6 +182,11 @@ def select_closures(closures: list[LoopClosure], how: str) -> list[LoopClosure]:
     if how == "fitness":
         return [max(closures, key=lambda lc: lc.fitness)]
     return [min(closures, key=lambda lc: np.linalg.slogdet(lc.cov)[1])]
+
+
+def _unknown_cov() -> None:
+    """The relative pose's covariance when the caller has none."""
+    return None
 
 
 def start_offsets(cfg: LoopClosureConfig, chain_cov: np.ndarray | None) -> np.ndarray:
@@ -389,12 +395,16 @@ class LoopCloser:
         scans: list[np.ndarray],
         poses: np.ndarray,
         source: str,
-        chain_cov: np.ndarray | None = None,
+        chain_cov: Callable[[], np.ndarray | None] | None = None,
     ) -> LoopClosure | None:
         """Register submap(k) to submap(i) from ``guess`` (pose of k in i); accept by fitness,
         inlier count and covariance. A closure that passes those but not the drift gate against
-        ``chain_cov`` comes back with ``deferred`` set when ``defer_gated`` (else None)."""
+        the graph's covariance of the relative pose comes back with ``deferred`` set when
+        ``defer_gated`` (else None). ``chain_cov`` returns that covariance (or None: unknown);
+        it is called only when a step needs it, at most once (two iSAM2 marginals, and most
+        candidates of a dense log stop before the drift gate)."""
         c = self.config
+        chain_cov = functools.cache(chain_cov or _unknown_cov)
         prof = self.profile
         self.n_candidates += 1
         with prof("loop.submaps"):
@@ -405,12 +415,14 @@ class LoopCloser:
             self.n_rejected += 1
             return None
         with prof("loop.aligned_starts"):
-            sols = self._aligned_starts(tgt, src, guess, start_offsets(c, chain_cov if source == "distance" else None))
+            grid_cov = chain_cov() if source == "distance" and c.search_sigmas > 0 else None
+            sols = self._aligned_starts(tgt, src, guess, start_offsets(c, grid_cov))
         if not sols:
             self.n_rejected += 1
             return None
         with prof("loop.select"):
-            pose, spread = self._select(sols, tgt, src, guess, chain_cov)
+            # (one solution: nothing to choose among, no covariance needed)
+            pose, spread = self._select(sols, tgt, src, guess, chain_cov() if len(sols) > 1 else None)
         if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
             # (a descriptor match may propose views far apart in heading: the same rule)
             self.n_rejected += 1
@@ -424,7 +436,7 @@ class LoopCloser:
                 target, src, pose, c.inlier_distance_m, self.reg_config, tree=tgt.tree, stats=tgt.distributions
             )
         cov = res.cov + spread
-        deferred = self._outside_drift(corr, chain_cov, cov, i, k, source)
+        deferred = self._outside_drift(corr, chain_cov(), cov, i, k, source)
         if deferred and not c.defer_gated:
             self.n_rejected += 1
             return None
