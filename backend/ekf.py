@@ -331,8 +331,12 @@ class OdometryEKF:
         self._radar_gain_rows = self._gain_rows.copy()
         if not cfg.radar_updates_yaw_rate_biases:
             self._radar_gain_rows[[IBIAS, IGBIAS]] = False
-        self._no_gain_rows = ~self._gain_rows
-        self._radar_no_gain_rows = ~self._radar_gain_rows
+        # the rows without gain as indices (zeroing by index costs a third of a boolean mask)
+        self._no_gain_rows = np.flatnonzero(~self._gain_rows)
+        self._radar_no_gain_rows = np.flatnonzero(~self._radar_gain_rows)
+        # the wheels' Jacobian: constant but for the speed row's scale terms (set per sample)
+        self._H_wheel = np.zeros((2, DIM_X))
+        self._H_wheel[1, IW] = self._H_wheel[1, IBIAS] = 1.0
         self._I = np.eye(DIM_X)
         self._F = np.eye(DIM_X)
         # the flat indices of the diagonal of P beyond the pose (the pose block's noise is the slip)
@@ -532,7 +536,7 @@ class OdometryEKF:
         self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, no_gain_rows: np.ndarray | None = None
     ) -> None:
         """Fuse one measurement: the optimal gain on the rows that take one, zero on the others
-        (``no_gain_rows``, a mask; default those of the wheels and gyro).
+        (``no_gain_rows``, indices; default those of the wheels and gyro).
 
         Schmidt ("consider") update: rows without gain (the poses by default, the radar's v_y
         bias and scale always) keep their estimate, and the Joseph form
@@ -588,11 +592,9 @@ class OdometryEKF:
     def _wheel_update(self, v_meas: float, w_meas: float) -> None:
         self._step_twist(True, False)
         x = self._kf.x
-        H = np.zeros((2, DIM_X))
+        H = self._H_wheel
         H[0, IV] = 1.0 + x[ISCALE]
         H[0, ISCALE] = x[IV]
-        H[1, IW] = 1.0
-        H[1, IBIAS] = 1.0
         hx = np.array([(1.0 + x[ISCALE]) * x[IV], x[IW] + x[IBIAS]])
         self._step_yaw_rate(w_meas - hx[1], H[1], self._R_wheel[1, 1])
         self._update(np.array([v_meas, w_meas]), H, hx, self._R_wheel)

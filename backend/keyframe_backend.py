@@ -463,7 +463,11 @@ def _nearest_modes(xy: np.ndarray, mode: np.ndarray, src: np.ndarray) -> np.ndar
     """The mode of each down-sampled point's nearest raw point (for the map)."""
     if len(src) == 0:
         return np.zeros(0, dtype="U5")
+    mode = np.asarray(mode)
+    if len(mode) and np.all(mode == mode[0]):
+        # one mode (a laser scan, a single-mode radar frame): every nearest point has it, no tree
+        return np.full(len(src), mode[0], dtype=mode.dtype)
     from scipy.spatial import cKDTree
 
     _, idx = cKDTree(xy).query(src, k=1)
-    return np.asarray(mode)[idx]
+    return mode[idx]
