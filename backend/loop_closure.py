@@ -293,6 +293,9 @@ class LoopCloser:
         near = old[dist < c.distance_gate_m]
         for i in near[np.argsort(dist[dist < c.distance_gate_m])][: c.max_candidates]:
             out.append((int(i), "distance", between(poses[i], poses[k])))
+        if 0 < c.max_verifications <= len(out):
+            # the distance candidates fill the verifications: place matches would be cut below
+            return out[: c.max_verifications]
         if c.descriptor and len(self.ring_keys) > k:
             # plausible drift: a place match farther away than drift_per_m of the path travelled
             # since then is a look-alike (corridors are self-similar), not a revisit
