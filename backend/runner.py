@@ -14,7 +14,7 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import yaml
@@ -37,11 +37,13 @@ def run_log(
     progress: bool = True,
     log_options: dict | None = None,
     max_frames: int | None = None,
+    while_map_writes: Callable[[dict], None] | None = None,
 ) -> tuple[SlamResult, dict]:
     """Open ``source`` with ``open_log``, run the pipeline, write the outputs into ``out_dir``.
 
     Returns (result, summary dict). Raises only for an unreadable source or config; a failure
     during the run is in ``summary["error"]`` with everything computed so far written.
+    ``while_map_writes``: see :func:`write_outputs`.
     """
     from radarslam.datasets import open_log
 
@@ -66,7 +68,7 @@ def run_log(
         t0 = time.perf_counter()
         result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
         wall = time.perf_counter() - t0
-        summary = write_outputs(result, out, config, str(source), wall, map_writer)
+        summary = write_outputs(result, out, config, str(source), wall, map_writer, while_map_writes)
     finally:
         map_writer.close()
     return result, summary
@@ -136,12 +138,17 @@ def write_outputs(
     source: str,
     wall_s: float,
     map_writer=None,
+    while_map_writes: Callable[[dict], None] | None = None,
 ) -> dict[str, Any]:
     """Write every output of ``result`` into ``out``; each step is independent so one failing
     writer does not lose the others (its error is listed in the summary). The occupancy grid,
     map.pgm, map.yaml and map.png go to ``map_writer`` first (a worker process makes them while
     the other files are written here; None: made in this process); summary.json, last, waits for
-    it and holds its time and write errors."""
+    it and holds its time and write errors.
+
+    ``while_map_writes(summary)``: work on the run folder that needs no occupancy output (the
+    CLI's evaluation), done while the map writer works: summary.json is then written first
+    without the map writer's time and errors, and again with them once it is done."""
     from radarslam.datasets.tum import write_tum
 
     out = Path(out)
@@ -200,10 +207,16 @@ def write_outputs(
         "occupancy_seconds": None,
         "keyframe_t": kf_t.tolist(),
     }
-    maps = map_writer.wait()
-    summary["write_errors"] = errors + maps.errors
-    summary["occupancy_seconds"] = maps.occupancy_seconds
-    write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
+    try:
+        if while_map_writes is not None:
+            # (on a dense log the occupancy grid takes longer than every other output together)
+            write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
+            while_map_writes(summary)
+    finally:  # the map outputs and the whole summary also when the callback failed
+        maps = map_writer.wait()
+        summary["write_errors"] = errors + maps.errors
+        summary["occupancy_seconds"] = maps.occupancy_seconds
+        write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
     return summary
 
 

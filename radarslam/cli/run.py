@@ -60,18 +60,25 @@ def run(
 
     cfg = load_config(config, _parse_set(set_))
     source = resolve_source(source)
-    result, summary = run_log(source, output, cfg, progress=True, log_options=_parse_set(log_option), max_frames=frames)
-    c = summary["counts"]
-    typer.echo(
-        f"{c.get('frames', 0)} frames, {c.get('keyframes', 0)} keyframes, "
-        f"{c.get('registrations_accepted', 0)}/{c.get('registrations', 0)} registrations accepted, "
-        f"{c.get('loop_closures', 0)} loop closures ({result.frontend_source} scans), {summary['wall_seconds']:.1f} s"
-    )
-    if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
-        from radarslam.eval import evaluate_run, print_comparison_table
 
-        met = evaluate_run(output)
-        print_comparison_table(met, title=f"radarslam run: {source}")
+    def report(summary: dict) -> None:
+        """The counts and the evaluation table; run while the occupancy grid is made (the
+        evaluation reads the trajectories and summary.json only)."""
+        c = summary["counts"]
+        typer.echo(
+            f"{c.get('frames', 0)} frames, {c.get('keyframes', 0)} keyframes, "
+            f"{c.get('registrations_accepted', 0)}/{c.get('registrations', 0)} registrations accepted, "
+            f"{c.get('loop_closures', 0)} loop closures ({summary['frontend_source']} scans), "
+            f"{summary['wall_seconds']:.1f} s"
+        )
+        if not no_eval and (output / "ground_truth.tum").is_file() and (output / "slam.tum").is_file():
+            from radarslam.eval import evaluate_run, print_comparison_table
+
+            met = evaluate_run(output)
+            print_comparison_table(met, title=f"radarslam run: {source}")
+
+    opts = _parse_set(log_option)
+    _, summary = run_log(source, output, cfg, log_options=opts, max_frames=frames, while_map_writes=report)
     typer.echo(f"wrote {output}")
     if summary.get("error"):
         typer.echo(f"radarslam: error: run stopped early: {summary['error']} (partial results written)", err=True)
