@@ -52,13 +52,8 @@ class FilterpyOdometryEKF(OdometryEKF):
         x_mid = x[IX] + 0.5 * k_true * v * dt * cm
         y_mid = x[IY] + 0.5 * k_true * v * dt * sm
         F = np.eye(DIM_X)
-        F[IX, IV] = k_true * dt * cm
-        F[IY, IV] = k_true * dt * sm
-        F[IX, IW] = dt * y_mid
-        F[IY, IW] = -dt * x_mid
-        F[IYAW, IW] = dt
-        F[IX, IRSCALE] = -v * dt * cm
-        F[IY, IRSCALE] = -v * dt * sm
+        rows, cols = [IX, IY, IX, IY, IYAW, IX, IY], [IV, IV, IW, IW, IW, IRSCALE, IRSCALE]
+        F[rows, cols] = [k_true * dt * cm, k_true * dt * sm, dt * y_mid, -dt * x_mid, dt, -v * dt * cm, -v * dt * sm]
         kf.F = F
         Q = np.diag(self._q_density * dt)
         Ad = np.array([[cm, -sm, y_mid], [sm, cm, -x_mid], [0.0, 0.0, 1.0]])
