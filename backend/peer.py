@@ -96,10 +96,17 @@ class KissIcpPeer:
         pass
 
 
+#: keyframe scans sent to the peer's worker in one message: each write wakes the worker, and on a
+#: loaded machine the run then waits for a core again (intel: 790 writes cost the run 2-4 s of
+#: wall clock at load 10, docs/tuning.md "Branch speed7"); the worker lags by a batch at most
+PEER_BATCH_SCANS = 32
+
+
 class PeerWorker:
-    """:class:`KissIcpPeer` in a worker process: ``add`` sends the scan (it returns at once),
-    ``finish`` closes the worker's input and returns its poses. A worker that fails (it died,
-    kiss-icp raised) leaves the run without a peer trajectory (``finish`` returns []), logged."""
+    """:class:`KissIcpPeer` in a worker process: ``add`` queues the scan and sends a batch of
+    ``PEER_BATCH_SCANS`` (it returns at once), ``finish`` sends the rest, closes the worker's
+    input and returns its poses. A worker that fails (it died, kiss-icp raised) leaves the run
+    without a peer trajectory (``finish`` returns []), logged."""
 
     in_worker = True
 
@@ -108,6 +115,7 @@ class PeerWorker:
 
         self.proc, self.rfile = start_worker(_WORKER_CODE)
         self.seconds = 0.0
+        self._queued: list[np.ndarray] = []
         self._send(settings)
 
     def _send(self, msg) -> None:
@@ -118,11 +126,19 @@ class PeerWorker:
             pass  # the worker is gone: finish says so
 
     def add(self, xy: np.ndarray) -> None:
-        self._send(np.ascontiguousarray(xy, dtype=float))
+        self._queued.append(np.ascontiguousarray(xy, dtype=float))
+        if len(self._queued) >= PEER_BATCH_SCANS:
+            self._send_queued()
+
+    def _send_queued(self) -> None:
+        if self._queued:
+            self._send(self._queued)
+            self._queued = []
 
     def finish(self) -> list[np.ndarray]:
         from radarslam.workers import exit_code, stop_workers
 
+        self._send_queued()
         try:
             self.proc.stdin.close()
         except OSError:
@@ -169,8 +185,8 @@ class _PeerFailed:
 
 
 def worker_main(data_fd: int) -> None:
-    """Entry point of the peer's worker: :class:`PeerSettings`, then one (N, 2) array per keyframe
-    pickled on stdin; at the end of stdin a :class:`_PeerDone` (or :class:`_PeerFailed`) pickled
+    """Entry point of the peer's worker: :class:`PeerSettings`, then lists of (N, 2) arrays, one
+    per keyframe, pickled on stdin; at the end of stdin a :class:`_PeerDone` (or :class:`_PeerFailed`) pickled
     to ``data_fd``."""
     import sys
 
@@ -183,10 +199,11 @@ def worker_main(data_fd: int) -> None:
             peer = KissIcpPeer(pickle.load(inp))
             while True:
                 try:
-                    xy = pickle.load(inp)
+                    batch = pickle.load(inp)
                 except EOFError:
                     break
-                peer.add(xy)
+                for xy in batch:
+                    peer.add(xy)
             reply = _PeerDone(peer.poses, peer.seconds)
         except (OSError, ValueError, RuntimeError, TypeError, pickle.UnpicklingError) as exc:
             reply = _PeerFailed(f"{type(exc).__name__}: {exc}")
