@@ -1,7 +1,8 @@
 """Chi-square quantiles for the gates, computed as ``scipy.stats.chi2.ppf`` computes them
 (``2 P^-1(dof / 2, p)``, the regularised lower incomplete gamma function inverted) from
-scipy.special alone: importing scipy.stats costs a run about 0.4 s (its distributions build
-their docstrings on import), and the gates need nothing else from it. tests/test_ekf_mechanics.py
+scipy.special alone: importing scipy.stats costs a run a noticeable share of its start-up (its
+distributions build their docstrings on import; docs/tuning.md "Branch speed7"), and the gates
+need nothing else from it. tests/test_ekf_mechanics.py
 checks the values against scipy.stats, bit for bit."""
 
 from __future__ import annotations

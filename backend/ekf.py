@@ -241,9 +241,9 @@ class _FilterState:
     ``F``: what filterpy's ``ExtendedKalmanFilter`` held for this filter. The prediction and
     the updates are :class:`OdometryEKF`'s own; filterpy's general-purpose predict (a method
     call per step, ``Q`` as a full matrix, copies of the prior) cost more than the 14-state
-    algebra itself on the dense logs' 27 000 wheel samples, and importing filterpy imports
-    scipy.stats (~0.4 s a run). tests/test_ekf_mechanics.py checks every step against filterpy's
-    filter, bit for bit."""
+    algebra itself on the dense logs' wheel samples, and importing filterpy imports
+    scipy.stats (docs/tuning.md "Branch speed7"). tests/test_ekf_mechanics.py checks every
+    step against filterpy's filter, bit for bit."""
 
     __slots__ = ("x", "P", "F")
 

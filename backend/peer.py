@@ -97,8 +97,8 @@ class KissIcpPeer:
 
 
 #: keyframe scans sent to the peer's worker in one message: each write wakes the worker, and on a
-#: loaded machine the run then waits for a core again (intel: 790 writes cost the run 2-4 s of
-#: wall clock at load 10, docs/tuning.md "Branch speed7"); the worker lags by a batch at most
+#: loaded machine the run then waits for a core again (docs/tuning.md "Branch speed7"); the
+#: worker lags by a batch at most
 PEER_BATCH_SCANS = 32
 
 

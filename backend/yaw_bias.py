@@ -8,7 +8,7 @@ keyframes the registrations do observe that bias: each accepted one gives
 ``z = (dyaw_odometry - dyaw_registration) / dt`` (rad/s) with variance
 ``(var_odometry + var_registration) / dt^2``. A scalar random-walk Kalman filter averages them
 (filterpy's ``KalmanFilter`` algebra for one state, written out: tests/test_ekf_mechanics.py
-checks it against filterpy bit for bit; importing filterpy imports scipy.stats, ~0.4 s a run);
+checks it against filterpy bit for bit; importing filterpy imports scipy.stats, which a run need not pay);
 the pipeline subtracts ``b dt`` from each new odometry increment's heading and adds ``P dt^2``
 to its variance, so the graph keeps plain gtsam factors. (A bias variable in
 the graph itself needs a Python ``gtsam.CustomFactor``, whose every call from gtsam's C++
