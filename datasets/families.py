@@ -12,7 +12,10 @@ named numpy streams of ``SeedSequence(seed, spawn_key=(family_id, attempt, strea
   ``SPEED_MPS``, ``ROTATE_RATE_DPS`` and ``ARC_YAW_RATE_MAX_DPS``;
 - objects along the walls of the driven corridors (``OBJECT_SIZES_M``), never closer to the path
   than ``OBJECT_PATH_CLEARANCE_M``, and 0-3 people crossing the path (``PEOPLE_COUNT``);
-- sensor errors and the radar mount from ``SENSOR_RANGES`` (uniform within each stated range).
+- sensor errors and the radar mount from ``SENSOR_RANGES`` (uniform within each stated range);
+- the scenario's own ``seed``, which seeds the simulator's per-frame noise (wheels, gyro, cubes):
+  drawn from ``(family, seed)`` so that scenes of two families at one seed do not share their
+  noise draws (with the family seed itself as the scenario seed they did, sample for sample).
 
 Every scene is checked before it is returned: the robot's true path never comes within
 ``ROBOT_RADIUS_M`` of a wall or an object and stays in free space. A scene that fails is drawn
@@ -101,6 +104,8 @@ GYRO_RATE_HZ = 100.0
 
 # named streams of one attempt: drawing more of one never changes another
 _LAYOUT, _ROUTE, _OBJECTS, _PEOPLE, _SENSORS, _MATERIALS = range(6)
+#: spawn-key stream of the scenario seed (outside ``_rngs``' streams, independent of the attempt)
+_SIMULATION_SEED_STREAM = 0x51D
 
 
 @dataclass(frozen=True)
@@ -640,6 +645,12 @@ def _rngs(family: Family, seed: int, attempt: int) -> list[np.random.Generator]:
     ]
 
 
+def _simulation_seed(family: Family, seed: int) -> int:
+    """The scenario seed of ``(family, seed)``: a 32-bit draw of its own stream."""
+    sequence = np.random.SeedSequence(seed, spawn_key=(family.family_id, _SIMULATION_SEED_STREAM))
+    return int(sequence.generate_state(1, np.uint32)[0])
+
+
 def _draw(family: Family, seed: int, attempt: int) -> dict:
     """One attempt at the scene of ``(family, seed)``, as the mapping a scenario file holds."""
     rng = _rngs(family, seed, attempt)
@@ -660,7 +671,7 @@ def _draw(family: Family, seed: int, attempt: int) -> dict:
     _check_path(pose[:, :2], walls, objects, raster)
     return {
         "name": f"{SOURCE_PREFIX}{family.name}:{seed}",
-        "seed": seed,
+        "seed": _simulation_seed(family, seed),
         "floorplan": {"walls": walls},
         "objects": objects,
         "movers": movers,

@@ -109,6 +109,26 @@ def test_scenes_are_reproducible_and_differ_between_seeds_and_families():
     assert len(texts) == 2 * len(FAMILIES)
 
 
+def _wheel_speed_noise(source: str, n_frames: int = 40) -> np.ndarray:
+    """The simulated wheel-speed noise of a scene's first frames, in units of its sigma."""
+    log = open_log(source, with_cubes=False)
+    samples = [log.odometry(i) for i in range(n_frames)]
+    t = np.concatenate([s.t for s in samples])
+    v_true, _ = log.motion.twist(t)
+    noise = log.scenario.odometry_noise
+    return (np.concatenate([s.v_mps for s in samples]) - v_true * (1.0 + noise.scale_error)) / noise.speed_sigma
+
+
+def test_two_families_at_one_seed_draw_independent_sensor_noise():
+    # the bench's scenes are a sample of noise realisations too: scenes of different families at
+    # one seed must not repeat each other's draws (correlation 1.0 when the family seed seeded them)
+    draws = [_wheel_speed_noise(f"family:{f}:1") for f in ("corridor", "loop", "office")]
+    n = min(d.size for d in draws)
+    corr = np.corrcoef([d[:n] for d in draws])
+    assert n > 50 and np.all(np.abs(corr[np.triu_indices(3, 1)]) < 0.4)
+    assert all(abs(np.std(d) - 1.0) < 0.3 for d in draws)  # still the stated noise level
+
+
 def test_written_yaml_reads_back_as_the_same_scene(tmp_path):
     for family in FAMILIES:
         sc = generate(family, 7)
