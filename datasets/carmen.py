@@ -630,11 +630,11 @@ class CarmenLog:
             seq += tag in ("ODOM", self._tag)
             if tag == "ODOM":
                 pending += k > 0
+                if self._odometry_mode != "odom_lines":
+                    continue  # the open's index parsed and checked this line; its pose is unused here
                 t, pose = self._parse_odom(tokens, lineno)
                 if self.clock_broken:
                     t = float(self._line_time(seq))
-                if self._odometry_mode != "odom_lines":
-                    continue
                 if after_scan is not None and pose == after_scan.odom_pose and chain and pose != chain[-1]:
                     # re-anchoring written by the tool that corrected the log: the odometry frame
                     # restarts at the corrected pose; that jump is no motion
