@@ -127,6 +127,9 @@ class RegistrationConfig(_Section):
     neighbourhood_m: float = 0.5
     neighbourhood_k: int = 10
     point_sigma_m: float = 0.03
+    #: thin and index only the part of the local map the scan can reach for those statistics
+    #: (the same answers: a query beyond it widens to the whole map; registration.MapDistributions)
+    crop_map_statistics: bool = True
     max_sigma_m: float = 2.0
     max_sigma_rad: float = 0.3
     min_sigma_m: float = 0.005

@@ -105,17 +105,51 @@ class MapDistributions:
     its k-d tree, and per thinned point the mean and inverse scatter of its neighbourhood for
     the point-to-distribution cost. Those are computed on first use, for the points a scan
     associates with only: a scan touches a small part of the map, and the whole map's
-    statistics cost more than the registration itself."""
+    statistics cost more than the registration itself.
 
-    def __init__(self, map_xy: np.ndarray, cfg):
+    With ``around`` (points in the map frame, the scan placed at its guess) only the thinning
+    voxels within ``margin_m`` of their bounding box, plus two neighbourhoods and a voxel, are
+    thinned and indexed: whole voxels, so each keeps the point it keeps in the whole map. A
+    query within ``margin_m`` of that box has every neighbour and every neighbour's
+    neighbourhood in the crop; :meth:`cover` widens to the whole map before a query that is
+    not, so the answers are the whole map's."""
+
+    def __init__(self, map_xy: np.ndarray, cfg, around: np.ndarray | None = None, margin_m: float = 0.0):
         self.cfg = cfg
-        self.points = downsample(map_xy, cfg.neighbourhood_m / 4)
+        self._map_xy = map_xy
+        self._inner: tuple[np.ndarray, np.ndarray] | None = None
+        voxel_m = cfg.neighbourhood_m / 4
+        kept = map_xy
+        if around is not None and len(around) and len(map_xy):
+            inset = 2 * cfg.neighbourhood_m + voxel_m
+            lo = np.floor((around.min(axis=0) - margin_m - inset) / voxel_m)
+            hi = np.floor((around.max(axis=0) + margin_m + inset) / voxel_m)
+            cell = np.floor(map_xy / voxel_m)
+            keep = np.all((cell >= lo) & (cell <= hi), axis=1)
+            if not keep.all():
+                kept = map_xy[keep]
+                self._inner = (lo * voxel_m + inset, (hi + 1) * voxel_m - inset)
+        self._build(kept)
+
+    def _build(self, map_xy: np.ndarray) -> None:
+        self.points = downsample(map_xy, self.cfg.neighbourhood_m / 4)
         self.tree = build_tree(self.points)
         m = len(self.points)
         self.mean = np.zeros((m, 2))
         self.S_inv = np.zeros((m, 2, 2))
         self.usable = np.zeros(m, bool)  # at least 3 neighbours
         self._done = np.zeros(m, bool)
+
+    def cover(self, q: np.ndarray) -> None:
+        """Make the thinned map whole before querying near ``q`` (N, 2) if ``q`` leaves the part
+        a crop answers exactly for (the statistics computed so far are dropped with it)."""
+        if self._inner is None or not len(q):
+            return
+        lo, hi = self._inner
+        if np.all(q.min(axis=0) >= lo) and np.all(q.max(axis=0) <= hi):
+            return
+        self._inner = None
+        self._build(self._map_xy)
 
     def ensure(self, j: np.ndarray) -> None:
         """Compute the statistics of the thinned points ``j`` not computed yet."""
@@ -179,6 +213,7 @@ def gicp_hessian(stats: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, 
     c, s = math.cos(pose[2]), math.sin(pose[2])
     R = np.array([[c, -s], [s, c]])
     q = src_xy @ R.T + pose[:2]
+    stats.cover(q)
     _, C, n_nb, nearest = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     use = n_nb > 0
     C[n_nb < 3] = 0.0
@@ -227,6 +262,11 @@ P2D_HUBER = 3.0
 P2D_MAX_STEP_M = 2.0
 P2D_MAX_STEP_DEG = 15.0
 
+#: how far past the scan placed at its guess the registration's thinned map reaches (besides
+#: the two neighbourhoods a query needs, see MapDistributions): ICP's correction of the guess
+#: and the polish's steps, for most keyframes; a query beyond widens the map to the whole
+MAP_CROP_MARGIN_M = 1.0
+
 
 def huber_weights(m2: np.ndarray, huber: float = P2D_HUBER) -> np.ndarray:
     """IRLS weights of the Huber loss for squared whitened residuals ``m2``: 1 inside ``huber``,
@@ -258,6 +298,7 @@ def refine_point_to_distribution(
         c, s = math.cos(pose[2]), math.sin(pose[2])
         R = np.array([[c, -s], [s, c]])
         q = src_xy @ R.T + pose[:2]
+        dist.cover(q)
         d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
         ok = np.isfinite(d)
         j_ok = j[ok]
@@ -406,7 +447,8 @@ class ScanToMapRegistration:
         with prof("registration.map_statistics"):
             map_xy = self.map.point_cloud()[:, :2]
             tree = BoundedNearest(map_xy, c.inlier_distance_m)
-            stats = MapDistributions(map_xy, c)
+            around = transform_xy(guess, src_xy) if c.crop_map_statistics else None
+            stats = MapDistributions(map_xy, c, around, MAP_CROP_MARGIN_M)
             dist = stats if c.refine == "distribution" else None
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
