@@ -242,7 +242,9 @@ class KeyframeGraph:
         """iSAM2 estimate of one pose (cheap: no full-estimate back-substitution)."""
         self.update()
         key = X(k)
-        if self.isam.size() and self.isam.valueExists(key):
+        # valueExists alone: ISAM2.size() counts the Bayes tree's cliques by walking the tree,
+        # which made every read cost in proportion to the graph (15 us a read at 2688 keyframes)
+        if self.isam.valueExists(key):
             return xyyaw(self.isam.calculateEstimatePose2(key))
         return xyyaw(self.initial.atPose2(key))
 
@@ -273,7 +275,7 @@ class KeyframeGraph:
         kept closures); otherwise Levenberg-Marquardt from the iSAM2 estimate.
 
         Returns (K, 3) poses and a dict with initial/final error, the closures kept and
-        rejected, and how the batch ran (``loop_free_lm_iterations``, ``loop_free_start``
+        rejected, and how the batch ran (``loop_free_iterations`` and ``loop_free_solver``, ``loop_free_start``
         "chain" or "isam2", ``gnc_base`` "gauss-newton" or "lm"); ``batch_timing_s`` holds the
         seconds of its parts.
         """
@@ -329,15 +331,16 @@ class KeyframeGraph:
         drift a closure may correct is what the odometry chain's uncertainty allows)."""
         odo = self._loop_free_graph()
         t0 = self.clock()
-        # LM from the composed consecutive factors: from the iSAM2 estimate (closures already
-        # applied) LM needs iterations that grow with the log (loop scenario replays, anchored
-        # registration factors: 3 / 4 / 9 at 1 / 4 / 16 chained laps); from the composed chain
-        # 3 / 3 / 4, same optimum (bench/bench_graph.py)
+        # from the composed consecutive factors: from the iSAM2 estimate (closures already
+        # applied) the solver needs iterations that grow with the log; the chain's distance
+        # from the optimum is each step's disagreement with the anchored registration factors
+        # (optimize_gauss_newton says why Gauss-Newton, not LM)
         chain = chain_start(odo, len(self), consecutive_only=True)
-        res = optimize_lm(odo, chain if chain is not None else start)
+        res = optimize_gauss_newton(odo, chain if chain is not None else start)
         est = res.values
         self._loop_free = est
-        self.batch_stats["loop_free_lm_iterations"] = res.iterations
+        self.batch_stats["loop_free_iterations"] = res.iterations
+        self.batch_stats["loop_free_solver"] = res.init
         self.batch_stats["loop_free_start"] = "chain" if chain is not None else "isam2"
         t1 = self.clock()
         marg = gtsam.Marginals(odo, est)
@@ -548,6 +551,45 @@ def optimize_lm(
     opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
     values = opt.optimize()
     return LmResult(values, float(graph.error(initial)), float(graph.error(values)), int(opt.iterations()))
+
+
+#: Gauss-Newton iterations :func:`optimize_gauss_newton` allows before it falls back to LM (the
+#: loop-free graphs of the loop scenario's replays converge in 3 / 3 / 4 at 1 / 4 / 16 laps)
+GAUSS_NEWTON_MAX_ITERATIONS = 10
+
+
+def optimize_gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> LmResult:
+    """Gauss-Newton to convergence (gtsam's default tolerances), Levenberg-Marquardt from
+    ``initial`` when it fails: singular, not finite, not converged within
+    GAUSS_NEWTON_MAX_ITERATIONS, or ending above the start's error. ``init`` of the result names
+    the solver ("gauss-newton" or "lm").
+
+    Unlike gtsam's GaussNewtonOptimizer.optimize, which stops at the first step that raises the
+    error, a step may raise it: from a composed chain whose heading is off by the anchored
+    factors' disagreement, the first full step overshoots (a 16-lap replay of the loop scenario:
+    error 9029 -> 154040 -> 2842.05 -> 2841.85) and the second lands on the optimum. LM rejects
+    that step and then crawls along the chain's weak modes under its damping (22 iterations
+    there, 4 at 4 laps), an iteration count that grows with the log."""
+    params = gtsam.GaussNewtonParams()
+    start_error = float(graph.error(initial))
+    try:
+        opt = gtsam.GaussNewtonOptimizer(graph, initial, params)
+        prev = start_error
+        for it in range(1, GAUSS_NEWTON_MAX_ITERATIONS + 1):
+            opt.iterate()
+            err = float(opt.error())
+            if not np.isfinite(err):
+                break
+            if abs(prev - err) <= max(params.getAbsoluteErrorTol(), params.getRelativeErrorTol() * prev):
+                if err <= start_error:
+                    return LmResult(opt.values(), start_error, err, it, init="gauss-newton")
+                break
+            prev = err
+    except RuntimeError as exc:
+        log.info("Gauss-Newton failed (%s); Levenberg-Marquardt instead", exc_line(exc))
+    res = optimize_lm(graph, initial)
+    res.init = "lm"
+    return res
 
 
 def g2o_factor_graph(g: G2oGraph) -> gtsam.NonlinearFactorGraph:

@@ -142,7 +142,7 @@ LABEL = {
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update with a closure's extra relinearisation steps",
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
-    "loop_free_lm": "batch: loop-free LM (chain start + LM)",
+    "loop_free_lm": "batch: loop-free solve (chain start + Gauss-Newton)",
     "marginals_gate": "batch: loop-free Marginals + closure gate",
     "gnc": "batch: GNC over the whole graph",
     "final_lm": "batch: LM (no GNC)",
@@ -383,7 +383,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         "keyframes": n,
         "loops": len(be.loops),
         "cov_bound_ms": cov_bound_ms,
-        "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
+        "loop_free_iterations": info.get("loop_free_iterations"),
+        "loop_free_solver": info.get("loop_free_solver"),
         "gnc_base": info.get("gnc_base"),
         "loops_kept": info.get("loops_kept"),
         "lap_closures": int(lap.sum()),
@@ -485,7 +486,8 @@ def pipeline_rows(res, stream: str) -> list[dict]:
             f"loop ({stream} stream) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
             f"{res.counts.get('loop_closures', len(res.loops))} ({res.counts.get('loop_deferred', 0)}) / "
             f"{gi.get('loops_kept')}",
-            f"loop-free start {gi.get('loop_free_start')}, {gi.get('loop_free_lm_iterations')} LM iterations",
+            f"loop-free start {gi.get('loop_free_start')}, "
+            f"{gi.get('loop_free_iterations')} {gi.get('loop_free_solver')} iterations",
         )
     ]
     if res.ground_truth is not None:
@@ -598,8 +600,8 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
         )
     rows.append(
         _row(
-            f"  {name}: loop-free LM iterations ({at})",
-            " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
+            f"  {name}: loop-free solve iterations ({at})",
+            " / ".join(f"{runs[r]['loop_free_iterations']} {runs[r]['loop_free_solver']}" for r in reps),
             f"GNC inner optimiser {top['gnc_base']}",
         )
     )

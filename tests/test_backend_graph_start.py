@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from radarslam.backend.graph import chain_start, exc_line, optimize_lm
+from radarslam.backend.graph import chain_start, exc_line, optimize_gauss_newton, optimize_lm
 
 
 def _anchored_graph(n: int, lag: int = 5, seed: int = 0) -> gtsam.NonlinearFactorGraph:
@@ -60,6 +60,42 @@ def test_consecutive_start_reaches_the_optimum_in_as_many_iterations_at_any_leng
         iterations[n] = res.iterations
     # 16x the length, about as many LM iterations (not more with the drift)
     assert iterations[2400] <= iterations[150] + 1 and iterations[2400] <= 6, iterations
+
+
+def test_gauss_newton_steps_through_an_overshoot_to_lms_optimum():
+    """The loop-free solve: from the composed chain of a long anchored graph the first full
+    Gauss-Newton step raises the error (gtsam's GaussNewtonOptimizer.optimize stops there);
+    optimize_gauss_newton goes on and ends on gtsam LM's optimum (tight tolerances as the peer)."""
+    n = 2400
+    graph = _anchored_graph(n)
+    start = chain_start(graph, n, consecutive_only=True)
+    first = gtsam.GaussNewtonOptimizer(graph, start, gtsam.GaussNewtonParams())
+    first.iterate()
+    assert first.error() > graph.error(start)  # the overshoot
+    stock = gtsam.GaussNewtonOptimizer(graph, start, gtsam.GaussNewtonParams()).optimize()
+    opt = _tight_lm(graph, start)
+    assert graph.error(stock) > 10 * graph.error(opt)
+    res = optimize_gauss_newton(graph, start)
+    assert res.init == "gauss-newton" and res.iterations <= 6
+    assert res.final_error == pytest.approx(graph.error(opt), rel=1e-6)
+    for k in range(0, n, 7):
+        a, b = res.values.atPose2(X(k)), opt.atPose2(X(k))
+        assert np.hypot(a.x() - b.x(), a.y() - b.y()) < 1e-4 and abs(a.theta() - b.theta()) < 1e-5
+
+
+def test_gauss_newton_falls_back_to_lm_on_a_singular_system():
+    """No prior: the gauge is free, Gauss-Newton's system is singular, LM's damped one is not."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k in range(5):
+        values.insert(X(k), gtsam.Pose2(0.9 * k, 0.1, 0.0))
+        if k:
+            graph.add(
+                gtsam.BetweenFactorPose2(X(k - 1), X(k), gtsam.Pose2(1, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.1))
+            )
+    res = optimize_gauss_newton(graph, values)
+    assert res.init == "lm"
+    assert res.final_error < 1e-6 * res.initial_error
 
 
 def test_consecutive_start_of_a_pure_chain_is_the_chain_start():
