@@ -439,10 +439,10 @@ def chain_start(graph: gtsam.NonlinearFactorGraph, n: int, consecutive_only: boo
     ``consecutive_only``, factors joining non-consecutive poses (the pipeline's anchored
     registration factors, k-5 -> k) are left out of the guess, not out of the graph: the guess
     is then the composed odometry, whose distance from the optimum is each step's disagreement
-    with the anchored factors, so LM needs a few iterations more, about as many at any length
-    (3 / 3 / 4 at 1 / 4 / 16 chained laps of the loop scenario; from the iSAM2 estimate with
-    its closures 3 / 4 / 9). Composing the anchored factors into the guess too (fused, or the
-    most informative one per pose) made it no closer: 3 / 3 / 5.
+    with the anchored factors, so the solver needs a few iterations more (Gauss-Newton 3 / 3 / 4
+    at 1 / 4 / 16 chained laps of the loop scenario, see :func:`optimize_gauss_newton`).
+    Composing the anchored factors into the guess too (fused, or the most informative one per
+    pose) made it no closer for LM (3 / 3 / 5 on an earlier stream of that scenario).
 
     None when the graph holds any other factor (a second prior, a non-Pose2 factor, a factor
     backwards or out of range, or without ``consecutive_only`` a non-consecutive one) or a step

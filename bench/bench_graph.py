@@ -15,7 +15,7 @@ cost grows with log length.
    :class:`KeyframeBackend` (see :func:`replay`). Reported: milliseconds per keyframe at each
    length and the growth exponent log(t16 / t1) / log(16) (1 = linear, 2 = quadratic), overall
    and for each part of the stage
-   (iSAM2 update, ``latest``, the estimate after a closure, the final batch's loop-free LM,
+   (iSAM2 update, ``latest``, the estimate after a closure, the final batch's loop-free solve,
    marginals and GNC), so that a reader sees where the time goes and which part grows.
    Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
    16 laps chained without the lap-to-lap closures (treewidth constant, elimination O(n)) show
