@@ -19,6 +19,7 @@ import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -51,6 +52,10 @@ class KeyframeOutcome:
     registration_guess: np.ndarray | None = None
     #: the keyframe the registration factor starts from (None: no registration factor)
     anchor: int | None = None
+    #: the registration factor's measured pose of this keyframe in the anchor's frame and its
+    #: covariance, as they entered the graph (None: no registration factor)
+    factor_delta: np.ndarray | None = None
+    factor_cov: np.ndarray | None = None
     #: every verified closure candidate of this keyframe, and those that entered the graph / were deferred
     verified: list[LoopClosure] = field(default_factory=list)
     closures: list[LoopClosure] = field(default_factory=list)
@@ -291,7 +296,7 @@ class KeyframeBackend:
             factor = (k - 1, step, reg_cov)
         else:
             factor = (anchor, between(self._reg_accepted[anchor], res.pose), reg_cov)
-        out.anchor = factor[0]
+        out.anchor, out.factor_delta, out.factor_cov = factor
         self._reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
         self.counts["registrations_accepted"] += 1
         return self._map_add(src, res.pose, factor)
@@ -398,13 +403,19 @@ class KeyframeBackend:
                 self._sync_estimate(k)
                 self._refresh(sorted({m for i, _, _ in candidates for m in range(max(0, i - s), i + 1)}))
                 candidates = self.closer.candidates(k, tarr, self._est)
+        if candidates:
+            # iSAM2 takes its pending factors here, where the first candidate's covariance
+            # took them; each candidate's covariance is computed only if verify asks for it
+            self.graph.update()
         for i, how, guess in candidates:
-            with self.profile("loop.chain_covariance"):
-                chain_cov = self.graph.relative_cov_bound(i, k)
-            lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=chain_cov)
+            lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=partial(self._chain_cov, i, k))
             if lc is not None:
                 verified.append(lc)
         return verified
+
+    def _chain_cov(self, i: int, k: int) -> np.ndarray | None:
+        with self.profile("loop.chain_covariance"):
+            return self.graph.relative_cov_bound(i, k)
 
     # ---- the end ---------------------------------------------------------------------------
     def finish(self) -> tuple[np.ndarray, dict]:
@@ -456,7 +467,11 @@ def _nearest_modes(xy: np.ndarray, mode: np.ndarray, src: np.ndarray) -> np.ndar
     """The mode of each down-sampled point's nearest raw point (for the map)."""
     if len(src) == 0:
         return np.zeros(0, dtype="U5")
+    mode = np.asarray(mode)
+    if len(mode) and np.all(mode == mode[0]):
+        # one mode (a laser scan, a single-mode radar frame): every nearest point has it, no tree
+        return np.full(len(src), mode[0], dtype=mode.dtype)
     from scipy.spatial import cKDTree
 
     _, idx = cKDTree(xy).query(src, k=1)
-    return np.asarray(mode)[idx]
+    return mode[idx]
