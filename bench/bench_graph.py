@@ -41,6 +41,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from radarslam.geometry import wrap_angle
+
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "real" / "posegraphs"
 REFERENCE = {"intel": 22.502117, "manhattan": 1774.520535}
@@ -646,6 +648,7 @@ def growth_rows(quick: bool, overrides: dict | None = None, stream: str = "dsp")
     out = {r: _best(res, cfg, r, True, repeat) for r in reps}
     x1 = replay(res, cfg, 1)
     d = x1["poses"] - res.keyframe_poses
+    d[:, 2] = wrap_angle(d[:, 2])  # a yaw near +-pi on one side and the other is no difference
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
     # elimination costs at best n^1.5 (nested dissection): that is the graph, not the code.
     # The same laps chained without lap-to-lap closures (only each lap's own closures) have
