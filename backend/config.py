@@ -430,6 +430,21 @@ class GhostConfig(_Section):
     surface_test: bool = False
 
 
+class ScanFilterConfig(_Section):
+    """Before registration, each new keyframe scan loses its points in space that older
+    keyframes' rays carved free, except near walls fitted to their points (``ghosts``' wall
+    fit and ``wall_band_m``; radarslam.backend.scan_filter): detections that move with the
+    sensor tip the scan-to-map heading (docs/tuning.md "Branch walls8")."""
+
+    enabled: bool = False
+    #: the free space comes from this many keyframes before the new one, at their map poses
+    keyframes: int = Field(20, ge=1)
+    #: cell of that grid (m); the grid's inverse sensor model is ``occupancy``'s otherwise
+    resolution_m: float = Field(0.1, gt=0.0)
+    #: a cell below this occupancy probability is free (above occupancy.p_clamp_min to act)
+    free_probability: float = Field(0.2, gt=0.0, lt=0.5)
+
+
 class PipelineConfig(_Section):
     frontend: FrontendSection = Field(default_factory=FrontendSection)
     ekf: EkfConfig = Field(default_factory=EkfConfig)
@@ -441,6 +456,7 @@ class PipelineConfig(_Section):
     map: MapConfig = Field(default_factory=MapConfig)
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig)
     ghosts: GhostConfig = Field(default_factory=GhostConfig)
+    scan_filter: ScanFilterConfig = Field(default_factory=ScanFilterConfig)
     #: write kiss-icp's own pipeline on the same scans as the radar-only peer
     kiss_icp_peer: bool = True
     #: the peer in a worker process beside the run (nothing waits for it until the end; on a

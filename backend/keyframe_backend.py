@@ -29,6 +29,7 @@ from radarslam.backend.keyframes import Keyframe
 from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
+from radarslam.backend.scan_filter import ScanSensor, keep_outside_free_space
 from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.geometry import between, compose, wrap_angle
 
@@ -152,6 +153,7 @@ class KeyframeBackend:
         config: the pipeline config (its keyframes, registration, graph and loop_closure sections).
         counts, timers: where the counts and stage seconds go (shared with the runner's summary).
         registration, closer, graph: collaborators; default the pipeline's own.
+        sensor: mount and beams of the scans' sensor, for ``config.scan_filter`` (None: no filter).
     """
 
     def __init__(
@@ -162,8 +164,10 @@ class KeyframeBackend:
         registration: ScanToMapRegistration | None = None,
         closer: LoopCloser | None = None,
         graph: KeyframeGraph | None = None,
+        sensor: ScanSensor | None = None,
     ):
         self.config = config
+        self.sensor = sensor
         self.counts = counts if counts is not None else defaultdict(int)
         self.timers = timers if timers is not None else defaultdict(float)
         #: per-call counts and seconds of the sub-steps (shared with the default collaborators)
@@ -262,6 +266,7 @@ class KeyframeBackend:
         if self.config.graph.registration_map == "graph" and self._read_upto > self._rebuilt_upto:
             self._rebuild_map(k)
         guess = compose(self._T_reg_prev, delta)
+        src = self._free_space_filtered(k, src, guess)
         if len(src) < self.config.keyframes.min_points:
             out.registration_status = "too_few_points"
             self.counts["keyframes_too_few_points"] += 1
@@ -300,6 +305,29 @@ class KeyframeBackend:
         self._reg_accepted[k] = np.asarray(res.pose, dtype=float).copy()
         self.counts["registrations_accepted"] += 1
         return self._map_add(src, res.pose, factor)
+
+    def _free_space_filtered(self, k: int, src: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        """Scan k without its points (at the guess) in the free space of the keyframes before it
+        at their local-map poses (``config.scan_filter``); what is left replaces scan k for the
+        map, the rebuilds and the closures too."""
+        cfg = self.config.scan_filter
+        if not cfg.enabled or self.sensor is None:
+            return src
+        rows = range(max(0, k - cfg.keyframes), k)
+        keep = keep_outside_free_space(
+            src,
+            guess,
+            [self.scans[a] for a in rows],
+            [self.modes[a] for a in rows],
+            [self._map_poses[a] for a in rows],
+            self.sensor,
+            self.config.occupancy,
+            self.config.ghosts,
+            cfg,
+        )
+        self.counts["scan_filter_points_removed"] += int((~keep).sum())
+        self.scans[k], self.modes[k] = src[keep], self.modes[k][keep]
+        return self.scans[k]
 
     def _rebuild_map(self, k: int) -> None:
         """The local map again, from the graph's estimate of keyframes 0..k-1 (those within twice

@@ -26,6 +26,7 @@ from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.occupancy import beam_models
 from radarslam.backend.peer import PeerSettings, start_peer
 from radarslam.backend.refine import refine_keyframe_poses
+from radarslam.backend.scan_filter import ScanSensor
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
 from radarslam.geometry import between, blend_poses, compose, radar_velocity, transform_xy, wrap_angle
@@ -125,7 +126,7 @@ class _Run:
             lambda first: _ekf_config_for(cfg.ekf, first, log_obj), tuple(self.mount), self.start_pose
         )
         self.selector = KeyframeSelector(cfg.keyframes)
-        self.backend = KeyframeBackend(cfg, self.counts, self.timers)
+        self.backend = KeyframeBackend(cfg, self.counts, self.timers, sensor=self._scan_sensor())
         self.peer = None
         if cfg.kiss_icp_peer:
             self.peer = start_peer(PeerSettings.of(cfg, self.start_pose), cfg.kiss_icp_peer_worker)
@@ -264,6 +265,12 @@ class _Run:
             outcomes=b.outcomes,
             sensor=self.log_obj.sensor,
         )
+
+    def _scan_sensor(self) -> ScanSensor:
+        """The mount and beams the registration's scan filter carves free space with: the same
+        as the map stage's ghost removal (the log's radar config, the occupancy beam model)."""
+        beams = beam_models(self.log_obj.radar_config, self.cfg.occupancy)
+        return ScanSensor(tuple(float(v) for v in self.mount), beams)
 
     def _ghost_context(self) -> GhostContext:
         beams = beam_models(self.log_obj.radar_config, self.cfg.occupancy)

@@ -1,0 +1,88 @@
+"""A keyframe scan filtered by the free space of the keyframes before it, ahead of its registration.
+
+The map stage removes ghosts and clutter (:mod:`radarslam.backend.ghosts`) only after the run,
+so the scan-to-map registration sees them all: detections that move with the sensor (a few
+metres ahead in a corridor) pull its heading. Online, the keyframes registered so far already
+carved free space: the new scan's points in cells their rays crossed, far from any hit, are
+dropped before the scan is registered and enters the local map. The grid is the map stage's
+inverse sensor model (:func:`radarslam.backend.occupancy.build_occupancy`) over the last
+``ScanFilterConfig.keyframes`` scans at their local-map poses, in the frame of the guess the
+new scan is registered from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from radarslam.backend.config import GhostConfig, OccupancyConfig, ScanFilterConfig
+from radarslam.backend.ghosts import fit_walls, near_walls
+from radarslam.backend.occupancy import BeamModel, OccupancyGrid, build_occupancy
+from radarslam.geometry import transform_xy
+
+
+@dataclass(frozen=True)
+class ScanSensor:
+    """The sensor the free space is carved with: its mount in the robot frame and its beams per
+    point mode (:func:`radarslam.backend.occupancy.beam_models` of the log's radar config)."""
+
+    radar_mount: tuple[float, float, float]
+    beams: dict[str, BeamModel]
+
+
+def older_free_space(
+    scans: list[np.ndarray],
+    modes: list[np.ndarray],
+    poses: list[np.ndarray],
+    sensor: ScanSensor,
+    occupancy: OccupancyConfig,
+    cfg: ScanFilterConfig,
+) -> tuple[OccupancyGrid, np.ndarray]:
+    """The grid of the scans (robot frame) at their poses (T_world_robot), and its free cells
+    ((H, W) bool)."""
+    xy = np.vstack([transform_xy(p, s) for p, s in zip(poses, scans)]).reshape(-1, 2)
+    mode = np.concatenate([np.asarray(m).astype(str) for m in modes]) if modes else np.zeros(0, str)
+    keyframe = np.repeat(np.arange(len(scans)), [len(s) for s in scans])
+    grid_cfg = occupancy.model_copy(update={"resolution_m": cfg.resolution_m})
+    grid = build_occupancy(xy, mode, keyframe, np.asarray(poses), sensor.radar_mount, sensor.beams, grid_cfg)
+    return grid, grid.probability < cfg.free_probability
+
+
+def in_free_space(xy_world: np.ndarray, grid: OccupancyGrid, free: np.ndarray) -> np.ndarray:
+    """(N,) bool: the world points whose cell is in ``free`` (outside the grid: not free)."""
+    col = np.floor((xy_world[:, 0] - grid.origin_xy_m[0]) / grid.resolution_m).astype(np.int64)
+    row = np.floor((xy_world[:, 1] - grid.origin_xy_m[1]) / grid.resolution_m).astype(np.int64)
+    h, w = free.shape
+    inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    out = np.zeros(len(xy_world), dtype=bool)
+    out[inside] = free[row[inside], col[inside]]
+    return out
+
+
+def keep_outside_free_space(
+    src: np.ndarray,
+    T_world_robot: np.ndarray,
+    scans: list[np.ndarray],
+    modes: list[np.ndarray],
+    poses: list[np.ndarray],
+    sensor: ScanSensor,
+    occupancy: OccupancyConfig,
+    ghosts: GhostConfig,
+    cfg: ScanFilterConfig,
+) -> np.ndarray:
+    """(N,) bool keep mask of the new scan ``src`` (robot frame) placed at ``T_world_robot``:
+    False where the older ``scans`` at ``poses`` carved the space free."""
+    if len(src) == 0 or not scans or sum(len(s) for s in scans) == 0:
+        return np.ones(len(src), dtype=bool)
+    grid, free = older_free_space(scans, modes, poses, sensor, occupancy, cfg)
+    xy = transform_xy(T_world_robot, src)
+    drop = in_free_space(xy, grid, free)
+    if drop.any():
+        # grazing rays carve the near face of a wall's band of hits free (a radar sees a side
+        # wall in sparse spots): as in the map stage, a point near a wall fitted to the older
+        # scans stays, else the filter would pull the wall back
+        older_xy = np.vstack([transform_xy(p, s) for p, s in zip(poses, scans)])
+        walls = fit_walls(older_xy, ghosts, np.asarray(poses)[:, :2])
+        drop[drop] = ~near_walls(xy[drop], walls, ghosts.wall_band_m)
+    return ~drop
