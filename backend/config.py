@@ -442,7 +442,7 @@ class ScanFilterConfig(_Section):
     #: cell of that grid (m); the grid's inverse sensor model is ``occupancy``'s otherwise
     resolution_m: float = Field(0.1, gt=0.0)
     #: a cell below this occupancy probability is free (above occupancy.p_clamp_min to act)
-    free_probability: float = Field(0.2, gt=0.0, lt=0.5)
+    free_probability: float = Field(0.13, gt=0.0, lt=0.5)
 
 
 class PipelineConfig(_Section):
