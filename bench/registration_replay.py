@@ -18,7 +18,10 @@ yaw).
 registration's own error without the map's; with ``graph.registration_map: registration``, so
 that no rebuild moves them). ``--plan-scans``: every keyframe scan keeps only its points within
 0.3 m of a floor-plan wall or object at its true pose (an oracle ghost filter: what the
-off-plan points cost the registration; docs/tuning.md "Branch walls7").
+off-plan points cost the registration; docs/tuning.md "Branch walls7"). ``--filter-stats``
+(with ``--set scan_filter.enabled=true``): the points the free-space scan filter dropped
+against the oracle's off-plan points of the same down-sampled scans (docs/tuning.md "Branch
+walls8").
 """
 
 from __future__ import annotations
@@ -75,6 +78,34 @@ def keep_plan_points(keyframes: list, truth: np.ndarray, floorplan) -> int:
         removed += int((~keep).sum())
         kf.xy_robot, kf.mode = kf.xy_robot[keep], np.asarray(kf.mode)[keep]
     return removed
+
+
+def watch_scan_filter() -> list:
+    """(scan, keep mask) of every call of the back-end's free-space scan filter, as it runs."""
+    import radarslam.backend.keyframe_backend as kb
+
+    calls: list = []
+    keep_outside = kb.keep_outside_free_space
+
+    def watched(src, *args):
+        keep = keep_outside(src, *args)
+        calls.append((src.copy(), keep.copy()))
+        return keep
+
+    kb.keep_outside_free_space = watched
+    return calls
+
+
+def filter_stats(calls: list, truth: np.ndarray, floorplan) -> str:
+    """The filter's drops against the off-plan points (> the eval's ghost distance from every
+    floor-plan wall and object at the true pose); calls[i] is keyframe i + 1's."""
+    from radarslam.eval.map_quality import GHOST_DISTANCE_M, nearest_structure_distance
+
+    n = np.zeros(4, dtype=int)
+    for k, (src, keep) in enumerate(calls, start=1):
+        off = nearest_structure_distance(transform_xy(truth[k], src), floorplan) > GHOST_DISTANCE_M
+        n += [len(src), off.sum(), (~keep).sum(), (~keep & off).sum()]
+    return "scan filter: %d points, %d off the plan; dropped %d, %d of them off the plan" % tuple(n)
 
 
 def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool, plan_scans: bool = False):
@@ -169,6 +200,7 @@ def main(argv: list[str]) -> None:
         return
     rec, source, out, rest = argv[0], argv[1], argv[2], argv[3:]
     sets = [rest[i + 1] for i, a in enumerate(rest) if a == "--set"]
+    calls = watch_scan_filter() if "--filter-stats" in rest else None
     result, truth = replay(rec, source, out, sets, "--true-map" in rest, "--plan-scans" in rest)
     from radarslam.cli import main as cli_main
 
@@ -179,6 +211,10 @@ def main(argv: list[str]) -> None:
         pass
     every = int(rest[rest.index("--every") + 1]) if "--every" in rest else None
     report(result, truth, every)
+    if calls is not None:
+        from radarslam.datasets import open_log
+
+        print(filter_stats(calls, truth, open_log(source, with_cubes=False).floorplan))
 
 
 if __name__ == "__main__":
