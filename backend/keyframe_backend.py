@@ -29,7 +29,7 @@ from radarslam.backend.keyframes import Keyframe
 from radarslam.backend.loop_closure import LoopCloser, LoopClosure, select_closures
 from radarslam.backend.profiling import CallProfile
 from radarslam.backend.registration import RegistrationResult, ScanToMapRegistration
-from radarslam.backend.scan_filter import ScanSensor, keep_outside_free_space
+from radarslam.backend.scan_filter import OlderScans, ScanSensor, keep_outside_free_space
 from radarslam.backend.yaw_bias import YawRateBiasFilter
 from radarslam.geometry import between, compose, wrap_angle
 
@@ -314,12 +314,13 @@ class KeyframeBackend:
         if not cfg.enabled or self.sensor is None:
             return src
         rows = range(max(0, k - cfg.keyframes), k)
+        older = OlderScans(
+            [self.scans[a] for a in rows], [self.modes[a] for a in rows], [self._map_poses[a] for a in rows]
+        )
         keep = keep_outside_free_space(
             src,
             guess,
-            [self.scans[a] for a in rows],
-            [self.modes[a] for a in rows],
-            [self._map_poses[a] for a in rows],
+            older,
             self.sensor,
             self.config.occupancy,
             self.config.ghosts,

@@ -31,21 +31,31 @@ class ScanSensor:
     beams: dict[str, BeamModel]
 
 
+@dataclass(frozen=True)
+class OlderScans:
+    """The keyframe scans before the new one: points (robot frame), the mode of each point, and
+    each scan's pose (T_world_robot, the local map's)."""
+
+    scans: list[np.ndarray]
+    modes: list[np.ndarray]
+    poses: list[np.ndarray]
+
+    def empty(self) -> bool:
+        return sum(len(s) for s in self.scans) == 0
+
+    def world_xy(self) -> np.ndarray:
+        return np.vstack([transform_xy(p, s) for p, s in zip(self.poses, self.scans)]).reshape(-1, 2)
+
+
 def older_free_space(
-    scans: list[np.ndarray],
-    modes: list[np.ndarray],
-    poses: list[np.ndarray],
-    sensor: ScanSensor,
-    occupancy: OccupancyConfig,
-    cfg: ScanFilterConfig,
+    older: OlderScans, sensor: ScanSensor, occupancy: OccupancyConfig, cfg: ScanFilterConfig
 ) -> tuple[OccupancyGrid, np.ndarray]:
-    """The grid of the scans (robot frame) at their poses (T_world_robot), and its free cells
-    ((H, W) bool)."""
-    xy = np.vstack([transform_xy(p, s) for p, s in zip(poses, scans)]).reshape(-1, 2)
-    mode = np.concatenate([np.asarray(m).astype(str) for m in modes]) if modes else np.zeros(0, str)
-    keyframe = np.repeat(np.arange(len(scans)), [len(s) for s in scans])
+    """The grid of the older scans at their poses, and its free cells ((H, W) bool)."""
+    mode = np.concatenate([np.asarray(m).astype(str) for m in older.modes])
+    keyframe = np.repeat(np.arange(len(older.scans)), [len(s) for s in older.scans])
     grid_cfg = occupancy.model_copy(update={"resolution_m": cfg.resolution_m})
-    grid = build_occupancy(xy, mode, keyframe, np.asarray(poses), sensor.radar_mount, sensor.beams, grid_cfg)
+    poses = np.asarray(older.poses)
+    grid = build_occupancy(older.world_xy(), mode, keyframe, poses, sensor.radar_mount, sensor.beams, grid_cfg)
     return grid, grid.probability < cfg.free_probability
 
 
@@ -63,26 +73,23 @@ def in_free_space(xy_world: np.ndarray, grid: OccupancyGrid, free: np.ndarray) -
 def keep_outside_free_space(
     src: np.ndarray,
     T_world_robot: np.ndarray,
-    scans: list[np.ndarray],
-    modes: list[np.ndarray],
-    poses: list[np.ndarray],
+    older: OlderScans,
     sensor: ScanSensor,
     occupancy: OccupancyConfig,
     ghosts: GhostConfig,
     cfg: ScanFilterConfig,
 ) -> np.ndarray:
     """(N,) bool keep mask of the new scan ``src`` (robot frame) placed at ``T_world_robot``:
-    False where the older ``scans`` at ``poses`` carved the space free."""
-    if len(src) == 0 or not scans or sum(len(s) for s in scans) == 0:
+    False where the older scans carved the space free."""
+    if len(src) == 0 or older.empty():
         return np.ones(len(src), dtype=bool)
-    grid, free = older_free_space(scans, modes, poses, sensor, occupancy, cfg)
+    grid, free = older_free_space(older, sensor, occupancy, cfg)
     xy = transform_xy(T_world_robot, src)
     drop = in_free_space(xy, grid, free)
     if drop.any():
         # grazing rays carve the near face of a wall's band of hits free (a radar sees a side
         # wall in sparse spots): as in the map stage, a point near a wall fitted to the older
         # scans stays, else the filter would pull the wall back
-        older_xy = np.vstack([transform_xy(p, s) for p, s in zip(poses, scans)])
-        walls = fit_walls(older_xy, ghosts, np.asarray(poses)[:, :2])
+        walls = fit_walls(older.world_xy(), ghosts, np.asarray(older.poses)[:, :2])
         drop[drop] = ~near_walls(xy[drop], walls, ghosts.wall_band_m)
     return ~drop

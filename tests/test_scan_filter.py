@@ -6,7 +6,7 @@ import numpy as np
 
 from radarslam.backend.config import GhostConfig, OccupancyConfig, ScanFilterConfig
 from radarslam.backend.occupancy import beam_models
-from radarslam.backend.scan_filter import ScanSensor, keep_outside_free_space
+from radarslam.backend.scan_filter import OlderScans, ScanSensor, keep_outside_free_space
 from radarslam.frontend import RadarConfig
 
 END_WALL_X = 15.0
@@ -43,9 +43,9 @@ def test_detection_in_carved_space_goes_walls_stay():
     # in the middle 3 m and 8 m ahead (moving with the sensor), and 1 m behind the end wall
     extra = robot_scan(new_pose, np.array([[8.0, 0.1], [13.0, -0.2], [END_WALL_X + 1.0, 0.0]]))
     src = np.vstack([walls, extra])
-    keep = keep_outside_free_space(
-        src, new_pose, scans, modes, poses, sensor, OccupancyConfig(), GhostConfig(), ScanFilterConfig(enabled=True)
-    )
+    older = OlderScans(scans, modes, poses)
+    cfg = ScanFilterConfig(enabled=True)
+    keep = keep_outside_free_space(src, new_pose, older, sensor, OccupancyConfig(), GhostConfig(), cfg)
     assert not keep[len(walls)] and not keep[len(walls) + 1]
     assert keep[len(walls) + 2]  # nothing saw behind the end wall: unknown, kept
     assert keep[: len(walls)].mean() >= 0.98
