@@ -15,7 +15,7 @@ cost grows with log length.
    :class:`KeyframeBackend` (see :func:`replay`). Reported: milliseconds per keyframe at each
    length and the growth exponent log(t16 / t1) / log(16) (1 = linear, 2 = quadratic), overall
    and for each part of the stage
-   (iSAM2 update, ``latest``, the estimate after a closure, the final batch's loop-free LM,
+   (iSAM2 update, ``latest``, the estimate after a closure, the final batch's loop-free solve,
    marginals and GNC), so that a reader sees where the time goes and which part grows.
    Laps tied to each other form a planar lattice (best possible elimination ~n^1.5); the same
    16 laps chained without the lap-to-lap closures (treewidth constant, elimination O(n)) show
@@ -40,6 +40,8 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+
+from radarslam.geometry import wrap_angle
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "real" / "posegraphs"
@@ -142,7 +144,7 @@ LABEL = {
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update with a closure's extra relinearisation steps",
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
-    "loop_free_lm": "batch: loop-free LM (chain start + LM)",
+    "loop_free_lm": "batch: loop-free solve (chain start + Gauss-Newton)",
     "marginals_gate": "batch: loop-free Marginals + closure gate",
     "gnc": "batch: GNC over the whole graph",
     "final_lm": "batch: LM (no GNC)",
@@ -383,7 +385,8 @@ def replay(res, cfg, reps: int, lap_closures: bool = True) -> dict:
         "keyframes": n,
         "loops": len(be.loops),
         "cov_bound_ms": cov_bound_ms,
-        "loop_free_lm_iterations": info.get("loop_free_lm_iterations"),
+        "loop_free_iterations": info.get("loop_free_iterations"),
+        "loop_free_solver": info.get("loop_free_solver"),
         "gnc_base": info.get("gnc_base"),
         "loops_kept": info.get("loops_kept"),
         "lap_closures": int(lap.sum()),
@@ -485,7 +488,8 @@ def pipeline_rows(res, stream: str) -> list[dict]:
             f"loop ({stream} stream) pipeline: closures in the graph (deferred to the batch) / kept by the batch",
             f"{res.counts.get('loop_closures', len(res.loops))} ({res.counts.get('loop_deferred', 0)}) / "
             f"{gi.get('loops_kept')}",
-            f"loop-free start {gi.get('loop_free_start')}, {gi.get('loop_free_lm_iterations')} LM iterations",
+            f"loop-free start {gi.get('loop_free_start')}, "
+            f"{gi.get('loop_free_iterations')} {gi.get('loop_free_solver')} iterations",
         )
     ]
     if res.ground_truth is not None:
@@ -598,8 +602,8 @@ def _variant_rows(name: str, runs: dict, what: str, reps: tuple[int, ...]) -> li
         )
     rows.append(
         _row(
-            f"  {name}: loop-free LM iterations ({at})",
-            " / ".join(str(runs[r]["loop_free_lm_iterations"]) for r in reps),
+            f"  {name}: loop-free solve iterations ({at})",
+            " / ".join(f"{runs[r]['loop_free_iterations']} {runs[r]['loop_free_solver']}" for r in reps),
             f"GNC inner optimiser {top['gnc_base']}",
         )
     )
@@ -644,6 +648,7 @@ def growth_rows(quick: bool, overrides: dict | None = None, stream: str = "dsp")
     out = {r: _best(res, cfg, r, True, repeat) for r in reps}
     x1 = replay(res, cfg, 1)
     d = x1["poses"] - res.keyframe_poses
+    d[:, 2] = wrap_angle(d[:, 2])  # a yaw near +-pi on one side and the other is no difference
     # Laps tied to each other make the graph a planar lattice (laps x keyframes), whose sparse
     # elimination costs at best n^1.5 (nested dissection): that is the graph, not the code.
     # The same laps chained without lap-to-lap closures (only each lap's own closures) have
