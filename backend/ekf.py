@@ -1,7 +1,8 @@
-"""Odometry EKF: wheel odometry + radar ego-velocity (+ an optional gyro), built on filterpy.
+"""Odometry EKF: wheel odometry + radar ego-velocity (+ an optional gyro), filterpy's algebra.
 
-filterpy's ``ExtendedKalmanFilter`` does the prediction's covariance algebra (``P = F P F^T + Q``);
-this module supplies the nonlinear unicycle prediction, the Jacobians, the measurement models and
+The prediction's covariance algebra (``P = F P F^T + Q``) is filterpy's ``ExtendedKalmanFilter``'s,
+written out (:class:`_FilterState`; tests/test_ekf_mechanics.py checks it against filterpy bit for
+bit); this module supplies the nonlinear unicycle prediction, the Jacobians, the measurement models and
 the Joseph form update with a gain on the estimated rows only (:meth:`OdometryEKF._update`).
 :class:`OdometryEKF` holds only filter state; :func:`run_ekf` is the loop.
 
