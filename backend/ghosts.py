@@ -67,7 +67,7 @@ class GhostContext:
     ghosts: GhostConfig
 
 
-def _cell_probability(grid: OccupancyGrid, xy: np.ndarray) -> np.ndarray:
+def cell_probability(grid: OccupancyGrid, xy: np.ndarray) -> np.ndarray:
     """Occupancy probability at world points (N, 2); 0.5 (unknown) outside the grid."""
     cell = _cell_index(grid, xy)
     out = np.full(len(xy), 0.5)
@@ -600,6 +600,6 @@ def ghost_removal(
         for lo in range(0, len(idx), _RAY_BATCH):
             b = idx[lo : lo + _RAY_BATCH]
             out[b[behind_surface(xy_world[b], sensors[keyframe[b]], grid, normals, g)]] = BEHIND_SURFACE
-    free = _cell_probability(grid, xy_world) < g.free_probability
+    free = cell_probability(grid, xy_world) < g.free_probability
     out[(out == KEPT) & free & ~near_walls(xy_world, walls, g.wall_band_m)] = FREE_SPACE
     return out, walls

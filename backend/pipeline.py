@@ -126,7 +126,8 @@ class _Run:
             lambda first: _ekf_config_for(cfg.ekf, first, log_obj), tuple(self.mount), self.start_pose
         )
         self.selector = KeyframeSelector(cfg.keyframes)
-        self.backend = KeyframeBackend(cfg, self.counts, self.timers, sensor=self._scan_sensor())
+        sensor = self._scan_sensor() if cfg.scan_filter.enabled else None
+        self.backend = KeyframeBackend(cfg, self.counts, self.timers, sensor=sensor)
         self.peer = None
         if cfg.kiss_icp_peer:
             self.peer = start_peer(PeerSettings.of(cfg, self.start_pose), cfg.kiss_icp_peer_worker)
@@ -267,14 +268,14 @@ class _Run:
         )
 
     def _scan_sensor(self) -> ScanSensor:
-        """The mount and beams the registration's scan filter carves free space with: the same
-        as the map stage's ghost removal (the log's radar config, the occupancy beam model)."""
+        """The mount and beams that free space is carved with, by the registration's scan filter
+        and the map stage's ghost removal (the log's radar config, the occupancy beam model)."""
         beams = beam_models(self.log_obj.radar_config, self.cfg.occupancy)
         return ScanSensor(tuple(float(v) for v in self.mount), beams)
 
     def _ghost_context(self) -> GhostContext:
-        beams = beam_models(self.log_obj.radar_config, self.cfg.occupancy)
-        return GhostContext(tuple(float(v) for v in self.mount), beams, self.cfg.occupancy, self.cfg.ghosts)
+        sensor = self._scan_sensor()
+        return GhostContext(sensor.radar_mount, sensor.beams, self.cfg.occupancy, self.cfg.ghosts)
 
     def _final_poses(self) -> tuple[np.ndarray, dict]:
         try:

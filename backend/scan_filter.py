@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from radarslam.backend.config import GhostConfig, OccupancyConfig, ScanFilterConfig
-from radarslam.backend.ghosts import fit_walls, near_walls
+from radarslam.backend.ghosts import cell_probability, fit_walls, near_walls
 from radarslam.backend.occupancy import BeamModel, OccupancyGrid, build_occupancy
 from radarslam.geometry import transform_xy
 
@@ -47,27 +47,15 @@ class OlderScans:
         return np.vstack([transform_xy(p, s) for p, s in zip(self.poses, self.scans)]).reshape(-1, 2)
 
 
-def older_free_space(
+def older_grid(
     older: OlderScans, sensor: ScanSensor, occupancy: OccupancyConfig, cfg: ScanFilterConfig
-) -> tuple[OccupancyGrid, np.ndarray]:
-    """The grid of the older scans at their poses, and its free cells ((H, W) bool)."""
+) -> OccupancyGrid:
+    """The occupancy grid of the older scans at their poses, at the filter's resolution."""
     mode = np.concatenate([np.asarray(m).astype(str) for m in older.modes])
     keyframe = np.repeat(np.arange(len(older.scans)), [len(s) for s in older.scans])
     grid_cfg = occupancy.model_copy(update={"resolution_m": cfg.resolution_m})
     poses = np.asarray(older.poses)
-    grid = build_occupancy(older.world_xy(), mode, keyframe, poses, sensor.radar_mount, sensor.beams, grid_cfg)
-    return grid, grid.probability < cfg.free_probability
-
-
-def in_free_space(xy_world: np.ndarray, grid: OccupancyGrid, free: np.ndarray) -> np.ndarray:
-    """(N,) bool: the world points whose cell is in ``free`` (outside the grid: not free)."""
-    col = np.floor((xy_world[:, 0] - grid.origin_xy_m[0]) / grid.resolution_m).astype(np.int64)
-    row = np.floor((xy_world[:, 1] - grid.origin_xy_m[1]) / grid.resolution_m).astype(np.int64)
-    h, w = free.shape
-    inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-    out = np.zeros(len(xy_world), dtype=bool)
-    out[inside] = free[row[inside], col[inside]]
-    return out
+    return build_occupancy(older.world_xy(), mode, keyframe, poses, sensor.radar_mount, sensor.beams, grid_cfg)
 
 
 def keep_outside_free_space(
@@ -83,9 +71,9 @@ def keep_outside_free_space(
     False where the older scans carved the space free."""
     if len(src) == 0 or older.empty():
         return np.ones(len(src), dtype=bool)
-    grid, free = older_free_space(older, sensor, occupancy, cfg)
     xy = transform_xy(T_world_robot, src)
-    drop = in_free_space(xy, grid, free)
+    # outside the grid the probability is 0.5 (unknown), never below free_probability (< 0.5)
+    drop = cell_probability(older_grid(older, sensor, occupancy, cfg), xy) < cfg.free_probability
     if drop.any():
         # grazing rays carve the near face of a wall's band of hits free (a radar sees a side
         # wall in sparse spots): as in the map stage, a point near a wall fitted to the older
