@@ -40,16 +40,15 @@ from pathlib import Path
 
 import numpy as np
 from bench_ekf import radar_velocity_truth, wheel_hint
+from bench_families import PARITY_ATE_M, PARITY_HEADING_DEG  # "no worse" as the family bench counts it
 
 from radarslam.backend.ekf import EkfConfig, EkfRun, run_ekf
 from radarslam.backend.odometry import integrate_wheel_odometry
+from radarslam.datasets.families import FAMILIES, TRAIN_SEED_LIMIT
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
-FAMILIES = ("office", "loop", "corridor", "l_corridor", "glass_loop", "t_junction", "u_corridor")
 TRAIN = [f"family:{f}:{s}" for s in (1, 2) for f in FAMILIES]
 NOISE_MPS = (0.0022, 0.0106)  # the front-end on family:office:1 / loop:1 points, sd per axis
-#: "no worse" to the resolution the reports print, as bench_families counts it
-PARITY_ATE_M, PARITY_HEADING_DEG = 0.001, 0.01
 
 
 def _metrics(gt: Trajectory2D, est: Trajectory2D) -> tuple[float, float, float]:
@@ -310,8 +309,11 @@ def _summary(rows: list[dict]) -> str:
 def _seed_sources(spec: str) -> list[str]:
     """``A:B``: every family at the train seeds A..B-1 (the test seeds, from 1000 up, are refused)."""
     lo, hi = (int(v) for v in spec.split(":"))
-    if hi > 1000:
-        raise SystemExit("bench_ekf_families.py: --seeds reaches the test seeds (>= 1000); tune on seeds < 1000 only")
+    if hi > TRAIN_SEED_LIMIT:
+        raise SystemExit(
+            f"bench_ekf_families.py: --seeds reaches the test seeds (>= {TRAIN_SEED_LIMIT}); "
+            f"tune on seeds < {TRAIN_SEED_LIMIT} only"
+        )
     return [f"family:{f}:{s}" for s in range(lo, hi) for f in FAMILIES]
 
 
