@@ -211,7 +211,7 @@ def scene_row(
         ego = _points_ego(log, frames, section) if ego_path == "points" else _log_ego(log, frames, section)
     gt_all = log.ground_truth
     t = np.array([f.t for f in frames])
-    gt = Trajectory2D(t, *(np.interp(t, gt_all.t, a) for a in (gt_all.x, gt_all.y, np.unwrap(gt_all.yaw))))
+    gt = Trajectory2D(t, *gt_all.poses_at(t).T)
     start = (gt.x[0], gt.y[0], gt.yaw[0])
     hist = EkfRun(trajectory=gt, covariances=np.zeros(0), stats={})
     ekf_traj, _, stats = run_ekf(frames, ego, cfg, tuple(log.radar_mount), start, history=hist)

@@ -100,8 +100,7 @@ def load(run: Path, source: str):
 def true_keyframe_poses(run: Path, log) -> np.ndarray:
     """(K, 3) the ground truth at the run's keyframe times (summary.json ``keyframe_t``)."""
     kt = np.asarray(json.loads((run / "summary.json").read_text())["keyframe_t"], float)
-    gt = log.ground_truth
-    return np.column_stack([np.interp(kt, gt.t, a) for a in (gt.x, gt.y, np.unwrap(gt.yaw))])
+    return log.ground_truth.poses_at(kt)
 
 
 def reprojected(xy: np.ndarray, keyframe: np.ndarray, poses: np.ndarray, other: np.ndarray) -> np.ndarray:

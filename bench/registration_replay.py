@@ -60,12 +60,6 @@ def record(source: str, run: str, rec: str, options: list[str]) -> None:
     cli_main()
 
 
-def truth_at(log_obj, t: np.ndarray) -> np.ndarray:
-    g = log_obj.ground_truth
-    yaw = np.unwrap(g.yaw)
-    return np.column_stack([np.interp(t, g.t, g.x), np.interp(t, g.t, g.y), np.interp(t, g.t, yaw)])
-
-
 def keep_plan_points(keyframes: list, truth: np.ndarray, floorplan) -> int:
     """An oracle ghost filter: each keyframe scan keeps only its points within the eval's ghost
     distance of a floor-plan wall or object at the keyframe's true pose. Returns the count
@@ -133,10 +127,10 @@ def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool, pla
         setattr(run, k, state[k])
     kf_t = np.array([kf.t for kf in state["keyframes"]])
     if plan_scans:
-        n = keep_plan_points(state["keyframes"], truth_at(log_obj, kf_t), log_obj.floorplan)
+        n = keep_plan_points(state["keyframes"], log_obj.ground_truth.poses_at(kf_t), log_obj.floorplan)
         print(f"--plan-scans: {n} of the keyframe scans' points off the floor plan removed")
     if true_map:
-        truth = truth_at(log_obj, kf_t)
+        truth = log_obj.ground_truth.poses_at(kf_t)
         registration = run.backend.registration
         add = registration.add
         registration.add = lambda src, pose: add(src, truth[len(run.backend.scans) - 1])
@@ -145,7 +139,7 @@ def replay(rec: str, source: str, out: str, sets: list[str], true_map: bool, pla
         run.backend.add_keyframe(kf, increment)
     result = run.result()
     write_outputs(result, outp, cfg, source, 0.0)
-    return result, truth_at(log_obj, kf_t)
+    return result, log_obj.ground_truth.poses_at(kf_t)
 
 
 def error_in(T_true: np.ndarray, T: np.ndarray) -> np.ndarray:

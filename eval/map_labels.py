@@ -113,7 +113,7 @@ def label_map_points(
     mount = np.asarray(log.radar_mount, float)
     resolution = {n: (m.range_resolution_m, radar_beam_width_rad(m)) for n, m in log.radar_config.modes.items()}
     frames = keyframe_frames(np.asarray(log.frame_times_s), np.asarray(keyframe_t), cfg.frames_per_keyframe)
-    gt = log.ground_truth
+    T_true = log.ground_truth.poses_at(keyframe_t)  # T_world_robot of each keyframe, true
     labels = np.full(len(xy_world), UNMATCHED, dtype=np.int8)
     for k in np.unique(keyframe):
         if k < 0 or k >= len(frames) or k >= len(keyframe_poses):
@@ -121,8 +121,7 @@ def label_map_points(
         sel = keyframe == k
         S_slam = compose(keyframe_poses[k], mount)  # T_world_radar of the keyframe, as the map has it
         xy_sensor = transform_xy(between(S_slam, np.zeros(3)), xy_world[sel])
-        T_true_kf = np.array([np.interp(keyframe_t[k], gt.t, a) for a in (gt.x, gt.y, np.unwrap(gt.yaw))])
-        S_true = compose(T_true_kf, mount)
+        S_true = compose(T_true[k], mount)
         sets = []
         for fr in frames_at(log, frames[k]):
             sc = fr.scatterers

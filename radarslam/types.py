@@ -134,6 +134,12 @@ class Trajectory2D:
     def xyyaw(self) -> np.ndarray:
         return np.column_stack([self.x, self.y, self.yaw])
 
+    def poses_at(self, t_s: np.ndarray) -> np.ndarray:
+        """(K, 3) x, y, yaw (rad, unwrapped) at times ``t_s`` (K,), linearly interpolated (held
+        at the ends outside the trajectory's span, as ``np.interp``)."""
+        t_s = np.asarray(t_s, float)
+        return np.column_stack([np.interp(t_s, self.t, a) for a in (self.x, self.y, np.unwrap(self.yaw))])
+
 
 @dataclass
 class Wall:
