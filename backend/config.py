@@ -143,6 +143,11 @@ class RegistrationConfig(_Section):
     #: after kiss-icp's point-to-point ICP: "distribution" refines each solution by Gauss-Newton
     #: on the point-to-distribution cost (heading no longer sticks to the EKF guess), "none" off
     refine: Literal["distribution", "none"] = "distribution"
+    #: scan points (at the guess) whose map neighbourhood is one-sided, its mean more than this
+    #: many standard deviations along its principal axis from the point (the end of a wall the
+    #: map has seen so far, where a point-to-distribution residual pulls the scan back into the
+    #: map), are left out of the alignment; the whole scan still enters the map (0: off)
+    edge_offset_sigmas: float = Field(0.0, ge=0.0)
 
     @property
     def gate_chi2(self) -> float:

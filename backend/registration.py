@@ -164,6 +164,22 @@ class MapDistributions:
         self._done[todo] = True
 
 
+def interior_mask(stats: MapDistributions, q: np.ndarray, cfg, max_offset_sigmas: float) -> np.ndarray:
+    """(N,) which points ``q`` (N, 2, map frame) sit inside their map neighbourhood: no map
+    point within ``neighbourhood_m`` (nothing to pull them), or at least 3 whose mean lies within
+    ``max_offset_sigmas`` standard deviations of the point along the neighbourhood's principal
+    axis. A point past the end of a wall has the wall's last stretch on one side only (a uniform
+    stretch ending at the point puts its mean sqrt(3) sigmas away), and its residual to that
+    mean pulls the scan back along the wall, the way the map ends: short and turned towards the
+    side the map has seen farther."""
+    stats.cover(q)
+    mean, C, n, _ = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
+    w, V = np.linalg.eigh(C)  # ascending: the last column is the principal axis
+    along = np.abs(np.sum((mean - q) * V[:, :, 1], axis=1))
+    spread = np.sqrt(np.maximum(w[:, 1], 1e-12))
+    return (n == 0) | ((n >= 3) & (along <= max_offset_sigmas * spread))
+
+
 class BoundedNearest:
     """Nearest-map-point distances that are exact up to ``bound_m`` (inf beyond it), for inlier
     tests: each query builds a k-d tree over only the map points within ``bound_m`` of the
@@ -450,6 +466,8 @@ class ScanToMapRegistration:
             around = transform_xy(guess, src_xy) if c.crop_map_statistics else None
             stats = MapDistributions(map_xy, c, around, MAP_CROP_MARGIN_M)
             dist = stats if c.refine == "distribution" else None
+        if c.edge_offset_sigmas > 0:
+            src_xy = src_xy[interior_mask(stats, transform_xy(guess, src_xy), c, c.edge_offset_sigmas)]
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
