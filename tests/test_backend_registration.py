@@ -148,3 +148,40 @@ def test_a_rebuilt_map_holds_what_adding_the_scans_one_by_one_made():
         want = incremental(at)
         assert len(want) < sum(map(len, scans))  # the range limit and the voxel caps dropped points
         np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_interior_mask_leaves_out_points_past_the_end_of_a_wall():
+    """A wall the map has seen from x 0 to 10 m: a scan point on it is inside its neighbourhood;
+    one at its end or 0.3 m past it has the wall on one side only (its neighbours' mean back
+    along the wall, sqrt(3) of their spread at the end and more past it); one far from any map
+    point is kept (nothing pulls it)."""
+    from radarslam.backend.registration import MapDistributions, interior_mask
+
+    rng = np.random.default_rng(1)
+    x = rng.uniform(0.0, 10.0, 400)
+    wall = np.column_stack([x, rng.normal(0.0, 0.01, len(x))])
+    cfg = RegistrationConfig()
+    stats = MapDistributions(wall, cfg)
+    q = np.array([[5.0, 0.02], [10.3, 0.0], [10.0, 0.0], [5.0, 3.0]])
+    keep = interior_mask(stats, q, cfg, 1.3)
+    assert keep.tolist() == [True, False, False, True]
+    # the point at the wall's end sits sqrt(3) sigmas from its neighbours' mean: a bound above
+    # that keeps it, and a point 0.2 m inside the end is inside its neighbourhood either way
+    assert interior_mask(stats, np.array([[10.0, 0.0], [9.8, 0.0]]), cfg, 2.0).tolist() == [True, True]
+
+
+def test_registration_with_the_edge_test_still_recovers_a_known_offset():
+    """The room of the first test, its map cut short at x 4 m on the long walls (the scan sees
+    them to 6 m): with the points past the map's ends left out the pose is recovered."""
+    rng = np.random.default_rng(2)
+    world = _room_points(rng)
+    seen = world[(world[:, 0] <= 4.0) | (np.abs(world[:, 1] - 2.0) < 1.9)]
+    cfg = RegistrationConfig(edge_offset_sigmas=1.3)
+    reg = ScanToMapRegistration(cfg)
+    reg.add(reg.prepare(seen), np.zeros(3))
+    T_true = np.array([0.2, -0.1, np.radians(3.0)])
+    scan = reg.prepare(transform_xy(_inverse(T_true), _room_points(rng)))
+    res = reg.register(scan, T_true + np.array([-0.06, 0.05, np.radians(-1.0)]))
+    np.testing.assert_allclose(res.pose[:2], T_true[:2], atol=0.03)
+    assert abs(res.pose[2] - T_true[2]) < np.radians(0.5)
+    assert res.n_points < len(scan)  # the points past the map's ends were left out
