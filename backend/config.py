@@ -148,6 +148,10 @@ class RegistrationConfig(_Section):
     #: map has seen so far, where a point-to-distribution residual pulls the scan back into the
     #: map), are left out of the alignment; the whole scan still enters the map (0: off)
     edge_offset_sigmas: float = Field(0.0, ge=0.0)
+    #: what that offset is measured from: the point itself ("point": every one-sided spot of
+    #: the map) or the mean of the scan's own neighbourhood of the point ("scan": only where the
+    #: map ends and the scan goes on; a wall end the scan sees too stays in; docs/tuning.md walls9)
+    edge_reference: Literal["point", "scan"] = "point"
 
     @property
     def gate_chi2(self) -> float:

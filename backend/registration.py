@@ -164,18 +164,23 @@ class MapDistributions:
         self._done[todo] = True
 
 
-def interior_mask(stats: MapDistributions, q: np.ndarray, cfg, max_offset_sigmas: float) -> np.ndarray:
-    """(N,) which points ``q`` (N, 2, map frame) sit inside their map neighbourhood: no map
-    point within ``neighbourhood_m`` (nothing to pull them), or at least 3 whose mean lies within
-    ``max_offset_sigmas`` standard deviations of the point along the neighbourhood's principal
-    axis. A point past the end of a wall has the wall's last stretch on one side only (a uniform
-    stretch ending at the point puts its mean sqrt(3) sigmas away), and its residual to that
-    mean pulls the scan back along the wall, the way the map ends: short and turned towards the
-    side the map has seen farther."""
+def interior_mask(
+    stats: MapDistributions, q: np.ndarray, cfg, max_offset_sigmas: float, reference: str = "point"
+) -> np.ndarray:
+    """(N,) which points ``q`` (N, 2, map frame: the scan at its guess) sit inside their map
+    neighbourhood: no map point within ``neighbourhood_m`` (nothing to pull them), or at least 3
+    whose mean lies within ``max_offset_sigmas`` standard deviations of the reference along the
+    neighbourhood's principal axis. A point past the end of a wall has the wall's last stretch
+    on one side only (a uniform stretch ending at the point puts its mean sqrt(3) sigmas away),
+    and its residual to that mean pulls the scan back along the wall, the way the map ends:
+    short and turned towards the side the map has seen farther. The reference is the point
+    (``"point"``) or the mean of its own neighbourhood among ``q`` (``"scan"``: a wall end the
+    scan shares with the map offsets both alike and stays in)."""
     stats.cover(q)
     mean, C, n, _ = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     w, V = np.linalg.eigh(C)  # ascending: the last column is the principal axis
-    along = np.abs(np.sum((mean - q) * V[:, :, 1], axis=1))
+    ref = q if reference == "point" else neighbourhood_scatter(build_tree(q), q, q, cfg)[0]
+    along = np.abs(np.sum((mean - ref) * V[:, :, 1], axis=1))
     spread = np.sqrt(np.maximum(w[:, 1], 1e-12))
     return (n == 0) | ((n >= 3) & (along <= max_offset_sigmas * spread))
 
@@ -467,7 +472,8 @@ class ScanToMapRegistration:
             stats = MapDistributions(map_xy, c, around, MAP_CROP_MARGIN_M)
             dist = stats if c.refine == "distribution" else None
         if c.edge_offset_sigmas > 0:
-            src_xy = src_xy[interior_mask(stats, transform_xy(guess, src_xy), c, c.edge_offset_sigmas)]
+            at_guess = transform_xy(guess, src_xy)
+            src_xy = src_xy[interior_mask(stats, at_guess, c, c.edge_offset_sigmas, c.edge_reference)]
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []

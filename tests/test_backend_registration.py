@@ -185,3 +185,24 @@ def test_registration_with_the_edge_test_still_recovers_a_known_offset():
     np.testing.assert_allclose(res.pose[:2], T_true[:2], atol=0.03)
     assert abs(res.pose[2] - T_true[2]) < np.radians(0.5)
     assert res.n_points < len(scan)  # the points past the map's ends were left out
+
+
+def test_interior_mask_against_the_scan_keeps_a_wall_end_both_see():
+    """``reference="scan"``: the map's wall ends at x 10 m. A scan whose wall goes on to 12 m
+    has its points at the map's end left out; a scan whose wall ends at 10 m too keeps its
+    end (both neighbourhoods are one-sided alike)."""
+    from radarslam.backend.registration import MapDistributions, interior_mask
+
+    rng = np.random.default_rng(3)
+
+    def wall(x_end, n_per_m=40):
+        x = rng.uniform(0.0, x_end, int(n_per_m * x_end))
+        return np.column_stack([x, rng.normal(0.0, 0.01, len(x))])
+
+    cfg = RegistrationConfig()
+    stats = MapDistributions(wall(10.0), cfg)
+    for x_end, kept_at_end in ((12.0, False), (10.0, True)):
+        scan = np.vstack([wall(x_end), [[9.95, 0.0]]])
+        keep = interior_mask(stats, scan, cfg, 1.3, reference="scan")
+        assert bool(keep[-1]) is kept_at_end
+        assert keep[np.abs(scan[:, 0] - 5.0) < 1.0].all()  # the wall's middle stays either way
