@@ -468,6 +468,9 @@ class PipelineConfig(_Section):
     #: the occupancy grid, map.pgm, map.yaml and map.png made in a worker process (started with
     #: the run, it imports matplotlib meanwhile) while the other outputs are written; the same files
     output_worker: bool = True
+    #: on a laser log, reading, the EKF and keyframe selection in a worker process ahead of the
+    #: back-end (backend/front_half.py); the same keyframes, increments and trajectories
+    front_worker: bool = True
     #: per sensor (the log's ``sensor``: "radar", "laser"), overrides of these defaults applied
     #: under the user's own settings when a run opens its log (:func:`for_sensor`)
     sensor_defaults: dict[str, dict[str, Any]] = Field(default_factory=lambda: _copy(SENSOR_DEFAULTS))

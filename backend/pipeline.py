@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from radarslam.backend.config import PipelineConfig, for_sensor
-from radarslam.backend.ekf import OdometryStage
+from radarslam.backend.front_half import STOPPING, FrontHalf, FrontStep, FrontWorker
 from radarslam.backend.ghosts import GhostContext
 from radarslam.backend.graph import KeyframeGraph, exc_line
 from radarslam.backend.keyframe_backend import KeyframeBackend, KeyframeOutcome
-from radarslam.backend.keyframes import Keyframe, KeyframeSelector
+from radarslam.backend.keyframes import Keyframe
 from radarslam.backend.loop_closure import LoopClosure
 from radarslam.backend.mapping import MapPoints, build_map
 from radarslam.backend.occupancy import beam_models
@@ -29,7 +29,7 @@ from radarslam.backend.refine import refine_keyframe_poses
 from radarslam.backend.scan_filter import ScanSensor
 from radarslam.backend.scans import make_scan_source
 from radarslam.errors import RadarSlamError
-from radarslam.geometry import between, blend_poses, compose, radar_velocity, transform_xy, wrap_angle
+from radarslam.geometry import between, blend_poses, compose, wrap_angle
 from radarslam.progress import progress as progress_bar
 from radarslam.types import Frame, OdometrySamples, Trajectory2D
 
@@ -69,24 +69,30 @@ class SlamResult:
     outcomes: list[KeyframeOutcome] = field(default_factory=list)
 
 
-#: errors that stop a run but keep what it computed (the runner writes it with the error)
-_STOPPING = (RadarSlamError, ValueError, ArithmeticError, np.linalg.LinAlgError, RuntimeError)
-
-
 class SlamPipeline:
     """The full chain. ``run(log)`` may be called once per pipeline object."""
 
     def __init__(self, config: PipelineConfig | None = None):
         self.config = config or PipelineConfig()
 
-    def run(self, log_obj, progress: bool = True, max_frames: int | None = None) -> SlamResult:
-        """Frames -> odometry, scans, keyframes -> the keyframe back-end -> trajectories and map."""
+    def run(
+        self, log_obj, progress: bool = True, max_frames: int | None = None, front_worker: FrontWorker | None = None
+    ) -> SlamResult:
+        """Frames -> odometry, scans, keyframes -> the keyframe back-end -> trajectories and map.
+
+        ``front_worker``: a :class:`~radarslam.backend.front_half.FrontWorker` sent this run's
+        job; when its resolved config and frame count are this run's, the front half's steps
+        come from it (see :mod:`radarslam.backend.front_half`), else the run reads the log here.
+        """
         run = _Run(for_sensor(self.config, log_obj.sensor), log_obj)
         n_total = len(log_obj) if max_frames is None else min(len(log_obj), max_frames)
-        iterator = run.frames(n_total)
         bar = progress_bar(total=n_total, desc=f"SLAM {run.source_name}", unit="frame", enabled=progress)
+        ahead = _checked(front_worker, run.cfg, n_total)
         try:
-            self._stream(run, iterator, bar, max_frames)
+            if ahead is not None:
+                self._stream_ahead(run, ahead, bar)
+            else:
+                self._stream(run, run.frames(n_total), bar, max_frames)
             return run.result()
         finally:
             run.close_peer()  # at once on Ctrl-C or an error; a finished peer is already reaped
@@ -103,12 +109,45 @@ class SlamPipeline:
                 run.add_frame(frame)
                 bar.update(1)
             run.close_last_keyframe(frame)
-        except _STOPPING as exc:
+        except STOPPING as exc:
             run.stop(exc)
         finally:
             bar.close()
             iterator.close()  # stops the front-end's workers, also on an error or Ctrl-C
             run.scan_source.close()
+
+    @staticmethod
+    def _stream_ahead(run: "_Run", worker: FrontWorker, bar) -> None:
+        """The worker's front-half steps through the back-end; a stopping fault (here, or the
+        one that stopped the worker) ends the stream, the run keeps what it has computed."""
+        try:
+            for step in worker.steps():
+                if step.error is not None:
+                    run.stopped_ahead(step)
+                else:
+                    run.take(step)
+                bar.update(len(step.frame_t))
+        except STOPPING as exc:
+            run.stop(exc)
+        finally:
+            bar.close()
+            worker.close()  # it has sent everything, or the run stopped
+            run.scan_source.close()
+
+
+def _checked(worker: FrontWorker | None, cfg: PipelineConfig, n_total: int) -> FrontWorker | None:
+    """``worker`` when it runs this run's front half (its config and frame count are the run's),
+    else None (and the worker stopped)."""
+    if worker is None:
+        return None
+    hello = worker.hello()
+    if hello is not None and hello.error is None and hello.n_total == n_total:
+        if hello.config_json == cfg.model_dump_json():
+            return worker
+    reason = "gone" if hello is None else hello.error or "a different config or frame count"
+    log.warning("front-half worker not used (%s): the front half runs in this process", reason)
+    worker.close()
+    return None
 
 
 class _Run:
@@ -122,10 +161,7 @@ class _Run:
         self.mount = np.asarray(log_obj.radar_mount, dtype=float)
         gt = log_obj.ground_truth
         self.start_pose = gt.xyyaw[0].copy() if gt is not None and len(gt) else np.zeros(3)
-        self.odometry = OdometryStage(
-            lambda first: _ekf_config_for(cfg.ekf, first, log_obj), tuple(self.mount), self.start_pose
-        )
-        self.selector = KeyframeSelector(cfg.keyframes)
+        self.front = FrontHalf(cfg, log_obj, self.scan_source, self.start_pose)
         sensor = self._scan_sensor() if cfg.scan_filter.enabled else None
         self.backend = KeyframeBackend(cfg, self.counts, self.timers, sensor=sensor)
         self.peer = None
@@ -138,6 +174,9 @@ class _Run:
         self.keyframes: list[Keyframe] = []
         self.error: str | None = None
         self.last_good = (0, 0.0)
+        # the front-half worker's EKF stats and scan source name (None: this process's)
+        self.ekf_stats: dict | None = None
+        self.scan_source_name: str | None = None
 
     def frames(self, n_total: int):
         """The frames (a generator); the scan source may compute its front-end ahead in workers."""
@@ -145,85 +184,69 @@ class _Run:
 
     # ---- the steps of one frame ------------------------------------------------------------
     def add_frame(self, frame: Frame) -> None:
-        """EKF prediction, the scan (hinted by the EKF), the radar update, the frame's points
-        into the keyframe buffer; a keyframe when one is due."""
-        t0 = time.perf_counter()
-        ekf = self.odometry.predict(frame)
-        if frame.odometry is not None and len(frame.odometry):
-            o = frame.odometry
-            self.wheel.append(tuple(np.asarray(a, float) for a in (o.t, o.v_mps, o.w_radps)))
-        self.timers["ekf"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        self.scan_source.set_hint(radar_velocity((ekf.speed_mps, 0.0), ekf.yaw_rate_radps, self.mount))
-        scan = self.scan_source(frame)
-        self.timers["frontend"] += time.perf_counter() - t0
-        T_ekf = self._radar_update(frame, scan)
-        t0 = time.perf_counter()
-        self._buffer_points(frame, scan.points, T_ekf)
-        self.timers["keyframes"] += time.perf_counter() - t0
-        if self.selector.due(float(frame.t), T_ekf):
-            self.close_keyframe(frame.index, float(frame.t), T_ekf)
+        """The frame through the front half (EKF, scan, keyframe buffer); a keyframe, when it
+        closed one, to the back-end."""
+        step = self.front.add_frame(frame)
+        self.take(step if step is not None else self.front.take())
 
-    def _radar_update(self, frame: Frame, scan) -> np.ndarray:
-        """The scan's ego-velocity into the EKF (a non-finite one counts as none); the EKF pose."""
-        t0 = time.perf_counter()
-        v, vcov = scan.ego_velocity, scan.ego_velocity_cov
-        if v is not None and (not np.all(np.isfinite(v)) or vcov is None or not np.all(np.isfinite(vcov))):
-            self.counts["invalid_ego_velocity"] += 1
-            v = None
-        self.odometry.update(frame, v, vcov if v is not None else None)
-        ekf = self.odometry.ekf
-        T_ekf = ekf.pose
-        self.timers["ekf"] += time.perf_counter() - t0
-        if not np.all(np.isfinite(T_ekf)) or not np.all(np.isfinite(ekf.pose_cov)):
-            raise RadarSlamError(f"{self.log_obj.path}, frame {frame.index}: EKF pose or covariance is not finite")
-        return T_ekf
+    def take(self, step: FrontStep) -> None:
+        """The front half's records of a step into the run's, and its keyframe to the back-end."""
+        self.frame_t += step.frame_t
+        self.ekf_poses += step.ekf_poses
+        self.frame_kf += step.frame_kf
+        self.wheel += step.wheel
+        for name, n in step.counts.items():
+            self.counts[name] += n
+        for name, s in step.timers.items():
+            self.timers[name] += s
+        self.last_good = step.last_good
+        if step.ekf_stats is not None:
+            self.ekf_stats = step.ekf_stats
+        if step.source_name is not None:
+            self.scan_source_name = step.source_name
+        if step.keyframe is not None:
+            self._add_keyframe(step.keyframe, step.increment)
 
-    def _buffer_points(self, frame: Frame, pts: np.ndarray, T_ekf: np.ndarray) -> None:
-        """The frame's usable stationary points (robot frame) into the keyframe selector."""
-        ok = pts["stationary"] & np.isfinite(pts["x"]) & np.isfinite(pts["y"])
-        ok &= pts["range"] >= self.cfg.frontend.min_range_m
-        self.counts["points_nonstationary"] += int((~pts["stationary"]).sum())
-        pts = pts[ok]
-        if len(pts) == 0:
-            self.counts["empty_scans"] += 1
-        xy = np.column_stack([pts["x"], pts["y"]])
-        xy_robot = transform_xy(self.mount, xy) if len(pts) else np.zeros((0, 2))
-        self.selector.add_frame(frame.index, T_ekf, xy_robot, pts["mode"])
-        self.frame_t.append(float(frame.t))
-        self.ekf_poses.append(T_ekf)
-        self.frame_kf.append(len(self.keyframes))
-        self.counts["frames"] += 1
-        self.last_good = (frame.index, float(frame.t))
-
-    def close_keyframe(self, frame_index: int, t: float, T_ekf: np.ndarray) -> None:
-        """The buffered frames become a keyframe; it and the EKF increment go to the back-end."""
-        kf = self.selector.close(len(self.keyframes), frame_index, t, T_ekf)
+    def _add_keyframe(self, kf: Keyframe, increment) -> None:
+        """A keyframe and the EKF increment since the last one to the peer and the back-end."""
         self.keyframes.append(kf)
         if self.peer is not None:
             t0 = time.perf_counter()
             self.peer.add(kf.xy_robot)
             self.timers["kiss_icp_peer"] += time.perf_counter() - t0
-        ekf = self.odometry.ekf
-        increment = ekf.increment_since_keyframe()
-        ekf.mark_keyframe()
         self.backend.add_keyframe(kf, increment)
 
     def close_last_keyframe(self, frame: Frame | None) -> None:
         """After the last frame (or the first frame past ``max_frames``), the buffered frames."""
-        if self.selector.pending and self.odometry.ekf is not None:
-            self.close_keyframe(frame.index, float(frame.t), self.odometry.ekf.pose)
+        step = self.front.close_last(frame)
+        if step is not None:
+            self.take(step)
 
     def stop(self, exc: BaseException) -> None:
         """Record the error; the frames accumulated so far still become a keyframe."""
-        self.error = f"{type(exc).__name__}: {exc}"
-        log.error("run stopped: %s", self.error)
-        if self.selector.pending and self.ekf_poses:
-            try:
-                self.close_keyframe(self.last_good[0], self.last_good[1], self.ekf_poses[-1])
-            except _STOPPING as exc2:
-                log.error("could not close the last keyframe: %s", exc2)
+        self._record_stop(f"{type(exc).__name__}: {exc}")
+        try:
+            step = self.front.close_pending()
+            if step is not None:
+                self.take(step)
+        except STOPPING as exc2:
+            log.error("could not close the last keyframe: %s", exc2)
         self.frame_kf = [min(k, len(self.keyframes) - 1) for k in self.frame_kf]
+
+    def stopped_ahead(self, step: FrontStep) -> None:
+        """A step of the front-half worker after the error that stopped it (its pending frames'
+        keyframe, or the final step): what :meth:`stop` does in this process."""
+        if self.error is None:
+            self._record_stop(step.error)
+        try:
+            self.take(step)
+        except STOPPING as exc2:
+            log.error("could not close the last keyframe: %s", exc2)
+        self.frame_kf = [min(k, len(self.keyframes) - 1) for k in self.frame_kf]
+
+    def _record_stop(self, error: str) -> None:
+        self.error = error
+        log.error("run stopped: %s", self.error)
 
     # ---- the end ---------------------------------------------------------------------------
     def result(self) -> SlamResult:
@@ -239,10 +262,9 @@ class _Run:
         ekf_traj = Trajectory2D(ft, ekf_arr[:, 0], ekf_arr[:, 1], ekf_arr[:, 2]) if len(ft) else None
         self.counts["keyframes"] = len(self.keyframes)
         self.counts.update(b.summary_counts())
-        ekf = self.odometry.ekf
         return SlamResult(
             source=str(self.log_obj.path),
-            frontend_source=self.scan_source.name,
+            frontend_source=self.scan_source_name or self.scan_source.name,
             frame_t=ft,
             ekf=ekf_traj,
             slam=self._slam_trajectory(ft, ekf_arr, kf_poses),
@@ -257,7 +279,7 @@ class _Run:
             stage_seconds=dict(self.timers),
             call_profile=b.call_profile(),
             graph_info=graph_info,
-            ekf_stats=dict(ekf.stats) if ekf is not None else {},
+            ekf_stats=self.ekf_stats if self.ekf_stats is not None else self.front.ekf_stats(),
             ground_truth=self.log_obj.ground_truth,
             floorplan=self.log_obj.floorplan,
             error=self.error,
@@ -356,16 +378,3 @@ class _Run:
         kp = np.asarray(poses)
         kt = np.asarray(self.backend.times[: len(kp)])
         return Trajectory2D(kt, kp[:, 0], kp[:, 1], kp[:, 2])
-
-
-def _ekf_config_for(ekf_cfg, first_frame, log_obj):
-    """The EKF config for this log: with no Doppler (no cubes and no finite radial velocity in
-    the first frame's points) and no gyro, nothing observes the wheel scale, so it is pinned at 1
-    (``ekf.pin_scale_without_aiding``); otherwise the config as given."""
-    if not ekf_cfg.pin_scale_without_aiding or log_obj.has_imu or first_frame.cubes is not None:
-        return ekf_cfg
-    pts = first_frame.points
-    if pts is None or (len(pts) and np.isfinite(pts["radial_velocity"]).any()):
-        return ekf_cfg  # no points: the oracle scan source, which carries an ego-velocity
-    log.info("no Doppler and no gyro in this log: wheel scale pinned at 1 (ekf.pin_scale_without_aiding)")
-    return ekf_cfg.model_copy(update={"init_scale_sigma": 1e-6, "scale_rw_sigma": 0.0})

@@ -38,12 +38,16 @@ def run_log(
     log_options: dict | None = None,
     max_frames: int | None = None,
     while_map_writes: Callable[[dict], None] | None = None,
+    front_worker=None,
 ) -> tuple[SlamResult, dict]:
     """Open ``source`` with ``open_log``, run the pipeline, write the outputs into ``out_dir``.
 
     Returns (result, summary dict). Raises only for an unreadable source or config; a failure
     during the run is in ``summary["error"]`` with everything computed so far written.
-    ``while_map_writes``: see :func:`write_outputs`.
+    ``while_map_writes``: see :func:`write_outputs`. ``front_worker``: a started
+    :class:`~radarslam.backend.front_half.FrontWorker` (the CLI starts it before its imports);
+    used when the front half runs ahead (``front_worker``, a laser log), else closed; the run
+    starts its own when none is given and one is wanted.
     """
     from radarslam.datasets import open_log
 
@@ -56,22 +60,48 @@ def run_log(
     opts = dict(log_options or {})
     if config.frontend.source == "oracle" and src.suffix in (".yaml", ".yml"):
         opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
-    log_obj = open_log(source, **opts)
-    config = for_sensor(config, log_obj.sensor)  # config.yaml records the resolved defaults
-    clear_run_outputs(out)
-    _write_config(out / "config.yaml", config, str(source))
-    if log_obj.scenario_yaml is not None:  # a simulated log: the run can be replayed from its folder
-        write_text(out / "scenario.yaml", log_obj.scenario_yaml)
-    # the occupancy outputs' worker imports what it needs while the pipeline runs
-    map_writer = start_map_writer(config.output_worker)
     try:
+        log_obj = open_log(source, **opts)
+        config = for_sensor(config, log_obj.sensor)  # config.yaml records the resolved defaults
+        front_worker = _front_worker(front_worker, config, log_obj, source, opts, max_frames)
+    except BaseException:
+        if front_worker is not None:
+            front_worker.close()
+        raise
+    map_writer = None
+    try:
+        clear_run_outputs(out)
+        _write_config(out / "config.yaml", config, str(source))
+        if log_obj.scenario_yaml is not None:  # a simulated log: the run can be replayed from its folder
+            write_text(out / "scenario.yaml", log_obj.scenario_yaml)
+        # the occupancy outputs' worker imports what it needs while the pipeline runs
+        map_writer = start_map_writer(config.output_worker)
         t0 = time.perf_counter()
-        result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames)
+        result = SlamPipeline(config).run(log_obj, progress=progress, max_frames=max_frames, front_worker=front_worker)
         wall = time.perf_counter() - t0
         summary = write_outputs(result, out, config, str(source), wall, map_writer, while_map_writes)
     finally:
-        map_writer.close()
+        if front_worker is not None:
+            front_worker.close()
+        if map_writer is not None:
+            map_writer.close()
     return result, summary
+
+
+def _front_worker(worker, config: PipelineConfig, log_obj, source, opts: dict, max_frames: int | None):
+    """The front-half worker sent this run's job when the front half runs ahead (``worker``,
+    or a new one), else None (``worker`` closed)."""
+    from radarslam.backend.front_half import FrontJob, runs_ahead, start_front_worker
+
+    if not runs_ahead(config, log_obj):
+        if worker is not None:
+            worker.close()
+        return None
+    worker = worker if worker is not None else start_front_worker()
+    if worker is not None and not worker.submit(FrontJob(str(source), opts, config, max_frames)):
+        worker.close()
+        return None
+    return worker
 
 
 #: the files a run (and ``eval`` on it) writes into its folder: a new run removes them first, so

@@ -55,6 +55,11 @@ def run(
 ) -> None:
     """Run the SLAM pipeline; write trajectories, map, graph, config and summary into OUTPUT."""
     setup_logging(verbose)
+    from radarslam.backend.front_half import start_front_worker
+
+    # started first: it imports the front half while this process imports the back-end (on a
+    # log whose front half does not run ahead it is stopped once the log is open)
+    front = start_front_worker()
     from radarslam.backend.config import load_config
     from radarslam.backend.runner import run_log
 
@@ -78,7 +83,9 @@ def run(
             print_comparison_table(met, title=f"radarslam run: {source}")
 
     opts = _parse_set(log_option)
-    _, summary = run_log(source, output, cfg, log_options=opts, max_frames=frames, while_map_writes=report)
+    _, summary = run_log(
+        source, output, cfg, log_options=opts, max_frames=frames, while_map_writes=report, front_worker=front
+    )
     typer.echo(f"wrote {output}")
     if summary.get("error"):
         typer.echo(f"radarslam: error: run stopped early: {summary['error']} (partial results written)", err=True)
