@@ -85,8 +85,9 @@ def run_pipeline(
 
     cfg = load_config(config_path)
     # a batch runs its logs side by side, so no core is left for a run's own helper processes (the
-    # kiss-icp peer's and the map outputs' workers): they would only add their start-up
-    unset = {"kiss_icp_peer_worker", "output_worker"} - cfg.model_fields_set
+    # kiss-icp peer's, the map outputs' and a laser log's front half's workers): they would only
+    # add their start-up
+    unset = {"kiss_icp_peer_worker", "output_worker", "front_worker"} - cfg.model_fields_set
     cfg = cfg.model_copy(update=dict.fromkeys(unset, False))
     _, summary = run_log(log_path, out_dir, cfg, progress=progress, max_frames=max_frames, log_options=log_options)
     if summary.get("write_errors"):

@@ -78,5 +78,5 @@ def test_batch_runs_default_the_helper_workers_off_and_keep_a_configs_choice(tmp
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text("output_worker: true\n")
     batch.run_pipeline("log", tmp_path / "b", config_path=cfg_file)
-    assert (seen[0].output_worker, seen[0].kiss_icp_peer_worker) == (False, False)
-    assert (seen[1].output_worker, seen[1].kiss_icp_peer_worker) == (True, False)
+    assert (seen[0].output_worker, seen[0].kiss_icp_peer_worker, seen[0].front_worker) == (False, False, False)
+    assert (seen[1].output_worker, seen[1].kiss_icp_peer_worker, seen[1].front_worker) == (True, False, False)
