@@ -223,6 +223,7 @@ class FrontWorker:
 
         self.proc, self.rfile = start_worker(_WORKER_CODE)
         self._submitted = False
+        self._last_frame: int | None = None  # the last frame of the steps read so far
 
     def submit(self, job: FrontJob) -> bool:
         try:
@@ -240,7 +241,8 @@ class FrontWorker:
         try:
             return pickle.load(self.rfile)
         except (EOFError, OSError, pickle.UnpicklingError):
-            raise RadarSlamError(f"the front-half worker died (exit code {exit_code(self.proc)})") from None
+            after = "before the first frame" if self._last_frame is None else f"after frame {self._last_frame}"
+            raise RadarSlamError(f"the front-half worker died {after} (exit code {exit_code(self.proc)})") from None
 
     def hello(self) -> FrontHello | None:
         """The worker's first message (None: no job was sent, or the worker is gone)."""
@@ -255,6 +257,8 @@ class FrontWorker:
         """The worker's steps, up to and with the final one; what it logged is logged here."""
         while True:
             step = self._read()
+            if step.frame_t:
+                self._last_frame = step.last_good[0]
             for level, name, message in step.records:
                 logging.getLogger(name).log(level, "%s", message)
             yield step

@@ -67,6 +67,33 @@ def test_worker_front_half_gives_the_inline_run(real, monkeypatch):
     assert inline.error is None and len(inline.keyframes) > 20
 
 
+def test_a_worker_that_dies_stops_the_run_with_what_it_sent(real):
+    """The worker killed mid-way: the run stops with one line naming the last frame it had, and
+    keeps the keyframes it got."""
+    path = real(CARMEN_INTEL)
+    cfg = _config()
+    worker = start_front_worker()
+    assert worker.submit(FrontJob(str(path), OPTS, cfg, FRAMES))
+    steps = worker.steps
+
+    def dying():
+        for n, step in enumerate(steps()):
+            yield step
+            if n == 10:
+                worker.proc.kill()
+                worker.proc.wait()
+                worker.rfile = io.BytesIO()  # what it had sent, read; nothing more comes
+
+    worker.steps = dying
+    try:
+        res = SlamPipeline(cfg).run(open_log(path, **OPTS), progress=False, max_frames=FRAMES, front_worker=worker)
+    finally:
+        worker.close()
+    assert res.error is not None and "front-half worker died after frame" in res.error
+    assert len(res.keyframes) == 11
+    assert res.slam is not None and len(res.slam) == res.counts["frames"]
+
+
 class _Replayed(FrontWorker):
     """The worker's messages, made in this process by the worker's own loop (so that a fault can
     be injected into its EKF), read back as the run reads the pipe."""
