@@ -347,9 +347,7 @@ def _run_job(job: FrontJob, out) -> None:
             send(step)
     except STOPPING as exc:
         error = f"{type(exc).__name__}: {exc}"
-        step = front.close_pending()
-        if step is not None:
-            send(step)
+        _send_pending(front, error, send)
     finally:
         iterator.close()
         scan_source.close()
@@ -358,6 +356,19 @@ def _run_job(job: FrontJob, out) -> None:
         last.timers[name] += seconds
     last.error, last.final = error, True
     send(last)
+
+
+def _send_pending(front: FrontHalf, error: str, send) -> None:
+    """After the fault ``error``: the pending frames' keyframe, sent with the error (the run
+    records the error before it hands the keyframe to the back-end, as :meth:`_Run.stop` does)."""
+    try:
+        step = front.close_pending()
+    except STOPPING as exc:
+        log.error("could not close the last keyframe: %s", exc)
+        return
+    if step is not None:
+        step.error = error
+        send(step)
 
 
 def worker_main(data_fd: int) -> None:
