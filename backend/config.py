@@ -163,7 +163,8 @@ class GraphConfig(_Section):
     isam2_batch_keyframes: int = Field(10, ge=1)
     #: a closure that enters iSAM2: "now" (its update, with extra relinearisation steps, and
     #: the recent rows of the estimate re-read at once) or "next" (with the next commit: the
-    #: next batch of keyframes or the next read, whichever comes first)
+    #: next batch of keyframes, a loop candidate's search or a covariance, whichever comes
+    #: first; a read of the rows iSAM2 has solved, as the local map's rebuild does, commits nothing)
     isam2_closure_commit: Literal["now", "next"] = "next"
     #: iSAM2 updates without new factors after a closure entered it (0: none). With
     #: ``isam2_relinearize_skip`` 10 iSAM2 relinearises only in every 10th update, so such an

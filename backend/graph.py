@@ -118,6 +118,7 @@ class KeyframeGraph:
         #: keyframes added since the last iSAM2 update (:meth:`step` commits them in batches)
         self._pending_keyframes = 0
         self._extra_due = 0  # extra relinearisation steps the next update owes (a closure's)
+        self._solved_keyframes = 0  # keyframes in iSAM2 (added before its last update)
         #: iSAM2 steps and the variables they re-eliminated and relinearised (summed): what an
         #: update's cost follows (bench/bench_graph.py prints them per keyframe)
         self.isam_stats = {"updates": 0, "reeliminated": 0, "relinearized": 0}
@@ -176,7 +177,8 @@ class KeyframeGraph:
     def step(self) -> None:
         """One keyframe's factors are in: the iSAM2 update runs once ``isam2_batch_keyframes``
         keyframes wait (each update walks the top of the Bayes tree and relinearises, whatever
-        it brings); any read of the estimate (:meth:`latest`, the covariances) commits earlier."""
+        it brings); a read that needs what waits (:meth:`latest`, the covariances) commits
+        earlier, :meth:`solved` does not."""
         self._pending_keyframes += 1
         if self._pending_keyframes >= self.config.isam2_batch_keyframes:
             self.update()
@@ -197,6 +199,7 @@ class KeyframeGraph:
         self._pending_keyframes = 0
         if self._new_factors.size() == 0 and self._new_values.size() == 0:
             return
+        self._solved_keyframes = len(self)
         try:
             results = [self.isam.update(self._new_factors, self._new_values)]
             extra = self.config.isam2_extra_updates if extra_iterations is None else extra_iterations
@@ -239,14 +242,27 @@ class KeyframeGraph:
         return xyyaw(est.atPose2(key) if est.exists(key) else self.initial.atPose2(key))
 
     def latest(self, k: int) -> np.ndarray:
-        """iSAM2 estimate of one pose (cheap: no full-estimate back-substitution)."""
+        """iSAM2 estimate of one pose (cheap: no full-estimate back-substitution), after
+        committing what waits."""
         self.update()
+        return self.solved(k)
+
+    def solved(self, k: int) -> np.ndarray:
+        """iSAM2 estimate of one pose as of its last update, without committing the factors
+        that wait (an update walks the Bayes tree whatever it brings, and the first read after
+        it back-substitutes; a read that only needs poses iSAM2 has solved need not pay both
+        again); the initial guess for a keyframe iSAM2 does not hold yet."""
         key = X(k)
         # valueExists alone: ISAM2.size() counts the Bayes tree's cliques by walking the tree,
         # which made every read cost in proportion to the graph (15 us a read at 2688 keyframes)
         if self.isam.valueExists(key):
             return xyyaw(self.isam.calculateEstimatePose2(key))
         return xyyaw(self.initial.atPose2(key))
+
+    @property
+    def solved_keyframes(self) -> int:
+        """Keyframes iSAM2 holds (0..n-1): those added before its last update."""
+        return self._solved_keyframes
 
     def relative_cov_bound(self, i: int, k: int) -> np.ndarray | None:
         """A conservative (3, 3) covariance of the pose of k relative to i: the sum of the two

@@ -370,13 +370,17 @@ class KeyframeBackend:
         self._est_rows[k] = pose
 
     def _refresh(self, rows) -> None:
-        """Re-read these keyframes' rows of the estimate from iSAM2 (one pose each)."""
+        """Re-read these keyframes' rows of the estimate from iSAM2 (one pose each) as of its
+        last update: a read commits nothing (the local map's rebuild after each update reads
+        the rows that update solved; committing the next keyframe's odometry then cost an
+        iSAM2 update and a back-substitution more per batch of keyframes)."""
         for m in rows:
-            self._est_rows[m] = self.graph.latest(m)
+            self._est_rows[m] = self.graph.solved(m)
 
     def _sync_estimate(self, k: int) -> None:
-        """Re-read the rows added since the last read (up to k) and, for each of them,
-        ``refresh_keyframes`` older rows round robin."""
+        """Re-read the rows iSAM2 has solved since the last read (up to k) and, for each of
+        them, ``refresh_keyframes`` older rows round robin."""
+        k = min(k, self.graph.solved_keyframes - 1)
         new = range(self._read_upto + 1, k + 1)
         if not new and not self._stale:
             return
@@ -426,16 +430,14 @@ class KeyframeBackend:
         with self.profile("loop.candidates"):
             candidates = self.closer.candidates(k, tarr, self._est)
             if candidates:
-                # the candidates' submaps and guesses from their current estimate (and this
-                # keyframe's, when it holds its guess), then the candidates again (an old row
-                # may have moved since it was last read)
+                # iSAM2 takes its pending factors here (the candidates' covariances need this
+                # keyframe in iSAM2); the candidates' submaps and guesses from their current
+                # estimate (and this keyframe's), then the candidates again (an old row may
+                # have moved since it was last read)
+                self.graph.update()
                 self._sync_estimate(k)
                 self._refresh(sorted({m for i, _, _ in candidates for m in range(max(0, i - s), i + 1)}))
                 candidates = self.closer.candidates(k, tarr, self._est)
-        if candidates:
-            # iSAM2 takes its pending factors here, where the first candidate's covariance
-            # took them; each candidate's covariance is computed only if verify asks for it
-            self.graph.update()
         for i, how, guess in candidates:
             lc = self.closer.verify(i, k, guess, self.scans, self._est, how, chain_cov=partial(self._chain_cov, i, k))
             if lc is not None:

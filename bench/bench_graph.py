@@ -140,7 +140,7 @@ INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estima
 BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
 LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
-    "latest": "latest(k-1): iSAM2 estimate of one pose",
+    "latest": "latest / solved: iSAM2 estimate of one pose",
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update with a closure's extra relinearisation steps",
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
@@ -225,6 +225,9 @@ def _timed_graph_class():
 
         def latest(self, k):
             return self._timed("latest", super().latest, k)
+
+        def solved(self, k):
+            return self._timed("latest", super().solved, k)
 
         def update(self, extra_iterations=None):
             part = "isam2_after_loop" if extra_iterations or self._extra_due else "isam2_update"

@@ -292,3 +292,28 @@ def test_closure_without_extra_updates_still_closes_the_loop_online():
     assert stats[3]["updates"] == stats[0]["updates"] + 3
     assert stats[3]["relinearized"] == stats[0]["relinearized"]
     np.testing.assert_array_equal(online[3], online[0])  # the three extra updates changed nothing
+
+
+def test_solved_reads_the_last_update_and_commits_nothing():
+    """``solved`` leaves the 4 waiting keyframes waiting: for a keyframe iSAM2 holds it is iSAM2's
+    estimate as of its last update, which is gtsam LM's optimum of the factors of keyframes
+    0..20 alone (the peer); for a waiting one, its initial guess."""
+    from gtsam.symbol_shorthand import X
+
+    from radarslam.backend.graph import optimize_lm
+
+    kg, _, _ = _chain_graph(GraphConfig(isam2_batch_keyframes=10), n=25, batched=True)
+    assert kg.solved_keyframes == 21
+    sub = gtsam.NonlinearFactorGraph()
+    for i in range(kg.graph.size()):
+        if all(gtsam.Symbol(key).index() <= 20 for key in kg.graph.at(i).keys()):
+            sub.add(kg.graph.at(i))
+    start = gtsam.Values()
+    for k in range(21):
+        start.insert(X(k), kg.initial.atPose2(X(k)))
+    lm = optimize_lm(sub, start).values
+    p20 = lm.atPose2(X(20))
+    np.testing.assert_allclose(kg.solved(20), [p20.x(), p20.y(), p20.theta()], atol=1e-6)
+    g24 = kg.initial.atPose2(X(24))
+    np.testing.assert_allclose(kg.solved(24), [g24.x(), g24.y(), g24.theta()])
+    assert kg.pending_keyframes == 4 and not kg.isam.valueExists(X(21))

@@ -242,6 +242,9 @@ def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_facto
             assert out.factor_cov.shape == (3, 3)
     if local_map == "graph":
         assert be.counts["registration_map_rebuilds"] == 5  # after the updates at keyframes 3, 7, ..., 19
+        # each rebuild reads the rows that update solved and commits nothing: the next
+        # keyframe's odometry waits for its batch (no iSAM2 update per rebuild)
+        assert be.graph.isam_stats["updates"] == 5
         rebuilt = range(be._rebuilt_upto + 1)
         np.testing.assert_allclose([be._map_poses[a] for a in rebuilt], [be._est_rows[a] for a in rebuilt])
     poses, _ = be.finish()
