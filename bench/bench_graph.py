@@ -63,17 +63,19 @@ def real_graph_rows() -> list[dict]:
             rows.append(_row(f"{name}: data", f"absent ({p})"))
             continue
         g = read_g2o(p)
-        t0 = time.perf_counter()
+        # this thread's CPU time, as the growth rows (the machine is shared: wall clock would
+        # count the waits for a core into either side of the ratio)
+        t0 = time.thread_time()
         odo = optimize_g2o(g, init="odometry")
-        t_odo = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t_odo = time.thread_time() - t0
+        t0 = time.thread_time()
         auto = optimize_g2o(g, init="auto")
-        t_auto = time.perf_counter() - t0
+        t_auto = time.thread_time() - t0
         rows += [
             _row(f"{name}: final error from composed odometry", f"{odo.final_error:.6f}", "(reference %.6f)" % ref),
             _row(f"{name}: matches reference to 6 digits", f"{odo.final_error:.6f}" == f"{ref:.6f}"),
             _row(f"{name}: final error, auto start ({auto.init})", f"{auto.final_error:.6f}"),
-            _row(f"{name}: auto / odometry-only time", t_auto / t_odo, "x"),
+            _row(f"{name}: auto / odometry-only time", t_auto / t_odo, "x (CPU time)"),
         ]
     return rows
 
