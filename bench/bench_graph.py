@@ -63,17 +63,19 @@ def real_graph_rows() -> list[dict]:
             rows.append(_row(f"{name}: data", f"absent ({p})"))
             continue
         g = read_g2o(p)
-        t0 = time.perf_counter()
+        # this thread's CPU time, as the growth rows (the machine is shared: wall clock would
+        # count the waits for a core into either side of the ratio)
+        t0 = time.thread_time()
         odo = optimize_g2o(g, init="odometry")
-        t_odo = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t_odo = time.thread_time() - t0
+        t0 = time.thread_time()
         auto = optimize_g2o(g, init="auto")
-        t_auto = time.perf_counter() - t0
+        t_auto = time.thread_time() - t0
         rows += [
             _row(f"{name}: final error from composed odometry", f"{odo.final_error:.6f}", "(reference %.6f)" % ref),
             _row(f"{name}: matches reference to 6 digits", f"{odo.final_error:.6f}" == f"{ref:.6f}"),
             _row(f"{name}: final error, auto start ({auto.init})", f"{auto.final_error:.6f}"),
-            _row(f"{name}: auto / odometry-only time", t_auto / t_odo, "x"),
+            _row(f"{name}: auto / odometry-only time", t_auto / t_odo, "x (CPU time)"),
         ]
     return rows
 
@@ -140,7 +142,7 @@ INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estima
 BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
 LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
-    "latest": "latest(k-1): iSAM2 estimate of one pose",
+    "latest": "latest / solved: iSAM2 estimate of one pose",
     "isam2_update": "iSAM2 update per keyframe",
     "isam2_after_loop": "iSAM2 update with a closure's extra relinearisation steps",
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
@@ -225,6 +227,9 @@ def _timed_graph_class():
 
         def latest(self, k):
             return self._timed("latest", super().latest, k)
+
+        def solved(self, k):
+            return self._timed("latest", super().solved, k)
 
         def update(self, extra_iterations=None):
             part = "isam2_after_loop" if extra_iterations or self._extra_due else "isam2_update"
