@@ -190,6 +190,11 @@ class GraphConfig(_Section):
     #: leaves a heading error per keyframe of the order of its own sigma, which a graph must not
     #: take as exact (set against ground truth on the built-in scenes, docs/tuning.md)
     odometry_cov_scale: float = 8.0
+    #: the scale of the increment covariance's translation part (x, y rows and columns; None:
+    #: ``odometry_cov_scale`` for all three). The heading part keeps ``odometry_cov_scale``:
+    #: the yaw-rate bias argument above is about heading; along a corridor the registration is
+    #: weakest and the EKF's wheel + radar speed strongest (docs/tuning.md "Branch slamfam")
+    odometry_translation_cov_scale: float | None = Field(None, gt=0.0)
     #: same for registration factors (accumulated points are not independent, so the alignment's
     #: covariance is optimistic; docs/tuning.md)
     registration_cov_scale: float = 1.5

@@ -105,6 +105,18 @@ def registration_anchor(
     return None
 
 
+def scaled_odometry_cov(cov: np.ndarray, scale: float, translation_scale: float | None) -> np.ndarray:
+    """The EKF increment covariance (x, y, yaw) times ``scale``, its translation part (x, y
+    rows and columns) times ``translation_scale`` instead when given: D cov D with D =
+    diag(sqrt(s_xy), sqrt(s_xy), sqrt(s_yaw)), so the x-yaw correlations take the geometric mean
+    and the result stays positive definite."""
+    cov = np.asarray(cov, dtype=float)
+    if translation_scale is None:
+        return scale * cov
+    d = np.sqrt([translation_scale, translation_scale, scale])
+    return cov * np.outer(d, d)
+
+
 def split_closures(verified: list[LoopClosure], how: str) -> tuple[list[LoopClosure], list[LoopClosure]]:
     """The closures of one keyframe to add online, and those held for the final batch: each
     group (within / outside the online drift gate) reduced by ``select_closures(how)``. The
@@ -241,7 +253,8 @@ class KeyframeBackend:
             self.graph.add_pose(0, kf.T_world_robot_ekf, prior_sigmas=np.asarray(g.prior_sigmas))
             return None
         delta, cov = increment
-        cov = g.odometry_cov_scale * cov + np.diag(g.odometry_cov_floor)
+        cov = scaled_odometry_cov(cov, g.odometry_cov_scale, g.odometry_translation_cov_scale)
+        cov = cov + np.diag(g.odometry_cov_floor)
         # the guess: the previous keyframe's row of the estimate (iSAM2's when it was read
         # since, else its own guess: between reads the newest poses follow the odometry chain)
         self._predict_row(k, compose(self._est_rows[k - 1], delta))

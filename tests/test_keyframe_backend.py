@@ -17,6 +17,7 @@ from radarslam.backend.keyframe_backend import (
     KeyframeBackend,
     registration_anchor,
     reject_reason,
+    scaled_odometry_cov,
     split_closures,
 )
 from radarslam.backend.keyframes import Keyframe
@@ -248,3 +249,20 @@ def test_backend_on_a_synthetic_room_recovers_the_trajectory_with_anchored_facto
     err = np.array([between(t, p) for t, p in zip(truth, poses)])
     assert np.abs(err[:, :2]).max() < 0.05 and np.degrees(np.abs(err[:, 2]).max()) < 1.0
     assert math.degrees(abs(between(truth[-1], T_ekf)[2])) > 7.0  # what the odometry alone does
+
+
+def test_scaled_odometry_cov_scales_translation_and_heading_apart():
+    """The translation part scaled by its own factor, the heading by the other, correlations
+    kept: a sample of the scaled Gaussian has the variances asked for (a peer: numpy's sampler)."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(3, 3))
+    cov = A @ A.T + 0.1 * np.eye(3)
+    np.testing.assert_allclose(scaled_odometry_cov(cov, 8.0, None), 8.0 * cov)
+    out = scaled_odometry_cov(cov, 8.0, 2.0)
+    np.testing.assert_allclose(np.diag(out), np.diag(cov) * [2.0, 2.0, 8.0])
+    corr = lambda c: c / np.sqrt(np.outer(np.diag(c), np.diag(c)))  # noqa: E731
+    np.testing.assert_allclose(corr(out), corr(cov))
+    assert np.all(np.linalg.eigvalsh(out) > 0.0)
+    # the same as scaling samples of the increment error: x, y by sqrt(2), yaw by sqrt(8)
+    x = rng.multivariate_normal(np.zeros(3), cov, size=200_000) * np.sqrt([2.0, 2.0, 8.0])
+    np.testing.assert_allclose(np.cov(x.T), out, rtol=0.03, atol=0.03 * np.abs(out).max())
