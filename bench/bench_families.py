@@ -72,12 +72,13 @@ POINTS_CODE_EXEMPT = (
 )
 WORKERS = 2
 QUICK_FRAMES = 600
-#: per-scene frame budget of the full run (``--frames=N`` overrides it): the first 600 frames (30 s
-#: of driving) of each scene. Whole scenes (about 3700 frames on average) cost ~0.065 CPU s a frame
-#: to make point scans from the cubes once and ~0.03 a frame for the back-end; the points of 60
-#: whole scenes (train and test) are some 4 CPU hours, more than this shared machine had for the
-#: run recorded in docs/bench_families.md
-FULL_FRAMES = 600
+#: per-scene frame budget of the full run (``--frames=N`` overrides it): the first 2000 frames (100
+#: s of driving, a whole scene where it is shorter; the median scene is ~150 s) of each scene, long
+#: enough for the wheels' heading drift to show and for the loops to close. Whole scenes (about
+#: 3500 frames on average) cost ~0.062 CPU s a frame to make point scans from the cubes once and
+#: ~0.012 a frame for the back-end; the points of the 44 whole scenes are some 2.6 CPU hours, more
+#: than this shared machine has for one bench run
+FULL_FRAMES = 2000
 FULL_SCENES = 30
 #: the issue's time budget of the 30-scene test batch (s)
 BUDGET_S = 30 * 60.0
