@@ -245,13 +245,11 @@ class FrontWorker:
             raise RadarSlamError(f"the front-half worker died {after} (exit code {exit_code(self.proc)})") from None
 
     def hello(self) -> FrontHello | None:
-        """The worker's first message (None: no job was sent, or the worker is gone)."""
+        """The worker's first message (None: no job was sent). A worker that died before it
+        raises :class:`RadarSlamError` naming that, as :meth:`steps` does later."""
         if not self._submitted:
             return None
-        try:
-            return self._read()
-        except RuntimeError:
-            return None
+        return self._read()
 
     def steps(self):
         """The worker's steps, up to and with the final one; what it logged is logged here."""

@@ -144,7 +144,7 @@ def _checked(worker: FrontWorker | None, cfg: PipelineConfig, n_total: int) -> F
     if hello is not None and hello.error is None and hello.n_total == n_total:
         if hello.config_json == cfg.model_dump_json():
             return worker
-    reason = "gone" if hello is None else hello.error or "a different config or frame count"
+    reason = "no job sent" if hello is None else hello.error or "a different config or frame count"
     log.warning("front-half worker not used (%s): the front half runs in this process", reason)
     worker.close()
     return None
