@@ -468,11 +468,11 @@ class ScanToMapRegistration:
         with prof("registration.map_statistics"):
             map_xy = self.map.point_cloud()[:, :2]
             tree = BoundedNearest(map_xy, c.inlier_distance_m)
-            around = transform_xy(guess, src_xy) if c.crop_map_statistics else None
-            stats = MapDistributions(map_xy, c, around, MAP_CROP_MARGIN_M)
+            # the scan at its guess: what the crop keeps the map around, and the edge test's points
+            at_guess = transform_xy(guess, src_xy) if c.crop_map_statistics or c.edge_offset_sigmas > 0 else None
+            stats = MapDistributions(map_xy, c, at_guess if c.crop_map_statistics else None, MAP_CROP_MARGIN_M)
             dist = stats if c.refine == "distribution" else None
         if c.edge_offset_sigmas > 0:
-            at_guess = transform_xy(guess, src_xy)
             src_xy = src_xy[interior_mask(stats, at_guess, c, c.edge_offset_sigmas, c.edge_reference)]
         r = c.multistart_radius_m
         starts = [np.zeros(3)] + (
