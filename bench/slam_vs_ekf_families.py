@@ -9,7 +9,8 @@ the EKF, the scenes where it is at least 5x below the wheels (of those with whee
 seconds of the runs. Only train seeds (< 1000) are accepted.
 
 ``python bench/slam_vs_ekf_families.py [--logs DIR] [--frames N] SCENES VARIANT...``: SCENES
-comma-separated ``NAME_SEED`` (``t_junction_1``; the log is ``DIR/family_NAME_SEED_N``), each
+comma-separated ``NAME_SEED`` (``t_junction_1``; the log is ``DIR/family_NAME_SEED_N``, DIR by
+default the point cache ``bench/bench_families.py`` made for this code), each
 VARIANT ``key=value[;key=value...]`` as ``radarslam run --set`` takes them ("" for the default
 config), e.g. ``"" "graph.odometry_translation_cov_scale=1"``.
 """
@@ -21,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_families import POINTS_CACHE, WHEEL_RATIO, points_code_hash
 
 from radarslam.backend.config import for_sensor, load_config
 from radarslam.backend.pipeline import SlamPipeline
@@ -29,9 +31,7 @@ from radarslam.datasets import open_log
 from radarslam.datasets.families import TRAIN_SEED_LIMIT
 from radarslam.eval.trajectory import associate, ate
 
-LOGS = Path("/work/main/out/bench_families_points/654351dc1b43")
 METHODS = ("odometry", "ekf", "slam")
-WHEEL_RATIO = 5.0  # issue 16: SLAM ATE at least 5x below the wheels'
 
 
 def run_scene(source: Path, sets: list[str]) -> dict[str, float]:
@@ -63,15 +63,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scenes")
     ap.add_argument("variants", nargs="+")
-    ap.add_argument("--logs", type=Path, default=LOGS)
+    ap.add_argument("--logs", type=Path, default=None, help="default: bench_families' point cache of this code")
     ap.add_argument("--frames", type=int, default=800)
     a = ap.parse_args()
+    logs = a.logs if a.logs is not None else POINTS_CACHE / points_code_hash()
     variants = [v.split(";") if v else [] for v in a.variants]
     rows: dict[str, list[dict]] = {}
     for scene in a.scenes.split(","):
         if int(scene.rsplit("_", 1)[1]) >= TRAIN_SEED_LIMIT:
             raise SystemExit(f"{scene}: seeds >= {TRAIN_SEED_LIMIT} are for reporting, not for this bench")
-        source = a.logs / f"family_{scene}_{a.frames}"
+        source = logs / f"family_{scene}_{a.frames}"
         rows[scene] = [run_scene(source, sets) for sets in variants]
         r0 = rows[scene][0]
         cells = " ".join(f"{r['slam']:.3f}" for r in rows[scene])
