@@ -54,13 +54,13 @@ def run_log(
     config = config or PipelineConfig()
     out = Path(out_dir)
     src = Path(source)
-    if max_frames is not None and max_frames < 1:
-        raise RadarSlamError(f"--frames {max_frames}: must be at least 1")
-    _check_output_folder(src, out)
     opts = dict(log_options or {})
     if config.frontend.source == "oracle" and src.suffix in (".yaml", ".yml"):
         opts.setdefault("with_cubes", False)  # the oracle needs only the scatterers
-    try:
+    try:  # the caller's worker is closed on every early stop, a refused argument too
+        if max_frames is not None and max_frames < 1:
+            raise RadarSlamError(f"--frames {max_frames}: must be at least 1")
+        _check_output_folder(src, out)
         log_obj = open_log(source, **opts)
         config = for_sensor(config, log_obj.sensor)  # config.yaml records the resolved defaults
         front_worker = _front_worker(front_worker, config, log_obj, source, opts, max_frames)

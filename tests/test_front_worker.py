@@ -141,3 +141,14 @@ def test_a_fault_mid_run_stops_both_the_same_way(real, monkeypatch, where):
     assert inline.error is not None and "injected" in inline.error
     _same(inline, ahead)
     assert pickle.loads(pickle.dumps(ahead.counts)) == inline.counts
+
+
+def test_a_refused_argument_stops_the_worker_it_was_given(tmp_path):
+    """``run_log`` refuses ``max_frames`` 0 before it opens the log; the worker the caller
+    started is stopped there too, not left waiting for a job until the caller exits."""
+    from radarslam.backend.runner import run_log
+
+    worker = start_front_worker()
+    with pytest.raises(RadarSlamError, match="must be at least 1"):
+        run_log("scenarios/corridor.yaml", tmp_path / "out", _config(), max_frames=0, front_worker=worker)
+    assert worker.proc.wait(timeout=30) is not None
