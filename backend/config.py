@@ -127,6 +127,12 @@ class RegistrationConfig(_Section):
     neighbourhood_m: float = 0.5
     neighbourhood_k: int = 10
     point_sigma_m: float = 0.03
+    #: a line-like map neighbourhood (spread along its principal axis more than
+    #: ``line_elongation`` times the spread across, point noise included) is given at least
+    #: this sigma (m) along that axis in the point-to-distribution cost and the covariance: a
+    #: wall constrains across itself, not along (0: off, the scatter's own; docs/tuning.md "Branch slam10")
+    line_along_sigma_m: float = Field(0.0, ge=0.0)
+    line_elongation: float = Field(3.0, gt=1.0)
     #: thin and index only the part of the local map the scan can reach for those statistics
     #: (the same answers: a query beyond it widens to the whole map; registration.MapDistributions)
     crop_map_statistics: bool = True

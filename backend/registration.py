@@ -159,9 +159,32 @@ class MapDistributions:
         todo = np.unique(todo)
         mean, C, n, _ = neighbourhood_scatter(self.tree, self.points, self.points[todo], self.cfg)
         self.mean[todo] = mean
-        self.S_inv[todo] = np.linalg.inv(C + self.cfg.point_sigma_m**2 * np.eye(2))
+        self.S_inv[todo] = scatter_inverse(C, self.cfg)
         self.usable[todo] = n >= 3
         self._done[todo] = True
+
+
+def scatter_inverse(C: np.ndarray, cfg) -> np.ndarray:
+    """(N, 2, 2) the inverse of each neighbourhood's model covariance: its scatter ``C`` (N, 2,
+    2) plus the point noise. With ``cfg.line_along_sigma_m`` > 0, a line-like neighbourhood (its
+    spread along the principal axis more than ``cfg.line_elongation`` times its spread across,
+    point noise included) has its variance along that axis raised to at least
+    ``line_along_sigma_m`` squared: a stretch of wall says where the wall is, not where along it
+    a point sits. With the scatter's own along-wall variance (a few tenths of a metre over a
+    0.5 m neighbourhood) each point near the end of the wall the map has seen so far is pulled
+    back towards the map's side by its neighbourhood's one-sided mean, and the along-corridor
+    position comes out biased short with a covariance that claims it measured (docs/tuning.md
+    "Branch slam10"); the along-wall information then comes from corners, wall ends and objects
+    only, and the covariance from the same model says so."""
+    s2 = cfg.point_sigma_m**2
+    along_m = cfg.line_along_sigma_m
+    if along_m <= 0:
+        return np.linalg.inv(C + s2 * np.eye(2))
+    w, V = np.linalg.eigh(C)  # ascending: column 1 is the principal axis
+    w = w + s2
+    line = w[:, 1] > cfg.line_elongation**2 * w[:, 0]
+    w[line, 1] = np.maximum(w[line, 1], along_m**2)
+    return np.einsum("nik,nk,njk->nij", V, 1.0 / w, V)
 
 
 def interior_mask(
@@ -238,7 +261,7 @@ def gicp_hessian(stats: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, 
     _, C, n_nb, nearest = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     use = n_nb > 0
     C[n_nb < 3] = 0.0
-    S_inv = np.linalg.inv(C + cfg.point_sigma_m**2 * np.eye(2))
+    S_inv = scatter_inverse(C, cfg)
     r = q - nearest  # residual to the nearest neighbour
     # d q / d xi (right perturbation) = R [I | (-p_y, p_x)]
     J = np.zeros((len(q), 2, 3))

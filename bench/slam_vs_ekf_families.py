@@ -6,7 +6,11 @@ points, EKF, keyframes, graph, map; no kiss-icp peer, no outputs), once per vari
 the ATE (m, SE(2)-aligned, evo through radarslam.eval) of the wheels, the EKF and SLAM per
 variant, then per variant: median, worst and mean SLAM ATE, the scenes where SLAM is worse than
 the EKF, the scenes where it is at least 5x below the wheels (of those with wheels) and the CPU
-seconds of the runs. Only train seeds (< 1000) are accepted.
+seconds of the runs; and the registration factors (as they entered the graph) against the
+true relative poses: z^2 (error^2 / claimed variance, 1 when the covariance is honest) along /
+across the true heading and in yaw, along / across the factor's own weakest translation
+direction, and the mean signed along error (mm: a bias shows as one sign). Only train seeds
+(< 1000) are accepted.
 
 ``python bench/slam_vs_ekf_families.py [--logs DIR] [--frames N] SCENES VARIANT...``: SCENES
 comma-separated ``NAME_SEED`` (``t_junction_1``; the log is ``DIR/family_NAME_SEED_N``, DIR by
@@ -30,6 +34,7 @@ from radarslam.cli.run import _parse_set
 from radarslam.datasets import open_log
 from radarslam.datasets.families import TRAIN_SEED_LIMIT
 from radarslam.eval.trajectory import associate, ate
+from radarslam.geometry import between, wrap_angle
 
 METHODS = ("odometry", "ekf", "slam")
 
@@ -43,7 +48,41 @@ def run_scene(source: Path, sets: list[str]) -> dict[str, float]:
     res = SlamPipeline(cfg).run(log_obj, progress=False)
     out = {m: ate(*associate(log_obj.ground_truth, getattr(res, m)))["rmse"] for m in METHODS if getattr(res, m)}
     out.update(loops=len(res.loops), keyframes=len(res.keyframes), cpu_s=time.process_time() - c0)
+    truth = log_obj.ground_truth.poses_at(np.array([kf.t for kf in res.keyframes]))
+    out["factors"] = factor_errors(res.outcomes, truth)
     return out
+
+
+def factor_errors(outcomes, truth: np.ndarray) -> np.ndarray:
+    """(F, 7) per registration factor: z along, z across, z yaw (the error in the true pose of
+    the keyframe in its anchor, over the claimed sigma, x along the keyframe's heading), z along
+    the factor's weakest and strongest translation eigen-direction, the along error (m) and the
+    weakest sigma over the strongest."""
+    rows = []
+    for o in outcomes:
+        if o.factor_delta is None:
+            continue
+        e = between(between(truth[o.anchor], truth[o.index]), o.factor_delta)
+        e[2] = wrap_angle(e[2])
+        C = np.asarray(o.factor_cov)
+        w, V = np.linalg.eigh(C[:2, :2])  # ascending: column 1 is the weakest direction
+        z = e / np.sqrt(np.diag(C))
+        rows.append(
+            [*z, (V[:, 1] @ e[:2]) / np.sqrt(w[1]), (V[:, 0] @ e[:2]) / np.sqrt(w[0]), e[0], np.sqrt(w[1] / w[0])]
+        )
+    return np.array(rows).reshape(-1, 7)
+
+
+def factor_line(f: np.ndarray) -> str:
+    """z^2 along / across / yaw, weak / strong, and the mean along error of factors ``f``."""
+    if not len(f):
+        return "no factors"
+    z2 = (f[:, :5] ** 2).mean(axis=0)
+    return (
+        f"{len(f)} factors, z^2 along {z2[0]:.2f} across {z2[1]:.2f} yaw {z2[2]:.2f} | weak {z2[3]:.2f} "
+        f"strong {z2[4]:.2f} | along error mean {1000 * f[:, 5].mean():+.1f} mm, "
+        f"{100 * (f[:, 5] < 0).mean():.0f} % negative"
+    )
 
 
 def summary(rows: dict[str, list[dict]], i: int) -> str:
@@ -52,10 +91,12 @@ def summary(rows: dict[str, list[dict]], i: int) -> str:
     ekf = np.array([r[0]["ekf"] for r in rows.values()])
     wheel = np.array([r[0].get("odometry", np.nan) for r in rows.values()])
     cpu = sum(r[i]["cpu_s"] for r in rows.values())
+    factors = np.vstack([r[i]["factors"] for r in rows.values()])
     return (
         f"SLAM ATE median {np.median(slam):.4f} worst {slam.max():.4f} mean {slam.mean():.4f} m; "
         f"worse than EKF {(slam > ekf).sum()} of {len(slam)}; {WHEEL_RATIO:g}x below wheels "
-        f"{(slam * WHEEL_RATIO <= wheel).sum()} of {np.isfinite(wheel).sum()}; CPU {cpu:.0f} s"
+        f"{(slam * WHEEL_RATIO <= wheel).sum()} of {np.isfinite(wheel).sum()}; CPU {cpu:.0f} s\n"
+        f"    {factor_line(factors)}"
     )
 
 
@@ -65,6 +106,7 @@ def main() -> None:
     ap.add_argument("variants", nargs="+")
     ap.add_argument("--logs", type=Path, default=None, help="default: bench_families' point cache of this code")
     ap.add_argument("--frames", type=int, default=800)
+    ap.add_argument("--factors", action="store_true", help="each scene's factor z^2 too")
     a = ap.parse_args()
     logs = a.logs if a.logs is not None else POINTS_CACHE / points_code_hash()
     variants = [v.split(";") if v else [] for v in a.variants]
@@ -77,6 +119,9 @@ def main() -> None:
         r0 = rows[scene][0]
         cells = " ".join(f"{r['slam']:.3f}" for r in rows[scene])
         print(f"{scene:16s} wheels {r0.get('odometry', np.nan):.3f} EKF {r0['ekf']:.3f} | SLAM {cells}", flush=True)
+        if a.factors:
+            for i, r in enumerate(rows[scene]):
+                print(f"    [{i}] {factor_line(r['factors'])}", flush=True)
     for i, v in enumerate(a.variants):
         print(f"[{i}] {v or 'default'}: {summary(rows, i)}")
 

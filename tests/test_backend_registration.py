@@ -206,3 +206,46 @@ def test_interior_mask_against_the_scan_keeps_a_wall_end_both_see():
         keep = interior_mask(stats, scan, cfg, 1.3, reference="scan")
         assert bool(keep[-1]) is kept_at_end
         assert keep[np.abs(scan[:, 0] - 5.0) < 1.0].all()  # the wall's middle stays either way
+
+
+def _corridor_with_pillar(rng, x_end, n_per_m=30):
+    """Walls at y = +-1.5 m from x 0 to ``x_end`` and a 0.3 m pillar corner at (4.85, 1.05)."""
+    pts = []
+    for y in (-1.5, 1.5):
+        x = rng.uniform(0.0, x_end, int(n_per_m * x_end))
+        pts.append(np.column_stack([x, y + rng.normal(0, 0.01, len(x))]))
+    t = rng.uniform(0, 1, 60)
+    side = np.column_stack([4.85 + 0.3 * t, np.full_like(t, 1.05)])
+    corner = np.vstack([side, side[:, ::-1] + [4.85 - 1.05, 1.05 - 4.85]])
+    pts.append(corner + rng.normal(0, 0.01, corner.shape))
+    return np.vstack(pts)
+
+
+def test_line_along_sigma_removes_the_pull_of_the_map_walls_end():
+    """A corridor map seen to x 10 m with one pillar corner; the scan from x = 3 m sees the walls
+    on to 12 m. With the walls' own along-wall scatter, the scan points past the map's end are
+    pulled back by their one-sided neighbourhoods and the polish ends short along the corridor;
+    with ``line_along_sigma_m`` only the corner places it along, and the covariance says it is
+    looser along than across."""
+    from radarslam.backend.registration import MapDistributions, downsample, evaluate_alignment
+    from radarslam.backend.registration import refine_point_to_distribution as refine
+
+    rng = np.random.default_rng(4)
+    T_true = np.array([3.0, 0.0, 0.0])
+    start = T_true + np.array([0.05, 0.02, 0.005])
+    errors = {0.0: [], 1.0: []}
+    for _ in range(3):
+        m = downsample(_corridor_with_pillar(rng, 10.0), 0.075)
+        scan = downsample(transform_xy(_inverse(T_true), _corridor_with_pillar(rng, 14.0)), 0.075)
+        scan = scan[np.hypot(*scan.T) < 9.0]
+        for along in errors:
+            cfg = RegistrationConfig(line_along_sigma_m=along)
+            p = refine(MapDistributions(m, cfg), scan, start, cfg)
+            errors[along].append(p - T_true)
+            if along:
+                sx, sy = np.sqrt(np.diag(evaluate_alignment(m, scan, p, 0.3, cfg).cov)[:2])
+                assert sx > 3 * sy
+                assert abs(p[1] - T_true[1]) < 0.01
+    old, new = np.abs(np.array(errors[0.0])[:, 0]), np.abs(np.array(errors[1.0])[:, 0])
+    assert new.max() < 0.04
+    assert new.mean() < 0.5 * old.mean()
