@@ -133,6 +133,9 @@ class RegistrationConfig(_Section):
     #: wall constrains across itself, not along (0: off, the scatter's own; docs/tuning.md "Branch slam10")
     line_along_sigma_m: float = Field(0.0, ge=0.0)
     line_elongation: float = Field(3.0, gt=1.0)
+    #: where: every line-like neighbourhood ("all") or only those at a wall's end, their mean
+    #: one-sided along the axis ("end": registration.WALL_END_OFFSET_SPREADS)
+    line_along_at: Literal["all", "end"] = "all"
     #: thin and index only the part of the local map the scan can reach for those statistics
     #: (the same answers: a query beyond it widens to the whole map; registration.MapDistributions)
     crop_map_statistics: bool = True

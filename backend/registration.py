@@ -159,12 +159,19 @@ class MapDistributions:
         todo = np.unique(todo)
         mean, C, n, _ = neighbourhood_scatter(self.tree, self.points, self.points[todo], self.cfg)
         self.mean[todo] = mean
-        self.S_inv[todo] = scatter_inverse(C, self.cfg)
+        self.S_inv[todo] = scatter_inverse(C, self.cfg, mean - self.points[todo])
         self.usable[todo] = n >= 3
         self._done[todo] = True
 
 
-def scatter_inverse(C: np.ndarray, cfg) -> np.ndarray:
+#: with ``registration.line_along_at: end``, a line-like neighbourhood counts as the end of a
+#: wall when its mean lies more than this many of its spreads along the axis from the point it
+#: was gathered around (a uniform stretch ending at the point puts it sqrt(3) back; inside a
+#: wall it sits within about 1 / sqrt(k) of a spread)
+WALL_END_OFFSET_SPREADS = 1.0
+
+
+def scatter_inverse(C: np.ndarray, cfg, shift: np.ndarray | None = None) -> np.ndarray:
     """(N, 2, 2) the inverse of each neighbourhood's model covariance: its scatter ``C`` (N, 2,
     2) plus the point noise. With ``cfg.line_along_sigma_m`` > 0, a line-like neighbourhood (its
     spread along the principal axis more than ``cfg.line_elongation`` times its spread across,
@@ -175,7 +182,9 @@ def scatter_inverse(C: np.ndarray, cfg) -> np.ndarray:
     back towards the map's side by its neighbourhood's one-sided mean, and the along-corridor
     position comes out biased short with a covariance that claims it measured (docs/tuning.md
     "Branch slam10"); the along-wall information then comes from corners, wall ends and objects
-    only, and the covariance from the same model says so."""
+    only, and the covariance from the same model says so. With ``cfg.line_along_at`` "end" only
+    the neighbourhoods at a wall's end are loosened: those whose ``shift`` (N, 2), the mean minus
+    the point they were gathered around, is more than ``WALL_END_OFFSET_SPREADS`` along."""
     s2 = cfg.point_sigma_m**2
     along_m = cfg.line_along_sigma_m
     if along_m <= 0:
@@ -183,6 +192,9 @@ def scatter_inverse(C: np.ndarray, cfg) -> np.ndarray:
     w, V = np.linalg.eigh(C)  # ascending: column 1 is the principal axis
     w = w + s2
     line = w[:, 1] > cfg.line_elongation**2 * w[:, 0]
+    if cfg.line_along_at == "end" and shift is not None:
+        offset = np.abs(np.sum(shift * V[:, :, 1], axis=1))
+        line &= offset > WALL_END_OFFSET_SPREADS * np.sqrt(w[:, 1] - s2)
     w[line, 1] = np.maximum(w[line, 1], along_m**2)
     return np.einsum("nik,nk,njk->nij", V, 1.0 / w, V)
 
@@ -258,10 +270,10 @@ def gicp_hessian(stats: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, 
     R = np.array([[c, -s], [s, c]])
     q = src_xy @ R.T + pose[:2]
     stats.cover(q)
-    _, C, n_nb, nearest = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
+    mean, C, n_nb, nearest = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     use = n_nb > 0
     C[n_nb < 3] = 0.0
-    S_inv = scatter_inverse(C, cfg)
+    S_inv = scatter_inverse(C, cfg, mean - q)
     r = q - nearest  # residual to the nearest neighbour
     # d q / d xi (right perturbation) = R [I | (-p_y, p_x)]
     J = np.zeros((len(q), 2, 3))

@@ -225,27 +225,32 @@ def test_line_along_sigma_removes_the_pull_of_the_map_walls_end():
     """A corridor map seen to x 10 m with one pillar corner; the scan from x = 3 m sees the walls
     on to 12 m. With the walls' own along-wall scatter, the scan points past the map's end are
     pulled back by their one-sided neighbourhoods and the polish ends short along the corridor;
-    with ``line_along_sigma_m`` only the corner places it along, and the covariance says it is
-    looser along than across."""
+    with ``line_along_sigma_m`` on every wall ("all") only the corner places it along, and the
+    covariance says it is looser along than across; on the walls' ends alone ("end") the pull
+    is gone too."""
     from radarslam.backend.registration import MapDistributions, downsample, evaluate_alignment
     from radarslam.backend.registration import refine_point_to_distribution as refine
 
     rng = np.random.default_rng(4)
     T_true = np.array([3.0, 0.0, 0.0])
     start = T_true + np.array([0.05, 0.02, 0.005])
-    errors = {0.0: [], 1.0: []}
+    configs = {
+        "off": RegistrationConfig(),
+        "all": RegistrationConfig(line_along_sigma_m=1.0),
+        "end": RegistrationConfig(line_along_sigma_m=1.0, line_along_at="end"),
+    }
+    along = {name: [] for name in configs}
     for _ in range(3):
         m = downsample(_corridor_with_pillar(rng, 10.0), 0.075)
         scan = downsample(transform_xy(_inverse(T_true), _corridor_with_pillar(rng, 14.0)), 0.075)
         scan = scan[np.hypot(*scan.T) < 9.0]
-        for along in errors:
-            cfg = RegistrationConfig(line_along_sigma_m=along)
+        for name, cfg in configs.items():
             p = refine(MapDistributions(m, cfg), scan, start, cfg)
-            errors[along].append(p - T_true)
-            if along:
+            along[name].append(abs(p[0] - T_true[0]))
+            assert abs(p[1] - T_true[1]) < 0.01
+            if name == "all":
                 sx, sy = np.sqrt(np.diag(evaluate_alignment(m, scan, p, 0.3, cfg).cov)[:2])
                 assert sx > 3 * sy
-                assert abs(p[1] - T_true[1]) < 0.01
-    old, new = np.abs(np.array(errors[0.0])[:, 0]), np.abs(np.array(errors[1.0])[:, 0])
-    assert new.max() < 0.04
-    assert new.mean() < 0.5 * old.mean()
+    for name in ("all", "end"):
+        assert max(along[name]) < 0.04, along
+        assert np.mean(along[name]) < 0.5 * np.mean(along["off"]), along
