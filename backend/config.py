@@ -136,6 +136,9 @@ class RegistrationConfig(_Section):
     #: where: every line-like neighbourhood ("all") or only those at a wall's end, their mean
     #: one-sided along the axis ("end": registration.WALL_END_OFFSET_SPREADS)
     line_along_at: Literal["all", "end"] = "all"
+    #: which uses it: the alignment's point-to-distribution cost and the covariance ("both"),
+    #: the cost alone (the alignment, the covariance from the scatter) or the covariance alone
+    line_along_for: Literal["both", "cost", "covariance"] = "both"
     #: thin and index only the part of the local map the scan can reach for those statistics
     #: (the same answers: a query beyond it widens to the whole map; registration.MapDistributions)
     crop_map_statistics: bool = True

@@ -171,7 +171,7 @@ class MapDistributions:
 WALL_END_OFFSET_SPREADS = 1.0
 
 
-def scatter_inverse(C: np.ndarray, cfg, shift: np.ndarray | None = None) -> np.ndarray:
+def scatter_inverse(C: np.ndarray, cfg, shift: np.ndarray | None = None, use: str = "cost") -> np.ndarray:
     """(N, 2, 2) the inverse of each neighbourhood's model covariance: its scatter ``C`` (N, 2,
     2) plus the point noise. With ``cfg.line_along_sigma_m`` > 0, a line-like neighbourhood (its
     spread along the principal axis more than ``cfg.line_elongation`` times its spread across,
@@ -184,10 +184,12 @@ def scatter_inverse(C: np.ndarray, cfg, shift: np.ndarray | None = None) -> np.n
     "Branch slam10"); the along-wall information then comes from corners, wall ends and objects
     only, and the covariance from the same model says so. With ``cfg.line_along_at`` "end" only
     the neighbourhoods at a wall's end are loosened: those whose ``shift`` (N, 2), the mean minus
-    the point they were gathered around, is more than ``WALL_END_OFFSET_SPREADS`` along."""
+    the point they were gathered around, is more than ``WALL_END_OFFSET_SPREADS`` along.
+    ``use``: "cost" (the polish's statistics) or "covariance"; ``cfg.line_along_for`` says
+    which of the two the floor applies to."""
     s2 = cfg.point_sigma_m**2
     along_m = cfg.line_along_sigma_m
-    if along_m <= 0:
+    if along_m <= 0 or cfg.line_along_for not in ("both", use):
         return np.linalg.inv(C + s2 * np.eye(2))
     w, V = np.linalg.eigh(C)  # ascending: column 1 is the principal axis
     w = w + s2
@@ -273,7 +275,7 @@ def gicp_hessian(stats: MapDistributions, src_xy: np.ndarray, pose: np.ndarray, 
     mean, C, n_nb, nearest = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     use = n_nb > 0
     C[n_nb < 3] = 0.0
-    S_inv = scatter_inverse(C, cfg, mean - q)
+    S_inv = scatter_inverse(C, cfg, mean - q, use="covariance")
     r = q - nearest  # residual to the nearest neighbour
     # d q / d xi (right perturbation) = R [I | (-p_y, p_x)]
     J = np.zeros((len(q), 2, 3))

@@ -117,7 +117,7 @@ def main() -> None:
         source = logs / f"family_{scene}_{a.frames}"
         rows[scene] = [run_scene(source, sets) for sets in variants]
         r0 = rows[scene][0]
-        cells = " ".join(f"{r['slam']:.3f}" for r in rows[scene])
+        cells = " ".join(f"{r['slam']:.3f} ({r['loops']} loops)" for r in rows[scene])
         print(f"{scene:16s} wheels {r0.get('odometry', np.nan):.3f} EKF {r0['ekf']:.3f} | SLAM {cells}", flush=True)
         if a.factors:
             for i, r in enumerate(rows[scene]):
