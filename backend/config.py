@@ -131,14 +131,14 @@ class RegistrationConfig(_Section):
     #: ``line_elongation`` times the spread across, point noise included) is given at least
     #: this sigma (m) along that axis in the point-to-distribution cost and the covariance: a
     #: wall constrains across itself, not along (0: off, the scatter's own; docs/tuning.md "Branch slam10")
-    line_along_sigma_m: float = Field(0.0, ge=0.0)
+    line_along_sigma_m: float = Field(1.0, ge=0.0)
     line_elongation: float = Field(3.0, gt=1.0)
     #: where: every line-like neighbourhood ("all") or only those at a wall's end, their mean
     #: one-sided along the axis ("end": registration.WALL_END_OFFSET_SPREADS)
     line_along_at: Literal["all", "end"] = "all"
     #: which uses it: the alignment's point-to-distribution cost and the covariance ("both"),
     #: the cost alone (the alignment, the covariance from the scatter) or the covariance alone
-    line_along_for: Literal["both", "cost", "covariance"] = "both"
+    line_along_for: Literal["both", "cost", "covariance"] = "covariance"
     #: thin and index only the part of the local map the scan can reach for those statistics
     #: (the same answers: a query beyond it widens to the whole map; registration.MapDistributions)
     crop_map_statistics: bool = True

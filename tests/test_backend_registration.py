@@ -235,9 +235,9 @@ def test_line_along_sigma_removes_the_pull_of_the_map_walls_end():
     T_true = np.array([3.0, 0.0, 0.0])
     start = T_true + np.array([0.05, 0.02, 0.005])
     configs = {
-        "off": RegistrationConfig(),
-        "all": RegistrationConfig(line_along_sigma_m=1.0),
-        "end": RegistrationConfig(line_along_sigma_m=1.0, line_along_at="end"),
+        "off": RegistrationConfig(line_along_sigma_m=0.0),
+        "all": RegistrationConfig(line_along_sigma_m=1.0, line_along_for="both"),
+        "end": RegistrationConfig(line_along_sigma_m=1.0, line_along_at="end", line_along_for="both"),
     }
     along = {name: [] for name in configs}
     for _ in range(3):
@@ -254,3 +254,27 @@ def test_line_along_sigma_removes_the_pull_of_the_map_walls_end():
     for name in ("all", "end"):
         assert max(along[name]) < 0.04, along
         assert np.mean(along[name]) < 0.5 * np.mean(along["off"]), along
+
+
+def test_line_along_sigma_for_the_covariance_alone_keeps_the_alignment():
+    """The default (``line_along_for: covariance``): the polish is the scatter's own, pose for
+    pose, and the covariance along the corridor is looser than the scatter's (the walls' along
+    information gone; the pillar corner is what is left), across it the same to 20 %."""
+    from radarslam.backend.registration import MapDistributions, downsample, evaluate_alignment
+    from radarslam.backend.registration import refine_point_to_distribution as refine
+
+    rng = np.random.default_rng(5)
+    T_true = np.array([3.0, 0.0, 0.0])
+    m = downsample(_corridor_with_pillar(rng, 14.0), 0.075)
+    scan = downsample(transform_xy(_inverse(T_true), _corridor_with_pillar(rng, 14.0)), 0.075)
+    scan = scan[np.hypot(*scan.T) < 9.0]
+    off, cov = RegistrationConfig(line_along_sigma_m=0.0), RegistrationConfig()
+    assert cov.line_along_for == "covariance" and cov.line_along_sigma_m > 0
+    start = T_true + np.array([0.05, 0.02, 0.005])
+    p_off = refine(MapDistributions(m, off), scan, start, off)
+    p_cov = refine(MapDistributions(m, cov), scan, start, cov)
+    np.testing.assert_array_equal(p_off, p_cov)
+    s_off = np.sqrt(np.diag(evaluate_alignment(m, scan, p_off, 0.3, off).cov))
+    s_cov = np.sqrt(np.diag(evaluate_alignment(m, scan, p_cov, 0.3, cov).cov))
+    assert s_cov[0] > 1.5 * s_off[0], (s_off, s_cov)
+    assert abs(s_cov[1] / s_off[1] - 1.0) < 0.2, (s_off, s_cov)
