@@ -129,9 +129,11 @@ class RegistrationConfig(_Section):
     point_sigma_m: float = 0.03
     #: a line-like map neighbourhood (spread along its principal axis more than
     #: ``line_elongation`` times the spread across, point noise included) is given at least
-    #: this sigma (m) along that axis in the point-to-distribution cost and the covariance: a
-    #: wall constrains across itself, not along (0: off, the scatter's own; docs/tuning.md "Branch slam10")
-    line_along_sigma_m: float = Field(1.0, ge=0.0)
+    #: this sigma (m) along that axis in the covariance and/or the point-to-distribution cost
+    #: (``line_along_for``): a wall constrains across itself, not along (0: off, the scatter's
+    #: own). Off by default: 1.0 on the covariance made the train families better at 2000
+    #: frames and worse at 800 (docs/tuning.md "Branch slam10")
+    line_along_sigma_m: float = Field(0.0, ge=0.0)
     line_elongation: float = Field(3.0, gt=1.0)
     #: where: every line-like neighbourhood ("all") or only those at a wall's end, their mean
     #: one-sided along the axis ("end": registration.WALL_END_OFFSET_SPREADS)

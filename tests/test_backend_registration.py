@@ -257,7 +257,7 @@ def test_line_along_sigma_removes_the_pull_of_the_map_walls_end():
 
 
 def test_line_along_sigma_for_the_covariance_alone_keeps_the_alignment():
-    """The default (``line_along_for: covariance``): the polish is the scatter's own, pose for
+    """``line_along_for: covariance`` (its default): the polish is the scatter's own, pose for
     pose, and the covariance along the corridor is looser than the scatter's (the walls' along
     information gone; the pillar corner is what is left), across it the same to 20 %."""
     from radarslam.backend.registration import MapDistributions, downsample, evaluate_alignment
@@ -268,8 +268,8 @@ def test_line_along_sigma_for_the_covariance_alone_keeps_the_alignment():
     m = downsample(_corridor_with_pillar(rng, 14.0), 0.075)
     scan = downsample(transform_xy(_inverse(T_true), _corridor_with_pillar(rng, 14.0)), 0.075)
     scan = scan[np.hypot(*scan.T) < 9.0]
-    off, cov = RegistrationConfig(line_along_sigma_m=0.0), RegistrationConfig()
-    assert cov.line_along_for == "covariance" and cov.line_along_sigma_m > 0
+    off, cov = RegistrationConfig(line_along_sigma_m=0.0), RegistrationConfig(line_along_sigma_m=1.0)
+    assert cov.line_along_for == "covariance"
     start = T_true + np.array([0.05, 0.02, 0.005])
     p_off = refine(MapDistributions(m, off), scan, start, off)
     p_cov = refine(MapDistributions(m, cov), scan, start, cov)
