@@ -333,6 +333,9 @@ _FLAGS = ("--quick", "--points-only")
 _OPTIONS = ("split", "frames", "train-scenes", "test-scenes")
 
 if __name__ == "__main__":
+    from radarslam.workers import exit_on_sigterm
+
+    exit_on_sigterm()  # a stopped bench stops the radarslam processes it started
     unknown = [a for a in sys.argv[1:] if a not in _FLAGS and a.removeprefix("--").split("=", 1)[0] not in _OPTIONS]
     if unknown:  # e.g. --help: print the usage rather than start an hour of simulation
         raise SystemExit(f"bench_families.py: unknown argument {unknown[0]}\n{__doc__.rsplit(chr(10) * 2, 1)[-1]}")

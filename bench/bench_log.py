@@ -212,6 +212,9 @@ def run(quick: bool = False) -> list[dict]:
 
 
 if __name__ == "__main__":
+    from radarslam.workers import exit_on_sigterm
+
+    exit_on_sigterm()  # a stopped bench stops the radarslam processes it started
     from radarslam.environment import versions_line
 
     print(f"environment: {versions_line()}")

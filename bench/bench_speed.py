@@ -185,4 +185,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from radarslam.workers import exit_on_sigterm
+
+    exit_on_sigterm()  # a stopped bench stops the radarslam processes it started
     main()

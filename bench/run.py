@@ -149,4 +149,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from radarslam.workers import exit_on_sigterm
+
+    exit_on_sigterm()  # a stopped bench stops the radarslam processes it started
     sys.exit(main())

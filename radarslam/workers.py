@@ -18,6 +18,23 @@ PR_SET_PDEATHSIG = 1
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+#: exit code of a process stopped by SIGTERM (128 + 15, as a shell reports it)
+SIGTERM_EXIT_CODE = 143
+
+
+def _terminate(signum, frame) -> None:
+    raise SystemExit(SIGTERM_EXIT_CODE)
+
+
+def exit_on_sigterm() -> None:
+    """Make SIGTERM take the same path as Ctrl-C: every ``finally`` / ``except BaseException``
+    runs, so temporary files are removed and child processes stopped (``subprocess.run`` kills
+    its child when an exception interrupts it). Call once from a program's entry point."""
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
+
+
 def die_with_parent() -> None:
     """Ask Linux to SIGKILL this process when its parent dies (``prctl(PR_SET_PDEATHSIG)``), so
     that a worker killed with its parent (``kill -KILL``) is not re-parented to PID 1 and left

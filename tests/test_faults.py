@@ -233,3 +233,33 @@ def test_readme_states_the_promises_these_tests_check():
     section = text.split("## What radarslam promises", 1)[1]
     for promise in ("Atomic outputs", "One-line errors", "Exit codes", "143", "partial run", "is inside"):
         assert promise in section
+
+
+def test_exit_on_sigterm_stops_the_child_a_program_waits_for(tmp_path):
+    """A bench or script that calls ``exit_on_sigterm`` and waits in ``subprocess.run`` takes its
+    child with it when stopped by SIGTERM (without it the child is re-parented and runs on)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pid_file = tmp_path / "child.pid"
+    child_py = tmp_path / "child.py"
+    child_py.write_text(f"import os, time\nopen({str(pid_file)!r}, 'w').write(str(os.getpid()))\ntime.sleep(120)\n")
+    code = (
+        "import subprocess, sys\n"
+        "from radarslam.workers import exit_on_sigterm\n"
+        "exit_on_sigterm()\n"
+        f"subprocess.run([sys.executable, {str(child_py)!r}])\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.monotonic() + 60.0
+    while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    child = int(pid_file.read_text())
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 143
+    deadline = time.monotonic() + 10.0
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(child)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 
 from radarslam.cli._common import app
+from radarslam.workers import exit_on_sigterm
 
 _COMMAND_MODULES = ("simulate", "run", "evaluate", "batch", "optimize", "demo", "family")
 
@@ -20,20 +21,8 @@ for _name in _COMMAND_MODULES:
             raise
 
 
-#: exit code of a command stopped by SIGTERM (128 + 15, as a shell reports it)
-SIGTERM_EXIT_CODE = 143
-
-
-def _terminate(signum, frame) -> None:
-    """SIGTERM takes the same path as Ctrl-C: every ``finally`` / ``except BaseException`` runs,
-    so temporary files are removed and worker processes stopped."""
-    raise SystemExit(SIGTERM_EXIT_CODE)
-
-
 def main() -> None:
-    import signal
-
-    signal.signal(signal.SIGTERM, _terminate)
+    exit_on_sigterm()
     app()
 
 
