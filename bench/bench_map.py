@@ -1,8 +1,9 @@
 """Map bench (issue 17): per scene, the floor-plan ghost share after removal, the share of the
 simulator's static-structure points kept (all of them, those within the ghost distance of the
-floor plan, and the share of static points beyond it), the length-weighted wall slope error, the point-to-wall
-median, the far walls' offsets (20 m+ from the start) and the objects found / missed against the
-floor plan. Scenes: the built-in corridor and loop and the families' train seeds (< 1000); with
+floor plan, and the share of static points beyond it), the length-weighted wall slope error (and
+the extent-weighted one over the fits that span 2 m of their wall), the point-to-wall median,
+the far walls' offsets (20 m+ from the start) and the objects found / missed against the floor
+plan. Scenes: the built-in corridor and loop and the families' train seeds (< 1000); with
 ``--test``, once at the end, the same families' test seeds (>= 1000), reported, never tuned on.
 Over each split's family scenes it prints the median, the p90 and the worst of every figure.
 
@@ -61,6 +62,7 @@ def scene_figures(run_dir: Path) -> dict[str, float | str | None]:
         "static on plan kept": gr.get("static_on_plan_kept_share"),
         "static off plan": gr.get("static_off_plan_share"),
         "wall slope deg": mp.get("slope_error_deg_weighted_abs"),
+        "wall slope 2 m fits deg": mp.get("slope_error_deg_extent_weighted_abs"),
         "pt-wall median m": (mp.get("distance") or {}).get("median_m"),
         "far-wall offsets m": " ".join(f"{w['offset_m']:+.3f}" for w in far) or "-",
         "far-wall max abs m": max((abs(w["offset_m"]) for w in far), default=None),

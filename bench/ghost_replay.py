@@ -117,7 +117,9 @@ def _figures(xy: np.ndarray, log, start_xy: np.ndarray) -> str:
     q = mq.map_quality(xy, log.floorplan, start_xy=start_xy)
     offsets = " ".join(f"{w['offset_m']:+.3f}" for w in q["far_walls"]) or "-"
     return (
-        f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg pt-wall median {q['distance']['median_m']:.4f} m "
+        f"wall slope {q['slope_error_deg_weighted_abs']:.2f} deg "
+        f"(2 m fits {q['slope_error_deg_extent_weighted_abs'] or float('nan'):.2f}) "
+        f"pt-wall median {q['distance']['median_m']:.4f} m "
         f"far walls {offsets} m"
     )
 

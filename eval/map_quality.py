@@ -151,6 +151,11 @@ class WallFitConfig:
     min_extent_frac: float = 0.3  # the inliers must cover this share of the wall's length (in coverage_bin_m bins)
     coverage_bin_m: float = 0.25  # bin along a wall for its coverage: a quarter of a door opening
     far_wall_min_cover_m: float = 1.0  # ... or a far wall's points a metre of it (in those bins)
+    #: the extent-weighted slope figure counts the fits whose inliers span this much of their wall
+    #: (m): over a shorter span the fit follows the smear of an object against the wall or of a
+    #: corner, not the map's orientation (docs/tuning.md "Branch map10"; the back-end's own walls
+    #: need 2 m too, ``ghosts.wall_min_length_m``, but this figure must not move with its tuning)
+    slope_min_extent_m: float = 2.0
 
 
 def _coverage(t: np.ndarray, length_m: float, bin_m: float) -> float:
@@ -302,14 +307,23 @@ def map_quality(
 ) -> dict[str, Any]:
     """All map metrics of world-frame points ``xy`` (N, 2) against the floor plan; with the
     trajectory's start ``start_xy``, the far walls' offsets too."""
-    fits = wall_fits(xy, fp, wall_config)
+    cfg = wall_config or WallFitConfig()
+    fits = wall_fits(xy, fp, cfg)
     fitted = [f for f in fits if f.get("fitted")]
     slopes = np.array([abs(f["slope_error_deg"]) for f in fitted])
     offsets = np.array([abs(f["offset_m"]) for f in fitted])
     lengths = np.array([f["length_m"] for f in fitted])
+    extents = np.array([f["extent_m"] for f in fitted])
+    long_fit = extents >= cfg.slope_min_extent_m
     return {
         # length-weighted: a 1 m door jamb must not weigh as much as a 20 m corridor wall
         "slope_error_deg_weighted_abs": float(np.average(slopes, weights=lengths)) if slopes.size else None,
+        # weighted by the span of wall the map shows, over the fits that span slope_min_extent_m
+        "slope_error_deg_extent_weighted_abs": (
+            float(np.average(slopes[long_fit], weights=extents[long_fit])) if long_fit.any() else None
+        ),
+        "slope_walls_counted": int(long_fit.sum()),
+        "slope_min_extent_m": cfg.slope_min_extent_m,
         "walls": fits,
         "walls_fitted": len(fitted),
         "walls_total": len(fits),
@@ -318,7 +332,7 @@ def map_quality(
         "offset_m_mean_abs": float(offsets.mean()) if offsets.size else None,
         "offset_m_max_abs": float(offsets.max()) if offsets.size else None,
         "distance": distance_stats(xy, fp),
-        "far_walls": None if start_xy is None else far_wall_offsets(xy, fp, start_xy, config=wall_config),
+        "far_walls": None if start_xy is None else far_wall_offsets(xy, fp, start_xy, config=cfg),
     }
 
 

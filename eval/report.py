@@ -26,6 +26,7 @@ COLUMNS: dict[str, tuple[str, str, str]] = {
     "final_error_pct": ("final err", "%", "{:.2f}"),
     "drift_pct": ("drift", "%", "{:.2f}"),
     "wall_slope_deg": ("wall slope", "deg", "{:.2f}"),
+    "wall_slope_2m_deg": ("slope 2 m fits", "deg", "{:.2f}"),
     "median_wall_dist_m": ("pt-wall med", "m", "{:.3f}"),
     "ghost_rate_pct": ("ghost", "%", "{:.1f}"),
 }
@@ -66,6 +67,7 @@ def summary_row(metrics: Mapping[str, Any], method: str) -> dict[str, float | No
         "final_error_pct": _get(m, "final", "final_error_pct"),
         "drift_pct": _get(m, "drift", "translation_pct"),
         "wall_slope_deg": None,
+        "wall_slope_2m_deg": None,
         "median_wall_dist_m": None,
         "ghost_rate_pct": None,
     }
@@ -73,6 +75,7 @@ def summary_row(metrics: Mapping[str, Any], method: str) -> dict[str, float | No
     mp = maps.get(method)
     if mp:
         row["wall_slope_deg"] = mp.get("slope_error_deg_weighted_abs", mp.get("slope_error_deg_mean_abs"))
+        row["wall_slope_2m_deg"] = mp.get("slope_error_deg_extent_weighted_abs")
         row["median_wall_dist_m"] = _get(mp, "distance", "median_m")
         g = _get(mp, "distance", "ghost_rate")
         row["ghost_rate_pct"] = None if g is None else 100.0 * g
@@ -229,7 +232,9 @@ def write_report(
         "alignment. Final error: origin-aligned final position error as % of the "
         "distance travelled. Drift: KITTI-style translation error over segments of 10-50 % of the "
         "path. Wall slope: length-weighted mean absolute slope error of the "
-        "RANSAC line fitted to each wall's map points. Point-to-wall: median distance of the map points "
+        "RANSAC line fitted to each wall's map points; slope 2 m fits: the same weighted by the span of "
+        "the fit's points, over the fits that span at least 2 m (shorter ones follow the smear of "
+        "objects against the wall and of corners). Point-to-wall: median distance of the map points "
         "to the nearest wall or object; ghost: share of points > 0.3 m from any. Map columns of methods "
         "other than SLAM: the SLAM map's keyframe scans re-projected with that method's poses."
     )

@@ -186,3 +186,32 @@ def test_static_points_split_by_the_floor_plan():
     out = ml.static_kept_by_plan_distance(labels, removed_by, far)
     assert out["static_on_plan_kept_share"] == pytest.approx(0.8)
     assert out["static_off_plan_share"] == pytest.approx(1 / 3)
+
+
+def test_extent_weighted_slope_is_the_rotation_of_the_long_walls_not_a_short_fit_beside_an_object():
+    """A room whose long walls' points are rotated 0.3 deg about the centre (the map's heading
+    error) and whose 1.2 m door jamb holds a 5 deg streak (an object's smear against it): the
+    extent-weighted figure over the fits spanning 2 m is the rotation; the plan-length-weighted
+    one carries the streak."""
+    fp = FloorPlan(
+        walls=[
+            Wall((0.0, -1.5), (12.0, -1.5)),
+            Wall((0.0, 1.5), (12.0, 1.5)),
+            Wall((4.0, 1.5), (4.0, 2.7)),  # the jamb
+        ],
+        objects=[],
+    )
+    rng = np.random.default_rng(11)
+    th = np.radians(0.3)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    centre = np.array([6.0, 0.0])
+    south, north = _points_on_line((0, -1.5), (12, -1.5), 400, rng), _points_on_line((0, 1.5), (12, 1.5), 400, rng)
+    long_walls = np.vstack([south, north])
+    long_walls = (long_walls - centre) @ rot.T + centre
+    t = rng.uniform(0.05, 1.15, 60)
+    streak = np.column_stack([4.0 + np.tan(np.radians(5.0)) * (t - 0.6), 1.5 + t])
+    q = mq.map_quality(np.vstack([long_walls, streak]), fp)
+    assert q["slope_walls_counted"] == 2
+    assert q["slope_error_deg_extent_weighted_abs"] == pytest.approx(0.3, abs=0.01)
+    # the jamb's 5 deg weighs 1.2 m of 25.2 m: at least half of that excess is there
+    assert q["slope_error_deg_weighted_abs"] > 0.3 + 0.5 * 1.2 * 4.7 / 25.2
