@@ -425,8 +425,11 @@ class GhostConfig(_Section):
     #: (the object a ghost mirrors may lie behind the radar, outside every scan) (m)
     deep_behind_m: float = Field(3.0, gt=0.0)
     #: map points this close to a wall, or to a wall parallel to it, are its band of hits, no
-    #: reflector of a mirror image across it (m)
-    reflector_band_m: float = Field(0.15, gt=0.0)
+    #: reflector of a mirror image across it (m): wider than wall_inlier_m, since a wall's hits
+    #: smear in azimuth and a fitted line sits in front of a wall with objects against it (at
+    #: 0.15 m a side room seen through glass was the "image" of the far corridor wall's band;
+    #: docs/tuning.md "Branch map10")
+    reflector_band_m: float = Field(0.25, gt=0.0)
     #: a fitted wall blocks: at most this share of the points on it or hidden behind it
     #: (beyond behind_margin_m on rays that cross it) are hidden; else it is no wall (desks, clutter)
     wall_see_through_share: float = Field(0.3, gt=0.0, le=1.0)

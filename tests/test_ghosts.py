@@ -303,3 +303,33 @@ def test_a_side_room_wall_denser_than_the_clutter_at_its_mirror_image_is_no_ghos
     assert without[part["image"]].all() and with_test[part["image"]].all()
     for name in ("wall", "chair", "box"):
         assert not without[part[name]].any() and not with_test[part[name]].any()
+
+
+def test_a_side_room_wall_whose_image_lands_in_the_far_walls_smeared_band_is_no_ghost():
+    """A corridor (walls y = -1.5 and y = 1.5, x 0-20) whose far wall's hits smear up to 0.3 m
+    into the corridor (azimuth smear: some 15 % of a wall's hits lie beyond 0.15 m of its line
+    on the family scenes), a side room's back wall y = 4.3 (x 8-10) seen through glass in the
+    near wall, and a box (5, 0.5) with its image (5, 2.5) behind the near wall. The room wall's
+    mirror image across the near wall, y = -1.3, lies in the far wall's band: with that band
+    0.15 m wide the far wall's smear is its "reflector" and the room wall goes; at the default
+    it stays. The box's image goes either way."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import behind_walls
+
+    rng = np.random.default_rng(6)
+    near = _line((0, 1.5), (20, 1.5), 2000, rng)
+    far = _line((0, -1.5), (20, -1.5), 2000, rng, jitter_m=0.0)
+    far[:, 1] += np.abs(rng.normal(0.0, 0.1, len(far)))  # smeared towards the sensor: 13 % beyond 0.15 m
+    room = _line((8.0, 4.3), (10.0, 4.3), 200, rng)
+    box = np.array([5.0, 0.5]) + rng.normal(0, 0.05, (60, 2))
+    image = np.array([5.0, 2.5]) + rng.normal(0, 0.05, (20, 2))
+    xy = np.vstack([near, far, room, box, image])
+    sensor = np.column_stack([xy[:, 0] - 2.0, np.zeros(len(xy))])
+    walls = np.array([[0.0, 1.5, 20.0, 1.5], [0.0, -1.5, 20.0, -1.5]])
+    n_room = slice(len(near) + len(far), len(near) + len(far) + len(room))
+    narrow = behind_walls(xy, sensor, walls, xy, GhostConfig(reflector_band_m=0.15))
+    default = behind_walls(xy, sensor, walls, xy, GhostConfig())
+    assert narrow[n_room].mean() > 0.5
+    assert default[n_room].mean() < 0.05
+    assert narrow[-len(image) :].all() and default[-len(image) :].all()
+    assert not default[: len(near) + len(far)].any() and not default[-len(image) - len(box) : -len(image)].any()
