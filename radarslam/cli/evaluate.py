@@ -62,7 +62,8 @@ def eval_(
     if gr:
         typer.echo(
             f"ghost removal: floor-plan ghost share {_f(gr['floorplan_ghost_share_before'])} -> "
-            f"{_f(gr['floorplan_ghost_share_after'])}, static points kept {_f(gr['static_kept_share'])}, "
+            f"{_f(gr['floorplan_ghost_share_after'])}, static points kept {_f(gr['static_kept_share'])} "
+            f"(on the floor plan {_f(gr.get('static_on_plan_kept_share'))}), "
             f"ghost points removed {_f(gr['labels']['ghost']['recall'])}, precision {_f(gr['precision'])}, "
             f"recall {_f(gr['recall'])}"
         )
