@@ -219,6 +219,18 @@ class EkfConfig(BaseModel):
         "makes through a 0.15 m lever arm. True: the lever arm informs them (exact only for an unbiased v_y)",
     )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
+    sample_lead_fraction: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description="a wheel or gyro sample takes effect this fraction of the interval since its stream's "
+        "previous sample before its own time (none after a gap beyond hold_timeout_s, never before the "
+        "filter time). 0: each sample's twist holds forward from its time, exact for samples that average "
+        "the interval after them (CARMEN's poses as forward holds). 0.5: the hold is centred on the sample, "
+        "for instantaneous samples of a twist that may step between two of them (a simulated log, an /odom "
+        "twist): the step is then seen on time on average, not half an interval late (docs/tuning.md "
+        "'Branch rpe10')",
+    )
 
 
 @dataclass
@@ -347,6 +359,7 @@ class OdometryEKF:
         self._last_t = {"odometry": -math.inf, "imu": -math.inf, "radar": -math.inf}
         self._stats = EkfStats()
         self._radar_is_reference = False
+        #: the sample time (not the filter time: see sample_lead_fraction) of the last yaw-rate step
         self._last_w_step_t = -math.inf
         #: (innovation (2,), innovation covariance (2,2)) of the last radar measurement, gated or not
         self.last_radar_innovation: tuple[np.ndarray, np.ndarray] | None = None
@@ -528,7 +541,9 @@ class OdometryEKF:
         self._stats.predictions += 1
 
     # ---- measurements ------------------------------------------------------------------------
-    def _advance(self, stream: str, t: float) -> None:
+    def _advance(self, stream: str, t: float, t_effect: float | None = None) -> None:
+        """Predict to a sample of ``stream`` taken at ``t``, which takes effect at ``t_effect``
+        (default ``t``; :meth:`_effect_times`); ``_last_t`` keeps the sample times."""
         if not math.isfinite(t):
             raise TimestampError(f"{stream} stream: non-finite timestamp {t!r}")
         last = self._last_t[stream]
@@ -540,8 +555,20 @@ class OdometryEKF:
                 f"{stream} stream: sample at t={t!r} s is older than the filter time {self._t!r} s "
                 "(merge the streams with process_frame_inputs)"
             )
-        self.predict_to(t)
+        self.predict_to(t if t_effect is None else t_effect)
         self._last_t[stream] = t
+
+    def _effect_times(self, t: np.ndarray, stream: str) -> np.ndarray:
+        """When each sample of ``stream`` (times ``t``, increasing) takes effect: ``sample_lead_fraction``
+        of the interval since the stream's previous sample before ``t``, none after a gap beyond
+        ``hold_timeout_s`` (the first sample: no interval), never before the filter time nor after ``t``."""
+        f = self.config.sample_lead_fraction
+        if f == 0.0 or t.size == 0:
+            return t
+        gap = np.diff(t, prepend=self._last_t[stream])
+        lead = np.where(gap <= self.config.hold_timeout_s, f * gap, 0.0)
+        floor = -math.inf if self._t is None else self._t
+        return np.minimum(t, np.maximum(t - lead, floor))
 
     def _update(
         self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, no_gain_rows: np.ndarray | None = None
@@ -573,50 +600,53 @@ class OdometryEKF:
                 T = gtsam.Pose2.Expmap(d).compose(_pose2(before[ip]))
                 kf.x[ip] = (T.x(), T.y(), T.theta())
 
-    def _step_twist(self, speed: bool, yaw_rate: bool) -> None:
-        """Allow the held twist to change at a sample: variance added to v and/or w."""
+    def _step_twist(self, speed: bool, yaw_rate: bool, t_sample: float | None = None) -> None:
+        """Allow the held twist to change at a sample (taken at ``t_sample``, default the filter
+        time): variance added to v and/or w."""
         P = self._kf.P
         if speed:
             P[IV, IV] += self._var_v_step
         if yaw_rate:
             P[IW, IW] += self._var_w_step
-            self._last_w_step_t = self._t
+            self._last_w_step_t = self._t if t_sample is None else t_sample
 
-    def _step_yaw_rate(self, y_radps: float, H_row: np.ndarray, var_meas: float) -> None:
-        """Let the yaw rate step at a wheel or gyro sample, at most once per instant.
+    def _step_yaw_rate(self, y_radps: float, H_row: np.ndarray, var_meas: float, t_sample: float) -> None:
+        """Let the yaw rate step at a wheel or gyro sample (taken at ``t_sample``), at most once per instant.
 
         If the wheels and the gyro both stepped it at one instant, each would see a fresh yaw
         rate and nothing would compare them: the difference of their biases would be left to
         the radar's lever arm alone. A sample within ``yaw_rate_same_instant_s`` of the last step
         sees the same yaw rate, unless its innovation fails the chi-square gate
         ``yaw_rate_step_gate_probability`` (the yaw rate changed in between: step after all).
+        "Within" compares the sample times, not the filter times: with ``sample_lead_fraction`` a
+        50 Hz wheel sample and a 100 Hz gyro sample of one instant take effect at different times.
         """
         P = self._kf.P
-        recent = self._t - self._last_w_step_t <= self.config.yaw_rate_same_instant_s
+        recent = t_sample - self._last_w_step_t <= self.config.yaw_rate_same_instant_s
         if recent and y_radps**2 <= self._w_gate_d2 * (H_row @ P @ H_row + var_meas):
             return
-        self._step_twist(False, True)
+        self._step_twist(False, True, t_sample)
 
     def _recent(self, stream: str) -> bool:
         return self._t is not None and self._t - self._last_t[stream] <= self.config.hold_timeout_s
 
-    def _wheel_update(self, v_meas: float, w_meas: float) -> None:
+    def _wheel_update(self, v_meas: float, w_meas: float, t_sample: float) -> None:
         self._step_twist(True, False)
         x = self._kf.x
         H = self._H_wheel
         H[0, IV] = 1.0 + x[ISCALE]
         H[0, ISCALE] = x[IV]
         hx = np.array([(1.0 + x[ISCALE]) * x[IV], x[IW] + x[IBIAS]])
-        self._step_yaw_rate(w_meas - hx[1], H[1], self._R_wheel[1, 1])
+        self._step_yaw_rate(w_meas - hx[1], H[1], self._R_wheel[1, 1], t_sample)
         self._update(np.array([v_meas, w_meas]), H, hx, self._R_wheel)
         self._stats.odometry_updates += 1
 
-    def _gyro_update(self, w_meas: float) -> None:
+    def _gyro_update(self, w_meas: float, t_sample: float) -> None:
         x = self._kf.x
         H = np.zeros((1, DIM_X))
         H[0, IW] = 1.0
         H[0, IGBIAS] = 1.0
-        self._step_yaw_rate(w_meas - x[IW] - x[IGBIAS], H[0], self._R_gyro[0, 0])
+        self._step_yaw_rate(w_meas - x[IW] - x[IGBIAS], H[0], self._R_gyro[0, 0], t_sample)
         self._update(np.array([w_meas]), H, np.array([x[IW] + x[IGBIAS]]), self._R_gyro)
         self._stats.gyro_updates += 1
 
@@ -635,42 +665,65 @@ class OdometryEKF:
     def process_odometry(self, samples: OdometrySamples) -> None:
         """Predict to each wheel sample and update with it (ignored when use_wheels is False)."""
         t, v, w = self._arrays(samples, ("t", "v_mps", "w_radps"), "odometry")
+        te = self._effect_times(t, "odometry")
         for i in range(t.size):
-            self._advance("odometry", float(t[i]))
+            self._advance("odometry", float(t[i]), float(te[i]))
             if self.config.use_wheels:
-                self._wheel_update(float(v[i]), float(w[i]))
+                self._wheel_update(float(v[i]), float(w[i]), float(t[i]))
 
     def process_imu(self, samples: ImuSamples | None) -> None:
         """Predict to each gyro sample and update with it (ignored when use_gyro is False)."""
         if samples is None:
             return
         t, g = self._arrays(samples, ("t", "yaw_rate_radps"), "imu")
+        te = self._effect_times(t, "imu")
         for i in range(t.size):
-            self._advance("imu", float(t[i]))
+            self._advance("imu", float(t[i]), float(te[i]))
             if self.config.use_gyro:
-                self._gyro_update(float(g[i]))
+                self._gyro_update(float(g[i]), float(t[i]))
+
+    def _with_gyro_instants(self, events: list, t_gyro: np.ndarray, te_gyro: np.ndarray) -> list:
+        """The wheel events of a sample time that a gyro sample shares (within
+        ``yaw_rate_same_instant_s``) take effect with that gyro sample, at the later of the two
+        effect times: a 50 Hz wheel sample led by half its interval would otherwise hold the yaw rate
+        alone for a quarter of it before the 100 Hz gyro sample of its instant, its coarser
+        sampling reaching the heading."""
+        tol = self.config.yaw_rate_same_instant_s
+        out = []
+        for ev in events:
+            if ev[1] == 0:
+                j = int(np.searchsorted(t_gyro, ev[2] - tol))
+                if j < t_gyro.size and t_gyro[j] <= ev[2] + tol:
+                    ev = (max(ev[0], float(te_gyro[j])), *ev[1:])
+            out.append(ev)
+        return out
 
     def process_frame_inputs(
         self, odometry: OdometrySamples | None, imu: ImuSamples | None, t_frame: float | None = None
     ) -> None:
-        """Process one frame's wheel and gyro samples merged in time order, then predict to t_frame."""
-        events: list[tuple[float, int, float, float]] = []
+        """Process one frame's wheel and gyro samples merged in time order (of when each takes
+        effect, :meth:`_effect_times`), then predict to t_frame."""
+        events: list[tuple[float, int, float, float, float]] = []
         if odometry is not None and len(odometry):
             t, v, w = self._arrays(odometry, ("t", "v_mps", "w_radps"), "odometry")
-            events += [(float(t[i]), 0, float(v[i]), float(w[i])) for i in range(t.size)]
+            te = self._effect_times(t, "odometry")
+            events += [(float(te[i]), 0, float(t[i]), float(v[i]), float(w[i])) for i in range(t.size)]
         if imu is not None and len(imu):
             t, g = self._arrays(imu, ("t", "yaw_rate_radps"), "imu")
-            events += [(float(t[i]), 1, float(g[i]), 0.0) for i in range(t.size)]
-        events.sort(key=lambda e: (e[0], e[1]))
-        for te, kind, a, b in events:
+            te = self._effect_times(t, "imu")
+            events += [(float(te[i]), 1, float(t[i]), float(g[i]), 0.0) for i in range(t.size)]
+            if any(e[1] == 0 for e in events[:1]) and self.config.sample_lead_fraction > 0.0:
+                events = self._with_gyro_instants(events, t, te)  # the wheel events come first
+        events.sort(key=lambda e: (e[0], e[1], e[2]))
+        for te, kind, ts, a, b in events:
             if kind == 0:
-                self._advance("odometry", te)
+                self._advance("odometry", ts, te)
                 if self.config.use_wheels:
-                    self._wheel_update(a, b)
+                    self._wheel_update(a, b, ts)
             else:
-                self._advance("imu", te)
+                self._advance("imu", ts, te)
                 if self.config.use_gyro:
-                    self._gyro_update(a)
+                    self._gyro_update(a, ts)
         if t_frame is not None:
             self.predict_to(float(t_frame))
 
