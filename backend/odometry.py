@@ -2,8 +2,10 @@
 
 This is the "odometry" trajectory of a run (``odometry.tum``), the baseline the EKF is compared
 with. Convention shared with :class:`radarslam.backend.ekf.OdometryEKF`: a sample's (v, w) holds
-from its own time until the next sample (zero-order hold forward); before the first sample the
-robot is at rest at ``start_pose``. Each hold interval is integrated exactly (circular arc).
+from its own time until the next sample (zero-order hold forward), or, with ``lead_fraction``
+(the EKF's ``sample_lead_fraction``), from that fraction of the interval since the previous sample
+before its time (0.5: a hold centred on the sample); before the first sample the robot is at rest
+at ``start_pose``. Each hold interval is integrated exactly (circular arc).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ def integrate_wheel_odometry(
     samples: OdometrySamples,
     start_pose: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
     times: np.ndarray | None = None,
+    lead_fraction: float = 0.0,
+    lead_max_gap_s: float = np.inf,
 ) -> Trajectory2D:
     """Dead-reckon raw wheel odometry.
 
@@ -63,6 +67,9 @@ def integrate_wheel_odometry(
         start_pose: (x_m, y_m, yaw_rad) of T_world_robot at the first sample time (or at
             ``times[0]`` if that is earlier: the robot is at rest before the first sample).
         times: (M,) times (s) to evaluate at, e.g. frame times; default the sample times.
+        lead_fraction: each sample takes effect this fraction of the interval since the previous
+            sample before its time (the first at its time), as the EKF's ``sample_lead_fraction``.
+        lead_max_gap_s: no lead after a gap longer than this (the EKF's ``hold_timeout_s``).
 
     Returns:
         Trajectory2D at ``times`` (yaw wrapped to [-pi, pi)).
@@ -83,6 +90,9 @@ def integrate_wheel_odometry(
         raise RadarSlamError(f"odometry stream: sample {i} at t={t[i]!r} s has a non-finite speed or yaw rate")
     x0, y0, yaw0 = (float(a) for a in start_pose)
     query = t if times is None else np.asarray(times, dtype=float).ravel()
+    if lead_fraction:
+        gap = np.diff(t, prepend=t[:1])
+        t = t - np.where(gap <= lead_max_gap_s, lead_fraction * gap, 0.0)
     if t.size == 0:
         n = query.size
         return Trajectory2D(query.copy(), np.full(n, x0), np.full(n, y0), np.full(n, float(wrap_angle(yaw0))))

@@ -354,7 +354,10 @@ class _Run:
 
         samples = OdometrySamples(*(np.concatenate(a) for a in zip(*self.wheel)))
         try:
-            return integrate_wheel_odometry(samples, self.start_pose, ft)
+            ekf = self.cfg.ekf
+            return integrate_wheel_odometry(
+                samples, self.start_pose, ft, lead_fraction=ekf.sample_lead_fraction, lead_max_gap_s=ekf.hold_timeout_s
+            )
         except RadarSlamError as exc:
             self.error = self.error or f"wheel odometry: {exc}"
             return None

@@ -24,11 +24,11 @@ difference and mean of the two biases: co-timed samples observe the difference, 
 the ATE of the wheels had their scale been exact (``wheel@true scale``: where the wheels' own scale
 error offsets their heading drift the EKF's better speed loses ATE to them), and the wheels' final
 heading error beyond their bias (``wheel heading - bias t``: their noise and the forward hold's
-steps at turns, which can offset their bias drift), and the wheels' RPE over 1 m with each sample's
-hold centred on it (``wheel centred``: the EKF's ``sample_lead_fraction`` 0.5 applied to the dead
-reckoning, so that a ratio gained by the EKF's timing alone shows). The summary gives the median /
-p90 / worst (lowest) of the per-scene ratio wheel / EKF RPE over 1 m beside the ratio of the medians;
-``--json PATH`` writes the rows.
+steps at turns, which can offset their bias drift). The wheels are dead-reckoned with the EKF's
+``sample_lead_fraction`` (as the pipeline's ``odometry.tum``); ``wheel hold RPE`` is their RPE over
+1 m with the forward hold (lead 0, main's baseline before branch rpe10). The summary gives the
+median / p10 / worst (lowest) of the per-scene ratio wheel / EKF RPE over 1 m beside the ratio of
+the medians, and the same against the forward-hold wheels; ``--json PATH`` writes the rows.
 
 ``python bench/bench_ekf_families.py [--logs DIR [--ego points] [--speed-modes long,both|fused]
 [--speed-same-range-m M]] [--seeds A:B] [--frames N] [--set ekf.KEY=VALUE ...] [--json PATH] [SOURCES]``
@@ -185,19 +185,14 @@ def _information(stats: dict, cfg: EkfConfig, gyro: bool) -> dict[str, float]:
     return {k: 1.0 - (post / prior) ** 2 for k, (post, prior) in priors.items()}
 
 
-def _centred(samples: OdometrySamples, fraction: float = 0.5) -> OdometrySamples:
-    """The samples moved ``fraction`` of the interval since the previous one earlier (the first
-    stays): a forward hold of the result is a hold centred on each sample."""
-    t = np.asarray(samples.t, float)
-    return OdometrySamples(t - fraction * np.diff(t, prepend=t[:1]), samples.v_mps, samples.w_radps)
-
-
-def _wheel_diagnostics(samples: OdometrySamples, start, gt: Trajectory2D, noise) -> tuple[float, float]:
+def _wheel_diagnostics(
+    samples: OdometrySamples, start, gt: Trajectory2D, noise, lead=(0.0, np.inf)
+) -> tuple[float, float]:
     """The wheels' ATE had their scale been exact, and their final heading error beyond their
     bias drift (deg): the two pieces of luck that can put the wheels ahead of a better filter."""
     exact = OdometrySamples(samples.t, samples.v_mps / (1.0 + noise.scale_error), samples.w_radps)
-    ate_exact = _metrics(gt, integrate_wheel_odometry(exact, start, times=gt.t))[0]
-    wheel = integrate_wheel_odometry(samples, start, times=gt.t)
+    ate_exact = _metrics(gt, integrate_wheel_odometry(exact, start, gt.t, *lead))[0]
+    wheel = integrate_wheel_odometry(samples, start, gt.t, *lead)
     final = math.degrees(math.remainder(wheel.yaw[-1] - gt.yaw[-1], 2.0 * math.pi))
     return ate_exact, final - noise.yaw_rate_bias * (gt.t[-1] - gt.t[0])
 
@@ -228,20 +223,21 @@ def scene_row(
     hist = EkfRun(trajectory=gt, covariances=np.zeros(0), stats={})
     ekf_traj, _, stats = run_ekf(frames, ego, cfg, tuple(log.radar_mount), start, history=hist)
     odo = [f.odometry for f in frames if f.odometry is not None and len(f.odometry)]
-    wheel = wheel_c = None  # a scene without wheels has no wheel row
+    wheel = wheel_hold = None  # a scene without wheels has no wheel row
     noise = sc.odometry_noise
     luck = (math.nan, math.nan)
     if odo:
         allo = OdometrySamples(*(np.concatenate([getattr(o, k) for o in odo]) for k in ("t", "v_mps", "w_radps")))
-        wheel = integrate_wheel_odometry(allo, start, times=t)
-        wheel_c = integrate_wheel_odometry(_centred(allo), start, times=t)
-        luck = _wheel_diagnostics(allo, start, gt, noise)
+        lead = (cfg.sample_lead_fraction, cfg.hold_timeout_s)  # as the pipeline's odometry.tum
+        wheel = integrate_wheel_odometry(allo, start, t, *lead)
+        wheel_hold = integrate_wheel_odometry(allo, start, t)
+        luck = _wheel_diagnostics(allo, start, gt, noise, lead)
     return {
         "scene": source,
         "frames": len(frames),
         "gyro": sc.imu is not None,
         "wheel": _metrics(gt, wheel) if wheel is not None else (math.nan,) * 3,
-        "wheel_centred": _metrics(gt, wheel_c) if wheel_c is not None else (math.nan,) * 3,
+        "wheel_hold": _metrics(gt, wheel_hold) if wheel_hold is not None else (math.nan,) * 3,
         "ekf": _metrics(gt, ekf_traj),
         "scale": (
             stats.get("scale", hist.scale[-1]),
@@ -292,7 +288,7 @@ def _fmt(r: dict) -> str:
         f"{r['scene']:24s} {r['frames']:5d} {'g' if r['gyro'] else '-'} | "
         f"wheel {w[0]:.3f} m {w[1]:5.2f} deg {w[2]:.4f} | "
         f"ekf {e[0]:.3f} m {e[1]:5.2f} deg {e[2]:.4f} x{w[2] / e[2]:4.1f} | "
-        f"wheel centred RPE {r['wheel_centred'][2]:.4f} | "
+        f"wheel hold RPE {r['wheel_hold'][2]:.4f} | "
         f"scale {r['scale'][0]:+.4f}+-{r['scale'][1]:.4f} ({r['scale'][2]:+.4f}) "
         f"bias {r['bias'][0]:+.3f}+-{r['bias'][1]:.3f} ({r['bias'][2]:+.3f}) {gyro}"
         f"info {info} | wheel@true scale {r['luck'][0]:.3f} m, wheel heading - bias t {r['luck'][1]:+.2f} deg | "
@@ -307,7 +303,7 @@ def _summary(rows: list[dict]) -> str:
         return f"scenes {len(rows)}, none with wheels"
     ratio = np.median([r["wheel"][2] for r in wheeled]) / np.median([r["ekf"][2] for r in wheeled])
     per_scene = np.array([r["wheel"][2] / r["ekf"][2] for r in wheeled])
-    centred = np.array([r["wheel_centred"][2] / r["ekf"][2] for r in wheeled])
+    hold = np.array([r["wheel_hold"][2] / r["ekf"][2] for r in wheeled])
     strict = [_worse(r) for r in wheeled]
     par = [_worse(r, PARITY_ATE_M, PARITY_HEADING_DEG) for r in wheeled]
     # the front-end's speed scale error over the scenes: what ekf.radar_scale_mean is set to
@@ -320,8 +316,8 @@ def _summary(rows: list[dict]) -> str:
         f"worse heading {sum(w[1] for w in strict)} ({sum(w[1] for w in par)}); "
         f"median RPE 1 m wheel/EKF {ratio:.2f}x; per scene wheel/EKF median {np.median(per_scene):.2f}x, "
         f"p10 {np.percentile(per_scene, 10):.2f}x, worst {per_scene.min():.2f}x, below 3x on "
-        f"{int(np.sum(per_scene < 3.0))}; against the centred wheels median {np.median(centred):.2f}x, "
-        f"worst {centred.min():.2f}x; EKF RPE median {1e3 * np.median([r['ekf'][2] for r in wheeled]):.2f} mm; "
+        f"{int(np.sum(per_scene < 3.0))}; against the forward-hold wheels median {np.median(hold):.2f}x, "
+        f"worst {hold.min():.2f}x; EKF RPE median {1e3 * np.median([r['ekf'][2] for r in wheeled]):.2f} mm; "
         f"front-end v_x scale error mean "
         f"{100 * np.mean(v_x):+.3f} % (sd {100 * np.std(v_x):.3f} %)"
     )
