@@ -497,7 +497,9 @@ class PipelineConfig(_Section):
 #: scan every few centimetres: one scan per keyframe, keyframes by motion, one ICP start in
 #: registration and in loop verification (a laser scan pins its pose where a radar scan leaves
 #: a hallway's length loose), at most 3 verifications a keyframe, a coarser EKF step (wheel
-#: inputs are constant between samples), the closures' and the odometry's covariances scaled to
+#: inputs are constant between samples) that holds each sample forward from its time (the
+#: CARMEN reader's samples are forward holds of the logged poses, ``ekf.sample_lead_fraction``
+#: 0; a radar log's are instantaneous twists), the closures' and the odometry's covariances scaled to
 #: what the logs' reference poses show, the map refinement after the batch (a laser scan
 #: alone pins a keyframe against the whole map), loop verification stopped after ICP for a
 #: start far from overlapping, no ghost removal (a laser has no multipath: what it sees
@@ -507,7 +509,7 @@ class PipelineConfig(_Section):
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
-        "ekf": {"max_step_s": 0.25},
+        "ekf": {"max_step_s": 0.25, "sample_lead_fraction": 0.0},
         "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0, "registration_map": "registration"},
         "registration": {"multistart_radius_m": 0.0},
         "loop_closure": {

@@ -220,7 +220,7 @@ class EkfConfig(BaseModel):
     )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
     sample_lead_fraction: float = Field(
-        0.0,
+        0.5,
         ge=0,
         lt=1,
         description="a wheel or gyro sample takes effect this fraction of the interval since its stream's "
@@ -670,6 +670,8 @@ class OdometryEKF:
             self._advance("odometry", float(t[i]), float(te[i]))
             if self.config.use_wheels:
                 self._wheel_update(float(v[i]), float(w[i]), float(t[i]))
+        if t.size:
+            self.predict_to(float(t[-1]))  # led samples leave the filter before the last sample time
 
     def process_imu(self, samples: ImuSamples | None) -> None:
         """Predict to each gyro sample and update with it (ignored when use_gyro is False)."""
@@ -681,6 +683,8 @@ class OdometryEKF:
             self._advance("imu", float(t[i]), float(te[i]))
             if self.config.use_gyro:
                 self._gyro_update(float(g[i]), float(t[i]))
+        if t.size:
+            self.predict_to(float(t[-1]))
 
     def _with_gyro_instants(self, events: list, t_gyro: np.ndarray, te_gyro: np.ndarray) -> list:
         """The wheel events of a sample time that a gyro sample shares (within
@@ -702,7 +706,7 @@ class OdometryEKF:
         self, odometry: OdometrySamples | None, imu: ImuSamples | None, t_frame: float | None = None
     ) -> None:
         """Process one frame's wheel and gyro samples merged in time order (of when each takes
-        effect, :meth:`_effect_times`), then predict to t_frame."""
+        effect, :meth:`_effect_times`), then predict to t_frame (default: the last sample's time)."""
         events: list[tuple[float, int, float, float, float]] = []
         if odometry is not None and len(odometry):
             t, v, w = self._arrays(odometry, ("t", "v_mps", "w_radps"), "odometry")
@@ -724,6 +728,8 @@ class OdometryEKF:
                 self._advance("imu", ts, te)
                 if self.config.use_gyro:
                     self._gyro_update(a, ts)
+        if t_frame is None and events:
+            t_frame = max(e[2] for e in events)
         if t_frame is not None:
             self.predict_to(float(t_frame))
 

@@ -141,8 +141,11 @@ def test_the_radar_scale_mean_removes_a_known_front_end_speed_bias_from_the_dist
     e = -0.003
     log = _scaled(make_log([(2.0, 0.0, 0.0), (60.0, 0.5, 0.0)], seed=13, radar_sigma=0.01, bias_degps=0.0), e)
     true_x = log.truth.xyyaw[-1][0]
-    short = _run(log, EkfConfig(radar_scale_mean=0.0)).pose[0] - true_x
-    known = _run(log, EkfConfig(radar_scale_mean=e)).pose[0] - true_x
+    # the start at 2 s falls on a wheel sample, which a forward hold integrates exactly (a centred
+    # hold starts 10 ms early: +5 mm, a third of the bias's effect that this test resolves)
+    hold = {"sample_lead_fraction": 0.0}
+    short = _run(log, EkfConfig(radar_scale_mean=0.0, **hold)).pose[0] - true_x
+    known = _run(log, EkfConfig(radar_scale_mean=e, **hold)).pose[0] - true_x
     assert short == pytest.approx(e * true_x, rel=0.3)
     assert abs(known) < 0.2 * abs(short)
 
