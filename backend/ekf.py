@@ -220,16 +220,17 @@ class EkfConfig(BaseModel):
     )
     max_step_s: float = Field(0.02, gt=0, description="longest single prediction step (nonlinearity)")
     sample_lead_fraction: float = Field(
-        0.5,
+        0.0,
         ge=0,
         lt=1,
         description="a wheel or gyro sample takes effect this fraction of the interval since its stream's "
         "previous sample before its own time (none after a gap beyond hold_timeout_s, never before the "
-        "filter time). 0: each sample's twist holds forward from its time, exact for samples that average "
-        "the interval after them (CARMEN's poses as forward holds). 0.5: the hold is centred on the sample, "
-        "for instantaneous samples of a twist that may step between two of them (a simulated log, an /odom "
-        "twist): the step is then seen on time on average, not half an interval late (docs/tuning.md "
-        "'Branch rpe10')",
+        "filter time); the wheels' dead reckoning follows it. 0 (default): each sample's twist holds forward "
+        "from its time, exact for samples that average the interval after them (CARMEN's poses as forward "
+        "holds). 0.5 centres the hold on the sample, for instantaneous samples of a twist that may step "
+        "between two of them (a simulated log, an /odom twist): a step is seen on time on average, not half "
+        "an interval late; it lowers the EKF's RPE but moved SLAM on the built-in scenes the wrong way, so "
+        "it is not the default (docs/tuning.md 'Branch rpe10')",
     )
 
 
