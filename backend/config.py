@@ -188,6 +188,12 @@ class GraphConfig(_Section):
     #: gate, then LM with the kept ones as Gaussians) or "lm" (LM, robust kernel on closures)
     final_optimizer: Literal["gated", "gnc", "lm"] = "gnc"
     gnc_inlier_probability: float = 0.99
+    #: what GNC solves: "whole" (the whole graph, each of its ~20 inner solves a solve of the
+    #: whole lattice) or "closures" (the graph reduced to the closures' endpoints, the
+    #: loop-free graph's information between them marginalised at its optimum; then one
+    #: Gauss-Newton solve of the whole graph with the closures GNC kept; docs/tuning.md
+    #: "Branch gnc10")
+    gnc_scope: Literal["whole", "closures"] = "closures"
     #: probability of the final 3-dof check of each loop closure against the loop-free graph
     loop_gate_probability: float = Field(0.999, gt=0.0, lt=1.0)
     #: the chain's marginals are scaled by this in the loop gates: odometry and registration

@@ -418,11 +418,14 @@ class KeyframeGraph:
                 "loops_rejected": n_inconsistent,
                 "loops_inconsistent": n_inconsistent,
             }
-        t0 = self.clock()
-        values, w, base = _gnc_optimize(graph, start, inliers, self.config.gnc_inlier_probability)
-        self.batch_timing_s["gnc"] = self.clock() - t0
-        self.batch_stats["gnc_base"] = base
-        loop_w = w[new_loop_slots]
+        if self.config.gnc_scope == "closures":
+            values, loop_w = self._gnc_on_closures(graph, start, inliers, new_loop_slots)
+        else:
+            t0 = self.clock()
+            values, w, base = _gnc_optimize(graph, start, inliers, self.config.gnc_inlier_probability)
+            self.batch_timing_s["gnc"] = self.clock() - t0
+            self.batch_stats["gnc_base"] = base
+            loop_w = w[new_loop_slots]
         # GNC saw only the closures the gate kept: spread its weights back over every slot
         self.loop_weights = np.zeros(len(self._loop_slots))
         self.loop_weights[[self._loop_slots.index(sl) for sl in kept]] = loop_w
@@ -434,6 +437,44 @@ class KeyframeGraph:
             "loops_rejected": int(np.sum(loop_w <= 0.5)) + n_inconsistent,
             "loops_inconsistent": n_inconsistent,
         }
+
+    def _gnc_on_closures(
+        self, graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inliers: list[int], loops: list[int]
+    ) -> tuple[gtsam.Values, np.ndarray]:
+        """``gnc_scope`` "closures": GNC from ``start`` decides the closures on the graph reduced
+        to their endpoints (:func:`closure_endpoint_graph`), then one Gauss-Newton solve of the
+        whole graph from ``start`` with the closures GNC kept. The reduced graph is linear in
+        the loop-free part: after the first pass it is linearised again at that solution and
+        GNC runs again, until the closures kept stay the same (at most GNC_REDUCED_PASSES).
+        Returns the poses and each closure's GNC weight (in the order of ``loops``)."""
+        closures = set(loops)
+        at, kept, values, loop_w = start, None, start, np.zeros(len(loops))
+        timing = dict.fromkeys(("gnc_reduce", "gnc", "final_gn"), 0.0)
+        passes = 0
+        while passes < GNC_REDUCED_PASSES:
+            passes += 1
+            t0 = self.clock()
+            reduced, sub = closure_endpoint_graph(graph, at, inliers, loops, start)
+            t1 = self.clock()
+            n_marginal = reduced.size() - len(loops)
+            _, w, base = _gnc_optimize(reduced, sub, [], self.config.gnc_inlier_probability, marginal_factors=True)
+            loop_w = w[n_marginal:]
+            t2 = self.clock()
+            timing["gnc_reduce"] += t1 - t0
+            timing["gnc"] += t2 - t1
+            if kept is not None and np.array_equal(kept, loop_w > 0.5):
+                break
+            kept = loop_w > 0.5
+            final = gtsam.NonlinearFactorGraph()
+            for i in range(graph.size()):
+                if i not in closures or kept[loops.index(i)]:
+                    final.add(graph.at(i))
+            res = optimize_gauss_newton(final, start)
+            values = at = res.values
+            timing["final_gn"] += self.clock() - t2
+        self.batch_timing_s.update(timing)
+        self.batch_stats.update(gnc_base=base, gnc_endpoints=sub.size(), gnc_passes=passes, final_solver=res.init)
+        return values, loop_w
 
     def to_g2o(self, poses: np.ndarray) -> tuple[dict[int, np.ndarray], list[G2oEdge]]:
         """Vertices and edges for :func:`radarslam.backend.g2o.write_g2o` (robust kernels are not
@@ -501,12 +542,63 @@ def chain_start(graph: gtsam.NonlinearFactorGraph, n: int, consecutive_only: boo
     return values
 
 
+#: most passes of :meth:`KeyframeGraph._gnc_on_closures` (the reduced graph linearised again at
+#: the last pass's solution); on the loop scenario's replays the closures kept settle in 2
+GNC_REDUCED_PASSES = 3
+
+
+def closure_endpoint_graph(
+    graph: gtsam.NonlinearFactorGraph,
+    at: gtsam.Values,
+    inliers: list[int],
+    loops: list[int],
+    start: gtsam.Values | None = None,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The factors ``inliers`` of ``graph`` linearised at ``at`` with every pose but the
+    endpoints of the factors ``loops`` eliminated (the Schur complement of the loop-free graph
+    onto those poses, as gtsam's fixed-lag smoothers marginalise), as LinearContainerFactors,
+    followed by the ``loops`` factors themselves; and ``start`` (default ``at``) at the endpoints.
+
+    With ``at`` the loop-free optimum, GNC over this graph sees each closure's residual and
+    the chain's information between the closures as over the whole graph, to first order in
+    the correction, on a graph as large as the closures' endpoints (on a log that revisits its
+    route lap after lap a fraction of the keyframes) instead of the whole lattice: each of
+    GNC's ~20 inner solves costs that much less."""
+    ends = sorted({key for i in loops for key in graph.at(i).keys()})
+    end_set = set(ends)
+    loop_free = gtsam.NonlinearFactorGraph()
+    for i in inliers:
+        loop_free.add(graph.at(i))
+    linear = loop_free.linearize(at)
+    order = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(linear, ends)
+    eliminate = gtsam.Ordering()
+    for i in range(order.size()):
+        if order.at(i) not in end_set:
+            eliminate.push_back(order.at(i))
+    _, marginal = linear.eliminatePartialMultifrontal(eliminate)
+    lin_point, sub = gtsam.Values(), gtsam.Values()
+    for key in ends:
+        lin_point.insert(key, at.atPose2(key))
+        sub.insert(key, (start if start is not None else at).atPose2(key))
+    reduced = gtsam.NonlinearFactorGraph()
+    for i in range(marginal.size()):
+        if marginal.at(i) is not None:
+            reduced.add(gtsam.LinearContainerFactor(marginal.at(i), lin_point))
+    for i in loops:
+        reduced.add(graph.at(i))
+    return reduced, sub
+
+
 def _weighted_error(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, weights: np.ndarray) -> float:
     return float(sum(w * graph.at(i).error(values) for i, w in enumerate(weights) if w > 0))
 
 
 def _gnc_optimize(
-    graph: gtsam.NonlinearFactorGraph, start: gtsam.Values, inliers: list[int], inlier_probability: float
+    graph: gtsam.NonlinearFactorGraph,
+    start: gtsam.Values,
+    inliers: list[int],
+    inlier_probability: float,
+    marginal_factors: bool = False,
 ) -> tuple[gtsam.Values, np.ndarray, str]:
     """gtsam's graduated non-convexity (TLS) with ``inliers`` known, from ``start``.
 
@@ -518,6 +610,9 @@ def _gnc_optimize(
     control, so its result is kept only when it is finite and lowers the weighted error from
     ``start``; otherwise (or when its linear system is singular) GNC runs again with LM.
 
+    ``marginal_factors``: ``graph`` holds factors without a noise model (the
+    LinearContainerFactors of :func:`closure_endpoint_graph`), which GNC keeps at weight 1.
+
     Returns (values, weights per factor of ``graph``, inner optimiser name).
     """
     for name, params_cls, opt_cls in (
@@ -526,6 +621,7 @@ def _gnc_optimize(
     ):
         params = params_cls()
         params.setKnownInliers(inliers)
+        params.setAllowNonNoiseModelFactors(marginal_factors)
         opt = opt_cls(graph, start, params)
         # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
         # the chi-square quantile of the factor's dimension instead

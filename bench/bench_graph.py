@@ -139,7 +139,7 @@ def _record(cfg, frames: int | None, with_cubes: bool) -> SimpleNamespace:
 
 #: parts of the graph stage, in the order they are printed (incremental, then final batch)
 INCREMENTAL = ("add", "latest", "isam2_update", "isam2_after_loop", "full_estimate")
-BATCH = ("loop_free_lm", "marginals_gate", "gnc", "final_lm", "batch_other")
+BATCH = ("loop_free_lm", "marginals_gate", "gnc_reduce", "gnc", "final_gn", "final_lm", "batch_other")
 LABEL = {
     "add": "add_pose / add_between (Python, gtsam containers)",
     "latest": "latest / solved: iSAM2 estimate of one pose",
@@ -148,7 +148,9 @@ LABEL = {
     "full_estimate": "poses(): the full estimate (only when the final batch fails)",
     "loop_free_lm": "batch: loop-free solve (chain start + Gauss-Newton)",
     "marginals_gate": "batch: loop-free Marginals + closure gate",
-    "gnc": "batch: GNC over the whole graph",
+    "gnc_reduce": "batch: the loop-free graph marginalised onto the closures' endpoints",
+    "gnc": "batch: GNC (graph.gnc_scope: over the endpoints or the whole graph)",
+    "final_gn": "batch: Gauss-Newton of the whole graph with GNC's closures",
     "final_lm": "batch: LM (no GNC)",
     "batch_other": "batch: graph copies, iSAM2 estimate",
 }
