@@ -317,3 +317,79 @@ def test_solved_reads_the_last_update_and_commits_nothing():
     g24 = kg.initial.atPose2(X(24))
     np.testing.assert_allclose(kg.solved(24), [g24.x(), g24.y(), g24.theta()])
     assert kg.pending_keyframes == 4 and not kg.isam.valueExists(X(21))
+
+
+def _laps_graph(
+    scope: str, laps=4, per_lap=40, seed=7
+) -> tuple[KeyframeGraph, np.ndarray, list[tuple[int, int, bool]]]:
+    """A ring driven ``laps`` times with biased odometry (the laps drift apart), each lap closed to
+    the one before at every 5th keyframe by its true relative pose plus noise, and two
+    confident false lap closures 0.36 m and 3 deg off, which the loop-free graph's drift lets
+    through the gate (GNC has to reject them)."""
+    rng = np.random.default_rng(seed)
+    kg = KeyframeGraph(GraphConfig(gnc_scope=scope))
+    step = gtsam.Pose2(0.5, 0.0, 2 * np.pi / per_lap)
+    truth = [gtsam.Pose2()]
+    cov = np.diag([0.01**2, 0.01**2, 0.003**2])
+    bias = np.array([0.004, 0.0, 0.002])  # drift the closures have to correct
+    kg.add_pose(0, np.zeros(3), prior_sigmas=np.array([1e-3, 1e-3, 1e-4]))
+    guess = gtsam.Pose2()
+    n = laps * per_lap
+    for k in range(1, n):
+        truth.append(truth[-1].compose(step))
+        meas = np.array([step.x(), step.y(), step.theta()]) + bias + rng.multivariate_normal(np.zeros(3), cov)
+        guess = guess.compose(gtsam.Pose2(*meas))
+        kg.add_pose(k, np.array([guess.x(), guess.y(), guess.theta()]))
+        kg.add_between("odometry", k - 1, k, meas, cov)
+        kg.step()
+    closures = []
+    loop_cov = np.diag([0.02**2, 0.02**2, 0.005**2])
+    for j in range(per_lap, n, 5):
+        i = j - per_lap
+        d = truth[i].between(truth[j])
+        meas = np.array([d.x(), d.y(), d.theta()]) + rng.multivariate_normal(np.zeros(3), loop_cov)
+        assert kg.add_between("loop", i, j, meas, loop_cov, robust=True)
+        closures.append((i, j, True))
+    for i in (per_lap + 12, 2 * per_lap + 27):  # lap to lap, 0.3 m and 3 deg off: within the chain's drift
+        d = truth[i].between(truth[i + per_lap])
+        meas = np.array([d.x() + 0.3, d.y() - 0.2, d.theta() + 0.05])
+        assert kg.add_between("loop", i, i + per_lap, meas, loop_cov, robust=True)
+        closures.append((i, i + per_lap, False))
+    return kg, np.array([[p.x(), p.y(), p.theta()] for p in truth]), closures
+
+
+def test_gnc_on_the_closures_endpoints_decides_as_gnc_over_the_whole_graph():
+    """``gnc_scope`` "closures" (GNC on the graph reduced to the closures' endpoints, then one
+    Gauss-Newton solve of the whole graph) keeps the closures that GNC over the whole graph
+    keeps, the true ones and not the false ones, and ends at gtsam LM's optimum of the graph
+    with those closures (tight tolerances as the peer)."""
+    from radarslam.backend.graph import _xyyaw_all, optimize_lm
+
+    kg, truth, closures = _laps_graph("closures")
+    poses, info = kg.optimize_batch()
+    whole, whole_info = _laps_graph("whole")[0].optimize_batch()
+    kept = kg.loop_weights > 0.5
+    assert list(kept) == [true for _, _, true in closures]
+    assert info["loops_kept"] == whole_info["loops_kept"] == sum(t for *_, t in closures)
+    assert info["loops_inconsistent"] == 0  # the false ones passed the gate: GNC rejected them
+    assert kg.batch_stats["gnc_endpoints"] < len(kg) // 2
+    peer = gtsam.NonlinearFactorGraph()
+    loop_slots = set(kg._loop_slots)
+    for i in range(kg.plain.size()):
+        if i not in loop_slots or kept[kg._loop_slots.index(i)]:
+            peer.add(kg.plain.at(i))
+    params_start = gtsam.Values()
+    for k in range(len(kg)):
+        params_start.insert(X(k), gtsam.Pose2(*truth[k]))
+    lm = optimize_lm(peer, params_start)
+    ref = np.array(
+        [
+            [lm.values.atPose2(X(k)).x(), lm.values.atPose2(X(k)).y(), lm.values.atPose2(X(k)).theta()]
+            for k in range(len(kg))
+        ]
+    )
+    np.testing.assert_allclose(poses[:, :2], ref[:, :2], atol=1e-5)
+    np.testing.assert_allclose(poses[:, :2], whole[:, :2], atol=1e-4)
+    # the closures moved the laps onto each other: well below the loop-free drift
+    loop_free = _xyyaw_all(kg._loop_free, len(kg))
+    assert np.abs(poses[:, :2] - truth[:, :2]).max() < 0.25 * np.abs(loop_free[:, :2] - truth[:, :2]).max()
