@@ -92,7 +92,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from radarslam.backend.chi2 import chi2_quantile
-from radarslam.backend.odometry import TimestampError, check_increasing
+from radarslam.backend.odometry import TimestampError, check_increasing, sample_effect_times
 from radarslam.errors import LogFormatError, RadarSlamError
 from radarslam.geometry import relative_pose, wrap_angle
 from radarslam.types import Frame, ImuSamples, OdometrySamples, Trajectory2D
@@ -566,10 +566,9 @@ class OdometryEKF:
         f = self.config.sample_lead_fraction
         if f == 0.0 or t.size == 0:
             return t
-        gap = np.diff(t, prepend=self._last_t[stream])
-        lead = np.where(gap <= self.config.hold_timeout_s, f * gap, 0.0)
+        led = sample_effect_times(t, f, self.config.hold_timeout_s, self._last_t[stream])
         floor = -math.inf if self._t is None else self._t
-        return np.minimum(t, np.maximum(t - lead, floor))
+        return np.minimum(t, np.maximum(led, floor))
 
     def _update(
         self, z: np.ndarray, H: np.ndarray, hx: np.ndarray, R: np.ndarray, no_gain_rows: np.ndarray | None = None

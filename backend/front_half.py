@@ -179,6 +179,13 @@ class FrontHalf:
         return dict(ekf.stats) if ekf is not None else {}
 
 
+def start_pose_of(log_obj) -> np.ndarray:
+    """(3,) where a run starts, T_world_robot (x_m, y_m, yaw_rad): the ground truth's first
+    pose, so that every trajectory is in the truth's frame; the origin without ground truth."""
+    gt = log_obj.ground_truth
+    return gt.xyyaw[0].copy() if gt is not None and len(gt) else np.zeros(3)
+
+
 def ekf_config_for(ekf_cfg, first_frame, log_obj):
     """The EKF config for this log: with no Doppler (no cubes and no finite radial velocity in
     the first frame's points) and no gyro, nothing observes the wheel scale, so it is pinned at 1
@@ -327,9 +334,7 @@ def _run_job(job: FrontJob, out) -> None:
     pickle.dump(FrontHello(cfg.model_dump_json(), n_total), out)
     out.flush()
     _, scan_source = make_scan_source(cfg.frontend, log_obj)
-    gt = log_obj.ground_truth
-    start_pose = gt.xyyaw[0].copy() if gt is not None and len(gt) else np.zeros(3)
-    front = FrontHalf(cfg, log_obj, scan_source, start_pose)
+    front = FrontHalf(cfg, log_obj, scan_source, start_pose_of(log_obj))
     stream_timers: dict[str, float] = defaultdict(float)  # what the scan source's stream times
     iterator = scan_source.stream(log_obj, n_total, stream_timers)
     frame, error = None, None

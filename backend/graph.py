@@ -335,11 +335,7 @@ class KeyframeGraph:
 
     def _loop_free_graph(self) -> gtsam.NonlinearFactorGraph:
         loops = set(self._loop_slots)
-        odo = gtsam.NonlinearFactorGraph()
-        for i in range(self.plain.size()):
-            if i not in loops:
-                odo.add(self.plain.at(i))
-        return odo
+        return subgraph(self.plain, [i for i in range(self.plain.size()) if i not in loops])
 
     def _consistent_loops(self, start: gtsam.Values) -> list[int]:
         """Loop slots whose measurement agrees with the graph without any loop closure, within
@@ -447,7 +443,6 @@ class KeyframeGraph:
         the loop-free part: after the first pass it is linearised again at that solution and
         GNC runs again, until the closures kept stay the same (at most GNC_REDUCED_PASSES).
         Returns the poses and each closure's GNC weight (in the order of ``loops``)."""
-        closures = set(loops)
         at, kept, values, loop_w = start, None, start, np.zeros(len(loops))
         timing = dict.fromkeys(("gnc_reduce", "gnc", "final_gn"), 0.0)
         passes = 0
@@ -465,11 +460,8 @@ class KeyframeGraph:
             if kept is not None and np.array_equal(kept, loop_w > 0.5):
                 break
             kept = loop_w > 0.5
-            final = gtsam.NonlinearFactorGraph()
-            for i in range(graph.size()):
-                if i not in closures or kept[loops.index(i)]:
-                    final.add(graph.at(i))
-            res = optimize_gauss_newton(final, start)
+            dropped = {i for i, keep in zip(loops, kept) if not keep}
+            res = optimize_gauss_newton(subgraph(graph, [i for i in range(graph.size()) if i not in dropped]), start)
             values = at = res.values
             timing["final_gn"] += self.clock() - t2
         self.batch_timing_s.update(timing)
@@ -542,6 +534,14 @@ def chain_start(graph: gtsam.NonlinearFactorGraph, n: int, consecutive_only: boo
     return values
 
 
+def subgraph(graph: gtsam.NonlinearFactorGraph, indices) -> gtsam.NonlinearFactorGraph:
+    """The factors ``indices`` of ``graph``, in that order (the factors are shared, not copied)."""
+    out = gtsam.NonlinearFactorGraph()
+    for i in indices:
+        out.add(graph.at(i))
+    return out
+
+
 #: most passes of :meth:`KeyframeGraph._gnc_on_closures` (the reduced graph linearised again at
 #: the last pass's solution); on the loop scenario's replays the closures kept settle in 2
 GNC_REDUCED_PASSES = 3
@@ -566,10 +566,7 @@ def closure_endpoint_graph(
     GNC's ~20 inner solves costs that much less."""
     ends = sorted({key for i in loops for key in graph.at(i).keys()})
     end_set = set(ends)
-    loop_free = gtsam.NonlinearFactorGraph()
-    for i in inliers:
-        loop_free.add(graph.at(i))
-    linear = loop_free.linearize(at)
+    linear = subgraph(graph, inliers).linearize(at)
     order = gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(linear, ends)
     eliminate = gtsam.Ordering()
     for i in range(order.size()):

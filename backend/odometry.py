@@ -53,6 +53,16 @@ def arc_step(x_m, y_m, yaw_rad, v_mps, w_radps, dt_s):
     return x_m + chord * np.cos(heading), y_m + chord * np.sin(heading), yaw_rad + dyaw
 
 
+def sample_effect_times(
+    t: np.ndarray, lead_fraction: float, max_gap_s: float, t_before: float | None = None
+) -> np.ndarray:
+    """When each sample (times ``t``, increasing) takes effect: ``lead_fraction`` of the
+    interval since the previous sample (``t_before`` for the first; None: the first has no
+    interval) before its time, none after a gap longer than ``max_gap_s``."""
+    gap = np.diff(t, prepend=t[:1] if t_before is None else t_before)
+    return t - np.where(gap <= max_gap_s, lead_fraction * gap, 0.0)
+
+
 def integrate_wheel_odometry(
     samples: OdometrySamples,
     start_pose: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
@@ -91,8 +101,7 @@ def integrate_wheel_odometry(
     x0, y0, yaw0 = (float(a) for a in start_pose)
     query = t if times is None else np.asarray(times, dtype=float).ravel()
     if lead_fraction:
-        gap = np.diff(t, prepend=t[:1])
-        t = t - np.where(gap <= lead_max_gap_s, lead_fraction * gap, 0.0)
+        t = sample_effect_times(t, lead_fraction, lead_max_gap_s)
     if t.size == 0:
         n = query.size
         return Trajectory2D(query.copy(), np.full(n, x0), np.full(n, y0), np.full(n, float(wrap_angle(yaw0))))

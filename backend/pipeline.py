@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from radarslam.backend.config import PipelineConfig, for_sensor
-from radarslam.backend.front_half import STOPPING, FrontHalf, FrontStep, FrontWorker
+from radarslam.backend.front_half import STOPPING, FrontHalf, FrontStep, FrontWorker, start_pose_of
 from radarslam.backend.ghosts import GhostContext
 from radarslam.backend.graph import KeyframeGraph, exc_line
 from radarslam.backend.keyframe_backend import KeyframeBackend, KeyframeOutcome
@@ -159,8 +159,7 @@ class _Run:
         self.counts: dict[str, int] = defaultdict(int)
         self.source_name, self.scan_source = make_scan_source(cfg.frontend, log_obj)
         self.mount = np.asarray(log_obj.radar_mount, dtype=float)
-        gt = log_obj.ground_truth
-        self.start_pose = gt.xyyaw[0].copy() if gt is not None and len(gt) else np.zeros(3)
+        self.start_pose = start_pose_of(log_obj)
         self.front = FrontHalf(cfg, log_obj, self.scan_source, self.start_pose)
         sensor = self._scan_sensor() if cfg.scan_filter.enabled else None
         self.backend = KeyframeBackend(cfg, self.counts, self.timers, sensor=sensor)
@@ -225,28 +224,30 @@ class _Run:
     def stop(self, exc: BaseException) -> None:
         """Record the error; the frames accumulated so far still become a keyframe."""
         self._record_stop(f"{type(exc).__name__}: {exc}")
-        try:
-            step = self.front.close_pending()
-            if step is not None:
-                self.take(step)
-        except STOPPING as exc2:
-            log.error("could not close the last keyframe: %s", exc2)
-        self.frame_kf = [min(k, len(self.keyframes) - 1) for k in self.frame_kf]
+        self._take_after_stop(self.front.close_pending)
 
     def stopped_ahead(self, step: FrontStep) -> None:
         """A step of the front-half worker after the error that stopped it (its pending frames'
         keyframe, or the final step): what :meth:`stop` does in this process."""
         if self.error is None:
             self._record_stop(step.error)
-        try:
-            self.take(step)
-        except STOPPING as exc2:
-            log.error("could not close the last keyframe: %s", exc2)
-        self.frame_kf = [min(k, len(self.keyframes) - 1) for k in self.frame_kf]
+        self._take_after_stop(lambda: step)
 
     def _record_stop(self, error: str) -> None:
         self.error = error
         log.error("run stopped: %s", self.error)
+
+    def _take_after_stop(self, last_step) -> None:
+        """After the error: the step ``last_step()`` makes (the pending frames' keyframe; None:
+        nothing pending) into the run, a fault there only logged; every frame then points at a
+        keyframe that exists."""
+        try:
+            step = last_step()
+            if step is not None:
+                self.take(step)
+        except STOPPING as exc2:
+            log.error("could not close the last keyframe: %s", exc2)
+        self.frame_kf = [min(k, len(self.keyframes) - 1) for k in self.frame_kf]
 
     # ---- the end ---------------------------------------------------------------------------
     def result(self) -> SlamResult:

@@ -191,12 +191,11 @@ def scatter_inverse(C: np.ndarray, cfg, shift: np.ndarray | None = None, use: st
     along_m = cfg.line_along_sigma_m
     if along_m <= 0 or cfg.line_along_for not in ("both", use):
         return np.linalg.inv(C + s2 * np.eye(2))
-    w, V = np.linalg.eigh(C)  # ascending: column 1 is the principal axis
-    w = w + s2
+    w_scatter, V = np.linalg.eigh(C)  # ascending: column 1 is the principal axis
+    w = w_scatter + s2
     line = w[:, 1] > cfg.line_elongation**2 * w[:, 0]
     if cfg.line_along_at == "end" and shift is not None:
-        offset = np.abs(np.sum(shift * V[:, :, 1], axis=1))
-        line &= offset > WALL_END_OFFSET_SPREADS * np.sqrt(w[:, 1] - s2)
+        line &= offset_along_axis_spreads(shift, w_scatter, V) > WALL_END_OFFSET_SPREADS
     w[line, 1] = np.maximum(w[line, 1], along_m**2)
     return np.einsum("nik,nk,njk->nij", V, 1.0 / w, V)
 
@@ -217,9 +216,16 @@ def interior_mask(
     mean, C, n, _ = neighbourhood_scatter(stats.tree, stats.points, q, cfg)
     w, V = np.linalg.eigh(C)  # ascending: the last column is the principal axis
     ref = q if reference == "point" else neighbourhood_scatter(build_tree(q), q, q, cfg)[0]
-    along = np.abs(np.sum((mean - ref) * V[:, :, 1], axis=1))
-    spread = np.sqrt(np.maximum(w[:, 1], 1e-12))
-    return (n == 0) | ((n >= 3) & (along <= max_offset_sigmas * spread))
+    return (n == 0) | ((n >= 3) & (offset_along_axis_spreads(mean - ref, w, V) <= max_offset_sigmas))
+
+
+def offset_along_axis_spreads(shift: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """(N,) how far each neighbourhood's ``shift`` (N, 2; its mean minus a reference point)
+    lies along its principal axis, in spreads along that axis (``w`` (N, 2) ascending
+    eigenvalues of its scatter, ``V`` (N, 2, 2) their eigenvectors): the one-sided test of a
+    wall's end, where a uniform stretch ending at the point puts the mean sqrt(3) spreads back."""
+    along_m = np.abs(np.sum(shift * V[:, :, 1], axis=1))
+    return along_m / np.sqrt(np.maximum(w[:, 1], 1e-12))
 
 
 class BoundedNearest:
