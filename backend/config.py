@@ -458,6 +458,10 @@ class GhostConfig(_Section):
     #: the behind-wall test extends each fitted wall by this at both ends (m): a wall's run of
     #: hits ends where something in front of it hides the rest (a desk against the end wall)
     wall_extend_m: float = Field(1.0, ge=0.0)
+    #: ... except where a ray crosses that extension in a cell of the occupancy grid whose
+    #: probability is below this: the keyframes' rays went through there, so it is an opening
+    #: (a doorway beside the wall's end), not a hidden stretch of the wall (0: off)
+    wall_extend_free_probability: float = Field(0.0, ge=0.0, lt=0.5)
     #: a point within wall_inlier_m of a fitted wall is never removed as behind another wall
     behind_spares_walls: bool = True
     #: ... unless more than this share of that wall's points are mirror images across another

@@ -522,15 +522,25 @@ def behind_walls(
 
 
 def mirrored_or_deep(
-    xy: np.ndarray, sensor_xy: np.ndarray, walls: np.ndarray, map_xy: np.ndarray, cfg: GhostConfig
+    xy: np.ndarray,
+    sensor_xy: np.ndarray,
+    walls: np.ndarray,
+    map_xy: np.ndarray,
+    cfg: GhostConfig,
+    grid: OccupancyGrid | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The two reasons of :func:`behind_walls`, apart: (N,) bool the point is the mirror image of
     a reflector across a wall, (N,) bool it lies beyond ``deep_behind_m`` (and is no such image
-    across an earlier wall of ``walls``)."""
+    across an earlier wall of ``walls``). With the occupancy ``grid``, a ray that crosses a
+    wall's extension (``wall_extend_m``) in free space (:func:`_through_open_extension`) is not
+    hidden by it."""
     mirrored, deep = np.zeros(len(xy), bool), np.zeros(len(xy), bool)
     reflectors = _Reflectors(map_xy, walls, _wall_bands(map_xy, walls, cfg))
     for i, seg in enumerate(walls):
-        hidden, s_p = _beyond_segment(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
+        hidden, s_p, t = _crossings(xy, sensor_xy, _extended(seg, cfg.wall_extend_m), cfg.behind_margin_m)
+        if grid is not None and cfg.wall_extend_free_probability > 0:
+            h = np.nonzero(hidden)[0]
+            hidden[h[_through_open_extension(seg, t[h], grid, cfg)]] = False
         cand = np.nonzero(hidden & ~mirrored & ~deep)[0]
         if len(cand) == 0:
             continue
@@ -538,6 +548,23 @@ def mirrored_or_deep(
         mirrored[cand[image]] = True
         deep[cand[~image & (np.abs(s_p[cand]) > cfg.deep_behind_m)]] = True
     return mirrored, deep
+
+
+def _through_open_extension(seg: np.ndarray, t_m: np.ndarray, grid: OccupancyGrid, cfg: GhostConfig) -> np.ndarray:
+    """(N,) bool: a ray meets the line of wall ``seg`` at ``t_m`` (m along the wall lengthened by
+    ``wall_extend_m``, :func:`_crossings`) beyond the fitted segment's ends, in a cell whose
+    occupancy probability is below ``wall_extend_free_probability``: the rays of the keyframes
+    went through there, so it is an opening (a doorway next to the wall's end), not a stretch of
+    the wall that something in front of it hid."""
+    length = float(np.hypot(*(seg[2:] - seg[:2])))
+    u = (seg[2:] - seg[:2]) / max(length, 1e-12)
+    t_seg = t_m - cfg.wall_extend_m  # along the fitted segment, from its first end
+    beyond = (t_seg < 0) | (t_seg > length)
+    out = np.zeros(len(t_m), bool)
+    if beyond.any():
+        at = seg[:2] + np.clip(t_seg[beyond], -cfg.wall_extend_m, length + cfg.wall_extend_m)[:, None] * u
+        out[beyond] = cell_probability(grid, at) < cfg.wall_extend_free_probability
+    return out
 
 
 def mirror_walls(walls: np.ndarray, xy: np.ndarray, mirrored: np.ndarray, cfg: GhostConfig) -> np.ndarray:
@@ -584,7 +611,7 @@ def ghost_removal(
     idx = np.nonzero(ok)[0]
     g = ctx.ghosts
     walls = blocking_walls(fit_walls(xy_world, g, sensors), xy_world[idx], sensors[keyframe[idx]], xy_world, g)
-    mirrored, deep = mirrored_or_deep(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g)
+    mirrored, deep = mirrored_or_deep(xy_world[idx], sensors[keyframe[idx]], walls, xy_world, g, grid)
     behind = mirrored | deep
     if g.behind_opaque:
         behind |= through_opaque(xy_world[idx], sensors[keyframe[idx]], walls, mirrored, g)

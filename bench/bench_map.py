@@ -15,6 +15,8 @@ prints the table and the package versions; ``bench/run.py --only map`` runs the 
 from __future__ import annotations
 
 import argparse
+import json
+import pickle
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -39,17 +41,63 @@ RUN_TIMEOUT_S = 1200
 
 
 def run_scene(source: str, frames: int, out: Path) -> Path:
-    """``radarslam run`` of one source into ``out/<source>``; returns the run folder."""
+    """``radarslam run`` of one source into ``out/<source>``, the map stage's arguments recorded
+    beside it (``bench/ghost_replay.py --record``); returns the run folder."""
     dest = out / source.replace(":", "_")
-    exe = Path(sys.executable).with_name("radarslam")  # the console script of this environment
-    cmd = [str(exe), "run", source, "-o", str(dest), "--frames", str(frames), "--no-eval"]
+    replay = Path(__file__).with_name("ghost_replay.py")
+    cmd = [sys.executable, str(replay), "--record", source, str(dest), "--frames", str(frames), "--no-eval"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
     if proc.returncode != 0:
         raise RuntimeError(f"radarslam run {source} failed: {proc.stderr.strip()[-400:]}")
     return dest
 
 
-def scene_figures(run_dir: Path) -> dict[str, float | str | None]:
+def judged_slope(mp, poses: np.ndarray, keyframe_t: np.ndarray, log) -> dict[str, float | None]:
+    """The extent-weighted wall slope of map ``mp`` (``MapPoints``, built on ``poses``) judged by
+    a least-squares line and a Theil-Sen line through the points the simulator matches to each
+    wall's own scatterers (``radarslam.eval.map_quality.judged_wall_slopes``), not by the map
+    metric's RANSAC fit, over the walls the metric counts."""
+    from radarslam.eval import map_labels as ml
+    from radarslam.eval import map_quality as mq
+
+    labels, at = ml.match_map_points(mp.xy, mp.mode, mp.keyframe, poses, keyframe_t, log)
+    static = labels == ml.LABELS.index("static")
+    fits = mq.wall_fits(mp.xy, log.floorplan)
+    judged = mq.judged_wall_slopes(mp.xy[static], at[static], log.floorplan, fits)
+    return {n: judged[f"slope_error_deg_extent_weighted_abs_{n}"] for n in ("least_squares", "theil_sen")}
+
+
+def true_pose_figures(run_dir: Path, source: str) -> dict[str, float | None]:
+    """The wall slope of the map built from the run's own keyframe scans by the same map stage on
+    the keyframes' TRUE poses (what is left is the map's share, the rest the trajectory's), and
+    both maps' slope judged by the simulator's wall points (:func:`judged_slope`)."""
+    import ghost_replay
+
+    from radarslam.backend.mapping import build_map
+    from radarslam.datasets import open_log
+    from radarslam.eval import map_quality as mq
+
+    (scans, modes, poses, map_cfg, ctx), kwargs = pickle.loads((run_dir / ghost_replay.ARGS_FILE).read_bytes())
+    log = open_log(source, with_cubes=False)
+    keyframe_t = np.asarray(json.loads((run_dir / "summary.json").read_text())["keyframe_t"], float)
+    slam_poses = np.asarray(poses, float)
+    truth = log.ground_truth.poses_at(keyframe_t)[: len(slam_poses)]
+    slam_map = build_map(scans, modes, slam_poses, map_cfg, ctx, **kwargs)
+    true_map = build_map(scans, modes, truth, map_cfg, ctx, **kwargs)
+    q = mq.map_quality(true_map.xy, log.floorplan)
+    out = {
+        "wall slope true poses deg": q["slope_error_deg_weighted_abs"],
+        "wall slope 2 m fits true poses deg": q["slope_error_deg_extent_weighted_abs"],
+    }
+    judged_maps = {"": (slam_map, slam_poses), " true poses": (true_map, truth)}
+    for tag, (mp, at_poses) in judged_maps.items():
+        judged = judged_slope(mp, at_poses, keyframe_t, log)
+        out[f"wall slope 2 m fits judged LS{tag} deg"] = judged["least_squares"]
+        out[f"wall slope 2 m fits judged Theil-Sen{tag} deg"] = judged["theil_sen"]
+    return out
+
+
+def scene_figures(run_dir: Path, source: str) -> dict[str, float | str | None]:
     """The bench's figures of one run folder (metrics.json written beside it)."""
     from radarslam.eval import evaluate_run
 
@@ -63,6 +111,7 @@ def scene_figures(run_dir: Path) -> dict[str, float | str | None]:
         "static off plan": gr.get("static_off_plan_share"),
         "wall slope deg": mp.get("slope_error_deg_weighted_abs"),
         "wall slope 2 m fits deg": mp.get("slope_error_deg_extent_weighted_abs"),
+        **true_pose_figures(run_dir, source),
         "pt-wall median m": (mp.get("distance") or {}).get("median_m"),
         "far-wall offsets m": " ".join(f"{w['offset_m']:+.3f}" for w in far) or "-",
         "far-wall max abs m": max((abs(w["offset_m"]) for w in far), default=None),
@@ -75,7 +124,7 @@ def measure(sources: tuple[str, ...], frames: int, out: Path) -> dict[str, dict]
     """{source: figures} of every source, two runs at a time."""
     with ThreadPoolExecutor(WORKERS) as pool:
         runs = list(pool.map(lambda s: run_scene(s, frames, out), sources))
-    return {s: scene_figures(r) for s, r in zip(sources, runs)}
+    return {s: scene_figures(r, s) for s, r in zip(sources, runs)}
 
 
 def rows_of(figs: dict[str, dict], split: str) -> list[dict]:

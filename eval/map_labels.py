@@ -61,19 +61,21 @@ def _polar(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.hypot(xy[:, 0], xy[:, 1]), np.arctan2(xy[:, 1], xy[:, 0])
 
 
-def label_keyframe(
+def match_keyframe(
     xy_sensor: np.ndarray,
     mode: np.ndarray,
     scatterers: list[tuple[np.ndarray, np.ndarray]],
     resolution: dict[str, tuple[float, float]],
     cfg: LabelConfig,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Labels of one keyframe's points (sensor frame of the keyframe, (N, 2)) from scatterer sets
-    ``(SCATTERER_DTYPE array, (M, 2) xy in the same frame)``; ``resolution`` maps a mode to
-    (range resolution m, azimuth resolution rad)."""
+    ``(SCATTERER_DTYPE array, (M, 2) xy in the same frame)``, and the matched scatterer's position
+    (N, 2) in that frame (NaN where unmatched); ``resolution`` maps a mode to (range resolution m,
+    azimuth resolution rad)."""
     out = np.full(len(xy_sensor), UNMATCHED, dtype=np.int8)
+    where = np.full((len(xy_sensor), 2), np.nan)
     if not scatterers or len(xy_sensor) == 0:
-        return out
+        return out, where
     sc = np.concatenate([s for s, _ in scatterers])
     sxy = np.concatenate([p for _, p in scatterers])
     s_r, s_a = _polar(sxy)
@@ -93,7 +95,10 @@ def label_keyframe(
         lab = np.full(int(sel.sum()), UNMATCHED, dtype=np.int8)
         lab[ok] = sc["label"][use][i[ok]]
         out[sel] = lab
-    return out
+        at = np.full((int(sel.sum()), 2), np.nan)
+        at[ok] = sxy[use][i[ok]]
+        where[sel] = at
+    return out, where
 
 
 def label_map_points(
@@ -107,6 +112,21 @@ def label_map_points(
 ) -> np.ndarray:
     """(N,) int8 label of each map point (``LABELS`` index or ``UNMATCHED``), judged by the
     simulated log's scatterers (its frames' ``scatterers`` and ``T_world_robot_true``)."""
+    return match_map_points(xy_world, mode, keyframe, keyframe_poses, keyframe_t, log, cfg)[0]
+
+
+def match_map_points(
+    xy_world: np.ndarray,
+    mode: np.ndarray,
+    keyframe: np.ndarray,
+    keyframe_poses: np.ndarray,
+    keyframe_t: np.ndarray,
+    log,
+    cfg: LabelConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`label_map_points`'s labels and, per point, the true world position (N, 2) of the
+    scatterer it was matched to (NaN where unmatched): where the simulator put what the point
+    shows, whatever the map did with it."""
     from radarslam.backend.occupancy import radar_beam_width_rad
 
     cfg = cfg or LabelConfig()
@@ -115,6 +135,7 @@ def label_map_points(
     frames = keyframe_frames(np.asarray(log.frame_times_s), np.asarray(keyframe_t), cfg.frames_per_keyframe)
     T_true = log.ground_truth.poses_at(keyframe_t)  # T_world_robot of each keyframe, true
     labels = np.full(len(xy_world), UNMATCHED, dtype=np.int8)
+    where = np.full((len(xy_world), 2), np.nan)
     for k in np.unique(keyframe):
         if k < 0 or k >= len(frames) or k >= len(keyframe_poses):
             continue
@@ -130,8 +151,9 @@ def label_map_points(
             T_f_radar = compose(fr.T_world_robot_true, mount)
             rel = between(S_true, T_f_radar)  # the frame's radar in the keyframe's radar frame
             sets.append((sc, transform_xy(rel, np.column_stack([sc["x"], sc["y"]]))))
-        labels[sel] = label_keyframe(xy_sensor, np.asarray(mode)[sel], sets, resolution, cfg)
-    return labels
+        labels[sel], at = match_keyframe(xy_sensor, np.asarray(mode)[sel], sets, resolution, cfg)
+        where[sel] = transform_xy(S_true, at)
+    return labels, where
 
 
 def label_name(code: int) -> str:

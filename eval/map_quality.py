@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.stats import theilslopes
 
 from radarslam.types import LABEL_MOVER, FloorPlan
 
@@ -247,6 +248,74 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
             coverage=coverage,
         )
         out.append(entry)
+    return out
+
+
+#: a matched scatterer this near a floor-plan wall (m) is one of that wall's (the simulator puts
+#: a wall's scatterers on its line; an object's stand off it by at least its half-size)
+ON_WALL_M = 0.05
+
+
+def judged_wall_slopes(
+    xy: np.ndarray, scatterer_xy: np.ndarray, fp: FloorPlan, metric_fits: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """The wall slope judged without this module's fitter: per floor-plan wall, a total least
+    squares line and a Theil-Sen line (across-wall offset against position along the wall)
+    through every map point ``xy`` (N, 2, the points the simulator labels static structure)
+    within the wall's extent whose matched scatterer (``scatterer_xy`` (N, 2), true world
+    positions, NaN for none: :func:`radarslam.eval.map_labels.match_map_points`) lies on that
+    wall, nearer to it than to any other wall or object, and within ``GHOST_DISTANCE_M`` of the
+    point; no candidate band around the wall, no RANSAC, no inlier band. The summary averages the
+    walls the metric counts (``metric_fits``, the :func:`wall_fits` of the same map: fitted,
+    inliers spanning ``slope_min_extent_m``) with the metric's weights, so that the figures
+    differ only by the points and the line through each wall."""
+    cfg = WallFitConfig()
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    at = np.asarray(scatterer_xy, float).reshape(-1, 2)
+    walls = wall_segments(fp, with_objects=False)
+    ok = np.isfinite(at).all(axis=1)
+    # the labeller's cell is a beam width wide: a point smeared 0.5 m off the wall by an object
+    # against it is still matched to the wall; the ghost share calls it off the plan, so does this
+    near = ok & (np.hypot(*(xy - np.where(ok[:, None], at, 0.0)).T) < GHOST_DISTANCE_M)
+    owner = np.full(len(at), -1)
+    if ok.any() and len(walls):
+        d = point_segment_distances(at[ok], wall_segments(fp))
+        owner[np.nonzero(ok)[0]] = np.where(d.min(axis=1) < ON_WALL_M, d.argmin(axis=1), -1)
+    fits: dict[int, dict[str, Any]] = {}
+    for k, seg in enumerate(walls):
+        a, b = seg[:2], seg[2:]
+        length = max(float(np.hypot(*(b - a))), 1e-12)
+        u = (b - a) / length
+        t = (xy - a) @ u
+        sel = (owner == k) & near & (t > 0) & (t < length)
+        if sel.sum() < cfg.min_points:
+            continue
+        pts = xy[sel]
+        _, _, vt = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
+        direction = vt[0] if vt[0] @ u >= 0 else -vt[0]
+        slope = float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
+        across = (pts - a) @ np.array([-u[1], u[0]])
+        fits[k] = {
+            "wall": k,
+            "n_points": int(sel.sum()),
+            "extent_m": float(np.ptp(t[sel])),
+            "slope_error_deg": slope,
+            # the median of the pairwise slopes: a third of the points may be smear (an object's
+            # against the wall, which the labeller's beam-wide cell gives the wall) and not move it
+            "slope_error_deg_theil_sen": float(np.degrees(np.arctan(theilslopes(across, t[sel])[0]))),
+        }
+    counted = [
+        f
+        for f in (metric_fits or [])
+        if f.get("fitted") and f["extent_m"] >= cfg.slope_min_extent_m and f["wall"] in fits
+    ]
+    weights = np.array([f["extent_m"] for f in counted])
+    out: dict[str, Any] = {"walls_counted": len(counted), "walls": list(fits.values())}
+    for key, name in (("slope_error_deg", "least_squares"), ("slope_error_deg_theil_sen", "theil_sen")):
+        slopes = np.array([abs(fits[f["wall"]][key]) for f in counted])
+        out[f"slope_error_deg_extent_weighted_abs_{name}"] = (
+            float(np.average(slopes, weights=weights)) if counted else None
+        )
     return out
 
 

@@ -215,3 +215,42 @@ def test_extent_weighted_slope_is_the_rotation_of_the_long_walls_not_a_short_fit
     assert q["slope_error_deg_extent_weighted_abs"] == pytest.approx(0.3, abs=0.01)
     # the jamb's 5 deg weighs 1.2 m of 25.2 m: at least half of that excess is there
     assert q["slope_error_deg_weighted_abs"] > 0.3 + 0.5 * 1.2 * 4.7 / 25.2
+
+
+def test_judged_slope_is_the_rotation_of_the_walls_own_points_with_an_objects_smear_beside_it():
+    """The map's long walls rotated 0.4 deg about the centre, each point matched to the scatterer
+    it shows (its true place on the wall), plus an object's smear at one end of the south wall
+    that the labeller gives the wall (0.1-0.25 m off it, within the ghost distance of its matched
+    scatterer): the judged figures are the rotation, whatever a RANSAC fit makes of it; a point
+    smeared farther than the ghost distance from its scatterer is not the wall's; the summary
+    counts the walls the metric counts."""
+    fp = FloorPlan(walls=[Wall((0.0, -1.5), (12.0, -1.5)), Wall((0.0, 1.5), (12.0, 1.5))], objects=[])
+    rng = np.random.default_rng(5)
+    th = np.radians(0.4)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    centre = np.array([6.0, 0.0])
+    south_t, north_t = _points_on_line((0, -1.5), (12, -1.5), 500, rng), _points_on_line((0, 1.5), (12, 1.5), 500, rng)
+    truth = np.vstack([south_t, north_t])
+    xy = (truth - centre) @ rot.T + centre + rng.normal(0, 0.03, truth.shape)
+    smear_at = np.column_stack([rng.uniform(10.5, 11.5, 60), np.full(60, -1.5)])
+    smear = smear_at + np.column_stack([np.zeros(60), rng.uniform(0.1, 0.25, 60)])
+    far_at = np.column_stack([rng.uniform(0.5, 1.5, 40), np.full(40, -1.5)])
+    far = far_at + np.array([0.0, 0.6])  # 0.6 m off: beyond the ghost distance, not the wall's
+    pts, at = np.vstack([xy, smear, far]), np.vstack([truth, smear_at, far_at])
+    fits = mq.wall_fits(pts, fp)
+    judged = mq.judged_wall_slopes(pts, at, fp, fits)
+    assert judged["walls_counted"] == 2
+    south, north = (next(w for w in judged["walls"] if w["wall"] == k) for k in (0, 1))
+    assert north["slope_error_deg"] == pytest.approx(0.4, abs=0.02)
+    assert north["slope_error_deg_theil_sen"] == pytest.approx(0.4, abs=0.02)
+    assert south["n_points"] == 500 + 60  # the far-smeared 40 are left out
+    # the smear pulls the lines up at the east end (counter-clockwise, +): the median of the
+    # pairwise slopes less than the least-squares line, which moves by about its share and offset
+    bound = 0.4 + 2 * np.degrees(0.11 * 0.175 / 6.0)
+    assert 0.4 < south["slope_error_deg_theil_sen"] < south["slope_error_deg"] < bound
+    # no metric fit, nothing counted: the judged figure follows the metric's walls
+    assert mq.judged_wall_slopes(pts, at, fp, [])["slope_error_deg_extent_weighted_abs_theil_sen"] is None
+    # an unmatched point (NaN scatterer) is nobody's
+    nan_at = at.copy()
+    nan_at[:500] = np.nan
+    assert next(w for w in mq.judged_wall_slopes(pts, nan_at, fp, fits)["walls"] if w["wall"] == 0)["n_points"] == 60

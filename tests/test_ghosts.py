@@ -333,3 +333,32 @@ def test_a_side_room_wall_whose_image_lands_in_the_far_walls_smeared_band_is_no_
     assert default[n_room].mean() < 0.05
     assert narrow[-len(image) :].all() and default[-len(image) :].all()
     assert not default[: len(near) + len(far)].any() and not default[-len(image) - len(box) : -len(image)].any()
+
+
+def test_a_doorway_the_rays_went_through_is_not_closed_by_the_walls_extension():
+    """The corridor wall y = 1.5 ends at a doorway x 8-9.5; its 1 m extension in the behind test
+    (``wall_extend_m``) would hide the side room's wall seen through the doorway, 3.5 m beyond
+    the line (``deep_behind_m`` 3 m). With ``wall_extend_free_probability`` set, a ray that
+    crosses the extension where the grid is free (the keyframes saw through the doorway) is not
+    hidden, and one that crosses it where nothing was observed still is."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import mirrored_or_deep
+    from radarslam.backend.occupancy import OccupancyGrid
+
+    walls = np.array([[9.5, 1.5, 20.0, 1.5], [0.0, -1.5, 20.0, -1.5]])
+    room = np.array([[9.2, 5.0], [9.1, 5.1]])  # through the doorway, just past the wall's end
+    sensor = np.array([[9.0, 0.0], [9.0, 0.0]])
+    res = 0.1
+    log_odds = np.zeros((100, 250), np.float32)  # x 0..25, y -2..8: unknown
+    col, row = slice(int(8.0 / res), int(9.5 / res)), slice(int((1.3 + 2) / res), int((1.7 + 2) / res))
+    grid = OccupancyGrid(log_odds, (0.0, -2.0), res, 0.65, 0.25)
+    off = GhostConfig()
+    on = GhostConfig(wall_extend_free_probability=0.2)
+    assert mirrored_or_deep(room, sensor, walls, room, off, grid)[1].all()  # the rule off: hidden
+    assert mirrored_or_deep(room, sensor, walls, room, on, grid)[1].all()  # doorway unobserved
+    grid.log_odds[row, col] = -3.0  # the keyframes' rays went through the doorway
+    assert mirrored_or_deep(room, sensor, walls, room, off, grid)[1].all()
+    assert not mirrored_or_deep(room, sensor, walls, room, on, grid)[1].any()
+    # a ray through the wall itself (not its extension) is hidden whatever the grid says
+    through = np.array([[12.0, 5.0]])
+    assert mirrored_or_deep(through, np.array([[12.0, 0.0]]), walls, through, on, grid)[1].all()
