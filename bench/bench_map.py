@@ -67,7 +67,14 @@ def judged_slope(mp, poses: np.ndarray, keyframe_t: np.ndarray, log) -> dict[str
     return {n: judged[f"slope_error_deg_extent_weighted_abs_{n}"] for n in ("least_squares", "theil_sen")}
 
 
-def true_pose_figures(run_dir: Path, source: str) -> dict[str, float | None]:
+def source_of(run_dir: Path) -> str:
+    """The source the run read, as its config.yaml resolved it (a built-in name is a path there)."""
+    from radarslam.yamlio import load_yaml
+
+    return str(load_yaml((run_dir / "config.yaml").read_text())["source"])
+
+
+def true_pose_figures(run_dir: Path) -> dict[str, float | None]:
     """The wall slope of the map built from the run's own keyframe scans by the same map stage on
     the keyframes' TRUE poses (what is left is the map's share, the rest the trajectory's), and
     both maps' slope judged by the simulator's wall points (:func:`judged_slope`)."""
@@ -78,7 +85,7 @@ def true_pose_figures(run_dir: Path, source: str) -> dict[str, float | None]:
     from radarslam.eval import map_quality as mq
 
     (scans, modes, poses, map_cfg, ctx), kwargs = pickle.loads((run_dir / ghost_replay.ARGS_FILE).read_bytes())
-    log = open_log(source, with_cubes=False)
+    log = open_log(source_of(run_dir), with_cubes=False)
     keyframe_t = np.asarray(json.loads((run_dir / "summary.json").read_text())["keyframe_t"], float)
     slam_poses = np.asarray(poses, float)
     truth = log.ground_truth.poses_at(keyframe_t)[: len(slam_poses)]
@@ -97,7 +104,7 @@ def true_pose_figures(run_dir: Path, source: str) -> dict[str, float | None]:
     return out
 
 
-def scene_figures(run_dir: Path, source: str) -> dict[str, float | str | None]:
+def scene_figures(run_dir: Path) -> dict[str, float | str | None]:
     """The bench's figures of one run folder (metrics.json written beside it)."""
     from radarslam.eval import evaluate_run
 
@@ -111,7 +118,7 @@ def scene_figures(run_dir: Path, source: str) -> dict[str, float | str | None]:
         "static off plan": gr.get("static_off_plan_share"),
         "wall slope deg": mp.get("slope_error_deg_weighted_abs"),
         "wall slope 2 m fits deg": mp.get("slope_error_deg_extent_weighted_abs"),
-        **true_pose_figures(run_dir, source),
+        **true_pose_figures(run_dir),
         "pt-wall median m": (mp.get("distance") or {}).get("median_m"),
         "far-wall offsets m": " ".join(f"{w['offset_m']:+.3f}" for w in far) or "-",
         "far-wall max abs m": max((abs(w["offset_m"]) for w in far), default=None),
@@ -124,7 +131,7 @@ def measure(sources: tuple[str, ...], frames: int, out: Path) -> dict[str, dict]
     """{source: figures} of every source, two runs at a time."""
     with ThreadPoolExecutor(WORKERS) as pool:
         runs = list(pool.map(lambda s: run_scene(s, frames, out), sources))
-    return {s: scene_figures(r, s) for s, r in zip(sources, runs)}
+    return {s: scene_figures(r) for s, r in zip(sources, runs)}
 
 
 def rows_of(figs: dict[str, dict], split: str) -> list[dict]:

@@ -265,10 +265,11 @@ def judged_wall_slopes(
     within the wall's extent whose matched scatterer (``scatterer_xy`` (N, 2), true world
     positions, NaN for none: :func:`radarslam.eval.map_labels.match_map_points`) lies on that
     wall, nearer to it than to any other wall or object, and within ``GHOST_DISTANCE_M`` of the
-    point; no candidate band around the wall, no RANSAC, no inlier band. The summary averages the
-    walls the metric counts (``metric_fits``, the :func:`wall_fits` of the same map: fitted,
-    inliers spanning ``slope_min_extent_m``) with the metric's weights, so that the figures
-    differ only by the points and the line through each wall."""
+    point, the point not inside an object's footprint; no candidate band around the wall, no
+    RANSAC, no inlier band. The summary averages the walls the metric counts (``metric_fits``,
+    the :func:`wall_fits` of the same map: fitted, inliers spanning ``slope_min_extent_m``) with
+    the metric's weights, so that the figures differ only by the points and the line through
+    each wall."""
     cfg = WallFitConfig()
     xy = np.asarray(xy, float).reshape(-1, 2)
     at = np.asarray(scatterer_xy, float).reshape(-1, 2)
@@ -277,6 +278,8 @@ def judged_wall_slopes(
     # the labeller's cell is a beam width wide: a point smeared 0.5 m off the wall by an object
     # against it is still matched to the wall; the ghost share calls it off the plan, so does this
     near = ok & (np.hypot(*(xy - np.where(ok[:, None], at, 0.0)).T) < GHOST_DISTANCE_M)
+    # a point inside an object's footprint is not where the wall behind the object is
+    near &= ~_inside_objects(xy, fp)
     owner = np.full(len(at), -1)
     if ok.any() and len(walls):
         d = point_segment_distances(at[ok], wall_segments(fp))
