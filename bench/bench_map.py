@@ -3,11 +3,17 @@ simulator's static-structure points kept (all of them, those within the ghost di
 floor plan, and the share of static points beyond it), the length-weighted wall slope error (and
 the extent-weighted one over the fits that span 2 m of their wall), the point-to-wall median,
 the far walls' offsets (20 m+ from the start) and the objects found / missed against the floor
-plan. Scenes: the built-in corridor and loop and the families' train seeds (< 1000); with
+plan. Beside the slope: the same figures of the map rebuilt by the same map stage from the same
+keyframe scans on the keyframes' true poses (the map's share; the rest is the trajectory's), and
+both maps' extent-weighted slope judged by least-squares and Theil-Sen lines through the points
+the simulator matches to each wall's own scatterers (``eval.map_quality.judged_wall_slopes``),
+which checks that the figure is the map's and not the metric's RANSAC fit's. Scenes: the
+built-in corridor and loop and the families' train seeds (< 1000); with
 ``--test``, once at the end, the same families' test seeds (>= 1000), reported, never tuned on.
 Over each split's family scenes it prints the median, the p90 and the worst of every figure.
 
-Each scene is ``radarslam run SOURCE --frames N --no-eval`` (two at a time), then evaluated here
+Each scene is ``radarslam run SOURCE --frames N --no-eval`` (two at a time, through
+``bench/ghost_replay.py --record``, which keeps the map stage's arguments), then evaluated here
 (``radarslam.eval.evaluate_run``). ``python bench/bench_map.py [--frames N] [--seeds K] [--test]``
 prints the table and the package versions; ``bench/run.py --only map`` runs the train scenes.
 """

@@ -248,6 +248,10 @@ def test_judged_slope_is_the_rotation_of_the_walls_own_points_with_an_objects_sm
     # pairwise slopes less than the least-squares line, which moves by about its share and offset
     bound = 0.4 + 2 * np.degrees(0.11 * 0.175 / 6.0)
     assert 0.4 < south["slope_error_deg_theil_sen"] < south["slope_error_deg"] < bound
+    # the smear inside an object's footprint against the wall is the object's, not the wall's
+    boxed = FloorPlan(walls=fp.walls, objects=[("cart", (11.0, -1.2), (1.2, 0.6), 0.0)])
+    south_boxed = next(w for w in mq.judged_wall_slopes(pts, at, boxed, fits)["walls"] if w["wall"] == 0)
+    assert south_boxed["n_points"] < 500 and south_boxed["slope_error_deg"] == pytest.approx(0.4, abs=0.08)
     # no metric fit, nothing counted: the judged figure follows the metric's walls
     assert mq.judged_wall_slopes(pts, at, fp, [])["slope_error_deg_extent_weighted_abs_theil_sen"] is None
     # an unmatched point (NaN scatterer) is nobody's
