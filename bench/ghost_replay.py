@@ -92,7 +92,7 @@ def load(run: Path, source: str):
     if cache.exists():
         labels = np.load(cache)
     else:
-        labels = ml.label_map_points(xy, mode, kf, poses, z["keyframe_t"], log)
+        labels = ml.match_map_points(xy, mode, kf, poses, z["keyframe_t"], log)[0]
         np.save(cache, labels)
     return xy, mode, kf, poses, map_cfg, ctx, log, labels
 

@@ -101,20 +101,6 @@ def match_keyframe(
     return out, where
 
 
-def label_map_points(
-    xy_world: np.ndarray,
-    mode: np.ndarray,
-    keyframe: np.ndarray,
-    keyframe_poses: np.ndarray,
-    keyframe_t: np.ndarray,
-    log,
-    cfg: LabelConfig | None = None,
-) -> np.ndarray:
-    """(N,) int8 label of each map point (``LABELS`` index or ``UNMATCHED``), judged by the
-    simulated log's scatterers (its frames' ``scatterers`` and ``T_world_robot_true``)."""
-    return match_map_points(xy_world, mode, keyframe, keyframe_poses, keyframe_t, log, cfg)[0]
-
-
 def match_map_points(
     xy_world: np.ndarray,
     mode: np.ndarray,
@@ -124,9 +110,10 @@ def match_map_points(
     log,
     cfg: LabelConfig | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`label_map_points`'s labels and, per point, the true world position (N, 2) of the
-    scatterer it was matched to (NaN where unmatched): where the simulator put what the point
-    shows, whatever the map did with it."""
+    """(N,) int8 label of each map point (``LABELS`` index or ``UNMATCHED``), judged by the
+    simulated log's scatterers (its frames' ``scatterers`` and ``T_world_robot_true``), and per
+    point the true world position (N, 2) of the scatterer it was matched to (NaN where
+    unmatched): where the simulator put what the point shows, whatever the map did with it."""
     from radarslam.backend.occupancy import radar_beam_width_rad
 
     cfg = cfg or LabelConfig()

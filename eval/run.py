@@ -163,7 +163,7 @@ def ghost_removal_metrics(run: eio.RunFolder, notes: list[str]) -> dict[str, Any
     mode = np.concatenate([mp["mode"], rp["mode"]])
     kf = np.concatenate([mp["keyframe"], rp["keyframe"]])
     removed_by = np.concatenate([np.zeros(len(mp["x"]), int), rp["removed_by"]])
-    labels = ml.label_map_points(xy, mode, kf, run.keyframe_poses, run.keyframe_t, log)
+    labels = ml.match_map_points(xy, mode, kf, run.keyframe_poses, run.keyframe_t, log)[0]
     res = ml.removal_scores(labels, removed_by)
     far = mq.nearest_structure_distance(xy, run.floorplan) > mq.GHOST_DISTANCE_M
     res["floorplan_ghost_share_before"] = float(far.mean()) if len(far) else None

@@ -48,7 +48,7 @@ def test_the_scene_makes_ghosts_behind_the_wall_and_the_labels_say_so(default_ru
     kf = np.concatenate([mp.keyframe, mp.removed_keyframe])
     mode = np.concatenate([mp.mode, mp.removed_mode])
     kf_t = np.array([k.t for k in res.keyframes])
-    labels = ml.label_map_points(xy, mode, kf, res.keyframe_poses, kf_t, log)
+    labels = ml.match_map_points(xy, mode, kf, res.keyframe_poses, kf_t, log)[0]
     behind = xy[:, 1] > BEHIND_Y_M
     wall = np.abs(xy[:, 1] - WALL_Y_M) < WALL_BAND_M
     assert behind.sum() >= 10
