@@ -16,6 +16,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from radarslam.backend.chi2 import chi2_quantile
 from radarslam.backend.config import GraphConfig
 from radarslam.backend.g2o import G2oEdge, G2oGraph
 from radarslam.errors import RadarSlamError
@@ -440,11 +441,16 @@ class KeyframeGraph:
         """``gnc_scope`` "closures": GNC from ``start`` decides the closures on the graph reduced
         to their endpoints (:func:`closure_endpoint_graph`), then one Gauss-Newton solve of the
         whole graph from ``start`` with the closures GNC kept. The reduced graph is linear in
-        the loop-free part: after the first pass it is linearised again at that solution and
-        GNC runs again, until the closures kept stay the same (at most GNC_REDUCED_PASSES).
-        Returns the poses and each closure's GNC weight (in the order of ``loops``)."""
+        the loop-free part, so the decision is checked on the whole graph's solution: it stands
+        when every kept closure's error there is inside GNC's inlier bound and every dropped
+        one's outside (:func:`tls_consistent`, the weights GNC's truncated least squares gives
+        that solution). Otherwise the reduced graph is linearised again at that solution and
+        GNC runs again, until the check passes or the closures kept stay the same (at most
+        GNC_REDUCED_PASSES passes). Returns the poses and each closure's GNC weight (in the
+        order of ``loops``)."""
         at, kept, values, loop_w = start, None, start, np.zeros(len(loops))
         timing = dict.fromkeys(("gnc_reduce", "gnc", "final_gn"), 0.0)
+        bounds = tls_bounds(graph, loops, self.config.gnc_inlier_probability)
         passes = 0
         while passes < GNC_REDUCED_PASSES:
             passes += 1
@@ -464,6 +470,8 @@ class KeyframeGraph:
             res = optimize_gauss_newton(subgraph(graph, [i for i in range(graph.size()) if i not in dropped]), start)
             values = at = res.values
             timing["final_gn"] += self.clock() - t2
+            if tls_consistent(graph, values, loops, kept, bounds):
+                break
         self.batch_timing_s.update(timing)
         self.batch_stats.update(gnc_base=base, gnc_endpoints=sub.size(), gnc_passes=passes, final_solver=res.init)
         return values, loop_w
@@ -584,6 +592,25 @@ def closure_endpoint_graph(
     for i in loops:
         reduced.add(graph.at(i))
     return reduced, sub
+
+
+def tls_bounds(graph: gtsam.NonlinearFactorGraph, loops: list[int], inlier_probability: float) -> np.ndarray:
+    """GNC's inlier bound of each factor ``loops`` of ``graph``: the largest factor error (0.5
+    times the whitened squared residual) of an inlier, half the chi-square quantile of the
+    factor's dimension at ``inlier_probability``, as gtsam's
+    ``setInlierCostThresholdsAtProbability``."""
+    return np.array([0.5 * chi2_quantile(inlier_probability, graph.at(i).dim()) for i in loops])
+
+
+def tls_consistent(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, loops: list[int], kept: np.ndarray, bounds: np.ndarray
+) -> bool:
+    """Whether ``values`` (the solution with the closures ``kept``) is where GNC's truncated
+    least squares ends with that decision: every kept closure's error inside its inlier bound,
+    every dropped one's outside (TLS weights 1 and 0 as mu grows; docs/tuning.md "Branch
+    graph11")."""
+    errors = np.array([graph.at(i).error(values) for i in loops])
+    return bool(np.all((errors <= bounds) == kept))
 
 
 def _weighted_error(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, weights: np.ndarray) -> float:

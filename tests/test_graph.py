@@ -393,3 +393,41 @@ def test_gnc_on_the_closures_endpoints_decides_as_gnc_over_the_whole_graph():
     # the closures moved the laps onto each other: well below the loop-free drift
     loop_free = _xyyaw_all(kg._loop_free, len(kg))
     assert np.abs(poses[:, :2] - truth[:, :2]).max() < 0.25 * np.abs(loop_free[:, :2] - truth[:, :2]).max()
+
+
+def test_tls_bounds_are_gncs_own_inlier_thresholds():
+    """The bound :func:`tls_consistent` checks against is the one gtsam's GNC sets for each
+    closure at the same probability (the peer: ``getInlierCostThresholds`` of a GncOptimizer
+    over the same graph)."""
+    from radarslam.backend.graph import tls_bounds
+
+    kg, _, _ = _laps_graph("closures")
+    for p in (0.9, 0.99):
+        params = gtsam.GncGaussNewtonParams()
+        opt = gtsam.GncGaussNewtonOptimizer(kg.plain, kg.initial, params)
+        opt.setInlierCostThresholdsAtProbability(p)
+        peer = np.asarray(opt.getInlierCostThresholds())[kg._loop_slots]
+        np.testing.assert_allclose(tls_bounds(kg.plain, kg._loop_slots, p), peer, rtol=1e-12)
+
+
+def test_the_closures_decision_is_checked_on_the_whole_graph_not_by_another_gnc_pass():
+    """After GNC on the closures' endpoints and the whole graph's solve, the decision stands when
+    that solution is where truncated least squares ends with it (the true closures inside GNC's
+    inlier bound, the false ones outside): one pass, no confirming GNC run. Keeping a false
+    closure, or dropping a true one, at the same solution is no such decision."""
+    from radarslam.backend.graph import tls_bounds, tls_consistent
+
+    kg, _, closures = _laps_graph("closures")
+    poses, _ = kg.optimize_batch()
+    assert kg.batch_stats["gnc_passes"] == 1
+    values = gtsam.Values()
+    for k, p in enumerate(poses):
+        values.insert(X(k), gtsam.Pose2(*p))
+    slots = kg._loop_slots
+    bounds = tls_bounds(kg.plain, slots, kg.config.gnc_inlier_probability)
+    truth = np.array([true for *_, true in closures])
+    assert tls_consistent(kg.plain, values, slots, truth, bounds)
+    for flip in (int(np.flatnonzero(~truth)[0]), int(np.flatnonzero(truth)[0])):
+        wrong = truth.copy()
+        wrong[flip] = not wrong[flip]
+        assert not tls_consistent(kg.plain, values, slots, wrong, bounds)
