@@ -646,6 +646,12 @@ def _gnc_optimize(
         params = params_cls()
         params.setKnownInliers(inliers)
         params.setAllowNonNoiseModelFactors(marginal_factors)
+        if name == "gauss-newton":
+            # every inner solve eliminates the same structure (the weights change the values
+            # only): COLAMD once, not at each of GNC's ~100 inner iterations
+            base = params.baseOptimizerParams
+            base.setOrdering(graph.orderingCOLAMD())
+            params.baseOptimizerParams = base
         opt = opt_cls(graph, start, params)
         # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
         # the chi-square quantile of the factor's dimension instead
@@ -707,6 +713,8 @@ def optimize_gauss_newton(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Valu
     that step and then crawls along the chain's weak modes under its damping (22 iterations
     there, 4 at 4 laps), an iteration count that grows with the log."""
     params = gtsam.GaussNewtonParams()
+    # the ordering gtsam would compute again at every iteration (COLAMD of the same structure)
+    params.setOrdering(graph.orderingCOLAMD())
     start_error = float(graph.error(initial))
     try:
         opt = gtsam.GaussNewtonOptimizer(graph, initial, params)
