@@ -204,11 +204,11 @@ class GraphConfig(_Section):
     gnc_inlier_probability: float = 0.99
     #: what GNC solves: "whole" (the whole graph, each of its ~20 inner solves a solve of the
     #: whole lattice) or "closures" (the graph reduced to the closures' endpoints, the
-    #: loop-free graph's information between them marginalised, linearised again at each
-    #: pass's solution until the closures kept settle; then one Gauss-Newton solve of the
-    #: whole graph with them). The reduction is first-order in the correction: where the
-    #: closures must bend metres of drift it can decide otherwise than "whole" (docs/tuning.md
-    #: "Branch gnc10")
+    #: loop-free graph's information between them marginalised; then one Gauss-Newton solve
+    #: of the whole graph with the closures kept, whose errors there confirm the decision or
+    #: send GNC round again, linearised at that solution). The reduction is first-order in the
+    #: correction: where the closures must bend metres of drift it can decide otherwise than
+    #: "whole" (docs/tuning.md "Branch gnc10", "Branch graph11")
     gnc_scope: Literal["whole", "closures"] = "closures"
     #: probability of the final 3-dof check of each loop closure against the loop-free graph
     loop_gate_probability: float = Field(0.999, gt=0.0, lt=1.0)

@@ -551,7 +551,8 @@ def subgraph(graph: gtsam.NonlinearFactorGraph, indices) -> gtsam.NonlinearFacto
 
 
 #: most passes of :meth:`KeyframeGraph._gnc_on_closures` (the reduced graph linearised again at
-#: the last pass's solution); on the loop scenario's replays the closures kept settle in 2
+#: the last pass's solution); the loop scenario's replays need 1 (x1, x4) and 2 (x16, whose
+#: first pass, linearised at the loop-free optimum, misjudges 3 of 303 closures)
 GNC_REDUCED_PASSES = 3
 
 

@@ -448,18 +448,24 @@ def batch_solve_reference(g, poses: np.ndarray, repeat: int = 3) -> float:
     return best
 
 
-def isam2_chain_reference(cfg, n: int) -> float:
+def isam2_chain_reference(cfg, n: int, relinearize: bool = True) -> float:
     """CPU seconds for ``n`` bare gtsam iSAM2 updates of a pure odometry chain (a prior, one
-    BetweenFactorPose2 a step, fresh containers per update, the pipeline's ISAM2Params), no
-    project code: the dependency's own per-update cost at that length. (gtsam 4.3 walks the
-    whole Bayes tree in the destructor of the temporary tree of each update, PR #1441, so even
-    this grows faster than linearly.)"""
+    BetweenFactorPose2 a step, fresh containers per update, the pipeline's ISAM2Params, or
+    with ``relinearize`` False those without relinearisation), no project code: the
+    dependency's own per-update cost at that length. It grows faster than linearly for two
+    reasons of gtsam's, each a walk over the whole tree (docs/tuning.md "Branch graph11"):
+    the destructor of each update's temporary Bayes tree, whose roots are by then the
+    tree's own (gtsam 4.3's non-recursive destructor, PR #1441, visits every clique below
+    them), and on every ``relinearizeSkip``-th update the relinearisation check (every
+    variable's delta, then every clique for the marked ones' ancestors)."""
     import gtsam
     from gtsam.symbol_shorthand import X
 
     from radarslam.backend.graph import _isam2_params
 
-    isam = gtsam.ISAM2(_isam2_params(cfg.graph))
+    params = _isam2_params(cfg.graph)
+    params.enableRelinearization = relinearize
+    isam = gtsam.ISAM2(params)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.02, 0.02, 0.005]))
     step = gtsam.Pose2(0.5, 0.0, 0.02)
     pose = gtsam.Pose2()
@@ -676,18 +682,20 @@ def growth_rows(quick: bool, overrides: dict | None = None, stream: str = "dsp")
     ):
         rows += _variant_rows(name, runs, what, reps)
     K = out[1]["keyframes"]
-    ref = {r: min(isam2_chain_reference(cfg, r * K) for _ in range(repeat.get(r, 1))) for r in reps}
-    rows.append(
-        _row(
-            "bare gtsam iSAM2, pure chain, update + one-pose estimate (ms/kf at "
-            + ", ".join(f"x{r}" for r in reps)
-            + ")",
-            " / ".join(f"{1e3 * ref[r] / (r * K):.3f}" for r in reps),
-            f"exp x1->x{hi} {_exp(ref[1], ref[hi], hi):.2f}"
-            + (f", x4->x{hi} {_exp(ref[4], ref[hi], hi / 4):.2f}" if hi > 4 else "")
-            + " (the dependency alone at the same lengths)",
+    for relinearize, what in ((True, ""), (False, ", relinearisation off")):
+        ref = {r: min(isam2_chain_reference(cfg, r * K, relinearize) for _ in range(repeat.get(r, 1))) for r in reps}
+        rows.append(
+            _row(
+                f"bare gtsam iSAM2, pure chain{what}, update + one-pose estimate (ms/kf at "
+                + ", ".join(f"x{r}" for r in reps)
+                + ")",
+                " / ".join(f"{1e3 * ref[r] / (r * K):.3f}" for r in reps),
+                f"exp x1->x{hi} {_exp(ref[1], ref[hi], hi):.2f}"
+                + (f", x4->x{hi} {_exp(ref[4], ref[hi], hi / 4):.2f}" if hi > 4 else "")
+                + " (the dependency alone at the same lengths"
+                + ("; the growth left is mostly the tree destructor's walk)" if what else ")"),
+            )
         )
-    )
     return rows
 
 
