@@ -650,9 +650,9 @@ def _gnc_optimize(
         if name == "gauss-newton":
             # every inner solve eliminates the same structure (the weights change the values
             # only): COLAMD once, not at each of GNC's ~100 inner iterations
-            base = params.baseOptimizerParams
-            base.setOrdering(graph.orderingCOLAMD())
-            params.baseOptimizerParams = base
+            inner = params.baseOptimizerParams
+            inner.setOrdering(graph.orderingCOLAMD())
+            params.baseOptimizerParams = inner
         opt = opt_cls(graph, start, params)
         # gtsam's default inlier threshold is a factor error of 1 (whitened norm sqrt 2); use
         # the chi-square quantile of the factor's dimension instead
