@@ -166,6 +166,13 @@ class RegistrationConfig(_Section):
     #: the map) or the mean of the scan's own neighbourhood of the point ("scan": only where the
     #: map ends and the scan goes on; a wall end the scan sees too stays in; docs/tuning.md walls9)
     edge_reference: Literal["point", "scan"] = "point"
+    #: scan points farther than this (m) from the robot are left out of the alignment (ICP,
+    #: polish, inliers, covariance; the whole scan still enters the map), unless fewer than
+    #: ``min_inliers`` would be left (0: off). Ahead, the map holds what the earlier keyframes
+    #: saw, thinning out towards their reach, which ends a keyframe spacing behind the scan's
+    #: own: there the neighbourhoods lean back and pull the scan short along a corridor
+    #: (docs/tuning.md "Branch reg11")
+    scan_max_range_m: float = Field(0.0, ge=0.0)
 
     @property
     def gate_chi2(self) -> float:

@@ -465,6 +465,15 @@ def evaluate_alignment(
     return RegistrationResult(pose, cov, n_in / max(len(src_xy), 1), n_in, len(src_xy), rmse, converged)
 
 
+def within_reach(src_xy: np.ndarray, max_range_m: float, min_points: int) -> np.ndarray:
+    """The scan's points (N, 2, robot frame) within ``max_range_m`` of the robot (0: all), or
+    all of them when fewer than ``min_points`` would be left."""
+    if max_range_m <= 0:
+        return src_xy
+    near = np.hypot(src_xy[:, 0], src_xy[:, 1]) <= max_range_m
+    return src_xy[near] if np.count_nonzero(near) >= min_points else src_xy
+
+
 class ScanToMapRegistration:
     """kiss-icp's voxel map + registration + adaptive threshold, for 2D keyframe scans.
 
@@ -505,6 +514,7 @@ class ScanToMapRegistration:
         it; where the scene pins the pose they all meet.
         """
         c = self.config
+        src_xy = within_reach(src_xy, c.scan_max_range_m, c.min_inliers)
         sigma = float(self.threshold.get_threshold())
         T0 = se2_to_matrix4(guess)
         prof = self.profile

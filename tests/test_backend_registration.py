@@ -278,3 +278,35 @@ def test_line_along_sigma_for_the_covariance_alone_keeps_the_alignment():
     s_cov = np.sqrt(np.diag(evaluate_alignment(m, scan, p_cov, 0.3, cov).cov))
     assert s_cov[0] > 1.5 * s_off[0], (s_off, s_cov)
     assert abs(s_cov[1] / s_off[1] - 1.0) < 0.2, (s_off, s_cov)
+
+
+def test_within_reach_keeps_the_near_points_or_all():
+    """``scan_max_range_m``: the points within the range of the robot, or all of them when
+    fewer than the minimum would be left (a sparse scan is not thinned to nothing); 0 is off."""
+    from radarslam.backend.registration import within_reach
+
+    xy = np.array([[1.0, 0.0], [0.0, 4.9], [3.0, 4.0], [10.0, 1.0]])
+    assert within_reach(xy, 5.0, 2).tolist() == xy[:3].tolist()
+    assert within_reach(xy, 1.5, 2) is xy
+    assert within_reach(xy, 0.0, 2) is xy
+
+
+def test_scan_max_range_keeps_the_scan_inside_the_map_it_is_aligned_to():
+    """The corridor map seen to x 10 m with one pillar corner, the scan from x 3 m looking ahead
+    (as a radar does) and seeing the walls on to 12 m: the whole scan's points past the map's end are pulled back by
+    their one-sided neighbourhoods and the registration ends short along the corridor (0.19 m
+    here); with the scan cut at 6 m (inside what the map has seen) it ends within a few cm,
+    where the pillar puts it."""
+    T_true = np.array([3.0, 0.0, 0.0])
+    err = {}
+    for reach in (0.0, 6.0):
+        rng = np.random.default_rng(6)
+        reg = ScanToMapRegistration(RegistrationConfig(scan_max_range_m=reach))
+        reg.add(reg.prepare(_corridor_with_pillar(rng, 10.0)), np.zeros(3))
+        scan = reg.prepare(transform_xy(_inverse(T_true), _corridor_with_pillar(rng, 14.0)))
+        scan = scan[(np.hypot(*scan.T) < 9.0) & (scan[:, 0] > 0.0)]
+        res = reg.register(scan, T_true + np.array([0.05, 0.02, 0.005]))
+        err[reach] = res.pose[:2] - T_true[:2]
+    assert err[0.0][0] < -0.03, err
+    assert abs(err[6.0][0]) < 0.3 * abs(err[0.0][0]) and abs(err[6.0][0]) < 0.05, err
+    assert abs(err[6.0][1]) < 0.01, err
