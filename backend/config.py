@@ -169,9 +169,9 @@ class RegistrationConfig(_Section):
     #: scan points farther than this (m) from the robot are left out of the alignment (ICP,
     #: polish, inliers, covariance; the whole scan still enters the map), unless fewer than
     #: ``min_inliers`` would be left (0: off). Ahead, the map holds what the earlier keyframes
-    #: saw, thinning out towards their reach, which ends a keyframe spacing behind the scan's
-    #: own: there the neighbourhoods lean back and pull the scan short along a corridor
-    #: (docs/tuning.md "Branch reg11")
+    #: saw, which ends a keyframe spacing short of the scan's own reach. Off by default: at
+    #: 15 m it took the uncapped oracle's along-corridor bias away, but made the DSP train
+    #: logs' larger and their loops worse (docs/tuning.md "Branch reg11")
     scan_max_range_m: float = Field(0.0, ge=0.0)
 
     @property
