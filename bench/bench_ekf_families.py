@@ -382,6 +382,9 @@ def main(argv: list[str]) -> int:
         print(_fmt(r), flush=True)
     if rows:
         print(_summary(rows))
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
     if a.json is not None:
         a.json.write_text(json.dumps(rows, default=float))
     return 0

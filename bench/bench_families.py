@@ -346,3 +346,6 @@ if __name__ == "__main__":
     for r in run("--quick" in sys.argv, chosen, "--points-only" in sys.argv, n_frames, n_scenes):
         v = r["value"]
         print(f"{r['figure']:<70} {v if isinstance(v, str) else np.round(v, 4)} {r['unit']}")
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")

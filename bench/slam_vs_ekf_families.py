@@ -182,6 +182,9 @@ def main() -> None:
         print(f"[{i}] {v or 'default'}: {summary(rows, i)}")
         if len(rows) > 1:
             print(f"    {paired_along(rows, i)}")
+    from radarslam.environment import versions_line
+
+    print(f"environment: {versions_line()}")
 
 
 if __name__ == "__main__":
