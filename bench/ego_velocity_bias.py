@@ -101,4 +101,8 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    from radarslam.environment import versions_line
+
+    rc = main(sys.argv[1:])
+    print(f"environment: {versions_line()}")
+    sys.exit(rc)

@@ -41,4 +41,7 @@ def main(run: str) -> None:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
     main(sys.argv[1])
+    print(f"environment: {versions_line()}")

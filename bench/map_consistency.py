@@ -106,4 +106,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
     main()
+    print(f"environment: {versions_line()}")

@@ -212,4 +212,7 @@ def main(argv: list[str]) -> None:
 
 
 if __name__ == "__main__":
+    from radarslam.environment import versions_line
+
     main(sys.argv[1:])
+    print(f"environment: {versions_line()}")
