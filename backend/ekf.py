@@ -716,8 +716,9 @@ class OdometryEKF:
             t, g = self._arrays(imu, ("t", "yaw_rate_radps"), "imu")
             te = self._effect_times(t, "imu")
             events += [(float(te[i]), 1, float(t[i]), float(g[i]), 0.0) for i in range(t.size)]
-            if any(e[1] == 0 for e in events[:1]) and self.config.sample_lead_fraction > 0.0:
-                events = self._with_gyro_instants(events, t, te)  # the wheel events come first
+            # the wheel events come first: a wheel event at the head means the frame has wheels
+            if events[0][1] == 0 and self.config.sample_lead_fraction > 0.0:
+                events = self._with_gyro_instants(events, t, te)
         events.sort(key=lambda e: (e[0], e[1], e[2]))
         for te, kind, ts, a, b in events:
             if kind == 0:

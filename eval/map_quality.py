@@ -133,10 +133,21 @@ def fit_line_ransac(
                 best, best_count = inl, c
     if not best.any():  # no hypothesis within the allowed angle
         return np.full(2, np.nan), np.full(2, np.nan), best
-    pts = xy[best]
+    centroid, direction = _tls_line(xy[best])
+    return centroid, direction, best
+
+
+def _tls_line(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid (2,), unit direction (2,)) of the total least squares line through ``pts`` (N, 2)."""
     centroid = pts.mean(axis=0)
-    _, _, vt = np.linalg.svd(pts - centroid, full_matrices=False)
-    return centroid, vt[0], best
+    return centroid, np.linalg.svd(pts - centroid, full_matrices=False)[2][0]
+
+
+def _slope_deg(direction: np.ndarray, u: np.ndarray) -> float:
+    """Signed angle (deg) from a wall's unit direction ``u`` to a line's ``direction`` (either sense)."""
+    if direction @ u < 0:
+        direction = -direction
+    return float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
 
 
 @dataclass(frozen=True)
@@ -232,7 +243,7 @@ def wall_fits(xy: np.ndarray, fp: FloorPlan, config: WallFitConfig | None = None
             entry.update(fitted=False, reason=why, n_inliers=int(inl.sum()))
             out.append(entry)
             continue
-        slope_deg = float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
+        slope_deg = _slope_deg(direction, u)
         # fitted line at the wall's midpoint: intersect the line with the normal through the midpoint
         mid = (a + b) / 2
         denom = direction @ u
@@ -294,9 +305,7 @@ def judged_wall_slopes(
         if sel.sum() < cfg.min_points:
             continue
         pts = xy[sel]
-        _, _, vt = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
-        direction = vt[0] if vt[0] @ u >= 0 else -vt[0]
-        slope = float(np.degrees(np.arctan2(u[0] * direction[1] - u[1] * direction[0], u @ direction)))
+        slope = _slope_deg(_tls_line(pts)[1], u)
         across = (pts - a) @ np.array([-u[1], u[0]])
         fits[k] = {
             "wall": k,

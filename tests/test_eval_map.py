@@ -16,6 +16,14 @@ def _corridor() -> FloorPlan:
     )
 
 
+def _rotated_about(xy, centre, angle_deg):
+    """Points (N, 2) turned by ``angle_deg`` about ``centre``: a map whose walls drifted in heading."""
+    th = np.radians(angle_deg)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    centre = np.asarray(centre, float)
+    return (xy - centre) @ rot.T + centre
+
+
 def _points_on_line(a, b, n, rng, jitter=0.0):
     s = rng.uniform(0.05, 0.95, n)
     p = np.asarray(a) + s[:, None] * (np.asarray(b) - np.asarray(a))
@@ -202,12 +210,8 @@ def test_extent_weighted_slope_is_the_rotation_of_the_long_walls_not_a_short_fit
         objects=[],
     )
     rng = np.random.default_rng(11)
-    th = np.radians(0.3)
-    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-    centre = np.array([6.0, 0.0])
     south, north = _points_on_line((0, -1.5), (12, -1.5), 400, rng), _points_on_line((0, 1.5), (12, 1.5), 400, rng)
-    long_walls = np.vstack([south, north])
-    long_walls = (long_walls - centre) @ rot.T + centre
+    long_walls = _rotated_about(np.vstack([south, north]), (6.0, 0.0), 0.3)
     t = rng.uniform(0.05, 1.15, 60)
     streak = np.column_stack([4.0 + np.tan(np.radians(5.0)) * (t - 0.6), 1.5 + t])
     q = mq.map_quality(np.vstack([long_walls, streak]), fp)
@@ -226,12 +230,9 @@ def test_judged_slope_is_the_rotation_of_the_walls_own_points_with_an_objects_sm
     counts the walls the metric counts."""
     fp = FloorPlan(walls=[Wall((0.0, -1.5), (12.0, -1.5)), Wall((0.0, 1.5), (12.0, 1.5))], objects=[])
     rng = np.random.default_rng(5)
-    th = np.radians(0.4)
-    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
-    centre = np.array([6.0, 0.0])
     south_t, north_t = _points_on_line((0, -1.5), (12, -1.5), 500, rng), _points_on_line((0, 1.5), (12, 1.5), 500, rng)
     truth = np.vstack([south_t, north_t])
-    xy = (truth - centre) @ rot.T + centre + rng.normal(0, 0.03, truth.shape)
+    xy = _rotated_about(truth, (6.0, 0.0), 0.4) + rng.normal(0, 0.03, truth.shape)
     smear_at = np.column_stack([rng.uniform(10.5, 11.5, 60), np.full(60, -1.5)])
     smear = smear_at + np.column_stack([np.zeros(60), rng.uniform(0.1, 0.25, 60)])
     far_at = np.column_stack([rng.uniform(0.5, 1.5, 40), np.full(40, -1.5)])
