@@ -152,6 +152,9 @@ class RegistrationConfig(_Section):
     #: at least multistart_ratio of the best inlier count are averaged, their spread is added
     multistart_radius_m: float = 0.3
     multistart_ratio: float = 0.95
+    #: the pose the registration returns: the mean of those solutions ("mean") or the one from
+    #: the guess itself when it is among them ("guess"); the spread is added either way
+    multistart_pose: Literal["mean", "guess"] = "mean"
     #: points of an accumulated scan within one such cell count as one measurement (0: off)
     independent_cell_m: float = 0.5
     #: after kiss-icp's point-to-point ICP: "distribution" refines each solution by Gauss-Newton

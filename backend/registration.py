@@ -511,7 +511,9 @@ class ScanToMapRegistration:
         and across the guess's heading; the solutions nearly as good as the best (inlier count)
         are averaged and their spread added to the covariance. Along a corridor the starts end
         at different places along it (ICP's basin is flat there) and the factor is loose along
-        it; where the scene pins the pose they all meet.
+        it; where the scene pins the pose they all meet. With ``multistart_pose`` "guess" the
+        pose is the solution from the guess itself (when it is among those nearly as good); the
+        spread enters the covariance either way.
         """
         c = self.config
         src_xy = within_reach(src_xy, c.scan_max_range_m, c.min_inliers)
@@ -531,7 +533,7 @@ class ScanToMapRegistration:
         starts = [np.zeros(3)] + (
             [np.array([dx, dy, 0.0]) for dx, dy in ((r, 0), (-r, 0), (0, r), (0, -r))] if r > 0 else []
         )
-        sols = []
+        sols, from_guess = [], None
         for off in starts:
             with prof("registration.icp"):
                 Ts = np.asarray(
@@ -548,6 +550,7 @@ class ScanToMapRegistration:
             p_icp = matrix4_to_se2(Ts)
             n_in, p = self._refined(dist, tree, src_xy, p_icp)
             sols.append((n_in, p, se2_to_matrix4(p) if dist is not None else Ts, p_icp))
+            from_guess = sols[0] if off is starts[0] else from_guess
         converged = bool(sols)
         if not converged:
             guess = np.asarray(guess, float)
@@ -561,6 +564,8 @@ class ScanToMapRegistration:
         yaw0 = near[0, 2]
         dyaw = wrap_angle(near[:, 2] - yaw0)
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
+        if c.multistart_pose == "guess" and from_guess is not None and from_guess[0] >= c.multistart_ratio * best_n:
+            pose = from_guess[1]
         with prof("registration.covariance"):
             res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True, tree, stats)
         if len(near_icp) > 1:

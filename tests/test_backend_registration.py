@@ -89,6 +89,35 @@ def test_corridor_covariance_is_loose_along_and_tight_across():
     assert min(ratios) > 2.0, ratios
 
 
+def test_multistart_pose_from_the_guess_meets_the_mean_in_a_room_and_keeps_the_spread_in_a_corridor():
+    """Where the scene pins the pose, every start ends at the same place, so the start from the
+    guess is the mean; along a corridor the starts spread, and that spread stays in the
+    covariance whichever pose is returned."""
+    rng = np.random.default_rng(3)
+    poses = {}
+    for how in ("mean", "guess"):
+        reg = ScanToMapRegistration(RegistrationConfig(multistart_pose=how))
+        reg.add(
+            reg.prepare(transform_xy(np.array([-3.0, -2.0, 0.0]), _room_points(np.random.default_rng(0)))),
+            np.array([3.0, 2.0, 0.0]),
+        )
+        T_true = np.array([3.2, 1.9, np.radians(4.0)])
+        scan = reg.prepare(transform_xy(_inverse(T_true), _room_points(rng)))
+        poses[how] = reg.register(scan, T_true + np.array([-0.05, 0.04, 0.0])).pose
+    np.testing.assert_allclose(poses["guess"][:2], poses["mean"][:2], atol=0.005)
+
+    res, cfg = _corridor_scans()
+    kfs, gt = res.keyframes, res.ground_truth
+    T = [gt.xyyaw[np.searchsorted(gt.t, kf.t)] for kf in kfs[:2]]
+    sigma_along = {}
+    for how in ("mean", "guess"):
+        reg = ScanToMapRegistration(cfg.registration.model_copy(update={"multistart_pose": how}))
+        reg.add(reg.prepare(kfs[0].xy_robot), T[0])
+        out = reg.register(reg.prepare(kfs[1].xy_robot), T[1])
+        sigma_along[how] = float(np.sqrt(out.cov[0, 0]))
+    assert sigma_along["guess"] > 0.7 * sigma_along["mean"], sigma_along
+
+
 def test_normal_equations_match_the_direct_sums():
     """The batched normal equations against numpy's einsum of the definition."""
     from radarslam.backend.registration import normal_equations
