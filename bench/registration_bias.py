@@ -5,12 +5,12 @@ pipeline compounds through the map; docs/tuning.md "Lead, session 15").
 ``python bench/registration_bias.py REC.pkl SOURCE [k=v ...]``: REC.pkl from
 ``bench/registration_replay.py --record SOURCE RUN REC.pkl``; ``k=v`` override fields of the
 ``registration`` config section (``neighbourhood_m=0.3``). Prints, along the true heading (mm,
-mean / median / standard error over the keyframes): the whole registration started at the true
-pose, kiss-icp's point-to-point alignment alone and the point-to-distribution polish alone, each
-from the true pose; and at the true pose the polish's pull, the Gauss-Newton step along the
-heading its cost asks for, split by the shape of the map neighbourhood each point is matched to
-(the ratio of its scatter's principal spreads, point noise included) and by how far ahead of the
-robot the point is.
+mean / median / standard error over the keyframes), each started at the true pose: the whole
+registration (and its yaw error, deg), kiss-icp's point-to-point alignment alone and the
+point-to-distribution polish alone. Then, at the true pose, the polish's pull (the Gauss-Newton
+step along the heading its cost asks for), split by the shape of the map neighbourhood each
+point is matched to (the ratio of its scatter's principal spreads, point noise included) and by
+how far ahead of the robot the point is.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import radarslam.backend.registration as rg
 from radarslam.backend.config import RegistrationConfig
 from radarslam.datasets import open_log
 from radarslam.environment import versions_line
-from radarslam.geometry import matrix4_to_se2, se2_to_matrix4, transform_xy
+from radarslam.geometry import matrix4_to_se2, se2_to_matrix4, transform_xy, wrap_angle
 
 SHAPES = (("line (ratio > 9)", 9.0, np.inf), ("elongated (3-9)", 3.0, 9.0), ("blob (< 3)", 0.0, 3.0))
 AHEAD_M = ((-25.0, 0.0), (0.0, 3.0), (3.0, 6.0), (6.0, 10.0), (10.0, 25.0))
@@ -49,7 +49,8 @@ def polish_pull(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: np.ndar
 
 
 def errors_from_truth(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: np.ndarray, cfg) -> list[float]:
-    """Along-heading error (m) of the whole registration, kiss-icp alone and the polish alone."""
+    """Along-heading error (m) of the whole registration, kiss-icp alone and the polish alone, and
+    the whole registration's yaw error (rad)."""
     h = np.array([math.cos(pose[2]), math.sin(pose[2])])
     sigma = float(reg.threshold.get_threshold())
     icp = reg.registration.align_points_to_map(
@@ -62,7 +63,8 @@ def errors_from_truth(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: n
     dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], cfg)
     polished = rg.refine_point_to_distribution(dist, src_xy, pose, cfg)
     whole = reg.register(src_xy, pose).pose
-    return [float((p[:2] - pose[:2]) @ h) for p in (whole, matrix4_to_se2(np.asarray(icp)), polished)]
+    along = [float((p[:2] - pose[:2]) @ h) for p in (whole, matrix4_to_se2(np.asarray(icp)), polished)]
+    return [*along, float(wrap_angle(whole[2] - pose[2]))]
 
 
 def main(rec_path: str, source: str, sets: list[str]) -> None:
@@ -77,7 +79,8 @@ def main(rec_path: str, source: str, sets: list[str]) -> None:
             pulls.append(polish_pull(reg, src, pose, cfg))
             errs.append(errors_from_truth(reg, src, pose, cfg))
         reg.add(src, pose)
-    E = 1000 * np.array(errs)
+    E = 1000 * np.array(errs)[:, :3]
+    yaw_deg = np.degrees(np.array(errs)[:, 3])
     print(f"{len(E)} keyframes against a true-pose map ({' '.join(sets) or 'default registration'}), along mm:")
     for i, name in enumerate(("whole registration", "kiss-icp alone", "polish alone")):
         e = E[:, i]
@@ -85,6 +88,8 @@ def main(rec_path: str, source: str, sets: list[str]) -> None:
             f"  {name:18s} from the truth: mean {e.mean():+7.2f}  median {np.median(e):+7.2f}  "
             f"s.e. {e.std() / math.sqrt(len(e)):.2f}"
         )
+    rms = np.sqrt(np.mean(yaw_deg**2))
+    print(f"  whole registration's yaw from the truth: mean {yaw_deg.mean():+.3f} deg, rms {rms:.3f}")
     g, hh, ratio, ahead = (np.concatenate(c) for c in zip(*pulls))
     print(f"  polish's step at the truth (pooled): {-1000 * g.sum() / hh.sum():+.2f} mm, of which")
     for name, lo, hi in SHAPES:
