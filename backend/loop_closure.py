@@ -31,6 +31,7 @@ from radarslam.backend.registration import (
     evaluate_alignment,
     map_distributions,
     nearest_inliers,
+    polish_config,
     refine_point_to_distribution,
     to_xyz,
 )
@@ -208,6 +209,7 @@ class LoopCloser:
     def __init__(self, config: LoopClosureConfig, registration: RegistrationConfig, profile: CallProfile | None = None):
         self.config = config
         self.reg_config = registration
+        self.polish_config = polish_config(registration)
         self.profile = profile if profile is not None else CallProfile()
         self.descriptors: list[np.ndarray] = []
         self.ring_keys: list[np.ndarray] = []
@@ -436,7 +438,13 @@ class LoopCloser:
             return None
         with prof("loop.covariance"):
             res = evaluate_alignment(
-                target, src, pose, c.inlier_distance_m, self.reg_config, tree=tgt.tree, stats=tgt.distributions
+                target,
+                src,
+                pose,
+                c.inlier_distance_m,
+                self.reg_config,
+                tree=tgt.tree,
+                stats=self._covariance_stats(tgt),
             )
         cov = res.cov + spread
         deferred = self._outside_drift(corr, chain_cov(), cov, i, k, source)
@@ -490,7 +498,7 @@ class LoopCloser:
                 tgt.voxel_map = VoxelHashMap(self.reg_config.voxel_size_m, 1e6, self.reg_config.max_points_per_voxel)
                 tgt.voxel_map.add_points(to_xyz(tgt.xy))
             if tgt.distributions is None and self.reg_config.refine == "distribution":
-                tgt.distributions = map_distributions(tgt.xy, self.reg_config)
+                tgt.distributions = map_distributions(tgt.xy, self.polish_config)
         vmap, dist = tgt.voxel_map, tgt.distributions
         reg = Registration(self.reg_config.max_iterations, self.reg_config.convergence_criterion, 1)
         # multi-start: the guess carries the drift, and along a hallway ICP from one start
@@ -530,7 +538,12 @@ class LoopCloser:
 
     def _refined(self, dist: MapDistributions, src: np.ndarray, pose: np.ndarray) -> np.ndarray:
         with self.profile("loop.refine"):
-            return refine_point_to_distribution(dist, src, pose, self.reg_config)
+            return refine_point_to_distribution(dist, src, pose, self.polish_config)
+
+    def _covariance_stats(self, tgt: TargetSubmap) -> MapDistributions | None:
+        """The target's statistics for the covariance: the polish's when they share one
+        neighbourhood, else None (``evaluate_alignment`` builds the covariance's own)."""
+        return tgt.distributions if self.polish_config is self.reg_config else None
 
     def _plausible_correction(self, i: int, k: int, poses: np.ndarray, pose: np.ndarray, source: str):
         """The correction (3,) the closure implies to the estimate, or None when it is not a

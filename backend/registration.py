@@ -265,6 +265,16 @@ class BoundedNearest:
         return d, idx
 
 
+def polish_config(cfg: RegistrationConfig) -> RegistrationConfig:
+    """``cfg`` with the polish's own neighbourhood as its neighbourhood (``cfg`` itself when
+    ``polish_neighbourhood_m`` is 0: the polish and the covariance share one)."""
+    if cfg.polish_neighbourhood_m <= 0:
+        return cfg
+    return cfg.model_copy(
+        update={"neighbourhood_m": cfg.polish_neighbourhood_m, "neighbourhood_k": cfg.polish_neighbourhood_k}
+    )
+
+
 def map_distributions(map_xy: np.ndarray, cfg) -> MapDistributions:
     """Neighbourhood statistics of a (thinned) map for the point-to-distribution cost."""
     return MapDistributions(map_xy, cfg)
@@ -493,6 +503,7 @@ class ScanToMapRegistration:
             },
             adaptive_threshold={"initial_threshold": config.initial_threshold_m, "min_motion_th": config.min_motion_m},
         )
+        self.polish_config = polish_config(config)
         self.map = VoxelHashMap(config.voxel_size_m, config.max_range_m, config.max_points_per_voxel)
         self.registration = Registration(config.max_iterations, config.convergence_criterion, 1)
         self.threshold = get_threshold_estimator(kcfg)
@@ -525,8 +536,12 @@ class ScanToMapRegistration:
             tree = BoundedNearest(map_xy, c.inlier_distance_m)
             # the scan at its guess: what the crop keeps the map around, and the edge test's points
             at_guess = transform_xy(guess, src_xy) if c.crop_map_statistics or c.edge_offset_sigmas > 0 else None
-            stats = MapDistributions(map_xy, c, at_guess if c.crop_map_statistics else None, MAP_CROP_MARGIN_M)
-            dist = stats if c.refine == "distribution" else None
+            around = at_guess if c.crop_map_statistics else None
+            stats = MapDistributions(map_xy, c, around, MAP_CROP_MARGIN_M)  # the covariance's
+            dist = None
+            if c.refine == "distribution":
+                pc = self.polish_config
+                dist = stats if pc is c else MapDistributions(map_xy, pc, around, MAP_CROP_MARGIN_M)
         if c.edge_offset_sigmas > 0:
             src_xy = src_xy[interior_mask(stats, at_guess, c, c.edge_offset_sigmas, c.edge_reference)]
         r = c.multistart_radius_m
@@ -586,7 +601,7 @@ class ScanToMapRegistration:
         p = p_icp
         if dist is not None:
             with self.profile("registration.refine"):
-                p = refine_point_to_distribution(dist, src_xy, p_icp, self.config)
+                p = refine_point_to_distribution(dist, src_xy, p_icp, self.polish_config)
         _, inl = nearest_inliers(tree, src_xy, p, self.config.inlier_distance_m)
         return int(inl.sum()), p
 

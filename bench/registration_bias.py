@@ -4,7 +4,7 @@ pipeline compounds through the map; docs/tuning.md "Lead, session 15").
 
 ``python bench/registration_bias.py REC.pkl SOURCE [k=v ...]``: REC.pkl from
 ``bench/registration_replay.py --record SOURCE RUN REC.pkl``; ``k=v`` override fields of the
-``registration`` config section (``neighbourhood_m=0.3``). Prints, along the true heading (mm,
+``registration`` config section (``polish_neighbourhood_m=0``: session 14's polish). Prints, along the true heading (mm,
 mean / median / standard error over the keyframes), each started at the true pose: the whole
 registration (and its yaw error, deg), kiss-icp's point-to-point alignment alone and the
 point-to-distribution polish alone. Then, at the true pose, the polish's pull (the Gauss-Newton
@@ -34,9 +34,10 @@ AHEAD_M = ((-25.0, 0.0), (0.0, 3.0), (3.0, 6.0), (6.0, 10.0), (10.0, 25.0))
 def polish_pull(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: np.ndarray, cfg) -> tuple:
     """Per matched point at ``pose``: the polish cost's gradient and curvature along the heading,
     the scatter's spread ratio and the point's distance ahead (robot frame)."""
-    dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], cfg)
+    pc = rg.polish_config(cfg)
+    dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], pc)
     q = transform_xy(pose, src_xy)
-    d, j = dist.tree.query(q, k=1, distance_upper_bound=cfg.neighbourhood_m)
+    d, j = dist.tree.query(q, k=1, distance_upper_bound=pc.neighbourhood_m)
     ok = np.isfinite(d)
     dist.ensure(j[ok])
     ok[ok] = dist.usable[j[ok]]
@@ -60,8 +61,9 @@ def errors_from_truth(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: n
         max_correspondance_distance=3.0 * sigma,
         kernel=sigma,
     )
-    dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], cfg)
-    polished = rg.refine_point_to_distribution(dist, src_xy, pose, cfg)
+    pc = rg.polish_config(cfg)
+    dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], pc)
+    polished = rg.refine_point_to_distribution(dist, src_xy, pose, pc)
     whole = reg.register(src_xy, pose).pose
     along = [float((p[:2] - pose[:2]) @ h) for p in (whole, matrix4_to_se2(np.asarray(icp)), polished)]
     return [*along, float(wrap_angle(whole[2] - pose[2]))]
