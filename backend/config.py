@@ -129,9 +129,10 @@ class RegistrationConfig(_Section):
     #: the point-to-distribution polish's own neighbourhood (radius m, count; 0: the one
     #: above, which the covariance keeps). Where the map has seen one stretch of wall more
     #: often than the next, a neighbourhood's mean sits on the side seen more often and pulls
-    #: the scan back, the more the wider it is (bench/registration_bias.py; docs/tuning.md
-    #: "Lead, session 15": 0.3 m / 6 chosen on the train families)
-    polish_neighbourhood_m: float = Field(0.3, ge=0.0)
+    #: the scan back, the more the wider it is (bench/registration_bias.py). Off by default:
+    #: 0.3 m / 6 with ``multistart_pose`` "guess" made the train families better and the
+    #: built-in corridor's map worse (docs/tuning.md "Lead, session 15")
+    polish_neighbourhood_m: float = Field(0.0, ge=0.0)
     polish_neighbourhood_k: int = Field(6, ge=1)
     point_sigma_m: float = 0.03
     #: a line-like map neighbourhood (spread along its principal axis more than
@@ -161,7 +162,7 @@ class RegistrationConfig(_Section):
     multistart_ratio: float = 0.95
     #: the pose the registration returns: the mean of those solutions ("mean") or the one from
     #: the guess itself when it is among them ("guess"); the spread is added either way
-    multistart_pose: Literal["mean", "guess"] = "guess"
+    multistart_pose: Literal["mean", "guess"] = "mean"
     #: points of an accumulated scan within one such cell count as one measurement (0: off)
     independent_cell_m: float = 0.5
     #: after kiss-icp's point-to-point ICP: "distribution" refines each solution by Gauss-Newton
@@ -557,7 +558,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
         "keyframes": {"accumulate": False, "distance_m": 1.0, "rotation_deg": 15.0, "time_s": 60.0},
         "ekf": {"max_step_s": 0.25, "sample_lead_fraction": 0.0},
         "graph": {"loop_cov_scale": 9.0, "odometry_cov_scale": 32.0, "registration_map": "registration"},
-        "registration": {"multistart_radius_m": 0.0, "polish_neighbourhood_m": 0.0},
+        "registration": {"multistart_radius_m": 0.0},
         "loop_closure": {
             "search_radius_m": 0.0,
             "max_verifications": 3,

@@ -325,12 +325,13 @@ def test_scan_max_range_keeps_the_scan_inside_the_map_it_is_aligned_to():
     (as a radar does) and seeing the walls on to 12 m: the whole scan's points past the map's end are pulled back by
     their one-sided neighbourhoods and the registration ends short along the corridor (0.19 m
     here); with the scan cut at 6 m (inside what the map has seen) it ends within a few cm,
-    where the pillar puts it. The pull grows with the polish's neighbourhood, so this runs the
-    wide one (0.5 m, the covariance's); the default 0.3 m one is pulled back less."""
+    where the pillar puts it. The pull grows with the polish's neighbourhood: a 0.3 m one of
+    its own (``polish_neighbourhood_m``) is pulled back less than half as far."""
     T_true = np.array([3.0, 0.0, 0.0])
     wide = {"polish_neighbourhood_m": 0.0, "multistart_pose": "mean"}
     err = {}
-    for name, fields in (("whole", wide), ("cut", {**wide, "scan_max_range_m": 6.0}), ("default", {})):
+    small = {"polish_neighbourhood_m": 0.3, "polish_neighbourhood_k": 6, "multistart_pose": "guess"}
+    for name, fields in (("whole", wide), ("cut", {**wide, "scan_max_range_m": 6.0}), ("small", small)):
         rng = np.random.default_rng(6)
         reg = ScanToMapRegistration(RegistrationConfig(**fields))
         reg.add(reg.prepare(_corridor_with_pillar(rng, 10.0)), np.zeros(3))
@@ -341,4 +342,4 @@ def test_scan_max_range_keeps_the_scan_inside_the_map_it_is_aligned_to():
     assert err["whole"][0] < -0.03, err
     assert abs(err["cut"][0]) < 0.3 * abs(err["whole"][0]) and abs(err["cut"][0]) < 0.05, err
     assert abs(err["cut"][1]) < 0.01, err
-    assert abs(err["default"][0]) < 0.5 * abs(err["whole"][0]), err
+    assert abs(err["small"][0]) < 0.5 * abs(err["whole"][0]), err
