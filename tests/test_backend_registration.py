@@ -326,11 +326,12 @@ def test_scan_max_range_keeps_the_scan_inside_the_map_it_is_aligned_to():
     their one-sided neighbourhoods and the registration ends short along the corridor (0.19 m
     here); with the scan cut at 6 m (inside what the map has seen) it ends within a few cm,
     where the pillar puts it. The pull grows with the polish's neighbourhood: a 0.3 m one of
-    its own (``polish_neighbourhood_m``) is pulled back less than half as far."""
+    its own (``polish_neighbourhood_m``, the pose from the guess's start) is pulled back less
+    than half as far."""
     T_true = np.array([3.0, 0.0, 0.0])
     wide = {"polish_neighbourhood_m": 0.0, "multistart_pose": "mean"}
-    err = {}
     small = {"polish_neighbourhood_m": 0.3, "polish_neighbourhood_k": 6, "multistart_pose": "guess"}
+    err = {}
     for name, fields in (("whole", wide), ("cut", {**wide, "scan_max_range_m": 6.0}), ("small", small)):
         rng = np.random.default_rng(6)
         reg = ScanToMapRegistration(RegistrationConfig(**fields))
