@@ -570,16 +570,17 @@ class ScanToMapRegistration:
         if not converged:
             guess = np.asarray(guess, float)
             return evaluate_alignment(map_xy, src_xy, guess, c.inlier_distance_m, c, False, tree, stats)
-        best_n = max(sol[0] for sol in sols)
-        near = np.array([sol[1] for sol in sols if sol[0] >= c.multistart_ratio * best_n])
+        enough_n = c.multistart_ratio * max(sol[0] for sol in sols)  # "nearly as good as the best"
+        good = [sol for sol in sols if sol[0] >= enough_n]
+        near = np.array([sol[1] for sol in good])
         # the spread is taken before the refinement: along a wall the refinement pulls every
         # start to the same place by the texture of the point density (neighbourhood means),
         # not by information, while kiss-icp's starts stay where the flat basin let them
-        near_icp = np.array([sol[3] for sol in sols if sol[0] >= c.multistart_ratio * best_n])
+        near_icp = np.array([sol[3] for sol in good])
         yaw0 = near[0, 2]
         dyaw = wrap_angle(near[:, 2] - yaw0)
         pose = np.array([near[:, 0].mean(), near[:, 1].mean(), yaw0 + dyaw.mean()])
-        if c.multistart_pose == "guess" and from_guess is not None and from_guess[0] >= c.multistart_ratio * best_n:
+        if c.multistart_pose == "guess" and from_guess is not None and from_guess[0] >= enough_n:
             pose = from_guess[1]
         with prof("registration.covariance"):
             res = evaluate_alignment(map_xy, src_xy, pose, c.inlier_distance_m, c, True, tree, stats)

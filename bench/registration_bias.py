@@ -31,13 +31,12 @@ SHAPES = (("line (ratio > 9)", 9.0, np.inf), ("elongated (3-9)", 3.0, 9.0), ("bl
 AHEAD_M = ((-25.0, 0.0), (0.0, 3.0), (3.0, 6.0), (6.0, 10.0), (10.0, 25.0))
 
 
-def polish_pull(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: np.ndarray, cfg) -> tuple:
+def polish_pull(dist: rg.MapDistributions, src_xy: np.ndarray, pose: np.ndarray) -> tuple:
     """Per matched point at ``pose``: the polish cost's gradient and curvature along the heading,
-    the scatter's spread ratio and the point's distance ahead (robot frame)."""
-    pc = rg.polish_config(cfg)
-    dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], pc)
+    the scatter's spread ratio and the point's distance ahead (robot frame); ``dist`` the map's
+    statistics for the polish."""
     q = transform_xy(pose, src_xy)
-    d, j = dist.tree.query(q, k=1, distance_upper_bound=pc.neighbourhood_m)
+    d, j = dist.tree.query(q, k=1, distance_upper_bound=dist.cfg.neighbourhood_m)
     ok = np.isfinite(d)
     dist.ensure(j[ok])
     ok[ok] = dist.usable[j[ok]]
@@ -49,9 +48,11 @@ def polish_pull(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: np.ndar
     return w * np.sum(Sh * r, 1), w * (Sh @ h), ev[:, 1] / np.maximum(ev[:, 0], 1e-12), src_xy[ok, 0]
 
 
-def errors_from_truth(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: np.ndarray, cfg) -> list[float]:
-    """Along-heading error (m) of the whole registration, kiss-icp alone and the polish alone, and
-    the whole registration's yaw error (rad)."""
+def errors_from_truth(
+    reg: rg.ScanToMapRegistration, dist: rg.MapDistributions, src_xy: np.ndarray, pose: np.ndarray
+) -> list[float]:
+    """Along-heading error (m) of the whole registration, kiss-icp alone and the polish alone (on
+    ``dist``, the map's statistics for the polish), and the whole registration's yaw error (rad)."""
     h = np.array([math.cos(pose[2]), math.sin(pose[2])])
     sigma = float(reg.threshold.get_threshold())
     icp = reg.registration.align_points_to_map(
@@ -61,9 +62,7 @@ def errors_from_truth(reg: rg.ScanToMapRegistration, src_xy: np.ndarray, pose: n
         max_correspondance_distance=3.0 * sigma,
         kernel=sigma,
     )
-    pc = rg.polish_config(cfg)
-    dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], pc)
-    polished = rg.refine_point_to_distribution(dist, src_xy, pose, pc)
+    polished = rg.refine_point_to_distribution(dist, src_xy, pose, dist.cfg)
     whole = reg.register(src_xy, pose).pose
     along = [float((p[:2] - pose[:2]) @ h) for p in (whole, matrix4_to_se2(np.asarray(icp)), polished)]
     return [*along, float(wrap_angle(whole[2] - pose[2]))]
@@ -78,8 +77,9 @@ def main(rec_path: str, source: str, sets: list[str]) -> None:
     for k, (kf, pose) in enumerate(zip(kfs, truth)):
         src = reg.prepare(kf.xy_robot)
         if k >= 3 and len(src) >= cfg.min_inliers:
-            pulls.append(polish_pull(reg, src, pose, cfg))
-            errs.append(errors_from_truth(reg, src, pose, cfg))
+            dist = rg.MapDistributions(reg.map.point_cloud()[:, :2], reg.polish_config)
+            pulls.append(polish_pull(dist, src, pose))
+            errs.append(errors_from_truth(reg, dist, src, pose))
         reg.add(src, pose)
     E = 1000 * np.array(errs)[:, :3]
     yaw_deg = np.degrees(np.array(errs)[:, 3])
