@@ -334,6 +334,16 @@ class LoopClosureConfig(_Section):
     ambiguous_sigma_m: float = 5.0
     #: closures only between views at most this far apart in heading (candidates and result)
     max_heading_difference_deg: float = 45.0
+    #: also between views facing each other (a corridor driven there and back): an older
+    #: keyframe whose heading is within ``max_heading_difference_deg`` of the opposite one and
+    #: whose view centre (``view_ahead_m`` ahead of it) lies within ``distance_gate_m`` of this
+    #: keyframe's; the two submaps then see the same stretch from its two ends
+    opposite_views: bool = True
+    view_ahead_m: float = Field(4.0, ge=0.0)
+    #: such a closure's covariance times this (the two views' walls disagree by more than one
+    #: registration's noise: on the train seeds their error^2 / variance came out 4-5 on average
+    #: across and in heading, docs/tuning.md "Lead, session 16")
+    opposite_cov_scale: float = Field(4.0, gt=0.0)
     min_fitness: float = 0.6
     #: a start whose ICP pose (before the refinement) holds fewer than this share of the
     #: source points within ``inlier_distance_m`` is dropped there, without the refinement and
@@ -550,8 +560,10 @@ class PipelineConfig(_Section):
 #: what the logs' reference poses show, the map refinement after the batch (a laser scan
 #: alone pins a keyframe against the whole map), loop verification stopped after ICP for a
 #: start far from overlapping, no ghost removal (a laser has no multipath: what it sees
-#: behind a wall it saw through a door) and no object clustering (DBSCAN at 0.3 m chains a
-#: laser map's dense points into wall-sized blobs, no objects); docs/tuning.md "Dense laser logs (issue 18)",
+#: behind a wall it saw through a door), no closures between facing views (the radar's are
+#: for a forward-looking sensor's there-and-back; a laser sees all around) and no object
+#: clustering (DBSCAN at 0.3 m chains a laser map's dense points into wall-sized blobs, no
+#: objects); docs/tuning.md "Dense laser logs (issue 18)",
 #: "helper graph4", "helper laser5" and "Branch speed6" measure each
 SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
     "laser": {
@@ -565,6 +577,7 @@ SENSOR_DEFAULTS: dict[str, dict[str, Any]] = {
             "icp_min_fitness": 0.45,
             "cooldown_keyframes": 1,
             "submap_keyframes": 1,
+            "opposite_views": False,
         },
         "refine": {"enabled": True},
         "ghosts": {"enabled": False},

@@ -5,7 +5,10 @@ The descriptor is a polar occupancy grid of the keyframe's local submap (rings x
 binary, in the keyframe frame), as in Scan Context: occupancy tolerates sparse radar points
 better than point features. Retrieval by the rotation-invariant ring key, then the best
 column shift of the full grid gives the relative yaw. It finds closures after drift larger
-than the distance gate.
+than the distance gate. A forward-looking radar driven there and back along a corridor sees
+the same walls from the stretch's two ends: keyframes facing each other whose views overlap
+are candidates too (``opposite_views``); such a closure pins the heading and the position
+across, and leaves the position along the keyframe's heading to the graph.
 """
 
 from __future__ import annotations
@@ -168,7 +171,7 @@ class LoopClosure:
     cov: np.ndarray  # (3, 3)
     fitness: float
     n_inliers: int
-    source: str  # "distance" | "descriptor"
+    source: str  # "distance" | "descriptor" | "opposite"
     #: outside the online drift gate: not in iSAM2, handed to the final batch (``defer_gated``)
     deferred: bool = False
 
@@ -295,6 +298,8 @@ class LoopCloser:
         near = old[dist < c.distance_gate_m]
         for i in near[np.argsort(dist[dist < c.distance_gate_m])][: c.max_candidates]:
             out.append((int(i), "distance", between(poses[i], poses[k])))
+        if c.opposite_views:
+            out += self._opposite_candidates(k, n_old, poses)
         if 0 < c.max_verifications <= len(out):
             # the distance candidates fill the verifications: place matches would be cut below
             return out[: c.max_verifications]
@@ -318,6 +323,22 @@ class LoopCloser:
                     out.append((int(i), "descriptor", np.array([0.0, 0.0, float(wrap_angle(yaw))])))
         # the nearest by the estimate first, then the best place matches: a bound on the work
         return out[: c.max_verifications] if c.max_verifications > 0 else out
+
+    def _opposite_candidates(self, k: int, n_old: int, poses: np.ndarray) -> list[tuple[int, str, np.ndarray]]:
+        """Older keyframes (the first ``n_old``) facing keyframe k whose view centres lie within
+        the distance gate of k's, nearest first (``opposite_views``)."""
+        c = self.config
+        ahead = np.array([c.view_ahead_m, 0.0, 0.0])
+        centre_k = compose(poses[k], ahead)[:2]
+        old = self._index.within(poses[:n_old, :2], centre_k, c.distance_gate_m + 2 * c.view_ahead_m)
+        if not old.size:
+            return []
+        facing = np.degrees(np.abs(wrap_angle(poses[old, 2] - poses[k, 2] - math.pi))) <= c.max_heading_difference_deg
+        old = old[facing]
+        centres = np.array([compose(poses[i], ahead)[:2] for i in old]).reshape(-1, 2)
+        d = np.hypot(*(centres - centre_k).T)
+        near = old[d < c.distance_gate_m][np.argsort(d[d < c.distance_gate_m])]
+        return [(int(i), "opposite", between(poses[i], poses[k])) for i in near[: c.max_candidates]]
 
     def _select(
         self,
@@ -428,7 +449,8 @@ class LoopCloser:
         with prof("loop.select"):
             # (one solution: nothing to choose among, no covariance needed)
             pose, spread = self._select(sols, tgt, src, guess, chain_cov() if len(sols) > 1 else None)
-        if pose is None or abs(math.degrees(wrap_angle(pose[2]))) > c.max_heading_difference_deg:
+        facing = math.pi if source == "opposite" else 0.0
+        if pose is None or abs(math.degrees(wrap_angle(pose[2] - facing))) > c.max_heading_difference_deg:
             # (a descriptor match may propose views far apart in heading: the same rule)
             self.n_rejected += 1
             return None
@@ -436,6 +458,8 @@ class LoopCloser:
         if corr is None:
             self.n_rejected += 1
             return None
+        if source == "opposite":
+            pose = self._along_from_graph(i, k, poses, corr)
         with prof("loop.covariance"):
             res = evaluate_alignment(
                 target,
@@ -446,7 +470,7 @@ class LoopCloser:
                 tree=tgt.tree,
                 stats=self._covariance_stats(tgt),
             )
-        cov = res.cov + spread
+        cov = self._measurement_cov(res.cov + spread, source)
         deferred = self._outside_drift(corr, chain_cov(), cov, i, k, source)
         if deferred and not c.defer_gated:
             self.n_rejected += 1
@@ -484,6 +508,23 @@ class LoopCloser:
         else:
             self.n_verified += 1
         return LoopClosure(i, k, pose, res.cov, res.fitness, res.n_inliers, source, deferred)
+
+    @staticmethod
+    def _along_from_graph(i: int, k: int, poses: np.ndarray, corr: np.ndarray) -> np.ndarray:
+        """The pose of k in i with the correction ``corr`` (3,) along k's heading taken out: a
+        closure between facing views does not pin that direction (:meth:`_measurement_cov`),
+        so the value along it is the graph's own and the closure carries no pull along it."""
+        corr[0] = 0.0
+        return compose(between(poses[i], poses[k]), corr)
+
+    def _measurement_cov(self, cov: np.ndarray, source: str) -> np.ndarray:
+        """The closure's covariance; between facing views scaled by ``opposite_cov_scale`` and
+        loose along k's heading: views from the two ends of a stretch share its walls but not
+        how a doorway or an object looks, and a look-alike along a corridor fits as well, so
+        such a closure pins the heading and the position across, not along."""
+        if source != "opposite":
+            return cov
+        return self._widened_along_ambiguity(self.config.opposite_cov_scale * cov, axis=np.array([1.0, 0.0]))
 
     def _aligned_starts(
         self, tgt: TargetSubmap, src: np.ndarray, guess: np.ndarray, offsets: np.ndarray
@@ -587,8 +628,9 @@ class LoopCloser:
             return True
         return False
 
-    def _widened_along_ambiguity(self, cov: np.ndarray) -> np.ndarray:
-        """With ``ambiguous_sigma_m`` > 0, the covariance loosened along its loose axis."""
+    def _widened_along_ambiguity(self, cov: np.ndarray, axis: np.ndarray | None = None) -> np.ndarray:
+        """With ``ambiguous_sigma_m`` > 0, the covariance loosened along its loose axis (or
+        along ``axis``, a unit vector in the closure's own frame)."""
         c = self.config
         if c.ambiguous_sigma_m <= 0:
             return cov
@@ -596,6 +638,9 @@ class LoopCloser:
         # it, and the value picked along it still carries the guess's drift, so the
         # closure constrains the other direction and the heading only
         wv, V = np.linalg.eigh(cov[:2, :2])
+        if axis is not None:
+            V = np.column_stack([[-axis[1], axis[0]], axis])
+            wv = np.array([V[:, 0] @ cov[:2, :2] @ V[:, 0], V[:, 1] @ cov[:2, :2] @ V[:, 1]])
         T = np.eye(3)
         T[:2, :2] = V
         cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
