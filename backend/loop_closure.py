@@ -330,7 +330,8 @@ class LoopCloser:
         c = self.config
         ahead = np.array([c.view_ahead_m, 0.0, 0.0])
         centre_k = compose(poses[k], ahead)[:2]
-        old = self._index.within(poses[:n_old, :2], centre_k, c.distance_gate_m + 2 * c.view_ahead_m)
+        # a view centre within the gate of k's puts its keyframe within gate + view_ahead_m of it
+        old = self._index.within(poses[:n_old, :2], centre_k, c.distance_gate_m + c.view_ahead_m)
         if not old.size:
             return []
         facing = np.degrees(np.abs(wrap_angle(poses[old, 2] - poses[k, 2] - math.pi))) <= c.max_heading_difference_deg
@@ -637,14 +638,16 @@ class LoopCloser:
         # look-alikes spread along one direction (a hallway): the place does not pin
         # it, and the value picked along it still carries the guess's drift, so the
         # closure constrains the other direction and the heading only
-        wv, V = np.linalg.eigh(cov[:2, :2])
-        if axis is not None:
+        if axis is None:
+            wv, V = np.linalg.eigh(cov[:2, :2])
+            loose_var = wv[1]
+        else:
             V = np.column_stack([[-axis[1], axis[0]], axis])
-            wv = np.array([V[:, 0] @ cov[:2, :2] @ V[:, 0], V[:, 1] @ cov[:2, :2] @ V[:, 1]])
+            loose_var = float(axis @ cov[:2, :2] @ axis)
         T = np.eye(3)
         T[:2, :2] = V
         cov_rot = T.T @ cov @ T  # translation in its eigenbasis, loose axis second
         cov_rot[1, :] = cov_rot[:, 1] = 0.0
-        cov_rot[1, 1] = max(wv[1], c.ambiguous_sigma_m**2)
+        cov_rot[1, 1] = max(loose_var, c.ambiguous_sigma_m**2)
         cov = T @ cov_rot @ T.T
         return cov

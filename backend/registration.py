@@ -565,7 +565,8 @@ class ScanToMapRegistration:
             p_icp = matrix4_to_se2(Ts)
             n_in, p = self._refined(dist, tree, src_xy, p_icp)
             sols.append((n_in, p, se2_to_matrix4(p) if dist is not None else Ts, p_icp))
-            from_guess = sols[0] if off is starts[0] else from_guess
+            if off is starts[0]:
+                from_guess = sols[-1]
         converged = bool(sols)
         if not converged:
             guess = np.asarray(guess, float)
