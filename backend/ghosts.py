@@ -55,6 +55,17 @@ _COVERAGE_BIN_M = 0.25
 #: walls within this angle of each other are parallel: one mirrored across the other is no
 #: reflector's image (deg)
 _PARALLEL_DEG = 30.0
+#: a point's local structure: the principal axes of the map points within this radius (m; wider
+#: than a wall's band of hits, so that a wall's points see its direction), a line when the minor
+#: variance is at most this share of the major one
+_LOCAL_AXIS_RADIUS_M = 0.5
+_LOCAL_AXIS_EIGEN_RATIO = 0.25
+#: a local line within 45 deg of a fitted line runs along it (the cosine of that angle)
+_CROSSING_COS = float(np.cos(np.deg2rad(45.0)))
+#: the second pass of the wall fit (:func:`fit_walls`) keeps a run when at least this share of
+#: its points lie on a local line along it (a line drawn through the scattered points the first
+#: pass left is none)
+_SECOND_PASS_ALONG_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -165,10 +176,13 @@ class _PoolTree:
         self.tree = cKDTree(self.xy[idx], balanced_tree=False, compact_nodes=False)
 
     def keep(self, idx: np.ndarray) -> None:
-        """The pool is now the points ``idx`` (ascending indices into ``xy``)."""
+        """The pool is now the points ``idx`` (ascending indices into ``xy``); the tree is rebuilt
+        when it lacks some of them (a pool grown again)."""
         self.alive[:] = False
         self.alive[idx] = True
-        if len(idx) < len(self.idx) // 2:
+        in_tree = np.zeros(len(self.xy), bool)
+        in_tree[self.idx] = True
+        if len(idx) < len(self.idx) // 2 or not in_tree[idx].all():
             self._build(idx)
 
     def pairs(self, centres: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -301,57 +315,126 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
     line with most points within ``wall_inlier_m`` first, refined by total least squares on its
     inliers, cut at gaps into runs (:func:`_inlier_runs`); the points of its band (``wall_band_m``) leave the pool and
     the next line is sought, until no line has ``wall_min_points`` inliers. A segment that the
-    sensor's path ``path_xy`` (K, 2) crosses is dropped."""
-    rng = np.random.default_rng(seed)
-    pool = np.asarray(xy, float).reshape(-1, 2)
-    segs: list[np.ndarray] = []
-    if len(pool) < cfg.wall_min_points:
+    sensor's path ``path_xy`` (K, 2) crosses is dropped. Then a second such pass over every point
+    but those of the found walls' bands that lie on a local line along their wall
+    (:func:`local_line_axes`): a wall that an earlier line's band cut below a wall's length (an
+    end wall crossed by a row of desks whose mirror images continue past it) is found whole."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    if len(xy) < cfg.wall_min_points:
         return np.zeros((0, 4))
-    pool_idx = np.arange(len(pool))  # the pool's points in xy
-    tree, cells = _PoolTree(pool), _CellIndex(pool, _GRID_CELL_M)
-    for _ in range(_MAX_WALLS):
-        if len(pool) < cfg.wall_min_points:
-            break
-        tree.keep(pool_idx)
-        cells.keep(pool_idx)
-        p0, nrm = _line_hypotheses(pool_idx, tree, rng, cfg)
-        if len(p0) == 0:
-            break
-        best, best_count = _best_line(cells, p0, nrm, cfg.wall_inlier_m)
-        if best_count < cfg.wall_min_points:
-            break
-        inl = np.nonzero(np.abs((pool - p0[best]) @ nrm[best]) < cfg.wall_inlier_m)[0]
+    finder = _WallFinder(xy, cfg, path_xy, seed)
+    walls_band = finder.run(np.arange(len(xy)))
+    finder.run(np.setdiff1d(np.arange(len(xy)), walls_band), _SECOND_PASS_ALONG_SHARE)
+    return np.asarray(finder.segs, float).reshape(-1, 4)
+
+
+class _WallFinder:
+    """The greedy line search of :func:`fit_walls` over pools of the points ``xy``; the segments
+    found accumulate in ``segs``."""
+
+    def __init__(self, xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None, seed: int):
+        self.xy, self.cfg, self.path_xy = xy, cfg, path_xy
+        self.rng = np.random.default_rng(seed)
+        self.tree, self.cells = _PoolTree(xy), _CellIndex(xy, _GRID_CELL_M)
+        self._axes: np.ndarray | None = None
+        self.segs: list[np.ndarray] = []
+
+    @property
+    def axes(self) -> np.ndarray:
+        if self._axes is None:
+            self._axes = local_line_axes(self.xy)
+        return self._axes
+
+    def _along(self, idx: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """(len(idx),) bool: the point lies on a local line within 45 deg of ``direction``."""
+        ax = self.axes[idx]
+        return ax.any(axis=1) & (np.abs(ax @ direction) >= _CROSSING_COS)
+
+    def run(self, pool_idx: np.ndarray, along_share: float = 0.0) -> np.ndarray:
+        """Lines from the pool ``pool_idx`` (indices into ``xy``) until none has enough inliers;
+        a run is a wall when at least ``along_share`` of its points lie on a local line along it.
+        Returns the points of the bands of the runs found that lie on a local line along them
+        (not those of a wall across the band, nor those where two walls meet)."""
+        cfg, taken = self.cfg, []
+        for _ in range(_MAX_WALLS):
+            if len(pool_idx) < cfg.wall_min_points:
+                break
+            pool = self.xy[pool_idx]
+            self.tree.keep(pool_idx)
+            self.cells.keep(pool_idx)
+            p0, nrm = _line_hypotheses(pool_idx, self.tree, self.rng, cfg)
+            if len(p0) == 0:
+                break
+            best, best_count = _best_line(self.cells, p0, nrm, cfg.wall_inlier_m)
+            if best_count < cfg.wall_min_points:
+                break
+            centroid, direction, runs_t = self._line(pool_idx, p0[best], nrm[best], along_share)
+            used, band = _used_by_line(pool, centroid, direction, runs_t, cfg)
+            taken.append(pool_idx[band][self._along(pool_idx[band], direction)])
+            pool_idx = pool_idx[~used]
+        return np.concatenate(taken) if taken else np.zeros(0, np.int64)
+
+    def _line(
+        self, pool_idx: np.ndarray, p0: np.ndarray, nrm: np.ndarray, along_share: float
+    ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """The line through the pool's inliers of the hypothesis (``p0``, ``nrm``), refined by
+        total least squares: its centroid, direction and runs (positions along it, m) of which at
+        least ``along_share`` of the points lie on a local line along it; each run not crossed by
+        the sensor's path is a wall segment."""
+        cfg, pool = self.cfg, self.xy[pool_idx]
+        inl = np.nonzero(np.abs((pool - p0) @ nrm) < cfg.wall_inlier_m)[0]
         centroid = pool[inl].mean(axis=0)
         direction = np.linalg.svd(pool[inl] - centroid, full_matrices=False)[2][0]
         normal = np.array([-direction[1], direction[0]])
         inl = np.nonzero(np.abs((pool - centroid) @ normal) < cfg.wall_inlier_m)[0]
         t = (pool[inl] - centroid) @ direction
         runs = _inlier_runs(t, cfg)
+        if along_share > 0:
+            runs = [r for r in runs if np.mean(self._along(pool_idx[inl[r]], direction)) >= along_share]
         for r in runs:
             seg = np.r_[centroid + t[r].min() * direction, centroid + t[r].max() * direction]
-            if path_xy is None or not _crosses_path(seg, path_xy):
-                segs.append(seg)
-        left = ~_used_by_line(pool, centroid, direction, [t[r] for r in runs], cfg)
-        pool, pool_idx = pool[left], pool_idx[left]
-    return np.asarray(segs, float).reshape(-1, 4)
+            if self.path_xy is None or not _crosses_path(seg, self.path_xy):
+                self.segs.append(seg)
+        return centroid, direction, [t[r] for r in runs]
+
+
+def local_line_axes(xy: np.ndarray) -> np.ndarray:
+    """(N, 2) unit direction of the local line through each point (N, 2): the major axis of the
+    points within ``_LOCAL_AXIS_RADIUS_M``; (0, 0) where they form no line (minor variance above
+    ``_LOCAL_AXIS_EIGEN_RATIO`` x the major, or fewer than 3 points)."""
+    n = len(xy)
+    pairs = cKDTree(xy).query_pairs(_LOCAL_AXIS_RADIUS_M, output_type="ndarray").astype(np.int64)
+    i = np.r_[pairs[:, 0], pairs[:, 1], np.arange(n)]
+    j = np.r_[pairs[:, 1], pairs[:, 0], np.arange(n)]
+    count = np.bincount(i, minlength=n).astype(float)
+    mean = np.column_stack([np.bincount(i, xy[j, k], minlength=n) for k in (0, 1)]) / count[:, None]
+    d = xy[j] - mean[i]
+    a, b, c = (np.bincount(i, w, minlength=n) / count for w in (d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2))
+    half_gap = np.sqrt(((a - c) / 2) ** 2 + b**2)
+    major, minor = (a + c) / 2 + half_gap, (a + c) / 2 - half_gap
+    angle = 0.5 * np.arctan2(2 * b, a - c)
+    line = (count >= 3) & (minor <= _LOCAL_AXIS_EIGEN_RATIO * major) & (major > 0)
+    return np.column_stack([np.cos(angle), np.sin(angle)]) * line[:, None]
 
 
 def _used_by_line(
     pool: np.ndarray, centroid: np.ndarray, direction: np.ndarray, runs_t: list[np.ndarray], cfg: GhostConfig
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """(N,) bool: the points of ``pool`` a fitted line takes out of the pool. Along each of its
     runs (positions ``runs_t`` along the line, m) the whole band of hits (``wall_band_m``): no
     second line inside the same wall's band; off its runs only its own inliers
     (``wall_inlier_m``): a line's scattered inliers form no other wall either, but the band of an
     infinite line through a row of desks would cut a strip out of every wall it crosses (the end
-    wall of a corridor, seen sparsely from far away, no longer holds a run)."""
+    wall of a corridor, seen sparsely from far away, no longer holds a run). Also (N,) bool: the
+    points of the runs' bands."""
     normal = np.array([-direction[1], direction[0]])
     across = np.abs((pool - centroid) @ normal)
     along = (pool - centroid) @ direction
     used = across < cfg.wall_inlier_m
+    band = np.zeros(len(pool), bool)
     for t in runs_t:
-        used |= (across < cfg.wall_band_m) & (along >= t.min() - cfg.wall_band_m) & (along <= t.max() + cfg.wall_band_m)
-    return used
+        band |= (across < cfg.wall_band_m) & (along >= t.min() - cfg.wall_band_m) & (along <= t.max() + cfg.wall_band_m)
+    return used | band, band
 
 
 def _beyond_segment(

@@ -206,6 +206,24 @@ def test_a_desk_line_does_not_cut_the_far_end_wall_out_of_the_pool():
     assert vertical and abs(vertical[0][3] - vertical[0][1]) > 2.5
 
 
+def test_an_end_wall_crossed_by_a_desk_row_and_its_images_is_fitted_whole():
+    """A row of desks 0.6 m before the left wall runs up to the end wall x = 25, and its mirror
+    images across the end wall continue it to x = 26.6: one line, denser than the end wall, whose
+    band and the left wall's cut the end wall's points between y = 0.55 and 2.0. What is left of
+    the end wall below is 1.75 m, under a wall's 2 m; the end wall's points in the bands lie on a
+    local line across them, so the wall is found whole."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import fit_walls
+
+    rng = np.random.default_rng(3)
+    sides = [_line((0, y), (25, y), 3000, rng) for y in (-1.6, 1.6)]
+    desks = _line((19.7, 0.95), (26.6, 0.95), 1400, rng)
+    end = _line((25, -1.6), (25, 1.6), 600, rng)
+    walls = fit_walls(np.vstack([*sides, desks, end]), GhostConfig())
+    vertical = [w for w in walls if abs(w[2] - w[0]) < 0.3 and abs(w[0] - 25) < 0.2]
+    assert vertical and max(abs(w[3] - w[1]) for w in vertical) > 2.8
+
+
 def _image_scene(rng):
     """A side wall y = -1.5 (x 0-30, hidden by a diagonal reflector over x 15-18.5), the
     reflector (15, 0.2) -> (16.6, -1.15), 40 deg to the wall, and its mirror image across the
