@@ -60,6 +60,8 @@ _PARALLEL_DEG = 30.0
 #: variance is at most this share of the major one
 _LOCAL_AXIS_RADIUS_M = 0.5
 _LOCAL_AXIS_EIGEN_RATIO = 0.25
+#: points whose neighbourhoods are gathered at once (bounds the memory of the pairs)
+_LOCAL_AXIS_BLOCK = 2048
 #: a local line within 45 deg of a fitted line runs along it (the cosine of that angle)
 _CROSSING_COS = float(np.cos(np.deg2rad(45.0)))
 #: the second pass of the wall fit (:func:`fit_walls`) keeps a run when at least this share of
@@ -323,8 +325,8 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
     if len(xy) < cfg.wall_min_points:
         return np.zeros((0, 4))
     finder = _WallFinder(xy, cfg, path_xy, seed)
-    walls_band = finder.run(np.arange(len(xy)))
-    finder.run(np.setdiff1d(np.arange(len(xy)), walls_band), _SECOND_PASS_ALONG_SHARE)
+    taken = finder.run(np.arange(len(xy)))
+    finder.run(np.setdiff1d(np.arange(len(xy)), taken), _SECOND_PASS_ALONG_SHARE)
     return np.asarray(finder.segs, float).reshape(-1, 4)
 
 
@@ -401,20 +403,27 @@ class _WallFinder:
 def local_line_axes(xy: np.ndarray) -> np.ndarray:
     """(N, 2) unit direction of the local line through each point (N, 2): the major axis of the
     points within ``_LOCAL_AXIS_RADIUS_M``; (0, 0) where they form no line (minor variance above
-    ``_LOCAL_AXIS_EIGEN_RATIO`` x the major, or fewer than 3 points)."""
-    n = len(xy)
-    pairs = cKDTree(xy).query_pairs(_LOCAL_AXIS_RADIUS_M, output_type="ndarray").astype(np.int64)
-    i = np.r_[pairs[:, 0], pairs[:, 1], np.arange(n)]
-    j = np.r_[pairs[:, 1], pairs[:, 0], np.arange(n)]
-    count = np.bincount(i, minlength=n).astype(float)
-    mean = np.column_stack([np.bincount(i, xy[j, k], minlength=n) for k in (0, 1)]) / count[:, None]
-    d = xy[j] - mean[i]
-    a, b, c = (np.bincount(i, w, minlength=n) / count for w in (d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2))
-    half_gap = np.sqrt(((a - c) / 2) ** 2 + b**2)
-    major, minor = (a + c) / 2 + half_gap, (a + c) / 2 - half_gap
-    angle = 0.5 * np.arctan2(2 * b, a - c)
-    line = (count >= 3) & (minor <= _LOCAL_AXIS_EIGEN_RATIO * major) & (major > 0)
-    return np.column_stack([np.cos(angle), np.sin(angle)]) * line[:, None]
+    ``_LOCAL_AXIS_EIGEN_RATIO`` x the major, or fewer than 3 points). In blocks of
+    ``_LOCAL_AXIS_BLOCK`` points: a dense wall holds hundreds of points within the radius, and
+    the neighbour pairs of a whole map at once would take gigabytes."""
+    tree = cKDTree(xy)
+    out = np.zeros_like(xy, dtype=float)
+    for lo in range(0, len(xy), _LOCAL_AXIS_BLOCK):
+        block = xy[lo : lo + _LOCAL_AXIS_BLOCK]
+        pairs = cKDTree(block).sparse_distance_matrix(tree, _LOCAL_AXIS_RADIUS_M, output_type="ndarray")
+        i, j, n = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64), len(block)
+        self_pair = np.arange(n)  # a point at distance 0 from itself is not a stored entry
+        i, j = np.r_[i[i + lo != j], self_pair], np.r_[j[i + lo != j], self_pair + lo]
+        count = np.bincount(i, minlength=n).astype(float)
+        mean = np.column_stack([np.bincount(i, xy[j, k], minlength=n) for k in (0, 1)]) / count[:, None]
+        d = xy[j] - mean[i]
+        a, b, c = (np.bincount(i, w, minlength=n) / count for w in (d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2))
+        half_gap = np.sqrt(((a - c) / 2) ** 2 + b**2)
+        major, minor = (a + c) / 2 + half_gap, (a + c) / 2 - half_gap
+        angle = 0.5 * np.arctan2(2 * b, a - c)
+        line = (count >= 3) & (minor <= _LOCAL_AXIS_EIGEN_RATIO * major) & (major > 0)
+        out[lo : lo + n] = np.column_stack([np.cos(angle), np.sin(angle)]) * line[:, None]
+    return out
 
 
 def _used_by_line(
