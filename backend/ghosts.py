@@ -326,6 +326,7 @@ def fit_walls(xy: np.ndarray, cfg: GhostConfig, path_xy: np.ndarray | None = Non
         return np.zeros((0, 4))
     finder = _WallFinder(xy, cfg, path_xy, seed)
     taken = finder.run(np.arange(len(xy)))
+    finder.first_pass = np.asarray(finder.segs, float).reshape(-1, 4)
     finder.run(np.setdiff1d(np.arange(len(xy)), taken), _SECOND_PASS_ALONG_SHARE)
     return np.asarray(finder.segs, float).reshape(-1, 4)
 
@@ -340,6 +341,7 @@ class _WallFinder:
         self.tree, self.cells = _PoolTree(xy), _CellIndex(xy, _GRID_CELL_M)
         self._axes: np.ndarray | None = None
         self.segs: list[np.ndarray] = []
+        self.first_pass = np.zeros((0, 4))
 
     @property
     def axes(self) -> np.ndarray:
@@ -351,6 +353,26 @@ class _WallFinder:
         """(len(idx),) bool: the point lies on a local line within 45 deg of ``direction``."""
         ax = self.axes[idx]
         return ax.any(axis=1) & (np.abs(ax @ direction) >= _CROSSING_COS)
+
+    def _runs_behind_a_wall(self, seg: np.ndarray) -> bool:
+        """Whether the segment crosses a wall of the first pass and runs on more than half a
+        wall's length (``wall_min_length_m`` / 2) on its far side from the sensor's path: a wall
+        does not run through a wall; a reflector's face and its images beyond the wall do."""
+        if self.path_xy is None or not len(self.path_xy):
+            return False
+        a, b = seg[:2], seg[2:]
+        for w in self.first_pass:
+            if not _crosses_path(seg, w.reshape(2, 2)):
+                continue
+            u = (w[2:] - w[:2]) / max(np.hypot(*(w[2:] - w[:2])), 1e-12)
+            n = np.array([-u[1], u[0]])
+            sa, sb = (a - w[:2]) @ n, (b - w[:2]) @ n
+            x = a + (b - a) * sa / (sa - sb)  # the crossing
+            near = self.path_xy[np.argmin(np.hypot(*(self.path_xy - x).T))]
+            far_end = a if np.sign(sa) != np.sign((near - w[:2]) @ n) else b
+            if np.hypot(*(far_end - x)) > self.cfg.wall_min_length_m / 2:
+                return True
+        return False
 
     def run(self, pool_idx: np.ndarray, along_share: float = 0.0) -> np.ndarray:
         """Lines from the pool ``pool_idx`` (indices into ``xy``) until none has enough inliers;
@@ -395,8 +417,11 @@ class _WallFinder:
             runs = [r for r in runs if np.mean(self._along(pool_idx[inl[r]], direction)) >= along_share]
         for r in runs:
             seg = np.r_[centroid + t[r].min() * direction, centroid + t[r].max() * direction]
-            if self.path_xy is None or not _crosses_path(seg, self.path_xy):
-                self.segs.append(seg)
+            if self.path_xy is not None and _crosses_path(seg, self.path_xy):
+                continue
+            if along_share > 0 and self._runs_behind_a_wall(seg):
+                continue
+            self.segs.append(seg)
         return centroid, direction, [t[r] for r in runs]
 
 

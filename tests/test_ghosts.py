@@ -224,6 +224,24 @@ def test_an_end_wall_crossed_by_a_desk_row_and_its_images_is_fitted_whole():
     assert vertical and max(abs(w[3] - w[1]) for w in vertical) > 2.8
 
 
+def test_a_box_face_and_its_image_across_the_side_wall_are_no_wall():
+    """A box's face across the corridor (x = 18, y 0.3-1.2) and its mirror image across the side
+    wall y = 1.5 (y 1.8-2.7) lie on one line through the wall. The wall's band leaves the points
+    of that line in it, so the second pass finds the line whole, 1.2 m of it behind the wall from
+    the path: no wall (a wall does not run through a wall)."""
+    from radarslam.backend.config import GhostConfig
+    from radarslam.backend.ghosts import fit_walls
+
+    rng = np.random.default_rng(4)
+    sides = [_line((0, y), (25, y), 3000, rng) for y in (-1.5, 1.5)]
+    face = _line((18, 0.3), (18, 1.2), 150, rng, jitter_m=0.02)
+    image = _line((18, 1.8), (18, 2.7), 150, rng, jitter_m=0.02)
+    path = np.column_stack([np.linspace(0, 15, 16), np.zeros(16)])
+    walls = fit_walls(np.vstack([*sides, face, image]), GhostConfig(), path)
+    assert not [w for w in walls if abs(w[0] - 18) < 0.3 and abs(w[2] - 18) < 0.3]
+    assert len([w for w in walls if abs(w[1] - w[3]) < 0.1]) == 2  # the side walls
+
+
 def _image_scene(rng):
     """A side wall y = -1.5 (x 0-30, hidden by a diagonal reflector over x 15-18.5), the
     reflector (15, 0.2) -> (16.6, -1.15), 40 deg to the wall, and its mirror image across the
