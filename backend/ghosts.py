@@ -175,6 +175,8 @@ class _PoolTree:
 
     def _build(self, idx: np.ndarray) -> None:
         self.idx = idx
+        self.in_tree = np.zeros(len(self.xy), bool)
+        self.in_tree[idx] = True
         self.tree = cKDTree(self.xy[idx], balanced_tree=False, compact_nodes=False)
 
     def keep(self, idx: np.ndarray) -> None:
@@ -182,9 +184,7 @@ class _PoolTree:
         when it lacks some of them (a pool grown again)."""
         self.alive[:] = False
         self.alive[idx] = True
-        in_tree = np.zeros(len(self.xy), bool)
-        in_tree[self.idx] = True
-        if len(idx) < len(self.idx) // 2 or not in_tree[idx].all():
+        if len(idx) < len(self.idx) // 2 or not self.in_tree[idx].all():
             self._build(idx)
 
     def pairs(self, centres: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -392,20 +392,20 @@ class _WallFinder:
             best, best_count = _best_line(self.cells, p0, nrm, cfg.wall_inlier_m)
             if best_count < cfg.wall_min_points:
                 break
-            centroid, direction, runs_t = self._line(pool_idx, p0[best], nrm[best], along_share)
+            centroid, direction, runs_t = self._line(pool, pool_idx, p0[best], nrm[best], along_share)
             used, band = _used_by_line(pool, centroid, direction, runs_t, cfg)
             taken.append(pool_idx[band][self._along(pool_idx[band], direction)])
             pool_idx = pool_idx[~used]
         return np.concatenate(taken) if taken else np.zeros(0, np.int64)
 
     def _line(
-        self, pool_idx: np.ndarray, p0: np.ndarray, nrm: np.ndarray, along_share: float
+        self, pool: np.ndarray, pool_idx: np.ndarray, p0: np.ndarray, nrm: np.ndarray, along_share: float
     ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-        """The line through the pool's inliers of the hypothesis (``p0``, ``nrm``), refined by
-        total least squares: its centroid, direction and runs (positions along it, m) of which at
-        least ``along_share`` of the points lie on a local line along it; each run not crossed by
-        the sensor's path is a wall segment."""
-        cfg, pool = self.cfg, self.xy[pool_idx]
+        """The line through the inliers among the pool's points ``pool`` (``xy[pool_idx]``) of the
+        hypothesis (``p0``, ``nrm``), refined by total least squares: its centroid, direction and
+        runs (positions along it, m) of which at least ``along_share`` of the points lie on a
+        local line along it; each run not crossed by the sensor's path is a wall segment."""
+        cfg = self.cfg
         inl = np.nonzero(np.abs((pool - p0) @ nrm) < cfg.wall_inlier_m)[0]
         centroid = pool[inl].mean(axis=0)
         direction = np.linalg.svd(pool[inl] - centroid, full_matrices=False)[2][0]
