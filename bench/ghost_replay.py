@@ -75,6 +75,15 @@ def _from_args(run: Path):
     return np.concatenate(xy), np.concatenate(mode), np.concatenate(kf), poses, map_cfg, ctx
 
 
+def stored_points(run: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """RUN/map_points.npz's points, the kept ones first and then the removed ones (N, 2), their
+    mode and keyframe (N,), and the keyframe poses (K, 3)."""
+    z = np.load(run / "map_points.npz")
+    xy = np.column_stack([np.r_[z["x"], z["removed_x"]], np.r_[z["y"], z["removed_y"]]])
+    mode = np.r_[z["mode"].astype(str), z["removed_mode"].astype(str)]
+    return xy, mode, np.r_[z["keyframe"], z["removed_keyframe"]], z["keyframe_poses"]
+
+
 def load(run: Path, source: str):
     """All map points of the run (kept and removed), their mode, keyframe, the keyframe poses,
     the map config, the run's ghost context (None: defaults), the log and the points' labels."""
@@ -84,10 +93,8 @@ def load(run: Path, source: str):
         xy, mode, kf, poses, map_cfg, ctx = _from_args(run)
         cache = run / "labels_args.npy"
     else:
-        xy = np.column_stack([np.r_[z["x"], z["removed_x"]], np.r_[z["y"], z["removed_y"]]])
-        mode = np.r_[z["mode"].astype(str), z["removed_mode"].astype(str)]
-        kf = np.r_[z["keyframe"], z["removed_keyframe"]]
-        poses, map_cfg, ctx = z["keyframe_poses"], PipelineConfig().map, None
+        xy, mode, kf, poses = stored_points(run)
+        map_cfg, ctx = PipelineConfig().map, None
         cache = run / "labels_all.npy"
     if cache.exists():
         labels = np.load(cache)

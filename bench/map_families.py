@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from ghost_replay import stored_points
 
 REPO = Path(__file__).resolve().parents[1]
 RUNS = REPO / "out" / "bench_families"
@@ -42,12 +43,8 @@ def replayed_figures(run: Path) -> dict[str, float]:
     from radarslam.datasets import open_log
     from radarslam.eval import map_quality as mq
 
-    z = np.load(run / "map_points.npz")
     log = open_log(_source(run), with_cubes=False)
-    xy = np.column_stack([np.r_[z["x"], z["removed_x"]], np.r_[z["y"], z["removed_y"]]])
-    mode = np.r_[z["mode"].astype(str), z["removed_mode"].astype(str)]
-    kf = np.r_[z["keyframe"], z["removed_keyframe"]]
-    poses = z["keyframe_poses"]
+    xy, mode, kf, poses = stored_points(run)
     cfg = PipelineConfig()
     ctx = GhostContext(log.radar_mount, beam_models(log.radar_config, cfg.occupancy), cfg.occupancy, cfg.ghosts)
     kept = consistent(xy, kf, cfg.map)
