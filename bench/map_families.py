@@ -2,7 +2,9 @@
 ghost removal replayed by this tree's code on each run's stored map points
 (``map_points.npz``: the kept points and the removed ones, so the replay starts from the same
 points; the wall fit's random draws fall on other points than in the run, so the run's own
-figures differ a little). Per scene: the floor-plan ghost share (kept points over 0.3 m from
+figures differ, and so do the replay's on runs made by other code: their kept / removed split
+orders the points otherwise; docs/ghosts.md). Compare two codes on the same runs. Per scene:
+the floor-plan ghost share (kept points over 0.3 m from
 every wall and object), the length-weighted wall slope, the point-to-wall median and the largest
 far-wall offset; then median, p90 and worst over the split. The point logs carry no simulator
 labels, so static kept is not scored here (``bench/bench_map.py`` scores it on 400-frame runs).
